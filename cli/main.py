@@ -1,0 +1,18 @@
+"""The ``adp`` command line: one typer app, one sub-app per area (each in its own module)."""
+
+from __future__ import annotations
+
+import typer
+
+from cli import config_cmd
+
+app = typer.Typer(
+    name="adp",
+    help="Adversarial Dynamics Priors: datasets, services, training, evaluation and administration.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(config_cmd.app, name="config")
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

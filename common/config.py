@@ -1,0 +1,300 @@
+"""Typed, frozen configuration for every part of the system.
+
+Each part (robot/env, dataset, discriminator, ppo, transport, run, eval) is a frozen dataclass whose fields carry
+a one-line doc in the ``doc`` metadata. ``load_config`` starts from the defaults, applies a TOML file, then
+``--set section.key=value`` overrides; an unknown key or a value of the wrong type raises ``ConfigError`` naming
+the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config key is unknown or its value has the wrong type; the message names the key."""
+
+
+def doc(text: str, default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field with a one-line documentation string."""
+    if factory is not dataclasses.MISSING:
+        return field(default_factory=factory, metadata={"doc": text})
+    return field(default=default, metadata={"doc": text})
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The simulated robot and its environment physics."""
+
+    model: str = doc("robot description: 'g1' (this project's MJCF) or 'menagerie' (needs mujoco-menagerie)", "g1")
+    physics_dt: float = doc("physics step in seconds", 0.005)
+    control_dt: float = doc("control period in seconds (50 Hz); substeps = control_dt / physics_dt", 0.02)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Batched G1 environments of one actor: commands, rewards, pushes, domain randomisation."""
+
+    num_envs: int = doc("environments per actor process", 32)
+    episode_length_s: float = doc("episode time-out in seconds", 20.0)
+    active_joints: str = doc("joints the policy drives: 'legs_waist' (15) or 'all' (29)", "legs_waist")
+    action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
+    seed: int = doc("random seed of the environments", 0)
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """SRBD trajectory optimisation and the reference dynamics-feature windows (D_dyn)."""
+
+    window: int = doc("window length K in control steps", 8)
+    mass: float = doc("total robot mass m in kg used by the SRBD model", 33.34)
+    gravity: float = doc("gravitational acceleration in m/s^2", 9.81)
+    dt: float = doc("knot spacing of the TO in seconds (the control step)", 0.02)
+
+
+@dataclass(frozen=True)
+class DiscriminatorConfig:
+    """The least-squares dynamics discriminator D_phi and its reward server."""
+
+    hidden: tuple[int, ...] = doc("hidden layer sizes of the discriminator MLP", (1024, 512))
+    lambda_gp: float = doc("gradient-penalty weight lambda_gp on reference windows", 5.0)
+    reward_scale: float = doc("ADP reward scale c_D", 1.0)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Asymmetric actor-critic PPO of the learner."""
+
+    method: str = doc("training method: 'vanilla' (w_D = 0) or 'adp'", "adp")
+    gamma: float = doc("discount factor", 0.99)
+    lam: float = doc("GAE lambda", 0.95)
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """Zenoh sessions and the wire-format limits."""
+
+    mode: str = doc("zenoh session mode: 'client', 'peer' or 'router'", "client")
+    connect: tuple[str, ...] = doc("zenoh endpoints to connect to", ("tcp/127.0.0.1:7447",))
+    listen: tuple[str, ...] = doc("zenoh endpoints to listen on (router mode)", ("tcp/127.0.0.1:7447",))
+    multicast_scouting: bool = doc("enable zenoh multicast scouting (off: explicit endpoints only)", False)
+    query_timeout_s: float = doc("timeout of a zenoh query in seconds", 10.0)
+    max_message_bytes: int = doc("largest accepted wire message in bytes", 64 * 1024 * 1024)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One training run: budget, output directory, metrics."""
+
+    out_dir: str = doc("directory under which run directories are created", "runs")
+    seed: int = doc("global random seed", 0)
+    total_steps: int = doc("environment steps after which training stops", 2_000_000)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The push-recovery evaluation protocol and the sensitivity analysis."""
+
+    trials: int = doc("trials per (direction, magnitude) cell; the paper uses 32", 32)
+    seed: int = doc("random seed of the evaluation", 0)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole system's configuration, one section per part."""
+
+    robot: RobotConfig = doc("robot model and physics", factory=RobotConfig)
+    env: EnvConfig = doc("actor environments", factory=EnvConfig)
+    dataset: DatasetConfig = doc("reference dataset", factory=DatasetConfig)
+    discriminator: DiscriminatorConfig = doc("discriminator", factory=DiscriminatorConfig)
+    ppo: PPOConfig = doc("learner PPO", factory=PPOConfig)
+    transport: TransportConfig = doc("zenoh transport", factory=TransportConfig)
+    run: RunConfig = doc("training run", factory=RunConfig)
+    eval: EvalConfig = doc("evaluation", factory=EvalConfig)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Loading, overriding, validating
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against annotation ``tp`` (ints widen to floats, lists become tuples)."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for arg in args:
+            if arg is type(None) and value is None:
+                return None
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(f"config key '{key}': {value!r} matches none of {tp}")
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"config key '{key}': expected a list, got {type(value).__name__} {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"config key '{key}': expected {len(args)} items, got {len(value)}")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(args, value, strict=True)))
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key '{key}': expected a table, got {type(value).__name__}")
+        return _build(tp, value, key)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key '{key}': expected bool, got {type(value).__name__} {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key '{key}': expected int, got {type(value).__name__} {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"config key '{key}': expected float, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}': expected str, got {type(value).__name__} {value!r}")
+        return value
+    raise ConfigError(f"config key '{key}': unsupported type {tp}")
+
+
+def _build(cls: type, table: dict[str, Any], prefix: str = "", base: Any = None) -> Any:
+    """Instantiate dataclass ``cls`` from a (possibly partial) table over ``base`` (or the defaults)."""
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in table:
+        if k not in names:
+            full = f"{prefix}.{k}" if prefix else k
+            raise ConfigError(f"unknown config key '{full}' (known in '{prefix or 'top level'}': {sorted(names)})")
+    current = base if base is not None else cls()
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        full = f"{prefix}.{f.name}" if prefix else f.name
+        if f.name not in table:
+            continue
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp) and isinstance(table[f.name], dict):
+            values[f.name] = _build(tp, table[f.name], full, getattr(current, f.name))
+        else:
+            values[f.name] = _coerce(table[f.name], tp, full)
+    return dataclasses.replace(current, **values)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``section.key=value``; the value is read as a TOML value, or as a bare string if that fails."""
+    if "=" not in text:
+        raise ConfigError(f"override '{text}' is not of the form section.key=value")
+    path, raw = text.split("=", 1)
+    keys = [p.strip() for p in path.strip().split(".") if p.strip()]
+    if not keys:
+        raise ConfigError(f"override '{text}' has no key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return keys, value
+
+
+def _nest(keys: list[str], value: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {keys[-1]: value}
+    for k in reversed(keys[:-1]):
+        out = {k: out}
+    return out
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Defaults, then the TOML file at ``path`` (if any), then each ``section.key=value`` override."""
+    table: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file '{p}' does not exist")
+        try:
+            table = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file '{p}' is not valid TOML: {e}") from e
+    for text in overrides:
+        keys, value = parse_override(text)
+        table = _merge(table, _nest(keys, value))
+    return _build(Config, table)
+
+
+def config_from_dict(table: dict[str, Any]) -> Config:
+    """Rebuild a Config from ``config_to_dict`` output (e.g. a run directory's config file)."""
+    return _build(Config, table)
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """A plain nested dict of the config (tuples as lists), suitable for TOML, JSON or msgpack."""
+
+    def conv(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple | list):
+            return [conv(x) for x in v]
+        return v
+
+    return conv(cfg)
+
+
+def config_docs(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(key, value, doc) rows for every leaf field, in declaration order."""
+    rows: list[tuple[str, Any, str]] = []
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        if dataclasses.is_dataclass(v):
+            rows.extend(config_docs(v, key))
+        else:
+            rows.append((key, v, f.metadata.get("doc", "")))
+    return rows
+
+
+def to_toml(cfg: Config) -> str:
+    """The effective config as TOML text, each field preceded by its doc as a comment."""
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, tuple | list):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        if isinstance(v, float):
+            return repr(v)
+        return str(v)
+
+    lines: list[str] = []
+    for sec in dataclasses.fields(cfg):
+        section = getattr(cfg, sec.name)
+        lines.append(f"[{sec.name}]  # {sec.metadata.get('doc', '')}")
+        for f in dataclasses.fields(section):
+            lines.append(f"# {f.metadata.get('doc', '')}")
+            lines.append(f"{f.name} = {fmt(getattr(section, f.name))}")
+        lines.append("")
+    return "\n".join(lines)
