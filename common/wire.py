@@ -1,0 +1,406 @@
+"""The msgpack wire format: every message is ``{kind, v, body}``; numpy arrays travel as dtype + shape + raw bytes.
+
+``encode(kind, body)`` validates ``body`` against the schema registered under ``kind`` (``common.messages``) and
+packs it; ``decode(data)`` unpacks with explicit size limits and validates again. Every failure — malformed bytes,
+an oversized message, an unknown kind, a wrong dtype / shape, a NaN — raises one error type, ``WireError``, whose
+``.field`` names the offending field (dotted path, e.g. ``reward_terms.upright``). No pickle, no object dtypes.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+# msgpack ext type carrying one numpy array: [u8 dtype code][u8 ndim][ndim x u64 LE dims][raw little-endian bytes]
+ARRAY_EXT = 1
+MAX_NDIM = 8
+MAX_TREE_DEPTH = 8  # nesting of generic maps (params / manifests); deeper is almost surely a bug or an attack
+
+_DTYPES: tuple[str, ...] = (
+    "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "bool",
+)  # fmt: skip
+_CODE_OF = {name: i for i, name in enumerate(_DTYPES)}
+ALLOWED_DTYPES = frozenset(_DTYPES)
+
+
+class WireError(ValueError):
+    """A message could not be encoded or decoded; ``field`` names the offending field ('' = whole message)."""
+
+    def __init__(self, message: str, field: str = "") -> None:
+        super().__init__(f"{field}: {message}" if field else message)
+        self.field = field
+        self.reason = message
+
+
+@dataclass(frozen=True)
+class WireLimits:
+    """Explicit msgpack unpack limits (bytes for buffer/str/bin/ext, element counts for array/map)."""
+
+    max_message_bytes: int = 64 * 1024 * 1024
+    max_str_len: int = 1024 * 1024
+    max_bin_len: int = 64 * 1024 * 1024
+    max_array_len: int = 1_000_000
+    max_map_len: int = 100_000
+    max_ext_len: int = 64 * 1024 * 1024
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> WireLimits:
+        """Build from a ``TransportConfig`` (fields of the same names; missing ones keep the defaults)."""
+        names = ("max_message_bytes", "max_str_len", "max_bin_len", "max_array_len", "max_map_len", "max_ext_len")
+        return cls(**{n: int(getattr(cfg, n)) for n in names if hasattr(cfg, n)})
+
+
+DEFAULT_LIMITS = WireLimits()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Schemas
+
+Dim = int | str | None  # exact size | symbolic name that must agree across fields | any size
+FIELD_TYPES = ("array", "array_map", "int", "float", "bool", "str", "bytes", "float_map", "tree", "struct")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a schema. Build with the helpers below (``array``, ``integer``, ...), not directly."""
+
+    type: str
+    dtypes: tuple[str, ...] = ()  # allowed dtypes of an array / array_map value
+    shape: tuple[Dim, ...] | None = None  # None: any shape
+    finite: bool = True  # arrays / floats: reject NaN and inf
+    required: bool = True
+    choices: tuple[str, ...] | None = None  # str fields: allowed values
+    fields: Mapping[str, Field] | None = None  # struct: sub-fields
+    doc: str = ""
+
+
+def array(dtype: str | tuple[str, ...], shape: tuple[Dim, ...] | None, *, finite: bool = True,
+          optional: bool = False, doc: str = "") -> Field:  # fmt: skip
+    """A numpy array of one of ``dtype`` with a shape pattern (ints exact, names shared across fields, None any)."""
+    dts = (dtype,) if isinstance(dtype, str) else tuple(dtype)
+    return Field("array", dts, shape, finite and any(d.startswith("float") for d in dts), not optional, doc=doc)
+
+
+def array_map(dtype: str | tuple[str, ...], shape: tuple[Dim, ...] | None = None, *, finite: bool = True,
+              optional: bool = False, doc: str = "") -> Field:  # fmt: skip
+    """A map name -> array; every value obeys the same dtype and shape pattern (e.g. reward terms [T, E])."""
+    dts = (dtype,) if isinstance(dtype, str) else tuple(dtype)
+    return Field("array_map", dts, shape, finite, not optional, doc=doc)
+
+
+def integer(*, optional: bool = False, doc: str = "") -> Field:
+    return Field("int", required=not optional, doc=doc)
+
+
+def floating(*, finite: bool = True, optional: bool = False, doc: str = "") -> Field:
+    return Field("float", finite=finite, required=not optional, doc=doc)
+
+
+def boolean(*, optional: bool = False, doc: str = "") -> Field:
+    return Field("bool", required=not optional, doc=doc)
+
+
+def string(*, choices: tuple[str, ...] | None = None, optional: bool = False, doc: str = "") -> Field:
+    return Field("str", required=not optional, choices=choices, doc=doc)
+
+
+def binary(*, optional: bool = False, doc: str = "") -> Field:
+    return Field("bytes", required=not optional, doc=doc)
+
+
+def float_map(*, finite: bool = False, optional: bool = False, doc: str = "") -> Field:
+    """A map str -> float (metrics, episode statistics); ints are accepted and widened."""
+    return Field("float_map", finite=finite, required=not optional, doc=doc)
+
+
+def tree(*, optional: bool = False, doc: str = "") -> Field:
+    """A generic nested map of str -> int / float / str / bool / bytes / None / array / list / map."""
+    return Field("tree", finite=False, required=not optional, doc=doc)
+
+
+def struct_(fields: Mapping[str, Field], *, optional: bool = False, doc: str = "") -> Field:
+    """A nested map with its own field specs (e.g. obs_norm {mean, var, count})."""
+    return Field("struct", required=not optional, fields=dict(fields), doc=doc)
+
+
+@dataclass(frozen=True)
+class Schema:
+    """A message type: its name, version and field specs. Unknown fields are rejected (they are bugs)."""
+
+    name: str
+    version: int
+    fields: Mapping[str, Field]
+    doc: str = ""
+
+
+_REGISTRY: dict[str, Schema] = {}
+
+
+def register(schema: Schema) -> Schema:
+    """Add (or replace, when amending) a schema in the registry; returns it."""
+    for name, f in schema.fields.items():
+        if f.type not in FIELD_TYPES:
+            raise ValueError(f"schema {schema.name!r} field {name!r}: unknown field type {f.type!r}")
+        if f.dtypes and not set(f.dtypes) <= ALLOWED_DTYPES:
+            raise ValueError(f"schema {schema.name!r} field {name!r}: dtypes {f.dtypes} not in the whitelist")
+    _REGISTRY[schema.name] = schema
+    return schema
+
+
+def schemas() -> dict[str, Schema]:
+    """All registered schemas by name (imports ``common.messages`` so the system's schemas are present)."""
+    import common.messages  # noqa: F401  (registers the system's schemas on first import)
+
+    return dict(_REGISTRY)
+
+
+def schema(kind: str) -> Schema:
+    reg = schemas()
+    if kind not in reg:
+        raise WireError(f"unknown message kind {kind!r} (known: {sorted(reg)})", "kind")
+    return reg[kind]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Arrays as msgpack ext
+
+
+def _pack_array(a: np.ndarray, where: str) -> msgpack.ExtType:
+    name = a.dtype.name
+    if name not in _CODE_OF:
+        raise WireError(f"dtype {a.dtype} is not allowed (allowed: {', '.join(_DTYPES)})", where)
+    if a.ndim > MAX_NDIM:
+        raise WireError(f"{a.ndim} dims exceed the maximum of {MAX_NDIM}", where)
+    le = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))  # the wire is little-endian
+    header = struct.pack(f"<BB{a.ndim}Q", _CODE_OF[name], a.ndim, *a.shape)
+    return msgpack.ExtType(ARRAY_EXT, header + le.tobytes())
+
+
+def _unpack_array(code: int, data: bytes) -> np.ndarray:
+    if code != ARRAY_EXT:
+        raise WireError(f"unknown msgpack ext type {code}")
+    if len(data) < 2:
+        raise WireError("truncated array header")
+    dcode, ndim = data[0], data[1]
+    if dcode >= len(_DTYPES):
+        raise WireError(f"unknown dtype code {dcode}")
+    if ndim > MAX_NDIM:
+        raise WireError(f"array with {ndim} dims exceeds the maximum of {MAX_NDIM}")
+    head = 2 + 8 * ndim
+    if len(data) < head:
+        raise WireError("truncated array shape")
+    shape = struct.unpack_from(f"<{ndim}Q", data, 2)
+    dt = np.dtype(_DTYPES[dcode]).newbyteorder("<")
+    expected = math.prod(shape) * dt.itemsize  # Python ints: no overflow from a forged shape
+    if expected != len(data) - head:
+        raise WireError(f"array of shape {tuple(shape)} {dt.name} needs {expected} bytes, got {len(data) - head}")
+    a = np.frombuffer(data, dtype=dt, offset=head).reshape(shape)
+    if dt.name == "bool" and a.size and a.view(np.uint8).max() > 1:
+        raise WireError("bool array holds bytes other than 0/1")
+    return a.astype(dt.newbyteorder("="), copy=True)  # native order, writable (torch.from_numpy wants that)
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return _pack_array(obj, "")
+    if isinstance(obj, np.generic):  # numpy scalars -> Python scalars (np.float32 is not a msgpack type)
+        if obj.dtype.name not in _CODE_OF:
+            raise WireError(f"numpy scalar of dtype {obj.dtype} is not allowed")
+        return obj.item()
+    raise WireError(f"type {type(obj).__name__} cannot go on the wire")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Validation
+
+
+class _Checker:
+    """Validates a body against a schema; binds symbolic dims (e.g. 'T', 'E') across all fields of one message."""
+
+    def __init__(self) -> None:
+        self.dims: dict[str, tuple[int, str]] = {}  # name -> (size, field that fixed it)
+
+    def shape(self, a: np.ndarray, pattern: tuple[Dim, ...] | None, where: str) -> None:
+        if pattern is None:
+            return
+        if a.ndim != len(pattern):
+            raise WireError(f"expected {len(pattern)} dims {_fmt(pattern)}, got shape {a.shape}", where)
+        for i, (size, want) in enumerate(zip(a.shape, pattern, strict=True)):
+            if isinstance(want, int) and size != want:
+                raise WireError(f"dim {i} is {size}, expected {want} (pattern {_fmt(pattern)})", where)
+            if isinstance(want, str):
+                bound = self.dims.get(want)
+                if bound is None:
+                    self.dims[want] = (size, where)
+                elif bound[0] != size:
+                    raise WireError(f"dim {i} ('{want}') is {size}, but '{want}' = {bound[0]} from '{bound[1]}'",
+                                    where)  # fmt: skip
+
+    def array(self, v: Any, f: Field, where: str) -> None:
+        if not isinstance(v, np.ndarray):
+            raise WireError(f"expected an array, got {type(v).__name__}", where)
+        if v.dtype.name not in f.dtypes:
+            raise WireError(f"dtype {v.dtype.name}, expected {' or '.join(f.dtypes)}", where)
+        self.shape(v, f.shape, where)
+        if f.finite and v.dtype.kind == "f" and not np.isfinite(v).all():
+            raise WireError(f"{int(np.size(v) - np.isfinite(v).sum())} non-finite values (NaN/inf)", where)
+
+    def value(self, v: Any, f: Field, where: str) -> Any:
+        t = f.type
+        if t == "array":
+            self.array(v, f, where)
+        elif t == "array_map":
+            m = _as_map(v, where)
+            for k, a in m.items():
+                self.array(a, f, f"{where}.{k}")
+        elif t == "int":
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise WireError(f"expected int, got {type(v).__name__}", where)
+        elif t == "float":
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise WireError(f"expected float, got {type(v).__name__}", where)
+            v = float(v)
+            if f.finite and not math.isfinite(v):
+                raise WireError(f"non-finite value {v}", where)
+        elif t == "bool":
+            if not isinstance(v, bool):
+                raise WireError(f"expected bool, got {type(v).__name__}", where)
+        elif t == "str":
+            if not isinstance(v, str):
+                raise WireError(f"expected str, got {type(v).__name__}", where)
+            if f.choices is not None and v not in f.choices:
+                raise WireError(f"{v!r} is not one of {list(f.choices)}", where)
+        elif t == "bytes":
+            if not isinstance(v, bytes):
+                raise WireError(f"expected bytes, got {type(v).__name__}", where)
+        elif t == "float_map":
+            m = _as_map(v, where)
+            out: dict[str, float] = {}
+            for k, x in m.items():
+                out[k] = self.value(x, Field("float", finite=f.finite), f"{where}.{k}")
+            v = out
+        elif t == "tree":
+            _check_tree(v, where, 0)
+        elif t == "struct":
+            assert f.fields is not None
+            v = self.fields(_as_map(v, where), f.fields, f"{where}.")
+        return v
+
+    def fields(self, body: Mapping[str, Any], spec: Mapping[str, Field], prefix: str = "") -> dict[str, Any]:
+        for k in body:
+            if k not in spec:
+                raise WireError(f"unknown field (known: {sorted(spec)})", f"{prefix}{k}")
+        out: dict[str, Any] = {}
+        for name, f in spec.items():
+            if name not in body or body[name] is None:
+                if f.required:
+                    raise WireError("required field is missing", f"{prefix}{name}")
+                continue
+            out[name] = self.value(body[name], f, f"{prefix}{name}")
+        return out
+
+
+def _fmt(pattern: tuple[Dim, ...]) -> str:
+    return "[" + ", ".join("*" if d is None else str(d) for d in pattern) + "]"
+
+
+def _as_map(v: Any, where: str) -> Mapping[str, Any]:
+    if not isinstance(v, Mapping):
+        raise WireError(f"expected a map, got {type(v).__name__}", where)
+    for k in v:
+        if not isinstance(k, str):
+            raise WireError(f"map key {k!r} is not a str", where)
+    return v
+
+
+def _check_tree(v: Any, where: str, depth: int) -> None:
+    if depth > MAX_TREE_DEPTH:
+        raise WireError(f"nesting deeper than {MAX_TREE_DEPTH}", where)
+    if isinstance(v, Mapping):
+        for k, x in _as_map(v, where).items():
+            _check_tree(x, f"{where}.{k}", depth + 1)
+    elif isinstance(v, list | tuple):
+        for i, x in enumerate(v):
+            _check_tree(x, f"{where}[{i}]", depth + 1)
+    elif isinstance(v, np.ndarray):
+        if v.dtype.name not in ALLOWED_DTYPES:
+            raise WireError(f"dtype {v.dtype} is not allowed", where)
+    elif v is not None and not isinstance(v, bool | int | float | str | bytes | np.generic):
+        raise WireError(f"type {type(v).__name__} is not allowed in a generic map", where)
+
+
+def validate(kind: str, body: Mapping[str, Any]) -> dict[str, Any]:
+    """Check ``body`` against the schema of ``kind``; returns it normalised (optional Nones dropped, floats widened)."""
+    return _Checker().fields(_as_map(body, "body"), schema(kind).fields)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Encode / decode
+
+
+@dataclass(frozen=True)
+class Message:
+    """A decoded, validated message."""
+
+    kind: str
+    version: int
+    body: dict[str, Any] = field(default_factory=dict)
+
+
+def encode(kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None) -> bytes:
+    """Validate ``body`` against schema ``kind`` and pack ``{kind, v, body}``; raises WireError naming the field."""
+    lim = limits or DEFAULT_LIMITS
+    sch = schema(kind)
+    clean = validate(kind, body)
+    try:
+        data = msgpack.packb({"kind": kind, "v": sch.version, "body": clean}, default=_default, use_bin_type=True)
+    except WireError:
+        raise
+    except (TypeError, ValueError, OverflowError) as e:  # e.g. an int beyond 64 bits
+        raise WireError(f"cannot pack: {e}") from e
+    if len(data) > lim.max_message_bytes:
+        raise WireError(f"message of {len(data)} bytes exceeds max_message_bytes={lim.max_message_bytes}")
+    return data
+
+
+def decode(data: bytes | bytearray | memoryview, *, expect: str | tuple[str, ...] | None = None,
+           limits: WireLimits | None = None) -> Message:  # fmt: skip
+    """Unpack with explicit limits and validate; any failure raises WireError (never another exception type)."""
+    lim = limits or DEFAULT_LIMITS
+    if len(data) > lim.max_message_bytes:
+        raise WireError(f"message of {len(data)} bytes exceeds max_message_bytes={lim.max_message_bytes}")
+    try:
+        obj = msgpack.unpackb(
+            bytes(data), raw=False, strict_map_key=True, use_list=True, ext_hook=_unpack_array,
+            max_str_len=lim.max_str_len, max_bin_len=lim.max_bin_len, max_array_len=lim.max_array_len,
+            max_map_len=lim.max_map_len, max_ext_len=lim.max_ext_len, timestamp=0,
+        )  # fmt: skip
+    except WireError:
+        raise
+    except Exception as e:  # msgpack raises many types (ExtraData, FormatError, StackError, UnicodeDecodeError...)
+        raise WireError(f"malformed msgpack: {type(e).__name__}: {e}") from e
+    if not isinstance(obj, dict) or set(obj) != {"kind", "v", "body"}:
+        raise WireError("not an ADP message (expected a map with keys kind, v, body)")
+    kind, version, body = obj["kind"], obj["v"], obj["body"]
+    if not isinstance(kind, str):
+        raise WireError("message kind is not a str", "kind")
+    if expect is not None:
+        wanted = (expect,) if isinstance(expect, str) else expect
+        if kind not in wanted:
+            raise WireError(f"got a {kind!r} message, expected {' or '.join(map(repr, wanted))}", "kind")
+    sch = schema(kind)
+    if isinstance(version, bool) or not isinstance(version, int) or version != sch.version:
+        raise WireError(f"{kind!r} version {version!r} is not supported (this build speaks v{sch.version})", "v")
+    try:
+        clean = validate(kind, body)
+    except WireError:
+        raise
+    except Exception as e:  # defensive: validation must never leak another exception type
+        raise WireError(f"invalid body: {type(e).__name__}: {e}") from e
+    return Message(kind, version, clean)
