@@ -1,0 +1,139 @@
+# ADP on Docker Compose: one zenoh router, the four ADP services, Prometheus and Grafana.
+#   docker compose up --build                         # 2 actors, 2 reward replicas
+#   docker compose up --scale actor=8 --scale discriminator=3
+# Every ADP service is a zenoh *client* with an explicit endpoint (multicast scouting does not cross container
+# networks) and serves Prometheus metrics on :9100 inside its container.
+name: adp
+
+x-adp-service: &adp-service
+  image: ${ADP_IMAGE:-adp:latest}
+  build: .
+  restart: unless-stopped
+  environment:
+    ADP_CONFIG: /app/deploy/adp.toml
+  volumes:
+    - ./deploy/adp.toml:/app/deploy/adp.toml:ro
+  healthcheck: &adp-health
+    test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9100/metrics', timeout=3)"]
+    interval: 10s
+    timeout: 5s
+    retries: 6
+    start_period: 60s
+  stop_grace_period: 30s
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2
+    # Explicit listen endpoint, no multicast scouting; the REST plugin only serves the healthcheck.
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "8000"]
+    restart: unless-stopped
+    ports:
+      - "7447:7447"
+    healthcheck:
+      test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:8000/@/local/router || exit 1"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+
+  dataset:
+    <<: *adp-service
+    command: ["serve", "dataset", "--connect", "tcp/router:7447", "--metrics-port", "9100", "--data-dir", "/data/datasets"]
+    volumes:
+      - ./deploy/adp.toml:/app/deploy/adp.toml:ro
+      - datasets:/data/datasets
+    healthcheck:
+      <<: *adp-health
+      # The first start builds the reference dataset (IPOPT solves): give it time.
+      start_period: 900s
+    depends_on:
+      router:
+        condition: service_healthy
+
+  discriminator-trainer:
+    <<: *adp-service
+    command: ["serve", "discriminator", "--role", "trainer", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
+    depends_on:
+      router:
+        condition: service_healthy
+      dataset:
+        condition: service_healthy
+
+  discriminator:
+    # Reward replicas: scale with `--scale discriminator=N`; each holds its own liveliness token.
+    <<: *adp-service
+    command: ["serve", "discriminator", "--role", "reward", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
+    deploy:
+      replicas: ${DISC_REPLICAS:-2}
+    depends_on:
+      router:
+        condition: service_healthy
+      discriminator-trainer:
+        condition: service_healthy
+
+  learner:
+    <<: *adp-service
+    command: ["serve", "learner", "--connect", "tcp/router:7447", "--metrics-port", "9100", "--run-dir", "/data/runs/compose"]
+    volumes:
+      - ./deploy/adp.toml:/app/deploy/adp.toml:ro
+      - runs:/data/runs
+    depends_on:
+      router:
+        condition: service_healthy
+      dataset:
+        condition: service_healthy
+
+  actor:
+    # Rollout actors: scale with `--scale actor=N`.
+    <<: *adp-service
+    command: ["serve", "actor", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
+    deploy:
+      replicas: ${ACTOR_REPLICAS:-2}
+    depends_on:
+      router:
+        condition: service_healthy
+      learner:
+        condition: service_healthy
+      discriminator:
+        condition: service_healthy
+
+  prometheus:
+    image: prom/prometheus:v3.5.0
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.retention.time=7d"]
+    volumes:
+      - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus:/prometheus
+    ports:
+      - "9090:9090"
+    healthcheck:
+      test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:9090/-/ready || exit 1"]
+      interval: 10s
+      timeout: 3s
+      retries: 6
+    depends_on:
+      router:
+        condition: service_healthy
+
+  grafana:
+    image: grafana/grafana:12.1.0
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-adp-admin}
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+    ports:
+      - "3000:3000"
+    healthcheck:
+      test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:3000/api/health || exit 1"]
+      interval: 10s
+      timeout: 3s
+      retries: 6
+    depends_on:
+      prometheus:
+        condition: service_healthy
+
+volumes:
+  datasets:
+  runs:
+  prometheus:
