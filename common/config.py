@@ -35,6 +35,15 @@ class RobotConfig:
     model: str = doc("robot description: 'g1' (this project's MJCF) or 'menagerie' (needs mujoco-menagerie)", "g1")
     physics_dt: float = doc("physics step in seconds", 0.005)
     control_dt: float = doc("control period in seconds (50 Hz); substeps = control_dt / physics_dt", 0.02)
+    integrator: str = doc("MuJoCo integrator: 'implicitfast' (servo damping implicit), 'euler', 'implicit', 'rk4'",
+                          "implicitfast")
+    cone: str = doc("friction cone: 'pyramidal' (faster Newton steps) or 'elliptic'", "pyramidal")
+    solver_iterations: int = doc("Newton solver iterations per physics step", 4)
+    ls_iterations: int = doc("line-search iterations per Newton iteration", 8)
+    foot_friction: float = doc("sliding friction coefficient of the sole boxes (and the pelvis/torso geoms)", 1.0)
+    visual_geoms: bool = doc("add massless, non-colliding limb capsules for viewing", True)
+    menagerie_dir: str = doc("unitree_g1 folder of a mujoco_menagerie clone for model='menagerie' ('' = use the "
+                             "mujoco-menagerie package)", "")
 
 
 @dataclass(frozen=True)
@@ -92,9 +101,43 @@ class DiscriminatorConfig:
 class PPOConfig:
     """Asymmetric actor-critic PPO of the learner."""
 
-    method: str = doc("training method: 'vanilla' (w_D = 0) or 'adp'", "adp")
+    method: str = doc("training method: 'vanilla' (w_D = 0), 'adp', 'amp' or 'dynamics_reward'", "adp")
     gamma: float = doc("discount factor", 0.99)
     lam: float = doc("GAE lambda", 0.95)
+    actor_hidden: tuple[int, ...] = doc("hidden layer sizes of the Gaussian actor MLP", (512, 256, 128))
+    critic_hidden: tuple[int, ...] = doc("hidden layer sizes of the critic MLP (privileged obs)", (512, 256, 128))
+    activation: str = doc("hidden activation of actor and critic: elu | relu | tanh | selu | silu", "elu")
+    init_log_std: float = doc("initial log-std of the actor's Gaussian (ln 1.0 = 0.0)", 0.0)
+    clip_ratio: float = doc("PPO surrogate clip epsilon", 0.2)
+    value_clip: float = doc("clip of the value change around the rollout value (<= 0 disables)", 0.2)
+    value_loss_coef: float = doc("weight of the value loss", 1.0)
+    entropy_coef: float = doc("weight of the entropy bonus", 0.01)
+    learning_rate: float = doc("Adam learning rate (initial value under the adaptive schedule)", 1e-3)
+    schedule: str = doc("learning-rate schedule: 'adaptive' (KL-driven) or 'fixed'", "adaptive")
+    desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
+    lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)
+    lr_max: float = doc("upper bound of the adaptive learning rate", 1e-2)
+    num_epochs: int = doc("PPO epochs per update", 5)
+    num_minibatches: int = doc("mini-batches per epoch", 4)
+    max_grad_norm: float = doc("global gradient-norm clip", 1.0)
+    normalize_advantage: bool = doc("normalise advantages to zero mean, unit std over the batch", True)
+    obs_clip: float = doc("clip of normalised observations (actor and critic)", 10.0)
+    max_policy_lag: int = doc("drop rollout chunks produced more than this many versions ago (0: synchronous)", 1)
+    max_queue_chunks: int = doc("bound of the learner's chunk queue; the oldest chunk is dropped when full", 64)
+    chunks_per_update: int = doc("rollout chunks gathered into one PPO batch (e.g. one per actor)", 1)
+    max_nonfinite_in_row: int = doc("consecutive skipped (NaN/Inf) mini-batch updates that stop training", 10)
+    num_threads: int = doc("torch.set_num_threads for the learner (0: leave torch's default)", 2)
+    checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
+    keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Top-level weights of the total reward r = w_G r^G + w_D r^D + w_R r^R (paper eq. 1)."""
+
+    w_G: float = doc("weight w_G of the task reward r^G (sum of 'task/*' terms)", 1.0)
+    w_D: float = doc("weight w_D of the prior reward r^D (ADP / AMP / dynamics reward); 0 under 'vanilla'", 1.0)
+    w_R: float = doc("weight w_R of the regularisation reward r^R (sum of 'reg/*' terms)", 1.0)
 
 
 @dataclass(frozen=True)
@@ -142,6 +185,7 @@ class Config:
     dataset: DatasetConfig = doc("reference dataset", factory=DatasetConfig)
     discriminator: DiscriminatorConfig = doc("discriminator", factory=DiscriminatorConfig)
     ppo: PPOConfig = doc("learner PPO", factory=PPOConfig)
+    reward: RewardConfig = doc("total-reward composition (eq. 1)", factory=RewardConfig)
     transport: TransportConfig = doc("zenoh transport", factory=TransportConfig)
     run: RunConfig = doc("training run", factory=RunConfig)
     eval: EvalConfig = doc("evaluation", factory=EvalConfig)
@@ -178,7 +222,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(f"config key '{key}': expected {len(args)} items, got {len(value)}")
-        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(args, value, strict=True)))
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
