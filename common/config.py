@@ -174,6 +174,30 @@ class EvalConfig:
 
     trials: int = doc("trials per (direction, magnitude) cell; the paper uses 32", 32)
     seed: int = doc("random seed of the evaluation", 0)
+    directions: tuple[str, ...] = doc("push directions in the heading frame: '+x', '-x', '+y', '-y'",
+                                      ("+x", "-x", "+y", "-y"))
+    dv_sweep: tuple[float, ...] = doc("push magnitudes of the J80 sweep in m/s (paper: 1.5..4.5 step 0.5)",
+                                      (1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5))
+    dv_unified: float = doc("the unified push magnitude of Table I / Fig. 4 / Table II in m/s", 3.0)
+    command: tuple[float, float, float] = doc("walking command [v_x, v_y, omega_z] during the protocol",
+                                              (0.5, 0.0, 0.0))
+    push_time_s: float = doc("time after reset at which the impulse is applied, in s", 2.0)
+    post_window_s: float = doc("post-push window in s (success = no termination inside it)", 10.0)
+    vel_threshold_mps: float = doc("recovery threshold on the planar velocity error, m/s", 0.3)
+    att_threshold_deg: float = doc("recovery threshold on the base tilt (attitude error), degrees", 5.0)
+    smooth_s: float = doc("trailing moving-average window applied before the recovery thresholds, s", 0.2)
+    penalty_recovery_s: float = doc("recovery time assigned to a fallen trial, s", 11.0)
+    penalty_vel_mps: float = doc("RMS velocity error assigned to a fallen trial, m/s", 3.0)
+    mass: float = doc("robot mass m in kg for J = m dv (0: use the model's total mass)", 0.0)
+    workers: int = doc("parallel evaluation processes", 2)
+    envs_per_worker: int = doc("batched environments per evaluation process", 32)
+    plot_pre_s: float = doc("pre-push span shown in the Fig. 4 / Fig. 5 plots, s", 0.5)
+    plot_post_s: float = doc("post-push span shown in the Fig. 4 / Fig. 5 plots, s", 3.0)
+    sens_pre_s: float = doc("pre-push window of the sensitivity baseline and separability AUC, s", 1.0)
+    sens_post_s: float = doc("post-push window of peak, rise time, AUC and separability AUC, s", 1.0)
+    sens_direction: str = doc("push direction of the sensitivity analysis (paper: lateral)", "+y")
+    dataset_dir: str = doc("reference dataset directory for d_dyn stats ('' = stats from the run's checkpoint)", "")
+    out_dir: str = doc("directory for the evaluation outputs (JSON, Markdown, PNG)", "eval")
 
 
 @dataclass(frozen=True)
