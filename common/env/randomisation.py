@@ -1,0 +1,95 @@
+"""Domain randomisation of the actor environments, one MjModel per env (``mujoco.rollout`` takes a model list).
+
+Sampled per env at every reset: floor/foot friction, link masses (and inertias), torso payload, torso CoM offset,
+PD stiffness and damping scales, motor strength (torque and torque limit), action delay. Each range is a
+half-width in ``cfg.env`` where 0 disables that randomisation; observation noise lives in observations.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from common.config import EnvConfig
+
+
+@dataclass
+class DRParams:
+    """Per-env randomised parameters, arrays over envs E."""
+
+    friction: np.ndarray  # [E] friction scale
+    link_mass: np.ndarray  # [E, nbody] mass scale per body (world body's entry unused)
+    payload: np.ndarray  # [E] kg added to the torso
+    com_offset: np.ndarray  # [E, 3] m added to the torso CoM (body frame)
+    kp: np.ndarray  # [E] stiffness scale
+    kd: np.ndarray  # [E] damping scale
+    strength: np.ndarray  # [E] motor strength scale
+    delay: np.ndarray  # [E] int, action delay in control steps
+
+    @staticmethod
+    def nominal(num_envs: int, nbody: int) -> DRParams:
+        ones = np.ones(num_envs)
+        return DRParams(friction=ones.copy(), link_mass=np.ones((num_envs, nbody)), payload=np.zeros(num_envs),
+                        com_offset=np.zeros((num_envs, 3)), kp=ones.copy(), kd=ones.copy(), strength=ones.copy(),
+                        delay=np.zeros(num_envs, dtype=np.int64))
+
+
+def _scale(rng: np.random.Generator, half: float, shape: tuple[int, ...]) -> np.ndarray:
+    return 1.0 + rng.uniform(-half, half, shape) if half > 0.0 else np.ones(shape)
+
+
+def _offset(rng: np.random.Generator, half: float, shape: tuple[int, ...]) -> np.ndarray:
+    return rng.uniform(-half, half, shape) if half > 0.0 else np.zeros(shape)
+
+
+def sample_dr(rng: np.random.Generator, n: int, nbody: int, cfg: EnvConfig) -> DRParams:
+    """``n`` independent draws; a range of 0 gives the nominal value (and consumes no random numbers)."""
+    for name in ("dr_friction", "dr_link_mass", "dr_kp", "dr_kd", "dr_motor_strength"):
+        if not 0.0 <= getattr(cfg, name) < 1.0:
+            raise ValueError(f"env.{name}: a scale half-width must be in [0, 1), got {getattr(cfg, name)}")
+    delay = (rng.integers(0, cfg.action_delay_steps + 1, n) if cfg.action_delay_steps > 0
+             else np.zeros(n, dtype=np.int64))
+    return DRParams(
+        friction=_scale(rng, cfg.dr_friction, (n,)),
+        link_mass=_scale(rng, cfg.dr_link_mass, (n, nbody)),
+        payload=_offset(rng, cfg.dr_payload, (n,)),
+        com_offset=_offset(rng, cfg.dr_com_offset, (n, 3)),
+        kp=_scale(rng, cfg.dr_kp, (n,)),
+        kd=_scale(rng, cfg.dr_kd, (n,)),
+        strength=_scale(rng, cfg.dr_motor_strength, (n,)),
+        delay=delay.astype(np.int64),
+    )
+
+
+def assign(dst: DRParams, env_ids: np.ndarray, src: DRParams) -> None:
+    """dst[env_ids] = src (src holds len(env_ids) draws)."""
+    for f in ("friction", "link_mass", "payload", "com_offset", "kp", "kd", "strength", "delay"):
+        getattr(dst, f)[env_ids] = getattr(src, f)
+
+
+def apply_to_model(model: mujoco.MjModel, nominal: mujoco.MjModel, p: DRParams, i: int, *, torso: int,
+                   actuators: np.ndarray, scratch: mujoco.MjData) -> None:
+    """Write env ``i``'s parameters into its own ``model`` from the ``nominal`` one, then recompute the derived
+    constants (``mj_setConst``: subtree masses feed the CoM sensors)."""
+    model.geom_friction[:, 0] = nominal.geom_friction[:, 0] * p.friction[i]
+    model.body_mass[:] = nominal.body_mass * p.link_mass[i]
+    model.body_inertia[:] = nominal.body_inertia * p.link_mass[i][:, None]  # same density: inertia ~ mass
+    # the payload is a point mass at the torso CoM: adds mass, keeps the inertia about the CoM
+    model.body_mass[torso] = max(0.1 * nominal.body_mass[torso], model.body_mass[torso] + p.payload[i])
+    model.body_ipos[torso] = nominal.body_ipos[torso] + p.com_offset[i]
+    # position servo: tau = s (kp_s kp (q* - q) - kd_s kv qdot), |tau| <= s tau_max
+    s = p.strength[i]
+    kp = nominal.actuator_gainprm[actuators, 0] * p.kp[i] * s
+    kv = -nominal.actuator_biasprm[actuators, 2] * p.kd[i] * s
+    model.actuator_gainprm[actuators, 0] = kp
+    model.actuator_biasprm[actuators, 1] = -kp
+    model.actuator_biasprm[actuators, 2] = -kv
+    model.actuator_forcerange[actuators] = nominal.actuator_forcerange[actuators] * s
+    mujoco.mj_setConst(model, scratch)
+
+
+def total_mass(model: mujoco.MjModel) -> float:
+    """Sum of body masses in kg."""
+    return float(np.sum(model.body_mass))

@@ -1,0 +1,172 @@
+"""Named reward terms of the actor environments: task reward r^G and regularisation r^R of paper eq. (1).
+
+Each term is a small pure function of batched arrays returning [E]. The env scales each by the ``cfg.env`` weight
+of the same name, sends it as ``task/<name>`` or ``reg/<name>`` (see common/reward.py) and logs it per term.
+The prior reward r^D (ADP, eq. 10) is not here: it comes from the discriminator replicas.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+FloatArray = np.ndarray
+
+
+@dataclass(frozen=True)
+class RewardInputs:
+    """Everything the terms read, batched over envs E (J = 29 joints, A = active joints)."""
+
+    base_linvel_h: FloatArray  # [E, 3] base linear velocity in the heading frame, m/s
+    base_angvel_b: FloatArray  # [E, 3] base angular velocity in the base frame, rad/s
+    yaw_rate: FloatArray  # [E] world-z angular velocity of the base, rad/s
+    gravity_b: FloatArray  # [E, 3] projected gravity (unit) in the base frame
+    base_height: FloatArray  # [E] pelvis height above the floor, m
+    command: FloatArray  # [E, 3] (v_x, v_y, omega_z), heading frame
+    torques: FloatArray  # [E, J] actuator torques, N m
+    joint_vel: FloatArray  # [E, J] rad/s
+    joint_pos: FloatArray  # [E, J] rad
+    action: FloatArray  # [E, A] raw policy action a_t
+    prev_action: FloatArray  # [E, A] a_{t-1}
+    soft_lower: FloatArray  # [J] soft joint limits (cfg.env.soft_limit of the range)
+    soft_upper: FloatArray  # [J]
+    pose_error: FloatArray  # [E, P] q - q_default of the joints the pose_deviation term holds near default
+    first_contact: FloatArray  # [E, 2] bool, foot touched down in this step
+    air_time: FloatArray  # [E, 2] s in the air before this touch-down (valid where first_contact)
+    contact: FloatArray  # [E, 2] bool, foot in contact now
+    foot_vel_xy: FloatArray  # [E, 2, 2] planar foot velocity (world), m/s
+    fell: FloatArray  # [E] bool, terminated by a fall (not a time-out)
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    """Shape parameters of the terms (from cfg.env)."""
+
+    tracking_sigma: float
+    base_height_target: float
+    feet_air_time_target: float
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Task reward r^G
+
+
+def tracking_lin_vel(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """exp(-|v_xy,h - v^cmd_xy|^2 / sigma): planar velocity tracking in the heading frame."""
+    err = np.sum(np.square(x.base_linvel_h[:, :2] - x.command[:, :2]), axis=1)  # [E]
+    return np.exp(-err / p.tracking_sigma)
+
+
+def tracking_ang_vel(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """exp(-(omega_z - omega^cmd_z)^2 / sigma): yaw-rate tracking."""
+    return np.exp(-np.square(x.yaw_rate - x.command[:, 2]) / p.tracking_sigma)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Regularisation r^R (weights are negative for penalties)
+
+
+def lin_vel_z(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """v_z^2: bouncing of the base."""
+    return np.square(x.base_linvel_h[:, 2])
+
+
+def ang_vel_xy(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """omega_x^2 + omega_y^2 in the base frame: roll/pitch rates."""
+    return np.sum(np.square(x.base_angvel_b[:, :2]), axis=1)
+
+
+def orientation(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """g_x^2 + g_y^2 of the projected gravity: 0 when the pelvis is level."""
+    return np.sum(np.square(x.gravity_b[:, :2]), axis=1)
+
+
+def base_height(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """(h - h_target)^2."""
+    return np.square(x.base_height - p.base_height_target)
+
+
+def torques(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """sum_j tau_j^2."""
+    return np.sum(np.square(x.torques), axis=1)
+
+
+def joint_vel(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """sum_j qdot_j^2."""
+    return np.sum(np.square(x.joint_vel), axis=1)
+
+
+def action_rate(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """sum (a_t - a_{t-1})^2: smooth targets."""
+    return np.sum(np.square(x.action - x.prev_action), axis=1)
+
+
+def joint_limits(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """sum_j of the distance beyond the soft limits (0 inside them)."""
+    below = np.clip(x.soft_lower - x.joint_pos, 0.0, None)  # [E, J]
+    above = np.clip(x.joint_pos - x.soft_upper, 0.0, None)
+    return np.sum(below + above, axis=1)
+
+
+def feet_air_time(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """sum_feet (t_air - t_target) at touch-down, only while a motion is commanded (legged_gym's term)."""
+    moving = np.linalg.norm(x.command, axis=1) > 0.1  # [E]
+    r = np.sum((x.air_time - p.feet_air_time_target) * x.first_contact, axis=1)  # [E]
+    return r * moving
+
+
+def feet_slip(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """sum_feet c_i |v_i,xy|^2: a foot in contact should not slide."""
+    return np.sum(np.sum(np.square(x.foot_vel_xy), axis=2) * x.contact, axis=1)
+
+
+def pose_deviation(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """sum |q - q_default|^2 over hip roll/yaw, waist and arm joints (keeps the upper body tidy)."""
+    return np.sum(np.square(x.pose_error), axis=1)
+
+
+def termination(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """1 on a fall, 0 otherwise (a time-out is not penalised)."""
+    return x.fell.astype(np.float64)
+
+
+RewardFn = Callable[[RewardInputs, RewardParams], FloatArray]
+
+TASK_TERMS: dict[str, RewardFn] = {
+    "tracking_lin_vel": tracking_lin_vel,
+    "tracking_ang_vel": tracking_ang_vel,
+}
+REG_TERMS: dict[str, RewardFn] = {
+    "lin_vel_z": lin_vel_z,
+    "ang_vel_xy": ang_vel_xy,
+    "orientation": orientation,
+    "base_height": base_height,
+    "torques": torques,
+    "joint_vel": joint_vel,
+    "action_rate": action_rate,
+    "joint_limits": joint_limits,
+    "feet_air_time": feet_air_time,
+    "feet_slip": feet_slip,
+    "pose_deviation": pose_deviation,
+    "termination": termination,
+}
+
+
+def weighted_terms(
+    x: RewardInputs, p: RewardParams, weights: dict[str, float]
+) -> dict[str, FloatArray]:
+    """Every term times its weight, keyed 'task/<name>' (sum = r^G) or 'reg/<name>' (sum = r^R); [E] each.
+
+    Terms of weight 0 are skipped (not computed, not sent). ``weights`` must hold every term name.
+    """
+    out: dict[str, FloatArray] = {}
+    for prefix, table in (("task/", TASK_TERMS), ("reg/", REG_TERMS)):
+        for name, fn in table.items():
+            if name not in weights:
+                raise KeyError(f"reward weight 'env.{name}' is missing")
+            w = float(weights[name])
+            if w != 0.0:
+                out[prefix + name] = w * fn(x, p)
+    return out
