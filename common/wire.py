@@ -353,11 +353,13 @@ class Message:
     body: dict[str, Any] = field(default_factory=dict)
 
 
-def encode(kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None) -> bytes:
-    """Validate ``body`` against schema ``kind`` and pack ``{kind, v, body}``; raises WireError naming the field."""
+def encode(kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None,
+           validate_body: bool = True) -> bytes:  # fmt: skip
+    """Validate ``body`` against schema ``kind`` and pack ``{kind, v, body}``; raises WireError naming the field.
+    ``validate_body=False`` is for tests that forge invalid messages (the receiver validates anyway)."""
     lim = limits or DEFAULT_LIMITS
     sch = schema(kind)
-    clean = validate(kind, body)
+    clean = validate(kind, body) if validate_body else dict(body)
     try:
         data = msgpack.packb({"kind": kind, "v": sch.version, "body": clean}, default=_default, use_bin_type=True)
     except WireError:

@@ -1,0 +1,532 @@
+"""Zenoh transport: every key expression of the system, the session factory, the embedded router, and helpers.
+
+Services never build key strings by hand (use the functions below) and never call msgpack directly: ``put_msg`` /
+``query_msg`` / ``MessageSubscriber`` / ``MessageQueryable`` encode and decode through ``common.wire``. Large
+messages go reliable with BLOCK congestion control (zenoh drops large fragmented messages under DROP); callbacks
+never block (bounded queues, drop-oldest, counted). See docs/transport.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from common.wire import Message, WireError, WireLimits, decode, encode
+
+log = logging.getLogger(__name__)
+
+# ---------------------------------------------------------------------------------------------------------------
+# Key expressions (the one place they are named)
+
+PREFIX = "adp"
+ROLLOUT_ALL = "adp/rollout/*"  # learner subscribes
+WINDOWS_ALL = "adp/windows/*"  # discriminator trainer subscribes
+POLICY_WEIGHTS = "adp/policy/weights"  # learner -> actors
+DISC_WEIGHTS = "adp/disc/weights"  # trainer -> reward replicas
+REWARD_SHARED = "adp/disc/reward"  # every replica serves it (complete=True); a query reaches one of them
+REWARD_ALL = "adp/disc/reward/*"
+DATASET_QUERY = "adp/dataset/query"
+STATUS_ALL = "adp/status/**"
+ADMIN_ALL = "adp/admin/**"
+ALIVE_ALL = "adp/alive/**"
+ROLES = ("actor", "learner", "disc_trainer", "reward", "dataset", "cli")
+
+
+def _chunk(name: str, value: str) -> str:
+    """An id used inside a key: one non-empty chunk without zenoh's special characters."""
+    if not value or any(c in value for c in "/*$?#@ "):
+        raise ValueError(f"{name} {value!r} cannot be used in a key expression (empty, or has one of /*$?#@ space)")
+    return value
+
+
+def rollout_key(actor_id: str) -> str:
+    return f"adp/rollout/{_chunk('actor_id', actor_id)}"
+
+
+def windows_key(actor_id: str) -> str:
+    return f"adp/windows/{_chunk('actor_id', actor_id)}"
+
+
+def reward_key(replica_id: str) -> str:
+    """The key only this replica serves (for pinning a client to one replica)."""
+    return f"adp/disc/reward/{_chunk('replica_id', replica_id)}"
+
+
+def status_key(role: str, id: str) -> str:
+    return f"adp/status/{_chunk('role', role)}/{_chunk('id', id)}"
+
+
+def admin_key(role: str | None = None, id: str | None = None) -> str:
+    """Where to send an admin command: all services, one role, or one service."""
+    if role is None:
+        return "adp/admin/all"
+    if id is None:
+        return f"adp/admin/{_chunk('role', role)}"
+    return f"adp/admin/{_chunk('role', role)}/{_chunk('id', id)}"
+
+
+def admin_listen_keys(role: str, id: str) -> tuple[str, str, str]:
+    """The admin keys a service with this role and id listens on."""
+    return admin_key(), admin_key(role), admin_key(role, id)
+
+
+def alive_key(role: str, id: str) -> str:
+    return f"adp/alive/{_chunk('role', role)}/{_chunk('id', id)}"
+
+
+def alive_pattern(role: str | None = None) -> str:
+    return ALIVE_ALL if role is None else f"adp/alive/{_chunk('role', role)}/*"
+
+
+def parse_alive_key(key: str) -> tuple[str, str]:
+    """'adp/alive/<role>/<id>' -> (role, id)."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[:2] != ["adp", "alive"]:
+        raise ValueError(f"{key!r} is not a liveliness key adp/alive/<role>/<id>")
+    return parts[2], parts[3]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Sessions and the embedded router
+
+
+class TransportError(RuntimeError):
+    """A transport operation failed."""
+
+
+class TransportTimeout(TransportError, TimeoutError):
+    """Nobody answered a query on ``key`` within ``timeout`` seconds."""
+
+    def __init__(self, key: str, timeout: float) -> None:
+        super().__init__(f"no reply on '{key}' within {timeout:g} s (no queryable answered: is the service up?)")
+        self.key, self.timeout = key, timeout
+
+
+class RemoteError(TransportError):
+    """The service behind ``key`` answered with an error reply."""
+
+    def __init__(self, key: str, error: str, message: str, field: str = "") -> None:
+        where = f" (field '{field}')" if field else ""
+        super().__init__(f"'{key}' replied {error}{where}: {message}")
+        self.key, self.error, self.remote_message, self.field = key, error, message, field
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (for tests and `port = 0` defaults)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_endpoint(port: int | None = None) -> str:
+    return f"tcp/127.0.0.1:{free_port() if port is None else port}"
+
+
+def zenoh_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                 multicast_scouting: bool = False) -> zenoh.Config:  # fmt: skip
+    """A zenoh config with explicit endpoints; multicast scouting off unless asked (it does not cross containers)."""
+    if mode not in ("client", "peer", "router"):
+        raise ValueError(f"transport.mode {mode!r}: expected 'client', 'peer' or 'router'")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def open_session(cfg: Any, *, mode: str | None = None, connect: Sequence[str] | None = None,
+                 listen: Sequence[str] | None = None) -> zenoh.Session:  # fmt: skip
+    """Open a zenoh session from a ``TransportConfig``. Clients and peers connect to ``cfg.connect``; only a
+    router listens on ``cfg.listen`` by default (a peer listening on the router's port would clash)."""
+    m = mode or cfg.mode
+    eps_listen = listen if listen is not None else (cfg.listen if m == "router" else ())
+    eps_connect = connect if connect is not None else (cfg.connect if m != "router" else ())
+    conf = zenoh_config(m, connect=eps_connect, listen=eps_listen, multicast_scouting=cfg.multicast_scouting)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        raise TransportError(f"cannot open a zenoh {m} session (connect={list(eps_connect)}, "
+                             f"listen={list(eps_listen)}): {e}") from e  # fmt: skip
+
+
+class EmbeddedRouter:
+    """A zenoh router inside this process (a Python session in router mode), for the single-machine default."""
+
+    def __init__(self, listen: str | Sequence[str] | None = None, *, multicast_scouting: bool = False) -> None:
+        eps = [listen] if isinstance(listen, str) else list(listen or [loopback_endpoint()])
+        self.endpoints: tuple[str, ...] = tuple(eps)
+        self._multicast = multicast_scouting
+        self.session: zenoh.Session | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return self.endpoints[0]
+
+    def start(self) -> EmbeddedRouter:
+        conf = zenoh_config("router", listen=self.endpoints, multicast_scouting=self._multicast)
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise TransportError(f"cannot start the embedded zenoh router on {list(self.endpoints)}: {e}") from e
+        return self
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> EmbeddedRouter:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def wait_until(pred: Callable[[], bool], timeout: float, interval: float = 0.01) -> bool:
+    """Poll ``pred`` until it holds or ``timeout`` passes (for zenoh states that have no event to wait on)."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(interval)
+    return True
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Put / query
+
+
+def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A reliable, BLOCK publisher (large fragmented messages are dropped under DROP)."""
+    return session.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
+                                     congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+
+
+def publish(pub: zenoh.Publisher, kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None) -> int:
+    """Encode and put on a publisher; returns the bytes sent."""
+    data = encode(kind, body, limits=limits)
+    pub.put(data)
+    return len(data)
+
+
+def put_msg(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *,
+            limits: WireLimits | None = None) -> int:  # fmt: skip
+    """Encode and put with BLOCK congestion control; returns the bytes sent."""
+    data = encode(kind, body, limits=limits)
+    session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+    return len(data)
+
+
+def wait_for_subscribers(pub: zenoh.Publisher, timeout: float) -> bool:
+    """True once some subscriber matches the publisher (so a put is not lost to a not-yet-routed subscription)."""
+    return wait_until(lambda: bool(pub.matching_status.matching), timeout)  # type: ignore[attr-defined]
+
+
+def wait_for_queryable(session: zenoh.Session, key: str, timeout: float) -> bool:
+    """True once some queryable serves ``key``."""
+    querier = session.declare_querier(key)
+    try:
+        return wait_until(lambda: bool(querier.matching_status.matching), timeout)  # type: ignore[attr-defined]
+    finally:
+        querier.undeclare()
+
+
+def _reply_message(key: str, reply: zenoh.Reply, expect: tuple[str, ...], limits: WireLimits | None) -> Message:
+    if reply.ok is not None:
+        msg = decode(reply.ok.payload.to_bytes(), expect=(*expect, "error"), limits=limits)
+    else:
+        raw = reply.err.payload.to_bytes() if reply.err is not None else b""
+        try:
+            msg = decode(raw, expect="error", limits=limits)
+        except WireError:
+            raise RemoteError(key, "zenoh_error", raw[:500].decode("utf-8", "replace")) from None
+    if msg.kind == "error":
+        b = msg.body
+        raise RemoteError(key, b["error"], b["message"], b.get("field", ""))
+    return msg
+
+
+def query_msg(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *, timeout: float,
+              expect: str | tuple[str, ...], target: zenoh.QueryTarget | None = None,
+              limits: WireLimits | None = None) -> Message:  # fmt: skip
+    """Send one request, return the first reply decoded as ``expect``. Raises ``TransportTimeout`` when nobody
+    answers, ``RemoteError`` on an error reply, ``WireError`` on a malformed reply."""
+    return _query(session, key, kind, body, timeout=timeout, expect=expect, target=target, limits=limits, first=True)[0]
+
+
+def query_all(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *, timeout: float,
+              expect: str | tuple[str, ...], limits: WireLimits | None = None) -> list[Message]:  # fmt: skip
+    """Send one request to every matching queryable; all replies (error replies raise). Empty list if none."""
+    try:
+        return _query(session, key, kind, body, timeout=timeout, expect=expect, target=zenoh.QueryTarget.ALL,
+                      limits=limits, first=False)  # fmt: skip
+    except TransportTimeout:
+        return []
+
+
+def _query(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *, timeout: float,
+           expect: str | tuple[str, ...], target: zenoh.QueryTarget | None, limits: WireLimits | None,
+           first: bool) -> list[Message]:  # fmt: skip
+    wanted = (expect,) if isinstance(expect, str) else tuple(expect)
+    data = encode(kind, body, limits=limits)
+    replies = session.get(key, payload=data, timeout=timeout, target=target,
+                          congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+    out: list[Message] = []
+    for reply in replies:
+        out.append(_reply_message(key, reply, wanted, limits))
+        if first:
+            break
+    if not out:
+        raise TransportTimeout(key, timeout)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Subscriber and queryable wrappers
+
+
+@dataclass(frozen=True)
+class Received:
+    """One decoded sample: the concrete key it arrived on, the message, its size on the wire."""
+
+    key: str
+    message: Message
+    nbytes: int
+
+
+class _Counters:
+    def __init__(self, *names: str) -> None:
+        self._lock = threading.Lock()
+        self._c = dict.fromkeys(names, 0)
+        self.last_error = ""
+
+    def inc(self, name: str, error: str = "") -> None:
+        with self._lock:
+            self._c[name] += 1
+            if error:
+                self.last_error = error
+
+    def snapshot(self) -> dict[str, float]:
+        with self._lock:
+            return {k: float(v) for k, v in self._c.items()}
+
+
+class MessageSubscriber:
+    """Decodes samples of ``key`` into a bounded queue; the zenoh callback never blocks. When the queue is full
+    the OLDEST sample is dropped (fresh weights / rollouts matter more than stale ones) and counted."""
+
+    def __init__(self, session: zenoh.Session, key: str, *, expect: str | tuple[str, ...],
+                 maxsize: int = 64, limits: WireLimits | None = None) -> None:  # fmt: skip
+        self.key, self._expect, self._limits = key, expect, limits
+        self.queue: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
+        self.counters = _Counters("received_total", "dropped_total", "decode_errors_total")
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        try:
+            msg = decode(data, expect=self._expect, limits=self._limits)
+        except WireError as e:
+            self.counters.inc("decode_errors_total", f"{sample.key_expr}: {e}")
+            log.warning("dropping a malformed sample on %s: %s", sample.key_expr, e)
+            return
+        self.counters.inc("received_total")
+        item = Received(str(sample.key_expr), msg, len(data))
+        while True:
+            try:
+                self.queue.put_nowait(item)
+                return
+            except queue.Full:
+                try:
+                    self.queue.get_nowait()
+                    self.counters.inc("dropped_total")
+                except queue.Empty:
+                    pass
+
+    def get(self, timeout: float | None = None) -> Received | None:
+        """The next sample, or None after ``timeout`` seconds (None = wait forever)."""
+        try:
+            return self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self, max_items: int | None = None) -> list[Received]:
+        """Everything queued now (up to ``max_items``), without waiting."""
+        out: list[Received] = []
+        while max_items is None or len(out) < max_items:
+            try:
+                out.append(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        return out
+
+    def stats(self) -> dict[str, float]:
+        return {**self.counters.snapshot(), "queue_len": float(self.queue.qsize())}
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> MessageSubscriber:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+Handler = Callable[[Message], tuple[str, Mapping[str, Any]]]
+
+
+class MessageQueryable:
+    """Serves ``keys`` with ``handler(request) -> (reply_kind, reply_body)`` on a worker thread (the zenoh callback
+    only enqueues). A request that does not decode, or a handler raising ``WireError`` / ``ValueError``, gets an
+    ``error`` reply 'bad_request' naming the field; any other exception an 'internal' error reply. Both are
+    counted and the queryable keeps serving. A full queue answers 'unavailable' at once (the client tries
+    another replica)."""
+
+    def __init__(self, session: zenoh.Session, keys: str | Sequence[str], handler: Handler, *,
+                 expect: str | tuple[str, ...], complete: bool = True, maxsize: int = 64,
+                 limits: WireLimits | None = None, name: str = "") -> None:  # fmt: skip
+        self._handler, self._expect, self._limits = handler, expect, limits
+        self.counters = _Counters("requests_total", "bad_requests_total", "errors_total", "rejected_total")
+        self._q: queue.Queue[tuple[str, zenoh.Query] | None] = queue.Queue(maxsize=maxsize)
+        ks = [keys] if isinstance(keys, str) else list(keys)
+        self._worker = threading.Thread(target=self._serve, name=f"queryable:{name or ks[0]}", daemon=True)
+        self._worker.start()
+        self._qbls = [session.declare_queryable(k, self._callback(k), complete=complete) for k in ks]
+
+    def _callback(self, key: str) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                self._q.put_nowait((key, query))
+            except queue.Full:
+                self.counters.inc("rejected_total")
+                self._reply(key, query, "error", {"error": "unavailable", "message": "server queue is full"})
+
+        return on_query
+
+    def _reply(self, key: str, query: zenoh.Query, kind: str, body: Mapping[str, Any]) -> None:
+        # Reply on the declared key when it is concrete (a reply must intersect the query's key expression).
+        reply_key = key if "*" not in key else str(query.key_expr)
+        query.reply(reply_key, encode(kind, body, limits=self._limits))
+
+    def _handle(self, key: str, query: zenoh.Query) -> None:
+        self.counters.inc("requests_total")
+        req_kind = ""
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            req = decode(raw, expect=self._expect, limits=self._limits)
+            req_kind = req.kind
+            kind, body = self._handler(req)
+        except WireError as e:
+            self.counters.inc("bad_requests_total", str(e))
+            body = {"error": "bad_request", "field": e.field or None, "message": e.reason, "request_kind": req_kind}
+            self._reply(key, query, "error", body)
+            return
+        except ValueError as e:
+            self.counters.inc("bad_requests_total", str(e))
+            self._reply(key, query, "error", {"error": "bad_request", "message": str(e), "request_kind": req_kind})
+            return
+        except Exception as e:  # keep serving whatever the handler does
+            self.counters.inc("errors_total", repr(e))
+            log.exception("handler of %s failed", key)
+            self._reply(key, query, "error", {"error": "internal", "message": f"{type(e).__name__}: {e}"})
+            return
+        try:
+            self._reply(key, query, kind, body)
+        except WireError as e:  # the handler built an invalid reply: a server bug, not the client's
+            self.counters.inc("errors_total", str(e))
+            self._reply(key, query, "error", {"error": "internal", "message": f"invalid reply: {e}"})
+
+    def _serve(self) -> None:
+        while (item := self._q.get()) is not None:
+            key, query = item
+            with query:  # finalises the query (the querier stops waiting) when we are done
+                self._handle(key, query)
+
+    def stats(self) -> dict[str, float]:
+        return self.counters.snapshot()
+
+    def close(self) -> None:
+        for q in self._qbls:
+            q.undeclare()
+        self._q.put(None)
+        self._worker.join(timeout=5.0)
+
+    def __enter__(self) -> MessageQueryable:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Liveliness
+
+
+def declare_alive(session: zenoh.Session, role: str, id: str) -> zenoh.LivelinessToken:
+    """Announce this service; the token vanishes when undeclared, garbage-collected (KEEP A REFERENCE) or when
+    the session dies."""
+    return session.liveliness().declare_token(alive_key(role, id))
+
+
+def list_alive(session: zenoh.Session, role: str | None = None, *, timeout: float = 2.0) -> list[tuple[str, str]]:
+    """(role, id) of every live service (of ``role``), sorted."""
+    found: set[tuple[str, str]] = set()
+    for reply in session.liveliness().get(alive_pattern(role), timeout=timeout):
+        if reply.ok is not None:
+            found.add(parse_alive_key(str(reply.ok.key_expr)))
+    return sorted(found)
+
+
+class AliveWatcher:
+    """Tracks live (role, id) pairs from liveliness join / leave events (current tokens included)."""
+
+    def __init__(self, session: zenoh.Session, role: str | None = None,
+                 on_change: Callable[[str, str, bool], None] | None = None) -> None:  # fmt: skip
+        self._cond = threading.Condition()
+        self._alive: set[tuple[str, str]] = set()
+        self._on_change = on_change
+        self._sub = session.liveliness().declare_subscriber(alive_pattern(role), self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            rid = parse_alive_key(str(sample.key_expr))
+        except ValueError:
+            return
+        joined = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            (self._alive.add if joined else self._alive.discard)(rid)
+            self._cond.notify_all()
+        if self._on_change is not None:
+            self._on_change(rid[0], rid[1], joined)
+
+    def alive(self) -> set[tuple[str, str]]:
+        with self._cond:
+            return set(self._alive)
+
+    def wait_for(self, pred: Callable[[set[tuple[str, str]]], bool], timeout: float) -> bool:
+        """Wait until ``pred(alive set)`` holds; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: pred(self._alive), timeout=timeout)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> AliveWatcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
