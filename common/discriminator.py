@@ -1,0 +1,230 @@
+"""The least-squares dynamics discriminator D_phi of ADP (paper Sec. III-D) and its reward.
+
+``Discriminator`` is the model a reward replica needs (normaliser + MLP, inference, numpy params);
+``DiscriminatorTrainer`` owns its optimiser and implements the paper's loss L_D (LSGAN + gradient penalty).
+The same classes are the AMP baseline's discriminator when fed kinematic-feature windows instead of dynamics
+windows: only the input dimension and the normaliser statistics differ.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.config import DiscriminatorConfig
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+def adp_reward(d: np.ndarray, c_d: float) -> np.ndarray:
+    """ADP reward, paper eq. (adp_reward): r^D = c_D * max(0, 1 - 1/4 (D(Xi_pi) - 1)^2)."""
+    d = np.asarray(d, dtype=np.float64)
+    return (c_d * np.maximum(0.0, 1.0 - 0.25 * (d - 1.0) ** 2)).astype(np.float32)
+
+
+def lsgan_terms(d_ref: torch.Tensor, d_pi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two classification terms of L_D: 1/2 E_ref[(D - 1)^2] and 1/2 E_pi[(D + 1)^2]."""
+    return 0.5 * (d_ref - 1.0).pow(2).mean(), 0.5 * (d_pi + 1.0).pow(2).mean()
+
+
+def gradient_penalty(net: nn.Module, x_ref: torch.Tensor) -> torch.Tensor:
+    """E_ref[||grad_Xi D(Xi_ref)||^2], the gradient taken w.r.t. the *normalised* input the MLP sees.
+
+    ``x_ref`` is the normalised (and masked) reference batch [B, n]; the graph is kept so the penalty can be
+    back-propagated into phi (double backward).
+    """
+    with torch.enable_grad():  # also valid when called for metrics under no_grad
+        x = x_ref.detach().requires_grad_(True)  # [B, n]
+        d = net(x).squeeze(-1)  # [B]
+        (grad,) = torch.autograd.grad(d.sum(), x, create_graph=True)  # rows independent: d(sum)/dx_b = dD_b/dx_b
+        return grad.pow(2).sum(dim=-1).mean()
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> nn.Sequential:
+    """D_phi body: Linear-act stacks and a scalar linear head (no output squashing: the LSGAN targets are +-1)."""
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"discriminator.activation: unknown '{activation}' (known: {sorted(_ACTIVATIONS)})")
+    layers: list[nn.Module] = []
+    last = in_dim
+    for h in hidden:
+        layers += [nn.Linear(last, h), _ACTIVATIONS[activation]()]
+        last = h
+    layers.append(nn.Linear(last, 1))
+    return nn.Sequential(*layers)
+
+
+class Discriminator(nn.Module):
+    """Normaliser (dataset statistics, per flattened window dim) -> feature mask -> MLP -> D in R.
+
+    Input: raw flattened windows vec(Xi) [B, K*F] (or [B, K, F], flattened here).
+    """
+
+    mean: torch.Tensor  # [K*F] buffers, registered in __init__
+    std: torch.Tensor
+    keep: torch.Tensor  # [n] indices of the kept window dims
+
+    def __init__(
+        self,
+        mean: np.ndarray,
+        std: np.ndarray,
+        *,
+        hidden: tuple[int, ...],
+        activation: str = "elu",
+        mask: np.ndarray | None = None,
+        std_floor: float = 1e-2,
+        input_clip: float = 10.0,
+    ) -> None:
+        super().__init__()
+        mean = np.asarray(mean, dtype=np.float32).reshape(-1)
+        std = np.asarray(std, dtype=np.float32).reshape(-1)
+        if mean.shape != std.shape:
+            raise ValueError(f"normaliser: mean shape {mean.shape} != std shape {std.shape}")
+        keep = np.ones(mean.shape[0], dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(-1)
+        if keep.shape != mean.shape:
+            raise ValueError(f"feature mask: shape {keep.shape} != window dim {mean.shape}")
+        if not keep.any():
+            raise ValueError("feature mask: keeps no feature")
+        self.window_dim = int(mean.shape[0])
+        self.activation = activation
+        self.input_clip = float(input_clip)
+        # A feature that is (near) constant in the reference would otherwise blow policy inputs up by 1/std.
+        self.register_buffer("mean", torch.from_numpy(mean))
+        self.register_buffer("std", torch.from_numpy(np.maximum(std, np.float32(std_floor))))
+        self.register_buffer("keep", torch.from_numpy(np.flatnonzero(keep).astype(np.int64)))
+        self.net = mlp(int(keep.sum()), tuple(hidden), activation)
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw windows [B, K*F] -> the normalised, masked, clipped input Xi_bar [B, n] that D_phi sees."""
+        x = x.reshape(x.shape[0], -1)
+        if x.shape[1] != self.window_dim:
+            raise ValueError(f"windows: expected {self.window_dim} values per window, got {x.shape[1]}")
+        z = (x - self.mean) / self.std  # [B, K*F]
+        z = z.index_select(1, self.keep)  # [B, n]
+        if self.input_clip > 0:
+            z = z.clamp(-self.input_clip, self.input_clip)
+        return z
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """D_phi(Xi) for raw windows [B, K*F] -> [B]."""
+        return self.net(self.normalise(x)).squeeze(-1)
+
+    @torch.no_grad()
+    def score(self, windows: np.ndarray) -> np.ndarray:
+        """D values [B] (float32) for a numpy batch of raw windows."""
+        x = torch.as_tensor(np.asarray(windows, dtype=np.float32))
+        return self(x).numpy().astype(np.float32)
+
+    def reward(self, windows: np.ndarray, c_d: float) -> np.ndarray:
+        """r^D [B] for raw windows (paper eq. adp_reward)."""
+        return adp_reward(self.score(windows), c_d)
+
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        """Every parameter and buffer as a numpy array, for publishing over the wire (no pickle)."""
+        return {k: v.detach().cpu().numpy().copy() for k, v in self.state_dict().items()}
+
+    @classmethod
+    def from_numpy(cls, params: Mapping[str, np.ndarray], *, activation: str = "elu", input_clip: float = 10.0) -> Discriminator:
+        """Rebuild from ``to_numpy`` output; hidden sizes are read off the weight shapes."""
+        names = sorted((k for k in params if k.startswith("net.") and k.endswith(".weight")),
+                       key=lambda k: int(k.split(".")[1]))
+        if not names or "mean" not in params or "std" not in params or "keep" not in params:
+            raise ValueError("discriminator params: missing 'mean', 'std', 'keep' or 'net.*.weight'")
+        hidden = tuple(int(params[k].shape[0]) for k in names[:-1])
+        keep = np.zeros(np.asarray(params["mean"]).shape[0], dtype=bool)
+        keep[np.asarray(params["keep"], dtype=np.int64)] = True
+        # std_floor=0: the published std is already floored; re-flooring would be a no-op anyway.
+        disc = cls(params["mean"], params["std"], hidden=hidden, activation=activation, mask=keep,
+                   std_floor=0.0, input_clip=input_clip)
+        disc.load_state_dict({k: torch.from_numpy(np.asarray(v).copy()) for k, v in params.items()})
+        return disc
+
+
+class DiscriminatorTrainer:
+    """D_phi with its own Adam optimiser; ``loss``/``update`` implement L_D, ``reward`` the ADP reward."""
+
+    def __init__(
+        self,
+        cfg: DiscriminatorConfig,
+        mean: np.ndarray,
+        std: np.ndarray,
+        *,
+        mask: np.ndarray | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.cfg = cfg
+        torch.manual_seed(seed)  # deterministic initial phi for a given seed
+        self.disc = Discriminator(mean, std, hidden=tuple(cfg.hidden), activation=cfg.activation, mask=mask,
+                                  std_floor=cfg.std_floor, input_clip=cfg.input_clip)
+        self.optimizer = torch.optim.Adam(self.disc.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.updates = 0
+
+    def loss(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        """L_D (paper Sec. III-D) on raw reference [B, K*F] and policy [B', K*F] windows, with its metrics."""
+        x_ref = self.disc.normalise(torch.as_tensor(np.asarray(ref, dtype=np.float32)))  # [B, n]
+        x_pi = self.disc.normalise(torch.as_tensor(np.asarray(policy, dtype=np.float32)))  # [B', n]
+        d_ref = self.disc.net(x_ref).squeeze(-1)  # [B]
+        d_pi = self.disc.net(x_pi).squeeze(-1)  # [B']
+        loss_ref, loss_pi = lsgan_terms(d_ref, d_pi)
+        gp = gradient_penalty(self.disc.net, x_ref)
+        total = loss_ref + loss_pi + self.cfg.lambda_gp * gp  # L_D = 1/2 E(D-1)^2 + 1/2 E(D+1)^2 + lambda E||grad||^2
+        with torch.no_grad():
+            acc = 0.5 * ((d_ref > 0).float().mean() + (d_pi < 0).float().mean())
+            r_pi = adp_reward(d_pi.detach().numpy(), self.cfg.reward_scale)
+            r_ref = adp_reward(d_ref.detach().numpy(), self.cfg.reward_scale)
+        metrics = {
+            "disc/loss": float(total.detach()),
+            "disc/loss_ref": float(loss_ref.detach()),
+            "disc/loss_policy": float(loss_pi.detach()),
+            "disc/grad_penalty": float(gp.detach()),
+            "disc/loss_gp": float(self.cfg.lambda_gp * gp.detach()),
+            "disc/d_ref_mean": float(d_ref.detach().mean()),
+            "disc/d_policy_mean": float(d_pi.detach().mean()),
+            "disc/accuracy": float(acc),
+            "disc/reward_policy_mean": float(r_pi.mean()),
+            "disc/reward_ref_mean": float(r_ref.mean()),
+        }
+        return total, metrics
+
+    def update(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> dict[str, float]:
+        """One optimiser step on L_D; a non-finite loss or gradient skips the step (parameters unchanged)."""
+        self.disc.train()
+        total, metrics = self.loss(ref, policy)
+        self.optimizer.zero_grad(set_to_none=True)
+        if not torch.isfinite(total):
+            metrics["disc/skipped_nonfinite"] = 1.0
+            return metrics
+        total.backward()
+        max_norm = self.cfg.max_grad_norm if self.cfg.max_grad_norm > 0 else float("inf")  # inf: measure only
+        norm = torch.nn.utils.clip_grad_norm_(self.disc.parameters(), max_norm)
+        if not torch.isfinite(norm):
+            self.optimizer.zero_grad(set_to_none=True)
+            metrics["disc/skipped_nonfinite"] = 1.0
+            return metrics
+        self.optimizer.step()
+        self.updates += 1
+        metrics["disc/grad_norm"] = float(norm)
+        metrics["disc/skipped_nonfinite"] = 0.0
+        return metrics
+
+    def score(self, windows: np.ndarray) -> np.ndarray:
+        """D values [B] for raw windows."""
+        self.disc.eval()
+        return self.disc.score(windows)
+
+    def reward(self, windows: np.ndarray) -> np.ndarray:
+        """r^D [B] = c_D max(0, 1 - (D - 1)^2 / 4) for raw windows, c_D from config."""
+        return adp_reward(self.score(windows), self.cfg.reward_scale)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Model, optimiser and update count, for a ``torch.save`` checkpoint (load with weights_only=True)."""
+        return {"disc": self.disc.state_dict(), "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore from ``state_dict`` output."""
+        self.disc.load_state_dict(state["disc"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])

@@ -1,0 +1,154 @@
+"""D_phi maths: ADP reward, LSGAN terms, gradient penalty (vs independent autograd), training separates."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import DiscriminatorConfig
+from common.discriminator import (
+    Discriminator,
+    DiscriminatorTrainer,
+    adp_reward,
+    gradient_penalty,
+    lsgan_terms,
+    mlp,
+)
+from common.features import XI_LAYOUT, feature_mask
+
+
+def small_cfg(**kw: object) -> DiscriminatorConfig:
+    base = dict(hidden=(32, 32), lambda_gp=0.1, lr=3e-3, weight_decay=0.0, batch_size=128, input_clip=0.0)
+    base.update(kw)
+    return dataclasses.replace(DiscriminatorConfig(), **base)  # type: ignore[arg-type]
+
+
+def test_adp_reward_hand_computed() -> None:
+    d = np.array([1.0, 0.0, -1.0, 3.0, 2.0, -2.0])
+    # 1 - (D-1)^2/4: D=1 -> 1; D=0 -> 1-1/4=0.75; D=-1 -> 1-4/4=0; D=3 -> 1-4/4=0; D=2 -> 0.75; D=-2 -> max(0,1-9/4)=0
+    np.testing.assert_allclose(adp_reward(d, 1.0), [1.0, 0.75, 0.0, 0.0, 0.75, 0.0], atol=1e-7)
+    # c_D = 2, D = 0.5: 2 * (1 - 0.25 * 0.25) = 2 * 0.9375 = 1.875
+    np.testing.assert_allclose(adp_reward(np.array([0.5]), 2.0), [1.875], atol=1e-6)
+
+
+def test_lsgan_terms_hand_computed() -> None:
+    ref, pi = lsgan_terms(torch.tensor([1.0, 0.0]), torch.tensor([-1.0, 1.0]))
+    assert float(ref) == pytest.approx(0.25)  # 1/2 * mean([(1-1)^2, (0-1)^2]) = 1/2 * 1/2
+    assert float(pi) == pytest.approx(1.0)  # 1/2 * mean([(-1+1)^2, (1+1)^2]) = 1/2 * 2
+
+
+def linear_disc(std: float) -> Discriminator:
+    """D(x) = 3 xbar_0 + 4 xbar_1 with xbar = x / std (mean 0): grad wrt xbar is w = [3, 4] exactly."""
+    disc = Discriminator(np.zeros(2), np.full(2, std), hidden=(), input_clip=0.0, std_floor=0.0)
+    lin = disc.net[0]
+    assert isinstance(lin, torch.nn.Linear)
+    with torch.no_grad():
+        lin.weight.copy_(torch.tensor([[3.0, 4.0]]))
+        lin.bias.zero_()
+    return disc
+
+
+def test_full_loss_hand_computed_on_linear_net() -> None:
+    cfg = small_cfg(hidden=(), lambda_gp=0.1)
+    tr = DiscriminatorTrainer(cfg, np.zeros(2), np.ones(2))
+    tr.disc = linear_disc(1.0)
+    loss, m = tr.loss(np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[0.0, 1.0]]))
+    # D(ref) = [0, 3] -> 1/2 mean([1, 4]) = 1.25;  D(pi) = [4] -> 1/2 * 25 = 12.5
+    # ||grad||^2 = 3^2 + 4^2 = 25 -> lambda_gp * gp = 0.1 * 25 = 2.5;  total 1.25 + 12.5 + 2.5 = 16.25
+    assert m["disc/loss_ref"] == pytest.approx(1.25)
+    assert m["disc/loss_policy"] == pytest.approx(12.5)
+    assert m["disc/grad_penalty"] == pytest.approx(25.0)
+    assert float(loss.detach()) == pytest.approx(16.25)
+    # accuracy: ref D > 0 for 1 of 2, pi D < 0 for 0 of 1 -> (0.5 + 0) / 2
+    assert m["disc/accuracy"] == pytest.approx(0.25)
+    assert m["disc/d_ref_mean"] == pytest.approx(1.5) and m["disc/d_policy_mean"] == pytest.approx(4.0)
+
+
+def test_gradient_penalty_is_wrt_normalised_input() -> None:
+    # With std = 2 the raw-input gradient would be w / 2 (||.||^2 = 6.25); the penalty uses the normalised input.
+    disc = linear_disc(2.0)
+    x = disc.normalise(torch.tensor([[1.0, -1.0], [2.0, 5.0]]))
+    assert float(gradient_penalty(disc.net, x).detach()) == pytest.approx(25.0)
+
+
+def test_gradient_penalty_matches_jacobian_on_tiny_mlp() -> None:
+    torch.manual_seed(3)
+    net = mlp(5, (7, 6), "elu").double()
+    x = torch.randn(9, 5, dtype=torch.float64)
+    expected = 0.0
+    for b in range(x.shape[0]):  # independent path: per-sample Jacobian of the scalar output
+        jac = torch.autograd.functional.jacobian(lambda v: net(v[None])[0, 0], x[b])  # [5]
+        expected += float(jac.pow(2).sum()) / x.shape[0]
+    assert float(gradient_penalty(net, x).detach()) == pytest.approx(expected, rel=1e-10)
+
+
+def test_gradient_penalty_backprops_into_parameters() -> None:
+    # d gp / d theta (double backward) against a central finite difference on one weight.
+    torch.manual_seed(4)
+    net = mlp(3, (4,), "tanh").double()
+    x = torch.randn(6, 3, dtype=torch.float64)
+    first = net[0]
+    assert isinstance(first, torch.nn.Linear)
+    gp = gradient_penalty(net, x)
+    (g,) = torch.autograd.grad(gp, [first.weight])
+    h = 1e-6
+    with torch.no_grad():
+        first.weight[1, 2] += h
+        up = float(gradient_penalty(net, x).detach())
+        first.weight[1, 2] -= 2 * h
+        down = float(gradient_penalty(net, x).detach())
+    assert float(g[1, 2]) == pytest.approx((up - down) / (2 * h), rel=1e-5)
+
+
+def test_trainer_separates_two_distributions() -> None:
+    rng = np.random.default_rng(0)
+    dim = 16
+    ref = rng.normal(0.5, 0.5, size=(4096, dim))
+    pol = rng.normal(-0.5, 0.5, size=(4096, dim))
+    stats = np.concatenate([ref, pol])
+    tr = DiscriminatorTrainer(small_cfg(), stats.mean(0), stats.std(0), seed=0)
+    first = tr.loss(ref[:512], pol[:512])[1]
+    for _ in range(120):
+        tr.update(ref[rng.integers(0, 4096, 128)], pol[rng.integers(0, 4096, 128)])
+    test_ref = rng.normal(0.5, 0.5, size=(1024, dim))
+    test_pol = rng.normal(-0.5, 0.5, size=(1024, dim))
+    m = tr.loss(test_ref, test_pol)[1]
+    assert m["disc/loss"] < 0.5 * first["disc/loss"]
+    assert m["disc/d_ref_mean"] > 0.8 and m["disc/d_policy_mean"] < -0.8  # targets +1 / -1
+    assert m["disc/accuracy"] > 0.98
+    assert tr.reward(test_ref).mean() > tr.reward(test_pol).mean() + 0.5
+
+
+def test_numpy_params_and_checkpoint_round_trip() -> None:
+    rng = np.random.default_rng(1)
+    mask = feature_mask(XI_LAYOUT, ["momentum"], 2)  # [44], drops 5 dims per frame
+    tr = DiscriminatorTrainer(small_cfg(), rng.normal(size=44), rng.uniform(0.5, 2, 44), mask=mask)
+    assert tr.disc.net[0].in_features == 44 - 2 * 5
+    tr.update(rng.normal(size=(32, 44)), rng.normal(size=(32, 44)))
+    w = rng.normal(size=(10, 44))
+    clone = Discriminator.from_numpy(tr.disc.to_numpy(), activation="elu", input_clip=0.0)
+    np.testing.assert_array_equal(clone.score(w), tr.score(w))
+    buf = io.BytesIO()
+    torch.save(tr.state_dict(), buf)
+    buf.seek(0)
+    tr2 = DiscriminatorTrainer(small_cfg(), np.zeros(44), np.ones(44), mask=mask, seed=9)
+    tr2.load_state_dict(torch.load(buf, weights_only=True))
+    np.testing.assert_array_equal(tr2.score(w), tr.score(w))
+    assert tr2.updates == 1
+
+
+def test_nonfinite_update_is_skipped_and_bad_shape_named() -> None:
+    tr = DiscriminatorTrainer(small_cfg(), np.zeros(4), np.ones(4))
+    before = [p.detach().clone() for p in tr.disc.parameters()]
+    pol = np.ones((8, 4))
+    pol[0, 0] = np.nan
+    m = tr.update(np.zeros((8, 4)), pol)
+    assert m["disc/skipped_nonfinite"] == 1.0 and tr.updates == 0
+    for a, b in zip(before, tr.disc.parameters(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="windows: expected 4"):
+        tr.score(np.zeros((2, 5)))

@@ -1,0 +1,75 @@
+"""Dynamics Reward baseline (paper eq. 9) against hand-computed values and a direct computation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.dynamics_reward import (
+    DynamicsRewardModel,
+    command_weights,
+    commands_from_windows,
+    dynamics_reward,
+)
+from common.features import XI_DIM, XI_LAYOUT
+
+
+def test_single_cluster_hand_computed() -> None:
+    # ||([1, 1] - 0) / 1||^2 = 2; tau = 0.5 -> exp(-1) = 0.367879
+    r = dynamics_reward(np.array([[1.0, 1.0]]), np.zeros((1, 3)), mu=np.zeros((1, 2)), sigma=np.ones((1, 2)),
+                        centers=np.zeros((1, 3)), sigma_cmd=np.ones(3), tau=0.5)
+    assert float(r[0]) == pytest.approx(np.exp(-1.0), rel=1e-6)
+    # sigma = 2 halves each deviation: ||[1, 1] / 2||^2 = 0.5 -> exp(-0.25)
+    r = dynamics_reward(np.array([[1.0, 1.0]]), np.zeros((1, 3)), mu=np.zeros((1, 2)), sigma=np.full((1, 2), 2.0),
+                        centers=np.zeros((1, 3)), sigma_cmd=np.ones(3), tau=0.5)
+    assert float(r[0]) == pytest.approx(np.exp(-0.25), rel=1e-6)
+
+
+def test_two_clusters_command_weights_hand_computed() -> None:
+    centers = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    w = command_weights(np.zeros((1, 3)), centers, np.ones(3))
+    # logits [0, -1] -> w = [1, e^-1] / (1 + e^-1) = [0.731059, 0.268941]
+    np.testing.assert_allclose(w[0], [0.731059, 0.268941], atol=1e-6)
+    mu = np.array([[0.0, 0.0], [2.0, 0.0]])
+    r = dynamics_reward(np.zeros((1, 2)), np.zeros((1, 3)), mu=mu, sigma=np.ones((2, 2)), centers=centers,
+                        sigma_cmd=np.ones(3), tau=1.0)
+    # distances [0, 4]; sum_k w_k d_k = 0.268941 * 4 = 1.075766 -> exp(-1.075766) = 0.341037
+    assert float(r[0]) == pytest.approx(0.341037, abs=1e-6)
+
+
+def test_matches_direct_difference_computation() -> None:
+    rng = np.random.default_rng(0)
+    B, C, D = 17, 5, 11
+    x, mu = rng.normal(size=(B, D)), rng.normal(size=(C, D))
+    sigma, centers = rng.uniform(0.3, 2.0, size=(C, D)), rng.normal(size=(C, 3))
+    v, s_cmd = rng.normal(size=(B, 3)), np.array([0.5, 0.4, 0.8])
+    r = dynamics_reward(x, v, mu=mu, sigma=sigma, centers=centers, sigma_cmd=s_cmd, tau=0.05)
+    logits = -(((v[:, None] - centers[None]) / s_cmd) ** 2).sum(-1)  # [B, C]
+    w = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+    d2 = (((x[:, None] - mu[None]) / sigma[None]) ** 2).sum(-1)  # [B, C]
+    np.testing.assert_allclose(r, np.exp(-0.05 * (w * d2).sum(1)), rtol=1e-5)
+
+
+def test_fit_groups_by_label_and_rewards_matching_cluster() -> None:
+    rng = np.random.default_rng(1)
+    a = rng.normal(0.0, 1.0, size=(500, 4))
+    b = rng.normal(3.0, 1.0, size=(500, 4))
+    b[:, 3] = 1.0  # constant in its cluster (a contact indicator): std floored, not zero
+    cmds = np.concatenate([np.tile([0.0, 0, 0], (500, 1)), np.tile([1.0, 0, 0], (500, 1))])
+    model = DynamicsRewardModel.fit(np.concatenate([a, b]), np.repeat([0, 1], 500), cmds, sigma_cmd=(0.2, 0.2, 0.2),
+                                    tau=0.1, sigma_floor=0.05)
+    np.testing.assert_allclose(model.centers, [[0, 0, 0], [1, 0, 0]])
+    assert model.sigma[1, 3] == pytest.approx(0.05)
+    # under command 0 a window from cluster 0 scores higher than one from cluster 1, and vice versa
+    x = np.array([[0.0, 0, 0, 0], [3.0, 3, 3, 1]])
+    r0 = model.reward(x, np.zeros((2, 3)))
+    r1 = model.reward(x, np.tile([1.0, 0, 0], (2, 1)))
+    assert r0[0] > r0[1] and r1[1] > r1[0]
+    clone = DynamicsRewardModel.from_numpy(model.to_numpy())
+    np.testing.assert_array_equal(clone.reward(x, np.zeros((2, 3))), r0)
+
+
+def test_commands_from_windows_reads_newest_frame() -> None:
+    w = np.zeros((2, 3, XI_DIM))
+    w[:, -1, XI_LAYOUT["v_cmd"]] = [[0.5, 0.1, -0.2], [1.0, 0.0, 0.3]]
+    np.testing.assert_allclose(commands_from_windows(w.reshape(2, -1), 3), [[0.5, 0.1, -0.2], [1.0, 0.0, 0.3]])
