@@ -1,0 +1,199 @@
+"""Atomic, self-validating training checkpoints (``ckpt_000123.pt``), loadable with weights_only=True only.
+
+A checkpoint is written to a temp file in the same directory, fsynced, renamed into place and the directory
+fsynced, so a crash never leaves a half-written file under a checkpoint name. The content carries a SHA-256 over
+its tensors and primitives, so a truncated or bit-flipped file is rejected on load and the previous one is used.
+Only tensors and primitive containers are stored (no pickled objects).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import random
+import re
+import struct
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = "adp-checkpoint"
+FORMAT_VERSION = 1
+_NAME = re.compile(r"^ckpt_(\d+)\.pt$")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is unreadable, truncated, of another format, or fails its digest."""
+
+
+def checkpoint_name(iteration: int) -> str:
+    return f"ckpt_{iteration:06d}.pt"
+
+
+def _feed(h: Any, obj: Any) -> None:
+    """Canonical byte stream of a tensor / primitive tree into hash ``h`` (dict keys sorted)."""
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(obj, Mapping):
+        h.update(f"D{len(obj)}".encode())
+        for k in sorted(obj, key=repr):
+            _feed(h, k)
+            _feed(h, obj[k])
+    elif isinstance(obj, list | tuple):
+        h.update(f"L{len(obj)}".encode())
+        for v in obj:
+            _feed(h, v)
+    elif isinstance(obj, float):
+        h.update(b"F" + struct.pack("<d", obj))
+    elif obj is None or isinstance(obj, bool | int | str):
+        h.update(f"P{type(obj).__name__}:{obj!r}".encode())
+    else:
+        raise CheckpointError(f"checkpoint content: {type(obj).__name__} is not a tensor or primitive")
+
+
+def digest(obj: Any) -> str:
+    """SHA-256 hex digest of a tensor / primitive tree."""
+    h = hashlib.sha256()
+    _feed(h, obj)
+    return h.hexdigest()
+
+
+def _nonfinite_path(obj: Any, path: str = "") -> str | None:
+    """Path of the first floating tensor holding NaN/Inf, or None."""
+    if isinstance(obj, torch.Tensor):
+        if obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
+            return path or "<root>"
+        return None
+    if isinstance(obj, Mapping):
+        for k, v in obj.items():
+            found = _nonfinite_path(v, f"{path}.{k}" if path else str(k))
+            if found:
+                return found
+    elif isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            found = _nonfinite_path(v, f"{path}[{i}]")
+            if found:
+                return found
+    return None
+
+
+def list_checkpoints(directory: str | Path) -> list[tuple[int, Path]]:
+    """(iteration, path) of every checkpoint-named file, oldest first."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _NAME.match(p.name))]
+    return sorted(found)
+
+
+def _fsync_dir(d: Path) -> None:
+    fd = os.open(d, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str, Any], *, keep_last: int) -> Path:
+    """Atomically write ``payload`` as ``ckpt_<iteration>.pt`` and keep only the newest ``keep_last`` files.
+
+    Raises CheckpointError (and writes nothing) if any floating tensor in ``payload`` is non-finite.
+    """
+    if keep_last < 1:
+        raise ValueError("keep_last must be >= 1")
+    bad = _nonfinite_path(payload)
+    if bad:
+        raise CheckpointError(f"refusing to checkpoint non-finite values at '{bad}'")
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    record = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "iteration": int(iteration),
+        "digest": digest(payload),
+        "payload": dict(payload),
+    }
+    final = d / checkpoint_name(iteration)
+    fd, tmp_name = tempfile.mkstemp(dir=d, prefix=".ckpt_", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(record, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp_name, final)
+        _fsync_dir(d)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    for _, old in list_checkpoints(d)[:-keep_last]:
+        old.unlink(missing_ok=True)
+    return final
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load and validate one checkpoint; returns its payload (with 'iteration' added). CheckpointError if bad."""
+    p = Path(path)
+    try:
+        record = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, wrong magic, disallowed global: all mean "not a checkpoint"
+        raise CheckpointError(f"checkpoint '{p}': unreadable ({type(e).__name__}: {e})") from e
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint '{p}': not an {FORMAT} file")
+    if record.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint '{p}': format_version {record.get('format_version')} != {FORMAT_VERSION}")
+    payload = record.get("payload")
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"checkpoint '{p}': missing payload")
+    if digest(payload) != record.get("digest"):
+        raise CheckpointError(f"checkpoint '{p}': digest mismatch (corrupt file)")
+    out = dict(payload)
+    out["iteration"] = int(record["iteration"])
+    return out
+
+
+def load_latest(directory: str | Path) -> tuple[Path, dict[str, Any]] | None:
+    """The newest checkpoint in ``directory`` that loads and validates (corrupt newer ones are skipped)."""
+    for _, path in reversed(list_checkpoints(directory)):
+        try:
+            return path, load_checkpoint(path)
+        except CheckpointError:
+            continue
+    return None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# RNG states as tensors / primitives
+
+
+def rng_state() -> dict[str, Any]:
+    """Global torch, numpy (legacy) and python RNG states in a weights_only-loadable form."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # type: ignore[misc]  # noqa: NPY002
+    py_version, py_internal, py_gauss = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": str(kind),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {"version": int(py_version), "internal": list(py_internal), "gauss": py_gauss},
+    }
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore ``rng_state()`` output."""
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(  # noqa: NPY002 (the global state is exactly what we save)
+        (n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    )
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["internal"]), py["gauss"]))

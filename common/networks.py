@@ -1,0 +1,228 @@
+"""Asymmetric actor-critic networks and the running observation normaliser (paper Sec. III-A).
+
+The actor is a diagonal-Gaussian MLP on the proprioceptive observation; the critic is an MLP on the privileged
+critic observation (it also sees base linear velocity). ``RunningMeanStd`` is pure numpy so the learner can
+publish its statistics with the weights and actors normalise exactly as the learner does.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "elu": nn.ELU,
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "selu": nn.SELU,
+    "silu": nn.SiLU,
+}
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str) -> nn.Sequential:
+    """A plain MLP: Linear-act-...-Linear (no activation on the output)."""
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"activation '{activation}' is not one of {sorted(_ACTIVATIONS)}")
+    layers: list[nn.Module] = []
+    last = in_dim
+    for h in hidden:
+        layers += [nn.Linear(last, int(h)), _ACTIVATIONS[activation]()]
+        last = int(h)
+    layers.append(nn.Linear(last, out_dim))
+    return nn.Sequential(*layers)
+
+
+class GaussianActor(nn.Module):
+    """pi(a|o) = N(mu_theta(o), diag(sigma^2)) with a state-independent learned log-std per action."""
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, hidden: Sequence[int], activation: str, init_log_std: float
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.hidden = tuple(int(h) for h in hidden)
+        self.activation = activation
+        self.mean_net = mlp(obs_dim, hidden, action_dim, activation)
+        # a small last layer keeps the initial mean near the default pose, so early exploration comes from sigma
+        last = self.mean_net[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.uniform_(last.weight, -0.01, 0.01)
+        nn.init.zeros_(last.bias)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        """The action distribution for normalised observations ``obs`` [N, Do]."""
+        mean = self.mean_net(obs)  # [N, A]
+        return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic action (the mean) [N, A]; what deployment and evaluation use."""
+        out: torch.Tensor = self.mean_net(obs)
+        return out
+
+    def numpy_params(self) -> dict[str, np.ndarray]:
+        """Parameters as float32 numpy arrays keyed by their state-dict name (the published weight format)."""
+        return {k: v.detach().cpu().numpy().astype(np.float32, copy=True) for k, v in self.state_dict().items()}
+
+    def load_numpy_params(self, params: Mapping[str, np.ndarray]) -> None:
+        """Load ``numpy_params`` output; a missing, extra or mis-shaped entry raises naming the parameter."""
+        own = self.state_dict()
+        missing = sorted(set(own) - set(params))
+        extra = sorted(set(params) - set(own))
+        if missing or extra:
+            raise ValueError(f"actor params: missing {missing}, unexpected {extra}")
+        for k, v in own.items():
+            if tuple(np.shape(params[k])) != tuple(v.shape):
+                raise ValueError(f"actor param '{k}': shape {np.shape(params[k])} != expected {tuple(v.shape)}")
+        self.load_state_dict({k: torch.as_tensor(np.asarray(params[k], dtype=np.float32)) for k in own})
+
+
+class Critic(nn.Module):
+    """V_psi(s) on the privileged critic observation [N, Dc] -> [N]."""
+
+    def __init__(self, critic_obs_dim: int, hidden: Sequence[int], activation: str) -> None:
+        super().__init__()
+        self.critic_obs_dim = critic_obs_dim
+        self.value_net = mlp(critic_obs_dim, hidden, 1, activation)
+
+    def forward(self, critic_obs: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.value_net(critic_obs).squeeze(-1)
+        return out
+
+
+def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
+    """Entropy of a diagonal Gaussian: H = sum_i (log sigma_i + 0.5 * (1 + ln 2 pi))."""
+    return (log_std + 0.5 * (1.0 + math.log(2.0 * math.pi))).sum(-1)
+
+
+class RunningMeanStd:
+    """Running mean and variance over a stream of batches (Chan et al.'s parallel update), in float64.
+
+    ``normalize`` computes clip((x - mean) / sqrt(var + eps), -clip, clip). The state is three numpy arrays so it
+    can be published on the wire and stored in a checkpoint as tensors.
+    """
+
+    def __init__(self, dim: int, *, clip: float = 10.0, eps: float = 1e-8) -> None:
+        self.dim = dim
+        self.clip = float(clip)
+        self.eps = float(eps)
+        self.mean = np.zeros(dim, dtype=np.float64)
+        self.var = np.ones(dim, dtype=np.float64)
+        self.count = 0.0
+
+    def update(self, x: np.ndarray) -> None:
+        """Fold in a batch ``x`` [N, D] (any leading shape is flattened)."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.dim)
+        n = x.shape[0]
+        if n == 0:
+            return
+        b_mean = x.mean(axis=0)
+        b_var = x.var(axis=0)
+        if self.count == 0.0:
+            self.mean, self.var, self.count = b_mean, b_var, float(n)
+            return
+        total = self.count + n
+        delta = b_mean - self.mean
+        # M2 = M2_a + M2_b + delta^2 * n_a * n_b / (n_a + n_b)
+        m2 = self.var * self.count + b_var * n + delta**2 * self.count * n / total
+        self.mean = self.mean + delta * n / total
+        self.var = m2 / total
+        self.count = total
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        """Normalised float32 copy of ``x`` [..., D]."""
+        y = (np.asarray(x, dtype=np.float64) - self.mean) / np.sqrt(self.var + self.eps)
+        return np.clip(y, -self.clip, self.clip).astype(np.float32)
+
+    def normalize_torch(self, x: torch.Tensor) -> torch.Tensor:
+        """The same normalisation on a float32 tensor (stats cast to float32 once)."""
+        mean = torch.as_tensor(self.mean, dtype=torch.float32, device=x.device)
+        std = torch.as_tensor(np.sqrt(self.var + self.eps), dtype=torch.float32, device=x.device)
+        return ((x - mean) / std).clamp(-self.clip, self.clip)
+
+    def state(self) -> dict[str, Any]:
+        """Publishable state, the wire's ``obs_norm``: mean [D] float64, var [D] float64, count (float).
+
+        clip and eps are not part of it: both sides take them from config (ppo.obs_clip) and the default eps.
+        """
+        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": float(self.count)}
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any], *, clip: float = 10.0, eps: float = 1e-8) -> RunningMeanStd:
+        """Rebuild from ``state()`` output (numpy arrays or tensors); a bad field raises naming it."""
+        for key in ("mean", "var", "count"):
+            if key not in state:
+                raise ValueError(f"obs_norm: missing field '{key}'")
+        mean = np.asarray(state["mean"], dtype=np.float64).reshape(-1)
+        var = np.asarray(state["var"], dtype=np.float64).reshape(-1)
+        if mean.shape != var.shape:
+            raise ValueError(f"obs_norm.var: shape {var.shape} != mean shape {mean.shape}")
+        if not np.all(np.isfinite(mean)):
+            raise ValueError("obs_norm.mean: non-finite values")
+        if not (np.all(np.isfinite(var)) and np.all(var >= 0.0)):
+            raise ValueError("obs_norm.var: must be finite and >= 0")
+        out = cls(mean.shape[0], clip=clip, eps=eps)
+        out.mean, out.var = mean.copy(), var.copy()
+        out.count = float(np.asarray(state["count"]).reshape(-1)[0])
+        return out
+
+    def copy(self) -> RunningMeanStd:
+        return RunningMeanStd.from_state(self.state(), clip=self.clip, eps=self.eps)
+
+    def torch_state(self) -> dict[str, Any]:
+        """Checkpoint form: tensors and floats only (torch.load(weights_only=True) can read it)."""
+        return {"mean": torch.from_numpy(self.mean.copy()), "var": torch.from_numpy(self.var.copy()),
+                "count": float(self.count), "clip": self.clip, "eps": self.eps}
+
+    @classmethod
+    def from_torch_state(cls, state: Mapping[str, Any]) -> RunningMeanStd:
+        return cls.from_state({"mean": state["mean"].numpy(), "var": state["var"].numpy(), "count": state["count"]},
+                              clip=float(state["clip"]), eps=float(state["eps"]))
+
+
+class ActorPolicy:
+    """What an actor runs: the published weights + obs normaliser -> sampled actions and behaviour log-probs.
+
+    Normalisation goes through ``RunningMeanStd.normalize_torch``, the same code the learner uses, so the
+    behaviour log-probs the actor sends match the learner's evaluation of the same version bit for bit.
+    """
+
+    def __init__(self, actor: GaussianActor, obs_norm: RunningMeanStd, version: int) -> None:
+        self.actor, self.obs_norm, self.version = actor, obs_norm, version
+
+    @classmethod
+    def from_weights(
+        cls, weights: Mapping[str, Any], *, hidden: Sequence[int], activation: str, obs_clip: float
+    ) -> ActorPolicy:
+        """Build from a ``policy_weights`` body (``LearnerCore.export_weights``); dims come from the params."""
+        params = weights["params"]
+        obs_dim = int(np.shape(params["mean_net.0.weight"])[1])
+        action_dim = int(np.shape(params["log_std"])[0])
+        actor = GaussianActor(obs_dim, action_dim, hidden, activation, 0.0)
+        actor.load_numpy_params(params)
+        norm = RunningMeanStd.from_state(weights["obs_norm"], clip=obs_clip)
+        if norm.dim != obs_dim:
+            raise ValueError(f"obs_norm.mean: size {norm.dim} != actor obs size {obs_dim}")
+        return cls(actor, norm, int(weights["version"]))
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Sample a ~ pi(.|o) for raw obs [E, Do]; returns (actions [E, A], log_probs [E]) as float32."""
+        o = self.obs_norm.normalize_torch(torch.as_tensor(np.asarray(obs, dtype=np.float32)))
+        dist = self.actor.distribution(o)
+        noise = torch.randn(dist.mean.shape, generator=generator)
+        a = dist.mean + dist.stddev * noise  # [E, A]
+        return a.numpy(), dist.log_prob(a).sum(-1).numpy()
+
+    @torch.no_grad()
+    def mean_action(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action mu(o) [E, A] (evaluation, deployment)."""
+        o = self.obs_norm.normalize_torch(torch.as_tensor(np.asarray(obs, dtype=np.float32)))
+        out: np.ndarray = self.actor(o).numpy()
+        return out

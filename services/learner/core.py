@@ -1,0 +1,298 @@
+"""The learner algorithm in one process: rollout chunks in, PPO updates, versioned policy weights out.
+
+No network here (the zenoh loop lives in ``service.py``): ``submit`` validates a ``rollout_chunk`` body, drops
+chunks older than ``max_policy_lag`` versions and bounds the queue; ``update`` builds the batch (paper eq. 1
+reward, time-out bootstrap, GAE), runs PPO, updates the normalisers and bumps the version; ``export_weights`` is
+the ``policy_weights`` body. See docs/learner.md for the data-flow decisions.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.config import PPOConfig, RewardConfig
+from common.networks import Critic, GaussianActor, RunningMeanStd
+from common.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
+from common.reward import check_method, compose_reward, prior_term
+
+
+class ChunkError(ValueError):
+    """A rollout chunk is malformed; ``field`` names the offending field."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"rollout_chunk.{field}: {message}")
+        self.field = field
+
+
+@dataclass
+class Chunk:
+    """A validated rollout chunk (numpy, float32 / bool)."""
+
+    policy_version: int
+    obs: np.ndarray  # [T, E, Do] raw
+    critic_obs: np.ndarray  # [T, E, Dc] raw
+    actions: np.ndarray  # [T, E, A]
+    log_probs: np.ndarray  # [T, E] behaviour log pi_old(a|o)
+    rewards: np.ndarray  # [T, E] eq. 1 total
+    reward_metrics: dict[str, float]
+    dones: np.ndarray  # [T, E] fall OR time-out
+    timeouts: np.ndarray  # [T, E]
+    last_critic_obs: np.ndarray  # [E, Dc]
+    timeout_critic_obs: np.ndarray | None  # [T, E, Dc] s_final where timeouts, optional
+    episode_stats: dict[str, float]
+
+    @property
+    def steps(self) -> int:
+        return int(self.dones.size)
+
+
+def _array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ...], dtype: Any) -> np.ndarray:
+    if name not in body or body[name] is None:
+        raise ChunkError(name, "missing")
+    arr = np.asarray(body[name])
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
+        raise ChunkError(name, f"shape {arr.shape} does not match {shape}")
+    if dtype is bool:
+        if arr.dtype != np.bool_:
+            raise ChunkError(name, f"dtype {arr.dtype} is not bool")
+        return arr
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise ChunkError(name, f"dtype {arr.dtype} is not floating")
+    if not np.all(np.isfinite(arr)):
+        raise ChunkError(name, "non-finite values")
+    return arr.astype(np.float32, copy=False)
+
+
+class LearnerCore:
+    """Asymmetric actor-critic PPO learner over versioned rollout chunks (paper Sec. III-A, III-D)."""
+
+    def __init__(
+        self, ppo: PPOConfig, reward: RewardConfig, *, obs_dim: int, critic_obs_dim: int, action_dim: int,
+        seed: int = 0,
+    ) -> None:
+        check_method(ppo.method)
+        self.cfg, self.reward_cfg, self.method = ppo, reward, ppo.method
+        self.dims = (obs_dim, critic_obs_dim, action_dim)
+        with torch.random.fork_rng(devices=[]):  # seeded init without touching the process' global RNG
+            torch.manual_seed(seed)
+            self.actor = GaussianActor(obs_dim, action_dim, ppo.actor_hidden, ppo.activation, ppo.init_log_std)
+            self.critic = Critic(critic_obs_dim, ppo.critic_hidden, ppo.activation)
+        self.ppo = PPO(self.actor, self.critic, ppo, seed=seed + 1)
+        self.obs_norm = RunningMeanStd(obs_dim, clip=ppo.obs_clip)
+        self.critic_norm = RunningMeanStd(critic_obs_dim, clip=ppo.obs_clip)
+        self.version = 0
+        # the actor normaliser each recent version was published with: chunk obs are normalised with the stats
+        # of the version that produced them, so the ratio pi/pi_old compares the same inputs
+        self.norm_history: dict[int, RunningMeanStd] = {0: self.obs_norm.copy()}
+        self.queue: deque[Chunk] = deque()
+        self.counters = {k: 0 for k in ("chunks_received", "chunks_accepted", "chunks_dropped_stale",
+                                        "chunks_dropped_queue_full", "chunks_rejected", "env_steps", "updates")}
+        self._last_update_end = time.monotonic()
+
+    # ---- input ---------------------------------------------------------------------------------------------
+
+    def parse_chunk(self, body: Mapping[str, Any]) -> Chunk:
+        """Validate a ``rollout_chunk`` body into a Chunk; ChunkError names the bad field."""
+        do, dc, da = self.dims
+        if "policy_version" not in body:
+            raise ChunkError("policy_version", "missing")
+        version = body["policy_version"]
+        if isinstance(version, bool) or not isinstance(version, int | np.integer) or version < 0:
+            raise ChunkError("policy_version", f"{version!r} is not a non-negative int")
+        obs = _array(body, "obs", (None, None, do), float)
+        T, E = obs.shape[:2]
+        critic_obs = _array(body, "critic_obs", (T, E, dc), float)
+        actions = _array(body, "actions", (T, E, da), float)
+        log_probs = _array(body, "log_probs", (T, E), float)
+        dones = _array(body, "dones", (T, E), bool)
+        timeouts = _array(body, "timeouts", (T, E), bool)
+        if np.any(timeouts & ~dones):
+            raise ChunkError("timeouts", "set at a step where dones is not")
+        last_critic_obs = _array(body, "last_critic_obs", (E, dc), float)
+        timeout_critic_obs = None
+        if body.get("timeout_critic_obs") is not None:
+            timeout_critic_obs = _array(body, "timeout_critic_obs", (T, E, dc), float)
+        terms_in = body.get("reward_terms")
+        if not isinstance(terms_in, Mapping):
+            raise ChunkError("reward_terms", "missing or not a map")
+        try:
+            terms = {str(k): _array(terms_in, k, (T, E), float) for k in terms_in}
+        except ChunkError as e:
+            raise ChunkError(f"reward_terms.{e.field}", str(e).split(": ", 1)[1]) from e
+        if body.get("adp_reward") is not None:  # r^D of the ADP method travels in its own field (eq. 10)
+            terms[prior_term("adp") or ""] = _array(body, "adp_reward", (T, E), float)
+        try:
+            rewards, reward_metrics = compose_reward(terms, method=self.method, w_G=self.reward_cfg.w_G,
+                                                     w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R)
+        except ValueError as e:
+            raise ChunkError("reward_terms", str(e)) from e
+        stats_in = body.get("episode_stats") or {}
+        stats = {str(k): float(v) for k, v in stats_in.items() if np.isfinite(float(v))}
+        return Chunk(int(version), obs, critic_obs, actions, log_probs, rewards, reward_metrics, dones, timeouts,
+                     last_critic_obs, timeout_critic_obs, stats)
+
+    def submit(self, body: Mapping[str, Any]) -> bool:
+        """Queue a chunk; False if dropped as stale. Raises ChunkError (counted) for a malformed chunk.
+
+        A full queue drops its oldest chunk (counted): under on-policy PPO the newest data is the most useful.
+        """
+        self.counters["chunks_received"] += 1
+        try:
+            chunk = self.parse_chunk(body)
+            if chunk.policy_version > self.version:
+                raise ChunkError("policy_version", f"{chunk.policy_version} is ahead of the learner ({self.version})")
+        except ChunkError:
+            self.counters["chunks_rejected"] += 1
+            raise
+        if self.version - chunk.policy_version > self.cfg.max_policy_lag:
+            self.counters["chunks_dropped_stale"] += 1
+            return False
+        if len(self.queue) >= self.cfg.max_queue_chunks:
+            self.queue.popleft()
+            self.counters["chunks_dropped_queue_full"] += 1
+        self.queue.append(chunk)
+        self.counters["chunks_accepted"] += 1
+        return True
+
+    def _purge_stale(self) -> None:
+        keep = [c for c in self.queue if self.version - c.policy_version <= self.cfg.max_policy_lag]
+        self.counters["chunks_dropped_stale"] += len(self.queue) - len(keep)
+        self.queue = deque(keep)
+
+    def ready(self) -> bool:
+        """Enough fresh chunks queued for one update."""
+        return len(self.queue) >= self.cfg.chunks_per_update
+
+    # ---- update --------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def _chunk_batch(self, c: Chunk) -> dict[str, torch.Tensor]:
+        """Normalise, evaluate the critic, bootstrap time-outs and run GAE for one chunk; flattened [T*E, ...]."""
+        gamma, lam = self.cfg.gamma, self.cfg.lam
+        obs = self.norm_history[c.policy_version].normalize_torch(torch.from_numpy(c.obs))  # [T, E, Do]
+        cobs = self.critic_norm.normalize_torch(torch.from_numpy(c.critic_obs))  # [T, E, Dc]
+        values = self.critic(cobs)  # [T, E]
+        last_values = self.critic(self.critic_norm.normalize_torch(torch.from_numpy(c.last_critic_obs)))  # [E]
+        if c.timeout_critic_obs is not None:
+            timeout_values = self.critic(self.critic_norm.normalize_torch(torch.from_numpy(c.timeout_critic_obs)))
+        else:  # rsl_rl's approximation: V(s_t) of the last state before the cut stands in for V(s_final)
+            timeout_values = values
+        timeouts = torch.from_numpy(c.timeouts)
+        rewards = timeout_bootstrap(torch.from_numpy(c.rewards), timeouts, timeout_values, gamma)
+        adv, ret = gae(rewards, values, last_values, torch.from_numpy(c.dones), gamma, lam)
+        n = c.steps
+        return {"obs": obs.reshape(n, -1), "critic_obs": cobs.reshape(n, -1),
+                "actions": torch.from_numpy(c.actions).reshape(n, -1), "old_log_probs": torch.from_numpy(
+                    c.log_probs).reshape(n), "old_values": values.reshape(n), "advantages": adv.reshape(n),
+                "returns": ret.reshape(n)}
+
+    def update(self) -> dict[str, float]:
+        """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics."""
+        if not self.ready():
+            raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.cfg.chunks_per_update} needed")
+        t0 = time.monotonic()
+        chunks = [self.queue.popleft() for _ in range(self.cfg.chunks_per_update)]
+        parts = [self._chunk_batch(c) for c in chunks]
+        batch = PPOBatch(**{k: torch.cat([p[k] for p in parts]) for k in parts[0]})
+        metrics = self.ppo.update(batch)
+        self._check_finite_params()
+        # normalisers move only between versions: the next version is published with the updated stats
+        for c in chunks:
+            self.obs_norm.update(c.obs.reshape(-1, c.obs.shape[-1]))
+            self.critic_norm.update(c.critic_obs.reshape(-1, c.critic_obs.shape[-1]))
+        lags = [self.version - c.policy_version for c in chunks]
+        self.version += 1
+        self.norm_history[self.version] = self.obs_norm.copy()
+        for v in [v for v in self.norm_history if v < self.version - self.cfg.max_policy_lag]:
+            del self.norm_history[v]
+        self._purge_stale()
+        steps = sum(c.steps for c in chunks)
+        self.counters["env_steps"] += steps
+        self.counters["updates"] += 1
+        now = time.monotonic()
+        metrics.update(self._batch_metrics(chunks, steps, lags))
+        metrics["perf/update_seconds"] = now - t0
+        metrics["perf/env_steps_per_s"] = steps / max(now - self._last_update_end, 1e-9)
+        self._last_update_end = now
+        return metrics
+
+    def _batch_metrics(self, chunks: list[Chunk], steps: int, lags: list[int]) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for key in chunks[0].reward_metrics:
+            out[key] = float(np.mean([c.reward_metrics.get(key, 0.0) for c in chunks]))
+        for key in sorted({k for c in chunks for k in c.episode_stats}):
+            vals = [c.episode_stats[key] for c in chunks if key in c.episode_stats]
+            out[f"episode/{key}"] = float(np.mean(vals))
+        for lag in range(self.cfg.max_policy_lag + 1):
+            out[f"policy_lag/{lag}"] = float(sum(1 for x in lags if x == lag))
+        out["learner/batch_steps"] = float(steps)
+        out["learner/fall_rate"] = float(np.mean([np.mean(c.dones & ~c.timeouts) for c in chunks]))
+        out["learner/version"] = float(self.version)
+        out["learner/queue_depth"] = float(len(self.queue))
+        out[f"method/{self.method}"] = 1.0
+        for k, v in self.counters.items():
+            out[f"learner/{k}_total"] = float(v)
+        return out
+
+    def metrics(self) -> dict[str, float]:
+        """Counters and queue depth between updates (for the service's periodic scrape)."""
+        out = {f"learner/{k}_total": float(v) for k, v in self.counters.items()}
+        out["learner/queue_depth"] = float(len(self.queue))
+        out["learner/version"] = float(self.version)
+        out["ppo/nonfinite_skipped_total"] = float(self.ppo.nonfinite_total)
+        return out
+
+    def _check_finite_params(self) -> None:
+        for name, p in list(self.actor.named_parameters()) + list(self.critic.named_parameters()):
+            if not bool(torch.isfinite(p).all()):
+                raise NonFiniteError(f"learner: parameter '{name}' became non-finite; not publishing it")
+
+    # ---- output --------------------------------------------------------------------------------------------
+
+    def export_weights(self) -> dict[str, Any]:
+        """The ``policy_weights`` body: version, method, actor params (float32 numpy), obs_norm, action_std."""
+        self._check_finite_params()
+        return {
+            "version": self.version,
+            "method": self.method,
+            "params": self.actor.numpy_params(),
+            "obs_norm": self.norm_history[self.version].state(),
+            "action_std": self.actor.log_std.detach().exp().numpy().astype(np.float32),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything to resume exactly (tensors / primitives only); the queue is not saved (stale on resume)."""
+        return {
+            "method": self.method,
+            "version": self.version,
+            "dims": list(self.dims),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "ppo": self.ppo.state_dict(),
+            "obs_norm": self.obs_norm.torch_state(),
+            "critic_norm": self.critic_norm.torch_state(),
+            "norm_history": {str(v): n.torch_state() for v, n in self.norm_history.items()},
+            "counters": dict(self.counters),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if state["method"] != self.method:
+            raise ValueError(f"checkpoint method '{state['method']}' != configured ppo.method '{self.method}'")
+        if tuple(state["dims"]) != self.dims:
+            raise ValueError(f"checkpoint dims {tuple(state['dims'])} != (obs, critic_obs, action) {self.dims}")
+        self.version = int(state["version"])
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.ppo.load_state_dict(state["ppo"])
+        self.obs_norm = RunningMeanStd.from_torch_state(state["obs_norm"])
+        self.critic_norm = RunningMeanStd.from_torch_state(state["critic_norm"])
+        self.norm_history = {int(v): RunningMeanStd.from_torch_state(n) for v, n in state["norm_history"].items()}
+        self.counters.update({k: int(v) for k, v in state["counters"].items()})
+        self.queue.clear()
