@@ -35,7 +35,7 @@ class RobotConfig:
     model: str = doc("robot description: 'g1' (this project's MJCF) or 'menagerie' (needs mujoco-menagerie)", "g1")
     physics_dt: float = doc("physics step in seconds", 0.005)
     control_dt: float = doc("control period in seconds (50 Hz); substeps = control_dt / physics_dt", 0.02)
-    integrator: str = doc("MuJoCo integrator: 'implicitfast' (servo damping implicit), 'euler', 'implicit', 'rk4'",
+    integrator: str = doc("MuJoCo integrator (MJCF keyword): 'implicitfast' (servo damping implicit), 'Euler', 'implicit', 'RK4'",
                           "implicitfast")
     cone: str = doc("friction cone: 'pyramidal' (faster Newton steps) or 'elliptic'", "pyramidal")
     solver_iterations: int = doc("Newton solver iterations per physics step", 4)
