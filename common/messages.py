@@ -79,6 +79,7 @@ DISC_WEIGHTS = register(Schema("disc_weights", 1, {
     "params": array_map(F32, None, doc="D_phi state_dict"),
     "buffers": array_map(("float32", "float64"), None, optional=True, doc="feature normaliser etc."),
     "dataset_id": string(doc="id of the reference dataset D_dyn it was trained against"),
+    "meta": tree(optional=True, doc="architecture and reward settings: activation, input_clip, reward_scale"),
 }, "Discriminator D_phi, trainer -> reward replicas."))  # fmt: skip
 
 REWARD_REQUEST = register(Schema("reward_request", 1, {
