@@ -110,6 +110,50 @@ class DatasetConfig:
     mass: float = doc("total robot mass m in kg used by the SRBD model", 33.34)
     gravity: float = doc("gravitational acceleration in m/s^2", 9.81)
     dt: float = doc("knot spacing of the TO in seconds (the control step)", 0.02)
+    com_height: float = doc("nominal SRBD CoM height h in m (G1 pelvis 0.793 m, CoM about 0.09 m below)", 0.70)
+    mu: float = doc("friction coefficient of the 8-face friction pyramid (inscribed in the cone)", 0.7)
+    f_max: float = doc("F_max of eq. (3): largest normal force per foot in N", 1000.0)
+    stance_width: float = doc("nominal lateral foot separation of the foothold schedule in m", 0.22)
+    min_stance_width: float = doc("least lateral separation of consecutive footholds while side-stepping, m", 0.16)
+    swing_height: float = doc("apex of the swing-foot path in m (stored only; swing feet carry no force)", 0.08)
+    q_v: float = doc("Q_v: weight of the heading-frame planar velocity error", 10.0)
+    q_L: float = doc("Q_L: weight of the centroidal angular momentum", 0.3)
+    r_f: float = doc("R_f: weight of the contact forces, on f / (m g)", 0.05)
+    q_z: float = doc("addition to eq. (3): weight of the CoM height error (p_z - h)^2", 200.0)
+    q_vz: float = doc("addition to eq. (3): weight of the vertical CoM velocity", 5.0)
+    run_q_z: float = doc("CoM height weight for the running mode (lower: running needs vertical excursion)", 50.0)
+    run_q_vz: float = doc("vertical CoM velocity weight for the running mode", 1.0)
+    max_iter: int = doc("IPOPT iteration limit per solve (a solve that hits it is reported failed)", 500)
+    walk_gait: tuple[float, float] = doc("walking gait (period s, duty factor)", (0.8, 0.6))
+    run_gait: tuple[float, float] = doc("running gait (period s, duty factor < 0.5: flight phase)", (0.6, 0.35))
+    turn_gait: tuple[float, float] = doc("turning gait (period s, duty factor)", (0.8, 0.6))
+    lateral_gait: tuple[float, float] = doc("lateral stepping gait (period s, duty factor)", (0.8, 0.6))
+    backward_gait: tuple[float, float] = doc("backward walking gait (period s, duty factor)", (0.8, 0.6))
+    stand_commands: tuple[tuple[float, float, float], ...] = doc(
+        "standing commands (v_x, v_y, omega_z)", ((0.0, 0.0, 0.0),))
+    walk_commands: tuple[tuple[float, float, float], ...] = doc(
+        "forward walking commands (v_x, v_y, omega_z)",
+        ((0.3, 0.0, 0.0), (0.5, 0.0, 0.0), (0.7, 0.0, 0.0), (0.9, 0.0, 0.0), (1.1, 0.0, 0.0), (0.5, 0.15, 0.0),
+         (0.5, -0.15, 0.0)))
+    run_commands: tuple[tuple[float, float, float], ...] = doc(
+        "running commands (v_x, v_y, omega_z)", ((1.5, 0.0, 0.0), (1.8, 0.0, 0.0), (2.1, 0.0, 0.0), (2.4, 0.0, 0.0)))
+    turn_commands: tuple[tuple[float, float, float], ...] = doc(
+        "turning commands (v_x, v_y, omega_z)",
+        ((0.0, 0.0, 0.5), (0.0, 0.0, -0.5), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.5, 0.0, 0.5), (0.5, 0.0, -0.5)))
+    lateral_commands: tuple[tuple[float, float, float], ...] = doc(
+        "lateral stepping commands (v_x, v_y, omega_z)",
+        ((0.0, 0.2, 0.0), (0.0, -0.2, 0.0), (0.0, 0.4, 0.0), (0.0, -0.4, 0.0)))
+    backward_commands: tuple[tuple[float, float, float], ...] = doc(
+        "backward walking commands (v_x, v_y, omega_z)", ((-0.2, 0.0, 0.0), (-0.4, 0.0, 0.0), (-0.6, 0.0, 0.0)))
+    horizon_periods: float = doc("TO horizon in gait periods (standing: stand_horizon_s)", 4.0)
+    stand_horizon_s: float = doc("TO horizon of the standing mode in s", 2.0)
+    cut_start_periods: float = doc("start transient cut from each trajectory, in gait periods", 1.0)
+    cut_end_periods: float = doc("end effect cut from each trajectory, in gait periods", 0.5)
+    quick_horizon_periods: float = doc("horizon of --quick builds (first command of each mode only)", 3.0)
+    workers: int = doc("parallel solver processes of a build", 2)
+    std_floor: float = doc("floor of the normaliser std (binary / constant window dims)", 1e-2)
+    max_batch: int = doc("largest number of windows the dataset service returns per query", 65536)
+    dir: str = doc("dataset directory the service loads (written by 'adp dataset build --out DIR')", "data/dataset")
 
 
 @dataclass(frozen=True)
