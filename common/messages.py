@@ -28,7 +28,7 @@ from common.wire import (
 F32 = "float32"
 # Learner methods; 'vanilla' is PPO with w_D = 0, 'adp' adds the discriminator reward (paper, Experiments).
 METHODS = ("vanilla", "adp")
-ADMIN_COMMANDS = ("pause", "resume", "checkpoint", "scale", "stop")
+ADMIN_COMMANDS = ("status", "pause", "resume", "checkpoint", "scale", "stop")
 ERROR_KINDS = ("bad_request", "unavailable", "internal")
 
 ROLLOUT_CHUNK = register(Schema("rollout_chunk", 1, {

@@ -1,0 +1,71 @@
+"""ServiceRuntime over a real embedded router: liveliness, status and admin queries, real /metrics scrapes."""
+
+from __future__ import annotations
+
+import urllib.request
+from collections.abc import Iterator
+
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from common.config import Config, load_config
+from common.transport import (
+    EmbeddedRouter,
+    RemoteError,
+    admin_key,
+    list_alive,
+    loopback_endpoint,
+    open_session,
+    query_all,
+    query_msg,
+    wait_until,
+)
+from services.runtime import ServiceRuntime, metric_name
+
+
+@pytest.fixture()
+def router_cfg() -> Iterator[Config]:
+    ep = loopback_endpoint()
+    with EmbeddedRouter(ep):
+        yield load_config(None, [f'transport.connect=["{ep}"]'])
+
+
+def _scrape(port: int) -> dict[str, float]:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    return {s.name: s.value for fam in text_string_to_metric_families(text) for s in fam.samples}
+
+
+def test_metric_name_is_sanitised() -> None:
+    assert metric_name("learner", "reward/track_lin_vel") == "adp_learner_reward_track_lin_vel"
+
+
+def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None:
+    counts = {"chunks_total": 3.0, "loss/value": 0.25}
+    rt = ServiceRuntime(router_cfg, role="learner", instance_id="learner-t", metrics_port=0)
+    rt.add_metrics(lambda: counts)
+    paused: list[bool] = []
+    rt.on_admin("pause", lambda args: (paused.append(True), {"paused": True})[1])
+    client = open_session(router_cfg.transport)
+    try:
+        assert wait_until(lambda: ("learner", "learner-t") in list_alive(client, timeout=1.0), 20.0)
+        # status of every service through the 'all' admin key
+        replies = query_all(client, admin_key(), "admin", {"command": "status"}, timeout=10.0, expect="status")
+        assert [(m.body["role"], m.body["id"]) for m in replies] == [("learner", "learner-t")]
+        assert replies[0].body["metrics"]["chunks_total"] == 3.0
+        ack = query_msg(client, admin_key("learner"), "admin", {"command": "pause"}, timeout=10.0, expect="ack")
+        assert ack.body["ok"] and ack.body["result"] == {"paused": True} and paused == [True]
+        # an admin command the service does not handle gets an error reply naming it
+        with pytest.raises(RemoteError, match="scale"):
+            query_msg(client, admin_key("learner"), "admin", {"command": "scale"}, timeout=10.0, expect="ack")
+        # a real HTTP scrape: counters keep their _total sample, gauges their name
+        samples = _scrape(rt.metrics_port)
+        assert samples["adp_learner_chunks_total"] == 3.0
+        assert samples["adp_learner_loss_value"] == 0.25
+        assert samples["adp_learner_up"] == 1.0
+        assert samples["adp_learner_admin_bad_requests_total"] == 1.0
+    finally:
+        rt.close()
+    try:
+        assert wait_until(lambda: ("learner", "learner-t") not in list_alive(client, timeout=1.0), 20.0)
+    finally:
+        client.close()
