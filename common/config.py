@@ -41,7 +41,7 @@ class RobotConfig:
     solver_iterations: int = doc("Newton solver iterations per physics step", 4)
     ls_iterations: int = doc("line-search iterations per Newton iteration", 8)
     foot_friction: float = doc("sliding friction coefficient of the sole boxes (and the pelvis/torso geoms)", 1.0)
-    visual_geoms: bool = doc("add massless, non-colliding limb capsules for viewing", True)
+    visual_geoms: bool = doc("add massless, non-colliding limb capsules for viewing (cost ~4% of mj_step)", False)
     menagerie_dir: str = doc("unitree_g1 folder of a mujoco_menagerie clone for model='menagerie' ('' = use the "
                              "mujoco-menagerie package)", "")
 
@@ -336,7 +336,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if len(args) != len(value):
             raise ConfigError(f"config key '{key}': expected {len(args)} items, got {len(value)}")
         return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         if not isinstance(value, dict):
@@ -376,7 +376,7 @@ def _build(cls: type, table: dict[str, Any], prefix: str = "", base: Any = None)
         if f.name not in table:
             continue
         tp = hints[f.name]
-        if dataclasses.is_dataclass(tp) and isinstance(table[f.name], dict):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp) and isinstance(table[f.name], dict):
             values[f.name] = _build(tp, table[f.name], full, getattr(current, f.name))
         else:
             values[f.name] = _coerce(table[f.name], tp, full)
