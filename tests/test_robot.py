@@ -75,7 +75,10 @@ def test_inertials_and_offsets_are_copied(model: mujoco.MjModel) -> None:
             assert min(np.abs(b.quat - q).max(), np.abs(b.quat + q).max()) < 1e-9
 
 
-def test_only_feet_and_fall_geoms_touch_the_floor(model: mujoco.MjModel) -> None:
+@pytest.mark.parametrize("visual", [False, True])
+def test_only_feet_and_fall_geoms_touch_the_floor(visual: bool) -> None:
+    model = load_model(RobotConfig(visual_geoms=visual))
+    assert total_mass(model) == pytest.approx(33.341142, abs=1e-9)  # visual capsules are massless
     colliding = {model.geom(g).name for g in range(model.ngeom) if model.geom_conaffinity[g] or model.geom_contype[g]}
     assert colliding == {names.FLOOR_GEOM, *names.FOOT_GEOMS, *names.TERMINATION_GEOMS}
     robot = [g for g in range(model.ngeom) if model.geom(g).name != names.FLOOR_GEOM]
@@ -99,6 +102,8 @@ def test_standing_base_height_puts_the_soles_on_the_floor(model: mujoco.MjModel)
     for site in names.FOOT_SITES:
         assert abs(data.site(site).xpos[2]) < 1e-3
     assert np.allclose(data.qpos[7:], pose.standing_joint_targets())
+    key = model.keyframe(names.STAND_KEYFRAME)
+    assert np.allclose(key.qpos, data.qpos) and np.allclose(key.ctrl, data.ctrl)
 
 
 def test_pd_servos_hold_the_standing_pose_for_5_s() -> None:

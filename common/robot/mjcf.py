@@ -172,6 +172,6 @@ def build_g1_xml(cfg: RobotConfig) -> str:
 
     qpos = [0.0, 0.0, pose.STANDING_BASE_HEIGHT, 1.0, 0.0, 0.0, 0.0, *pose.standing_joint_targets()]
     keyframe = _sub(root, "keyframe")
-    _sub(keyframe, "key", name="stand", qpos=_fmt(qpos), ctrl=_fmt(pose.standing_joint_targets()))
+    _sub(keyframe, "key", name=names.STAND_KEYFRAME, qpos=_fmt(qpos), ctrl=_fmt(pose.standing_joint_targets()))
     ET.indent(root)
     return ET.tostring(root, encoding="unicode")

@@ -28,6 +28,7 @@ class RobotNameError(KeyError):
 PELVIS = "pelvis"
 TORSO = "torso_link"
 FLOOR_GEOM = "floor"
+STAND_KEYFRAME = "stand"  # MJCF keyframe: nominal standing pose, soles on the floor, ctrl = pose targets
 
 LEG_JOINTS: tuple[str, ...] = tuple(
     f"{side}_{j}_joint"
