@@ -82,6 +82,11 @@ DISC_WEIGHTS = register(Schema("disc_weights", 1, {
     "meta": tree(optional=True, doc="architecture and reward settings: activation, input_clip, reward_scale"),
 }, "Discriminator D_phi, trainer -> reward replicas."))  # fmt: skip
 
+DISC_WEIGHTS_QUERY = register(Schema("disc_weights_query", 1, {
+    "min_version": integer(optional=True, doc="answer only with weights at least this new"),
+    "replica_id": string(optional=True, doc="who asks (for logs)"),
+}, "A joining reward replica asks the trainer for the latest disc_weights (query on the weights key)."))  # fmt: skip
+
 REWARD_REQUEST = register(Schema("reward_request", 1, {
     "request_id": string(),
     "windows": array(F32, ("N", "W")),
@@ -143,6 +148,7 @@ ACK = register(Schema("ack", 1, {
 }, "Generic success reply (admin commands)."))  # fmt: skip
 
 ALL_KINDS: tuple[str, ...] = (
-    "rollout_chunk", "feature_windows", "policy_weights", "disc_weights", "reward_request", "reward_reply",
+    "rollout_chunk", "feature_windows", "policy_weights", "disc_weights", "disc_weights_query", "reward_request",
+    "reward_reply",
     "error", "dataset_query", "dataset_reply", "status", "admin", "ack",
 )  # fmt: skip
