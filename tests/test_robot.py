@@ -178,3 +178,13 @@ def test_torque_motors_become_the_sheets_position_servos(model: mujoco.MjModel) 
     assert np.array_equal(converted.actuator_biasprm, model.actuator_biasprm)
     assert np.array_equal(converted.actuator_forcerange, model.actuator_forcerange)
     assert np.array_equal(converted.actuator_ctrlrange, model.actuator_ctrlrange)
+
+
+def test_a_robot_lying_on_the_floor_reports_torso_contact(model: mujoco.MjModel) -> None:
+    data = mujoco.MjData(model)
+    reset_standing(model, data)
+    data.qpos[2] = 0.12
+    data.qpos[3:7] = (np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0)  # pitched 90 deg: lying face down
+    mujoco.mj_step(model, data, nstep=100)
+    assert termination_contacts(model, data) > 0
+    assert data.sensordata[names.sensor_slice(model, names.Sensor.TORSO_CONTACT)][0] > 0
