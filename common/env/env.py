@@ -1,0 +1,351 @@
+"""Batched G1 locomotion environments of one actor, stepped by ``mujoco.rollout`` (C threads, GIL released).
+
+Per control step: one rollout call over all E envs for ``substeps`` physics steps with per-env models (domain
+randomisation), then numpy over the env axis for observations, rewards, terminations and the dynamics-feature
+windows (eq. 7, via common/features.py). Pushes and resets edit the state array between calls. Done envs are
+reset automatically; ``StepResult`` carries the terminal critic observation for time-out bootstrapping.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+from common import features
+from common.config import Config
+from common.env import commands as cmd_mod
+from common.env import dynamics, frames, observations, perturbations, randomisation, rewards, terminations
+from common.robot import model as robot_model
+from common.robot import names, pose
+
+_STATE = mujoco.mjtState
+
+
+@dataclass
+class StepResult:
+    """One control step of all envs; obs are those after auto-reset (the next step's inputs)."""
+
+    obs: np.ndarray  # [E, Do] actor obs (with noise)
+    critic_obs: np.ndarray  # [E, Dc]
+    reward_terms: dict[str, np.ndarray]  # 'task/<name>' | 'reg/<name>' -> [E], weighted
+    done: np.ndarray  # [E] bool
+    timeout: np.ndarray  # [E] bool (done by time-out, bootstrap)
+    fell: np.ndarray  # [E] bool
+    terminal_critic_obs: np.ndarray  # [E, Dc] critic obs before the reset (valid where done)
+    window: np.ndarray  # [E, K*22] dynamics-feature window ending at this step
+    kin: np.ndarray | None  # [E, 76] kinematic features (if enabled)
+
+
+class G1Env:
+    """E G1 envs. ``step(actions [E, A])`` -> StepResult; ``push``, ``reset_envs`` and ``diagnostics`` for eval."""
+
+    def __init__(self, cfg: Config, *, num_envs: int | None = None, seed: int | None = None,
+                 randomise: bool = True, kinematic: bool = False) -> None:
+        self.cfg, ec = cfg, cfg.env
+        self.E = int(num_envs if num_envs is not None else ec.num_envs)
+        self.rng = np.random.default_rng(ec.seed if seed is None else seed)
+        self.randomise, self.kinematic = randomise, kinematic
+        self.model0 = robot_model.load_model(cfg.robot)
+        self.S = robot_model.substeps(cfg.robot)
+        self.dt = cfg.robot.control_dt
+        self.idx = names.RobotIndex.from_model(self.model0)
+        self.sensors = dynamics.SensorReadout.from_model(self.model0)
+        self.active = self.idx.group(ec.active_joints)  # [A] positions within the 29 joints
+        self.A = int(self.active.size)
+        self.noise = observations.noise_levels(self.A, ec.obs_noise)  # [Do]
+        self.q_default = pose.standing_joint_targets()  # [29]
+        self.settled = robot_model.settle_standing(self.model0)  # [nq] static equilibrium under the servos
+        self.mass, self.gravity = cfg.dataset.mass, cfg.dataset.gravity
+        self.max_steps = int(round(ec.episode_length_s / self.dt))
+        m0 = self.model0
+        self.models = [copy.copy(m0) for _ in range(self.E)]
+        self.nthread = max(0, int(ec.nthread))
+        self.datas = [mujoco.MjData(m0) for _ in range(max(1, self.nthread))]
+        self._scratch = mujoco.MjData(m0)
+        self.pool = mujoco.rollout.Rollout(nthread=self.nthread)
+        # state layout (mjSTATE_FULLPHYSICS: time, qpos, qvel, act, ...), offsets by spec sizes, not by hand
+        self.nstate = mujoco.mj_stateSize(m0, _STATE.mjSTATE_FULLPHYSICS)
+        q0 = mujoco.mj_stateSize(m0, _STATE.mjSTATE_TIME)
+        v0 = mujoco.mj_stateSize(m0, _STATE.mjSTATE_TIME | _STATE.mjSTATE_QPOS)
+        self.qpos_sl, self.qvel_sl = slice(q0, q0 + m0.nq), slice(v0, v0 + m0.nv)
+        self.state = np.zeros((self.E, self.nstate))
+        self.state_out = np.zeros((self.E, self.S, self.nstate))
+        self.sens_out = np.zeros((self.E, self.S, m0.nsensordata))
+        self.ctrl = np.zeros((self.E, self.S, m0.nu))
+        self.warmstart = np.zeros((self.E, m0.nv))  # explicit zeros: results never depend on thread scheduling
+        bq, bd = self.idx.base_qpos, self.idx.base_dof
+        self.base_pos = slice(q0 + bq, q0 + bq + 3)
+        self.base_quat = slice(q0 + bq + 3, q0 + bq + 7)
+        self.base_linvel = slice(v0 + bd, v0 + bd + 3)  # world frame (free joint)
+        self.base_angvel = slice(v0 + bd + 3, v0 + bd + 6)  # base frame (free joint)
+        self.joint_qpos = q0 + self.idx.qpos  # [29] state columns
+        self.joint_qvel = v0 + self.idx.dof
+        lo, hi = m0.jnt_range[[names.joint_id(m0, j) for j in names.JOINT_NAMES]].T
+        mid, half = (lo + hi) / 2, (hi - lo) / 2
+        self.soft_lo, self.soft_hi = mid - ec.soft_limit * half, mid + ec.soft_limit * half
+        held = set(names.JOINT_GROUPS["waist"] + names.JOINT_GROUPS["arms"]) | {
+            f"{s}_hip_{j}_joint" for s in ("left", "right") for j in ("roll", "yaw")}
+        self.pose_joints = np.array([i for i, j in enumerate(names.JOINT_NAMES) if j in held])
+        self.reward_params = rewards.RewardParams(ec.tracking_sigma, ec.base_height_target, ec.feet_air_time_target)
+        self.weights = {n: float(getattr(ec, n)) for n in (*rewards.TASK_TERMS, *rewards.REG_TERMS)}
+        # per-env runtime state
+        self.dr = randomisation.DRParams.nominal(self.E, m0.nbody)
+        self.kp = np.zeros((self.E, 29))
+        self.kv = np.zeros((self.E, 29))
+        self.tau_max = np.zeros((self.E, 29))
+        self.commands = cmd_mod.CommandState(
+            self.E, cmd_mod.command_ranges(cfg.dataset), interval_s=ec.command_resample_s, dt=self.dt,
+            zero_prob=ec.command_zero_prob, deadband=ec.command_deadband)
+        self.pushes = perturbations.PushState(self.E, ec.push_interval_s, self.dt)
+        self.push_enabled = max(ec.push_dv_start, ec.push_dv_end) > 0.0
+        self.hist = np.zeros((ec.action_delay_steps + 1, self.E, self.A))  # [D+1, E, A], newest first
+        self.prev_action = np.zeros((self.E, self.A))
+        self.episode_step = np.zeros(self.E, dtype=np.int64)
+        self.L_prev = np.zeros((self.E, 3))
+        self.fresh = np.ones(self.E, dtype=bool)  # no step taken since reset: L-dot := 0
+        self.air_time = np.zeros((self.E, 2))
+        self.last_contact = np.zeros((self.E, 2), dtype=bool)
+        self.K = cfg.dataset.window
+        self.windows = features.WindowBuffer(self.E, self.K, features.XI_DIM)
+        self.env_steps = 0
+        self.last: dict[str, np.ndarray] = {}
+        self.reset()
+
+    # -----------------------------------------------------------------------------------------------------------
+    # Reset
+
+    def reset(self) -> tuple[np.ndarray, np.ndarray]:
+        """Reset every env; returns (actor obs [E, Do], critic obs [E, Dc])."""
+        self.reset_envs(np.arange(self.E))
+        return self.observe()
+
+    def reset_envs(self, env_ids: np.ndarray, commands: np.ndarray | None = None) -> None:
+        """Reset ``env_ids`` to the (noisy) standing pose with fresh randomisation; ``commands`` [n, 3] fixes
+        their commands until their next reset (evaluation), else commands are sampled."""
+        ids = np.asarray(env_ids, dtype=np.int64).reshape(-1)
+        if ids.size == 0:
+            return
+        ec, m0 = self.cfg.env, self.model0
+        if self.randomise:
+            randomisation.assign(self.dr, ids, randomisation.sample_dr(self.rng, ids.size, m0.nbody, ec))
+            for i in ids:
+                randomisation.apply_to_model(self.models[i], m0, self.dr, int(i), torso=self.idx.torso,
+                                             actuators=self.idx.actuator, scratch=self._scratch)
+        act = self.idx.actuator
+        s = self.dr.strength[ids, None]
+        self.kp[ids] = m0.actuator_gainprm[act, 0] * self.dr.kp[ids, None] * s
+        self.kv[ids] = -m0.actuator_biasprm[act, 2] * self.dr.kd[ids, None] * s
+        self.tau_max[ids] = m0.actuator_forcerange[act, 1] * s
+        st = self.state[ids]
+        st[:] = 0.0
+        qpos = np.tile(self.settled, (ids.size, 1))  # [n, nq]
+        if ec.reset_joint_noise > 0.0:
+            qpos[:, self.idx.qpos] += self.rng.uniform(-ec.reset_joint_noise, ec.reset_joint_noise, (ids.size, 29))
+        bq = self.idx.base_qpos
+        if ec.reset_yaw:
+            yaw = self.rng.uniform(-np.pi, np.pi, ids.size)
+            qpos[:, bq + 3 : bq + 7] = frames.quat_mul(frames.yaw_quat(yaw), qpos[:, bq + 3 : bq + 7])
+            xy = qpos[:, bq : bq + 2].copy()  # rotate the base offset too, so the feet stay where they stood
+            c, sn = np.cos(yaw), np.sin(yaw)
+            qpos[:, bq], qpos[:, bq + 1] = c * xy[:, 0] - sn * xy[:, 1], sn * xy[:, 0] + c * xy[:, 1]
+        st[:, self.qpos_sl] = qpos
+        self.state[ids] = st
+        if commands is None:
+            self.commands.resample(self.rng, ids)
+        else:
+            self.commands.set(ids, commands)
+        self.pushes.rearm(self.rng, ids)
+        self.pushes.forget(ids)
+        self.hist[:, ids] = 0.0
+        self.prev_action[ids] = 0.0
+        self.episode_step[ids] = 0
+        self.fresh[ids] = True
+        self.air_time[ids] = 0.0
+        self.last_contact[ids] = False
+        self.windows.reset(ids, None)  # filled with the episode's first frame on the next push
+
+    # -----------------------------------------------------------------------------------------------------------
+    # Perturbations
+
+    def push(self, env_ids: np.ndarray, dv: np.ndarray) -> None:
+        """Deterministic push: add ``dv`` [n, 3] (world frame, m/s) to the base velocity of ``env_ids`` now."""
+        ids = np.asarray(env_ids, dtype=np.int64).reshape(-1)
+        dv = np.asarray(dv, dtype=np.float64).reshape(ids.size, 3)
+        perturbations.apply_push(self.state[:, self.base_linvel], ids, dv)  # a view: edits the state in place
+        self.pushes.record(ids, dv)
+
+    def _training_pushes(self) -> None:
+        due = self.pushes.tick()
+        if not self.push_enabled or due.size == 0:
+            if due.size:
+                self.pushes.rearm(self.rng, due)
+            return
+        ec = self.cfg.env
+        max_dv = perturbations.curriculum_max_dv(self.env_steps, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end,
+                                                 ramp_steps=ec.push_curriculum_steps)
+        self.push(due, perturbations.sample_push(self.rng, due.size, max_dv, ec.push_dv_z))
+        self.pushes.rearm(self.rng, due)
+
+    # -----------------------------------------------------------------------------------------------------------
+    # Step
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Apply actions [E, A] for one control step (``substeps`` physics steps) and auto-reset done envs."""
+        ec = self.cfg.env
+        a = np.clip(np.asarray(actions, dtype=np.float64).reshape(self.E, self.A), -ec.action_clip, ec.action_clip)
+        self.hist[1:] = self.hist[:-1]
+        self.hist[0] = a
+        applied = self.hist[self.dr.delay, np.arange(self.E)]  # [E, A] action delayed by each env's delay
+        target = np.tile(self.q_default, (self.E, 1))  # [E, 29]; inactive joints hold the default pose
+        target[:, self.active] += ec.action_scale * applied
+        self.ctrl[:, :, self.idx.actuator] = target[:, None, :]
+        self.pool.rollout(self.models, self.datas, self.state, self.ctrl, skip_checks=True, nstep=self.S,
+                          initial_warmstart=self.warmstart, state=self.state_out, sensordata=self.sens_out)
+        self.state[:] = self.state_out[:, -1]
+        sens = self.sens_out[:, -1]  # [E, nsens] at the start of the last physics step
+        self.env_steps += self.E
+        self.episode_step += 1
+
+        k = self._kinematics()
+        # dynamics features (eqs. 4-7): forces averaged over the substeps = impulse / control period
+        f_feet = self.sensors.foot_forces(self.sens_out).mean(axis=1)  # [E, 2, 3]
+        contact = dynamics.contact_indicator(f_feet, ec.contact_force_threshold)  # [E, 2]
+        v_com = sens[:, self.sensors.com_linvel]
+        L = sens[:, self.sensors.com_angmom]
+        Ldot = dynamics.momentum_rate(L, self.L_prev, self.dt)
+        Ldot[self.fresh] = 0.0
+        self.L_prev[:] = L
+        self.fresh[:] = False
+        z, xi = dynamics.dynamics_frame(v_com_w=v_com, L_com_w=L, Ldot_w=Ldot, f_feet_w=f_feet, contact=contact,
+                                        yaw=k["yaw"], yaw_rate=k["yaw_rate"], command=self.commands.command,
+                                        mass=self.mass, gravity=self.gravity)
+        window = self.windows.push(xi)
+
+        # terminations (paper): torso contact in any substep, base height, tilt
+        torso_count = self.sens_out[:, :, self.sensors.torso_contact].max(axis=(1, 2))
+        term = terminations.terminations(torso_contact_count=torso_count, base_height=k["base_pos"][:, 2],
+                                         gravity_b=k["gravity_b"], episode_step=self.episode_step,
+                                         max_episode_steps=self.max_steps)
+        # rewards
+        in_contact = contact > 0.5
+        first_contact = in_contact & ~self.last_contact
+        self.air_time += self.dt
+        air = self.air_time.copy()
+        self.air_time[in_contact] = 0.0
+        self.last_contact = in_contact
+        tau = np.clip(self.kp * (target - k["joint_pos"]) - self.kv * k["joint_vel"], -self.tau_max, self.tau_max)
+        foot_vel = np.stack([sens[:, sl][:, :2] for sl in self.sensors.foot_linvel], axis=1)  # [E, 2, 2]
+        rin = rewards.RewardInputs(
+            base_linvel_h=k["base_linvel_h"], base_angvel_b=k["base_angvel_b"], yaw_rate=k["yaw_rate"],
+            gravity_b=k["gravity_b"], base_height=k["base_pos"][:, 2], command=self.commands.command,
+            torques=tau, joint_vel=k["joint_vel"], joint_pos=k["joint_pos"], action=a, prev_action=self.prev_action,
+            soft_lower=self.soft_lo, soft_upper=self.soft_hi,
+            pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints], first_contact=first_contact,
+            air_time=air, contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell)
+        terms = rewards.weighted_terms(rin, self.reward_params, self.weights)
+        self.prev_action = a
+
+        kin = self._kinematic_features(k, sens) if self.kinematic else None
+        self.last = {
+            "base_linvel_h": k["base_linvel_h"], "base_angvel_b": k["base_angvel_b"], "roll": k["roll"],
+            "pitch": k["pitch"], "yaw_rate": k["yaw_rate"], "command": self.commands.command.copy(), "z": z,
+            "xi": xi, "contact": contact, "foot_force_w": f_feet, "base_height": k["base_pos"][:, 2],
+            "fell": term.fell, "timeout": term.timeout, "torso_contact": term.torso_contact,
+            "base_low": term.base_low, "tilted": term.tilted,
+        }  # fmt: skip
+        if kin is not None:
+            self.last["kin"] = kin
+
+        self.commands.tick(self.rng)
+        self._training_pushes()
+        obs, cobs = self.observe(contact=contact, f_feet=f_feet, kin=k)
+        done = term.done
+        terminal = cobs.copy()
+        if done.any():
+            ids = np.flatnonzero(done)
+            self.reset_envs(ids)
+            o2, c2 = self.observe()
+            obs[ids], cobs[ids] = o2[ids], c2[ids]
+        return StepResult(obs=obs, critic_obs=cobs, reward_terms=terms, done=done, timeout=term.timeout,
+                          fell=term.fell, terminal_critic_obs=terminal, window=window, kin=kin)
+
+    # -----------------------------------------------------------------------------------------------------------
+    # Observations and diagnostics
+
+    def _kinematics(self) -> dict[str, np.ndarray]:
+        """Base and joint quantities from the state array (exact at the end of the control step)."""
+        st = self.state
+        quat = st[:, self.base_quat]
+        rot = frames.quat_to_mat(quat)  # [E, 3, 3]
+        yaw = frames.yaw_of(quat)
+        lin_w = st[:, self.base_linvel]
+        ang_b = st[:, self.base_angvel]
+        g_b = frames.projected_gravity(rot)
+        return {
+            "base_pos": st[:, self.base_pos], "rot": rot, "yaw": yaw, "gravity_b": g_b,
+            "base_linvel_w": lin_w, "base_linvel_h": frames.yaw_rotate(lin_w, yaw),
+            "base_linvel_b": frames.world_to_body(rot, lin_w), "base_angvel_b": ang_b,
+            "yaw_rate": frames.body_to_world(rot, ang_b)[:, 2],
+            "roll": np.arctan2(-g_b[:, 1], -g_b[:, 2]), "pitch": np.arcsin(np.clip(g_b[:, 0], -1.0, 1.0)),
+            "joint_pos": st[:, self.joint_qpos], "joint_vel": st[:, self.joint_qvel],
+        }  # fmt: skip
+
+    def observe(self, *, contact: np.ndarray | None = None, f_feet: np.ndarray | None = None,
+                kin: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(actor obs [E, Do] with noise, critic obs [E, Dc]) of the current state.
+
+        ``kin`` reuses this step's ``_kinematics`` (valid while only base linear velocities changed since: pushes
+        enter the critic's base velocity through a fresh rotation below)."""
+        k = self._kinematics() if kin is None else kin
+        if kin is not None:  # pushes may have changed the base velocity after k was computed
+            lin_w = self.state[:, self.base_linvel]
+            k = {**k, "base_linvel_b": frames.world_to_body(k["rot"], lin_w)}
+        clean = observations.actor_obs(gyro=k["base_angvel_b"], gravity_b=k["gravity_b"],
+                                       joint_pos_rel=k["joint_pos"] - self.q_default, joint_vel=k["joint_vel"],
+                                       prev_action=self.prev_action, command=self.commands.command)
+        obs = observations.add_noise(self.rng, clean, self.noise)
+        contact = np.zeros((self.E, 2)) if contact is None else contact
+        f_feet = np.zeros((self.E, 2, 3)) if f_feet is None else f_feet
+        cobs = observations.critic_obs(
+            clean, base_linvel_b=k["base_linvel_b"], base_height=k["base_pos"][:, 2],
+            foot_force_h=frames.yaw_rotate(f_feet, k["yaw"]) / (self.mass * self.gravity), contact=contact,
+            friction=self.dr.friction, payload=self.dr.payload,
+            gains=np.stack([self.dr.kp, self.dr.kd, self.dr.strength], axis=1),
+            push_dv_h=frames.yaw_rotate(self.pushes.last_dv, k["yaw"]),
+            push_age_s=np.minimum(self.pushes.steps_since * self.dt, 10.0))
+        return obs.astype(np.float32), cobs.astype(np.float32)
+
+    def _kinematic_features(self, k: dict[str, np.ndarray], sens: np.ndarray) -> np.ndarray:
+        """AMP features [E, 76]: joints, end effectors (feet from sensors, hands by kinematics) in the base frame."""
+        ee_w = np.zeros((self.E, 4, 3))
+        for side, sl in enumerate(self.sensors.foot_pos):
+            ee_w[:, side] = sens[:, sl]
+        hands = [names.body_id(self.model0, f"{s}_wrist_yaw_link") for s in ("left", "right")]
+        d = self._scratch
+        for e in range(self.E):  # slow path, only with kinematic=True (AMP baseline, sensitivity analysis)
+            d.qpos[:] = self.state[e, self.qpos_sl]
+            mujoco.mj_kinematics(self.model0, d)
+            ee_w[e, 2:] = d.xpos[hands]
+        rel = ee_w - k["base_pos"][:, None, :]
+        ee_b = np.einsum("eji,ekj->eki", k["rot"], rel)  # R^T (p - p_base)
+        return features.kinematic_features(qpos_j=k["joint_pos"], qvel_j=k["joint_vel"], ee_pos_b=ee_b,
+                                           base_linvel_b=k["base_linvel_b"], base_angvel_b=k["base_angvel_b"])
+
+    def diagnostics(self) -> dict[str, np.ndarray]:
+        """Per-env quantities of the last step (eval): base_linvel_h, roll, pitch, base_angvel_b, z, xi, kin, ..."""
+        return dict(self.last)
+
+    @property
+    def obs_dim(self) -> int:
+        return observations.actor_obs_dim(self.A)
+
+    @property
+    def critic_obs_dim(self) -> int:
+        return observations.critic_obs_dim(self.A)
+
+    def close(self) -> None:
+        self.pool.close()

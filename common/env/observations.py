@@ -1,0 +1,81 @@
+"""Actor and critic observations of the asymmetric actor-critic (paper Sec. III-A), assembled over envs.
+
+Actor o_t: IMU angular velocity, projected gravity, joint positions relative to the default pose, joint
+velocities, previous action, command (no base linear velocity: not measurable on the robot). Critic s_t: the
+noise-free actor terms plus base linear velocity, base height, foot forces and contacts, the randomised physics
+and the push state (privileged).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Uniform noise half-widths at obs_noise = 1 (legged_gym's levels).
+NOISE_GYRO = 0.2  # rad/s
+NOISE_GRAVITY = 0.05
+NOISE_JOINT_POS = 0.01  # rad
+NOISE_JOINT_VEL = 1.5  # rad/s
+
+ACTOR_FIELDS_FIXED = (("gyro", 3), ("gravity", 3), ("joint_pos", 29), ("joint_vel", 29))
+PRIVILEGED_FIELDS = (
+    ("base_linvel_b", 3), ("base_height", 1), ("foot_force_h", 6), ("contact", 2), ("friction", 1),
+    ("payload", 1), ("gains", 3), ("push_dv_h", 3), ("push_age_s", 1),
+)  # fmt: skip
+
+
+def actor_obs_dim(num_actions: int) -> int:
+    """3 + 3 + 29 + 29 + A + 3 (e.g. 82 for the 15 legs + waist joints)."""
+    return sum(n for _, n in ACTOR_FIELDS_FIXED) + num_actions + 3
+
+
+def critic_obs_dim(num_actions: int) -> int:
+    return actor_obs_dim(num_actions) + sum(n for _, n in PRIVILEGED_FIELDS)
+
+
+def actor_obs(
+    *,
+    gyro: np.ndarray,
+    gravity_b: np.ndarray,
+    joint_pos_rel: np.ndarray,
+    joint_vel: np.ndarray,
+    prev_action: np.ndarray,
+    command: np.ndarray,
+) -> np.ndarray:
+    """Concatenation [E, Do] in the order of ``actor_obs_dim``."""
+    return np.concatenate([gyro, gravity_b, joint_pos_rel, joint_vel, prev_action, command], axis=1)
+
+
+def noise_levels(num_actions: int, scale: float) -> np.ndarray:
+    """Uniform noise half-width per actor-obs component [Do]: sensor terms only; action and command are exact."""
+    return np.concatenate([
+        np.full(3, NOISE_GYRO), np.full(3, NOISE_GRAVITY), np.full(29, NOISE_JOINT_POS), np.full(29, NOISE_JOINT_VEL),
+        np.zeros(num_actions + 3),
+    ]) * scale  # fmt: skip
+
+
+def add_noise(rng: np.random.Generator, obs: np.ndarray, levels: np.ndarray) -> np.ndarray:
+    """obs + U(-n, n) per component, ``levels`` [Do] from ``noise_levels`` (all zero: no noise, no draws)."""
+    if not levels.any():
+        return obs
+    return obs + rng.uniform(-1.0, 1.0, obs.shape) * levels
+
+
+def critic_obs(
+    actor_clean: np.ndarray,
+    *,
+    base_linvel_b: np.ndarray,
+    base_height: np.ndarray,
+    foot_force_h: np.ndarray,
+    contact: np.ndarray,
+    friction: np.ndarray,
+    payload: np.ndarray,
+    gains: np.ndarray,
+    push_dv_h: np.ndarray,
+    push_age_s: np.ndarray,
+) -> np.ndarray:
+    """[E, Dc]: noise-free actor obs then the privileged terms of ``PRIVILEGED_FIELDS``."""
+    E = actor_clean.shape[0]
+    return np.concatenate([
+        actor_clean, base_linvel_b, base_height.reshape(E, 1), foot_force_h.reshape(E, 6), contact,
+        friction.reshape(E, 1), payload.reshape(E, 1), gains.reshape(E, 3), push_dv_h, push_age_s.reshape(E, 1),
+    ], axis=1)  # fmt: skip
