@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import config_cmd
+from cli import config_cmd, dataset_cmd
 
 app = typer.Typer(
     name="adp",
@@ -13,6 +13,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(config_cmd.app, name="config")
+app.add_typer(serve_cmd.app, name="serve")
+admin_cmd.register(app)
+app.add_typer(dataset_cmd.app, name="dataset")
 
 if __name__ == "__main__":  # pragma: no cover
     app()

@@ -210,7 +210,7 @@ def _build_solver(N: int, params: SRBDParams) -> Any:
          + params.r_f * ca.sumsqr(U))
     w = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(Rho))
     P = ca.vertcat(ca.vec(PL), ca.vec(PR), ca.vec(Vref), X0)
-    opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": params.max_iter,
+    opts: dict[str, Any] = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": params.max_iter,
                                            "linear_solver": "mumps", "tol": 1e-8, "constr_viol_tol": 1e-9}}
     solver = ca.nlpsol("srbd_to", "ipopt", {"x": w, "p": P, "f": J, "g": G}, opts)
     n_eq = 9 * (N - 1)
