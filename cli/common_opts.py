@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -9,7 +10,7 @@ import typer
 
 from common.config import Config, ConfigError, load_config
 
-ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="TOML config file")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="TOML config file (default: $ADP_CONFIG)")]
 SetOpt = Annotated[
     list[str] | None, typer.Option("--set", "-s", help="override a config key: section.key=value (repeatable)")
 ]
@@ -17,6 +18,8 @@ SetOpt = Annotated[
 
 def resolve_config(config: Path | None, overrides: list[str] | None) -> Config:
     """Load the effective config or exit with a message that names the bad key."""
+    if config is None and os.environ.get("ADP_CONFIG"):
+        config = Path(os.environ["ADP_CONFIG"])  # how compose hands every container the same file
     try:
         return load_config(config, overrides or [])
     except ConfigError as e:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import config_cmd, dataset_cmd
+from cli import admin_cmd, config_cmd, dataset_cmd, serve_cmd
 
 app = typer.Typer(
     name="adp",

@@ -1,0 +1,170 @@
+"""Operator commands over the router: ``adp status``, ``pause``, ``resume``, ``checkpoint``, ``scale``.
+
+Each opens a short-lived zenoh client session, asks the services through their admin queryables and exits
+non-zero with a clear message when no router is reachable or no service of the asked role is alive.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from cli.common_opts import ConfigOpt, SetOpt, resolve_config
+from common.config import Config
+
+ConnectOpt = Annotated[list[str] | None, typer.Option("--connect", help="zenoh router endpoint(s)")]
+TimeoutOpt = Annotated[float, typer.Option("--timeout", help="seconds to wait for replies")]
+
+# Metrics worth a column in `adp status`, first match per service wins.
+THROUGHPUT_KEYS = ("env_steps_per_second", "steps_per_second", "windows_per_second", "queries_per_second")
+LAG_KEYS = ("policy_lag_mean", "policy_lag")
+
+EXIT_NO_ROUTER, EXIT_NO_SERVICE, EXIT_FAILED = 3, 4, 5
+
+
+def _fail(message: str, code: int) -> typer.Exit:
+    typer.secho(message, fg=typer.colors.RED, err=True)
+    return typer.Exit(code)
+
+
+@contextmanager
+def admin_session(cfg: Config, connect: list[str] | None) -> Iterator[Any]:
+    from common.transport import TransportError, open_session
+
+    try:
+        session = open_session(cfg.transport, mode="client", connect=connect)
+    except TransportError as e:
+        raise _fail(f"no zenoh router reachable at {connect or list(cfg.transport.connect)}: {e}",
+                    EXIT_NO_ROUTER) from e  # fmt: skip
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def collect_status(session: Any, timeout: float) -> list[dict[str, Any]]:
+    """One row per live service: liveliness joined with its status reply (a service alive but silent shows)."""
+    from common.transport import admin_key, list_alive, query_all
+
+    alive = list_alive(session, timeout=timeout)
+    replies = {(m.body["role"], m.body["id"]): m.body
+               for m in query_all(session, admin_key(), "admin", {"command": "status"}, timeout=timeout,
+                                  expect="status")}  # fmt: skip
+    rows = []
+    for role, sid in sorted(set(alive) | set(replies)):
+        body = replies.get((role, sid))
+        metrics = body["metrics"] if body else {}
+        rows.append({
+            "role": role, "id": sid, "alive": (role, sid) in alive, "answered": body is not None,
+            "version": body["version"] if body else None,
+            "throughput": next((metrics[k] for k in THROUGHPUT_KEYS if k in metrics), None),
+            "policy_lag": next((metrics[k] for k in LAG_KEYS if k in metrics), None),
+            "metrics": metrics,
+        })  # fmt: skip
+    return rows
+
+
+def register(app: typer.Typer) -> None:
+    """Add the admin commands to the top-level ``adp`` app."""
+
+    @app.command("status")
+    def status(config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
+               timeout: TimeoutOpt = 3.0, as_json: bool = typer.Option(False, "--json")) -> None:  # fmt: skip
+        """List live services (liveliness) with their role, version, throughput and policy lag."""
+        cfg = resolve_config(config, set_)
+        with admin_session(cfg, connect) as session:
+            rows = collect_status(session, timeout)
+        if as_json:
+            typer.echo(json.dumps(rows, indent=2))
+        else:
+            from rich.console import Console
+            from rich.table import Table
+
+            table = Table(title=f"ADP services ({len(rows)})")
+            for col in ("role", "id", "version", "throughput /s", "policy lag", "state"):
+                table.add_column(col)
+            for r in rows:
+                state = "ok" if r["answered"] else "alive, no status reply"
+                fmt = (lambda v: "-" if v is None else f"{v:.1f}")  # noqa: E731
+                table.add_row(r["role"], r["id"], str(r["version"]), fmt(r["throughput"]), fmt(r["policy_lag"]), state)
+            Console().print(table)
+        if not rows:
+            raise _fail("no ADP service is alive on this router", EXIT_NO_SERVICE)
+
+    def _command(cfg: Config, connect: list[str] | None, role: str, command: str, args: dict[str, Any],
+                 timeout: float) -> list[dict[str, Any]]:  # fmt: skip
+        from common.transport import RemoteError, admin_key, list_alive, query_all
+
+        with admin_session(cfg, connect) as session:
+            if not list_alive(session, role, timeout=timeout):
+                raise _fail(f"no '{role}' service is alive on this router", EXIT_NO_SERVICE)
+            try:
+                acks = query_all(session, admin_key(role), "admin", {"command": command, "args": args},
+                                 timeout=timeout, expect="ack")  # fmt: skip
+            except RemoteError as e:
+                raise _fail(f"{command} refused by {role}: {e.remote_message}", EXIT_FAILED) from e
+        if not acks:
+            raise _fail(f"no '{role}' service answered '{command}' within {timeout} s", EXIT_FAILED)
+        for a in acks:
+            typer.echo(a.body.get("message", "ok"))
+        return [a.body.get("result") or {} for a in acks]
+
+    @app.command("pause")
+    def pause(config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
+              timeout: TimeoutOpt = 10.0) -> None:  # fmt: skip
+        """Pause training: the learner stops updating (actors keep their current policy)."""
+        _command(resolve_config(config, set_), connect, "learner", "pause", {}, timeout)
+
+    @app.command("resume")
+    def resume(config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
+               timeout: TimeoutOpt = 10.0) -> None:  # fmt: skip
+        """Resume training after ``adp pause``."""
+        _command(resolve_config(config, set_), connect, "learner", "resume", {}, timeout)
+
+    @app.command("scale")
+    def scale(role: Annotated[str, typer.Argument(help="only 'actor' is scaled this way")],
+              replicas: Annotated[int, typer.Argument(help="number of actor processes wanted")],
+              config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
+              timeout: TimeoutOpt = 30.0) -> None:  # fmt: skip
+        """Scale the actors of the embedded stack (`adp up`); under compose use `docker compose up --scale`."""
+        if role != "actor":
+            raise _fail(f"scale: only 'actor' can be scaled here, not {role!r}", 2)
+        if replicas < 0:
+            raise _fail("scale: replicas must be >= 0", 2)
+        _command(resolve_config(config, set_), connect, "stack", "scale", {"role": role, "replicas": replicas},
+                 timeout)  # fmt: skip
+
+    checkpoint = typer.Typer(help="Save or list learner checkpoints.", no_args_is_help=True)
+    app.add_typer(checkpoint, name="checkpoint")
+
+    @checkpoint.command("save")
+    def checkpoint_save(config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
+                        timeout: TimeoutOpt = 60.0) -> None:  # fmt: skip
+        """Ask the learner to write a checkpoint now; prints its path."""
+        for r in _command(resolve_config(config, set_), connect, "learner", "checkpoint", {"action": "save"},
+                          timeout):  # fmt: skip
+            typer.echo(r.get("path", ""))
+
+    @checkpoint.command("list")
+    def checkpoint_list(
+        run_dir: Annotated[Path | None, typer.Option("--run-dir", help="read a run directory instead")] = None,
+        config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None, timeout: TimeoutOpt = 10.0,
+    ) -> None:  # fmt: skip
+        """List checkpoints (newest last) of the running learner, or of --run-dir without a router."""
+        if run_dir is not None:
+            from common.checkpoint import list_checkpoints
+
+            paths = [str(p) for p in list_checkpoints(run_dir)]
+        else:
+            results = _command(resolve_config(config, set_), connect, "learner", "checkpoint", {"action": "list"},
+                               timeout)  # fmt: skip
+            paths = [p for r in results for p in r.get("paths", [])]
+        for p in paths:
+            typer.echo(p)
+        if not paths:
+            raise _fail("no checkpoints", EXIT_FAILED)
