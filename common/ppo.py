@@ -215,7 +215,7 @@ class PPO:
                     sums[key] += float(val.detach())
         out = {f"ppo/{k}": v / max(steps, 1) for k, v in sums.items()}
         out["ppo/learning_rate"] = self.learning_rate
-        out["ppo/action_std"] = float(self.actor.log_std.exp().mean())
+        out["ppo/action_std"] = float(self.actor.log_std.detach().exp().mean())
         out["ppo/minibatch_updates"] = float(steps)
         out["ppo/nonfinite_skipped"] = float(skipped)
         out["ppo/nonfinite_skipped_total"] = float(self.nonfinite_total)

@@ -1,0 +1,113 @@
+"""Atomic checkpoints: round trip, corrupt / truncated newest skipped, keep-last-N, non-finite refused, RNG."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common import checkpoint as ck
+
+# this file exercises the legacy global numpy RNG on purpose (it is what rng_state saves)
+# ruff: noqa: NPY002
+
+
+def _payload(scale: float = 1.0) -> dict[str, object]:
+    return {"actor": {"w": torch.arange(6.0).reshape(2, 3) * scale}, "method": "adp", "lr": 1e-3,
+            "config": {"ppo": {"gamma": 0.99, "hidden": [8, 8]}}, "rng": ck.rng_state()}
+
+
+def test_round_trip_weights_only(tmp_path: Path) -> None:
+    path = ck.save_checkpoint(tmp_path, 123, _payload(), keep_last=3)
+    assert path.name == "ckpt_000123.pt"
+    out = ck.load_checkpoint(path)
+    assert out["iteration"] == 123 and out["method"] == "adp" and out["lr"] == 1e-3
+    torch.testing.assert_close(out["actor"]["w"], torch.arange(6.0).reshape(2, 3))
+    assert out["config"] == {"ppo": {"gamma": 0.99, "hidden": [8, 8]}}
+    # the file itself is a plain weights_only-loadable record
+    raw = torch.load(path, weights_only=True)
+    assert raw["format"] == ck.FORMAT and len(raw["digest"]) == 64
+    assert not list(tmp_path.glob(".ckpt_*.tmp"))  # no temp file left behind
+
+
+def test_truncated_newest_is_skipped(tmp_path: Path) -> None:
+    ck.save_checkpoint(tmp_path, 1, _payload(1.0), keep_last=5)
+    newest = ck.save_checkpoint(tmp_path, 2, _payload(2.0), keep_last=5)
+    data = newest.read_bytes()
+    newest.write_bytes(data[: len(data) // 2])  # a half-written file under the final name
+    with pytest.raises(ck.CheckpointError, match="unreadable"):
+        ck.load_checkpoint(newest)
+    found = ck.load_latest(tmp_path)
+    assert found is not None and found[0].name == "ckpt_000001.pt" and found[1]["iteration"] == 1
+
+
+def test_bit_flip_fails_digest_and_is_skipped(tmp_path: Path) -> None:
+    ck.save_checkpoint(tmp_path, 1, _payload(1.0), keep_last=5)
+    newest = ck.save_checkpoint(tmp_path, 2, _payload(2.0), keep_last=5)
+    # rewrite the newest with a tensor changed but the old digest kept: what a silent corruption looks like
+    raw = torch.load(newest, weights_only=True)
+    raw["payload"]["actor"]["w"][0, 0] += 1.0
+    torch.save(raw, newest)
+    with pytest.raises(ck.CheckpointError, match="digest"):
+        ck.load_checkpoint(newest)
+    found = ck.load_latest(tmp_path)
+    assert found is not None and found[1]["iteration"] == 1
+
+
+def test_garbage_and_foreign_files_are_skipped(tmp_path: Path) -> None:
+    ck.save_checkpoint(tmp_path, 5, _payload(), keep_last=5)
+    (tmp_path / "ckpt_000009.pt").write_bytes(b"not a zip file at all")
+    torch.save({"hello": torch.zeros(1)}, tmp_path / "ckpt_000008.pt")
+    (tmp_path / ".ckpt_abc.tmp").write_bytes(b"leftover temp of a crashed write")
+    found = ck.load_latest(tmp_path)
+    assert found is not None and found[1]["iteration"] == 5
+    assert ck.load_latest(tmp_path / "missing") is None
+
+
+def test_crash_during_write_leaves_no_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    ck.save_checkpoint(tmp_path, 1, _payload(), keep_last=5)
+
+    def boom(obj: object, f: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ck.torch, "save", boom)
+    with pytest.raises(OSError, match="disk full"):
+        ck.save_checkpoint(tmp_path, 2, _payload(), keep_last=5)
+    assert [p.name for _, p in ck.list_checkpoints(tmp_path)] == ["ckpt_000001.pt"]
+    assert not list(tmp_path.glob(".ckpt_*"))
+
+
+def test_keep_last_n(tmp_path: Path) -> None:
+    for it in (10, 20, 30, 40, 50):
+        ck.save_checkpoint(tmp_path, it, _payload(), keep_last=2)
+    assert [i for i, _ in ck.list_checkpoints(tmp_path)] == [40, 50]
+
+
+def test_non_finite_is_never_checkpointed(tmp_path: Path) -> None:
+    bad = _payload()
+    bad["critic"] = {"b": torch.tensor([0.0, float("nan")])}
+    with pytest.raises(ck.CheckpointError, match="critic.b"):
+        ck.save_checkpoint(tmp_path, 1, bad, keep_last=2)
+    assert ck.list_checkpoints(tmp_path) == []
+
+
+def test_non_tensor_objects_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ck.CheckpointError, match="ndarray"):
+        ck.save_checkpoint(tmp_path, 1, {"x": np.zeros(2)}, keep_last=2)
+
+
+def test_rng_state_round_trip_through_file(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    np.random.seed(2)
+    random.seed(3)
+    np.random.normal()  # the legacy generator now holds a cached second gaussian: it must survive too
+    path = ck.save_checkpoint(tmp_path, 1, {"rng": ck.rng_state()}, keep_last=1)
+    expect = (torch.rand(3), np.random.rand(3), [random.random() for _ in range(3)])
+    ck.set_rng_state(ck.load_checkpoint(path)["rng"])
+    got = (torch.rand(3), np.random.rand(3), [random.random() for _ in range(3)])
+    assert torch.equal(expect[0], got[0])
+    np.testing.assert_array_equal(expect[1], got[1])
+    assert expect[2] == got[2]

@@ -1,0 +1,254 @@
+"""LearnerCore in one process: chunk validation, policy lag, bounded queue, learning, bitwise resume, wire format.
+
+The synthetic task is a batched 1-D point mass reaching a random target (numpy, below): obs (x, g), privileged
+critic obs (x, g, g - x, t/T), action = velocity command, 20-step episodes (time-out), a fall if |x| > 1.5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from common import checkpoint as ck
+from common import wire
+from common.config import PPOConfig, RewardConfig
+from common.networks import ActorPolicy
+from services.learner.core import ChunkError, LearnerCore
+
+DO, DC, DA = 2, 4, 1
+
+
+class PointMass:
+    """E point masses; resets draw from numpy's global RNG (so a checkpoint's RNG state covers them)."""
+
+    def __init__(self, num_envs: int, episode_steps: int = 20) -> None:
+        self.E, self.T = num_envs, episode_steps
+        self.x, self.g, self.t = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs, np.int64)
+        self.reset(np.ones(num_envs, bool))
+
+    def reset(self, mask: np.ndarray) -> None:
+        n = int(mask.sum())
+        self.x[mask] = np.random.uniform(-0.2, 0.2, n)  # noqa: NPY002
+        self.g[mask] = np.random.uniform(-1.0, 1.0, n)  # noqa: NPY002
+        self.t[mask] = 0
+
+    def obs(self) -> np.ndarray:
+        return np.stack([self.x, self.g], -1).astype(np.float32)  # [E, 2]
+
+    def critic_obs(self) -> np.ndarray:
+        return np.stack([self.x, self.g, self.g - self.x, self.t / self.T], -1).astype(np.float32)  # [E, 4]
+
+    def step(self, a: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        u = a[:, 0].astype(np.float64)
+        self.x = self.x + 0.1 * np.clip(u, -1.0, 1.0)
+        self.t += 1
+        terms = {"task/track": -np.abs(self.x - self.g), "reg/action": -0.01 * u**2}
+        fall = np.abs(self.x) > 1.5
+        timeout = (self.t >= self.T) & ~fall
+        return terms, fall | timeout, timeout
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {"x": torch.from_numpy(self.x.copy()), "g": torch.from_numpy(self.g.copy()),
+                "t": torch.from_numpy(self.t.copy())}
+
+    def load(self, s: dict[str, torch.Tensor]) -> None:
+        self.x, self.g, self.t = s["x"].numpy().copy(), s["g"].numpy().copy(), s["t"].numpy().copy()
+
+
+def rollout(env: PointMass, pol: ActorPolicy, steps: int, adp: bool = False) -> dict[str, Any]:
+    """One rollout_chunk body of ``steps`` steps (actions sampled from torch's global RNG)."""
+    T, E = steps, env.E
+    body: dict[str, Any] = {
+        "actor_id": "a0", "seq": 0, "policy_version": pol.version,
+        "obs": np.zeros((T, E, DO), np.float32), "critic_obs": np.zeros((T, E, DC), np.float32),
+        "actions": np.zeros((T, E, DA), np.float32), "log_probs": np.zeros((T, E), np.float32),
+        "dones": np.zeros((T, E), bool), "timeouts": np.zeros((T, E), bool),
+        "timeout_critic_obs": np.zeros((T, E, DC), np.float32), "windows": np.zeros((T, E, 3), np.float32),
+        "reward_terms": {"task/track": np.zeros((T, E), np.float32), "reg/action": np.zeros((T, E), np.float32)},
+    }
+    ret = np.zeros(E)
+    for t in range(T):
+        body["obs"][t], body["critic_obs"][t] = env.obs(), env.critic_obs()
+        a, lp = pol.act(body["obs"][t])
+        body["actions"][t], body["log_probs"][t] = a, lp
+        terms, done, timeout = env.step(a)
+        for k, v in terms.items():
+            body["reward_terms"][k][t] = v
+        body["dones"][t], body["timeouts"][t] = done, timeout
+        body["timeout_critic_obs"][t] = env.critic_obs()  # the state the episode was cut in (pre-reset)
+        env.reset(done)
+    body["last_critic_obs"] = env.critic_obs()
+    if adp:
+        body["adp_reward"] = np.full((T, E), 0.5, np.float32)
+    del ret
+    return body
+
+
+def evaluate(pol: ActorPolicy, num_envs: int = 256, seed: int = 123) -> float:
+    """Mean undiscounted task return of the deterministic policy over one episode (RNG state preserved)."""
+    saved = np.random.get_state()  # noqa: NPY002
+    np.random.seed(seed)  # noqa: NPY002
+    env, ret = PointMass(num_envs), np.zeros(num_envs)
+    for _ in range(env.T):
+        terms, _, _ = env.step(pol.mean_action(env.obs()))
+        ret += terms["task/track"]
+    np.random.set_state(saved)  # noqa: NPY002
+    return float(ret.mean())
+
+
+def _cfg(**over: Any) -> PPOConfig:
+    base: dict[str, Any] = {"method": "vanilla", "actor_hidden": (32, 32), "critic_hidden": (32, 32),
+                            "max_policy_lag": 0}
+    return dataclasses.replace(PPOConfig(), **{**base, **over})
+
+
+def _core(cfg: PPOConfig, seed: int = 0) -> LearnerCore:
+    return LearnerCore(cfg, RewardConfig(), obs_dim=DO, critic_obs_dim=DC, action_dim=DA, seed=seed)
+
+
+def _policy(core: LearnerCore) -> ActorPolicy:
+    c = core.cfg
+    return ActorPolicy.from_weights(core.export_weights(), hidden=c.actor_hidden, activation=c.activation,
+                                    obs_clip=c.obs_clip)
+
+
+def test_ppo_learns_point_mass_reaching() -> None:
+    # fixed seeds; the initial (near-zero-mean) policy scores about -10; after 10 updates of 64 envs x 24 steps
+    # it scores about -1.9 (measured). Asserted: an improvement of at least 5 in mean episode return.
+    torch.manual_seed(0)
+    np.random.seed(0)  # noqa: NPY002
+    core, env = _core(_cfg()), PointMass(64)
+    initial = evaluate(_policy(core))
+    for _ in range(10):
+        core.submit(rollout(env, _policy(core), 24))
+        m = core.update()
+        assert all(np.isfinite(v) for v in m.values())
+    final = evaluate(_policy(core))
+    assert final > initial + 5.0, (initial, final)
+    assert core.version == 10 and m["learner/version"] == 10 and m["method/vanilla"] == 1.0
+
+
+def _train(core: LearnerCore, env: PointMass, iters: int) -> None:
+    for _ in range(iters):
+        core.submit(rollout(env, _policy(core), 8))
+        core.update()
+
+
+def test_resume_k_plus_k_equals_2k_bitwise(tmp_path: Path) -> None:
+    cfg, K = _cfg(actor_hidden=(16,), critic_hidden=(16,), num_epochs=2, num_minibatches=2), 3
+    torch.manual_seed(7)
+    np.random.seed(7)  # noqa: NPY002
+    ref, env_ref = _core(cfg, seed=3), PointMass(16)
+    _train(ref, env_ref, 2 * K)
+
+    torch.manual_seed(7)
+    np.random.seed(7)  # noqa: NPY002
+    first, env = _core(cfg, seed=3), PointMass(16)
+    _train(first, env, K)
+    payload = {"learner": first.state_dict(), "rng": ck.rng_state(), "env": env.state()}
+    ck.save_checkpoint(tmp_path, K, payload, keep_last=2)
+    del first, env
+    torch.manual_seed(999)  # scramble the process RNG: the checkpoint must restore it
+    np.random.seed(999)  # noqa: NPY002
+
+    found = ck.load_latest(tmp_path)
+    assert found is not None
+    state = found[1]
+    resumed, env2 = _core(cfg, seed=42), PointMass(16)  # a different init seed: everything comes from the file
+    resumed.load_state_dict(state["learner"])
+    env2.load(state["env"])
+    ck.set_rng_state(state["rng"])
+    _train(resumed, env2, K)
+
+    assert resumed.version == ref.version == 2 * K
+    for a, b in zip(ref.state_dict()["actor"].values(), resumed.state_dict()["actor"].values(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(ref.critic.parameters(), resumed.critic.parameters(), strict=True):
+        assert torch.equal(a, b)
+    np.testing.assert_array_equal(ref.obs_norm.var, resumed.obs_norm.var)
+    assert ref.ppo.learning_rate == resumed.ppo.learning_rate
+
+
+def test_stale_chunks_dropped_and_lag_histogram() -> None:
+    core, env = _core(_cfg(max_policy_lag=1, chunks_per_update=2)), PointMass(4)
+    old = rollout(env, _policy(core), 4)  # version 0
+    assert core.submit(old) and core.submit(rollout(env, _policy(core), 4))
+    core.update()  # -> version 1
+    v1 = rollout(env, _policy(core), 4)
+    assert core.submit(old)  # lag 1: accepted
+    assert core.submit(v1)
+    m = core.update()  # -> version 2; one chunk at lag 1, one at lag 0
+    assert m["policy_lag/0"] == 1 and m["policy_lag/1"] == 1
+    assert not core.submit(old)  # lag 2 > 1: dropped
+    assert core.counters["chunks_dropped_stale"] == 1
+    # a chunk queued at lag 1 that turns stale when the version moves on is purged and counted
+    core.submit(rollout(env, _policy(core), 4))
+    core.submit(rollout(env, _policy(core), 4))
+    core.submit(v1)  # queued third at lag 1; the update takes the first two and moves to version 3
+    core.update()
+    assert core.version == 3 and len(core.queue) == 0 and core.counters["chunks_dropped_stale"] == 2
+
+
+def test_bounded_queue_drops_oldest_and_reports_depth() -> None:
+    core, env = _core(_cfg(max_queue_chunks=3)), PointMass(2)
+    chunks = [rollout(env, _policy(core), 2) for _ in range(5)]
+    for c in chunks:
+        core.submit(c)
+    assert len(core.queue) == 3 and core.metrics()["learner/queue_depth"] == 3.0
+    assert core.counters["chunks_dropped_queue_full"] == 2
+    m = core.update()
+    assert m["learner/queue_depth"] == 0.0  # lag 0: the two remaining chunks turned stale and were purged
+
+
+def test_bad_chunks_raise_naming_field_are_counted_and_learner_keeps_serving() -> None:
+    core, env = _core(_cfg(method="adp")), PointMass(3)
+    good = rollout(env, _policy(core), 4, adp=True)
+    cases = {
+        "obs": {**good, "obs": good["obs"][:, :, :1]},
+        "log_probs": {**good, "log_probs": np.full((4, 3), np.nan, np.float32)},
+        "timeouts": {**good, "timeouts": np.ones((4, 3), bool), "dones": np.zeros((4, 3), bool)},
+        "reward_terms": {k: v for k, v in good.items() if k != "adp_reward"},  # adp needs prior/adp
+        "reward_terms.task/track": {**good, "reward_terms": {"task/track": np.zeros((4, 2), np.float32)}},
+        "policy_version": {**good, "policy_version": 5},
+        "last_critic_obs": {k: v for k, v in good.items() if k != "last_critic_obs"},
+    }
+    for field, body in cases.items():
+        with pytest.raises(ChunkError) as info:
+            core.submit(body)
+        assert info.value.field == field, (field, str(info.value))
+    assert core.counters["chunks_rejected"] == len(cases)
+    assert core.submit(good)
+    m = core.update()
+    # eq. 1 with w = 1: total = track + action + 0.5 (the constant ADP reward)
+    assert m["reward/r_D"] == pytest.approx(0.5)
+    assert m["reward/total"] == pytest.approx(m["reward/r_G"] + m["reward/r_R"] + 0.5, abs=1e-5)
+
+
+def test_normaliser_frozen_within_version_and_published() -> None:
+    core, env = _core(_cfg()), PointMass(8)
+    w0 = core.export_weights()
+    np.testing.assert_array_equal(w0["obs_norm"]["mean"], np.zeros(DO))
+    chunk = rollout(env, _policy(core), 6)
+    core.submit(chunk)
+    core.update()
+    w1 = core.export_weights()
+    assert w1["version"] == 1
+    np.testing.assert_allclose(w1["obs_norm"]["mean"], chunk["obs"].reshape(-1, DO).mean(0), rtol=1e-6)
+    assert w1["obs_norm"]["count"] == 6 * 8
+
+
+def test_weights_and_chunk_pass_the_wire_schemas() -> None:
+    core, env = _core(_cfg(method="adp")), PointMass(3)
+    body = wire.decode(wire.encode("policy_weights", core.export_weights()), expect="policy_weights").body
+    pol = ActorPolicy.from_weights(body, hidden=core.cfg.actor_hidden, activation=core.cfg.activation,
+                                   obs_clip=core.cfg.obs_clip)
+    chunk = rollout(env, pol, 4, adp=True)
+    chunk.pop("timeout_critic_obs")  # not (yet) a field of rollout_chunk v1: the learner falls back to V(s_t)
+    decoded = wire.decode(wire.encode("rollout_chunk", chunk), expect="rollout_chunk").body
+    assert core.submit(decoded)
+    assert np.isfinite(core.update()["ppo/value"])

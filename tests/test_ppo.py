@@ -1,0 +1,187 @@
+"""PPO maths against hand-computed values; epochs x mini-batches; the non-finite guard."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+
+import pytest
+import torch
+
+from common.config import PPOConfig
+from common.networks import Critic, GaussianActor, gaussian_entropy
+from common.ppo import (
+    PPO,
+    NonFiniteError,
+    PPOBatch,
+    adaptive_lr,
+    gae,
+    gaussian_kl,
+    surrogate_loss,
+    timeout_bootstrap,
+    value_loss,
+)
+
+G = L = 0.5  # gamma = lambda = 0.5 keeps the arithmetic short: gamma * lambda = 0.25
+
+
+def _t(rows: list[list[float]]) -> torch.Tensor:
+    return torch.tensor(rows, dtype=torch.float64)
+
+
+def test_gae_no_done_hand_computed() -> None:
+    # one env, r = [1, 1, 1], V = [0.5, 0.5, 0.5], V(s_3) = 1.0, no done
+    # delta_2 = 1 + 0.5*1.0 - 0.5 = 1.0;  A_2 = 1.0
+    # delta_1 = 1 + 0.5*0.5 - 0.5 = 0.75; A_1 = 0.75 + 0.25*1.0 = 1.0
+    # delta_0 = 0.75;                     A_0 = 0.75 + 0.25*1.0 = 1.0;  R = A + V = 1.5
+    r, v, d = _t([[1.0], [1.0], [1.0]]), _t([[0.5], [0.5], [0.5]]), _t([[0.0], [0.0], [0.0]])
+    adv, ret = gae(r, v, torch.tensor([1.0], dtype=torch.float64), d, G, L)
+    torch.testing.assert_close(adv, _t([[1.0], [1.0], [1.0]]))
+    torch.testing.assert_close(ret, _t([[1.5], [1.5], [1.5]]))
+
+
+def test_gae_fall_does_not_bootstrap() -> None:
+    # fall after t=1: dones = [0, 1, 0]; same r, V, V(s_3) = 1.0
+    # delta_2 = 1 + 0.5*1.0 - 0.5 = 1.0;          A_2 = 1.0
+    # delta_1 = 1 + 0 - 0.5 = 0.5 (no bootstrap); A_1 = 0.5 (no carry of A_2)
+    # delta_0 = 1 + 0.5*0.5 - 0.5 = 0.75;         A_0 = 0.75 + 0.25*0.5 = 0.875
+    r, v, d = _t([[1.0], [1.0], [1.0]]), _t([[0.5], [0.5], [0.5]]), _t([[0.0], [1.0], [0.0]])
+    timeouts = torch.zeros(3, 1, dtype=torch.bool)
+    r2 = timeout_bootstrap(r, timeouts, _t([[9.0], [9.0], [9.0]]), G)  # no time-out: rewards unchanged
+    torch.testing.assert_close(r2, r)
+    adv, _ = gae(r2, v, torch.tensor([1.0], dtype=torch.float64), d, G, L)
+    torch.testing.assert_close(adv, _t([[0.875], [0.5], [1.0]]))
+
+
+def test_gae_timeout_bootstraps_final_value() -> None:
+    # time-out after t=1 with V(s_final) = 2.0: r_1 <- 1 + 0.5*2.0 = 2.0
+    # A_2 = 1.0; delta_1 = 2.0 - 0.5 = 1.5, A_1 = 1.5; A_0 = 0.75 + 0.25*1.5 = 1.125
+    r, v, d = _t([[1.0], [1.0], [1.0]]), _t([[0.5], [0.5], [0.5]]), _t([[0.0], [1.0], [0.0]])
+    timeouts = torch.tensor([[False], [True], [False]])
+    r2 = timeout_bootstrap(r, timeouts, _t([[7.0], [2.0], [7.0]]), G)
+    torch.testing.assert_close(r2, _t([[1.0], [2.0], [1.0]]))
+    adv, ret = gae(r2, v, torch.tensor([1.0], dtype=torch.float64), d, G, L)
+    torch.testing.assert_close(adv, _t([[1.125], [1.5], [1.0]]))
+    torch.testing.assert_close(ret, adv + v)
+
+
+def test_gae_envs_independent() -> None:
+    # two envs side by side give the per-env results above
+    r = _t([[1.0, 1.0], [1.0, 1.0], [1.0, 1.0]])
+    v = torch.full((3, 2), 0.5, dtype=torch.float64)
+    d = _t([[0.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+    adv, _ = gae(r, v, torch.tensor([1.0, 1.0], dtype=torch.float64), d, G, L)
+    torch.testing.assert_close(adv, _t([[1.0, 0.875], [1.0, 0.5], [1.0, 1.0]]))
+
+
+def test_surrogate_clipping_hand_computed() -> None:
+    # ratios [1.5, 0.5, 1.1], A = [1, 1, -2], eps = 0.2
+    # s0: min(1.5*1, 1.2*1) = 1.2;  s1: min(0.5, 0.8) = 0.5;  s2: min(1.1*-2, 1.1*-2) = -2.2
+    # loss = -(1.2 + 0.5 - 2.2)/3 = 0.5/3; clipped fraction: |0.5| > 0.2 twice, |0.1| not -> 2/3
+    ratio = torch.tensor([1.5, 0.5, 1.1], dtype=torch.float64)
+    loss, frac = surrogate_loss(ratio.log(), torch.zeros(3, dtype=torch.float64),
+                                torch.tensor([1.0, 1.0, -2.0], dtype=torch.float64), 0.2)
+    assert float(loss) == pytest.approx(0.5 / 3)
+    assert float(frac) == pytest.approx(2 / 3)
+
+
+def test_value_loss_clipping_hand_computed() -> None:
+    # V = [1, 0], V_old = [0.5, 0.5], R = [2, 0], c = 0.2
+    # s0: (1-2)^2 = 1; clipped V = 0.5 + 0.2 = 0.7 -> (0.7-2)^2 = 1.69 -> max 1.69
+    # s1: (0-0)^2 = 0; clipped V = 0.5 - 0.2 = 0.3 -> 0.09 -> max 0.09;  mean = 0.89
+    v, v_old, ret = (torch.tensor(x, dtype=torch.float64) for x in ([1.0, 0.0], [0.5, 0.5], [2.0, 0.0]))
+    assert float(value_loss(v, v_old, ret, 0.2)) == pytest.approx(0.89)
+    assert float(value_loss(v, v_old, ret, 0.0)) == pytest.approx(0.5)  # unclipped: (1 + 0)/2
+
+
+def test_gaussian_entropy_formula() -> None:
+    # log sigma = [0, ln 2]: H = 2 * 0.5*(1 + ln 2 pi) + ln 2 = 2.8378771 + 0.6931472 = 3.5310243
+    log_std = torch.tensor([0.0, math.log(2.0)], dtype=torch.float64)
+    assert float(gaussian_entropy(log_std)) == pytest.approx(3.5310243, abs=1e-6)
+    ref = torch.distributions.Normal(torch.zeros(2), log_std.exp()).entropy().sum()
+    assert float(gaussian_entropy(log_std)) == pytest.approx(float(ref), abs=1e-6)
+
+
+def test_gaussian_kl_hand_computed() -> None:
+    # old N(0, 1), new N(1, 2): log 2 + (1 + 1)/(2*4) - 0.5 = 0.6931472 + 0.25 - 0.5 = 0.4431472
+    kl = gaussian_kl(torch.zeros(1, 1), torch.ones(1, 1), torch.ones(1, 1), torch.full((1, 1), 2.0))
+    assert float(kl[0]) == pytest.approx(0.4431472, abs=1e-6)
+
+
+def test_adaptive_lr_rule() -> None:
+    # target 0.01: kl > 0.02 -> lr/1.5; 0 < kl < 0.005 -> lr*1.5; otherwise unchanged; bounds apply
+    assert adaptive_lr(1e-3, 0.03, 0.01, 1e-5, 1e-2) == pytest.approx(1e-3 / 1.5)
+    assert adaptive_lr(1e-3, 0.004, 0.01, 1e-5, 1e-2) == pytest.approx(1.5e-3)
+    assert adaptive_lr(1e-3, 0.01, 0.01, 1e-5, 1e-2) == 1e-3
+    assert adaptive_lr(1e-3, 0.0, 0.01, 1e-5, 1e-2) == 1e-3  # kl = 0 (no change yet) leaves lr alone
+    assert adaptive_lr(1.2e-5, 1.0, 0.01, 1e-5, 1e-2) == 1e-5  # 1.2e-5/1.5 = 8e-6 floored at 1e-5
+    assert adaptive_lr(9e-3, 1e-4, 0.01, 1e-5, 1e-2) == 1e-2  # 9e-3*1.5 = 1.35e-2 capped at 1e-2
+
+
+def _setup(**over: object) -> tuple[PPO, PPOBatch]:
+    fields: dict[str, object] = {"actor_hidden": (8,), "critic_hidden": (8,), "num_epochs": 2, "num_minibatches": 3}
+    cfg = dataclasses.replace(PPOConfig(), **{**fields, **over})  # type: ignore[arg-type]
+    torch.manual_seed(0)
+    actor, critic = GaussianActor(3, 2, cfg.actor_hidden, cfg.activation, 0.0), Critic(4, cfg.critic_hidden, "elu")
+    n = 30
+    obs, cobs, act = torch.randn(n, 3), torch.randn(n, 4), torch.randn(n, 2)
+    with torch.no_grad():
+        lp = actor.distribution(obs).log_prob(act).sum(-1)
+        v = critic(cobs)
+    batch = PPOBatch(obs, cobs, act, lp, v, torch.randn(n), v + torch.randn(n))
+    return PPO(actor, critic, cfg, seed=0), batch
+
+
+def _params(ppo: PPO) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in ppo.params]
+
+
+def test_update_runs_epochs_times_minibatches_and_changes_params() -> None:
+    ppo, batch = _setup()
+    before = _params(ppo)
+    m = ppo.update(batch)
+    assert m["ppo/minibatch_updates"] == 2 * 3
+    assert all(map(math.isfinite, m.values()))
+    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.params, strict=True))
+
+
+def test_nan_loss_skips_update_params_unchanged_and_counts() -> None:
+    ppo, batch = _setup(num_epochs=1, num_minibatches=1, max_nonfinite_in_row=3)
+    batch.advantages[5] = float("nan")
+    before, opt_before = _params(ppo), ppo.optimizer.state_dict()["state"]
+    m = ppo.update(batch)
+    assert m["ppo/nonfinite_skipped"] == 1 and ppo.nonfinite_total == 1
+    assert all(torch.equal(a, b) for a, b in zip(before, ppo.params, strict=True))
+    assert opt_before == {} and ppo.optimizer.state_dict()["state"] == {}  # Adam never stepped
+    ppo.update(batch)  # 2 in a row: still tolerated
+    with pytest.raises(NonFiniteError, match="3 consecutive"):
+        ppo.update(batch)
+
+
+def test_nan_gradient_skips_update_and_good_update_resets_streak() -> None:
+    ppo, batch = _setup(num_epochs=1, num_minibatches=1, max_nonfinite_in_row=2)
+    handle = ppo.actor.log_std.register_hook(lambda g: g * float("nan"))  # finite loss, NaN gradient
+    before = _params(ppo)
+    m = ppo.update(batch)
+    assert m["ppo/nonfinite_skipped"] == 1 and ppo.nonfinite_in_row == 1
+    assert all(torch.equal(a, b) for a, b in zip(before, ppo.params, strict=True))
+    handle.remove()
+    ppo.update(batch)
+    assert ppo.nonfinite_in_row == 0 and ppo.nonfinite_total == 1
+
+
+def test_state_dict_round_trip_continues_identically() -> None:
+    ppo_a, batch = _setup()
+    ppo_a.update(batch)
+    buf = io.BytesIO()  # through bytes, as a checkpoint would: no tensor shared between the two optimisers
+    torch.save(ppo_a.state_dict(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)
+    ppo_b, _ = _setup()
+    ppo_b.actor.load_state_dict(ppo_a.actor.state_dict())
+    ppo_b.critic.load_state_dict(ppo_a.critic.state_dict())
+    ppo_b.load_state_dict(state)
+    ppo_a.update(batch)
+    ppo_b.update(batch)
+    assert all(torch.equal(a, b) for a, b in zip(ppo_a.params, ppo_b.params, strict=True))
