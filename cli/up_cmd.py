@@ -1,0 +1,136 @@
+"""``adp up``: the whole system on one machine (embedded router + every service as a process) with live progress."""
+
+from __future__ import annotations
+
+import os
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from cli.common_opts import ConfigOpt, SetOpt, resolve_config
+
+
+def default_actors() -> int:
+    """One actor per two cores (the learner, discriminator and dataset share the rest), at least one."""
+    return max(1, (os.cpu_count() or 2) // 2)
+
+
+def _status(session: Any, role: str, timeout: float = 2.0) -> dict[str, Any] | None:
+    from common.transport import TransportError, admin_key, query_all
+
+    try:
+        replies = query_all(session, admin_key(role), "admin", {"command": "status"}, timeout=timeout,
+                            expect="status")  # fmt: skip
+    except TransportError:
+        return None
+    return replies[0].body if replies else None
+
+
+def _progress_table(learner: dict[str, Any] | None, disc: dict[str, Any] | None, stack: dict[str, float],
+                    total_steps: int, started: float) -> Any:  # fmt: skip
+    from rich.table import Table
+
+    m = learner["metrics"] if learner else {}
+    steps = float(m.get("learner/env_steps_total", 0.0))
+    rate = float(m.get("perf/env_steps_per_s", 0.0))
+    elapsed = time.time() - started
+    eta = (total_steps - steps) / max(steps / max(elapsed, 1e-9), 1e-9) if steps > 0 else float("nan")
+    t = Table(title="adp up", show_header=False, expand=False)
+    t.add_column("what")
+    t.add_column("value")
+    t.add_row("iteration / policy version", f"{int(m.get('learner/updates_total', 0))} / {learner['version'] if learner else '-'}")
+    t.add_row("env steps", f"{int(steps):,} / {total_steps:,} ({100 * steps / max(total_steps, 1):.1f} %)")
+    t.add_row("env steps/s (last iteration)", f"{rate:,.0f}")
+    t.add_row("episode return / length", f"{m.get('episode/return', float('nan')):.3f} / {m.get('episode/length', float('nan')):.1f}")
+    rewards = {k: v for k, v in m.items() if k.startswith("reward/")}
+    for k in sorted(rewards)[:10]:
+        t.add_row(k, f"{rewards[k]:+.4f}")
+    if disc is not None:
+        d = disc["metrics"]
+        t.add_row("D loss / D version", f"{d.get('disc/loss', float('nan')):.4f} / {disc['version']}")
+        t.add_row("ADP reward (mean r_D)", f"{d.get('disc/reward_mean', m.get('reward/adp', float('nan'))):.4f}")
+    t.add_row("processes (actors)", f"{int(stack.get('children_running', 0))} ({int(stack.get('actor_running', 0))})")
+    t.add_row("elapsed / ETA", f"{elapsed:,.0f} s / {eta:,.0f} s")
+    return t
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("up")
+    def up(
+        actors: Annotated[int | None, typer.Option("--actors", help="actor processes (default: cores / 2)")] = None,
+        total_steps: Annotated[int | None, typer.Option("--total-steps", help="env steps budget")] = None,
+        resume: Annotated[Path | None, typer.Option("--resume", help="continue the run in RUN_DIR")] = None,
+        method: Annotated[str | None, typer.Option("--method", help="vanilla | adp (default: config)")] = None,
+        reward_replicas: Annotated[int, typer.Option("--reward-replicas", help="discriminator reward replicas")] = 1,
+        data_dir: Annotated[Path, typer.Option("--data-dir", help="dataset cache")] = Path("datasets"),
+        quick_dataset: Annotated[bool, typer.Option("--quick-dataset", help="use the quick dataset")] = False,
+        port: Annotated[int | None, typer.Option("--port", help="router port (default: from config / free)")] = None,
+        config: ConfigOpt = None, set_: SetOpt = None,
+    ) -> None:  # fmt: skip
+        """Run the whole system on this machine until the step budget is spent; writes a run directory."""
+        import logging
+
+        from rich.console import Console
+        from rich.live import Live
+
+        from common.transport import free_port, open_session
+        from services.stack.report import finalise_run
+        from services.stack.supervisor import EmbeddedStack
+
+        logging.basicConfig(level=logging.WARNING)
+        console = Console()
+        overrides = list(set_ or [])
+        if resume is not None:
+            if not (resume / "config.toml").is_file():
+                console.print(f"[red]--resume: {resume} has no config.toml; not a run directory[/red]")
+                raise typer.Exit(2)
+            config = resume / "config.toml"
+        if total_steps is not None:
+            overrides.append(f"run.total_steps={total_steps}")
+        if method is not None:
+            overrides.append(f'ppo.method="{method}"')
+        endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+        cfg = resolve_config(config, [*overrides, f'transport.connect=["{endpoint}"]'])
+        run_dir = resume or Path(cfg.run.out_dir) / f"{datetime.now():%Y%m%d-%H%M%S}-{cfg.ppo.method}"
+        n_actors = actors if actors is not None else default_actors()
+        console.print(f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s), "
+                      f"{cfg.run.total_steps:,} env steps, router {endpoint}, run dir {run_dir}")  # fmt: skip
+        stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=n_actors, reward_replicas=reward_replicas,
+                              data_dir=data_dir, quick_dataset=quick_dataset, resume=resume is not None,
+                              with_discriminator=cfg.ppo.method != "vanilla")  # fmt: skip
+        started = time.time()
+        interrupted = False
+        rc: int | None = None
+        stack.start()
+        session = open_session(cfg.transport, mode="client", connect=[endpoint])
+        try:
+            with Live(console=console, refresh_per_second=1, transient=False) as live:
+                while (rc := stack.learner_done()) is None:
+                    learner = _status(session, "learner")
+                    disc = _status(session, "disc_trainer") if cfg.ppo.method != "vanilla" else None
+                    live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started))
+                    dead = [c.id for c in stack.children if c.role in ("dataset", "disc_trainer") and not c.running]
+                    if dead:
+                        console.print(f"[red]{', '.join(dead)} exited; see {run_dir / 'logs'}[/red]")
+                        rc = 1
+                        break
+                    time.sleep(2.0)
+        except KeyboardInterrupt:
+            interrupted = True
+            console.print("[yellow]interrupted: stopping every process (the learner writes a checkpoint)[/yellow]")
+        finally:
+            session.close()
+            stack.stop()
+        paths = finalise_run(run_dir, extra={"method": cfg.ppo.method, "actors": n_actors,
+                                             "ended": "interrupted" if interrupted else f"learner exit {rc}"})  # fmt: skip
+        console.print(f"run directory: [bold]{run_dir}[/bold]")
+        for name, p in paths.items():
+            console.print(f"  {name}: {p}")
+        if interrupted:
+            console.print(f"resume with: adp up --resume {run_dir}")
+        elif rc not in (0, None):
+            console.print(f"[red]the learner exited with code {rc}; see {run_dir / 'logs' / 'learner-0.log'}[/red]")
+            raise typer.Exit(1)
