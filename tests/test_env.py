@@ -1,0 +1,235 @@
+"""The batched G1 env: terminations, pushes, determinism, standing, time-outs, commands, rewards, randomisation."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from common.config import Config, load_config
+from common.env import commands, perturbations, randomisation, rewards, terminations
+from common.env.env import G1Env
+from common.robot import names
+
+QUIET = ["env.reset_joint_noise=0.0", "env.reset_yaw=false", "env.push_dv_start=0.0", "env.push_dv_end=0.0",
+         "env.obs_noise=0.0", "env.action_delay_steps=0"]
+
+
+def _cfg(*overrides: str) -> Config:
+    return load_config(overrides=list(overrides))
+
+
+@pytest.fixture(scope="module")
+def quiet_env() -> G1Env:
+    """Two envs at the settled standing pose, no randomisation, noise or pushes."""
+    return G1Env(_cfg(*QUIET), num_envs=2, randomise=False)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Terminations
+
+
+def test_termination_conditions_on_arrays() -> None:
+    g_level = [0.0, 0.0, -1.0]
+    g_pitch = [0.81, 0.0, -0.587]  # |g_x| = 0.81 > 0.8 (pitch ~ 54 deg)
+    g_roll = [0.0, -0.79, -0.613]  # |g_y| = 0.79 < 0.8: not yet
+    t = terminations.terminations(
+        torso_contact_count=np.array([0, 1, 0, 0, 0]), base_height=np.array([0.76, 0.76, 0.29, 0.76, 0.76]),
+        gravity_b=np.array([g_level, g_level, g_level, g_pitch, g_roll]), episode_step=np.array([5, 5, 5, 5, 1000]),
+        max_episode_steps=1000)
+    np.testing.assert_array_equal(t.torso_contact, [0, 1, 0, 0, 0])
+    np.testing.assert_array_equal(t.base_low, [0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(t.tilted, [0, 0, 0, 1, 0])
+    np.testing.assert_array_equal(t.fell, [0, 1, 1, 1, 0])
+    np.testing.assert_array_equal(t.timeout, [0, 0, 0, 0, 1])  # last env: time-out, not a fall
+    # a fall on the last step of an episode is a fall, not a time-out
+    t2 = terminations.terminations(torso_contact_count=np.array([1]), base_height=np.array([0.76]),
+                                   gravity_b=np.array([g_level]), episode_step=np.array([1000]), max_episode_steps=1000)
+    assert t2.fell[0] and not t2.timeout[0]
+
+
+def _set_base(env: G1Env, e: int, *, z: float, quat: tuple[float, float, float, float]) -> None:
+    st = env.state
+    st[e, env.base_pos] = (0.0, 0.0, z)
+    st[e, env.base_quat] = quat
+    st[e, env.qvel_sl] = 0.0
+
+
+def test_each_termination_fires_in_a_constructed_state_and_not_standing() -> None:
+    env = G1Env(_cfg(*QUIET), num_envs=3, randomise=False)
+    s45 = np.sin(np.deg2rad(60) / 2)
+    # env 0: standing (settled); env 1: pitched 60 deg, high in the air (only the tilt fires);
+    # env 2: lying face down, torso capsule (radius 0.09) just touching the floor: contact, base low, tilted
+    _set_base(env, 1, z=2.0, quat=(np.cos(np.deg2rad(60) / 2), 0.0, s45, 0.0))
+    _set_base(env, 2, z=0.08, quat=(np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0))
+    env.step(np.zeros((3, env.A)))
+    d = env.diagnostics()
+    np.testing.assert_array_equal(d["fell"], [False, True, True])
+    np.testing.assert_array_equal(d["tilted"], [False, True, True])
+    np.testing.assert_array_equal(d["torso_contact"], [False, False, True])
+    np.testing.assert_array_equal(d["base_low"], [False, False, True])
+    assert not d["timeout"].any()
+
+
+def test_time_out_is_told_apart_from_a_fall() -> None:
+    env = G1Env(_cfg(*QUIET, "env.episode_length_s=0.1"), num_envs=2, randomise=False)  # 0.1 / 0.02 = 5 steps
+    out = [env.step(np.zeros((2, env.A))) for _ in range(5)]
+    assert not any(o.done.any() for o in out[:4])
+    assert out[4].timeout.all() and out[4].done.all() and not out[4].fell.any()
+    assert np.all(env.episode_step == 0)  # auto-reset
+    assert np.isfinite(out[4].terminal_critic_obs).all()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Standing, pushes, determinism
+
+
+def test_zero_actions_at_standing_stay_up_for_2_s(quiet_env: G1Env) -> None:
+    quiet_env.reset()
+    for _ in range(100):  # 100 * 0.02 s = 2 s
+        r = quiet_env.step(np.zeros((2, quiet_env.A)))
+        assert not r.done.any()
+    d = quiet_env.diagnostics()
+    assert np.all(d["base_height"] > 0.7)
+    assert np.all(np.abs(d["roll"]) < 0.05) and np.all(np.abs(d["pitch"]) < 0.05)
+    np.testing.assert_array_equal(d["contact"], np.ones((2, 2)))
+
+
+def test_push_changes_base_velocity_by_dv(quiet_env: G1Env) -> None:
+    env = quiet_env
+    env.reset()
+    env.step(np.zeros((2, env.A)))
+    before = np.array(env.state[:, env.base_linvel])
+    dv = np.array([[0.0, 3.0, 0.0], [-1.5, 0.5, 0.2]])
+    env.push(np.array([0, 1]), dv)
+    np.testing.assert_allclose(env.state[:, env.base_linvel] - before, dv, atol=1e-12)
+    # independently: MuJoCo's own pelvis-site velocity and whole-robot CoM velocity change by dv too
+    m, d = env.model0, mujoco.MjData(env.model0)
+    lin = names.sensor_slice(m, names.Sensor.PELVIS_LINVEL)
+    com = names.sensor_slice(m, names.Sensor.COM_LINVEL)
+    for e in range(2):
+        vals = []
+        for v in (before[e], before[e] + dv[e]):
+            d.qpos[:] = env.state[e, env.qpos_sl]
+            d.qvel[:] = env.state[e, env.qvel_sl]
+            d.qvel[env.idx.base_dof : env.idx.base_dof + 3] = v
+            mujoco.mj_forward(m, d)
+            vals.append((np.array(d.sensordata[lin]), np.array(d.sensordata[com])))
+        np.testing.assert_allclose(vals[1][0] - vals[0][0], dv[e], atol=1e-9)
+        np.testing.assert_allclose(vals[1][1] - vals[0][1], dv[e], atol=1e-9)
+    assert env.pushes.steps_since[0] == 0
+
+
+def test_same_seed_same_rollout() -> None:
+    cfg = _cfg("env.push_interval_s=[0.1, 0.2]")  # randomisation, noise, delay and pushes all on
+
+    def run(seed: int) -> list[np.ndarray]:
+        env = G1Env(cfg, num_envs=3, seed=seed)
+        rng = np.random.default_rng(7)
+        out = []
+        for _ in range(25):
+            r = env.step(rng.normal(size=(3, env.A)))
+            out += [r.obs, r.critic_obs, r.window, *r.reward_terms.values()]
+        env.close()
+        return out
+
+    a, b, c = run(1), run(1), run(2)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+
+
+def test_shapes_and_fixed_commands() -> None:
+    env = G1Env(_cfg(*QUIET), num_envs=2, randomise=False, kinematic=True)
+    env.reset_envs(np.array([0, 1]), commands=np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]]))
+    for _ in range(3):
+        r = env.step(np.zeros((2, env.A)))
+    assert r.obs.shape == (2, env.obs_dim) == (2, 82) and r.critic_obs.shape == (2, env.critic_obs_dim)
+    assert r.window.shape == (2, env.K * 22) and r.kin is not None and r.kin.shape == (2, 76)
+    np.testing.assert_allclose(r.obs[:, -3:], [[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]], atol=1e-7)
+    d = env.diagnostics()
+    for key in ("base_linvel_h", "roll", "pitch", "base_angvel_b", "z", "kin"):
+        assert np.isfinite(d[key]).all()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pure parts: commands, pushes, rewards, randomisation
+
+
+def test_commands_ranges_resampling_and_fixed() -> None:
+    class DS:
+        commands = ((1.0, 0.0, 0.0), (-0.5, 0.0, 0.0), (0.0, 0.4, 0.0), (0.5, 0.0, 0.8))
+
+    r = commands.command_ranges(DS())
+    np.testing.assert_array_equal(r, [[-0.5, 1.0], [0.0, 0.4], [0.0, 0.8]])
+    rng = np.random.default_rng(0)
+    c = commands.sample_commands(rng, 1000, r, zero_prob=0.2, deadband=0.05)
+    assert np.all(c >= r[:, 0]) and np.all(c <= r[:, 1])
+    assert 0.15 < np.mean(np.all(c == 0, axis=1)) < 0.3
+    st = commands.CommandState(3, r, interval_s=(0.04, 0.04), dt=0.02, zero_prob=0.0, deadband=0.0)
+    st.resample(rng, np.arange(3))
+    st.set(np.array([2]), np.array([[0.3, 0.1, 0.2]]))
+    first = st.command.copy()
+    assert st.tick(rng).size == 0  # 0.04 s / 0.02 s = 2 steps
+    np.testing.assert_array_equal(st.tick(rng), [0, 1])  # fixed env 2 is never resampled
+    assert not np.array_equal(st.command[:2], first[:2])
+    np.testing.assert_array_equal(st.command[2], [0.3, 0.1, 0.2])
+
+
+def test_push_curriculum_and_sampling() -> None:
+    # linear ramp: 0.5 + (3.0 - 0.5) * 250 / 1000 = 1.125
+    assert perturbations.curriculum_max_dv(250, dv_start=0.5, dv_end=3.0, ramp_steps=1000) == pytest.approx(1.125)
+    assert perturbations.curriculum_max_dv(5000, dv_start=0.5, dv_end=3.0, ramp_steps=1000) == 3.0
+    dv = perturbations.sample_push(np.random.default_rng(0), 500, 2.0)
+    assert np.all(np.linalg.norm(dv[:, :2], axis=1) <= 2.0) and np.all(dv[:, 2] == 0.0)
+
+
+def _reward_inputs(**kw: np.ndarray) -> rewards.RewardInputs:
+    E = 1
+    base = dict(base_linvel_h=np.zeros((E, 3)), base_angvel_b=np.zeros((E, 3)), yaw_rate=np.zeros(E),
+                gravity_b=np.array([[0.0, 0.0, -1.0]]), base_height=np.full(E, 0.76), command=np.zeros((E, 3)),
+                torques=np.zeros((E, 29)), joint_vel=np.zeros((E, 29)), joint_pos=np.zeros((E, 29)),
+                action=np.zeros((E, 15)), prev_action=np.zeros((E, 15)), soft_lower=np.full(29, -1.0),
+                soft_upper=np.full(29, 1.0), pose_error=np.zeros((E, 5)), first_contact=np.zeros((E, 2), bool),
+                air_time=np.zeros((E, 2)), contact=np.zeros((E, 2), bool), foot_vel_xy=np.zeros((E, 2, 2)),
+                fell=np.zeros(E, bool))
+    base.update(kw)
+    return rewards.RewardInputs(**base)
+
+
+def test_reward_terms_hand_computed() -> None:
+    p = rewards.RewardParams(tracking_sigma=0.25, base_height_target=0.76, feet_air_time_target=0.4)
+    x = _reward_inputs(base_linvel_h=np.array([[0.5, 0.0, 0.1]]), command=np.array([[1.0, 0.0, 0.5]]),
+                       yaw_rate=np.array([0.0]), joint_pos=np.full((1, 29), 1.5), first_contact=np.array([[1, 0]]),
+                       air_time=np.array([[0.6, 0.0]]), contact=np.array([[1, 0]]),
+                       foot_vel_xy=np.array([[[0.3, 0.4], [9.0, 9.0]]]))
+    assert rewards.tracking_lin_vel(x, p)[0] == pytest.approx(np.exp(-1.0))  # exp(-0.5^2 / 0.25)
+    assert rewards.tracking_ang_vel(x, p)[0] == pytest.approx(np.exp(-1.0))  # exp(-0.5^2 / 0.25)
+    assert rewards.lin_vel_z(x, p)[0] == pytest.approx(0.01)  # 0.1^2
+    assert rewards.joint_limits(x, p)[0] == pytest.approx(29 * 0.5)  # each 0.5 beyond +1
+    assert rewards.feet_air_time(x, p)[0] == pytest.approx(0.2)  # (0.6 - 0.4) on the left touch-down
+    assert rewards.feet_slip(x, p)[0] == pytest.approx(0.25)  # 0.3^2 + 0.4^2, right foot not in contact
+    weights = {n: 0.0 for n in (*rewards.TASK_TERMS, *rewards.REG_TERMS)} | {"tracking_lin_vel": 2.0,
+                                                                            "lin_vel_z": -1.0}
+    terms = rewards.weighted_terms(x, p, weights)
+    assert set(terms) == {"task/tracking_lin_vel", "reg/lin_vel_z"}
+    assert terms["reg/lin_vel_z"][0] == pytest.approx(-0.01)
+
+
+def test_domain_randomisation_zero_disables_and_applies() -> None:
+    cfg = _cfg()
+    env_cfg_off = _cfg("env.dr_friction=0", "env.dr_link_mass=0", "env.dr_payload=0", "env.dr_com_offset=0",
+                       "env.dr_kp=0", "env.dr_kd=0", "env.dr_motor_strength=0", "env.action_delay_steps=0").env
+    rng = np.random.default_rng(0)
+    off = randomisation.sample_dr(rng, 4, 31, env_cfg_off)
+    nominal = randomisation.DRParams.nominal(4, 31)
+    for f in ("friction", "link_mass", "payload", "com_offset", "kp", "kd", "strength", "delay"):
+        np.testing.assert_array_equal(getattr(off, f), getattr(nominal, f))
+    env = G1Env(cfg, num_envs=2, seed=3)
+    m0, m1 = env.model0, env.models[1]
+    torso = env.idx.torso
+    assert m1.body_mass[torso] != m0.body_mass[torso]
+    assert abs(m1.body_mass.sum() - m0.body_mass.sum()) < 0.1 * m0.body_mass.sum() + 2.0
+    np.testing.assert_allclose(m1.geom_friction[:, 0], m0.geom_friction[:, 0] * env.dr.friction[1])
+    np.testing.assert_allclose(m1.body_subtreemass[env.idx.pelvis], m1.body_mass[1:].sum())  # mj_setConst ran
+    assert m0.body_mass[torso] == env.model0.body_mass[torso]  # the nominal model is untouched
