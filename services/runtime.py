@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
-from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client import CollectorRegistry, Histogram, start_http_server
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
@@ -38,7 +38,10 @@ _BAD = re.compile(r"[^a-zA-Z0-9_]")
 
 
 def metric_name(role: str, key: str) -> str:
-    """``adp_<role>_<key>`` with every character Prometheus does not allow replaced by '_'."""
+    """``adp_<role>_<key>`` with every character Prometheus does not allow replaced by '_' (a leading
+    ``<role>/`` of the key is not repeated)."""
+    if key.startswith(f"{role}/"):
+        key = key[len(role) + 1 :]
     return _BAD.sub("_", f"adp_{role}_{key}").strip("_")
 
 
@@ -108,6 +111,11 @@ class ServiceRuntime:
     def add_metrics(self, source: Callable[[], Mapping[str, float]]) -> None:
         """Register a function returning the core's current ``dict[str, float]`` metrics."""
         self._metric_sources.append(source)
+
+    def histogram(self, name: str, doc: str, buckets: tuple[float, ...] | None = None) -> Histogram:
+        """A latency (or size) histogram ``adp_<role>_<name>`` on this service's registry."""
+        kwargs: dict[str, Any] = {"buckets": buckets} if buckets is not None else {}
+        return Histogram(metric_name(self.role, name), doc, registry=self.registry, **kwargs)
 
     def metrics(self) -> dict[str, float]:
         out: dict[str, float] = {"up": 1.0, "uptime_seconds": time.time() - self.started,

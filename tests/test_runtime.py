@@ -37,12 +37,15 @@ def _scrape(port: int) -> dict[str, float]:
 
 def test_metric_name_is_sanitised() -> None:
     assert metric_name("learner", "reward/track_lin_vel") == "adp_learner_reward_track_lin_vel"
+    assert metric_name("learner", "learner/env_steps_total") == "adp_learner_env_steps_total"
 
 
 def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None:
     counts = {"chunks_total": 3.0, "loss/value": 0.25}
     rt = ServiceRuntime(router_cfg, role="learner", instance_id="learner-t", metrics_port=0)
     rt.add_metrics(lambda: counts)
+    latency = rt.histogram("update_seconds", "time of one update")
+    latency.observe(0.2)
     paused: list[bool] = []
     rt.on_admin("pause", lambda args: (paused.append(True), {"paused": True})[1])
     client = open_session(router_cfg.transport)
@@ -62,6 +65,8 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         assert samples["adp_learner_chunks_total"] == 3.0
         assert samples["adp_learner_loss_value"] == 0.25
         assert samples["adp_learner_up"] == 1.0
+        assert samples["adp_learner_update_seconds_count"] == 1.0
+        assert samples["adp_learner_update_seconds_sum"] == pytest.approx(0.2)
         assert samples["adp_learner_admin_bad_requests_total"] == 1.0
     finally:
         rt.close()
