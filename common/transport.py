@@ -482,7 +482,9 @@ def declare_alive(session: zenoh.Session, role: str, id: str) -> zenoh.Livelines
 
 
 def list_alive(session: zenoh.Session, role: str | None = None, *, timeout: float = 2.0) -> list[tuple[str, str]]:
-    """(role, id) of every live service (of ``role``), sorted."""
+    """(role, id) of every live service (of ``role``), sorted. Call it from a session WITHOUT an AliveWatcher:
+    zenoh 1.10 may answer from an incomplete local table there (seen ~40% on fresh sessions); use
+    ``AliveWatcher.alive()`` instead."""
     found: set[tuple[str, str]] = set()
     for reply in session.liveliness().get(alive_pattern(role), timeout=timeout):
         if reply.ok is not None:

@@ -153,11 +153,13 @@ def test_liveliness_join_and_leave(cfg: TransportConfig, pair: tuple[zenoh.Sessi
     with tp.AliveWatcher(b, "actor", on_change=lambda r, i, j: events.append((r, i, j))) as w:
         tok = tp.declare_alive(a, "actor", "a7")
         assert w.wait_for(lambda s: ("actor", "a7") in s, WAIT)
-        assert ("actor", "a7") in tp.list_alive(b, "actor", timeout=WAIT)
+        # One-shot listing from a session without a watcher (zenoh 1.10 answers a liveliness get from a session
+        # that also holds a liveliness subscriber from an incomplete local table: use the watcher there).
+        c = tp.open_session(cfg)
+        assert ("actor", "a7") in tp.list_alive(c, "actor", timeout=WAIT)
         tok.undeclare()
         assert w.wait_for(lambda s: ("actor", "a7") not in s, WAIT)
         # A session that goes away takes its token with it.
-        c = tp.open_session(cfg)
         tok8 = tp.declare_alive(c, "actor", "a8")  # noqa: F841  (a dropped token is undeclared: keep it)
         assert w.wait_for(lambda s: ("actor", "a8") in s, WAIT)
         c.close()
