@@ -168,21 +168,29 @@ def build_dataset(
     table = _cfg_table(cfg)
     results: dict[str, tuple[dict[str, Any], bytes]] = {}
     n_workers = max(1, min(workers or cfg.workers, len(jobs)))
-    # spawn: a forked child of a process holding zenoh/torch threads can deadlock
-    with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(solve_job, j, table): j for j in jobs}
-        for fut in as_completed(futures):
-            job = futures[fut]
-            try:
-                name, status, blob = fut.result()
-            except Exception as e:  # a crashed solve is reported by name, never kept
-                name, status, blob = job.name, {"status": f"error: {e!r}", "success": False}, b""
-            results[name] = (status, blob)
-            if on_done is not None:
-                on_done(name, bool(status["success"]), status)
+
+    def record(job: Job, get: Callable[[], tuple[str, dict[str, Any], bytes]]) -> None:
+        try:
+            name, status, blob = get()
+        except Exception as e:  # a crashed solve is reported by name, never kept
+            name, status, blob = job.name, {"status": f"error: {e!r}", "success": False}, b""
+        results[name] = (status, blob)
+        if on_done is not None:
+            on_done(name, bool(status["success"]), status)
+
+    if n_workers == 1:  # in-process: no start-up cost, and the solver cache is shared across jobs
+        for job in jobs:
+            record(job, lambda job=job: solve_job(job, table))  # type: ignore[misc]
+    else:
+        # spawn: a forked child of a process holding zenoh/torch threads can deadlock
+        with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(solve_job, j, table): j for j in jobs}
+            for fut in as_completed(futures):
+                record(futures[fut], fut.result)
     raw: dict[str, np.ndarray] = {}
     win_parts, cmd_parts, idx_parts = [], [], []
-    entries, failed = [], []
+    entries: list[dict[str, Any]] = []
+    failed: list[dict[str, Any]] = []
     offset = 0
     for job in jobs:  # grid order, not completion order: the content hash must not depend on scheduling
         status, blob = results[job.name]

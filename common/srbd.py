@@ -133,7 +133,7 @@ def footholds(command: np.ndarray, gait: Gait, t: np.ndarray, params: SRBDParams
     dt = params.dt
     contact = gait.contact(t)
     vy = abs(float(command[1]))
-    half = max(params.stance_width / 2, params.min_stance_width / 2 + vy * gait.period / 4)
+    half = max(params.stance_width / 2, params.min_stance_width / 2 + vy * (gait.period / 4 + dt))
     full = gait.duty * gait.period / dt  # nominal stance length in knots
     feet = []
     for side, sign in ((0, 1.0), (1, -1.0)):
