@@ -123,23 +123,35 @@ class Discriminator(nn.Module):
         return adp_reward(self.score(windows), c_d)
 
     def to_numpy(self) -> dict[str, np.ndarray]:
-        """Every parameter and buffer as a numpy array, for publishing over the wire (no pickle)."""
-        return {k: v.detach().cpu().numpy().copy() for k, v in self.state_dict().items()}
+        """Weights ('net.*') and normaliser ('mean', 'std', 'keep_mask' as 0/1) as float32 arrays (no pickle)."""
+        out = {f"net.{k}": v.detach().cpu().numpy().astype(np.float32) for k, v in self.net.state_dict().items()}
+        keep_mask = np.zeros(self.window_dim, dtype=np.float32)
+        keep_mask[self.keep.numpy()] = 1.0
+        out.update(mean=self.mean.numpy().copy(), std=self.std.numpy().copy(), keep_mask=keep_mask)
+        return out
 
     @classmethod
-    def from_numpy(cls, params: Mapping[str, np.ndarray], *, activation: str = "elu", input_clip: float = 10.0) -> Discriminator:
+    def from_numpy(cls, params: Mapping[str, np.ndarray], *, activation: str = "elu",
+                   input_clip: float = 10.0) -> Discriminator:  # fmt: skip
         """Rebuild from ``to_numpy`` output; hidden sizes are read off the weight shapes."""
+        for name in ("mean", "std", "keep_mask"):
+            if name not in params:
+                raise ValueError(f"discriminator params: missing '{name}'")
         names = sorted((k for k in params if k.startswith("net.") and k.endswith(".weight")),
-                       key=lambda k: int(k.split(".")[1]))
-        if not names or "mean" not in params or "std" not in params or "keep" not in params:
-            raise ValueError("discriminator params: missing 'mean', 'std', 'keep' or 'net.*.weight'")
+                       key=lambda k: int(k.split(".")[1]))  # fmt: skip
+        if not names:
+            raise ValueError("discriminator params: no 'net.<i>.weight' layers")
         hidden = tuple(int(params[k].shape[0]) for k in names[:-1])
-        keep = np.zeros(np.asarray(params["mean"]).shape[0], dtype=bool)
-        keep[np.asarray(params["keep"], dtype=np.int64)] = True
-        # std_floor=0: the published std is already floored; re-flooring would be a no-op anyway.
+        keep = np.asarray(params["keep_mask"]) > 0.5
+        # std_floor=0: the published std is already floored by the trainer.
         disc = cls(params["mean"], params["std"], hidden=hidden, activation=activation, mask=keep,
-                   std_floor=0.0, input_clip=input_clip)
-        disc.load_state_dict({k: torch.from_numpy(np.asarray(v).copy()) for k, v in params.items()})
+                   std_floor=0.0, input_clip=input_clip)  # fmt: skip
+        state = {k[len("net."):]: torch.from_numpy(np.asarray(v, dtype=np.float32).copy())
+                 for k, v in params.items() if k.startswith("net.")}  # fmt: skip
+        try:
+            disc.net.load_state_dict(state)
+        except RuntimeError as e:  # wrong or missing layer shapes
+            raise ValueError(f"discriminator params: {e}") from e
         return disc
 
 

@@ -1,0 +1,189 @@
+"""The discriminator's zenoh loops: ``role='trainer'`` (one) and ``role='reward'`` (replicas, scaled freely).
+
+Trainer: dataset service -> reference cache (id checked) -> subscribes ``adp/windows/*`` into B_pi -> L_D rounds ->
+puts versioned ``disc_weights`` on ``adp/disc/weights`` and answers ``disc_weights_query`` there (joining
+replicas). Replica: newest weights -> answers ``reward_request`` on its own key and the shared key.
+Both follow the service contract of docs/CONTRIBUTING.md: ``run(cfg, rt, role=...)`` blocks until ``rt.stop``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from rich.progress import Progress
+
+from common import messages as _messages  # noqa: F401  (registers the schemas)
+from common import transport as tp
+from common.checkpoint import load_latest, save_checkpoint
+from common.config import Config
+from common.wire import Message, WireError, WireLimits
+from services.discriminator.core import (
+    DatasetQuery,
+    RewardCore,
+    TrainerCore,
+    fetch_reference,
+    mask_from_manifest,
+)
+from services.runtime import ServiceRuntime
+
+log = logging.getLogger(__name__)
+
+
+def _prom(metrics: Mapping[str, float]) -> dict[str, float]:
+    """Core keys ('disc/loss_ref') -> Prometheus-friendly keys ('loss_ref'); the role is the prefix already."""
+    return {k.removeprefix("disc/").replace("/", "_"): float(v) for k, v in metrics.items()}
+
+
+def run(cfg: Config, rt: ServiceRuntime, *, role: str = "reward", checkpoint_dir: str | Path | None = None,
+        **_: Any) -> None:  # fmt: skip
+    """Run the trainer or a reward replica until ``rt.stop`` is set."""
+    if role == "trainer":
+        run_trainer(cfg, rt, checkpoint_dir=checkpoint_dir)
+    elif role == "reward":
+        run_reward(cfg, rt)
+    else:
+        raise ValueError(f"role: expected 'trainer' or 'reward', got {role!r}")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reward replica
+
+
+def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
+    """Load the newest D weights, then answer reward queries; weights keep being swapped in while serving."""
+    limits = WireLimits.from_config(cfg.transport)
+    core = RewardCore(cfg.discriminator, rt.id)
+    # maxsize 2, drop-oldest: only the newest weights matter
+    weights = tp.MessageSubscriber(rt.session, tp.DISC_WEIGHTS, expect="disc_weights", maxsize=2, limits=limits)
+    served: list[tp.MessageQueryable] = []
+    rt.add_metrics(lambda: {**core.metrics(), **{f"weights_{k}": v for k, v in weights.stats().items()},
+                            **{f"queries_{k}": v for q in served for k, v in q.stats().items()}})  # fmt: skip
+
+    def adopt(body: Mapping[str, Any]) -> None:
+        try:
+            if core.load_weights(body):
+                rt.version = core.version
+                log.info("%s: D version %d", rt.id, core.version)
+        except ValueError as e:
+            log.error("%s: unusable disc_weights: %s", rt.id, e)
+
+    # Ask the trainer for what it has (it may have published before we subscribed), else wait for a put.
+    while not rt.stop.is_set() and core.version < 0:
+        try:
+            msg = tp.query_msg(rt.session, tp.DISC_WEIGHTS, "disc_weights_query", {"replica_id": rt.id},
+                               timeout=2.0, expect="disc_weights", limits=limits)  # fmt: skip
+            adopt(msg.body)
+        except (tp.TransportTimeout, tp.RemoteError) as e:
+            log.debug("%s: no weights from the trainer yet: %s", rt.id, e)
+        if core.version < 0 and (item := weights.get(timeout=1.0)) is not None:
+            adopt(item.message.body)
+    if rt.stop.is_set():
+        weights.close()
+        return
+
+    def handle(req: Message) -> tuple[str, Mapping[str, Any]]:
+        return core.handle(req.body)  # BadWindows is a WireError: the queryable replies bad_request + counts
+
+    # Declared only once weights are loaded: until then clients find no route here and try another replica.
+    served.append(tp.MessageQueryable(rt.session, [tp.reward_key(rt.id), tp.REWARD_SHARED], handle,
+                                      expect="reward_request", limits=limits, name=f"reward:{rt.id}"))  # fmt: skip
+    try:
+        while not rt.stop.is_set():
+            item = weights.get(timeout=0.2)
+            if item is not None:
+                adopt(item.message.body)
+    finally:
+        served[0].close()
+        weights.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Trainer
+
+
+def _dataset_query(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> DatasetQuery:
+    def query(body: dict[str, Any]) -> Mapping[str, Any]:
+        msg = tp.query_msg(rt.session, tp.DATASET_QUERY, "dataset_query", body, timeout=cfg.transport.query_timeout_s,
+                           expect="dataset_reply", limits=limits)  # fmt: skip
+        return msg.body
+
+    return query
+
+
+def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> TrainerCore | None:
+    """Wait for the dataset service, fetch and cache the reference windows, build the core (None if stopped)."""
+    dcfg = cfg.discriminator
+    query = _dataset_query(cfg, rt, limits)
+    while not rt.stop.is_set():
+        try:
+            with Progress(transient=True) as bar:
+                task = bar.add_task("reference windows", total=dcfg.reference_cache)
+                ref, stats, dataset_id, manifest = fetch_reference(
+                    query, n=dcfg.reference_cache, chunk=dcfg.reference_chunk, seed=cfg.run.seed,
+                    progress=lambda got, _n, t=task: bar.update(t, completed=got))  # type: ignore[misc]  # fmt: skip
+            break
+        except tp.TransportTimeout as e:
+            log.info("%s: waiting for the dataset service: %s", rt.id, e)
+            rt.stop.wait(1.0)
+    else:
+        return None
+    mask = mask_from_manifest(manifest, tuple(dcfg.drop_groups), ref.shape[1])
+    log.info("%s: %d reference windows of dim %d from dataset %s", rt.id, ref.shape[0], ref.shape[1], dataset_id)
+    return TrainerCore(dcfg, ref, stats["mean"], stats["std"], dataset_id, mask=mask, seed=cfg.run.seed)
+
+
+def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path | None = None) -> None:
+    """Fill B_pi from the actors' window stream, train D on schedule, publish versioned weights."""
+    limits = WireLimits.from_config(cfg.transport)
+    core = _load_reference(cfg, rt, limits)
+    if core is None:
+        return
+    if checkpoint_dir is not None and (found := load_latest(checkpoint_dir)) is not None:
+        core.load_state_dict(found[1])
+        log.info("%s: resumed D version %d from %s", rt.id, core.version, found[0])
+    rt.version = core.version
+    latest: dict[str, Any] = {"body": core.weights_body()}
+    timing = {"round_seconds_total": 0.0, "publish_bytes_total": 0.0}
+    pub = tp.declare_publisher(rt.session, tp.DISC_WEIGHTS)
+
+    def answer_weights(_req: Message) -> tuple[str, Mapping[str, Any]]:
+        return "disc_weights", latest["body"]
+
+    serve_weights = tp.MessageQueryable(rt.session, tp.DISC_WEIGHTS, answer_weights, expect="disc_weights_query",
+                                        limits=limits, name=f"weights:{rt.id}")  # fmt: skip
+    windows = tp.MessageSubscriber(rt.session, tp.WINDOWS_ALL, expect="feature_windows", maxsize=256, limits=limits)
+    policy = (tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits)
+              if cfg.discriminator.update_trigger == "iteration" else None)  # fmt: skip
+    rt.add_metrics(lambda: {**_prom(core.metrics()), **timing,
+                            **{f"windows_{k}": v for k, v in windows.stats().items()}})  # fmt: skip
+    rt.on_admin("checkpoint", lambda args: {"path": str(save_checkpoint(
+        args.get("dir", checkpoint_dir or "runs/disc"), core.version, core.state_dict(), keep_last=3))})
+    timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
+    last_policy = -1
+    try:
+        while not rt.stop.is_set():
+            for item in windows.drain(64) or ([] if (x := windows.get(timeout=0.1)) is None else [x]):
+                try:
+                    core.add_policy_windows(item.message.body["windows"])
+                except WireError as e:
+                    log.warning("%s: dropped windows from %s: %s", rt.id, item.key, e)
+            if policy is not None:
+                for item in policy.drain():
+                    v = int(item.message.body["version"])
+                    if v > last_policy:
+                        last_policy = v
+                        core.on_learner_iteration()
+            if core.due():
+                t0 = time.perf_counter()
+                core.train_round()
+                timing["round_seconds_total"] += time.perf_counter() - t0
+                latest["body"] = core.weights_body()
+                timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
+                rt.version = core.version
+    finally:
+        for close in (windows.close, serve_weights.close, pub.undeclare, *(() if policy is None else (policy.close,))):
+            close()

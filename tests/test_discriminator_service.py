@@ -1,0 +1,260 @@
+"""Discriminator roles: the cores in-process, then trainer + two reward replicas over a real embedded router."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import transport as tp
+from common.config import Config, DiscriminatorConfig, load_config
+from common.features import XI_DIM, XI_LAYOUT
+from common.transport import RemoteError
+from common.wire import Message, encode
+from services.discriminator.client import RewardClient
+from services.discriminator.core import (
+    BadWindows,
+    RewardCore,
+    TrainerCore,
+    fetch_reference,
+    mask_from_manifest,
+    weights_body,
+)
+from services.discriminator.service import run
+from services.runtime import ServiceRuntime
+
+K, W = 2, 2 * XI_DIM  # tiny windows: K = 2 frames of xi (44 values)
+WAIT = 60.0  # generous: the 2-core CI machine is shared
+
+
+def small(**kw: Any) -> DiscriminatorConfig:
+    base: dict[str, Any] = dict(hidden=(32, 32), lambda_gp=0.1, lr=3e-3, weight_decay=0.0, batch_size=128,
+                                input_clip=0.0, replay_capacity=4096, min_policy_windows=256, windows_per_update=256,
+                                updates_per_round=25, reference_cache=2048, reference_chunk=1000)  # fmt: skip
+    base.update(kw)
+    return dataclasses.replace(DiscriminatorConfig(), **base)
+
+
+def ref_like(rng: np.random.Generator, n: int) -> np.ndarray:
+    return rng.normal(0.5, 0.5, size=(n, W)).astype(np.float32)
+
+
+def policy_like(rng: np.random.Generator, n: int) -> np.ndarray:
+    return rng.normal(-0.5, 0.5, size=(n, W)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# In-process cores
+
+
+def test_trainer_core_trains_on_window_trigger_and_replica_serves_its_weights() -> None:
+    rng = np.random.default_rng(0)
+    ref = ref_like(rng, 2048)
+    core = TrainerCore(small(), ref, ref.mean(0), ref.std(0), "ds-1")
+    assert core.version == 0 and not core.due()
+    core.add_policy_windows(policy_like(rng, 200))
+    assert not core.due()  # 200 < min_policy_windows = 256
+    core.add_policy_windows(policy_like(rng, 100))
+    assert core.due()  # 300 new windows >= windows_per_update = 256
+    for _ in range(6):
+        m = core.train_round()
+        core.add_policy_windows(policy_like(rng, 256))
+    assert core.version == 6 and m["disc/d_ref_mean"] > 0.5 and m["disc/d_policy_mean"] < -0.5
+    replica = RewardCore(small(), "r0")
+    assert replica.load_weights(core.weights_body())
+    assert not replica.load_weights(weights_body(core.trainer.disc, version=3, dataset_id="ds-1", reward_scale=1.0))
+    probe = ref_like(rng, 256)
+    r_ref, d_ref, v = replica.rewards(probe)
+    r_pol, _, _ = replica.rewards(policy_like(rng, 256))
+    assert v == 6 and r_ref.mean() > r_pol.mean() + 0.3
+    np.testing.assert_array_equal(d_ref, core.trainer.score(probe))  # the replica scores exactly as the trainer
+
+
+def test_iteration_trigger() -> None:
+    rng = np.random.default_rng(1)
+    ref = ref_like(rng, 512)
+    core = TrainerCore(small(update_trigger="iteration"), ref, ref.mean(0), ref.std(0), "ds")
+    core.add_policy_windows(policy_like(rng, 1000))
+    assert not core.due()  # no learner iteration yet, however many windows arrive
+    core.on_learner_iteration()
+    assert core.due()
+    core.train_round()
+    assert not core.due()
+
+
+def test_bad_windows_named_and_counted() -> None:
+    replica = RewardCore(small(max_reward_batch=8), "r0")
+    kind, body = replica.handle({"request_id": "a", "windows": np.zeros((2, W), np.float32)})
+    assert kind == "error" and body["error"] == "unavailable"  # no weights yet
+    ref = ref_like(np.random.default_rng(2), 64)
+    replica.load_weights(TrainerCore(small(), ref, ref.mean(0), ref.std(0), "ds").weights_body())
+    nan = np.zeros((2, W), np.float32)
+    nan[1, 3] = np.inf
+    for windows, problem in [(np.zeros((2, W + 1)), "window_size"), (np.zeros((9, W)), "batch_size"),
+                             (nan, "non_finite"), (np.zeros(W), "shape")]:  # fmt: skip
+        with pytest.raises(BadWindows, match="windows") as e:
+            replica.handle({"request_id": "a", "windows": windows})
+        assert e.value.problem == problem and e.value.field == "windows"
+    m = replica.metrics()
+    assert (m["bad_window_size_total"], m["bad_batch_size_total"], m["bad_non_finite_total"]) == (1, 1, 1)
+    kind, body = replica.handle({"request_id": "b", "windows": np.zeros((8, W), np.float32)})
+    assert kind == "reward_reply" and body["rewards"].shape == (8,) and body["replica_id"] == "r0"
+
+
+def test_fetch_reference_checks_dataset_id_and_mask_from_manifest() -> None:
+    rng = np.random.default_rng(3)
+
+    def dataset(ids: dict[str, str]) -> Any:
+        def query(body: dict[str, Any]) -> dict[str, Any]:
+            what = body["what"]
+            out: dict[str, Any] = {"what": what, "dataset_id": ids.get(what, "ds-A")}
+            if what == "manifest":
+                out["manifest"] = {"id": "ds-A", "K": K}
+            elif what == "stats":
+                out["stats"] = {"mean": np.zeros(W), "std": np.ones(W)}
+            else:
+                out["windows"] = ref_like(rng, body["n"])
+            return out
+
+        return query
+
+    seen: list[int] = []
+    w, stats, did, man = fetch_reference(dataset({}), n=2500, chunk=1000, progress=lambda g, n: seen.append(g))
+    assert w.shape == (2500, W) and did == "ds-A" and seen == [1000, 2000, 2500]
+    with pytest.raises(ValueError, match="ds-B"):
+        fetch_reference(dataset({"windows": "ds-B"}), n=10, chunk=10)
+    mask = mask_from_manifest(man, ("contact_indicator",), W)
+    assert mask is not None and mask.sum() == W - 2 * K  # c_L, c_R dropped in each of the K frames
+    assert not mask[XI_LAYOUT["c_L"].start] and not mask[XI_DIM + XI_LAYOUT["c_R"].start]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Over the real embedded router
+
+
+@pytest.fixture()
+def router() -> Iterator[str]:
+    with tp.EmbeddedRouter() as r:
+        yield r.endpoint
+
+
+def net_cfg(endpoint: str) -> Config:
+    cfg = load_config(overrides=[f'transport.connect=["{endpoint}"]', "transport.query_timeout_s=5.0"])
+    return dataclasses.replace(cfg, discriminator=small())
+
+
+class Service:
+    """One service (its own session through the router) running ``run`` on a thread."""
+
+    def __init__(self, cfg: Config, role: str, rt_role: str, sid: str, endpoint: str) -> None:
+        self.rt = ServiceRuntime(cfg, role=rt_role, instance_id=sid, connect=[endpoint])
+        self.thread = threading.Thread(target=run, args=(cfg, self.rt), kwargs={"role": role}, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.rt.stop.set()
+        self.thread.join(timeout=WAIT)
+        assert not self.thread.is_alive()
+        self.rt.close()
+
+
+def serve_dataset(session: zenoh.Session) -> tp.MessageQueryable:
+    """A stand-in for the dataset service's queryable (same schema): reference-like windows."""
+    rng = np.random.default_rng(5)
+
+    def handle(req: Message) -> tuple[str, dict[str, Any]]:
+        what = req.body["what"]
+        out: dict[str, Any] = {"what": what, "dataset_id": "ds-test"}
+        if what == "manifest":
+            out["manifest"] = {"id": "ds-test", "K": K}
+        elif what == "stats":
+            out["stats"] = {"mean": np.full(W, 0.5), "std": np.full(W, 0.5)}
+        else:
+            out["windows"] = ref_like(rng, int(req.body["n"]))
+        return "dataset_reply", out
+
+    return tp.MessageQueryable(session, tp.DATASET_QUERY, handle, expect="dataset_query")
+
+
+def test_trainer_and_two_replicas_over_router(router: str) -> None:
+    cfg = net_cfg(router)
+    side = tp.open_session(cfg.transport)  # the test's own session: dataset stand-in, actor and reward client
+    services: list[Service] = []
+    try:
+        dataset = serve_dataset(side)
+        services.append(Service(cfg, "trainer", "disc_trainer", "trainer-0", router))
+        replicas = {sid: Service(cfg, "reward", "reward", sid, router) for sid in ("rep-a", "rep-b")}
+        services += replicas.values()
+        client = RewardClient(side, cfg, client_id="test")
+        assert client.wait_for_replicas(2, WAIT)
+        rng = np.random.default_rng(6)
+
+        def query_until(pred: Any, what: str) -> tuple[np.ndarray, int, set[str]]:
+            seen: set[str] = set()
+            deadline = threading.Event()
+            timer = threading.Timer(WAIT, deadline.set)
+            timer.start()
+            try:
+                while not deadline.is_set():
+                    r, d, v = client.rewards(ref_like(rng, 64))
+                    seen.add(client.last_replica)
+                    assert r.shape == d.shape == (64,) and np.all((r >= 0) & (r <= 1))
+                    if pred(v, seen):
+                        return r, v, seen
+                    # an actor's window stream keeps the trainer going
+                    tp.put_msg(side, tp.windows_key("actor-0"), "feature_windows",
+                               {"actor_id": "actor-0", "seq": 0, "windows": policy_like(rng, 256)})
+            finally:
+                timer.cancel()
+            raise AssertionError(f"timed out waiting for {what}")
+
+        # both replicas answer (round-robin over liveliness), and the trainer's D versions reach them
+        _, v, seen = query_until(lambda v, s: s == {"rep-a", "rep-b"}, "both replicas to answer")
+        _, v, _ = query_until(lambda v, s: v >= 4, "D version 4")
+        r_ref, _, _ = client.rewards(ref_like(rng, 256))
+        r_pol, _, _ = client.rewards(policy_like(rng, 256))
+        assert r_ref.mean() > r_pol.mean() + 0.2, (r_ref.mean(), r_pol.mean())
+
+        # bad input: an error reply naming the problem, counted; the replica keeps serving
+        for windows, text in [(np.zeros((4, W + 3), np.float32), "window size"),
+                              (np.zeros((cfg.discriminator.max_reward_batch + 1, W), np.float32), "outside")]:  # fmt: skip
+            with pytest.raises(RemoteError, match=text) as e:
+                tp.query_msg(side, tp.reward_key("rep-a"), "reward_request", {"request_id": "x", "windows": windows},
+                             timeout=WAIT, expect="reward_reply")  # fmt: skip
+            assert e.value.error == "bad_request" and e.value.field == "windows"
+        nan = np.zeros((4, W), np.float32)
+        nan[0, 0] = np.nan
+        raw = encode("reward_request", {"request_id": "x", "windows": nan}, validate_body=False)  # forged on purpose
+        reply = next(iter(side.get(tp.reward_key("rep-a"), payload=raw, timeout=WAIT)))
+        with pytest.raises(RemoteError, match="non-finite"):
+            tp._reply_message("k", reply, ("reward_reply",), None)
+        m = replicas["rep-a"].rt.metrics()
+        assert m["bad_window_size_total"] == 1 and m["bad_batch_size_total"] == 1
+        assert m["queries_bad_requests_total"] >= 3
+        r, _, _ = client.rewards(ref_like(rng, 8))  # still serving
+
+        # stop one replica mid-run: every later query is answered by the other, with no error surfacing
+        replicas["rep-b"].stop()
+        services.remove(replicas["rep-b"])
+        answered = set()
+        for _ in range(8):
+            r, _, _ = client.rewards(ref_like(rng, 32))
+            answered.add(client.last_replica)
+        assert answered == {"rep-a"}
+
+        # a replica joining later is used without restarting anything
+        services.append(Service(cfg, "reward", "reward", "rep-c", router))
+        _, _, seen = query_until(lambda v, s: "rep-c" in s, "the new replica to answer")
+        tm = services[0].rt.metrics()
+        assert tm["version"] >= 4 and tm["policy_windows_total"] > 0 and "loss_ref" in tm
+        client.close()
+        dataset.close()
+    finally:
+        for s in services:
+            s.stop()
+        side.close()
