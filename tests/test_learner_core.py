@@ -16,7 +16,7 @@ import torch
 
 from common import checkpoint as ck
 from common import wire
-from common.config import PPOConfig, RewardConfig
+from common.config import Config, PPOConfig, RewardConfig, config_to_dict
 from common.networks import ActorPolicy
 from services.learner.core import ChunkError, LearnerCore
 
@@ -119,7 +119,7 @@ def _policy(core: LearnerCore) -> ActorPolicy:
 
 def test_ppo_learns_point_mass_reaching() -> None:
     # fixed seeds; the initial (near-zero-mean) policy scores about -10; after 10 updates of 64 envs x 24 steps
-    # it scores about -1.9 (measured). Asserted: an improvement of at least 5 in mean episode return.
+    # it scores about -2.3 (measured: -10.26 -> -2.33). Asserted: an improvement of at least 5 in mean episode return.
     torch.manual_seed(0)
     np.random.seed(0)  # noqa: NPY002
     core, env = _core(_cfg()), PointMass(64)
@@ -129,6 +129,7 @@ def test_ppo_learns_point_mass_reaching() -> None:
         m = core.update()
         assert all(np.isfinite(v) for v in m.values())
     final = evaluate(_policy(core))
+    print(f"point mass: initial {initial:.2f} final {final:.2f}")
     assert final > initial + 5.0, (initial, final)
     assert core.version == 10 and m["learner/version"] == 10 and m["method/vanilla"] == 1.0
 
@@ -150,7 +151,8 @@ def test_resume_k_plus_k_equals_2k_bitwise(tmp_path: Path) -> None:
     np.random.seed(7)  # noqa: NPY002
     first, env = _core(cfg, seed=3), PointMass(16)
     _train(first, env, K)
-    payload = {"learner": first.state_dict(), "rng": ck.rng_state(), "env": env.state()}
+    payload = first.checkpoint_payload(config=config_to_dict(Config()), discriminator_ref="disc/ckpt_000003.pt")
+    payload["env"] = env.state()  # the synthetic actor's state rides along (a real actor checkpoints its own)
     ck.save_checkpoint(tmp_path, K, payload, keep_last=2)
     del first, env
     torch.manual_seed(999)  # scramble the process RNG: the checkpoint must restore it
@@ -160,9 +162,10 @@ def test_resume_k_plus_k_equals_2k_bitwise(tmp_path: Path) -> None:
     assert found is not None
     state = found[1]
     resumed, env2 = _core(cfg, seed=42), PointMass(16)  # a different init seed: everything comes from the file
-    resumed.load_state_dict(state["learner"])
+    assert state["method"] == "vanilla" and state["iteration"] == K and state["config"]["ppo"]["gamma"] == 0.99
+    assert state["discriminator_ref"] == "disc/ckpt_000003.pt"
+    resumed.restore(state)
     env2.load(state["env"])
-    ck.set_rng_state(state["rng"])
     _train(resumed, env2, K)
 
     assert resumed.version == ref.version == 2 * K

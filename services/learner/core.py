@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.checkpoint import rng_state, set_rng_state
 from common.config import PPOConfig, RewardConfig
 from common.networks import Critic, GaussianActor, RunningMeanStd
 from common.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
@@ -296,3 +297,28 @@ class LearnerCore:
         self.norm_history = {int(v): RunningMeanStd.from_torch_state(n) for v, n in state["norm_history"].items()}
         self.counters.update({k: int(v) for k, v in state["counters"].items()})
         self.queue.clear()
+
+    def checkpoint_payload(
+        self, *, config: Mapping[str, Any], discriminator_state: Mapping[str, Any] | None = None,
+        discriminator_ref: str | None = None,
+    ) -> dict[str, Any]:
+        """Content of a learner checkpoint (``common.checkpoint.save_checkpoint``; the file name holds the
+        iteration = version): learner state, process RNG states, method, the config dict and either the
+        discriminator trainer's state dict or a reference (path / id) to its own atomic checkpoint."""
+        return {
+            "method": self.method,
+            "version": self.version,
+            "learner": self.state_dict(),
+            "rng": rng_state(),
+            "config": dict(config),
+            "discriminator_state": dict(discriminator_state) if discriminator_state is not None else None,
+            "discriminator_ref": discriminator_ref,
+        }
+
+    def restore(self, payload: Mapping[str, Any], *, restore_rng: bool = True) -> None:
+        """Resume from ``checkpoint_payload`` output (as returned by ``load_checkpoint`` / ``load_latest``)."""
+        if payload.get("method") != self.method:
+            raise ValueError(f"checkpoint method '{payload.get('method')}' != configured ppo.method '{self.method}'")
+        self.load_state_dict(payload["learner"])
+        if restore_rng:
+            set_rng_state(payload["rng"])
