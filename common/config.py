@@ -60,9 +60,9 @@ class EnvConfig:
     reset_joint_noise: float = doc("uniform +- noise in rad on the joint angles at reset (0: exact pose)", 0.05)
     reset_yaw: bool = doc("random initial yaw at reset", True)
     contact_force_threshold: float = doc("foot contact indicator c = 1 when the normal force exceeds this, N", 10.0)
-    # Commands (v_x, v_y, omega_z) in the heading frame; ranges come from the dataset's command grid.
+    # Commands (v_x, v_y, omega_z) in the heading frame: a dataset mode, then uniform in its command grid's box.
     command_resample_s: tuple[float, float] = doc("commands are resampled after U(lo, hi) seconds", (4.0, 8.0))
-    command_zero_prob: float = doc("probability that a sampled command is zero (stand still)", 0.1)
+    command_zero_prob: float = doc("extra probability that a command is zero (the stand mode already gives zeros)", 0.0)
     command_deadband: float = doc("sampled planar speeds / yaw rates below this are set to 0", 0.05)
     # Pushes: instantaneous base velocity impulses dv (paper: Experiments); the max |dv| ramps with env steps.
     push_interval_s: tuple[float, float] = doc("time between pushes ~ U(lo, hi) seconds", (5.0, 10.0))
@@ -278,6 +278,7 @@ class EvalConfig:
     penalty_recovery_s: float = doc("recovery time assigned to a fallen trial, s", 11.0)
     penalty_vel_mps: float = doc("RMS velocity error assigned to a fallen trial, m/s", 3.0)
     mass: float = doc("robot mass m in kg for J = m dv (0: use the model's total mass)", 0.0)
+    randomise: bool = doc("domain randomisation during evaluation (the PD stand needs it off to stand)", True)
     workers: int = doc("parallel evaluation processes", 2)
     envs_per_worker: int = doc("batched environments per evaluation process", 32)
     plot_pre_s: float = doc("pre-push span shown in the Fig. 4 / Fig. 5 plots, s", 0.5)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import mujoco
 import numpy as np
 import pytest
@@ -156,23 +158,26 @@ def test_shapes_and_fixed_commands() -> None:
 # Pure parts: commands, pushes, rewards, randomisation
 
 
-def test_commands_ranges_resampling_and_fixed() -> None:
-    class DS:
-        commands = ((1.0, 0.0, 0.0), (-0.5, 0.0, 0.0), (0.0, 0.4, 0.0), (0.5, 0.0, 0.8))
-
-    r = commands.command_ranges(DS())
-    np.testing.assert_array_equal(r, [[-0.5, 1.0], [0.0, 0.4], [0.0, 0.8]])
+def test_commands_from_the_dataset_grid_resampling_and_fixed() -> None:
+    ds = SimpleNamespace(walk_commands=((0.3, 0.0, 0.0), (0.9, 0.15, 0.0)), turn_commands=((0.0, 0.0, -1.0),
+                         (0.5, 0.0, 1.0)), stand_commands=((0.0, 0.0, 0.0),), window=8)
+    boxes = commands.command_boxes(ds)  # modes in name order: stand, turn, walk
+    np.testing.assert_array_equal(boxes, [[[0, 0], [0, 0], [0, 0]], [[0, 0.5], [0, 0], [-1, 1]],
+                                          [[0.3, 0.9], [0, 0.15], [0, 0]]])
     rng = np.random.default_rng(0)
-    c = commands.sample_commands(rng, 1000, r, zero_prob=0.2, deadband=0.05)
-    assert np.all(c >= r[:, 0]) and np.all(c <= r[:, 1])
-    assert 0.15 < np.mean(np.all(c == 0, axis=1)) < 0.3
-    st = commands.CommandState(3, r, interval_s=(0.04, 0.04), dt=0.02, zero_prob=0.0, deadband=0.0)
+    c = commands.sample_commands(rng, 3000, boxes, zero_prob=0.0, deadband=0.0)
+    turning = c[:, 2] != 0.0
+    assert np.all(c[turning, 1] == 0.0) and np.all(c[turning, 0] <= 0.5)  # only the turn box turns
+    assert np.all(c[c[:, 1] > 0.0, 2] == 0.0)  # only the walk box steps sideways, without turning
+    assert np.all(c[:, 1] >= 0.0) and np.all(np.abs(c[:, 2]) <= 1.0)
+    assert 0.28 < np.mean(np.all(c == 0, axis=1)) < 0.39  # the stand mode: 1 of 3 modes
+    full = commands.command_boxes(load_config().dataset)
+    assert full.shape == (6, 3, 2) and full[:, 0, 1].max() == 2.4 and full[:, 0, 0].min() == -0.6
+    st = commands.CommandState(3, boxes, interval_s=(0.04, 0.04), dt=0.02, zero_prob=0.0, deadband=0.0)
     st.resample(rng, np.arange(3))
     st.set(np.array([2]), np.array([[0.3, 0.1, 0.2]]))
-    first = st.command.copy()
     assert st.tick(rng).size == 0  # 0.04 s / 0.02 s = 2 steps
     np.testing.assert_array_equal(st.tick(rng), [0, 1])  # fixed env 2 is never resampled
-    assert not np.array_equal(st.command[:2], first[:2])
     np.testing.assert_array_equal(st.command[2], [0.3, 0.1, 0.2])
 
 

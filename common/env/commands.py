@@ -1,5 +1,6 @@
 """Velocity commands v^cmd = (v_x, v_y, omega_z) in the heading frame (paper Sec. III-C), resampled at random
-intervals from the box spanned by the dataset's command grid, so the policy sees the commands D_dyn covers.
+intervals from the dataset's command grid (per mode, the box its commands span), so the policy is asked for the
+commands D_dyn covers.
 """
 
 from __future__ import annotations
@@ -8,31 +9,33 @@ from typing import Any
 
 import numpy as np
 
-# Fallback ranges [3, 2] (v_x, v_y, omega_z) x (lo, hi) if the dataset section names no command grid.
-DEFAULT_RANGES = np.array([[-0.5, 1.5], [-0.5, 0.5], [-1.0, 1.0]])
+# Fallback: one box [3, 2] (v_x, v_y, omega_z) x (lo, hi) if the dataset section names no command grid.
+DEFAULT_BOXES = np.array([[[-0.5, 1.5], [-0.5, 0.5], [-1.0, 1.0]]])
 
 
-def command_ranges(dataset_cfg: Any) -> np.ndarray:
-    """[3, 2] (lo, hi) per command dim, the bounding box of the dataset's command grid.
+def command_boxes(dataset_cfg: Any) -> np.ndarray:
+    """[M, 3, 2]: per locomotion mode of the dataset (fields ``<mode>_commands``), the (lo, hi) box of its grid.
 
-    Reads ``dataset_cfg.commands`` (a sequence of (v_x, v_y, omega_z) modes) when the dataset section has it,
-    otherwise ``DEFAULT_RANGES``; zero is always inside the box (the standing mode).
+    Sampling a mode and then a command inside its box keeps the policy's commands where D_dyn has reference
+    windows (the discriminator is command-conditioned), e.g. no 2.4 m/s run with a 1 rad/s turn.
     """
-    grid = getattr(dataset_cfg, "commands", None)
-    if grid is None or len(grid) == 0:
-        return DEFAULT_RANGES.copy()
-    g = np.asarray(grid, dtype=np.float64).reshape(-1, 3)  # [M, 3]
-    lo = np.minimum(g.min(axis=0), 0.0)
-    hi = np.maximum(g.max(axis=0), 0.0)
-    return np.stack([lo, hi], axis=1)
+    boxes = []
+    for name in sorted(vars(dataset_cfg)):
+        if not name.endswith("_commands"):
+            continue
+        grid = np.asarray(getattr(dataset_cfg, name), dtype=np.float64).reshape(-1, 3)  # [n, 3]
+        if grid.size:
+            boxes.append(np.stack([grid.min(axis=0), grid.max(axis=0)], axis=1))
+    return np.stack(boxes) if boxes else DEFAULT_BOXES.copy()
 
 
 def sample_commands(
-    rng: np.random.Generator, n: int, ranges: np.ndarray, *, zero_prob: float, deadband: float
+    rng: np.random.Generator, n: int, boxes: np.ndarray, *, zero_prob: float, deadband: float
 ) -> np.ndarray:
-    """``n`` commands [n, 3], uniform in ``ranges`` [3, 2]; a fraction ``zero_prob`` is exactly zero and planar
-    speed / yaw rate below ``deadband`` snap to zero (the policy must also learn to stand)."""
-    lo, hi = ranges[:, 0], ranges[:, 1]
+    """``n`` commands [n, 3]: a mode uniformly, then uniform in its box of ``boxes`` [M, 3, 2]; a fraction
+    ``zero_prob`` is exactly zero and planar speed / yaw rate below ``deadband`` snap to zero."""
+    b = boxes[rng.integers(0, boxes.shape[0], n)]  # [n, 3, 2]
+    lo, hi = b[..., 0], b[..., 1]
     cmd = lo + (hi - lo) * rng.random((n, 3))  # [n, 3]
     planar = np.linalg.norm(cmd[:, :2], axis=1) < deadband
     cmd[planar, :2] = 0.0
@@ -52,9 +55,9 @@ def sample_intervals(rng: np.random.Generator, n: int, interval_s: tuple[float, 
 class CommandState:
     """Current command and resample countdown of every env [E]; ``fixed`` envs keep their command (evaluation)."""
 
-    def __init__(self, num_envs: int, ranges: np.ndarray, *, interval_s: tuple[float, float], dt: float,
+    def __init__(self, num_envs: int, boxes: np.ndarray, *, interval_s: tuple[float, float], dt: float,
                  zero_prob: float, deadband: float) -> None:
-        self.ranges = np.asarray(ranges, dtype=np.float64).reshape(3, 2)
+        self.boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 3, 2)
         self.interval_s, self.dt = interval_s, dt
         self.zero_prob, self.deadband = zero_prob, deadband
         self.command = np.zeros((num_envs, 3))  # [E, 3]
@@ -66,7 +69,7 @@ class CommandState:
         ids = np.asarray(env_ids, dtype=np.int64)
         if ids.size == 0:
             return
-        self.command[ids] = sample_commands(rng, ids.size, self.ranges, zero_prob=self.zero_prob,
+        self.command[ids] = sample_commands(rng, ids.size, self.boxes, zero_prob=self.zero_prob,
                                             deadband=self.deadband)
         self.countdown[ids] = sample_intervals(rng, ids.size, self.interval_s, self.dt)
         self.fixed[ids] = False

@@ -98,7 +98,7 @@ class G1Env:
         self.kv = np.zeros((self.E, 29))
         self.tau_max = np.zeros((self.E, 29))
         self.commands = cmd_mod.CommandState(
-            self.E, cmd_mod.command_ranges(cfg.dataset), interval_s=ec.command_resample_s, dt=self.dt,
+            self.E, cmd_mod.command_boxes(cfg.dataset), interval_s=ec.command_resample_s, dt=self.dt,
             zero_prob=ec.command_zero_prob, deadband=ec.command_deadband)
         self.pushes = perturbations.PushState(self.E, ec.push_interval_s, self.dt)
         self.push_enabled = max(ec.push_dv_start, ec.push_dv_end) > 0.0
