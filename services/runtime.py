@@ -119,7 +119,7 @@ class ServiceRuntime:
 
     def metrics(self) -> dict[str, float]:
         out: dict[str, float] = {"up": 1.0, "uptime_seconds": time.time() - self.started,
-                                 "version": float(self.version)}  # fmt: skip
+                                 "version": float(self.version), "metrics_port": float(self.metrics_port)}  # fmt: skip
         for src in self._metric_sources:
             out.update(src())
         out.update({f"admin_{k}": v for k, v in self._queryable.stats().items()})

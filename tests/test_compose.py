@@ -1,0 +1,139 @@
+"""compose.yaml, Prometheus and Grafana provisioning, validated with real parsers (no Docker engine runs here).
+
+Compose interpolates ``${VAR:-default}`` before it validates; ``interpolate`` does the same so that the
+compose-spec parser sees what Docker would.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+import typer
+import yaml
+from compose_spec import PyOptions
+
+from cli.main import app
+
+ROOT = Path(__file__).resolve().parents[1]
+ADP_SERVICES = ("dataset", "discriminator-trainer", "discriminator", "learner", "actor")
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:-|:\?)([^}]*))?\}")
+
+
+def interpolate(text: str, env: dict[str, str]) -> str:
+    def sub(m: re.Match[str]) -> str:
+        name, op, arg = m.group(1), m.group(2), m.group(3)
+        value = env.get(name)
+        if op == ":?" and not value:
+            raise ValueError(f"required variable {name}: {arg}")
+        return value if value else (arg or "")
+
+    return _VAR.sub(sub, text)
+
+
+def load_compose(env: dict[str, str] | None = None) -> dict[str, Any]:
+    text = interpolate((ROOT / "compose.yaml").read_text(), env if env is not None else {})
+    compose = PyOptions(apply_merge=True).from_yaml(text)
+    compose.validate()
+    compose.to_spec()  # the full Compose Specification model (pydantic) accepts it too
+    return compose.to_dict()
+
+
+def cli_commands(group: Any, prefix: tuple[str, ...] = ()) -> set[tuple[str, ...]]:
+    """Every command path of the typer app (typer ships its own click, so groups are found by duck typing)."""
+    out: set[tuple[str, ...]] = set()
+    for name, cmd in group.commands.items():
+        out.add((*prefix, name))
+        if hasattr(cmd, "commands"):
+            out |= cli_commands(cmd, (*prefix, name))
+    return out
+
+
+def test_compose_file_is_valid_compose_spec() -> None:
+    spec = load_compose()
+    assert set(spec["services"]) >= {"router", *ADP_SERVICES, "prometheus", "grafana"}
+
+
+def test_every_service_command_exists_in_the_cli() -> None:
+    group: Any = typer.main.get_command(app)
+    commands = cli_commands(group)
+    spec = load_compose()
+    for name in ADP_SERVICES:
+        argv = spec["services"][name]["command"]
+        path = tuple(a for a in argv if not a.startswith("-"))[:2]
+        assert path in commands, f"compose service {name}: `adp {' '.join(path)}` is not a CLI command"
+        sub = group.commands[path[0]]
+        options = {o for p in sub.commands[path[1]].params for o in getattr(p, "opts", [])}
+        for a in argv:
+            if a.startswith("--"):
+                assert a in options, f"compose service {name}: option {a} unknown to `adp {' '.join(path)}`"
+
+
+def test_health_dependencies_volumes_and_scaling() -> None:
+    spec = load_compose({"ACTOR_REPLICAS": "8", "DISC_REPLICAS": "3"})
+    services = spec["services"]
+    for name, svc in services.items():
+        assert "healthcheck" in svc, f"{name} has no healthcheck"
+        for dep, cond in (svc.get("depends_on") or {}).items():
+            assert dep in services
+            assert cond["condition"] == "service_healthy", f"{name} -> {dep} does not wait for health"
+    assert services["actor"]["deploy"]["replicas"] == 8
+    assert services["discriminator"]["deploy"]["replicas"] == 3
+    assert load_compose()["services"]["actor"]["deploy"]["replicas"] == 2  # the default
+    assert "learner" in services["actor"]["depends_on"]
+    mounts = " ".join(str(v) for n in ("dataset", "learner") for v in services[n]["volumes"])
+    assert "/data/datasets" in mounts and "/data/runs" in mounts
+    router_cmd = services["router"]["command"]
+    assert "--no-multicast-scouting" in router_cmd and "tcp/0.0.0.0:7447" in router_cmd
+    assert services["router"]["image"].startswith("eclipse/zenoh")
+    for name in ADP_SERVICES:
+        cmd = services[name]["command"]
+        assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447", f"{name} does not use the explicit endpoint"
+
+
+def test_required_variable_syntax_is_enforced() -> None:
+    with pytest.raises(ValueError, match="NEEDED"):
+        interpolate("x: ${NEEDED:?set it}", {})
+    assert interpolate("x: ${A:-1} ${B}", {"B": "2"}) == "x: 1 2"
+
+
+def test_prometheus_discovers_every_replica_by_dns() -> None:
+    prom = yaml.safe_load((ROOT / "deploy/prometheus/prometheus.yml").read_text())
+    names: set[str] = set()
+    for job in prom["scrape_configs"]:
+        assert "static_configs" not in job, f"{job['job_name']} uses a static target"
+        for sd in job["dns_sd_configs"]:
+            assert sd["type"] == "A" and sd["port"] == 9100
+            names |= set(sd["names"])
+    assert names >= set(ADP_SERVICES)
+
+
+def test_grafana_provisioning_and_dashboard() -> None:
+    ds = yaml.safe_load((ROOT / "deploy/grafana/provisioning/datasources/prometheus.yml").read_text())
+    uid = ds["datasources"][0]["uid"]
+    assert ds["datasources"][0]["url"] == "http://prometheus:9090"
+    prov = yaml.safe_load((ROOT / "deploy/grafana/provisioning/dashboards/adp.yml").read_text())
+    assert prov["providers"][0]["options"]["path"] == "/var/lib/grafana/dashboards"
+    dashboards = sorted((ROOT / "deploy/grafana/dashboards").glob("*.json"))
+    assert dashboards
+    for path in dashboards:
+        board = json.loads(path.read_text())
+        titles = [p["title"] for p in board["panels"]]
+        assert len(titles) == len(set(titles))
+        for panel in board["panels"]:
+            if panel.get("type") == "row":
+                continue
+            assert panel["datasource"]["uid"] == uid, panel["title"]
+            for target in panel["targets"]:
+                assert "adp_" in target["expr"] or 'job=~"adp-' in target["expr"], (panel["title"], target["expr"])
+
+
+def test_dockerfile_installs_cpu_torch_and_uses_the_cli() -> None:
+    text = (ROOT / "Dockerfile").read_text()
+    assert "torch==2.13.0" in text and "whl/cpu" in text
+    assert 'ENTRYPOINT ["adp"]' in text
+    assert os.path.exists(ROOT / ".dockerignore")
