@@ -1,0 +1,190 @@
+"""Evaluation outputs: the paper's tables as Markdown (Table I, per-direction, Table II) and figures (Fig. 4, Fig. 5,
+a window-length ablation bar chart), rendered with matplotlib's Agg backend into PNG files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from common.evaluation import median_iqr
+
+# The paper's colours: Vanilla RL red, Dynamics Reward orange, AMP blue, ADP green; other checkpoints cycle on.
+_COLORS = ("tab:green", "tab:blue", "tab:orange", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray")
+
+
+def _fmt(x: float, digits: int) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def table1_markdown(rows: Mapping[str, Mapping[str, float]]) -> str:
+    """Table I layout: one row per checkpoint with success %, J80 N s, recovery time s, velocity error m/s."""
+    lines = [
+        "| Method | Success Rate (%) ↑ | J80 (N·s) ↑ | Recovery Time (s) ↓ | Vel. Error (m/s) ↓ |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, r in rows.items():
+        lines.append(
+            f"| {name} | {_fmt(100.0 * r['success_rate'], 1)} | {_fmt(r['j80_ns'], 1)} | "
+            f"{_fmt(r['recovery_time_s'], 2)} | {_fmt(r['vel_error_mps'], 2)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def directions_markdown(per_direction: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
+    """Per-direction breakdown at the unified Δv: {checkpoint: {direction: cell metrics}}."""
+    lines = [
+        "| Method | Direction | Success Rate (%) | Recovery Time (s) | Vel. Error (m/s) |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for name, dirs in per_direction.items():
+        for d, r in dirs.items():
+            lines.append(
+                f"| {name} | {d} | {_fmt(100.0 * r['success_rate'], 1)} | {_fmt(r['recovery_time_s'], 2)} | "
+                f"{_fmt(r['vel_error_mps'], 2)} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def sweep_markdown(magnitudes: Sequence[float], sweep: Mapping[str, Sequence[float]]) -> str:
+    """Direction-averaged success rate (%) per swept Δv: {checkpoint: [M]}."""
+    head = "| Method | " + " | ".join(f"{m:.1f} m/s" for m in magnitudes) + " |"
+    lines = [head, "|---|" + "---:|" * len(magnitudes)]
+    for name, rates in sweep.items():
+        lines.append(f"| {name} | " + " | ".join(_fmt(100.0 * r, 1) for r in rates) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table2_markdown(rows: Mapping[str, Mapping[str, float]]) -> str:
+    """Table II layout: peak fold change, 50 %-rise time ms, post-push AUC, pre/post separability AUC."""
+    lines = [
+        "| Representation | Peak fold change ↑ | 50%-rise time (ms) ↓ | Post-push AUC ↑ | Pre/post sep. AUC ↑ |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, r in rows.items():
+        lines.append(
+            f"| {name} | {_fmt(r['peak_fold_change'], 1)}× | {_fmt(r['rise_time_50_ms'], 0)} | "
+            f"{_fmt(r['post_push_auc'], 2)} | {_fmt(r['separability_auc'], 2)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _pyplot():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never a display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_recovery_timeseries(
+    path: str | Path,
+    t: np.ndarray,
+    series: Mapping[str, Mapping[str, np.ndarray]],
+    *,
+    title: str,
+    vel_threshold: float | None = None,
+    att_threshold_deg: float | None = None,
+) -> Path:
+    """Fig. 4: velocity error, attitude error, roll and pitch angular velocity; mean line + IQR band per checkpoint.
+
+    ``t`` [T] is time relative to the push in s; ``series[name]`` holds 'vel_err' (m/s), 'att_err_deg',
+    'roll_rate_dps', 'pitch_rate_dps', each [N, T] (NaN after a fall, so fallen tails drop out of the statistics).
+    """
+    plt = _pyplot()
+    panels = (
+        ("vel_err", "velocity error (m/s)", vel_threshold),
+        ("att_err_deg", "attitude error (deg)", att_threshold_deg),
+        ("roll_rate_dps", "roll rate (deg/s)", None),
+        ("pitch_rate_dps", "pitch rate (deg/s)", None),
+    )
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6), sharex=True)
+    for ax, (key, label, thr) in zip(axes, panels, strict=True):
+        for i, (name, s) in enumerate(series.items()):
+            x = np.asarray(s[key], dtype=np.float64)  # [N, T]
+            c = _COLORS[i % len(_COLORS)]
+            with np.errstate(all="ignore"):
+                mean = np.nanmean(x, axis=0)
+            _, lo, hi = median_iqr(x)
+            ax.plot(t, mean, color=c, lw=1.6, label=name)
+            ax.fill_between(t, lo, hi, color=c, alpha=0.25, lw=0)
+        if thr is not None:
+            ax.axhline(thr, color="k", ls=":", lw=1.0, label="threshold")
+        ax.axvline(0.0, color="k", lw=0.8, alpha=0.5)
+        ax.set_xlabel("time after push (s)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def plot_sensitivity(
+    path: str | Path, t: np.ndarray, curves: Mapping[str, np.ndarray], *, title: str
+) -> Path:
+    """Fig. 5: median and IQR of the fold-change curves d(t) / pre-push mean, one line per representation.
+
+    ``t`` [T] in s relative to the push; ``curves[name]`` is [N, T] over pooled non-fallen episodes.
+    """
+    plt = _pyplot()
+    colors = {"Dynamics": "tab:green", "Kinematic": "tab:blue"}
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for i, (name, x) in enumerate(curves.items()):
+        med, lo, hi = median_iqr(x)
+        c = colors.get(name, _COLORS[i % len(_COLORS)])
+        n = np.asarray(x).shape[0]
+        ax.plot(1000.0 * t, med, color=c, lw=1.8, label=f"{name} (median, n={n})")
+        ax.fill_between(1000.0 * t, lo, hi, color=c, alpha=0.25, lw=0)
+    ax.axvline(0.0, color="k", lw=0.8, alpha=0.5)
+    ax.axhline(1.0, color="k", ls=":", lw=0.8)
+    ax.set_xlabel("time after push (ms)")
+    ax.set_ylabel("normalised deviation (× pre-push mean)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def plot_window_ablation(
+    path: str | Path, results: Mapping[str, Mapping[str, float]], *, lower_is_better: Sequence[str] = ()
+) -> Path:
+    """Fig. 6-style grouped bars: {variant (e.g. 'K=8'): {metric: value}}, each metric min-max normalised to [0, 1]
+    across variants, lower-is-better metrics inverted so that higher always reads as better.
+    """
+    plt = _pyplot()
+    variants = list(results)
+    metrics = list(next(iter(results.values())))
+    vals = np.array([[results[v][m] for m in metrics] for v in variants], dtype=np.float64)  # [V, M]
+    lo, hi = vals.min(0), vals.max(0)
+    norm = np.where(hi > lo, (vals - lo) / np.where(hi > lo, hi - lo, 1.0), 1.0)
+    for j, m in enumerate(metrics):
+        if m in lower_is_better:
+            norm[:, j] = 1.0 - norm[:, j] if hi[j] > lo[j] else 1.0
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(metrics), 3.6))
+    width = 0.8 / len(variants)
+    x = np.arange(len(metrics))
+    for i, v in enumerate(variants):
+        ax.bar(x + (i - (len(variants) - 1) / 2) * width, norm[i], width, label=v, color=_COLORS[i % len(_COLORS)])
+    ax.set_xticks(x, metrics, rotation=15)
+    ax.set_ylabel("normalised score (higher = better)")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

@@ -1,0 +1,152 @@
+"""One evaluation chunk: E batched G1 envs walk under a fixed command, get one push each, and are recorded.
+
+``run_chunk(job, progress)`` is what a worker process runs (services/eval/pool.py); it builds the env and the
+controller, steps ``Timing.total_steps`` control steps, applies each env's Δv in its heading frame just before
+step ``push_step`` and returns per-trial traces: fall step, planar velocity error, tilt (attitude error), roll and
+pitch rates, and on request the dynamics features z_t and joint positions / velocities.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from common.config import Config, config_from_dict
+from common.eval_protocol import DIRECTIONS, Timing
+
+SCRIPTED = ("scripted:stand",)
+Controller = Callable[[np.ndarray], np.ndarray]
+
+
+class ControllerError(ValueError):
+    """A checkpoint cannot be turned into a policy for this env (missing state, wrong dims)."""
+
+
+def _find_policy_state(obj: Any, depth: int = 0) -> tuple[Mapping[str, Any], Mapping[str, Any]] | None:
+    """(actor state dict, obs_norm torch state) anywhere in the first levels of a checkpoint payload."""
+    if not isinstance(obj, Mapping) or depth > 3:
+        return None
+    actor, norm = obj.get("actor"), obj.get("obs_norm")
+    if isinstance(actor, Mapping) and "log_std" in actor and isinstance(norm, Mapping) and "mean" in norm:
+        return actor, norm
+    for v in obj.values():
+        found = _find_policy_state(v, depth + 1)
+        if found is not None:
+            return found
+    return None
+
+
+def load_policy(path: str, cfg: Config, obs_dim: int, action_dim: int) -> Controller:
+    """The deterministic policy mu(o) of a learner checkpoint (torch.load(weights_only=True) via common.checkpoint).
+
+    Hidden sizes come from the stored weights; the activation from ``ppo.activation`` (the same config that
+    trained it). Observation and action sizes must match the env (e.g. the same ``env.active_joints``).
+    """
+    import torch
+
+    from common.checkpoint import load_checkpoint
+    from common.networks import GaussianActor, RunningMeanStd
+
+    found = _find_policy_state(load_checkpoint(path))
+    if found is None:
+        raise ControllerError(f"checkpoint '{path}': no actor state dict with an obs_norm beside it")
+    actor_sd, norm_state = found
+    layers = sorted((int(m.group(1)), v) for k, v in actor_sd.items()
+                    if (m := re.fullmatch(r"mean_net\.(\d+)\.weight", k)))
+    if not layers:
+        raise ControllerError(f"checkpoint '{path}': actor has no mean_net linear layers")
+    in_dim, out_dim = int(layers[0][1].shape[1]), int(layers[-1][1].shape[0])
+    if (in_dim, out_dim) != (obs_dim, action_dim):
+        raise ControllerError(f"checkpoint '{path}': policy is obs {in_dim} -> action {out_dim}, env needs "
+                              f"{obs_dim} -> {action_dim} (check env.active_joints)")
+    hidden = [int(w.shape[0]) for _, w in layers[:-1]]
+    actor = GaussianActor(in_dim, out_dim, hidden, cfg.ppo.activation, 0.0)
+    actor.load_state_dict(dict(actor_sd))
+    actor.eval()
+    norm = RunningMeanStd.from_torch_state(norm_state)
+    norm.clip = float(cfg.ppo.obs_clip)
+
+    @torch.no_grad()
+    def act(obs: np.ndarray) -> np.ndarray:
+        o = norm.normalize_torch(torch.as_tensor(np.asarray(obs, dtype=np.float32)))
+        out: np.ndarray = actor(o).numpy()
+        return out
+
+    return act
+
+
+def make_controller(spec: str, cfg: Config, obs_dim: int, action_dim: int) -> tuple[Controller, np.ndarray]:
+    """(controller, command [3]) for a checkpoint path or a scripted name.
+
+    ``scripted:stand``: zero actions, i.e. the PD servos hold the default standing pose, with a zero command.
+    """
+    if spec == "scripted:stand":
+        return (lambda obs: np.zeros((obs.shape[0], action_dim))), np.zeros(3)
+    if spec.startswith("scripted:"):
+        raise ControllerError(f"unknown scripted controller '{spec}' (known: {', '.join(SCRIPTED)})")
+    return load_policy(spec, cfg, obs_dim, action_dim), np.asarray(cfg.eval.command, np.float64)
+
+
+def eval_env_config(cfg: Config, timing: Timing) -> Config:
+    """The env config of an evaluation: no training pushes, an episode longer than the trial (no time-outs)."""
+    env = dataclasses.replace(cfg.env, push_dv_start=0.0, push_dv_end=0.0,
+                              episode_length_s=max(cfg.env.episode_length_s, (timing.total_steps + 10) * timing.dt))
+    return dataclasses.replace(cfg, env=env)
+
+
+def attitude_error(roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """Base tilt from upright in rad: the angle between body z and world z, cos(tilt) = cos(roll) cos(pitch)."""
+    return np.arccos(np.clip(np.cos(roll) * np.cos(pitch), -1.0, 1.0))
+
+
+def run_chunk(job: Mapping[str, Any], progress: Callable[[int], None]) -> dict[str, Any]:
+    """Roll out one chunk (see module docstring); job = {cfg, controller, chunk, timing}."""
+    from common.env.env import G1Env
+    from common.env.frames import yaw_of
+    from common.features import KIN_LAYOUT
+
+    timing = Timing(**job["timing"])
+    cfg = eval_env_config(config_from_dict(job["cfg"]), timing)
+    chunk = job["chunk"]
+    dirs = np.array([DIRECTIONS[d] for d in chunk["direction"]], np.float64)  # [E, 2] heading frame
+    dv = np.asarray(chunk["dv"], np.float64)  # [E]
+    E, T, feats = len(dv), timing.total_steps, bool(chunk["features"])
+    env = G1Env(cfg, num_envs=E, seed=int(chunk["seed"]), randomise=cfg.eval.randomise, kinematic=feats)
+    try:
+        act, command = make_controller(str(job["controller"]), cfg, env.obs_dim, env.A)
+        env.reset_envs(np.arange(E), np.tile(command, (E, 1)))
+        obs, _ = env.observe()
+        out = {k: np.zeros((E, T), np.float32) for k in ("vel_err", "att_err", "roll_rate", "pitch_rate")}
+        if feats:
+            out["z"] = np.zeros((E, T, 16), np.float32)
+            out["qj"] = np.zeros((E, T, 58), np.float32)
+        fall_step = np.full(E, -1, np.int64)
+        jsl = np.r_[np.arange(KIN_LAYOUT["qpos_j"].start, KIN_LAYOUT["qpos_j"].stop),
+                    np.arange(KIN_LAYOUT["qvel_j"].start, KIN_LAYOUT["qvel_j"].stop)]
+        for k in range(T):
+            if k == timing.push_step:
+                yaw = yaw_of(env.state[:, env.base_quat])  # [E]
+                c, s = np.cos(yaw), np.sin(yaw)
+                dx, dy = dirs[:, 0] * dv, dirs[:, 1] * dv
+                env.push(np.arange(E), np.stack([c * dx - s * dy, s * dx + c * dy, np.zeros(E)], axis=1))
+            res = env.step(act(obs))
+            obs = res.obs
+            d = env.diagnostics()
+            err = d["base_linvel_h"][:, :2] - d["command"][:, :2]  # [E, 2] planar tracking error, heading frame
+            out["vel_err"][:, k] = np.linalg.norm(err, axis=1)
+            out["att_err"][:, k] = attitude_error(d["roll"], d["pitch"])
+            out["roll_rate"][:, k] = d["base_angvel_b"][:, 0]
+            out["pitch_rate"][:, k] = d["base_angvel_b"][:, 1]
+            if feats:
+                out["z"][:, k] = d["z"]
+                out["qj"][:, k] = d["kin"][:, jsl]
+            fall_step[(fall_step < 0) & res.fell] = k
+            if k % 10 == 9 or k == T - 1:
+                progress(E * (10 if k % 10 == 9 else (k % 10) + 1))
+    finally:
+        env.close()
+    return {"fall_step": fall_step, **out}
