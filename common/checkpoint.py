@@ -83,13 +83,19 @@ def _nonfinite_path(obj: Any, path: str = "") -> str | None:
     return None
 
 
-def list_checkpoints(directory: str | Path) -> list[tuple[int, Path]]:
-    """(iteration, path) of every checkpoint-named file, oldest first."""
+def checkpoint_iteration(path: str | Path) -> int | None:
+    """The iteration in a checkpoint file name (``ckpt_000123.pt`` -> 123), None for any other name."""
+    m = _NAME.match(Path(path).name)
+    return int(m.group(1)) if m else None
+
+
+def list_checkpoints(directory: str | Path) -> list[Path]:
+    """Every checkpoint-named file in ``directory``, oldest (lowest iteration) first; [] if it does not exist."""
     d = Path(directory)
     if not d.is_dir():
         return []
-    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _NAME.match(p.name))]
-    return sorted(found)
+    found = [(it, p) for p in d.iterdir() if (it := checkpoint_iteration(p)) is not None]
+    return [p for _, p in sorted(found)]
 
 
 def _fsync_dir(d: Path) -> None:
@@ -131,7 +137,7 @@ def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str,
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
-    for _, old in list_checkpoints(d)[:-keep_last]:
+    for old in list_checkpoints(d)[:-keep_last]:
         old.unlink(missing_ok=True)
     return final
 
@@ -159,7 +165,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def load_latest(directory: str | Path) -> tuple[Path, dict[str, Any]] | None:
     """The newest checkpoint in ``directory`` that loads and validates (corrupt newer ones are skipped)."""
-    for _, path in reversed(list_checkpoints(directory)):
+    for path in reversed(list_checkpoints(directory)):
         try:
             return path, load_checkpoint(path)
         except CheckpointError:

@@ -76,14 +76,14 @@ def test_crash_during_write_leaves_no_checkpoint(tmp_path: Path, monkeypatch: py
     monkeypatch.setattr(ck.torch, "save", boom)
     with pytest.raises(OSError, match="disk full"):
         ck.save_checkpoint(tmp_path, 2, _payload(), keep_last=5)
-    assert [p.name for _, p in ck.list_checkpoints(tmp_path)] == ["ckpt_000001.pt"]
+    assert [p.name for p in ck.list_checkpoints(tmp_path)] == ["ckpt_000001.pt"]
     assert not list(tmp_path.glob(".ckpt_*"))
 
 
 def test_keep_last_n(tmp_path: Path) -> None:
     for it in (10, 20, 30, 40, 50):
         ck.save_checkpoint(tmp_path, it, _payload(), keep_last=2)
-    assert [i for i, _ in ck.list_checkpoints(tmp_path)] == [40, 50]
+    assert [ck.checkpoint_iteration(p) for p in ck.list_checkpoints(tmp_path)] == [40, 50]
 
 
 def test_non_finite_is_never_checkpointed(tmp_path: Path) -> None:
