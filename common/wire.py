@@ -262,6 +262,8 @@ class _Checker:
         elif t == "int":
             if isinstance(v, bool) or not isinstance(v, int):
                 raise WireError(f"expected int, got {type(v).__name__}", where)
+            if not -(2**63) <= v < 2**64:  # msgpack's integer range
+                raise WireError(f"integer {v} is outside the 64-bit range", where)
         elif t == "float":
             if isinstance(v, bool) or not isinstance(v, int | float):
                 raise WireError(f"expected float, got {type(v).__name__}", where)

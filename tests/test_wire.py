@@ -1,0 +1,316 @@
+"""Wire format: every registered message type round-trips; bad bytes raise only WireError naming the field."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from common import wire
+from common.config import TransportConfig
+from common.messages import ALL_KINDS
+from common.wire import Field, Schema, WireError, WireLimits, decode, encode
+
+FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+KEYS = st.text(alphabet="abcdefghij_.", min_size=1, max_size=8)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Strategies driven by the schema specs, so a schema added later is covered without touching this file
+
+
+def _elements(dtype: str) -> st.SearchStrategy[Any]:
+    if dtype.startswith("float"):
+        return st.floats(-1e6, 1e6, allow_nan=False, width=32 if dtype == "float32" else 64)
+    if dtype == "bool":
+        return st.booleans()
+    info = np.iinfo(dtype)
+    return st.integers(int(info.min), int(info.max))
+
+
+def _array(draw: st.DrawFn, f: Field, dims: dict[str, int]) -> np.ndarray:
+    dtype = draw(st.sampled_from(f.dtypes))
+    if f.shape is None:
+        shape = tuple(draw(st.lists(st.integers(0, 3), max_size=3)))
+    else:
+        shape = tuple(d if isinstance(d, int) else dims.setdefault(d, draw(st.integers(0, 3))) if isinstance(d, str)
+                      else draw(st.integers(0, 3)) for d in f.shape)  # fmt: skip
+    return draw(hnp.arrays(np.dtype(dtype), shape, elements=_elements(dtype)))
+
+
+_TREE = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats(allow_nan=False) | st.text(max_size=8)
+    | st.binary(max_size=8) | hnp.arrays(np.float32, (2,), elements=_elements("float32")),
+    lambda kids: st.lists(kids, max_size=3) | st.dictionaries(KEYS, kids, max_size=3),
+    max_leaves=6,
+)  # fmt: skip
+
+
+def _value(draw: st.DrawFn, f: Field, dims: dict[str, int]) -> Any:
+    t = f.type
+    if t == "array":
+        return _array(draw, f, dims)
+    if t == "array_map":
+        return {k: _array(draw, f, dims) for k in draw(st.lists(KEYS, max_size=3, unique=True))}
+    if t == "int":
+        return draw(st.integers(-(2**63), 2**63 - 1))
+    if t == "float":
+        return draw(st.floats(allow_nan=False, allow_infinity=False))
+    if t == "bool":
+        return draw(st.booleans())
+    if t == "str":
+        return draw(st.sampled_from(f.choices)) if f.choices else draw(st.text(max_size=16))
+    if t == "bytes":
+        return draw(st.binary(max_size=32))
+    if t == "float_map":
+        return draw(st.dictionaries(KEYS, st.floats(allow_nan=False, allow_infinity=False), max_size=4))
+    if t == "tree":
+        return draw(st.dictionaries(KEYS, _TREE, max_size=3))
+    assert t == "struct" and f.fields is not None
+    return _body(draw, f.fields, dims)
+
+
+def _body(draw: st.DrawFn, spec: Mapping[str, Field], dims: dict[str, int]) -> dict[str, Any]:
+    return {n: _value(draw, f, dims) for n, f in spec.items() if f.required or draw(st.booleans())}
+
+
+@st.composite
+def messages(draw: st.DrawFn, kind: str | None = None) -> tuple[str, dict[str, Any]]:
+    k = kind or draw(st.sampled_from(ALL_KINDS))
+    return k, _body(draw, wire.schema(k).fields, {})
+
+
+def assert_same(a: Any, b: Any, where: str = "body") -> None:
+    if isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, where
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    elif isinstance(a, Mapping):
+        assert isinstance(b, Mapping) and set(a) == set(b), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list | tuple):
+        assert isinstance(b, list) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b and type(a) is type(b) or isinstance(b, float) and a == b, where
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Round trips
+
+
+def test_every_kind_is_registered_and_documented() -> None:
+    assert set(wire.schemas()) == set(ALL_KINDS)
+    assert all(s.version >= 1 and s.doc for s in wire.schemas().values())
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_every_message_type_round_trips(kind: str, data: st.DataObject) -> None:
+    _, body = data.draw(messages(kind))
+    out = decode(encode(kind, body), expect=kind)
+    assert out.kind == kind and out.version == wire.schema(kind).version
+    assert_same(body, out.body)
+    for a in _arrays(out.body):
+        assert a.flags.writeable and a.dtype.isnative  # ready for torch.from_numpy
+
+
+def _arrays(x: Any) -> list[np.ndarray]:
+    if isinstance(x, np.ndarray):
+        return [x]
+    if isinstance(x, Mapping):
+        return [a for v in x.values() for a in _arrays(v)]
+    if isinstance(x, list):
+        return [a for v in x for a in _arrays(v)]
+    return []
+
+
+def test_array_layout_on_the_wire() -> None:
+    a = np.arange(6, dtype=">f4").reshape(2, 3)  # big-endian input: the wire is little-endian
+    ext = wire._pack_array(a, "x")
+    assert ext.code == wire.ARRAY_EXT and len(ext.data) == 2 + 2 * 8 + 6 * 4  # code+ndim, 2 u64 dims, 24 bytes
+    assert ext.data[:2] == bytes([0, 2]) and np.frombuffer(ext.data[18:], "<f4").tolist() == [0, 1, 2, 3, 4, 5]
+    out = wire._unpack_array(ext.code, ext.data)
+    assert out.dtype == np.float32 and out.shape == (2, 3) and np.array_equal(out, a)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Hostile input
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=512))
+def test_arbitrary_bytes_raise_only_wire_error(data: bytes) -> None:
+    try:
+        decode(data)
+    except WireError:
+        pass
+
+
+@FAST
+@given(messages(), st.data())
+def test_corrupted_messages_raise_only_wire_error(msg: tuple[str, dict[str, Any]], data: st.DataObject) -> None:
+    raw = bytearray(encode(*msg))
+    for _ in range(data.draw(st.integers(1, 4))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.integers(0, len(raw)))
+    for candidate in (bytes(raw), bytes(raw[:cut])):
+        try:
+            decode(candidate)
+        except WireError:
+            pass
+
+
+@FAST
+@given(_TREE)
+def test_arbitrary_msgpack_objects_raise_only_wire_error(obj: Any) -> None:
+    for envelope in (obj, {"kind": "status", "v": 1, "body": obj}, {"kind": "admin", "v": 1, "body": {"args": obj}}):
+        try:
+            raw = msgpack.packb(envelope, default=wire._default)
+        except (TypeError, ValueError, OverflowError):
+            continue
+        try:
+            decode(raw)
+        except WireError:
+            pass
+
+
+def _chunk(T: int = 2, E: int = 3) -> dict[str, Any]:
+    f = np.float32
+    return {"actor_id": "a0", "seq": 0, "policy_version": 1, "obs": np.zeros((T, E, 4), f),
+            "critic_obs": np.zeros((T, E, 6), f), "actions": np.zeros((T, E, 2), f), "log_probs": np.zeros((T, E), f),
+            "reward_terms": {"upright": np.ones((T, E), f)}, "dones": np.zeros((T, E), bool),
+            "timeouts": np.zeros((T, E), bool), "windows": np.zeros((T, E, 5), f),
+            "last_critic_obs": np.zeros((E, 6), f)}  # fmt: skip
+
+
+def _rejected(body: dict[str, Any], kind: str = "rollout_chunk") -> WireError:
+    """Both ends reject it with the same field: the sender's encode and the receiver's decode of a forgery."""
+    with pytest.raises(WireError) as at_send:
+        encode(kind, body)
+    with pytest.raises(WireError) as at_recv:
+        decode(encode(kind, body, validate_body=False))
+    assert at_send.value.field == at_recv.value.field
+    return at_recv.value
+
+
+@pytest.mark.parametrize("name", ["obs", "critic_obs", "actions", "log_probs", "windows", "last_critic_obs"])
+def test_nan_is_rejected_naming_the_field(name: str) -> None:
+    body = _chunk()
+    body[name] = body[name].copy()
+    body[name].flat[-1] = np.nan
+    e = _rejected(body)
+    assert e.field == name and "non-finite" in str(e)
+
+
+def test_nested_nan_and_inf_name_the_nested_field() -> None:
+    body = _chunk()
+    body["reward_terms"] = {"upright": np.full((2, 3), np.inf, np.float32)}
+    assert _rejected(body).field == "reward_terms.upright"
+    pw = {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float32)},
+          "obs_norm": {"mean": np.zeros(4), "var": np.array([1.0, np.nan, 1.0, 1.0]), "count": 5.0}}  # fmt: skip
+    assert _rejected(pw, "policy_weights").field == "obs_norm.var"
+
+
+def test_wrong_shape_and_dtype_are_rejected_naming_the_field() -> None:
+    body = _chunk()
+    body["actions"] = np.zeros((3, 3, 2), np.float32)  # T = 3 here, but obs fixed T = 2
+    e = _rejected(body)
+    assert e.field == "actions" and "'T' = 2 from 'obs'" in str(e)
+    body = _chunk()
+    body["obs"] = body["obs"].astype(np.float64)
+    assert _rejected(body).field == "obs"
+    body = _chunk()
+    body["dones"] = np.zeros((2, 3), np.uint8)
+    assert _rejected(body).field == "dones"
+    body = _chunk()
+    body["last_critic_obs"] = np.zeros((3, 7), np.float32)  # Dc = 6 from critic_obs
+    assert _rejected(body).field == "last_critic_obs"
+    assert _rejected({"what": "stats", "command_range": np.zeros((3, 3))}, "dataset_query").field == "command_range"
+
+
+def test_structure_errors_name_the_field() -> None:
+    body = _chunk()
+    del body["windows"]
+    assert _rejected(body).field == "windows"
+    assert _rejected({**_chunk(), "extra": 1}).field == "extra"
+    assert _rejected({**_chunk(), "seq": True}).field == "seq"  # a bool is not an int
+    with pytest.raises(WireError) as ei:  # beyond msgpack's 64-bit integers (cannot even be forged)
+        encode("rollout_chunk", {**_chunk(), "seq": 2**70})
+    assert ei.value.field == "seq"
+    assert _rejected({"what": "everything"}, "dataset_query").field == "what"
+    with pytest.raises(WireError, match="float16") as ei:
+        encode("policy_weights", {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float16)},
+                                  "obs_norm": {"mean": np.zeros(1), "var": np.ones(1), "count": 1.0}})  # fmt: skip
+    assert ei.value.field == "params.w"
+    for bad in (np.array(["a"], object), np.ones(2, np.complex64)):
+        with pytest.raises(WireError):
+            encode("admin", {"command": "pause", "args": {"x": bad}})
+
+
+def test_envelope_errors() -> None:
+    raw = encode("status", {"role": "r", "id": "i", "version": 0, "metrics": {}})
+    with pytest.raises(WireError, match="expected 'reward_reply'") as ei:
+        decode(raw, expect=("reward_reply", "error"))
+    assert ei.value.field == "kind"
+    v2 = msgpack.unpackb(raw) | {"v": 2}
+    with pytest.raises(WireError, match="version 2") as ei:
+        decode(msgpack.packb(v2))
+    assert ei.value.field == "v"
+    with pytest.raises(WireError, match="unknown message kind") as ei:
+        decode(msgpack.packb({"kind": "nope", "v": 1, "body": {}}))
+    assert ei.value.field == "kind"
+    forged: dict[str, Any] = {"kind": "feature_windows", "v": 1, "body": {"actor_id": "a", "seq": 0,
+              "windows": msgpack.ExtType(1, bytes([9, 2]) + bytes(16))}}  # bool (code 9), 0x0 dims
+    with pytest.raises(WireError, match="dtype bool, expected float32") as ei:
+        decode(msgpack.packb(forged))
+    assert ei.value.field == "windows"
+    forged["body"]["windows"] = msgpack.ExtType(1, bytes([0, 1]) + (10**6).to_bytes(8, "little") + bytes(8))
+    with pytest.raises(WireError, match="needs 4000000 bytes"):  # a forged shape does not allocate
+        decode(msgpack.packb(forged))
+    forged["body"] = {"command": "pause", "args": {"b": msgpack.ExtType(1, bytes([9, 1]) + (2).to_bytes(8, "little")
+                                                                        + bytes([1, 7]))}}  # fmt: skip
+    forged["kind"] = "admin"
+    with pytest.raises(WireError, match="0/1"):
+        decode(msgpack.packb(forged))
+
+
+def test_limits_reject_oversized_messages() -> None:
+    lim = WireLimits.from_config(TransportConfig(max_message_bytes=1000, max_str_len=10, max_map_len=4))
+    assert lim.max_message_bytes == 1000 and lim.max_str_len == 10
+    big = {"actor_id": "a", "seq": 0, "windows": np.zeros((100, 10), np.float32)}  # 4000 bytes of floats
+    with pytest.raises(WireError, match="exceeds max_message_bytes=1000"):
+        encode("feature_windows", big, limits=lim)
+    with pytest.raises(WireError, match="exceeds max_message_bytes=1000"):
+        decode(encode("feature_windows", big), limits=lim)
+    with pytest.raises(WireError, match="malformed"):  # an 11-byte string against max_str_len = 10
+        decode(encode("status", {"role": "x" * 11, "id": "i", "version": 0, "metrics": {}}), limits=lim)
+    metrics = {f"m{i}": 1.0 for i in range(5)}  # a map of 5 entries against max_map_len = 4
+    with pytest.raises(WireError, match="malformed"):
+        decode(encode("status", {"role": "r", "id": "i", "version": 0, "metrics": metrics}), limits=lim)
+    deep: Any = 1
+    for _ in range(wire.MAX_TREE_DEPTH + 2):
+        deep = {"d": deep}
+    with pytest.raises(WireError, match="nesting") as ei:
+        encode("admin", {"command": "stop", "args": deep})
+    assert ei.value.field.startswith("args.d.d")
+
+
+def test_schemas_can_be_registered_and_amended() -> None:
+    s = wire.register(Schema("test_probe", 1, {"x": wire.array("int32", ("N",))}, "probe"))
+    try:
+        assert decode(encode("test_probe", {"x": np.arange(3, dtype=np.int32)})).body["x"].tolist() == [0, 1, 2]
+        wire.register(Schema("test_probe", 2, {**s.fields, "y": wire.integer(optional=True)}, "probe v2"))
+        assert decode(encode("test_probe", {"x": np.zeros(0, np.int32), "y": 4})).version == 2
+        with pytest.raises(ValueError, match="whitelist"):
+            wire.register(Schema("test_bad", 1, {"x": wire.array("float16", None)}))
+    finally:
+        wire._REGISTRY.pop("test_probe", None)
