@@ -1,0 +1,98 @@
+"""Dataset service over a real embedded zenoh router: windows, stats, manifest, and error replies that name the
+problem while the service keeps serving."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import Config, load_config
+from common.dataset import ReferenceDataset
+from common.transport import (
+    DATASET_QUERY,
+    EmbeddedRouter,
+    RemoteError,
+    list_alive,
+    loopback_endpoint,
+    open_session,
+    query_msg,
+    wait_for_queryable,
+    wait_until,
+)
+from common.wire import WireError, decode, encode
+from services.dataset import service
+from services.dataset.core import DatasetServiceCore
+from services.runtime import ServiceRuntime
+
+
+@pytest.fixture()
+def router_cfg() -> Iterator[Config]:
+    ep = loopback_endpoint()
+    with EmbeddedRouter(ep):
+        yield load_config(None, [f'transport.connect=["{ep}"]', "dataset.max_batch=1000"])
+
+
+def test_core_rejects_bad_requests_naming_the_field(quick_dataset: Path) -> None:
+    core = DatasetServiceCore(ReferenceDataset(quick_dataset), max_batch=100)
+    with pytest.raises(WireError, match="n: 101 is outside"):
+        core.handle({"what": "windows", "n": 101})
+    with pytest.raises(WireError, match="n: required"):
+        core.handle({"what": "windows"})
+    with pytest.raises(WireError, match="command_range: lo > hi"):
+        core.handle({"what": "windows", "n": 3, "command_range": np.array([[1, 0], [0, 0], [0, 0]], float)})
+    kind, body = core.handle({"what": "windows", "n": 5, "seed": 1})
+    assert kind == "dataset_reply" and body["windows"].shape == (5, 176) and body["windows"].dtype == np.float32
+    encode(kind, body)  # the reply is a valid dataset_reply
+
+
+def test_service_round_trip_and_error_replies(router_cfg: Config, quick_dataset: Path) -> None:
+    ds = ReferenceDataset(quick_dataset)
+    rt = ServiceRuntime(router_cfg, role="dataset", instance_id="dataset-t")
+    th = threading.Thread(target=service.run, args=(router_cfg, rt), kwargs={"dataset": ds}, daemon=True)
+    th.start()
+    client = open_session(router_cfg.transport)
+    try:
+        assert wait_until(lambda: ("dataset", "dataset-t") in list_alive(client, timeout=1.0), 20.0)
+        assert wait_for_queryable(client, DATASET_QUERY, 20.0)
+
+        def ask(body: dict) -> dict:
+            msg = query_msg(client, DATASET_QUERY, "dataset_query", body, timeout=20.0, expect="dataset_reply")
+            return dict(msg.body)
+
+        man = ask({"what": "manifest"})
+        assert man["dataset_id"] == ds.id and man["manifest"]["id"] == ds.id and man["manifest"]["K"] == 8
+        assert man["manifest"]["layout"]["e"] == [19, 22]
+        st = ask({"what": "stats"})
+        np.testing.assert_array_equal(st["stats"]["std"], ds.stats.std)
+        rep = ask({"what": "windows", "n": 64, "seed": 3})
+        assert rep["windows"].shape == (64, 176) and rep["commands"].shape == (64, 3)
+        # every served window is a row of the stored reference set
+        stored = {w.tobytes() for w in ds.windows}
+        assert all(w.tobytes() in stored for w in rep["windows"])
+        # command range: only the running trajectory has v_x in [1, 3]
+        rng = np.array([[1.0, 3.0], [-1.0, 1.0], [-1.0, 1.0]])
+        rep = ask({"what": "windows", "n": 32, "command_range": rng})
+        assert (rep["commands"][:, 0] >= 1.0).all()
+        # errors: over the limit, empty range, unknown field -> bad_request naming it; service keeps serving
+        with pytest.raises(RemoteError) as e:
+            ask({"what": "windows", "n": 1001})
+        assert "n" in str(e.value) and "1000" in str(e.value)
+        with pytest.raises(RemoteError, match="holds no reference windows"):
+            ask({"what": "windows", "n": 4, "command_range": np.array([[5.0, 6.0], [0, 0], [0, 0]])})
+        # an unknown field, forged past the client's own validation: the server's error reply names it
+        forged = encode("dataset_query", {"what": "windows", "n": 4, "nonsense": 1}, validate_body=False)
+        replies = list(client.get(DATASET_QUERY, payload=forged, timeout=20.0))
+        assert replies and replies[0].ok is not None
+        err = decode(replies[0].ok.payload.to_bytes(), expect="error")
+        assert err.body["error"] == "bad_request" and err.body["field"] == "nonsense"
+        assert ask({"what": "windows", "n": 2})["windows"].shape == (2, 176)
+        assert rt.metrics()["queries_bad_requests_total"] >= 2
+    finally:
+        rt.stop.set()
+        th.join(timeout=10)
+        client.close()
+        rt.close()
