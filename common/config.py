@@ -218,6 +218,7 @@ class PPOConfig:
     num_threads: int = doc("torch.set_num_threads for the learner (0: leave torch's default)", 2)
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
+    republish_s: float = doc("re-publish the current policy weights this often while idle (joining actors)", 2.0)
 
 
 @dataclass(frozen=True)
