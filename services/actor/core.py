@@ -1,0 +1,188 @@
+"""The actor's rollout worker, in-process (no network): policy weights in, rollout chunk dicts out.
+
+``ActorCore`` owns one batched ``G1Env``; ``load_weights`` takes a ``policy_weights`` body (params + obs
+normaliser + version) from the learner; ``rollout(T)`` runs T control steps on all envs and returns a
+``rollout_chunk`` body (common/messages.py). The prior reward r^D of the windows is asked for *here*, before the
+chunk is published, through an injected ``reward_fn`` (the service passes ``RewardClient.rewards``): see
+docs/actor.md for why the actor and not the learner asks.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+from common import features
+from common import messages as msgs
+from common.config import Config
+from common.env.env import G1Env
+from common.networks import ActorPolicy, GaussianActor, RunningMeanStd
+
+# r^D for raw windows [N, W] -> (rewards [N], D outputs [N], discriminator version)
+RewardFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]
+
+KIN_WINDOW = 2  # AMP scores transitions (s_t, s_{t+1}) of kinematic features
+
+
+class ActorCore:
+    """E envs + the current policy; ``rollout(T)`` -> chunk body. Metrics via ``metrics()``."""
+
+    def __init__(self, cfg: Config, actor_id: str, *, num_envs: int | None = None, seed: int | None = None,
+                 reward_fn: RewardFn | None = None) -> None:
+        self.cfg, self.actor_id = cfg, actor_id
+        self.method = cfg.ppo.method
+        self.kinematic = self.method == "amp" or cfg.discriminator.input == "kinematic"
+        base_seed = cfg.env.seed if seed is None else seed
+        self.env = G1Env(cfg, num_envs=num_envs, seed=base_seed, kinematic=self.kinematic)
+        self.E, self.A = self.env.E, self.env.A
+        self.reward_fn = reward_fn
+        self.policy: ActorPolicy | None = None
+        self.generator = torch.Generator().manual_seed(base_seed + 1)
+        self.kin_windows = features.WindowBuffer(self.E, KIN_WINDOW, features.KIN_DIM) if self.kinematic else None
+        self.obs, self.critic_obs = self.env.reset()
+        self.seq = 0
+        self.ep_return = np.zeros(self.E)
+        self.ep_length = np.zeros(self.E, dtype=np.int64)
+        self.counters: dict[str, float] = {"chunks_total": 0.0, "env_steps_total": 0.0, "episodes_total": 0.0,
+                                           "falls_total": 0.0, "timeouts_total": 0.0, "weights_loaded_total": 0.0,
+                                           "weights_rejected_total": 0.0, "reward_failures_total": 0.0}
+        self.last: dict[str, float] = {}
+
+    # -----------------------------------------------------------------------------------------------------------
+    # Policy
+
+    def load_weights(self, body: Mapping[str, Any]) -> int:
+        """Install a ``policy_weights`` body; returns its version. Bad weights raise ValueError naming the field
+        and leave the previous policy in place."""
+        try:
+            policy = ActorPolicy.from_weights(body, hidden=self.cfg.ppo.actor_hidden,
+                                              activation=self.cfg.ppo.activation, obs_clip=self.cfg.ppo.obs_clip)
+        except (KeyError, ValueError, RuntimeError) as e:
+            self.counters["weights_rejected_total"] += 1
+            raise ValueError(f"policy_weights: {e}") from e
+        if policy.actor.obs_dim != self.env.obs_dim or policy.actor.action_dim != self.A:
+            self.counters["weights_rejected_total"] += 1
+            raise ValueError(f"policy_weights.params: actor is {policy.actor.obs_dim} -> {policy.actor.action_dim},"
+                             f" this env needs {self.env.obs_dim} -> {self.A}")
+        self.policy = policy
+        self.counters["weights_loaded_total"] += 1
+        return policy.version
+
+    def init_policy(self, seed: int = 0) -> None:
+        """A fresh version-0 policy (tests, benchmarks; a service waits for the learner's weights instead)."""
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            actor = GaussianActor(self.env.obs_dim, self.A, self.cfg.ppo.actor_hidden, self.cfg.ppo.activation,
+                                  self.cfg.ppo.init_log_std)
+        self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
+
+    @property
+    def version(self) -> int:
+        return -1 if self.policy is None else int(self.policy.version)
+
+    # -----------------------------------------------------------------------------------------------------------
+    # Rollout
+
+    def rollout(self, T: int) -> dict[str, Any]:
+        """T control steps of all envs under the current policy -> a ``rollout_chunk`` body (float32 arrays)."""
+        if self.policy is None:
+            raise RuntimeError("no policy loaded: call load_weights (or init_policy) first")
+        t0 = time.perf_counter()
+        E, env = self.E, self.env
+        Do, Dc, W = env.obs_dim, env.critic_obs_dim, env.K * features.XI_DIM
+        obs = np.empty((T, E, Do), np.float32)
+        cobs = np.empty((T, E, Dc), np.float32)
+        acts = np.empty((T, E, self.A), np.float32)
+        logp = np.empty((T, E), np.float32)
+        dones = np.empty((T, E), bool)
+        timeouts = np.empty((T, E), bool)
+        windows = np.empty((T, E, W), np.float32)
+        valid = np.empty((T, E), bool)
+        timeout_cobs = np.zeros((T, E, Dc), np.float32)
+        kin = np.empty((T, E, KIN_WINDOW * features.KIN_DIM), np.float32) if self.kin_windows is not None else None
+        terms: dict[str, np.ndarray] = {}
+        finished_ret: list[float] = []
+        finished_len: list[int] = []
+        falls = 0
+        for t in range(T):
+            obs[t], cobs[t] = self.obs, self.critic_obs
+            a, lp = self.policy.act(self.obs, self.generator)
+            acts[t], logp[t] = a, lp
+            valid[t] = env.episode_step >= env.K - 1  # the window after this step holds K real frames
+            r = env.step(a)
+            windows[t] = r.window
+            dones[t], timeouts[t] = r.done, r.timeout
+            timeout_cobs[t][r.timeout] = r.terminal_critic_obs[r.timeout]
+            for name, v in r.reward_terms.items():
+                terms.setdefault(name, np.zeros((T, E), np.float32))[t] = v
+            if kin is not None and self.kin_windows is not None and r.kin is not None:
+                kin[t] = self.kin_windows.push(r.kin)
+                if r.done.any():
+                    self.kin_windows.reset(np.flatnonzero(r.done), None)
+            self.ep_return += sum(r.reward_terms.values())
+            self.ep_length += 1
+            if r.done.any():
+                ids = np.flatnonzero(r.done)
+                finished_ret += self.ep_return[ids].tolist()
+                finished_len += self.ep_length[ids].tolist()
+                falls += int(r.fell.sum())
+                self.ep_return[ids] = 0.0
+                self.ep_length[ids] = 0
+            self.obs, self.critic_obs = r.obs, r.critic_obs
+        body: dict[str, Any] = {
+            "actor_id": self.actor_id, "seq": self.seq, "policy_version": self.version, "obs": obs,
+            "critic_obs": cobs, "actions": acts, "log_probs": logp, "reward_terms": terms, "dones": dones,
+            "timeouts": timeouts, "windows": windows, "window_valid": valid, "last_obs": self.obs.copy(),
+            "last_critic_obs": self.critic_obs.copy(),
+        }  # fmt: skip
+        if "timeout_critic_obs" in msgs.ROLLOUT_CHUNK.fields:  # exact time-out bootstrap once the schema has it
+            body["timeout_critic_obs"] = timeout_cobs
+        if kin is not None:
+            body["kin_windows"] = kin
+        self._prior_reward(body)
+        stats = {"fall_rate": falls / max(1, len(finished_len))} if finished_len else {}
+        if finished_len:
+            stats |= {"return": float(np.mean(finished_ret)), "length": float(np.mean(finished_len))}
+            body["episode_stats"] = stats
+        self.seq += 1
+        dt = time.perf_counter() - t0
+        self.counters["chunks_total"] += 1
+        self.counters["env_steps_total"] += T * E
+        self.counters["episodes_total"] += len(finished_len)
+        self.counters["falls_total"] += falls
+        self.counters["timeouts_total"] += float(timeouts.sum())
+        self.last = {"rollout_seconds": dt, "env_steps_per_second": T * E / dt, "policy_version": self.version,
+                     **{f"reward/{k}": float(v.mean()) for k, v in terms.items()},
+                     **{f"episode/{k}": v for k, v in stats.items()}}
+        return body
+
+    def _prior_reward(self, body: dict[str, Any]) -> None:
+        """r^D of every window through ``reward_fn`` (ADP: chunk's adp_reward + d_version; AMP: 'prior/amp')."""
+        if self.method not in ("adp", "amp") or self.reward_fn is None:
+            return
+        src = body["kin_windows"] if self.kinematic else body["windows"]
+        T, E = src.shape[:2]
+        r, _d, version = self.reward_fn(src.reshape(T * E, -1))
+        r = np.asarray(r, np.float32).reshape(T, E)
+        if self.method == "adp":
+            body["adp_reward"], body["d_version"] = r, int(version)
+        else:
+            body["reward_terms"]["prior/amp"] = r
+        body["d_version"] = int(version)
+
+    def windows_message(self, body: Mapping[str, Any]) -> dict[str, Any]:
+        """A ``feature_windows`` body for the discriminator trainer: the chunk's full (unpadded) windows."""
+        src = body["kin_windows"] if self.kinematic else body["windows"]
+        valid = np.asarray(body["window_valid"])
+        return {"actor_id": self.actor_id, "seq": int(body["seq"]), "policy_version": int(body["policy_version"]),
+                "windows": np.ascontiguousarray(src[valid], dtype=np.float32)}
+
+    def metrics(self) -> dict[str, float]:
+        return {**{f"actor/{k}": v for k, v in self.counters.items()}, **{f"actor/{k}": v for k, v in self.last.items()}}
+
+    def close(self) -> None:
+        self.env.close()

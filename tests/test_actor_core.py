@@ -1,0 +1,98 @@
+"""The actor's rollout worker in-process: chunk shapes and wire schema, learner weights in, learner accepts the
+chunk, behaviour log-probs, the ADP reward from a real discriminator, bad weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from common import features, messages, wire
+from common.config import Config, load_config
+from common.discriminator import Discriminator
+from common.networks import ActorPolicy
+from services.actor.core import ActorCore
+from services.learner.core import LearnerCore
+
+T, E = 6, 3
+
+
+def _cfg(method: str = "vanilla") -> Config:
+    return load_config(overrides=[f"ppo.method={method}", "ppo.actor_hidden=[64, 32]", "ppo.critic_hidden=[64, 32]",
+                                  "env.push_interval_s=[0.04, 0.06]"])
+
+
+def _learner(cfg: Config, core: ActorCore) -> LearnerCore:
+    return LearnerCore(cfg.ppo, cfg.reward, obs_dim=core.env.obs_dim, critic_obs_dim=core.env.critic_obs_dim,
+                       action_dim=core.A, seed=0)
+
+
+def test_chunk_from_learner_weights_passes_the_wire_and_the_learner() -> None:
+    cfg = _cfg()
+    core = ActorCore(cfg, "a0", num_envs=E, seed=1)
+    learner = _learner(cfg, core)
+    weights = learner.export_weights()
+    assert core.load_weights(wire.decode(wire.encode("policy_weights", weights)).body) == weights["version"]
+    body = core.rollout(T)
+    W = core.env.K * features.XI_DIM
+    assert body["obs"].shape == (T, E, core.env.obs_dim) and body["critic_obs"].shape == (T, E, core.env.critic_obs_dim)
+    assert body["actions"].shape == (T, E, core.A) and body["log_probs"].shape == (T, E)
+    assert body["windows"].shape == (T, E, W) and body["policy_version"] == weights["version"]
+    assert all(k.startswith(("task/", "reg/")) for k in body["reward_terms"])
+    assert body["seq"] == 0 and core.rollout(2)["seq"] == 1
+    # the first K-1 windows of an episode are padded with its first frame and marked invalid
+    assert not body["window_valid"][: core.env.K - 1].any()
+    back = wire.decode(wire.encode("rollout_chunk", body), expect="rollout_chunk").body
+    assert learner.submit(back)
+    # behaviour log-probs equal log pi(a|o) of the same version recomputed independently of the sampling path
+    pol = ActorPolicy.from_weights(weights, hidden=cfg.ppo.actor_hidden, activation=cfg.ppo.activation,
+                                   obs_clip=cfg.ppo.obs_clip)
+    with torch.no_grad():
+        o = pol.obs_norm.normalize_torch(torch.from_numpy(body["obs"].reshape(T * E, -1)))
+        lp = pol.actor.distribution(o).log_prob(torch.from_numpy(body["actions"].reshape(T * E, -1))).sum(-1)
+    np.testing.assert_allclose(lp.numpy().reshape(T, E), body["log_probs"], atol=1e-4)
+    wm = core.windows_message(body)
+    assert wm["windows"].shape == (int(body["window_valid"].sum()), W)
+    wire.encode("feature_windows", wm)
+    core.close()
+
+
+def test_adp_reward_from_a_discriminator_before_publishing() -> None:
+    cfg = _cfg("adp")
+    W = 8 * features.XI_DIM
+    torch.manual_seed(0)
+    disc = Discriminator(np.zeros(W), np.ones(W), hidden=(32,))
+
+    def reward_fn(windows: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        return disc.reward(windows, 1.0), disc.score(windows), 7
+
+    core = ActorCore(cfg, "a1", num_envs=E, seed=2, reward_fn=reward_fn)
+    core.init_policy(seed=0)
+    body = core.rollout(T)
+    assert body["d_version"] == 7 and body["adp_reward"].shape == (T, E)
+    # eq. (10): r^D = c_D max(0, 1 - (D - 1)^2 / 4), recomputed from D of the same windows
+    d = disc.score(body["windows"].reshape(T * E, -1)).reshape(T, E)
+    np.testing.assert_allclose(body["adp_reward"], np.maximum(0.0, 1 - (d - 1) ** 2 / 4), atol=1e-5)
+    wire.encode("rollout_chunk", body)
+    learner = _learner(cfg, core)
+    assert learner.submit(body)  # the learner takes r^D from the chunk, it never queries D itself
+    core.close()
+
+
+def test_bad_weights_are_rejected_naming_the_field_and_the_old_policy_stays() -> None:
+    cfg = _cfg()
+    core = ActorCore(cfg, "a2", num_envs=2, seed=3)
+    with pytest.raises(RuntimeError, match="no policy"):
+        core.rollout(1)
+    core.init_policy()
+    good = core.policy
+    learner = _learner(cfg, core)
+    w = learner.export_weights()
+    bad = dict(w, params={k: v for k, v in w["params"].items() if k != "log_std"})
+    with pytest.raises(ValueError, match="log_std"):
+        core.load_weights(bad)
+    assert core.policy is good and core.counters["weights_rejected_total"] == 1
+    body = core.rollout(2)  # keeps serving with the old policy
+    assert np.isfinite(body["obs"]).all()
+    assert messages.ROLLOUT_CHUNK.name == "rollout_chunk"
+    core.close()
