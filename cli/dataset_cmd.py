@@ -60,7 +60,7 @@ def inspect(path: Path = typer.Argument(..., help="dataset directory")) -> None:
     table = Table(title=f"dataset {m['id']}  K={m['K']}  window dim={m['window_dim']}  windows={m['n_windows']}")
     for col in ("name", "mode", "command (vx, vy, wz)", "steps", "windows", "status", "iter", "solve s",
                 "mean v_h (x, y)"):
-        table.add_column(col)
+        table.add_column(col, no_wrap=True)
     for entry, tr in ds.iter_trajectories():
         vh = tr["xi"][:, 0:2].mean(0)
         table.add_row(entry["name"], entry["mode"], "({:+.2f}, {:+.2f}, {:+.2f})".format(*entry["command"]),
@@ -69,7 +69,7 @@ def inspect(path: Path = typer.Argument(..., help="dataset directory")) -> None:
     for f in m["failed"]:
         table.add_row(f["name"], f["mode"], "({:+.2f}, {:+.2f}, {:+.2f})".format(*f["command"]), "-", "-",
                       f"[red]{f['status']}[/red]", str(f.get("iterations", "-")), "-", "-")
-    console = Console()
+    console = Console(width=max(Console().width, 150))  # the table is wide; do not wrap it under pipes
     console.print(table)
     console.print(f"build time {m['build_time_s']:.1f} s on {m['workers']} workers; "
                   f"normaliser std range [{float(np.min(ds.stats.std)):.3g}, {float(np.max(ds.stats.std)):.3g}]")
