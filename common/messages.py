@@ -152,3 +152,8 @@ ALL_KINDS: tuple[str, ...] = (
     "reward_reply",
     "error", "dataset_query", "dataset_reply", "status", "admin", "ack",
 )  # fmt: skip
+
+if __name__ == "__main__":  # python -m common.messages > the schema section of docs/transport.md
+    from common.wire import schema_table
+
+    print(schema_table())

@@ -408,3 +408,25 @@ def decode(data: bytes | bytearray | memoryview, *, expect: str | tuple[str, ...
     except Exception as e:  # defensive: validation must never leak another exception type
         raise WireError(f"invalid body: {type(e).__name__}: {e}") from e
     return Message(kind, version, clean)
+
+
+def schema_table() -> str:
+    """The registered schemas as markdown tables (docs/transport.md is generated from this)."""
+
+    def fmt(f: Field) -> str:
+        if f.type in ("array", "array_map"):
+            shape = "any shape" if f.shape is None else _fmt(f.shape)
+            return ("map name → " if f.type == "array_map" else "") + f"{'/'.join(f.dtypes)} {shape}"
+        if f.type == "str" and f.choices:
+            return "str ∈ {" + ", ".join(f.choices) + "}"
+        if f.type == "struct" and f.fields is not None:
+            return "{" + ", ".join(f"{k}: {fmt(v)}" for k, v in f.fields.items()) + "}"
+        return {"float_map": "map str → float", "tree": "generic map"}.get(f.type, f.type)
+
+    out: list[str] = []
+    for name, s in schemas().items():
+        out += [f"### `{name}` v{s.version} — {s.doc}", "", "| field | type | required | meaning |", "|---|---|---|---|"]
+        for k, f in s.fields.items():
+            out.append(f"| `{k}` | {fmt(f)} | {'yes' if f.required else 'no'} | {f.doc.replace('|', '&#124;')} |")
+        out.append("")
+    return "\n".join(out)
