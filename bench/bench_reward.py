@@ -31,18 +31,21 @@ from services.discriminator.service import run
 from services.runtime import ServiceRuntime
 
 
-def measure(fn: Callable[[], object], seconds: float, min_iters: int = 5) -> tuple[float, float, float]:
-    """(p50, p99, mean) latency in seconds of ``fn`` over about ``seconds``."""
+def measure_pair(a: Callable[[], object], b: Callable[[], object], seconds: float,
+                 min_iters: int = 5) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Latencies (s) of ``a`` and ``b`` called alternately for about ``seconds``: interleaving makes both paths
+    see the same background load (the machine is shared), so their ratio is fair even when absolute figures drift."""
     for _ in range(3):  # warm-up: allocator, zenoh routes
-        fn()
-    lat: list[float] = []
+        a(), b()
+    la: list[float] = []
+    lb: list[float] = []
     end = time.perf_counter() + seconds
-    while time.perf_counter() < end or len(lat) < min_iters:
-        t0 = time.perf_counter()
-        fn()
-        lat.append(time.perf_counter() - t0)
-    a = np.asarray(lat)
-    return float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.mean())
+    while time.perf_counter() < end or len(la) < min_iters:
+        for fn, out in ((a, la), (b, lb)):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    return np.asarray(la), np.asarray(lb)
 
 
 def main() -> None:
@@ -84,9 +87,10 @@ def main() -> None:
         for B in args.batches:
             w = rng.normal(size=(B, W)).astype(np.float32)
             np.testing.assert_allclose(client.rewards(w)[0], local.rewards(w)[0], rtol=1e-5, atol=1e-6)
-            p50_l, p99_l, mean_l = measure(functools.partial(local.rewards, w), args.seconds)
-            p50_z, p99_z, mean_z = measure(functools.partial(client.rewards, w), args.seconds)
-            tl, tz = B / mean_l, B / mean_z  # windows/s over back-to-back calls
+            ll, lz = measure_pair(functools.partial(local.rewards, w), functools.partial(client.rewards, w),
+                                  2 * args.seconds)  # fmt: skip
+            (p50_l, p99_l), (p50_z, p99_z) = np.percentile(ll, [50, 99]), np.percentile(lz, [50, 99])
+            tl, tz = B / ll.mean(), B / lz.mean()  # windows/s over back-to-back calls
             table.add_row(str(B), f"{tl:,.0f}", f"{1e3 * p50_l:.3f}", f"{1e3 * p99_l:.3f}", f"{tz:,.0f}",
                           f"{1e3 * p50_z:.3f}", f"{1e3 * p99_z:.3f}", f"{tz / tl:.2f}")  # fmt: skip
             console.print(f"batch {B}: in-process {tl:,.0f} win/s, zenoh {tz:,.0f} win/s, ratio {tz / tl:.2f}")
