@@ -9,6 +9,7 @@ docs/actor.md for why the actor and not the learner asks.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -26,6 +27,33 @@ from common.networks import ActorPolicy, GaussianActor, RunningMeanStd
 RewardFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]
 
 KIN_WINDOW = 2  # AMP scores transitions (s_t, s_{t+1}) of kinematic features
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+class FastSampler:
+    """The hot path of ``ActorPolicy.act`` with the normaliser and sigma cached as tensors once per version.
+
+    Same maths as the learner's evaluation (``RunningMeanStd.normalize_torch``, then the diagonal Gaussian
+    log-density of torch's Normal): log pi(a|o) = sum_i -(a_i - mu_i)^2 / (2 sigma_i^2) - log sigma_i - log sqrt(2 pi).
+    It skips building a torch Distribution (with argument validation) every control step.
+    """
+
+    def __init__(self, policy: ActorPolicy) -> None:
+        norm = policy.obs_norm
+        self.net = policy.actor.mean_net
+        self.mean = torch.as_tensor(norm.mean, dtype=torch.float32)
+        self.std = torch.as_tensor(np.sqrt(norm.var + norm.eps), dtype=torch.float32)
+        self.clip = float(norm.clip)
+        log_std = policy.actor.log_std.detach().clone()
+        self.sigma, self.log_sigma = log_std.exp(), log_std
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+        o = ((torch.from_numpy(obs) - self.mean) / self.std).clamp(-self.clip, self.clip)  # [E, Do]
+        mu = self.net(o)  # [E, A]
+        a = mu + self.sigma * torch.randn(mu.shape, generator=generator)
+        lp = (-((a - mu) ** 2) / (2 * self.sigma**2) - self.log_sigma - _HALF_LOG_2PI).sum(-1)  # [E]
+        return a.numpy(), lp.numpy()
 
 
 class ActorCore:
@@ -41,6 +69,7 @@ class ActorCore:
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
         self.policy: ActorPolicy | None = None
+        self.sampler: FastSampler | None = None
         self.generator = torch.Generator().manual_seed(base_seed + 1)
         self.kin_windows = features.WindowBuffer(self.E, KIN_WINDOW, features.KIN_DIM) if self.kinematic else None
         self.obs, self.critic_obs = self.env.reset()
@@ -68,7 +97,7 @@ class ActorCore:
             self.counters["weights_rejected_total"] += 1
             raise ValueError(f"policy_weights.params: actor is {policy.actor.obs_dim} -> {policy.actor.action_dim},"
                              f" this env needs {self.env.obs_dim} -> {self.A}")
-        self.policy = policy
+        self.policy, self.sampler = policy, FastSampler(policy)
         self.counters["weights_loaded_total"] += 1
         return policy.version
 
@@ -79,6 +108,7 @@ class ActorCore:
             actor = GaussianActor(self.env.obs_dim, self.A, self.cfg.ppo.actor_hidden, self.cfg.ppo.activation,
                                   self.cfg.ppo.init_log_std)
         self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
+        self.sampler = FastSampler(self.policy)
 
     @property
     def version(self) -> int:
@@ -89,7 +119,7 @@ class ActorCore:
 
     def rollout(self, T: int) -> dict[str, Any]:
         """T control steps of all envs under the current policy -> a ``rollout_chunk`` body (float32 arrays)."""
-        if self.policy is None:
+        if self.policy is None or self.sampler is None:
             raise RuntimeError("no policy loaded: call load_weights (or init_policy) first")
         t0 = time.perf_counter()
         E, env = self.E, self.env
@@ -110,7 +140,7 @@ class ActorCore:
         falls = 0
         for t in range(T):
             obs[t], cobs[t] = self.obs, self.critic_obs
-            a, lp = self.policy.act(self.obs, self.generator)
+            a, lp = self.sampler.act(self.obs, self.generator)
             acts[t], logp[t] = a, lp
             valid[t] = env.episode_step >= env.K - 1  # the window after this step holds K real frames
             r = env.step(a)
