@@ -96,3 +96,11 @@ def test_service_round_trip_and_error_replies(router_cfg: Config, quick_dataset:
         th.join(timeout=10)
         client.close()
         rt.close()
+
+
+def test_load_or_build_uses_the_cached_dataset(quick_dataset: Path, tmp_path: Path) -> None:
+    (tmp_path / "quick").mkdir()
+    for f in ("trajectories.npz", "windows.npz", "manifest.json"):
+        (tmp_path / "quick" / f).write_bytes((quick_dataset / f).read_bytes())
+    ds = service.load_or_build(load_config(), tmp_path, quick=True)
+    assert ds.id == ReferenceDataset(quick_dataset).id
