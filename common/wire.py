@@ -179,7 +179,7 @@ def _pack_array(a: np.ndarray, where: str) -> msgpack.ExtType:
         raise WireError(f"{a.ndim} dims exceed the maximum of {MAX_NDIM}", where)
     le = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))  # the wire is little-endian
     header = struct.pack(f"<BB{a.ndim}Q", _CODE_OF[name], a.ndim, *a.shape)
-    return msgpack.ExtType(ARRAY_EXT, header + le.tobytes())
+    return msgpack.ExtType(ARRAY_EXT, b"".join([header, le.data]))  # one copy (header + tobytes() was two)
 
 
 def _unpack_array(code: int, data: bytes) -> np.ndarray:
