@@ -238,3 +238,31 @@ def test_domain_randomisation_zero_disables_and_applies() -> None:
     np.testing.assert_allclose(m1.geom_friction[:, 0], m0.geom_friction[:, 0] * env.dr.friction[1])
     np.testing.assert_allclose(m1.body_subtreemass[env.idx.pelvis], m1.body_mass[1:].sum())  # mj_setConst ran
     assert m0.body_mass[torso] == env.model0.body_mass[torso]  # the nominal model is untouched
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The shared feature interface: a standing robot against the dataset's standing mode
+
+
+def test_standing_robot_features_match_the_standing_reference(quick_dataset: object) -> None:
+    """Tolerances (units of the feature interface): velocities 0.01 m/s, angular momentum 0.01 kg m^2/s and its
+    rate 0.1 N m, normalised foot forces 0.01 (1 % of m g), contacts and command exact. (Measured: all within
+    1.1e-4 -- the feet carry 0.4999 / 0.5001 m g.)"""
+    from common.dataset import ReferenceDataset
+    from common.features import XI_LAYOUT
+
+    ds = ReferenceDataset(str(quick_dataset))
+    stand = [e["name"] for e, _ in ds.iter_trajectories() if not np.any(e["command"])]
+    assert stand, "the dataset has a standing mode"
+    ref = ds.trajectory(stand[0])["xi"]  # [T, 22]
+    env = G1Env(_cfg(*QUIET), num_envs=1, randomise=False)
+    env.reset_envs(np.array([0]), commands=np.zeros((1, 3)))
+    for _ in range(25):  # 0.5 s at the standing pose
+        r = env.step(np.zeros((1, env.A)))
+    xi = env.diagnostics()["xi"][0]
+    assert r.window.shape[1] == ds.K * xi.shape[0] == ds.windows.shape[1]  # same interface
+    tol = {"v_com_h": 0.01, "L_com_h": 0.01, "Ldot_xy_h": 0.1, "f_L_h": 0.01, "f_R_h": 0.01, "c_L": 0.0, "c_R": 0.0,
+           "v_cmd": 0.0, "e": 0.01}
+    ref_mean = ref.mean(axis=0)
+    for name, sl in XI_LAYOUT.items():
+        np.testing.assert_allclose(xi[sl], ref_mean[sl], atol=tol[name] + 1e-9, err_msg=name)
