@@ -34,7 +34,7 @@ from common.wire import Message
 log = logging.getLogger(__name__)
 
 AdminHandler = Callable[[Mapping[str, Any]], Mapping[str, Any]]
-_BAD = re.compile(r"[^a-zA-Z0-9_]")
+_BAD = re.compile(r"[^a-zA-Z0-9_]+")
 
 
 def metric_name(role: str, key: str) -> str:
@@ -42,7 +42,7 @@ def metric_name(role: str, key: str) -> str:
     ``<role>/`` of the key is not repeated)."""
     if key.startswith(f"{role}/"):
         key = key[len(role) + 1 :]
-    return _BAD.sub("_", f"adp_{role}_{key}").strip("_")
+    return re.sub(r"__+", "_", _BAD.sub("_", f"adp_{role}_{key}").strip("_").lower())
 
 
 class DictCollector(Collector):

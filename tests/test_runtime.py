@@ -38,6 +38,7 @@ def _scrape(port: int) -> dict[str, float]:
 def test_metric_name_is_sanitised() -> None:
     assert metric_name("learner", "reward/track_lin_vel") == "adp_learner_reward_track_lin_vel"
     assert metric_name("learner", "learner/env_steps_total") == "adp_learner_env_steps_total"
+    assert metric_name("actor", "loss.KL--div") == "adp_actor_loss_kl_div"
 
 
 def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None:
