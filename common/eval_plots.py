@@ -4,6 +4,7 @@ a window-length ablation bar chart), rendered with matplotlib's Agg backend into
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -106,10 +107,12 @@ def plot_recovery_timeseries(
         for i, (name, s) in enumerate(series.items()):
             x = np.asarray(s[key], dtype=np.float64)  # [N, T]
             c = _COLORS[i % len(_COLORS)]
-            with np.errstate(all="ignore"):
+            with warnings.catch_warnings():  # all-NaN columns after every trial fell
+                warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(x, axis=0)
             _, lo, hi = median_iqr(x)
-            ax.plot(t, mean, color=c, lw=1.6, label=name)
+            fell = int(np.sum(np.isnan(x[:, -1]))) if x.size else 0
+            ax.plot(t, mean, color=c, lw=1.6, label=f"{name} ({fell}/{x.shape[0]} fell)")
             ax.fill_between(t, lo, hi, color=c, alpha=0.25, lw=0)
         if thr is not None:
             ax.axhline(thr, color="k", ls=":", lw=1.0, label="threshold")

@@ -211,7 +211,7 @@ def sensitivity_table(curves: Mapping[str, np.ndarray], ec: EvalConfig, timing: 
                                          post_steps=post, dt=timing.dt) for name in ("Kinematic", "Dynamics")}
 
 
-def dyn_reference(windows: np.ndarray, commands: np.ndarray, command: Sequence[float], *, K: int, xi_dim: int,
+def dyn_reference(windows: np.ndarray, commands: np.ndarray, command: Sequence[float] | np.ndarray, *, K: int, xi_dim: int,
                   std_floor: float) -> tuple[np.ndarray, np.ndarray]:
     """Frame-level z_t reference (mean [16], std [16]) from the reference windows of the command nearest to
     ``command``: every frame of every such window, command and tracking-error columns dropped."""

@@ -12,6 +12,7 @@ so sample k sits at time (k + 1) * dt after the push. A full trace [T] has the p
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -259,5 +260,7 @@ def sensitivity_metrics(
 def median_iqr(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Median, 25th and 75th percentiles over the first axis, [N, T] -> 3 x [T] (NaNs of fallen tails ignored)."""
     a = np.asarray(x, dtype=np.float64)
-    q = np.nanpercentile(a, [50.0, 25.0, 75.0], axis=0)
+    with warnings.catch_warnings():  # an all-NaN column (every trial fallen) is NaN, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        q = np.nanpercentile(a, [50.0, 25.0, 75.0], axis=0)
     return q[0], q[1], q[2]

@@ -13,7 +13,7 @@ import struct
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from queue import Queue
 from typing import IO, Any
 
@@ -53,7 +53,7 @@ def pack(obj: Any) -> bytes:
 
 
 def unpack(data: bytes) -> Any:
-    return msgpack.unpackb(data, object_hook=_hook, raw=False, max_buffer_size=MAX_FRAME_BYTES,
+    return msgpack.unpackb(data, object_hook=_hook, raw=False, max_bin_len=MAX_FRAME_BYTES,
                            strict_map_key=False)
 
 
@@ -82,7 +82,7 @@ def read_frame(stream: IO[bytes]) -> Any | None:
 
 
 def run_jobs(
-    jobs: list[Mapping[str, Any]],
+    jobs: Sequence[Mapping[str, Any]],
     *,
     workers: int,
     on_progress: Callable[[int], None] | None = None,

@@ -32,6 +32,10 @@ def _find_policy_state(obj: Any, depth: int = 0) -> tuple[Mapping[str, Any], Map
         return None
     actor, norm = obj.get("actor"), obj.get("obs_norm")
     if isinstance(actor, Mapping) and "log_std" in actor and isinstance(norm, Mapping) and "mean" in norm:
+        # the normaliser the policy was published with (the learner's live one has moved on since)
+        hist, version = obj.get("norm_history"), obj.get("version")
+        if isinstance(hist, Mapping) and str(version) in hist:
+            norm = hist[str(version)]
         return actor, norm
     for v in obj.values():
         found = _find_policy_state(v, depth + 1)
@@ -51,7 +55,10 @@ def load_policy(path: str, cfg: Config, obs_dim: int, action_dim: int) -> Contro
     from common.checkpoint import load_checkpoint
     from common.networks import GaussianActor, RunningMeanStd
 
-    found = _find_policy_state(load_checkpoint(path))
+    payload = load_checkpoint(path)
+    found = _find_policy_state(payload)
+    if isinstance(payload.get("config"), Mapping):  # the trained network's own activation / clip
+        cfg = config_from_dict(dict(payload["config"]))
     if found is None:
         raise ControllerError(f"checkpoint '{path}': no actor state dict with an obs_norm beside it")
     actor_sd, norm_state = found

@@ -1,0 +1,97 @@
+"""``adp eval``: the paper's push-recovery protocol (Table I, Fig. 4) and representation sensitivity (Table II,
+Fig. 5) for learner checkpoints or the scripted PD stand (``scripted:stand``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import typer
+
+from cli.common_opts import ConfigOpt, SetOpt, resolve_config
+
+app = typer.Typer(help="Evaluate checkpoints: push recovery and representation sensitivity.", no_args_is_help=True)
+
+CompareOpt = typer.Option(None, "--compare", help="further checkpoints (or scripted:stand) in the same table")
+LabelOpt = typer.Option(None, "--label", help="row names, one per checkpoint in order (default: from the path)")
+OutOpt = typer.Option(None, "--out", "-o", help="output directory (default: eval.out_dir)")
+WorkersOpt = typer.Option(-1, "--workers", help="worker processes (-1: eval.workers; 0: in this process)")
+
+
+@contextmanager
+def _progress() -> Iterator[Callable[[str, int], Callable[[int], None]]]:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("env steps"), TimeElapsedColumn()) as progress:
+
+        def factory(name: str, total: int) -> Callable[[int], None]:
+            task = progress.add_task(name, total=total)
+            return lambda n: progress.update(task, advance=n)
+
+        yield factory
+
+
+def _specs(checkpoint: str, compare: list[str] | None) -> list[str]:
+    specs = [checkpoint, *(compare or [])]
+    for s in specs:
+        if not s.startswith("scripted:") and not Path(s).is_file():
+            typer.secho(f"checkpoint '{s}' does not exist (or use scripted:stand)", fg=typer.colors.RED, err=True)
+            raise typer.Exit(2)
+    return specs
+
+
+def _labels(labels: list[str] | None, specs: list[str]) -> list[str] | None:
+    if labels and len(labels) != len(specs):
+        typer.secho(f"--label given {len(labels)} times for {len(specs)} checkpoints", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    return labels or None
+
+
+@app.command("push")
+def push(
+    checkpoint: str = typer.Argument(..., help="checkpoint file (ckpt_*.pt) or scripted:stand"),
+    compare: list[str] | None = CompareOpt,
+    label: list[str] | None = LabelOpt,
+    out: Path | None = OutOpt,
+    workers: int = WorkersOpt,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Four-direction pushes: J80 sweep and Table I at the unified Δv; writes push.json, push.md, Fig. 4 PNG."""
+    from services.eval.core import evaluate_push
+
+    cfg = resolve_config(config, set_)
+    specs = _specs(checkpoint, compare)
+    out_dir = out or Path(cfg.eval.out_dir)
+    with _progress() as factory:
+        evaluate_push(cfg, specs, out_dir, workers=cfg.eval.workers if workers < 0 else workers,
+                      labels=_labels(label, specs), progress_factory=factory)
+    typer.echo((out_dir / "push.md").read_text())
+    typer.echo(f"wrote {out_dir / 'push.json'}, {out_dir / 'push.md'}, {out_dir / 'fig4_push_recovery.png'}")
+
+
+@app.command("sensitivity")
+def sensitivity(
+    checkpoints: list[str] = typer.Argument(..., help="checkpoints (or scripted:stand) whose episodes are pooled"),
+    label: list[str] | None = LabelOpt,
+    dataset: Path | None = typer.Option(None, "--dataset", help="reference dataset for d_dyn (default: "
+                                        "eval.dataset_dir; none: pre-push statistics)"),
+    out: Path | None = OutOpt,
+    workers: int = WorkersOpt,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """d_dyn vs d_kin under the lateral unified push: Table II and Fig. 5 (sensitivity.json, .md, PNG)."""
+    from services.eval.core import evaluate_sensitivity
+
+    cfg = resolve_config(config, set_)
+    specs = _specs(checkpoints[0], checkpoints[1:])
+    out_dir = out or Path(cfg.eval.out_dir)
+    ds = str(dataset) if dataset is not None else cfg.eval.dataset_dir
+    with _progress() as factory:
+        evaluate_sensitivity(cfg, specs, out_dir, workers=cfg.eval.workers if workers < 0 else workers,
+                             dataset_dir=ds, labels=_labels(label, specs), progress_factory=factory)
+    typer.echo((out_dir / "sensitivity.md").read_text())
+    typer.echo(f"wrote {out_dir / 'sensitivity.json'}, {out_dir / 'fig5_sensitivity.png'}")

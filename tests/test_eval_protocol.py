@@ -1,0 +1,167 @@
+"""The push-recovery protocol on the real batched G1 env: plan, rollouts, reports, CLI outputs (small sizes)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import eval_protocol as proto
+from common.config import Config, load_config
+from services.eval import core, pool
+from services.eval.rollout import attitude_error, run_chunk
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+# The PD stand is an unstable equilibrium under DR (docs/evaluation.md): these runs use the exact model.
+SHORT = ["eval.trials=2", "eval.push_time_s=0.4", "eval.post_window_s=0.6", "eval.randomise=false",
+         "env.reset_joint_noise=0.0", "eval.envs_per_worker=8", "eval.sens_pre_s=0.2", "eval.sens_post_s=0.3",
+         "eval.plot_pre_s=0.2", "eval.plot_post_s=0.6"]
+
+
+def _cfg(*extra: str) -> Config:
+    return load_config(None, [*SHORT, *extra])
+
+
+def _run(cfg: Config, spec: str = "scripted:stand", sensitivity: bool = False) -> tuple[dict, proto.Timing]:
+    timing = proto.Timing.from_config(cfg.eval, cfg.robot.control_dt)
+    chunks = proto.plan_chunks(cfg.eval, envs_per_chunk=cfg.eval.envs_per_worker, sensitivity=sensitivity)
+    return core.run_plan(cfg, spec, chunks, timing, workers=0), timing
+
+
+def test_plan_covers_every_cell_deterministically() -> None:
+    cfg = load_config(None, ["eval.trials=3", "eval.dv_sweep=[1.5, 2.0]", "eval.dv_unified=3.0"])
+    chunks = proto.plan_chunks(cfg.eval, envs_per_chunk=5, sensitivity=True)
+    # 4 directions x {1.5, 2.0, 3.0} x 3 trials = 36 trials in ceil(36 / 5) = 8 chunks
+    assert sum(len(c["dv"]) for c in chunks) == 36 and len(chunks) == 8
+    again = proto.plan_chunks(cfg.eval, envs_per_chunk=5, sensitivity=True)
+    assert [c["seed"] for c in chunks] == [c["seed"] for c in again]
+    assert len({c["seed"] for c in chunks}) == 8
+    # only chunks holding a (+y, 3.0) trial record features
+    for c in chunks:
+        has = any(d == "+y" and v == 3.0 for d, v in zip(c["direction"], c["dv"], strict=True))
+        assert c["features"] == has
+    with pytest.raises(ValueError, match="eval.directions"):
+        proto.cells(load_config(None, ["eval.directions=['up']"]).eval)
+
+
+def test_attitude_error_is_tilt() -> None:
+    # roll 0.3, pitch 0 -> tilt 0.3; roll = pitch = 60 deg -> cos = 0.25 -> arccos(0.25) = 75.52 deg
+    assert attitude_error(np.array([0.3]), np.array([0.0]))[0] == pytest.approx(0.3)
+    r = np.deg2rad(60.0)
+    assert np.rad2deg(attitude_error(np.array([r]), np.array([r]))[0]) == pytest.approx(75.5225, abs=1e-3)
+
+
+def test_zero_push_full_success_zero_recovery() -> None:
+    cfg = _cfg("eval.dv_sweep=[0.0]", "eval.dv_unified=0.0")
+    run, timing = _run(cfg)
+    rep = proto.push_report(run, cfg.eval, timing, mass=33.34)
+    assert rep["success_rate"] == 1.0
+    assert rep["recovery_time_s"] == 0.0
+    assert rep["vel_error_mps"] < 0.05
+    assert all(rep["unified"][d]["success_rate"] == 1.0 for d in cfg.eval.directions)
+    assert rep["fell_before_push"] == 0 and rep["prepush_within_thresholds"] == 1.0
+
+
+def test_ten_mps_push_topples_the_stand() -> None:
+    cfg = _cfg("eval.dv_sweep=[10.0]", "eval.dv_unified=10.0")
+    run, timing = _run(cfg)
+    rep = proto.push_report(run, cfg.eval, timing, mass=33.34)
+    assert rep["success_rate"] == 0.0
+    # every trial fell after the push and got the fixed penalties
+    assert np.all(run["fall_step"] >= timing.push_step)
+    assert rep["recovery_time_s"] == cfg.eval.penalty_recovery_s
+    assert rep["vel_error_mps"] == cfg.eval.penalty_vel_mps
+    assert rep["j80_ns"] == 0.0
+
+
+def test_push_changes_base_velocity_by_dv() -> None:
+    # right after a +y push of 0.3 m/s the planar error (zero command) is about 0.3 m/s; before it, about 0
+    cfg = _cfg("eval.dv_sweep=[0.3]", "eval.dv_unified=0.3", "eval.directions=['+y']")
+    run, timing = _run(cfg)
+    p = timing.push_step
+    assert np.all(run["vel_err"][:, p - 1] < 0.01)
+    assert np.allclose(run["vel_err"][:, p], 0.3, atol=0.08)
+
+
+def test_checkpoint_policy_runs(tmp_path: Path) -> None:
+    from common.checkpoint import save_checkpoint
+    from common.config import config_to_dict
+    from common.env.env import G1Env
+    from services.learner.core import LearnerCore
+
+    cfg = _cfg("eval.dv_sweep=[0.0]", "eval.dv_unified=0.0", "eval.directions=['+x']",
+               "ppo.actor_hidden=[16]", "ppo.critic_hidden=[16]")
+    env = G1Env(cfg, num_envs=1, randomise=False)
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim,
+                          action_dim=env.A)
+    env.close()
+    path = save_checkpoint(tmp_path, 0, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1)
+    run, timing = _run(cfg, spec=str(path))
+    assert run["vel_err"].shape == (2, timing.total_steps)
+    assert np.all(np.isfinite(run["vel_err"]))
+
+
+def test_worker_pool_matches_in_process() -> None:
+    cfg = _cfg("eval.dv_sweep=[0.5]", "eval.dv_unified=0.5", "eval.directions=['+x', '-y']",
+               "eval.envs_per_worker=2")
+    timing = proto.Timing.from_config(cfg.eval, cfg.robot.control_dt)
+    chunks = proto.plan_chunks(cfg.eval, envs_per_chunk=2)
+    steps: list[int] = []
+    a = core.run_plan(cfg, "scripted:stand", chunks, timing, workers=2, progress=steps.append)
+    b = core.run_plan(cfg, "scripted:stand", chunks, timing, workers=0)
+    # same seeds per chunk -> bitwise the same trials, whichever process ran them
+    assert np.array_equal(a["vel_err"], b["vel_err"]) and np.array_equal(a["fall_step"], b["fall_step"])
+    assert sum(steps) == core.plan_size(chunks, timing)  # 4 trials x 50 steps = 200
+
+
+def test_pool_reports_worker_errors() -> None:
+    job = {"cfg": {}, "controller": "scripted:nope", "chunk": proto.plan_chunks(_cfg().eval, envs_per_chunk=1)[0],
+           "timing": {"dt": 0.02, "push_step": 1, "post_steps": 1, "smooth_steps": 1}}
+    with pytest.raises(pool.WorkerError, match="unknown scripted controller"):
+        pool.run_jobs([job], workers=1)
+    with pytest.raises(ValueError, match="unknown scripted"):
+        run_chunk(job, lambda n: None)
+
+
+def test_cli_push_and_sensitivity_outputs(tmp_path: Path, quick_dataset: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    sets = [x for s in [*SHORT, "eval.dv_sweep=[0.2, 0.3]", "eval.dv_unified=0.3"] for x in ("--set", s)]
+    out = tmp_path / "eval"
+    r = CliRunner().invoke(app, ["eval", "push", "scripted:stand", "--compare", "scripted:stand", "--label", "a",
+                                 "--label", "b", "--out", str(out), "--workers", "0", *sets])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((out / "push.json").read_text())
+    assert set(doc["checkpoints"]) == {"a", "b"}
+    row = doc["checkpoints"]["a"]
+    for key in ("success_rate", "j80_ns", "recovery_time_s", "vel_error_mps", "unified", "sweep"):
+        assert key in row
+    assert set(row["unified"]) == {"+x", "-x", "+y", "-y"} and row["sweep"]["dv"] == [0.2, 0.3]
+    assert doc["protocol"]["penalty_recovery_s"] == 11.0
+    md = (out / "push.md").read_text()
+    assert "| Method | Success Rate (%) ↑ | J80 (N·s) ↑ | Recovery Time (s) ↓ | Vel. Error (m/s) ↓ |" in md
+    assert (out / "fig4_push_recovery.png").read_bytes()[:8] == PNG_MAGIC
+
+    r = CliRunner().invoke(app, ["eval", "sensitivity", "scripted:stand", "--dataset", str(quick_dataset),
+                                 "--out", str(out), "--workers", "0", *sets])
+    assert r.exit_code == 0, r.output
+    sens = json.loads((out / "sensitivity.json").read_text())
+    assert set(sens["table"]) == {"Kinematic", "Dynamics"} and sens["protocol"]["dyn_reference"] == "dataset"
+    for rowv in sens["table"].values():
+        assert rowv["episodes"] >= 1 and 0.0 <= rowv["separability_auc"] <= 1.0 and rowv["rise_time_50_ms"] >= 20
+    assert "Peak fold change" in (out / "sensitivity.md").read_text()
+    assert (out / "fig5_sensitivity.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_cli_rejects_missing_checkpoint(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    r = CliRunner().invoke(app, ["eval", "push", str(tmp_path / "nope.pt")])
+    assert r.exit_code == 2 and "does not exist" in r.output
