@@ -86,6 +86,14 @@ class DynamicsRewardModel:
         centers = np.stack([cmd[lab == k].mean(0) for k in ids])
         return DynamicsRewardModel(mu, sigma, centers, np.asarray(sigma_cmd, np.float64), float(tau))
 
+    @staticmethod
+    def from_cluster_stats(stats: dict[str, np.ndarray], *, sigma_cmd: np.ndarray | tuple[float, ...],
+                           tau: float) -> DynamicsRewardModel:  # fmt: skip
+        """From ``ReferenceDataset.cluster_stats()`` ({'centres' [C, 3], 'mean' [C, D], 'std' [C, D]})."""
+        return DynamicsRewardModel(np.asarray(stats["mean"], np.float64), np.asarray(stats["std"], np.float64),
+                                   np.asarray(stats["centres"], np.float64), np.asarray(sigma_cmd, np.float64),
+                                   float(tau))  # fmt: skip
+
     def reward(self, windows: np.ndarray, v_cmd: np.ndarray) -> np.ndarray:
         """r^DR [B] for windows [B, D] under commands [B, 3]."""
         return dynamics_reward(windows, v_cmd, mu=self.mu, sigma=self.sigma, centers=self.centers,

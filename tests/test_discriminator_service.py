@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -257,4 +258,40 @@ def test_trainer_and_two_replicas_over_router(router: str) -> None:
     finally:
         for s in services:
             s.stop()
+        side.close()
+
+
+def test_trainer_on_the_real_dataset_service(router: str, quick_dataset: Path) -> None:
+    from common.dataset import ReferenceDataset
+    from services.dataset.service import run as run_dataset
+
+    ds = ReferenceDataset(quick_dataset)
+    cfg = net_cfg(router)
+    cfg = dataclasses.replace(cfg, discriminator=small(drop_groups=("contact_indicator",), reference_cache=3000))
+    side = tp.open_session(cfg.transport)
+    rt_ds = ServiceRuntime(cfg, role="dataset", instance_id="dataset-0", connect=[router])
+    t_ds = threading.Thread(target=run_dataset, args=(cfg, rt_ds), kwargs={"dataset": ds}, daemon=True)
+    t_ds.start()
+    services: list[Service] = []
+    try:
+        services.append(Service(cfg, "trainer", "disc_trainer", "trainer-0", router))
+        services.append(Service(cfg, "reward", "reward", "rep-a", router))
+        client = RewardClient(side, cfg, client_id="test")
+        assert client.wait_for_replicas(1, WAIT)
+        assert tp.wait_for_queryable(side, tp.reward_key("rep-a"), WAIT)  # the replica holds weights
+        w = ds.sample(np.random.default_rng(0), 100)[0].astype(np.float32)
+        r, d, v = client.rewards(w)
+        assert r.shape == (100,) and v >= 0
+        weights = tp.query_msg(side, tp.DISC_WEIGHTS, "disc_weights_query", {}, timeout=WAIT, expect="disc_weights")
+        assert weights.body["dataset_id"] == ds.id  # trained against the dataset the manifest names
+        # the ablation mask came from the real manifest layout: c_L, c_R dropped in each of the K frames
+        assert weights.body["buffers"]["keep_mask"].sum() == ds.K * (XI_DIM - 2)
+        assert services[0].rt.metrics()["replay_size"] == 0  # no actor yet: D waits, rewards still flow
+        client.close()
+    finally:
+        for s in services:
+            s.stop()
+        rt_ds.stop.set()
+        t_ds.join(timeout=WAIT)
+        rt_ds.close()
         side.close()

@@ -67,6 +67,10 @@ def test_fit_groups_by_label_and_rewards_matching_cluster() -> None:
     assert r0[0] > r0[1] and r1[1] > r1[0]
     clone = DynamicsRewardModel.from_numpy(model.to_numpy())
     np.testing.assert_array_equal(clone.reward(x, np.zeros((2, 3))), r0)
+    # the dataset's per-trajectory cluster statistics give the same model
+    same = DynamicsRewardModel.from_cluster_stats({"centres": model.centers, "mean": model.mu, "std": model.sigma},
+                                                  sigma_cmd=(0.2, 0.2, 0.2), tau=0.1)  # fmt: skip
+    np.testing.assert_array_equal(same.reward(x, np.zeros((2, 3))), r0)
 
 
 def test_commands_from_windows_reads_newest_frame() -> None:

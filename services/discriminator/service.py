@@ -139,6 +139,11 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
 def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path | None = None) -> None:
     """Fill B_pi from the actors' window stream, train D on schedule, publish versioned weights."""
     limits = WireLimits.from_config(cfg.transport)
+    if cfg.discriminator.input != "dynamics":
+        # The AMP baseline's D is the same class on kinematic windows, but the dataset service serves no
+        # kinematic (IK) reference windows yet: fail loudly rather than train on the wrong reference.
+        raise ValueError(f"discriminator.input={cfg.discriminator.input!r}: only 'dynamics' reference windows "
+                         "are served by the dataset service so far")  # fmt: skip
     core = _load_reference(cfg, rt, limits)
     if core is None:
         return
