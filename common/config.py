@@ -56,6 +56,8 @@ class EnvConfig:
     action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
     seed: int = doc("random seed of the environments", 0)
     nthread: int = doc("mujoco.rollout threads stepping this actor's envs (0: the calling thread)", 1)
+    rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
+    weights_wait_s: float = doc("how long an actor waits for the learner's first policy weights before warning", 30.0)
     action_clip: float = doc("clip of the raw policy action before scaling", 10.0)
     reset_joint_noise: float = doc("uniform +- noise in rad on the joint angles at reset (0: exact pose)", 0.05)
     reset_yaw: bool = doc("random initial yaw at reset", True)
@@ -287,6 +289,7 @@ class EvalConfig:
     sens_pre_s: float = doc("pre-push window of the sensitivity baseline and separability AUC, s", 1.0)
     sens_post_s: float = doc("post-push window of peak, rise time, AUC and separability AUC, s", 1.0)
     sens_direction: str = doc("push direction of the sensitivity analysis (paper: lateral)", "+y")
+    sens_min_baseline: float = doc("floor of the pre-push mean deviation that divides d(t) (z-score units)", 0.1)
     dataset_dir: str = doc("reference dataset directory for d_dyn stats ('' = stats from the run's checkpoint)", "")
     out_dir: str = doc("directory for the evaluation outputs (JSON, Markdown, PNG)", "eval")
 

@@ -200,7 +200,8 @@ def sensitivity_curves(
     ref = q[:, p - pre:p].reshape(-1, q.shape[-1])
     kin = ev.normalized_deviation(q, ref.mean(0), np.maximum(ref.std(0), 1e-2))
     t = (np.arange(q.shape[1]) - p + 1) * timing.dt
-    return {"Dynamics": ev.fold_change(dyn, p, pre), "Kinematic": ev.fold_change(kin, p, pre), "t": t}
+    floor = ec.sens_min_baseline
+    return {"Dynamics": ev.fold_change(dyn, p, pre, floor), "Kinematic": ev.fold_change(kin, p, pre, floor), "t": t}
 
 
 def sensitivity_table(curves: Mapping[str, np.ndarray], ec: EvalConfig, timing: Timing) -> dict[str, dict[str, float]]:

@@ -179,13 +179,17 @@ def normalized_deviation(x: FloatArray, mean: FloatArray, std: FloatArray) -> Fl
     return np.sqrt(np.mean(((xa - mu) / sd) ** 2, axis=-1))
 
 
-def fold_change(d: FloatArray, push_index: int, pre_steps: int) -> FloatArray:
-    """Each curve divided by its own pre-push mean over the ``pre_steps`` samples before the push, [N, T] -> [N, T]."""
+def fold_change(d: FloatArray, push_index: int, pre_steps: int, min_baseline: float = 1e-12) -> FloatArray:
+    """Each curve divided by its own pre-push mean over the ``pre_steps`` samples before the push, [N, T] -> [N, T].
+
+    The baseline is floored at ``min_baseline`` (z-score units): a robot standing perfectly still matches a
+    reference made of its own pre-push samples exactly (d = 0), which would make any fold change unbounded.
+    """
     da = np.asarray(d, dtype=np.float64)
     if not 1 <= pre_steps <= push_index:
         raise ValueError(f"need 1 <= pre_steps <= push_index, got {pre_steps}, {push_index}")
     base = da[..., push_index - pre_steps:push_index].mean(axis=-1, keepdims=True)  # [N, 1]
-    return da / np.maximum(base, 1e-12)
+    return da / np.maximum(base, max(min_baseline, 1e-12))
 
 
 def peak_fold_change(curve: FloatArray, push_index: int, post_steps: int) -> float:

@@ -119,6 +119,9 @@ def test_fold_change_peak_rise_auc() -> None:
     # divided by the pre-push mean 2.0 -> [1, 1, 1, 1, 4, 7, 5, 3, 1, 1]
     assert fold[0].tolist() == pytest.approx([1, 1, 1, 1, 4, 7, 5, 3, 1, 1])
     c = fold[0]
+    # a baseline below the floor is floored: pre-push mean 0.01 with floor 0.1 -> 0.5 / 0.1 = 5
+    floored = ev.fold_change(np.array([[0.01, 0.01, 0.5]]), push_index=2, pre_steps=2, min_baseline=0.1)
+    assert floored[0].tolist() == pytest.approx([0.1, 0.1, 5.0])
     # peak over 6 post samples = 7
     assert ev.peak_fold_change(c, 4, 6) == pytest.approx(7.0)
     # 50 % level = 1 + 0.5 (7 - 1) = 4; first reached at k = 0 -> (0 + 1) * 20 ms = 20 ms
