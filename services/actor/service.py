@@ -1,0 +1,100 @@
+"""The actor's zenoh loop: newest policy weights in, rollout chunks and feature windows out.
+
+Follows the service contract (docs/CONTRIBUTING.md): ``run(cfg, rt)`` blocks until ``rt.stop`` (SIGTERM) is set;
+the runtime holds the liveliness token ``adp/alive/actor/<id>`` and serves /metrics. Per chunk: adopt the newest
+weights (bad ones are counted and the old policy kept), roll out T steps, ask the reward replicas for r^D
+(ADP / AMP) and publish ``rollout_chunk`` to the learner and ``feature_windows`` to the discriminator trainer.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+from common import messages as _messages  # noqa: F401  (registers the schemas)
+from common import transport as tp
+from common.config import Config
+from common.wire import WireError, WireLimits
+from services.actor.core import ActorCore, RewardFn
+from services.runtime import ServiceRuntime
+
+log = logging.getLogger(__name__)
+
+
+def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> None:
+    """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones."""
+    items = weights.drain()
+    if not items and (item := weights.get(timeout=timeout)) is not None:
+        items = [item]
+    for item in reversed(items):  # newest first; fall back to an older one only if the newest is unusable
+        if int(item.message.body.get("version", -1)) == core.version:
+            return
+        try:
+            rt.version = core.load_weights(item.message.body)
+            return
+        except ValueError as e:
+            log.error("%s: unusable policy_weights from %s: %s", rt.id, item.key, e)
+
+
+def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
+    """Run this actor until ``rt.stop`` is set."""
+    import torch
+
+    torch.set_num_threads(1)  # one actor process per core: inference must not fight the physics threads
+    limits = WireLimits.from_config(cfg.transport)
+    reward_fn: RewardFn | None = None
+    client = None
+    if cfg.ppo.method in ("adp", "amp"):
+        from services.discriminator.client import RewardClient
+
+        client = RewardClient(rt.session, cfg, client_id=rt.id)
+        reward_fn = client.rewards
+    core = ActorCore(cfg, rt.id, reward_fn=reward_fn)
+    weights = tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits)
+    chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
+    windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
+    paused = threading.Event()
+    sent = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "chunks_dropped_total": 0.0}
+    rt.on_admin("pause", lambda _a: (paused.set(), {"paused": True})[1])
+    rt.on_admin("resume", lambda _a: (paused.clear(), {"paused": False})[1])
+    rt.add_metrics(lambda: {
+        **{k.removeprefix("actor/").replace("/", "_"): v for k, v in core.metrics().items()}, **sent,
+        "paused": float(paused.is_set()), **{f"weights_{k}": v for k, v in weights.stats().items()},
+        **({f"reward_client_{k}": v for k, v in client.counters.items()} if client is not None else {}),
+    })  # fmt: skip
+    t_wait = time.monotonic()
+    try:
+        while not rt.stop.is_set():
+            _adopt_newest(core, weights, rt, timeout=0.0 if core.policy is not None else 0.5)
+            if core.policy is None:
+                if time.monotonic() - t_wait > cfg.env.weights_wait_s:
+                    log.warning("%s: still waiting for policy weights on %s", rt.id, tp.POLICY_WEIGHTS)
+                    t_wait = time.monotonic()
+                continue
+            if paused.is_set():
+                rt.stop.wait(0.1)
+                continue
+            try:
+                body = core.rollout(cfg.env.rollout_steps)
+            except tp.TransportError as e:  # r^D unavailable (no live replica answered): drop the chunk, go on
+                core.counters["reward_failures_total"] += 1
+                sent["chunks_dropped_total"] += 1
+                log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
+                continue
+            try:
+                sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
+                if cfg.ppo.method in ("adp", "amp"):
+                    wm = core.windows_message(body)
+                    if len(wm["windows"]):
+                        sent["window_bytes_total"] += tp.publish(windows_pub, "feature_windows", wm, limits=limits)
+            except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
+                sent["chunks_dropped_total"] += 1
+                log.error("%s: chunk not publishable: %s", rt.id, e)
+    finally:
+        weights.close()
+        for pub in (chunks_pub, windows_pub):
+            pub.undeclare()
+        core.close()
+        log.info("%s: stopped after %d chunks", rt.id, int(core.counters["chunks_total"]))

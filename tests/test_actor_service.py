@@ -1,0 +1,113 @@
+"""The actor service over a real embedded zenoh router (loopback, no multicast): liveliness token, weights in,
+chunks out with the weights' version, bad weights counted while it keeps serving, clean stop; and the
+``adp serve actor`` process shutting down cleanly on SIGTERM."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+
+import pytest
+
+from common import transport as tp
+from common.config import Config, load_config
+from services.actor.service import run
+from services.learner.core import LearnerCore
+from services.learner.service import policy_dims
+from services.runtime import ServiceRuntime
+
+WAIT = 120.0  # generous: the 2-core CI machine is shared
+OVERRIDES = ["ppo.method=vanilla", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "env.num_envs=2",
+             "env.rollout_steps=4", "transport.query_timeout_s=5.0"]
+
+
+@pytest.fixture()
+def router() -> Iterator[str]:
+    with tp.EmbeddedRouter() as r:
+        yield r.endpoint
+
+
+def _cfg(endpoint: str) -> Config:
+    return load_config(overrides=[*OVERRIDES, f'transport.connect=["{endpoint}"]'])
+
+
+def _weights(cfg: Config) -> dict:
+    obs_dim, critic_dim, action_dim = policy_dims(cfg)
+    core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=obs_dim, critic_obs_dim=critic_dim, action_dim=action_dim)
+    return core.export_weights()
+
+
+def _next_chunk(side: object, pub_key: str, weights: dict, chunks: tp.MessageSubscriber) -> dict:
+    """Put ``weights`` until a chunk arrives (a put before the actor subscribed is lost, so repeat)."""
+    deadline = WAIT
+    while deadline > 0:
+        tp.put_msg(side, pub_key, "policy_weights", weights)  # type: ignore[arg-type]
+        item = chunks.get(timeout=1.0)
+        if item is not None:
+            return item.message.body
+        deadline -= 1.0
+    raise AssertionError("no rollout chunk from the actor")
+
+
+def test_actor_service_streams_chunks_and_stops_cleanly(router: str) -> None:
+    cfg = _cfg(router)
+    side = tp.open_session(cfg.transport, connect=[router])
+    watcher = tp.AliveWatcher(side, "actor")
+    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    rt = ServiceRuntime(cfg, role="actor", instance_id="actor-t0", connect=[router])
+    thread = threading.Thread(target=run, args=(cfg, rt), daemon=True)
+    thread.start()
+    try:
+        assert watcher.wait_for(lambda s: ("actor", "actor-t0") in s, WAIT)
+        w = _weights(cfg)
+        body = _next_chunk(side, tp.POLICY_WEIGHTS, w, chunks)
+        assert body["actor_id"] == "actor-t0" and body["policy_version"] == w["version"]
+        assert body["obs"].shape[:2] == (4, 2)
+        # unusable weights (wrong obs size) are counted; the actor keeps streaming with its policy
+        bad = dict(w, version=w["version"] + 1,
+                   params={**w["params"], "mean_net.0.weight": w["params"]["mean_net.0.weight"][:, :-1]})
+        tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", bad)
+        assert tp.wait_until(lambda: rt.metrics().get("weights_rejected_total", 0.0) >= 1.0, WAIT)
+        later = chunks.get(timeout=WAIT)
+        assert later is not None and later.message.body["policy_version"] == w["version"]
+        assert later.message.body["seq"] > body["seq"]
+        assert rt.metrics()["chunks_total"] >= 2
+    finally:
+        rt.stop.set()  # what SIGTERM does (ServiceRuntime.install_signal_handlers)
+        thread.join(timeout=WAIT)
+        alive = thread.is_alive()
+        rt.close()
+    assert not alive
+    assert watcher.wait_for(lambda s: ("actor", "actor-t0") not in s, WAIT)  # token gone
+    chunks.close()
+    watcher.close()
+    side.close()
+
+
+def test_adp_serve_actor_exits_on_sigterm(router: str) -> None:
+    cfg = _cfg(router)
+    side = tp.open_session(cfg.transport, connect=[router])
+    watcher = tp.AliveWatcher(side, "actor")
+    args = [sys.executable, "-m", "cli.main", "serve", "actor", "--connect", router, "--id", "actor-p0"]
+    for o in OVERRIDES:
+        args += ["--set", o]
+    proc = subprocess.Popen(args, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert watcher.wait_for(lambda s: ("actor", "actor-p0") in s, WAIT), "actor never declared its token"
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=WAIT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    out = proc.stdout.read().decode() if proc.stdout else ""
+    assert rc == 0, out
+    assert "stopped after" in out
+    assert watcher.wait_for(lambda s: ("actor", "actor-p0") not in s, WAIT)
+    watcher.close()
+    side.close()
