@@ -57,8 +57,17 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
     sent = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "chunks_dropped_total": 0.0}
-    rt.on_admin("pause", lambda _a: (paused.set(), {"paused": True})[1])
-    rt.on_admin("resume", lambda _a: (paused.clear(), {"paused": False})[1])
+
+    def pause(_args: Any) -> dict[str, Any]:
+        paused.set()
+        return {"paused": True}
+
+    def resume(_args: Any) -> dict[str, Any]:
+        paused.clear()
+        return {"paused": False}
+
+    rt.on_admin("pause", pause)
+    rt.on_admin("resume", resume)
     rt.add_metrics(lambda: {
         **{k.removeprefix("actor/").replace("/", "_"): v for k, v in core.metrics().items()}, **sent,
         "paused": float(paused.is_set()), **{f"weights_{k}": v for k, v in weights.stats().items()},
