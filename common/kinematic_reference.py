@@ -427,8 +427,9 @@ def build_kinematic_windows(
     """
     import mujoco  # noqa: F401 (fail early if missing)
 
+    from common.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
     from common.config import RobotConfig
-    from common.dataset import ReferenceDataset, _atomic_write, _npz_bytes, content_hash
+    from common.dataset import ReferenceDataset, content_hash
     from common.robot.model import load_model
 
     t0 = time.perf_counter()
@@ -483,8 +484,8 @@ def build_kinematic_windows(
         "build_time_s": time.perf_counter() - t0, "files": {"windows": WINDOWS_FILE},
     }  # fmt: skip
     out = Path(dataset_dir)
-    _atomic_write(out / WINDOWS_FILE, _npz_bytes(arrays))
-    _atomic_write(out / META_FILE, json.dumps(meta, indent=1).encode())  # written last: marks completion
+    atomic_write_bytes(out / WINDOWS_FILE, npz_bytes(arrays))
+    atomic_write_text(out / META_FILE, json.dumps(meta, indent=1))  # written last: marks completion
     return out / WINDOWS_FILE
 
 
