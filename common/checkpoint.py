@@ -9,17 +9,17 @@ Only tensors and primitive containers are stored (no pickled objects).
 from __future__ import annotations
 
 import hashlib
-import os
 import random
 import re
 import struct
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from common.atomic import atomic_writer
 
 FORMAT = "adp-checkpoint"
 FORMAT_VERSION = 1
@@ -98,14 +98,6 @@ def list_checkpoints(directory: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def _fsync_dir(d: Path) -> None:
-    fd = os.open(d, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str, Any], *, keep_last: int) -> Path:
     """Atomically write ``payload`` as ``ckpt_<iteration>.pt`` and keep only the newest ``keep_last`` files.
 
@@ -126,17 +118,8 @@ def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str,
         "payload": dict(payload),
     }
     final = d / checkpoint_name(iteration)
-    fd, tmp_name = tempfile.mkstemp(dir=d, prefix=".ckpt_", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(record, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_name, final)
-        _fsync_dir(d)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_writer(final) as f:  # temp + fsync + rename + fsync dir; the temp goes on any error
+        torch.save(record, f)
     for old in list_checkpoints(d)[:-keep_last]:
         old.unlink(missing_ok=True)
     return final
