@@ -39,6 +39,7 @@ FORMAT = "adp-kinematic-windows"
 FORMAT_VERSION = 1
 WINDOWS_FILE = "kinematic_windows.npz"
 META_FILE = "kinematic_windows.json"
+AMP_WINDOW = 2  # default K: AMP scores transitions (s_t, s_t+1); = services/actor/core.py KIN_WINDOW
 HAND_BODIES: tuple[str, str] = ("left_wrist_yaw_link", "right_wrist_yaw_link")  # no hand sites: body origins
 EE_ORDER: tuple[str, ...] = (*names.FOOT_SITES, *HAND_BODIES)  # order of the 4 x 3 ee_pos_b block
 
@@ -421,7 +422,7 @@ def build_kinematic_windows(
 ) -> Path:
     """IK every trajectory of a dataset, window its AMP features, write ``kinematic_windows.npz`` + ``.json``.
 
-    K defaults to the dataset's window length. A trajectory whose worst CoM or foot residual exceeds
+    K defaults to ``AMP_WINDOW`` (2, the actor's kinematic window); any K works. A trajectory whose worst CoM or foot residual exceeds
     ``max_residual`` (m) is reported by name in the JSON ('failed') and left out. ``on_done(name, ok, summary)``
     runs after each trajectory (the CLI's progress bar). Returns the npz path.
     """
@@ -434,7 +435,7 @@ def build_kinematic_windows(
 
     t0 = time.perf_counter()
     ds = ReferenceDataset(dataset_dir)
-    K = ds.K if K is None else int(K)
+    K = AMP_WINDOW if K is None else int(K)
     robot = RobotConfig() if robot is None else robot
     model = load_model(robot)
     srbd_h = float(ds.manifest["config"].get("com_height", 0.70))
@@ -445,6 +446,7 @@ def build_kinematic_windows(
     mode: list[np.ndarray] = []
     tidx: list[np.ndarray] = []
     resid: list[dict[str, np.ndarray]] = []
+    frames: list[np.ndarray] = []
     entries: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []
     offset = 0
@@ -465,15 +467,19 @@ def build_kinematic_windows(
         mode.append(np.full(len(w), entry["mode"]))
         tidx.append(np.full(len(w), len(entries), np.int32))
         resid.append(ref)
+        frames.append(ref["features"])
         entries.append({"name": name, "mode": entry["mode"], "command": entry["command"], "n_windows": len(w),
                         "window_offset": offset, **summary})  # fmt: skip
         offset += len(w)
     if not entries:
         raise RuntimeError(f"IK failed on every trajectory: {[f['name'] for f in failed]}")
     windows = np.concatenate(win)  # [N, K*76]
-    stats = FeatureStats.from_windows(windows, std_floor=float(ds.manifest.get("stats_std_floor", 1e-2)))
+    floor = float(ds.manifest.get("stats_std_floor", 1e-2))
+    stats = FeatureStats.from_windows(windows, std_floor=floor)
+    fstats = FeatureStats.from_windows(np.concatenate(frames), std_floor=floor)  # per frame [76], for d_kin
     arrays.update({"windows": windows, "command": np.concatenate(cmd), "mode": np.concatenate(mode),
-                   "traj_index": np.concatenate(tidx), "stats_mean": stats.mean, "stats_std": stats.std})
+                   "traj_index": np.concatenate(tidx), "stats_mean": stats.mean, "stats_std": stats.std,
+                   "frame_mean": fstats.mean, "frame_std": fstats.std})  # fmt: skip
     info = {"dataset_id": ds.id, "K": K, "kin_dim": KIN_DIM, "ik": asdict(params), "robot": asdict(robot)}
     meta = {
         "format": FORMAT, "format_version": FORMAT_VERSION, **info, "hash": content_hash(arrays, info),
@@ -490,8 +496,8 @@ def build_kinematic_windows(
 
 
 def load_kinematic_windows(dataset_dir: str | Path) -> tuple[np.ndarray, FeatureStats, dict[str, Any]]:
-    """(windows [N, K*76] float32, their normaliser, the JSON meta + 'command' [N, 3], 'mode' [N], 'traj_index'
-    [N] arrays). Raises ValueError if the sidecar belongs to another dataset id or its content hash is off."""
+    """(windows [N, K*76] float32, their normaliser [K*76], the JSON meta + arrays 'command' [N, 3], 'mode' [N],
+    'traj_index' [N] and 'frame_stats' (the per-frame normaliser [76], e.g. for the sensitivity analysis's d_kin)). Raises ValueError if the sidecar belongs to another dataset id or its content hash is off."""
     from common.dataset import content_hash
 
     d = Path(dataset_dir)
@@ -511,5 +517,6 @@ def load_kinematic_windows(dataset_dir: str | Path) -> tuple[np.ndarray, Feature
     if content_hash(arrays, info) != meta["hash"]:
         raise ValueError(f"'{d / WINDOWS_FILE}' content hash does not match '{mpath}' (corrupt or partial)")
     stats = FeatureStats(mean=arrays["stats_mean"], std=arrays["stats_std"])
-    meta = {**meta, "command": arrays["command"], "mode": arrays["mode"], "traj_index": arrays["traj_index"]}
+    meta = {**meta, "command": arrays["command"], "mode": arrays["mode"], "traj_index": arrays["traj_index"],
+            "frame_stats": FeatureStats(mean=arrays["frame_mean"], std=arrays["frame_std"])}  # fmt: skip
     return arrays["windows"], stats, meta

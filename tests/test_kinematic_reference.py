@@ -182,6 +182,8 @@ def test_build_and_load_windows(dataset_dir: Path) -> None:
     assert meta["dataset_id"] == ds.id and meta["K"] == 4 and meta["window_dim"] == 4 * 76
     assert windows.shape[1] == 4 * 76 and windows.dtype == np.float32
     np.testing.assert_allclose(stats.mean, windows.astype(np.float64).mean(0), atol=1e-6)
+    fs = meta["frame_stats"]
+    assert fs.mean.shape == (76,) and np.all(fs.std >= 1e-2)
     assert meta["residuals"]["com_err_max"] < 0.02 and meta["residuals"]["foot_err_max"] < 0.02
     # each window's command and mode come from its trajectory; windows = K consecutive IK frames
     first = meta["trajectories"][0]
@@ -215,9 +217,11 @@ def test_cli_build_and_inspect(dataset_dir: Path) -> None:
     from cli.main import app
 
     runner = CliRunner()
-    res = runner.invoke(app, ["dataset-kin", "build", str(dataset_dir), "-K", "2"])
+    res = runner.invoke(app, ["dataset-kin", "build", str(dataset_dir)])
     assert res.exit_code == 0, res.output
     assert "kinematic windows" in res.output
+    windows, _, meta = load_kinematic_windows(dataset_dir)
+    assert meta["K"] == 2 and windows.shape[1] == 152  # default: AMP transitions, 2 x 76
     res = runner.invoke(app, ["dataset-kin", "inspect", str(dataset_dir)])
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["dataset-kin", "build", str(dataset_dir / "missing")])
