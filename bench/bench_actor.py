@@ -24,25 +24,33 @@ from common.robot import names, pose
 from services.actor.core import ActorCore
 
 
-def raw_mj_step(model: mujoco.MjModel, settled: np.ndarray, seconds: float) -> float:
-    """mj_step/s of one MjData on this core: the standing robot under its servos, reset whenever it falls."""
+def raw_mj_step(model: mujoco.MjModel, settled: np.ndarray, seconds: float, *, active: np.ndarray,
+                action_scale: float, substeps: int) -> float:
+    """mj_step/s of one MjData on this core, on the actor's workload: servo targets = default pose + action_scale *
+    N(0, 1) on the active joints (a fresh policy's sigma = 1), new every control step; reset when it falls."""
     d = mujoco.MjData(model)
     idx = names.RobotIndex.from_model(model)
     rng = np.random.default_rng(0)
+    q_default = pose.standing_joint_targets()
+    act = idx.actuator[active]
 
     def reset() -> None:
         d.qpos[:] = settled
-        d.qpos[idx.qpos] += rng.uniform(-0.05, 0.05, 29)  # like the env's reset noise: it walks off and falls
+        d.qpos[idx.qpos] += rng.uniform(-0.05, 0.05, 29)  # the env's reset noise
         d.qvel[:] = 0.0
-        d.ctrl[idx.actuator] = pose.standing_joint_targets()
+        d.ctrl[idx.actuator] = q_default
 
     reset()
-    n, t0 = 0, time.perf_counter()
+    noise = rng.normal(size=(4096, active.size)) * action_scale  # drawn up front: time only the physics
+    n, k, t0 = 0, 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        for _ in range(200):
-            mujoco.mj_step(model, d)
-        n += 200
-        if d.qpos[idx.base_qpos + 2] < 0.3:
+        for _ in range(50):
+            d.ctrl[act] = q_default[active] + noise[k % 4096]
+            k += 1
+            for _ in range(substeps):
+                mujoco.mj_step(model, d)
+        n += 50 * substeps
+        if d.qpos[idx.base_qpos + 2] < 0.3 or d.xmat[idx.pelvis][8] < 0.6:  # fallen (height or ~53 deg tilt)
             reset()
     return n / (time.perf_counter() - t0)
 
@@ -77,18 +85,25 @@ def main() -> None:
     overrides = [f"env.nthread={args.threads}", "ppo.method=vanilla"]
     print(f"model: nq={model.nq} nv={model.nv} nu={model.nu} nsensordata={model.nsensordata} "
           f"dt={model.opt.timestep}; threads={args.threads}")
-    raw_before = raw_mj_step(model, settled, args.raw_seconds)
+    active = names.RobotIndex.from_model(model).group(cfg.env.active_joints)
+    S = robot_model.substeps(cfg.robot)
+
+    def raw() -> float:
+        return raw_mj_step(model, settled, args.raw_seconds, active=active, action_scale=cfg.env.action_scale,
+                           substeps=S)
+
+    raw_before = raw()
     rows = []
     for E in args.envs:
         rate, S = actor_steps(overrides, E, args.steps, args.chunk)
         rows.append((E, rate, S))
-    raw_after = raw_mj_step(model, settled, args.raw_seconds)
-    raw = 0.5 * (raw_before + raw_after)  # bracket the actor runs: the machine may be shared
-    print(f"raw mj_step/s (1 core): {raw:,.0f}  (before {raw_before:,.0f}, after {raw_after:,.0f}) "
-          f"= {raw / rows[0][2]:,.0f} control steps/s at {rows[0][2]} substeps")
+    raw_after = raw()
+    base = 0.5 * (raw_before + raw_after)  # bracket the actor runs: the machine may be shared
+    print(f"raw mj_step/s (1 core, same model, random servo targets): {base:,.0f}  (before {raw_before:,.0f}, "
+          f"after {raw_after:,.0f}) = {base / S:,.0f} control steps/s at {S} substeps")
     print(f"{'envs':>6} {'actor ctrl steps/s':>20} {'physics steps/s':>16} {'ratio per core':>15}")
-    for E, rate, S in rows:
-        ratio = rate * S / (raw * max(1, args.threads))
+    for E, rate, _S in rows:
+        ratio = rate * S / (base * max(1, args.threads))
         print(f"{E:>6} {rate:>20,.0f} {rate * S:>16,.0f} {ratio:>15.3f}")
 
 

@@ -152,6 +152,11 @@ def test_shapes_and_fixed_commands() -> None:
     d = env.diagnostics()
     for key in ("base_linvel_h", "roll", "pitch", "base_angvel_b", "z", "kin"):
         assert np.isfinite(d[key]).all()
+    # the AMP features are those of the kinematic reference (one definition, two code paths)
+    from common.kinematic_reference import frame_features
+
+    ref = frame_features(env.model0, env.state[:, env.qpos_sl], env.state[:, env.qvel_sl])
+    np.testing.assert_allclose(d["kin"], ref, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------------------------

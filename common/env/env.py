@@ -249,7 +249,7 @@ class G1Env:
         terms = rewards.weighted_terms(rin, self.reward_params, self.weights)
         self.prev_action = a
 
-        kin = self._kinematic_features(k, sens) if self.kinematic else None
+        kin = self._kinematic_features(k) if self.kinematic else None
         self.last = {
             "base_linvel_h": k["base_linvel_h"], "base_angvel_b": k["base_angvel_b"], "roll": k["roll"],
             "pitch": k["pitch"], "yaw_rate": k["yaw_rate"], "command": self.commands.command.copy(), "z": z,
@@ -319,16 +319,19 @@ class G1Env:
             push_age_s=np.minimum(self.pushes.steps_since * self.dt, 10.0))
         return obs.astype(np.float32), cobs.astype(np.float32)
 
-    def _kinematic_features(self, k: dict[str, np.ndarray], sens: np.ndarray) -> np.ndarray:
-        """AMP features [E, 76]: joints, end effectors (feet from sensors, hands by kinematics) in the base frame."""
-        ee_w = np.zeros((self.E, 4, 3))
-        for side, sl in enumerate(self.sensors.foot_pos):
-            ee_w[:, side] = sens[:, sl]
+    def _kinematic_features(self, k: dict[str, np.ndarray]) -> np.ndarray:
+        """AMP features [E, 76]: joints, end effectors (sole sites, wrist_yaw bodies) in the base frame, base twist.
+
+        Same definition as common/kinematic_reference.py; end effectors by forward kinematics of the state at the
+        end of the control step (a slow per-env path, only with kinematic=True: the AMP baseline, sensitivity)."""
+        sites = [names.site_id(self.model0, s) for s in names.FOOT_SITES]
         hands = [names.body_id(self.model0, f"{s}_wrist_yaw_link") for s in ("left", "right")]
+        ee_w = np.zeros((self.E, 4, 3))
         d = self._scratch
-        for e in range(self.E):  # slow path, only with kinematic=True (AMP baseline, sensitivity analysis)
+        for e in range(self.E):
             d.qpos[:] = self.state[e, self.qpos_sl]
             mujoco.mj_kinematics(self.model0, d)
+            ee_w[e, :2] = d.site_xpos[sites]
             ee_w[e, 2:] = d.xpos[hands]
         rel = ee_w - k["base_pos"][:, None, :]
         ee_b = np.einsum("eji,ekj->eki", k["rot"], rel)  # R^T (p - p_base)
