@@ -152,6 +152,11 @@ def run_chunk(job: Mapping[str, Any], progress: Callable[[int], None]) -> dict[s
                 out["z"][:, k] = d["z"]
                 out["qj"][:, k] = d["kin"][:, jsl]
             fall_step[(fall_step < 0) & res.fell] = k
+            if np.all(fall_step >= 0):  # every trial is decided; later samples would be masked anyway
+                for key in out:
+                    out[key][:, k + 1:] = np.nan
+                progress(E * (T - 1 - k + (k % 10) + 1))
+                break
             if k % 10 == 9 or k == T - 1:
                 progress(E * (10 if k % 10 == 9 else (k % 10) + 1))
     finally:
