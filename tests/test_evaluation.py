@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -168,3 +170,28 @@ def test_median_iqr_ignores_nan() -> None:
     assert med.tolist() == pytest.approx([3.0, 6.0])
     assert lo.tolist() == pytest.approx([2.0, 5.0])
     assert hi.tolist() == pytest.approx([4.0, 7.0])
+
+
+def test_markdown_tables_and_plots(tmp_path: Path) -> None:
+    from common import eval_plots
+
+    # Table I: success 0.914 -> "91.4", J80 115.5, recovery 2.48, vel 0.84 (the paper's ADP row)
+    row = {"success_rate": 0.914, "j80_ns": 115.5, "recovery_time_s": 2.48, "vel_error_mps": 0.84}
+    assert "| ADP | 91.4 | 115.5 | 2.48 | 0.84 |" in eval_plots.table1_markdown({"ADP": row})
+    t2 = {"peak_fold_change": 6.0, "rise_time_50_ms": 20.0, "post_push_auc": 3.9, "separability_auc": 1.0}
+    assert "| Dynamics | 6.0× | 20 | 3.90 | 1.00 |" in eval_plots.table2_markdown({"Dynamics": t2})
+    assert "n/a" in eval_plots.table1_markdown({"x": {**row, "recovery_time_s": float("nan")}})
+    t = np.arange(-5, 20) * 0.02
+    rng = np.random.default_rng(0)
+    s = {k: rng.normal(size=(6, t.size)) for k in ("vel_err", "att_err_deg", "roll_rate_dps", "pitch_rate_dps")}
+    s["vel_err"][0, 10:] = np.nan  # a fallen trial
+    files = [
+        eval_plots.plot_recovery_timeseries(tmp_path / "f4.png", t, {"a": s, "b": s}, title="t", vel_threshold=0.3),
+        eval_plots.plot_sensitivity(tmp_path / "f5.png", t, {"Dynamics": s["vel_err"], "Kinematic": s["att_err_deg"]},
+                                    title="t"),
+        eval_plots.plot_window_ablation(tmp_path / "f6.png", {"K=1": {"success": 0.28, "recovery_s": 8.0},
+                                                              "K=8": {"success": 0.91, "recovery_s": 2.5}},
+                                        lower_is_better=("recovery_s",)),
+    ]
+    for f in files:
+        assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
