@@ -164,18 +164,20 @@ def plot_sensitivity(
 def plot_window_ablation(
     path: str | Path, results: Mapping[str, Mapping[str, float]], *, lower_is_better: Sequence[str] = ()
 ) -> Path:
-    """Fig. 6-style grouped bars: {variant (e.g. 'K=8'): {metric: value}}, each metric min-max normalised to [0, 1]
-    across variants, lower-is-better metrics inverted so that higher always reads as better.
+    """Fig. 6-style grouped bars: {variant (e.g. 'K=8'): {metric: value}}, each metric scored against the best
+    variant: value / max for higher-is-better, min / value for ``lower_is_better`` (inverted), so every score is
+    in (0, 1] and 1 marks the best variant. Values must be positive.
     """
     plt = _pyplot()
     variants = list(results)
     metrics = list(next(iter(results.values())))
     vals = np.array([[results[v][m] for m in metrics] for v in variants], dtype=np.float64)  # [V, M]
-    lo, hi = vals.min(0), vals.max(0)
-    norm = np.where(hi > lo, (vals - lo) / np.where(hi > lo, hi - lo, 1.0), 1.0)
+    if np.any(vals <= 0):
+        raise ValueError("plot_window_ablation needs positive metric values")
+    norm = vals / vals.max(0)  # [V, M]
     for j, m in enumerate(metrics):
         if m in lower_is_better:
-            norm[:, j] = 1.0 - norm[:, j] if hi[j] > lo[j] else 1.0
+            norm[:, j] = vals[:, j].min() / vals[:, j]
     fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(metrics), 3.6))
     width = 0.8 / len(variants)
     x = np.arange(len(metrics))

@@ -14,7 +14,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from queue import Queue
+from queue import Empty, Queue
 from typing import IO, Any
 
 import msgpack
@@ -116,7 +116,7 @@ def run_jobs(
             while True:
                 try:
                     i = todo.get_nowait()
-                except Exception:
+                except Empty:
                     break
                 write_frame(p.stdin, {"op": "job", "job": dict(jobs[i])})
                 while True:
