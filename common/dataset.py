@@ -2,27 +2,34 @@
 
 A dataset directory holds ``trajectories.npz`` (raw SRBD arrays per trajectory), ``windows.npz`` (flattened
 windows, their commands and trajectory index, normaliser stats) and ``manifest.json`` (written last). The dataset
-id is a content hash of the arrays. Everything loads with ``allow_pickle=False``.
+id is a content hash of the arrays. Everything loads with ``allow_pickle=False``. Parallel solves run in
+``common.dataset_worker`` child processes that take JSON jobs and hand back npz + JSON files: no pickle crosses
+the process boundary.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
-import multiprocessing as mp
 import os
+import selectors
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
 from common.config import DatasetConfig, config_from_dict, config_to_dict
+from common.dataset_worker import load_result, log_tail
 from common.features import (
     FEATURE_GROUPS,
     XI_DIM,
@@ -104,11 +111,10 @@ def reference_features(traj: SRBDTrajectory, mass: float, gravity: float) -> np.
     return conditioned_features(z, np.broadcast_to(traj.command, (len(traj.t), 3)), traj.command[2])
 
 
-def solve_job(job: Job, cfg_table: dict[str, Any]) -> tuple[str, dict[str, Any], bytes]:
-    """Worker: solve one job, cut it; returns (name, status dict, npz bytes of the raw arrays).
+def solve_job(job: Job, cfg_table: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Solve one job (eq. 3) and cut it; returns (JSON-able status dict, raw arrays RAW_FIELDS -> [T, ...]).
 
-    Results cross the process boundary as plain dicts and npz bytes (decoded with allow_pickle=False), so no
-    numpy object is unpickled by the parent.
+    Runs in this process (workers=1) or in a ``common.dataset_worker`` child, which writes both out as files.
     """
     cfg = config_from_dict({"dataset": cfg_table}).dataset
     traj = solve_srbd_to(np.array(job.command), Gait(job.period, job.duty), job.n_knots, srbd_params(cfg, job.mode))
@@ -118,9 +124,7 @@ def solve_job(job: Job, cfg_table: dict[str, Any]) -> tuple[str, dict[str, Any],
     status = {"status": traj.status, "success": bool(traj.success and finite), "iterations": traj.iterations,
               "solve_time_s": traj.solve_time_s, "cost": traj.cost if np.isfinite(traj.cost) else None,
               "finite": finite}
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return job.name, status, buf.getvalue()
+    return status, arrays
 
 
 def _cfg_table(cfg: DatasetConfig) -> dict[str, Any]:
@@ -138,19 +142,78 @@ def content_hash(arrays: Mapping[str, np.ndarray], extra: Mapping[str, Any]) -> 
     return h.hexdigest()[:16]
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+Result = tuple[dict[str, Any], dict[str, np.ndarray] | None]  # (status, raw arrays; None if the solve failed)
 
 
-def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)  # type: ignore[arg-type]
-    return buf.getvalue()
+def _failure(why: str) -> Result:
+    return {"status": why, "success": False}, None
+
+
+def _solve_in_workers(jobs: list[Job], table: dict[str, Any], n_workers: int, scratch: Path,
+                      record: Callable[[Job, Result], None]) -> None:
+    """Run the jobs on ``n_workers`` ``common.dataset_worker`` children, one job in flight per child.
+
+    Children are started with subprocess (fork + exec: nothing of a parent holding zenoh/torch threads is
+    inherited) and live across jobs, so each builds its IPOPT problem once per horizon. A child that dies
+    mid-solve fails that job (exit code and its stderr tail in the status) and is replaced while jobs remain.
+    """
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")  # one core per solver, no oversubscription
+    pending = deque(range(len(jobs)))
+    in_flight: dict[subprocess.Popen[bytes], int | None] = {}
+    logs: dict[subprocess.Popen[bytes], Path] = {}
+    sel = selectors.DefaultSelector()
+
+    def start() -> None:
+        log = scratch / f"worker{len(logs)}.log"
+        with open(log, "wb") as err:  # the child keeps its own descriptor
+            p = subprocess.Popen([sys.executable, "-m", "common.dataset_worker", str(scratch)], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, stderr=err, env=env)
+        logs[p] = log
+        sel.register(p.stdout, selectors.EVENT_READ, p)  # type: ignore[arg-type]
+        feed(p)
+
+    def feed(p: subprocess.Popen[bytes]) -> None:
+        assert p.stdin is not None
+        i = in_flight[p] = pending.popleft() if pending else None
+        try:
+            if i is None:
+                p.stdin.close()  # no more work: the child exits 0
+                return
+            req = {"id": i, "job": asdict(jobs[i]), "config": table}
+            p.stdin.write((json.dumps(req) + "\n").encode())
+            p.stdin.flush()
+        except BrokenPipeError:  # the child is gone: its stdout reaches EOF and the job is failed there
+            pass
+
+    try:
+        for _ in range(n_workers):
+            start()
+        while sel.get_map():
+            for key, _ in sel.select():
+                p: subprocess.Popen[bytes] = key.data
+                assert p.stdout is not None
+                line, i = p.stdout.readline(), in_flight[p]
+                if line:
+                    if i is not None:
+                        ok = line.strip() == json.dumps({"id": i}).encode()
+                        record(jobs[i], load_result(scratch, i) if ok else _failure(f"error: bad reply {line!r}"))
+                        feed(p)
+                    continue
+                sel.unregister(p.stdout)
+                rc = p.wait()
+                if i is not None:  # died with a job in flight: a failed solve, reported by name, never kept
+                    record(jobs[i], _failure(f"error: solver process exited with code {rc}: {log_tail(logs[p])}"))
+                    if pending:
+                        start()
+    finally:
+        for p in in_flight:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+            for f in (p.stdin, p.stdout):
+                if f is not None and not f.closed:
+                    f.close()
+        sel.close()
 
 
 def build_dataset(
@@ -159,46 +222,48 @@ def build_dataset(
 ) -> dict[str, Any]:
     """Solve the grid in parallel processes, drop failed solves (listed by name), write the dataset; returns manifest.
 
-    ``on_done(name, ok, status)`` is called as each solve finishes (the CLI drives a progress bar with it).
+    ``workers`` > 1: that many ``common.dataset_worker`` children (JSON jobs in, npz + JSON status files out in a
+    scratch directory under ``out``, removed afterwards); 1: in this process. A crashed child, a missing or
+    unreadable result file count as a failed solve. ``on_done(name, ok, status)`` is called as each solve finishes
+    (the CLI drives a progress bar with it). Results are assembled in grid order whatever the completion order.
     """
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = make_jobs(cfg, quick=quick)
     table = _cfg_table(cfg)
-    results: dict[str, tuple[dict[str, Any], bytes]] = {}
+    results: dict[str, Result] = {}
     n_workers = max(1, min(workers or cfg.workers, len(jobs)))
 
-    def record(job: Job, get: Callable[[], tuple[str, dict[str, Any], bytes]]) -> None:
-        try:
-            name, status, blob = get()
-        except Exception as e:  # a crashed solve is reported by name, never kept
-            name, status, blob = job.name, {"status": f"error: {e!r}", "success": False}, b""
-        results[name] = (status, blob)
+    def record(job: Job, result: Result) -> None:
+        if result[1] is None:
+            result[0]["success"] = False  # no arrays, never kept
+        results[job.name] = result
         if on_done is not None:
-            on_done(name, bool(status["success"]), status)
+            on_done(job.name, bool(result[0]["success"]), result[0])
 
     if n_workers == 1:  # in-process: no start-up cost, and the solver cache is shared across jobs
         for job in jobs:
-            record(job, lambda job=job: solve_job(job, table))  # type: ignore[misc]
+            try:
+                record(job, solve_job(job, table))
+            except Exception as e:  # a crashed solve is reported by name, never kept
+                record(job, _failure(f"error: {e!r}"))
     else:
-        # spawn: a forked child of a process holding zenoh/torch threads can deadlock
-        with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(solve_job, j, table): j for j in jobs}
-            for fut in as_completed(futures):
-                record(futures[fut], fut.result)
+        scratch = Path(tempfile.mkdtemp(dir=out, prefix=".solves-"))
+        try:
+            _solve_in_workers(jobs, table, n_workers, scratch, record)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
     raw: dict[str, np.ndarray] = {}
     win_parts, cmd_parts, idx_parts = [], [], []
     entries: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []
     offset = 0
     for job in jobs:  # grid order, not completion order: the content hash must not depend on scheduling
-        status, blob = results[job.name]
-        if not status["success"]:
+        status, arrays = results[job.name]
+        if not status["success"] or arrays is None:
             failed.append({"name": job.name, "mode": job.mode, "command": list(job.command), **status})
             continue
-        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-            arrays = {k: np.asarray(z[k]) for k in z.files}
         traj = SRBDTrajectory(command=np.array(job.command), **arrays)  # type: ignore[arg-type]
         xi = reference_features(traj, cfg.mass, cfg.gravity)  # [T, 22]
         w = windows_from_sequence(xi, cfg.window)  # [T-K+1, K*22]
@@ -222,8 +287,8 @@ def build_dataset(
                   "stats_mean": stats.mean, "stats_std": stats.std}
     meta = {"K": cfg.window, "xi_dim": XI_DIM, "quick": quick, "config": table}
     ds_id = content_hash({**raw, **win_arrays}, meta)
-    _atomic_write(out / "trajectories.npz", _npz_bytes(raw))
-    _atomic_write(out / "windows.npz", _npz_bytes(win_arrays))
+    atomic_write_bytes(out / "trajectories.npz", npz_bytes(raw))
+    atomic_write_bytes(out / "windows.npz", npz_bytes(win_arrays))
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "id": ds_id, "created_unix": time.time(),
         "K": cfg.window, "xi_dim": XI_DIM, "window_dim": cfg.window * XI_DIM, "quick": quick,
@@ -235,7 +300,7 @@ def build_dataset(
         "files": {"trajectories": "trajectories.npz", "windows": "windows.npz"},
         "stats_std_floor": cfg.std_floor,
     }
-    _atomic_write(out / "manifest.json", json.dumps(manifest, indent=1).encode())
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1))
     return manifest
 
 
