@@ -9,6 +9,7 @@ the process boundary.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -211,8 +212,9 @@ def _solve_in_workers(jobs: list[Job], table: dict[str, Any], n_workers: int, sc
                 p.kill()
             p.wait()
             for f in (p.stdin, p.stdout):
-                if f is not None and not f.closed:
-                    f.close()
+                with contextlib.suppress(OSError):  # a dead child's stdin may still hold an unsent job
+                    if f is not None:
+                        f.close()
         sel.close()
 
 
