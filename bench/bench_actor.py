@@ -6,7 +6,10 @@ the same model on one core, and their ratio per core:
 
     ratio = (actor control steps/s * substeps) / (raw mj_step/s * threads)
 
-Usage: python bench/bench_actor.py [--envs 32 64 128] [--steps 100] [--threads 1]
+Both sides are timed in wall seconds and in CPU seconds of this process (``time.process_time``: all its threads);
+on a shared machine the CPU-time ratio is the stable one (other processes' load does not enter it).
+
+Usage: python bench/bench_actor.py [--envs 32 64 128] [--rounds 5] [--threads 1]
 """
 
 from __future__ import annotations
@@ -25,8 +28,8 @@ from services.actor.core import ActorCore
 
 
 def raw_mj_step(model: mujoco.MjModel, settled: np.ndarray, seconds: float, *, active: np.ndarray,
-                action_scale: float, substeps: int) -> float:
-    """mj_step/s of one MjData on this core, on the actor's workload: servo targets = default pose + action_scale *
+                action_scale: float, substeps: int) -> tuple[float, float]:
+    """(wall, CPU) mj_step/s of one MjData on this core, on the actor's workload: servo targets = default pose + action_scale *
     N(0, 1) on the active joints (a fresh policy's sigma = 1), new every control step; reset when it falls."""
     d = mujoco.MjData(model)
     idx = names.RobotIndex.from_model(model)
@@ -42,7 +45,7 @@ def raw_mj_step(model: mujoco.MjModel, settled: np.ndarray, seconds: float, *, a
 
     reset()
     noise = rng.normal(size=(4096, active.size)) * action_scale  # drawn up front: time only the physics
-    n, k, t0 = 0, 0, time.perf_counter()
+    n, k, t0, c0 = 0, 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - t0 < seconds:
         for _ in range(50):
             d.ctrl[act] = q_default[active] + noise[k % 4096]
@@ -52,59 +55,56 @@ def raw_mj_step(model: mujoco.MjModel, settled: np.ndarray, seconds: float, *, a
         n += 50 * substeps
         if d.qpos[idx.base_qpos + 2] < 0.3 or d.xmat[idx.pelvis][8] < 0.6:  # fallen (height or ~53 deg tilt)
             reset()
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
-def actor_steps(cfg_overrides: list[str], envs: int, steps: int, T: int) -> tuple[float, int]:
-    """Control steps/s (all envs) of ActorCore.rollout with a fresh policy; returns (rate, substeps)."""
-    cfg = load_config(overrides=[*cfg_overrides, f"env.num_envs={envs}"])
-    core = ActorCore(cfg, "bench", seed=0)
-    core.init_policy(seed=0)
-    core.rollout(5)  # warm-up (allocations, torch kernels)
-    chunks = max(1, steps // T)
-    t0 = time.perf_counter()
+def actor_rate(core: ActorCore, chunks: int, T: int) -> tuple[float, float]:
+    """(wall, CPU) control steps/s (all envs) of ``chunks`` calls of ActorCore.rollout(T)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(chunks):
         core.rollout(T)
-    rate = chunks * T * envs / (time.perf_counter() - t0)
-    core.close()
-    return rate, robot_model.substeps(cfg.robot)
+    n = chunks * T * core.E
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--envs", type=int, nargs="+", default=[32, 64, 128])
-    ap.add_argument("--steps", type=int, default=96, help="control steps per env to time")
+    ap.add_argument("--rounds", type=int, default=5, help="alternating (raw, actor) measurements per env count")
     ap.add_argument("--chunk", type=int, default=24, help="T of each rollout chunk")
     ap.add_argument("--threads", type=int, default=1, help="mujoco.rollout threads (env.nthread)")
-    ap.add_argument("--raw-seconds", type=float, default=3.0)
+    ap.add_argument("--raw-seconds", type=float, default=1.0, help="raw mj_step time per round")
     args = ap.parse_args()
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(1)
     cfg = load_config()
     model = robot_model.load_model(cfg.robot)
     settled = robot_model.settle_standing(model)
-    overrides = [f"env.nthread={args.threads}", "ppo.method=vanilla"]
-    print(f"model: nq={model.nq} nv={model.nv} nu={model.nu} nsensordata={model.nsensordata} "
-          f"dt={model.opt.timestep}; threads={args.threads}")
     active = names.RobotIndex.from_model(model).group(cfg.env.active_joints)
     S = robot_model.substeps(cfg.robot)
-
-    def raw() -> float:
-        return raw_mj_step(model, settled, args.raw_seconds, active=active, action_scale=cfg.env.action_scale,
-                           substeps=S)
-
-    raw_before = raw()
-    rows = []
+    th = max(1, args.threads)
+    print(f"model: nq={model.nq} nv={model.nv} nu={model.nu} nsensordata={model.nsensordata} "
+          f"dt={model.opt.timestep}; {S} substeps; rollout threads={args.threads}; policy "
+          f"{cfg.ppo.actor_hidden} with 1 torch thread")
+    print("raw = mj_step of one MjData on one core, same model, servo targets default + 0.25 N(0, 1)")
+    print(f"{'envs':>5} {'raw mj_step/s':>14} {'actor ctrl steps/s':>19} {'ratio wall':>11} "
+          f"{'raw /CPU-s':>11} {'actor /CPU-s':>13} {'ratio CPU':>10}   (medians over rounds; CPU ratio range)")
     for E in args.envs:
-        rate, S = actor_steps(overrides, E, args.steps, args.chunk)
-        rows.append((E, rate, S))
-    raw_after = raw()
-    base = 0.5 * (raw_before + raw_after)  # bracket the actor runs: the machine may be shared
-    print(f"raw mj_step/s (1 core, same model, random servo targets): {base:,.0f}  (before {raw_before:,.0f}, "
-          f"after {raw_after:,.0f}) = {base / S:,.0f} control steps/s at {S} substeps")
-    print(f"{'envs':>6} {'actor ctrl steps/s':>20} {'physics steps/s':>16} {'ratio per core':>15}")
-    for E, rate, _S in rows:
-        ratio = rate * S / (base * max(1, args.threads))
-        print(f"{E:>6} {rate:>20,.0f} {rate * S:>16,.0f} {ratio:>15.3f}")
+        core = ActorCore(load_config(overrides=[f"env.nthread={args.threads}", "ppo.method=vanilla",
+                                                f"env.num_envs={E}"]), "bench", seed=0)
+        core.init_policy(seed=0)
+        core.rollout(5)  # warm-up (allocations, torch kernels)
+        chunks = max(1, round(2 * 2400 / (E * args.chunk)))  # ~2 s of actor work per round
+        res = []
+        for _ in range(args.rounds):  # alternate, so load changes on a shared machine hit both sides
+            rw, rc = raw_mj_step(model, settled, args.raw_seconds, active=active,
+                                 action_scale=cfg.env.action_scale, substeps=S)
+            aw, ac = actor_rate(core, chunks, args.chunk)
+            res.append((rw, aw, aw * S / (rw * th), rc, ac, ac * S / rc))
+        core.close()
+        m = np.median(np.array(res), axis=0)
+        lo, hi = min(r[5] for r in res), max(r[5] for r in res)
+        print(f"{E:>5} {m[0]:>14,.0f} {m[1]:>19,.0f} {m[2]:>11.3f} {m[3]:>11,.0f} {m[4]:>13,.0f} {m[5]:>10.3f}"
+              f"   [{lo:.3f}, {hi:.3f}]")
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ class RobotConfig:
 class EnvConfig:
     """Batched G1 environments of one actor: commands, rewards, pushes, domain randomisation."""
 
-    num_envs: int = doc("environments per actor process", 32)
+    num_envs: int = doc("environments per actor process (128: Python overhead < 15 % of physics, bench_actor)", 128)
     episode_length_s: float = doc("episode time-out in seconds", 20.0)
     active_joints: str = doc("joints the policy drives: 'legs_waist' (15) or 'all' (29)", "legs_waist")
     action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
