@@ -1,0 +1,179 @@
+"""The learner's zenoh loop: rollout chunks in (``adp/rollout/*``), versioned policy weights out
+(``adp/policy/weights``), checkpoints and ``metrics.jsonl`` in the run directory.
+
+Thin by design: receive → ``LearnerCore`` → publish → count. Follows the service contract of docs/CONTRIBUTING.md:
+``run(cfg, rt, run_dir=..., resume=...)`` blocks until ``rt.stop`` is set or ``run.total_steps`` is reached.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from common import messages as _messages  # noqa: F401  (registers the schemas)
+from common import transport as tp
+from common.checkpoint import list_checkpoints, load_latest, save_checkpoint
+from common.config import Config, config_to_dict
+from common.env import observations
+from common.robot.names import joint_group
+from common.wire import WireLimits
+from services.learner.core import ChunkError, LearnerCore
+from services.runtime import ServiceRuntime
+
+log = logging.getLogger(__name__)
+
+
+def policy_dims(cfg: Config) -> tuple[int, int, int]:
+    """(actor obs, critic obs, action) sizes of the G1 task for ``env.active_joints``."""
+    a = len(joint_group(cfg.env.active_joints))
+    return observations.actor_obs_dim(a), observations.critic_obs_dim(a), a
+
+
+def _prom(metrics: Mapping[str, float]) -> dict[str, float]:
+    """Core keys ('ppo/kl', 'learner/queue_depth') -> Prometheus-friendly keys ('ppo_kl', 'queue_depth')."""
+    return {k.removeprefix("learner/").replace("/", "_"): float(v) for k, v in metrics.items()}
+
+
+class LearnerService:
+    """State of one learner process around its core (exposed for tests that drive it in a thread)."""
+
+    def __init__(self, cfg: Config, rt: ServiceRuntime, run_dir: str | Path, resume: bool) -> None:
+        self.cfg, self.rt = cfg, rt
+        self.run_dir = Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.limits = WireLimits.from_config(cfg.transport)
+        do, dc, da = policy_dims(cfg)
+        self.core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, seed=cfg.run.seed)
+        if resume:
+            found = load_latest(self.ckpt_dir)
+            if found is None:
+                log.warning("%s: --resume but no loadable checkpoint in %s; starting fresh", rt.id, self.ckpt_dir)
+            else:
+                self.core.restore(found[1])
+                log.info("%s: resumed version %d from %s", rt.id, self.core.version, found[0])
+        self.paused = threading.Event()
+        self.lock = threading.Lock()  # admin handlers run on the queryable's thread
+        self.last: dict[str, float] = {}
+        self.published = {"publish_bytes_total": 0.0, "weights_published_total": 0.0, "checkpoints_total": 0.0}
+
+    # -- run-directory outputs --------------------------------------------------------------------------------
+    def save(self) -> Path:
+        """Checkpoint now (the discriminator trainer checkpoints itself; we keep a reference to its file)."""
+        ref = self._disc_checkpoint() if self.core.method != "vanilla" else None
+        payload = self.core.checkpoint_payload(config=config_to_dict(self.cfg), discriminator_ref=ref)
+        path = save_checkpoint(self.ckpt_dir, self.core.version, payload, keep_last=self.cfg.ppo.keep_checkpoints)
+        self.published["checkpoints_total"] += 1
+        log.info("%s: checkpoint %s", self.rt.id, path)
+        return path
+
+    def _disc_checkpoint(self) -> str | None:
+        try:
+            acks = tp.query_all(self.rt.session, tp.admin_key("disc_trainer"), "admin",
+                                {"command": "checkpoint", "args": {"dir": str(self.run_dir / "disc")}},
+                                timeout=self.cfg.transport.query_timeout_s, expect="ack", limits=self.limits)
+        except (tp.RemoteError, tp.TransportTimeout, ValueError) as e:
+            log.warning("%s: discriminator trainer did not checkpoint: %s", self.rt.id, e)
+            return None
+        paths = [str((a.body.get("result") or {}).get("path", "")) for a in acks]
+        return next((p for p in paths if p), None)
+
+    def _log_metrics(self, metrics: Mapping[str, float]) -> None:
+        row = {"iteration": self.core.version, "time": time.time(), "method": self.core.method,
+               **{k: (v if math.isfinite(v) else None) for k, v in metrics.items()}}
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    # -- admin --------------------------------------------------------------------------------------------------
+    def on_checkpoint(self, args: Mapping[str, Any]) -> dict[str, Any]:
+        action = args.get("action", "save")
+        if action == "list":
+            return {"paths": [str(p) for p in list_checkpoints(self.ckpt_dir)]}
+        if action != "save":
+            raise ValueError(f"args.action: expected 'save' or 'list', got {action!r}")
+        with self.lock:
+            return {"path": str(self.save())}
+
+    def set_paused(self, paused: bool) -> dict[str, Any]:
+        """Admin pause / resume: chunks keep being received (and aged out by the lag rule), no updates run."""
+        if paused:
+            self.paused.set()
+        else:
+            self.paused.clear()
+        return {"paused": paused}
+
+    def metrics(self) -> dict[str, float]:
+        with self.lock:
+            out = {**_prom(self.last), **_prom(self.core.metrics()), **self.published}
+        out["paused"] = float(self.paused.is_set())
+        return out
+
+    # -- loop ---------------------------------------------------------------------------------------------------
+    def loop(self) -> None:
+        cfg, rt, core = self.cfg, self.rt, self.core
+        if cfg.ppo.num_threads > 0:
+            torch.set_num_threads(cfg.ppo.num_threads)
+        pub = tp.declare_publisher(rt.session, tp.POLICY_WEIGHTS)
+        chunks = tp.MessageSubscriber(rt.session, tp.ROLLOUT_ALL, expect="rollout_chunk",
+                                      maxsize=cfg.ppo.max_queue_chunks, limits=self.limits)
+        rt.add_metrics(lambda: {**self.metrics(), **{f"chunks_{k}": v for k, v in chunks.stats().items()}})
+        rt.on_admin("pause", lambda _a: self.set_paused(True))
+        rt.on_admin("resume", lambda _a: self.set_paused(False))
+        rt.on_admin("checkpoint", self.on_checkpoint)
+        rt.version = core.version
+        last_pub = 0.0
+        try:
+            while not rt.stop.is_set():
+                if time.monotonic() - last_pub > cfg.ppo.republish_s:  # joining actors need version v too
+                    self._publish(pub)
+                    last_pub = time.monotonic()
+                items = chunks.drain(64) or ([] if (x := chunks.get(timeout=0.1)) is None else [x])
+                with self.lock:
+                    for item in items:
+                        try:
+                            core.submit(item.message.body)
+                        except ChunkError as e:
+                            log.warning("%s: rejected a chunk from %s: %s", rt.id, item.key, e)
+                    if self.paused.is_set() or not core.ready():
+                        continue
+                    metrics = core.update()  # NonFiniteError propagates: training stops with its message
+                    self.last = metrics
+                    rt.version = core.version
+                self._publish(pub)
+                last_pub = time.monotonic()
+                self._log_metrics(metrics)
+                every = cfg.ppo.checkpoint_every
+                if every > 0 and core.version % every == 0:
+                    with self.lock:
+                        self.save()
+                if core.counters["env_steps"] >= cfg.run.total_steps:
+                    log.info("%s: %d env steps reached, stopping", rt.id, core.counters["env_steps"])
+                    break
+        finally:
+            chunks.close()
+            with self.lock:
+                try:
+                    self.save()
+                except Exception:  # a failing final checkpoint must not hide why the loop ended
+                    log.exception("%s: final checkpoint failed", rt.id)
+            pub.undeclare()
+
+    def _publish(self, pub: Any) -> None:
+        with self.lock:
+            body = self.core.export_weights()
+        self.published["publish_bytes_total"] += tp.publish(pub, "policy_weights", body, limits=self.limits)
+        self.published["weights_published_total"] += 1
+
+
+def run(cfg: Config, rt: ServiceRuntime, *, run_dir: str | Path = "runs/default", resume: bool = False,
+        **_: Any) -> None:  # fmt: skip
+    """Run the learner until ``rt.stop`` is set or ``run.total_steps`` env steps have been consumed."""
+    LearnerService(cfg, rt, run_dir, resume).loop()

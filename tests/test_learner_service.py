@@ -1,0 +1,106 @@
+"""The learner service over a real embedded router: a real G1 actor core (in the test, over zenoh) feeds chunks;
+the learner updates, publishes increasing versions, writes metrics.jsonl and checkpoints, answers admin
+commands, and resumes from its newest checkpoint."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from common import transport as tp
+from common.checkpoint import list_checkpoints, load_checkpoint
+from common.config import Config, load_config
+from services.actor.core import ActorCore
+from services.learner.service import policy_dims, run
+from services.runtime import ServiceRuntime
+
+WAIT = 120.0  # generous: the 2-core CI machine is shared
+T, E = 8, 4
+
+
+@pytest.fixture()
+def router() -> Iterator[str]:
+    with tp.EmbeddedRouter() as r:
+        yield r.endpoint
+
+
+def _cfg(endpoint: str, iters: int) -> Config:
+    return load_config(overrides=[
+        f'transport.connect=["{endpoint}"]', "transport.query_timeout_s=5.0", "ppo.method=vanilla",
+        "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "ppo.max_policy_lag=0", "ppo.checkpoint_every=2",
+        "ppo.republish_s=0.5", "ppo.num_threads=1", f"run.total_steps={iters * T * E}",
+    ])  # fmt: skip
+
+
+class Learner:
+    def __init__(self, cfg: Config, endpoint: str, run_dir: Path, resume: bool = False) -> None:
+        self.rt = ServiceRuntime(cfg, role="learner", instance_id="learner-0", connect=[endpoint])
+        self.thread = threading.Thread(target=run, args=(cfg, self.rt),
+                                       kwargs={"run_dir": run_dir, "resume": resume}, daemon=True)
+        self.thread.start()
+
+    def join(self) -> None:
+        self.thread.join(timeout=WAIT)
+        assert not self.thread.is_alive()
+        self.rt.close()
+
+
+def _drive(cfg: Config, endpoint: str, actor: ActorCore, until_version: int) -> list[int]:
+    """Act synchronously: wait for a newer policy, roll out T steps, put the chunk; returns versions seen."""
+    side = tp.open_session(cfg.transport, connect=[endpoint])
+    seen: list[int] = []
+    try:
+        with tp.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
+            while not seen or seen[-1] < until_version:
+                item = weights.get(timeout=WAIT)
+                assert item is not None, f"no policy weights after {seen}"
+                v = int(item.message.body["version"])
+                if seen and v <= seen[-1]:
+                    continue  # a periodic re-publish of a version we already acted on
+                actor.load_weights(item.message.body)
+                seen.append(v)
+                if v < until_version:
+                    tp.put_msg(side, tp.rollout_key(actor.actor_id), "rollout_chunk", actor.rollout(T))
+    finally:
+        side.close()
+    return seen
+
+
+def test_learner_service_trains_checkpoints_and_resumes(router: str, tmp_path: Path) -> None:
+    cfg = _cfg(router, iters=3)
+    assert policy_dims(cfg)[2] == 15
+    actor = ActorCore(cfg, "actor-t", num_envs=E, seed=3)
+    learner = Learner(cfg, router, tmp_path)
+    seen = _drive(cfg, router, actor, until_version=3)
+    learner.join()  # stops by itself: run.total_steps = 3 chunks of T*E steps
+    assert seen == [0, 1, 2, 3]
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3]
+    for r in rows:
+        assert r["method"] == "vanilla" and r["ppo/minibatch_updates"] > 0
+        assert all(r[k] is not None for k in ("ppo/surrogate", "ppo/value", "ppo/kl", "reward/total"))
+    ckpts = list_checkpoints(tmp_path / "checkpoints")
+    assert [p.name for p in ckpts] == ["ckpt_000002.pt", "ckpt_000003.pt"]  # every 2 + the final one
+    assert load_checkpoint(ckpts[-1])["method"] == "vanilla"
+
+    # resume: the new learner starts at version 3 and goes on to 5 (total_steps counts from the checkpoint)
+    cfg2 = _cfg(router, iters=5)
+    learner2 = Learner(cfg2, router, tmp_path, resume=True)
+    side = tp.open_session(cfg2.transport, connect=[router])
+    try:
+        with tp.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
+            first = weights.get(timeout=WAIT)  # the loop is up (admin handlers registered) once it publishes
+        assert first is not None and first.message.body["version"] == 3
+        acks = tp.query_all(side, tp.admin_key("learner"), "admin", {"command": "checkpoint",
+                            "args": {"action": "list"}}, timeout=10.0, expect="ack")  # fmt: skip
+        assert acks and acks[0].body["result"]["paths"][-1].endswith("ckpt_000003.pt")
+    finally:
+        side.close()
+    seen2 = _drive(cfg2, router, actor, until_version=5)
+    learner2.join()
+    assert seen2[0] == 3 and seen2[-1] == 5
+    assert list_checkpoints(tmp_path / "checkpoints")[-1].name == "ckpt_000005.pt"
