@@ -111,8 +111,8 @@ class LearnerService:
         return {"paused": paused}
 
     def metrics(self) -> dict[str, float]:
-        with self.lock:
-            out = {**_prom(self.last), **_prom(self.core.metrics()), **self.published}
+        # no lock: a scrape must not wait for an update; ``last`` is swapped whole and counters are plain numbers
+        out = {**_prom(self.last), **_prom(self.core.metrics()), **self.published}
         out["paused"] = float(self.paused.is_set())
         return out
 
