@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,6 +16,7 @@ import numpy as np
 
 from common import eval_plots
 from common import eval_protocol as proto
+from common.atomic import atomic_write_text
 from common.config import Config, config_to_dict
 from services.eval import pool
 from services.eval.rollout import run_chunk
@@ -44,19 +43,9 @@ def robot_mass(cfg: Config) -> float:
 
 
 def atomic_write(path: Path, text: str) -> None:
-    """Temp file in the same directory, fsync, rename: a reader never sees half a file."""
+    """Outputs are written atomically: a reader never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o644)  # mkstemp makes 0600; outputs are for everyone to read
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text)
 
 
 def _jsonable(x: Any) -> Any:
