@@ -96,3 +96,21 @@ def test_bad_weights_are_rejected_naming_the_field_and_the_old_policy_stays() ->
     assert np.isfinite(body["obs"]).all()
     assert messages.ROLLOUT_CHUNK.name == "rollout_chunk"
     core.close()
+
+
+def test_dynamics_reward_baseline_is_computed_in_the_actor(quick_dataset: object) -> None:
+    from common.dataset import ReferenceDataset
+    from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
+
+    cfg = _cfg("dynamics_reward")
+    model = DynamicsRewardModel.from_cluster_stats(ReferenceDataset(str(quick_dataset)).cluster_stats(),
+                                                   sigma_cmd=cfg.discriminator.dr_sigma_cmd,
+                                                   tau=cfg.discriminator.dr_tau)
+    core = ActorCore(cfg, "a3", num_envs=E, seed=4, dynamics_model=model)
+    core.init_policy()
+    body = core.rollout(T)
+    w = body["windows"].reshape(T * E, -1)
+    np.testing.assert_allclose(body["reward_terms"]["prior/dynamics_reward"].reshape(-1),
+                               model.reward(w, commands_from_windows(w, core.env.K)), rtol=1e-5)
+    assert _learner(cfg, core).submit(body)
+    core.close()

@@ -20,6 +20,7 @@ import torch
 from common import features
 from common import messages as msgs
 from common.config import Config
+from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
 from common.env.env import G1Env
 from common.networks import ActorPolicy, GaussianActor, RunningMeanStd
 
@@ -60,7 +61,7 @@ class ActorCore:
     """E envs + the current policy; ``rollout(T)`` -> chunk body. Metrics via ``metrics()``."""
 
     def __init__(self, cfg: Config, actor_id: str, *, num_envs: int | None = None, seed: int | None = None,
-                 reward_fn: RewardFn | None = None) -> None:
+                 reward_fn: RewardFn | None = None, dynamics_model: DynamicsRewardModel | None = None) -> None:
         self.cfg, self.actor_id = cfg, actor_id
         self.method = cfg.ppo.method
         self.kinematic = self.method == "amp" or cfg.discriminator.input == "kinematic"
@@ -68,6 +69,7 @@ class ActorCore:
         self.env = G1Env(cfg, num_envs=num_envs, seed=base_seed, kinematic=self.kinematic)
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
+        self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 9) is computed in the actor
         self.policy: ActorPolicy | None = None
         self.sampler: FastSampler | None = None
         self.generator = torch.Generator().manual_seed(base_seed + 1)
@@ -191,7 +193,15 @@ class ActorCore:
         return body
 
     def _prior_reward(self, body: dict[str, Any]) -> None:
-        """r^D of every window through ``reward_fn`` (ADP: chunk's adp_reward + d_version; AMP: 'prior/amp')."""
+        """r^D of every window: ADP via ``reward_fn`` (chunk's adp_reward + d_version), AMP via ``reward_fn``
+        ('prior/amp'), the Dynamics Reward baseline locally (eq. 9, 'prior/dynamics_reward')."""
+        if self.method == "dynamics_reward" and self.dynamics_model is not None:
+            w = body["windows"]
+            T, E = w.shape[:2]
+            flat = w.reshape(T * E, -1)
+            r_dr = self.dynamics_model.reward(flat, commands_from_windows(flat, self.env.K))
+            body["reward_terms"]["prior/dynamics_reward"] = np.asarray(r_dr, np.float32).reshape(T, E)
+            return
         if self.method not in ("adp", "amp") or self.reward_fn is None:
             return
         src = body["kin_windows"] if self.kinematic else body["windows"]

@@ -51,7 +51,18 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
 
         client = RewardClient(rt.session, cfg, client_id=rt.id)
         reward_fn = client.rewards
-    core = ActorCore(cfg, rt.id, reward_fn=reward_fn)
+    dynamics_model = None
+    if cfg.ppo.method == "dynamics_reward":  # eq. 9 needs only the reference clusters: computed here, no D
+        from common.dataset import ReferenceDataset
+        from common.dynamics_reward import DynamicsRewardModel
+
+        try:
+            stats = ReferenceDataset(cfg.dataset.dir).cluster_stats()
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"dataset.dir: the Dynamics Reward baseline needs the reference dataset: {e}") from e
+        dynamics_model = DynamicsRewardModel.from_cluster_stats(
+            stats, sigma_cmd=cfg.discriminator.dr_sigma_cmd, tau=cfg.discriminator.dr_tau)
+    core = ActorCore(cfg, rt.id, reward_fn=reward_fn, dynamics_model=dynamics_model)
     weights = tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits)
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
