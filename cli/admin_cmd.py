@@ -159,7 +159,8 @@ def register(app: typer.Typer) -> None:
         if run_dir is not None:
             from common.checkpoint import list_checkpoints
 
-            paths = [str(p) for p in list_checkpoints(run_dir)]
+            ckpt_dir = run_dir / "checkpoints" if (run_dir / "checkpoints").is_dir() else run_dir
+            paths = [str(p) for p in list_checkpoints(ckpt_dir)]
         else:
             results = _command(resolve_config(config, set_), connect, "learner", "checkpoint", {"action": "list"},
                                timeout)  # fmt: skip

@@ -88,6 +88,7 @@ def serve_learner(
 @app.command("discriminator")
 def serve_discriminator(
     role: Annotated[str, typer.Option("--role", help="'trainer' (one) or 'reward' (replicas)")] = "reward",
+    checkpoint_dir: Annotated[Path | None, typer.Option("--checkpoint-dir", help="trainer: save/resume D here")] = None,
     config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
     metrics_port: MetricsPortOpt = None, instance_id: IdOpt = None,
 ) -> None:  # fmt: skip
@@ -95,4 +96,7 @@ def serve_discriminator(
     if role not in ("trainer", "reward"):
         typer.secho(f"--role: expected 'trainer' or 'reward', got {role!r}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
-    _serve(f"discriminator:{role}", config, set_, connect, metrics_port, instance_id, role=role)
+    options: dict[str, Any] = {"role": role}
+    if role == "trainer":
+        options["checkpoint_dir"] = checkpoint_dir
+    _serve(f"discriminator:{role}", config, set_, connect, metrics_port, instance_id, **options)

@@ -27,7 +27,7 @@ from common.wire import (
 
 F32 = "float32"
 # Learner methods; 'vanilla' is PPO with w_D = 0, 'adp' adds the discriminator reward (paper, Experiments).
-METHODS = ("vanilla", "adp")
+METHODS = ("vanilla", "adp", "amp", "dynamics_reward")
 ADMIN_COMMANDS = ("status", "pause", "resume", "checkpoint", "scale", "stop")
 ERROR_KINDS = ("bad_request", "unavailable", "internal")
 
@@ -50,6 +50,8 @@ ROLLOUT_CHUNK = register(Schema("rollout_chunk", 1, {
     "d_version": integer(optional=True, doc="discriminator version that produced adp_reward"),
     "last_obs": array(F32, ("E", "Do"), optional=True, doc="o_{T}, after the last step"),
     "last_critic_obs": array(F32, ("E", "Dc"), doc="s_{T}, for bootstrapping V at the end of the chunk"),
+    "timeout_critic_obs": array(F32, ("T", "E", "Dc"), optional=True,
+                                doc="s_final of episodes that timed out at step t (zeros elsewhere), for the bootstrap"),
     "episode_stats": float_map(optional=True, doc="means over episodes finished in this chunk"),
 }, "A chunk of T steps of E environments, actor -> learner."))  # fmt: skip
 

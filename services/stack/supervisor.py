@@ -98,7 +98,8 @@ class EmbeddedStack:
         dataset_args = ["dataset", "--data-dir", str(self.data_dir)] + (["--quick"] if self.quick_dataset else [])
         self._spawn("dataset", "dataset-0", dataset_args)
         if self.with_discriminator:
-            self._spawn("disc_trainer", "disc-trainer-0", ["discriminator", "--role", "trainer"])
+            self._spawn("disc_trainer", "disc-trainer-0",
+                        ["discriminator", "--role", "trainer", "--checkpoint-dir", str(self.run_dir / "disc")])
             for j in range(self.reward_replicas):
                 self._spawn("reward", f"reward-{j}", ["discriminator", "--role", "reward"])
         self._spawn("learner", "learner-0",
