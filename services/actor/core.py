@@ -119,8 +119,11 @@ class ActorCore:
     # -----------------------------------------------------------------------------------------------------------
     # Rollout
 
-    def rollout(self, T: int) -> dict[str, Any]:
-        """T control steps of all envs under the current policy -> a ``rollout_chunk`` body (float32 arrays)."""
+    def rollout(self, T: int, *, prior: bool = True) -> dict[str, Any]:
+        """T control steps of all envs under the current policy -> a ``rollout_chunk`` body (float32 arrays).
+
+        ``prior=False`` leaves r^D out; the caller adds it with ``add_prior_reward`` (the service first sends the
+        windows to the discriminator trainer, so D can train even while no reward replica answers yet)."""
         if self.policy is None or self.sampler is None:
             raise RuntimeError("no policy loaded: call load_weights (or init_policy) first")
         t0 = time.perf_counter()
@@ -175,7 +178,8 @@ class ActorCore:
             body["timeout_critic_obs"] = timeout_cobs
         if kin is not None:
             body["kin_windows"] = kin
-        self._prior_reward(body)
+        if prior:
+            self.add_prior_reward(body)
         stats = {"fall_rate": falls / max(1, len(finished_len))} if finished_len else {}
         if finished_len:
             stats |= {"return": float(np.mean(finished_ret)), "length": float(np.mean(finished_len))}
@@ -192,7 +196,7 @@ class ActorCore:
                      **{f"episode/{k}": v for k, v in stats.items()}}
         return body
 
-    def _prior_reward(self, body: dict[str, Any]) -> None:
+    def add_prior_reward(self, body: dict[str, Any]) -> None:
         """r^D of every window: ADP via ``reward_fn`` (chunk's adp_reward + d_version), AMP via ``reward_fn``
         ('prior/amp'), the Dynamics Reward baseline locally (eq. 9, 'prior/dynamics_reward')."""
         if self.method == "dynamics_reward" and self.dynamics_model is not None:

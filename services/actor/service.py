@@ -2,8 +2,8 @@
 
 Follows the service contract (docs/CONTRIBUTING.md): ``run(cfg, rt)`` blocks until ``rt.stop`` (SIGTERM) is set;
 the runtime holds the liveliness token ``adp/alive/actor/<id>`` and serves /metrics. Per chunk: adopt the newest
-weights (bad ones are counted and the old policy kept), roll out T steps, ask the reward replicas for r^D
-(ADP / AMP) and publish ``rollout_chunk`` to the learner and ``feature_windows`` to the discriminator trainer.
+weights (bad ones are counted and the old policy kept), roll out T steps, put ``feature_windows`` to the
+discriminator trainer (ADP / AMP), ask the reward replicas for r^D and put ``rollout_chunk`` to the learner.
 """
 
 from __future__ import annotations
@@ -96,19 +96,20 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
             if paused.is_set():
                 rt.stop.wait(0.1)
                 continue
+            body = core.rollout(cfg.env.rollout_steps, prior=False)
             try:
-                body = core.rollout(cfg.env.rollout_steps)
-            except tp.TransportError as e:  # r^D unavailable (no live replica answered): drop the chunk, go on
-                core.counters["reward_failures_total"] += 1
-                sent["chunks_dropped_total"] += 1
-                log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
-                continue
-            try:
-                sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
-                if cfg.ppo.method in ("adp", "amp"):
+                if cfg.ppo.method in ("adp", "amp"):  # windows first: D trains on them even before it serves r^D
                     wm = core.windows_message(body)
                     if len(wm["windows"]):
                         sent["window_bytes_total"] += tp.publish(windows_pub, "feature_windows", wm, limits=limits)
+                try:
+                    core.add_prior_reward(body)
+                except tp.TransportError as e:  # no live replica answered: drop the chunk, go on
+                    core.counters["reward_failures_total"] += 1
+                    sent["chunks_dropped_total"] += 1
+                    log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
+                    continue
+                sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
             except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
                 sent["chunks_dropped_total"] += 1
                 log.error("%s: chunk not publishable: %s", rt.id, e)
