@@ -11,11 +11,15 @@ import sys
 import threading
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
+import torch
 
 from common import transport as tp
 from common.config import Config, load_config
 from services.actor.service import run
+from services.discriminator.core import weights_body
+from services.discriminator.service import run as run_discriminator
 from services.learner.core import LearnerCore
 from services.learner.service import policy_dims
 from services.runtime import ServiceRuntime
@@ -111,3 +115,54 @@ def test_adp_serve_actor_exits_on_sigterm(router: str) -> None:
     assert watcher.wait_for(lambda s: ("actor", "actor-p0") not in s, WAIT)
     watcher.close()
     side.close()
+
+
+def test_adp_actor_asks_a_reward_replica_and_streams_windows(router: str) -> None:
+    """ADP end to end: a real reward replica (service thread) holding D weights; the actor's chunk carries the
+    replica's r^D and D version, and its full windows reach the trainer's key."""
+    from common.discriminator import Discriminator
+    from common.features import XI_DIM
+
+    cfg = load_config(overrides=[*OVERRIDES, "ppo.method=adp", "discriminator.hidden=[16]",
+                                 f'transport.connect=["{router}"]'])
+    W = cfg.dataset.window * XI_DIM
+    torch.manual_seed(0)
+    disc = Discriminator(np.zeros(W), np.ones(W), hidden=(16,))
+    dw = weights_body(disc, version=3, dataset_id="ds-test", reward_scale=1.0)
+    side = tp.open_session(cfg.transport, connect=[router])
+    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    windows = tp.MessageSubscriber(side, tp.WINDOWS_ALL, expect="feature_windows", maxsize=16)
+    rts = [ServiceRuntime(cfg, role="reward", instance_id="rep-0", connect=[router]),
+           ServiceRuntime(cfg, role="actor", instance_id="actor-adp", connect=[router])]
+    threads = [threading.Thread(target=run_discriminator, args=(cfg, rts[0]), kwargs={"role": "reward"},
+                                daemon=True), threading.Thread(target=run, args=(cfg, rts[1]), daemon=True)]
+    for t in threads:
+        t.start()
+    try:
+        w = _weights(cfg)
+        got = None
+        for _ in range(int(WAIT)):
+            tp.put_msg(side, tp.DISC_WEIGHTS, "disc_weights", dw)
+            tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", w)
+            item = chunks.get(timeout=1.0)
+            if item is not None:
+                got = item.message.body
+                break
+        assert got is not None, "no ADP chunk"
+        assert got["d_version"] == 3 and got["adp_reward"].shape == (4, 2)
+        win = got["windows"].reshape(8, -1)
+        d = disc.score(win)
+        np.testing.assert_allclose(got["adp_reward"].reshape(-1), np.maximum(0.0, 1 - (d - 1) ** 2 / 4), atol=1e-5)
+        fw = windows.get(timeout=WAIT)
+        assert fw is not None and fw.message.body["actor_id"] == "actor-adp"
+        assert fw.message.body["windows"].shape[1] == W
+    finally:
+        for rt in rts:
+            rt.stop.set()
+        for t in threads:
+            t.join(timeout=WAIT)
+        for rt in rts:
+            rt.close()
+        chunks.close()
+        windows.close()
+        side.close()
