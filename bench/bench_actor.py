@@ -46,15 +46,17 @@ def raw_mj_step(model: mujoco.MjModel, settled: np.ndarray, seconds: float, *, a
     reset()
     noise = rng.normal(size=(4096, active.size)) * action_scale  # drawn up front: time only the physics
     n, k, t0, c0 = 0, 0, time.perf_counter(), time.process_time()
+    zq, zz = idx.base_qpos + 2, idx.pelvis
     while time.perf_counter() - t0 < seconds:
         for _ in range(50):
             d.ctrl[act] = q_default[active] + noise[k % 4096]
             k += 1
             for _ in range(substeps):
                 mujoco.mj_step(model, d)
+            # reset at once on a fall, as the env does (a robot lying still would be cheaper to simulate)
+            if d.qpos[zq] < 0.3 or d.xmat[zz][8] < 0.6:  # height, or tilt beyond ~53 deg
+                reset()
         n += 50 * substeps
-        if d.qpos[idx.base_qpos + 2] < 0.3 or d.xmat[idx.pelvis][8] < 0.6:  # fallen (height or ~53 deg tilt)
-            reset()
     return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
