@@ -21,8 +21,15 @@ ConnectOpt = Annotated[list[str] | None, typer.Option("--connect", help="zenoh r
 TimeoutOpt = Annotated[float, typer.Option("--timeout", help="seconds to wait for replies")]
 
 # Metrics worth a column in `adp status`, first match per service wins.
-THROUGHPUT_KEYS = ("env_steps_per_second", "steps_per_second", "windows_per_second", "queries_per_second")
-LAG_KEYS = ("policy_lag_mean", "policy_lag")
+THROUGHPUT_KEYS = ("env_steps_per_second", "perf_env_steps_per_s", "windows_per_second", "queries_per_second")
+
+
+def mean_policy_lag(metrics: dict[str, float]) -> float | None:
+    """Mean lag of the chunks in the last update, from the learner's ``policy_lag_<n>`` histogram."""
+    counts = {int(k.rsplit("_", 1)[1]): v for k, v in metrics.items()
+              if k.startswith("policy_lag_") and k.rsplit("_", 1)[1].isdigit()}  # fmt: skip
+    total = sum(counts.values())
+    return sum(lag * n for lag, n in counts.items()) / total if total else None
 
 EXIT_NO_ROUTER, EXIT_NO_SERVICE, EXIT_FAILED = 3, 4, 5
 
@@ -63,7 +70,7 @@ def collect_status(session: Any, timeout: float) -> list[dict[str, Any]]:
             "role": role, "id": sid, "alive": (role, sid) in alive, "answered": body is not None,
             "version": body["version"] if body else None,
             "throughput": next((metrics[k] for k in THROUGHPUT_KEYS if k in metrics), None),
-            "policy_lag": next((metrics[k] for k in LAG_KEYS if k in metrics), None),
+            "policy_lag": mean_policy_lag(metrics),
             "metrics": metrics,
         })  # fmt: skip
     return rows

@@ -34,24 +34,27 @@ def _progress_table(learner: dict[str, Any] | None, disc: dict[str, Any] | None,
     from rich.table import Table
 
     m = learner["metrics"] if learner else {}
-    steps = float(m.get("learner/env_steps_total", 0.0))
-    rate = float(m.get("perf/env_steps_per_s", 0.0))
+    steps = float(m.get("env_steps_total", 0.0))
+    rate = float(m.get("perf_env_steps_per_s", 0.0))
     elapsed = time.time() - started
     eta = (total_steps - steps) / max(steps / max(elapsed, 1e-9), 1e-9) if steps > 0 else float("nan")
     t = Table(title="adp up", show_header=False, expand=False)
     t.add_column("what")
     t.add_column("value")
-    t.add_row("iteration / policy version", f"{int(m.get('learner/updates_total', 0))} / {learner['version'] if learner else '-'}")
+    t.add_row("iteration / policy version", f"{int(m.get('updates_total', 0))} / {learner['version'] if learner else '-'}")
     t.add_row("env steps", f"{int(steps):,} / {total_steps:,} ({100 * steps / max(total_steps, 1):.1f} %)")
     t.add_row("env steps/s (last iteration)", f"{rate:,.0f}")
-    t.add_row("episode return / length", f"{m.get('episode/return', float('nan')):.3f} / {m.get('episode/length', float('nan')):.1f}")
-    rewards = {k: v for k, v in m.items() if k.startswith("reward/")}
+    t.add_row("episode return / length", f"{m.get('episode_return', float('nan')):.3f} / {m.get('episode_length', float('nan')):.1f}")
+    rewards = {k: v for k, v in m.items() if k.startswith("reward_")}
     for k in sorted(rewards)[:10]:
         t.add_row(k, f"{rewards[k]:+.4f}")
     if disc is not None:
         d = disc["metrics"]
-        t.add_row("D loss / D version", f"{d.get('disc/loss', float('nan')):.4f} / {disc['version']}")
-        t.add_row("ADP reward (mean r_D)", f"{d.get('disc/reward_mean', m.get('reward/adp', float('nan'))):.4f}")
+        t.add_row("D loss / D version", f"{d.get('loss', float('nan')):.4f} / {disc['version']}")
+        t.add_row("D(ref) / D(policy) / accuracy",
+                  f"{d.get('d_ref_mean', float('nan')):+.3f} / {d.get('d_policy_mean', float('nan')):+.3f} / "
+                  f"{d.get('accuracy', float('nan')):.3f}")
+        t.add_row("ADP reward (mean r_D)", f"{m.get('reward_r_D', d.get('reward_policy_mean', float('nan'))):.4f}")
     t.add_row("processes (actors)", f"{int(stack.get('children_running', 0))} ({int(stack.get('actor_running', 0))})")
     t.add_row("elapsed / ETA", f"{elapsed:,.0f} s / {eta:,.0f} s")
     return t

@@ -57,6 +57,8 @@ class EnvConfig:
     seed: int = doc("random seed of the environments", 0)
     nthread: int = doc("mujoco.rollout threads stepping this actor's envs (0: the calling thread)", 1)
     rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
+    chunks_per_version: int = doc("chunks an actor sends per policy version before it waits for a newer one "
+                                  "(0: ppo.max_policy_lag + 1, so nothing it sends goes stale)", 0)
     weights_wait_s: float = doc("how long an actor waits for the learner's first policy weights before warning", 30.0)
     action_clip: float = doc("clip of the raw policy action before scaling", 10.0)
     reset_joint_noise: float = doc("uniform +- noise in rad on the joint angles at reset (0: exact pose)", 0.05)
@@ -217,7 +219,8 @@ class PPOConfig:
     max_queue_chunks: int = doc("bound of the learner's chunk queue; the oldest chunk is dropped when full", 64)
     chunks_per_update: int = doc("rollout chunks gathered into one PPO batch (e.g. one per actor)", 1)
     max_nonfinite_in_row: int = doc("consecutive skipped (NaN/Inf) mini-batch updates that stop training", 10)
-    num_threads: int = doc("torch.set_num_threads for the learner (0: leave torch's default)", 2)
+    num_threads: int = doc("torch.set_num_threads for the learner (0: leave torch's default; 1 shares cores "
+                            "with the actors best)", 1)
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
     republish_s: float = doc("re-publish the current policy weights this often while idle (joining actors)", 2.0)

@@ -281,7 +281,10 @@ def _query(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any],
            first: bool) -> list[Message]:  # fmt: skip
     wanted = (expect,) if isinstance(expect, str) else tuple(expect)
     data = encode(kind, body, limits=limits)
-    replies = session.get(key, payload=data, timeout=timeout, target=target,
+    # query_all: every replier answers on the same key (e.g. adp/admin/all), which zenoh's default consolidation
+    # would fold into one reply; keep them all.
+    consolidation = None if first else zenoh.ConsolidationMode.NONE
+    replies = session.get(key, payload=data, timeout=timeout, target=target, consolidation=consolidation,
                           congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
     out: list[Message] = []
     for reply in replies:

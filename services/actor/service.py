@@ -67,7 +67,8 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
-    sent = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "chunks_dropped_total": 0.0}
+    sent = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "chunks_dropped_total": 0.0,
+            "waits_for_policy_total": 0.0}
 
     def pause(_args: Any) -> dict[str, Any]:
         paused.set()
@@ -84,10 +85,20 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         "paused": float(paused.is_set()), **{f"weights_{k}": v for k, v in weights.stats().items()},
         **({f"reward_client_{k}": v for k, v in client.counters.items()} if client is not None else {}),
     })  # fmt: skip
+    rollout_latency = rt.histogram("chunk_rollout_seconds", "time to roll out one chunk",
+                                   buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0))
     t_wait = time.monotonic()
+    # Flow control: chunks beyond max_policy_lag versions would be dropped by the learner, so producing more than
+    # `per_version` chunks with one policy version only burns the core. Wait for the next version instead.
+    per_version = cfg.env.chunks_per_version or cfg.ppo.max_policy_lag + 1
+    produced = {"version": -1, "count": 0}
     try:
         while not rt.stop.is_set():
-            _adopt_newest(core, weights, rt, timeout=0.0 if core.policy is not None else 0.5)
+            behind = core.policy is not None and produced["version"] == core.version and produced["count"] >= per_version
+            _adopt_newest(core, weights, rt, timeout=0.5 if core.policy is None or behind else 0.0)
+            if behind and core.version == produced["version"]:
+                sent["waits_for_policy_total"] += 1
+                continue
             if core.policy is None:
                 if time.monotonic() - t_wait > cfg.env.weights_wait_s:
                     log.warning("%s: still waiting for policy weights on %s", rt.id, tp.POLICY_WEIGHTS)
@@ -96,7 +107,8 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
             if paused.is_set():
                 rt.stop.wait(0.1)
                 continue
-            body = core.rollout(cfg.env.rollout_steps, prior=False)
+            with rollout_latency.time():
+                body = core.rollout(cfg.env.rollout_steps, prior=False)
             try:
                 if cfg.ppo.method in ("adp", "amp"):  # windows first: D trains on them even before it serves r^D
                     wm = core.windows_message(body)
@@ -110,6 +122,9 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
                     log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
                     continue
                 sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
+                if produced["version"] != int(body["policy_version"]):
+                    produced.update(version=int(body["policy_version"]), count=0)
+                produced["count"] += 1
             except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
                 sent["chunks_dropped_total"] += 1
                 log.error("%s: chunk not publishable: %s", rt.id, e)

@@ -85,8 +85,12 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
         weights.close()
         return
 
+    latency = rt.histogram("query_seconds", "time to score one reward request",
+                           buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0))
+
     def handle(req: Message) -> tuple[str, Mapping[str, Any]]:
-        return core.handle(req.body)  # BadWindows is a WireError: the queryable replies bad_request + counts
+        with latency.time():
+            return core.handle(req.body)  # BadWindows is a WireError: the queryable replies bad_request + counts
 
     # Declared only once weights are loaded: until then clients find no route here and try another replica.
     served.append(tp.MessageQueryable(rt.session, [tp.reward_key(rt.id), tp.REWARD_SHARED], handle,

@@ -60,6 +60,8 @@ class LearnerService:
                 self.core.restore(found[1])
                 log.info("%s: resumed version %d from %s", rt.id, self.core.version, found[0])
         self.paused = threading.Event()
+        self.update_latency = rt.histogram("update_duration_seconds", "time of one PPO update",
+                                           buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0))
         self.lock = threading.Lock()  # admin handlers run on the queryable's thread
         self.last: dict[str, float] = {}
         self.published = {"publish_bytes_total": 0.0, "weights_published_total": 0.0, "checkpoints_total": 0.0}
@@ -144,7 +146,8 @@ class LearnerService:
                             log.warning("%s: rejected a chunk from %s: %s", rt.id, item.key, e)
                     if self.paused.is_set() or not core.ready():
                         continue
-                    metrics = core.update()  # NonFiniteError propagates: training stops with its message
+                    with self.update_latency.time():
+                        metrics = core.update()  # NonFiniteError propagates: training stops with its message
                     self.last = metrics
                     rt.version = core.version
                 self._publish(pub)
