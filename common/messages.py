@@ -110,8 +110,13 @@ ERROR = register(Schema("error", 1, {
     "request_kind": string(optional=True),
 }, "Error reply of any queryable."))  # fmt: skip
 
+DATASET_WHAT = ("windows", "stats", "manifest", "clusters")
+DATASET_FEATURES = ("dynamics", "kinematic")
+
 DATASET_QUERY = register(Schema("dataset_query", 1, {
-    "what": string(choices=("windows", "stats", "manifest")),
+    "what": string(choices=DATASET_WHAT, doc="clusters: per-trajectory window mean/std (Dynamics Reward, eq. 9)"),
+    "features": string(choices=DATASET_FEATURES, optional=True,
+                       doc="reference windows: dynamics (D_dyn, default) or kinematic (AMP baseline, IK of D_dyn)"),
     "n": integer(optional=True, doc="number of windows (what='windows')"),
     "command_range": array(("float32", "float64"), (3, 2), optional=True, doc="[vx, vy, yaw] x [lo, hi]"),
     "seed": integer(optional=True),
@@ -119,12 +124,15 @@ DATASET_QUERY = register(Schema("dataset_query", 1, {
 }, "Query to the dataset service."))  # fmt: skip
 
 DATASET_REPLY = register(Schema("dataset_reply", 1, {
-    "what": string(choices=("windows", "stats", "manifest")),
+    "what": string(choices=DATASET_WHAT),
     "dataset_id": string(),
-    "windows": array(F32, ("N", "W"), optional=True, doc="reference windows from D_dyn"),
+    "features": string(choices=DATASET_FEATURES, optional=True, doc="which reference the reply holds (absent: dynamics)"),
+    "windows": array(F32, ("N", "W"), optional=True, doc="reference windows from D_dyn (or its kinematic windows)"),
     "commands": array(F32, ("N", 3), optional=True, doc="command of the trajectory each window came from"),
     "stats": array_map(("float32", "float64"), None, optional=True, doc="feature normaliser (mean, std)"),
     "manifest": tree(optional=True, doc="dataset description (trajectories, config, hashes)"),
+    "clusters": array_map("float64", None, optional=True,
+                          doc="what='clusters': centres [C, 3], mean [C, W], std [C, W] per reference trajectory"),
 }, "Reply of the dataset service."))  # fmt: skip
 
 STATUS = register(Schema("status", 1, {

@@ -53,13 +53,18 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         reward_fn = client.rewards
     dynamics_model = None
     if cfg.ppo.method == "dynamics_reward":  # eq. 9 needs only the reference clusters: computed here, no D
-        from common.dataset import ReferenceDataset
         from common.dynamics_reward import DynamicsRewardModel
+        from services.dataset.client import fetch_clusters
 
+        # From the dataset service (the actor has no dataset on its disk under compose); waits while it is not up.
         try:
-            stats = ReferenceDataset(cfg.dataset.dir).cluster_stats()
-        except (FileNotFoundError, ValueError) as e:
-            raise SystemExit(f"dataset.dir: the Dynamics Reward baseline needs the reference dataset: {e}") from e
+            stats, dataset_id = fetch_clusters(rt.session, cfg, stop=rt.stop, wait_s=float("inf"), who=rt.id)
+        except TimeoutError:  # only when stopped while waiting
+            log.info("%s: stopped while waiting for the Dynamics Reward clusters", rt.id)
+            return
+        except ValueError as e:
+            raise SystemExit(f"{rt.id}: the Dynamics Reward baseline cannot start: {e}") from e
+        log.info("%s: Dynamics Reward clusters of dataset %s (%d clusters)", rt.id, dataset_id, len(stats["mean"]))
         dynamics_model = DynamicsRewardModel.from_cluster_stats(
             stats, sigma_cmd=cfg.discriminator.dr_sigma_cmd, tau=cfg.discriminator.dr_tau)
     core = ActorCore(cfg, rt.id, reward_fn=reward_fn, dynamics_model=dynamics_model)

@@ -11,34 +11,56 @@ from typing import Any
 
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
-from common.config import Config
+from common.config import Config, DatasetConfig
 from common.dataset import ReferenceDataset, build_dataset
 from common.wire import Message, WireLimits
-from services.dataset.core import DatasetServiceCore
+from services.dataset.core import DatasetServiceCore, KinematicSidecar
 from services.runtime import ServiceRuntime
 
 log = logging.getLogger(__name__)
 
 
+def dataset_path(cfg: Config, data_dir: str | Path, *, quick: bool = False) -> Path:
+    """``data_dir/(quick|default)`` for the default window K = 8, ``.../(quick|default)-K<K>`` for any other K
+    (the window-length ablation: each K is its own dataset, with its own id, next to the default one)."""
+    name = "quick" if quick else "default"
+    if cfg.dataset.window != DatasetConfig().window:
+        name += f"-K{cfg.dataset.window}"
+    return Path(data_dir) / name
+
+
 def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False) -> ReferenceDataset:
-    """The dataset under ``data_dir/(quick|default)``, built there first when no manifest exists yet."""
-    path = Path(data_dir) / ("quick" if quick else "default")
+    """The dataset under ``dataset_path(cfg, data_dir)``, built there first when no manifest exists yet.
+
+    A cached dataset whose window K differs from ``dataset.window`` is refused (the actors window with
+    ``dataset.window``, so D would see two window sizes)."""
+    path = dataset_path(cfg, data_dir, quick=quick)
     if not (path / "manifest.json").is_file():
         from rich.progress import Progress
 
-        log.info("no dataset at %s: building (%s)", path, "quick" if quick else "full grid")
+        log.info("no dataset at %s: building (%s, K=%d)", path, "quick" if quick else "full grid", cfg.dataset.window)
         with Progress(transient=True) as bar:
             task = bar.add_task("SRBD TO solves", total=None)
             build_dataset(cfg.dataset, path, quick=quick,
                           on_done=lambda name, ok, _s: bar.update(task, advance=1, description=name))
-    return ReferenceDataset(path)
+    ds = ReferenceDataset(path)
+    if ds.K != cfg.dataset.window:
+        raise ValueError(f"dataset.window: the dataset at {path} has K={ds.K}, the config says "
+                         f"{cfg.dataset.window} (remove {path} to rebuild it)")
+    return ds
 
 
 def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", quick: bool = False,
         dataset: ReferenceDataset | None = None, **_: Any) -> None:
-    """Serve windows, stats and manifest until ``rt.stop`` is set (``dataset`` skips the load, for tests)."""
+    """Serve windows, stats, manifest and clusters until ``rt.stop`` is set (``dataset`` skips the load, for tests).
+
+    The kinematic (AMP) windows are built from the dataset on first use; under ``ppo.method='amp'`` (or
+    ``discriminator.input='kinematic'``) the build starts at once, so they are ready when the trainer asks."""
     ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick)
-    core = DatasetServiceCore(ds, max_batch=cfg.dataset.max_batch, seed=cfg.run.seed)
+    kin = KinematicSidecar(ds.path)
+    if cfg.ppo.method == "amp" or cfg.discriminator.input == "kinematic":
+        kin.start()
+    core = DatasetServiceCore(ds, max_batch=cfg.dataset.max_batch, seed=cfg.run.seed, kinematic=kin)
     limits = WireLimits.from_config(cfg.transport)
 
     def handle(req: Message) -> tuple[str, dict[str, Any]]:

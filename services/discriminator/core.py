@@ -261,21 +261,31 @@ DatasetQuery = Callable[[dict[str, Any]], Mapping[str, Any]]
 
 
 def fetch_reference(query: DatasetQuery, *, n: int, chunk: int, seed: int = 0,
-                    progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray],
-                                                                                 str, Mapping[str, Any]]:  # fmt: skip
+                    progress: Callable[[int, int], None] | None = None,
+                    features: str = "dynamics") -> tuple[np.ndarray, dict[str, np.ndarray], str,
+                                                          Mapping[str, Any]]:  # fmt: skip
     """Fill the reference cache from the dataset service: manifest, stats, then ``n`` windows in chunks.
 
     ``query(dataset_query body) -> dataset_reply body``. Every reply's dataset id must equal the manifest's
     (a dataset service restarted on another dataset mid-fetch would otherwise mix two D_dyn).
-    Returns (windows [n, W] float32, stats {'mean', 'std'}, dataset_id, manifest).
+    ``features='kinematic'`` asks for the AMP baseline's kinematic windows (same checks; every reply must say
+    it holds kinematic windows). Returns (windows [n, W] float32, stats {'mean', 'std'}, dataset_id, manifest).
     """
-    man = query({"what": "manifest"})
+    extra: dict[str, Any] = {} if features == "dynamics" else {"features": features}
+
+    def ask(body: dict[str, Any]) -> Mapping[str, Any]:
+        rep = query({**body, **extra})
+        if str(rep.get("features") or "dynamics") != features:
+            raise ValueError(f"asked for {features} windows, the dataset service sent {rep.get('features')!r}")
+        return rep
+
+    man = ask({"what": "manifest"})
     dataset_id = str(man["dataset_id"])
     table = man.get("manifest") or {}
     manifest_id = str(table.get("id", table.get("dataset_id", dataset_id)))
     if manifest_id != dataset_id:
         raise ValueError(f"dataset manifest id {manifest_id!r} != reply dataset_id {dataset_id!r}")
-    st = query({"what": "stats"})
+    st = ask({"what": "stats"})
     if str(st["dataset_id"]) != dataset_id:
         raise ValueError(f"stats come from dataset {st['dataset_id']!r}, manifest says {dataset_id!r}")
     stats = {k: np.asarray(v, dtype=np.float64) for k, v in (st.get("stats") or {}).items()}
@@ -285,7 +295,7 @@ def fetch_reference(query: DatasetQuery, *, n: int, chunk: int, seed: int = 0,
     got = 0
     while got < n:
         k = min(chunk, n - got)
-        rep = query({"what": "windows", "n": k, "seed": seed + len(parts)})
+        rep = ask({"what": "windows", "n": k, "seed": seed + len(parts)})
         if str(rep["dataset_id"]) != dataset_id:
             raise ValueError(f"windows come from dataset {rep['dataset_id']!r}, manifest says {dataset_id!r}")
         w = np.asarray(rep["windows"], dtype=np.float32)

@@ -118,36 +118,63 @@ def _dataset_query(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Datas
     return query
 
 
+def uses_kinematic(cfg: Config) -> bool:
+    """The AMP baseline's D: kinematic windows (the actor decides the same way, services/actor/core.py)."""
+    return cfg.ppo.method == "amp" or cfg.discriminator.input == "kinematic"
+
+
 def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> TrainerCore | None:
-    """Wait for the dataset service, fetch and cache the reference windows, build the core (None if stopped)."""
+    """Wait for the dataset service, fetch and cache the reference windows, build the core (None if stopped).
+
+    ADP: D_dyn windows. AMP (``uses_kinematic``): the kinematic windows of the same dataset, which the dataset
+    service may still be building ('unavailable' replies are waited out like a missing service)."""
     dcfg = cfg.discriminator
+    features = "kinematic" if uses_kinematic(cfg) else "dynamics"
+    if features == "kinematic" and dcfg.drop_groups:
+        raise ValueError(f"discriminator.drop_groups={list(dcfg.drop_groups)}: the feature ablations apply to the "
+                         "dynamics windows, not to the AMP baseline's kinematic ones")  # fmt: skip
     query = _dataset_query(cfg, rt, limits)
     while not rt.stop.is_set():
         try:
             with Progress(transient=True) as bar:
-                task = bar.add_task("reference windows", total=dcfg.reference_cache)
+                task = bar.add_task(f"{features} reference windows", total=dcfg.reference_cache)
                 ref, stats, dataset_id, manifest = fetch_reference(
                     query, n=dcfg.reference_cache, chunk=dcfg.reference_chunk, seed=cfg.run.seed,
-                    progress=lambda got, _n, t=task: bar.update(t, completed=got))  # type: ignore[misc]  # fmt: skip
+                    progress=lambda got, _n, t=task: bar.update(t, completed=got),  # type: ignore[misc]
+                    features=features)  # fmt: skip
             break
         except tp.TransportTimeout as e:
             log.info("%s: waiting for the dataset service: %s", rt.id, e)
             rt.stop.wait(1.0)
+        except tp.RemoteError as e:
+            if e.error != "unavailable":
+                raise
+            log.info("%s: the dataset service is not ready: %s", rt.id, e.remote_message)
+            rt.stop.wait(1.0)
     else:
         return None
-    mask = mask_from_manifest(manifest, tuple(dcfg.drop_groups), ref.shape[1])
-    log.info("%s: %d reference windows of dim %d from dataset %s", rt.id, ref.shape[0], ref.shape[1], dataset_id)
+    if features == "kinematic":
+        from common.kinematic_reference import AMP_WINDOW
+
+        if int(manifest.get("K", -1)) != AMP_WINDOW:
+            raise ValueError(f"kinematic windows of dataset {dataset_id} have K={manifest.get('K')}, the actors "
+                             f"window kinematic features with K={AMP_WINDOW}: rebuild the sidecar with "
+                             f"`adp dataset-kin build DIR -K {AMP_WINDOW}`")  # fmt: skip
+        mask = None
+    else:
+        mask = mask_from_manifest(manifest, tuple(dcfg.drop_groups), ref.shape[1])
+    log.info("%s: %d %s reference windows of dim %d from dataset %s", rt.id, ref.shape[0], features, ref.shape[1],
+             dataset_id)  # fmt: skip
     return TrainerCore(dcfg, ref, stats["mean"], stats["std"], dataset_id, mask=mask, seed=cfg.run.seed)
 
 
 def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path | None = None) -> None:
     """Fill B_pi from the actors' window stream, train D on schedule, publish versioned weights."""
     limits = WireLimits.from_config(cfg.transport)
-    if cfg.discriminator.input != "dynamics":
-        # The AMP baseline's D is the same class on kinematic windows, but the dataset service serves no
-        # kinematic (IK) reference windows yet: fail loudly rather than train on the wrong reference.
-        raise ValueError(f"discriminator.input={cfg.discriminator.input!r}: only 'dynamics' reference windows "
-                         "are served by the dataset service so far")  # fmt: skip
+    if cfg.discriminator.input not in ("dynamics", "kinematic"):
+        raise ValueError(f"discriminator.input: expected 'dynamics' or 'kinematic', got {cfg.discriminator.input!r}")
+    # B_pi takes whatever feature_windows the actors send: under AMP their kinematic windows (ActorCore.
+    # windows_message), checked against the reference's dimension (K*76) by TrainerCore.add_policy_windows.
     core = _load_reference(cfg, rt, limits)
     if core is None:
         return
