@@ -60,6 +60,18 @@ def _progress_table(learner: dict[str, Any] | None, disc: dict[str, Any] | None,
     return t
 
 
+def _progress_line(learner: dict[str, Any] | None, disc: dict[str, Any] | None, total_steps: int,
+                   started: float) -> str:  # fmt: skip
+    m = learner["metrics"] if learner else {}
+    d = disc["metrics"] if disc else {}
+    steps = float(m.get("env_steps_total", 0.0))
+    return (f"[{time.time() - started:6.0f} s] version {learner['version'] if learner else '-'} "
+            f"steps {int(steps):,}/{total_steps:,} ({float(m.get('perf_env_steps_per_s', 0.0)):,.0f}/s) "
+            f"return {m.get('episode_return', float('nan')):.2f} len {m.get('episode_length', float('nan')):.0f} "
+            f"r_G {m.get('reward_r_G', float('nan')):.3f} r_D {m.get('reward_r_D', float('nan')):.3f} "
+            f"D loss {d.get('loss', float('nan')):.3f}")  # fmt: skip
+
+
 def register(app: typer.Typer) -> None:
     @app.command("up")
     def up(
@@ -110,11 +122,17 @@ def register(app: typer.Typer) -> None:
         stack.start()
         session = open_session(cfg.transport, mode="client", connect=[endpoint])
         try:
-            with Live(console=console, refresh_per_second=1, transient=False) as live:
+            # A terminal gets a live table; a log (CI, nohup) gets one progress line every 10 s.
+            with Live(console=console, refresh_per_second=1, transient=False, auto_refresh=console.is_terminal) as live:
+                last_line = 0.0
                 while (rc := stack.learner_done()) is None:
                     learner = _status(session, "learner")
                     disc = _status(session, "disc_trainer") if cfg.ppo.method != "vanilla" else None
-                    live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started))
+                    if console.is_terminal:
+                        live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started))
+                    elif time.time() - last_line > 10.0:
+                        last_line = time.time()
+                        console.print(_progress_line(learner, disc, cfg.run.total_steps, started), soft_wrap=True)
                     dead = [c.id for c in stack.children if c.role in ("dataset", "disc_trainer") and not c.running]
                     if dead:
                         console.print(f"[red]{', '.join(dead)} exited; see {run_dir / 'logs'}[/red]")

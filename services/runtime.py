@@ -122,7 +122,9 @@ class ServiceRuntime:
                                  "version": float(self.version), "metrics_port": float(self.metrics_port)}  # fmt: skip
         for src in self._metric_sources:
             out.update(src())
-        out.update({f"admin_{k}": v for k, v in self._queryable.stats().items()})
+        queryable = getattr(self, "_queryable", None)  # a query can arrive while __init__ is still declaring it
+        if queryable is not None:
+            out.update({f"admin_{k}": v for k, v in queryable.stats().items()})
         return out
 
     # -- admin ---------------------------------------------------------------------------------------------------

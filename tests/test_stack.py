@@ -1,0 +1,227 @@
+"""The embedded stack end to end (issue 7): ``adp up`` with Ctrl-C and resume, ``adp status`` listing every
+service, an actor killed mid-run, ``adp scale actor 2``, pause/resume, and real scrapes of every /metrics.
+
+Every wait is on an event (a file, a status reply, process exit) with a generous timeout; nothing sleeps for a
+fixed time to let something happen.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from common.checkpoint import list_checkpoints, load_checkpoint
+from common.config import Config, load_config
+from common.transport import admin_key, free_port, open_session, query_all, wait_until
+from services.stack.supervisor import EmbeddedStack
+
+ROOT = Path(__file__).resolve().parents[1]
+# A small, fast configuration: few envs, short chunks, small networks.
+SMALL = [
+    "env.num_envs=8", "env.rollout_steps=16", "ppo.actor_hidden=[64, 64]", "ppo.critic_hidden=[64, 64]",
+    "ppo.num_epochs=2", "ppo.num_minibatches=2", "discriminator.hidden=[64, 64]",
+    "discriminator.windows_per_update=256", "discriminator.min_policy_windows=128", "discriminator.batch_size=128",
+    "ppo.checkpoint_every=2",
+]  # fmt: skip
+WAIT = 300.0
+
+
+def adp(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)  # fmt: skip
+
+
+def data_dir_with(quick_dataset: Path, tmp: Path) -> Path:
+    """A --data-dir whose 'quick' dataset is the session's already-built one (no second build)."""
+    d = tmp / "datasets"
+    d.mkdir()
+    (d / "quick").symlink_to(quick_dataset, target_is_directory=True)
+    return d
+
+
+def metrics_rows(run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass  # the line being written
+    return rows
+
+
+def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> None:
+    data_dir = data_dir_with(quick_dataset, tmp_path)
+    runs = tmp_path / "runs"
+    sets = [a for s in [*SMALL, f'run.out_dir="{runs}"'] for a in ("--set", s)]
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "up", "--quick-dataset", "--data-dir", str(data_dir),
+                             "--actors", "1", "--total-steps", "10000000", *sets],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    try:
+        assert wait_until(lambda: any(len(metrics_rows(p)) >= 3 for p in runs.glob("*")), WAIT), "no iterations"
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        out, _ = proc.communicate(timeout=WAIT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    (run_dir,) = list(runs.glob("*"))
+    assert "resume with: adp up --resume" in out
+    ckpts = list_checkpoints(run_dir / "checkpoints")
+    assert ckpts, "Ctrl-C left no checkpoint"
+    assert (run_dir / "config.toml").is_file()
+    assert (run_dir / "learning_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "interrupted" in (run_dir / "summary.md").read_text()
+    rows = metrics_rows(run_dir)
+    assert all(r.get("method/adp") == 1.0 for r in rows), "the method is not recorded in every metrics line"
+    last_iteration, last_steps = rows[-1]["iteration"], rows[-1]["learner/env_steps_total"]
+    payload = load_checkpoint(ckpts[-1])
+    assert payload["learner"]["version"] >= 1
+
+    # resume: the same run directory continues from the newest checkpoint until the new budget
+    budget = int(last_steps) + 2 * 8 * 16
+    done = adp("up", "--resume", str(run_dir), "--data-dir", str(data_dir), "--quick-dataset", "--actors", "1",
+               "--total-steps", str(budget), timeout=WAIT)  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    rows = metrics_rows(run_dir)
+    assert rows[-1]["iteration"] > last_iteration
+    assert rows[-1]["learner/env_steps_total"] >= budget
+    assert len(list_checkpoints(run_dir / "checkpoints")) >= len(ckpts)
+
+
+@pytest.fixture()
+def stack(quick_dataset: Path, tmp_path: Path) -> Iterator[tuple[EmbeddedStack, Config]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "run.total_steps=100000000"])
+    st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=2, reward_replicas=1,
+                       data_dir=data_dir_with(quick_dataset, tmp_path), quick_dataset=True)  # fmt: skip
+    st.start()
+    try:
+        yield st, cfg
+    finally:
+        st.stop(grace_s=30.0)
+
+
+def statuses(session: Any) -> dict[str, dict[str, Any]]:
+    replies = query_all(session, admin_key(), "admin", {"command": "status"}, timeout=3.0, expect="status")
+    return {m.body["id"]: m.body for m in replies}
+
+
+def learner_version(session: Any) -> int:
+    learner = statuses(session).get("learner-0")
+    return int(learner["version"]) if learner else -1
+
+
+def scrape(port: int) -> set[str]:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    return {s.name for fam in text_string_to_metric_families(text) for s in fam.samples}
+
+
+def dashboard_metric_names() -> set[str]:
+    """Plain metric names the Grafana dashboard queries (regex selectors are checked by prefix elsewhere)."""
+    board = json.loads((ROOT / "deploy/grafana/dashboards/adp.json").read_text())
+    names: set[str] = set()
+    for panel in board["panels"]:
+        for t in panel.get("targets", []):
+            expr = re.sub(r'\{[^}]*\}', "", t["expr"])  # drop label matchers (and regex selectors)
+            names |= set(re.findall(r"\badp_[a-z0-9_]+", expr))
+    return names
+
+
+def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]) -> None:
+    st, cfg = stack
+    session = open_session(cfg.transport, mode="client", connect=[st.endpoint])
+    try:
+        assert wait_until(lambda: learner_version(session) >= 2, WAIT), "the learner never updated"
+
+        # adp status lists every service with an answer
+        res = adp("status", "--json", "--connect", st.endpoint)
+        assert res.returncode == 0, res.stderr
+        rows = json.loads(res.stdout)
+        by_role: dict[str, list[str]] = {}
+        for r in rows:
+            assert r["alive"] and r["answered"], r
+            by_role.setdefault(r["role"], []).append(r["id"])
+        assert sorted(by_role["actor"]) == ["actor-0", "actor-1"]
+        for role in ("dataset", "disc_trainer", "reward", "learner", "stack"):
+            assert by_role.get(role), f"adp status does not list a {role}"
+
+        # every service's /metrics is scraped over HTTP; the dashboard's metrics all exist
+        exposed: set[str] = set()
+        for body in statuses(session).values():
+            port = int(body["metrics"].get("metrics_port", 0))
+            if port:
+                names = scrape(port)
+                assert all(n.startswith("adp_") for n in names), sorted(n for n in names if not n.startswith("adp_"))
+                exposed |= names
+        missing = {n for n in dashboard_metric_names() if not any(e == n or e.startswith(n + "_") for e in exposed)}
+        assert not missing, f"dashboard queries metrics no service exposes: {sorted(missing)}"
+        assert any(n.startswith("adp_reward_query_seconds") for n in exposed)  # a latency histogram
+
+        # killing one actor does not stop training; status shows it gone
+        (victim,) = [c for c in st.by_role("actor") if c.id == "actor-0"]
+        os.kill(victim.proc.pid, signal.SIGKILL)
+        v0 = learner_version(session)
+        assert wait_until(lambda: "actor-0" not in statuses(session), WAIT)
+        assert wait_until(lambda: learner_version(session) >= v0 + 2, WAIT), "training stopped with one actor"
+        res = adp("status", "--json", "--connect", st.endpoint)
+        assert [r["id"] for r in json.loads(res.stdout) if r["role"] == "actor"] == ["actor-1"]
+
+        # adp scale actor 2 adds an actor that contributes chunks
+        res = adp("scale", "actor", "2", "--connect", st.endpoint)
+        assert res.returncode == 0, res.stderr
+        assert wait_until(lambda: statuses(session).get("actor-2", {}).get("metrics", {}).get("chunks_total", 0) >= 1,
+                          WAIT), "the new actor sent no chunk"  # fmt: skip
+        received = statuses(session)["learner-0"]["metrics"]["chunks_received_total"]
+        assert wait_until(lambda: statuses(session)["learner-0"]["metrics"]["chunks_received_total"] > received, WAIT)
+
+        # pause / resume
+        res = adp("pause", "--connect", st.endpoint)
+        assert res.returncode == 0, res.stderr
+        assert statuses(session)["learner-0"]["metrics"]["paused"] == 1.0
+        res = adp("resume", "--connect", st.endpoint)
+        assert res.returncode == 0, res.stderr
+        v1 = learner_version(session)
+        assert wait_until(lambda: learner_version(session) > v1, WAIT)
+
+        # checkpoint save | list through the running learner
+        res = adp("checkpoint", "save", "--connect", st.endpoint)
+        assert res.returncode == 0, res.stderr
+        saved = Path(res.stdout.strip().splitlines()[-1])
+        assert saved.is_file()
+        res = adp("checkpoint", "list", "--connect", st.endpoint)
+        assert str(saved) in res.stdout
+    finally:
+        session.close()
+
+
+def test_admin_commands_fail_clearly_without_a_router() -> None:
+    dead = f"tcp/127.0.0.1:{free_port()}"
+    res = adp("status", "--connect", dead)
+    assert res.returncode == 3 and "no zenoh router reachable" in res.stderr
+    res = adp("scale", "actor", "2", "--connect", dead)
+    assert res.returncode == 3
+
+
+def test_admin_commands_fail_clearly_without_the_service() -> None:
+    from common.transport import EmbeddedRouter
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with EmbeddedRouter(endpoint):
+        res = adp("pause", "--connect", endpoint)
+        assert res.returncode == 4 and "no 'learner' service is alive" in res.stderr
+        res = adp("status", "--connect", endpoint)
+        assert res.returncode == 4 and "no ADP service is alive" in res.stderr
