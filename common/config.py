@@ -260,7 +260,8 @@ class RunConfig:
 
     out_dir: str = doc("directory under which run directories are created", "runs")
     seed: int = doc("global random seed", 0)
-    total_steps: int = doc("environment steps after which training stops", 2_000_000)
+    total_steps: int = doc("environment steps after which training stops (about 10 min of adp up on 2 cores)",
+                           1_000_000)
 
 
 @dataclass(frozen=True)
