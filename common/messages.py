@@ -131,7 +131,7 @@ DATASET_REPLY = register(Schema("dataset_reply", 1, {
     "commands": array(F32, ("N", 3), optional=True, doc="command of the trajectory each window came from"),
     "stats": array_map(("float32", "float64"), None, optional=True, doc="feature normaliser (mean, std)"),
     "manifest": tree(optional=True, doc="dataset description (trajectories, config, hashes)"),
-    "clusters": array_map("float64", None, optional=True,
+    "clusters": array_map(("float32", "float64"), None, optional=True,
                           doc="what='clusters': centres [C, 3], mean [C, W], std [C, W] per reference trajectory"),
 }, "Reply of the dataset service."))  # fmt: skip
 

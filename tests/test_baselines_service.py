@@ -1,0 +1,247 @@
+"""The paper's baselines through the distributed system, over a real embedded zenoh router (loopback, no
+multicast): the dataset service serves the AMP kinematic windows (built on first use) and the Dynamics Reward
+clusters; the discriminator trainer trains AMP's D on kinematic windows and a reward replica scores 152-dim
+(K = 2 x 76) windows; a dynamics_reward actor gets its clusters over zenoh; ``adp experiment run`` trains a preset."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from common import transport as tp
+from common.config import Config, load_config
+from common.dataset import ReferenceDataset
+from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
+from common.features import KIN_DIM, XI_DIM
+from common.wire import decode, encode
+from services.runtime import ServiceRuntime
+
+WAIT = 120.0  # generous: the 2-core CI machine is shared
+SMALL_D = ["discriminator.hidden=[32, 32]", "discriminator.lambda_gp=0.1", "discriminator.lr=3e-3",
+           "discriminator.weight_decay=0.0", "discriminator.batch_size=128", "discriminator.reference_cache=2048",
+           "discriminator.reference_chunk=1000", "discriminator.min_policy_windows=256",
+           "discriminator.windows_per_update=256", "discriminator.updates_per_round=25",
+           "discriminator.replay_capacity=4096"]  # fmt: skip
+SMALL_PPO = ["ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "env.num_envs=2", "env.rollout_steps=4",
+             "transport.query_timeout_s=10.0"]  # fmt: skip
+
+
+@pytest.fixture()
+def router() -> Iterator[str]:
+    with tp.EmbeddedRouter() as r:
+        yield r.endpoint
+
+
+@pytest.fixture()
+def dataset_copy(quick_dataset: Path, tmp_path: Path) -> Path:
+    """A private copy of the session's quick dataset (the service writes the kinematic sidecar next to it)."""
+    out = tmp_path / "ds"
+    out.mkdir()
+    for f in ("trajectories.npz", "windows.npz", "manifest.json"):
+        shutil.copy(quick_dataset / f, out / f)
+    return out
+
+
+def _cfg(endpoint: str, *overrides: str) -> Config:
+    return load_config(overrides=[*overrides, f'transport.connect=["{endpoint}"]'])
+
+
+class Services:
+    """Service ``run`` functions in threads, each with its own ServiceRuntime; stopped in reverse order."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[ServiceRuntime, threading.Thread]] = []
+
+    def start(self, cfg: Config, who: str, sid: str, fn: Callable[..., None], **kw: Any) -> ServiceRuntime:
+        rt = ServiceRuntime(cfg, role=who, instance_id=sid)
+        th = threading.Thread(target=fn, args=(cfg, rt), kwargs=kw, daemon=True, name=sid)
+        th.start()
+        self.items.append((rt, th))
+        return rt
+
+    def stop(self) -> None:
+        for rt, th in reversed(self.items):
+            rt.stop.set()
+            th.join(timeout=WAIT)
+            rt.close()
+
+
+@pytest.fixture()
+def services() -> Iterator[Services]:
+    s = Services()
+    yield s
+    s.stop()
+
+
+def _dataset(services: Services, cfg: Config, path: Path) -> ReferenceDataset:
+    from services.dataset.service import run as run_dataset
+
+    ds = ReferenceDataset(path)
+    services.start(cfg, "dataset", "dataset-t", run_dataset, dataset=ds)
+    return ds
+
+
+def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, dataset_copy: Path,
+                                                               services: Services) -> None:  # fmt: skip
+    from common.kinematic_reference import load_kinematic_windows
+
+    cfg = _cfg(router, "ppo.method=adp")  # not AMP: the sidecar is built lazily, on the first kinematic query
+    assert not (dataset_copy / "kinematic_windows.json").exists()
+    ds = _dataset(services, cfg, dataset_copy)
+    client = tp.open_session(cfg.transport)
+    try:
+        assert tp.wait_for_queryable(client, tp.DATASET_QUERY, WAIT)
+
+        def ask(body: dict[str, Any]) -> dict[str, Any]:
+            return dict(tp.query_msg(client, tp.DATASET_QUERY, "dataset_query", body, timeout=WAIT,
+                                     expect="dataset_reply").body)  # fmt: skip
+
+        # first use: the build starts, the reply says 'unavailable' (retry), the service keeps serving D_dyn
+        with pytest.raises(tp.RemoteError) as first:
+            ask({"what": "manifest", "features": "kinematic"})
+        assert first.value.error == "unavailable" and "being built" in first.value.remote_message
+        assert ask({"what": "stats"})["stats"]["mean"].shape == (8 * XI_DIM,)
+
+        def ready() -> bool:
+            try:
+                ask({"what": "manifest", "features": "kinematic"})
+                return True
+            except tp.RemoteError as e:
+                assert e.error == "unavailable", e
+                return False
+
+        assert tp.wait_until(ready, WAIT, interval=0.2)
+        kin_w, kin_stats, meta = load_kinematic_windows(dataset_copy)  # what the service built, read back
+        man = ask({"what": "manifest", "features": "kinematic"})
+        assert man["features"] == "kinematic" and man["dataset_id"] == ds.id == man["manifest"]["id"]
+        assert man["manifest"]["K"] == 2 and man["manifest"]["window_dim"] == 2 * KIN_DIM == 152
+        st = ask({"what": "stats", "features": "kinematic"})
+        np.testing.assert_array_equal(st["stats"]["std"], kin_stats.std)
+        rep = ask({"what": "windows", "features": "kinematic", "n": 50, "seed": 1})
+        assert rep["windows"].shape == (50, 152) and rep["features"] == "kinematic"
+        stored = {w.tobytes() for w in kin_w}
+        assert all(w.tobytes() in stored for w in rep["windows"])
+        # a command range selects the running trajectory's kinematic windows only (quick grid: v_x 1.5 m/s)
+        rep = ask({"what": "windows", "features": "kinematic", "n": 20,
+                   "command_range": np.array([[1.0, 3.0], [-1.0, 1.0], [-1.0, 1.0]])})  # fmt: skip
+        assert (rep["commands"][:, 0] >= 1.0).all()
+        # the Dynamics Reward clusters: one per trajectory, exactly ReferenceDataset.cluster_stats()
+        cl = ask({"what": "clusters"})["clusters"]
+        want = ds.cluster_stats()
+        assert cl["mean"].shape == (len(ds.manifest["trajectories"]), 8 * XI_DIM)
+        for k in ("centres", "mean", "std"):
+            np.testing.assert_array_equal(cl[k], want[k])
+        # bad 'features' values: a bad_request naming the field (forged past the client's own validation)
+        forged = encode("dataset_query", {"what": "windows", "n": 4, "features": "joints"}, validate_body=False)
+        replies = list(client.get(tp.DATASET_QUERY, payload=forged, timeout=WAIT))
+        assert replies and replies[0].ok is not None
+        err = decode(replies[0].ok.payload.to_bytes(), expect="error")
+        assert err.body["error"] == "bad_request" and err.body["field"] == "features"
+        assert "joints" in err.body["message"]
+        with pytest.raises(tp.RemoteError) as e:
+            ask({"what": "clusters", "features": "kinematic"})
+        assert e.value.error == "bad_request" and e.value.field == "features"
+        assert ask({"what": "windows", "n": 3})["windows"].shape == (3, 8 * XI_DIM)  # still serving
+    finally:
+        client.close()
+
+
+def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(router: str, dataset_copy: Path,
+                                                                         services: Services) -> None:  # fmt: skip
+    from common.kinematic_reference import load_kinematic_windows
+    from services.actor.core import ActorCore
+    from services.discriminator.client import RewardClient
+    from services.discriminator.service import run as run_disc
+
+    cfg = _cfg(router, "ppo.method=amp", *SMALL_D, *SMALL_PPO)
+    ds = _dataset(services, cfg, dataset_copy)  # AMP: the sidecar build starts at once
+    trainer = services.start(cfg, "disc_trainer", "disc-trainer-t", run_disc, role="trainer")
+    replica = services.start(cfg, "reward", "reward-t", run_disc, role="reward")
+    side = tp.open_session(cfg.transport)
+    pub = tp.declare_publisher(side, tp.windows_key("amp-actor-t"))
+    client = RewardClient(side, cfg, client_id="test")
+    try:
+        assert tp.wait_for_subscribers(pub, WAIT), "the trainer never subscribed to the window stream"
+        ref, stats, meta = load_kinematic_windows(dataset_copy)
+        assert meta["dataset_id"] == ds.id and ref.shape[1] == 152
+        # a real AMP actor's feature_windows carry its kinematic windows [N, 2*76]; the trainer takes them
+        actor = ActorCore(cfg, "amp-actor-t", num_envs=2, seed=3)
+        actor.init_policy(0)
+        wm = actor.windows_message(actor.rollout(12, prior=False))  # valid from step K-1 = 7 (the dynamics K)
+        actor.close()
+        assert wm["windows"].shape[1] == 152 and len(wm["windows"]) > 0
+        tp.publish(pub, "feature_windows", wm)
+        assert tp.wait_until(lambda: trainer.metrics().get("policy_windows_total", 0) >= len(wm["windows"]), WAIT)
+        # then policy-like windows: the reference shifted by 1.5 sigma with 1 sigma noise per dimension
+        rng = np.random.default_rng(0)
+
+        def policy_like(n: int) -> np.ndarray:
+            base = ref[rng.integers(0, len(ref), n)]
+            return (base + stats.std * (1.5 + rng.normal(size=base.shape))).astype(np.float32)
+
+        seq = 1
+        while trainer.metrics().get("version", 0) < 4:
+            tp.publish(pub, "feature_windows", {"actor_id": "amp-actor-t", "seq": seq, "windows": policy_like(256)})
+            seq += 1
+            assert tp.wait_until(lambda s=seq: trainer.metrics().get("policy_messages_total", 0) >= s, WAIT)
+        v = int(trainer.metrics()["version"])
+        assert tp.wait_until(lambda: replica.metrics().get("d_version", -1) >= v, WAIT)
+        m = trainer.metrics()
+        assert m["d_ref_mean"] > m["d_policy_mean"], m  # D separates the kinematic reference from the policy
+        # the replica serves the AMP reward on 152-dim windows: reference-like score above policy-like
+        r_ref, _d, dv = client.rewards(ref[rng.integers(0, len(ref), 256)])
+        r_pol, _d, _v = client.rewards(policy_like(256))
+        assert dv >= v and r_ref.mean() > r_pol.mean() + 0.1, (r_ref.mean(), r_pol.mean())
+        assert 0.0 <= r_pol.min() and r_ref.max() <= cfg.discriminator.reward_scale
+        # its input dim comes from the weights: dynamics windows (176) are refused, naming the field
+        with pytest.raises(tp.RemoteError) as e:
+            client.rewards(np.zeros((4, 8 * XI_DIM), np.float32))
+        assert e.value.field == "windows" and "152" in str(e.value)
+    finally:
+        pub.undeclare()
+        side.close()
+
+
+def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_dataset: Path,
+                                                        services: Services) -> None:  # fmt: skip
+    from services.actor.service import run as run_actor
+    from services.learner.core import LearnerCore
+    from services.learner.service import policy_dims
+
+    # no local dataset; a tiny tau keeps eq. 9 away from underflow for a random policy (the default 0.005 gives
+    # exp(-0.005 * |z|^2) = 0 for its far out-of-distribution windows), so the comparison below is not 0 == 0
+    cfg = _cfg(router, "ppo.method=dynamics_reward", *SMALL_PPO, "dataset.dir=/nonexistent",
+               "discriminator.dr_tau=1e-7")  # fmt: skip
+    side = tp.open_session(cfg.transport)
+    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    actor = services.start(cfg, "actor", "actor-dr", run_actor)  # before the dataset service: it waits
+    try:
+        assert tp.wait_until(lambda: "actor-dr" in {t.name for t in threading.enumerate()}, WAIT)
+        ds = _dataset(services, cfg, quick_dataset)
+        do, dc, da = policy_dims(cfg)
+        weights = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da).export_weights()
+        body = None
+        for _ in range(int(WAIT)):  # a put before the actor subscribed is lost: repeat until a chunk arrives
+            tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", weights)
+            if (item := chunks.get(timeout=1.0)) is not None:
+                body = item.message.body
+                break
+        assert body is not None, "no rollout chunk from the dynamics_reward actor"
+        r = body["reward_terms"]["prior/dynamics_reward"]  # [T, E]
+        assert r.shape == (4, 2) and (r > 0.01).all() and (r <= 1).all() and r.std() > 0
+        # eq. 9 recomputed from the dataset on disk equals what the actor computed from the served clusters
+        model = DynamicsRewardModel.from_cluster_stats(ds.cluster_stats(), sigma_cmd=cfg.discriminator.dr_sigma_cmd,
+                                                       tau=cfg.discriminator.dr_tau)  # fmt: skip
+        flat = body["windows"].reshape(-1, 8 * XI_DIM)
+        want = model.reward(flat, commands_from_windows(flat, 8)).reshape(4, 2)
+        np.testing.assert_allclose(r, want, rtol=1e-5)
+        assert actor.metrics()["chunks_total"] >= 1
+    finally:
+        chunks.close()
+        side.close()
