@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import admin_cmd, amp_cmd, config_cmd, dataset_cmd, eval_cmd, serve_cmd, up_cmd
+from cli import admin_cmd, amp_cmd, config_cmd, dataset_cmd, eval_cmd, experiment_cmd, serve_cmd, up_cmd
 
 app = typer.Typer(
     name="adp",
@@ -19,6 +19,7 @@ up_cmd.register(app)
 app.add_typer(dataset_cmd.app, name="dataset")
 app.add_typer(amp_cmd.app, name="dataset-kin")
 app.add_typer(eval_cmd.app, name="eval")
+app.add_typer(experiment_cmd.app, name="experiment")
 
 if __name__ == "__main__":  # pragma: no cover
     app()

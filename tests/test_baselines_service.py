@@ -189,7 +189,12 @@ def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(router:
         while trainer.metrics().get("version", 0) < 4:
             tp.publish(pub, "feature_windows", {"actor_id": "amp-actor-t", "seq": seq, "windows": policy_like(256)})
             seq += 1
-            assert tp.wait_until(lambda s=seq: trainer.metrics().get("policy_messages_total", 0) >= s, WAIT)
+            sent = float(seq)  # the real actor's message plus seq - 1 synthetic ones
+
+            def taken(n: float = sent) -> bool:
+                return trainer.metrics().get("policy_messages_total", 0.0) >= n
+
+            assert tp.wait_until(taken, WAIT)
         v = int(trainer.metrics()["version"])
         assert tp.wait_until(lambda: replica.metrics().get("d_version", -1) >= v, WAIT)
         m = trainer.metrics()
@@ -245,3 +250,63 @@ def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_datas
     finally:
         chunks.close()
         side.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# adp experiment
+
+
+def test_dyn_distance_and_labels() -> None:
+    from cli.experiment_cmd import dyn_distance, label_for, preset_path
+
+    d = np.array([[9.0, 1.0, 2.0, 3.0], [9.0, 4.0, 4.0, 4.0], [9.0, 0.0, 0.0, 0.0]])
+    # push at step 1, post window 2 steps: episode means (1+2)/2 = 1.5 and (4+4)/2 = 4; the third fell -> Z_pen 5
+    # Dyn. Dist. = (1.5 + 4 + 5) / 3 = 3.5
+    assert dyn_distance(d, np.array([False, False, True]), push_step=1, post_steps=2, penalty=5.0) == 3.5
+    names = {p: label_for(load_config(preset_path(p))) for p in ("vanilla", "amp", "dynamics_reward",
+                                                                 "adp_no_contact_indicator", "adp_k16")}  # fmt: skip
+    assert names == {"vanilla": "Vanilla RL", "amp": "AMP", "dynamics_reward": "Dynamics Reward",
+                     "adp_no_contact_indicator": "ADP w/o Contact Indicator", "adp_k16": "ADP (K=16)"}  # fmt: skip
+    assert load_config(preset_path("adp_k16")).dataset.window == 16
+
+
+def test_experiment_run_and_eval_amp_preset(quick_dataset: Path, tmp_path: Path) -> None:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    data = tmp_path / "data" / "quick"  # the session's quick dataset, so the run builds only the AMP sidecar
+    data.mkdir(parents=True)
+    for f in ("trajectories.npz", "windows.npz", "manifest.json"):
+        shutil.copy(quick_dataset / f, data / f)
+    small = [*SMALL_D, "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "env.num_envs=4",
+             "env.rollout_steps=16", "ppo.num_epochs=1"]  # fmt: skip
+    sets = [a for s in small for a in ("--set", s)]
+    repo = Path(__file__).resolve().parent.parent
+    run = subprocess.run([sys.executable, "-m", "cli.main", "experiment", "run", "amp", "--total-steps", "192",
+                          "--quick-dataset", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"),
+                          *sets], cwd=repo, capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))  # fmt: skip
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    run_dir = tmp_path / "runs" / "amp"
+    assert (run_dir / "summary.md").is_file() and list((run_dir / "checkpoints").glob("ckpt_*.pt"))
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all("reward/prior/amp" in r for r in rows)  # AMP's r^D reached the learner in every update
+    assert rows[-1]["learner/env_steps_total"] >= 192
+    assert (data / "kinematic_windows.json").is_file()  # built by the dataset service on first use
+    # a second run of the same preset refuses to overwrite it
+    again = subprocess.run([sys.executable, "-m", "cli.main", "experiment", "run", "amp", "--out",
+                            str(tmp_path / "runs")], cwd=repo, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "--resume" in again.stderr
+    # evaluation on the newest checkpoint: one lateral cell, one trial, 1 s after the push (tiny)
+    tiny = ["eval.trials=1", 'eval.directions=["+y"]', "eval.dv_sweep=[3.0]", "eval.post_window_s=1.0",
+            "eval.push_time_s=1.0", "eval.sens_pre_s=0.5"]  # fmt: skip
+    ev = subprocess.run([sys.executable, "-m", "cli.main", "experiment", "eval", str(run_dir), "--workers", "0",
+                         "--out", str(tmp_path / "eval"), *[a for s in tiny for a in ("--set", s)]], cwd=repo,
+                        capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert ev.returncode == 0, ev.stdout[-3000:] + ev.stderr[-3000:]
+    md = (tmp_path / "eval" / "experiments.md").read_text()
+    assert "Table I" in md and "| AMP |" in md
+    res = json.loads((tmp_path / "eval" / "experiments.json").read_text())
+    assert 0.0 <= res["AMP"]["success_rate"] <= 1.0
