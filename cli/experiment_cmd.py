@@ -244,13 +244,20 @@ def evaluate(
     ablation = {lab: c for lab, c in zip(labels, cfgs, strict=True)
                 if c.ppo.method == "adp" and c.dataset.window == DEFAULT_K}  # fmt: skip
     dataset_dir = dataset or cfg.eval.dataset_dir
+    notes: list[str] = []
     if sensitivity:
-        evaluate_sensitivity(cfg, specs, out, workers=n_workers, dataset_dir=dataset_dir, labels=labels)
+        try:
+            evaluate_sensitivity(cfg, specs, out, workers=n_workers, dataset_dir=dataset_dir, labels=labels)
+            notes.append("Table II (sensitivity): `sensitivity.md`, Fig. 5: `fig5_sensitivity.png`.\n")
+        except ValueError as e:  # e.g. every episode fell (untrained policies): Table III still gets Z_pen
+            typer.secho(f"Table II skipped: {e}", fg=typer.colors.YELLOW, err=True)
+            notes.append(f"Table II skipped: {e}.\n")
         for lab in ablation:
             reports[lab]["dyn_dist"] = measure_dyn_dist(cfg, specs[labels.index(lab)], workers=n_workers,
                                                         dataset_dir=dataset_dir)  # fmt: skip
     md = ["# Experiments\n", f"Runs: {', '.join(f'{lab} = `{s}`' for lab, s in zip(labels, specs, strict=True))}\n",
-          "## Table I: push recovery (direction-averaged at the unified push)\n", eval_plots.table1_markdown(reports)]
+          "## Table I: push recovery (direction-averaged at the unified push)\n", eval_plots.table1_markdown(reports),
+          *notes]
     if len(ablation) > 1 or any(c.discriminator.drop_groups for c in ablation.values()):
         md += ["## Table III: dynamics-feature component ablation\n",
                table3_markdown({lab: reports[lab] for lab in ablation})]  # fmt: skip
