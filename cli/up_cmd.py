@@ -115,7 +115,7 @@ def register(app: typer.Typer) -> None:
                       f"{cfg.run.total_steps:,} env steps, router {endpoint}, run dir {run_dir}")  # fmt: skip
         stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=n_actors, reward_replicas=reward_replicas,
                               data_dir=data_dir, quick_dataset=quick_dataset, resume=resume is not None,
-                              with_discriminator=cfg.ppo.method != "vanilla")  # fmt: skip
+                              with_discriminator=cfg.ppo.method in ("adp", "amp"))  # fmt: skip
         started = time.time()
         interrupted = False
         rc: int | None = None
@@ -127,7 +127,7 @@ def register(app: typer.Typer) -> None:
                 last_line = 0.0
                 while (rc := stack.learner_done()) is None:
                     learner = _status(session, "learner")
-                    disc = _status(session, "disc_trainer") if cfg.ppo.method != "vanilla" else None
+                    disc = _status(session, "disc_trainer") if cfg.ppo.method in ("adp", "amp") else None
                     if console.is_terminal:
                         live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started))
                     elif time.time() - last_line > 10.0:

@@ -76,6 +76,7 @@ class ActorCore:
         self.kin_windows = features.WindowBuffer(self.E, KIN_WINDOW, features.KIN_DIM) if self.kinematic else None
         self.obs, self.critic_obs = self.env.reset()
         self.seq = 0
+        self._kin_valid: dict[int, np.ndarray] = {}  # seq -> [T, E] validity of that chunk's AMP windows
         self.ep_return = np.zeros(self.E)
         self.ep_length = np.zeros(self.E, dtype=np.int64)
         self.counters: dict[str, float] = {"chunks_total": 0.0, "env_steps_total": 0.0, "episodes_total": 0.0,
@@ -139,6 +140,7 @@ class ActorCore:
         valid = np.empty((T, E), bool)
         timeout_cobs = np.zeros((T, E, Dc), np.float32)
         kin = np.empty((T, E, KIN_WINDOW * features.KIN_DIM), np.float32) if self.kin_windows is not None else None
+        kin_valid = np.zeros((T, E), bool)
         terms: dict[str, np.ndarray] = {}
         finished_ret: list[float] = []
         finished_len: list[int] = []
@@ -148,6 +150,7 @@ class ActorCore:
             a, lp = self.sampler.act(self.obs, self.generator)
             acts[t], logp[t] = a, lp
             valid[t] = env.episode_step >= env.K - 1  # the window after this step holds K real frames
+            kin_valid[t] = env.episode_step >= KIN_WINDOW - 1  # the same for the (shorter) AMP window
             r = env.step(a)
             windows[t] = r.window
             dones[t], timeouts[t] = r.done, r.timeout
@@ -178,6 +181,9 @@ class ActorCore:
             body["timeout_critic_obs"] = timeout_cobs
         if kin is not None:
             body["kin_windows"] = kin
+            self._kin_valid[body["seq"]] = kin_valid  # windows_message of this chunk filters with it
+            for seq in [q for q in self._kin_valid if q < body["seq"] - 4]:
+                del self._kin_valid[seq]
         if prior:
             self.add_prior_reward(body)
         stats = {"fall_rate": falls / max(1, len(finished_len))} if finished_len else {}
@@ -221,7 +227,9 @@ class ActorCore:
     def windows_message(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """A ``feature_windows`` body for the discriminator trainer: the chunk's full (unpadded) windows."""
         src = body["kin_windows"] if self.kinematic else body["windows"]
-        valid = np.asarray(body["window_valid"])
+        # AMP windows are KIN_WINDOW frames long, so fewer of an episode's first windows are padded
+        kin_valid = self._kin_valid.get(int(body["seq"])) if self.kinematic else None
+        valid = np.asarray(body["window_valid"]) if kin_valid is None else kin_valid
         return {"actor_id": self.actor_id, "seq": int(body["seq"]), "policy_version": int(body["policy_version"]),
                 "windows": np.ascontiguousarray(src[valid], dtype=np.float32)}
 
