@@ -105,6 +105,17 @@ def make_jobs(cfg: DatasetConfig, quick: bool = False) -> list[Job]:
     return jobs
 
 
+def command_range_indices(commands: np.ndarray, command_lo: np.ndarray | None = None,
+                          command_hi: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """Indices of rows of ``commands`` [N, 3] inside [lo, hi] (inclusive per component, 1e-6 slack)."""
+    keep = np.ones(len(commands), dtype=bool)
+    if command_lo is not None:
+        keep &= (commands >= np.asarray(command_lo, np.float32) - 1e-6).all(1)
+    if command_hi is not None:
+        keep &= (commands <= np.asarray(command_hi, np.float32) + 1e-6).all(1)
+    return np.flatnonzero(keep)
+
+
 def reference_features(traj: SRBDTrajectory, mass: float, gravity: float) -> np.ndarray:
     """xi_t [T, 22] of an SRBD trajectory: heading = integrated command yaw, yaw rate = omega_z^cmd."""
     z = dynamics_features(v_com_w=traj.v_com, L_com_w=traj.L_com, Ldot_com_w=traj.Ldot(), f_L_w=traj.f_L,
@@ -356,12 +367,7 @@ class ReferenceDataset:
 
     def select(self, command_lo: np.ndarray | None = None, command_hi: np.ndarray | None = None) -> np.ndarray:
         """Indices of windows whose command lies in [lo, hi] (inclusive, per component)."""
-        keep = np.ones(len(self.windows), dtype=bool)
-        if command_lo is not None:
-            keep &= (self.commands >= np.asarray(command_lo, np.float32) - 1e-6).all(1)
-        if command_hi is not None:
-            keep &= (self.commands <= np.asarray(command_hi, np.float32) + 1e-6).all(1)
-        return np.flatnonzero(keep)
+        return command_range_indices(self.commands, command_lo, command_hi)
 
     def sample(self, rng: np.random.Generator, n: int, command_lo: np.ndarray | None = None,
                command_hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

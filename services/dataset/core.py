@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common.dataset import ReferenceDataset
+from common.dataset import ReferenceDataset, command_range_indices
 from common.messages import DATASET_FEATURES, DATASET_WHAT
 from common.wire import WireError
 
@@ -77,12 +77,7 @@ class KinematicReference:
 
     def select(self, command_lo: np.ndarray | None = None, command_hi: np.ndarray | None = None) -> np.ndarray:
         """Indices of windows whose command lies in [lo, hi] (inclusive), as ``ReferenceDataset.select``."""
-        keep = np.ones(len(self.windows), dtype=bool)
-        if command_lo is not None:
-            keep &= (self.commands >= np.asarray(command_lo, np.float32) - 1e-6).all(1)
-        if command_hi is not None:
-            keep &= (self.commands <= np.asarray(command_hi, np.float32) + 1e-6).all(1)
-        return np.flatnonzero(keep)
+        return command_range_indices(self.commands, command_lo, command_hi)
 
     def sample(self, rng: np.random.Generator, n: int, command_lo: np.ndarray | None = None,
                command_hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
