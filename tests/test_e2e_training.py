@@ -120,6 +120,8 @@ def test_stack_trains_a_few_iterations(method: str, data_dir: Path, tmp_path: Pa
     if method == "adp":  # the trainer wrote its own atomic checkpoint and the learner points at it
         assert ref is not None and Path(ref).is_file(), ref
         disc = load_checkpoint(ref)
-        assert disc["iteration"] >= 0
+        # D trained inside the run: the first two chunks' valid windows (4 x 9 + 4 x 16 = 100 >= 64) trigger a
+        # round before the actor can roll out the fourth chunk, let alone before the learner's final checkpoint
+        assert disc["iteration"] >= 1, disc["iteration"]
     else:
         assert ref is None
