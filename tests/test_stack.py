@@ -105,7 +105,9 @@ def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> Non
 @pytest.fixture()
 def stack(quick_dataset: Path, tmp_path: Path) -> Iterator[tuple[EmbeddedStack, Config]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "run.total_steps=100000000"])
+    # checkpoints only on demand here, so the one `adp checkpoint save` writes is not rotated out before `list`
+    cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "run.total_steps=100000000",
+                             "ppo.checkpoint_every=0"])
     st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=2, reward_replicas=1,
                        data_dir=data_dir_with(quick_dataset, tmp_path), quick_dataset=True)  # fmt: skip
     st.start()
