@@ -14,7 +14,7 @@ from hypothesis.extra import numpy as hnp
 
 from common import wire
 from common.config import TransportConfig
-from common.messages import ALL_KINDS
+from common.messages import ADMIN_COMMANDS, ALL_KINDS, ERROR_KINDS, METHODS
 from common.wire import Field, Schema, WireError, WireLimits, decode, encode
 
 FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -314,3 +314,106 @@ def test_schemas_can_be_registered_and_amended() -> None:
             wire.register(Schema("test_bad", 1, {"x": wire.array("float16", None)}))
     finally:
         wire._REGISTRY.pop("test_probe", None)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Hand-written round-trip cases: the bodies the services really send (tiny sizes). Every field of every schema
+# and every choice of a choices field appears in at least one of them (checked below), so a new optional field
+# gets an explicit case here, not only a 1-in-2 chance per hypothesis draw.
+
+
+def _examples() -> list[tuple[str, str, dict[str, Any]]]:
+    f4, f8 = np.float32, np.float64
+    T, E, Do, Dc, A, W, Wk = 2, 3, 4, 6, 2, 44, 152  # W = K*22 with K = 2; Wk = 2 frames x 76 (AMP window)
+    rng = np.random.default_rng(0)
+    timed_out = np.zeros((T, E), bool)
+    timed_out[1, 2] = True  # env 2 hit the episode time limit at step 1
+    tco = np.zeros((T, E, Dc), f4)
+    tco[1, 2] = rng.standard_normal(Dc)  # its s_final (the next step's critic obs is already the reset state)
+    full_chunk = {**_chunk(T, E), "values": np.zeros((T, E), f4), "window_valid": np.ones((T, E), bool),
+                  "kin_windows": np.zeros((T, E, Wk), f4), "adp_reward": np.full((T, E), 0.5, f4), "d_version": 3,
+                  "last_obs": np.zeros((E, Do), f4), "dones": timed_out.copy(), "timeouts": timed_out,
+                  "timeout_critic_obs": tco, "episode_stats": {"length": 512.0, "return": 41.5}}  # fmt: skip
+    norm = {"mean": np.zeros(Do), "var": np.ones(Do), "count": 1e4}
+    C = 3  # reference trajectories = Dynamics Reward clusters
+    out: list[tuple[str, str, dict[str, Any]]] = [
+        ("chunk_required_only", "rollout_chunk", _chunk(T, E)),
+        ("chunk_every_field", "rollout_chunk", full_chunk),
+        ("windows_to_trainer", "feature_windows",
+         {"actor_id": "actor-0", "seq": 4, "policy_version": 9, "windows": np.zeros((5, W), f4)}),
+        *[(f"weights_{m}", "policy_weights", {"version": 9, "method": m, "params": {"mu.0.weight": np.ones((8, Do), f4)},
+                                              "obs_norm": norm, "action_std": np.full(A, 0.3, f4)})
+          for m in METHODS],
+        ("disc_weights_with_meta", "disc_weights",
+         {"version": 2, "params": {"net.0.weight": np.ones((4, W), f4)}, "dataset_id": "ds-abc",
+          "buffers": {"norm.mean": np.zeros(W, f8), "norm.std": np.ones(W, f4)},
+          "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25, "hidden": [1024, 512]}}),
+        ("disc_weights_query_empty", "disc_weights_query", {}),
+        ("disc_weights_query_join", "disc_weights_query", {"min_version": 1, "replica_id": "reward-0"}),
+        ("reward_request", "reward_request", {"request_id": "r1", "windows": np.zeros((5, W), f4), "actor_id": "actor-0"}),
+        ("reward_reply", "reward_reply", {"request_id": "r1", "rewards": np.zeros(5, f4), "d": np.ones(5, f4),
+                                          "d_version": 2, "replica_id": "reward-0"}),  # fmt: skip
+        *[(f"error_{k}", "error", {"error": k, "field": "n", "message": "why", "request_kind": "dataset_query"})
+          for k in ERROR_KINDS],
+        ("query_dynamics_windows", "dataset_query",
+         {"what": "windows", "n": 16, "seed": 1, "request_id": "q1",
+          "command_range": np.array([[0.0, 1.0], [0.0, 0.0], [-0.5, 0.5]])}),
+        ("query_kinematic_windows", "dataset_query", {"what": "windows", "features": "kinematic", "n": 16,
+                                                      "command_range": np.zeros((3, 2), f4)}),
+        ("query_clusters", "dataset_query", {"what": "clusters"}),
+        ("query_dynamics_stats", "dataset_query", {"what": "stats", "features": "dynamics"}),
+        ("query_manifest", "dataset_query", {"what": "manifest"}),
+        ("reply_clusters", "dataset_reply",
+         {"what": "clusters", "dataset_id": "ds-abc", "clusters": {"centres": rng.standard_normal((C, 3)),
+                                                                   "mean": rng.standard_normal((C, W)),
+                                                                   "std": np.ones((C, W), f4)}}),  # fmt: skip
+        ("reply_kinematic_windows", "dataset_reply",
+         {"what": "windows", "dataset_id": "ds-abc", "features": "kinematic", "windows": np.zeros((4, Wk), f4),
+          "commands": np.zeros((4, 3), f4)}),
+        ("reply_stats", "dataset_reply", {"what": "stats", "dataset_id": "ds-abc", "features": "dynamics",
+                                          "stats": {"mean": np.zeros(W, f8), "std": np.ones(W, f4)}}),
+        ("reply_manifest", "dataset_reply", {"what": "manifest", "dataset_id": "ds-abc",
+                                             "manifest": {"K": 2, "trajectories": [{"name": "walk", "command": [0.5, 0, 0]}]}}),
+        ("status_reply", "status", {"role": "actor", "id": "actor-0", "version": 9, "metrics": {"fps": 900.0},
+                                    "time": 1.7e9}),  # fmt: skip
+        *[(f"admin_{c}", "admin", {"command": c}) for c in ADMIN_COMMANDS],
+        ("admin_scale", "admin", {"command": "scale", "target": "stack", "request_id": "c1",
+                                  "args": {"role": "actor", "replicas": 2}}),
+        ("ack_checkpoint", "ack", {"ok": True, "message": "learner-0: checkpoint done",
+                                   "result": {"path": "runs/x/checkpoints/ckpt_000009.pt"}, "blob": b"\x00\x01"}),
+    ]
+    return out
+
+
+EXAMPLES = _examples()
+
+
+@pytest.mark.parametrize(("name", "kind", "body"), EXAMPLES, ids=[e[0] for e in EXAMPLES])
+def test_examples_round_trip(name: str, kind: str, body: dict[str, Any]) -> None:
+    out = decode(encode(kind, body), expect=kind)
+    assert out.kind == kind
+    assert_same(body, out.body)
+
+
+def test_examples_cover_every_field_and_choice() -> None:
+    seen: dict[str, set[str]] = {}
+    for _, kind, body in EXAMPLES:
+        seen.setdefault(kind, set()).update(body)
+        seen[kind].update(f"{k}={v}" for k, v in body.items() if isinstance(v, str))
+    for kind in ALL_KINDS:
+        for name, f in wire.schema(kind).fields.items():
+            assert name in seen.get(kind, set()), f"add a case with {kind}.{name} to EXAMPLES"
+            for c in f.choices or ():
+                assert f"{name}={c}" in seen[kind], f"add a case with {kind}.{name}={c!r} to EXAMPLES"
+
+
+def test_new_optional_fields_are_validated() -> None:
+    body = _chunk()
+    body["timeout_critic_obs"] = np.zeros((2, 3, 7), np.float32)  # Dc = 6 from critic_obs
+    assert _rejected(body).field == "timeout_critic_obs"
+    body["timeout_critic_obs"] = np.full((2, 3, 6), np.nan, np.float32)
+    assert _rejected(body).field == "timeout_critic_obs"
+    assert _rejected({"what": "windows", "features": "joints"}, "dataset_query").field == "features"
+    assert _rejected({"what": "clusters", "dataset_id": "d", "clusters": {"mean": np.ones(2, np.int32)}},
+                     "dataset_reply").field == "clusters.mean"  # fmt: skip
+    assert _rejected({"command": "status", "args": {"x": 1}, "extra": 1}, "admin").field == "extra"
