@@ -141,7 +141,7 @@ STATUS = register(Schema("status", 1, {
     "version": integer(doc="the version the service is at (policy, D or dataset)"),
     "metrics": float_map(doc="core metrics dict[str, float]"),
     "time": floating(optional=True, doc="sender's unix time in seconds"),
-}, "Periodic status of a service."))  # fmt: skip
+}, "A service's status: the reply to an admin {command: status} query."))  # fmt: skip
 
 ADMIN = register(Schema("admin", 1, {
     "command": string(choices=ADMIN_COMMANDS),
