@@ -455,8 +455,12 @@ class MessageQueryable:
     def _serve(self) -> None:
         while (item := self._q.get()) is not None:
             key, query = item
-            with query:  # finalises the query (the querier stops waiting) when we are done
-                self._handle(key, query)
+            try:
+                with query:  # finalises the query (the querier stops waiting) when we are done
+                    self._handle(key, query)
+            except Exception as e:  # e.g. a zenoh error while replying: count it, never let the worker die
+                self.counters.inc("errors_total", repr(e))
+                log.exception("queryable %s: request failed outside the handler", key)
 
     def stats(self) -> dict[str, float]:
         return self.counters.snapshot()
