@@ -51,7 +51,13 @@ services:
 
   discriminator-trainer:
     <<: *adp-service
-    command: ["serve", "discriminator", "--role", "trainer", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
+    # Checkpoints into the learner's run dir (the path the learner's checkpoints reference) and resumes D from
+    # it after a restart, so both containers must see the same `runs` volume.
+    command: ["serve", "discriminator", "--role", "trainer", "--connect", "tcp/router:7447", "--metrics-port", "9100",
+              "--checkpoint-dir", "/data/runs/compose/disc"]
+    volumes:
+      - ./deploy/adp.toml:/app/deploy/adp.toml:ro
+      - runs:/data/runs
     depends_on:
       router:
         condition: service_healthy
@@ -72,7 +78,12 @@ services:
 
   learner:
     <<: *adp-service
-    command: ["serve", "learner", "--connect", "tcp/router:7447", "--metrics-port", "9100", "--run-dir", "/data/runs/compose"]
+    # --resume: continue from the newest checkpoint in the run dir after a crash (a fresh start when there is
+    # none). on-failure: the learner exits 0 once run.total_steps are spent; that is "done", not a crash, and
+    # restarting it would run one more update past the budget every time.
+    command: ["serve", "learner", "--connect", "tcp/router:7447", "--metrics-port", "9100", "--run-dir", "/data/runs/compose",
+              "--resume"]
+    restart: on-failure
     volumes:
       - ./deploy/adp.toml:/app/deploy/adp.toml:ro
       - runs:/data/runs

@@ -95,6 +95,52 @@ def test_health_dependencies_volumes_and_scaling() -> None:
         assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447", f"{name} does not use the explicit endpoint"
 
 
+def _volume_targets(svc: dict[str, Any]) -> list[str]:
+    """Container paths of a service's named-volume / bind mounts (short ``src:dst[:ro]`` or long syntax)."""
+    out = []
+    for v in svc.get("volumes") or []:
+        out.append(v["target"] if isinstance(v, dict) else str(v).split(":")[1])
+    return out
+
+
+def test_learner_resumes_and_restarts_only_on_failure() -> None:
+    services = load_compose()["services"]
+    learner = services["learner"]
+    cmd = learner["command"]
+    assert "--resume" in cmd, "a restarted learner would start again from version 0"
+    run_dir = cmd[cmd.index("--run-dir") + 1]
+    assert any(run_dir.startswith(t.rstrip("/") + "/") for t in _volume_targets(learner)), "run dir not on a volume"
+    # the learner exits 0 at run.total_steps: only a crash may restart it
+    assert learner["restart"] == "on-failure"
+    # long-running servers (no notion of "done") come back after a crash or a daemon restart
+    for name in ("router", "dataset", "discriminator-trainer", "discriminator", "actor"):
+        assert services[name]["restart"] == "unless-stopped", name
+
+
+def test_trainer_checkpoints_into_the_learners_run_dir_on_a_shared_volume() -> None:
+    services = load_compose()["services"]
+    trainer, learner = services["discriminator-trainer"], services["learner"]
+    cmd = trainer["command"]
+    assert "--checkpoint-dir" in cmd
+    ckpt = cmd[cmd.index("--checkpoint-dir") + 1]
+    # the learner asks the trainer to save into <run-dir>/disc and keeps that path in its checkpoint
+    lcmd = learner["command"]
+    assert ckpt == lcmd[lcmd.index("--run-dir") + 1].rstrip("/") + "/disc"
+    targets = [t for t in _volume_targets(trainer) if ckpt.startswith(t.rstrip("/") + "/")]
+    assert targets, f"discriminator-trainer: {ckpt} is not under a mounted volume"
+
+    def source(svc: dict[str, Any], target: str) -> str:
+        for v in svc["volumes"]:
+            if isinstance(v, dict) and v["target"] == target:
+                return str(v["source"])
+            if isinstance(v, str) and v.split(":")[1] == target:
+                return v.split(":")[0]
+        raise AssertionError(target)
+
+    assert source(trainer, targets[0]) == source(learner, targets[0]) == "runs"  # one named volume, both see it
+    assert "runs" in load_compose()["volumes"]
+
+
 def test_required_variable_syntax_is_enforced() -> None:
     with pytest.raises(ValueError, match="NEEDED"):
         interpolate("x: ${NEEDED:?set it}", {})
