@@ -10,6 +10,7 @@ add a round-trip case to ``tests/test_wire.py`` (``EXAMPLES``), and update the t
 
 from __future__ import annotations
 
+from common.reward import METHODS as METHODS  # re-exported; the one definition of the learner methods
 from common.wire import (
     Schema,
     array,
@@ -26,8 +27,6 @@ from common.wire import (
 )
 
 F32 = "float32"
-# Learner methods; 'vanilla' is PPO with w_D = 0, 'adp' adds the discriminator reward (paper, Experiments).
-METHODS = ("vanilla", "adp", "amp", "dynamics_reward")
 ADMIN_COMMANDS = ("status", "pause", "resume", "checkpoint", "scale", "stop")
 ERROR_KINDS = ("bad_request", "unavailable", "internal")
 
