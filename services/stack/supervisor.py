@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from common.atomic import atomic_write_text
 from common.config import Config, to_toml
 from common.transport import EmbeddedRouter, MessageQueryable, admin_listen_keys, declare_alive, open_session
 from common.wire import Message
@@ -89,7 +90,7 @@ class EmbeddedStack:
 
     def start(self) -> EmbeddedStack:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.config_path.write_text(to_toml(self.cfg))
+        atomic_write_text(self.config_path, to_toml(self.cfg))  # every child reads it: never half a file
         self.router = EmbeddedRouter(self.endpoint, multicast_scouting=self.cfg.transport.multicast_scouting).start()
         self.session = open_session(self.cfg.transport, mode="client", connect=[self.endpoint])
         self._token = declare_alive(self.session, "stack", "stack-0")
