@@ -80,6 +80,8 @@ def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, grav
     import matplotlib
     import numpy as np
 
+    from common.atomic import atomic_writer
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -111,7 +113,8 @@ def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, grav
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    with atomic_writer(path) as f:  # a reader never sees half a PNG
+        fig.savefig(f, format=Path(path).suffix.lstrip(".") or "png", dpi=80)
     plt.close(fig)
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.atomic import atomic_writer
 from common.evaluation import median_iqr
 
 # The paper's colours: Vanilla RL red, Dynamics Reward orange, AMP blue, ADP green; other checkpoints cycle on.
@@ -125,7 +126,8 @@ def plot_recovery_timeseries(
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
+    with atomic_writer(out) as f:  # a reader never sees half a PNG
+        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=120)
     plt.close(fig)
     return out
 
@@ -156,7 +158,8 @@ def plot_sensitivity(
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
+    with atomic_writer(out) as f:  # a reader never sees half a PNG
+        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=120)
     plt.close(fig)
     return out
 
@@ -190,6 +193,7 @@ def plot_window_ablation(
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
+    with atomic_writer(out) as f:  # a reader never sees half a PNG
+        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=120)
     plt.close(fig)
     return out

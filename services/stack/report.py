@@ -12,6 +12,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from common.atomic import atomic_write_text, atomic_writer
+
 # Panels of the learning-curve figure: (title, key prefixes); a panel with no matching key is left out.
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("episode", ("episode/",)),
@@ -84,7 +86,8 @@ def plot_learning_curves(rows: list[dict[str, Any]], out: Path, *, title: str = 
         fig.suptitle(title)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    with atomic_writer(out) as f:  # a reader never sees half a PNG
+        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=110)
     plt.close(fig)
     return out
 
@@ -114,7 +117,7 @@ def write_summary(run_dir: Path, rows: list[dict[str, Any]], *, extra: dict[str,
               "- `learning_curves.png` — the curves", f"- `checkpoints/` — {len(ckpts)} checkpoint(s)"
               + (f", newest `{ckpts[-1].name}`" if ckpts else ""), "- `logs/` — one log per service process", ""]  # fmt: skip
     path = run_dir / "summary.md"
-    path.write_text("\n".join(lines))
+    atomic_write_text(path, "\n".join(lines))
     return path
 
 
