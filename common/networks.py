@@ -101,11 +101,16 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
     return (log_std + 0.5 * (1.0 + math.log(2.0 * math.pi))).sum(-1)
 
 
+# Smallest divisor of the normaliser (rsl_rl's EmpiricalNormalization uses the same 1e-2): a feature whose
+# running std is below it is only centred, not blown up. Not configurable: actor and learner must agree.
+STD_FLOOR = 1e-2
+
+
 class RunningMeanStd:
     """Running mean and variance over a stream of batches (Chan et al.'s parallel update), in float64.
 
-    ``normalize`` computes clip((x - mean) / sqrt(var + eps), -clip, clip). The state is three numpy arrays so it
-    can be published on the wire and stored in a checkpoint as tensors.
+    ``normalize`` computes clip((x - mean) / std, -clip, clip) with std = max(sqrt(var + eps), STD_FLOOR). The
+    state is three numpy arrays so it can be published on the wire and stored in a checkpoint as tensors.
     """
 
     def __init__(self, dim: int, *, clip: float = 10.0, eps: float = 1e-8) -> None:
@@ -135,15 +140,24 @@ class RunningMeanStd:
         self.var = m2 / total
         self.count = total
 
+    def std(self) -> np.ndarray:
+        """The divisor of every normalise path, float64 [D]: max(sqrt(var + eps), STD_FLOOR).
+
+        The floor matters for inputs that were constant so far (a push-state critic input that is exactly 0 in
+        the first update): with sqrt(eps) = 1e-4 the first real values would sit on the clip for many updates.
+        Anything that normalises with these statistics (the actor's cached sampler too) must divide by this.
+        """
+        return np.maximum(np.sqrt(self.var + self.eps), STD_FLOOR)
+
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """Normalised float32 copy of ``x`` [..., D]."""
-        y = (np.asarray(x, dtype=np.float64) - self.mean) / np.sqrt(self.var + self.eps)
+        y = (np.asarray(x, dtype=np.float64) - self.mean) / self.std()
         return np.clip(y, -self.clip, self.clip).astype(np.float32)
 
     def normalize_torch(self, x: torch.Tensor) -> torch.Tensor:
         """The same normalisation on a float32 tensor (stats cast to float32 once)."""
         mean = torch.as_tensor(self.mean, dtype=torch.float32, device=x.device)
-        std = torch.as_tensor(np.sqrt(self.var + self.eps), dtype=torch.float32, device=x.device)
+        std = torch.as_tensor(self.std(), dtype=torch.float32, device=x.device)
         return ((x - mean) / std).clamp(-self.clip, self.clip)
 
     def state(self) -> dict[str, Any]:

@@ -27,10 +27,32 @@ def test_normalize_formula_clip_and_torch_agree() -> None:
     rms = RunningMeanStd(2, clip=5.0)
     rms.update(np.array([[0.0, 10.0], [2.0, 10.0]]))  # mean [1, 10], var [1, 0]
     x = np.array([[3.0, 10.0], [1.0, 10.5]], dtype=np.float32)
-    # (3 - 1)/sqrt(1 + 1e-8) = 2.0; (10.5 - 10)/sqrt(1e-8) = 5000 -> clipped to 5
+    # (3 - 1)/sqrt(1 + 1e-8) = 2.0; (10.5 - 10)/max(sqrt(1e-8), 1e-2) = 0.5/0.01 = 50 -> clipped to 5
     y = rms.normalize(x)
     np.testing.assert_allclose(y, [[2.0, 0.0], [0.0, 5.0]], atol=1e-6)
     np.testing.assert_allclose(rms.normalize_torch(torch.from_numpy(x)).numpy(), y, atol=1e-6)
+
+
+def test_normaliser_std_is_floored_for_constant_inputs() -> None:
+    rms = RunningMeanStd(3, clip=10.0)
+    # mean [0, 0, 1]; var [0, 1e-6, 4]
+    rms.update(np.array([[0.0, -1e-3, -1.0], [0.0, 1e-3, 3.0]]))
+    np.testing.assert_allclose(rms.var, [0.0, 1e-6, 4.0], rtol=1e-12)
+    # std = max(sqrt(var + 1e-8), 1e-2): [max(1e-4, 1e-2), max(sqrt(1.01e-6) = 1.005e-3, 1e-2), sqrt(4 + 1e-8)]
+    #     = [0.01, 0.01, 2.0]
+    np.testing.assert_allclose(rms.std(), [0.01, 0.01, 2.0], rtol=1e-8)
+    x = np.array([[0.05, 0.003, 3.0]], dtype=np.float32)
+    # [0.05/0.01, 0.003/0.01, (3 - 1)/2] = [5, 0.3, 1]; without the floor 0.05/1e-4 = 500 would clip to 10
+    y = rms.normalize(x)
+    np.testing.assert_allclose(y, [[5.0, 0.3, 1.0]], rtol=1e-6)
+    yt = rms.normalize_torch(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(yt, y, rtol=1e-6)
+    # the torch path is exactly "float32 (x - mean) / std, clamp" with std = float32(rms.std()): what an actor
+    # that caches the statistics as tensors must compute to match the learner bit for bit
+    mean32 = torch.as_tensor(rms.mean, dtype=torch.float32)
+    std32 = torch.as_tensor(rms.std(), dtype=torch.float32)
+    assert torch.equal(((torch.from_numpy(x) - mean32) / std32).clamp(-10.0, 10.0), rms.normalize_torch(
+        torch.from_numpy(x)))
 
 
 def test_normaliser_state_round_trips_and_rejects_bad_fields() -> None:
