@@ -34,6 +34,7 @@ ROLLOUT_CHUNK = register(Schema("rollout_chunk", 1, {
     "actor_id": string(doc="sending actor"),
     "seq": integer(doc="per-actor chunk counter, increasing"),
     "policy_version": integer(doc="version of the policy that acted"),
+    "policy_incarnation": string(optional=True, doc="incarnation of the learner whose weights acted (policy_weights)"),
     "obs": array(F32, ("T", "E", "Do"), doc="raw actor observations o_t (normalised with obs_norm inside the policy)"),
     "critic_obs": array(F32, ("T", "E", "Dc"), doc="privileged critic observations"),
     "actions": array(F32, ("T", "E", "A"), doc="sampled actions a_t"),
@@ -73,6 +74,7 @@ POLICY_WEIGHTS = register(Schema("policy_weights", 1, {
     "params": array_map(F32, None, doc="actor network state_dict (name -> tensor as float32)"),
     "obs_norm": OBS_NORM,
     "action_std": array(F32, ("A",), optional=True, doc="exploration std, if not in params"),
+    "incarnation": string(optional=True, doc="id of the learner process (uuid4 hex): versions restart with it"),
 }, "The actor's policy, learner -> actors (no critic)."))  # fmt: skip
 
 DISC_WEIGHTS = register(Schema("disc_weights", 1, {
@@ -81,6 +83,7 @@ DISC_WEIGHTS = register(Schema("disc_weights", 1, {
     "buffers": array_map(("float32", "float64"), None, optional=True, doc="feature normaliser etc."),
     "dataset_id": string(doc="id of the reference dataset D_dyn it was trained against"),
     "meta": tree(optional=True, doc="architecture and reward settings: activation, input_clip, reward_scale"),
+    "incarnation": string(optional=True, doc="id of the trainer process (uuid4 hex): versions restart with it"),
 }, "Discriminator D_phi, trainer -> reward replicas."))  # fmt: skip
 
 DISC_WEIGHTS_QUERY = register(Schema("disc_weights_query", 1, {

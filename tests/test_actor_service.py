@@ -92,6 +92,44 @@ def test_actor_service_streams_chunks_and_stops_cleanly(router: str) -> None:
     side.close()
 
 
+def _chunk_where(side: object, weights: dict, chunks: tp.MessageSubscriber, pred: object) -> dict:
+    """Put ``weights`` about once a second until a chunk satisfying ``pred`` arrives (earlier ones skipped)."""
+    for _ in range(int(WAIT)):
+        tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", weights)  # type: ignore[arg-type]
+        item = chunks.get(timeout=1.0)
+        while item is not None:
+            if pred(item.message.body):  # type: ignore[operator]
+                return item.message.body
+            item = chunks.get(timeout=0.0)
+    raise AssertionError("no matching rollout chunk from the actor")
+
+
+def test_actor_adopts_a_restarted_learner_whatever_its_version(router: str) -> None:
+    """A learner restarted from scratch publishes version 0 again under a new incarnation: the actor that acted
+    with the old learner's version 0 loads it (same version, other weights) and tags its chunks with it."""
+    cfg = _cfg(router)
+    side = tp.open_session(cfg.transport, connect=[router])
+    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    rt = ServiceRuntime(cfg, role="actor", instance_id="actor-r0", connect=[router])
+    thread = threading.Thread(target=run, args=(cfg, rt), daemon=True)
+    thread.start()
+    try:
+        old, new = _weights(cfg), _weights(cfg)
+        assert old["incarnation"] != new["incarnation"] and old["version"] == new["version"] == 0
+        got = _chunk_where(side, old, chunks, lambda b: True)
+        assert got["policy_incarnation"] == old["incarnation"]
+        got = _chunk_where(side, new, chunks, lambda b: b["policy_incarnation"] == new["incarnation"])
+        assert got["policy_version"] == 0
+    finally:
+        rt.stop.set()
+        thread.join(timeout=WAIT)
+        alive = thread.is_alive()
+        rt.close()
+        chunks.close()
+        side.close()
+    assert not alive
+
+
 def test_adp_serve_actor_exits_on_sigterm(router: str) -> None:
     cfg = _cfg(router)
     side = tp.open_session(cfg.transport, connect=[router])

@@ -76,6 +76,21 @@ def test_trainer_core_trains_on_window_trigger_and_replica_serves_its_weights() 
     np.testing.assert_array_equal(d_ref, core.trainer.score(probe))  # the replica scores exactly as the trainer
 
 
+def test_replica_adopts_a_restarted_trainer_whatever_its_version() -> None:
+    """Versions restart with the trainer process: its new incarnation's v0 replaces the old one's v5."""
+    rng = np.random.default_rng(3)
+    ref = ref_like(rng, 256)
+    old, new = (TrainerCore(small(), ref, ref.mean(0), ref.std(0), "ds") for _ in range(2))
+    assert old.incarnation != new.incarnation
+    old.version = 5
+    replica = RewardCore(small(), "r0")
+    assert replica.load_weights(old.weights_body()) and replica.version == 5
+    assert not replica.load_weights({**old.weights_body(), "version": 4})  # same trainer, older: stale
+    assert replica.load_weights(new.weights_body())  # restarted trainer, version 0: adopted
+    assert (replica.version, replica.incarnation) == (0, new.incarnation)
+    assert replica.metrics()["weights_stale_total"] == 1
+
+
 def test_iteration_trigger() -> None:
     rng = np.random.default_rng(1)
     ref = ref_like(rng, 512)

@@ -255,3 +255,18 @@ def test_weights_and_chunk_pass_the_wire_schemas() -> None:
     decoded = wire.decode(wire.encode("rollout_chunk", chunk), expect="rollout_chunk").body
     assert core.submit(decoded)
     assert np.isfinite(core.update()["ppo/value"])
+
+
+def test_chunks_of_another_learner_incarnation_are_dropped_as_stale() -> None:
+    """A restarted learner counts versions from 0 again: a chunk that acted with the old process' version 0 is
+    not ours, though its version matches (it is dropped and counted, not trained on)."""
+    old, new, env = _core(_cfg()), _core(_cfg()), PointMass(2)
+    assert old.incarnation != new.incarnation and len(new.incarnation) == 32  # uuid4 hex
+    assert new.export_weights()["incarnation"] == new.incarnation
+    foreign = {**rollout(env, _policy(old), 3), "policy_incarnation": old.incarnation}
+    assert not new.submit(foreign)
+    assert new.counters["chunks_dropped_stale"] == 1 and new.counters["chunks_dropped_incarnation"] == 1
+    assert len(new.queue) == 0
+    assert new.submit({**foreign, "policy_incarnation": new.incarnation})  # the same data from our own weights
+    assert new.submit({k: v for k, v in foreign.items() if k != "policy_incarnation"})  # old actors: by version
+    assert len(new.queue) == 2

@@ -333,7 +333,8 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
     full_chunk = {**_chunk(T, E), "values": np.zeros((T, E), f4), "window_valid": np.ones((T, E), bool),
                   "kin_windows": np.zeros((T, E, Wk), f4), "adp_reward": np.full((T, E), 0.5, f4), "d_version": 3,
                   "last_obs": np.zeros((E, Do), f4), "dones": timed_out.copy(), "timeouts": timed_out,
-                  "timeout_critic_obs": tco, "episode_stats": {"length": 512.0, "return": 41.5}}  # fmt: skip
+                  "timeout_critic_obs": tco, "episode_stats": {"length": 512.0, "return": 41.5},
+                  "policy_incarnation": "9f1c" * 8}  # fmt: skip
     norm = {"mean": np.zeros(Do), "var": np.ones(Do), "count": 1e4}
     C = 3  # reference trajectories = Dynamics Reward clusters
     out: list[tuple[str, str, dict[str, Any]]] = [
@@ -344,10 +345,14 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
         *[(f"weights_{m}", "policy_weights", {"version": 9, "method": m, "params": {"mu.0.weight": np.ones((8, Do), f4)},
                                               "obs_norm": norm, "action_std": np.full(A, 0.3, f4)})
           for m in METHODS],
+        ("weights_restarted_learner", "policy_weights",  # a restarted learner: version 0 again, new incarnation
+         {"version": 0, "method": "adp", "params": {"mu.0.weight": np.ones((8, Do), f4)}, "obs_norm": norm,
+          "incarnation": "0b7e" * 8}),
         ("disc_weights_with_meta", "disc_weights",
          {"version": 2, "params": {"net.0.weight": np.ones((4, W), f4)}, "dataset_id": "ds-abc",
           "buffers": {"norm.mean": np.zeros(W, f8), "norm.std": np.ones(W, f4)},
-          "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25, "hidden": [1024, 512]}}),
+          "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25, "hidden": [1024, 512]},
+          "incarnation": "5d2a" * 8}),
         ("disc_weights_query_empty", "disc_weights_query", {}),
         ("disc_weights_query_join", "disc_weights_query", {"min_version": 1, "replica_id": "reward-0"}),
         ("reward_request", "reward_request", {"request_id": "r1", "windows": np.zeros((5, W), f4), "actor_id": "actor-0"}),

@@ -71,6 +71,7 @@ class ActorCore:
         self.reward_fn = reward_fn
         self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 9) is computed in the actor
         self.policy: ActorPolicy | None = None
+        self.incarnation = ""  # of the learner process whose weights are loaded ('' = unknown / init_policy)
         self.sampler: FastSampler | None = None
         self.generator = torch.Generator().manual_seed(base_seed + 1)
         self.kin_windows = features.WindowBuffer(self.E, KIN_WINDOW, features.KIN_DIM) if self.kinematic else None
@@ -101,6 +102,7 @@ class ActorCore:
             raise ValueError(f"policy_weights.params: actor is {policy.actor.obs_dim} -> {policy.actor.action_dim},"
                              f" this env needs {self.env.obs_dim} -> {self.A}")
         self.policy, self.sampler = policy, FastSampler(policy)
+        self.incarnation = str(body.get("incarnation") or "")
         self.counters["weights_loaded_total"] += 1
         return policy.version
 
@@ -112,6 +114,7 @@ class ActorCore:
                                   self.cfg.ppo.init_log_std)
         self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
         self.sampler = FastSampler(self.policy)
+        self.incarnation = ""
 
     @property
     def version(self) -> int:
@@ -177,6 +180,8 @@ class ActorCore:
             "timeouts": timeouts, "windows": windows, "window_valid": valid, "last_obs": self.obs.copy(),
             "last_critic_obs": self.critic_obs.copy(),
         }  # fmt: skip
+        if self.incarnation:  # the learner drops chunks of another incarnation (its versions restarted)
+            body["policy_incarnation"] = self.incarnation
         if "timeout_critic_obs" in msgs.ROLLOUT_CHUNK.fields:  # exact time-out bootstrap once the schema has it
             body["timeout_critic_obs"] = timeout_cobs
         if kin is not None:

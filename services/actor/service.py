@@ -24,12 +24,16 @@ log = logging.getLogger(__name__)
 
 
 def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> None:
-    """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones."""
+    """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones.
+
+    Weights are the ones in use when both version and incarnation match: a restarted learner (new incarnation)
+    counts its versions from 0 or its checkpoint again, so its weights are adopted whatever their version."""
     items = weights.drain()
     if not items and (item := weights.get(timeout=timeout)) is not None:
         items = [item]
     for item in reversed(items):  # newest first; fall back to an older one only if the newest is unusable
-        if int(item.message.body.get("version", -1)) == core.version:
+        body = item.message.body
+        if int(body.get("version", -1)) == core.version and str(body.get("incarnation") or "") == core.incarnation:
             return
         try:
             rt.version = core.load_weights(item.message.body)
@@ -96,12 +100,13 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     # Flow control: chunks beyond max_policy_lag versions would be dropped by the learner, so producing more than
     # `per_version` chunks with one policy version only burns the core. Wait for the next version instead.
     per_version = cfg.env.chunks_per_version or cfg.ppo.max_policy_lag + 1
-    produced = {"version": -1, "count": 0}
+    produced: dict[str, Any] = {"policy": (-1, ""), "count": 0}  # (version, incarnation) -> chunks sent with it
     try:
         while not rt.stop.is_set():
-            behind = core.policy is not None and produced["version"] == core.version and produced["count"] >= per_version
+            behind = (core.policy is not None and produced["policy"] == (core.version, core.incarnation)
+                      and produced["count"] >= per_version)  # fmt: skip
             _adopt_newest(core, weights, rt, timeout=0.5 if core.policy is None or behind else 0.0)
-            if behind and core.version == produced["version"]:
+            if behind and produced["policy"] == (core.version, core.incarnation):
                 sent["waits_for_policy_total"] += 1
                 continue
             if core.policy is None:
@@ -127,8 +132,9 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
                     log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
                     continue
                 sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
-                if produced["version"] != int(body["policy_version"]):
-                    produced.update(version=int(body["policy_version"]), count=0)
+                policy = (int(body["policy_version"]), str(body.get("policy_incarnation") or ""))
+                if produced["policy"] != policy:
+                    produced.update(policy=policy, count=0)
                 produced["count"] += 1
             except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
                 sent["chunks_dropped_total"] += 1

@@ -5,6 +5,7 @@ weights) and a reward replica (latest weights -> r^D for batches of windows). ``
 from __future__ import annotations
 
 import time
+import uuid
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -57,13 +58,18 @@ class _Counters:
         self.c[name] = self.c.get(name, 0.0) + by
 
 
-def weights_body(disc: Discriminator, *, version: int, dataset_id: str, reward_scale: float) -> dict[str, Any]:
-    """A ``disc_weights`` message body: net params, normaliser buffers, and what a replica needs to rebuild D."""
+def weights_body(disc: Discriminator, *, version: int, dataset_id: str, reward_scale: float,
+                 incarnation: str | None = None) -> dict[str, Any]:  # fmt: skip
+    """A ``disc_weights`` message body: net params, normaliser buffers, and what a replica needs to rebuild D
+    (``incarnation``: the trainer process, whose versions restart with it)."""
     arrays = disc.to_numpy()
     params = {k: v for k, v in arrays.items() if k.startswith("net.")}
     buffers = {k: v for k, v in arrays.items() if not k.startswith("net.")}
     meta = {"activation": disc.activation, "input_clip": disc.input_clip, "reward_scale": float(reward_scale)}
-    return {"version": int(version), "params": params, "buffers": buffers, "dataset_id": dataset_id, "meta": meta}
+    body = {"version": int(version), "params": params, "buffers": buffers, "dataset_id": dataset_id, "meta": meta}
+    if incarnation:
+        body["incarnation"] = incarnation
+    return body
 
 
 class RewardCore:
@@ -75,6 +81,7 @@ class RewardCore:
         # (D, version, c_D) swapped in one assignment: the weights thread replaces it while queries read it.
         self._model: tuple[Discriminator, int, float] | None = None
         self.dataset_id = ""
+        self.incarnation = ""  # of the trainer whose weights are in use
         self.counters = _Counters("requests_total", "windows_total", "not_ready_total", "weights_loaded_total",
                                   "weights_stale_total", "weights_bad_total",
                                   *(f"bad_{p}_total" for p in BAD_PROBLEMS))  # fmt: skip
@@ -88,9 +95,14 @@ class RewardCore:
         return -1 if model is None else model[1]
 
     def load_weights(self, body: Mapping[str, Any]) -> bool:
-        """Adopt a ``disc_weights`` body if it is newer than the current one; False if stale."""
+        """Adopt a ``disc_weights`` body if it is newer than the current one; False if stale.
+
+        Weights of another trainer incarnation (a restart counts versions from 0 or its checkpoint again) are
+        adopted whatever their version; body without an incarnation compare by version only."""
         version = int(body["version"])
-        if version <= self.version:
+        incarnation = str(body.get("incarnation") or "")
+        new_trainer = bool(incarnation) and incarnation != self.incarnation
+        if version <= self.version and not new_trainer:
             self.counters.inc("weights_stale_total")
             return False
         meta = body.get("meta") or {}
@@ -104,6 +116,7 @@ class RewardCore:
         disc.eval()
         self._model = (disc, version, float(meta.get("reward_scale", self.cfg.reward_scale)))
         self.dataset_id = str(body["dataset_id"])
+        self.incarnation = incarnation or self.incarnation
         self.counters.inc("weights_loaded_total")
         return True
 
@@ -162,6 +175,7 @@ class TrainerCore:
         self.replay = ReplayBuffer(cfg.replay_capacity, ref.shape[1], seed=seed + 1)
         self._rng = np.random.default_rng(seed + 2)
         self.version = 0
+        self.incarnation = uuid.uuid4().hex  # this trainer process: replicas adopt a new one whatever its version
         self._trained_at = 0  # replay.total_added at the last round
         self._iterations_pending = 0
         self.counters = _Counters("policy_windows_total", "policy_messages_total", "rounds_total",
@@ -223,7 +237,7 @@ class TrainerCore:
 
     def weights_body(self) -> dict[str, Any]:
         return weights_body(self.trainer.disc, version=self.version, dataset_id=self.dataset_id,
-                            reward_scale=self.cfg.reward_scale)  # fmt: skip
+                            reward_scale=self.cfg.reward_scale, incarnation=self.incarnation)  # fmt: skip
 
     def metrics(self) -> dict[str, float]:
         return {**self.last, **{f"disc/{k}": v for k, v in self.counters.c.items()},

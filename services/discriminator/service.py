@@ -199,7 +199,7 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
     rt.on_admin("checkpoint", lambda args: {"path": str(save_checkpoint(
         args.get("dir", checkpoint_dir or "runs/disc"), core.version, core.state_dict(), keep_last=3))})
     timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
-    last_policy = -1
+    last_policy: tuple[str, int] = ("", -1)  # (learner incarnation, version) of the last iteration counted
     try:
         while not rt.stop.is_set():
             for item in windows.drain(64) or ([] if (x := windows.get(timeout=0.1)) is None else [x]):
@@ -209,9 +209,10 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
                     log.warning("%s: dropped windows from %s: %s", rt.id, item.key, e)
             if policy is not None:
                 for item in policy.drain():
-                    v = int(item.message.body["version"])
-                    if v > last_policy:
-                        last_policy = v
+                    # a restarted learner (new incarnation) counts from 0 again: its first version is an iteration
+                    seen = (str(item.message.body.get("incarnation") or ""), int(item.message.body["version"]))
+                    if seen[0] != last_policy[0] or seen[1] > last_policy[1]:
+                        last_policy = seen
                         core.on_learner_iteration()
             if core.due():
                 t0 = time.perf_counter()

@@ -9,6 +9,7 @@ the ``policy_weights`` body. See docs/learner.md for the data-flow decisions.
 from __future__ import annotations
 
 import time
+import uuid
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -76,9 +77,12 @@ class LearnerCore:
 
     def __init__(
         self, ppo: PPOConfig, reward: RewardConfig, *, obs_dim: int, critic_obs_dim: int, action_dim: int,
-        seed: int = 0,
+        seed: int = 0, incarnation: str | None = None,
     ) -> None:
         check_method(ppo.method)
+        # Versions restart at 0 (or at a checkpoint's) when the learner restarts: the incarnation tells the
+        # actors that weights of a lower or equal version are new, and tells us which chunks another run made.
+        self.incarnation = incarnation or uuid.uuid4().hex
         self.cfg, self.reward_cfg, self.method = ppo, reward, ppo.method
         self.dims = (obs_dim, critic_obs_dim, action_dim)
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the process' global RNG
@@ -94,6 +98,7 @@ class LearnerCore:
         self.norm_history: dict[int, RunningMeanStd] = {0: self.obs_norm.copy()}
         self.queue: deque[Chunk] = deque()
         self.counters = {k: 0 for k in ("chunks_received", "chunks_accepted", "chunks_dropped_stale",
+                                        "chunks_dropped_incarnation",
                                         "chunks_dropped_queue_full", "chunks_rejected", "env_steps", "updates")}
         self._last_update_end = time.monotonic()
 
@@ -145,6 +150,12 @@ class LearnerCore:
         A full queue drops its oldest chunk (counted): under on-policy PPO the newest data is the most useful.
         """
         self.counters["chunks_received"] += 1
+        incarnation = body.get("policy_incarnation")
+        if incarnation is not None and incarnation != self.incarnation:
+            # acted with weights of another learner process (before a restart): its version numbers are not ours
+            self.counters["chunks_dropped_stale"] += 1
+            self.counters["chunks_dropped_incarnation"] += 1
+            return False
         try:
             chunk = self.parse_chunk(body)
             if chunk.policy_version > self.version:
@@ -266,6 +277,7 @@ class LearnerCore:
             "params": self.actor.numpy_params(),
             "obs_norm": self.norm_history[self.version].state(),
             "action_std": self.actor.log_std.detach().exp().numpy().astype(np.float32),
+            "incarnation": self.incarnation,
         }
 
     def state_dict(self) -> dict[str, Any]:
