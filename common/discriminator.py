@@ -16,8 +16,10 @@ import torch
 from torch import nn
 
 from common.config import DiscriminatorConfig
+from common.networks import mlp as _mlp
 
-_ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
+# discriminator.activation accepts these (a subset of common.networks' table, as its config doc says)
+ACTIVATIONS: tuple[str, ...] = ("elu", "relu", "tanh")
 
 
 def adp_reward(d: np.ndarray, c_d: float) -> np.ndarray:
@@ -45,16 +47,13 @@ def gradient_penalty(net: nn.Module, x_ref: torch.Tensor) -> torch.Tensor:
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> nn.Sequential:
-    """D_phi body: Linear-act stacks and a scalar linear head (no output squashing: the LSGAN targets are +-1)."""
-    if activation not in _ACTIVATIONS:
-        raise ValueError(f"discriminator.activation: unknown '{activation}' (known: {sorted(_ACTIVATIONS)})")
-    layers: list[nn.Module] = []
-    last = in_dim
-    for h in hidden:
-        layers += [nn.Linear(last, h), _ACTIVATIONS[activation]()]
-        last = h
-    layers.append(nn.Linear(last, 1))
-    return nn.Sequential(*layers)
+    """D_phi body: common.networks.mlp with a scalar linear head (no output squashing: the LSGAN targets are +-1).
+
+    PyTorch's default Linear init, as the actor/critic hidden layers (D has no re-initialised last layer).
+    """
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"discriminator.activation: unknown '{activation}' (known: {sorted(ACTIVATIONS)})")
+    return _mlp(in_dim, hidden, 1, activation)
 
 
 class Discriminator(nn.Module):

@@ -75,6 +75,21 @@ def test_gradient_penalty_is_wrt_normalised_input() -> None:
     assert float(gradient_penalty(disc.net, x).detach()) == pytest.approx(25.0)
 
 
+def test_d_body_is_the_shared_mlp_with_a_scalar_head_and_its_own_activation_set() -> None:
+    from common.networks import mlp as shared_mlp
+
+    torch.manual_seed(5)
+    net = mlp(5, (7, 6), "elu")
+    torch.manual_seed(5)
+    ref = shared_mlp(5, (7, 6), 1, "elu")  # same layers in the same order: same default init for a seed
+    assert [type(m) for m in net] == [torch.nn.Linear, torch.nn.ELU, torch.nn.Linear, torch.nn.ELU, torch.nn.Linear]
+    assert [tuple(p.shape) for p in net.parameters()] == [(7, 5), (7,), (6, 7), (6,), (1, 6), (1,)]
+    for p, q in zip(net.parameters(), ref.parameters(), strict=True):
+        assert torch.equal(p, q)
+    with pytest.raises(ValueError, match="discriminator.activation"):
+        mlp(5, (7,), "silu")  # accepted for actor/critic, not for D (config doc: elu, relu, tanh)
+
+
 def test_gradient_penalty_matches_jacobian_on_tiny_mlp() -> None:
     torch.manual_seed(3)
     net = mlp(5, (7, 6), "elu").double()
