@@ -87,11 +87,12 @@ def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, grav
 
     t = tr["t"] - tr["t"][0]
     xi = tr["xi"]
+    t_xi = t[len(t) - len(xi):]  # feature frame k sits at knot k; knot 0 gives no frame (common.features timing)
     cmd = tr["command"]
     weight = mass * gravity
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for i, (lab, col) in enumerate((("v_x,h", "C0"), ("v_y,h", "C1"))):
-        ax[0].plot(t, xi[:, i], color=col, label=lab)
+        ax[0].plot(t_xi, xi[:, i], color=col, label=lab)
         ax[0].axhline(cmd[i], color=col, ls="--", lw=1, label=f"command {lab}")
     ax[0].set_ylabel("CoM velocity [m/s]")
     ax[0].set_title(f"{entry['name']}  ({entry['mode']}, status {entry['status']})")
@@ -106,7 +107,7 @@ def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, grav
     ax[1].set_ylabel("contact force / weight")
     ax[1].legend(loc="upper right", fontsize=8, ncol=3)
     for i, lab in enumerate(("L_x,h", "L_y,h", "L_z,h")):
-        ax[2].plot(t, xi[:, 3 + i], label=lab)
+        ax[2].plot(t_xi, xi[:, 3 + i], label=lab)
     ax[2].set_ylabel("angular momentum [kg m^2/s]")
     ax[2].set_xlabel("time after the cut transient [s]")
     ax[2].legend(loc="upper right", fontsize=8, ncol=3)

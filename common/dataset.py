@@ -13,14 +13,10 @@ import contextlib
 import dataclasses
 import hashlib
 import json
-import os
-import selectors
 import shutil
-import subprocess
-import sys
 import tempfile
+import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,7 +26,7 @@ import numpy as np
 
 from common.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
 from common.config import DatasetConfig, config_from_dict, config_to_dict
-from common.dataset_worker import load_result, log_tail
+from common.dataset_worker import BuildCancelled, Result, cancelled, failure, solve_in_workers
 from common.features import (
     FEATURE_GROUPS,
     XI_DIM,
@@ -45,7 +41,7 @@ from common.features import (
 from common.srbd import Gait, SRBDParams, SRBDTrajectory, solve_srbd_to
 
 FORMAT = "adp-dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: frame k pairs v_k, L_k with the force over [k-1, k) (common.features timing)
 MODES: tuple[str, ...] = ("stand", "walk", "run", "turn", "lateral", "backward")
 RAW_FIELDS: tuple[str, ...] = ("t", "p_com", "v_com", "L_com", "p_L", "p_R", "f_L", "f_R", "contact", "yaw")
 
@@ -97,7 +93,7 @@ def make_jobs(cfg: DatasetConfig, quick: bool = False) -> list[Job]:
             cut_start = round(cfg.cut_start_periods * period / cfg.dt)
             cut_end = max(1, round(cfg.cut_end_periods * period / cfg.dt))  # always drop the unconstrained last knot
         n = round(horizon / cfg.dt) + 1
-        if n - cut_start - cut_end < cfg.window:
+        if n - cut_start - cut_end - 1 < cfg.window:  # T cut knots give T - 1 feature frames
             raise ValueError(f"dataset horizon of mode '{mode}' leaves fewer than K={cfg.window} steps after cuts")
         for c in commands:
             cmd = (float(c[0]), float(c[1]), float(c[2]))
@@ -117,10 +113,19 @@ def command_range_indices(commands: np.ndarray, command_lo: np.ndarray | None = 
 
 
 def reference_features(traj: SRBDTrajectory, mass: float, gravity: float) -> np.ndarray:
-    """xi_t [T, 22] of an SRBD trajectory: heading = integrated command yaw, yaw rate = omega_z^cmd."""
-    z = dynamics_features(v_com_w=traj.v_com, L_com_w=traj.L_com, Ldot_com_w=traj.Ldot(), f_L_w=traj.f_L,
-                          f_R_w=traj.f_R, contact=traj.contact, yaw=traj.yaw, mass=mass, gravity=gravity)
-    return conditioned_features(z, np.broadcast_to(traj.command, (len(traj.t), 3)), traj.command[2])
+    """xi [T-1, 22] of an SRBD trajectory on T knots, under the frame timing of ``common.features``.
+
+    Frame k (knots k = 1..T-1) = v_k, L_k, yaw_k and the command, with the force f_{k-1}, contact c_{k-1} and
+    L-dot_{k-1} = sum_i (p^i_{k-1} - p_{k-1}) x f^i_{k-1} that drove knot k-1 -> k (eq. 2b; equal to
+    (L_k - L_{k-1}) / dt under the Euler integration): the pairing a rollout frame has (state after the control
+    step, forces over it). Knot 0 has no incoming force and gives no frame. Heading = the integrated command yaw,
+    yaw rate = omega_z^cmd.
+    """
+    Ldot = traj.Ldot()  # [T, 3], the rate over [k, k+1)
+    z = dynamics_features(v_com_w=traj.v_com[1:], L_com_w=traj.L_com[1:], Ldot_com_w=Ldot[:-1], f_L_w=traj.f_L[:-1],
+                          f_R_w=traj.f_R[:-1], contact=traj.contact[:-1], yaw=traj.yaw[1:], mass=mass,
+                          gravity=gravity)  # [T-1, 16]
+    return conditioned_features(z, np.broadcast_to(traj.command, (len(traj.t) - 1, 3)), traj.command[2])
 
 
 def solve_job(job: Job, cfg_table: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -154,84 +159,9 @@ def content_hash(arrays: Mapping[str, np.ndarray], extra: Mapping[str, Any]) -> 
     return h.hexdigest()[:16]
 
 
-Result = tuple[dict[str, Any], dict[str, np.ndarray] | None]  # (status, raw arrays; None if the solve failed)
-
-
-def _failure(why: str) -> Result:
-    return {"status": why, "success": False}, None
-
-
-def _solve_in_workers(jobs: list[Job], table: dict[str, Any], n_workers: int, scratch: Path,
-                      record: Callable[[Job, Result], None]) -> None:
-    """Run the jobs on ``n_workers`` ``common.dataset_worker`` children, one job in flight per child.
-
-    Children are started with subprocess (fork + exec: nothing of a parent holding zenoh/torch threads is
-    inherited) and live across jobs, so each builds its IPOPT problem once per horizon. A child that dies
-    mid-solve fails that job (exit code and its stderr tail in the status) and is replaced while jobs remain.
-    """
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")  # one core per solver, no oversubscription
-    pending = deque(range(len(jobs)))
-    in_flight: dict[subprocess.Popen[bytes], int | None] = {}
-    logs: dict[subprocess.Popen[bytes], Path] = {}
-    sel = selectors.DefaultSelector()
-
-    def start() -> None:
-        log = scratch / f"worker{len(logs)}.log"
-        with open(log, "wb") as err:  # the child keeps its own descriptor
-            p = subprocess.Popen([sys.executable, "-m", "common.dataset_worker", str(scratch)], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, stderr=err, env=env)
-        logs[p] = log
-        sel.register(p.stdout, selectors.EVENT_READ, p)  # type: ignore[arg-type]
-        feed(p)
-
-    def feed(p: subprocess.Popen[bytes]) -> None:
-        assert p.stdin is not None
-        i = in_flight[p] = pending.popleft() if pending else None
-        try:
-            if i is None:
-                p.stdin.close()  # no more work: the child exits 0
-                return
-            req = {"id": i, "job": asdict(jobs[i]), "config": table}
-            p.stdin.write((json.dumps(req) + "\n").encode())
-            p.stdin.flush()
-        except BrokenPipeError:  # the child is gone: its stdout reaches EOF and the job is failed there
-            pass
-
-    try:
-        for _ in range(n_workers):
-            start()
-        while sel.get_map():
-            for key, _ in sel.select():
-                p: subprocess.Popen[bytes] = key.data
-                assert p.stdout is not None
-                line, i = p.stdout.readline(), in_flight[p]
-                if line:
-                    if i is not None:
-                        ok = line.strip() == json.dumps({"id": i}).encode()
-                        record(jobs[i], load_result(scratch, i) if ok else _failure(f"error: bad reply {line!r}"))
-                        feed(p)
-                    continue
-                sel.unregister(p.stdout)
-                rc = p.wait()
-                if i is not None:  # died with a job in flight: a failed solve, reported by name, never kept
-                    record(jobs[i], _failure(f"error: solver process exited with code {rc}: {log_tail(logs[p])}"))
-                    if pending:
-                        start()
-    finally:
-        for p in in_flight:
-            if p.poll() is None:
-                p.kill()
-            p.wait()
-            for f in (p.stdin, p.stdout):
-                with contextlib.suppress(OSError):  # a dead child's stdin may still hold an unsent job
-                    if f is not None:
-                        f.close()
-        sel.close()
-
-
 def build_dataset(
     cfg: DatasetConfig, out: str | Path, *, quick: bool = False, workers: int | None = None,
-    on_done: Callable[[str, bool, dict[str, Any]], None] | None = None,
+    on_done: Callable[[str, bool, dict[str, Any]], None] | None = None, stop: threading.Event | None = None,
 ) -> dict[str, Any]:
     """Solve the grid in parallel processes, drop failed solves (listed by name), write the dataset; returns manifest.
 
@@ -239,10 +169,28 @@ def build_dataset(
     scratch directory under ``out``, removed afterwards); 1: in this process. A crashed child, a missing or
     unreadable result file count as a failed solve. ``on_done(name, ok, status)`` is called as each solve finishes
     (the CLI drives a progress bar with it). Results are assembled in grid order whatever the completion order.
+
+    ``stop`` (the service passes ``rt.stop``): checked between jobs (in-process) or every
+    ``dataset_worker.STOP_POLL_S`` (workers, mid-solve too); once set, the children are terminated, the scratch directory removed, ``out`` left as it was
+    (removed if this call created it), and ``BuildCancelled`` raised.
     """
     t0 = time.perf_counter()
     out = Path(out)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _build(cfg, out, t0, quick=quick, workers=workers, on_done=on_done, stop=stop)
+    except BuildCancelled:
+        if created:
+            with contextlib.suppress(OSError):  # only if empty: never remove anything but our own directory
+                out.rmdir()
+        raise
+
+
+def _build(cfg: DatasetConfig, out: Path, t0: float, *, quick: bool, workers: int | None,
+           on_done: Callable[[str, bool, dict[str, Any]], None] | None,
+           stop: threading.Event | None) -> dict[str, Any]:  # fmt: skip
+    """The body of ``build_dataset`` (``out`` exists)."""
     jobs = make_jobs(cfg, quick=quick)
     table = _cfg_table(cfg)
     results: dict[str, Result] = {}
@@ -256,15 +204,18 @@ def build_dataset(
             on_done(job.name, bool(result[0]["success"]), result[0])
 
     if n_workers == 1:  # in-process: no start-up cost, and the solver cache is shared across jobs
-        for job in jobs:
+        for n, job in enumerate(jobs):
+            if (cancel := cancelled(stop, n, len(jobs))) is not None:
+                raise cancel
             try:
                 record(job, solve_job(job, table))
             except Exception as e:  # a crashed solve is reported by name, never kept
-                record(job, _failure(f"error: {e!r}"))
+                record(job, failure(f"error: {e!r}"))
     else:
         scratch = Path(tempfile.mkdtemp(dir=out, prefix=".solves-"))
         try:
-            _solve_in_workers(jobs, table, n_workers, scratch, record)
+            solve_in_workers([asdict(j) for j in jobs], table, n_workers, scratch,
+                             lambda i, result: record(jobs[i], result), stop)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
     raw: dict[str, np.ndarray] = {}

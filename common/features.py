@@ -3,6 +3,18 @@
 Per step ``z_t`` (eq. 4, 16 dims), command-conditioned ``xi_t`` (eq. 6, 22 dims), flattened K-step windows
 ``vec(Xi_t)`` (eq. 7), named feature groups for the ablations, the per-feature normaliser, and the AMP-style
 kinematic feature layout. Pure numpy; every function takes arbitrary leading batch dimensions.
+
+Frame timing (the one convention, used by both sides of the discriminator):
+**frame t = state at t + forces/contacts/momentum rate over (t-1, t]**. That is, frame t holds the CoM velocity
+v_t, the angular momentum L_t, the heading yaw_t and the command at instant t, together with the foot forces,
+contact indicators and L-dot that drove the step t-1 -> t, so that inside a window
+(v_t - v_{t-1}) / dt = g (f_L + f_R)_t / (m g) - g z_hat holds (eq. 2a; ``newton_residual``), and
+L-dot_t = (L_t - L_{t-1}) / dt (eq. 2b). Every vector of frame t is rotated by yaw_t.
+- Rollouts (``common/env/env.py``): v_t, L_t after the control step; f_t = the mean foot force over its
+  substeps (impulse / dt), c_t from f_t, L-dot_t = (L_t - L_{t-1}) / dt.
+- SRBD reference (``common/dataset.py::reference_features``): knot k holds v_k, L_k and the force f_k applied
+  over [k, k+1); frame k is v_k, L_k, yaw_k with f_{k-1}, c_{k-1} and sum_i (p^i - p)_{k-1} x f^i_{k-1}
+  (= (L_k - L_{k-1}) / dt exactly under the Euler integration), so knot 0 gives no frame.
 """
 
 from __future__ import annotations
@@ -96,6 +108,9 @@ def dynamics_features(
 ) -> FloatArray:
     """Per-step dynamics feature z_t of eq. (4): world-frame inputs [..., 3] (contact [..., 2]) -> [..., 16].
 
+    Pass the inputs of one frame under the module's timing convention: v, L, yaw at t; forces, contact, L-dot
+    over (t-1, t].
+
     ``yaw`` is the heading: the base yaw for rollouts, the integrated commanded heading for the SRBD reference.
     Forces are divided by the robot weight m g; contact indicators are passed through as 0/1 floats.
     """
@@ -132,6 +147,22 @@ def conditioned_features(z: FloatArray, v_cmd: FloatArray, yaw_rate: FloatArray 
     v_h = z[..., Z_LAYOUT["v_com_h"]]
     e = np.stack([v_h[..., 0] - v_cmd[..., 0], v_h[..., 1] - v_cmd[..., 1], wz - v_cmd[..., 2]], axis=-1)
     return np.concatenate([z, v_cmd, e], axis=-1)
+
+
+def newton_residual(z: FloatArray, yaw: FloatArray, dt: float, gravity: float) -> FloatArray:
+    """Newton's law (eq. 2a) between consecutive frames, in units of g, world frame: z [..., T, >=16], yaw [..., T]
+    -> [..., T-1, 3] = (v_t - v_{t-1}) / (dt g) - (f_L + f_R)_t / (m g) + z_hat, for t = 1..T-1.
+
+    Zero (to solver tolerance) for the SRBD reference under the timing convention of this module; the articulated
+    robot leaves a residual (other contacts, one-substep sensor lag, mass randomisation). Each frame is rotated
+    back to the world with its own yaw, so turning trajectories work too.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    back = -np.asarray(yaw, dtype=np.float64)  # heading -> world: rotate by +yaw
+    v_w = heading_rotate(z[..., Z_LAYOUT["v_com_h"]], back)  # [..., T, 3]
+    f_w = heading_rotate(z[..., Z_LAYOUT["f_L_h"]] + z[..., Z_LAYOUT["f_R_h"]], back)  # [..., T, 3], units of m g
+    acc_g = np.diff(v_w, axis=-2) / (float(dt) * float(gravity))  # [..., T-1, 3]
+    return acc_g - f_w[..., 1:, :] + np.array([0.0, 0.0, 1.0])
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -13,7 +13,14 @@ from typer.testing import CliRunner
 from cli.main import app
 from common.config import DatasetConfig
 from common.dataset import ReferenceDataset, build_dataset, make_jobs, reference_features
-from common.features import XI_LAYOUT, FeatureStats, layout_to_json, windows_from_sequence
+from common.features import (
+    XI_LAYOUT,
+    Z_LAYOUT,
+    FeatureStats,
+    layout_to_json,
+    newton_residual,
+    windows_from_sequence,
+)
 from common.srbd import SRBDTrajectory
 
 
@@ -30,8 +37,8 @@ def test_manifest_layout_and_shapes(ds: ReferenceDataset) -> None:
     assert ds.commands.shape == (m["n_windows"], 3)
     assert sum(t["n_windows"] for t in m["trajectories"]) == m["n_windows"]
     for entry, tr in ds.iter_trajectories():
-        T = entry["n_steps"]
-        assert tr["xi"].shape == (T, 22) and tr["p_com"].shape == (T, 3) and tr["contact"].shape == (T, 2)
+        T = entry["n_steps"]  # feature frames; the raw arrays hold T + 1 knots (knot 0 gives no frame)
+        assert tr["xi"].shape == (T, 22) and tr["p_com"].shape == (T + 1, 3) and tr["contact"].shape == (T + 1, 2)
         assert entry["n_windows"] == T - 8 + 1
         # stored windows are the windows of the stored xi, at the recorded offset
         a = entry["window_offset"]
@@ -58,6 +65,55 @@ def test_yawing_a_whole_trajectory_leaves_heading_features_unchanged(ds: Referen
         rot = {k: tr[k] @ R.T for k in ("p_com", "v_com", "L_com", "p_L", "p_R", "f_L", "f_R")}
         yawed = SRBDTrajectory(t=tr["t"], contact=tr["contact"], yaw=tr["yaw"] + alpha, command=tr["command"], **rot)
         np.testing.assert_allclose(reference_features(yawed, 33.34, 9.81), tr["xi"], atol=1e-9)
+
+
+def test_reference_frame_pairs_state_with_the_incoming_force_hand_computed() -> None:
+    # 3 knots, dt = 0.1 s, m = 2 kg, g = 10 m/s^2 (m g = 20 N), yaw 0; the Euler steps of common/srbd.py:
+    # f_0 = (2, 0, 20) + 0 N       -> a_0 = (1, 0, 10) - (0, 0, 10) = (1, 0, 0) -> v_1 = v_0 + 0.1 a_0 = (0.1, 0, 0)
+    # f_1 = (0, 0, 10) + (0, 0, 10) -> a_1 = 0                                   -> v_2 = v_1
+    # left foot 0.5 m to the left of the CoM: L-dot_0 = (0, 0.5, 0) x (2, 0, 20) = (10, 0, -1) N m,
+    # L_1 = 0.1 (10, 0, -1) = (1, 0, -0.1); L-dot_1 = (0, 0.5, 0) x (0, 0, 10) = (5, 0, 0), L_2 = (1.5, 0, -0.1)
+    z3 = np.zeros((3, 3))
+    traj = SRBDTrajectory(
+        t=np.array([0.0, 0.1, 0.2]), p_com=z3, v_com=np.array([[0.0, 0, 0], [0.1, 0, 0], [0.1, 0, 0]]),
+        L_com=np.array([[0.0, 0, 0], [1.0, 0, -0.1], [1.5, 0, -0.1]]), p_L=np.array([[0.0, 0.5, 0]] * 3), p_R=z3,
+        f_L=np.array([[2.0, 0, 20], [0, 0, 10], [0, 0, 10]]), f_R=np.array([[0.0, 0, 0], [0, 0, 10], [0, 0, 10]]),
+        contact=np.array([[1.0, 0], [1, 1], [1, 1]]), yaw=np.zeros(3), command=np.array([0.1, 0.0, 0.0]))
+    xi = reference_features(traj, 2.0, 10.0)
+    assert xi.shape == (2, 22)  # knot 0 has no incoming force: no frame
+    # frame 1 = v_1, L_1 with f_0 / (m g) = (0.1, 0, 1) and (0, 0, 0), c_0 = (1, 0), L-dot_0 = (10, 0) N m
+    np.testing.assert_allclose(xi[0, Z_LAYOUT["v_com_h"]], [0.1, 0, 0])
+    np.testing.assert_allclose(xi[0, Z_LAYOUT["L_com_h"]], [1.0, 0, -0.1])
+    np.testing.assert_allclose(xi[0, Z_LAYOUT["Ldot_xy_h"]], [10.0, 0.0])
+    np.testing.assert_allclose(xi[0, Z_LAYOUT["f_L_h"]], [0.1, 0, 1.0])
+    np.testing.assert_allclose(xi[0, Z_LAYOUT["f_R_h"]], [0.0, 0, 0.0])
+    np.testing.assert_allclose(xi[0, 14:16], [1.0, 0.0])
+    # frame 2 = v_2, L_2 with f_1 / (m g) = (0, 0, 0.5) each, c_1 = (1, 1), L-dot_1 = (5, 0) = (L_2 - L_1) / dt
+    np.testing.assert_allclose(xi[1, Z_LAYOUT["Ldot_xy_h"]], [5.0, 0.0])
+    np.testing.assert_allclose(xi[1, 8:16], [0, 0, 0.5, 0, 0, 0.5, 1, 1])
+    # Newton across frames 1 -> 2: (v_2 - v_1) / (dt g) - (f_L + f_R)_2 / (m g) + z = 0 - (0, 0, 1) + (0, 0, 1)
+    np.testing.assert_allclose(newton_residual(xi, traj.yaw[1:], 0.1, 10.0), [[0.0, 0.0, 0.0]], atol=1e-12)
+
+
+def test_newton_residual_vanishes_inside_reference_frames(ds: ReferenceDataset) -> None:
+    """Eq. (2a) inside feature frames, (v_t - v_{t-1}) / dt = g (f_L + f_R)_t / (m g) - g z_hat: within 1e-4 g for
+    every stored trajectory (IPOPT's constraint tolerance is 1e-9 m/s on v, i.e. ~5e-9 g after / (dt g)); turning
+    ones are rotated back with their per-frame yaw. The old pairing (v_k with the outgoing f_k) breaks it."""
+    g, dt = ds.manifest["gravity"], ds.manifest["dt"]
+    worst_old = 0.0
+    for entry, tr in ds.iter_trajectories():
+        res = newton_residual(tr["xi"], tr["yaw"][1:], dt, g)  # [T-1, 3], units of g
+        assert np.abs(res).max() < 1e-4, (entry["name"], np.abs(res).max())
+        # L-dot of frame t is the momentum change over (t-1, t] (eq. 2b, exact under the Euler step)
+        dL = np.diff(tr["L_com"], axis=0) / dt  # [T, 3], world; yaw of frame t is yaw[t]
+        c, s = np.cos(tr["yaw"][1:]), np.sin(tr["yaw"][1:])
+        dL_h = np.stack([c * dL[:, 0] + s * dL[:, 1], -s * dL[:, 0] + c * dL[:, 1]], 1)
+        np.testing.assert_allclose(tr["xi"][:, Z_LAYOUT["Ldot_xy_h"]], dL_h, atol=1e-6)
+        if entry["mode"] != "stand":
+            old = tr["xi"].copy()  # v_k, L_k paired with the force leaving knot k: shift the forces by one
+            old[:-1, 8:16] = tr["xi"][1:, 8:16]
+            worst_old = max(worst_old, float(np.abs(newton_residual(old[:-1], tr["yaw"][1:-1], dt, g)).max()))
+    assert worst_old > 0.5  # the test tells the conventions apart (measured: max 0.96-2.8 g per moving mode)
 
 
 def test_content_hash_is_checked_on_load(ds: ReferenceDataset, tmp_path: Path) -> None:

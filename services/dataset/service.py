@@ -5,14 +5,16 @@ Follows the service contract of docs/CONTRIBUTING.md: ``run(cfg, rt, ...)`` bloc
 
 from __future__ import annotations
 
+import json
 import logging
+import threading
 from pathlib import Path
 from typing import Any
 
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
 from common.config import Config, DatasetConfig
-from common.dataset import ReferenceDataset, build_dataset
+from common.dataset import FORMAT_VERSION, BuildCancelled, ReferenceDataset, build_dataset
 from common.wire import Message, WireLimits
 from services.dataset.core import DatasetServiceCore, KinematicSidecar
 from services.runtime import ServiceRuntime
@@ -29,19 +31,33 @@ def dataset_path(cfg: Config, data_dir: str | Path, *, quick: bool = False) -> P
     return Path(data_dir) / name
 
 
-def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False) -> ReferenceDataset:
-    """The dataset under ``dataset_path(cfg, data_dir)``, built there first when no manifest exists yet.
+def _stale_format(manifest_path: Path) -> bool:
+    """A manifest of another format version (an older feature timing): a derived cache, rebuilt in place."""
+    try:
+        return bool(json.loads(manifest_path.read_text()).get("format_version") != FORMAT_VERSION)
+    except (OSError, ValueError):
+        return False  # unreadable: let ReferenceDataset raise its clear error
+
+
+def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False,
+                  stop: threading.Event | None = None) -> ReferenceDataset:
+    """The dataset under ``dataset_path(cfg, data_dir)``, built there first when no manifest exists yet (or the
+    manifest is of an older format version, e.g. v1's feature timing).
 
     A cached dataset whose window K differs from ``dataset.window`` is refused (the actors window with
-    ``dataset.window``, so D would see two window sizes)."""
+    ``dataset.window``, so D would see two window sizes). ``stop`` cancels a build (``BuildCancelled``)."""
     path = dataset_path(cfg, data_dir, quick=quick)
-    if not (path / "manifest.json").is_file():
+    manifest = path / "manifest.json"
+    if manifest.is_file() and _stale_format(manifest):
+        log.warning("dataset at %s has an old format version: rebuilding it (format v%d)", path, FORMAT_VERSION)
+        manifest.unlink()  # first: a directory without a manifest is incomplete, whatever happens next
+    if not manifest.is_file():
         from rich.progress import Progress
 
         log.info("no dataset at %s: building (%s, K=%d)", path, "quick" if quick else "full grid", cfg.dataset.window)
         with Progress(transient=True) as bar:
             task = bar.add_task("SRBD TO solves", total=None)
-            build_dataset(cfg.dataset, path, quick=quick,
+            build_dataset(cfg.dataset, path, quick=quick, stop=stop,
                           on_done=lambda name, ok, _s: bar.update(task, advance=1, description=name))
     ds = ReferenceDataset(path)
     if ds.K != cfg.dataset.window:
@@ -55,8 +71,13 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
     """Serve windows, stats, manifest and clusters until ``rt.stop`` is set (``dataset`` skips the load, for tests).
 
     The kinematic (AMP) windows are built from the dataset on first use; under ``ppo.method='amp'`` (or
-    ``discriminator.input='kinematic'``) the build starts at once, so they are ready when the trainer asks."""
-    ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick)
+    ``discriminator.input='kinematic'``) the build starts at once, so they are ready when the trainer asks.
+    A stop during the dataset build (SIGTERM) cancels it: children ended, scratch removed, and ``run`` returns."""
+    try:
+        ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick, stop=rt.stop)
+    except BuildCancelled as e:
+        log.info("%s: %s", rt.id, e)
+        return
     kin = KinematicSidecar(ds.path)
     if cfg.ppo.method == "amp" or cfg.discriminator.input == "kinematic":
         kin.start()

@@ -171,8 +171,11 @@ class EmbeddedStack:
                 try:
                     c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    log.warning("%s did not stop in %.0f s: killing it", c.id, grace_s)
-                    c.proc.kill()
+                    log.warning("%s did not stop in %.0f s: killing its process group", c.id, grace_s)
+                    try:  # start_new_session=True: pgid == pid, so this also ends its own children (solvers)
+                        os.killpg(c.proc.pid, signal.SIGKILL)
+                    except ProcessLookupError:  # the group is already gone
+                        pass
                     c.proc.wait()
         for c in self.children:
             c.log_file.close()
