@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,6 +129,33 @@ def test_actor_adopts_a_restarted_learner_whatever_its_version(router: str) -> N
         chunks.close()
         side.close()
     assert not alive
+
+
+def test_actor_quota_below_the_learners_batch_still_makes_progress(router: str, tmp_path: Path) -> None:
+    """One actor allowed 1 chunk per policy version, a learner needing 3 chunks per update: the learner's idle
+    re-publish of its weights resets the actor's quota, so versions keep coming (it used to deadlock at 0)."""
+    from services.learner.service import run as run_learner
+
+    cfg = load_config(overrides=[*OVERRIDES, f'transport.connect=["{router}"]', "env.chunks_per_version=1",
+                                 "ppo.chunks_per_update=3", "ppo.max_policy_lag=0", "ppo.republish_s=0.2",
+                                 "ppo.checkpoint_every=0", "ppo.num_threads=1"])  # fmt: skip
+    rts = [ServiceRuntime(cfg, role="learner", instance_id="learner-q", connect=[router]),
+           ServiceRuntime(cfg, role="actor", instance_id="actor-q", connect=[router])]
+    threads = [threading.Thread(target=run_learner, args=(cfg, rts[0]), kwargs={"run_dir": tmp_path}, daemon=True),
+               threading.Thread(target=run, args=(cfg, rts[1]), daemon=True)]  # fmt: skip
+    for t in threads:
+        t.start()
+    try:
+        assert tp.wait_until(lambda: rts[0].version >= 2, WAIT), rts[1].metrics()  # 2 updates = 6 chunks
+        m = rts[1].metrics()
+        assert m["quota_resets_total"] >= 4  # 6 chunks, only 2 of them (one per version) without a reset
+    finally:
+        for rt in rts:
+            rt.stop.set()
+        for t in threads:
+            t.join(timeout=WAIT)
+        for rt in rts:
+            rt.close()
 
 
 def test_adp_serve_actor_exits_on_sigterm(router: str) -> None:

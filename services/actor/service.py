@@ -23,23 +23,25 @@ from services.runtime import ServiceRuntime
 log = logging.getLogger(__name__)
 
 
-def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> None:
+def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> str:
     """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones.
 
     Weights are the ones in use when both version and incarnation match: a restarted learner (new incarnation)
-    counts its versions from 0 or its checkpoint again, so its weights are adopted whatever their version."""
+    counts its versions from 0 or its checkpoint again, so its weights are adopted whatever their version.
+    Returns 'new' (weights loaded), 'same' (a re-publish of the weights in use) or 'none'."""
     items = weights.drain()
     if not items and (item := weights.get(timeout=timeout)) is not None:
         items = [item]
     for item in reversed(items):  # newest first; fall back to an older one only if the newest is unusable
         body = item.message.body
         if int(body.get("version", -1)) == core.version and str(body.get("incarnation") or "") == core.incarnation:
-            return
+            return "same"
         try:
             rt.version = core.load_weights(item.message.body)
-            return
+            return "new"
         except ValueError as e:
             log.error("%s: unusable policy_weights from %s: %s", rt.id, item.key, e)
+    return "none"
 
 
 def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
@@ -77,7 +79,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
     sent = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "chunks_dropped_total": 0.0,
-            "waits_for_policy_total": 0.0}
+            "waits_for_policy_total": 0.0, "quota_resets_total": 0.0}
 
     def pause(_args: Any) -> dict[str, Any]:
         paused.set()
@@ -98,17 +100,24 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0))
     t_wait = time.monotonic()
     # Flow control: chunks beyond max_policy_lag versions would be dropped by the learner, so producing more than
-    # `per_version` chunks with one policy version only burns the core. Wait for the next version instead.
+    # `per_version` chunks with one policy version only burns the core. Wait for the next version instead, or for
+    # the learner's idle re-publish of this one (it needs more data than the quota gives: see below).
     per_version = cfg.env.chunks_per_version or cfg.ppo.max_policy_lag + 1
     produced: dict[str, Any] = {"policy": (-1, ""), "count": 0}  # (version, incarnation) -> chunks sent with it
     try:
         while not rt.stop.is_set():
             behind = (core.policy is not None and produced["policy"] == (core.version, core.incarnation)
                       and produced["count"] >= per_version)  # fmt: skip
-            _adopt_newest(core, weights, rt, timeout=0.5 if core.policy is None or behind else 0.0)
+            got = _adopt_newest(core, weights, rt, timeout=0.5 if core.policy is None or behind else 0.0)
             if behind and produced["policy"] == (core.version, core.incarnation):
-                sent["waits_for_policy_total"] += 1
-                continue
+                if got != "same":
+                    sent["waits_for_policy_total"] += 1
+                    continue
+                # The learner re-publishes the weights in use only after ppo.republish_s without an update: it is
+                # waiting for chunks the quota withholds (chunks_per_update > actors x quota, a lost or rejected
+                # chunk, a restart). Send another chunk per re-publish rather than deadlock.
+                produced["count"] = 0
+                sent["quota_resets_total"] += 1
             if core.policy is None:
                 if time.monotonic() - t_wait > cfg.env.weights_wait_s:
                     log.warning("%s: still waiting for policy weights on %s", rt.id, tp.POLICY_WEIGHTS)
