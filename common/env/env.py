@@ -287,7 +287,7 @@ class G1Env:
         g_b = frames.projected_gravity(rot)
         return {
             "base_pos": st[:, self.base_pos], "rot": rot, "yaw": yaw, "gravity_b": g_b,
-            "base_linvel_w": lin_w, "base_linvel_h": frames.yaw_rotate(lin_w, yaw),
+            "base_linvel_w": lin_w, "base_linvel_h": features.heading_rotate(lin_w, yaw),
             "base_linvel_b": frames.world_to_body(rot, lin_w), "base_angvel_b": ang_b,
             "yaw_rate": frames.body_to_world(rot, ang_b)[:, 2],
             "roll": np.arctan2(-g_b[:, 1], -g_b[:, 2]), "pitch": np.arcsin(np.clip(g_b[:, 0], -1.0, 1.0)),
@@ -312,10 +312,10 @@ class G1Env:
         f_feet = np.zeros((self.E, 2, 3)) if f_feet is None else f_feet
         cobs = observations.critic_obs(
             clean, base_linvel_b=k["base_linvel_b"], base_height=k["base_pos"][:, 2],
-            foot_force_h=frames.yaw_rotate(f_feet, k["yaw"]) / (self.mass * self.gravity), contact=contact,
+            foot_force_h=features.heading_rotate(f_feet, k["yaw"][:, None]) / (self.mass * self.gravity), contact=contact,
             friction=self.dr.friction, payload=self.dr.payload,
             gains=np.stack([self.dr.kp, self.dr.kd, self.dr.strength], axis=1),
-            push_dv_h=frames.yaw_rotate(self.pushes.last_dv, k["yaw"]),
+            push_dv_h=features.heading_rotate(self.pushes.last_dv, k["yaw"]),
             push_age_s=np.minimum(self.pushes.steps_since * self.dt, 10.0))
         return obs.astype(np.float32), cobs.astype(np.float32)
 

@@ -1,6 +1,7 @@
 """Batched rotations of the floating base: quaternion (w, x, y, z) -> matrix, yaw, projected gravity, frame changes.
 
-All functions take arrays over envs [E, ...] and avoid per-env Python loops (the actor's hot path).
+All functions take arrays over envs [E, ...] and avoid per-env Python loops (the actor's hot path). World ->
+heading frame is ``common.features.heading_rotate``, the one rotation shared with the dynamics features.
 """
 
 from __future__ import annotations
@@ -43,17 +44,6 @@ def body_to_world(rot: np.ndarray, v_b: np.ndarray) -> np.ndarray:
 def projected_gravity(rot: np.ndarray) -> np.ndarray:
     """Unit gravity direction in the base frame, R^T (0, 0, -1) = -(third row of R): [E, 3]; (0, 0, -1) level."""
     return -rot[:, 2, :]
-
-
-def yaw_rotate(v_w: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """World -> heading frame (rotate by -yaw about z): v_w [E, ..., 3], yaw [E] -> same shape as v_w."""
-    c = np.cos(yaw).reshape(yaw.shape + (1,) * (v_w.ndim - 2))
-    s = np.sin(yaw).reshape(c.shape)
-    out = np.empty_like(v_w)
-    out[..., 0] = c * v_w[..., 0] + s * v_w[..., 1]
-    out[..., 1] = -s * v_w[..., 0] + c * v_w[..., 1]
-    out[..., 2] = v_w[..., 2]
-    return out
 
 
 def yaw_quat(yaw: np.ndarray) -> np.ndarray:
