@@ -18,7 +18,8 @@ import torch
 
 from common import transport as tp
 from common.config import Config, load_config
-from services.actor.service import run
+from services.actor.core import ActorCore
+from services.actor.service import actor_seed, run
 from services.discriminator.core import weights_body
 from services.discriminator.service import run as run_discriminator
 from services.learner.core import LearnerCore
@@ -91,6 +92,25 @@ def test_actor_service_streams_chunks_and_stops_cleanly(router: str) -> None:
     chunks.close()
     watcher.close()
     side.close()
+
+
+def test_actor_seed_is_stable_and_differs_per_actor() -> None:
+    import hashlib
+
+    # the first 4 bytes of sha256("0:actor-a"), little-endian, top bit cleared; computed independently here
+    expected = int.from_bytes(hashlib.sha256(b"0:actor-a").digest()[:4], "little") % 2**31
+    assert actor_seed(0, "actor-a") == expected == actor_seed(0, "actor-a")
+    seeds = {actor_seed(0, f"actor-{i}") for i in range(8)} | {actor_seed(1, "actor-a")}
+    assert len(seeds) == 9 and all(0 <= s < 2**31 for s in seeds)
+    # two replicas of one compose service (same config, other ids) act differently from the first step on
+    cfg = load_config(overrides=OVERRIDES)
+    acts = []
+    for aid in ("actor-a", "actor-b"):
+        core = ActorCore(cfg, aid, seed=actor_seed(cfg.env.seed, aid))
+        core.init_policy(0)  # the same policy for both
+        acts.append(core.rollout(2)["actions"])
+        core.close()
+    assert not np.allclose(acts[0], acts[1])
 
 
 def _chunk_where(side: object, weights: dict, chunks: tp.MessageSubscriber, pred: object) -> dict:

@@ -8,6 +8,7 @@ discriminator trainer (ADP / AMP), ask the reward replicas for r^D and put ``rol
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
@@ -21,6 +22,14 @@ from services.actor.core import ActorCore, RewardFn
 from services.runtime import ServiceRuntime
 
 log = logging.getLogger(__name__)
+
+
+def actor_seed(base: int, actor_id: str) -> int:
+    """The seed of one actor's envs and sampler: ``env.seed`` mixed with its id, so compose replicas (same config,
+    other ids) roll out different episodes, and a restarted actor with the same id repeats its own. sha256, not
+    ``hash()``: Python salts str hashes per process. 31 bits: any RNG takes it."""
+    digest = hashlib.sha256(f"{int(base)}:{actor_id}".encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFF_FFFF
 
 
 def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> str:
@@ -73,7 +82,9 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         log.info("%s: Dynamics Reward clusters of dataset %s (%d clusters)", rt.id, dataset_id, len(stats["mean"]))
         dynamics_model = DynamicsRewardModel.from_cluster_stats(
             stats, sigma_cmd=cfg.discriminator.dr_sigma_cmd, tau=cfg.discriminator.dr_tau)
-    core = ActorCore(cfg, rt.id, reward_fn=reward_fn, dynamics_model=dynamics_model)
+    seed = actor_seed(cfg.env.seed, rt.id)
+    log.info("%s: seed %d (env.seed %d and the actor id)", rt.id, seed, cfg.env.seed)
+    core = ActorCore(cfg, rt.id, seed=seed, reward_fn=reward_fn, dynamics_model=dynamics_model)
     weights = tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits)
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
