@@ -43,7 +43,7 @@ class FastSampler:
         norm = policy.obs_norm
         self.net = policy.actor.mean_net
         self.mean = torch.as_tensor(norm.mean, dtype=torch.float32)
-        self.std = torch.as_tensor(np.sqrt(norm.var + norm.eps), dtype=torch.float32)
+        self.std = torch.as_tensor(norm.std(), dtype=torch.float32)  # the learner's divisor, STD_FLOOR included
         self.clip = float(norm.clip)
         log_std = policy.actor.log_std.detach().clone()
         self.sigma, self.log_sigma = log_std.exp(), log_std
