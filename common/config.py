@@ -224,6 +224,9 @@ class PPOConfig:
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
     republish_s: float = doc("re-publish the current policy weights this often while idle (joining actors)", 2.0)
+    max_abs_reward: float = doc("a rollout chunk with a reward term (or adp_reward) beyond +-this is rejected", 1e4)
+    max_abs_obs: float = doc("a rollout chunk with an (critic) observation or action beyond +-this is rejected", 1e6)
+    max_abs_log_prob: float = doc("a rollout chunk with a behaviour log-prob beyond +-this is rejected", 1e4)
 
 
 @dataclass(frozen=True)

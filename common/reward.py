@@ -42,7 +42,7 @@ def compose_reward(
 
     Metrics: the per-step mean of every term ('reward/<name>'), of r^G, r^D, r^R and of the total.
     A term with an unknown prefix, a prior term of another method, a missing prior term (non-vanilla) or a
-    shape mismatch raises ValueError naming the term. Under 'vanilla' a prior term may be present; it is
+    shape mismatch raises ValueError naming the term; so does a total that overflows float32. Under 'vanilla' a prior term may be present; it is
     logged but weighted 0.
     """
     w_G, w_D, w_R = effective_weights(method, w_G, w_D, w_R)
@@ -81,6 +81,11 @@ def compose_reward(
     r_R = zeros if r_R is None else r_R
     r_D = zeros if r_D is None else r_D
     total = w_G * r_G + w_D * r_D + w_R * r_R  # eq. 1
+    f32_max = float(np.finfo(np.float32).max)
+    if not np.all(np.isfinite(total)) or float(np.max(np.abs(total), initial=0.0)) > f32_max:
+        # finite terms can still sum (or weight) past float32: the learner would train on inf
+        raise ValueError(f"reward_terms: the total reward (eq. 1) overflows float32 (|r| > {f32_max:.3g}); "
+                         "check the terms' magnitudes and w_G / w_D / w_R")
     metrics["reward/r_G"] = float(r_G.mean())
     metrics["reward/r_D"] = float(r_D.mean())
     metrics["reward/r_R"] = float(r_R.mean())

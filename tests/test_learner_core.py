@@ -18,6 +18,7 @@ from common import checkpoint as ck
 from common import wire
 from common.config import Config, PPOConfig, RewardConfig, config_to_dict
 from common.networks import ActorPolicy
+from common.ppo import NonFiniteError
 from services.learner.core import ChunkError, LearnerCore
 
 DO, DC, DA = 2, 4, 1
@@ -270,3 +271,46 @@ def test_chunks_of_another_learner_incarnation_are_dropped_as_stale() -> None:
     assert new.submit({**foreign, "policy_incarnation": new.incarnation})  # the same data from our own weights
     assert new.submit({k: v for k, v in foreign.items() if k != "policy_incarnation"})  # old actors: by version
     assert len(new.queue) == 2
+
+
+def test_extreme_but_finite_chunks_are_rejected_naming_the_field() -> None:
+    """A reward of 1e38 is finite but overflows the returns; bounds from PPOConfig (max_abs_*) reject it."""
+    core, env = _core(_cfg(method="adp")), PointMass(2)
+    good = rollout(env, _policy(core), 3, adp=True)
+    big = np.full((3, 2), 1e38, np.float32)
+    cases = {
+        "reward_terms.task/track": {**good, "reward_terms": {**good["reward_terms"], "task/track": big}},
+        "adp_reward": {**good, "adp_reward": np.full((3, 2), 2e4, np.float32)},  # > max_abs_reward = 1e4
+        "obs": {**good, "obs": np.full_like(good["obs"], 2e6)},  # > max_abs_obs = 1e6
+        "critic_obs": {**good, "critic_obs": np.full_like(good["critic_obs"], -2e6)},
+        "log_probs": {**good, "log_probs": np.full((3, 2), -2e4, np.float32)},  # > max_abs_log_prob = 1e4
+    }
+    for field, body in cases.items():
+        with pytest.raises(ChunkError, match="exceeds the bound") as info:
+            core.submit(body)
+        assert info.value.field == field
+    assert core.counters["chunks_rejected"] == len(cases)
+    assert core.submit(good) and core.update()["learner/version"] == 1.0
+
+
+def test_batch_without_a_finite_step_is_skipped_not_fatal() -> None:
+    """NaN rewards that got past validation (a numerical blow-up) make every PPO step non-finite: the batch is
+    dropped and counted, parameters and version stay, and the next good batch trains. Only non-finite
+    parameters stop the learner."""
+    core, env = _core(_cfg()), PointMass(4)
+    bad = core.parse_chunk(rollout(env, _policy(core), 4))
+    bad.rewards[:] = np.nan  # -> NaN advantages -> every loss NaN (5 epochs x 4 mini-batches > 10 in a row)
+    core.queue.append(bad)
+    before = {k: v.clone() for k, v in core.actor.state_dict().items()}
+    m = core.update()
+    assert m["learner/batch_skipped"] == 1.0 and core.version == 0
+    assert core.counters["batches_skipped_nonfinite"] == 1 and core.counters["chunks_dropped_nonfinite"] == 1
+    assert all(torch.equal(before[k], v) for k, v in core.actor.state_dict().items())
+    assert core.submit(rollout(env, _policy(core), 4))
+    m = core.update()
+    assert "learner/batch_skipped" not in m and core.version == 1 and m["ppo/minibatch_updates"] > 0
+    assert core.submit(rollout(env, _policy(core), 4))
+    with torch.no_grad():
+        next(core.critic.parameters()).fill_(float("nan"))  # the parameters themselves went bad: fatal
+    with pytest.raises(NonFiniteError, match="non-finite"):
+        core.update()

@@ -64,3 +64,13 @@ def test_bad_terms_raise_naming_the_term() -> None:
                        w_G=1, w_D=1, w_R=1)
     with pytest.raises(ValueError, match="empty"):
         compose_reward({}, method="vanilla", w_G=1, w_D=1, w_R=1)
+
+
+def test_total_overflowing_float32_raises() -> None:
+    big = np.full((1, 2), 3e38, np.float32)  # finite float32 (max ~3.4e38); 3e38 + 3e38 = 6e38 is not
+    with pytest.raises(ValueError, match="overflows float32"):
+        compose_reward({"task/a": big, "task/b": big}, method="vanilla", w_G=1, w_D=1, w_R=1)
+    with pytest.raises(ValueError, match="overflows float32"):  # a weight can overflow a single term too
+        compose_reward({"task/a": big}, method="vanilla", w_G=2, w_D=1, w_R=1)
+    r, _ = compose_reward({"task/a": big}, method="vanilla", w_G=1, w_D=1, w_R=1)
+    assert np.all(np.isfinite(r))

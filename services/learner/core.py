@@ -8,6 +8,8 @@ the ``policy_weights`` body. See docs/learner.md for the data-flow decisions.
 
 from __future__ import annotations
 
+import copy
+import math
 import time
 import uuid
 from collections import deque
@@ -55,7 +57,8 @@ class Chunk:
         return int(self.dones.size)
 
 
-def _array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ...], dtype: Any) -> np.ndarray:
+def _array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ...], dtype: Any,
+           bound: float = math.inf) -> np.ndarray:  # fmt: skip
     if name not in body or body[name] is None:
         raise ChunkError(name, "missing")
     arr = np.asarray(body[name])
@@ -69,6 +72,9 @@ def _array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ...], dt
         raise ChunkError(name, f"dtype {arr.dtype} is not floating")
     if not np.all(np.isfinite(arr)):
         raise ChunkError(name, "non-finite values")
+    # finite is not enough: one reward of 1e38 overflows the returns, the value loss and then the parameters
+    if arr.size and (peak := float(np.max(np.abs(arr)))) > bound:
+        raise ChunkError(name, f"|value| up to {peak:.3g} exceeds the bound {bound:.3g}")
     return arr.astype(np.float32, copy=False)
 
 
@@ -98,7 +104,8 @@ class LearnerCore:
         self.norm_history: dict[int, RunningMeanStd] = {0: self.obs_norm.copy()}
         self.queue: deque[Chunk] = deque()
         self.counters = {k: 0 for k in ("chunks_received", "chunks_accepted", "chunks_dropped_stale",
-                                        "chunks_dropped_incarnation",
+                                        "chunks_dropped_incarnation", "chunks_dropped_nonfinite",
+                                        "batches_skipped_nonfinite",
                                         "chunks_dropped_queue_full", "chunks_rejected", "env_steps", "updates")}
         self._last_update_end = time.monotonic()
 
@@ -112,28 +119,29 @@ class LearnerCore:
         version = body["policy_version"]
         if isinstance(version, bool) or not isinstance(version, int | np.integer) or version < 0:
             raise ChunkError("policy_version", f"{version!r} is not a non-negative int")
-        obs = _array(body, "obs", (None, None, do), float)
+        c = self.cfg
+        obs = _array(body, "obs", (None, None, do), float, c.max_abs_obs)
         T, E = obs.shape[:2]
-        critic_obs = _array(body, "critic_obs", (T, E, dc), float)
-        actions = _array(body, "actions", (T, E, da), float)
-        log_probs = _array(body, "log_probs", (T, E), float)
+        critic_obs = _array(body, "critic_obs", (T, E, dc), float, c.max_abs_obs)
+        actions = _array(body, "actions", (T, E, da), float, c.max_abs_obs)
+        log_probs = _array(body, "log_probs", (T, E), float, c.max_abs_log_prob)
         dones = _array(body, "dones", (T, E), bool)
         timeouts = _array(body, "timeouts", (T, E), bool)
         if np.any(timeouts & ~dones):
             raise ChunkError("timeouts", "set at a step where dones is not")
-        last_critic_obs = _array(body, "last_critic_obs", (E, dc), float)
+        last_critic_obs = _array(body, "last_critic_obs", (E, dc), float, c.max_abs_obs)
         timeout_critic_obs = None
         if body.get("timeout_critic_obs") is not None:
-            timeout_critic_obs = _array(body, "timeout_critic_obs", (T, E, dc), float)
+            timeout_critic_obs = _array(body, "timeout_critic_obs", (T, E, dc), float, c.max_abs_obs)
         terms_in = body.get("reward_terms")
         if not isinstance(terms_in, Mapping):
             raise ChunkError("reward_terms", "missing or not a map")
         try:
-            terms = {str(k): _array(terms_in, k, (T, E), float) for k in terms_in}
+            terms = {str(k): _array(terms_in, k, (T, E), float, c.max_abs_reward) for k in terms_in}
         except ChunkError as e:
             raise ChunkError(f"reward_terms.{e.field}", str(e).split(": ", 1)[1]) from e
         if body.get("adp_reward") is not None:  # r^D of the ADP method travels in its own field (eq. 10)
-            terms[prior_term("adp") or ""] = _array(body, "adp_reward", (T, E), float)
+            terms[prior_term("adp") or ""] = _array(body, "adp_reward", (T, E), float, c.max_abs_reward)
         try:
             rewards, reward_metrics = compose_reward(terms, method=self.method, w_G=self.reward_cfg.w_G,
                                                      w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R)
@@ -206,15 +214,25 @@ class LearnerCore:
                 "returns": ret.reshape(n)}
 
     def update(self) -> dict[str, float]:
-        """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics."""
+        """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics.
+
+        A batch whose every PPO step is non-finite is skipped and counted (metrics carry 'learner/batch_skipped'
+        = 1 and the version stays); only parameters turning non-finite raise NonFiniteError."""
         if not self.ready():
             raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.cfg.chunks_per_update} needed")
         t0 = time.monotonic()
         chunks = [self.queue.popleft() for _ in range(self.cfg.chunks_per_update)]
         parts = [self._chunk_batch(c) for c in chunks]
         batch = PPOBatch(**{k: torch.cat([p[k] for p in parts]) for k in parts[0]})
-        metrics = self.ppo.update(batch)
-        self._check_finite_params()
+        before = self._snapshot()
+        try:
+            metrics = self.ppo.update(batch)
+            failed = metrics["ppo/minibatch_updates"] == 0  # every mini-batch step was non-finite
+        except NonFiniteError:  # max_nonfinite_in_row skipped steps in this batch
+            failed = True
+        self._check_finite_params()  # non-finite parameters are fatal: nothing sane is left to publish
+        if failed:
+            return self._skip_batch(before, chunks)
         # normalisers move only between versions: the next version is published with the updated stats
         for c in chunks:
             self.obs_norm.update(c.obs.reshape(-1, c.obs.shape[-1]))
@@ -234,6 +252,30 @@ class LearnerCore:
         metrics["perf/env_steps_per_s"] = steps / max(now - self._last_update_end, 1e-9)
         self._last_update_end = now
         return metrics
+
+    def _snapshot(self) -> dict[str, Any]:
+        """Parameters, optimiser and lr before an update (small MLPs: a copy costs far less than the update)."""
+        return {"actor": copy.deepcopy(self.actor.state_dict()), "critic": copy.deepcopy(self.critic.state_dict()),
+                "optimizer": copy.deepcopy(self.ppo.optimizer.state_dict()), "lr": self.ppo.learning_rate}
+
+    def _skip_batch(self, before: Mapping[str, Any], chunks: list[Chunk]) -> dict[str, float]:
+        """A batch with no finite PPO step is dropped, counted, and leaves the learner as it was (steps applied
+        before the guard fired are undone, the normalisers and version do not move); training goes on."""
+        self.actor.load_state_dict(before["actor"])
+        self.critic.load_state_dict(before["critic"])
+        self.ppo.optimizer.load_state_dict(before["optimizer"])
+        self.ppo.learning_rate = before["lr"]
+        for group in self.ppo.optimizer.param_groups:
+            group["lr"] = before["lr"]
+        self.ppo.nonfinite_in_row = 0  # the guard counts within a batch now; the next batch starts afresh
+        self.counters["batches_skipped_nonfinite"] += 1
+        self.counters["chunks_dropped_nonfinite"] += len(chunks)
+        self._purge_stale()
+        out = {f"learner/{k}_total": float(v) for k, v in self.counters.items()}
+        out |= {"learner/batch_skipped": 1.0, "learner/version": float(self.version),
+                "learner/queue_depth": float(len(self.queue)), "ppo/nonfinite_skipped_total": float(
+                    self.ppo.nonfinite_total)}  # fmt: skip
+        return out
 
     def _batch_metrics(self, chunks: list[Chunk], steps: int, lags: list[int]) -> dict[str, float]:
         out: dict[str, float] = {}

@@ -147,7 +147,11 @@ class LearnerService:
                     if self.paused.is_set() or not core.ready():
                         continue
                     with self.update_latency.time():
-                        metrics = core.update()  # NonFiniteError propagates: training stops with its message
+                        metrics = core.update()  # NonFiniteError (parameters non-finite) stops training
+                    if metrics.get("learner/batch_skipped"):  # every PPO step non-finite: dropped, counted, go on
+                        log.warning("%s: a batch had no finite PPO step; skipped (%d so far), version stays %d",
+                                    rt.id, core.counters["batches_skipped_nonfinite"], core.version)
+                        continue
                     self.last = metrics
                     rt.version = core.version
                 self._publish(pub)
