@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -310,3 +311,47 @@ def test_trainer_on_the_real_dataset_service(router: str, quick_dataset: Path) -
         t_ds.join(timeout=WAIT)
         rt_ds.close()
         side.close()
+
+
+def test_client_skips_a_hung_and_a_malformed_replica_within_its_budget(router: str) -> None:
+    """Three live replica keys: one holds every query without ever answering (a real zenoh queryable), one
+    answers garbage bytes, one is a real RewardCore. Every batch still gets its rewards, each within the total
+    query timeout, because an attempt gets only total / reward_retries of it (old: the hung replica took all)."""
+    cfg = load_config(overrides=[f'transport.connect=["{router}"]', "transport.query_timeout_s=4.0",
+                                 "discriminator.reward_retries=3"])  # fmt: skip
+    cfg = dataclasses.replace(cfg, discriminator=dataclasses.replace(small(), reward_retries=3))
+    replicas = tp.open_session(cfg.transport)
+    side = tp.open_session(cfg.transport)
+    held: list[zenoh.Query] = []  # kept alive: a dropped query object would end the query at once
+    rng = np.random.default_rng(7)
+    ref = ref_like(rng, 256)
+    core = RewardCore(cfg.discriminator, "rep-ok")
+    core.load_weights(TrainerCore(cfg.discriminator, ref, ref.mean(0), ref.std(0), "ds").weights_body())
+    served = [replicas.declare_queryable(tp.reward_key("rep-hung"), held.append),
+              replicas.declare_queryable(tp.reward_key("rep-bad"),
+                                         lambda q: q.reply(tp.reward_key("rep-bad"), b"\x93not-a-message"))]
+    good = tp.MessageQueryable(replicas, tp.reward_key("rep-ok"), lambda req: core.handle(req.body),
+                               expect="reward_request")
+    tokens = [tp.declare_alive(replicas, "reward", rid) for rid in ("rep-hung", "rep-bad", "rep-ok")]
+    client = RewardClient(side, cfg, client_id="t")
+    try:
+        assert client.wait_for_replicas(3, WAIT)
+        assert client.attempt_timeout() == pytest.approx(4.0 / 3)
+        for _ in range(3):  # round-robin: each of the three keys comes first once
+            t0 = time.monotonic()
+            r, _, v = client.rewards(ref_like(rng, 16))
+            elapsed = time.monotonic() - t0
+            assert r.shape == (16,) and v == 0 and client.last_replica == "rep-ok"
+            assert elapsed < 3.0, elapsed  # at most one hung attempt (1.33 s); the whole budget was 4 s
+        assert held, "the hung replica never saw a query"
+        assert client.counters["bad_replies_total"] >= 1 and client.counters["failures_total"] == 0
+    finally:
+        client.close()
+        for t in tokens:
+            t.undeclare()
+        good.close()
+        for q in served:
+            q.undeclare()
+        held.clear()
+        side.close()
+        replicas.close()

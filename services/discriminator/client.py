@@ -1,9 +1,10 @@
 """``RewardClient``: what actors / the learner call to get ADP rewards r^D from the live reward replicas.
 
 Queries are spread by the client, round-robin over the replicas that liveliness reports alive, each on the
-replica's own key (``transport.reward_key``). A replica that times out, is busy or fails is skipped and the same
-batch goes to the next one, so a replica leaving mid-run costs one retry, not an error; a replica joining is used
-from its first liveliness token on. See docs/discriminator.md for why not zenoh's own query targeting.
+replica's own key (``transport.reward_key``). A replica that times out (each attempt gets its share of the
+query timeout), is busy, fails or sends a malformed reply is skipped and the same batch goes to the next one, so
+a replica leaving mid-run costs one retry, not an error; a replica joining is used from its first liveliness
+token on. See docs/discriminator.md for why not zenoh's own query targeting.
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ import zenoh
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
 from common.transport import RemoteError, TransportError, TransportTimeout
+from common.wire import WireError
+
+MIN_ATTEMPT_S = 0.5  # an attempt's own timeout is never shorter (loopback replies take ~ms, a busy one ~100 ms)
 
 
 class RewardUnavailable(TransportError):
@@ -42,7 +46,7 @@ class RewardClient:
         self._seq = itertools.count()
         self.last_replica = ""
         self.counters: dict[str, float] = {"queries_total": 0.0, "windows_total": 0.0, "retries_total": 0.0,
-                                           "failures_total": 0.0}  # fmt: skip
+                                           "failures_total": 0.0, "bad_replies_total": 0.0}  # fmt: skip
 
     def replicas(self) -> list[str]:
         """Ids of the reward replicas alive now, sorted."""
@@ -66,8 +70,15 @@ class RewardClient:
         """Some replica serves rewards (a replica declares its queryable only once it holds D weights)."""
         return bool(self._shared.matching_status.matching)  # type: ignore[attr-defined]
 
+    def attempt_timeout(self) -> float:
+        """One attempt's share of ``transport.query_timeout_s``: total / reward_retries (at least MIN_ATTEMPT_S),
+        so a hung replica costs one share, not the whole budget the next replica needed."""
+        retries = max(1, int(self._dcfg.reward_retries))
+        return min(self._timeout, max(MIN_ATTEMPT_S, self._timeout / retries))
+
     def _one(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         deadline = time.monotonic() + self._timeout
+        per_attempt = self.attempt_timeout()
         errors: list[str] = []
         order: list[str] = []
         attempt = 0
@@ -80,7 +91,8 @@ class RewardClient:
                 body = {"request_id": f"{self._id}-{next(self._seq)}", "windows": windows, "actor_id": self._id}
                 try:
                     msg = tp.query_msg(self._session, tp.reward_key(rid), "reward_request", body,
-                                       timeout=max(0.1, deadline - time.monotonic()), expect="reward_reply")  # fmt: skip
+                                       timeout=max(0.1, min(per_attempt, deadline - time.monotonic())),
+                                       expect="reward_reply")  # fmt: skip
                 except RemoteError as e:
                     if e.error == "bad_request":
                         raise  # the batch itself is wrong: another replica would say the same
@@ -88,6 +100,10 @@ class RewardClient:
                     continue
                 except TransportTimeout as e:  # gone, not ready yet, or too slow: try the next one
                     errors.append(f"{rid}: {e}")
+                    continue
+                except WireError as e:  # a malformed reply: that replica's bug (or version), not our batch
+                    self.counters["bad_replies_total"] += 1
+                    errors.append(f"{rid}: malformed reply: {e}")
                     continue
                 b = msg.body
                 self.last_replica = str(b["replica_id"])
