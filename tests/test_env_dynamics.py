@@ -127,3 +127,45 @@ def test_frames_against_mujoco(model: mujoco.MjModel) -> None:
     np.testing.assert_allclose(frames.projected_gravity(R[None])[0], R.T @ [0.0, 0.0, -1.0], atol=1e-12)
     yaw = frames.yaw_of(quat)[0]
     assert yaw == pytest.approx(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def test_newton_residual_in_rollout_frames_follows_the_reference_timing() -> None:
+    """The frame timing of common/features.py on the articulated robot: frame t's mean foot force over (t-1, t]
+    explains (v_t - v_{t-1}) / dt (eq. 2a) much better than the force of frame t-1 does (the old reference's
+    pairing of a state with the force that leaves it). The SRBD reference meets it to 1e-13 g
+    (tests/test_dataset.py); the robot is loose: v_com is sensed one physics step (5 ms) before the end of the
+    control step while the forces average the whole step, and other links may touch the floor.
+
+    8 envs x 80 steps, default randomisation, pushes off (an impulse that is no foot force), random actions
+    N(0, 0.5); transitions touching a termination (the torso hits the floor) or a reset are left out.
+    Measured RMS in units of g: 0.128 matching vs 0.341 mismatched (0.050 vs 0.424 from the exact end state).
+    Asserted: matching < 0.2, mismatched > 0.25, ratio < 0.6.
+    """
+    from common.env.env import G1Env
+    from common.features import heading_rotate, newton_residual
+
+    cfg = load_config(None, ["env.push_dv_start=0.0", "env.push_dv_end=0.0"])
+    env = G1Env(cfg, num_envs=8, seed=0)
+    rng = np.random.default_rng(0)
+    z_seq, yaw_seq, done_seq = [], [], []
+    for _ in range(80):
+        r = env.step(rng.normal(0.0, 0.5, (8, env.A)))
+        z_seq.append(env.diagnostics()["z"])  # [E, 16], the frame of this step (before any auto-reset)
+        yaw_seq.append(frames.yaw_of(env.state[:, env.base_quat]))  # [E]; done envs are reset, left out below
+        done_seq.append(r.done.copy())
+    z = np.stack(z_seq, 1)  # [E, T, 16]
+    yaw = np.stack(yaw_seq, 1)  # [E, T]
+    done = np.stack(done_seq, 1)  # [E, T]
+    ok = ~done[:, :-1] & ~done[:, 1:]  # [E, T-1], transition t-1 -> t inside one episode, no fall
+    ok[:, 0] = False  # the first transition starts from the reset pose's first frame
+    g, dt = cfg.dataset.gravity, env.dt
+    match = newton_residual(z, yaw, dt, g)[ok]  # [n, 3]
+    # mismatched: the same accelerations against frame t-1's force
+    f_w = heading_rotate(z[..., Z_LAYOUT["f_L_h"]] + z[..., Z_LAYOUT["f_R_h"]], -yaw)  # [E, T, 3], units of m g
+    mis = (match + f_w[:, 1:][ok] - f_w[:, :-1][ok])  # acc / g - f_{t-1} + z_hat
+
+    def rms(x: np.ndarray) -> float:
+        return float(np.sqrt((x**2).sum(-1).mean()))
+
+    assert ok.sum() > 500  # most of the 8 x 79 transitions count
+    assert rms(match) < 0.2 and rms(mis) > 0.25 and rms(match) < 0.6 * rms(mis), (rms(match), rms(mis))

@@ -19,6 +19,7 @@ from common.features import (
     feature_mask,
     heading_rotate,
     kinematic_features,
+    newton_residual,
     normalize,
     windows_from_sequence,
 )
@@ -62,6 +63,21 @@ def test_conditioned_features_hand_computed() -> None:
     np.testing.assert_allclose(xi[19:22], [-0.2, -0.1, -0.3], atol=1e-12)
     # batched [E] leading dim
     assert conditioned_features(np.zeros((5, 16)), np.zeros((5, 3)), np.zeros(5)).shape == (5, 22)
+
+
+def test_newton_residual_hand_computed_with_per_frame_yaw() -> None:
+    # dt = 0.1 s, g = 10 m/s^2. Three frames; each is rotated back to the world with its own yaw.
+    z = np.zeros((3, 16))
+    yaw = np.array([0.0, np.pi / 2, np.pi / 2])
+    z[0, 0:3] = [1.0, 0.0, 0.0]  # yaw 0: world v = (1, 0, 0)
+    z[1, 0:3] = [0.0, -1.0, 0.0]  # yaw 90 deg: heading (0, -1, 0) is world (1, 0, 0): no acceleration
+    z[1, 10] = z[1, 13] = 0.5  # f_L, f_R z = m g / 2 each: carried weight, residual 0
+    z[2, 0:3] = [1.2, 0.0, 0.0]  # yaw 90 deg: world v = (0, 1.2, 0)
+    z[2, 8:11] = [0.1, 0.0, 0.5]  # f_L heading (0.1, 0, 0.5) m g is world (0, 0.1, 0.5) m g
+    z[2, 13] = 0.5
+    # frame 1: (v_1 - v_0) / (dt g) = 0, residual 0 - (0, 0, 1) + (0, 0, 1) = 0
+    # frame 2: (v_2 - v_1) / (dt g) = ((0, 1.2, 0) - (1, 0, 0)) / 1 = (-1, 1.2, 0); minus (0, 0.1, 1), plus (0, 0, 1)
+    np.testing.assert_allclose(newton_residual(z, yaw, 0.1, 10.0), [[0.0, 0.0, 0.0], [-1.0, 1.1, 0.0]], atol=1e-12)
 
 
 def test_windows_from_sequence_hand_computed() -> None:
