@@ -68,11 +68,16 @@ def test_adp_reward_from_a_discriminator_before_publishing() -> None:
 
     core = ActorCore(cfg, "a1", num_envs=E, seed=2, reward_fn=reward_fn)
     core.init_policy(seed=0)
-    body = core.rollout(T)
-    assert body["d_version"] == 7 and body["adp_reward"].shape == (T, E)
-    # eq. (10): r^D = c_D max(0, 1 - (D - 1)^2 / 4), recomputed from D of the same windows
-    d = disc.score(body["windows"].reshape(T * E, -1)).reshape(T, E)
-    np.testing.assert_allclose(body["adp_reward"], np.maximum(0.0, 1 - (d - 1) ** 2 / 4), atol=1e-5)
+    T2 = 12  # K = 8: the windows of steps 0..6 are padded, 7..11 real (no env falls in 12 steps)
+    body = core.rollout(T2)
+    assert body["d_version"] == 7 and body["adp_reward"].shape == (T2, E)
+    valid = body["window_valid"]
+    assert not valid[:7].any() and valid[7:].all()
+    # eq. (10): r^D = c_D max(0, 1 - (D - 1)^2 / 4), recomputed from D of the same windows; 0 on padded windows
+    d = disc.score(body["windows"].reshape(T2 * E, -1)).reshape(T2, E)
+    expected = np.where(valid, np.maximum(0.0, 1 - (d - 1) ** 2 / 4), 0.0)
+    np.testing.assert_allclose(body["adp_reward"], expected, atol=1e-5)
+    assert body["adp_reward"][7:].max() > 0  # the real windows do get a reward
     wire.encode("rollout_chunk", body)
     learner = _learner(cfg, core)
     assert learner.submit(body)  # the learner takes r^D from the chunk, it never queries D itself
@@ -108,10 +113,14 @@ def test_dynamics_reward_baseline_is_computed_in_the_actor(quick_dataset: object
                                                    tau=cfg.discriminator.dr_tau)
     core = ActorCore(cfg, "a3", num_envs=E, seed=4, dynamics_model=model)
     core.init_policy()
-    body = core.rollout(T)
-    w = body["windows"].reshape(T * E, -1)
+    T2 = 10  # K = 8: steps 7..9 have real windows
+    body = core.rollout(T2)
+    w = body["windows"].reshape(T2 * E, -1)
+    valid = body["window_valid"].reshape(-1)
+    assert valid.any() and not valid.all()
     np.testing.assert_allclose(body["reward_terms"]["prior/dynamics_reward"].reshape(-1),
-                               model.reward(w, commands_from_windows(w, core.env.K)), rtol=1e-5)
+                               np.where(valid, model.reward(w, commands_from_windows(w, core.env.K)), 0.0),
+                               rtol=1e-5)  # fmt: skip
     assert _learner(cfg, core).submit(body)
     core.close()
 
@@ -122,10 +131,13 @@ def test_amp_windows_are_filtered_by_their_own_length() -> None:
 
     cfg = _cfg("amp")
     W = KIN_WINDOW * features.KIN_DIM
-    core = ActorCore(cfg, "a2", num_envs=E, seed=3, reward_fn=lambda w: (np.zeros(len(w)), np.zeros(len(w)), 0))
+    core = ActorCore(cfg, "a2", num_envs=E, seed=3, reward_fn=lambda w: (np.ones(len(w)), np.ones(len(w)), 0))
     core.init_policy(seed=0)
     body = core.rollout(T)
     wm = core.windows_message(body)
+    # r^D (here 1 for every window) is 0 at the padded first window only: AMP's validity, not the K-frame one
+    np.testing.assert_array_equal(body["reward_terms"]["prior/amp"][: KIN_WINDOW - 1], 0.0)
+    np.testing.assert_array_equal(body["reward_terms"]["prior/amp"][KIN_WINDOW - 1 :], 1.0)
     # a fresh episode at t = 0: windows from t >= KIN_WINDOW - 1 are real (no env has ended yet in T=6 steps)
     assert not body["dones"].any()
     assert wm["windows"].shape == ((T - (KIN_WINDOW - 1)) * E, W)

@@ -231,14 +231,17 @@ def test_adp_actor_asks_a_reward_replica_and_streams_windows(router: str) -> Non
             tp.put_msg(side, tp.DISC_WEIGHTS, "disc_weights", dw)
             tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", w)
             item = chunks.get(timeout=1.0)
+            while item is not None and not item.message.body["window_valid"].any():
+                item = chunks.get(timeout=1.0)  # K = 8 > 4 steps: the first chunks hold only padded windows
             if item is not None:
                 got = item.message.body
                 break
-        assert got is not None, "no ADP chunk"
+        assert got is not None, "no ADP chunk with a real window"
         assert got["d_version"] == 3 and got["adp_reward"].shape == (4, 2)
         win = got["windows"].reshape(8, -1)
         d = disc.score(win)
-        np.testing.assert_allclose(got["adp_reward"].reshape(-1), np.maximum(0.0, 1 - (d - 1) ** 2 / 4), atol=1e-5)
+        expected = np.where(got["window_valid"].reshape(-1), np.maximum(0.0, 1 - (d - 1) ** 2 / 4), 0.0)
+        np.testing.assert_allclose(got["adp_reward"].reshape(-1), expected, atol=1e-5)
         fw = windows.get(timeout=WAIT)
         assert fw is not None and fw.message.body["actor_id"] == "actor-adp"
         assert fw.message.body["windows"].shape[1] == W

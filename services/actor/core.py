@@ -207,22 +207,35 @@ class ActorCore:
                      **{f"episode/{k}": v for k, v in stats.items()}}
         return body
 
+    def _prior_valid(self, body: Mapping[str, Any], kinematic: bool) -> np.ndarray:
+        """[T, E] where the window r^D scores lies inside one episode: D never trains on padded windows
+        (``windows_message``), so its score of one is meaningless; AMP windows have their own (shorter) validity."""
+        T, E = np.asarray(body["log_probs"]).shape
+        kin_valid = self._kin_valid.get(int(body["seq"])) if kinematic else None
+        if kin_valid is not None:
+            return kin_valid
+        valid = body.get("window_valid")
+        return np.ones((T, E), bool) if valid is None else np.asarray(valid, bool)
+
     def add_prior_reward(self, body: dict[str, Any]) -> None:
         """r^D of every window: ADP via ``reward_fn`` (chunk's adp_reward + d_version), AMP via ``reward_fn``
-        ('prior/amp'), the Dynamics Reward baseline locally (eq. 9, 'prior/dynamics_reward')."""
+        ('prior/amp'), the Dynamics Reward baseline locally (eq. 9, 'prior/dynamics_reward'). r^D = 0 at steps
+        whose window is padded (an episode's first frames)."""
         if self.method == "dynamics_reward" and self.dynamics_model is not None:
             w = body["windows"]
             T, E = w.shape[:2]
             flat = w.reshape(T * E, -1)
-            r_dr = self.dynamics_model.reward(flat, commands_from_windows(flat, self.env.K))
-            body["reward_terms"]["prior/dynamics_reward"] = np.asarray(r_dr, np.float32).reshape(T, E)
+            r_dr = np.asarray(self.dynamics_model.reward(flat, commands_from_windows(flat, self.env.K)), np.float32)
+            valid = self._prior_valid(body, kinematic=False)
+            body["reward_terms"]["prior/dynamics_reward"] = np.where(valid, r_dr.reshape(T, E), np.float32(0.0))
             return
         if self.method not in ("adp", "amp") or self.reward_fn is None:
             return
         src = body["kin_windows"] if self.kinematic else body["windows"]
         T, E = src.shape[:2]
         r, _d, version = self.reward_fn(src.reshape(T * E, -1))
-        r = np.asarray(r, np.float32).reshape(T, E)
+        r = np.where(self._prior_valid(body, self.kinematic), np.asarray(r, np.float32).reshape(T, E),
+                     np.float32(0.0))  # fmt: skip
         if self.method == "adp":
             body["adp_reward"], body["d_version"] = r, int(version)
         else:
