@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from common import transport as tp
+from common.checkpoint import load_checkpoint
 from common.config import Config, DiscriminatorConfig, load_config
 from common.features import XI_DIM, XI_LAYOUT
 from common.transport import RemoteError
@@ -168,9 +169,10 @@ def net_cfg(endpoint: str) -> Config:
 class Service:
     """One service (its own session through the router) running ``run`` on a thread."""
 
-    def __init__(self, cfg: Config, role: str, rt_role: str, sid: str, endpoint: str) -> None:
+    def __init__(self, cfg: Config, role: str, rt_role: str, sid: str, endpoint: str, **options: Any) -> None:
         self.rt = ServiceRuntime(cfg, role=rt_role, instance_id=sid, connect=[endpoint])
-        self.thread = threading.Thread(target=run, args=(cfg, self.rt), kwargs={"role": role}, daemon=True)
+        self.thread = threading.Thread(target=run, args=(cfg, self.rt), kwargs={"role": role, **options},
+                                       daemon=True)  # fmt: skip
         self.thread.start()
 
     def stop(self) -> None:
@@ -198,13 +200,13 @@ def serve_dataset(session: zenoh.Session) -> tp.MessageQueryable:
     return tp.MessageQueryable(session, tp.DATASET_QUERY, handle, expect="dataset_query")
 
 
-def test_trainer_and_two_replicas_over_router(router: str) -> None:
+def test_trainer_and_two_replicas_over_router(router: str, tmp_path: Path) -> None:
     cfg = net_cfg(router)
     side = tp.open_session(cfg.transport)  # the test's own session: dataset stand-in, actor and reward client
     services: list[Service] = []
     try:
         dataset = serve_dataset(side)
-        services.append(Service(cfg, "trainer", "disc_trainer", "trainer-0", router))
+        services.append(Service(cfg, "trainer", "disc_trainer", "trainer-0", router, checkpoint_dir=tmp_path / "disc"))
         replicas = {sid: Service(cfg, "reward", "reward", sid, router) for sid in ("rep-a", "rep-b")}
         services += replicas.values()
         client = RewardClient(side, cfg, client_id="test")
@@ -233,6 +235,23 @@ def test_trainer_and_two_replicas_over_router(router: str) -> None:
         # both replicas answer (round-robin over liveliness), and the trainer's D versions reach them
         _, v, seen = query_until(lambda v, s: s == {"rep-a", "rep-b"}, "both replicas to answer")
         _, v, _ = query_until(lambda v, s: v >= 4, "D version 4")
+
+        # on-demand checkpoints while windows keep the trainer training (admin thread vs. its loop, one lock);
+        # only under its checkpoint dir
+        for i in range(3):
+            tp.put_msg(side, tp.windows_key("actor-0"), "feature_windows",
+                       {"actor_id": "actor-0", "seq": i, "windows": policy_like(rng, 256)})
+            acks = tp.query_all(side, tp.admin_key("disc_trainer"), "admin",
+                                {"command": "checkpoint", "args": {"dir": str(tmp_path / "disc" / "on-demand")}},
+                                timeout=WAIT, expect="ack")  # fmt: skip
+            saved = load_checkpoint(acks[0].body["result"]["path"])  # digest checked: written whole
+            assert saved["version"] == saved["iteration"] >= 4 and saved["dataset_id"] == "ds-test"
+        for bad_dir in (tmp_path / "elsewhere", tmp_path / "disc" / ".." / "escape"):
+            with pytest.raises(RemoteError, match="args.dir") as err:
+                tp.query_all(side, tp.admin_key("disc_trainer"), "admin",
+                             {"command": "checkpoint", "args": {"dir": str(bad_dir)}}, timeout=WAIT, expect="ack")
+            assert err.value.error == "bad_request"
+        assert not (tmp_path / "elsewhere").exists() and not (tmp_path / "escape").exists()
         r_ref, _, _ = client.rewards(ref_like(rng, 256))
         r_pol, _, _ = client.rewards(policy_like(rng, 256))
         assert r_ref.mean() > r_pol.mean() + 0.2, (r_ref.mean(), r_pol.mean())

@@ -8,7 +8,9 @@ Both follow the service contract of docs/CONTRIBUTING.md: ``run(cfg, rt, role=..
 
 from __future__ import annotations
 
+import copy
 import logging
+import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -196,8 +198,20 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
               if cfg.discriminator.update_trigger == "iteration" else None)  # fmt: skip
     rt.add_metrics(lambda: {**_prom(core.metrics()), **timing,
                             **{f"windows_{k}": v for k, v in windows.stats().items()}})  # fmt: skip
-    rt.on_admin("checkpoint", lambda args: {"path": str(save_checkpoint(
-        args.get("dir", checkpoint_dir or "runs/disc"), core.version, core.state_dict(), keep_last=3))})
+    # The admin queryable runs on its own thread while this loop trains: a round and a state snapshot never
+    # interleave (the snapshot is a deep copy, so the file is written outside the lock).
+    lock = threading.Lock()
+    ckpt_root = Path(checkpoint_dir or "runs/disc").resolve()
+
+    def on_checkpoint(args: Mapping[str, Any]) -> dict[str, Any]:
+        target = Path(str(args.get("dir", ckpt_root))).resolve()
+        if not target.is_relative_to(ckpt_root):  # an admin query must not make us write anywhere on disk
+            raise ValueError(f"args.dir: {target} is not under the trainer's checkpoint dir {ckpt_root}")
+        with lock:
+            state, version = copy.deepcopy(core.state_dict()), core.version
+        return {"path": str(save_checkpoint(target, version, state, keep_last=3))}
+
+    rt.on_admin("checkpoint", on_checkpoint)
     timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
     last_policy: tuple[str, int] = ("", -1)  # (learner incarnation, version) of the last iteration counted
     try:
@@ -216,9 +230,10 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
                         core.on_learner_iteration()
             if core.due():
                 t0 = time.perf_counter()
-                core.train_round()
+                with lock:
+                    core.train_round()
+                    latest["body"] = core.weights_body()
                 timing["round_seconds_total"] += time.perf_counter() - t0
-                latest["body"] = core.weights_body()
                 timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
                 rt.version = core.version
     finally:
