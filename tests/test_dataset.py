@@ -163,3 +163,19 @@ def test_cli_inspect_and_plot(quick_dataset: Path, tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     png = tmp_path / "run_vx+1.50_vy+0.00_wz+0.00.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_service_rebuilds_a_dataset_of_an_older_format(tmp_path: Path) -> None:
+    """A cached v1 dataset (the old frame timing) is a stale cache: `load_or_build` rebuilds it in place."""
+    from common.config import load_config
+    from services.dataset import service
+
+    cfg = load_config(None, [f"dataset.{m}_commands=[]" for m in ("run", "turn", "lateral", "backward")])
+    path = service.dataset_path(cfg, tmp_path, quick=True)
+    first = service.load_or_build(cfg, tmp_path, quick=True)  # stand + walk
+    man = json.loads((path / "manifest.json").read_text())
+    (path / "manifest.json").write_text(json.dumps({**man, "format_version": 1, "id": "stale"}))
+    with pytest.raises(ValueError, match="not an adp-dataset v2 manifest"):
+        ReferenceDataset(path)
+    again = service.load_or_build(cfg, tmp_path, quick=True)
+    assert again.manifest["format_version"] == 2 and again.id == first.id and again.names() == first.names()
