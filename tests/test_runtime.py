@@ -48,7 +48,11 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
     latency = rt.histogram("update_seconds", "time of one update")
     latency.observe(0.2)
     paused: list[bool] = []
-    rt.on_admin("pause", lambda args: (paused.append(True), {"paused": True})[1])
+    def pause(_args: object) -> dict[str, bool]:
+        paused.append(True)
+        return {"paused": True}
+
+    rt.on_admin("pause", pause)
     client = open_session(router_cfg.transport)
     try:
         assert wait_until(lambda: ("learner", "learner-t") in list_alive(client, timeout=1.0), 20.0)
@@ -61,6 +65,11 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         # an admin command the service does not handle gets an error reply naming it
         with pytest.raises(RemoteError, match="scale"):
             query_msg(client, admin_key("learner"), "admin", {"command": "scale"}, timeout=10.0, expect="ack")
+        # args that are not a map: a bad_request naming 'args', counted; the handler is not called
+        with pytest.raises(RemoteError, match="args") as err:
+            query_msg(client, admin_key("learner"), "admin", {"command": "pause", "args": [1, 2]}, timeout=10.0,
+                      expect="ack")  # fmt: skip
+        assert err.value.error == "bad_request" and err.value.field == "args" and paused == [True]
         # a real HTTP scrape: counters keep their _total sample, gauges their name
         samples = _scrape(rt.metrics_port)
         assert samples["adp_learner_chunks_total"] == 3.0
@@ -68,7 +77,7 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         assert samples["adp_learner_up"] == 1.0
         assert samples["adp_learner_update_seconds_count"] == 1.0
         assert samples["adp_learner_update_seconds_sum"] == pytest.approx(0.2)
-        assert samples["adp_learner_admin_bad_requests_total"] == 1.0
+        assert samples["adp_learner_admin_bad_requests_total"] == 2.0
     finally:
         rt.close()
     try:
