@@ -104,3 +104,31 @@ def test_learner_service_trains_checkpoints_and_resumes(router: str, tmp_path: P
     learner2.join()
     assert seen2[0] == 3 and seen2[-1] == 5
     assert list_checkpoints(tmp_path / "checkpoints")[-1].name == "ckpt_000005.pt"
+
+
+def test_fresh_start_sets_old_checkpoints_aside_and_ends_a_torn_metrics_line(router: str, tmp_path: Path) -> None:
+    """A previous run left ckpt_000007.pt and a torn last line of metrics.jsonl (a crash mid-write). A fresh
+    (non-resume) learner moves the checkpoint into checkpoints/previous-*/ (rotation would delete the new run's
+    lower-numbered files first, --resume would pick the old run) and starts its first row on a line of its own."""
+    from common.checkpoint import save_checkpoint
+    from services.learner.service import LearnerService
+
+    cfg = _cfg(router, iters=1)
+    save_checkpoint(tmp_path / "checkpoints", 7, {"method": "vanilla", "version": 7}, keep_last=5)
+    (tmp_path / "metrics.jsonl").write_text('{"iteration": 6}\n{"iteration": 7, "ti')
+    rt = ServiceRuntime(cfg, role="learner", instance_id="learner-f", connect=[router])
+    try:
+        svc = LearnerService(cfg, rt, tmp_path, resume=False)
+        assert list_checkpoints(tmp_path / "checkpoints") == []  # the new run starts with none of the old ones
+        moved = list((tmp_path / "checkpoints").glob("previous-*/ckpt_000007.pt"))
+        assert len(moved) == 1 and load_checkpoint(moved[0])["version"] == 7
+        svc._log_metrics({"ppo/kl": 0.01})
+        svc._log_metrics({"ppo/kl": 0.02})
+        svc.save()
+        assert [p.name for p in list_checkpoints(tmp_path / "checkpoints")] == ["ckpt_000000.pt"]
+    finally:
+        rt.close()
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert lines[:2] == ['{"iteration": 6}', '{"iteration": 7, "ti']  # the torn line stays, terminated
+    rows = [json.loads(line) for line in lines[2:]]
+    assert [r["ppo/kl"] for r in rows] == [0.01, 0.02] and rows[0]["incarnation"] == svc.core.incarnation

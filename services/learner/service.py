@@ -52,6 +52,8 @@ class LearnerService:
         self.limits = WireLimits.from_config(cfg.transport)
         do, dc, da = policy_dims(cfg)
         self.core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, seed=cfg.run.seed)
+        if not resume:
+            self._set_aside_previous_run()
         if resume:
             found = load_latest(self.ckpt_dir)
             if found is None:
@@ -64,9 +66,29 @@ class LearnerService:
                                            buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0))
         self.lock = threading.Lock()  # admin handlers run on the queryable's thread
         self.last: dict[str, float] = {}
+        self._tail_checked = False
         self.published = {"publish_bytes_total": 0.0, "weights_published_total": 0.0, "checkpoints_total": 0.0}
 
     # -- run-directory outputs --------------------------------------------------------------------------------
+    def _set_aside_previous_run(self) -> None:
+        """A fresh start in a run directory that holds another run's checkpoints moves them into
+        ``checkpoints/previous-<timestamp>/``: rotation (keep_last) would otherwise delete this run's new files
+        (their iterations are lower) and ``--resume`` would later pick the old run's newest."""
+        old = list_checkpoints(self.ckpt_dir)
+        if not old:
+            return
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        dest = self.ckpt_dir / f"previous-{stamp}"
+        n = 1
+        while dest.exists():
+            n += 1
+            dest = self.ckpt_dir / f"previous-{stamp}-{n}"
+        dest.mkdir(parents=True)
+        for p in old:
+            p.rename(dest / p.name)
+        log.warning("%s: fresh start (no --resume): moved %d checkpoints of a previous run to %s", self.rt.id,
+                    len(old), dest)  # fmt: skip
+
     def save(self) -> Path:
         """Checkpoint now (the discriminator trainer checkpoints itself; we keep a reference to its file)."""
         ref = self._disc_checkpoint() if self.core.method != "vanilla" else None
@@ -89,10 +111,20 @@ class LearnerService:
 
     def _log_metrics(self, metrics: Mapping[str, float]) -> None:
         row = {"iteration": self.core.version, "time": time.time(), "method": self.core.method,
+               "incarnation": self.core.incarnation,
                **{k: (v if math.isfinite(v) else None) for k, v in metrics.items()}}
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.run_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+        path = self.run_dir / "metrics.jsonl"
+        with open(path, "ab") as f:
+            if not self._tail_checked:  # a crash mid-write leaves a torn last line: end it, keep the next row whole
+                self._tail_checked = True
+                if f.tell() > 0:
+                    with open(path, "rb") as r:
+                        r.seek(-1, 2)
+                        if r.read(1) != b"\n":
+                            f.write(b"\n")
+                            log.warning("%s: %s ended in a torn line; terminated it", self.rt.id, path)
+            f.write((json.dumps(row) + "\n").encode())
 
     # -- admin --------------------------------------------------------------------------------------------------
     def on_checkpoint(self, args: Mapping[str, Any]) -> dict[str, Any]:
