@@ -133,13 +133,14 @@ def test_newton_residual_in_rollout_frames_follows_the_reference_timing() -> Non
     """The frame timing of common/features.py on the articulated robot: frame t's mean foot force over (t-1, t]
     explains (v_t - v_{t-1}) / dt (eq. 2a) much better than the force of frame t-1 does (the old reference's
     pairing of a state with the force that leaves it). The SRBD reference meets it to 1e-13 g
-    (tests/test_dataset.py); the robot is loose: v_com is sensed one physics step (5 ms) before the end of the
-    control step while the forces average the whole step, and other links may touch the floor.
+    (tests/test_dataset.py); the robot is looser (joint-limit and actuator effects aside from the feet, contact
+    forces of the soft contact model). The env averages the force over exactly the physics steps between two
+    sensor readings (v_com is sensed one physics step before the end of the control step).
 
     8 envs x 80 steps, default randomisation, pushes off (an impulse that is no foot force), random actions
     N(0, 0.5); transitions touching a termination (the torso hits the floor) or a reset are left out.
-    Measured RMS in units of g: 0.128 matching vs 0.341 mismatched (0.050 vs 0.424 from the exact end state).
-    Asserted: matching < 0.2, mismatched > 0.25, ratio < 0.6.
+    Measured RMS in units of g: 0.048 matching vs 0.352 mismatched (0.128 before the force window was aligned
+    with the sensor instant). Asserted: matching < 0.1, mismatched > 0.25, ratio < 0.3.
     """
     from common.env.env import G1Env
     from common.features import heading_rotate, newton_residual
@@ -168,4 +169,4 @@ def test_newton_residual_in_rollout_frames_follows_the_reference_timing() -> Non
         return float(np.sqrt((x**2).sum(-1).mean()))
 
     assert ok.sum() > 500  # most of the 8 x 79 transitions count
-    assert rms(match) < 0.2 and rms(mis) > 0.25 and rms(match) < 0.6 * rms(mis), (rms(match), rms(mis))
+    assert rms(match) < 0.1 and rms(mis) > 0.25 and rms(match) < 0.3 * rms(mis), (rms(match), rms(mis))

@@ -107,6 +107,9 @@ class G1Env:
         self.episode_step = np.zeros(self.E, dtype=np.int64)
         self.L_prev = np.zeros((self.E, 3))
         self.fresh = np.ones(self.E, dtype=bool)  # no step taken since reset: L-dot := 0
+        # force of the previous control step's last physics step (see step(): the force window is aligned with
+        # the sensor instant, one physics step before the end of the control step)
+        self.f_last_prev = np.zeros((self.E, 2, 3))
         self.air_time = np.zeros((self.E, 2))
         self.last_contact = np.zeros((self.E, 2), dtype=bool)
         self.K = cfg.dataset.window
@@ -211,8 +214,14 @@ class G1Env:
         self.episode_step += 1
 
         k = self._kinematics()
-        # dynamics features (eqs. 4-7): forces averaged over the substeps = impulse / control period
-        f_feet = self.sensors.foot_forces(self.sens_out).mean(axis=1)  # [E, 2, 3]
+        # dynamics features (eqs. 4-7). Sensors are computed before each physics step, so v_com and L_com
+        # describe the start of the last substep. The force window that moved them there since the previous
+        # reading is (the previous control step's last substep, this step's substeps 0..S-2): average those, so
+        # Delta v_com / dt = g + f / m holds frame to frame as in the SRBD reference (features.py convention).
+        f_sub = self.sensors.foot_forces(self.sens_out)  # [E, S, 2, 3]
+        prev = np.where(self.fresh[:, None, None], f_sub[:, 0], self.f_last_prev)  # after a reset: no history
+        f_feet = (prev + f_sub[:, :-1].sum(axis=1)) / self.S  # [E, 2, 3]
+        self.f_last_prev[:] = f_sub[:, -1]
         contact = dynamics.contact_indicator(f_feet, ec.contact_force_threshold)  # [E, 2]
         v_com = sens[:, self.sensors.com_linvel]
         L = sens[:, self.sensors.com_angmom]
