@@ -234,10 +234,13 @@ def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_datas
         body = None
         for _ in range(int(WAIT)):  # a put before the actor subscribed is lost: repeat until a chunk arrives
             tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", weights)
-            if (item := chunks.get(timeout=1.0)) is not None:
+            # K = 8 > 4 steps: r^D is 0 on the padded windows of an episode's start; wait for all-real windows
+            while (item := chunks.get(timeout=1.0)) is not None and not item.message.body["window_valid"].all():
+                pass
+            if item is not None:
                 body = item.message.body
                 break
-        assert body is not None, "no rollout chunk from the dynamics_reward actor"
+        assert body is not None, "no rollout chunk with real windows from the dynamics_reward actor"
         r = body["reward_terms"]["prior/dynamics_reward"]  # [T, E]
         assert r.shape == (4, 2) and (r > 0.01).all() and (r <= 1).all() and r.std() > 0
         # eq. 9 recomputed from the dataset on disk equals what the actor computed from the served clusters

@@ -23,7 +23,7 @@ from typing import IO, Any
 from common.atomic import atomic_write_text
 from common.config import Config, to_toml
 from common.transport import EmbeddedRouter, MessageQueryable, admin_listen_keys, declare_alive, open_session
-from common.wire import Message
+from common.wire import Message, WireError
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +126,8 @@ class EmbeddedStack:
 
     def _on_admin(self, req: Message) -> tuple[str, dict[str, Any]]:
         command, args = req.body["command"], req.body.get("args") or {}
+        if not isinstance(args, Mapping):
+            raise WireError(f"expected a map of arguments, got {type(args).__name__}", "args")
         if command == "status":
             return "status", {"role": "stack", "id": "stack-0", "version": 0, "metrics": self.metrics(),
                               "time": time.time()}  # fmt: skip
