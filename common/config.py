@@ -236,6 +236,8 @@ class RewardConfig:
     w_G: float = doc("weight w_G of the task reward r^G (sum of 'task/*' terms)", 1.0)
     w_D: float = doc("weight w_D of the prior reward r^D (ADP / AMP / dynamics reward); 0 under 'vanilla'", 1.0)
     w_R: float = doc("weight w_R of the regularisation reward r^R (sum of 'reg/*' terms)", 1.0)
+    only_positive: bool = doc("clip each step's total at 0 before adding the fall penalty (legged_gym's "
+                              "only_positive_rewards): otherwise a negative per-step sum teaches falling early", True)
 
 
 @dataclass(frozen=True)

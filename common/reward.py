@@ -16,6 +16,8 @@ METHODS: tuple[str, ...] = ("vanilla", "adp", "amp", "dynamics_reward")
 TASK_PREFIX = "task/"
 REG_PREFIX = "reg/"
 PRIOR_PREFIX = "prior/"
+# The fall penalty stays outside the only-positive clip (it is what makes falling cost something).
+TERMINATION_TERM = "reg/termination"
 
 
 def prior_term(method: str) -> str | None:
@@ -36,9 +38,13 @@ def effective_weights(method: str, w_G: float, w_D: float, w_R: float) -> tuple[
 
 
 def compose_reward(
-    terms: Mapping[str, np.ndarray], *, method: str, w_G: float, w_D: float, w_R: float
+    terms: Mapping[str, np.ndarray], *, method: str, w_G: float, w_D: float, w_R: float, only_positive: bool = False
 ) -> tuple[np.ndarray, dict[str, float]]:
     """Eq. 1 over named terms, each [T, E]; returns (r [T, E] float32, metrics).
+
+    ``only_positive`` (legged_gym's ``only_positive_rewards``): r = max(0, eq. 1 without the fall penalty) + the
+    fall penalty. With per-step regularisation larger than the task reward, an unclipped sum is negative at every
+    step and PPO learns to fall as early as possible; the clip keeps every step alive worth >= 0.
 
     Metrics: the per-step mean of every term ('reward/<name>'), of r^G, r^D, r^R and of the total.
     A term with an unknown prefix, a prior term of another method, a missing prior term (non-vanilla) or a
@@ -81,6 +87,10 @@ def compose_reward(
     r_R = zeros if r_R is None else r_R
     r_D = zeros if r_D is None else r_D
     total = w_G * r_G + w_D * r_D + w_R * r_R  # eq. 1
+    if only_positive:
+        fall = w_R * np.asarray(terms[TERMINATION_TERM], np.float64) if TERMINATION_TERM in terms else zeros
+        total = np.maximum(total - fall, 0.0) + fall
+        metrics["reward/clipped_fraction"] = float(np.mean(total - fall <= 0.0))
     f32_max = float(np.finfo(np.float32).max)
     if not np.all(np.isfinite(total)) or float(np.max(np.abs(total), initial=0.0)) > f32_max:
         # finite terms can still sum (or weight) past float32: the learner would train on inf

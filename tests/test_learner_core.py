@@ -109,7 +109,10 @@ def _cfg(**over: Any) -> PPOConfig:
 
 
 def _core(cfg: PPOConfig, seed: int = 0) -> LearnerCore:
-    return LearnerCore(cfg, RewardConfig(), obs_dim=DO, critic_obs_dim=DC, action_dim=DA, seed=seed)
+    # the synthetic tasks here have all-negative rewards (-distance): eq. 1 exactly as written, no
+    # only-positive clip (that clip is for the locomotion reward, tests/test_reward.py)
+    return LearnerCore(cfg, RewardConfig(only_positive=False), obs_dim=DO, critic_obs_dim=DC, action_dim=DA,
+                       seed=seed)
 
 
 def _policy(core: LearnerCore) -> ActorPolicy:

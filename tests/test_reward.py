@@ -74,3 +74,18 @@ def test_total_overflowing_float32_raises() -> None:
         compose_reward({"task/a": big}, method="vanilla", w_G=2, w_D=1, w_R=1)
     r, _ = compose_reward({"task/a": big}, method="vanilla", w_G=1, w_D=1, w_R=1)
     assert np.all(np.isfinite(r))
+
+
+def test_only_positive_clips_each_step_but_keeps_the_fall_penalty() -> None:
+    terms = {
+        "task/track": np.array([[0.5, 0.2, 0.9]]),
+        "reg/torques": np.array([[-0.1, -0.6, -0.2]]),
+        "reg/termination": np.array([[0.0, 0.0, -10.0]]),
+    }
+    r, m = compose_reward(terms, method="vanilla", w_G=1.0, w_D=1.0, w_R=2.0, only_positive=True)
+    # step 0: 0.5 + 2*(-0.1) = 0.3 (kept); step 1: 0.2 + 2*(-0.6) = -1.0 -> clipped to 0
+    # step 2: 0.9 + 2*(-0.2) = 0.5 (kept), then the fall penalty 2*(-10) = -20 is added: -19.5
+    np.testing.assert_allclose(r, [[0.3, 0.0, -19.5]], atol=1e-6)
+    assert m["reward/clipped_fraction"] == pytest.approx(1 / 3)
+    unclipped, _ = compose_reward(terms, method="vanilla", w_G=1.0, w_D=1.0, w_R=2.0)
+    np.testing.assert_allclose(unclipped, [[0.3, -1.0, -19.5]], atol=1e-6)  # eq. 1 as written

@@ -144,7 +144,8 @@ class LearnerCore:
             terms[prior_term("adp") or ""] = _array(body, "adp_reward", (T, E), float, c.max_abs_reward)
         try:
             rewards, reward_metrics = compose_reward(terms, method=self.method, w_G=self.reward_cfg.w_G,
-                                                     w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R)
+                                                     w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R,
+                                                     only_positive=self.reward_cfg.only_positive)
         except ValueError as e:
             raise ChunkError("reward_terms", str(e)) from e
         stats_in = body.get("episode_stats") or {}
