@@ -16,6 +16,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.stats import rankdata
 
 FloatArray = np.ndarray
@@ -217,7 +218,7 @@ def post_push_auc(curve: FloatArray, push_index: int, post_steps: int, dt: float
     return float(dt * np.sum(c[push_index:push_index + post_steps] - 1.0))
 
 
-def roc_auc(negatives: FloatArray, positives: FloatArray) -> float:
+def roc_auc(negatives: ArrayLike, positives: ArrayLike) -> float:
     """ROC AUC = P(pos > neg) + 0.5 P(pos = neg), from the Mann-Whitney U statistic with average ranks for ties.
 
     U = R_pos - n_pos (n_pos + 1) / 2 with R_pos the rank sum of the positives in the pooled sample; AUC = U /
