@@ -30,25 +30,15 @@ TORSO = "torso_link"
 FLOOR_GEOM = "floor"
 STAND_KEYFRAME = "stand"  # MJCF keyframe: nominal standing pose, soles on the floor, ctrl = pose targets
 
-LEG_JOINTS: tuple[str, ...] = tuple(
-    f"{side}_{j}_joint"
-    for side in ("left", "right")
-    for j in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-)
+# Kinematic chains by part; a joint is '<side>_<part>_joint' and moves the body '<side>_<part>_link'.
+LEG_PARTS: tuple[str, ...] = ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
+ARM_PARTS: tuple[str, ...] = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch",
+                              "wrist_yaw")  # fmt: skip
+SIDES: tuple[str, str] = ("left", "right")
+
+LEG_JOINTS: tuple[str, ...] = tuple(f"{side}_{j}_joint" for side in SIDES for j in LEG_PARTS)
 WAIST_JOINTS: tuple[str, ...] = ("waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint")
-ARM_JOINTS: tuple[str, ...] = tuple(
-    f"{side}_{j}_joint"
-    for side in ("left", "right")
-    for j in (
-        "shoulder_pitch",
-        "shoulder_roll",
-        "shoulder_yaw",
-        "elbow",
-        "wrist_roll",
-        "wrist_pitch",
-        "wrist_yaw",
-    )
-)
+ARM_JOINTS: tuple[str, ...] = tuple(f"{side}_{j}_joint" for side in SIDES for j in ARM_PARTS)
 JOINT_NAMES: tuple[str, ...] = LEG_JOINTS + WAIST_JOINTS + ARM_JOINTS  # 29 actuated hinges
 # Actuators carry their joint's name (MuJoCo keeps separate namespaces), as Menagerie's G1 does, so lookups by
 # joint name work on both models.
@@ -64,32 +54,11 @@ JOINT_GROUPS: dict[str, tuple[str, ...]] = {
 
 BODY_NAMES: tuple[str, ...] = (
     PELVIS,
-    *(
-        f"{side}_{link}_link"
-        for side in ("left",)
-        for link in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-    ),
-    *(
-        f"{side}_{link}_link"
-        for side in ("right",)
-        for link in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-    ),
+    *(f"{side}_{link}_link" for side in SIDES for link in LEG_PARTS),
     "waist_yaw_link",
     "waist_roll_link",
     TORSO,
-    *(
-        f"{side}_{link}_link"
-        for side in ("left", "right")
-        for link in (
-            "shoulder_pitch",
-            "shoulder_roll",
-            "shoulder_yaw",
-            "elbow",
-            "wrist_roll",
-            "wrist_pitch",
-            "wrist_yaw",
-        )
-    ),
+    *(f"{side}_{link}_link" for side in SIDES for link in ARM_PARTS),
 )
 
 FOOT_BODIES: tuple[str, str] = ("left_ankle_roll_link", "right_ankle_roll_link")
