@@ -8,6 +8,7 @@ Clusters are groups of reference windows sharing one command (one SRBD trajector
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -88,11 +89,26 @@ class DynamicsRewardModel:
 
     @staticmethod
     def from_cluster_stats(stats: dict[str, np.ndarray], *, sigma_cmd: np.ndarray | tuple[float, ...],
-                           tau: float) -> DynamicsRewardModel:  # fmt: skip
-        """From ``ReferenceDataset.cluster_stats()`` ({'centres' [C, 3], 'mean' [C, D], 'std' [C, D]})."""
-        return DynamicsRewardModel(np.asarray(stats["mean"], np.float64), np.asarray(stats["std"], np.float64),
-                                   np.asarray(stats["centres"], np.float64), np.asarray(sigma_cmd, np.float64),
-                                   float(tau))  # fmt: skip
+                           tau: float, rel_floor: float = 0.0) -> DynamicsRewardModel:  # fmt: skip
+        """From ``ReferenceDataset.cluster_stats()`` ({'centres' [C, 3], 'mean' [C, D], 'std' [C, D]}).
+
+        ``rel_floor`` floors each sigma_k at that fraction of the pooled per-dimension std over all clusters:
+        within one steady gait many dimensions are (nearly) constant (contacts while standing, the command), and
+        a near-zero sigma_k makes eq. 9 underflow to 0 for every window, reference windows included.
+        """
+        mu = np.asarray(stats["mean"], np.float64)  # [C, D]
+        sigma = np.asarray(stats["std"], np.float64)  # [C, D]
+        if rel_floor > 0.0:
+            pooled = np.sqrt(np.maximum(np.mean(sigma**2 + mu**2, 0) - np.mean(mu, 0) ** 2, 0.0))  # [D]
+            sigma = np.maximum(sigma, rel_floor * pooled[None])
+        return DynamicsRewardModel(mu, sigma, np.asarray(stats["centres"], np.float64),
+                                   np.asarray(sigma_cmd, np.float64), float(tau))  # fmt: skip
+
+    @staticmethod
+    def from_config(stats: dict[str, np.ndarray], cfg: Any) -> DynamicsRewardModel:
+        """The baseline as configured (``DiscriminatorConfig``: dr_sigma_cmd, dr_tau, dr_sigma_rel_floor)."""
+        return DynamicsRewardModel.from_cluster_stats(stats, sigma_cmd=cfg.dr_sigma_cmd, tau=cfg.dr_tau,
+                                                      rel_floor=cfg.dr_sigma_rel_floor)  # fmt: skip
 
     def reward(self, windows: np.ndarray, v_cmd: np.ndarray) -> np.ndarray:
         """r^DR [B] for windows [B, D] under commands [B, 3]."""

@@ -108,9 +108,7 @@ def test_dynamics_reward_baseline_is_computed_in_the_actor(quick_dataset: object
     from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
 
     cfg = _cfg("dynamics_reward")
-    model = DynamicsRewardModel.from_cluster_stats(ReferenceDataset(str(quick_dataset)).cluster_stats(),
-                                                   sigma_cmd=cfg.discriminator.dr_sigma_cmd,
-                                                   tau=cfg.discriminator.dr_tau)
+    model = DynamicsRewardModel.from_config(ReferenceDataset(str(quick_dataset)).cluster_stats(), cfg.discriminator)
     core = ActorCore(cfg, "a3", num_envs=E, seed=4, dynamics_model=model)
     core.init_policy()
     T2 = 10  # K = 8: steps 7..9 have real windows

@@ -244,8 +244,7 @@ def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_datas
         r = body["reward_terms"]["prior/dynamics_reward"]  # [T, E]
         assert r.shape == (4, 2) and (r > 0.01).all() and (r <= 1).all() and r.std() > 0
         # eq. 9 recomputed from the dataset on disk equals what the actor computed from the served clusters
-        model = DynamicsRewardModel.from_cluster_stats(ds.cluster_stats(), sigma_cmd=cfg.discriminator.dr_sigma_cmd,
-                                                       tau=cfg.discriminator.dr_tau)  # fmt: skip
+        model = DynamicsRewardModel.from_config(ds.cluster_stats(), cfg.discriminator)
         flat = body["windows"].reshape(-1, 8 * XI_DIM)
         want = model.reward(flat, commands_from_windows(flat, 8)).reshape(4, 2)
         np.testing.assert_allclose(r, want, rtol=1e-5)

@@ -77,3 +77,29 @@ def test_commands_from_windows_reads_newest_frame() -> None:
     w = np.zeros((2, 3, XI_DIM))
     w[:, -1, XI_LAYOUT["v_cmd"]] = [[0.5, 0.1, -0.2], [1.0, 0.0, 0.3]]
     np.testing.assert_allclose(commands_from_windows(w.reshape(2, -1), 3), [[0.5, 0.1, -0.2], [1.0, 0.0, 0.3]])
+
+
+def test_relative_sigma_floor_uses_the_pooled_std() -> None:
+    # two clusters, one dimension: means 0 and 2, stds 0 (constant) and 1
+    # pooled var = mean(sigma^2 + mu^2) - mean(mu)^2 = (0 + 0 + 1 + 4) / 2 - 1^2 = 1.5 -> pooled std 1.2247
+    stats = {"centres": np.zeros((2, 3)), "mean": np.array([[0.0], [2.0]]), "std": np.array([[0.0], [1.0]])}
+    m = DynamicsRewardModel.from_cluster_stats(stats, sigma_cmd=(1.0, 1.0, 1.0), tau=1.0, rel_floor=0.5)
+    np.testing.assert_allclose(m.sigma, [[0.5 * np.sqrt(1.5)], [1.0]])  # 0.6124 floors the constant cluster only
+    unfloored = DynamicsRewardModel.from_cluster_stats(stats, sigma_cmd=(1.0, 1.0, 1.0), tau=1.0)
+    np.testing.assert_array_equal(unfloored.sigma, stats["std"])
+
+
+def test_configured_baseline_rewards_reference_windows(quick_dataset: object) -> None:
+    """With the configured floor and temperature, reference windows score well above 0 under eq. 9 (without the
+    floor, near-constant dimensions made every window -- reference ones included -- underflow to 0)."""
+    from pathlib import Path
+
+    from common.config import load_config
+    from common.dataset import ReferenceDataset
+
+    cfg = load_config()
+    ds = ReferenceDataset(Path(str(quick_dataset)))
+    model = DynamicsRewardModel.from_config(ds.cluster_stats(), cfg.discriminator)
+    ref = ds.windows
+    r = model.reward(ref, commands_from_windows(ref, ds.K))
+    assert float(np.median(r)) > 0.2, np.quantile(r, [0.1, 0.5, 0.9])

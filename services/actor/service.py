@@ -80,8 +80,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         except ValueError as e:
             raise SystemExit(f"{rt.id}: the Dynamics Reward baseline cannot start: {e}") from e
         log.info("%s: Dynamics Reward clusters of dataset %s (%d clusters)", rt.id, dataset_id, len(stats["mean"]))
-        dynamics_model = DynamicsRewardModel.from_cluster_stats(
-            stats, sigma_cmd=cfg.discriminator.dr_sigma_cmd, tau=cfg.discriminator.dr_tau)
+        dynamics_model = DynamicsRewardModel.from_config(stats, cfg.discriminator)
     seed = actor_seed(cfg.env.seed, rt.id)
     log.info("%s: seed %d (env.seed %d and the actor id)", rt.id, seed, cfg.env.seed)
     core = ActorCore(cfg, rt.id, seed=seed, reward_fn=reward_fn, dynamics_model=dynamics_model)
