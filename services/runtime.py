@@ -37,6 +37,11 @@ AdminHandler = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 _BAD = re.compile(r"[^a-zA-Z0-9_]+")
 
 
+def flat_metrics(metrics: Mapping[str, float], prefix: str) -> dict[str, float]:
+    """A core's keys as status/Prometheus keys: ``prefix/`` dropped, '/' -> '_' ('ppo/kl' -> 'ppo_kl')."""
+    return {k.removeprefix(f"{prefix}/").replace("/", "_"): float(v) for k, v in metrics.items()}
+
+
 def metric_name(role: str, key: str) -> str:
     """``adp_<role>_<key>`` with every character Prometheus does not allow replaced by '_' (a leading
     ``<role>/`` of the key is not repeated)."""

@@ -20,7 +20,7 @@ from common.transport import (
     query_msg,
     wait_until,
 )
-from services.runtime import ServiceRuntime, metric_name
+from services.runtime import ServiceRuntime, flat_metrics, metric_name
 
 
 @pytest.fixture()
@@ -39,6 +39,7 @@ def test_metric_name_is_sanitised() -> None:
     assert metric_name("learner", "reward/track_lin_vel") == "adp_learner_reward_track_lin_vel"
     assert metric_name("learner", "learner/env_steps_total") == "adp_learner_env_steps_total"
     assert metric_name("actor", "loss.KL--div") == "adp_actor_loss_kl_div"
+    assert flat_metrics({"learner/queue_depth": 2, "ppo/kl": 0.5}, "learner") == {"queue_depth": 2.0, "ppo_kl": 0.5}
 
 
 def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None:

@@ -19,7 +19,7 @@ from common import transport as tp
 from common.config import Config
 from common.wire import WireError, WireLimits
 from services.actor.core import ActorCore, RewardFn
-from services.runtime import ServiceRuntime
+from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     rt.on_admin("pause", pause)
     rt.on_admin("resume", resume)
     rt.add_metrics(lambda: {
-        **{k.removeprefix("actor/").replace("/", "_"): v for k, v in core.metrics().items()}, **sent,
+        **flat_metrics(core.metrics(), "actor"), **sent,
         "paused": float(paused.is_set()), **{f"weights_{k}": v for k, v in weights.stats().items()},
         **({f"reward_client_{k}": v for k, v in client.counters.items()} if client is not None else {}),
     })  # fmt: skip

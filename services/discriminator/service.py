@@ -30,14 +30,9 @@ from services.discriminator.core import (
     fetch_reference,
     mask_from_manifest,
 )
-from services.runtime import ServiceRuntime
+from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
-
-
-def _prom(metrics: Mapping[str, float]) -> dict[str, float]:
-    """Core keys ('disc/loss_ref') -> Prometheus-friendly keys ('loss_ref'); the role is the prefix already."""
-    return {k.removeprefix("disc/").replace("/", "_"): float(v) for k, v in metrics.items()}
 
 
 def run(cfg: Config, rt: ServiceRuntime, *, role: str = "reward", checkpoint_dir: str | Path | None = None,
@@ -196,7 +191,7 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
     windows = tp.MessageSubscriber(rt.session, tp.WINDOWS_ALL, expect="feature_windows", maxsize=256, limits=limits)
     policy = (tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits)
               if cfg.discriminator.update_trigger == "iteration" else None)  # fmt: skip
-    rt.add_metrics(lambda: {**_prom(core.metrics()), **timing,
+    rt.add_metrics(lambda: {**flat_metrics(core.metrics(), "disc"), **timing,
                             **{f"windows_{k}": v for k, v in windows.stats().items()}})  # fmt: skip
     # The admin queryable runs on its own thread while this loop trains: a round and a state snapshot never
     # interleave (the snapshot is a deep copy, so the file is written outside the lock).

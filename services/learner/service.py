@@ -26,7 +26,7 @@ from common.env import observations
 from common.robot.names import joint_group
 from common.wire import WireLimits
 from services.learner.core import ChunkError, LearnerCore
-from services.runtime import ServiceRuntime
+from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
 
@@ -35,11 +35,6 @@ def policy_dims(cfg: Config) -> tuple[int, int, int]:
     """(actor obs, critic obs, action) sizes of the G1 task for ``env.active_joints``."""
     a = len(joint_group(cfg.env.active_joints))
     return observations.actor_obs_dim(a), observations.critic_obs_dim(a), a
-
-
-def _prom(metrics: Mapping[str, float]) -> dict[str, float]:
-    """Core keys ('ppo/kl', 'learner/queue_depth') -> Prometheus-friendly keys ('ppo_kl', 'queue_depth')."""
-    return {k.removeprefix("learner/").replace("/", "_"): float(v) for k, v in metrics.items()}
 
 
 class LearnerService:
@@ -146,7 +141,7 @@ class LearnerService:
 
     def metrics(self) -> dict[str, float]:
         # no lock: a scrape must not wait for an update; ``last`` is swapped whole and counters are plain numbers
-        out = {**_prom(self.last), **_prom(self.core.metrics()), **self.published}
+        out = {**flat_metrics(self.last, "learner"), **flat_metrics(self.core.metrics(), "learner"), **self.published}
         out["paused"] = float(self.paused.is_set())
         return out
 

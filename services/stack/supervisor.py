@@ -116,7 +116,7 @@ class EmbeddedStack:
             for _ in range(max(0, n - len(running))):
                 sid = f"actor-{self._next_actor}"
                 self._next_actor += 1
-                self._spawn("actor", sid, ["actor", "--set", f"env.seed={self.cfg.env.seed + self._next_actor}"])
+                self._spawn("actor", sid, ["actor"])  # each actor derives its seed from env.seed and its id
                 started.append(sid)
             for c in running[n:] if n < len(running) else []:
                 c.proc.send_signal(signal.SIGTERM)
