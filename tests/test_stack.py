@@ -148,6 +148,9 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
     session = open_session(cfg.transport, mode="client", connect=[st.endpoint])
     try:
         assert wait_until(lambda: learner_version(session) >= 2, WAIT), "the learner never updated"
+        # episode metrics exist once some episode has ended (they are kept between episodes afterwards)
+        assert wait_until(lambda: "episode_return" in statuses(session).get("learner-0", {}).get("metrics", {}),
+                          WAIT), "no episode ever ended"  # fmt: skip
 
         # adp status lists every service with an answer
         res = adp("status", "--json", "--connect", st.endpoint)

@@ -179,7 +179,10 @@ class LearnerService:
                         log.warning("%s: a batch had no finite PPO step; skipped (%d so far), version stays %d",
                                     rt.id, core.counters["batches_skipped_nonfinite"], core.version)
                         continue
-                    self.last = metrics
+                    # an update whose chunks finished no episode has no episode/* keys: keep the last known
+                    # ones so status and /metrics do not lose the return and length between episodes
+                    episode = {k: v for k, v in self.last.items() if k.startswith("episode/")}
+                    self.last = {**episode, **metrics}
                     rt.version = core.version
                 self._publish(pub)
                 last_pub = time.monotonic()
