@@ -68,12 +68,17 @@ class EnvConfig:
     command_resample_s: tuple[float, float] = doc("commands are resampled after U(lo, hi) seconds", (4.0, 8.0))
     command_zero_prob: float = doc("extra probability that a command is zero (the stand mode already gives zeros)", 0.0)
     command_deadband: float = doc("sampled planar speeds / yaw rates below this are set to 0", 0.05)
-    # Pushes: instantaneous base velocity impulses dv (paper: Experiments); the max |dv| ramps with env steps.
+    # Curriculum (common/env/curriculum.py): one level in [0, 1] scales DR half-widths, observation noise, the
+    # largest action delay and the largest push; it follows the policy's measured survival time (time to a fall).
+    curriculum: str = doc("'survival' (level from 0, driven by the survival time) or 'off' (level 1 throughout)",
+                          "survival")
+    curriculum_up_s: float = doc("the level rises while the survival time (s) is at least this", 12.0)
+    curriculum_down_s: float = doc("the level falls while the survival time (s) is below this", 6.0)
+    curriculum_step: float = doc("level change per rollout chunk", 0.02)
+    # Pushes: instantaneous base velocity impulses dv (paper: Experiments); the max |dv| follows the level.
     push_interval_s: tuple[float, float] = doc("time between pushes ~ U(lo, hi) seconds", (5.0, 10.0))
-    push_dv_start: float = doc("max planar push |dv| in m/s at the start of the curriculum (0 with end: off)", 0.5)
-    push_dv_end: float = doc("max planar push |dv| in m/s at the end of the curriculum", 3.0)
-    push_curriculum_steps: int = doc("env steps (per actor, all envs) over which max |dv| ramps start -> end",
-                                     1_000_000)
+    push_dv_start: float = doc("max planar push |dv| in m/s at curriculum level 0 (0 with end: off)", 0.0)
+    push_dv_end: float = doc("max planar push |dv| in m/s at curriculum level 1", 3.0)
     push_dv_z: float = doc("max vertical push |dv_z| in m/s (0: planar pushes only)", 0.0)
     # Domain randomisation: each a half-width; 0 disables it.
     dr_friction: float = doc("floor/foot friction scale ~ U(1 - x, 1 + x)", 0.3)
@@ -91,7 +96,7 @@ class EnvConfig:
     tracking_sigma: float = doc("kernel width sigma of the tracking terms, (m/s)^2", 0.25)
     lin_vel_z: float = doc("reg: base vertical velocity^2 weight", -0.5)
     ang_vel_xy: float = doc("reg: base roll/pitch rate^2 weight", -0.05)
-    orientation: float = doc("reg: |projected gravity_xy|^2 weight", -5.0)
+    orientation: float = doc("reg: |projected gravity_xy|^2 weight", -2.0)
     base_height: float = doc("reg: (base height - target)^2 weight", -10.0)
     base_height_target: float = doc("target base height in m for the base_height term", 0.76)
     torques: float = doc("reg: sum of joint torques^2 weight", -1e-5)
@@ -104,6 +109,7 @@ class EnvConfig:
     feet_slip: float = doc("reg: planar foot speed^2 while in contact weight", -0.1)
     pose_deviation: float = doc("reg: |q - q_default|^2 of hip roll/yaw, waist and arms weight", -0.1)
     termination: float = doc("reg: penalty on a fall (not on a time-out) weight", -10.0)
+    alive: float = doc("reg: 1 per step not ended by a fall, weight (keeps early totals above the clip)", 0.5)
 
 
 @dataclass(frozen=True)
@@ -165,22 +171,25 @@ class DiscriminatorConfig:
     """The least-squares dynamics discriminator D_phi and its reward server."""
 
     hidden: tuple[int, ...] = doc("hidden layer sizes of the discriminator MLP", (1024, 512))
-    lambda_gp: float = doc("gradient-penalty weight lambda_gp on reference windows", 5.0)
+    lambda_gp: float = doc("gradient-penalty weight lambda_gp on reference windows (AMP_for_hardware: 10)", 10.0)
     reward_scale: float = doc("ADP reward scale c_D", 1.0)
     activation: str = doc("hidden activation of D_phi: 'elu', 'relu' or 'tanh'", "elu")
     input: str = doc("window features D sees: 'dynamics' (ADP) or 'kinematic' (the AMP baseline)", "dynamics")
     drop_groups: tuple[str, ...] = doc("feature groups removed from D's input (ablations), e.g. ['momentum']", ())
     std_floor: float = doc("lower bound on the normaliser std of each window dimension", 1e-2)
     input_clip: float = doc("clip normalised inputs to +-this (0: no clipping)", 10.0)
-    lr: float = doc("Adam learning rate of D_phi", 1e-4)
-    weight_decay: float = doc("Adam weight decay (L2) of D_phi", 1e-4)
+    lr: float = doc("Adam learning rate of D_phi", 5e-5)
+    weight_decay: float = doc("Adam weight decay (L2) of D_phi's hidden layers", 1e-3)
+    head_weight_decay: float = doc("Adam weight decay (L2) of D_phi's output layer (logit regularisation)", 1e-1)
+    input_noise: float = doc("std of Gaussian instance noise added to D's normalised inputs while it trains", 0.05)
     max_grad_norm: float = doc("gradient-norm clip of D_phi updates (0: no clipping)", 0.0)
     batch_size: int = doc("reference and policy windows per D update (each)", 512)
-    replay_capacity: int = doc("capacity of the policy-window replay buffer B_pi (windows)", 100_000)
+    replay_capacity: int = doc("capacity of the policy-window replay buffer B_pi (windows; older policies too)",
+                               500_000)
     min_policy_windows: int = doc("policy windows in B_pi before the first D update", 2048)
     update_trigger: str = doc("when D trains: 'windows' (every windows_per_update new windows) or 'iteration'", "windows")
     windows_per_update: int = doc("new policy windows that trigger one round of D updates ('windows' trigger)", 4096)
-    updates_per_round: int = doc("D optimiser steps per round", 4)
+    updates_per_round: int = doc("D optimiser steps per round", 2)
     reference_cache: int = doc("reference windows fetched from the dataset service at start and cached", 100_000)
     reference_chunk: int = doc("reference windows per dataset query while filling the cache", 8192)
     max_reward_batch: int = doc("largest batch of windows one reward query may carry", 65_536)
@@ -203,13 +212,20 @@ class PPOConfig:
     actor_hidden: tuple[int, ...] = doc("hidden layer sizes of the Gaussian actor MLP", (512, 256, 128))
     critic_hidden: tuple[int, ...] = doc("hidden layer sizes of the critic MLP (privileged obs)", (512, 256, 128))
     activation: str = doc("hidden activation of actor and critic: elu | relu | tanh | selu | silu", "elu")
-    init_log_std: float = doc("initial log-std of the actor's Gaussian (ln 1.0 = 0.0)", 0.0)
+    init_log_std: float = doc("initial log-std of the actor's Gaussian (ln 0.5; sigma 1 makes the regularisation "
+                              "outweigh the task reward, docs/learner.md)", -0.693)
     clip_ratio: float = doc("PPO surrogate clip epsilon", 0.2)
     value_clip: float = doc("clip of the value change around the rollout value (<= 0 disables)", 0.2)
     value_loss_coef: float = doc("weight of the value loss", 1.0)
     entropy_coef: float = doc("weight of the entropy bonus", 0.01)
-    learning_rate: float = doc("Adam learning rate (initial value under the adaptive schedule)", 1e-3)
-    schedule: str = doc("learning-rate schedule: 'adaptive' (KL-driven) or 'fixed'", "adaptive")
+    learning_rate: float = doc("actor Adam learning rate (initial value under the adaptive schedule)", 1e-3)
+    critic_learning_rate: float = doc("critic Adam learning rate, fixed (0: the actor's)", 1e-3)
+    kl_early_stop: float = doc("the actor stops stepping for the rest of an update once its KL passes this x "
+                               "desired_kl (the critic goes on; 0: never)", 2.0)
+    precision: str = doc("PPO forward/backward: 'auto' (bf16 autocast when a start-up probe finds it >= 1.2x "
+                         "faster on this CPU), 'fp32' or 'bf16'; weights, Adam, losses and GAE stay fp32", "auto")
+    schedule: str = doc("actor learning-rate schedule: 'adaptive' (the KL of each whole update drives it) or "
+                        "'fixed'", "adaptive")
     desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
     lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)
     lr_max: float = doc("upper bound of the adaptive learning rate", 1e-2)

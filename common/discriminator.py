@@ -154,6 +154,16 @@ class Discriminator(nn.Module):
         return disc
 
 
+def separation_auc(d_ref: torch.Tensor, d_pi: torch.Tensor) -> float:
+    """ROC AUC of D telling reference from policy windows: P(D(ref) > D(pi)) + 1/2 P(D(ref) = D(pi)).
+
+    0.5: D cannot tell them apart; 1: every reference window scores above every policy window."""
+    if d_ref.numel() == 0 or d_pi.numel() == 0:
+        return float("nan")
+    diff = d_ref.reshape(-1, 1) - d_pi.reshape(1, -1)  # [B, B']
+    return float((diff > 0).float().mean() + 0.5 * (diff == 0).float().mean())
+
+
 class DiscriminatorTrainer:
     """D_phi with its own Adam optimiser; ``loss``/``update`` implement L_D, ``reward`` the ADP reward."""
 
@@ -170,13 +180,24 @@ class DiscriminatorTrainer:
         torch.manual_seed(seed)  # deterministic initial phi for a given seed
         self.disc = Discriminator(mean, std, hidden=tuple(cfg.hidden), activation=cfg.activation, mask=mask,
                                   std_floor=cfg.std_floor, input_clip=cfg.input_clip)
-        self.optimizer = torch.optim.Adam(self.disc.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        # AMP practice: a light L2 on the trunk and a strong one on the output layer (logit regularisation), so D
+        # cannot saturate its outputs on the easily told apart windows of an early policy
+        params = list(self.disc.net.parameters())
+        head = list(self.disc.net[-1].parameters())
+        head_ids = {id(p) for p in head}
+        trunk = [p for p in params if id(p) not in head_ids]
+        self.optimizer = torch.optim.Adam([{"params": trunk, "weight_decay": cfg.weight_decay},
+                                           {"params": head, "weight_decay": cfg.head_weight_decay}], lr=cfg.lr)
+        self.noise_generator = torch.Generator().manual_seed(seed + 1)
         self.updates = 0
 
     def loss(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
         """L_D (paper Sec. III-D) on raw reference [B, K*F] and policy [B', K*F] windows, with its metrics."""
         x_ref = self.disc.normalise(torch.as_tensor(np.asarray(ref, dtype=np.float32)))  # [B, n]
         x_pi = self.disc.normalise(torch.as_tensor(np.asarray(policy, dtype=np.float32)))  # [B', n]
+        if self.cfg.input_noise > 0.0 and self.disc.training:  # instance noise (normalised units), training only
+            x_ref = x_ref + self.cfg.input_noise * torch.randn(x_ref.shape, generator=self.noise_generator)
+            x_pi = x_pi + self.cfg.input_noise * torch.randn(x_pi.shape, generator=self.noise_generator)
         d_ref = self.disc.net(x_ref).squeeze(-1)  # [B]
         d_pi = self.disc.net(x_pi).squeeze(-1)  # [B']
         loss_ref, loss_pi = lsgan_terms(d_ref, d_pi)
@@ -195,6 +216,7 @@ class DiscriminatorTrainer:
             "disc/d_ref_mean": float(d_ref.detach().mean()),
             "disc/d_policy_mean": float(d_pi.detach().mean()),
             "disc/accuracy": float(acc),
+            "disc/auc": separation_auc(d_ref.detach(), d_pi.detach()),
             "disc/reward_policy_mean": float(r_pi.mean()),
             "disc/reward_ref_mean": float(r_ref.mean()),
         }

@@ -7,6 +7,10 @@ gradient-norm clipping and a non-finite guard (a NaN/Inf loss or gradient skips 
 
 from __future__ import annotations
 
+import contextlib
+import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -102,12 +106,37 @@ def gaussian_kl(
 def adaptive_lr(
     lr: float, kl: float, desired_kl: float, lr_min: float, lr_max: float, factor: float = 1.5
 ) -> float:
-    """rsl_rl's KL rule: kl > 2 kl* -> lr / 1.5 (floored at lr_min); kl < kl*/2 -> lr * 1.5 (capped); else same."""
+    """rsl_rl's KL rule: kl > 2 kl* -> lr / 1.5 (floored at lr_min); kl < kl*/2 -> lr * 1.5 (capped); else same.
+
+    Applied once per update to the KL the whole update caused (see ``PPO.update``), not per mini-batch."""
     if kl > 2.0 * desired_kl:
         return max(lr_min, lr / factor)
     if 0.0 < kl < 0.5 * desired_kl:
         return min(lr_max, lr * factor)
     return lr
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """EV = 1 - Var[R - V] / Var[R]: 1 = the critic predicts the returns, 0 = no better than their mean."""
+    var_r = float(returns.var())
+    if not var_r > 0.0:
+        return 0.0
+    return 1.0 - float((returns - values).var()) / var_r
+
+
+def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
+    """True when the update should run in bf16 autocast: 'bf16' yes, 'fp32' no, 'auto' when ``probe(bf16)``
+    (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: '{precision}' is not one of {list(PRECISIONS)}")
+    if precision != "auto":
+        return precision == "bf16"
+    if probe is None:
+        return False
+    return probe(True) * 1.2 < probe(False)
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 @dataclass
@@ -128,7 +157,15 @@ class PPOBatch:
 
 
 class PPO:
-    """Epochs x mini-batches of clipped PPO over one batch, with the adaptive-KL learning rate."""
+    """Epochs x mini-batches of clipped PPO over one batch.
+
+    The actor and the critic have their own Adam and their own gradient-norm clip: the critic's learning rate is
+    fixed (``critic_learning_rate``), the actor's follows the adaptive-KL rule once per update on the KL the whole
+    update caused, and the actor stops stepping for the rest of an update once that KL passes
+    ``kl_early_stop x desired_kl`` (the critic goes on). docs/learner.md says why (a per-mini-batch rule on a
+    cumulative KL drove the shared lr to lr_min). Forward and backward passes may run in bf16 autocast
+    (``precision``); parameters, Adam state, losses, log-probs and KL stay fp32.
+    """
 
     def __init__(self, actor: GaussianActor, critic: Critic, cfg: PPOConfig, *, seed: int = 0) -> None:
         if cfg.schedule not in ("adaptive", "fixed"):
@@ -136,9 +173,15 @@ class PPO:
         if cfg.num_minibatches < 1 or cfg.num_epochs < 1:
             raise ValueError("ppo.num_epochs and ppo.num_minibatches must be >= 1")
         self.actor, self.critic, self.cfg = actor, critic, cfg
-        self.params: list[nn.Parameter] = list(actor.parameters()) + list(critic.parameters())
-        self.optimizer = torch.optim.Adam(self.params, lr=cfg.learning_rate)
+        self.actor_params: list[nn.Parameter] = list(actor.parameters())
+        self.critic_params: list[nn.Parameter] = list(critic.parameters())
+        self.params = self.actor_params + self.critic_params
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.learning_rate)
+        critic_lr = cfg.critic_learning_rate if cfg.critic_learning_rate > 0.0 else cfg.learning_rate
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=critic_lr)
         self.learning_rate = cfg.learning_rate
+        # None until the first update probes the CPU ('auto'); then fixed for the run (and saved with it)
+        self.bf16: bool | None = None if cfg.precision == "auto" else resolve_precision(cfg.precision)
         # own generator: the mini-batch permutation must not depend on (or disturb) anyone else's RNG use
         self.generator = torch.Generator().manual_seed(seed)
         self.nonfinite_total = 0
@@ -146,12 +189,13 @@ class PPO:
 
     def _set_lr(self, lr: float) -> None:
         self.learning_rate = lr
-        for group in self.optimizer.param_groups:
+        for group in self.actor_opt.param_groups:
             group["lr"] = lr
 
     def _skip(self, what: str) -> None:
         """Count a skipped step; raise after ``max_nonfinite_in_row`` in a row."""
-        self.optimizer.zero_grad(set_to_none=True)
+        self.actor_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad(set_to_none=True)
         self.nonfinite_total += 1
         self.nonfinite_in_row += 1
         if self.nonfinite_in_row >= self.cfg.max_nonfinite_in_row:
@@ -160,61 +204,120 @@ class PPO:
                 "stopping training (check rewards and observations, lower ppo.learning_rate)"
             )
 
+    def _autocast(self) -> contextlib.AbstractContextManager[object]:
+        if self.bf16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _forward(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action mean [N, A], value [N]) in fp32, the matrix products in bf16 under autocast."""
+        with self._autocast():
+            mean = self.actor.mean_net(obs)
+            values = self.critic(critic_obs)
+        return mean.float(), values.float()
+
+    def probe_precision(self, batch: PPOBatch, reps: int = 3) -> bool:
+        """Time forward + backward of one mini-batch in fp32 and in bf16 (no parameter changes); True = bf16."""
+        mb = max(1, batch.size // self.cfg.num_minibatches)
+        obs, cobs = batch.obs[:mb], batch.critic_obs[:mb]
+
+        def run(bf16: bool) -> float:
+            saved, self.bf16 = self.bf16, bf16
+            best = float("inf")
+            try:
+                for _ in range(reps + 1):  # first pass warms oneDNN's kernels up
+                    t0 = time.perf_counter()
+                    mean, values = self._forward(obs, cobs)
+                    (mean.square().mean() + values.square().mean()).backward()
+                    best = min(best, time.perf_counter() - t0)
+            finally:
+                self.bf16 = saved
+                self.actor_opt.zero_grad(set_to_none=True)
+                self.critic_opt.zero_grad(set_to_none=True)
+            return best
+
+        return resolve_precision("auto", run)
+
     def update(self, batch: PPOBatch) -> dict[str, float]:
         """Run the PPO epochs on ``batch``; returns mean losses, KL, entropy, lr and guard counters."""
         cfg = self.cfg
+        if self.bf16 is None:
+            self.bf16 = self.probe_precision(batch)
         adv = batch.advantages
         if cfg.normalize_advantage and adv.numel() > 1:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         with torch.no_grad():  # the policy before this update, for the KL that drives the lr schedule
-            dist0 = self.actor.distribution(batch.obs)
-            mu0, sigma0 = dist0.mean, dist0.stddev  # [N, A]
+            mu0 = self._forward(batch.obs, batch.critic_obs[:1])[0]
+            sigma0 = self.actor.log_std.exp().expand_as(mu0)  # [N, A]
         n = batch.size
         mb = max(1, n // cfg.num_minibatches)
         sums = {"surrogate": 0.0, "value": 0.0, "entropy": 0.0, "kl": 0.0, "approx_kl_behaviour": 0.0,
-                "clip_fraction": 0.0, "grad_norm": 0.0}
-        steps = 0
-        skipped = 0
+                "clip_fraction": 0.0, "grad_norm": 0.0, "critic_grad_norm": 0.0}
+        steps = actor_steps = skipped = 0
+        actor_on = True  # False once the update's KL passed the early-stop bound: the critic trains on
+        stop_kl = cfg.kl_early_stop * cfg.desired_kl if cfg.kl_early_stop > 0.0 else float("inf")
         for _ in range(cfg.num_epochs):
             perm = torch.randperm(n, generator=self.generator)
             for k in range(cfg.num_minibatches):
                 idx = perm[k * mb : (k + 1) * mb] if k < cfg.num_minibatches - 1 else perm[k * mb :]
                 if idx.numel() == 0:
                     continue
-                dist = self.actor.distribution(batch.obs[idx])
+                mean, values = self._forward(batch.obs[idx], batch.critic_obs[idx])
+                std = self.actor.log_std.exp().expand_as(mean)
+                dist = torch.distributions.Normal(mean, std)
                 log_probs = dist.log_prob(batch.actions[idx]).sum(-1)  # [B]
                 entropy = gaussian_entropy(self.actor.log_std).expand(idx.numel()).mean()
-                values = self.critic(batch.critic_obs[idx])  # [B]
                 with torch.no_grad():
-                    kl = gaussian_kl(mu0[idx], sigma0[idx], dist.mean, dist.stddev).mean()
+                    kl = gaussian_kl(mu0[idx], sigma0[idx], mean, std).mean()  # this update's drift so far
                     log_ratio = log_probs - batch.old_log_probs[idx]
                     # k3 estimator of KL(behaviour || current), uses only the behaviour log-probs
                     approx_kl = ((log_ratio.exp() - 1.0) - log_ratio).mean()
-                if cfg.schedule == "adaptive" and torch.isfinite(kl):
-                    self._set_lr(adaptive_lr(self.learning_rate, float(kl), cfg.desired_kl, cfg.lr_min, cfg.lr_max))
+                if actor_on and float(kl) > stop_kl:
+                    actor_on = False
                 surr, clip_frac = surrogate_loss(log_probs, batch.old_log_probs[idx], adv[idx], cfg.clip_ratio)
                 v_loss = value_loss(values, batch.old_values[idx], batch.returns[idx], cfg.value_clip)
-                loss = surr + cfg.value_loss_coef * v_loss - cfg.entropy_coef * entropy
+                loss = cfg.value_loss_coef * v_loss
+                if actor_on:
+                    loss = loss + surr - cfg.entropy_coef * entropy
                 if not torch.isfinite(loss):
                     skipped += 1
                     self._skip("loss")
                     continue
-                self.optimizer.zero_grad(set_to_none=True)
+                self.actor_opt.zero_grad(set_to_none=True)
+                self.critic_opt.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
-                if not torch.isfinite(grad_norm):
+                grad_norm = nn.utils.clip_grad_norm_(self.actor_params, cfg.max_grad_norm) if actor_on else \
+                    torch.zeros(())
+                critic_norm = nn.utils.clip_grad_norm_(self.critic_params, cfg.max_grad_norm)
+                if not (torch.isfinite(grad_norm) and torch.isfinite(critic_norm)):
                     skipped += 1
                     self._skip("gradient")
                     continue
-                self.optimizer.step()
+                if actor_on:
+                    self.actor_opt.step()
+                    actor_steps += 1
+                self.critic_opt.step()
                 self.nonfinite_in_row = 0
                 steps += 1
                 for key, val in (("surrogate", surr), ("value", v_loss), ("entropy", entropy), ("kl", kl),
                                  ("approx_kl_behaviour", approx_kl), ("clip_fraction", clip_frac),
-                                 ("grad_norm", grad_norm)):
+                                 ("grad_norm", grad_norm), ("critic_grad_norm", critic_norm)):
                     sums[key] += float(val.detach())
         out = {f"ppo/{k}": v / max(steps, 1) for k, v in sums.items()}
-        out["ppo/learning_rate"] = self.learning_rate
+        with torch.no_grad():  # KL(pi_before || pi_after) over the whole batch: what the lr rule controls
+            mu1 = self._forward(batch.obs, batch.critic_obs[:1])[0]
+            update_kl = float(gaussian_kl(mu0, sigma0, mu1, self.actor.log_std.exp().expand_as(mu1)).mean())
+        lr_used = self.learning_rate
+        if cfg.schedule == "adaptive" and steps > 0 and math.isfinite(update_kl):
+            self._set_lr(adaptive_lr(self.learning_rate, update_kl, cfg.desired_kl, cfg.lr_min, cfg.lr_max))
+        out["ppo/kl"] = update_kl
+        out["ppo/learning_rate"] = lr_used
+        out["ppo/next_learning_rate"] = self.learning_rate
+        out["ppo/critic_learning_rate"] = float(self.critic_opt.param_groups[0]["lr"])
+        out["ppo/explained_variance"] = explained_variance(batch.old_values, batch.returns)
+        out["ppo/actor_steps"] = float(actor_steps)
+        out["ppo/early_stopped"] = float(not actor_on)
+        out["ppo/bf16"] = float(bool(self.bf16))
         out["ppo/action_std"] = float(self.actor.log_std.detach().exp().mean())
         out["ppo/minibatch_updates"] = float(steps)
         out["ppo/nonfinite_skipped"] = float(skipped)
@@ -222,18 +325,24 @@ class PPO:
         return out
 
     def state_dict(self) -> dict[str, object]:
-        """Optimiser, lr, generator and guard counters as tensors / primitives (weights_only-loadable)."""
+        """Optimisers, lr, precision, generator and guard counters as tensors / primitives (weights_only)."""
         return {
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": self.actor_opt.state_dict(),
+            "critic_optimizer": self.critic_opt.state_dict(),
             "learning_rate": self.learning_rate,
+            "bf16": -1 if self.bf16 is None else int(self.bf16),
             "generator": self.generator.get_state(),
             "nonfinite_total": self.nonfinite_total,
             "nonfinite_in_row": self.nonfinite_in_row,
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
-        self.optimizer.load_state_dict(state["optimizer"])  # type: ignore[arg-type]
+        self.actor_opt.load_state_dict(state["optimizer"])  # type: ignore[arg-type]
+        self.critic_opt.load_state_dict(state["critic_optimizer"])  # type: ignore[arg-type]
         self._set_lr(float(state["learning_rate"]))  # type: ignore[arg-type]
+        bf16 = int(state.get("bf16", -1))  # type: ignore[call-overload]
+        if self.cfg.precision == "auto" and bf16 >= 0:
+            self.bf16 = bool(bf16)  # the run keeps the precision its first update chose
         gen = state["generator"]
         assert isinstance(gen, torch.Tensor)
         self.generator.set_state(gen)

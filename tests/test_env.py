@@ -187,9 +187,10 @@ def test_commands_from_the_dataset_grid_resampling_and_fixed() -> None:
 
 
 def test_push_curriculum_and_sampling() -> None:
-    # linear ramp: 0.5 + (3.0 - 0.5) * 250 / 1000 = 1.125
-    assert perturbations.curriculum_max_dv(250, dv_start=0.5, dv_end=3.0, ramp_steps=1000) == pytest.approx(1.125)
-    assert perturbations.curriculum_max_dv(5000, dv_start=0.5, dv_end=3.0, ramp_steps=1000) == 3.0
+    # linear in the level: 0.5 + (3.0 - 0.5) * 0.25 = 1.125; a level beyond 1 is clipped to 1
+    assert perturbations.curriculum_max_dv(0.25, dv_start=0.5, dv_end=3.0) == pytest.approx(1.125)
+    assert perturbations.curriculum_max_dv(5.0, dv_start=0.5, dv_end=3.0) == 3.0
+    assert perturbations.curriculum_max_dv(0.0, dv_start=0.0, dv_end=3.0) == 0.0
     dv = perturbations.sample_push(np.random.default_rng(0), 500, 2.0)
     assert np.all(np.linalg.norm(dv[:, :2], axis=1) <= 2.0) and np.all(dv[:, 2] == 0.0)
 

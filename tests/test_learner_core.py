@@ -104,7 +104,7 @@ def evaluate(pol: ActorPolicy, num_envs: int = 256, seed: int = 123) -> float:
 
 def _cfg(**over: Any) -> PPOConfig:
     base: dict[str, Any] = {"method": "vanilla", "actor_hidden": (32, 32), "critic_hidden": (32, 32),
-                            "max_policy_lag": 0}
+                            "max_policy_lag": 0, "precision": "fp32"}
     return dataclasses.replace(PPOConfig(), **{**base, **over})
 
 

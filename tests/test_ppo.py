@@ -16,8 +16,10 @@ from common.ppo import (
     NonFiniteError,
     PPOBatch,
     adaptive_lr,
+    explained_variance,
     gae,
     gaussian_kl,
+    resolve_precision,
     surrogate_loss,
     timeout_bootstrap,
     value_loss,
@@ -120,7 +122,8 @@ def test_adaptive_lr_rule() -> None:
 
 
 def _setup(**over: object) -> tuple[PPO, PPOBatch]:
-    fields: dict[str, object] = {"actor_hidden": (8,), "critic_hidden": (8,), "num_epochs": 2, "num_minibatches": 3}
+    fields: dict[str, object] = {"actor_hidden": (8,), "critic_hidden": (8,), "num_epochs": 2, "num_minibatches": 3,
+                                 "precision": "fp32"}
     cfg = dataclasses.replace(PPOConfig(), **{**fields, **over})  # type: ignore[arg-type]
     torch.manual_seed(0)
     actor, critic = GaussianActor(3, 2, cfg.actor_hidden, cfg.activation, 0.0), Critic(4, cfg.critic_hidden, "elu")
@@ -149,11 +152,12 @@ def test_update_runs_epochs_times_minibatches_and_changes_params() -> None:
 def test_nan_loss_skips_update_params_unchanged_and_counts() -> None:
     ppo, batch = _setup(num_epochs=1, num_minibatches=1, max_nonfinite_in_row=3)
     batch.advantages[5] = float("nan")
-    before, opt_before = _params(ppo), ppo.optimizer.state_dict()["state"]
+    before, opt_before = _params(ppo), ppo.actor_opt.state_dict()["state"]
     m = ppo.update(batch)
     assert m["ppo/nonfinite_skipped"] == 1 and ppo.nonfinite_total == 1
     assert all(torch.equal(a, b) for a, b in zip(before, ppo.params, strict=True))
-    assert opt_before == {} and ppo.optimizer.state_dict()["state"] == {}  # Adam never stepped
+    assert opt_before == {} and ppo.actor_opt.state_dict()["state"] == {}  # Adam never stepped
+    assert ppo.critic_opt.state_dict()["state"] == {}
     ppo.update(batch)  # 2 in a row: still tolerated
     with pytest.raises(NonFiniteError, match="3 consecutive"):
         ppo.update(batch)
@@ -185,3 +189,75 @@ def test_state_dict_round_trip_continues_identically() -> None:
     ppo_a.update(batch)
     ppo_b.update(batch)
     assert all(torch.equal(a, b) for a, b in zip(ppo_a.params, ppo_b.params, strict=True))
+
+
+def _default_size_batch(n: int = 3072, do: int = 62, dc: int = 90, a: int = 15) -> tuple[PPOConfig, PPOBatch]:
+    cfg = PPOConfig()  # the default network sizes, epochs and mini-batches
+    g = torch.Generator().manual_seed(0)
+    obs, cobs = torch.randn(n, do, generator=g), torch.randn(n, dc, generator=g)
+    act = 0.5 * torch.randn(n, a, generator=g)
+    adv, ret = torch.randn(n, generator=g), torch.randn(n, generator=g)
+    return cfg, PPOBatch(obs, cobs, act, torch.full((n,), -10.0), torch.zeros(n), adv, ret)
+
+
+def _fresh(cfg: PPOConfig, do: int, dc: int, a: int, precision: str) -> PPO:
+    torch.manual_seed(0)
+    actor = GaussianActor(do, a, cfg.actor_hidden, cfg.activation, cfg.init_log_std)
+    critic = Critic(dc, cfg.critic_hidden, cfg.activation)
+    return PPO(actor, critic, dataclasses.replace(cfg, precision=precision, schedule="fixed"), seed=0)
+
+
+def test_bf16_update_matches_fp32_update() -> None:
+    """One bf16-autocast update and one fp32 update from the same parameters on the same batch give policies
+    within KL 2e-3 of each other: a fifth of desired_kl (0.01), which each update itself moves the policy by.
+    Measured here: KL(fp32 || bf16) ~ 1e-4 against the update's own KL ~ 0.02-0.05."""
+    cfg, batch = _default_size_batch()
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        ppo = _fresh(cfg, 62, 90, 15, precision)
+        m = ppo.update(batch)
+        assert m["ppo/bf16"] == (precision == "bf16") and m["ppo/actor_steps"] >= 1
+        with torch.no_grad():
+            runs[precision] = (ppo.actor.mean_net(batch.obs), ppo.actor.log_std.exp().expand(batch.size, 15), m)
+    (mu_a, s_a, m_a), (mu_b, s_b, m_b) = runs["fp32"], runs["bf16"]
+    kl = float(gaussian_kl(mu_a, s_a, mu_b, s_b).mean())
+    assert kl < 2e-3, (kl, m_a["ppo/kl"], m_b["ppo/kl"])
+    assert m_a["ppo/kl"] > 5 * kl  # the bf16 error is small against what one update does
+    assert abs(m_a["ppo/value"] - m_b["ppo/value"]) < 0.05 * abs(m_a["ppo/value"]) + 1e-3
+
+
+def test_precision_rule_and_auto_probe_choice() -> None:
+    assert resolve_precision("fp32") is False and resolve_precision("bf16") is True
+    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 3.0) is True  # 3x faster: bf16
+    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 1.1) is False  # under 1.2x: not worth it
+    with pytest.raises(ValueError, match="precision"):
+        resolve_precision("fp16")
+
+
+def test_explained_variance_hand_computed() -> None:
+    r = torch.tensor([1.0, 2.0, 3.0, 4.0])  # Var[R] = 5/3 (unbiased)
+    assert explained_variance(r, r) == pytest.approx(1.0)
+    assert explained_variance(torch.full((4,), 2.5), r) == pytest.approx(0.0)  # the mean: nothing explained
+    v = torch.tensor([1.0, 2.0, 3.0, 5.0])  # R - V = [0, 0, 0, -1]: Var = 0.25 -> 1 - 0.25 / (5/3) = 0.85
+    assert explained_variance(v, r) == pytest.approx(0.85)
+
+
+def test_adaptive_rule_acts_once_per_update_on_the_update_kl() -> None:
+    """The lr moves once per update, by the KL the whole update caused (not per mini-batch on a running KL)."""
+    ppo, batch = _setup(schedule="adaptive", learning_rate=1e-3, desired_kl=1e6, kl_early_stop=0.0)
+    m = ppo.update(batch)  # KL far below desired / 2: one step up, x1.5
+    assert m["ppo/learning_rate"] == pytest.approx(1e-3) and ppo.learning_rate == pytest.approx(1.5e-3)
+    ppo, batch = _setup(schedule="adaptive", learning_rate=1e-3, desired_kl=1e-12, kl_early_stop=0.0, lr_min=1e-5)
+    ppo.update(batch)  # far above 2 x desired: one step down, / 1.5 (not 6 steps down to lr_min)
+    assert ppo.learning_rate == pytest.approx(1e-3 / 1.5)
+
+
+def test_early_stop_freezes_the_actor_but_not_the_critic() -> None:
+    ppo, batch = _setup(num_epochs=3, num_minibatches=2, learning_rate=1e-2, desired_kl=1e-9, kl_early_stop=1.0)
+    actor0 = [p.detach().clone() for p in ppo.actor_params]
+    critic0 = [p.detach().clone() for p in ppo.critic_params]
+    m = ppo.update(batch)
+    # the first mini-batch sees KL 0 (nothing moved yet) and steps; every later one sees KL > 1e-9 and stops
+    assert m["ppo/early_stopped"] == 1.0 and m["ppo/actor_steps"] == 1.0 and m["ppo/minibatch_updates"] == 6.0
+    assert any(not torch.equal(a, b) for a, b in zip(actor0, ppo.actor_params, strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(critic0, ppo.critic_params, strict=True))

@@ -49,6 +49,9 @@ class G1Env:
         self.E = int(num_envs if num_envs is not None else ec.num_envs)
         self.rng = np.random.default_rng(ec.seed if seed is None else seed)
         self.randomise, self.kinematic = randomise, kinematic
+        # curriculum level in [0, 1] scaling DR, observation noise, action delay and pushes (common/env/curriculum.py);
+        # 1 unless the actor's curriculum sets it
+        self.level = 1.0
         self.model0 = robot_model.load_model(cfg.robot)
         self.S = robot_model.substeps(cfg.robot)
         self.dt = cfg.robot.control_dt
@@ -134,7 +137,8 @@ class G1Env:
             return
         ec, m0 = self.cfg.env, self.model0
         if self.randomise:
-            randomisation.assign(self.dr, ids, randomisation.sample_dr(self.rng, ids.size, m0.nbody, ec))
+            randomisation.assign(self.dr, ids, randomisation.sample_dr(self.rng, ids.size, m0.nbody, ec,
+                                                                             self.level))
             for i in ids:
                 randomisation.apply_to_model(self.models[i], m0, self.dr, int(i), torso=self.idx.torso,
                                              actuators=self.idx.actuator, scratch=self._scratch)
@@ -188,8 +192,7 @@ class G1Env:
                 self.pushes.rearm(self.rng, due)
             return
         ec = self.cfg.env
-        max_dv = perturbations.curriculum_max_dv(self.env_steps, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end,
-                                                 ramp_steps=ec.push_curriculum_steps)
+        max_dv = perturbations.curriculum_max_dv(self.level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end)
         self.push(due, perturbations.sample_push(self.rng, due.size, max_dv, ec.push_dv_z))
         self.pushes.rearm(self.rng, due)
 
@@ -316,7 +319,7 @@ class G1Env:
         clean = observations.actor_obs(gyro=k["base_angvel_b"], gravity_b=k["gravity_b"],
                                        joint_pos_rel=k["joint_pos"] - self.q_default, joint_vel=k["joint_vel"],
                                        prev_action=self.prev_action, command=self.commands.command)
-        obs = observations.add_noise(self.rng, clean, self.noise)
+        obs = observations.add_noise(self.rng, clean, self.noise * self.level)
         contact = np.zeros((self.E, 2)) if contact is None else contact
         f_feet = np.zeros((self.E, 2, 3)) if f_feet is None else f_feet
         cobs = observations.critic_obs(

@@ -2,7 +2,7 @@
 
 A push adds Delta v to the base's linear velocity (the free joint's world-frame qvel[0:3]), i.e. an impulse
 J = m Delta v on the whole robot at its base. Training pushes come at random intervals with a random planar
-direction and a magnitude whose maximum ramps along a curriculum; evaluation calls ``push(env_ids, dv)``.
+direction and a magnitude whose maximum follows the curriculum level; evaluation calls ``push(env_ids, dv)``.
 """
 
 from __future__ import annotations
@@ -10,11 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def curriculum_max_dv(env_steps: int, *, dv_start: float, dv_end: float, ramp_steps: int) -> float:
-    """Max planar |Delta v| after ``env_steps``: linear from ``dv_start`` to ``dv_end`` over ``ramp_steps``."""
-    if ramp_steps <= 0:
-        return float(dv_end)
-    frac = min(1.0, max(0.0, env_steps / ramp_steps))
+def curriculum_max_dv(level: float, *, dv_start: float, dv_end: float) -> float:
+    """Max planar |Delta v| at curriculum ``level`` in [0, 1]: dv_start + (dv_end - dv_start) * level."""
+    frac = min(1.0, max(0.0, float(level)))
     return float(dv_start + (dv_end - dv_start) * frac)
 
 

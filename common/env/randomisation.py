@@ -44,21 +44,23 @@ def _offset(rng: np.random.Generator, half: float, shape: tuple[int, ...]) -> np
     return rng.uniform(-half, half, shape) if half > 0.0 else np.zeros(shape)
 
 
-def sample_dr(rng: np.random.Generator, n: int, nbody: int, cfg: EnvConfig) -> DRParams:
-    """``n`` independent draws; a range of 0 gives the nominal value (and consumes no random numbers)."""
+def sample_dr(rng: np.random.Generator, n: int, nbody: int, cfg: EnvConfig, level: float = 1.0) -> DRParams:
+    """``n`` independent draws, every half-width (and the largest delay) times the curriculum ``level``; a range of
+    0 gives the nominal value (and consumes no random numbers)."""
     for name in ("dr_friction", "dr_link_mass", "dr_kp", "dr_kd", "dr_motor_strength"):
         if not 0.0 <= getattr(cfg, name) < 1.0:
             raise ValueError(f"env.{name}: a scale half-width must be in [0, 1), got {getattr(cfg, name)}")
-    delay = (rng.integers(0, cfg.action_delay_steps + 1, n) if cfg.action_delay_steps > 0
-             else np.zeros(n, dtype=np.int64))
+    lv = min(1.0, max(0.0, float(level)))
+    max_delay = int(np.floor(lv * cfg.action_delay_steps + 1e-9))
+    delay = rng.integers(0, max_delay + 1, n) if max_delay > 0 else np.zeros(n, dtype=np.int64)
     return DRParams(
-        friction=_scale(rng, cfg.dr_friction, (n,)),
-        link_mass=_scale(rng, cfg.dr_link_mass, (n, nbody)),
-        payload=_offset(rng, cfg.dr_payload, (n,)),
-        com_offset=_offset(rng, cfg.dr_com_offset, (n, 3)),
-        kp=_scale(rng, cfg.dr_kp, (n,)),
-        kd=_scale(rng, cfg.dr_kd, (n,)),
-        strength=_scale(rng, cfg.dr_motor_strength, (n,)),
+        friction=_scale(rng, lv * cfg.dr_friction, (n,)),
+        link_mass=_scale(rng, lv * cfg.dr_link_mass, (n, nbody)),
+        payload=_offset(rng, lv * cfg.dr_payload, (n,)),
+        com_offset=_offset(rng, lv * cfg.dr_com_offset, (n, 3)),
+        kp=_scale(rng, lv * cfg.dr_kp, (n,)),
+        kd=_scale(rng, lv * cfg.dr_kd, (n,)),
+        strength=_scale(rng, lv * cfg.dr_motor_strength, (n,)),
         delay=delay.astype(np.int64),
     )
 

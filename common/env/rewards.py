@@ -132,6 +132,11 @@ def termination(x: RewardInputs, p: RewardParams) -> FloatArray:
     return x.fell.astype(np.float64)
 
 
+def alive(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """1 at every step that did not end in a fall."""
+    return 1.0 - x.fell.astype(np.float64)
+
+
 RewardFn = Callable[[RewardInputs, RewardParams], FloatArray]
 
 TASK_TERMS: dict[str, RewardFn] = {
@@ -151,6 +156,7 @@ REG_TERMS: dict[str, RewardFn] = {
     "feet_slip": feet_slip,
     "pose_deviation": pose_deviation,
     "termination": termination,
+    "alive": alive,
 }
 
 

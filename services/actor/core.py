@@ -21,6 +21,7 @@ from common import features
 from common import messages as msgs
 from common.config import Config
 from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
+from common.env.curriculum import SurvivalCurriculum
 from common.env.env import G1Env
 from common.networks import ActorPolicy, GaussianActor, RunningMeanStd
 
@@ -67,6 +68,14 @@ class ActorCore:
         self.kinematic = self.method == "amp" or cfg.discriminator.input == "kinematic"
         base_seed = cfg.env.seed if seed is None else seed
         self.env = G1Env(cfg, num_envs=num_envs, seed=base_seed, kinematic=self.kinematic)
+        ec = cfg.env
+        if ec.curriculum not in ("survival", "off"):
+            raise ValueError(f"env.curriculum: '{ec.curriculum}' is not 'survival' or 'off'")
+        self.curriculum: SurvivalCurriculum | None = None
+        if ec.curriculum == "survival":  # perturbations start off and follow the measured survival time
+            self.curriculum = SurvivalCurriculum(dt=self.env.dt, cap_s=ec.episode_length_s, up_s=ec.curriculum_up_s,
+                                                 down_s=ec.curriculum_down_s, step=ec.curriculum_step)
+            self.env.level = 0.0
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
         self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 9) is computed in the actor
@@ -194,6 +203,11 @@ class ActorCore:
         stats = {"fall_rate": falls / max(1, len(finished_len))} if finished_len else {}
         if finished_len:
             stats |= {"return": float(np.mean(finished_ret)), "length": float(np.mean(finished_len))}
+        if self.curriculum is not None:  # the level of this chunk's resets, then the next chunk's
+            stats["curriculum_level"] = self.env.level
+            self.env.level = self.curriculum.observe(falls, T * E)
+            stats["survival_s"] = self.curriculum.survival_s
+        if stats:
             body["episode_stats"] = stats
         self.seq += 1
         dt = time.perf_counter() - t0

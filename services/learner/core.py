@@ -257,17 +257,16 @@ class LearnerCore:
     def _snapshot(self) -> dict[str, Any]:
         """Parameters, optimiser and lr before an update (small MLPs: a copy costs far less than the update)."""
         return {"actor": copy.deepcopy(self.actor.state_dict()), "critic": copy.deepcopy(self.critic.state_dict()),
-                "optimizer": copy.deepcopy(self.ppo.optimizer.state_dict()), "lr": self.ppo.learning_rate}
+                "ppo": copy.deepcopy(self.ppo.state_dict())}
 
     def _skip_batch(self, before: Mapping[str, Any], chunks: list[Chunk]) -> dict[str, float]:
         """A batch with no finite PPO step is dropped, counted, and leaves the learner as it was (steps applied
         before the guard fired are undone, the normalisers and version do not move); training goes on."""
         self.actor.load_state_dict(before["actor"])
         self.critic.load_state_dict(before["critic"])
-        self.ppo.optimizer.load_state_dict(before["optimizer"])
-        self.ppo.learning_rate = before["lr"]
-        for group in self.ppo.optimizer.param_groups:
-            group["lr"] = before["lr"]
+        counters = (self.ppo.nonfinite_total, self.ppo.nonfinite_in_row)
+        self.ppo.load_state_dict(before["ppo"])
+        self.ppo.nonfinite_total, self.ppo.nonfinite_in_row = counters
         self.ppo.nonfinite_in_row = 0  # the guard counts within a batch now; the next batch starts afresh
         self.counters["batches_skipped_nonfinite"] += 1
         self.counters["chunks_dropped_nonfinite"] += len(chunks)
