@@ -260,6 +260,9 @@ class TransportConfig:
     max_ext_len: int = doc("msgpack unpack limit: largest ext payload (one numpy array) in bytes", 64 * 1024 * 1024)
     embedded_router: bool = doc("adp starts a zenoh router in-process on `listen` (single-machine default)", True)
     queue_size: int = doc("bounded queue length of each subscriber / queryable wrapper (overflow drops)", 64)
+    credentials_dir: str = doc("mutual TLS + access control: directory with ca.pem and <identity>.pem/.key "
+                               "(`adp certs init`); endpoints must then be tls/; '' = plain TCP, no "
+                               "authentication (tests, a trusted single host)", "")
 
 
 @dataclass(frozen=True)
@@ -270,6 +273,8 @@ class RunConfig:
     seed: int = doc("global random seed", 0)
     total_steps: int = doc("environment steps after which training stops (about 10 min of adp up on 2 cores)",
                            1_000_000)
+    metrics_host: str = doc("address every service's /metrics HTTP endpoint binds to (loopback: only this host "
+                            "can scrape; compose sets 0.0.0.0 on its internal network)", "127.0.0.1")
 
 
 @dataclass(frozen=True)

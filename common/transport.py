@@ -14,10 +14,12 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from common.security import Credentials, access_control, require_tls, tls_section
 from common.wire import Message, WireError, WireLimits, decode, encode
 
 # The subscriber / queryable wrappers live in common/zenoh_wrappers.py (it imports only common.wire, so no cycle);
@@ -135,8 +137,11 @@ def loopback_endpoint(port: int | None = None) -> str:
 
 
 def zenoh_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
-                 multicast_scouting: bool = False) -> zenoh.Config:  # fmt: skip
-    """A zenoh config with explicit endpoints; multicast scouting off unless asked (it does not cross containers)."""
+                 multicast_scouting: bool = False, tls: Mapping[str, Any] | None = None,
+                 access_control: Mapping[str, Any] | None = None) -> zenoh.Config:  # fmt: skip
+    """A zenoh config with explicit endpoints; multicast scouting off unless asked (it does not cross containers).
+    ``tls``: the ``transport/link/tls`` section (``common.security.tls_section``); ``access_control``: the
+    router's rules (``common.security.access_control``)."""
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"transport.mode {mode!r}: expected 'client', 'peer' or 'router'")
     conf = zenoh.Config()
@@ -146,31 +151,59 @@ def zenoh_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if tls is not None:
+        conf.insert_json5("transport/link/tls", json.dumps(dict(tls)))
+    if access_control is not None:
+        conf.insert_json5("access_control", json.dumps(dict(access_control)))
     return conf
 
 
+def client_tls(credentials_dir: str | Path, identity: str | None, endpoints: Sequence[str]) -> dict[str, Any]:
+    """The TLS section a client of ``identity`` presents (its certificate, the CA); every endpoint must be tls/."""
+    if identity is None:
+        raise TransportError("transport.credentials_dir is set but no identity was given (which certificate?)")
+    try:
+        require_tls(endpoints, f"{identity} connect endpoints")
+        return tls_section(Credentials(Path(credentials_dir), identity), listen=False)
+    except (ValueError, FileNotFoundError) as e:
+        raise TransportError(str(e)) from e
+
+
 def open_session(cfg: Any, *, mode: str | None = None, connect: Sequence[str] | None = None,
-                 listen: Sequence[str] | None = None) -> zenoh.Session:  # fmt: skip
+                 listen: Sequence[str] | None = None, identity: str | None = None) -> zenoh.Session:  # fmt: skip
     """Open a zenoh session from a ``TransportConfig``. Clients and peers connect to ``cfg.connect``; only a
-    router listens on ``cfg.listen`` by default (a peer listening on the router's port would clash)."""
+    router listens on ``cfg.listen`` by default (a peer listening on the router's port would clash). With
+    ``cfg.credentials_dir`` set the session presents ``identity``'s certificate (``common.security``: a service
+    role, or ``admin`` for operator tools) over tls/ endpoints."""
     m = mode or cfg.mode
     eps_listen = listen if listen is not None else (cfg.listen if m == "router" else ())
     eps_connect = connect if connect is not None else (cfg.connect if m != "router" else ())
-    conf = zenoh_config(m, connect=eps_connect, listen=eps_listen, multicast_scouting=cfg.multicast_scouting)
+    tls = None
+    creds_dir = getattr(cfg, "credentials_dir", "")
+    if creds_dir:
+        tls = client_tls(creds_dir, identity, [*eps_connect, *eps_listen])
+    conf = zenoh_config(m, connect=eps_connect, listen=eps_listen, multicast_scouting=cfg.multicast_scouting,
+                        tls=tls)  # fmt: skip
     try:
         return zenoh.open(conf)
     except zenoh.ZError as e:
-        raise TransportError(f"cannot open a zenoh {m} session (connect={list(eps_connect)}, "
+        who = f" as '{identity}'" if tls is not None else ""
+        raise TransportError(f"cannot open a zenoh {m} session{who} (connect={list(eps_connect)}, "
                              f"listen={list(eps_listen)}): {e}") from e  # fmt: skip
 
 
 class EmbeddedRouter:
-    """A zenoh router inside this process (a Python session in router mode), for the single-machine default."""
+    """A zenoh router inside this process (a Python session in router mode), for the single-machine default.
+    With ``credentials_dir`` it listens on tls/ only, requires client certificates signed by that directory's CA
+    and enforces ``common.security.PERMISSIONS`` (deny by default)."""
 
-    def __init__(self, listen: str | Sequence[str] | None = None, *, multicast_scouting: bool = False) -> None:
-        eps = [listen] if isinstance(listen, str) else list(listen or [loopback_endpoint()])
+    def __init__(self, listen: str | Sequence[str] | None = None, *, multicast_scouting: bool = False,
+                 credentials_dir: str | Path | None = None) -> None:  # fmt: skip
+        scheme = "tls" if credentials_dir else "tcp"
+        eps = [listen] if isinstance(listen, str) else list(listen or [f"{scheme}/127.0.0.1:{free_port()}"])
         self.endpoints: tuple[str, ...] = tuple(eps)
         self._multicast = multicast_scouting
+        self.credentials_dir = Path(credentials_dir) if credentials_dir else None
         self.session: zenoh.Session | None = None
 
     @property
@@ -178,7 +211,17 @@ class EmbeddedRouter:
         return self.endpoints[0]
 
     def start(self) -> EmbeddedRouter:
-        conf = zenoh_config("router", listen=self.endpoints, multicast_scouting=self._multicast)
+        tls: dict[str, Any] | None = None
+        acl: dict[str, Any] | None = None
+        if self.credentials_dir is not None:
+            try:
+                require_tls(self.endpoints, "router listen endpoints")
+                tls = tls_section(Credentials(self.credentials_dir, "router"), listen=True)
+            except (ValueError, FileNotFoundError) as e:
+                raise TransportError(f"cannot start the embedded zenoh router: {e}") from e
+            acl = access_control()
+        conf = zenoh_config("router", listen=self.endpoints, multicast_scouting=self._multicast, tls=tls,
+                            access_control=acl)  # fmt: skip
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:

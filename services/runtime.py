@@ -22,6 +22,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector
 
 from common.config import Config
+from common.security import identity_for_role
 from common.transport import (
     MessageQueryable,
     admin_listen_keys,
@@ -97,13 +98,15 @@ class ServiceRuntime:
         self.version = 0
         self._metric_sources: list[Callable[[], Mapping[str, float]]] = []
         self._admin: dict[str, AdminHandler] = {}
-        self.session = open_session(cfg.transport, connect=connect)
+        # With credentials the session presents the certificate of its role (access control is by role).
+        identity = identity_for_role(role) if cfg.transport.credentials_dir else None
+        self.session = open_session(cfg.transport, connect=connect, identity=identity)
         self.registry = CollectorRegistry()
         self.registry.register(DictCollector(role, self.metrics))
         self.metrics_port = 0
         self._http: Any = None
         if metrics_port is not None:
-            self._http, _ = start_http_server(metrics_port, addr="0.0.0.0", registry=self.registry)
+            self._http, _ = start_http_server(metrics_port, addr=cfg.run.metrics_host, registry=self.registry)
             self.metrics_port = int(self._http.server_port)
         self._queryable = MessageQueryable(
             self.session, [status_key(role, self.id), *admin_listen_keys(role, self.id)], self._on_admin,
