@@ -1,8 +1,12 @@
 # ADP on Docker Compose: one zenoh router, the four ADP services, Prometheus and Grafana.
-#   docker compose up --build                         # 2 actors, 2 reward replicas
+#   adp certs init ./credentials                      # once: a CA and one certificate per role
+#   ADP_CREDENTIALS=./credentials GRAFANA_ADMIN_PASSWORD=... docker compose up --build
 #   docker compose up --scale actor=8 --scale discriminator=3
-# Every ADP service is a zenoh *client* with an explicit endpoint (multicast scouting does not cross container
-# networks) and serves Prometheus metrics on :9100 inside its container.
+# Every ADP service is a zenoh *client* of the router over mutual TLS (its role's certificate, mounted as a
+# secret; the router's access-control rules allow each role exactly its keys), with an explicit endpoint
+# (multicast scouting does not cross container networks), and serves Prometheus metrics on :9100 inside its
+# container. The router and every /metrics stay on the internal network; only Grafana publishes a port (on
+# loopback by default). Publishing the router: add compose.expose-router.yaml (docs/operations.md).
 name: adp
 
 x-adp-service: &adp-service
@@ -13,6 +17,7 @@ x-adp-service: &adp-service
     ADP_CONFIG: /app/deploy/adp.toml
   volumes:
     - ./deploy/adp.toml:/app/deploy/adp.toml:ro
+  networks: [internal]
   healthcheck: &adp-health
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9100/metrics', timeout=3)"]
     interval: 10s
@@ -24,11 +29,19 @@ x-adp-service: &adp-service
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    # Explicit listen endpoint, no multicast scouting; the REST plugin only serves the healthcheck.
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "8000"]
+    # deploy/zenoh/router.json5 (generated from common/security.py): listens on tls/0.0.0.0:7447 only, requires
+    # client certificates signed by the deployment's CA, access control deny-by-default with one policy per
+    # role, no multicast scouting; the REST plugin (not covered by access control) listens on 127.0.0.1 inside
+    # the container and only serves the healthcheck. No published port: see compose.expose-router.yaml.
+    command: ["-c", "/etc/zenoh/router.json5"]
     restart: unless-stopped
-    ports:
-      - "7447:7447"
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+    secrets:
+      - {source: adp_ca, target: ca.pem}
+      - {source: router_cert, target: router.pem}
+      - {source: router_key, target: router.key}
+    networks: [internal]
     healthcheck:
       test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:8000/@/local/router || exit 1"]
       interval: 5s
@@ -37,7 +50,11 @@ services:
 
   dataset:
     <<: *adp-service
-    command: ["serve", "dataset", "--connect", "tcp/router:7447", "--metrics-port", "9100", "--data-dir", "/data/datasets"]
+    secrets:
+      - {source: adp_ca, target: ca.pem}
+      - {source: dataset_cert, target: dataset.pem}
+      - {source: dataset_key, target: dataset.key}
+    command: ["serve", "dataset", "--connect", "tls/router:7447", "--metrics-port", "9100", "--data-dir", "/data/datasets"]
     volumes:
       - ./deploy/adp.toml:/app/deploy/adp.toml:ro
       - datasets:/data/datasets
@@ -53,7 +70,11 @@ services:
     <<: *adp-service
     # Checkpoints into the learner's run dir (the path the learner's checkpoints reference) and resumes D from
     # it after a restart, so both containers must see the same `runs` volume.
-    command: ["serve", "discriminator", "--role", "trainer", "--connect", "tcp/router:7447", "--metrics-port", "9100",
+    secrets:
+      - {source: adp_ca, target: ca.pem}
+      - {source: disc_trainer_cert, target: disc_trainer.pem}
+      - {source: disc_trainer_key, target: disc_trainer.key}
+    command: ["serve", "discriminator", "--role", "trainer", "--connect", "tls/router:7447", "--metrics-port", "9100",
               "--checkpoint-dir", "/data/runs/compose/disc"]
     volumes:
       - ./deploy/adp.toml:/app/deploy/adp.toml:ro
@@ -67,7 +88,11 @@ services:
   discriminator:
     # Reward replicas: scale with `--scale discriminator=N`; each holds its own liveliness token.
     <<: *adp-service
-    command: ["serve", "discriminator", "--role", "reward", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
+    secrets:
+      - {source: adp_ca, target: ca.pem}
+      - {source: reward_cert, target: reward.pem}
+      - {source: reward_key, target: reward.key}
+    command: ["serve", "discriminator", "--role", "reward", "--connect", "tls/router:7447", "--metrics-port", "9100"]
     deploy:
       replicas: ${DISC_REPLICAS:-2}
     depends_on:
@@ -81,7 +106,11 @@ services:
     # --resume: continue from the newest checkpoint in the run dir after a crash (a fresh start when there is
     # none). on-failure: the learner exits 0 once run.total_steps are spent; that is "done", not a crash, and
     # restarting it would run one more update past the budget every time.
-    command: ["serve", "learner", "--connect", "tcp/router:7447", "--metrics-port", "9100", "--run-dir", "/data/runs/compose",
+    secrets:
+      - {source: adp_ca, target: ca.pem}
+      - {source: learner_cert, target: learner.pem}
+      - {source: learner_key, target: learner.key}
+    command: ["serve", "learner", "--connect", "tls/router:7447", "--metrics-port", "9100", "--run-dir", "/data/runs/compose",
               "--resume"]
     restart: on-failure
     volumes:
@@ -96,7 +125,11 @@ services:
   actor:
     # Rollout actors: scale with `--scale actor=N`.
     <<: *adp-service
-    command: ["serve", "actor", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
+    secrets:
+      - {source: adp_ca, target: ca.pem}
+      - {source: actor_cert, target: actor.pem}
+      - {source: actor_key, target: actor.key}
+    command: ["serve", "actor", "--connect", "tls/router:7447", "--metrics-port", "9100"]
     deploy:
       replicas: ${ACTOR_REPLICAS:-2}
     depends_on:
@@ -113,8 +146,7 @@ services:
     volumes:
       - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - prometheus:/prometheus
-    ports:
-      - "9090:9090"
+    networks: [internal]  # no published port: it has no authentication; Grafana is the way in
     healthcheck:
       test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:9090/-/ready || exit 1"]
       interval: 10s
@@ -127,14 +159,16 @@ services:
   grafana:
     image: grafana/grafana:12.1.0
     environment:
-      GF_AUTH_ANONYMOUS_ENABLED: "true"
-      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
-      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-adp-admin}
+      GF_AUTH_ANONYMOUS_ENABLED: "false"
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD (Grafana admin password)}
     volumes:
       - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
       - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+    # internal: reaches Prometheus; edge: the published port (an internal network cannot publish one).
+    networks: [internal, edge]
     ports:
-      - "3000:3000"
+      - {target: 3000, published: "3000", host_ip: "${GRAFANA_BIND:-127.0.0.1}"}
     healthcheck:
       test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:3000/api/health || exit 1"]
       interval: 10s
@@ -148,3 +182,37 @@ volumes:
   datasets:
   runs:
   prometheus:
+
+networks:
+  internal:
+    internal: true  # no route off the host and no published ports: router, services, /metrics
+  edge: {}
+
+# Made once by `adp certs init DIR` (docs/operations.md); each service mounts ca.pem and its own role's pair.
+secrets:
+  adp_ca:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/ca.pem
+  router_cert:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/router.pem
+  router_key:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/router.key
+  dataset_cert:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/dataset.pem
+  dataset_key:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/dataset.key
+  disc_trainer_cert:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/disc_trainer.pem
+  disc_trainer_key:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/disc_trainer.key
+  reward_cert:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/reward.pem
+  reward_key:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/reward.key
+  learner_cert:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/learner.pem
+  learner_key:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/learner.key
+  actor_cert:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/actor.pem
+  actor_key:
+    file: ${ADP_CREDENTIALS:?run `adp certs init DIR` once and set ADP_CREDENTIALS=DIR}/actor.key

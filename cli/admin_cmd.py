@@ -44,7 +44,8 @@ def admin_session(cfg: Config, connect: list[str] | None) -> Iterator[Any]:
     from common.transport import TransportError, open_session
 
     try:
-        session = open_session(cfg.transport, mode="client", connect=connect)
+        # with transport.credentials_dir set, the operator's certificate (admin.pem / admin.key) is presented
+        session = open_session(cfg.transport, mode="client", connect=connect, identity="admin")
     except TransportError as e:
         raise _fail(f"no zenoh router reachable at {connect or list(cfg.transport.connect)}: {e}",
                     EXIT_NO_ROUTER) from e  # fmt: skip

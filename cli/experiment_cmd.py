@@ -92,7 +92,7 @@ def train_preset(cfg: Any, run_dir: Path, *, endpoint: str, actors: int, reward_
                           with_discriminator=cfg.ppo.method in ("adp", "amp"))  # fmt: skip
     rc: int | None = None
     stack.start()
-    session = open_session(cfg.transport, mode="client", connect=[endpoint])
+    session = open_session(stack.cfg.transport, mode="client", connect=[stack.endpoint], identity="admin")
     try:
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("env steps"), TimeElapsedColumn()) as bar:  # fmt: skip

@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import typer
 
-from cli import admin_cmd, amp_cmd, config_cmd, dataset_cmd, eval_cmd, experiment_cmd, serve_cmd, up_cmd
+from cli import (
+    admin_cmd,
+    amp_cmd,
+    certs_cmd,
+    config_cmd,
+    dataset_cmd,
+    eval_cmd,
+    experiment_cmd,
+    serve_cmd,
+    up_cmd,
+)
 
 app = typer.Typer(
     name="adp",
@@ -14,6 +24,7 @@ app = typer.Typer(
 )
 app.add_typer(config_cmd.app, name="config")
 app.add_typer(serve_cmd.app, name="serve")
+app.add_typer(certs_cmd.app, name="certs")
 admin_cmd.register(app)
 up_cmd.register(app)
 app.add_typer(dataset_cmd.app, name="dataset")

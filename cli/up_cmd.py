@@ -111,16 +111,17 @@ def register(app: typer.Typer) -> None:
         cfg = resolve_config(config, [*overrides, f'transport.connect=["{endpoint}"]'])
         run_dir = resume or Path(cfg.run.out_dir) / f"{datetime.now():%Y%m%d-%H%M%S}-{cfg.ppo.method}"
         n_actors = actors if actors is not None else default_actors()
-        console.print(f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s), "
-                      f"{cfg.run.total_steps:,} env steps, router {endpoint}, run dir {run_dir}")  # fmt: skip
         stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=n_actors, reward_replicas=reward_replicas,
                               data_dir=data_dir, quick_dataset=quick_dataset, resume=resume is not None,
                               with_discriminator=cfg.ppo.method in ("adp", "amp"))  # fmt: skip
+        console.print(f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s), "
+                      f"{cfg.run.total_steps:,} env steps, router {stack.endpoint} (mutual TLS), run dir {run_dir}\n"
+                      f"admin commands: adp status --config {stack.config_path}")  # fmt: skip
         started = time.time()
         interrupted = False
         rc: int | None = None
         stack.start()
-        session = open_session(cfg.transport, mode="client", connect=[endpoint])
+        session = open_session(stack.cfg.transport, mode="client", connect=[stack.endpoint], identity="admin")
         try:
             # A terminal gets a live table; a log (CI, nohup) gets one progress line every 10 s.
             with Live(console=console, refresh_per_second=1, transient=False, auto_refresh=console.is_terminal) as live:

@@ -18,9 +18,15 @@ import yaml
 from compose_spec import PyOptions
 
 from cli.main import app
+from common.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 ADP_SERVICES = ("dataset", "discriminator-trainer", "discriminator", "learner", "actor")
+# compose service -> the identity (certificate) it presents
+IDENTITY = {"dataset": "dataset", "discriminator-trainer": "disc_trainer", "discriminator": "reward",
+            "learner": "learner", "actor": "actor", "router": "router"}  # fmt: skip
+# the variables compose requires (credentials from `adp certs init`, the Grafana admin password)
+REQUIRED = {"ADP_CREDENTIALS": "/srv/adp/credentials", "GRAFANA_ADMIN_PASSWORD": "s3cret"}
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:-|:\?)([^}]*))?\}")
 
 
@@ -35,8 +41,25 @@ def interpolate(text: str, env: dict[str, str]) -> str:
     return _VAR.sub(sub, text)
 
 
-def load_compose(env: dict[str, str] | None = None) -> dict[str, Any]:
-    text = interpolate((ROOT / "compose.yaml").read_text(), env if env is not None else {})
+def _overlay(base: Any, extra: Any) -> Any:
+    """Compose's merge of an override file: maps merge, sequences (ports, networks) add up."""
+    if isinstance(base, dict) and isinstance(extra, dict):
+        return {k: _overlay(base[k], v) if k in base else v for k, v in extra.items()} | {
+            k: v for k, v in base.items() if k not in extra}  # fmt: skip
+    if isinstance(base, list) and isinstance(extra, list):
+        return base + [x for x in extra if x not in base]
+    return extra
+
+
+def load_compose(env: dict[str, str] | None = None, overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+    """compose.yaml (plus override files, as ``docker compose -f compose.yaml -f X``), interpolated and validated."""
+    full_env = {**REQUIRED, **(env or {})}
+    text = interpolate((ROOT / "compose.yaml").read_text(), full_env)
+    if overrides:
+        doc = yaml.safe_load(text)
+        for name in overrides:
+            doc = _overlay(doc, yaml.safe_load(interpolate((ROOT / name).read_text(), full_env)))
+        text = yaml.safe_dump(doc, sort_keys=False)
     compose = PyOptions(apply_merge=True).from_yaml(text)
     compose.validate()
     compose.to_spec()  # the full Compose Specification model (pydantic) accepts it too
@@ -88,11 +111,11 @@ def test_health_dependencies_volumes_and_scaling() -> None:
     mounts = " ".join(str(v) for n in ("dataset", "learner") for v in services[n]["volumes"])
     assert "/data/datasets" in mounts and "/data/runs" in mounts
     router_cmd = services["router"]["command"]
-    assert "--no-multicast-scouting" in router_cmd and "tcp/0.0.0.0:7447" in router_cmd
+    assert router_cmd == ["-c", "/etc/zenoh/router.json5"]
     assert services["router"]["image"].startswith("eclipse/zenoh")
     for name in ADP_SERVICES:
         cmd = services[name]["command"]
-        assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447", f"{name} does not use the explicit endpoint"
+        assert cmd[cmd.index("--connect") + 1] == "tls/router:7447", f"{name} does not use the explicit endpoint"
 
 
 def _volume_targets(svc: dict[str, Any]) -> list[str]:
@@ -183,3 +206,71 @@ def test_dockerfile_installs_cpu_torch_and_uses_the_cli() -> None:
     assert "torch==2.13.0" in text and "whl/cpu" in text
     assert 'ENTRYPOINT ["adp"]' in text
     assert os.path.exists(ROOT / ".dockerignore")
+
+
+def _json5(path: Path) -> dict[str, Any]:
+    """The generated router config: JSON with a leading // comment header."""
+    return dict(json.loads("\n".join(ln for ln in path.read_text().splitlines() if not ln.startswith("//"))))
+
+
+@pytest.mark.parametrize("var", sorted(REQUIRED))
+def test_compose_refuses_to_start_without_credentials_or_the_grafana_password(var: str) -> None:
+    text = (ROOT / "compose.yaml").read_text()
+    with pytest.raises(ValueError, match=var):
+        interpolate(text, {k: v for k, v in REQUIRED.items() if k != var})
+
+
+def test_every_service_mounts_only_its_own_credentials_and_the_router_requires_tls() -> None:
+    spec = load_compose()
+    services, secrets = spec["services"], spec["secrets"]
+    for name, identity in IDENTITY.items():
+        mounted = {m["target"]: secrets[m["source"]]["file"] for m in services[name]["secrets"]}
+        creds = REQUIRED["ADP_CREDENTIALS"]
+        assert mounted == {"ca.pem": f"{creds}/ca.pem", f"{identity}.pem": f"{creds}/{identity}.pem",
+                           f"{identity}.key": f"{creds}/{identity}.key"}, name  # fmt: skip
+    assert not any(f.endswith("ca.key") for f in (s["file"] for s in secrets.values())), "the CA key is mounted"
+    router = _json5(ROOT / "deploy/zenoh/router.json5")
+    assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    tls = router["transport"]["link"]["tls"]
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == "/run/secrets/ca.pem"
+    assert router["access_control"]["enabled"] and router["access_control"]["default_permission"] == "deny"
+    assert router["scouting"]["multicast"]["enabled"] is False
+    assert router["plugins"]["rest"]["http_port"] == "127.0.0.1:8000"  # the healthcheck's, container-local
+    assert "127.0.0.1:8000" in str(services["router"]["healthcheck"]["test"])
+    adp_cfg = load_config(ROOT / "deploy/adp.toml")
+    assert adp_cfg.transport.credentials_dir == "/run/secrets" and adp_cfg.transport.connect == ("tls/router:7447",)
+
+
+def test_router_and_metrics_stay_on_the_internal_network() -> None:
+    spec = load_compose()
+    services, networks = spec["services"], spec["networks"]
+    assert networks["internal"]["internal"] is True
+    for name, svc in services.items():
+        nets = svc["networks"]
+        assert "internal" in nets, name
+        if name != "grafana":
+            assert list(nets) == ["internal"], f"{name} is on {list(nets)}"
+            assert not svc.get("ports"), f"{name} publishes {svc.get('ports')}"
+    ports = services["grafana"]["ports"]
+    assert len(ports) == 1 and ports[0]["target"] == 3000 and ports[0]["host_ip"] == "127.0.0.1"
+    assert load_compose({"GRAFANA_BIND": "0.0.0.0"})["services"]["grafana"]["ports"][0]["host_ip"] == "0.0.0.0"
+    assert load_config(ROOT / "deploy/adp.toml").run.metrics_host == "0.0.0.0"  # scraped over `internal`
+    assert load_config(None).run.metrics_host == "127.0.0.1"  # adp up / adp serve default: loopback
+
+
+def test_publishing_the_router_is_an_opt_in_override() -> None:
+    assert not load_compose()["services"]["router"].get("ports")  # without the override: nothing published
+    over = load_compose(overrides=("compose.expose-router.yaml",))["services"]["router"]
+    (port,) = over["ports"]
+    assert port["target"] == 7447 and str(port["published"]) == "7447" and port["host_ip"] == "0.0.0.0"
+    assert set(over["networks"]) == {"internal", "edge"}
+    assert over["command"] == ["-c", "/etc/zenoh/router.json5"]  # the same TLS + access-control config
+    bound = load_compose({"ROUTER_BIND": "10.0.0.5"}, overrides=("compose.expose-router.yaml",))
+    assert bound["services"]["router"]["ports"][0]["host_ip"] == "10.0.0.5"
+
+
+def test_grafana_requires_a_password_and_has_no_anonymous_access() -> None:
+    env = load_compose()["services"]["grafana"]["environment"]
+    assert env["GF_AUTH_ANONYMOUS_ENABLED"] == "false"
+    assert env["GF_SECURITY_ADMIN_PASSWORD"] == REQUIRED["GRAFANA_ADMIN_PASSWORD"]
+    assert "GRAFANA_ADMIN_PASSWORD:?" in (ROOT / "compose.yaml").read_text()

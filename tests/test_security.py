@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -152,6 +152,14 @@ class Inbox:
             return set(self.got)
 
 
+def _adder(box: Inbox, who: str) -> Callable[[zenoh.Sample], None]:
+    return lambda _sample: box.add(who)
+
+
+def _replier(key: str, who: str) -> Callable[[zenoh.Query], None]:
+    return lambda q: q.reply(key, who.encode())
+
+
 def test_the_rules_are_those_of_the_table() -> None:
     """Every identity but the router has a policy; every service role maps to its own identity."""
     assert set(PERMISSIONS) == set(IDENTITIES) - {"router"}
@@ -188,7 +196,7 @@ def test_put_matrix(sessions: Sessions, key: str) -> None:
 def test_subscribe_matrix(sessions: Sessions, key: str) -> None:
     owner, allowed = SUBSCRIBE[key]
     inboxes = {who: Inbox() for who in WHO}
-    subs = [sessions(who).declare_subscriber(key, lambda s, w=who: inboxes[w].add(w)) for who in WHO]
+    subs = [sessions(who).declare_subscriber(key, _adder(inboxes[who], who)) for who in WHO]
     pub = tp.declare_publisher(sessions(owner), key)
     assert tp.wait_for_subscribers(pub, EVENT_TIMEOUT)
 
@@ -231,8 +239,7 @@ def test_query_matrix(sessions: Sessions, key: str) -> None:
 @pytest.mark.parametrize("key", sorted(SERVE))
 def test_serve_matrix(sessions: Sessions, key: str) -> None:
     querier_id, allowed = SERVE[key]
-    qables = [sessions(who).declare_queryable(key, lambda q, w=who: q.reply(key, w.encode()))
-              for who in WHO]  # fmt: skip
+    qables = [sessions(who).declare_queryable(key, _replier(key, who)) for who in WHO]
     querier = sessions(querier_id)
 
     def ask() -> set[str]:
@@ -250,7 +257,11 @@ def test_serve_matrix(sessions: Sessions, key: str) -> None:
 
 def test_token_matrix(sessions: Sessions) -> None:
     seen = Inbox()
-    watcher = tp.AliveWatcher(sessions("admin"), on_change=lambda role, sid, joined: joined and seen.add(sid))
+    def on_change(role: str, sid: str, joined: bool) -> None:
+        if joined:
+            seen.add(sid)
+
+    watcher = tp.AliveWatcher(sessions("admin"), on_change=on_change)
     tokens = []
     expected = {f"{role}.{who}" for role, who_may in TOKEN.items() for who in who_may}
     for who in sorted(WHO, key=lambda w: w != "stranger"):
@@ -271,7 +282,7 @@ def test_token_matrix(sessions: Sessions) -> None:
 def test_watch_matrix(sessions: Sessions, pattern: str) -> None:
     owner, allowed = WATCH[pattern]
     inboxes = {who: Inbox() for who in WHO}
-    subs = [sessions(who).liveliness().declare_subscriber(pattern, lambda s, w=who: inboxes[w].add(w), history=True)
+    subs = [sessions(who).liveliness().declare_subscriber(pattern, _adder(inboxes[who], who), history=True)
             for who in WHO]  # fmt: skip
     token = tp.declare_alive(sessions(owner), owner, "w1")
     for who in allowed:

@@ -110,9 +110,9 @@ def stack(quick_dataset: Path, tmp_path: Path) -> Iterator[tuple[EmbeddedStack, 
                              "ppo.checkpoint_every=0"])
     st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=2, reward_replicas=1,
                        data_dir=data_dir_with(quick_dataset, tmp_path), quick_dataset=True)  # fmt: skip
-    st.start()
+    st.start()  # secure by default: mutual TLS and access control, credentials in <run>/credentials
     try:
-        yield st, cfg
+        yield st, st.cfg
     finally:
         st.stop(grace_s=30.0)
 
@@ -145,7 +145,9 @@ def dashboard_metric_names() -> set[str]:
 
 def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]) -> None:
     st, cfg = stack
-    session = open_session(cfg.transport, mode="client", connect=[st.endpoint])
+    assert st.endpoint.startswith("tls/") and cfg.transport.credentials_dir
+    session = open_session(cfg.transport, mode="client", connect=[st.endpoint], identity="admin")
+    admin = ("--connect", st.endpoint, "--config", str(st.config_path))  # the run's config names the credentials
     try:
         assert wait_until(lambda: learner_version(session) >= 2, WAIT), "the learner never updated"
         # episode metrics exist once some episode has ended (they are kept between episodes afterwards)
@@ -153,7 +155,7 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
                           WAIT), "no episode ever ended"  # fmt: skip
 
         # adp status lists every service with an answer
-        res = adp("status", "--json", "--connect", st.endpoint)
+        res = adp("status", "--json", *admin)
         assert res.returncode == 0, res.stderr
         rows = json.loads(res.stdout)
         by_role: dict[str, list[str]] = {}
@@ -161,6 +163,9 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
             assert r["alive"] and r["answered"], r
             by_role.setdefault(r["role"], []).append(r["id"])
         assert sorted(by_role["actor"]) == ["actor-0", "actor-1"]
+        # without the run's credentials the router refuses the CLI
+        res = adp("status", "--json", "--connect", st.endpoint)
+        assert res.returncode == 3 and "no zenoh router reachable" in res.stderr, res.stderr
         for role in ("dataset", "disc_trainer", "reward", "learner", "stack"):
             assert by_role.get(role), f"adp status does not list a {role}"
 
@@ -182,11 +187,11 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
         v0 = learner_version(session)
         assert wait_until(lambda: "actor-0" not in statuses(session), WAIT)
         assert wait_until(lambda: learner_version(session) >= v0 + 2, WAIT), "training stopped with one actor"
-        res = adp("status", "--json", "--connect", st.endpoint)
+        res = adp("status", "--json", *admin)
         assert [r["id"] for r in json.loads(res.stdout) if r["role"] == "actor"] == ["actor-1"]
 
         # adp scale actor 2 adds an actor that contributes chunks
-        res = adp("scale", "actor", "2", "--connect", st.endpoint)
+        res = adp("scale", "actor", "2", *admin)
         assert res.returncode == 0, res.stderr
         assert wait_until(lambda: statuses(session).get("actor-2", {}).get("metrics", {}).get("chunks_total", 0) >= 1,
                           WAIT), "the new actor sent no chunk"  # fmt: skip
@@ -194,20 +199,20 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
         assert wait_until(lambda: statuses(session)["learner-0"]["metrics"]["chunks_received_total"] > received, WAIT)
 
         # pause / resume
-        res = adp("pause", "--connect", st.endpoint)
+        res = adp("pause", *admin)
         assert res.returncode == 0, res.stderr
         assert statuses(session)["learner-0"]["metrics"]["paused"] == 1.0
-        res = adp("resume", "--connect", st.endpoint)
+        res = adp("resume", *admin)
         assert res.returncode == 0, res.stderr
         v1 = learner_version(session)
         assert wait_until(lambda: learner_version(session) > v1, WAIT)
 
         # checkpoint save | list through the running learner
-        res = adp("checkpoint", "save", "--connect", st.endpoint)
+        res = adp("checkpoint", "save", *admin)
         assert res.returncode == 0, res.stderr
         saved = Path(res.stdout.strip().splitlines()[-1])
         assert saved.is_file()
-        res = adp("checkpoint", "list", "--connect", st.endpoint)
+        res = adp("checkpoint", "list", *admin)
         assert str(saved) in res.stdout
     finally:
         session.close()

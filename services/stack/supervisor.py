@@ -16,12 +16,13 @@ import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
 from common.atomic import atomic_write_text
 from common.config import Config, to_toml
+from common.security import identity_for_role, make_credentials
 from common.transport import EmbeddedRouter, MessageQueryable, admin_listen_keys, declare_alive, open_session
 from common.wire import Message, WireError
 
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 
 # Stop order: producers first, the learner before its inputs disappear so its last checkpoint is complete.
 STOP_ORDER = ("actor", "learner", "reward", "disc_trainer", "dataset")
+CREDENTIALS_DAYS = 30  # a run's certificates; a resume makes new ones
 
 
 @dataclass
@@ -57,8 +59,19 @@ class EmbeddedStack:
 
     def __init__(self, cfg: Config, run_dir: Path, *, endpoint: str, actors: int, reward_replicas: int = 1,
                  data_dir: Path = Path("datasets"), quick_dataset: bool = False, resume: bool = False,
-                 with_discriminator: bool = True, metrics_ports: bool = True) -> None:  # fmt: skip
-        self.cfg, self.run_dir, self.endpoint = cfg, Path(run_dir), endpoint
+                 with_discriminator: bool = True, metrics_ports: bool = True, secure: bool = True) -> None:  # fmt: skip
+        self.run_dir, self.secure = Path(run_dir), secure
+        if secure:
+            # mutual TLS + access control: a fresh CA and one certificate per role in <run_dir>/credentials
+            # (start() writes them); every child reads their path from config.toml and presents its role's.
+            scheme, rest = endpoint.split("/", 1)
+            if scheme not in ("tcp", "tls"):
+                raise ValueError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
+            endpoint = f"tls/{rest}"
+            self.credentials_dir = (self.run_dir / "credentials").resolve()
+            cfg = replace(cfg, transport=replace(cfg.transport, credentials_dir=str(self.credentials_dir),
+                                                 connect=(endpoint,)))  # fmt: skip
+        self.cfg, self.endpoint = cfg, endpoint
         self.want_actors, self.reward_replicas = actors, reward_replicas
         self.data_dir, self.quick_dataset, self.resume = Path(data_dir), quick_dataset, resume
         self.with_discriminator, self.metrics_ports = with_discriminator, metrics_ports
@@ -90,9 +103,16 @@ class EmbeddedStack:
 
     def start(self) -> EmbeddedStack:
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        creds: Path | None = None
+        if self.secure:
+            # Fresh on every start (a resume too): nothing outlives the run but the files, and the CA key is
+            # never written, so no one can issue another certificate for this router.
+            creds = make_credentials(self.credentials_dir, write_ca_key=False, days=CREDENTIALS_DAYS)
         atomic_write_text(self.config_path, to_toml(self.cfg))  # every child reads it: never half a file
-        self.router = EmbeddedRouter(self.endpoint, multicast_scouting=self.cfg.transport.multicast_scouting).start()
-        self.session = open_session(self.cfg.transport, mode="client", connect=[self.endpoint])
+        self.router = EmbeddedRouter(self.endpoint, multicast_scouting=self.cfg.transport.multicast_scouting,
+                                     credentials_dir=creds).start()  # fmt: skip
+        self.session = open_session(self.cfg.transport, mode="client", connect=[self.endpoint],
+                                    identity=identity_for_role("stack"))  # fmt: skip
         self._token = declare_alive(self.session, "stack", "stack-0")
         self._admin = MessageQueryable(self.session, list(admin_listen_keys("stack", "stack-0")), self._on_admin,
                                        expect="admin", name="stack")  # fmt: skip
