@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from common import transport as tp
-from common.config import TransportConfig, load_config
+from common.config import TransportConfig
 from common.security import (
     IDENTITIES,
     PERMISSIONS,
@@ -362,11 +362,14 @@ def test_credential_files_and_permissions(creds: Path) -> None:
 # Services and the compose router config with credentials
 
 
-def test_a_service_runtime_runs_with_its_role_certificate(router: tp.EmbeddedRouter, creds: Path) -> None:
+def test_a_service_runtime_runs_with_its_role_certificate(secure_router: tuple[Any, Callable[..., Any]]) -> None:
+    """The conftest helper: a runtime presents its role's certificate; only admin can ask it for its status."""
     from services.runtime import ServiceRuntime
 
-    cfg = load_config(None, [f'transport.connect=["{router.endpoint}"]', f'transport.credentials_dir="{creds}"'])
+    _, make_cfg = secure_router
+    cfg = make_cfg()
     admin = tp.open_session(cfg.transport, identity="admin")
+    actor = tp.open_session(cfg.transport, identity="actor")
     try:
         with tp.AliveWatcher(admin, "learner") as watcher, ServiceRuntime(cfg, role="learner", instance_id="l-9"):
             assert watcher.wait_for(lambda a: ("learner", "l-9") in a, EVENT_TIMEOUT)
@@ -374,8 +377,12 @@ def test_a_service_runtime_runs_with_its_role_certificate(router: tp.EmbeddedRou
             reply = tp.query_msg(admin, tp.admin_key("learner", "l-9"), "admin", {"command": "status"},
                                  timeout=EVENT_TIMEOUT, expect="status")  # fmt: skip
             assert reply.body["id"] == "l-9"
+            with pytest.raises(tp.TransportTimeout):  # an actor cannot pause the learner
+                tp.query_msg(actor, tp.admin_key("learner"), "admin", {"command": "pause"}, timeout=QUERY_TIMEOUT,
+                             expect="ack")  # fmt: skip
     finally:
         admin.close()
+        actor.close()
 
 
 def test_the_compose_router_config_is_generated_and_enforces_the_rules(creds: Path) -> None:
