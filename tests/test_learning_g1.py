@@ -119,3 +119,36 @@ def test_ppo_improves_velocity_tracking_on_the_g1(one_thread: None) -> None:
     assert after["tracking"] > before["tracking"] + 0.07, report
     assert after["masked"] > before["masked"] + 0.03, report
     assert after["vx"] > before["vx"] + 0.12, report  # it moves the commanded way (v_cmd = +0.5 m/s)
+
+
+def test_default_ppo_keeps_lr_off_its_floor_and_kl_near_target(one_thread: None) -> None:
+    """The pathologies of issue 11 that a short run can show, on the default config (vanilla, every reward term,
+    the adaptive schedule, sigma_0 = 0.5): the lr must not walk to lr_min (the old per-mini-batch rule took it from
+    1e-3 to 2.6e-5 inside the first update), the update KL must sit near desired_kl, the critic must learn
+    (explained variance), and the only-positive clip must not zero most steps (76-88 % before the alive term).
+
+    Observed (seed 0, 40 updates of 64 envs x 24 steps): median lr 1.3e-4, median KL 0.012, explained variance of
+    the last 10 updates 0.9+, clipped fraction 0.1-0.3."""
+    cfg = load_config(overrides=["ppo.method=vanilla", "ppo.max_policy_lag=0"])
+    actor = ActorCore(cfg, "actor-learn-default", num_envs=64, seed=SEED)
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=actor.env.obs_dim, critic_obs_dim=actor.env.critic_obs_dim,
+                          action_dim=actor.A, seed=SEED)  # fmt: skip
+    rows = []
+    try:
+        actor.load_weights(learner.export_weights())
+        for _ in range(40):
+            assert learner.submit(actor.rollout(cfg.env.rollout_steps))
+            rows.append(learner.update())
+            actor.load_weights(learner.export_weights())
+    finally:
+        actor.close()
+    lr = float(np.median([r["ppo/learning_rate"] for r in rows]))
+    kl = float(np.median([r["ppo/kl"] for r in rows]))
+    ev = float(np.median([r["ppo/explained_variance"] for r in rows[-10:]]))
+    clipped = float(np.median([r["reward/clipped_fraction"] for r in rows]))
+    report = f"median lr {lr:.2e}, KL {kl:.4f}, EV(last 10) {ev:.2f}, clipped {clipped:.2f}"
+    print(report)
+    assert lr > 3 * cfg.ppo.lr_min, report
+    assert 0.25 * cfg.ppo.desired_kl < kl < 2.0 * cfg.ppo.desired_kl, report
+    assert ev > 0.5, report
+    assert clipped < 0.5, report
