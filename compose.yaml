@@ -66,10 +66,18 @@ services:
 
   discriminator:
     # Reward replicas: scale with `--scale discriminator=N`; each holds its own liveliness token.
+    # A crashed replica comes back with back-off, at most 5 times (as `adp up`'s stack.* restart settings); a
+    # clean exit (0) stays down.
     <<: *adp-service
+    restart: on-failure
     command: ["serve", "discriminator", "--role", "reward", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
     deploy:
       replicas: ${DISC_REPLICAS:-2}
+      restart_policy: &bounded-restarts
+        condition: on-failure
+        delay: 1s
+        max_attempts: 5
+        window: 60s
     depends_on:
       router:
         condition: service_healthy
@@ -78,12 +86,12 @@ services:
 
   learner:
     <<: *adp-service
-    # --resume: continue from the newest checkpoint in the run dir after a crash (a fresh start when there is
-    # none). on-failure: the learner exits 0 once run.total_steps are spent; that is "done", not a crash, and
-    # restarting it would run one more update past the budget every time.
+    # --resume: `docker compose up -d learner` continues from the newest checkpoint in the run dir (a fresh start
+    # when there is none). Not restarted: as under `adp up`, a dead learner ends the run (its reason is in its
+    # log; a deterministic crash would only crash-loop), and an exit 0 means run.total_steps are spent.
     command: ["serve", "learner", "--connect", "tcp/router:7447", "--metrics-port", "9100", "--run-dir", "/data/runs/compose",
               "--resume"]
-    restart: on-failure
+    restart: "no"
     volumes:
       - ./deploy/adp.toml:/app/deploy/adp.toml:ro
       - runs:/data/runs
@@ -94,11 +102,13 @@ services:
         condition: service_healthy
 
   actor:
-    # Rollout actors: scale with `--scale actor=N`.
+    # Rollout actors: scale with `--scale actor=N`. Restarted after a crash like the reward replicas.
     <<: *adp-service
+    restart: on-failure
     command: ["serve", "actor", "--connect", "tcp/router:7447", "--metrics-port", "9100"]
     deploy:
       replicas: ${ACTOR_REPLICAS:-2}
+      restart_policy: *bounded-restarts
     depends_on:
       router:
         condition: service_healthy

@@ -54,23 +54,44 @@ def admin_session(cfg: Config, connect: list[str] | None) -> Iterator[Any]:
         session.close()
 
 
+def stack_children(metrics: dict[str, float]) -> dict[tuple[str, str], dict[str, float]]:
+    """The ``child/<role>/<id>/<what>`` keys of an ``adp up`` stack's status, by (role, id)."""
+    out: dict[tuple[str, str], dict[str, float]] = {}
+    for k, v in metrics.items():
+        parts = k.split("/")
+        if len(parts) == 4 and parts[0] == "child":
+            out.setdefault((parts[1], parts[2]), {})[parts[3]] = v
+    return out
+
+
 def collect_status(session: Any, timeout: float) -> list[dict[str, Any]]:
-    """One row per live service: liveliness joined with its status reply (a service alive but silent shows)."""
+    """One row per live service: liveliness joined with its status reply (a service alive but silent shows).
+
+    Under ``adp up`` the stack's status adds each child's restart count, and a row for a child that is down
+    (crashed and waiting for its restart, or left down after too many restarts in a row)."""
     from common.transport import admin_key, list_alive, query_all
 
     alive = list_alive(session, timeout=timeout)
     replies = {(m.body["role"], m.body["id"]): m.body
                for m in query_all(session, admin_key(), "admin", {"command": "status"}, timeout=timeout,
                                   expect="status")}  # fmt: skip
+    children: dict[tuple[str, str], dict[str, float]] = {}
+    for (role, _sid), reply in replies.items():
+        if role == "stack":
+            children |= stack_children(reply["metrics"])
     rows = []
-    for role, sid in sorted(set(alive) | set(replies)):
+    for role, sid in sorted(set(alive) | set(replies) | set(children)):
         body = replies.get((role, sid))
         metrics = body["metrics"] if body else {}
+        child = children.get((role, sid))
         rows.append({
             "role": role, "id": sid, "alive": (role, sid) in alive, "answered": body is not None,
             "version": body["version"] if body else None,
             "throughput": next((metrics[k] for k in THROUGHPUT_KEYS if k in metrics), None),
             "policy_lag": mean_policy_lag(metrics),
+            "restarts": int(child["restarts"]) if child else None,
+            "process": None if child is None else ("left down" if child.get("gave_up") else
+                                                   "running" if child.get("running") else "down, restarting"),
             "metrics": metrics,
         })  # fmt: skip
     return rows
@@ -93,12 +114,14 @@ def register(app: typer.Typer) -> None:
             from rich.table import Table
 
             table = Table(title=f"ADP services ({len(rows)})")
-            for col in ("role", "id", "version", "throughput /s", "policy lag", "state"):
+            for col in ("role", "id", "version", "throughput /s", "policy lag", "restarts", "state"):
                 table.add_column(col)
             for r in rows:
-                state = "ok" if r["answered"] else "alive, no status reply"
+                state = ("ok" if r["answered"] else "alive, no status reply" if r["alive"]
+                         else f"process {r['process']}")  # fmt: skip
                 fmt = (lambda v: "-" if v is None else f"{v:.1f}")  # noqa: E731
-                table.add_row(r["role"], r["id"], str(r["version"]), fmt(r["throughput"]), fmt(r["policy_lag"]), state)
+                table.add_row(r["role"], r["id"], str(r["version"]), fmt(r["throughput"]), fmt(r["policy_lag"]),
+                              "-" if r["restarts"] is None else str(r["restarts"]), state)  # fmt: skip
             Console().print(table)
         if not rows:
             raise _fail("no ADP service is alive on this router", EXIT_NO_SERVICE)
@@ -114,7 +137,8 @@ def register(app: typer.Typer) -> None:
                 acks = query_all(session, admin_key(role), "admin", {"command": command, "args": args},
                                  timeout=timeout, expect="ack")  # fmt: skip
             except RemoteError as e:
-                raise _fail(f"{command} refused by {role}: {e.remote_message}", EXIT_FAILED) from e
+                where = f" ({e.field})" if e.field and e.field not in e.remote_message else ""
+                raise _fail(f"{command} refused by {role}{where}: {e.remote_message}", EXIT_FAILED) from e
         if not acks:
             raise _fail(f"no '{role}' service answered '{command}' within {timeout} s", EXIT_FAILED)
         for a in acks:
@@ -138,11 +162,13 @@ def register(app: typer.Typer) -> None:
               replicas: Annotated[int, typer.Argument(help="number of actor processes wanted")],
               config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
               timeout: TimeoutOpt = 30.0) -> None:  # fmt: skip
-        """Scale the actors of the embedded stack (`adp up`); under compose use `docker compose up --scale`."""
+        """Scale the actors of the embedded stack (`adp up`) to 1..stack.max_actors live processes; prints the
+        counts before and after. Under compose use `docker compose up --scale`."""
         if role != "actor":
             raise _fail(f"scale: only 'actor' can be scaled here, not {role!r}", 2)
-        if replicas < 0:
-            raise _fail("scale: replicas must be >= 0", 2)
+        if replicas < 1:
+            raise _fail("scale: replicas must be a positive integer (the stack refuses more than stack.max_actors)",
+                        2)  # fmt: skip
         _command(resolve_config(config, set_), connect, "stack", "scale", {"role": role, "replicas": replicas},
                  timeout)  # fmt: skip
 

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any
@@ -72,6 +75,50 @@ def _progress_line(learner: dict[str, Any] | None, disc: dict[str, Any] | None, 
             f"D loss {d.get('loss', float('nan')):.3f}")  # fmt: skip
 
 
+class _StopSignals:
+    """SIGINT, SIGTERM and SIGHUP all stop ``adp up`` the way Ctrl-C does (every child stopped in order; the
+    default SIGTERM / SIGHUP action would end this process and orphan the children, which run in their own
+    sessions). A second signal while stopping kills the children at once instead of waiting out the grace."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    def __init__(self, stack: Any) -> None:
+        self.stack, self.received = stack, ""
+        self._stopping = False
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, _frame: object) -> None:
+        name = signal.Signals(signum).name
+        if self._stopping or self.received:
+            self.stack.hurry.set()
+            return
+        self.received = name
+        raise KeyboardInterrupt(name)
+
+    def __enter__(self) -> _StopSignals:
+        for s in self.SIGNALS:
+            self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass  # handlers stay until the children are stopped (during_stop restores them)
+
+    @contextmanager
+    def during_stop(self) -> Iterator[None]:
+        self._stopping = True
+        try:
+            yield
+        finally:
+            for s, old in self._old.items():
+                signal.signal(s, old)
+
+
+def _restarts_text(stack: Any) -> str:
+    done = [f"{c.id} x{c.restarts}" + (" (left down)" if c.gave_up else "") for c in stack.children
+            if c.restarts or c.gave_up]  # fmt: skip
+    return ", ".join(done) if done else "none"
+
+
 def register(app: typer.Typer) -> None:
     @app.command("up")
     def up(
@@ -117,41 +164,55 @@ def register(app: typer.Typer) -> None:
                               data_dir=data_dir, quick_dataset=quick_dataset, resume=resume is not None,
                               with_discriminator=cfg.ppo.method in ("adp", "amp"))  # fmt: skip
         started = time.time()
-        interrupted = False
+        interrupted: str | None = None  # the signal that stopped the run
         rc: int | None = None
-        stack.start()
-        session = open_session(cfg.transport, mode="client", connect=[endpoint])
+        ended = ""
+        signals = _StopSignals(stack)
+        session = None
         try:
-            # A terminal gets a live table; a log (CI, nohup) gets one progress line every 10 s.
-            with Live(console=console, refresh_per_second=1, transient=False, auto_refresh=console.is_terminal) as live:
-                last_line = 0.0
-                while (rc := stack.learner_done()) is None:
-                    learner = _status(session, "learner")
-                    disc = _status(session, "disc_trainer") if cfg.ppo.method in ("adp", "amp") else None
-                    if console.is_terminal:
-                        live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started))
-                    elif time.time() - last_line > 10.0:
-                        last_line = time.time()
-                        console.print(_progress_line(learner, disc, cfg.run.total_steps, started), soft_wrap=True)
-                    dead = [c.id for c in stack.children if c.role in ("dataset", "disc_trainer") and not c.running]
-                    if dead:
-                        console.print(f"[red]{', '.join(dead)} exited; see {run_dir / 'logs'}[/red]")
-                        rc = 1
-                        break
-                    time.sleep(2.0)
+            with signals:
+                stack.start()
+                session = open_session(cfg.transport, mode="client", connect=[endpoint])
+                # A terminal gets a live table; a log (CI, nohup) gets one progress line every 10 s.
+                with Live(console=console, refresh_per_second=1, transient=False,
+                          auto_refresh=console.is_terminal) as live:  # fmt: skip
+                    last_line = 0.0
+                    while (rc := stack.learner_done()) is None:
+                        learner = _status(session, "learner")
+                        disc = _status(session, "disc_trainer") if cfg.ppo.method in ("adp", "amp") else None
+                        if console.is_terminal:
+                            live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps,
+                                                        started))  # fmt: skip
+                        elif time.time() - last_line > 10.0:
+                            last_line = time.time()
+                            console.print(_progress_line(learner, disc, cfg.run.total_steps, started), soft_wrap=True)
+                        dead = [c for c in stack.children if c.role in ("dataset", "disc_trainer") and not c.running]
+                        if dead:
+                            ended = "; ".join(stack.end_reason(c) for c in dead)
+                            console.print(f"[red]{ended}; see {run_dir / 'logs'}[/red]")
+                            rc = 1
+                            break
+                        time.sleep(1.0)
+                    else:
+                        (learner_child,) = stack.by_role("learner")
+                        ended = ("learner finished: step budget spent (exit 0)" if rc == 0
+                                 else f"learner died: {stack.end_reason(learner_child)}")  # fmt: skip
         except KeyboardInterrupt:
-            interrupted = True
-            console.print("[yellow]interrupted: stopping every process (the learner writes a checkpoint)[/yellow]")
+            interrupted = signals.received or "SIGINT"
+            ended = f"interrupted ({interrupted})"
+            console.print(f"[yellow]{interrupted}: stopping every process (the learner writes a checkpoint)[/yellow]")
         finally:
-            session.close()
-            stack.stop()
-        paths = finalise_run(run_dir, extra={"method": cfg.ppo.method, "actors": n_actors,
-                                             "ended": "interrupted" if interrupted else f"learner exit {rc}"})  # fmt: skip
+            with signals.during_stop():
+                if session is not None:
+                    session.close()
+                stack.stop()
+        paths = finalise_run(run_dir, extra={"method": cfg.ppo.method, "actors": n_actors, "ended": ended,
+                                             "restarts": _restarts_text(stack)})  # fmt: skip
         console.print(f"run directory: [bold]{run_dir}[/bold]")
         for name, p in paths.items():
             console.print(f"  {name}: {p}")
         if interrupted:
             console.print(f"resume with: adp up --resume {run_dir}")
         elif rc not in (0, None):
-            console.print(f"[red]the learner exited with code {rc}; see {run_dir / 'logs' / 'learner-0.log'}[/red]")
+            console.print(f"[red]{ended}; see {run_dir / 'logs'}[/red]")
             raise typer.Exit(1)

@@ -273,6 +273,19 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class StackConfig:
+    """The ``adp up`` supervisor: admin limits and restarts of crashed children (docs/operations.md)."""
+
+    max_actors: int = doc("most actor processes `adp scale actor N` may ask for (each takes about one core)", 16)
+    max_restarts: int = doc("restarts of one crashed actor / reward replica in a row before it is left down", 5)
+    restart_backoff_s: float = doc("wait before the first restart of a crashed child; doubles per restart in a row",
+                                   1.0)
+    restart_backoff_max_s: float = doc("longest wait between restarts of a crash-looping child, in s", 30.0)
+    restart_reset_s: float = doc("a child that ran this long before crashing starts its restart count afresh, s",
+                                 60.0)
+
+
+@dataclass(frozen=True)
 class EvalConfig:
     """The push-recovery evaluation protocol and the sensitivity analysis."""
 
@@ -318,6 +331,7 @@ class Config:
     reward: RewardConfig = doc("total-reward composition (eq. 1)", factory=RewardConfig)
     transport: TransportConfig = doc("zenoh transport", factory=TransportConfig)
     run: RunConfig = doc("training run", factory=RunConfig)
+    stack: StackConfig = doc("the adp up supervisor", factory=StackConfig)
     eval: EvalConfig = doc("evaluation", factory=EvalConfig)
 
 

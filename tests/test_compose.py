@@ -103,17 +103,38 @@ def _volume_targets(svc: dict[str, Any]) -> list[str]:
     return out
 
 
-def test_learner_resumes_and_restarts_only_on_failure() -> None:
+def _seconds(duration: Any) -> float:
+    """A compose duration ('1s', '1m30s', '500ms' or a number of seconds) in seconds."""
+    if isinstance(duration, int | float):
+        return float(duration)
+    units = {"h": 3600.0, "m": 60.0, "s": 1.0, "ms": 1e-3, "us": 1e-6}
+    parts = re.findall(r"([0-9.]+)(h|ms|us|m|s)", str(duration))
+    assert parts and "".join(n + u for n, u in parts) == str(duration), f"not a compose duration: {duration!r}"
+    return sum(float(n) * units[u] for n, u in parts)
+
+
+def test_restart_policies_match_adp_up() -> None:
     services = load_compose()["services"]
     learner = services["learner"]
     cmd = learner["command"]
     assert "--resume" in cmd, "a restarted learner would start again from version 0"
     run_dir = cmd[cmd.index("--run-dir") + 1]
     assert any(run_dir.startswith(t.rstrip("/") + "/") for t in _volume_targets(learner)), "run dir not on a volume"
-    # the learner exits 0 at run.total_steps: only a crash may restart it
-    assert learner["restart"] == "on-failure"
-    # long-running servers (no notion of "done") come back after a crash or a daemon restart
-    for name in ("router", "dataset", "discriminator-trainer", "discriminator", "actor"):
+    # as under `adp up` (services/stack/supervisor.py): a dead learner ends the run, it is not restarted
+    assert learner["restart"] == "no"
+    # crashed actors and reward replicas come back a bounded number of times (stack.max_restarts)
+    from common.config import StackConfig
+
+    sc = StackConfig()
+    for name in ("discriminator", "actor"):
+        assert services[name]["restart"] == "on-failure", name
+        policy = services[name]["deploy"]["restart_policy"]
+        assert policy["condition"] == "on-failure", name
+        assert policy["max_attempts"] == sc.max_restarts, name
+        assert _seconds(policy["delay"]) == sc.restart_backoff_s, name
+        assert _seconds(policy["window"]) == sc.restart_reset_s, name
+    # the router, the dataset and the trainer have no notion of "done": they come back after a daemon restart
+    for name in ("router", "dataset", "discriminator-trainer"):
         assert services[name]["restart"] == "unless-stopped", name
 
 

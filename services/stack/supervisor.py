@@ -2,8 +2,11 @@
 
 Processes are ``adp serve <role>`` children with deterministic ids and one log file each under
 ``<run_dir>/logs``. The stack holds a liveliness token (role ``stack``) and answers ``adp scale actor N`` on its
-admin key. Stopping sends SIGTERM to actors first (they stop producing), then the learner (it writes a final
-checkpoint), then the discriminator and the dataset; what is still alive after a grace period is killed.
+admin key (1..``stack.max_actors``). A supervision thread restarts a crashed actor or reward replica under its id
+after a back-off that doubles per crash in a row, at most ``stack.max_restarts`` times in a row; the learner,
+the discriminator trainer and the dataset are not restarted (their death ends the run, see ``cli/up_cmd.py``).
+Stopping sends SIGTERM to actors first (they stop producing), then the learner (it writes a final checkpoint),
+then the discriminator and the dataset; what is still alive after a grace period is killed.
 """
 
 from __future__ import annotations
@@ -29,22 +32,63 @@ log = logging.getLogger(__name__)
 
 # Stop order: producers first, the learner before its inputs disappear so its last checkpoint is complete.
 STOP_ORDER = ("actor", "learner", "reward", "disc_trainer", "dataset")
+# Stateless servers the stack restarts after a crash; the others end the run when they die.
+RESTARTABLE = ("actor", "reward")
 
 
 @dataclass
 class Child:
-    """One service process of the stack."""
+    """One service process of the stack (a restart replaces ``proc`` and keeps the id)."""
 
     role: str
     id: str
     argv: list[str]
     proc: subprocess.Popen[bytes]
     log_file: IO[bytes]
-    started: float = field(default_factory=time.time)
+    started: float = field(default_factory=time.monotonic)
+    restarts: int = 0  # every restart so far
+    streak: int = 0  # restarts in a row (a run longer than stack.restart_reset_s resets it)
+    stopping: bool = False  # asked to stop (scale down, stop): its exit is not a crash
+    gave_up: bool = False  # crashed stack.max_restarts times in a row: left down
+    restart_at: float | None = None  # monotonic time of the pending restart of a crashed child
 
     @property
     def running(self) -> bool:
         return self.proc.poll() is None
+
+
+def restart_delay(streak: int, base_s: float, max_s: float) -> float:
+    """Back-off before the restart that follows ``streak`` restarts in a row: base, 2 base, 4 base, ... <= max."""
+    return float(min(max_s, base_s * 2.0 ** max(0, streak)))
+
+
+def exit_reason(returncode: int | None) -> str:
+    """'exit 0', 'exit 1', 'killed by SIGKILL' (Popen's negative return code is the signal)."""
+    if returncode is None:
+        return "running"
+    if returncode < 0:
+        try:
+            return f"killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"killed by signal {-returncode}"
+    return f"exit {returncode}"
+
+
+def last_error_line(log_path: Path, max_bytes: int = 65536) -> str:
+    """The last line of a child's log that names an error (a traceback's last line, ERROR, ...), or ''."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - max_bytes))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return ""
+    for line in reversed(lines):
+        text = line.strip()
+        if text and (" ERROR " in text or " CRITICAL " in text or "Error" in text.split(":")[0]
+                     or text.startswith(("SystemExit", "Traceback"))):  # fmt: skip
+            return text[:300]
+    return ""
 
 
 def adp_argv() -> list[str]:
@@ -65,6 +109,9 @@ class EmbeddedStack:
         self.children: list[Child] = []
         self._next_actor = 0
         self._lock = threading.RLock()
+        self._stopping = threading.Event()
+        self.hurry = threading.Event()  # set by a second Ctrl-C / SIGTERM: kill instead of waiting the grace
+        self._watcher: threading.Thread | None = None
         self.router: EmbeddedRouter | None = None
         self.session: Any = None
         self._token: Any = None
@@ -72,23 +119,73 @@ class EmbeddedStack:
         self.config_path = self.run_dir / "config.toml"
 
     # -- processes ---------------------------------------------------------------------------------------------
+    def log_path(self, sid: str) -> Path:
+        return self.run_dir / "logs" / f"{sid}.log"
+
+    def _popen(self, sid: str, argv: list[str]) -> tuple[subprocess.Popen[bytes], IO[bytes]]:
+        self.log_path(sid).parent.mkdir(parents=True, exist_ok=True)
+        log_file = open(self.log_path(sid), "ab")  # noqa: SIM115 - closed in stop() or at a restart
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+        proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True)  # fmt: skip  # own group: Ctrl-C reaches us, not them
+        return proc, log_file
+
     def _spawn(self, role: str, sid: str, args: Sequence[str]) -> Child:
-        logs = self.run_dir / "logs"
-        logs.mkdir(parents=True, exist_ok=True)
         argv = [*adp_argv(), "serve", *args, "--connect", self.endpoint, "--id", sid, "--config",
                 str(self.config_path)]  # fmt: skip
         if self.metrics_ports:
             argv += ["--metrics-port", "0"]
-        log_file = open(logs / f"{sid}.log", "ab")  # noqa: SIM115 - closed in stop()
-        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
-        proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True)  # fmt: skip  # own group: Ctrl-C reaches us, not them
-        child = Child(role, sid, argv, proc, log_file)
-        self.children.append(child)
+        with self._lock:
+            if self._stopping.is_set():
+                raise RuntimeError(f"the stack is stopping: {sid} not started")
+            proc, log_file = self._popen(sid, argv)
+            child = Child(role, sid, argv, proc, log_file)
+            self.children.append(child)
         log.info("started %s (pid %d)", sid, proc.pid)
         return child
 
-    def start(self) -> EmbeddedStack:
+    # -- supervision -------------------------------------------------------------------------------------------
+    def supervise_once(self) -> None:
+        """Notice crashed actors / reward replicas, schedule their restart with back-off, restart those due."""
+        sc = self.cfg.stack
+        now = time.monotonic()
+        with self._lock:
+            if self._stopping.is_set():
+                return
+            for c in self.children:
+                if c.role not in RESTARTABLE or c.stopping or c.gave_up or c.running:
+                    continue
+                if c.restart_at is None:  # just found dead
+                    ran = now - c.started
+                    if ran >= sc.restart_reset_s:
+                        c.streak = 0
+                    why = exit_reason(c.proc.returncode)
+                    if c.streak >= sc.max_restarts:
+                        c.gave_up = True
+                        log.error("%s %s after %.1f s; %d restarts in a row: left down (see %s)", c.id, why, ran,
+                                  c.streak, self.log_path(c.id))  # fmt: skip
+                        continue
+                    delay = restart_delay(c.streak, sc.restart_backoff_s, sc.restart_backoff_max_s)
+                    c.restart_at = now + delay
+                    log.warning("%s %s after %.1f s: restart %d in %.1f s", c.id, why, ran, c.restarts + 1, delay)
+                elif now >= c.restart_at:
+                    c.log_file.close()
+                    c.proc, c.log_file = self._popen(c.id, c.argv)
+                    c.started, c.restart_at = time.monotonic(), None
+                    c.restarts += 1
+                    c.streak += 1
+                    log.warning("restarted %s (pid %d, restart %d)", c.id, c.proc.pid, c.restarts)
+
+    def _watch(self) -> None:
+        while not self._stopping.wait(0.2):
+            try:
+                self.supervise_once()
+            except Exception:  # the watcher must outlive anything one restart does (a full disk, ...)
+                log.exception("supervision failed")
+
+    def start_control(self) -> EmbeddedStack:
+        """Router, the stack's own session, liveliness token, admin queryable and supervision thread (no
+        service yet; ``start`` does both)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.config_path, to_toml(self.cfg))  # every child reads it: never half a file
         self.router = EmbeddedRouter(self.endpoint, multicast_scouting=self.cfg.transport.multicast_scouting).start()
@@ -96,6 +193,12 @@ class EmbeddedStack:
         self._token = declare_alive(self.session, "stack", "stack-0")
         self._admin = MessageQueryable(self.session, list(admin_listen_keys("stack", "stack-0")), self._on_admin,
                                        expect="admin", name="stack")  # fmt: skip
+        self._watcher = threading.Thread(target=self._watch, name="stack-supervisor", daemon=True)
+        self._watcher.start()
+        return self
+
+    def start(self) -> EmbeddedStack:
+        self.start_control()
         dataset_args = ["dataset", "--data-dir", str(self.data_dir)] + (["--quick"] if self.quick_dataset else [])
         self._spawn("dataset", "dataset-0", dataset_args)
         if self.with_discriminator:
@@ -108,21 +211,35 @@ class EmbeddedStack:
         self.scale_actors(self.want_actors)
         return self
 
+    def live_actors(self) -> list[Child]:
+        """Actor processes running now and not asked to stop (crashed ones and those stopping do not count)."""
+        return [c for c in self.children if c.role == "actor" and c.running and not c.stopping]
+
     def scale_actors(self, n: int) -> dict[str, Any]:
-        """Start or stop actor processes until ``n`` are running; returns the ids started and stopped."""
+        """Start or stop actor processes until ``n`` are live; returns the counts before and after and the ids.
+
+        Crashed actors waiting for their restart are retired (not restarted): the live ones are what the
+        operator sees in ``adp status``, and restarting them as well would overshoot ``n``."""
         with self._lock:
-            running = [c for c in self.children if c.role == "actor" and c.running]
+            live = self.live_actors()
+            before = len(live)
+            retired = [c.id for c in self.children if c.role == "actor" and not c.running and not c.stopping]
+            for c in self.children:
+                if c.id in retired:
+                    c.stopping, c.restart_at = True, None
             started, stopped = [], []
-            for _ in range(max(0, n - len(running))):
+            for _ in range(max(0, n - before)):
                 sid = f"actor-{self._next_actor}"
                 self._next_actor += 1
                 self._spawn("actor", sid, ["actor"])  # each actor derives its seed from env.seed and its id
                 started.append(sid)
-            for c in running[n:] if n < len(running) else []:
+            for c in live[n:] if n < before else []:
+                c.stopping = True
                 c.proc.send_signal(signal.SIGTERM)
                 stopped.append(c.id)
             self.want_actors = n
-            return {"started": started, "stopped": stopped, "actors": n}
+            return {"before": before, "after": before + len(started) - len(stopped), "started": started,
+                    "stopped": stopped, "retired": retired, "max": self.cfg.stack.max_actors}  # fmt: skip
 
     def _on_admin(self, req: Message) -> tuple[str, dict[str, Any]]:
         command, args = req.body["command"], req.body.get("args") or {}
@@ -133,21 +250,39 @@ class EmbeddedStack:
                               "time": time.time()}  # fmt: skip
         if command == "scale":
             if args.get("role") != "actor":
-                raise ValueError(f"args.role: only 'actor' scales, not {args.get('role')!r}")
-            replicas = args.get("replicas")
-            if not isinstance(replicas, int) or replicas < 0:
-                raise ValueError(f"args.replicas: expected an int >= 0, got {replicas!r}")
-            result = self.scale_actors(replicas)
-            return "ack", {"ok": True, "message": f"actors scaled to {replicas}", "result": result}
+                raise WireError(f"only 'actor' scales, not {args.get('role')!r}", "args.role")
+            replicas, most = args.get("replicas"), self.cfg.stack.max_actors
+            # bool is an int subclass in Python and msgpack keeps true apart from 1: refuse it explicitly
+            if isinstance(replicas, bool) or not isinstance(replicas, int) or not 1 <= replicas <= most:
+                raise WireError(f"expected an integer from 1 to {most} (stack.max_actors), got "
+                                f"{type(replicas).__name__} {replicas!r}", "args.replicas")  # fmt: skip
+            r = self.scale_actors(replicas)
+            message = f"actors: {r['before']} live -> {r['after']}"
+            if r["started"]:
+                message += f"; started {', '.join(r['started'])}"
+            if r["stopped"]:
+                message += f"; stopping {', '.join(r['stopped'])}"
+            if r["retired"]:
+                message += f"; not restarting crashed {', '.join(r['retired'])}"
+            return "ack", {"ok": True, "message": message, "result": r}
         raise ValueError(f"command: the stack does not handle '{command}'")
 
     # -- watching ----------------------------------------------------------------------------------------------
     def metrics(self) -> dict[str, float]:
+        """Counts per role, plus ``child/<role>/<id>/{pid,running,restarts,gave_up}`` for every child (status only:
+        the stack serves no /metrics, so these keys never become Prometheus labels)."""
         with self._lock:
             out = {"children_running": float(sum(c.running for c in self.children))}
             for role in STOP_ORDER:
                 out[f"{role}_running"] = float(sum(c.running for c in self.children if c.role == role))
             out["actors_wanted"] = float(self.want_actors)
+            out["restarts_total"] = float(sum(c.restarts for c in self.children))
+            for c in self.children:
+                if c.stopping and not c.running:
+                    continue  # scaled away: no longer part of the stack
+                pre = f"child/{c.role}/{c.id}/"
+                out |= {pre + "pid": float(c.proc.pid), pre + "running": float(c.running),
+                        pre + "restarts": float(c.restarts), pre + "gave_up": float(c.gave_up)}  # fmt: skip
             return out
 
     def by_role(self, role: str) -> list[Child]:
@@ -162,18 +297,36 @@ class EmbeddedStack:
         learners = self.by_role("learner")
         return None if not learners or learners[0].running else int(learners[0].proc.returncode)
 
+    def end_reason(self, child: Child) -> str:
+        """Why a child ended, for the run's summary: exit code or signal and the last error line of its log."""
+        why = exit_reason(child.proc.poll())
+        line = last_error_line(self.log_path(child.id))
+        return f"{child.id} {why}" + (f" ({line})" if line else "")
+
     # -- stopping ----------------------------------------------------------------------------------------------
     def stop(self, grace_s: float = 60.0) -> None:
+        """Stop every child (actors first, see STOP_ORDER); SIGKILL to the process group after ``grace_s`` or at
+        once when ``hurry`` is set. Safe to call twice."""
+        with self._lock:
+            self._stopping.set()  # no restart and no new child from here on
+            for c in self.children:
+                c.stopping = True
+        if self._watcher is not None and self._watcher is not threading.current_thread():
+            self._watcher.join(timeout=5.0)
         for role in STOP_ORDER:
             group = [c for c in self.children if c.role == role and c.running]
             for c in group:
                 c.proc.send_signal(signal.SIGTERM)
             deadline = time.monotonic() + grace_s
             for c in group:
-                try:
-                    c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    log.warning("%s did not stop in %.0f s: killing its process group", c.id, grace_s)
+                while c.proc.poll() is None and time.monotonic() < deadline and not self.hurry.is_set():
+                    try:
+                        c.proc.wait(timeout=0.2)
+                    except subprocess.TimeoutExpired:
+                        pass
+                if c.proc.poll() is None:
+                    log.warning("%s did not stop%s: killing its process group", c.id,
+                                " (hurried)" if self.hurry.is_set() else f" in {grace_s:.0f} s")  # fmt: skip
                     try:  # start_new_session=True: pgid == pid, so this also ends its own children (solvers)
                         os.killpg(c.proc.pid, signal.SIGKILL)
                     except ProcessLookupError:  # the group is already gone
