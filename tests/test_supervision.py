@@ -189,10 +189,8 @@ def test_crashed_replicas_restart_bounded_and_learner_death_ends_the_run(
             pid = int(child_info(session)["actor-0"]["pid"])
             seen_pids.add(pid)
             os.kill(pid, signal.SIGKILL)
-            if n < 3:
-                assert wait_until(lambda n=n: child_info(session)["actor-0"]["restarts"] == n, WAIT, interval=0.05)
-            else:
-                assert wait_until(lambda: child_info(session)["actor-0"]["gave_up"] == 1.0, WAIT, interval=0.05)
+            what, want = ("restarts", float(n)) if n < 3 else ("gave_up", 1.0)
+            assert wait_until(lambda w=what, v=want: child_info(session)["actor-0"][w] == v, WAIT, interval=0.05)
         assert child_info(session)["actor-0"]["restarts"] == 2
 
         # adp status shows the restart counts per service and the actor left down
