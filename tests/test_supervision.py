@@ -190,7 +190,11 @@ def test_crashed_replicas_restart_bounded_and_learner_death_ends_the_run(
             seen_pids.add(pid)
             os.kill(pid, signal.SIGKILL)
             what, want = ("restarts", float(n)) if n < 3 else ("gave_up", 1.0)
-            assert wait_until(lambda w=what, v=want: child_info(session)["actor-0"][w] == v, WAIT, interval=0.05)
+
+            def reached(w: str = what, v: float = want) -> bool:
+                return child_info(session)["actor-0"][w] == v
+
+            assert wait_until(reached, WAIT, interval=0.05)
         assert child_info(session)["actor-0"]["restarts"] == 2
 
         # adp status shows the restart counts per service and the actor left down
