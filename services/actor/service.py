@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import threading
 import time
 from typing import Any
@@ -88,8 +89,10 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
+    # chunks_sent_total: put to the learner (what the chaos test balances against the learner's counters)
     sent = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "chunks_dropped_total": 0.0,
-            "waits_for_policy_total": 0.0, "quota_resets_total": 0.0}
+            "chunks_sent_total": 0.0, "waits_for_policy_total": 0.0, "quota_resets_total": 0.0,
+            "pid": float(os.getpid())}
 
     def pause(_args: Any) -> dict[str, Any]:
         paused.set()
@@ -151,6 +154,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
                     log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
                     continue
                 sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
+                sent["chunks_sent_total"] += 1
                 policy = (int(body["policy_version"]), str(body.get("policy_incarnation") or ""))
                 if produced["policy"] != policy:
                     produced.update(policy=policy, count=0)

@@ -105,8 +105,11 @@ class LearnerCore:
         self.queue: deque[Chunk] = deque()
         self.counters = {k: 0 for k in ("chunks_received", "chunks_accepted", "chunks_dropped_stale",
                                         "chunks_dropped_incarnation", "chunks_dropped_nonfinite",
-                                        "batches_skipped_nonfinite",
+                                        "batches_skipped_nonfinite", "chunks_used", "chunks_expired",
                                         "chunks_dropped_queue_full", "chunks_rejected", "env_steps", "updates")}
+        # Every received chunk ends exactly one way: rejected, dropped at arrival (stale, of which incarnation),
+        # or accepted; an accepted one is used in an update, expires in the queue (too old: also counted in
+        # dropped_stale), is pushed out of a full queue, dropped with a non-finite batch, or is still queued.
         self._last_update_end = time.monotonic()
 
     # ---- input ---------------------------------------------------------------------------------------------
@@ -185,6 +188,7 @@ class LearnerCore:
     def _purge_stale(self) -> None:
         keep = [c for c in self.queue if self.version - c.policy_version <= self.cfg.max_policy_lag]
         self.counters["chunks_dropped_stale"] += len(self.queue) - len(keep)
+        self.counters["chunks_expired"] += len(self.queue) - len(keep)
         self.queue = deque(keep)
 
     def ready(self) -> bool:
@@ -245,6 +249,7 @@ class LearnerCore:
             del self.norm_history[v]
         self._purge_stale()
         steps = sum(c.steps for c in chunks)
+        self.counters["chunks_used"] += len(chunks)
         self.counters["env_steps"] += steps
         self.counters["updates"] += 1
         now = time.monotonic()

@@ -153,7 +153,9 @@ class LearnerService:
         pub = tp.declare_publisher(rt.session, tp.POLICY_WEIGHTS)
         chunks = tp.MessageSubscriber(rt.session, tp.ROLLOUT_ALL, expect="rollout_chunk",
                                       maxsize=cfg.ppo.max_queue_chunks, limits=self.limits)
-        rt.add_metrics(lambda: {**self.metrics(), **{f"chunks_{k}": v for k, v in chunks.stats().items()}})
+        # the subscriber's counters (samples decoded, pushed out of its full queue, undecodable) are 'inbox_*':
+        # as 'chunks_*' they hid the core's chunks_received_total (chunks that reached core.submit)
+        rt.add_metrics(lambda: {**self.metrics(), **{f"inbox_{k}": v for k, v in chunks.stats().items()}})
         rt.on_admin("pause", lambda _a: self.set_paused(True))
         rt.on_admin("resume", lambda _a: self.set_paused(False))
         rt.on_admin("checkpoint", self.on_checkpoint)
