@@ -7,6 +7,8 @@ import json
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from services.stack.chaos import Incarnation, _longest_stall, attribute_tap, learner_balance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,6 +42,7 @@ def test_longest_stall() -> None:
     assert _longest_stall(pts, since=0.0) == 7.0
 
 
+@pytest.mark.slow
 def test_chaos_script_shortened(quick_dataset: Path, tmp_path: Path) -> None:
     data_dir = tmp_path / "datasets"
     data_dir.mkdir()
