@@ -240,6 +240,11 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
                                     "--listen", f"tcp/{hosts.addr_a}:{PORT}"])  # fmt: skip
         start("router-b", hosts.b, ["-m", "services.stack.partition", "router", "--listen", local,
                                     "--connect", f"tcp/{hosts.addr_a}:{PORT}"])  # fmt: skip
+        probe_log = open(work / "probes.log", "ab")  # noqa: SIM115
+        logs.append(probe_log)
+        pa, pb = Probe(hosts.a, local, probe_log), Probe(hosts.b, local, probe_log)
+        probes += [pa, pb]
+        pa.statuses(), pb.statuses()  # each probe answers once its session to its side's router is open
         serve("dataset-0", hosts.a, "dataset", "--data-dir", str(data_dir), "--quick")
         serve("disc-trainer-0", hosts.a, "discriminator", "--role", "trainer", "--checkpoint-dir",
               str(work / "disc"))  # fmt: skip
@@ -247,10 +252,6 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
         serve("reward-0", hosts.b, "discriminator", "--role", "reward")
         for i in range(actors):
             serve(f"actor-{i}", hosts.b, "actor")
-        probe_log = open(work / "probes.log", "ab")  # noqa: SIM115
-        logs.append(probe_log)
-        pa, pb = Probe(hosts.a, local, probe_log), Probe(hosts.b, local, probe_log)
-        probes += [pa, pb]
 
         def learner() -> dict[str, Any]:
             for name, p in procs.items():
