@@ -106,8 +106,9 @@ def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> Non
 def stack(quick_dataset: Path, tmp_path: Path) -> Iterator[tuple[EmbeddedStack, Config]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # checkpoints only on demand here, so the one `adp checkpoint save` writes is not rotated out before `list`
+    # no restarts here: the killed actor stays down (restarts: tests/test_supervision.py)
     cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "run.total_steps=100000000",
-                             "ppo.checkpoint_every=0"])
+                             "ppo.checkpoint_every=0", "stack.max_restarts=0"])
     st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=2, reward_replicas=1,
                        data_dir=data_dir_with(quick_dataset, tmp_path), quick_dataset=True)  # fmt: skip
     st.start()
@@ -183,7 +184,9 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
         assert wait_until(lambda: "actor-0" not in statuses(session), WAIT)
         assert wait_until(lambda: learner_version(session) >= v0 + 2, WAIT), "training stopped with one actor"
         res = adp("status", "--json", "--connect", st.endpoint)
-        assert [r["id"] for r in json.loads(res.stdout) if r["role"] == "actor"] == ["actor-1"]
+        actor_rows = {r["id"]: r for r in json.loads(res.stdout) if r["role"] == "actor"}
+        assert [sid for sid, r in actor_rows.items() if r["alive"]] == ["actor-1"]
+        assert actor_rows["actor-0"]["process"] == "left down"  # the stack still lists its dead child
 
         # adp scale actor 2 adds an actor that contributes chunks
         res = adp("scale", "actor", "2", "--connect", st.endpoint)
