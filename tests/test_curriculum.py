@@ -53,7 +53,7 @@ def test_dr_and_delay_scale_with_the_level() -> None:
 
 def test_alive_term_is_one_except_on_a_fall() -> None:
     fell = np.array([False, True, False])
-    x = rewards.RewardInputs(*([np.zeros(1)] * 18), fell=fell)  # type: ignore[arg-type]
+    x = rewards.RewardInputs(*([np.zeros(1)] * 18), fell=fell)  # type: ignore[arg-type, misc]
     np.testing.assert_array_equal(rewards.alive(x, rewards.RewardParams(0.25, 0.76, 0.4)), [1.0, 0.0, 1.0])
 
 
