@@ -46,6 +46,17 @@ def build(
         console.print("[red]left out:[/red] " + ", ".join(f["name"] for f in manifest["failed"]))
 
 
+def _open(path: Path) -> Any:
+    """The dataset at ``path``, or one red line naming the bad file and the fix, exit code 2 (no traceback)."""
+    from common.dataset import DatasetError, ReferenceDataset
+
+    try:
+        return ReferenceDataset(path)
+    except (DatasetError, FileNotFoundError) as e:
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+
+
 @app.command("inspect")
 def inspect(path: Path = typer.Argument(..., help="dataset directory")) -> None:
     """Print a summary table: modes, commands, steps, windows, solve status."""
@@ -53,9 +64,7 @@ def inspect(path: Path = typer.Argument(..., help="dataset directory")) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from common.dataset import ReferenceDataset
-
-    ds = ReferenceDataset(path)
+    ds = _open(path)
     m = ds.manifest
     table = Table(title=f"dataset {m['id']}  K={m['K']}  window dim={m['window_dim']}  windows={m['n_windows']}")
     for col in ("name", "mode", "command (vx, vy, wz)", "steps", "windows", "status", "iter", "solve s",
@@ -126,9 +135,7 @@ def plot(
     only: list[str] | None = typer.Option(None, "--only", help="trajectory names to plot (default: all)"),
 ) -> None:
     """Write one PNG per trajectory: CoM velocity vs command, contact forces with stance shading, momentum."""
-    from common.dataset import ReferenceDataset
-
-    ds = ReferenceDataset(path)
+    ds = _open(path)
     out_dir = out or Path(path) / "plots"
     out_dir.mkdir(parents=True, exist_ok=True)
     n = 0

@@ -268,27 +268,62 @@ def _build(cfg: DatasetConfig, out: Path, t0: float, *, quick: bool, workers: in
     return manifest
 
 
+class DatasetError(ValueError):
+    """A dataset directory is missing, incomplete or corrupt: the message names the file and the fix."""
+
+    def __init__(self, path: str | Path, problem: str, directory: str | Path | None = None) -> None:
+        d = Path(directory) if directory is not None else Path(path).parent
+        super().__init__(f"dataset '{path}': {problem}; rebuild the dataset with `adp dataset build --out {d}`")
+        self.path, self.problem = Path(path), problem
+
+
+def _load_npz(path: Path, directory: Path) -> dict[str, np.ndarray]:
+    """Every array of ``path`` (read fully now, so a truncated member fails here, not at first use)."""
+    if not path.is_file():
+        raise DatasetError(path, "missing", directory)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: np.asarray(z[k]) for k in z.files}
+    except Exception as e:  # BadZipFile, EOFError, ValueError (pickled object), OSError, zlib.error...
+        raise DatasetError(path, f"unreadable or truncated ({type(e).__name__}: {e})", directory) from e
+
+
 class ReferenceDataset:
-    """A loaded dataset directory: windows [N, K*F] float32, their commands [N, 3], stats, raw trajectories."""
+    """A loaded dataset directory: windows [N, K*F] float32, their commands [N, 3], stats, raw trajectories.
+
+    Any missing, truncated or inconsistent file raises ``DatasetError`` (a ValueError) naming the file and the
+    fix; a directory without a manifest raises FileNotFoundError (no dataset there: ``load_or_build`` builds)."""
 
     def __init__(self, path: str | Path, *, verify: bool = True) -> None:
         self.path = Path(path)
         mpath = self.path / "manifest.json"
         if not mpath.is_file():
-            raise FileNotFoundError(f"no dataset at '{self.path}' (manifest.json missing)")
-        self.manifest: dict[str, Any] = json.loads(mpath.read_text())
+            raise FileNotFoundError(f"no dataset at '{self.path}' (manifest.json missing); build one with "
+                                    f"`adp dataset build --out {self.path}`")  # fmt: skip
+        try:
+            manifest = json.loads(mpath.read_bytes())
+        except (OSError, ValueError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+            raise DatasetError(mpath, f"not valid JSON ({type(e).__name__}: {e})", self.path) from e
+        if not isinstance(manifest, dict):
+            raise DatasetError(mpath, f"holds a JSON {type(manifest).__name__}, not an object", self.path)
+        self.manifest: dict[str, Any] = manifest
         if self.manifest.get("format") != FORMAT or self.manifest.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"'{mpath}' is not an {FORMAT} v{FORMAT_VERSION} manifest")
-        with np.load(self.path / "windows.npz", allow_pickle=False) as z:
-            self._win = {k: np.asarray(z[k]) for k in z.files}
-        with np.load(self.path / "trajectories.npz", allow_pickle=False) as z:
-            self._raw = {k: np.asarray(z[k]) for k in z.files}
+            raise DatasetError(mpath, f"not an {FORMAT} v{FORMAT_VERSION} manifest", self.path)
+        self._win = _load_npz(self.path / "windows.npz", self.path)
+        self._raw = _load_npz(self.path / "trajectories.npz", self.path)
+        absent = [k for k in ("id", "K", "xi_dim", "quick", "config", "trajectories", "stats_std_floor")
+                  if k not in self.manifest]  # fmt: skip
+        if absent:
+            raise DatasetError(mpath, f"lacks the fields {absent}", self.path)
+        meta = {"K": self.manifest["K"], "xi_dim": self.manifest["xi_dim"], "quick": self.manifest["quick"],
+                "config": self.manifest["config"]}
+        missing = [k for k in ("windows", "command", "traj_index", "stats_mean", "stats_std") if k not in self._win]
+        if missing:
+            raise DatasetError(self.path / "windows.npz", f"lacks the arrays {missing}", self.path)
         if verify:
-            meta = {"K": self.manifest["K"], "xi_dim": self.manifest["xi_dim"], "quick": self.manifest["quick"],
-                    "config": self.manifest["config"]}
             got = content_hash({**self._raw, **self._win}, meta)
             if got != self.manifest["id"]:
-                raise ValueError(f"dataset '{self.path}' content hash {got} != manifest id {self.manifest['id']}")
+                raise DatasetError(self.path, f"content hash {got} != manifest id {self.manifest['id']}", self.path)
         self.windows: np.ndarray = self._win["windows"]  # [N, K*F]
         self.commands: np.ndarray = self._win["command"]  # [N, 3]
         self.traj_index: np.ndarray = self._win["traj_index"]  # [N]

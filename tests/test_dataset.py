@@ -179,3 +179,40 @@ def test_service_rebuilds_a_dataset_of_an_older_format(tmp_path: Path) -> None:
         ReferenceDataset(path)
     again = service.load_or_build(cfg, tmp_path, quick=True)
     assert again.manifest["format_version"] == 2 and again.id == first.id and again.names() == first.names()
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in ("trajectories.npz", "windows.npz", "manifest.json"):
+        (dst / f).write_bytes((src / f).read_bytes())
+    return dst
+
+
+def _damage(d: Path, how: str) -> str:
+    """Break one file of the dataset copy ``d``; returns that file's name."""
+    if how == "truncated_npz":
+        data = (d / "windows.npz").read_bytes()
+        (d / "windows.npz").write_bytes(data[: len(data) // 2])
+        return "windows.npz"
+    if how == "half_manifest":
+        data = (d / "manifest.json").read_bytes()
+        (d / "manifest.json").write_bytes(data[: len(data) // 2])
+        return "manifest.json"
+    assert how == "missing_npz"
+    (d / "trajectories.npz").unlink()
+    return "trajectories.npz"
+
+
+@pytest.mark.parametrize("how", ["truncated_npz", "half_manifest", "missing_npz"])
+def test_a_corrupt_dataset_gives_one_error_naming_the_file_and_the_fix(quick_dataset: Path, tmp_path: Path,
+                                                                        how: str) -> None:  # fmt: skip
+    from common.dataset import DatasetError
+
+    d = _copy(quick_dataset, tmp_path / "ds")
+    name = _damage(d, how)
+    with pytest.raises(DatasetError) as info:
+        ReferenceDataset(d)
+    assert name in str(info.value) and f"adp dataset build --out {d}" in str(info.value)
+    res = CliRunner().invoke(app, ["dataset", "inspect", str(d)])
+    assert res.exit_code == 2, res.output
+    assert name in res.output and "adp dataset build --out" in res.output and "Traceback" not in res.output

@@ -104,3 +104,27 @@ def test_load_or_build_uses_the_cached_dataset(quick_dataset: Path, tmp_path: Pa
         (tmp_path / "quick" / f).write_bytes((quick_dataset / f).read_bytes())
     ds = service.load_or_build(load_config(), tmp_path, quick=True)
     assert ds.id == ReferenceDataset(quick_dataset).id
+
+
+def test_serve_dataset_on_a_corrupt_cached_dataset_exits_with_one_clear_line(quick_dataset: Path,
+                                                                              tmp_path: Path) -> None:  # fmt: skip
+    """``adp serve dataset`` over a real router, its cached dataset's windows.npz cut in half: a non-zero exit and
+    one message naming the file and the rebuild command, no traceback."""
+    import subprocess
+    import sys
+
+    d = tmp_path / "quick"
+    d.mkdir()
+    for f in ("trajectories.npz", "windows.npz", "manifest.json"):
+        (d / f).write_bytes((quick_dataset / f).read_bytes())
+    data = (d / "windows.npz").read_bytes()
+    (d / "windows.npz").write_bytes(data[: len(data) // 2])
+    root = Path(__file__).resolve().parents[1]
+    with EmbeddedRouter() as router:
+        res = subprocess.run([sys.executable, "-m", "cli.main", "serve", "dataset", "--quick", "--data-dir",
+                              str(tmp_path), "--connect", router.endpoint], capture_output=True, text=True,
+                             timeout=300, cwd=root)  # fmt: skip
+    out = res.stdout + res.stderr
+    assert res.returncode != 0, out
+    assert str(d / "windows.npz") in out and f"adp dataset build --out {d}" in out, out
+    assert "Traceback" not in out, out

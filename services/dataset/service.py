@@ -14,7 +14,7 @@ from typing import Any
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
 from common.config import Config, DatasetConfig
-from common.dataset import FORMAT_VERSION, BuildCancelled, ReferenceDataset, build_dataset
+from common.dataset import FORMAT_VERSION, BuildCancelled, DatasetError, ReferenceDataset, build_dataset
 from common.wire import Message, WireLimits
 from services.dataset.core import DatasetServiceCore, KinematicSidecar
 from services.runtime import ServiceRuntime
@@ -78,6 +78,8 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
     except BuildCancelled as e:
         log.info("%s: %s", rt.id, e)
         return
+    except DatasetError as e:  # a corrupt cached dataset: one clear line (file + fix), non-zero exit, no traceback
+        raise SystemExit(f"{rt.id}: cannot serve the dataset: {e}") from None
     kin = KinematicSidecar(ds.path)
     if cfg.ppo.method == "amp" or cfg.discriminator.input == "kinematic":
         kin.start()
