@@ -9,6 +9,7 @@ Only tensors and primitive containers are stored (no pickled objects).
 from __future__ import annotations
 
 import hashlib
+import logging
 import random
 import re
 import struct
@@ -19,11 +20,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.atomic import atomic_writer
+from common.atomic import atomic_write_text, atomic_writer, fsync_dir
 
 FORMAT = "adp-checkpoint"
 FORMAT_VERSION = 1
 _NAME = re.compile(r"^ckpt_(\d+)\.pt$")
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(ValueError):
@@ -146,13 +148,43 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return out
 
 
-def load_latest(directory: str | Path) -> tuple[Path, dict[str, Any]] | None:
-    """The newest checkpoint in ``directory`` that loads and validates (corrupt newer ones are skipped)."""
+REJECTED_DIR = "rejected"
+
+
+def reject_checkpoint(path: str | Path, reason: str) -> Path:
+    """Move a checkpoint that failed to load into ``<its dir>/rejected/`` (atomic rename; an existing name there
+    gets a ``.N`` suffix) and write ``<name>.reason.txt`` beside it. Returns the new path."""
+    p = Path(path)
+    dest_dir = p.parent / REJECTED_DIR
+    dest_dir.mkdir(exist_ok=True)
+    dest, n = dest_dir / p.name, 1
+    while dest.exists():
+        dest, n = dest_dir / f"{p.name}.{n}", n + 1
+    p.rename(dest)  # same file system: atomic; the name leaves list_checkpoints (and rotation) at once
+    atomic_write_text(dest.parent / f"{dest.name}.reason.txt", reason + "\n")
+    fsync_dir(p.parent)
+    return dest
+
+
+def load_latest(directory: str | Path, *, quarantine: bool = True) -> tuple[Path, dict[str, Any]] | None:
+    """The newest checkpoint in ``directory`` that loads and validates.
+
+    Newer files that fail (truncated, not a checkpoint, a pickle under a checkpoint name, digest mismatch) are
+    skipped with their reason logged and, with ``quarantine`` (the default), moved into ``directory/rejected/``:
+    they then no longer count against ``keep_last`` and are not tried again. ``quarantine=False`` only reads."""
     for path in reversed(list_checkpoints(directory)):
         try:
             return path, load_checkpoint(path)
-        except CheckpointError:
-            continue
+        except CheckpointError as e:
+            if not quarantine:
+                log.warning("skipping checkpoint %s: %s", path, e)
+                continue
+            try:
+                moved = reject_checkpoint(path, str(e))
+            except OSError as move_error:  # e.g. a read-only run dir: still skip it
+                log.warning("skipping checkpoint %s: %s (could not move it aside: %s)", path, e, move_error)
+                continue
+            log.warning("skipping checkpoint %s: %s; moved it to %s", path, e, moved)
     return None
 
 

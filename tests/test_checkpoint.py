@@ -111,3 +111,41 @@ def test_rng_state_round_trip_through_file(tmp_path: Path) -> None:
     assert torch.equal(expect[0], got[0])
     np.testing.assert_array_equal(expect[1], got[1])
     assert expect[2] == got[2]
+
+
+def test_rejected_checkpoints_are_moved_aside_with_their_reason_and_do_not_count(tmp_path: Path,
+                                                                                  caplog: pytest.LogCaptureFixture
+                                                                                  ) -> None:  # fmt: skip
+    """A truncated file, a plain pickle named like a checkpoint and a digest mismatch are skipped on resume,
+    logged with their reason, moved into rejected/ (reason file beside each) and no longer count against
+    keep_last: the next save keeps the good files."""
+    import pickle  # only to forge the attack: a pickle under a checkpoint name (never loaded by us)
+
+    good = ck.save_checkpoint(tmp_path, 1, _payload(1.0), keep_last=2)
+    trunc = ck.save_checkpoint(tmp_path, 2, _payload(2.0), keep_last=5)
+    trunc.write_bytes(trunc.read_bytes()[:100])
+    (tmp_path / "ckpt_000003.pt").write_bytes(pickle.dumps({"format": ck.FORMAT}))
+    flip = ck.save_checkpoint(tmp_path, 4, _payload(4.0), keep_last=5)
+    raw = torch.load(flip, weights_only=True)
+    raw["payload"]["lr"] = 0.5
+    torch.save(raw, flip)
+    with caplog.at_level("WARNING", logger="common.checkpoint"):
+        found = ck.load_latest(tmp_path)
+    assert found is not None and found[0] == good and found[1]["iteration"] == 1
+    assert ck.list_checkpoints(tmp_path) == [good]
+    rejected = tmp_path / ck.REJECTED_DIR
+    reasons = {n: (rejected / f"{n}.reason.txt").read_text() for n in ("ckpt_000002.pt", "ckpt_000003.pt",
+                                                                       "ckpt_000004.pt")}  # fmt: skip
+    assert all((rejected / n).is_file() for n in reasons)
+    assert "unreadable" in reasons["ckpt_000002.pt"] and "unreadable" in reasons["ckpt_000003.pt"]
+    assert "digest mismatch" in reasons["ckpt_000004.pt"]
+    for n, why in reasons.items():
+        assert any(n in r.getMessage() and why.strip() in r.getMessage() for r in caplog.records), n
+    # keep_last=2 counts only checkpoints in place: 1 and the new 5 stay
+    ck.save_checkpoint(tmp_path, 5, _payload(5.0), keep_last=2)
+    assert [ck.checkpoint_iteration(p) for p in ck.list_checkpoints(tmp_path)] == [1, 5]
+    # a second rejection of the same name does not overwrite the first
+    (tmp_path / "ckpt_000004.pt").write_bytes(b"junk")
+    assert ck.reject_checkpoint(tmp_path / "ckpt_000004.pt", "again") == rejected / "ckpt_000004.pt.1"
+    assert (rejected / "ckpt_000004.pt").read_bytes() != b"junk"
+    assert ck.load_latest(tmp_path, quarantine=False) is not None

@@ -132,3 +132,34 @@ def test_fresh_start_sets_old_checkpoints_aside_and_ends_a_torn_metrics_line(rou
     assert lines[:2] == ['{"iteration": 6}', '{"iteration": 7, "ti']  # the torn line stays, terminated
     rows = [json.loads(line) for line in lines[2:]]
     assert [r["ppo/kl"] for r in rows] == [0.01, 0.02] and rows[0]["incarnation"] == svc.core.incarnation
+
+
+def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tmp_path: Path) -> None:
+    """--resume with a truncated newest checkpoint (moved to checkpoints/rejected/) resumes from the one before,
+    and metrics.jsonl loses the rows past the resumed iteration (the crashed run's) and its torn line."""
+    from common.checkpoint import REJECTED_DIR, save_checkpoint
+    from services.learner.core import LearnerCore
+    from services.learner.service import LearnerService
+
+    cfg = _cfg(router, iters=1)
+    do, dc, da = policy_dims(cfg)
+    core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da)
+    core.version = 2
+    save_checkpoint(tmp_path / "checkpoints", 2, core.checkpoint_payload(config={}), keep_last=5)
+    bad = save_checkpoint(tmp_path / "checkpoints", 4, core.checkpoint_payload(config={}), keep_last=5)
+    bad.write_bytes(bad.read_bytes()[:200])
+    rows = [json.dumps({"iteration": i, "x": i}) for i in (1, 2, 3, 4, 5)]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(rows) + '\n{"iteration": 6, "x"')
+    rt = ServiceRuntime(cfg, role="learner", instance_id="learner-r", connect=[router])
+    try:
+        svc = LearnerService(cfg, rt, tmp_path, resume=True)
+        assert svc.core.version == 2
+        assert [p.name for p in list_checkpoints(tmp_path / "checkpoints")] == ["ckpt_000002.pt"]
+        assert (tmp_path / "checkpoints" / REJECTED_DIR / "ckpt_000004.pt").is_file()
+        assert [json.loads(x)["iteration"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+        svc.core.version = 3
+        svc._log_metrics({"x": 3.5})
+    finally:
+        rt.close()
+    its = [json.loads(x)["iteration"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert its == [1, 2, 3]  # no iteration twice

@@ -20,6 +20,7 @@ import torch
 
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
+from common.atomic import atomic_write_bytes
 from common.checkpoint import list_checkpoints, load_latest, save_checkpoint
 from common.config import Config, config_to_dict
 from common.env import observations
@@ -56,6 +57,7 @@ class LearnerService:
             else:
                 self.core.restore(found[1])
                 log.info("%s: resumed version %d from %s", rt.id, self.core.version, found[0])
+            self._cut_metrics(self.core.version)
         self.paused = threading.Event()
         self.update_latency = rt.histogram("update_duration_seconds", "time of one PPO update",
                                            buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0))
@@ -83,6 +85,30 @@ class LearnerService:
             p.rename(dest / p.name)
         log.warning("%s: fresh start (no --resume): moved %d checkpoints of a previous run to %s", self.rt.id,
                     len(old), dest)  # fmt: skip
+
+    def _cut_metrics(self, iteration: int) -> None:
+        """On resume, ``metrics.jsonl`` loses every row past ``iteration`` (the crashed run's updates after its
+        last checkpoint, which this process will redo) and any torn line, in one atomic rewrite: no iteration
+        appears twice and a reader never sees a half-cut file."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.is_file():
+            return
+        kept: list[bytes] = []
+        cut = 0
+        for line in path.read_bytes().splitlines():
+            try:
+                row = json.loads(line)
+                keep = isinstance(row, dict) and int(row.get("iteration", 0)) <= iteration
+            except (ValueError, TypeError):  # a torn line (crash mid-write) or a non-numeric iteration
+                keep = False
+            if keep:
+                kept.append(line)
+            else:
+                cut += 1
+        if cut:
+            atomic_write_bytes(path, b"".join(line + b"\n" for line in kept))
+            log.warning("%s: resumed at iteration %d: cut %d rows of %s past it (or torn)", self.rt.id, iteration,
+                        cut, path)  # fmt: skip
 
     def save(self) -> Path:
         """Checkpoint now (the discriminator trainer checkpoints itself; we keep a reference to its file)."""
