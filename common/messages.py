@@ -10,6 +10,12 @@ add a round-trip case to ``tests/test_wire.py`` (``EXAMPLES``), and update the t
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
 from common.reward import METHODS as METHODS  # re-exported; the one definition of the learner methods
 from common.wire import (
     Schema,
@@ -25,16 +31,85 @@ from common.wire import (
     struct_,
     tree,
 )
+from common.wire import WireError as WireError
 
 F32 = "float32"
 ADMIN_COMMANDS = ("status", "pause", "resume", "checkpoint", "scale", "stop")
 ERROR_KINDS = ("bad_request", "unavailable", "internal")
 
-ROLLOUT_CHUNK = register(Schema("rollout_chunk", 1, {
+
+# ---------------------------------------------------------------------------------------------------------------
+# Semantic validation: the ONE place per message (issue 12). ``Schema.check`` functions run inside
+# ``wire.validate`` (so on encode and decode); the ``check_*_for`` functions check a body against the consumer's
+# local state (its network's parameter names, shapes and dtypes) and are called by the consumers, in the subscriber
+# callback, before anything is adopted. All raise WireError naming the field.
+
+ParamSpec = Mapping[str, tuple[tuple[int, ...], str]]  # parameter name -> (shape, dtype name)
+MAX_ID_LEN = 256  # ids (incarnations, actor / replica / request ids) are short; a megabyte id is an attack
+
+
+def _short(names: Any, n: int = 4) -> str:
+    items = [str(x)[:40] for x in list(names)[:n]]
+    return str(items) + (" ..." if len(list(names)) > n else "")
+
+
+def _dims_at_least_one(a: np.ndarray, names: str, field: str) -> None:
+    for name, size in zip(names.split(","), a.shape, strict=False):
+        if size < 1:
+            raise WireError(f"dim '{name}' is {size}: must be >= 1 (shape {a.shape})", field)
+
+
+def _non_negative(body: Mapping[str, Any], *fields: str) -> None:
+    for f in fields:
+        v = body.get(f)
+        if v is not None and v < 0:
+            raise WireError(f"{v} is negative", f)
+
+
+def _id(body: Mapping[str, Any], *fields: str) -> None:
+    for f in fields:
+        v = body.get(f)
+        if v is not None and not 1 <= len(v) <= MAX_ID_LEN:
+            raise WireError(f"an id of {len(v)} characters (expected 1..{MAX_ID_LEN})", f)
+
+
+def check_params(params: Mapping[str, np.ndarray], spec: ParamSpec, field: str = "params") -> None:
+    """``params`` has exactly the names of ``spec``, each with its shape and dtype."""
+    missing, extra = sorted(set(spec) - set(params)), sorted(set(params) - set(spec))
+    if missing or extra:
+        raise WireError(f"parameter names differ from the local network: missing {_short(missing)}, "
+                        f"unexpected {_short(extra)}", field)  # fmt: skip
+    for name, (shape, dtype) in spec.items():
+        a = params[name]
+        if a.dtype.name != dtype:
+            raise WireError(f"dtype {a.dtype.name}, the local network has {dtype}", f"{field}.{name}")
+        if tuple(a.shape) != tuple(shape):
+            raise WireError(f"shape {tuple(a.shape)}, the local network has {tuple(shape)}", f"{field}.{name}")
+
+
+
+def _check_rollout_chunk(b: Mapping[str, Any]) -> None:
+    """T, E and every feature size >= 1 (the shapes already agree across fields), counters >= 0, the incarnation
+    a real id, at least one reward term, time-outs only where an episode ended."""
+    _dims_at_least_one(b["obs"], "T,E,Do", "obs")
+    for f, names in (("critic_obs", "T,E,Dc"), ("actions", "T,E,A"), ("windows", "T,E,W"),
+                     ("kin_windows", "T,E,Wk")):  # fmt: skip
+        if f in b:
+            _dims_at_least_one(b[f], names, f)
+    _non_negative(b, "seq", "policy_version", "d_version")
+    _id(b, "actor_id", "policy_incarnation")
+    if not b["reward_terms"]:
+        raise WireError("no reward term", "reward_terms")
+    if np.any(b["timeouts"] & ~b["dones"]):
+        raise WireError("set at a step where dones is not", "timeouts")
+
+
+ROLLOUT_CHUNK = register(Schema("rollout_chunk", 2, {
     "actor_id": string(doc="sending actor"),
     "seq": integer(doc="per-actor chunk counter, increasing"),
     "policy_version": integer(doc="version of the policy that acted"),
-    "policy_incarnation": string(optional=True, doc="incarnation of the learner whose weights acted (policy_weights)"),
+    "policy_incarnation": string(doc="incarnation of the learner whose weights acted (policy_weights); required: a "
+                                 "chunk whose weights cannot be told apart from another learner's is not trained on"),
     "obs": array(F32, ("T", "E", "Do"), doc="raw actor observations o_t (normalised with obs_norm inside the policy)"),
     "critic_obs": array(F32, ("T", "E", "Dc"), doc="privileged critic observations"),
     "actions": array(F32, ("T", "E", "A"), doc="sampled actions a_t"),
@@ -53,20 +128,71 @@ ROLLOUT_CHUNK = register(Schema("rollout_chunk", 1, {
     "timeout_critic_obs": array(F32, ("T", "E", "Dc"), optional=True,
                                 doc="s_final of episodes that timed out at step t (zeros elsewhere), for the bootstrap"),
     "episode_stats": float_map(optional=True, doc="means over episodes finished in this chunk"),
-}, "A chunk of T steps of E environments, actor -> learner."))  # fmt: skip
+}, "A chunk of T steps of E environments, actor -> learner.", _check_rollout_chunk))  # fmt: skip
+
+def check_rollout_chunk_for(b: Mapping[str, Any], *, obs_dim: int, critic_obs_dim: int, action_dim: int,
+                            max_abs_obs: float, max_abs_log_prob: float, max_abs_reward: float) -> None:
+    """A (validated) ``rollout_chunk`` fits the learner: its network's observation / action sizes, and every value
+    within the learner's bounds (finite is not enough: one reward of 1e38 overflows the returns)."""
+    for f, want in (("obs", obs_dim), ("critic_obs", critic_obs_dim), ("actions", action_dim)):
+        if b[f].shape[-1] != want:
+            raise WireError(f"shape {b[f].shape} does not match the learner's size {want} on the last axis", f)
+    bounds = [(f, max_abs_obs) for f in ("obs", "critic_obs", "actions", "last_critic_obs", "timeout_critic_obs",
+                                          "last_obs")]  # fmt: skip
+    bounds += [("log_probs", max_abs_log_prob), ("adp_reward", max_abs_reward)]
+    arrays = [(f, b[f], bound) for f, bound in bounds if f in b]
+    arrays += [(f"reward_terms.{k}", v, max_abs_reward) for k, v in b["reward_terms"].items()]
+    for f, a, bound in arrays:
+        if a.size and (peak := float(np.max(np.abs(a)))) > bound:
+            raise WireError(f"|value| up to {peak:.3g} exceeds the bound {bound:.3g}", f)
+
+
+def _check_feature_windows(b: Mapping[str, Any]) -> None:
+    _dims_at_least_one(b["windows"], "N,W", "windows")
+    _non_negative(b, "seq", "policy_version")
+    _id(b, "actor_id")
+
 
 FEATURE_WINDOWS = register(Schema("feature_windows", 1, {
     "actor_id": string(),
     "seq": integer(),
     "policy_version": integer(optional=True),
     "windows": array(F32, ("N", "W"), doc="policy dynamics-feature windows for D_phi's fake batch"),
-}, "Policy windows, actor -> discriminator trainer."))  # fmt: skip
+}, "Policy windows, actor -> discriminator trainer.", _check_feature_windows))  # fmt: skip
 
 OBS_NORM = struct_({
     "mean": array("float64", ("Do",)),
     "var": array("float64", ("Do",)),
     "count": floating(),
 }, doc="running observation normaliser of the actor observations")  # fmt: skip
+
+def _check_policy_weights(b: Mapping[str, Any]) -> None:
+    _non_negative(b, "version")
+    _id(b, "incarnation")
+    if not b["params"]:
+        raise WireError("no parameters", "params")
+    norm = b["obs_norm"]
+    _dims_at_least_one(norm["mean"], "Do", "obs_norm.mean")
+    if np.any(norm["var"] < 0):
+        raise WireError("negative variances", "obs_norm.var")
+    if norm["count"] < 0:
+        raise WireError(f"{norm['count']} is negative", "obs_norm.count")
+    std = b.get("action_std")
+    if std is not None and (std.size < 1 or np.any(std <= 0)):
+        raise WireError("must hold one std > 0 per action", "action_std")
+
+
+def check_policy_weights_for(body: Mapping[str, Any], spec: ParamSpec, obs_dim: int) -> None:
+    """A ``policy_weights`` body fits the local actor: parameter names, shapes and dtypes of ``spec``
+    (``networks.param_spec`` of a GaussianActor of this env's sizes), normaliser of ``obs_dim``."""
+    check_params(body["params"], spec)
+    if body["obs_norm"]["mean"].shape != (obs_dim,):
+        raise WireError(f"shape {body['obs_norm']['mean'].shape}, this env's observation is ({obs_dim},)",
+                        "obs_norm.mean")  # fmt: skip
+    std, log_std = body.get("action_std"), spec.get("log_std")
+    if std is not None and log_std is not None and tuple(std.shape) != tuple(log_std[0]):
+        raise WireError(f"shape {std.shape}, the local network has {tuple(log_std[0])}", "action_std")
+
 
 POLICY_WEIGHTS = register(Schema("policy_weights", 1, {
     "version": integer(doc="policy version, +1 per PPO update"),
@@ -75,7 +201,71 @@ POLICY_WEIGHTS = register(Schema("policy_weights", 1, {
     "obs_norm": OBS_NORM,
     "action_std": array(F32, ("A",), optional=True, doc="exploration std, if not in params"),
     "incarnation": string(optional=True, doc="id of the learner process (uuid4 hex): versions restart with it"),
-}, "The actor's policy, learner -> actors (no critic)."))  # fmt: skip
+}, "The actor's policy, learner -> actors (no critic).", _check_policy_weights))  # fmt: skip
+
+DISC_META_KEYS = ("activation", "input_clip", "reward_scale", "hidden")
+DISC_BUFFERS = ("mean", "std", "keep_mask")
+
+
+def _finite_number(v: Any, field: str, *, lo: float) -> None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise WireError(f"expected a number, got {type(v).__name__}", field)
+    if not math.isfinite(v) or v < lo:
+        raise WireError(f"{v} must be finite and >= {lo}", field)
+
+
+def _check_disc_weights(b: Mapping[str, Any]) -> None:
+    """Version >= 0, ids real, parameters present, ``meta`` a map of known, typed, finite settings."""
+    _non_negative(b, "version")
+    _id(b, "dataset_id", "incarnation")
+    if not b["params"]:
+        raise WireError("no parameters", "params")
+    meta = b.get("meta")
+    if meta is None:
+        return
+    if not isinstance(meta, Mapping):
+        raise WireError(f"expected a map, got {type(meta).__name__}", "meta")
+    unknown = sorted(set(meta) - set(DISC_META_KEYS))
+    if unknown:
+        raise WireError(f"unknown keys {_short(unknown)} (known: {list(DISC_META_KEYS)})", "meta")
+    act = meta.get("activation")
+    if act is not None:
+        from common.networks import ACTIVATIONS  # lazily: torch only where weights are built
+
+        if not isinstance(act, str) or act not in ACTIVATIONS:
+            raise WireError(f"{str(act)[:40]!r} is not one of {list(ACTIVATIONS)}", "meta.activation")
+    if meta.get("input_clip") is not None:
+        _finite_number(meta["input_clip"], "meta.input_clip", lo=0.0)  # 0: no clipping
+    if meta.get("reward_scale") is not None:
+        _finite_number(meta["reward_scale"], "meta.reward_scale", lo=0.0)
+    hidden = meta.get("hidden")
+    if hidden is not None and (not isinstance(hidden, list) or not all(
+            isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden)):  # fmt: skip
+        raise WireError("expected a list of layer sizes >= 1", "meta.hidden")
+
+
+def check_disc_weights_for(body: Mapping[str, Any], net_spec: Callable[[int], ParamSpec]) -> None:
+    """A ``disc_weights`` body fits the local D: normaliser buffers mean / std / keep_mask of one size W >= 1
+    (std > 0, keep_mask 0/1 keeping n >= 1 inputs), and ``params`` with the names, shapes and dtypes of
+    ``net_spec(n)`` (the replica's MLP for n inputs: ``networks.param_spec`` with a 'net.' prefix)."""
+    buffers = body.get("buffers") or {}
+    extra = sorted(set(buffers) - set(DISC_BUFFERS))
+    if extra:
+        raise WireError(f"unexpected buffers {_short(extra)}", "buffers")
+    for name in DISC_BUFFERS:
+        if name not in buffers:
+            raise WireError("required buffer is missing", f"buffers.{name}")
+        a = buffers[name]
+        if a.ndim != 1 or a.shape[0] < 1 or a.shape != buffers["mean"].shape:
+            raise WireError(f"shape {a.shape}: expected [W] like buffers.mean {buffers['mean'].shape}, W >= 1",
+                            f"buffers.{name}")  # fmt: skip
+    if np.any(buffers["std"] <= 0):
+        raise WireError("must be > 0", "buffers.std")
+    keep = buffers["keep_mask"]
+    if np.any((keep != 0) & (keep != 1)) or not np.any(keep == 1):
+        raise WireError("must be 0/1 and keep at least one input", "buffers.keep_mask")
+    check_params(body["params"], net_spec(int(np.count_nonzero(keep == 1))))
+
 
 DISC_WEIGHTS = register(Schema("disc_weights", 1, {
     "version": integer(doc="discriminator version, +1 per D update"),
@@ -84,18 +274,29 @@ DISC_WEIGHTS = register(Schema("disc_weights", 1, {
     "dataset_id": string(doc="id of the reference dataset D_dyn it was trained against"),
     "meta": tree(optional=True, doc="architecture and reward settings: activation, input_clip, reward_scale"),
     "incarnation": string(optional=True, doc="id of the trainer process (uuid4 hex): versions restart with it"),
-}, "Discriminator D_phi, trainer -> reward replicas."))  # fmt: skip
+}, "Discriminator D_phi, trainer -> reward replicas.", _check_disc_weights))  # fmt: skip
+
+def _check_disc_weights_query(b: Mapping[str, Any]) -> None:
+    _non_negative(b, "min_version")
+    _id(b, "replica_id")
+
 
 DISC_WEIGHTS_QUERY = register(Schema("disc_weights_query", 1, {
     "min_version": integer(optional=True, doc="answer only with weights at least this new"),
     "replica_id": string(optional=True, doc="who asks (for logs)"),
-}, "A joining reward replica asks the trainer for the latest disc_weights (query on the weights key)."))  # fmt: skip
+}, "A joining reward replica asks the trainer for the latest disc_weights (query on the weights key).",
+    _check_disc_weights_query))  # fmt: skip
+
+def _check_reward_request(b: Mapping[str, Any]) -> None:
+    _dims_at_least_one(b["windows"], "N,W", "windows")
+    _id(b, "request_id", "actor_id")
+
 
 REWARD_REQUEST = register(Schema("reward_request", 1, {
     "request_id": string(),
     "windows": array(F32, ("N", "W")),
     "actor_id": string(optional=True),
-}, "Windows to score, actor -> reward replica (query)."))  # fmt: skip
+}, "Windows to score, actor -> reward replica (query).", _check_reward_request))  # fmt: skip
 
 REWARD_REPLY = register(Schema("reward_reply", 1, {
     "request_id": string(),
@@ -103,7 +304,7 @@ REWARD_REPLY = register(Schema("reward_reply", 1, {
     "d": array(F32, ("N",), doc="raw discriminator output D_phi(window)"),
     "d_version": integer(),
     "replica_id": string(),
-}, "Rewards for a reward_request."))  # fmt: skip
+}, "Rewards for a reward_request.", lambda b: _non_negative(b, "d_version")))  # fmt: skip
 
 ERROR = register(Schema("error", 1, {
     "error": string(choices=ERROR_KINDS, doc="bad_request: the request was invalid; unavailable: not ready"),
@@ -115,6 +316,17 @@ ERROR = register(Schema("error", 1, {
 DATASET_WHAT = ("windows", "stats", "manifest", "clusters")
 DATASET_FEATURES = ("dynamics", "kinematic")
 
+def _check_dataset_query(b: Mapping[str, Any]) -> None:
+    n = b.get("n")
+    if n is not None and n < 1:
+        raise WireError(f"{n} must be >= 1", "n")
+    _non_negative(b, "seed")
+    _id(b, "request_id")
+    r = b.get("command_range")
+    if r is not None and np.any(r[:, 0] > r[:, 1]):
+        raise WireError(f"lo > hi in {r.tolist()} (rows vx, vy, wz; columns lo, hi)", "command_range")
+
+
 DATASET_QUERY = register(Schema("dataset_query", 1, {
     "what": string(choices=DATASET_WHAT, doc="clusters: per-trajectory window mean/std (Dynamics Reward, eq. 9)"),
     "features": string(choices=DATASET_FEATURES, optional=True,
@@ -123,7 +335,7 @@ DATASET_QUERY = register(Schema("dataset_query", 1, {
     "command_range": array(("float32", "float64"), (3, 2), optional=True, doc="[vx, vy, yaw] x [lo, hi]"),
     "seed": integer(optional=True),
     "request_id": string(optional=True),
-}, "Query to the dataset service."))  # fmt: skip
+}, "Query to the dataset service.", _check_dataset_query))  # fmt: skip
 
 DATASET_REPLY = register(Schema("dataset_reply", 1, {
     "what": string(choices=DATASET_WHAT),
@@ -145,12 +357,18 @@ STATUS = register(Schema("status", 1, {
     "time": floating(optional=True, doc="sender's unix time in seconds"),
 }, "A service's status: the reply to an admin {command: status} query."))  # fmt: skip
 
+def _check_admin(b: Mapping[str, Any]) -> None:
+    args = b.get("args")
+    if args is not None and not isinstance(args, Mapping):  # the tree allows a list; every handler reads args.get
+        raise WireError(f"expected a map of arguments, got {type(args).__name__}", "args")
+
+
 ADMIN = register(Schema("admin", 1, {
     "command": string(choices=ADMIN_COMMANDS),
     "target": string(optional=True, doc="role or id; absent = all"),
     "args": tree(optional=True, doc="e.g. {'replicas': 2} for scale, {'path': ...} for checkpoint"),
     "request_id": string(optional=True),
-}, "An operator command (put, or query for an ack)."))  # fmt: skip
+}, "An operator command (put, or query for an ack).", _check_admin))  # fmt: skip
 
 ACK = register(Schema("ack", 1, {
     "ok": boolean(),

@@ -22,6 +22,13 @@ _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "selu": nn.SELU,
     "silu": nn.SiLU,
 }
+ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)
+
+
+def param_spec(module: nn.Module, prefix: str = "") -> dict[str, tuple[tuple[int, ...], str]]:
+    """``{prefix + name: (shape, dtype)}`` of a module's state dict as the wire carries it (float32 numpy): what
+    ``messages.check_params`` compares published weights against before anything is loaded."""
+    return {f"{prefix}{k}": (tuple(int(d) for d in v.shape), "float32") for k, v in module.state_dict().items()}
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str) -> nn.Sequential:
@@ -207,8 +214,9 @@ class ActorPolicy:
     behaviour log-probs the actor sends match the learner's evaluation of the same version bit for bit.
     """
 
-    def __init__(self, actor: GaussianActor, obs_norm: RunningMeanStd, version: int) -> None:
+    def __init__(self, actor: GaussianActor, obs_norm: RunningMeanStd, version: int, incarnation: str = "") -> None:
         self.actor, self.obs_norm, self.version = actor, obs_norm, version
+        self.incarnation = incarnation  # of the learner process that published these weights ('' = unknown)
 
     @classmethod
     def from_weights(
@@ -223,7 +231,7 @@ class ActorPolicy:
         norm = RunningMeanStd.from_state(weights["obs_norm"], clip=obs_clip)
         if norm.dim != obs_dim:
             raise ValueError(f"obs_norm.mean: size {norm.dim} != actor obs size {obs_dim}")
-        return cls(actor, norm, int(weights["version"]))
+        return cls(actor, norm, int(weights["version"]), str(weights.get("incarnation") or ""))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:

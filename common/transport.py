@@ -26,6 +26,7 @@ from common.zenoh_wrappers import Handler as Handler
 from common.zenoh_wrappers import MessageQueryable as MessageQueryable
 from common.zenoh_wrappers import MessageSubscriber as MessageSubscriber
 from common.zenoh_wrappers import Received as Received
+from common.zenoh_wrappers import Rejections as Rejections
 
 # ---------------------------------------------------------------------------------------------------------------
 # Key expressions (the one place they are named)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -131,12 +131,17 @@ def struct_(fields: Mapping[str, Field], *, optional: bool = False, doc: str = "
 
 @dataclass(frozen=True)
 class Schema:
-    """A message type: its name, version and field specs. Unknown fields are rejected (they are bugs)."""
+    """A message type: its name, version and field specs. Unknown fields are rejected (they are bugs).
+
+    ``check(body)``: the message's semantic validation beyond the field specs (sizes >= 1, signs, typed ``meta``,
+    cross-field rules), run by ``validate`` after the fields pass, so by ``encode`` and ``decode`` alike; it
+    raises WireError naming the field. Defined beside the schema in ``common.messages``."""
 
     name: str
     version: int
     fields: Mapping[str, Field]
     doc: str = ""
+    check: Callable[[Mapping[str, Any]], None] | None = None
 
 
 _REGISTRY: dict[str, Schema] = {}
@@ -339,7 +344,11 @@ def _check_tree(v: Any, where: str, depth: int) -> None:
 
 def validate(kind: str, body: Mapping[str, Any]) -> dict[str, Any]:
     """Check ``body`` against the schema of ``kind``; returns it normalised (optional Nones dropped, floats widened)."""
-    return _Checker().fields(_as_map(body, "body"), schema(kind).fields)
+    sch = schema(kind)
+    clean = _Checker().fields(_as_map(body, "body"), sch.fields)
+    if sch.check is not None:
+        sch.check(clean)
+    return clean
 
 
 # ---------------------------------------------------------------------------------------------------------------

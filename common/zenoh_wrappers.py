@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -48,24 +49,82 @@ class _Counters:
             return {k: float(v) for k, v in self._c.items()}
 
 
+class Rejections:
+    """Every message a handler refused or failed on, counted by (message kind, error class), logged rate-limited.
+
+    One per service process (``ServiceRuntime.rejections``), shared by all its subscribers, queryables and loops;
+    the runtime exposes it as ``adp_<role>_messages_rejected_total{kind, error}``. Both labels come from the code
+    (the kind a handler serves, an exception class name), never from the message, so their number is bounded.
+    A (kind, error) pair is logged on its first occurrence and then at most once per ``log_every_s``, with the
+    number suppressed in between: a flood of bad messages cannot flood the log."""
+
+    def __init__(self, *, log_every_s: float = 10.0, logger: logging.Logger | None = None) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[tuple[str, str], int] = {}
+        self._last_log: dict[tuple[str, str], tuple[float, int]] = {}  # key -> (time logged, count then)
+        self.log_every_s = float(log_every_s)
+        self._log = logger or log
+
+    def record(self, kind: str, error: BaseException, where: str = "") -> None:
+        key = (kind, type(error).__name__)
+        now = time.monotonic()
+        with self._lock:
+            n = self._counts.get(key, 0) + 1
+            self._counts[key] = n
+            last = self._last_log.get(key)
+            due = last is None or now - last[0] >= self.log_every_s
+            if due:
+                self._last_log[key] = (now, n)
+        if due:
+            skipped = 0 if last is None else n - last[1] - 1
+            more = f" (+{skipped} more since the last report)" if skipped > 0 else ""
+            text = str(error)  # may quote the message (a field name): bounded in the log
+            self._log.warning("rejected a %s%s: %s: %s%s", kind, f" on {where}" if where else "",
+                              type(error).__name__, text if len(text) <= 500 else text[:500] + "...", more)  # fmt: skip
+
+    def snapshot(self) -> dict[tuple[str, str], float]:
+        """(kind, error class) -> count."""
+        with self._lock:
+            return {k: float(v) for k, v in self._counts.items()}
+
+    def total(self, kind: str | None = None) -> float:
+        return sum(v for (k, _e), v in self.snapshot().items() if kind is None or k == kind)
+
+
+def _kind_label(expect: str | tuple[str, ...]) -> str:
+    return expect if isinstance(expect, str) else "|".join(expect)
+
+
+Check = Callable[[Message], None]
+
+
 class MessageSubscriber:
     """Decodes samples of ``key`` into a bounded queue; the zenoh callback never blocks. When the queue is full
     the OLDEST sample is dropped (fresh weights / rollouts matter more than stale ones) and counted."""
 
     def __init__(self, session: zenoh.Session, key: str, *, expect: str | tuple[str, ...],
-                 maxsize: int = 64, limits: WireLimits | None = None) -> None:  # fmt: skip
-        self.key, self._expect, self._limits = key, expect, limits
+                 maxsize: int = 64, limits: WireLimits | None = None, check: Check | None = None,
+                 rejections: Rejections | None = None) -> None:  # fmt: skip
+        """``check(message)`` (the consumer's semantic check against its local state, e.g. its network's
+        parameter shapes) runs in the callback after decoding: a message it raises on is rejected there, before
+        it can take a queue slot from a good one. Rejections are counted in ``rejections`` (by kind and error
+        class) and in ``decode_errors_total``."""
+        self.key, self._expect, self._limits, self._check = key, expect, limits, check
+        self._kind = _kind_label(expect)
+        self.rejections = rejections if rejections is not None else Rejections()
         self.queue: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
         self.counters = _Counters("received_total", "dropped_total", "decode_errors_total")
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        data = sample.payload.to_bytes()
         try:
+            data = sample.payload.to_bytes()
             msg = decode(data, expect=self._expect, limits=self._limits)
-        except WireError as e:
+            if self._check is not None:
+                self._check(msg)
+        except Exception as e:  # whatever the sample holds, the callback returns normally
             self.counters.inc("decode_errors_total", f"{sample.key_expr}: {e}")
-            log.warning("dropping a malformed sample on %s: %s", sample.key_expr, e)
+            self.rejections.record(self._kind, e, str(sample.key_expr))
             return
         self.counters.inc("received_total")
         item = Received(str(sample.key_expr), msg, len(data))
@@ -122,8 +181,11 @@ class MessageQueryable:
 
     def __init__(self, session: zenoh.Session, keys: str | Sequence[str], handler: Handler, *,
                  expect: str | tuple[str, ...], complete: bool = True, maxsize: int = 64,
-                 limits: WireLimits | None = None, name: str = "") -> None:  # fmt: skip
+                 limits: WireLimits | None = None, name: str = "",
+                 rejections: Rejections | None = None) -> None:  # fmt: skip
         self._handler, self._expect, self._limits = handler, expect, limits
+        self._kind = _kind_label(expect)
+        self.rejections = rejections if rejections is not None else Rejections()
         self.counters = _Counters("requests_total", "bad_requests_total", "errors_total", "rejected_total")
         self._q: queue.Queue[tuple[str, zenoh.Query] | None] = queue.Queue(maxsize=maxsize)
         ks = [keys] if isinstance(keys, str) else list(keys)
@@ -156,23 +218,27 @@ class MessageQueryable:
             kind, body = self._handler(req)
         except WireError as e:
             self.counters.inc("bad_requests_total", str(e))
+            self.rejections.record(self._kind, e, key)
             body = {"error": "bad_request", "field": e.field or None, "message": e.reason, "request_kind": req_kind}
             self._reply(key, query, "error", body)
             return
         except ValueError as e:
             self.counters.inc("bad_requests_total", str(e))
+            self.rejections.record(self._kind, e, key)
             self._reply(key, query, "error", {"error": "bad_request", "message": str(e), "request_kind": req_kind})
             return
         except Exception as e:  # keep serving whatever the handler does
             self.counters.inc("errors_total", repr(e))
-            log.exception("handler of %s failed", key)
-            self._reply(key, query, "error", {"error": "internal", "message": f"{type(e).__name__}: {e}"})
+            self.rejections.record(self._kind, e, key)
+            log.debug("handler of %s failed", key, exc_info=True)  # counted + rate-limited warning above
+            self._reply(key, query, "error", {"error": "internal", "message": f"{type(e).__name__}: {e}"[:4096]})
             return
         try:
             self._reply(key, query, kind, body)
         except WireError as e:  # the handler built an invalid reply: a server bug, not the client's
             self.counters.inc("errors_total", str(e))
-            self._reply(key, query, "error", {"error": "internal", "message": f"invalid reply: {e}"})
+            self.rejections.record(self._kind, e, key)
+            self._reply(key, query, "error", {"error": "internal", "message": f"invalid reply: {e}"[:4096]})
 
     def _serve(self) -> None:
         while (item := self._q.get()) is not None:

@@ -24,6 +24,7 @@ from prometheus_client.registry import Collector
 from common.config import Config
 from common.transport import (
     MessageQueryable,
+    Rejections,
     admin_listen_keys,
     declare_alive,
     open_session,
@@ -48,6 +49,21 @@ def metric_name(role: str, key: str) -> str:
     if key.startswith(f"{role}/"):
         key = key[len(role) + 1 :]
     return re.sub(r"__+", "_", _BAD.sub("_", f"adp_{role}_{key}").strip("_").lower())
+
+
+class RejectionsCollector(Collector):
+    """``adp_<role>_messages_rejected_total{kind, error}``: every message a handler of this process refused or
+    failed on (``Rejections``), by the kind the handler serves and the error class."""
+
+    def __init__(self, role: str, rejections: Rejections) -> None:
+        self._name, self._rejections = metric_name(role, "messages_rejected"), rejections
+
+    def collect(self) -> Iterator[Metric]:
+        c = CounterMetricFamily(self._name, "messages refused or failed on, by message kind and error class",
+                                labels=["kind", "error"])  # fmt: skip
+        for (kind, error), n in sorted(self._rejections.snapshot().items()):
+            c.add_metric([kind, error], n)
+        yield c
 
 
 class DictCollector(Collector):
@@ -98,8 +114,10 @@ class ServiceRuntime:
         self._metric_sources: list[Callable[[], Mapping[str, float]]] = []
         self._admin: dict[str, AdminHandler] = {}
         self.session = open_session(cfg.transport, connect=connect)
+        self.rejections = Rejections(logger=logging.getLogger(f"services.{role}"))
         self.registry = CollectorRegistry()
         self.registry.register(DictCollector(role, self.metrics))
+        self.registry.register(RejectionsCollector(role, self.rejections))
         self.metrics_port = 0
         self._http: Any = None
         if metrics_port is not None:
@@ -107,7 +125,7 @@ class ServiceRuntime:
             self.metrics_port = int(self._http.server_port)
         self._queryable = MessageQueryable(
             self.session, [status_key(role, self.id), *admin_listen_keys(role, self.id)], self._on_admin,
-            expect="admin", name=f"admin:{self.id}",
+            expect="admin", name=f"admin:{self.id}", rejections=self.rejections,
         )
         self._token = declare_alive(self.session, role, self.id)
         log.info("%s up (metrics port %s)", self.id, self.metrics_port or "off")
@@ -127,6 +145,7 @@ class ServiceRuntime:
                                  "version": float(self.version), "metrics_port": float(self.metrics_port)}  # fmt: skip
         for src in self._metric_sources:
             out.update(src())
+        out["rejected_messages"] = self.rejections.total()  # sum; /metrics has it by kind and error
         queryable = getattr(self, "_queryable", None)  # a query can arrive while __init__ is still declaring it
         if queryable is not None:
             out.update({f"admin_{k}": v for k, v in queryable.stats().items()})

@@ -11,7 +11,7 @@ from common import features, messages, wire
 from common.config import Config, load_config
 from common.discriminator import Discriminator
 from common.networks import ActorPolicy
-from services.actor.core import ActorCore
+from services.actor.core import LOCAL_INCARNATION, ActorCore
 from services.learner.core import LearnerCore
 
 T, E = 6, 3
@@ -53,7 +53,11 @@ def test_chunk_from_learner_weights_passes_the_wire_and_the_learner() -> None:
     np.testing.assert_allclose(lp.numpy().reshape(T, E), body["log_probs"], atol=1e-4)
     wm = core.windows_message(body)
     assert wm["windows"].shape == (int(body["window_valid"].sum()), W)
-    wire.encode("feature_windows", wm)
+    if len(wm["windows"]):
+        wire.encode("feature_windows", wm)
+    else:  # an episode's first K-1 windows are all padded: the service sends no empty batch (N >= 1)
+        with pytest.raises(wire.WireError, match="'N' is 0"):
+            wire.encode("feature_windows", wm)
     core.close()
 
 
@@ -80,7 +84,9 @@ def test_adp_reward_from_a_discriminator_before_publishing() -> None:
     assert body["adp_reward"][7:].max() > 0  # the real windows do get a reward
     wire.encode("rollout_chunk", body)
     learner = _learner(cfg, core)
-    assert learner.submit(body)  # the learner takes r^D from the chunk, it never queries D itself
+    assert body["policy_incarnation"] == LOCAL_INCARNATION  # init_policy: no learner's weights
+    # relabelled as if the learner had published this policy: the learner takes r^D from the chunk
+    assert learner.submit({**body, "policy_incarnation": learner.incarnation})
     core.close()
 
 
@@ -119,7 +125,8 @@ def test_dynamics_reward_baseline_is_computed_in_the_actor(quick_dataset: object
     np.testing.assert_allclose(body["reward_terms"]["prior/dynamics_reward"].reshape(-1),
                                np.where(valid, model.reward(w, commands_from_windows(w, core.env.K)), 0.0),
                                rtol=1e-5)  # fmt: skip
-    assert _learner(cfg, core).submit(body)
+    learner = _learner(cfg, core)
+    assert learner.submit({**body, "policy_incarnation": learner.incarnation})  # relabelled: see above
     core.close()
 
 

@@ -65,7 +65,7 @@ def rollout(env: PointMass, pol: ActorPolicy, steps: int, adp: bool = False) -> 
     """One rollout_chunk body of ``steps`` steps (actions sampled from torch's global RNG)."""
     T, E = steps, env.E
     body: dict[str, Any] = {
-        "actor_id": "a0", "seq": 0, "policy_version": pol.version,
+        "actor_id": "a0", "seq": 0, "policy_version": pol.version, "policy_incarnation": pol.incarnation,
         "obs": np.zeros((T, E, DO), np.float32), "critic_obs": np.zeros((T, E, DC), np.float32),
         "actions": np.zeros((T, E, DA), np.float32), "log_probs": np.zeros((T, E), np.float32),
         "dones": np.zeros((T, E), bool), "timeouts": np.zeros((T, E), bool),
@@ -272,8 +272,10 @@ def test_chunks_of_another_learner_incarnation_are_dropped_as_stale() -> None:
     assert new.counters["chunks_dropped_stale"] == 1 and new.counters["chunks_dropped_incarnation"] == 1
     assert len(new.queue) == 0
     assert new.submit({**foreign, "policy_incarnation": new.incarnation})  # the same data from our own weights
-    assert new.submit({k: v for k, v in foreign.items() if k != "policy_incarnation"})  # old actors: by version
-    assert len(new.queue) == 2
+    with pytest.raises(ChunkError) as info:  # a chunk that names no incarnation is rejected (rollout_chunk v2)
+        new.submit({k: v for k, v in foreign.items() if k != "policy_incarnation"})
+    assert info.value.field == "policy_incarnation" and new.counters["chunks_rejected"] == 1
+    assert len(new.queue) == 1
 
 
 def test_extreme_but_finite_chunks_are_rejected_naming_the_field() -> None:

@@ -39,7 +39,7 @@ def _array(draw: st.DrawFn, f: Field, dims: dict[str, int]) -> np.ndarray:
     if f.shape is None:
         shape = tuple(draw(st.lists(st.integers(0, 3), max_size=3)))
     else:
-        shape = tuple(d if isinstance(d, int) else dims.setdefault(d, draw(st.integers(0, 3))) if isinstance(d, str)
+        shape = tuple(d if isinstance(d, int) else dims.setdefault(d, draw(st.integers(1, 3))) if isinstance(d, str)
                       else draw(st.integers(0, 3)) for d in f.shape)  # fmt: skip
     return draw(hnp.arrays(np.dtype(dtype), shape, elements=_elements(dtype)))
 
@@ -58,14 +58,14 @@ def _value(draw: st.DrawFn, f: Field, dims: dict[str, int]) -> Any:
         return _array(draw, f, dims)
     if t == "array_map":
         return {k: _array(draw, f, dims) for k in draw(st.lists(KEYS, max_size=3, unique=True))}
-    if t == "int":
-        return draw(st.integers(-(2**63), 2**63 - 1))
+    if t == "int":  # versions, counters, sizes: the messages' own checks want them >= 0
+        return draw(st.integers(0, 2**63 - 1))
     if t == "float":
         return draw(st.floats(allow_nan=False, allow_infinity=False))
     if t == "bool":
         return draw(st.booleans())
     if t == "str":
-        return draw(st.sampled_from(f.choices)) if f.choices else draw(st.text(max_size=16))
+        return draw(st.sampled_from(f.choices)) if f.choices else draw(st.text(min_size=1, max_size=16))
     if t == "bytes":
         return draw(st.binary(max_size=32))
     if t == "float_map":
@@ -80,10 +80,32 @@ def _body(draw: st.DrawFn, spec: Mapping[str, Field], dims: dict[str, int]) -> d
     return {n: _value(draw, f, dims) for n, f in spec.items() if f.required or draw(st.booleans())}
 
 
+def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
+    """Make a schema-valid random body pass its message's semantic check (``Schema.check``, common/messages.py),
+    which these generic strategies know nothing of: symbolic sizes are >= 1 already; the rest is fixed here."""
+    if kind == "rollout_chunk":
+        b["timeouts"] = b["timeouts"] & b["dones"]
+        b["reward_terms"] = b["reward_terms"] or {"task/x": np.zeros(b["dones"].shape, np.float32)}
+    if kind in ("policy_weights", "disc_weights"):
+        b["params"] = b["params"] or {"w": np.zeros(2, np.float32)}
+    if kind == "policy_weights":
+        b["obs_norm"]["var"] = np.abs(b["obs_norm"]["var"])
+        b["obs_norm"]["count"] = abs(b["obs_norm"]["count"])
+        if "action_std" in b:
+            b["action_std"] = np.abs(b["action_std"]) + np.float32(0.5)
+    if kind == "disc_weights" and "meta" in b:
+        b["meta"] = {"activation": "elu", "input_clip": 10.0, "reward_scale": 1.0}
+    if kind == "dataset_query" and "n" in b:
+        b["n"] = max(1, b["n"])
+    if kind == "dataset_query" and "command_range" in b:
+        b["command_range"] = np.sort(b["command_range"], axis=1)
+    return b
+
+
 @st.composite
 def messages(draw: st.DrawFn, kind: str | None = None) -> tuple[str, dict[str, Any]]:
     k = kind or draw(st.sampled_from(ALL_KINDS))
-    return k, _body(draw, wire.schema(k).fields, {})
+    return k, _semantic(k, _body(draw, wire.schema(k).fields, {}))
 
 
 def assert_same(a: Any, b: Any, where: str = "body") -> None:
@@ -189,7 +211,7 @@ def _chunk(T: int = 2, E: int = 3) -> dict[str, Any]:
             "critic_obs": np.zeros((T, E, 6), f), "actions": np.zeros((T, E, 2), f), "log_probs": np.zeros((T, E), f),
             "reward_terms": {"upright": np.ones((T, E), f)}, "dones": np.zeros((T, E), bool),
             "timeouts": np.zeros((T, E), bool), "windows": np.zeros((T, E, 5), f),
-            "last_critic_obs": np.zeros((E, 6), f)}  # fmt: skip
+            "last_critic_obs": np.zeros((E, 6), f), "policy_incarnation": "7c4e" * 8}  # fmt: skip
 
 
 def _rejected(body: dict[str, Any], kind: str = "rollout_chunk") -> WireError:
@@ -235,6 +257,30 @@ def test_wrong_shape_and_dtype_are_rejected_naming_the_field() -> None:
     body["last_critic_obs"] = np.zeros((3, 7), np.float32)  # Dc = 6 from critic_obs
     assert _rejected(body).field == "last_critic_obs"
     assert _rejected({"what": "stats", "command_range": np.zeros((3, 3))}, "dataset_query").field == "command_range"
+
+
+def test_semantic_checks_of_the_messages_name_the_field() -> None:
+    """Schema-valid but meaningless bodies (common/messages.py ``Schema.check``): empty chunks, a chunk without an
+    incarnation, negative counters, time-outs without an episode end, meta of the wrong types."""
+    for T, E in ((0, 3), (2, 0)):
+        e = _rejected(_chunk(T, E))
+        assert e.field == "obs" and "must be >= 1" in str(e)
+    assert _rejected({k: v for k, v in _chunk().items() if k != "policy_incarnation"}).field == "policy_incarnation"
+    assert _rejected({**_chunk(), "policy_incarnation": ""}).field == "policy_incarnation"
+    assert _rejected({**_chunk(), "policy_version": -1}).field == "policy_version"
+    assert _rejected({**_chunk(), "reward_terms": {}}).field == "reward_terms"
+    assert _rejected({**_chunk(), "timeouts": np.ones((2, 3), bool)}).field == "timeouts"
+    disc = {"version": 1, "params": {"net.0.weight": np.ones((2, 3), np.float32)}, "dataset_id": "d"}
+    assert _rejected({**disc, "meta": b"\x00"}, "disc_weights").field == "meta"
+    assert _rejected({**disc, "meta": {"input_clip": "x"}}, "disc_weights").field == "meta.input_clip"
+    assert _rejected({**disc, "meta": {"reward_scale": -1.0}}, "disc_weights").field == "meta.reward_scale"
+    assert _rejected({**disc, "meta": {"activation": "gelu"}}, "disc_weights").field == "meta.activation"
+    assert _rejected({**disc, "meta": {"bogus": 1}}, "disc_weights").field == "meta"
+    pw = {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float32)},
+          "obs_norm": {"mean": np.zeros(2), "var": np.array([1.0, -1.0]), "count": 5.0}}  # fmt: skip
+    assert _rejected(pw, "policy_weights").field == "obs_norm.var"
+    assert _rejected({"request_id": "r", "windows": np.zeros((0, 4), np.float32)}, "reward_request").field == "windows"
+    assert _rejected({"what": "windows", "n": 0}, "dataset_query").field == "n"
 
 
 def test_structure_errors_name_the_field() -> None:

@@ -17,17 +17,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import features
+from common import features, wire
 from common import messages as msgs
 from common.config import Config
 from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
 from common.env.env import G1Env
-from common.networks import ActorPolicy, GaussianActor, RunningMeanStd
+from common.networks import ActorPolicy, GaussianActor, RunningMeanStd, param_spec
+from common.wire import WireError
 
 # r^D for raw windows [N, W] -> (rewards [N], D outputs [N], discriminator version)
 RewardFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]
 
-KIN_WINDOW = 2  # AMP scores transitions (s_t, s_{t+1}) of kinematic features
+KIN_WINDOW = 2
+LOCAL_INCARNATION = "local"  # the incarnation of a locally initialised policy (``init_policy``: tests, benches)  # AMP scores transitions (s_t, s_{t+1}) of kinematic features
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -70,6 +72,9 @@ class ActorCore:
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
         self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 9) is computed in the actor
+        with torch.random.fork_rng(devices=[]):  # the template's init must not move the global RNG
+            template = GaussianActor(self.env.obs_dim, self.A, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0)
+        self.param_spec = param_spec(template)  # what published weights must match (names, shapes, dtypes)
         self.policy: ActorPolicy | None = None
         self.incarnation = ""  # of the learner process whose weights are loaded ('' = unknown / init_policy)
         self.sampler: FastSampler | None = None
@@ -88,19 +93,34 @@ class ActorCore:
     # -----------------------------------------------------------------------------------------------------------
     # Policy
 
+    def check_weights(self, body: Mapping[str, Any]) -> None:
+        """Raise WireError (counted) unless a decoded ``policy_weights`` body fits this actor's network: parameter
+        names, shapes and dtypes, normaliser size (``messages.check_policy_weights_for``). The service runs it
+        in the subscriber callback, so unusable weights never take a queue slot."""
+        try:
+            msgs.check_policy_weights_for(body, self.param_spec, self.env.obs_dim)
+        except WireError:
+            self.counters["weights_rejected_total"] += 1
+            raise
+
     def load_weights(self, body: Mapping[str, Any]) -> int:
         """Install a ``policy_weights`` body; returns its version. Bad weights raise ValueError naming the field
-        and leave the previous policy in place."""
+        and leave the previous policy in place: everything is checked before anything is adopted."""
         try:
-            policy = ActorPolicy.from_weights(body, hidden=self.cfg.ppo.actor_hidden,
-                                              activation=self.cfg.ppo.activation, obs_clip=self.cfg.ppo.obs_clip)
-        except (KeyError, ValueError, RuntimeError) as e:
+            clean = wire.validate("policy_weights", body)
+        except WireError as e:
             self.counters["weights_rejected_total"] += 1
             raise ValueError(f"policy_weights: {e}") from e
-        if policy.actor.obs_dim != self.env.obs_dim or policy.actor.action_dim != self.A:
+        try:
+            self.check_weights(clean)
+        except WireError as e:
+            raise ValueError(f"policy_weights: {e}") from e
+        try:
+            policy = ActorPolicy.from_weights(clean, hidden=self.cfg.ppo.actor_hidden,
+                                              activation=self.cfg.ppo.activation, obs_clip=self.cfg.ppo.obs_clip)
+        except (KeyError, ValueError, RuntimeError) as e:  # not expected after the checks above
             self.counters["weights_rejected_total"] += 1
-            raise ValueError(f"policy_weights.params: actor is {policy.actor.obs_dim} -> {policy.actor.action_dim},"
-                             f" this env needs {self.env.obs_dim} -> {self.A}")
+            raise ValueError(f"policy_weights: {e}") from e
         self.policy, self.sampler = policy, FastSampler(policy)
         self.incarnation = str(body.get("incarnation") or "")
         self.counters["weights_loaded_total"] += 1
@@ -114,7 +134,7 @@ class ActorCore:
                                   self.cfg.ppo.init_log_std)
         self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
         self.sampler = FastSampler(self.policy)
-        self.incarnation = ""
+        self.incarnation = LOCAL_INCARNATION  # chunks must name one (rollout_chunk v2); no learner has this one
 
     @property
     def version(self) -> int:
@@ -180,7 +200,7 @@ class ActorCore:
             "timeouts": timeouts, "windows": windows, "window_valid": valid, "last_obs": self.obs.copy(),
             "last_critic_obs": self.critic_obs.copy(),
         }  # fmt: skip
-        if self.incarnation:  # the learner drops chunks of another incarnation (its versions restarted)
+        if self.incarnation:  # required: the learner drops chunks of another incarnation (versions restarted)
             body["policy_incarnation"] = self.incarnation
         if "timeout_critic_obs" in msgs.ROLLOUT_CHUNK.fields:  # exact time-out bootstrap once the schema has it
             body["timeout_critic_obs"] = timeout_cobs

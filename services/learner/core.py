@@ -20,10 +20,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from common import messages as msgs
+from common import wire
 from common.checkpoint import rng_state, set_rng_state
 from common.config import PPOConfig, RewardConfig
 from common.networks import Critic, GaussianActor, RunningMeanStd
 from common.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
+from common.wire import WireError
 from common.reward import check_method, compose_reward, prior_term
 
 
@@ -55,27 +58,6 @@ class Chunk:
     @property
     def steps(self) -> int:
         return int(self.dones.size)
-
-
-def _array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ...], dtype: Any,
-           bound: float = math.inf) -> np.ndarray:  # fmt: skip
-    if name not in body or body[name] is None:
-        raise ChunkError(name, "missing")
-    arr = np.asarray(body[name])
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
-        raise ChunkError(name, f"shape {arr.shape} does not match {shape}")
-    if dtype is bool:
-        if arr.dtype != np.bool_:
-            raise ChunkError(name, f"dtype {arr.dtype} is not bool")
-        return arr
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise ChunkError(name, f"dtype {arr.dtype} is not floating")
-    if not np.all(np.isfinite(arr)):
-        raise ChunkError(name, "non-finite values")
-    # finite is not enough: one reward of 1e38 overflows the returns, the value loss and then the parameters
-    if arr.size and (peak := float(np.max(np.abs(arr)))) > bound:
-        raise ChunkError(name, f"|value| up to {peak:.3g} exceeds the bound {bound:.3g}")
-    return arr.astype(np.float32, copy=False)
 
 
 class LearnerCore:
@@ -112,46 +94,32 @@ class LearnerCore:
     # ---- input ---------------------------------------------------------------------------------------------
 
     def parse_chunk(self, body: Mapping[str, Any]) -> Chunk:
-        """Validate a ``rollout_chunk`` body into a Chunk; ChunkError names the bad field."""
-        do, dc, da = self.dims
-        if "policy_version" not in body:
-            raise ChunkError("policy_version", "missing")
-        version = body["policy_version"]
-        if isinstance(version, bool) or not isinstance(version, int | np.integer) or version < 0:
-            raise ChunkError("policy_version", f"{version!r} is not a non-negative int")
+        """Validate a ``rollout_chunk`` body into a Chunk; ChunkError names the bad field.
+
+        The checks are the message's own (``wire.validate``: schema + ``messages._check_rollout_chunk``) and
+        ``messages.check_rollout_chunk_for`` (this network's sizes, the ``max_abs_*`` bounds): nothing is
+        re-checked here. Safe to call from a subscriber callback (reads only immutable settings)."""
         c = self.cfg
-        obs = _array(body, "obs", (None, None, do), float, c.max_abs_obs)
-        T, E = obs.shape[:2]
-        critic_obs = _array(body, "critic_obs", (T, E, dc), float, c.max_abs_obs)
-        actions = _array(body, "actions", (T, E, da), float, c.max_abs_obs)
-        log_probs = _array(body, "log_probs", (T, E), float, c.max_abs_log_prob)
-        dones = _array(body, "dones", (T, E), bool)
-        timeouts = _array(body, "timeouts", (T, E), bool)
-        if np.any(timeouts & ~dones):
-            raise ChunkError("timeouts", "set at a step where dones is not")
-        last_critic_obs = _array(body, "last_critic_obs", (E, dc), float, c.max_abs_obs)
-        timeout_critic_obs = None
-        if body.get("timeout_critic_obs") is not None:
-            timeout_critic_obs = _array(body, "timeout_critic_obs", (T, E, dc), float, c.max_abs_obs)
-        terms_in = body.get("reward_terms")
-        if not isinstance(terms_in, Mapping):
-            raise ChunkError("reward_terms", "missing or not a map")
         try:
-            terms = {str(k): _array(terms_in, k, (T, E), float, c.max_abs_reward) for k in terms_in}
-        except ChunkError as e:
-            raise ChunkError(f"reward_terms.{e.field}", str(e).split(": ", 1)[1]) from e
-        if body.get("adp_reward") is not None:  # r^D of the ADP method travels in its own field (eq. 10)
-            terms[prior_term("adp") or ""] = _array(body, "adp_reward", (T, E), float, c.max_abs_reward)
+            b = wire.validate("rollout_chunk", body)
+            msgs.check_rollout_chunk_for(b, obs_dim=self.dims[0], critic_obs_dim=self.dims[1],
+                                         action_dim=self.dims[2], max_abs_obs=c.max_abs_obs,
+                                         max_abs_log_prob=c.max_abs_log_prob, max_abs_reward=c.max_abs_reward)
+        except WireError as e:
+            raise ChunkError(e.field or "body", e.reason) from e
+        terms = dict(b["reward_terms"])
+        if b.get("adp_reward") is not None:  # r^D of the ADP method travels in its own field (eq. 10)
+            terms[prior_term("adp") or ""] = b["adp_reward"]
         try:
             rewards, reward_metrics = compose_reward(terms, method=self.method, w_G=self.reward_cfg.w_G,
                                                      w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R,
                                                      only_positive=self.reward_cfg.only_positive)
         except ValueError as e:
             raise ChunkError("reward_terms", str(e)) from e
-        stats_in = body.get("episode_stats") or {}
-        stats = {str(k): float(v) for k, v in stats_in.items() if np.isfinite(float(v))}
-        return Chunk(int(version), obs, critic_obs, actions, log_probs, rewards, reward_metrics, dones, timeouts,
-                     last_critic_obs, timeout_critic_obs, stats)
+        stats = {str(k): float(v) for k, v in (b.get("episode_stats") or {}).items() if math.isfinite(float(v))}
+        return Chunk(int(b["policy_version"]), b["obs"], b["critic_obs"], b["actions"], b["log_probs"], rewards,
+                     reward_metrics, b["dones"], b["timeouts"], b["last_critic_obs"], b.get("timeout_critic_obs"),
+                     stats)  # fmt: skip
 
     def submit(self, body: Mapping[str, Any]) -> bool:
         """Queue a chunk; False if dropped as stale. Raises ChunkError (counted) for a malformed chunk.
@@ -159,19 +127,19 @@ class LearnerCore:
         A full queue drops its oldest chunk (counted): under on-policy PPO the newest data is the most useful.
         """
         self.counters["chunks_received"] += 1
-        incarnation = body.get("policy_incarnation")
-        if incarnation is not None and incarnation != self.incarnation:
+        try:
+            chunk = self.parse_chunk(body)
+        except ChunkError:
+            self.counters["chunks_rejected"] += 1
+            raise
+        if body["policy_incarnation"] != self.incarnation:
             # acted with weights of another learner process (before a restart): its version numbers are not ours
             self.counters["chunks_dropped_stale"] += 1
             self.counters["chunks_dropped_incarnation"] += 1
             return False
-        try:
-            chunk = self.parse_chunk(body)
-            if chunk.policy_version > self.version:
-                raise ChunkError("policy_version", f"{chunk.policy_version} is ahead of the learner ({self.version})")
-        except ChunkError:
+        if chunk.policy_version > self.version:
             self.counters["chunks_rejected"] += 1
-            raise
+            raise ChunkError("policy_version", f"{chunk.policy_version} is ahead of the learner ({self.version})")
         if self.version - chunk.policy_version > self.cfg.max_policy_lag:
             self.counters["chunks_dropped_stale"] += 1
             return False
