@@ -306,6 +306,12 @@ REWARD_REPLY = register(Schema("reward_reply", 1, {
     "replica_id": string(),
 }, "Rewards for a reward_request.", lambda b: _non_negative(b, "d_version")))  # fmt: skip
 
+def check_reward_reply_for(body: Mapping[str, Any], n: int) -> None:
+    """A ``reward_reply`` answers a request of ``n`` windows: one reward and one D value per window."""
+    if body["rewards"].shape != (n,):
+        raise WireError(f"{body['rewards'].shape[0]} rewards for a request of {n} windows", "rewards")
+
+
 ERROR = register(Schema("error", 1, {
     "error": string(choices=ERROR_KINDS, doc="bad_request: the request was invalid; unavailable: not ready"),
     "field": string(optional=True, doc="offending field of the request, if any"),

@@ -67,10 +67,16 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         with pytest.raises(RemoteError, match="scale"):
             query_msg(client, admin_key("learner"), "admin", {"command": "scale"}, timeout=10.0, expect="ack")
         # args that are not a map: a bad_request naming 'args', counted; the handler is not called
-        with pytest.raises(RemoteError, match="args") as err:
+        from common.wire import WireError, decode, encode
+
+        with pytest.raises(WireError, match="args"):  # the sender's own encode refuses it (the admin check)
             query_msg(client, admin_key("learner"), "admin", {"command": "pause", "args": [1, 2]}, timeout=10.0,
                       expect="ack")  # fmt: skip
-        assert err.value.error == "bad_request" and err.value.field == "args" and paused == [True]
+        forged = encode("admin", {"command": "pause", "args": [1, 2]}, validate_body=False)
+        replies = list(client.get(admin_key("learner"), payload=forged, timeout=10.0))
+        assert replies and replies[0].ok is not None
+        err = decode(replies[0].ok.payload.to_bytes(), expect="error")
+        assert err.body["error"] == "bad_request" and err.body["field"] == "args" and paused == [True]
         # a real HTTP scrape: counters keep their _total sample, gauges their name
         samples = _scrape(rt.metrics_port)
         assert samples["adp_learner_chunks_total"] == 3.0
@@ -79,6 +85,11 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         assert samples["adp_learner_update_seconds_count"] == 1.0
         assert samples["adp_learner_update_seconds_sum"] == pytest.approx(0.2)
         assert samples["adp_learner_admin_bad_requests_total"] == 2.0
+        text = urllib.request.urlopen(f"http://127.0.0.1:{rt.metrics_port}/metrics", timeout=10).read().decode()
+        rejected = {tuple(sorted(x.labels.items())): x.value for fam in text_string_to_metric_families(text)
+                    for x in fam.samples if x.name == "adp_learner_messages_rejected_total"}  # fmt: skip
+        assert rejected == {(("error", "ValueError"), ("kind", "admin")): 1.0,  # the unhandled 'scale'
+                            (("error", "WireError"), ("kind", "admin")): 1.0}  # fmt: skip
     finally:
         rt.close()
     try:

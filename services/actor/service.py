@@ -48,8 +48,8 @@ def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRun
         try:
             rt.version = core.load_weights(item.message.body)
             return "new"
-        except ValueError as e:
-            log.error("%s: unusable policy_weights from %s: %s", rt.id, item.key, e)
+        except Exception as e:  # the handler boundary: counted by kind and class, logged rate-limited, go on
+            rt.rejections.record("policy_weights", e, item.key)
     return "none"
 
 
@@ -84,7 +84,8 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     seed = actor_seed(cfg.env.seed, rt.id)
     log.info("%s: seed %d (env.seed %d and the actor id)", rt.id, seed, cfg.env.seed)
     core = ActorCore(cfg, rt.id, seed=seed, reward_fn=reward_fn, dynamics_model=dynamics_model)
-    weights = tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits)
+    weights = tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits,
+                                   check=lambda m: core.check_weights(m.body), rejections=rt.rejections)
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
@@ -108,56 +109,65 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     })  # fmt: skip
     rollout_latency = rt.histogram("chunk_rollout_seconds", "time to roll out one chunk",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0))
-    t_wait = time.monotonic()
+    t_wait = [time.monotonic()]
     # Flow control: chunks beyond max_policy_lag versions would be dropped by the learner, so producing more than
     # `per_version` chunks with one policy version only burns the core. Wait for the next version instead, or for
     # the learner's idle re-publish of this one (it needs more data than the quota gives: see below).
     per_version = cfg.env.chunks_per_version or cfg.ppo.max_policy_lag + 1
     produced: dict[str, Any] = {"policy": (-1, ""), "count": 0}  # (version, incarnation) -> chunks sent with it
+
+    def _step() -> None:
+        """One iteration: adopt weights, roll out, send (``return`` = go round again)."""
+        behind = (core.policy is not None and produced["policy"] == (core.version, core.incarnation)
+                  and produced["count"] >= per_version)  # fmt: skip
+        got = _adopt_newest(core, weights, rt, timeout=0.5 if core.policy is None or behind else 0.0)
+        if behind and produced["policy"] == (core.version, core.incarnation):
+            if got != "same":
+                sent["waits_for_policy_total"] += 1
+                return
+            # The learner re-publishes the weights in use only after ppo.republish_s without an update: it is
+            # waiting for chunks the quota withholds (chunks_per_update > actors x quota, a lost or rejected
+            # chunk, a restart). Send another chunk per re-publish rather than deadlock.
+            produced["count"] = 0
+            sent["quota_resets_total"] += 1
+        if core.policy is None:
+            if time.monotonic() - t_wait[0] > cfg.env.weights_wait_s:
+                log.warning("%s: still waiting for policy weights on %s", rt.id, tp.POLICY_WEIGHTS)
+                t_wait[0] = time.monotonic()
+            return
+        if paused.is_set():
+            rt.stop.wait(0.1)
+            return
+        with rollout_latency.time():
+            body = core.rollout(cfg.env.rollout_steps, prior=False)
+        try:
+            if cfg.ppo.method in ("adp", "amp"):  # windows first: D trains on them even before it serves r^D
+                wm = core.windows_message(body)
+                if len(wm["windows"]):
+                    sent["window_bytes_total"] += tp.publish(windows_pub, "feature_windows", wm, limits=limits)
+            try:
+                core.add_prior_reward(body)
+            except tp.TransportError as e:  # no live replica answered: drop the chunk, go on
+                core.counters["reward_failures_total"] += 1
+                sent["chunks_dropped_total"] += 1
+                log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
+                return
+            sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
+            policy = (int(body["policy_version"]), str(body.get("policy_incarnation") or ""))
+            if produced["policy"] != policy:
+                produced.update(policy=policy, count=0)
+            produced["count"] += 1
+        except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
+            sent["chunks_dropped_total"] += 1
+            log.error("%s: chunk not publishable: %s", rt.id, e)
+
     try:
         while not rt.stop.is_set():
-            behind = (core.policy is not None and produced["policy"] == (core.version, core.incarnation)
-                      and produced["count"] >= per_version)  # fmt: skip
-            got = _adopt_newest(core, weights, rt, timeout=0.5 if core.policy is None or behind else 0.0)
-            if behind and produced["policy"] == (core.version, core.incarnation):
-                if got != "same":
-                    sent["waits_for_policy_total"] += 1
-                    continue
-                # The learner re-publishes the weights in use only after ppo.republish_s without an update: it is
-                # waiting for chunks the quota withholds (chunks_per_update > actors x quota, a lost or rejected
-                # chunk, a restart). Send another chunk per re-publish rather than deadlock.
-                produced["count"] = 0
-                sent["quota_resets_total"] += 1
-            if core.policy is None:
-                if time.monotonic() - t_wait > cfg.env.weights_wait_s:
-                    log.warning("%s: still waiting for policy weights on %s", rt.id, tp.POLICY_WEIGHTS)
-                    t_wait = time.monotonic()
-                continue
-            if paused.is_set():
-                rt.stop.wait(0.1)
-                continue
-            with rollout_latency.time():
-                body = core.rollout(cfg.env.rollout_steps, prior=False)
             try:
-                if cfg.ppo.method in ("adp", "amp"):  # windows first: D trains on them even before it serves r^D
-                    wm = core.windows_message(body)
-                    if len(wm["windows"]):
-                        sent["window_bytes_total"] += tp.publish(windows_pub, "feature_windows", wm, limits=limits)
-                try:
-                    core.add_prior_reward(body)
-                except tp.TransportError as e:  # no live replica answered: drop the chunk, go on
-                    core.counters["reward_failures_total"] += 1
-                    sent["chunks_dropped_total"] += 1
-                    log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
-                    continue
-                sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
-                policy = (int(body["policy_version"]), str(body.get("policy_incarnation") or ""))
-                if produced["policy"] != policy:
-                    produced.update(policy=policy, count=0)
-                produced["count"] += 1
-            except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
-                sent["chunks_dropped_total"] += 1
-                log.error("%s: chunk not publishable: %s", rt.id, e)
+                _step()
+            except Exception as e:  # the loop's boundary: whatever one iteration hit, count it and go on
+                rt.rejections.record("actor_loop", e)
+                rt.stop.wait(0.05)  # a repeating failure must not spin the core
     finally:
         weights.close()
         for pub in (chunks_pub, windows_pub):

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from common import wire
 from common.dataset import ReferenceDataset, command_range_indices
 from common.messages import DATASET_FEATURES, DATASET_WHAT
 from common.wire import WireError
@@ -185,6 +186,7 @@ class DatasetServiceCore:
                        **{f"queries_{f}_total": 0.0 for f in DATASET_FEATURES}}  # fmt: skip
 
     def handle(self, body: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
+        body = wire.validate("dataset_query", body)  # idempotent after decode; bodies from tests get it too
         what = body.get("what")
         if what not in DATASET_WHAT:
             raise WireError(f"{what!r} is not one of {list(DATASET_WHAT)}", "what")
@@ -239,9 +241,7 @@ class DatasetServiceCore:
         lo = hi = None
         rng_ = body.get("command_range")
         if rng_ is not None:
-            r = np.asarray(rng_, dtype=np.float64)  # [3, 2]: (vx, vy, wz) x (lo, hi)
-            if (r[:, 0] > r[:, 1]).any():
-                raise WireError(f"lo > hi in {r.tolist()} (rows vx, vy, wz; columns lo, hi)", "command_range")
+            r = np.asarray(rng_, dtype=np.float64)  # [3, 2]: (vx, vy, wz) x (lo, hi), lo <= hi (dataset_query)
             lo, hi = r[:, 0], r[:, 1]
             if len(src.select(lo, hi)) == 0:
                 raise WireError(f"{r.tolist()} holds no reference windows (commands in the dataset: "

@@ -90,7 +90,7 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
         return core.handle(req.body)
 
     served = tp.MessageQueryable(rt.session, tp.DATASET_QUERY, handle, expect="dataset_query", limits=limits,
-                                 name=f"dataset:{rt.id}")
+                                 name=f"dataset:{rt.id}", rejections=rt.rejections)
     rt.add_metrics(lambda: {**core.metrics(), **{f"queries_{k}": v for k, v in served.stats().items()}})
     rt.version = 1
     log.info("%s: serving dataset %s (%d windows, K=%d)", rt.id, ds.id, len(ds.windows), ds.K)

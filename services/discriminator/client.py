@@ -20,6 +20,7 @@ import zenoh
 
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
+from common.messages import check_reward_reply_for
 from common.transport import RemoteError, TransportError, TransportTimeout
 from common.wire import WireError
 
@@ -106,6 +107,12 @@ class RewardClient:
                     errors.append(f"{rid}: malformed reply: {e}")
                     continue
                 b = msg.body
+                try:
+                    check_reward_reply_for(b, windows.shape[0])
+                except WireError as e:  # a reply of another size: that replica's bug, not our batch
+                    self.counters["bad_replies_total"] += 1
+                    errors.append(f"{rid}: malformed reply: {e}")
+                    continue
                 self.last_replica = str(b["replica_id"])
                 return b["rewards"], b["d"], int(b["d_version"])
             left = deadline - time.monotonic()

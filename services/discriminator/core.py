@@ -10,10 +10,14 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
+import torch
 
+from common import messages as msgs
+from common import wire
 from common.config import DiscriminatorConfig
 from common.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
 from common.features import XI_LAYOUT, feature_mask, layout_from_json
+from common.networks import mlp, param_spec
 from common.replay import ReplayBuffer
 from common.wire import WireError
 
@@ -87,6 +91,28 @@ class RewardCore:
                                   *(f"bad_{p}_total" for p in BAD_PROBLEMS))  # fmt: skip
         self._last_reward_mean = float("nan")
         self._busy_s = 0.0
+        self._spec1: msgs.ParamSpec | None = None
+
+    def _net_spec(self, n_inputs: int) -> msgs.ParamSpec:
+        """Names, shapes and dtypes of this replica's D MLP (config hidden) for ``n_inputs`` kept window dims.
+
+        Built once from a 1-input template (only the first layer's input size depends on n): a forged huge n
+        must not make us allocate its network."""
+        if self._spec1 is None:
+            with torch.random.fork_rng(devices=[]):
+                self._spec1 = param_spec(mlp(1, tuple(self.cfg.hidden), 1, self.cfg.activation), prefix="net.")
+        first = next(iter(self._spec1))  # 'net.0.weight' [h0, in]
+        shape, dtype = self._spec1[first]
+        return {**self._spec1, first: ((shape[0], int(n_inputs)), dtype)}
+
+    def check_weights(self, body: Mapping[str, Any]) -> None:
+        """Raise WireError (counted) unless a decoded ``disc_weights`` body fits this replica's D
+        (``messages.check_disc_weights_for``); run in the subscriber callback, before anything is adopted."""
+        try:
+            msgs.check_disc_weights_for(body, self._net_spec)
+        except WireError:
+            self.counters.inc("weights_bad_total")
+            raise
 
     @property
     def version(self) -> int:
@@ -105,11 +131,15 @@ class RewardCore:
         if version <= self.version and not new_trainer:
             self.counters.inc("weights_stale_total")
             return False
-        meta = body.get("meta") or {}
-        arrays = {**body["params"], **(body.get("buffers") or {})}
         try:
+            body = wire.validate("disc_weights", body)  # idempotent after decode; bodies from tests get it too
+            self.check_weights(body)
+            meta = body.get("meta") or {}
+            arrays = {**body["params"], **(body.get("buffers") or {})}
             disc = Discriminator.from_numpy(arrays, activation=str(meta.get("activation", self.cfg.activation)),
                                             input_clip=float(meta.get("input_clip", self.cfg.input_clip)))  # fmt: skip
+        except WireError:
+            raise  # counted by check_weights / the schema
         except ValueError:
             self.counters.inc("weights_bad_total")
             raise
@@ -185,6 +215,14 @@ class TrainerCore:
     @property
     def window_dim(self) -> int:
         return int(self.reference.shape[1])
+
+    def check_policy_windows(self, windows: Any) -> None:
+        """Raise BadWindows (counted) unless ``windows`` is a usable batch for B_pi (run in the callback)."""
+        try:
+            check_windows(windows, dim=self.window_dim, max_batch=max(self.cfg.replay_capacity, 1))
+        except BadWindows as e:
+            self.counters.inc(f"bad_{e.problem}_total")
+            raise
 
     def add_policy_windows(self, windows: Any) -> int:
         """Append a batch of policy windows [N, K*F] to B_pi; bad batches raise BadWindows and are counted."""

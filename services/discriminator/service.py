@@ -22,7 +22,7 @@ from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
 from common.checkpoint import load_latest, save_checkpoint
 from common.config import Config
-from common.wire import Message, WireError, WireLimits
+from common.wire import Message, WireLimits
 from services.discriminator.core import (
     DatasetQuery,
     RewardCore,
@@ -55,7 +55,8 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
     limits = WireLimits.from_config(cfg.transport)
     core = RewardCore(cfg.discriminator, rt.id)
     # maxsize 2, drop-oldest: only the newest weights matter
-    weights = tp.MessageSubscriber(rt.session, tp.DISC_WEIGHTS, expect="disc_weights", maxsize=2, limits=limits)
+    weights = tp.MessageSubscriber(rt.session, tp.DISC_WEIGHTS, expect="disc_weights", maxsize=2, limits=limits,
+                                   check=lambda m: core.check_weights(m.body), rejections=rt.rejections)
     served: list[tp.MessageQueryable] = []
     rt.add_metrics(lambda: {**core.metrics(), **{f"weights_{k}": v for k, v in weights.stats().items()},
                             **{f"queries_{k}": v for q in served for k, v in q.stats().items()}})  # fmt: skip
@@ -65,8 +66,8 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
             if core.load_weights(body):
                 rt.version = core.version
                 log.info("%s: D version %d", rt.id, core.version)
-        except ValueError as e:
-            log.error("%s: unusable disc_weights: %s", rt.id, e)
+        except Exception as e:  # the handler boundary: counted by kind and class, logged rate-limited, go on
+            rt.rejections.record("disc_weights", e)
 
     # Ask the trainer for what it has (it may have published before we subscribed), else wait for a put.
     while not rt.stop.is_set() and core.version < 0:
@@ -76,6 +77,8 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
             adopt(msg.body)
         except (tp.TransportTimeout, tp.RemoteError) as e:
             log.debug("%s: no weights from the trainer yet: %s", rt.id, e)
+        except Exception as e:  # a malformed reply (WireError) or anything else: count it, ask again
+            rt.rejections.record("disc_weights", e)
         if core.version < 0 and (item := weights.get(timeout=1.0)) is not None:
             adopt(item.message.body)
     if rt.stop.is_set():
@@ -91,12 +94,13 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
 
     # Declared only once weights are loaded: until then clients find no route here and try another replica.
     served.append(tp.MessageQueryable(rt.session, [tp.reward_key(rt.id), tp.REWARD_SHARED], handle,
-                                      expect="reward_request", limits=limits, name=f"reward:{rt.id}"))  # fmt: skip
+                                      expect="reward_request", limits=limits, name=f"reward:{rt.id}",
+                                      rejections=rt.rejections))  # fmt: skip
     try:
         while not rt.stop.is_set():
             item = weights.get(timeout=0.2)
             if item is not None:
-                adopt(item.message.body)
+                adopt(item.message.body)  # catches everything itself
     finally:
         served[0].close()
         weights.close()
@@ -187,9 +191,12 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
         return "disc_weights", latest["body"]
 
     serve_weights = tp.MessageQueryable(rt.session, tp.DISC_WEIGHTS, answer_weights, expect="disc_weights_query",
-                                        limits=limits, name=f"weights:{rt.id}")  # fmt: skip
-    windows = tp.MessageSubscriber(rt.session, tp.WINDOWS_ALL, expect="feature_windows", maxsize=256, limits=limits)
-    policy = (tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits)
+                                        limits=limits, name=f"weights:{rt.id}", rejections=rt.rejections)  # fmt: skip
+    windows = tp.MessageSubscriber(rt.session, tp.WINDOWS_ALL, expect="feature_windows", maxsize=256, limits=limits,
+                                   check=lambda m: core.check_policy_windows(m.body["windows"]),
+                                   rejections=rt.rejections)  # fmt: skip
+    policy = (tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits,
+                                   rejections=rt.rejections)
               if cfg.discriminator.update_trigger == "iteration" else None)  # fmt: skip
     rt.add_metrics(lambda: {**flat_metrics(core.metrics(), "disc"), **timing,
                             **{f"windows_{k}": v for k, v in windows.stats().items()}})  # fmt: skip
@@ -208,29 +215,36 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
 
     rt.on_admin("checkpoint", on_checkpoint)
     timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
-    last_policy: tuple[str, int] = ("", -1)  # (learner incarnation, version) of the last iteration counted
+    last_policy: list[Any] = ["", -1]  # (learner incarnation, version) of the last iteration counted
+    def step() -> None:
+        for item in windows.drain(64) or ([] if (x := windows.get(timeout=0.1)) is None else [x]):
+            try:
+                core.add_policy_windows(item.message.body["windows"])
+            except Exception as e:  # the handler boundary (bad batches are refused in the callback already)
+                rt.rejections.record("feature_windows", e, item.key)
+        if policy is not None:
+            for item in policy.drain():
+                # a restarted learner (new incarnation) counts from 0 again: its first version is an iteration
+                seen = (str(item.message.body.get("incarnation") or ""), int(item.message.body["version"]))
+                if seen[0] != last_policy[0] or seen[1] > last_policy[1]:
+                    last_policy[:] = seen
+                    core.on_learner_iteration()
+        if core.due():
+            t0 = time.perf_counter()
+            with lock:
+                core.train_round()
+                latest["body"] = core.weights_body()
+            timing["round_seconds_total"] += time.perf_counter() - t0
+            timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
+            rt.version = core.version
+
     try:
         while not rt.stop.is_set():
-            for item in windows.drain(64) or ([] if (x := windows.get(timeout=0.1)) is None else [x]):
-                try:
-                    core.add_policy_windows(item.message.body["windows"])
-                except WireError as e:
-                    log.warning("%s: dropped windows from %s: %s", rt.id, item.key, e)
-            if policy is not None:
-                for item in policy.drain():
-                    # a restarted learner (new incarnation) counts from 0 again: its first version is an iteration
-                    seen = (str(item.message.body.get("incarnation") or ""), int(item.message.body["version"]))
-                    if seen[0] != last_policy[0] or seen[1] > last_policy[1]:
-                        last_policy = seen
-                        core.on_learner_iteration()
-            if core.due():
-                t0 = time.perf_counter()
-                with lock:
-                    core.train_round()
-                    latest["body"] = core.weights_body()
-                timing["round_seconds_total"] += time.perf_counter() - t0
-                timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
-                rt.version = core.version
+            try:
+                step()
+            except Exception as e:  # the loop's boundary: count, log rate-limited, go on
+                rt.rejections.record("disc_trainer_loop", e)
+                rt.stop.wait(0.05)
     finally:
         for close in (windows.close, serve_weights.close, pub.undeclare, *(() if policy is None else (policy.close,))):
             close()

@@ -26,8 +26,8 @@ from common.checkpoint import rng_state, set_rng_state
 from common.config import PPOConfig, RewardConfig
 from common.networks import Critic, GaussianActor, RunningMeanStd
 from common.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
-from common.wire import WireError
 from common.reward import check_method, compose_reward, prior_term
+from common.wire import WireError
 
 
 class ChunkError(ValueError):
@@ -120,6 +120,16 @@ class LearnerCore:
         return Chunk(int(b["policy_version"]), b["obs"], b["critic_obs"], b["actions"], b["log_probs"], rewards,
                      reward_metrics, b["dones"], b["timeouts"], b["last_critic_obs"], b.get("timeout_critic_obs"),
                      stats)  # fmt: skip
+
+    def check_chunk(self, body: Mapping[str, Any]) -> None:
+        """Raise ChunkError (counted as received and rejected) unless ``parse_chunk`` takes the body: the service
+        runs it in the subscriber callback, so a malformed chunk never takes a queue slot from a good one."""
+        try:
+            self.parse_chunk(body)
+        except ChunkError:
+            self.counters["chunks_received"] += 1
+            self.counters["chunks_rejected"] += 1
+            raise
 
     def submit(self, body: Mapping[str, Any]) -> bool:
         """Queue a chunk; False if dropped as stale. Raises ChunkError (counted) for a malformed chunk.

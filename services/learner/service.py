@@ -24,9 +24,10 @@ from common.atomic import atomic_write_bytes
 from common.checkpoint import list_checkpoints, load_latest, save_checkpoint
 from common.config import Config, config_to_dict
 from common.env import observations
+from common.ppo import NonFiniteError
 from common.robot.names import joint_group
 from common.wire import WireLimits
-from services.learner.core import ChunkError, LearnerCore
+from services.learner.core import LearnerCore
 from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
@@ -178,7 +179,8 @@ class LearnerService:
             torch.set_num_threads(cfg.ppo.num_threads)
         pub = tp.declare_publisher(rt.session, tp.POLICY_WEIGHTS)
         chunks = tp.MessageSubscriber(rt.session, tp.ROLLOUT_ALL, expect="rollout_chunk",
-                                      maxsize=cfg.ppo.max_queue_chunks, limits=self.limits)
+                                      maxsize=cfg.ppo.max_queue_chunks, limits=self.limits,
+                                      check=lambda m: core.check_chunk(m.body), rejections=rt.rejections)
         rt.add_metrics(lambda: {**self.metrics(), **{f"chunks_{k}": v for k, v in chunks.stats().items()}})
         rt.on_admin("pause", lambda _a: self.set_paused(True))
         rt.on_admin("resume", lambda _a: self.set_paused(False))
@@ -195,12 +197,18 @@ class LearnerService:
                     for item in items:
                         try:
                             core.submit(item.message.body)
-                        except ChunkError as e:
-                            log.warning("%s: rejected a chunk from %s: %s", rt.id, item.key, e)
+                        except Exception as e:  # the handler boundary: counted by kind and class, go on
+                            rt.rejections.record("rollout_chunk", e, item.key)
                     if self.paused.is_set() or not core.ready():
                         continue
-                    with self.update_latency.time():
-                        metrics = core.update()  # NonFiniteError (parameters non-finite) stops training
+                    try:
+                        with self.update_latency.time():
+                            metrics = core.update()
+                    except NonFiniteError:  # parameters non-finite: nothing sane is left to train or publish
+                        raise
+                    except Exception as e:  # any other failure of one update: counted, the loop goes on
+                        rt.rejections.record("learner_update", e)
+                        continue
                     if metrics.get("learner/batch_skipped"):  # every PPO step non-finite: dropped, counted, go on
                         log.warning("%s: a batch had no finite PPO step; skipped (%d so far), version stays %d",
                                     rt.id, core.counters["batches_skipped_nonfinite"], core.version)
@@ -210,13 +218,16 @@ class LearnerService:
                     episode = {k: v for k, v in self.last.items() if k.startswith("episode/")}
                     self.last = {**episode, **metrics}
                     rt.version = core.version
-                self._publish(pub)
-                last_pub = time.monotonic()
-                self._log_metrics(metrics)
-                every = cfg.ppo.checkpoint_every
-                if every > 0 and core.version % every == 0:
-                    with self.lock:
-                        self.save()
+                try:
+                    self._publish(pub)
+                    last_pub = time.monotonic()
+                    self._log_metrics(metrics)
+                    every = cfg.ppo.checkpoint_every
+                    if every > 0 and core.version % every == 0:
+                        with self.lock:
+                            self.save()
+                except Exception as e:  # e.g. a full disk: counted and logged, training goes on
+                    rt.rejections.record("learner_outputs", e)
                 if core.counters["env_steps"] >= cfg.run.total_steps:
                     log.info("%s: %d env steps reached, stopping", rt.id, core.counters["env_steps"])
                     break
