@@ -73,9 +73,9 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
             query_msg(client, admin_key("learner"), "admin", {"command": "pause", "args": [1, 2]}, timeout=10.0,
                       expect="ack")  # fmt: skip
         forged = encode("admin", {"command": "pause", "args": [1, 2]}, validate_body=False)
-        replies = list(client.get(admin_key("learner"), payload=forged, timeout=10.0))
-        assert replies and replies[0].ok is not None
-        err = decode(replies[0].ok.payload.to_bytes(), expect="error")
+        raw = list(client.get(admin_key("learner"), payload=forged, timeout=10.0))
+        assert raw and raw[0].ok is not None
+        err = decode(raw[0].ok.payload.to_bytes(), expect="error")
         assert err.body["error"] == "bad_request" and err.body["field"] == "args" and paused == [True]
         # a real HTTP scrape: counters keep their _total sample, gauges their name
         samples = _scrape(rt.metrics_port)
