@@ -205,13 +205,16 @@ POLICY_WEIGHTS = register(Schema("policy_weights", 1, {
 
 DISC_META_KEYS = ("activation", "input_clip", "reward_scale", "hidden")
 DISC_BUFFERS = ("mean", "std", "keep_mask")
+# Finite is not enough: an input_clip of 1e308 overflows the float32 clamp in D, a c_D of 1e308 makes r^D inf.
+MAX_INPUT_CLIP = 1e6
+MAX_REWARD_SCALE = 1e4  # = ppo.max_abs_reward's default: a larger c_D would only make the learner reject chunks
 
 
-def _finite_number(v: Any, field: str, *, lo: float) -> None:
+def _finite_number(v: Any, field: str, *, lo: float, hi: float) -> None:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise WireError(f"expected a number, got {type(v).__name__}", field)
-    if not math.isfinite(v) or v < lo:
-        raise WireError(f"{v} must be finite and >= {lo}", field)
+    if not math.isfinite(v) or not lo <= v <= hi:
+        raise WireError(f"{v} must be finite and in [{lo:g}, {hi:g}]", field)
 
 
 def _check_disc_weights(b: Mapping[str, Any]) -> None:
@@ -235,9 +238,9 @@ def _check_disc_weights(b: Mapping[str, Any]) -> None:
         if not isinstance(act, str) or act not in ACTIVATIONS:
             raise WireError(f"{str(act)[:40]!r} is not one of {list(ACTIVATIONS)}", "meta.activation")
     if meta.get("input_clip") is not None:
-        _finite_number(meta["input_clip"], "meta.input_clip", lo=0.0)  # 0: no clipping
+        _finite_number(meta["input_clip"], "meta.input_clip", lo=0.0, hi=MAX_INPUT_CLIP)  # 0: no clipping
     if meta.get("reward_scale") is not None:
-        _finite_number(meta["reward_scale"], "meta.reward_scale", lo=0.0)
+        _finite_number(meta["reward_scale"], "meta.reward_scale", lo=0.0, hi=MAX_REWARD_SCALE)
     hidden = meta.get("hidden")
     if hidden is not None and (not isinstance(hidden, list) or not all(
             isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden)):  # fmt: skip
