@@ -48,8 +48,9 @@ SMALL = [
     "discriminator.windows_per_update=64", "discriminator.min_policy_windows=32", "discriminator.batch_size=32",
     "discriminator.reference_cache=256", "ppo.checkpoint_every=0", "ppo.num_threads=1",
 ]  # fmt: skip
-BATCH = 100  # mutations per hypothesis example
-IN_PROCESS_EXAMPLES = 150  # x BATCH x 7 kinds = 105,000 messages
+BATCH = 20  # mutations drawn per hypothesis example
+VARIANTS = 5  # messages per drawn mutation: seeds s..s+4 pick other values (type, element, axis); draws are the cost
+IN_PROCESS_EXAMPLES = 150  # x BATCH x VARIANTS x 7 kinds = 105,000 messages
 ROUTER_PER_KIND = 250  # must-reject messages per key / queryable over the router
 WAIT = 240.0
 
@@ -133,15 +134,16 @@ def _fuzzer(kind: str, body: dict[str, Any], handle: Callable[[bytes], None], se
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(batch=batches(body, BATCH))
     def run(batch: list[Mutation]) -> None:
-        for m in batch:
-            data = apply(kind, body, m)
-            sent[kind] += 1
-            try:
-                handle(data)
-            except (WireError, ValueError):  # the declared rejections (ChunkError, BadWindows are these)
-                rejected[kind] += 1
-                continue
-            assert m[1] not in ("raw", "truncate"), f"{kind}: {m} was accepted"
+        for path, op, seed in batch:
+            for m in [(path, op, seed + j) for j in range(VARIANTS)]:
+                data = apply(kind, body, m)
+                sent[kind] += 1
+                try:
+                    handle(data)
+                except (WireError, ValueError):  # the declared rejections (ChunkError, BadWindows are these)
+                    rejected[kind] += 1
+                    continue
+                assert m[1] not in ("raw", "truncate"), f"{kind}: {m} was accepted"
 
     return run
 
