@@ -41,7 +41,8 @@ def chunk(rng: np.random.Generator, T: int, E: int, version: int) -> dict[str, A
     """A synthetic ``rollout_chunk`` body of the real shapes (values do not change the work done)."""
     dones = rng.random((T, E)) < 0.01
     return {
-        "policy_version": version,
+        "actor_id": "bench", "seq": 0, "policy_version": version, "policy_incarnation": "bench",
+        "windows": np.zeros((T, E, 176), np.float32),  # K*F of D_dyn: only the schema needs it (vanilla)
         "obs": rng.normal(size=(T, E, OBS)).astype(np.float32),
         "critic_obs": rng.normal(size=(T, E, COBS)).astype(np.float32),
         "actions": rng.normal(size=(T, E, ACT)).astype(np.float32),
@@ -116,7 +117,7 @@ def main() -> None:
         lc: list[float] = []
         sw: list[float] = []
         for r in range(args.rounds + 1):  # round 0 warms up (allocator, first-call paths) and is dropped
-            body["policy_version"] = learner.version
+            body["policy_version"], body["policy_incarnation"] = learner.version, learner.incarnation
             s_wall, _ = timed(functools.partial(learner.submit, body))
             a = timed(raw_update)
             b = timed(learner.update)
