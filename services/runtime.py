@@ -25,12 +25,13 @@ from common.config import Config
 from common.security import identity_for_role
 from common.transport import (
     MessageQueryable,
+    Rejections,
     admin_listen_keys,
     declare_alive,
     open_session,
     status_key,
 )
-from common.wire import Message, WireError
+from common.wire import Message
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,21 @@ def metric_name(role: str, key: str) -> str:
     if key.startswith(f"{role}/"):
         key = key[len(role) + 1 :]
     return re.sub(r"__+", "_", _BAD.sub("_", f"adp_{role}_{key}").strip("_").lower())
+
+
+class RejectionsCollector(Collector):
+    """``adp_<role>_messages_rejected_total{kind, error}``: every message a handler of this process refused or
+    failed on (``Rejections``), by the kind the handler serves and the error class."""
+
+    def __init__(self, role: str, rejections: Rejections) -> None:
+        self._name, self._rejections = metric_name(role, "messages_rejected"), rejections
+
+    def collect(self) -> Iterator[Metric]:
+        c = CounterMetricFamily(self._name, "messages refused or failed on, by message kind and error class",
+                                labels=["kind", "error"])  # fmt: skip
+        for (kind, error), n in sorted(self._rejections.snapshot().items()):
+            c.add_metric([kind, error], n)
+        yield c
 
 
 class DictCollector(Collector):
@@ -101,8 +117,10 @@ class ServiceRuntime:
         # With credentials the session presents the certificate of its role (access control is by role).
         identity = identity_for_role(role) if cfg.transport.credentials_dir else None
         self.session = open_session(cfg.transport, connect=connect, identity=identity)
+        self.rejections = Rejections(logger=logging.getLogger(f"services.{role}"))
         self.registry = CollectorRegistry()
         self.registry.register(DictCollector(role, self.metrics))
+        self.registry.register(RejectionsCollector(role, self.rejections))
         self.metrics_port = 0
         self._http: Any = None
         if metrics_port is not None:
@@ -110,7 +128,7 @@ class ServiceRuntime:
             self.metrics_port = int(self._http.server_port)
         self._queryable = MessageQueryable(
             self.session, [status_key(role, self.id), *admin_listen_keys(role, self.id)], self._on_admin,
-            expect="admin", name=f"admin:{self.id}",
+            expect="admin", name=f"admin:{self.id}", rejections=self.rejections,
         )
         self._token = declare_alive(self.session, role, self.id)
         log.info("%s up (metrics port %s)", self.id, self.metrics_port or "off")
@@ -130,6 +148,7 @@ class ServiceRuntime:
                                  "version": float(self.version), "metrics_port": float(self.metrics_port)}  # fmt: skip
         for src in self._metric_sources:
             out.update(src())
+        out["rejected_messages"] = self.rejections.total()  # sum; /metrics has it by kind and error
         queryable = getattr(self, "_queryable", None)  # a query can arrive while __init__ is still declaring it
         if queryable is not None:
             out.update({f"admin_{k}": v for k, v in queryable.stats().items()})
@@ -148,11 +167,7 @@ class ServiceRuntime:
         handler = self._admin.get(command)
         if handler is None:
             raise ValueError(f"command: {self.role} does not handle '{command}'")
-        args = req.body.get("args")
-        if args is None:
-            args = {}
-        elif not isinstance(args, Mapping):  # the schema's tree allows a list; every handler reads args.get(...)
-            raise WireError(f"expected a map of arguments, got {type(args).__name__}", "args")  # -> bad_request
+        args = req.body.get("args") or {}  # a map (the admin message's own check)
         result = dict(handler(args))
         return "ack", {"ok": True, "message": f"{self.id}: {command} done", "result": result}
 

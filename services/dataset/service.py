@@ -14,7 +14,7 @@ from typing import Any
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
 from common.config import Config, DatasetConfig
-from common.dataset import FORMAT_VERSION, BuildCancelled, ReferenceDataset, build_dataset
+from common.dataset import FORMAT_VERSION, BuildCancelled, DatasetError, ReferenceDataset, build_dataset
 from common.wire import Message, WireLimits
 from services.dataset.core import DatasetServiceCore, KinematicSidecar
 from services.runtime import ServiceRuntime
@@ -78,6 +78,8 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
     except BuildCancelled as e:
         log.info("%s: %s", rt.id, e)
         return
+    except DatasetError as e:  # a corrupt cached dataset: one clear line (file + fix), non-zero exit, no traceback
+        raise SystemExit(f"{rt.id}: cannot serve the dataset: {e}") from None
     kin = KinematicSidecar(ds.path)
     if cfg.ppo.method == "amp" or cfg.discriminator.input == "kinematic":
         kin.start()
@@ -88,7 +90,7 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
         return core.handle(req.body)
 
     served = tp.MessageQueryable(rt.session, tp.DATASET_QUERY, handle, expect="dataset_query", limits=limits,
-                                 name=f"dataset:{rt.id}")
+                                 name=f"dataset:{rt.id}", rejections=rt.rejections)
     rt.add_metrics(lambda: {**core.metrics(), **{f"queries_{k}": v for k, v in served.stats().items()}})
     rt.version = 1
     log.info("%s: serving dataset %s (%d windows, K=%d)", rt.id, ds.id, len(ds.windows), ds.K)
