@@ -14,15 +14,35 @@ from typing import Any
 
 from common.atomic import atomic_write_text, atomic_writer
 
-# Panels of the learning-curve figure: (title, key prefixes); a panel with no matching key is left out.
-PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("episode", ("episode/",)),
-    ("reward terms (per step)", ("reward/",)),
-    ("PPO losses", ("ppo/surrogate", "ppo/value", "ppo/entropy")),
-    ("KL and learning rate", ("ppo/kl", "ppo/learning_rate")),
-    ("discriminator", ("disc/", "adp/")),
-    ("throughput (env steps/s)", ("perf/env_steps_per_s",)),
+# Panels of the learning-curve figure: (title, key prefixes, log y); a panel with no matching key is left out.
+PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
+    ("episode length (control steps)", ("episode/length",), False),
+    ("survival time (s) and curriculum level", ("episode/survival_s", "episode/curriculum_level"), False),
+    ("eq. 1 parts (per step)", ("reward/r_G", "reward/r_D", "reward/r_R", "reward/total"), False),
+    ("task and prior terms (per step)", ("reward/task/", "reward/prior/"), False),
+    ("regularisation terms (per step)", ("reward/reg/",), False),
+    ("steps clipped to 0 (only-positive)", ("reward/clipped_fraction",), False),
+    ("PPO losses", ("ppo/surrogate", "ppo/value", "ppo/entropy"), False),
+    ("update KL and actor learning rate", ("ppo/kl", "ppo/learning_rate"), True),
+    ("critic explained variance", ("ppo/explained_variance",), False),
+    ("discriminator", ("disc/", "adp/"), False),
+    ("throughput (env steps/s)", ("perf/env_steps_per_s",), False),
 )
+STEP_KEYS = ("env_steps", "learner/env_steps_total")  # the x axis: env steps (older rows: 'env_steps')
+HEADLINE = ("episode/length", "episode/survival_s", "episode/curriculum_level", "reward/task/tracking_lin_vel",
+            "reward/r_G", "reward/r_D", "reward/r_R", "reward/clipped_fraction", "ppo/learning_rate", "ppo/kl",
+            "ppo/explained_variance", "ppo/action_std", "perf/env_steps_per_s")
+
+
+def smooth(ys: list[float], window: int) -> list[float]:
+    """Trailing moving average over ``window`` points (the first points average what there is)."""
+    out, acc = [], 0.0
+    for i, y in enumerate(ys):
+        acc += y
+        if i >= window:
+            acc -= ys[i - window]
+        out.append(acc / min(i + 1, window))
+    return out
 
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
@@ -60,24 +80,27 @@ def plot_learning_curves(rows: list[dict[str, Any]], out: Path, *, title: str = 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x_key = "env_steps" if "env_steps" in rows[-1] else "iteration"
+    x_key = next((k for k in STEP_KEYS if k in rows[-1]), "iteration")
     series = _series(rows, x_key)
     panels = []
-    for name, prefixes in PANELS:
+    for name, prefixes, log in PANELS:
         keys = sorted(k for k in series if k.startswith(prefixes) and not k.endswith("_total"))
         if keys:
-            panels.append((name, keys[:8]))
+            panels.append((name, keys[:14], log))
     if not panels:
         return None
     cols = min(3, len(panels))
     nrows = math.ceil(len(panels) / cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(5.2 * cols, 3.6 * nrows), squeeze=False)
-    for ax, (name, keys) in zip(axes.flat, panels, strict=False):
+    window = max(1, len(rows) // 150)  # long runs: a moving average, so trends show through the noise
+    for ax, (name, keys, log) in zip(axes.flat, panels, strict=False):
         for k in keys:
             xs, ys = series[k]
-            ax.plot(xs, ys, label=k.split("/", 1)[-1], lw=1.4)
-        ax.set_title(name)
-        ax.set_xlabel("environment steps" if x_key == "env_steps" else "iteration")
+            ax.plot(xs, smooth(ys, window), label=k.split("/", 1)[-1], lw=1.2)
+        ax.set_title(name + (f" (mean of {window})" if window > 1 else ""), fontsize=10)
+        if log:
+            ax.set_yscale("log")
+        ax.set_xlabel("iteration" if x_key == "iteration" else "environment steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     for ax in list(axes.flat)[len(panels):]:
@@ -99,18 +122,21 @@ def _fmt(v: Any) -> str:
 def write_summary(run_dir: Path, rows: list[dict[str, Any]], *, extra: dict[str, Any] | None = None) -> Path:
     """``summary.md``: what ran, how far it got, first vs last values of the headline metrics, where things are."""
     first, last = (rows[0], rows[-1]) if rows else ({}, {})
-    headline: list[str] = [k for k in ("episode/return", "episode/length", "reward/track_lin_vel", "reward/track_ang_vel",
-                            "reward/adp", "disc/loss", "ppo/value_loss", "perf/env_steps_per_s") if k in last]  # fmt: skip
-    headline += sorted(k for k in last if k.startswith("reward/") and k not in headline)[:8]
+    headline: list[str] = [k for k in HEADLINE if k in last]
     lines = [f"# Run {run_dir.name}", ""]
     for k, v in (extra or {}).items():
         lines.append(f"- **{k}**: {v}")
     lines += [f"- **iterations**: {last.get('iteration', len(rows))}",
-              f"- **environment steps**: {last.get('env_steps', 'n/a')}",
+              f"- **environment steps**: {next((int(last[k]) for k in STEP_KEYS if k in last), 'n/a'):,}",
               f"- **wall time**: {_fmt(float(last.get('time', 0.0)) - float(first.get('time', 0.0)))} s", ""]  # fmt: skip
     if headline:
-        lines += ["| metric | first iteration | last iteration |", "|---|---|---|"]
-        lines += [f"| {k} | {_fmt(first.get(k, ''))} | {_fmt(last[k])} |" for k in headline]
+        tail = rows[-min(len(rows), 50):]  # the last iteration alone is one noisy chunk
+        lines += ["| metric | first iteration | mean of the last 50 | median over the run |", "|---|---|---|---|"]
+        for k in headline:
+            vals = [float(r[k]) for r in rows if isinstance(r.get(k), int | float)]
+            recent = [float(r[k]) for r in tail if isinstance(r.get(k), int | float)]
+            lines.append(f"| {k} | {_fmt(first.get(k, ''))} | {_fmt(sum(recent) / max(1, len(recent)))} | "
+                         f"{_fmt(sorted(vals)[len(vals) // 2] if vals else float('nan'))} |")
         lines.append("")
     ckpts = sorted((run_dir / "checkpoints").glob("*.pt")) if (run_dir / "checkpoints").is_dir() else []
     lines += ["## Files", "", "- `config.toml` — the effective config", "- `metrics.jsonl` — one line per iteration",
