@@ -32,7 +32,8 @@ def init(
     host: HostOpt = None, days: DaysOpt = 365,
     force: Annotated[bool, typer.Option("--force", help="replace an existing CA (every certificate changes)")] = False,
 ) -> None:  # fmt: skip
-    """A new CA and one certificate per identity: router, admin, dataset, actor, learner, disc_trainer, reward."""
+    """A new CA and one certificate per identity: router, admin, monitor, dataset, actor, learner, disc_trainer,
+    reward."""
     from common.security import IDENTITIES, make_credentials
 
     if (directory / "ca.pem").exists() and not force:
@@ -49,14 +50,17 @@ def init(
 @app.command("issue")
 def issue(
     directory: Annotated[Path, typer.Argument(help="a directory made by `adp certs init` (with ca.key)")],
-    identity: Annotated[str, typer.Argument(help="router, admin, dataset, actor, learner, disc_trainer or reward")],
+    identity: Annotated[str, typer.Argument(help="router, admin, monitor, dataset, actor, learner, disc_trainer, "
+                                                 "reward, or relay (a router's certificate for a link to another "
+                                                 "router)")],
     host: HostOpt = None, days: DaysOpt = 365,
 ) -> None:  # fmt: skip
     """Re-issue one identity's certificate with the existing CA (e.g. a router reachable under new names)."""
-    from common.security import IDENTITIES, issue_certificate
+    from common.security import IDENTITIES, RELAY, issue_certificate
 
-    if identity not in IDENTITIES:
-        typer.secho(f"unknown identity {identity!r}: one of {', '.join(IDENTITIES)}", fg=typer.colors.RED, err=True)
+    if identity not in (*IDENTITIES, RELAY):
+        typer.secho(f"unknown identity {identity!r}: one of {', '.join((*IDENTITIES, RELAY))}", fg=typer.colors.RED,
+                    err=True)  # fmt: skip
         raise typer.Exit(2)
     if not (directory / "ca.key").is_file():
         typer.secho(f"{directory / 'ca.key'} not found: issuing needs the CA key", fg=typer.colors.RED, err=True)

@@ -29,9 +29,14 @@ from common.atomic import atomic_writer
 
 CN_PREFIX = "adp-"
 # Who presents a certificate. Service roles are identities of their own; the operator's tools (adp status /
-# pause / scale / checkpoint, the `adp up` supervisor and its progress display) present `admin`.
+# pause / scale / checkpoint, the `adp up` supervisor and its progress display) present `admin`; `monitor` is a
+# read-only observer of the rollout stream (the chaos tool's tap: it can neither publish nor command anything).
 SERVICE_IDENTITIES = ("dataset", "actor", "learner", "disc_trainer", "reward")
-IDENTITIES = ("router", "admin", *SERVICE_IDENTITIES)
+IDENTITIES = ("router", "admin", "monitor", *SERVICE_IDENTITIES)
+# The client certificate a router presents when it connects to another router (a deployment with one router per
+# host, e.g. services/stack/partition.py). Not in IDENTITIES and not in PERMISSIONS: only a router whose config
+# names it as a peer (``access_control(peer_routers=...)``) accepts it, and there it may relay everything.
+RELAY = "relay"
 ADMIN_ROLES = ("stack", "cli")  # liveliness / admin-key roles the admin identity may use
 
 # Operation -> (router-ingress messages from the holder, router-egress messages to the holder). The flows are
@@ -94,7 +99,17 @@ PERMISSIONS: dict[str, list[tuple[str, tuple[str, ...]]]] = {
         ("serve", ("adp/admin/all", "adp/admin/stack", "adp/admin/stack/*")),
         ("token", ("adp/alive/stack/*", "adp/alive/cli/*")),
     ],
+    # read-only: receives the actors' rollout chunks (a second subscriber next to the learner's, as the chaos
+    # tool's tap); no put, query, serve or token, so it cannot change or command anything
+    "monitor": [
+        ("subscribe", ("adp/rollout/*",)),
+    ],
 }
+
+# Every message type a zenoh router forwards, both flows: what a link between two routers of one deployment
+# carries (each router enforces PERMISSIONS on its own clients; the link relays their traffic).
+ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                "declare_liveliness_subscriber", "liveliness_query")  # fmt: skip
 
 
 def identity_for_role(role: str) -> str:
@@ -114,12 +129,27 @@ def common_name(identity: str) -> str:
 # Zenoh configuration
 
 
-def access_control(permissions: Mapping[str, Sequence[tuple[str, Sequence[str]]]] = PERMISSIONS) -> dict[str, Any]:
+def access_control(permissions: Mapping[str, Sequence[tuple[str, Sequence[str]]]] = PERMISSIONS, *,
+                   peer_routers: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
     """zenoh's ``access_control`` section: deny by default, one subject (certificate common name) and one
-    policy per identity, one rule per (identity, operation, flow)."""
+    policy per identity, one rule per (identity, operation, flow).
+
+    ``peer_routers``: identities of the *other routers* of a multi-router deployment, whose links relay every
+    message on ``adp/**`` both ways (``ALL_MESSAGES``). A link's identity is the certificate the other end
+    presented: ``relay`` where another router connected to this one, ``router`` (a serverAuth-only certificate,
+    so no client can present it) where this router connected to another. Empty (the default, one router):
+    no certificate may relay."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
+    for peer in peer_routers:
+        if peer in permissions:
+            raise ValueError(f"peer router identity {peer!r} is a client role of PERMISSIONS")
+        subjects.append({"id": f"peer-{peer}", "cert_common_names": [common_name(peer)]})
+        rid = f"peer-{peer}-relay"
+        rules.append({"id": rid, "permission": "allow", "flows": ["ingress", "egress"],
+                      "messages": list(ALL_MESSAGES), "key_exprs": ["adp/**"]})  # fmt: skip
+        policies.append({"id": f"peer-{peer}-policy", "subjects": [f"peer-{peer}"], "rules": [rid]})
     for identity, grants in permissions.items():
         subjects.append({"id": identity, "cert_common_names": [common_name(identity)]})
         rule_ids: list[str] = []
@@ -173,6 +203,18 @@ def tls_section(creds: Credentials, *, listen: bool) -> dict[str, Any]:
                 "listen_certificate": str(creds.cert), "enable_mtls": True}  # fmt: skip
     return {"root_ca_certificate": str(creds.ca), "connect_private_key": str(creds.key),
             "connect_certificate": str(creds.cert), "enable_mtls": True, "verify_name_on_connect": True}  # fmt: skip
+
+
+def router_tls_section(directory: str | Path, *, relay: bool = False) -> dict[str, Any]:
+    """``transport/link/tls`` of a router: it listens with ``router.pem`` and requires client certificates; with
+    ``relay`` it also connects to other routers presenting ``relay.pem`` and checks their name (a router that
+    accepts it must list ``relay`` in ``access_control(peer_routers=...)``)."""
+    d = Path(directory)
+    conf = tls_section(Credentials(d, "router"), listen=True)
+    if relay:
+        link = tls_section(Credentials(d, RELAY), listen=False)
+        conf |= {k: v for k, v in link.items() if k.startswith("connect_") or k == "verify_name_on_connect"}
+    return conf
 
 
 def require_tls(endpoints: Iterable[str], what: str) -> None:
@@ -275,9 +317,9 @@ def make_credentials(directory: str | Path, *, identities: Sequence[str] = IDENT
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
 
-    unknown = [i for i in identities if i not in IDENTITIES]
+    unknown = [i for i in identities if i not in (*IDENTITIES, RELAY)]
     if unknown:
-        raise ValueError(f"unknown identities {unknown} (known: {', '.join(IDENTITIES)})")
+        raise ValueError(f"unknown identities {unknown} (known: {', '.join((*IDENTITIES, RELAY))})")
     start, end = _validity(days)
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)

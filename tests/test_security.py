@@ -2,7 +2,7 @@
 
 The expected matrix below is written out by hand (who may do what on which key), independently of
 ``common.security.PERMISSIONS``: the router built from PERMISSIONS must allow exactly these and deny the rest.
-Every identity of the system, plus ``stranger`` (a certificate signed by the CA whose name is no role), is tried
+Every identity of the system (``monitor`` included: it may only subscribe to rollout chunks), plus ``stranger`` (a certificate signed by the CA whose name is no role), is tried
 for every operation on every key of a table.
 
 Waiting: an allowed operation is waited for as an event (a sample, a reply, a token) with a generous timeout. A
@@ -27,14 +27,16 @@ from common.config import TransportConfig
 from common.security import (
     IDENTITIES,
     PERMISSIONS,
+    RELAY,
     access_control,
     identity_for_role,
     issue_certificate,
     make_credentials,
     router_config_json5,
+    router_tls_section,
 )
 
-WHO = ("admin", "dataset", "actor", "learner", "disc_trainer", "reward", "stranger")
+WHO = ("admin", "monitor", "dataset", "actor", "learner", "disc_trainer", "reward", "stranger")
 DENY_WINDOW = 1.0  # s: nothing denied may arrive within this after the allowed ones have
 EVENT_TIMEOUT = 20.0  # s: an allowed sample / reply / token arrives well within this on loopback
 QUERY_TIMEOUT = 2.0  # s: a denied query is never answered; it ends at this timeout
@@ -50,7 +52,7 @@ PUT = {
 SUBSCRIBE = {
     "adp/policy/weights": ("learner", {"actor", "disc_trainer"}),
     "adp/disc/weights": ("disc_trainer", {"reward"}),
-    "adp/rollout/a2": ("actor", {"learner"}),
+    "adp/rollout/a2": ("actor", {"learner", "monitor"}),  # monitor: the chaos tool's read-only tap
     "adp/windows/a2": ("actor", {"disc_trainer"}),
 }
 # key -> (who serves it, identities whose query is answered)
@@ -414,3 +416,55 @@ def test_the_compose_router_config_is_generated_and_enforces_the_rules(creds: Pa
         finally:
             for s in (learner, actor, actor2):
                 s.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Two routers (one per host, services/stack/partition.py): the link between them relays, each enforces the rules
+
+
+def _router(creds: Path, listen: str, *, connect: str | None = None, peers: tuple[str, ...] = ()) -> zenoh.Session:
+    return zenoh.open(tp.zenoh_config("router", listen=[listen], connect=[connect] if connect else [],
+                                      tls=router_tls_section(creds, relay=connect is not None),
+                                      access_control=access_control(peer_routers=peers)))  # fmt: skip
+
+
+def test_two_routers_relay_for_each_other_and_still_enforce_the_rules(tmp_path: Path) -> None:
+    """Router B connects to router A with the relay certificate. Allowed traffic crosses (an actor on B to the
+    learner on A, the learner's weights to an actor on B); what B's rules deny never reaches A; and a router that
+    names no peer (every single-router deployment) relays nothing for a relay certificate."""
+    d = make_credentials(tmp_path / "creds", identities=(*IDENTITIES, RELAY))
+    ea, eb, ec = (f"tls/127.0.0.1:{tp.free_port()}" for _ in range(3))
+    ra = _router(d, ea, peers=(RELAY,))
+    rb = _router(d, eb, connect=ea, peers=("router",))
+    rc = _router(d, ec, connect=ea)  # B's twin, but router A's link to it is accepted under no rule of C
+    opened: list[zenoh.Session] = [ra, rb, rc]
+
+    def client(endpoint: str, identity: str) -> zenoh.Session:
+        opened.append(tp.open_session(TransportConfig(connect=(endpoint,), credentials_dir=str(d)),
+                                      identity=identity))  # fmt: skip
+        return opened[-1]
+
+    try:
+        chunks, weights, on_c = Inbox(), Inbox(), Inbox()
+        learner = client(ea, "learner")
+        learner.declare_subscriber("adp/rollout/*", lambda s: chunks.add(s.payload.to_bytes().decode()))
+        client(eb, "actor").declare_subscriber("adp/policy/weights",
+                                                 lambda s: weights.add(s.payload.to_bytes().decode()))
+        client(ec, "actor").declare_subscriber("adp/policy/weights",
+                                                 lambda s: on_c.add(s.payload.to_bytes().decode()))
+        actor_b = client(eb, "actor")
+        forger_b = client(eb, "actor")  # an actor on B publishing policy weights: denied by B
+        pub = tp.declare_publisher(actor_b, "adp/rollout/b1")
+        assert tp.wait_for_subscribers(pub, EVENT_TIMEOUT), "the learner's subscription never crossed the link"
+        pub.put(b"chunk")
+        wpub = tp.declare_publisher(learner, "adp/policy/weights")
+        assert tp.wait_for_subscribers(wpub, EVENT_TIMEOUT)
+        forger_b.put("adp/policy/weights", b"forged", congestion_control=zenoh.CongestionControl.BLOCK)
+        wpub.put(b"learner")
+        assert chunks.wait_for({"chunk"}) and weights.wait_for({"learner"})
+        time.sleep(DENY_WINDOW)
+        assert weights.snapshot() == {"learner"}, "B relayed a put its own rules deny"
+        assert on_c.snapshot() == set(), "a router without peers relayed for a relay certificate"
+    finally:
+        for s in reversed(opened):
+            s.close()
