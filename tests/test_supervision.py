@@ -31,7 +31,7 @@ from common.transport import (
     query_all,
     wait_until,
 )
-from services.stack.supervisor import EmbeddedStack, exit_reason, restart_delay
+from services.stack.supervisor import EmbeddedStack, exit_reason, restart_delay, run_transport
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["env.num_envs=4", "env.rollout_steps=8", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]",
@@ -86,26 +86,38 @@ def start_up(data_dir: Path, runs: Path, port: int, *sets: str) -> subprocess.Po
 
 
 class UpSession:
-    """A client session to the router of an ``adp up`` that is starting (opened once the router listens)."""
+    """An admin session to the router of an ``adp up`` that is starting: adp up is secure (mutual TLS, access
+    control), so the session presents the run's admin certificate, found through ``<run>/config.toml`` (what
+    ``adp status --config`` reads), once the router listens."""
 
     def __init__(self) -> None:
         self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.session: Any = None
+        self.run_dir: Path | None = None
 
-    def connect(self, proc: subprocess.Popen[str]) -> Any:
-        cfg = load_config(None, [f'transport.connect=["{self.endpoint}"]'])
-
+    def connect(self, proc: subprocess.Popen[str], runs: Path) -> Any:
         def opened() -> bool:
             assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            try:
-                self.session = open_session(cfg.transport, mode="client", connect=[self.endpoint])
-            except TransportError:
-                return False
-            return True
+            for run_dir in sorted(runs.glob("*")):
+                transport = run_transport(run_dir, self.port)
+                if transport is None:
+                    continue
+                try:
+                    self.session = open_session(transport, mode="client", identity="admin")
+                except TransportError:
+                    return False
+                self.run_dir = run_dir
+                return True
+            return False
 
         assert wait_until(opened, WAIT, interval=0.2), "the router of adp up never listened"
         return self.session
+
+    @property
+    def config(self) -> str:
+        """The run's config.toml: ``adp status / scale --config`` present the admin certificate it names."""
+        assert self.run_dir is not None
+        return str(self.run_dir / "config.toml")
 
 
 @pytest.fixture()
@@ -118,9 +130,9 @@ def up_session() -> Iterator[UpSession]:
             up.session.close()
 
 
-def wait_all_up(up: UpSession, proc: subprocess.Popen[str]) -> dict[str, int]:
+def wait_all_up(up: UpSession, proc: subprocess.Popen[str], runs: Path) -> dict[str, int]:
     """Wait until every child of the stack holds its liveliness token; returns their pids by id."""
-    session = up.connect(proc)
+    session = up.connect(proc, runs)
 
     def ready() -> bool:
         assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
@@ -147,7 +159,7 @@ def test_sigterm_and_sighup_stop_every_child(signum: int, data_dir: Path, tmp_pa
                                              up_session: UpSession) -> None:  # fmt: skip
     proc = start_up(data_dir, tmp_path / "runs", up_session.port)
     try:
-        pids = wait_all_up(up_session, proc)
+        pids = wait_all_up(up_session, proc, tmp_path / "runs")
         proc.send_signal(signum)
         out, _ = proc.communicate(timeout=WAIT)
     finally:
@@ -170,8 +182,8 @@ def test_crashed_replicas_restart_bounded_and_learner_death_ends_the_run(
                     "stack.max_restarts=2", "stack.restart_reset_s=600")  # fmt: skip
     seen_pids: set[int] = set()
     try:
-        pids = wait_all_up(up_session, proc)
-        session, endpoint = up_session.session, up_session.endpoint
+        pids = wait_all_up(up_session, proc, tmp_path / "runs")
+        session = up_session.session
         seen_pids |= set(pids.values())
 
         # a reward replica crashes: it comes back (new process, same id, its token again) after the back-off
@@ -198,7 +210,7 @@ def test_crashed_replicas_restart_bounded_and_learner_death_ends_the_run(
         assert child_info(session)["actor-0"]["restarts"] == 2
 
         # adp status shows the restart counts per service and the actor left down
-        res = adp("status", "--json", "--connect", endpoint)
+        res = adp("status", "--json", "--config", up_session.config)
         rows = {r["id"]: r for r in json.loads(res.stdout)}
         assert rows["reward-0"]["restarts"] == 1 and rows["reward-0"]["process"] == "running"
         assert rows["actor-0"]["restarts"] == 2 and rows["actor-0"]["process"] == "left down"
@@ -222,7 +234,9 @@ def test_scale_limits_and_live_counts(tmp_path: Path) -> None:
     cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "stack.max_actors=2",
                              "stack.max_restarts=0"])  # fmt: skip
     st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=0).start_control()
-    session = open_session(cfg.transport, mode="client", connect=[endpoint])
+    assert st.endpoint.startswith("tls/")  # secure by default: only the run's certificates get in
+    session = open_session(st.cfg.transport, mode="client", identity="admin")
+    config = ("--config", str(st.config_path))  # the CLI presents the run's admin certificate
 
     def scale(replicas: Any, role: str = "actor") -> dict[str, Any]:
         (ack,) = query_all(session, admin_key("stack"), "admin",
@@ -240,11 +254,11 @@ def test_scale_limits_and_live_counts(tmp_path: Path) -> None:
         assert err.value.field == "args.role"
         assert st.live_actors() == []  # nothing was started by a refused request
 
-        res = adp("scale", "actor", "3", "--connect", endpoint)  # over stack.max_actors: refused by the stack
+        res = adp("scale", "actor", "3", *config)  # over stack.max_actors: refused by the stack
         assert res.returncode == 5 and "args.replicas" in res.stderr and "from 1 to 2" in res.stderr, res.stderr
-        res = adp("scale", "actor", "0", "--connect", endpoint)
+        res = adp("scale", "actor", "0", *config)
         assert res.returncode == 2
-        res = adp("scale", "actor", "2", "--connect", endpoint)
+        res = adp("scale", "actor", "2", *config)
         assert res.returncode == 0, res.stderr
         assert "actors: 0 live -> 2; started actor-0, actor-1" in res.stdout
 

@@ -6,7 +6,8 @@ sent must be accepted by the learner or counted as dropped, by reason. Actor cou
 chunks are counted per actor *incarnation* (actor id + pid):
 
 - each actor reports ``chunks_sent_total`` and its pid in its status, polled a few times a second;
-- a tap (a second subscriber on ``adp/rollout/*``, on the same router as the learner) records every chunk's
+- a tap (a second subscriber on ``adp/rollout/*``, on the same router as the learner, with the read-only
+  ``monitor`` identity: the stack is secure, statuses and commands go as ``admin``) records every chunk's
   actor id and ``seq``; ``seq`` restarts at 0 with a new process, which splits an id's chunks into incarnations;
 - a killed incarnation sent ``max(last polled sent, chunks the tap saw)``; chunks it had counted as sent at its
   last poll that never reached the router were in flight at the kill (``lost_at_kill``);
@@ -44,8 +45,9 @@ from typing import Any
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
 from common.checkpoint import checkpoint_iteration, list_checkpoints, load_checkpoint
-from common.config import load_config
+from common.config import TransportConfig
 from common.wire import WireError, decode
+from services.stack.supervisor import run_transport
 
 # A small, fast training configuration for chaos runs (as the stack tests use).
 SMALL = ["env.num_envs=8", "env.rollout_steps=16", "ppo.actor_hidden=[64, 64]", "ppo.critic_hidden=[64, 64]",
@@ -69,7 +71,7 @@ class Up:
                  resume: Path | None = None, sets: Sequence[str] = (), quick_dataset: bool = True,
                  log_path: Path | None = None) -> None:  # fmt: skip
         self.port = tp.free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"tls/127.0.0.1:{self.port}"  # adp up --port P secures it: mutual TLS + access control
         args = [a for s in [*SMALL, f'run.out_dir="{runs}"', *sets] for a in ("--set", s)]
         argv = [sys.executable, "-m", "cli.main", "up", "--data-dir", str(data_dir), "--actors", str(actors),
                 "--reward-replicas", str(reward_replicas), "--port", str(self.port), "--method", method,
@@ -79,21 +81,50 @@ class Up:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._out = open(self.log_path, "ab")  # noqa: SIM115 - closed in wait()
         self.proc = subprocess.Popen(argv, stdout=self._out, stderr=subprocess.STDOUT)
-        self.cfg = load_config(None, [f'transport.connect=["{self.endpoint}"]'])
-        self.session: Any = None
+        self.runs, self.resume = runs, resume
+        self.run_dir: Path | None = None  # known once connected
+        self.transport: TransportConfig | None = None  # the run's (mutual TLS with its credentials)
+        self.session: Any = None  # identity admin: statuses and admin commands
+        self._monitor: Any = None  # identity monitor: the read-only tap on adp/rollout/*
+
+    def _find_run(self) -> tuple[Path, TransportConfig] | None:
+        """The run directory of this ``adp up`` (the one whose config.toml names our port) and its transport."""
+        if self.resume is not None:
+            candidates = [self.resume]
+        else:
+            candidates = sorted(self.runs.iterdir()) if self.runs.is_dir() else []
+        for run_dir in candidates:
+            if (transport := run_transport(run_dir, self.port)) is not None:
+                return run_dir, transport
+        return None
 
     def connect(self, timeout: float = 120.0) -> Any:
+        """An admin session to the stack's router, with the run's credentials (adp up is secure: mutual TLS and
+        access control; it writes fresh credentials into <run>/credentials before its router listens)."""
+
         def opened() -> bool:
             self.check_running()
-            try:
-                self.session = tp.open_session(self.cfg.transport, mode="client", connect=[self.endpoint])
+            found = self._find_run()
+            if found is None:
+                return False
+            try:  # refused until the router listens (and, on a resume, until the new credentials are all there)
+                self.session = tp.open_session(found[1], mode="client", identity="admin")
             except tp.TransportError:
                 return False
+            self.run_dir, self.transport = found
             return True
 
         if not tp.wait_until(opened, timeout, interval=0.2):
-            raise TimeoutError(f"the router of adp up never listened on {self.endpoint}")
+            raise TimeoutError(f"the router of adp up never listened on {self.endpoint} (see {self.log_path})")
         return self.session
+
+    def monitor(self) -> Any:
+        """A second session as ``monitor`` (may only subscribe to ``adp/rollout/*``) for the tap."""
+        if self.transport is None:
+            raise RuntimeError("connect() first")
+        if self._monitor is None:
+            self._monitor = tp.open_session(self.transport, mode="client", identity="monitor")
+        return self._monitor
 
     def check_running(self) -> None:
         if self.proc.poll() is not None:
@@ -126,9 +157,10 @@ class Up:
         try:
             rc = self.proc.wait(timeout=timeout)
         finally:
-            if self.session is not None:
-                self.session.close()
-                self.session = None
+            for s in (self._monitor, self.session):
+                if s is not None:
+                    s.close()
+            self.session = self._monitor = None
             self._out.close()
         return int(rc)
 
@@ -137,13 +169,6 @@ class Up:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
         return self.wait(timeout)
-
-    @staticmethod
-    def only_run_dir(runs: Path) -> Path:
-        """The run directory under ``runs`` (a chaos phase uses its own ``runs``; the stack creates it before
-        its router listens)."""
-        (run_dir,) = [p for p in runs.iterdir() if (p / "config.toml").is_file()]
-        return run_dir
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -352,8 +377,8 @@ def kill_replicas(data_dir: Path, runs: Path, *, duration_s: float, kill_every_s
     tap: RolloutTap | None = None
     poller: Poller | None = None
     try:
-        session = up.connect()
-        tap = RolloutTap(session)  # before any actor can send: the learner has published no weights yet
+        up.connect()
+        tap = RolloutTap(up.monitor())  # before any actor can send: the learner has published no weights yet
         poller = Poller(up).start()
         log(f"adp up on {up.endpoint}; waiting for training to start")
         def training() -> bool:
@@ -536,7 +561,8 @@ def kill_learner_in_saves(data_dir: Path, runs: Path, *, kills: int, quick_datas
             up.connect()
             fresh = run_dir is None
             if run_dir is None:
-                run_dir = up.only_run_dir(runs)
+                run_dir = up.run_dir
+            assert run_dir is not None
             learner_log = run_dir / "logs" / "learner-0.log"
             ckpt_dir = run_dir / "checkpoints"
             ckpt_dir.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common.atomic import atomic_write_text
-from common.config import Config, to_toml
+from common.config import Config, TransportConfig, load_config, to_toml
 from common.security import identity_for_role, make_credentials
 from common.transport import EmbeddedRouter, MessageQueryable, admin_listen_keys, declare_alive, open_session
 from common.wire import Message, WireError
@@ -91,6 +91,20 @@ def last_error_line(log_path: Path, max_bytes: int = 65536) -> str:
                      or text.startswith(("SystemExit", "Traceback"))):  # fmt: skip
             return text[:300]
     return ""
+
+
+def run_transport(run_dir: Path, port: int) -> TransportConfig | None:
+    """How a tool on this machine reaches a running ``adp up`` (what ``adp status --config <run>/config.toml``
+    does): the transport section of the run's ``config.toml``, which names the run's credentials and its tls/
+    endpoint, once that file is there and names ``port`` (a resumed run rewrites it with its new port); else
+    None. Open a session from it with ``open_session(cfg, identity="admin")`` (or ``"monitor"``)."""
+    path = Path(run_dir) / "config.toml"
+    if not path.is_file():
+        return None
+    transport = load_config(path, []).transport
+    if not any(ep.rsplit(":", 1)[-1] == str(port) for ep in transport.connect):
+        return None
+    return transport
 
 
 def adp_argv() -> list[str]:
