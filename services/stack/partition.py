@@ -9,6 +9,13 @@ learner from the cut onwards, and chunks accepted after the link came back (resu
 
 Needs root (CAP_NET_ADMIN, ``ip netns``). The orchestrator stays in the root namespace and talks to each side
 through a probe process inside that namespace (JSON lines over its stdin / stdout).
+
+Secured like a real deployment: one CA and certificate set in ``<work>/credentials`` (``make_credentials``), every
+link is mutual TLS and both routers enforce ``common.security.PERMISSIONS`` on their clients. Each router listens
+with ``router.pem``; router B connects to router A presenting ``relay.pem`` (a client certificate), and the link
+between them may relay every message on ``adp/**`` (``access_control(peer_routers=...)``: A accepts ``relay`` as a
+peer router, B accepts A's ``router`` certificate). Services present their role's certificate, the probes
+``admin``.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common.config import load_config, to_toml
+from common.security import IDENTITIES, RELAY, make_credentials
 from services.stack.chaos import SMALL, learner_balance, log
 
 SUBNET = "10.201.7"
@@ -89,10 +97,11 @@ class Hosts:
 class Probe:
     """A process inside one namespace with a client session to that side's router; answers JSON requests."""
 
-    def __init__(self, ns: str, endpoint: str, log_file: IO[bytes]) -> None:
+    def __init__(self, ns: str, endpoint: str, config: Path, log_file: IO[bytes]) -> None:
         self.proc = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "services.stack.partition",
-                                      "probe", "--connect", endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=log_file, text=True)  # fmt: skip
+                                      "probe", "--connect", endpoint, "--config", str(config)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log_file,
+                                     text=True)  # fmt: skip
         self._lock = threading.Lock()
 
     def ask(self, **request: Any) -> Any:
@@ -120,16 +129,17 @@ class Probe:
                 self.proc.kill()
 
 
-def _probe_main(connect: str) -> int:
-    """The probe: one request per stdin line, one JSON reply per stdout line, until stdin closes."""
+def _probe_main(connect: str, config: Path) -> int:
+    """The probe: one request per stdin line, one JSON reply per stdout line, until stdin closes. It presents the
+    ``admin`` certificate of the run's credentials (``transport.credentials_dir`` of ``config``)."""
     from common import messages as _messages  # noqa: F401
     from common import transport as tp
 
-    cfg = load_config(None, [f'transport.connect=["{connect}"]'])
+    cfg = load_config(config, [f'transport.connect=["{connect}"]'])
     session = None
     for _ in range(600):
         try:
-            session = tp.open_session(cfg.transport, mode="client", connect=[connect])
+            session = tp.open_session(cfg.transport, mode="client", connect=[connect], identity="admin")
             break
         except tp.TransportError:
             time.sleep(0.1)  # the router of this side is starting
@@ -158,14 +168,23 @@ def _probe_main(connect: str) -> int:
     return 0
 
 
-def _router_main(listen: list[str], connect: list[str]) -> int:
-    """A standalone zenoh router (what each host of a deployment runs), until SIGTERM."""
-    from common import transport as tp
+def _router_main(listen: list[str], connect: list[str], credentials: Path, peers: list[str]) -> int:
+    """A standalone zenoh router (what each host of a deployment runs), until SIGTERM: tls/ endpoints only,
+    client certificates of the CA in ``credentials`` required, ``PERMISSIONS`` enforced on its clients; links to
+    and from the routers named in ``peers`` relay everything. Connecting to another router, it presents
+    ``relay.pem``."""
+    import zenoh
 
-    cfg = load_config(None, [])
+    from common import transport as tp
+    from common.security import access_control, require_tls, router_tls_section
+
+    require_tls([*listen, *connect], "partition router endpoints")
+    conf = tp.zenoh_config("router", listen=listen, connect=connect,
+                           tls=router_tls_section(credentials, relay=bool(connect)),
+                           access_control=access_control(peer_routers=peers))  # fmt: skip
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    session = tp.open_session(cfg.transport, mode="router", listen=listen, connect=connect)
+    session = zenoh.open(conf)
     stop.wait()
     session.close()
     return 0
@@ -216,9 +235,12 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
     logs: list[IO[bytes]] = []
     probes: list[Probe] = []
     fig = PartitionFigures(cut_s=cut_s)
-    local = f"tcp/127.0.0.1:{PORT}"
-    cfg = load_config(None, [*SMALL, f'transport.connect=["{local}"]', "run.total_steps=1000000000",
-                             "ppo.checkpoint_every=0", *sets])  # fmt: skip
+    local = f"tls/127.0.0.1:{PORT}"
+    # one CA for both hosts; the router certificate names every address clients and router B use for a router
+    creds = make_credentials(work / "credentials", identities=(*IDENTITIES, RELAY),
+                             hosts=("localhost", "127.0.0.1", hosts.addr_a), days=2, write_ca_key=False)  # fmt: skip
+    cfg = load_config(None, [*SMALL, f'transport.connect=["{local}"]', f'transport.credentials_dir="{creds}"',
+                             "run.total_steps=1000000000", "ppo.checkpoint_every=0", *sets])  # fmt: skip
     config = work / "config.toml"
     config.write_text(to_toml(cfg))
 
@@ -236,13 +258,15 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
     try:
         hosts.up()
         log(f"namespaces {hosts.a} ({hosts.addr_a}) and {hosts.b} ({hosts.addr_b}) joined by a veth pair")
-        start("router-a", hosts.a, ["-m", "services.stack.partition", "router", "--listen", local,
-                                    "--listen", f"tcp/{hosts.addr_a}:{PORT}"])  # fmt: skip
-        start("router-b", hosts.b, ["-m", "services.stack.partition", "router", "--listen", local,
-                                    "--connect", f"tcp/{hosts.addr_a}:{PORT}"])  # fmt: skip
+        router = ["-m", "services.stack.partition", "router", "--credentials", str(creds)]
+        # A accepts B's relay certificate as a peer router; B, which connects, sees A's router certificate
+        start("router-a", hosts.a, [*router, "--listen", local, "--listen", f"tls/{hosts.addr_a}:{PORT}",
+                                    "--peer", RELAY])  # fmt: skip
+        start("router-b", hosts.b, [*router, "--listen", local, "--connect", f"tls/{hosts.addr_a}:{PORT}",
+                                    "--peer", "router"])  # fmt: skip
         probe_log = open(work / "probes.log", "ab")  # noqa: SIM115
         logs.append(probe_log)
-        pa, pb = Probe(hosts.a, local, probe_log), Probe(hosts.b, local, probe_log)
+        pa, pb = Probe(hosts.a, local, config, probe_log), Probe(hosts.b, local, config, probe_log)
         probes += [pa, pb]
         pa.statuses(), pb.statuses()  # each probe answers once its session to its side's router is open
         serve("dataset-0", hosts.a, "dataset", "--data-dir", str(data_dir), "--quick")
@@ -349,8 +373,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     r = sub.add_parser("router", help="(internal) a standalone zenoh router")
     r.add_argument("--listen", action="append", default=[])
     r.add_argument("--connect", action="append", default=[])
+    r.add_argument("--credentials", type=Path, required=True, help="ca.pem, router.pem/.key, relay.pem/.key")
+    r.add_argument("--peer", action="append", default=[], help="identity of a peer router's link (relay, router)")
     q = sub.add_parser("probe", help="(internal) JSON-lines status / admin client")
     q.add_argument("--connect", required=True)
+    q.add_argument("--config", type=Path, required=True, help="config.toml naming the credentials")
     p.add_argument("--cut", type=float, default=10.0, help="seconds the link stays down")
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--data-dir", type=Path, default=Path("datasets"))
@@ -359,9 +386,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--set", dest="sets", action="append", default=[], help="config override")
     a = p.parse_args(argv)
     if a.cmd == "router":
-        return _router_main(a.listen, a.connect)
+        return _router_main(a.listen, a.connect, a.credentials, a.peer)
     if a.cmd == "probe":
-        return _probe_main(a.connect)
+        return _probe_main(a.connect, a.config)
     if why := netns_available():
         print(f"partition: skipped: {why}")
         return 77  # the automake / meson "skipped" code
