@@ -217,7 +217,8 @@ class PPOConfig:
     clip_ratio: float = doc("PPO surrogate clip epsilon", 0.2)
     value_clip: float = doc("clip of the value change around the rollout value (<= 0 disables)", 0.2)
     value_loss_coef: float = doc("weight of the value loss", 1.0)
-    entropy_coef: float = doc("weight of the entropy bonus", 0.01)
+    entropy_coef: float = doc("weight of the entropy bonus (0.01, rsl_rl's, made sigma grow here: docs/learner.md)",
+                              0.002)
     learning_rate: float = doc("actor Adam learning rate (initial value under the adaptive schedule)", 1e-3)
     critic_learning_rate: float = doc("critic Adam learning rate, fixed (0: the actor's)", 1e-3)
     kl_early_stop: float = doc("the actor stops stepping for the rest of an update once its KL passes this x "
