@@ -1,6 +1,6 @@
 """Before/after learning curves of the training fixes (docs/learner.md), from scripts/training_probe.py outputs.
 
-    python scripts/plot_probes.py OUT.png probe1.jsonl probe2.jsonl ...
+    python scripts/plot_probes.py OUT.png probe1.jsonl[.gz] probe2.jsonl[.gz] ...
 
 One line per probe (its label), against env steps, cut at the smallest budget of the set so every curve covers
 the same env steps; panels: episode length, the clipped fraction, the actor lr, the update KL, the critic's
@@ -9,6 +9,7 @@ explained variance and the value loss. Also prints the medians of each probe as 
 
 from __future__ import annotations
 
+import gzip
 import json
 import statistics
 import sys
@@ -31,7 +32,8 @@ def main() -> None:
     out, files = Path(sys.argv[1]), [Path(p) for p in sys.argv[2:]]
     runs = []
     for f in files:
-        rows = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+        text = gzip.decompress(f.read_bytes()).decode() if f.suffix == ".gz" else f.read_text()
+        rows = [json.loads(line) for line in text.splitlines() if line.strip()]
         runs.append((rows[0].get("label") or f.stem, rows))
     budget = min(r[-1]["env_steps"] for _, r in runs)
     import matplotlib
@@ -41,10 +43,10 @@ def main() -> None:
 
     fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
     for ax, (key, title, log) in zip(axes.flat, PANELS, strict=True):
-        for label, rows in runs:
+        for i, (label, rows) in enumerate(runs):  # one colour per probe in every panel
             pts = [(r["env_steps"], r[key]) for r in rows if key in r and r["env_steps"] <= budget]
             if pts:
-                ax.plot(*zip(*pts, strict=True), label=label, lw=1.2)
+                ax.plot(*zip(*pts, strict=True), label=label, lw=1.2, color=f"C{i}")
         ax.set_title(title)
         ax.set_xlabel("env steps")
         if log:
