@@ -182,6 +182,8 @@ class DiscriminatorConfig:
     weight_decay: float = doc("Adam weight decay (L2) of D_phi's hidden layers", 1e-3)
     head_weight_decay: float = doc("Adam weight decay (L2) of D_phi's output layer (logit regularisation)", 1e-1)
     input_noise: float = doc("std of Gaussian instance noise added to D's normalised inputs while it trains", 0.05)
+    precision: str = doc("D trainer and reward replicas: 'auto' (bf16 autocast when a start-up probe finds it >= "
+                         "1.2x faster), 'fp32' or 'bf16'; parameters, Adam and losses stay fp32", "auto")
     max_grad_norm: float = doc("gradient-norm clip of D_phi updates (0: no clipping)", 0.0)
     batch_size: int = doc("reference and policy windows per D update (each)", 512)
     replay_capacity: int = doc("capacity of the policy-window replay buffer B_pi (windows; older policies too)",

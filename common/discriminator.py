@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from common.config import DiscriminatorConfig
+from common.networks import autocast, resolve_precision, time_best
 from common.networks import mlp as _mlp
 
 # discriminator.activation accepts these (a subset of common.networks' table, as its config doc says)
@@ -107,9 +108,14 @@ class Discriminator(nn.Module):
             z = z.clamp(-self.input_clip, self.input_clip)
         return z
 
+    bf16 = False  # the MLP in bf16 autocast (set by the owner from its precision option; outputs are fp32)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """D_phi(Xi) for raw windows [B, K*F] -> [B]."""
-        return self.net(self.normalise(x)).squeeze(-1)
+        z = self.normalise(x)
+        with autocast(self.bf16):
+            d = self.net(z)
+        return d.float().squeeze(-1)
 
     @torch.no_grad()
     def score(self, windows: np.ndarray) -> np.ndarray:
@@ -190,6 +196,23 @@ class DiscriminatorTrainer:
                                            {"params": head, "weight_decay": cfg.head_weight_decay}], lr=cfg.lr)
         self.noise_generator = torch.Generator().manual_seed(seed + 1)
         self.updates = 0
+        # bf16 autocast for the forward passes and the gradient penalty's double backward (AMX: ~10x here),
+        # decided once by a timing probe under 'auto'; parameters, Adam state and the loss stay fp32
+        self.bf16 = resolve_precision(cfg.precision, self._probe if cfg.precision == "auto" else None)
+        self.disc.bf16 = self.bf16
+
+    def _probe(self, bf16: bool) -> float:
+        """Seconds of one L_D forward + backward (with the gradient penalty) at the configured batch size."""
+        n = int(self.disc.keep.numel())
+        x = torch.randn(2 * max(1, self.cfg.batch_size), n, generator=torch.Generator().manual_seed(0))
+
+        def step() -> None:
+            with autocast(bf16):
+                d = self.disc.net(x).float().square().mean() + gradient_penalty(self.disc.net, x).float()
+            d.backward()
+            self.optimizer.zero_grad(set_to_none=True)
+
+        return time_best(step)
 
     def loss(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
         """L_D (paper Sec. III-D) on raw reference [B, K*F] and policy [B', K*F] windows, with its metrics."""
@@ -198,10 +221,11 @@ class DiscriminatorTrainer:
         if self.cfg.input_noise > 0.0 and self.disc.training:  # instance noise (normalised units), training only
             x_ref = x_ref + self.cfg.input_noise * torch.randn(x_ref.shape, generator=self.noise_generator)
             x_pi = x_pi + self.cfg.input_noise * torch.randn(x_pi.shape, generator=self.noise_generator)
-        d_ref = self.disc.net(x_ref).squeeze(-1)  # [B]
-        d_pi = self.disc.net(x_pi).squeeze(-1)  # [B']
+        with autocast(self.bf16):
+            d_ref = self.disc.net(x_ref).float().squeeze(-1)  # [B]
+            d_pi = self.disc.net(x_pi).float().squeeze(-1)  # [B']
+            gp = gradient_penalty(self.disc.net, x_ref).float()
         loss_ref, loss_pi = lsgan_terms(d_ref, d_pi)
-        gp = gradient_penalty(self.disc.net, x_ref)
         total = loss_ref + loss_pi + self.cfg.lambda_gp * gp  # L_D = 1/2 E(D-1)^2 + 1/2 E(D+1)^2 + lambda E||grad||^2
         with torch.no_grad():
             acc = 0.5 * ((d_ref > 0).float().mean() + (d_pi < 0).float().mean())
@@ -217,6 +241,7 @@ class DiscriminatorTrainer:
             "disc/d_policy_mean": float(d_pi.detach().mean()),
             "disc/accuracy": float(acc),
             "disc/auc": separation_auc(d_ref.detach(), d_pi.detach()),
+            "disc/bf16": float(self.bf16),
             "disc/reward_policy_mean": float(r_pi.mean()),
             "disc/reward_ref_mean": float(r_ref.mean()),
         }

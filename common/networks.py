@@ -7,13 +7,46 @@ publish its statistics with the weights and actors normalise exactly as the lear
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
+    """True when a role should run its networks in bf16 autocast: 'bf16' yes, 'fp32' no, 'auto' when
+    ``probe(bf16)`` (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: '{precision}' is not one of {list(PRECISIONS)}")
+    if precision != "auto":
+        return precision == "bf16"
+    if probe is None:
+        return False
+    return probe(True) * 1.2 < probe(False)
+
+
+def autocast(bf16: bool) -> contextlib.AbstractContextManager[object]:
+    """bf16 autocast on the CPU (oneDNN / AMX) when ``bf16``, else nothing: matmuls in bf16, parameters fp32."""
+    return torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
+
+def time_best(fn: Callable[[], object], reps: int = 3) -> float:
+    """Best-of-``reps`` wall seconds of ``fn()`` after one warm-up call (oneDNN builds its kernels on first use)."""
+    fn()
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "elu": nn.ELU,

@@ -10,14 +10,13 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from common.config import PPOConfig
-from common.networks import Critic, GaussianActor, gaussian_entropy
+from common.networks import Critic, GaussianActor, autocast, gaussian_entropy, resolve_precision
 
 
 class NonFiniteError(RuntimeError):
@@ -124,21 +123,6 @@ def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
     return 1.0 - float((returns - values).var()) / var_r
 
 
-def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
-    """True when the update should run in bf16 autocast: 'bf16' yes, 'fp32' no, 'auto' when ``probe(bf16)``
-    (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision: '{precision}' is not one of {list(PRECISIONS)}")
-    if precision != "auto":
-        return precision == "bf16"
-    if probe is None:
-        return False
-    return probe(True) * 1.2 < probe(False)
-
-
-PRECISIONS = ("auto", "fp32", "bf16")
-
-
 @dataclass
 class PPOBatch:
     """One PPO batch, flattened over (time, env). Observations are already normalised."""
@@ -205,9 +189,7 @@ class PPO:
             )
 
     def _autocast(self) -> contextlib.AbstractContextManager[object]:
-        if self.bf16:
-            return torch.autocast("cpu", dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        return autocast(bool(self.bf16))
 
     def _forward(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action mean [N, A], value [N]) in fp32, the matrix products in bf16 under autocast."""

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from common.config import PPOConfig
-from common.networks import Critic, GaussianActor, gaussian_entropy
+from common.networks import Critic, GaussianActor, gaussian_entropy, resolve_precision
 from common.ppo import (
     PPO,
     NonFiniteError,
@@ -19,7 +19,6 @@ from common.ppo import (
     explained_variance,
     gae,
     gaussian_kl,
-    resolve_precision,
     surrogate_loss,
     timeout_bootstrap,
     value_loss,

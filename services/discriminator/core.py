@@ -17,7 +17,7 @@ from common import wire
 from common.config import DiscriminatorConfig
 from common.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
 from common.features import XI_LAYOUT, feature_mask, layout_from_json
-from common.networks import mlp, param_spec
+from common.networks import mlp, param_spec, resolve_precision, time_best
 from common.replay import ReplayBuffer
 from common.wire import WireError
 
@@ -92,6 +92,7 @@ class RewardCore:
         self._last_reward_mean = float("nan")
         self._busy_s = 0.0
         self._spec1: msgs.ParamSpec | None = None
+        self._bf16: bool | None = None if cfg.precision == "auto" else resolve_precision(cfg.precision)
 
     def _net_spec(self, n_inputs: int) -> msgs.ParamSpec:
         """Names, shapes and dtypes of this replica's D MLP (config hidden) for ``n_inputs`` kept window dims.
@@ -144,6 +145,16 @@ class RewardCore:
             self.counters.inc("weights_bad_total")
             raise
         disc.eval()
+        if self._bf16 is None:  # 'auto': time scoring a typical chunk of windows both ways, once
+            x = torch.zeros(3072, disc.window_dim)
+
+            def probe(bf16: bool) -> float:
+                disc.bf16 = bf16
+                with torch.no_grad():
+                    return time_best(lambda: disc(x))
+
+            self._bf16 = resolve_precision("auto", probe)
+        disc.bf16 = self._bf16
         self._model = (disc, version, float(meta.get("reward_scale", self.cfg.reward_scale)))
         self.dataset_id = str(body["dataset_id"])
         self.incarnation = incarnation or self.incarnation
