@@ -13,8 +13,10 @@ policy's baseline is the same 0.32 for every seed.
 
 Short horizon, easy task (config overrides): one forward command, no domain randomisation / pushes / action
 delay, exact standing reset (with 0.05 rad joint noise the passive robot falls in ~1.5 s), small networks,
-sigma_0 = e^-1, fixed lr 2e-3 (the adaptive schedule collapses the lr on 768-sample batches), r = tracking +
-termination (-10 on a fall). In ~38k env steps PPO learns to lean and step forward in the commanded direction;
+sigma_0 = e^-1, fixed lr 2e-3 for actor and critic, no KL early stop, entropy 0.01, fp32 (this test's setup
+predates those options; the default config's schedule is tested below), curriculum off (the evaluation env
+runs at level 1: noise on), r = tracking + termination (-10 on a
+fall). In ~38k env steps PPO learns to lean and step forward in the commanded direction;
 it does not yet walk stably (nearly every env falls within the 3 s evaluation, as the initial policy's do:
 31-32 falls of 32 envs before, 31-39 after), so survival is not claimed; the "masked" tracking (no credit after
 an env's first fall) shows the gain is not only from falling and respawning.
@@ -49,14 +51,15 @@ EVAL_E, EVAL_T = 32, 150  # 3 s from fresh resets
 COMMAND_VX = 0.5
 TERM = "task/tracking_lin_vel"
 ZEROED = ("tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "base_height", "torques", "joint_vel",
-          "action_rate", "joint_limits", "feet_air_time", "feet_slip", "pose_deviation")
+          "action_rate", "joint_limits", "feet_air_time", "feet_slip", "pose_deviation", "alive")
 NO_DR = ("dr_friction", "dr_link_mass", "dr_payload", "dr_com_offset", "dr_kp", "dr_kd", "dr_motor_strength")
 
 
 def _config(*extra: str) -> Config:
     return load_config(overrides=[
         "ppo.method=vanilla", "ppo.actor_hidden=[64, 64]", "ppo.critic_hidden=[64, 64]", "ppo.max_policy_lag=0",
-        "ppo.init_log_std=-1.0", "ppo.schedule=fixed", "ppo.learning_rate=0.002",
+        "ppo.init_log_std=-1.0", "ppo.schedule=fixed", "ppo.learning_rate=0.002", "ppo.critic_learning_rate=0.002",
+        "ppo.kl_early_stop=0.0", "ppo.entropy_coef=0.01", "ppo.precision=fp32", "env.curriculum=off",
         "env.episode_length_s=4.0", "env.reset_joint_noise=0.0", "env.action_delay_steps=0",
         "env.push_dv_start=0.0", "env.push_dv_end=0.0", *(f"env.{k}=0.0" for k in NO_DR + ZEROED),
         # the command grid the env samples from: forward walking at 0.5 m/s only
