@@ -56,11 +56,14 @@ def serve_dataset(
         "datasets"
     ),
     quick: Annotated[bool, typer.Option("--quick", help="build the quick dataset if none is cached")] = False,
+    no_build: Annotated[bool, typer.Option("--no-build", help="serve a prebuilt dataset only: a missing one is an "
+                                           "error, never built (no CasADi needed)")] = False,
     config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
     metrics_port: MetricsPortOpt = None, instance_id: IdOpt = None,
 ) -> None:  # fmt: skip
-    """Serve the reference windows D_dyn (building the dataset first if none is cached)."""
-    _serve("dataset", config, set_, connect, metrics_port, instance_id, data_dir=data_dir, quick=quick)
+    """Serve the reference windows D_dyn (building the dataset first if none is cached, unless --no-build)."""
+    _serve("dataset", config, set_, connect, metrics_port, instance_id, data_dir=data_dir, quick=quick,
+           build=not no_build)
 
 
 @app.command("actor")

@@ -16,9 +16,29 @@ import typer
 from cli.common_opts import ConfigOpt, SetOpt, resolve_config
 
 
-def default_actors() -> int:
-    """One actor per two cores (the learner, discriminator and dataset share the rest), at least one."""
-    return max(1, (os.cpu_count() or 2) // 2)
+def auto_actors(cores: int | None, method: str, max_actors: int) -> int:
+    """``--actors auto``: the cores left after the learner (one) and, for methods with a discriminator (adp,
+    amp), one for the D trainer and its reward replicas; at least 1, at most ``stack.max_actors``.
+
+    Each actor steps its MuJoCo envs on one core; the learner and D keep a core each to feed their device (on
+    a GPU) or to compute (on the CPU). The dataset service is idle once it has served the reference set, so it
+    gets none. 2 cores: 1 actor (ADP) or 1 (vanilla: 2 - 1); 16 cores: 14 (ADP) or 15 (vanilla)."""
+    reserved = 1 + (1 if method in ("adp", "amp") else 0)
+    return max(1, min(int(max_actors), int(cores or 1) - reserved))
+
+
+def parse_actors(value: str | None, *, method: str, max_actors: int, cores: int | None = None) -> int:
+    """The ``--actors`` option: 'auto' (default) or an integer >= 1; ValueError names the option otherwise."""
+    text = "auto" if value is None else str(value).strip().lower()
+    if text == "auto":
+        return auto_actors(os.cpu_count() if cores is None else cores, method, max_actors)
+    try:
+        n = int(text)
+    except ValueError:
+        raise ValueError(f"--actors: expected 'auto' or an integer >= 1, got {value!r}") from None
+    if n < 1:
+        raise ValueError(f"--actors: expected 'auto' or an integer >= 1, got {n}")
+    return n
 
 
 def _status(session: Any, role: str, timeout: float = 2.0) -> dict[str, Any] | None:
@@ -122,13 +142,16 @@ def _restarts_text(stack: Any) -> str:
 def register(app: typer.Typer) -> None:
     @app.command("up")
     def up(
-        actors: Annotated[int | None, typer.Option("--actors", help="actor processes (default: cores / 2)")] = None,
+        actors: Annotated[str | None, typer.Option("--actors", help="actor processes: N or 'auto' (default: the "
+                                                   "cores left after the learner and the discriminator)")] = None,
         total_steps: Annotated[int | None, typer.Option("--total-steps", help="env steps budget")] = None,
         resume: Annotated[Path | None, typer.Option("--resume", help="continue the run in RUN_DIR")] = None,
         method: Annotated[str | None, typer.Option("--method", help="vanilla | adp (default: config)")] = None,
         reward_replicas: Annotated[int, typer.Option("--reward-replicas", help="discriminator reward replicas")] = 1,
         data_dir: Annotated[Path, typer.Option("--data-dir", help="dataset cache")] = Path("datasets"),
         quick_dataset: Annotated[bool, typer.Option("--quick-dataset", help="use the quick dataset")] = False,
+        no_dataset_build: Annotated[bool, typer.Option("--no-dataset-build", help="serve the prebuilt dataset "
+                                                       "under --data-dir only; never build one")] = False,
         port: Annotated[int | None, typer.Option("--port", help="router port (default: from config / free)")] = None,
         config: ConfigOpt = None, set_: SetOpt = None,
     ) -> None:  # fmt: skip
@@ -157,11 +180,27 @@ def register(app: typer.Typer) -> None:
         endpoint = f"tcp/127.0.0.1:{port or free_port()}"
         cfg = resolve_config(config, [*overrides, f'transport.connect=["{endpoint}"]'])
         run_dir = resume or Path(cfg.run.out_dir) / f"{datetime.now():%Y%m%d-%H%M%S}-{cfg.ppo.method}"
-        n_actors = actors if actors is not None else default_actors()
+        try:
+            n_actors = parse_actors(actors, method=cfg.ppo.method, max_actors=cfg.stack.max_actors)
+            from common.devices import (
+                resolve_device,  # 'cuda' without a GPU: say so before any process starts
+            )
+
+            for key, name in (("ppo.device", cfg.ppo.device), ("discriminator.device", cfg.discriminator.device),
+                              ("env.device", cfg.env.device)):  # fmt: skip
+                resolve_device(name, key)
+        except ValueError as e:
+            console.print(f"[red]{e}[/red]")
+            raise typer.Exit(2) from None
         stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=n_actors, reward_replicas=reward_replicas,
                               data_dir=data_dir, quick_dataset=quick_dataset, resume=resume is not None,
+                              build_dataset=not no_dataset_build,
                               with_discriminator=cfg.ppo.method in ("adp", "amp"))  # fmt: skip
-        console.print(f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s), "
+        per_update = (f"{cfg.ppo.chunks_per_update}" if cfg.ppo.chunks_per_update > 0
+                      else "auto = one per live actor")  # fmt: skip
+        console.print(f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s) "
+                      f"(chunks per update: {per_update}; devices: learner {cfg.ppo.device}, D "
+                      f"{cfg.discriminator.device}, actors {cfg.env.device}), "
                       f"{cfg.run.total_steps:,} env steps, router {stack.endpoint} (mutual TLS), run dir {run_dir}\n"
                       f"admin commands: adp status --config {stack.config_path}")  # fmt: skip
         started = time.time()

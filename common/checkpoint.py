@@ -100,6 +100,20 @@ def list_checkpoints(directory: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def to_cpu(obj: Any) -> Any:
+    """A copy of a tensor / primitive tree with every tensor on the CPU (what a checkpoint stores: a file written
+    by a CUDA learner loads on a machine without a GPU even without ``map_location``)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, Mapping):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [to_cpu(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(to_cpu(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str, Any], *, keep_last: int) -> Path:
     """Atomically write ``payload`` as ``ckpt_<iteration>.pt`` and keep only the newest ``keep_last`` files.
 
@@ -112,6 +126,7 @@ def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str,
         raise CheckpointError(f"refusing to checkpoint non-finite values at '{bad}'")
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
+    payload = to_cpu(payload)  # device-independent file: tensors of a CUDA run are stored as CPU tensors
     record = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -127,11 +142,16 @@ def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str,
     return final
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load and validate one checkpoint; returns its payload (with 'iteration' added). CheckpointError if bad."""
+def load_checkpoint(path: str | Path, *, map_location: Any = "cpu") -> dict[str, Any]:
+    """Load and validate one checkpoint; returns its payload (with 'iteration' added). CheckpointError if bad.
+
+    ``map_location`` (default 'cpu') is where torch puts every stored tensor, whatever device wrote it: a file
+    from a CUDA learner loads on a CPU-only actor or evaluator, and a CPU file on a GPU learner, whose
+    ``load_state_dict`` then copies the values onto its own device. The digest is computed over CPU bytes, so
+    it is the same on every device."""
     p = Path(path)
     try:
-        record = torch.load(p, map_location="cpu", weights_only=True)
+        record = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated zip, wrong magic, disallowed global: all mean "not a checkpoint"
         raise CheckpointError(f"checkpoint '{p}': unreadable ({type(e).__name__}: {e})") from e
     if not isinstance(record, dict) or record.get("format") != FORMAT:

@@ -21,11 +21,20 @@ class ConfigError(ValueError):
     """A config key is unknown or its value has the wrong type; the message names the key."""
 
 
-def doc(text: str, default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING) -> Any:
-    """A dataclass field with a one-line documentation string."""
+# Where a role's torch work runs: 'auto' = 'cuda' when torch sees a GPU, else 'cpu' (common/devices.py).
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def doc(text: str, default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING,
+        choices: tuple[str, ...] | None = None) -> Any:  # fmt: skip
+    """A dataclass field with a one-line documentation string; ``choices``: the only values a str field may take
+    (checked when a config is loaded, ConfigError naming the key)."""
+    meta: dict[str, Any] = {"doc": text}
+    if choices is not None:
+        meta["choices"] = tuple(choices)
     if factory is not dataclasses.MISSING:
-        return field(default_factory=factory, metadata={"doc": text})
-    return field(default=default, metadata={"doc": text})
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,9 @@ class EnvConfig:
     rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
     chunks_per_version: int = doc("chunks an actor sends per policy version before it waits for a newer one "
                                   "(0: ppo.max_policy_lag + 1, so nothing it sends goes stale)", 0)
+    device: str = doc("actor policy inference: 'cpu', 'cuda' or 'auto' (cuda if torch sees a GPU); cpu by default: "
+                      "one [num_envs, obs] forward per control step is launch-bound on a GPU (docs/operations.md)",
+                      "cpu", choices=DEVICES)
     weights_wait_s: float = doc("how long an actor waits for the learner's first policy weights before warning", 30.0)
     action_clip: float = doc("clip of the raw policy action before scaling", 10.0)
     reset_joint_noise: float = doc("uniform +- noise in rad on the joint angles at reset (0: exact pose)", 0.05)
@@ -170,6 +182,8 @@ class DatasetConfig:
 class DiscriminatorConfig:
     """The least-squares dynamics discriminator D_phi and its reward server."""
 
+    device: str = doc("where the D trainer and the reward replicas run D: 'auto' (cuda if torch sees a GPU), 'cpu' "
+                      "or 'cuda'; published weights are CPU numpy arrays either way", "auto", choices=DEVICES)
     hidden: tuple[int, ...] = doc("hidden layer sizes of the discriminator MLP", (1024, 512))
     lambda_gp: float = doc("gradient-penalty weight lambda_gp on reference windows (AMP_for_hardware: 10)", 10.0)
     reward_scale: float = doc("ADP reward scale c_D", 1.0)
@@ -207,6 +221,9 @@ class PPOConfig:
     """Asymmetric actor-critic PPO of the learner."""
 
     method: str = doc("training method: 'vanilla' (w_D = 0), 'adp', 'amp' or 'dynamics_reward'", "adp")
+    device: str = doc("where the learner's networks, optimisers and PPO batches live: 'auto' (cuda if torch sees a "
+                      "GPU), 'cpu' or 'cuda'; weights are published as CPU numpy arrays, checkpoints load on any "
+                      "device", "auto", choices=DEVICES)
     gamma: float = doc("discount factor", 0.99)
     lam: float = doc("GAE lambda", 0.95)
     actor_hidden: tuple[int, ...] = doc("hidden layer sizes of the Gaussian actor MLP", (512, 256, 128))
@@ -223,7 +240,8 @@ class PPOConfig:
     kl_early_stop: float = doc("the actor stops stepping for the rest of an update once its KL passes this x "
                                "desired_kl (the critic goes on; 0: never)", 2.0)
     precision: str = doc("PPO forward/backward: 'auto' (bf16 autocast when a start-up probe finds it >= 1.2x "
-                         "faster on this CPU), 'fp32' or 'bf16'; weights, Adam, losses and GAE stay fp32", "auto")
+                         "faster on this device), 'fp32' or 'bf16'; weights, Adam, losses and GAE stay fp32", "auto",
+                         choices=("auto", "fp32", "bf16"))
     schedule: str = doc("actor learning-rate schedule: 'adaptive' (the KL of each whole update drives it) or "
                         "'fixed'", "adaptive")
     desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
@@ -236,7 +254,8 @@ class PPOConfig:
     obs_clip: float = doc("clip of normalised observations (actor and critic)", 10.0)
     max_policy_lag: int = doc("drop rollout chunks produced more than this many versions ago (0: synchronous)", 1)
     max_queue_chunks: int = doc("bound of the learner's chunk queue; the oldest chunk is dropped when full", 64)
-    chunks_per_update: int = doc("rollout chunks gathered into one PPO batch (e.g. one per actor)", 1)
+    chunks_per_update: int = doc("rollout chunks gathered into one PPO batch (0: auto = one per live actor, "
+                                 "counted by liveliness before each update; docs/learner.md)", 0)
     max_nonfinite_in_row: int = doc("consecutive skipped (NaN/Inf) mini-batch updates that stop training", 10)
     num_threads: int = doc("torch.set_num_threads for the learner (0: leave torch's default; 1 shares cores "
                             "with the actors best)", 1)
@@ -432,6 +451,9 @@ def _build(cls: type, table: dict[str, Any], prefix: str = "", base: Any = None)
             values[f.name] = _build(tp, table[f.name], full, getattr(current, f.name))
         else:
             values[f.name] = _coerce(table[f.name], tp, full)
+        choices = f.metadata.get("choices")
+        if choices is not None and f.name in values and values[f.name] not in choices:
+            raise ConfigError(f"config key '{full}': {values[f.name]!r} is not one of {list(choices)}")
     return dataclasses.replace(current, **values)
 
 

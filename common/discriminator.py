@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from common.config import DiscriminatorConfig
+from common.devices import resolve_device
 from common.networks import mlp as _mlp
 
 # discriminator.activation accepts these (a subset of common.networks' table, as its config doc says)
@@ -111,11 +112,16 @@ class Discriminator(nn.Module):
         """D_phi(Xi) for raw windows [B, K*F] -> [B]."""
         return self.net(self.normalise(x)).squeeze(-1)
 
+    @property
+    def device(self) -> torch.device:
+        """Where D's parameters and buffers are (``discriminator.device``)."""
+        return self.mean.device
+
     @torch.no_grad()
     def score(self, windows: np.ndarray) -> np.ndarray:
-        """D values [B] (float32) for a numpy batch of raw windows."""
-        x = torch.as_tensor(np.asarray(windows, dtype=np.float32))
-        return self(x).numpy().astype(np.float32)
+        """D values [B] (float32, on the CPU) for a numpy batch of raw windows (moved to D's device)."""
+        x = torch.as_tensor(np.asarray(windows, dtype=np.float32)).to(self.device)
+        return self(x).cpu().numpy().astype(np.float32)
 
     def reward(self, windows: np.ndarray, c_d: float) -> np.ndarray:
         """r^D [B] for raw windows (paper eq. adp_reward)."""
@@ -125,8 +131,8 @@ class Discriminator(nn.Module):
         """Weights ('net.*') and normaliser ('mean', 'std', 'keep_mask' as 0/1) as float32 arrays (no pickle)."""
         out = {f"net.{k}": v.detach().cpu().numpy().astype(np.float32) for k, v in self.net.state_dict().items()}
         keep_mask = np.zeros(self.window_dim, dtype=np.float32)
-        keep_mask[self.keep.numpy()] = 1.0
-        out.update(mean=self.mean.numpy().copy(), std=self.std.numpy().copy(), keep_mask=keep_mask)
+        keep_mask[self.keep.cpu().numpy()] = 1.0
+        out.update(mean=self.mean.cpu().numpy().copy(), std=self.std.cpu().numpy().copy(), keep_mask=keep_mask)
         return out
 
     @classmethod
@@ -175,11 +181,15 @@ class DiscriminatorTrainer:
         *,
         mask: np.ndarray | None = None,
         seed: int = 0,
+        device: torch.device | str | None = None,
     ) -> None:
         self.cfg = cfg
-        torch.manual_seed(seed)  # deterministic initial phi for a given seed
+        # discriminator.device unless given: D, its Adam state and every batch live there
+        self.device = torch.device(device) if device is not None else resolve_device(cfg.device,
+                                                                                      "discriminator.device")
+        torch.manual_seed(seed)  # deterministic initial phi for a given seed (drawn on the CPU: any device)
         self.disc = Discriminator(mean, std, hidden=tuple(cfg.hidden), activation=cfg.activation, mask=mask,
-                                  std_floor=cfg.std_floor, input_clip=cfg.input_clip)
+                                  std_floor=cfg.std_floor, input_clip=cfg.input_clip).to(self.device)
         # AMP practice: a light L2 on the trunk and a strong one on the output layer (logit regularisation), so D
         # cannot saturate its outputs on the easily told apart windows of an early policy
         params = list(self.disc.net.parameters())
@@ -193,11 +203,13 @@ class DiscriminatorTrainer:
 
     def loss(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
         """L_D (paper Sec. III-D) on raw reference [B, K*F] and policy [B', K*F] windows, with its metrics."""
-        x_ref = self.disc.normalise(torch.as_tensor(np.asarray(ref, dtype=np.float32)))  # [B, n]
-        x_pi = self.disc.normalise(torch.as_tensor(np.asarray(policy, dtype=np.float32)))  # [B', n]
+        dev = self.device
+        x_ref = self.disc.normalise(torch.as_tensor(np.asarray(ref, dtype=np.float32)).to(dev))  # [B, n]
+        x_pi = self.disc.normalise(torch.as_tensor(np.asarray(policy, dtype=np.float32)).to(dev))  # [B', n]
         if self.cfg.input_noise > 0.0 and self.disc.training:  # instance noise (normalised units), training only
-            x_ref = x_ref + self.cfg.input_noise * torch.randn(x_ref.shape, generator=self.noise_generator)
-            x_pi = x_pi + self.cfg.input_noise * torch.randn(x_pi.shape, generator=self.noise_generator)
+            # drawn on the CPU generator, then moved: the same noise (and run) on every device
+            x_ref = x_ref + self.cfg.input_noise * torch.randn(x_ref.shape, generator=self.noise_generator).to(dev)
+            x_pi = x_pi + self.cfg.input_noise * torch.randn(x_pi.shape, generator=self.noise_generator).to(dev)
         d_ref = self.disc.net(x_ref).squeeze(-1)  # [B]
         d_pi = self.disc.net(x_pi).squeeze(-1)  # [B']
         loss_ref, loss_pi = lsgan_terms(d_ref, d_pi)
@@ -205,8 +217,8 @@ class DiscriminatorTrainer:
         total = loss_ref + loss_pi + self.cfg.lambda_gp * gp  # L_D = 1/2 E(D-1)^2 + 1/2 E(D+1)^2 + lambda E||grad||^2
         with torch.no_grad():
             acc = 0.5 * ((d_ref > 0).float().mean() + (d_pi < 0).float().mean())
-            r_pi = adp_reward(d_pi.detach().numpy(), self.cfg.reward_scale)
-            r_ref = adp_reward(d_ref.detach().numpy(), self.cfg.reward_scale)
+            r_pi = adp_reward(d_pi.detach().cpu().numpy(), self.cfg.reward_scale)
+            r_ref = adp_reward(d_ref.detach().cpu().numpy(), self.cfg.reward_scale)
         metrics = {
             "disc/loss": float(total.detach()),
             "disc/loss_ref": float(loss_ref.detach()),

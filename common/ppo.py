@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from common.config import PPOConfig
+from common.devices import autocast_device_type, synchronize
 from common.networks import Critic, GaussianActor, gaussian_entropy
 
 
@@ -173,6 +174,9 @@ class PPO:
         if cfg.num_minibatches < 1 or cfg.num_epochs < 1:
             raise ValueError("ppo.num_epochs and ppo.num_minibatches must be >= 1")
         self.actor, self.critic, self.cfg = actor, critic, cfg
+        # the networks' device (ppo.device, chosen by the learner): batches must live there too; the mini-batch
+        # generator stays on the CPU, so a run's permutations (and its checkpoint) do not depend on the device
+        self.device = next(actor.parameters()).device
         self.actor_params: list[nn.Parameter] = list(actor.parameters())
         self.critic_params: list[nn.Parameter] = list(critic.parameters())
         self.params = self.actor_params + self.critic_params
@@ -205,8 +209,8 @@ class PPO:
             )
 
     def _autocast(self) -> contextlib.AbstractContextManager[object]:
-        if self.bf16:
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+        if self.bf16:  # oneDNN on a CPU, tensor cores on a GPU
+            return torch.autocast(autocast_device_type(self.device), dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def _forward(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -225,10 +229,12 @@ class PPO:
             saved, self.bf16 = self.bf16, bf16
             best = float("inf")
             try:
-                for _ in range(reps + 1):  # first pass warms oneDNN's kernels up
+                for _ in range(reps + 1):  # first pass warms oneDNN's (or cuBLAS') kernels up
+                    synchronize(self.device)
                     t0 = time.perf_counter()
                     mean, values = self._forward(obs, cobs)
                     (mean.square().mean() + values.square().mean()).backward()
+                    synchronize(self.device)
                     best = min(best, time.perf_counter() - t0)
             finally:
                 self.bf16 = saved
@@ -257,7 +263,7 @@ class PPO:
         actor_on = True  # False once the update's KL passed the early-stop bound: the critic trains on
         stop_kl = cfg.kl_early_stop * cfg.desired_kl if cfg.kl_early_stop > 0.0 else float("inf")
         for _ in range(cfg.num_epochs):
-            perm = torch.randperm(n, generator=self.generator)
+            perm = torch.randperm(n, generator=self.generator).to(self.device)
             for k in range(cfg.num_minibatches):
                 idx = perm[k * mb : (k + 1) * mb] if k < cfg.num_minibatches - 1 else perm[k * mb :]
                 if idx.numel() == 0:

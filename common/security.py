@@ -68,6 +68,7 @@ PERMISSIONS: dict[str, list[tuple[str, tuple[str, ...]]]] = {
         ("subscribe", ("adp/rollout/*",)),
         ("put", ("adp/policy/weights",)),
         ("query", ("adp/admin/disc_trainer",)),  # asks the trainer to checkpoint with it
+        ("watch", ("adp/alive/actor/*",)),  # ppo.chunks_per_update = 0: one chunk per live actor
         *_service_common("learner"),
     ],
     "disc_trainer": [

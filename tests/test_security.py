@@ -85,6 +85,7 @@ TOKEN = {
 WATCH = {
     "adp/alive/reward/*": ("reward", {"admin", "actor"}),
     "adp/alive/learner/*": ("learner", {"admin"}),
+    "adp/alive/actor/*": ("actor", {"admin", "learner"}),
     "adp/alive/**": ("dataset", {"admin"}),
 }
 

@@ -9,6 +9,7 @@ docs/actor.md for why the actor and not the learner asks.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -20,6 +21,7 @@ import torch
 from common import features, wire
 from common import messages as msgs
 from common.config import Config
+from common.devices import resolve_device
 from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
 from common.env.curriculum import SurvivalCurriculum
 from common.env.env import G1Env
@@ -42,22 +44,26 @@ class FastSampler:
     It skips building a torch Distribution (with argument validation) every control step.
     """
 
-    def __init__(self, policy: ActorPolicy) -> None:
+    def __init__(self, policy: ActorPolicy, device: torch.device | None = None) -> None:
         norm = policy.obs_norm
-        self.net = policy.actor.mean_net
-        self.mean = torch.as_tensor(norm.mean, dtype=torch.float32)
-        self.std = torch.as_tensor(norm.std(), dtype=torch.float32)  # the learner's divisor, STD_FLOOR included
+        self.device = device or torch.device("cpu")
+        # env.device: a copy of the mean MLP lives there (the policy itself stays on the CPU for other users)
+        net = policy.actor.mean_net
+        self.net = net if self.device.type == "cpu" else copy.deepcopy(net).to(self.device)
+        self.mean = torch.as_tensor(norm.mean, dtype=torch.float32, device=self.device)
+        self.std = torch.as_tensor(norm.std(), dtype=torch.float32, device=self.device)  # the learner's divisor
         self.clip = float(norm.clip)
-        log_std = policy.actor.log_std.detach().clone()
+        log_std = policy.actor.log_std.detach().clone().to(self.device)
         self.sigma, self.log_sigma = log_std.exp(), log_std
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-        o = ((torch.from_numpy(obs) - self.mean) / self.std).clamp(-self.clip, self.clip)  # [E, Do]
+        o = ((torch.from_numpy(obs).to(self.device) - self.mean) / self.std).clamp(-self.clip, self.clip)  # [E, Do]
         mu = self.net(o)  # [E, A]
-        a = mu + self.sigma * torch.randn(mu.shape, generator=generator)
+        # the noise comes from the actor's CPU generator whatever the device: the same seed, the same episodes
+        a = mu + self.sigma * torch.randn(mu.shape, generator=generator).to(self.device)
         lp = (-((a - mu) ** 2) / (2 * self.sigma**2) - self.log_sigma - _HALF_LOG_2PI).sum(-1)  # [E]
-        return a.numpy(), lp.numpy()
+        return a.cpu().numpy(), lp.cpu().numpy()
 
 
 class ActorCore:
@@ -67,6 +73,7 @@ class ActorCore:
                  reward_fn: RewardFn | None = None, dynamics_model: DynamicsRewardModel | None = None) -> None:
         self.cfg, self.actor_id = cfg, actor_id
         self.method = cfg.ppo.method
+        self.device = resolve_device(cfg.env.device, "env.device")  # policy inference (FastSampler)
         self.kinematic = self.method == "amp" or cfg.discriminator.input == "kinematic"
         base_seed = cfg.env.seed if seed is None else seed
         self.env = G1Env(cfg, num_envs=num_envs, seed=base_seed, kinematic=self.kinematic)
@@ -130,7 +137,7 @@ class ActorCore:
         except (KeyError, ValueError, RuntimeError) as e:  # not expected after the checks above
             self.counters["weights_rejected_total"] += 1
             raise ValueError(f"policy_weights: {e}") from e
-        self.policy, self.sampler = policy, FastSampler(policy)
+        self.policy, self.sampler = policy, FastSampler(policy, self.device)
         self.incarnation = str(body.get("incarnation") or "")
         self.counters["weights_loaded_total"] += 1
         return policy.version
@@ -142,7 +149,7 @@ class ActorCore:
             actor = GaussianActor(self.env.obs_dim, self.A, self.cfg.ppo.actor_hidden, self.cfg.ppo.activation,
                                   self.cfg.ppo.init_log_std)
         self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
-        self.sampler = FastSampler(self.policy)
+        self.sampler = FastSampler(self.policy, self.device)
         self.incarnation = LOCAL_INCARNATION  # chunks must name one (rollout_chunk v2); no learner has this one
 
     @property

@@ -13,7 +13,11 @@ import logging
 import os
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from typing import Any
+
+import numpy as np
 
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
@@ -31,6 +35,42 @@ def actor_seed(base: int, actor_id: str) -> int:
     ``hash()``: Python salts str hashes per process. 31 bits: any RNG takes it."""
     digest = hashlib.sha256(f"{int(base)}:{actor_id}".encode()).digest()
     return int.from_bytes(digest[:4], "little") & 0x7FFF_FFFF
+
+
+class LatencyWindow:
+    """The newest ``size`` latencies of one kind (seconds) and their quantiles, for status and /metrics: a
+    Prometheus histogram only gives bucket counts, and ``bench/bench_scaling.py`` reads p50 / p99 from status."""
+
+    def __init__(self, size: int = 512) -> None:
+        self._values: deque[float] = deque(maxlen=size)
+        self._lock = threading.Lock()
+
+    def add(self, seconds: float) -> None:
+        with self._lock:
+            self._values.append(float(seconds))
+
+    def metrics(self, prefix: str) -> dict[str, float]:
+        """``<prefix>_p50_seconds``, ``<prefix>_p99_seconds`` (NaN before the first sample), ``<prefix>_samples``."""
+        with self._lock:
+            v = np.asarray(self._values, dtype=np.float64)
+        p50, p99 = (np.quantile(v, [0.5, 0.99]) if v.size else (float("nan"), float("nan")))
+        return {f"{prefix}_p50_seconds": float(p50), f"{prefix}_p99_seconds": float(p99),
+                f"{prefix}_samples": float(v.size)}  # fmt: skip
+
+
+def timed(fn: Callable[[np.ndarray], Any], window: LatencyWindow, histogram: Any) -> Callable[[np.ndarray], Any]:
+    """``fn`` whose every successful call's wall time goes into ``window`` and ``histogram`` (the actor's side of a
+    reward query: the round trip through the router, queueing at the replica and its scoring)."""
+
+    def call(x: np.ndarray) -> Any:
+        t0 = time.perf_counter()
+        out = fn(x)
+        dt = time.perf_counter() - t0
+        window.add(dt)
+        histogram.observe(dt)
+        return out
+
+    return call
 
 
 def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> str:
@@ -62,11 +102,14 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     limits = WireLimits.from_config(cfg.transport)
     reward_fn: RewardFn | None = None
     client = None
+    reward_latency = LatencyWindow()
     if cfg.ppo.method in ("adp", "amp"):
         from services.discriminator.client import RewardClient
 
         client = RewardClient(rt.session, cfg, client_id=rt.id)
-        reward_fn = client.rewards
+        reward_hist = rt.histogram("reward_query_seconds", "actor side of one chunk's reward query (round trip)",
+                                   buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0))
+        reward_fn = timed(client.rewards, reward_latency, reward_hist)
     dynamics_model = None
     if cfg.ppo.method == "dynamics_reward":  # eq. 9 needs only the reference clusters: computed here, no D
         from common.dynamics_reward import DynamicsRewardModel
@@ -109,6 +152,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         **flat_metrics(core.metrics(), "actor"), **sent,
         "paused": float(paused.is_set()), **{f"weights_{k}": v for k, v in weights.stats().items()},
         **({f"reward_client_{k}": v for k, v in client.counters.items()} if client is not None else {}),
+        **(reward_latency.metrics("reward_latency") if client is not None else {}),
     })  # fmt: skip
     rollout_latency = rt.histogram("chunk_rollout_seconds", "time to roll out one chunk",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0))

@@ -40,14 +40,19 @@ def _stale_format(manifest_path: Path) -> bool:
 
 
 def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False,
-                  stop: threading.Event | None = None) -> ReferenceDataset:
+                  stop: threading.Event | None = None, build: bool = True) -> ReferenceDataset:
     """The dataset under ``dataset_path(cfg, data_dir)``, built there first when no manifest exists yet (or the
     manifest is of an older format version, e.g. v1's feature timing).
 
     A cached dataset whose window K differs from ``dataset.window`` is refused (the actors window with
-    ``dataset.window``, so D would see two window sizes). ``stop`` cancels a build (``BuildCancelled``)."""
+    ``dataset.window``, so D would see two window sizes). ``stop`` cancels a build (``BuildCancelled``).
+    ``build=False`` serves a prebuilt directory only (a machine without CasADi, e.g. the GPU box of
+    scripts/device/): a missing or stale-format one is a DatasetError naming the path, nothing is built."""
     path = dataset_path(cfg, data_dir, quick=quick)
     manifest = path / "manifest.json"
+    if not build and (not manifest.is_file() or _stale_format(manifest)):
+        raise DatasetError(manifest, "no prebuilt dataset of this format here (--no-build: nothing is built)",
+                           path)  # fmt: skip
     if manifest.is_file() and _stale_format(manifest):
         log.warning("dataset at %s has an old format version: rebuilding it (format v%d)", path, FORMAT_VERSION)
         manifest.unlink()  # first: a directory without a manifest is incomplete, whatever happens next
@@ -67,14 +72,15 @@ def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False,
 
 
 def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", quick: bool = False,
-        dataset: ReferenceDataset | None = None, **_: Any) -> None:
+        dataset: ReferenceDataset | None = None, build: bool = True, **_: Any) -> None:
     """Serve windows, stats, manifest and clusters until ``rt.stop`` is set (``dataset`` skips the load, for tests).
 
     The kinematic (AMP) windows are built from the dataset on first use; under ``ppo.method='amp'`` (or
     ``discriminator.input='kinematic'``) the build starts at once, so they are ready when the trainer asks.
     A stop during the dataset build (SIGTERM) cancels it: children ended, scratch removed, and ``run`` returns."""
     try:
-        ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick, stop=rt.stop)
+        ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick, stop=rt.stop,
+                                                               build=build)
     except BuildCancelled as e:
         log.info("%s: %s", rt.id, e)
         return

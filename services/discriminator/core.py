@@ -15,6 +15,7 @@ import torch
 from common import messages as msgs
 from common import wire
 from common.config import DiscriminatorConfig
+from common.devices import resolve_device
 from common.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
 from common.features import XI_LAYOUT, feature_mask, layout_from_json
 from common.networks import mlp, param_spec
@@ -82,6 +83,7 @@ class RewardCore:
     def __init__(self, cfg: DiscriminatorConfig, replica_id: str) -> None:
         self.cfg = cfg
         self.replica_id = replica_id
+        self.device = resolve_device(cfg.device, "discriminator.device")  # weights arrive as numpy: moved here
         # (D, version, c_D) swapped in one assignment: the weights thread replaces it while queries read it.
         self._model: tuple[Discriminator, int, float] | None = None
         self.dataset_id = ""
@@ -143,7 +145,7 @@ class RewardCore:
         except ValueError:
             self.counters.inc("weights_bad_total")
             raise
-        disc.eval()
+        disc.to(self.device).eval()
         self._model = (disc, version, float(meta.get("reward_scale", self.cfg.reward_scale)))
         self.dataset_id = str(body["dataset_id"])
         self.incarnation = incarnation or self.incarnation

@@ -24,6 +24,7 @@ from common import messages as msgs
 from common import wire
 from common.checkpoint import rng_state, set_rng_state
 from common.config import PPOConfig, RewardConfig
+from common.devices import resolve_device
 from common.networks import Critic, GaussianActor, RunningMeanStd
 from common.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
 from common.reward import check_method, compose_reward, prior_term
@@ -73,10 +74,17 @@ class LearnerCore:
         self.incarnation = incarnation or uuid.uuid4().hex
         self.cfg, self.reward_cfg, self.method = ppo, reward, ppo.method
         self.dims = (obs_dim, critic_obs_dim, action_dim)
+        # ppo.device: networks, optimisers and batches live there; the init is drawn on the CPU first, so a seed
+        # gives the same initial policy on every device
+        self.device = resolve_device(ppo.device, "ppo.device")
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the process' global RNG
             torch.manual_seed(seed)
             self.actor = GaussianActor(obs_dim, action_dim, ppo.actor_hidden, ppo.activation, ppo.init_log_std)
             self.critic = Critic(critic_obs_dim, ppo.critic_hidden, ppo.activation)
+        self.actor.to(self.device)
+        self.critic.to(self.device)
+        # chunks per update: ppo.chunks_per_update, or (0 = auto) what the service sets from the live actors
+        self.chunks_per_update = ppo.chunks_per_update if ppo.chunks_per_update > 0 else 1
         self.ppo = PPO(self.actor, self.critic, ppo, seed=seed + 1)
         self.obs_norm = RunningMeanStd(obs_dim, clip=ppo.obs_clip)
         self.critic_norm = RunningMeanStd(critic_obs_dim, clip=ppo.obs_clip)
@@ -171,7 +179,13 @@ class LearnerCore:
 
     def ready(self) -> bool:
         """Enough fresh chunks queued for one update."""
-        return len(self.queue) >= self.cfg.chunks_per_update
+        return len(self.queue) >= self.chunks_per_update
+
+    def set_chunks_per_update(self, n: int) -> None:
+        """Under ``ppo.chunks_per_update = 0`` (auto) the service calls this with the number of live actors, so
+        one update gathers one chunk per actor; an explicit setting > 0 is kept whatever ``n`` is."""
+        if self.cfg.chunks_per_update <= 0:
+            self.chunks_per_update = max(1, int(n))
 
     # ---- update --------------------------------------------------------------------------------------------
 
@@ -179,22 +193,25 @@ class LearnerCore:
     def _chunk_batch(self, c: Chunk) -> dict[str, torch.Tensor]:
         """Normalise, evaluate the critic, bootstrap time-outs and run GAE for one chunk; flattened [T*E, ...]."""
         gamma, lam = self.cfg.gamma, self.cfg.lam
-        obs = self.norm_history[c.policy_version].normalize_torch(torch.from_numpy(c.obs))  # [T, E, Do]
-        cobs = self.critic_norm.normalize_torch(torch.from_numpy(c.critic_obs))  # [T, E, Dc]
+
+        def dev(x: np.ndarray) -> torch.Tensor:  # the chunk's arrays onto ppo.device (a copy on a GPU)
+            return torch.from_numpy(x).to(self.device)
+
+        obs = self.norm_history[c.policy_version].normalize_torch(dev(c.obs))  # [T, E, Do]
+        cobs = self.critic_norm.normalize_torch(dev(c.critic_obs))  # [T, E, Dc]
         values = self.critic(cobs)  # [T, E]
-        last_values = self.critic(self.critic_norm.normalize_torch(torch.from_numpy(c.last_critic_obs)))  # [E]
+        last_values = self.critic(self.critic_norm.normalize_torch(dev(c.last_critic_obs)))  # [E]
         if c.timeout_critic_obs is not None:
-            timeout_values = self.critic(self.critic_norm.normalize_torch(torch.from_numpy(c.timeout_critic_obs)))
+            timeout_values = self.critic(self.critic_norm.normalize_torch(dev(c.timeout_critic_obs)))
         else:  # rsl_rl's approximation: V(s_t) of the last state before the cut stands in for V(s_final)
             timeout_values = values
-        timeouts = torch.from_numpy(c.timeouts)
-        rewards = timeout_bootstrap(torch.from_numpy(c.rewards), timeouts, timeout_values, gamma)
-        adv, ret = gae(rewards, values, last_values, torch.from_numpy(c.dones), gamma, lam)
+        timeouts = dev(c.timeouts)
+        rewards = timeout_bootstrap(dev(c.rewards), timeouts, timeout_values, gamma)
+        adv, ret = gae(rewards, values, last_values, dev(c.dones), gamma, lam)
         n = c.steps
         return {"obs": obs.reshape(n, -1), "critic_obs": cobs.reshape(n, -1),
-                "actions": torch.from_numpy(c.actions).reshape(n, -1), "old_log_probs": torch.from_numpy(
-                    c.log_probs).reshape(n), "old_values": values.reshape(n), "advantages": adv.reshape(n),
-                "returns": ret.reshape(n)}
+                "actions": dev(c.actions).reshape(n, -1), "old_log_probs": dev(c.log_probs).reshape(n),
+                "old_values": values.reshape(n), "advantages": adv.reshape(n), "returns": ret.reshape(n)}
 
     def update(self) -> dict[str, float]:
         """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics.
@@ -202,9 +219,9 @@ class LearnerCore:
         A batch whose every PPO step is non-finite is skipped and counted (metrics carry 'learner/batch_skipped'
         = 1 and the version stays); only parameters turning non-finite raise NonFiniteError."""
         if not self.ready():
-            raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.cfg.chunks_per_update} needed")
+            raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.chunks_per_update} needed")
         t0 = time.monotonic()
-        chunks = [self.queue.popleft() for _ in range(self.cfg.chunks_per_update)]
+        chunks = [self.queue.popleft() for _ in range(self.chunks_per_update)]
         parts = [self._chunk_batch(c) for c in chunks]
         batch = PPOBatch(**{k: torch.cat([p[k] for p in parts]) for k in parts[0]})
         before = self._snapshot()
@@ -270,6 +287,7 @@ class LearnerCore:
         for lag in range(self.cfg.max_policy_lag + 1):
             out[f"policy_lag/{lag}"] = float(sum(1 for x in lags if x == lag))
         out["learner/batch_steps"] = float(steps)
+        out["learner/batch_chunks"] = float(len(chunks))
         out["learner/fall_rate"] = float(np.mean([np.mean(c.dones & ~c.timeouts) for c in chunks]))
         out["learner/version"] = float(self.version)
         out["learner/queue_depth"] = float(len(self.queue))
@@ -301,7 +319,7 @@ class LearnerCore:
             "method": self.method,
             "params": self.actor.numpy_params(),
             "obs_norm": self.norm_history[self.version].state(),
-            "action_std": self.actor.log_std.detach().exp().numpy().astype(np.float32),
+            "action_std": self.actor.log_std.detach().exp().cpu().numpy().astype(np.float32),
             "incarnation": self.incarnation,
         }
 

@@ -188,9 +188,23 @@ class LearnerService:
         rt.on_admin("resume", lambda _a: self.set_paused(False))
         rt.on_admin("checkpoint", self.on_checkpoint)
         rt.version = core.version
+        # ppo.chunks_per_update = 0 (auto): one chunk per live actor (liveliness adp/alive/actor/*), re-counted
+        # before every update, so `adp scale actor N` or compose's --scale changes the batch at the next update
+        actors = tp.AliveWatcher(rt.session, "actor") if cfg.ppo.chunks_per_update <= 0 else None
+        live = {"actors_live": 0.0, "chunks_per_update": float(core.chunks_per_update)}
+        rt.add_metrics(lambda: dict(live))
+        log.info("%s: device %s, chunks per update %s", rt.id, core.device,
+                 "auto (one per live actor)" if actors is not None else cfg.ppo.chunks_per_update)
         last_pub = 0.0
         try:
             while not rt.stop.is_set():
+                if actors is not None:
+                    n_live = len(actors.alive())
+                    if n_live and n_live != live["actors_live"]:
+                        log.info("%s: %d live actors: %d chunks per update", rt.id, n_live, max(1, n_live))
+                    live["actors_live"] = float(n_live)
+                    core.set_chunks_per_update(n_live)
+                    live["chunks_per_update"] = float(core.chunks_per_update)
                 if time.monotonic() - last_pub > cfg.ppo.republish_s:  # joining actors need version v too
                     self._publish(pub)
                     last_pub = time.monotonic()
@@ -235,6 +249,8 @@ class LearnerService:
                     break
         finally:
             chunks.close()
+            if actors is not None:
+                actors.close()
             with self.lock:
                 try:
                     self.save()

@@ -103,7 +103,8 @@ class EmbeddedStack:
 
     def __init__(self, cfg: Config, run_dir: Path, *, endpoint: str, actors: int, reward_replicas: int = 1,
                  data_dir: Path = Path("datasets"), quick_dataset: bool = False, resume: bool = False,
-                 with_discriminator: bool = True, metrics_ports: bool = True, secure: bool = True) -> None:  # fmt: skip
+                 with_discriminator: bool = True, metrics_ports: bool = True, secure: bool = True,
+                 build_dataset: bool = True) -> None:  # fmt: skip
         self.run_dir, self.secure = Path(run_dir), secure
         if secure:
             # mutual TLS + access control: a fresh CA and one certificate per role in <run_dir>/credentials
@@ -118,6 +119,7 @@ class EmbeddedStack:
         self.cfg, self.endpoint = cfg, endpoint
         self.want_actors, self.reward_replicas = actors, reward_replicas
         self.data_dir, self.quick_dataset, self.resume = Path(data_dir), quick_dataset, resume
+        self.build_dataset = build_dataset
         self.with_discriminator, self.metrics_ports = with_discriminator, metrics_ports
         self.children: list[Child] = []
         self._next_actor = 0
@@ -219,7 +221,8 @@ class EmbeddedStack:
 
     def start(self) -> EmbeddedStack:
         self.start_control()
-        dataset_args = ["dataset", "--data-dir", str(self.data_dir)] + (["--quick"] if self.quick_dataset else [])
+        dataset_args = (["dataset", "--data-dir", str(self.data_dir)] + (["--quick"] if self.quick_dataset else [])
+                        + ([] if self.build_dataset else ["--no-build"]))  # fmt: skip
         self._spawn("dataset", "dataset-0", dataset_args)
         if self.with_discriminator:
             self._spawn("disc_trainer", "disc-trainer-0",
