@@ -20,14 +20,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench.stack_run import ROOT, child_env, chunks_per_update, run_up, throughput
 
 
 def raw_worker(seconds: float) -> None:
@@ -48,9 +47,8 @@ def raw_worker(seconds: float) -> None:
 
 def ceiling(procs: int, seconds: float) -> float:
     """Summed raw mj_step/s of ``procs`` concurrent processes (one per core)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     children = [subprocess.Popen([sys.executable, "-m", "bench.bench_e2e", "--raw-worker", str(seconds)],
-                                 cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True) for _ in range(procs)]
+                                 cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, text=True) for _ in range(procs)]
     total = 0.0
     for c in children:
         out, _ = c.communicate(timeout=seconds + 120)
@@ -65,34 +63,15 @@ def run_stack(args: argparse.Namespace, out: Path) -> dict[str, float]:
     from common.config import load_config
 
     cfg = load_config(None, list(args.set))
-    steps_per_update = cfg.env.num_envs * cfg.env.rollout_steps * cfg.ppo.chunks_per_update
-    budget = steps_per_update * (args.updates + args.skip)
-    cmd = [sys.executable, "-m", "cli.main", "up", "--total-steps", str(budget), "--method", args.method,
-           "--data-dir", str(args.data_dir), "--set", f'run.out_dir="{out}"']
-    if args.actors is not None:
-        cmd += ["--actors", str(args.actors)]
-    for s in args.set:
-        cmd += ["--set", s]
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                          timeout=args.timeout)
-    if proc.returncode != 0:
-        print(proc.stdout[-4000:])
-        raise SystemExit(f"adp up exited with {proc.returncode}")
-    runs = sorted(out.glob("*/metrics.jsonl"))
-    if not runs:
-        raise SystemExit(f"no metrics.jsonl under {out}")
-    rows = [json.loads(line) for line in runs[-1].read_text().splitlines() if line.strip()]
-    rows = [r for r in rows if "learner/env_steps_total" in r][args.skip:]  # the first updates warm up
-    if len(rows) < 2:
-        raise SystemExit("too few updates to time")
-    steps = rows[-1]["learner/env_steps_total"] - rows[0]["learner/env_steps_total"]
-    wall = rows[-1]["time"] - rows[0]["time"]
-    upd = sum(r.get("perf/update_seconds", 0.0) for r in rows[1:])
-    lag = statistics.mean(sum(k * r.get(f"policy_lag/{k}", 0.0) for k in range(4)) /
-                          max(1e-9, sum(r.get(f"policy_lag/{k}", 0.0) for k in range(4))) for r in rows[1:])
-    return {"env_steps_per_s": steps / wall, "update_share": upd / wall, "updates": float(len(rows) - 1),
-            "bf16": float(rows[-1].get("ppo/bf16", float("nan"))), "lag": lag}
+    n_actors = args.actors
+    if n_actors is None:
+        from cli.up_cmd import parse_actors
+
+        n_actors = parse_actors(None, method=args.method, max_actors=cfg.stack.max_actors)
+    steps_per_update = cfg.env.num_envs * cfg.env.rollout_steps * chunks_per_update(cfg, n_actors)
+    res = run_up(out, total_steps=steps_per_update * (args.updates + args.skip), method=args.method,
+                 actors=n_actors, data_dir=args.data_dir, sets=args.set, timeout_s=args.timeout)
+    return throughput(res.rows, args.skip)
 
 
 def main() -> None:
