@@ -163,3 +163,44 @@ def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tm
         rt.close()
     its = [json.loads(x)["iteration"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert its == [1, 2, 3]  # no iteration twice
+
+
+def test_auto_chunks_per_update_follows_the_live_actors(router: str, tmp_path: Path) -> None:
+    # ppo.chunks_per_update = 0: the learner counts actors by their liveliness tokens (adp/alive/actor/*) and
+    # gathers one chunk from each per update; a token leaving shrinks the batch at the next update
+    cfg = load_config(overrides=[
+        f'transport.connect=["{router}"]', "transport.query_timeout_s=5.0", "ppo.method=vanilla",
+        "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "ppo.max_policy_lag=0", "ppo.checkpoint_every=0",
+        "ppo.republish_s=0.5", "ppo.chunks_per_update=0", f"run.total_steps={3 * T * E}",
+    ])  # fmt: skip
+    side = tp.open_session(cfg.transport, connect=[router])
+    tokens = [tp.declare_alive(side, "actor", f"actor-{i}") for i in range(2)]
+    learner = Learner(cfg, router, tmp_path)
+    try:
+        m = learner.rt.metrics
+        assert tp.wait_until(lambda: m().get("chunks_per_update") == 2.0, WAIT), m()
+        actors = [ActorCore(cfg, f"actor-{i}", num_envs=E, seed=i) for i in range(2)]
+        with tp.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
+            item = weights.get(timeout=WAIT)
+            assert item is not None and item.message.body["version"] == 0
+            for a in actors:
+                a.load_weights(item.message.body)
+            tp.put_msg(side, tp.rollout_key("actor-0"), "rollout_chunk", actors[0].rollout(T))
+            assert tp.wait_until(lambda: m().get("chunks_accepted_total") == 1.0, WAIT), m()
+            assert m()["version"] == 0.0  # one chunk of the two it needs: no update yet
+            tp.put_msg(side, tp.rollout_key("actor-1"), "rollout_chunk", actors[1].rollout(T))
+            assert tp.wait_until(lambda: m().get("version") == 1.0, WAIT), m()
+            tokens.pop().undeclare()  # actor-1 leaves
+            assert tp.wait_until(lambda: m().get("chunks_per_update") == 1.0, WAIT), m()
+            while (item := weights.get(timeout=WAIT)) is not None and item.message.body["version"] < 1:
+                pass
+            assert item is not None
+            actors[0].load_weights(item.message.body)
+            tp.put_msg(side, tp.rollout_key("actor-0"), "rollout_chunk", actors[0].rollout(T))  # one is enough now
+            learner.join()  # 3 chunks = run.total_steps: it stops by itself
+        rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+        assert [r["learner/batch_chunks"] for r in rows] == [2.0, 1.0]
+    finally:
+        for t in tokens:
+            t.undeclare()
+        side.close()

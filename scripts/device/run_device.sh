@@ -61,11 +61,11 @@ fi
     "${PIP_TARGET_ARGS[@]}" .carry/wheels/*.whl 2>&1 | tee -a "$LOG"
 if [ "$DRY" = 1 ]; then export PYTHONPATH="$ROOT"; else export PYTHONPATH="$ROOT:$WORK/site"; fi
 "$PY" - <<PYEOF 2>&1 | tee -a "$LOG"
-import os, platform, sys
+import importlib.metadata as md, os, platform, sys
 import torch, mujoco, zenoh, cryptography, msgpack, numpy
 print("python", platform.python_version(), "torch", torch.__version__, "cuda", torch.cuda.is_available(),
       torch.cuda.get_device_name(0) if torch.cuda.is_available() else "-", "cores", os.cpu_count())
-print("mujoco", mujoco.__version__, "zenoh", getattr(zenoh, "__version__", "?"), "cryptography",
+print("mujoco", mujoco.__version__, "zenoh", md.version("eclipse-zenoh"), "cryptography",
       cryptography.__version__, "msgpack", msgpack.version, "numpy", numpy.__version__)
 if "$DEVICE" == "cuda" and not torch.cuda.is_available():
     sys.exit("torch sees no GPU here: not a device run")

@@ -58,16 +58,22 @@ class LatencyWindow:
                 f"{prefix}_samples": float(v.size)}  # fmt: skip
 
 
-def timed(fn: Callable[[np.ndarray], Any], window: LatencyWindow, histogram: Any) -> Callable[[np.ndarray], Any]:
-    """``fn`` whose every successful call's wall time goes into ``window`` and ``histogram`` (the actor's side of a
-    reward query: the round trip through the router, queueing at the replica and its scoring)."""
+def timed(fn: Callable[[np.ndarray], Any], window: LatencyWindow, histogram: Any,
+          skip_first: int = 1) -> Callable[[np.ndarray], Any]:  # fmt: skip
+    """``fn`` whose successful calls' wall time goes into ``window`` and ``histogram`` (the actor's side of a
+    reward query: the round trip through the router, queueing at the replica and its scoring). The first
+    ``skip_first`` calls are left out: the first query of a process waits until some replica holds D weights
+    (start-up, not serving latency), and in a short benchmark it alone would be the p99."""
+    calls = [0]
 
     def call(x: np.ndarray) -> Any:
         t0 = time.perf_counter()
         out = fn(x)
         dt = time.perf_counter() - t0
-        window.add(dt)
-        histogram.observe(dt)
+        calls[0] += 1
+        if calls[0] > skip_first:
+            window.add(dt)
+            histogram.observe(dt)
         return out
 
     return call
