@@ -300,3 +300,17 @@ def test_actor_counts_and_latency_window() -> None:
                           "reward_latency_p99_seconds": 0.9},
               "actor-2": {"reward_latency_samples": 0}, "learner-0": {"reward_latency_samples": 9}}  # fmt: skip
     assert reward_latency(status) == (pytest.approx(0.15), 0.9, 2)
+
+
+def test_adp_up_refuses_a_bad_actor_count_or_a_missing_gpu_before_starting_anything(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["up", "--actors", "lots", "--set", f'run.out_dir="{tmp_path}"'])
+    assert res.exit_code == 2 and "--actors" in res.output
+    if NO_GPU:
+        res = runner.invoke(app, ["up", "--set", 'ppo.device="cuda"', "--set", f'run.out_dir="{tmp_path}"'])
+        assert res.exit_code == 2 and "ppo.device" in res.output
+    assert not any(tmp_path.iterdir())  # no run directory: nothing was started
