@@ -32,9 +32,10 @@ def resolve_precision(precision: str, probe: Callable[[bool], float] | None = No
     return probe(True) * 1.2 < probe(False)
 
 
-def autocast(bf16: bool) -> contextlib.AbstractContextManager[object]:
-    """bf16 autocast on the CPU (oneDNN / AMX) when ``bf16``, else nothing: matmuls in bf16, parameters fp32."""
-    return torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+def autocast(bf16: bool, device_type: str = "cpu") -> contextlib.AbstractContextManager[object]:
+    """bf16 autocast when ``bf16`` (oneDNN / AMX on a CPU, tensor cores on a GPU: ``device_type`` 'cpu' or
+    'cuda'), else nothing: matmuls in bf16, parameters fp32."""
+    return torch.autocast(device_type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
 def time_best(fn: Callable[[], object], reps: int = 3) -> float:

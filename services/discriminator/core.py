@@ -15,6 +15,7 @@ import torch
 from common import messages as msgs
 from common import wire
 from common.config import DiscriminatorConfig
+from common.devices import resolve_device, synchronize
 from common.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
 from common.features import XI_LAYOUT, feature_mask, layout_from_json
 from common.networks import mlp, param_spec, resolve_precision, time_best
@@ -82,6 +83,7 @@ class RewardCore:
     def __init__(self, cfg: DiscriminatorConfig, replica_id: str) -> None:
         self.cfg = cfg
         self.replica_id = replica_id
+        self.device = resolve_device(cfg.device, "discriminator.device")  # weights arrive as numpy: moved here
         # (D, version, c_D) swapped in one assignment: the weights thread replaces it while queries read it.
         self._model: tuple[Discriminator, int, float] | None = None
         self.dataset_id = ""
@@ -144,14 +146,18 @@ class RewardCore:
         except ValueError:
             self.counters.inc("weights_bad_total")
             raise
-        disc.eval()
+        disc.to(self.device).eval()
         if self._bf16 is None:  # 'auto': time scoring a typical chunk of windows both ways, once
-            x = torch.zeros(3072, disc.window_dim)
+            x = torch.zeros(3072, disc.window_dim, device=self.device)
 
             def probe(bf16: bool) -> float:
                 disc.bf16 = bf16
-                with torch.no_grad():
-                    return time_best(lambda: disc(x))
+                def score() -> None:
+                    with torch.no_grad():
+                        disc(x)
+                    synchronize(self.device)
+
+                return time_best(score)
 
             self._bf16 = resolve_precision("auto", probe)
         disc.bf16 = self._bf16
