@@ -10,6 +10,7 @@ from pathlib import Path
 import typer
 
 from cli.common_opts import ConfigOpt, SetOpt, resolve_config
+from common.config import Config
 
 app = typer.Typer(help="Evaluate checkpoints: push recovery and representation sensitivity.", no_args_is_help=True)
 
@@ -56,20 +57,52 @@ def push(
     label: list[str] | None = LabelOpt,
     out: Path | None = OutOpt,
     workers: int = WorkersOpt,
+    video: Path | None = typer.Option(None, "--video", help="also render each checkpoint's representative lateral "
+                                      "push (trial 0 of the eval.sens_direction cell at eval.dv_unified) to "
+                                      "DIR/<label>.mp4"),
     config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
     """Four-direction pushes: J80 sweep and Table I at the unified Δv; writes push.json, push.md, Fig. 4 PNG."""
+    if video is not None:  # MuJoCo's GL backend is chosen when mujoco is first imported: before the evaluation
+        from services.play.gl import GLError, configure_gl
+
+        try:
+            configure_gl()
+        except GLError as e:
+            typer.secho(f"--video: cannot render: {e}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(3) from e
     from services.eval.core import evaluate_push
 
     cfg = resolve_config(config, set_)
     specs = _specs(checkpoint, compare)
     out_dir = out or Path(cfg.eval.out_dir)
+    names = _labels(label, specs)
     with _progress() as factory:
-        evaluate_push(cfg, specs, out_dir, workers=cfg.eval.workers if workers < 0 else workers,
-                      labels=_labels(label, specs), progress_factory=factory)
+        doc = evaluate_push(cfg, specs, out_dir, workers=cfg.eval.workers if workers < 0 else workers,
+                            labels=names, progress_factory=factory)
     typer.echo((out_dir / "push.md").read_text())
     typer.echo(f"wrote {out_dir / 'push.json'}, {out_dir / 'push.md'}, {out_dir / 'fig4_push_recovery.png'}")
+    if video is not None:
+        _videos(cfg, specs, list(doc["checkpoints"]), video)
+
+
+def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> None:
+    """The representative lateral push of each checkpoint, rendered from the same rollout as the evaluation's."""
+    import re
+
+    from services.play.core import eval_trial
+    from services.play.video import VideoWriter
+
+    steps = int(round((cfg.eval.push_time_s + cfg.eval.post_window_s) / cfg.robot.control_dt))
+    with _progress() as factory:
+        for spec, name in zip(specs, names, strict=True):
+            path = out_dir / (re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") + ".mp4")
+            with VideoWriter(path, 25.0) as writer:
+                res = eval_trial(cfg, spec, writer.append, label=name, progress=factory(f"video {name}", steps))
+            fell = res.fell_at_s[0]
+            typer.echo(f"wrote {path}: {cfg.eval.sens_direction} push of {cfg.eval.dv_unified} m/s, trial 0 "
+                       f"({'fell at %.2f s' % fell if fell is not None else 'recovered'})")
 
 
 @app.command("sensitivity")

@@ -12,6 +12,8 @@ from cli import (
     dataset_cmd,
     eval_cmd,
     experiment_cmd,
+    export_cmd,
+    play_cmd,
     serve_cmd,
     up_cmd,
 )
@@ -31,6 +33,8 @@ app.add_typer(dataset_cmd.app, name="dataset")
 app.add_typer(amp_cmd.app, name="dataset-kin")
 app.add_typer(eval_cmd.app, name="eval")
 app.add_typer(experiment_cmd.app, name="experiment")
+play_cmd.register(app)
+export_cmd.register(app)
 
 if __name__ == "__main__":  # pragma: no cover
     app()

@@ -3,6 +3,7 @@
 # pytest's "no tests collected" (exit 5) is a failure here, not a pass.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/system_deps.sh --test  # GL for rendering, the Prometheus binary, only where missing
 python -m pip install -q --disable-pip-version-check 'torch==2.13.0' -e '.[dev]'
 echo "== ruff"; python -m ruff check common services cli tests bench
 echo "== mypy"; python -m mypy

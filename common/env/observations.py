@@ -28,6 +28,15 @@ def actor_obs_dim(num_actions: int) -> int:
     return sum(n for _, n in ACTOR_FIELDS_FIXED) + num_actions + 3
 
 
+def actor_obs_layout(num_actions: int) -> list[tuple[str, int, int]]:
+    """(term, start, stop) of every actor-observation term in order; stop of the last = ``actor_obs_dim``."""
+    out, start = [], 0
+    for name, n in (*ACTOR_FIELDS_FIXED, ("prev_action", num_actions), ("command", 3)):
+        out.append((name, start, start + n))
+        start += n
+    return out
+
+
 def critic_obs_dim(num_actions: int) -> int:
     return actor_obs_dim(num_actions) + sum(n for _, n in PRIVILEGED_FIELDS)
 

@@ -44,14 +44,13 @@ def _find_policy_state(obj: Any, depth: int = 0) -> tuple[Mapping[str, Any], Map
     return None
 
 
-def load_policy(path: str, cfg: Config, obs_dim: int, action_dim: int) -> Controller:
-    """The deterministic policy mu(o) of a learner checkpoint (torch.load(weights_only=True) via common.checkpoint).
+def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> tuple[Any, Any]:
+    """(GaussianActor in eval mode, RunningMeanStd with the checkpoint's obs clip) of a learner checkpoint
+    (torch.load(weights_only=True) via common.checkpoint).
 
     Hidden sizes come from the stored weights; the activation from ``ppo.activation`` (the same config that
     trained it). Observation and action sizes must match the env (e.g. the same ``env.active_joints``).
     """
-    import torch
-
     from common.checkpoint import load_checkpoint
     from common.networks import GaussianActor, RunningMeanStd
 
@@ -76,6 +75,14 @@ def load_policy(path: str, cfg: Config, obs_dim: int, action_dim: int) -> Contro
     actor.eval()
     norm = RunningMeanStd.from_torch_state(norm_state)
     norm.clip = float(cfg.ppo.obs_clip)
+    return actor, norm
+
+
+def load_policy(path: str, cfg: Config, obs_dim: int, action_dim: int) -> Controller:
+    """The deterministic policy mu(o) of a learner checkpoint (``load_policy_parts``)."""
+    import torch
+
+    actor, norm = load_policy_parts(path, cfg, obs_dim, action_dim)
 
     @torch.no_grad()
     def act(obs: np.ndarray) -> np.ndarray:
