@@ -1,0 +1,150 @@
+"""``adp export`` (issue 15): the ONNX graph run by onnxruntime agrees with the torch policy + the env's action
+path, on random and on recorded observations; the sidecar describes the layout the env really uses."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import Config, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path, np.ndarray]:
+    """A freshly initialised learner checkpoint made non-trivial: the normaliser fitted to recorded observations
+    of the PD stand under pushes (so mean / std are far from 0 / 1), the actor's last layer scaled up (so actions
+    reach the action clip). Returns (config, checkpoint, recorded observations [N, Do])."""
+    from common.checkpoint import save_checkpoint
+    from common.config import config_to_dict
+    from common.env.env import G1Env
+    from services.learner.core import LearnerCore
+
+    tmp = tmp_path_factory.mktemp("export")
+    cfg = load_config(None, ["ppo.actor_hidden=[64, 32]", "ppo.critic_hidden=[16]", "env.action_scale=0.3"])
+    env = G1Env(cfg, num_envs=8, seed=3)
+    rng = np.random.default_rng(0)
+    recorded = []
+    obs, _ = env.observe()
+    for k in range(60):
+        if k % 20 == 10:
+            env.push(np.arange(8), rng.uniform(-1.0, 1.0, (8, 3)))
+        recorded.append(obs)
+        obs = env.step(rng.normal(0.0, 0.5, (8, env.A))).obs
+    rec = np.concatenate(recorded).astype(np.float32)  # [480, Do]
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim,
+                          action_dim=env.A)
+    env.close()
+    learner.obs_norm.update(rec)
+    learner.norm_history[learner.version] = learner.obs_norm.copy()
+    with torch.no_grad():
+        last = learner.actor.mean_net[-1]
+        assert isinstance(last, torch.nn.Linear)
+        last.weight.mul_(300.0)  # |mu| up to ~15: some actions beyond the clip (10)
+    path = save_checkpoint(tmp, 5, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1)
+    return cfg, path, rec
+
+
+@pytest.fixture(scope="module")
+def exported(setup: tuple[Config, Path, np.ndarray], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path,
+                                                                                                        dict]:
+    from services.export.core import export_onnx
+
+    cfg, ckpt, _ = setup
+    return export_onnx(str(ckpt), cfg, tmp_path_factory.mktemp("onnx") / "policy.onnx")
+
+
+def reference(cfg: Config, path: Path, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(joint targets [N, 29], clipped action [N, A]) the way evaluation and G1Env.step compute them."""
+    from common.robot import names
+    from common.robot.pose import standing_joint_targets
+    from services.eval.rollout import load_policy
+
+    active = [names.JOINT_NAMES.index(j) for j in names.joint_group(cfg.env.active_joints)]
+    act = load_policy(str(path), cfg, obs.shape[1], len(active))
+    a = np.clip(act(obs).astype(np.float64), -cfg.env.action_clip, cfg.env.action_clip)
+    targets = np.tile(standing_joint_targets(), (obs.shape[0], 1))
+    targets[:, active] += cfg.env.action_scale * a
+    return targets, a
+
+
+def test_onnx_agrees_with_the_torch_policy(setup: tuple[Config, Path, np.ndarray],
+                                           exported: tuple[Path, Path, dict]) -> None:
+    import onnxruntime as ort
+
+    from services.export.core import read_metadata
+
+    cfg, ckpt, rec = setup
+    out, side, desc = exported
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(1)
+    Do = rec.shape[1]
+    random_obs = (rng.normal(0.0, 3.0, (512, Do)) * rec.std(0) + rec.mean(0)).astype(np.float32)
+    worst = {}
+    for name, obs in (("random", random_obs), ("recorded", rec)):
+        targets, action = sess.run(["joint_targets", "action"], {"obs": obs})
+        ref_t, ref_a = reference(cfg, ckpt, obs)
+        worst[name] = max(float(np.abs(targets - ref_t).max()), float(np.abs(action - ref_a).max()))
+        assert worst[name] <= TOL, (name, worst[name])
+        print(f"onnx vs torch, {name} obs: max |diff| {worst[name]:.2e}")
+        assert targets.shape == (obs.shape[0], 29)
+    ref_t, ref_a = reference(cfg, ckpt, random_obs)
+    assert np.abs(ref_a).max() == cfg.env.action_clip  # the clip is exercised, not only the linear range
+    assert np.ptp(ref_t, axis=0).max() > 1.0  # targets move: the test is not comparing constants
+    # a batch of one (deployment) and any batch size
+    one = sess.run(["joint_targets"], {"obs": rec[:1]})[0]
+    assert np.abs(one - reference(cfg, ckpt, rec[:1])[0]).max() <= TOL
+    # the sidecar and the embedded metadata agree and describe the env's layout
+    meta = read_metadata(out)
+    on_disk = json.loads(side.read_text())
+    assert {k: v for k, v in on_disk.items() if k not in ("onnx", "onnx_sha256")} == meta == {
+        k: v for k, v in desc.items() if k not in ("onnx", "onnx_sha256")}
+    terms = {t["name"]: (t["start"], t["stop"]) for t in meta["observation"]["terms"]}
+    assert terms["gyro"] == (0, 3) and terms["command"] == (Do - 3, Do)
+    assert terms["prev_action"] == (Do - 3 - len(meta["active_joints"]), Do - 3)
+    assert meta["action_scale"] == 0.3 and meta["control_dt"] == cfg.robot.control_dt
+    assert len(meta["pd"]["kp"]) == len(meta["joint_names"]) == len(meta["default_pose"]) == 29
+    assert all(k > 0 for k in meta["pd"]["kp"]) and all(d > 0 for d in meta["pd"]["kd"])
+    # the recorded obs really follow the layout: gravity is a unit vector, joint_pos is relative to the default
+    g = rec[:, slice(*terms["gravity"])]
+    assert np.allclose(np.linalg.norm(g, axis=1), 1.0, atol=0.2)  # noisy (obs_noise) unit vectors
+
+
+def test_play_runs_the_exported_file(setup: tuple[Config, Path, np.ndarray], exported: tuple[Path, Path, dict],
+                                     tmp_path: Path) -> None:
+    from services.export.core import onnx_controller
+
+    cfg, ckpt, rec = setup
+    out = exported[0]
+    act = onnx_controller(out, rec.shape[1], 15)
+    assert np.abs(act(rec[:7]) - reference(cfg, ckpt, rec[:7])[1]).max() <= TOL
+    res = subprocess.run([sys.executable, "-m", "cli.main", "play", "--onnx", str(out), "--video",
+                          str(tmp_path / "o.gif"), "--duration", "0.2", "--size", "64x48", "--set",
+                          "env.action_scale=0.3"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "6 frames" in res.stdout
+    # a graph for another obs size is refused with the reason
+    from services.export.core import ExportError
+
+    with pytest.raises(ExportError, match="active_joints"):
+        onnx_controller(out, rec.shape[1] + 14, 29)
+
+
+def test_cli_export(setup: tuple[Config, Path, np.ndarray], tmp_path: Path) -> None:
+    cfg, ckpt, _ = setup
+    out = tmp_path / "cli.onnx"
+    res = subprocess.run([sys.executable, "-m", "cli.main", "export", str(ckpt), "--onnx", str(out), "--set",
+                          "env.action_scale=0.3"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert out.is_file() and out.with_suffix(".json").is_file()
+    res = subprocess.run([sys.executable, "-m", "cli.main", "export", str(ckpt), "--onnx", str(out), "--set",
+                          "env.active_joints=all"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 2 and "active_joints" in res.stderr
