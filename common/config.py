@@ -291,6 +291,9 @@ class RunConfig:
                            1_000_000)
     metrics_host: str = doc("address every service's /metrics HTTP endpoint binds to (loopback: only this host "
                             "can scrape; compose sets 0.0.0.0 on its internal network)", "127.0.0.1")
+    tensorboard: bool = doc("the learner also writes every metrics.jsonl scalar as TensorBoard event files in "
+                            "<run dir>/tensorboard (needs the tensorboard package: pip install 'adp[tensorboard]')",
+                            False)
 
 
 @dataclass(frozen=True)

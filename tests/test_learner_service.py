@@ -132,3 +132,47 @@ def test_fresh_start_sets_old_checkpoints_aside_and_ends_a_torn_metrics_line(rou
     assert lines[:2] == ['{"iteration": 6}', '{"iteration": 7, "ti']  # the torn line stays, terminated
     rows = [json.loads(line) for line in lines[2:]]
     assert [r["ppo/kl"] for r in rows] == [0.01, 0.02] and rows[0]["incarnation"] == svc.core.incarnation
+
+
+def test_tensorboard_event_files_hold_the_metrics_jsonl_scalars(router: str, tmp_path: Path) -> None:
+    """run.tensorboard = true: every scalar of every metrics.jsonl row is in the event file, at step = iteration."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = load_config(overrides=[f'transport.connect=["{router}"]',
+                                 "transport.query_timeout_s=5.0", "ppo.method=vanilla", "ppo.actor_hidden=[32, 32]",
+                                 "ppo.critic_hidden=[32, 32]", "ppo.max_policy_lag=0", "ppo.checkpoint_every=0",
+                                 "ppo.republish_s=0.5", "ppo.num_threads=1", f"run.total_steps={2 * T * E}",
+                                 "run.tensorboard=true"])  # fmt: skip
+    actor = ActorCore(cfg, "actor-tb", num_envs=E, seed=5)
+    learner = Learner(cfg, router, tmp_path)
+    _drive(cfg, router, actor, until_version=2)
+    learner.join()
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    acc = EventAccumulator(str(tmp_path / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    skip = {"iteration", "time", "method", "incarnation"}  # row bookkeeping, not scalars of the update
+    expected = {k for r in rows for k, v in r.items() if k not in skip and v is not None}
+    assert "ppo/kl" in expected and "learner/env_steps_total" in expected
+    assert expected == tags, (sorted(expected - tags), sorted(tags - expected))
+    for r in rows:
+        for k in expected & set(r):
+            if r[k] is None:
+                continue
+            (ev,) = [e for e in acc.Scalars(k) if e.step == r["iteration"]]
+            assert abs(ev.value - r[k]) <= 1e-6 * max(1.0, abs(r[k])), (k, ev.value, r[k])  # float32 in events
+
+
+def test_tensorboard_off_by_default(router: str, tmp_path: Path) -> None:
+    from services.learner.service import LearnerService
+
+    cfg = _cfg(router, iters=1)
+    assert cfg.run.tensorboard is False
+    rt = ServiceRuntime(cfg, role="learner", instance_id="learner-n", connect=[router])
+    try:
+        svc = LearnerService(cfg, rt, tmp_path, resume=False)
+        svc._log_metrics({"ppo/kl": 0.01})
+    finally:
+        rt.close()
+    assert (tmp_path / "metrics.jsonl").is_file() and not (tmp_path / "tensorboard").exists()

@@ -37,6 +37,20 @@ def policy_dims(cfg: Config) -> tuple[int, int, int]:
     return observations.actor_obs_dim(a), observations.critic_obs_dim(a), a
 
 
+TENSORBOARD_DIR = "tensorboard"
+
+
+def tensorboard_writer(log_dir: Path) -> Any:
+    """torch's SummaryWriter on ``log_dir`` (run.tensorboard); a clear error when tensorboard is not installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as e:
+        raise RuntimeError("run.tensorboard = true needs the tensorboard package: pip install 'adp[tensorboard]' "
+                           "(or pip install tensorboard)") from e
+    log_dir.mkdir(parents=True, exist_ok=True)
+    return SummaryWriter(log_dir=str(log_dir))
+
+
 class LearnerService:
     """State of one learner process around its core (exposed for tests that drive it in a thread)."""
 
@@ -63,6 +77,7 @@ class LearnerService:
         self.last: dict[str, float] = {}
         self._tail_checked = False
         self.published = {"publish_bytes_total": 0.0, "weights_published_total": 0.0, "checkpoints_total": 0.0}
+        self.tensorboard = tensorboard_writer(self.run_dir / TENSORBOARD_DIR) if cfg.run.tensorboard else None
 
     # -- run-directory outputs --------------------------------------------------------------------------------
     def _set_aside_previous_run(self) -> None:
@@ -120,6 +135,11 @@ class LearnerService:
                             f.write(b"\n")
                             log.warning("%s: %s ended in a torn line; terminated it", self.rt.id, path)
             f.write((json.dumps(row) + "\n").encode())
+        if self.tensorboard is not None:  # the same scalars, step = iteration (= policy version)
+            for k, v in metrics.items():
+                if isinstance(v, int | float) and math.isfinite(v):
+                    self.tensorboard.add_scalar(k, float(v), global_step=self.core.version, walltime=row["time"])
+            self.tensorboard.flush()  # a reader (TensorBoard, a test) sees every iteration, not every 2 minutes
 
     # -- admin --------------------------------------------------------------------------------------------------
     def on_checkpoint(self, args: Mapping[str, Any]) -> dict[str, Any]:
@@ -198,6 +218,8 @@ class LearnerService:
                     break
         finally:
             chunks.close()
+            if self.tensorboard is not None:
+                self.tensorboard.close()
             with self.lock:
                 try:
                     self.save()
