@@ -101,8 +101,9 @@ def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> N
             with VideoWriter(path, 25.0) as writer:
                 res = eval_trial(cfg, spec, writer.append, label=name, progress=factory(f"video {name}", steps))
             fell = res.fell_at_s[0]
+            outcome = f"fell at {fell:.2f} s" if fell is not None else "stood"
             typer.echo(f"wrote {path}: {cfg.eval.sens_direction} push of {cfg.eval.dv_unified} m/s, trial 0 "
-                       f"({'fell at %.2f s' % fell if fell is not None else 'recovered'})")
+                       f"({outcome})")
 
 
 @app.command("sensitivity")

@@ -170,3 +170,18 @@ def test_cli_play_and_a_clear_error_without_gl(tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "cli.main", "play", "scripted:stand", "--push", "sideways"],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert res.returncode == 2 and "DIR:DV@T" in res.stderr
+
+
+def test_cli_eval_push_video(tmp_path: Path) -> None:
+    sets = [a for s in [*STILL, "eval.trials=1", "eval.directions=['+y']", "eval.dv_sweep=[3.0]",
+                        "eval.dv_unified=3.0", "eval.envs_per_worker=1", "eval.push_time_s=0.2",
+                        "eval.post_window_s=0.4"] for a in ("--set", s)]
+    res = subprocess.run([sys.executable, "-m", "cli.main", "eval", "push", "scripted:stand", "--workers", "0",
+                          "--out", str(tmp_path / "eval"), "--video", str(tmp_path / "videos"), *sets],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    from services.play.video import read_video
+
+    # 0.6 s = 30 control steps, a frame every 2 + the first
+    assert read_video(tmp_path / "videos" / "PD_stand.mp4") == (16, (640, 480))
+    assert "trial 0" in res.stdout and (tmp_path / "eval" / "push.json").is_file()

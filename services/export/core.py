@@ -71,6 +71,11 @@ class PolicyGraph(nn.Module):
         self.register_buffer("default_pose", torch.as_tensor(np.asarray(default_pose), dtype=torch.float32))
         self.obs_clip, self.action_clip = float(obs_clip), float(action_clip)
 
+    obs_mean: torch.Tensor
+    obs_std: torch.Tensor
+    scatter: torch.Tensor
+    default_pose: torch.Tensor
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         o = ((obs - self.obs_mean) / self.obs_std).clamp(-self.obs_clip, self.obs_clip)  # [N, Do]
         a = self.mean_net(o).clamp(-self.action_clip, self.action_clip)  # [N, A]

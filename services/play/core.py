@@ -263,8 +263,8 @@ def play(cfg: Config, specs: Sequence[str], opts: PlayOptions, sink: FrameSink, 
                                 command=opts.command, renderer=r, label=name))
         frames, render_s = _run(panels, steps, stride, pushes, sink, progress)
     finally:
-        for p in panels:
-            p.close()
+        for panel in panels:
+            panel.close()
         for r in renderers:
             r.close()
     dt_ = cfg.robot.control_dt

@@ -114,12 +114,14 @@ def read_video(path: str | Path) -> tuple[int, tuple[int, int]]:
         from PIL import Image
 
         with Image.open(p) as im:
-            return int(im.n_frames), (int(im.width), int(im.height))
+            return int(getattr(im, "n_frames", 1)), (int(im.width), int(im.height))
     import imageio.v2 as iio
 
-    reader = iio.get_reader(str(p), format="FFMPEG")
+    reader: Any = iio.get_reader(str(p), format="FFMPEG")
     try:
-        n = sum(1 for _ in reader)  # decode every frame: the count in the container header can be an estimate
+        n = 0
+        for _ in reader:
+            n += 1  # decode every frame: the count in the container header can be an estimate
         w, h = reader.get_meta_data()["size"]
     finally:
         reader.close()
