@@ -29,7 +29,8 @@ apt_install() {
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "$@" >/dev/null
 }
 
-if have_lib EGL || have_lib OSMesa; then
+# EGL counts only with a vendor implementation behind glvnd's libEGL (Mesa's or NVIDIA's), as services/play/gl.py
+if { have_lib EGL && { have_lib EGL_mesa || have_lib EGL_nvidia; }; } || have_lib OSMesa; then
     :
 else
     apt_install libosmesa6 || echo "system_deps: rendering (adp play, its tests) needs libEGL or libOSMesa" >&2

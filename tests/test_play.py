@@ -185,3 +185,17 @@ def test_cli_eval_push_video(tmp_path: Path) -> None:
     # 0.6 s = 30 control steps, a frame every 2 + the first
     assert read_video(tmp_path / "videos" / "PD_stand.mp4") == (16, (640, 480))
     assert "trial 0" in res.stdout and (tmp_path / "eval" / "push.json").is_file()
+
+
+def test_backend_choice_and_its_errors() -> None:
+    from services.play.gl import GLError, choose_backend, library_present
+
+    assert choose_backend({}) in ("egl", "osmesa")  # whichever is installed (scripts/system_deps.sh makes sure)
+    with pytest.raises(GLError, match="needs 'egl' or 'osmesa'.*apt-get install libosmesa6"):
+        choose_backend({"MUJOCO_GL": "glfw"})  # needs a display
+    for backend, lib in (("osmesa", "libOSMesa"), ("egl", "libEGL")):
+        if library_present(backend):
+            assert choose_backend({"MUJOCO_GL": backend.upper()}) == backend
+        else:
+            with pytest.raises(GLError, match=f"{lib} is not installed.*apt-get install"):
+                choose_backend({"MUJOCO_GL": backend})

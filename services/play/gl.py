@@ -18,6 +18,7 @@ import sys
 
 BACKENDS = ("egl", "osmesa")
 LIBRARIES = {"egl": "EGL", "osmesa": "OSMesa"}  # ctypes.util.find_library names
+EGL_VENDORS = ("EGL_mesa", "EGL_nvidia")
 FIX = ("offscreen rendering needs EGL or OSMesa. Fix: `bash scripts/test.sh` or `bash scripts/up.sh` as root "
        "installs it (scripts/system_deps.sh), or by hand on Debian/Ubuntu `apt-get install libosmesa6` "
        "(software OSMesa) or `apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri` (Mesa EGL); then "
@@ -29,8 +30,13 @@ class GLError(RuntimeError):
 
 
 def library_present(backend: str) -> bool:
-    """True if the backend's shared library can be found by the dynamic loader."""
-    return ctypes.util.find_library(LIBRARIES[backend]) is not None
+    """True if the backend's shared library can be found by the dynamic loader; for EGL also a vendor library
+    (glvnd's libEGL alone dispatches to nothing: Mesa's or NVIDIA's implementation must be there too)."""
+    if ctypes.util.find_library(LIBRARIES[backend]) is None:
+        return False
+    if backend == "egl":
+        return any(ctypes.util.find_library(v) is not None for v in EGL_VENDORS)
+    return True
 
 
 def choose_backend(env: dict[str, str] | None = None) -> str:
