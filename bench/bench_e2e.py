@@ -26,7 +26,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.stack_run import ROOT, child_env, chunks_per_update, run_up, throughput
+if __package__ in (None, ""):  # run as a file (python bench/x.py): make 'bench' importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.stack_run import ROOT, child_env, chunks_per_update, run_up, throughput  # noqa: E402
 
 
 def raw_worker(seconds: float) -> None:

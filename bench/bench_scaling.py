@@ -21,11 +21,15 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from bench.stack_run import ROOT, chunks_per_update, run_up, throughput
+if __package__ in (None, ""):  # run as a file (python bench/x.py): make 'bench' importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.stack_run import ROOT, chunks_per_update, run_up, throughput  # noqa: E402
 
 
 def actor_counts(most: int) -> list[int]:
