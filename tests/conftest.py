@@ -8,16 +8,6 @@ from typing import Any
 
 import pytest
 
-# --- rendering (issue 15): MuJoCo picks its GL backend when mujoco is first imported, so choose it (EGL or OSMesa,
-# services/play/gl.py) before any test module imports mujoco. Without either library the render tests fail with
-# the GLError that names the fix; nothing else needs GL.
-try:
-    from services.play.gl import GLError, configure_gl
-
-    configure_gl()
-except GLError:
-    pass
-
 
 # --- dataset (issue 3): one quick SRBD reference set per test session --------------------------------------------
 @pytest.fixture(scope="session")

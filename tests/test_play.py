@@ -19,7 +19,8 @@ STILL = ["eval.randomise=false", "env.reset_joint_noise=0", "env.obs_noise=0"]
 
 @pytest.fixture(scope="module")
 def gl() -> str:
-    return configure_gl()  # raises GLError naming the missing library and the fix
+    # raises GLError naming the missing library and the fix; leaves MUJOCO_GL unset for processes started later
+    return configure_gl(export_env=False)
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,9 @@
 """Choosing MuJoCo's offscreen OpenGL backend (EGL or OSMesa) on a machine without a display.
 
 MuJoCo picks its GL backend once, from ``MUJOCO_GL``, when ``mujoco`` is first imported; PyOpenGL likewise from
-``PYOPENGL_PLATFORM``. ``configure_gl`` must therefore run before anything imports mujoco (``adp play`` calls it
-first thing; tests/conftest.py at collection). This module imports neither mujoco nor OpenGL at import time.
+``PYOPENGL_PLATFORM``. ``configure_gl`` therefore runs before anything else imports mujoco (``adp play`` calls it
+first thing), or switches an already imported mujoco over (tests). This module imports neither mujoco nor OpenGL
+at import time.
 
 Order: ``MUJOCO_GL`` if the user set it to egl / osmesa (checked), else EGL when ``libEGL`` is on the system
 (Mesa's EGL renders on the CPU through llvmpipe without a display or a GPU), else OSMesa (``libOSMesa``, pure
@@ -56,28 +57,45 @@ def choose_backend(env: dict[str, str] | None = None) -> str:
     raise GLError(f"neither libEGL nor libOSMesa is installed. {FIX}")
 
 
-def configure_gl() -> str:
-    """Set MUJOCO_GL / PYOPENGL_PLATFORM for the chosen backend and return it.
+def configure_gl(*, export_env: bool = True) -> str:
+    """Bind MuJoCo's renderer to the chosen backend now and return it.
 
-    If mujoco was already imported with another backend (a library caller, a test session), its GL context class
-    is switched to the chosen one: MuJoCo's ``Renderer`` looks the class up when it is created, and no context of
-    the old backend can have existed, because without a display it cannot be created.
+    Sets MUJOCO_GL / PYOPENGL_PLATFORM, then imports mujoco and the backend's GL context module (PyOpenGL reads
+    its platform once, at import). If mujoco was already imported with another backend (a library caller, a test
+    session), its GL context class is switched to the chosen one: MuJoCo's ``Renderer`` looks the class up when
+    it is created, and no context of the old backend can have existed, because without a display it cannot be
+    created. ``export_env=False`` restores both variables afterwards, so processes started later (the services a
+    test spawns) do not load GL libraries they never use.
     """
     backend = choose_backend()
-    os.environ["MUJOCO_GL"] = backend
-    platform = os.environ.get("PYOPENGL_PLATFORM", "")
+    names = ("MUJOCO_GL", "PYOPENGL_PLATFORM")
+    saved = {k: os.environ.get(k) for k in names}
+    platform = saved["PYOPENGL_PLATFORM"] or ""
     if "OpenGL" in sys.modules and platform and platform != backend:
         raise GLError(f"PyOpenGL was already imported for PYOPENGL_PLATFORM={platform}; rendering needs "
                       f"{backend}: set MUJOCO_GL={backend} PYOPENGL_PLATFORM={backend} before starting Python")
+    os.environ["MUJOCO_GL"] = backend
     os.environ["PYOPENGL_PLATFORM"] = backend
-    gl_mod = sys.modules.get("mujoco.rendering.classic.gl_context")
-    if gl_mod is not None and getattr(gl_mod, "_MUJOCO_GL", backend) != backend:
+    try:
+        import mujoco  # noqa: F401  (binds the backend if this is the first import)
+
         if backend == "egl":
             from mujoco.egl import GLContext
         else:
             from mujoco.osmesa import GLContext  # type: ignore[no-redef]
-        gl_mod.GLContext = GLContext  # type: ignore[attr-defined]
-        gl_mod._MUJOCO_GL = backend  # type: ignore[attr-defined]
+        gl_mod = sys.modules.get("mujoco.rendering.classic.gl_context")
+        if gl_mod is not None and getattr(gl_mod, "_MUJOCO_GL", backend) != backend:
+            gl_mod.GLContext = GLContext  # type: ignore[attr-defined]
+            gl_mod._MUJOCO_GL = backend  # type: ignore[attr-defined]
+    except ImportError as e:
+        raise GLError(f"MUJOCO_GL={backend}: {e}. {FIX}") from e
+    finally:
+        if not export_env:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     return backend
 
 
