@@ -9,6 +9,7 @@ Only tensors and primitive containers are stored (no pickled objects).
 from __future__ import annotations
 
 import hashlib
+import logging
 import random
 import re
 import struct
@@ -19,11 +20,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.atomic import atomic_writer
+from common.atomic import atomic_write_text, atomic_writer, fsync_dir
 
 FORMAT = "adp-checkpoint"
 FORMAT_VERSION = 1
 _NAME = re.compile(r"^ckpt_(\d+)\.pt$")
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(ValueError):
@@ -98,6 +100,20 @@ def list_checkpoints(directory: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def to_cpu(obj: Any) -> Any:
+    """A copy of a tensor / primitive tree with every tensor on the CPU (what a checkpoint stores: a file written
+    by a CUDA learner loads on a machine without a GPU even without ``map_location``)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, Mapping):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [to_cpu(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(to_cpu(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str, Any], *, keep_last: int) -> Path:
     """Atomically write ``payload`` as ``ckpt_<iteration>.pt`` and keep only the newest ``keep_last`` files.
 
@@ -110,6 +126,7 @@ def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str,
         raise CheckpointError(f"refusing to checkpoint non-finite values at '{bad}'")
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
+    payload = to_cpu(payload)  # device-independent file: tensors of a CUDA run are stored as CPU tensors
     record = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -125,11 +142,16 @@ def save_checkpoint(directory: str | Path, iteration: int, payload: Mapping[str,
     return final
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load and validate one checkpoint; returns its payload (with 'iteration' added). CheckpointError if bad."""
+def load_checkpoint(path: str | Path, *, map_location: Any = "cpu") -> dict[str, Any]:
+    """Load and validate one checkpoint; returns its payload (with 'iteration' added). CheckpointError if bad.
+
+    ``map_location`` (default 'cpu') is where torch puts every stored tensor, whatever device wrote it: a file
+    from a CUDA learner loads on a CPU-only actor or evaluator, and a CPU file on a GPU learner, whose
+    ``load_state_dict`` then copies the values onto its own device. The digest is computed over CPU bytes, so
+    it is the same on every device."""
     p = Path(path)
     try:
-        record = torch.load(p, map_location="cpu", weights_only=True)
+        record = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated zip, wrong magic, disallowed global: all mean "not a checkpoint"
         raise CheckpointError(f"checkpoint '{p}': unreadable ({type(e).__name__}: {e})") from e
     if not isinstance(record, dict) or record.get("format") != FORMAT:
@@ -146,13 +168,43 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return out
 
 
-def load_latest(directory: str | Path) -> tuple[Path, dict[str, Any]] | None:
-    """The newest checkpoint in ``directory`` that loads and validates (corrupt newer ones are skipped)."""
+REJECTED_DIR = "rejected"
+
+
+def reject_checkpoint(path: str | Path, reason: str) -> Path:
+    """Move a checkpoint that failed to load into ``<its dir>/rejected/`` (atomic rename; an existing name there
+    gets a ``.N`` suffix) and write ``<name>.reason.txt`` beside it. Returns the new path."""
+    p = Path(path)
+    dest_dir = p.parent / REJECTED_DIR
+    dest_dir.mkdir(exist_ok=True)
+    dest, n = dest_dir / p.name, 1
+    while dest.exists():
+        dest, n = dest_dir / f"{p.name}.{n}", n + 1
+    p.rename(dest)  # same file system: atomic; the name leaves list_checkpoints (and rotation) at once
+    atomic_write_text(dest.parent / f"{dest.name}.reason.txt", reason + "\n")
+    fsync_dir(p.parent)
+    return dest
+
+
+def load_latest(directory: str | Path, *, quarantine: bool = True) -> tuple[Path, dict[str, Any]] | None:
+    """The newest checkpoint in ``directory`` that loads and validates.
+
+    Newer files that fail (truncated, not a checkpoint, a pickle under a checkpoint name, digest mismatch) are
+    skipped with their reason logged and, with ``quarantine`` (the default), moved into ``directory/rejected/``:
+    they then no longer count against ``keep_last`` and are not tried again. ``quarantine=False`` only reads."""
     for path in reversed(list_checkpoints(directory)):
         try:
             return path, load_checkpoint(path)
-        except CheckpointError:
-            continue
+        except CheckpointError as e:
+            if not quarantine:
+                log.warning("skipping checkpoint %s: %s", path, e)
+                continue
+            try:
+                moved = reject_checkpoint(path, str(e))
+            except OSError as move_error:  # e.g. a read-only run dir: still skip it
+                log.warning("skipping checkpoint %s: %s (could not move it aside: %s)", path, e, move_error)
+                continue
+            log.warning("skipping checkpoint %s: %s; moved it to %s", path, e, moved)
     return None
 
 

@@ -7,13 +7,47 @@ publish its statistics with the weights and actors normalise exactly as the lear
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
+    """True when a role should run its networks in bf16 autocast: 'bf16' yes, 'fp32' no, 'auto' when
+    ``probe(bf16)`` (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: '{precision}' is not one of {list(PRECISIONS)}")
+    if precision != "auto":
+        return precision == "bf16"
+    if probe is None:
+        return False
+    return probe(True) * 1.2 < probe(False)
+
+
+def autocast(bf16: bool, device_type: str = "cpu") -> contextlib.AbstractContextManager[object]:
+    """bf16 autocast when ``bf16`` (oneDNN / AMX on a CPU, tensor cores on a GPU: ``device_type`` 'cpu' or
+    'cuda'), else nothing: matmuls in bf16, parameters fp32."""
+    return torch.autocast(device_type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
+
+def time_best(fn: Callable[[], object], reps: int = 3) -> float:
+    """Best-of-``reps`` wall seconds of ``fn()`` after one warm-up call (oneDNN builds its kernels on first use)."""
+    fn()
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "elu": nn.ELU,
@@ -22,6 +56,13 @@ _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "selu": nn.SELU,
     "silu": nn.SiLU,
 }
+ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)
+
+
+def param_spec(module: nn.Module, prefix: str = "") -> dict[str, tuple[tuple[int, ...], str]]:
+    """``{prefix + name: (shape, dtype)}`` of a module's state dict as the wire carries it (float32 numpy): what
+    ``messages.check_params`` compares published weights against before anything is loaded."""
+    return {f"{prefix}{k}": (tuple(int(d) for d in v.shape), "float32") for k, v in module.state_dict().items()}
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str) -> nn.Sequential:
@@ -207,8 +248,9 @@ class ActorPolicy:
     behaviour log-probs the actor sends match the learner's evaluation of the same version bit for bit.
     """
 
-    def __init__(self, actor: GaussianActor, obs_norm: RunningMeanStd, version: int) -> None:
+    def __init__(self, actor: GaussianActor, obs_norm: RunningMeanStd, version: int, incarnation: str = "") -> None:
         self.actor, self.obs_norm, self.version = actor, obs_norm, version
+        self.incarnation = incarnation  # of the learner process that published these weights ('' = unknown)
 
     @classmethod
     def from_weights(
@@ -223,7 +265,7 @@ class ActorPolicy:
         norm = RunningMeanStd.from_state(weights["obs_norm"], clip=obs_clip)
         if norm.dim != obs_dim:
             raise ValueError(f"obs_norm.mean: size {norm.dim} != actor obs size {obs_dim}")
-        return cls(actor, norm, int(weights["version"]))
+        return cls(actor, norm, int(weights["version"]), str(weights.get("incarnation") or ""))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:

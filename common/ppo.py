@@ -10,14 +10,14 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from common.config import PPOConfig
-from common.networks import Critic, GaussianActor, gaussian_entropy
+from common.devices import autocast_device_type, synchronize
+from common.networks import Critic, GaussianActor, autocast, gaussian_entropy, resolve_precision
 
 
 class NonFiniteError(RuntimeError):
@@ -124,21 +124,6 @@ def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
     return 1.0 - float((returns - values).var()) / var_r
 
 
-def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
-    """True when the update should run in bf16 autocast: 'bf16' yes, 'fp32' no, 'auto' when ``probe(bf16)``
-    (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision: '{precision}' is not one of {list(PRECISIONS)}")
-    if precision != "auto":
-        return precision == "bf16"
-    if probe is None:
-        return False
-    return probe(True) * 1.2 < probe(False)
-
-
-PRECISIONS = ("auto", "fp32", "bf16")
-
-
 @dataclass
 class PPOBatch:
     """One PPO batch, flattened over (time, env). Observations are already normalised."""
@@ -173,6 +158,9 @@ class PPO:
         if cfg.num_minibatches < 1 or cfg.num_epochs < 1:
             raise ValueError("ppo.num_epochs and ppo.num_minibatches must be >= 1")
         self.actor, self.critic, self.cfg = actor, critic, cfg
+        # the networks' device (ppo.device, chosen by the learner): batches must live there too; the mini-batch
+        # generator stays on the CPU, so a run's permutations (and its checkpoint) do not depend on the device
+        self.device = next(actor.parameters()).device
         self.actor_params: list[nn.Parameter] = list(actor.parameters())
         self.critic_params: list[nn.Parameter] = list(critic.parameters())
         self.params = self.actor_params + self.critic_params
@@ -205,9 +193,7 @@ class PPO:
             )
 
     def _autocast(self) -> contextlib.AbstractContextManager[object]:
-        if self.bf16:
-            return torch.autocast("cpu", dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        return autocast(bool(self.bf16), autocast_device_type(self.device))  # oneDNN on a CPU, tensor cores on a GPU
 
     def _forward(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action mean [N, A], value [N]) in fp32, the matrix products in bf16 under autocast."""
@@ -225,10 +211,12 @@ class PPO:
             saved, self.bf16 = self.bf16, bf16
             best = float("inf")
             try:
-                for _ in range(reps + 1):  # first pass warms oneDNN's kernels up
+                for _ in range(reps + 1):  # first pass warms oneDNN's (or cuBLAS') kernels up
+                    synchronize(self.device)
                     t0 = time.perf_counter()
                     mean, values = self._forward(obs, cobs)
                     (mean.square().mean() + values.square().mean()).backward()
+                    synchronize(self.device)
                     best = min(best, time.perf_counter() - t0)
             finally:
                 self.bf16 = saved
@@ -257,7 +245,7 @@ class PPO:
         actor_on = True  # False once the update's KL passed the early-stop bound: the critic trains on
         stop_kl = cfg.kl_early_stop * cfg.desired_kl if cfg.kl_early_stop > 0.0 else float("inf")
         for _ in range(cfg.num_epochs):
-            perm = torch.randperm(n, generator=self.generator)
+            perm = torch.randperm(n, generator=self.generator).to(self.device)
             for k in range(cfg.num_minibatches):
                 idx = perm[k * mb : (k + 1) * mb] if k < cfg.num_minibatches - 1 else perm[k * mb :]
                 if idx.numel() == 0:

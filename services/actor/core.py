@@ -9,6 +9,7 @@ docs/actor.md for why the actor and not the learner asks.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -17,18 +18,21 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import features
+from common import features, wire
 from common import messages as msgs
 from common.config import Config
+from common.devices import resolve_device
 from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
 from common.env.curriculum import SurvivalCurriculum
 from common.env.env import G1Env
-from common.networks import ActorPolicy, GaussianActor, RunningMeanStd
+from common.networks import ActorPolicy, GaussianActor, RunningMeanStd, param_spec
+from common.wire import WireError
 
 # r^D for raw windows [N, W] -> (rewards [N], D outputs [N], discriminator version)
 RewardFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]
 
-KIN_WINDOW = 2  # AMP scores transitions (s_t, s_{t+1}) of kinematic features
+KIN_WINDOW = 2
+LOCAL_INCARNATION = "local"  # the incarnation of a locally initialised policy (``init_policy``: tests, benches)  # AMP scores transitions (s_t, s_{t+1}) of kinematic features
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -40,22 +44,26 @@ class FastSampler:
     It skips building a torch Distribution (with argument validation) every control step.
     """
 
-    def __init__(self, policy: ActorPolicy) -> None:
+    def __init__(self, policy: ActorPolicy, device: torch.device | None = None) -> None:
         norm = policy.obs_norm
-        self.net = policy.actor.mean_net
-        self.mean = torch.as_tensor(norm.mean, dtype=torch.float32)
-        self.std = torch.as_tensor(norm.std(), dtype=torch.float32)  # the learner's divisor, STD_FLOOR included
+        self.device = device or torch.device("cpu")
+        # env.device: a copy of the mean MLP lives there (the policy itself stays on the CPU for other users)
+        net = policy.actor.mean_net
+        self.net = net if self.device.type == "cpu" else copy.deepcopy(net).to(self.device)
+        self.mean = torch.as_tensor(norm.mean, dtype=torch.float32, device=self.device)
+        self.std = torch.as_tensor(norm.std(), dtype=torch.float32, device=self.device)  # the learner's divisor
         self.clip = float(norm.clip)
-        log_std = policy.actor.log_std.detach().clone()
+        log_std = policy.actor.log_std.detach().clone().to(self.device)
         self.sigma, self.log_sigma = log_std.exp(), log_std
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-        o = ((torch.from_numpy(obs) - self.mean) / self.std).clamp(-self.clip, self.clip)  # [E, Do]
+        o = ((torch.from_numpy(obs).to(self.device) - self.mean) / self.std).clamp(-self.clip, self.clip)  # [E, Do]
         mu = self.net(o)  # [E, A]
-        a = mu + self.sigma * torch.randn(mu.shape, generator=generator)
+        # the noise comes from the actor's CPU generator whatever the device: the same seed, the same episodes
+        a = mu + self.sigma * torch.randn(mu.shape, generator=generator).to(self.device)
         lp = (-((a - mu) ** 2) / (2 * self.sigma**2) - self.log_sigma - _HALF_LOG_2PI).sum(-1)  # [E]
-        return a.numpy(), lp.numpy()
+        return a.cpu().numpy(), lp.cpu().numpy()
 
 
 class ActorCore:
@@ -65,6 +73,7 @@ class ActorCore:
                  reward_fn: RewardFn | None = None, dynamics_model: DynamicsRewardModel | None = None) -> None:
         self.cfg, self.actor_id = cfg, actor_id
         self.method = cfg.ppo.method
+        self.device = resolve_device(cfg.env.device, "env.device")  # policy inference (FastSampler)
         self.kinematic = self.method == "amp" or cfg.discriminator.input == "kinematic"
         base_seed = cfg.env.seed if seed is None else seed
         self.env = G1Env(cfg, num_envs=num_envs, seed=base_seed, kinematic=self.kinematic)
@@ -79,6 +88,9 @@ class ActorCore:
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
         self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 9) is computed in the actor
+        with torch.random.fork_rng(devices=[]):  # the template's init must not move the global RNG
+            template = GaussianActor(self.env.obs_dim, self.A, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0)
+        self.param_spec = param_spec(template)  # what published weights must match (names, shapes, dtypes)
         self.policy: ActorPolicy | None = None
         self.incarnation = ""  # of the learner process whose weights are loaded ('' = unknown / init_policy)
         self.sampler: FastSampler | None = None
@@ -97,20 +109,35 @@ class ActorCore:
     # -----------------------------------------------------------------------------------------------------------
     # Policy
 
+    def check_weights(self, body: Mapping[str, Any]) -> None:
+        """Raise WireError (counted) unless a decoded ``policy_weights`` body fits this actor's network: parameter
+        names, shapes and dtypes, normaliser size (``messages.check_policy_weights_for``). The service runs it
+        in the subscriber callback, so unusable weights never take a queue slot."""
+        try:
+            msgs.check_policy_weights_for(body, self.param_spec, self.env.obs_dim)
+        except WireError:
+            self.counters["weights_rejected_total"] += 1
+            raise
+
     def load_weights(self, body: Mapping[str, Any]) -> int:
         """Install a ``policy_weights`` body; returns its version. Bad weights raise ValueError naming the field
-        and leave the previous policy in place."""
+        and leave the previous policy in place: everything is checked before anything is adopted."""
         try:
-            policy = ActorPolicy.from_weights(body, hidden=self.cfg.ppo.actor_hidden,
-                                              activation=self.cfg.ppo.activation, obs_clip=self.cfg.ppo.obs_clip)
-        except (KeyError, ValueError, RuntimeError) as e:
+            clean = wire.validate("policy_weights", body)
+        except WireError as e:
             self.counters["weights_rejected_total"] += 1
             raise ValueError(f"policy_weights: {e}") from e
-        if policy.actor.obs_dim != self.env.obs_dim or policy.actor.action_dim != self.A:
+        try:
+            self.check_weights(clean)
+        except WireError as e:
+            raise ValueError(f"policy_weights: {e}") from e
+        try:
+            policy = ActorPolicy.from_weights(clean, hidden=self.cfg.ppo.actor_hidden,
+                                              activation=self.cfg.ppo.activation, obs_clip=self.cfg.ppo.obs_clip)
+        except (KeyError, ValueError, RuntimeError) as e:  # not expected after the checks above
             self.counters["weights_rejected_total"] += 1
-            raise ValueError(f"policy_weights.params: actor is {policy.actor.obs_dim} -> {policy.actor.action_dim},"
-                             f" this env needs {self.env.obs_dim} -> {self.A}")
-        self.policy, self.sampler = policy, FastSampler(policy)
+            raise ValueError(f"policy_weights: {e}") from e
+        self.policy, self.sampler = policy, FastSampler(policy, self.device)
         self.incarnation = str(body.get("incarnation") or "")
         self.counters["weights_loaded_total"] += 1
         return policy.version
@@ -122,8 +149,8 @@ class ActorCore:
             actor = GaussianActor(self.env.obs_dim, self.A, self.cfg.ppo.actor_hidden, self.cfg.ppo.activation,
                                   self.cfg.ppo.init_log_std)
         self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
-        self.sampler = FastSampler(self.policy)
-        self.incarnation = ""
+        self.sampler = FastSampler(self.policy, self.device)
+        self.incarnation = LOCAL_INCARNATION  # chunks must name one (rollout_chunk v2); no learner has this one
 
     @property
     def version(self) -> int:
@@ -189,7 +216,7 @@ class ActorCore:
             "timeouts": timeouts, "windows": windows, "window_valid": valid, "last_obs": self.obs.copy(),
             "last_critic_obs": self.critic_obs.copy(),
         }  # fmt: skip
-        if self.incarnation:  # the learner drops chunks of another incarnation (its versions restarted)
+        if self.incarnation:  # required: the learner drops chunks of another incarnation (versions restarted)
             body["policy_incarnation"] = self.incarnation
         if "timeout_critic_obs" in msgs.ROLLOUT_CHUNK.fields:  # exact time-out bootstrap once the schema has it
             body["timeout_critic_obs"] = timeout_cobs

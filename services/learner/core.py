@@ -20,11 +20,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from common import messages as msgs
+from common import wire
 from common.checkpoint import rng_state, set_rng_state
 from common.config import PPOConfig, RewardConfig
+from common.devices import resolve_device
 from common.networks import Critic, GaussianActor, RunningMeanStd
 from common.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
 from common.reward import check_method, compose_reward, prior_term
+from common.wire import WireError
 
 
 class ChunkError(ValueError):
@@ -57,27 +61,6 @@ class Chunk:
         return int(self.dones.size)
 
 
-def _array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ...], dtype: Any,
-           bound: float = math.inf) -> np.ndarray:  # fmt: skip
-    if name not in body or body[name] is None:
-        raise ChunkError(name, "missing")
-    arr = np.asarray(body[name])
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
-        raise ChunkError(name, f"shape {arr.shape} does not match {shape}")
-    if dtype is bool:
-        if arr.dtype != np.bool_:
-            raise ChunkError(name, f"dtype {arr.dtype} is not bool")
-        return arr
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise ChunkError(name, f"dtype {arr.dtype} is not floating")
-    if not np.all(np.isfinite(arr)):
-        raise ChunkError(name, "non-finite values")
-    # finite is not enough: one reward of 1e38 overflows the returns, the value loss and then the parameters
-    if arr.size and (peak := float(np.max(np.abs(arr)))) > bound:
-        raise ChunkError(name, f"|value| up to {peak:.3g} exceeds the bound {bound:.3g}")
-    return arr.astype(np.float32, copy=False)
-
-
 class LearnerCore:
     """Asymmetric actor-critic PPO learner over versioned rollout chunks (paper Sec. III-A, III-D)."""
 
@@ -91,10 +74,17 @@ class LearnerCore:
         self.incarnation = incarnation or uuid.uuid4().hex
         self.cfg, self.reward_cfg, self.method = ppo, reward, ppo.method
         self.dims = (obs_dim, critic_obs_dim, action_dim)
+        # ppo.device: networks, optimisers and batches live there; the init is drawn on the CPU first, so a seed
+        # gives the same initial policy on every device
+        self.device = resolve_device(ppo.device, "ppo.device")
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the process' global RNG
             torch.manual_seed(seed)
             self.actor = GaussianActor(obs_dim, action_dim, ppo.actor_hidden, ppo.activation, ppo.init_log_std)
             self.critic = Critic(critic_obs_dim, ppo.critic_hidden, ppo.activation)
+        self.actor.to(self.device)
+        self.critic.to(self.device)
+        # chunks per update: ppo.chunks_per_update, or (0 = auto) what the service sets from the live actors
+        self.chunks_per_update = ppo.chunks_per_update if ppo.chunks_per_update > 0 else 1
         self.ppo = PPO(self.actor, self.critic, ppo, seed=seed + 1)
         self.obs_norm = RunningMeanStd(obs_dim, clip=ppo.obs_clip)
         self.critic_norm = RunningMeanStd(critic_obs_dim, clip=ppo.obs_clip)
@@ -115,46 +105,42 @@ class LearnerCore:
     # ---- input ---------------------------------------------------------------------------------------------
 
     def parse_chunk(self, body: Mapping[str, Any]) -> Chunk:
-        """Validate a ``rollout_chunk`` body into a Chunk; ChunkError names the bad field."""
-        do, dc, da = self.dims
-        if "policy_version" not in body:
-            raise ChunkError("policy_version", "missing")
-        version = body["policy_version"]
-        if isinstance(version, bool) or not isinstance(version, int | np.integer) or version < 0:
-            raise ChunkError("policy_version", f"{version!r} is not a non-negative int")
+        """Validate a ``rollout_chunk`` body into a Chunk; ChunkError names the bad field.
+
+        The checks are the message's own (``wire.validate``: schema + ``messages._check_rollout_chunk``) and
+        ``messages.check_rollout_chunk_for`` (this network's sizes, the ``max_abs_*`` bounds): nothing is
+        re-checked here. Safe to call from a subscriber callback (reads only immutable settings)."""
         c = self.cfg
-        obs = _array(body, "obs", (None, None, do), float, c.max_abs_obs)
-        T, E = obs.shape[:2]
-        critic_obs = _array(body, "critic_obs", (T, E, dc), float, c.max_abs_obs)
-        actions = _array(body, "actions", (T, E, da), float, c.max_abs_obs)
-        log_probs = _array(body, "log_probs", (T, E), float, c.max_abs_log_prob)
-        dones = _array(body, "dones", (T, E), bool)
-        timeouts = _array(body, "timeouts", (T, E), bool)
-        if np.any(timeouts & ~dones):
-            raise ChunkError("timeouts", "set at a step where dones is not")
-        last_critic_obs = _array(body, "last_critic_obs", (E, dc), float, c.max_abs_obs)
-        timeout_critic_obs = None
-        if body.get("timeout_critic_obs") is not None:
-            timeout_critic_obs = _array(body, "timeout_critic_obs", (T, E, dc), float, c.max_abs_obs)
-        terms_in = body.get("reward_terms")
-        if not isinstance(terms_in, Mapping):
-            raise ChunkError("reward_terms", "missing or not a map")
         try:
-            terms = {str(k): _array(terms_in, k, (T, E), float, c.max_abs_reward) for k in terms_in}
-        except ChunkError as e:
-            raise ChunkError(f"reward_terms.{e.field}", str(e).split(": ", 1)[1]) from e
-        if body.get("adp_reward") is not None:  # r^D of the ADP method travels in its own field (eq. 10)
-            terms[prior_term("adp") or ""] = _array(body, "adp_reward", (T, E), float, c.max_abs_reward)
+            b = wire.validate("rollout_chunk", body)
+            msgs.check_rollout_chunk_for(b, obs_dim=self.dims[0], critic_obs_dim=self.dims[1],
+                                         action_dim=self.dims[2], max_abs_obs=c.max_abs_obs,
+                                         max_abs_log_prob=c.max_abs_log_prob, max_abs_reward=c.max_abs_reward)
+        except WireError as e:
+            raise ChunkError(e.field or "body", e.reason) from e
+        terms = dict(b["reward_terms"])
+        if b.get("adp_reward") is not None:  # r^D of the ADP method travels in its own field (eq. 10)
+            terms[prior_term("adp") or ""] = b["adp_reward"]
         try:
             rewards, reward_metrics = compose_reward(terms, method=self.method, w_G=self.reward_cfg.w_G,
                                                      w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R,
                                                      only_positive=self.reward_cfg.only_positive)
         except ValueError as e:
             raise ChunkError("reward_terms", str(e)) from e
-        stats_in = body.get("episode_stats") or {}
-        stats = {str(k): float(v) for k, v in stats_in.items() if np.isfinite(float(v))}
-        return Chunk(int(version), obs, critic_obs, actions, log_probs, rewards, reward_metrics, dones, timeouts,
-                     last_critic_obs, timeout_critic_obs, stats)
+        stats = {str(k): float(v) for k, v in (b.get("episode_stats") or {}).items() if math.isfinite(float(v))}
+        return Chunk(int(b["policy_version"]), b["obs"], b["critic_obs"], b["actions"], b["log_probs"], rewards,
+                     reward_metrics, b["dones"], b["timeouts"], b["last_critic_obs"], b.get("timeout_critic_obs"),
+                     stats)  # fmt: skip
+
+    def check_chunk(self, body: Mapping[str, Any]) -> None:
+        """Raise ChunkError (counted as received and rejected) unless ``parse_chunk`` takes the body: the service
+        runs it in the subscriber callback, so a malformed chunk never takes a queue slot from a good one."""
+        try:
+            self.parse_chunk(body)
+        except ChunkError:
+            self.counters["chunks_received"] += 1
+            self.counters["chunks_rejected"] += 1
+            raise
 
     def submit(self, body: Mapping[str, Any]) -> bool:
         """Queue a chunk; False if dropped as stale. Raises ChunkError (counted) for a malformed chunk.
@@ -162,19 +148,19 @@ class LearnerCore:
         A full queue drops its oldest chunk (counted): under on-policy PPO the newest data is the most useful.
         """
         self.counters["chunks_received"] += 1
-        incarnation = body.get("policy_incarnation")
-        if incarnation is not None and incarnation != self.incarnation:
+        try:
+            chunk = self.parse_chunk(body)
+        except ChunkError:
+            self.counters["chunks_rejected"] += 1
+            raise
+        if body["policy_incarnation"] != self.incarnation:
             # acted with weights of another learner process (before a restart): its version numbers are not ours
             self.counters["chunks_dropped_stale"] += 1
             self.counters["chunks_dropped_incarnation"] += 1
             return False
-        try:
-            chunk = self.parse_chunk(body)
-            if chunk.policy_version > self.version:
-                raise ChunkError("policy_version", f"{chunk.policy_version} is ahead of the learner ({self.version})")
-        except ChunkError:
+        if chunk.policy_version > self.version:
             self.counters["chunks_rejected"] += 1
-            raise
+            raise ChunkError("policy_version", f"{chunk.policy_version} is ahead of the learner ({self.version})")
         if self.version - chunk.policy_version > self.cfg.max_policy_lag:
             self.counters["chunks_dropped_stale"] += 1
             return False
@@ -193,7 +179,13 @@ class LearnerCore:
 
     def ready(self) -> bool:
         """Enough fresh chunks queued for one update."""
-        return len(self.queue) >= self.cfg.chunks_per_update
+        return len(self.queue) >= self.chunks_per_update
+
+    def set_chunks_per_update(self, n: int) -> None:
+        """Under ``ppo.chunks_per_update = 0`` (auto) the service calls this with the number of live actors, so
+        one update gathers one chunk per actor; an explicit setting > 0 is kept whatever ``n`` is."""
+        if self.cfg.chunks_per_update <= 0:
+            self.chunks_per_update = max(1, int(n))
 
     # ---- update --------------------------------------------------------------------------------------------
 
@@ -201,22 +193,25 @@ class LearnerCore:
     def _chunk_batch(self, c: Chunk) -> dict[str, torch.Tensor]:
         """Normalise, evaluate the critic, bootstrap time-outs and run GAE for one chunk; flattened [T*E, ...]."""
         gamma, lam = self.cfg.gamma, self.cfg.lam
-        obs = self.norm_history[c.policy_version].normalize_torch(torch.from_numpy(c.obs))  # [T, E, Do]
-        cobs = self.critic_norm.normalize_torch(torch.from_numpy(c.critic_obs))  # [T, E, Dc]
+
+        def dev(x: np.ndarray) -> torch.Tensor:  # the chunk's arrays onto ppo.device (a copy on a GPU)
+            return torch.from_numpy(x).to(self.device)
+
+        obs = self.norm_history[c.policy_version].normalize_torch(dev(c.obs))  # [T, E, Do]
+        cobs = self.critic_norm.normalize_torch(dev(c.critic_obs))  # [T, E, Dc]
         values = self.critic(cobs)  # [T, E]
-        last_values = self.critic(self.critic_norm.normalize_torch(torch.from_numpy(c.last_critic_obs)))  # [E]
+        last_values = self.critic(self.critic_norm.normalize_torch(dev(c.last_critic_obs)))  # [E]
         if c.timeout_critic_obs is not None:
-            timeout_values = self.critic(self.critic_norm.normalize_torch(torch.from_numpy(c.timeout_critic_obs)))
+            timeout_values = self.critic(self.critic_norm.normalize_torch(dev(c.timeout_critic_obs)))
         else:  # rsl_rl's approximation: V(s_t) of the last state before the cut stands in for V(s_final)
             timeout_values = values
-        timeouts = torch.from_numpy(c.timeouts)
-        rewards = timeout_bootstrap(torch.from_numpy(c.rewards), timeouts, timeout_values, gamma)
-        adv, ret = gae(rewards, values, last_values, torch.from_numpy(c.dones), gamma, lam)
+        timeouts = dev(c.timeouts)
+        rewards = timeout_bootstrap(dev(c.rewards), timeouts, timeout_values, gamma)
+        adv, ret = gae(rewards, values, last_values, dev(c.dones), gamma, lam)
         n = c.steps
         return {"obs": obs.reshape(n, -1), "critic_obs": cobs.reshape(n, -1),
-                "actions": torch.from_numpy(c.actions).reshape(n, -1), "old_log_probs": torch.from_numpy(
-                    c.log_probs).reshape(n), "old_values": values.reshape(n), "advantages": adv.reshape(n),
-                "returns": ret.reshape(n)}
+                "actions": dev(c.actions).reshape(n, -1), "old_log_probs": dev(c.log_probs).reshape(n),
+                "old_values": values.reshape(n), "advantages": adv.reshape(n), "returns": ret.reshape(n)}
 
     def update(self) -> dict[str, float]:
         """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics.
@@ -224,9 +219,9 @@ class LearnerCore:
         A batch whose every PPO step is non-finite is skipped and counted (metrics carry 'learner/batch_skipped'
         = 1 and the version stays); only parameters turning non-finite raise NonFiniteError."""
         if not self.ready():
-            raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.cfg.chunks_per_update} needed")
+            raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.chunks_per_update} needed")
         t0 = time.monotonic()
-        chunks = [self.queue.popleft() for _ in range(self.cfg.chunks_per_update)]
+        chunks = [self.queue.popleft() for _ in range(self.chunks_per_update)]
         parts = [self._chunk_batch(c) for c in chunks]
         batch = PPOBatch(**{k: torch.cat([p[k] for p in parts]) for k in parts[0]})
         before = self._snapshot()
@@ -292,6 +287,7 @@ class LearnerCore:
         for lag in range(self.cfg.max_policy_lag + 1):
             out[f"policy_lag/{lag}"] = float(sum(1 for x in lags if x == lag))
         out["learner/batch_steps"] = float(steps)
+        out["learner/batch_chunks"] = float(len(chunks))
         out["learner/fall_rate"] = float(np.mean([np.mean(c.dones & ~c.timeouts) for c in chunks]))
         out["learner/version"] = float(self.version)
         out["learner/queue_depth"] = float(len(self.queue))
@@ -323,7 +319,7 @@ class LearnerCore:
             "method": self.method,
             "params": self.actor.numpy_params(),
             "obs_norm": self.norm_history[self.version].state(),
-            "action_std": self.actor.log_std.detach().exp().numpy().astype(np.float32),
+            "action_std": self.actor.log_std.detach().exp().cpu().numpy().astype(np.float32),
             "incarnation": self.incarnation,
         }
 

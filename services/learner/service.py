@@ -20,12 +20,14 @@ import torch
 
 from common import messages as _messages  # noqa: F401  (registers the schemas)
 from common import transport as tp
+from common.atomic import atomic_write_bytes
 from common.checkpoint import list_checkpoints, load_latest, save_checkpoint
 from common.config import Config, config_to_dict
 from common.env import observations
+from common.ppo import NonFiniteError
 from common.robot.names import joint_group
 from common.wire import WireLimits
-from services.learner.core import ChunkError, LearnerCore
+from services.learner.core import LearnerCore
 from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
@@ -70,6 +72,7 @@ class LearnerService:
             else:
                 self.core.restore(found[1])
                 log.info("%s: resumed version %d from %s", rt.id, self.core.version, found[0])
+            self._cut_metrics(self.core.version)
         self.paused = threading.Event()
         self.update_latency = rt.histogram("update_duration_seconds", "time of one PPO update",
                                            buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0))
@@ -98,6 +101,30 @@ class LearnerService:
             p.rename(dest / p.name)
         log.warning("%s: fresh start (no --resume): moved %d checkpoints of a previous run to %s", self.rt.id,
                     len(old), dest)  # fmt: skip
+
+    def _cut_metrics(self, iteration: int) -> None:
+        """On resume, ``metrics.jsonl`` loses every row past ``iteration`` (the crashed run's updates after its
+        last checkpoint, which this process will redo) and any torn line, in one atomic rewrite: no iteration
+        appears twice and a reader never sees a half-cut file."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.is_file():
+            return
+        kept: list[bytes] = []
+        cut = 0
+        for line in path.read_bytes().splitlines():
+            try:
+                row = json.loads(line)
+                keep = isinstance(row, dict) and int(row.get("iteration", 0)) <= iteration
+            except (ValueError, TypeError):  # a torn line (crash mid-write) or a non-numeric iteration
+                keep = False
+            if keep:
+                kept.append(line)
+            else:
+                cut += 1
+        if cut:
+            atomic_write_bytes(path, b"".join(line + b"\n" for line in kept))
+            log.warning("%s: resumed at iteration %d: cut %d rows of %s past it (or torn)", self.rt.id, iteration,
+                        cut, path)  # fmt: skip
 
     def save(self) -> Path:
         """Checkpoint now (the discriminator trainer checkpoints itself; we keep a reference to its file)."""
@@ -172,7 +199,8 @@ class LearnerService:
             torch.set_num_threads(cfg.ppo.num_threads)
         pub = tp.declare_publisher(rt.session, tp.POLICY_WEIGHTS)
         chunks = tp.MessageSubscriber(rt.session, tp.ROLLOUT_ALL, expect="rollout_chunk",
-                                      maxsize=cfg.ppo.max_queue_chunks, limits=self.limits)
+                                      maxsize=cfg.ppo.max_queue_chunks, limits=self.limits,
+                                      check=lambda m: core.check_chunk(m.body), rejections=rt.rejections)
         # the subscriber's counters (samples decoded, pushed out of its full queue, undecodable) are 'inbox_*':
         # as 'chunks_*' they hid the core's chunks_received_total (chunks that reached core.submit)
         rt.add_metrics(lambda: {**self.metrics(), **{f"inbox_{k}": v for k, v in chunks.stats().items()}})
@@ -180,9 +208,23 @@ class LearnerService:
         rt.on_admin("resume", lambda _a: self.set_paused(False))
         rt.on_admin("checkpoint", self.on_checkpoint)
         rt.version = core.version
+        # ppo.chunks_per_update = 0 (auto): one chunk per live actor (liveliness adp/alive/actor/*), re-counted
+        # before every update, so `adp scale actor N` or compose's --scale changes the batch at the next update
+        actors = tp.AliveWatcher(rt.session, "actor") if cfg.ppo.chunks_per_update <= 0 else None
+        live = {"actors_live": 0.0, "chunks_per_update": float(core.chunks_per_update)}
+        rt.add_metrics(lambda: dict(live))
+        log.info("%s: device %s, chunks per update %s", rt.id, core.device,
+                 "auto (one per live actor)" if actors is not None else cfg.ppo.chunks_per_update)
         last_pub = 0.0
         try:
             while not rt.stop.is_set():
+                if actors is not None:
+                    n_live = len(actors.alive())
+                    if n_live and n_live != live["actors_live"]:
+                        log.info("%s: %d live actors: %d chunks per update", rt.id, n_live, max(1, n_live))
+                    live["actors_live"] = float(n_live)
+                    core.set_chunks_per_update(n_live)
+                    live["chunks_per_update"] = float(core.chunks_per_update)
                 if time.monotonic() - last_pub > cfg.ppo.republish_s:  # joining actors need version v too
                     self._publish(pub)
                     last_pub = time.monotonic()
@@ -191,12 +233,18 @@ class LearnerService:
                     for item in items:
                         try:
                             core.submit(item.message.body)
-                        except ChunkError as e:
-                            log.warning("%s: rejected a chunk from %s: %s", rt.id, item.key, e)
+                        except Exception as e:  # the handler boundary: counted by kind and class, go on
+                            rt.rejections.record("rollout_chunk", e, item.key)
                     if self.paused.is_set() or not core.ready():
                         continue
-                    with self.update_latency.time():
-                        metrics = core.update()  # NonFiniteError (parameters non-finite) stops training
+                    try:
+                        with self.update_latency.time():
+                            metrics = core.update()
+                    except NonFiniteError:  # parameters non-finite: nothing sane is left to train or publish
+                        raise
+                    except Exception as e:  # any other failure of one update: counted, the loop goes on
+                        rt.rejections.record("learner_update", e)
+                        continue
                     if metrics.get("learner/batch_skipped"):  # every PPO step non-finite: dropped, counted, go on
                         log.warning("%s: a batch had no finite PPO step; skipped (%d so far), version stays %d",
                                     rt.id, core.counters["batches_skipped_nonfinite"], core.version)
@@ -206,18 +254,23 @@ class LearnerService:
                     episode = {k: v for k, v in self.last.items() if k.startswith("episode/")}
                     self.last = {**episode, **metrics}
                     rt.version = core.version
-                self._publish(pub)
-                last_pub = time.monotonic()
-                self._log_metrics(metrics)
-                every = cfg.ppo.checkpoint_every
-                if every > 0 and core.version % every == 0:
-                    with self.lock:
-                        self.save()
+                try:
+                    self._publish(pub)
+                    last_pub = time.monotonic()
+                    self._log_metrics(metrics)
+                    every = cfg.ppo.checkpoint_every
+                    if every > 0 and core.version % every == 0:
+                        with self.lock:
+                            self.save()
+                except Exception as e:  # e.g. a full disk: counted and logged, training goes on
+                    rt.rejections.record("learner_outputs", e)
                 if core.counters["env_steps"] >= cfg.run.total_steps:
                     log.info("%s: %d env steps reached, stopping", rt.id, core.counters["env_steps"])
                     break
         finally:
             chunks.close()
+            if actors is not None:
+                actors.close()
             if self.tensorboard is not None:
                 self.tensorboard.close()
             with self.lock:

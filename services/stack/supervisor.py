@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common.atomic import atomic_write_text
-from common.config import Config, to_toml
+from common.config import Config, TransportConfig, load_config, to_toml
 from common.security import identity_for_role, make_credentials
 from common.transport import EmbeddedRouter, MessageQueryable, admin_listen_keys, declare_alive, open_session
 from common.wire import Message, WireError
@@ -93,6 +93,20 @@ def last_error_line(log_path: Path, max_bytes: int = 65536) -> str:
     return ""
 
 
+def run_transport(run_dir: Path, port: int) -> TransportConfig | None:
+    """How a tool on this machine reaches a running ``adp up`` (what ``adp status --config <run>/config.toml``
+    does): the transport section of the run's ``config.toml``, which names the run's credentials and its tls/
+    endpoint, once that file is there and names ``port`` (a resumed run rewrites it with its new port); else
+    None. Open a session from it with ``open_session(cfg, identity="admin")`` (or ``"monitor"``)."""
+    path = Path(run_dir) / "config.toml"
+    if not path.is_file():
+        return None
+    transport = load_config(path, []).transport
+    if not any(ep.rsplit(":", 1)[-1] == str(port) for ep in transport.connect):
+        return None
+    return transport
+
+
 def adp_argv() -> list[str]:
     """How to run the ``adp`` CLI as a child with this interpreter (works without the console script on PATH)."""
     return [sys.executable, "-m", "cli.main"]
@@ -103,7 +117,8 @@ class EmbeddedStack:
 
     def __init__(self, cfg: Config, run_dir: Path, *, endpoint: str, actors: int, reward_replicas: int = 1,
                  data_dir: Path = Path("datasets"), quick_dataset: bool = False, resume: bool = False,
-                 with_discriminator: bool = True, metrics_ports: bool = True, secure: bool = True) -> None:  # fmt: skip
+                 with_discriminator: bool = True, metrics_ports: bool = True, secure: bool = True,
+                 build_dataset: bool = True) -> None:  # fmt: skip
         self.run_dir, self.secure = Path(run_dir), secure
         if secure:
             # mutual TLS + access control: a fresh CA and one certificate per role in <run_dir>/credentials
@@ -118,6 +133,7 @@ class EmbeddedStack:
         self.cfg, self.endpoint = cfg, endpoint
         self.want_actors, self.reward_replicas = actors, reward_replicas
         self.data_dir, self.quick_dataset, self.resume = Path(data_dir), quick_dataset, resume
+        self.build_dataset = build_dataset
         self.with_discriminator, self.metrics_ports = with_discriminator, metrics_ports
         self.children: list[Child] = []
         self._next_actor = 0
@@ -219,7 +235,8 @@ class EmbeddedStack:
 
     def start(self) -> EmbeddedStack:
         self.start_control()
-        dataset_args = ["dataset", "--data-dir", str(self.data_dir)] + (["--quick"] if self.quick_dataset else [])
+        dataset_args = (["dataset", "--data-dir", str(self.data_dir)] + (["--quick"] if self.quick_dataset else [])
+                        + ([] if self.build_dataset else ["--no-build"]))  # fmt: skip
         self._spawn("dataset", "dataset-0", dataset_args)
         if self.with_discriminator:
             self._spawn("disc_trainer", "disc-trainer-0",
