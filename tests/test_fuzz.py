@@ -290,20 +290,29 @@ def test_router_fuzz_every_process_survives_counts_and_trains(quick_dataset: Pat
                 "disc_weights": (tp.DISC_WEIGHTS, "reward"), "feature_windows": (tp.windows_key("fuzz"), "disc_trainer")}
         queries = {"reward_request": (tp.REWARD_SHARED, "reward"), "dataset_query": (tp.DATASET_QUERY, "dataset"),
                    "disc_weights_query": (tp.DISC_WEIGHTS, "disc_trainer"), "admin": (tp.admin_key("learner"), "learner")}
+        # under the stack's access control each kind comes from the role allowed to send it: the fuzz is an
+        # authenticated peer gone wrong (a stranger is refused at the router: tests/test_security.py)
+        sender = {"rollout_chunk": "actor", "feature_windows": "actor", "reward_request": "actor",
+                  "dataset_query": "actor", "policy_weights": "learner", "disc_weights": "disc_trainer",
+                  "disc_weights_query": "reward", "admin": "admin"}
+        sessions = {ident: tp.open_session(stack.cfg.transport, mode="client", connect=[stack.endpoint],
+                                           identity=ident) for ident in set(sender.values())}  # fmt: skip
         sent: Counter[tuple[str, str]] = Counter()
         for kind, (key, role) in puts.items():
-            pub = tp.declare_publisher(s, key)
+            pub = tp.declare_publisher(sessions[sender[kind]], key)
             for data in _draw(kind, bases[kind], ROUTER_PER_KIND, oracles[kind]):
                 pub.put(data)
                 sent[(role, kind)] += 1
             pub.undeclare()
         for kind, (key, role) in queries.items():
             for data in _draw(kind, bases[kind], ROUTER_PER_KIND, oracles[kind]):
-                replies = list(s.get(key, payload=data, timeout=20.0))
+                replies = list(sessions[sender[kind]].get(key, payload=data, timeout=20.0))
                 assert replies and all(r.ok is not None for r in replies), kind
                 assert all(decode(r.ok.payload.to_bytes()).kind == "error" for r in replies), kind
                 sent[(role, kind)] += 1
         fuzz_s = time.perf_counter() - t_fuzz
+        for sess in sessions.values():
+            sess.close()
 
         def counted() -> dict[tuple[str, str], float]:
             now = {r: _rejections(p) for r, p in ports.items()}

@@ -115,6 +115,11 @@ def plot_learning_curves(rows: list[dict[str, Any]], out: Path, *, title: str = 
     return out
 
 
+def _steps_text(row: dict[str, Any]) -> str:
+    steps = next((int(row[k]) for k in STEP_KEYS if isinstance(row.get(k), int | float)), None)
+    return "n/a" if steps is None else f"{steps:,}"
+
+
 def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
@@ -127,7 +132,7 @@ def write_summary(run_dir: Path, rows: list[dict[str, Any]], *, extra: dict[str,
     for k, v in (extra or {}).items():
         lines.append(f"- **{k}**: {v}")
     lines += [f"- **iterations**: {last.get('iteration', len(rows))}",
-              f"- **environment steps**: {next((int(last[k]) for k in STEP_KEYS if k in last), 'n/a'):,}",
+              f"- **environment steps**: {_steps_text(last)}",
               f"- **wall time**: {_fmt(float(last.get('time', 0.0)) - float(first.get('time', 0.0)))} s", ""]  # fmt: skip
     if headline:
         tail = rows[-min(len(rows), 50):]  # the last iteration alone is one noisy chunk
