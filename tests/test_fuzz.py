@@ -308,7 +308,7 @@ def test_router_fuzz_every_process_survives_counts_and_trains(quick_dataset: Pat
             for data in _draw(kind, bases[kind], ROUTER_PER_KIND, oracles[kind]):
                 replies = list(sessions[sender[kind]].get(key, payload=data, timeout=20.0))
                 assert replies and all(r.ok is not None for r in replies), kind
-                assert all(decode(r.ok.payload.to_bytes()).kind == "error" for r in replies), kind
+                assert all(r.ok is not None and decode(r.ok.payload.to_bytes()).kind == "error" for r in replies), kind
                 sent[(role, kind)] += 1
         fuzz_s = time.perf_counter() - t_fuzz
         for sess in sessions.values():
