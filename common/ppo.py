@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 from dataclasses import dataclass
 
 import torch
@@ -17,7 +16,7 @@ from torch import nn
 
 from common.config import PPOConfig
 from common.devices import autocast_device_type, synchronize
-from common.networks import Critic, GaussianActor, autocast, gaussian_entropy, resolve_precision
+from common.networks import Critic, GaussianActor, autocast, gaussian_entropy, resolve_precision, time_best
 
 
 class NonFiniteError(RuntimeError):
@@ -207,22 +206,19 @@ class PPO:
         mb = max(1, batch.size // self.cfg.num_minibatches)
         obs, cobs = batch.obs[:mb], batch.critic_obs[:mb]
 
+        def step() -> None:
+            mean, values = self._forward(obs, cobs)
+            (mean.square().mean() + values.square().mean()).backward()
+            synchronize(self.device)
+
         def run(bf16: bool) -> float:
             saved, self.bf16 = self.bf16, bf16
-            best = float("inf")
             try:
-                for _ in range(reps + 1):  # first pass warms oneDNN's (or cuBLAS') kernels up
-                    synchronize(self.device)
-                    t0 = time.perf_counter()
-                    mean, values = self._forward(obs, cobs)
-                    (mean.square().mean() + values.square().mean()).backward()
-                    synchronize(self.device)
-                    best = min(best, time.perf_counter() - t0)
+                return time_best(step, reps)  # one warm-up pass first (oneDNN's or cuBLAS' kernels)
             finally:
                 self.bf16 = saved
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
-            return best
 
         return resolve_precision("auto", run)
 
