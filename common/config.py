@@ -116,8 +116,11 @@ class EnvConfig:
     action_rate: float = doc("reg: sum of (a_t - a_{t-1})^2 weight", -0.01)
     joint_limits: float = doc("reg: joint positions beyond the soft limit weight", -5.0)
     soft_limit: float = doc("fraction of each joint range inside which joint_limits is 0", 0.9)
-    feet_air_time: float = doc("reg: (air time - target) at touch-down, while moving, weight", 1.0)
-    feet_air_time_target: float = doc("target swing time in s of the feet_air_time term", 0.4)
+    feet_air_time: float = doc("reg: (air time - target) at touch-down, while moving, weight (0: its negative "
+                               "pay for short steps made standing still the optimum, docs/learner.md)", 0.0)
+    feet_single_stance: float = doc("reg: min(time in the current contact mode, target) while exactly one foot is "
+                                    "down and a motion is commanded, weight (dense pay for stepping)", 0.5)
+    feet_air_time_target: float = doc("target swing time in s of feet_air_time; the cap of feet_single_stance", 0.4)
     feet_slip: float = doc("reg: planar foot speed^2 while in contact weight", -0.1)
     pose_deviation: float = doc("reg: |q - q_default|^2 of hip roll/yaw, waist and arms weight", -0.1)
     termination: float = doc("reg: penalty on a fall (not on a time-out) weight", -10.0)

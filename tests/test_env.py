@@ -202,7 +202,8 @@ def _reward_inputs(**kw: np.ndarray) -> rewards.RewardInputs:
                 torques=np.zeros((E, 29)), joint_vel=np.zeros((E, 29)), joint_pos=np.zeros((E, 29)),
                 action=np.zeros((E, 15)), prev_action=np.zeros((E, 15)), soft_lower=np.full(29, -1.0),
                 soft_upper=np.full(29, 1.0), pose_error=np.zeros((E, 5)), first_contact=np.zeros((E, 2), bool),
-                air_time=np.zeros((E, 2)), contact=np.zeros((E, 2), bool), foot_vel_xy=np.zeros((E, 2, 2)),
+                air_time=np.zeros((E, 2)), swing_time=np.zeros((E, 2)), stance_time=np.zeros((E, 2)),
+                contact=np.zeros((E, 2), bool), foot_vel_xy=np.zeros((E, 2, 2)),
                 fell=np.zeros(E, bool))
     base.update(kw)
     return rewards.RewardInputs(**base)
@@ -225,6 +226,33 @@ def test_reward_terms_hand_computed() -> None:
     terms = rewards.weighted_terms(x, p, weights)
     assert set(terms) == {"task/tracking_lin_vel", "reg/lin_vel_z"}
     assert terms["reg/lin_vel_z"][0] == pytest.approx(-0.01)
+
+
+def test_feet_single_stance_hand_computed() -> None:
+    p = rewards.RewardParams(tracking_sigma=0.25, base_height_target=0.76, feet_air_time_target=0.4)
+    walk = np.array([[0.5, 0.0, 0.0]] * 4)
+    x = _reward_inputs(
+        command=np.vstack([walk, np.zeros((1, 3))]),
+        contact=np.array([[1, 0], [1, 0], [1, 1], [0, 0], [0, 1]], bool),
+        stance_time=np.array([[0.30, 0.0], [0.90, 0.0], [0.5, 0.5], [0.0, 0.0], [0.0, 0.3]]),
+        swing_time=np.array([[0.0, 0.12], [0.0, 0.70], [0.0, 0.0], [0.3, 0.3], [0.3, 0.0]]))
+    r = rewards.feet_single_stance(x, p)
+    # single stance: min(0.30, 0.12) = 0.12; min(0.9, 0.7) = 0.7 capped at 0.4; double stance, flight: 0;
+    # single stance but no motion commanded: 0
+    np.testing.assert_allclose(r, [0.12, 0.4, 0.0, 0.0, 0.0])
+
+
+def test_env_stance_and_swing_timers_follow_contacts() -> None:
+    env = G1Env(_cfg("env.num_envs=2", "env.dr_friction=0"), num_envs=2, seed=0, randomise=False)
+    try:
+        env.reset()
+        for _ in range(25):  # standing on both feet under zero actions
+            env.step(np.zeros((2, env.A)))
+        assert np.all(env.last["contact"] > 0.5)
+        np.testing.assert_allclose(env.stance_time, 25 * env.dt, atol=3 * env.dt)  # down since the first steps
+        assert np.all(env.air_time == 0.0)
+    finally:
+        env.close()
 
 
 def test_domain_randomisation_zero_disables_and_applies() -> None:

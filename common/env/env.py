@@ -114,6 +114,7 @@ class G1Env:
         # the sensor instant, one physics step before the end of the control step)
         self.f_last_prev = np.zeros((self.E, 2, 3))
         self.air_time = np.zeros((self.E, 2))
+        self.stance_time = np.zeros((self.E, 2))
         self.last_contact = np.zeros((self.E, 2), dtype=bool)
         self.K = cfg.dataset.window
         self.windows = features.WindowBuffer(self.E, self.K, features.XI_DIM)
@@ -172,6 +173,7 @@ class G1Env:
         self.episode_step[ids] = 0
         self.fresh[ids] = True
         self.air_time[ids] = 0.0
+        self.stance_time[ids] = 0.0
         self.last_contact[ids] = False
         self.windows.reset(ids, None)  # filled with the episode's first frame on the next push
 
@@ -248,6 +250,8 @@ class G1Env:
         self.air_time += self.dt
         air = self.air_time.copy()
         self.air_time[in_contact] = 0.0
+        self.stance_time += self.dt
+        self.stance_time[~in_contact] = 0.0
         self.last_contact = in_contact
         tau = np.clip(self.kp * (target - k["joint_pos"]) - self.kv * k["joint_vel"], -self.tau_max, self.tau_max)
         foot_vel = np.stack([sens[:, sl][:, :2] for sl in self.sensors.foot_linvel], axis=1)  # [E, 2, 2]
@@ -257,7 +261,8 @@ class G1Env:
             torques=tau, joint_vel=k["joint_vel"], joint_pos=k["joint_pos"], action=a, prev_action=self.prev_action,
             soft_lower=self.soft_lo, soft_upper=self.soft_hi,
             pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints], first_contact=first_contact,
-            air_time=air, contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell)
+            air_time=air, swing_time=self.air_time.copy(), stance_time=self.stance_time.copy(),
+            contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell)
         terms = rewards.weighted_terms(rin, self.reward_params, self.weights)
         self.prev_action = a
 

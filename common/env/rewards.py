@@ -35,6 +35,8 @@ class RewardInputs:
     pose_error: FloatArray  # [E, P] q - q_default of the joints the pose_deviation term holds near default
     first_contact: FloatArray  # [E, 2] bool, foot touched down in this step
     air_time: FloatArray  # [E, 2] s in the air before this touch-down (valid where first_contact)
+    swing_time: FloatArray  # [E, 2] s the foot has been in the air so far (0 while in contact)
+    stance_time: FloatArray  # [E, 2] s the foot has been in contact so far (0 while in the air)
     contact: FloatArray  # [E, 2] bool, foot in contact now
     foot_vel_xy: FloatArray  # [E, 2, 2] planar foot velocity (world), m/s
     fell: FloatArray  # [E] bool, terminated by a fall (not a time-out)
@@ -117,6 +119,19 @@ def feet_air_time(x: RewardInputs, p: RewardParams) -> FloatArray:
     return r * moving
 
 
+def feet_single_stance(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """min(t_mode, t_target) while exactly one foot is down and a motion is commanded, else 0.
+
+    t_mode = min over the feet of the time each has spent in its current mode (the stance foot's stance time, the
+    swing foot's swing time), i.e. the time since the last change of contact. Dense and never negative: a step
+    pays as it is taken, standing on both feet pays nothing, and the cap stops one long hop from paying more.
+    """
+    single = np.sum(x.contact, axis=1) == 1  # [E]
+    t_mode = np.min(np.where(x.contact, x.stance_time, x.swing_time), axis=1)  # [E]
+    moving = np.linalg.norm(x.command, axis=1) > 0.1  # [E]
+    return np.minimum(t_mode, p.feet_air_time_target) * single * moving
+
+
 def feet_slip(x: RewardInputs, p: RewardParams) -> FloatArray:
     """sum_feet c_i |v_i,xy|^2: a foot in contact should not slide."""
     return np.sum(np.sum(np.square(x.foot_vel_xy), axis=2) * x.contact, axis=1)
@@ -153,6 +168,7 @@ REG_TERMS: dict[str, RewardFn] = {
     "action_rate": action_rate,
     "joint_limits": joint_limits,
     "feet_air_time": feet_air_time,
+    "feet_single_stance": feet_single_stance,
     "feet_slip": feet_slip,
     "pose_deviation": pose_deviation,
     "termination": termination,
