@@ -29,7 +29,7 @@ x-adp-service: &adp-service
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    # deploy/zenoh/router.json5 (generated from common/security.py): listens on tls/0.0.0.0:7447 only, requires
+    # deploy/zenoh/router.json5 (generated from common/wire/security.py): listens on tls/0.0.0.0:7447 only, requires
     # client certificates signed by the deployment's CA, access control deny-by-default with one policy per
     # role, no multicast scouting; the REST plugin (not covered by access control) listens on 127.0.0.1 inside
     # the container and only serves the healthcheck. No published port: see compose.expose-router.yaml.

@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.table import Table
 
 from common.config import PPOConfig, load_config
-from common.networks import Critic, GaussianActor
+from common.rl.networks import Critic, GaussianActor
 from services.learner.core import LearnerCore
 
 OBS, COBS, ACT = 82, 103, 15  # the G1 actor / critic observation and legs+waist action sizes (docs/actor.md)

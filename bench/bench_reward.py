@@ -22,9 +22,9 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from common import transport as tp
 from common.config import load_config
-from common.features import XI_DIM
+from common.prior.features import XI_DIM
+from common.wire import transport as tp
 from services.discriminator.client import RewardClient
 from services.discriminator.core import RewardCore, TrainerCore
 from services.discriminator.service import run

@@ -100,7 +100,7 @@ def main() -> None:
         print(f"| {r['actors']} | {r['env_steps_per_s']:,.0f} | {r['efficiency']:.2f} | {r['update_share']:.2f} | "
               f"{1e3 * r['reward_p50_s']:.1f} / {1e3 * r['reward_p99_s']:.1f} |")
     if args.json is not None:
-        from common.atomic import atomic_write_text
+        from common.store.atomic import atomic_write_text
 
         atomic_write_text(args.json, json.dumps({"method": args.method, "sets": args.set, "cores": os.cpu_count(),
                                                  "results": results}, indent=2) + "\n")  # fmt: skip

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import zenoh
 
-from common import transport as tp
 from common.config import TransportConfig
-from common.security import make_credentials
+from common.wire import transport as tp
+from common.wire.security import make_credentials
 
 
 def measure(creds: Path | None, size: int, messages: int, queries: int) -> tuple[float, float]:

@@ -43,7 +43,7 @@ def _poll_status(out: Path, roles: Sequence[str], every_s: float, stop: threadin
                  into: dict[str, dict[str, float]]) -> None:  # fmt: skip
     """Every ``every_s`` ask each role's services for their status over the run's router, keep the last reply."""
     from common.config import load_config
-    from common.transport import TransportError, admin_key, open_session, query_all
+    from common.wire.transport import TransportError, admin_key, open_session, query_all
 
     session = None
     try:

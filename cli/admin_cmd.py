@@ -41,7 +41,7 @@ def _fail(message: str, code: int) -> typer.Exit:
 
 @contextmanager
 def admin_session(cfg: Config, connect: list[str] | None) -> Iterator[Any]:
-    from common.transport import TransportError, open_session
+    from common.wire.transport import TransportError, open_session
 
     try:
         # with transport.credentials_dir set, the operator's certificate (admin.pem / admin.key) is presented
@@ -70,7 +70,7 @@ def collect_status(session: Any, timeout: float) -> list[dict[str, Any]]:
 
     Under ``adp up`` the stack's status adds each child's restart count, and a row for a child that is down
     (crashed and waiting for its restart, or left down after too many restarts in a row)."""
-    from common.transport import admin_key, list_alive, query_all
+    from common.wire.transport import admin_key, list_alive, query_all
 
     alive = list_alive(session, timeout=timeout)
     replies = {(m.body["role"], m.body["id"]): m.body
@@ -129,7 +129,7 @@ def register(app: typer.Typer) -> None:
 
     def _command(cfg: Config, connect: list[str] | None, role: str, command: str, args: dict[str, Any],
                  timeout: float) -> list[dict[str, Any]]:  # fmt: skip
-        from common.transport import RemoteError, admin_key, list_alive, query_all
+        from common.wire.transport import RemoteError, admin_key, list_alive, query_all
 
         with admin_session(cfg, connect) as session:
             if not list_alive(session, role, timeout=timeout):
@@ -191,7 +191,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:  # fmt: skip
         """List checkpoints (newest last) of the running learner, or of --run-dir without a router."""
         if run_dir is not None:
-            from common.checkpoint import list_checkpoints
+            from common.store.checkpoint import list_checkpoints
 
             ckpt_dir = run_dir / "checkpoints" if (run_dir / "checkpoints").is_dir() else run_dir
             paths = [str(p) for p in list_checkpoints(ckpt_dir)]

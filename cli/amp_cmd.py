@@ -25,7 +25,7 @@ def build(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from common.kinematic_reference import META_FILE, build_kinematic_windows
+    from common.reference.kinematic_windows import META_FILE, build_kinematic_windows
 
     cfg = resolve_config(config, set_)
     manifest_path = dataset_dir / "manifest.json"
@@ -60,7 +60,7 @@ def inspect(dataset_dir: Path = typer.Argument(..., help="dataset directory")) -
     from rich.console import Console
     from rich.table import Table
 
-    from common.kinematic_reference import load_kinematic_windows
+    from common.reference.kinematic_windows import load_kinematic_windows
 
     try:
         windows, _, meta = load_kinematic_windows(dataset_dir)

@@ -34,7 +34,7 @@ def init(
 ) -> None:  # fmt: skip
     """A new CA and one certificate per identity: router, admin, monitor, dataset, actor, learner, disc_trainer,
     reward."""
-    from common.security import IDENTITIES, make_credentials
+    from common.wire.security import IDENTITIES, make_credentials
 
     if (directory / "ca.pem").exists() and not force:
         typer.secho(f"{directory} already holds a CA (ca.pem); pass --force to replace it and every certificate",
@@ -56,7 +56,7 @@ def issue(
     host: HostOpt = None, days: DaysOpt = 365,
 ) -> None:  # fmt: skip
     """Re-issue one identity's certificate with the existing CA (e.g. a router reachable under new names)."""
-    from common.security import IDENTITIES, RELAY, issue_certificate
+    from common.wire.security import IDENTITIES, RELAY, issue_certificate
 
     if identity not in (*IDENTITIES, RELAY):
         typer.secho(f"unknown identity {identity!r}: one of {', '.join((*IDENTITIES, RELAY))}", fg=typer.colors.RED,

@@ -24,7 +24,8 @@ def build(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from common.dataset import build_dataset, make_jobs
+    from common.reference.dataset import build_dataset
+    from common.reference.jobs import make_jobs
 
     cfg = resolve_config(config, set_).dataset
     console = Console()
@@ -48,7 +49,7 @@ def build(
 
 def _open(path: Path) -> Any:
     """The dataset at ``path``, or one red line naming the bad file and the fix, exit code 2 (no traceback)."""
-    from common.dataset import DatasetError, ReferenceDataset
+    from common.reference.dataset import DatasetError, ReferenceDataset
 
     try:
         return ReferenceDataset(path)
@@ -89,14 +90,14 @@ def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, grav
     import matplotlib
     import numpy as np
 
-    from common.atomic import atomic_writer
+    from common.store.atomic import atomic_writer
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     t = tr["t"] - tr["t"][0]
     xi = tr["xi"]
-    t_xi = t[len(t) - len(xi):]  # feature frame k sits at knot k; knot 0 gives no frame (common.features timing)
+    t_xi = t[len(t) - len(xi):]  # feature frame k sits at knot k; knot 0 gives no frame (common.prior.features timing)
     cmd = tr["command"]
     weight = mass * gravity
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)

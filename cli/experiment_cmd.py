@@ -67,7 +67,7 @@ def dyn_distance(d: np.ndarray, fallen: np.ndarray, *, push_step: int, post_step
 
 
 def _learner_status(session: Any) -> dict[str, Any] | None:
-    from common.transport import TransportError, admin_key, query_all
+    from common.wire.transport import TransportError, admin_key, query_all
 
     try:
         replies = query_all(session, admin_key("learner"), "admin", {"command": "status"}, timeout=2.0,
@@ -83,7 +83,7 @@ def train_preset(cfg: Any, run_dir: Path, *, endpoint: str, actors: int, reward_
     (1 if the dataset or discriminator trainer died first). Writes the run directory like ``adp up``."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from common.transport import open_session
+    from common.wire.transport import open_session
     from services.stack.report import finalise_run
     from services.stack.supervisor import EmbeddedStack
 
@@ -138,7 +138,7 @@ def run(
     """Train each preset in turn (a fresh embedded stack each) into OUT/<preset>/."""
     import logging
 
-    from common.transport import free_port
+    from common.wire.transport import free_port
 
     logging.basicConfig(level=logging.WARNING)
     paths = [preset_path(p) for p in presets]
@@ -170,7 +170,7 @@ def run(
 
 
 def newest_checkpoint(run_dir: Path) -> Path:
-    from common.checkpoint import list_checkpoints
+    from common.store.checkpoint import list_checkpoints
 
     found = list_checkpoints(run_dir / "checkpoints")
     if not found:
@@ -181,7 +181,7 @@ def newest_checkpoint(run_dir: Path) -> Path:
 
 def table3_markdown(rows: Mapping[str, Mapping[str, float]]) -> str:
     """Table III layout: success %, velocity error, Dyn. Dist. (when measured), recovery time."""
-    from common.eval_plots import _fmt
+    from common.eval.plots import _fmt
 
     lines = ["| Method | Success Rate (%) ↑ | Vel. Error (m/s) ↓ | Dyn. Dist. ↓ | Recovery Time (s) ↓ |",
              "|---|---:|---:|---:|---:|"]  # fmt: skip
@@ -193,8 +193,8 @@ def table3_markdown(rows: Mapping[str, Mapping[str, float]]) -> str:
 
 def measure_dyn_dist(cfg: Any, spec: str, *, workers: int, dataset_dir: str) -> float:
     """Dyn. Dist. of one checkpoint: the four directions at the unified push with z_t recorded (own plan)."""
-    from common import eval_protocol as proto
-    from common import evaluation as ev
+    from common.eval import metrics as ev
+    from common.eval import protocol as proto
     from services.eval.core import dyn_reference_for, run_plan
 
     ec = dataclasses.replace(cfg.eval, dv_sweep=(cfg.eval.dv_unified,))
@@ -229,8 +229,8 @@ def evaluate(
     """Table I of every run, Table III of the ADP ablations, Fig. 6 of the K variants (newest checkpoints)."""
     import json
 
-    from common import eval_plots
-    from common.atomic import atomic_write_text
+    from common.eval import plots as eval_plots
+    from common.store.atomic import atomic_write_text
     from services.eval.core import evaluate_push, evaluate_sensitivity
 
     specs = [str(newest_checkpoint(d)) for d in run_dirs]

@@ -35,7 +35,7 @@ def _serve(service: str, config: Path | None, set_: list[str] | None, connect: l
     cfg = resolve_config(config, set_)
     module_name, role = SERVICES[service]
     module = importlib.import_module(module_name)
-    from common.transport import TransportError
+    from common.wire.transport import TransportError
     from services.runtime import ServiceRuntime
 
     try:

@@ -42,7 +42,7 @@ def parse_actors(value: str | None, *, method: str, max_actors: int, cores: int 
 
 
 def _status(session: Any, role: str, timeout: float = 2.0) -> dict[str, Any] | None:
-    from common.transport import TransportError, admin_key, query_all
+    from common.wire.transport import TransportError, admin_key, query_all
 
     try:
         replies = query_all(session, admin_key(role), "admin", {"command": "status"}, timeout=timeout,
@@ -161,7 +161,7 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
         from rich.live import Live
 
-        from common.transport import free_port, open_session
+        from common.wire.transport import free_port, open_session
         from services.stack.report import finalise_run
         from services.stack.supervisor import EmbeddedStack
 

@@ -3,7 +3,7 @@
 ``auto`` is ``cuda`` when torch sees a GPU and ``cpu`` otherwise; ``cuda`` on a machine without one is an error
 that names the config key (a silent CPU fallback would make a GPU run look slow instead of wrong). What crosses
 a process boundary never depends on the device: published weights are CPU numpy arrays, checkpoints are loaded
-with ``map_location`` (common/checkpoint.py).
+with ``map_location`` (common/store/checkpoint.py).
 """
 
 from __future__ import annotations

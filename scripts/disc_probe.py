@@ -20,11 +20,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.atomic import atomic_writer  # noqa: E402
 from common.config import load_config  # noqa: E402
-from common.dataset import ReferenceDataset  # noqa: E402
-from common.discriminator import DiscriminatorTrainer  # noqa: E402
 from common.env.env import G1Env  # noqa: E402
+from common.prior.discriminator import DiscriminatorTrainer  # noqa: E402
+from common.reference.dataset import ReferenceDataset  # noqa: E402
+from common.store.atomic import atomic_writer  # noqa: E402
 
 SETTINGS: dict[str, dict[str, float]] = {
     "before (lr 1e-4, gp 5, L2 1e-4, no noise)": {"lr": 1e-4, "lambda_gp": 5.0, "weight_decay": 1e-4,

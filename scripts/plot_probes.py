@@ -18,7 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.atomic import atomic_writer  # noqa: E402
+from common.store.atomic import atomic_writer  # noqa: E402
 
 PANELS = (("episode/length", "episode length (control steps, 50 Hz)", False),
           ("reward/clipped_fraction", "steps clipped to 0 (only-positive)", False),

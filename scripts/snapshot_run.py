@@ -21,8 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.atomic import atomic_writer  # noqa: E402
-from common.checkpoint import load_latest  # noqa: E402
+from common.store.atomic import atomic_writer  # noqa: E402
+from common.store.checkpoint import load_latest  # noqa: E402
 
 PLAIN = ("config.toml", "summary.md", "learning_curves.png")
 CKPT_DIRS = ("checkpoints", "disc")

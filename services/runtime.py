@@ -22,8 +22,9 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector
 
 from common.config import Config
-from common.security import identity_for_role
-from common.transport import (
+from common.wire.codec import Message
+from common.wire.security import identity_for_role
+from common.wire.transport import (
     MessageQueryable,
     Rejections,
     admin_listen_keys,
@@ -31,7 +32,6 @@ from common.transport import (
     open_session,
     status_key,
 )
-from common.wire import Message
 
 log = logging.getLogger(__name__)
 

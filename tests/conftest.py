@@ -14,7 +14,7 @@ import pytest
 def quick_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Directory of a ``--quick`` dataset (6 SRBD solves, ~5-10 s), built once per session."""
     from common.config import DatasetConfig
-    from common.dataset import build_dataset
+    from common.reference.dataset import build_dataset
 
     out = tmp_path_factory.mktemp("quick_dataset")
     build_dataset(DatasetConfig(), out, quick=True, workers=2)
@@ -30,8 +30,8 @@ def secure_router(tmp_path: Path) -> Iterator[tuple[Any, Callable[..., Any]]]:
     identity="admin")`` is an operator. Under access control one session can play only one role, so tests where a
     side session stands in for several services keep the plain-TCP ``EmbeddedRouter()``."""
     from common.config import load_config
-    from common.security import make_credentials
-    from common.transport import EmbeddedRouter
+    from common.wire.security import make_credentials
+    from common.wire.transport import EmbeddedRouter
 
     creds = make_credentials(tmp_path / "credentials")
     with EmbeddedRouter(credentials_dir=creds) as router:

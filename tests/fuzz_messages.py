@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from hypothesis import strategies as st
 
-from common.wire import WireError, encode
+from common.wire.codec import WireError, encode
 
 FIELD_OPS = ("type", "shape", "size", "sign", "finite", "dtype", "delete", "extra")
 RAW_OPS = ("raw", "bitflip", "truncate")

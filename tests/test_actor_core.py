@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from common import features, messages, wire
 from common.config import Config, load_config
-from common.discriminator import Discriminator
-from common.networks import ActorPolicy
+from common.prior import features
+from common.prior.discriminator import Discriminator
+from common.rl.networks import ActorPolicy
+from common.wire import codec as wire
+from common.wire import messages
 from services.actor.core import LOCAL_INCARNATION, ActorCore
 from services.learner.core import LearnerCore
 
@@ -110,8 +112,8 @@ def test_bad_weights_are_rejected_naming_the_field_and_the_old_policy_stays() ->
 
 
 def test_dynamics_reward_baseline_is_computed_in_the_actor(quick_dataset: object) -> None:
-    from common.dataset import ReferenceDataset
-    from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
+    from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
+    from common.reference.dataset import ReferenceDataset
 
     cfg = _cfg("dynamics_reward")
     model = DynamicsRewardModel.from_config(ReferenceDataset(str(quick_dataset)).cluster_stats(), cfg.discriminator)

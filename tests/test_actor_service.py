@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from common import transport as tp
 from common.config import Config, load_config
+from common.wire import transport as tp
 from services.actor.core import ActorCore
 from services.actor.service import actor_seed, run
 from services.discriminator.core import weights_body
@@ -206,8 +206,8 @@ def test_adp_serve_actor_exits_on_sigterm(router: str) -> None:
 def test_adp_actor_asks_a_reward_replica_and_streams_windows(router: str) -> None:
     """ADP end to end: a real reward replica (service thread) holding D weights; the actor's chunk carries the
     replica's r^D and D version, and its full windows reach the trainer's key."""
-    from common.discriminator import Discriminator
-    from common.features import XI_DIM
+    from common.prior.discriminator import Discriminator
+    from common.prior.features import XI_DIM
 
     cfg = load_config(overrides=[*OVERRIDES, "ppo.method=adp", "discriminator.hidden=[16]",
                                  f'transport.connect=["{router}"]'])

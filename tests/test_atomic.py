@@ -10,7 +10,7 @@ from typing import BinaryIO
 import numpy as np
 import pytest
 
-from common.atomic import atomic_write_bytes, atomic_write_text, atomic_writer, npz_bytes
+from common.store.atomic import atomic_write_bytes, atomic_write_text, atomic_writer, npz_bytes
 
 
 class WriterCrash(RuntimeError):

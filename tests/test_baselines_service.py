@@ -14,12 +14,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common import transport as tp
 from common.config import Config, load_config
-from common.dataset import ReferenceDataset
-from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
-from common.features import KIN_DIM, XI_DIM
-from common.wire import decode, encode
+from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
+from common.prior.features import KIN_DIM, XI_DIM
+from common.reference.dataset import ReferenceDataset
+from common.wire import transport as tp
+from common.wire.codec import decode, encode
 from services.runtime import ServiceRuntime
 
 WAIT = 120.0  # generous: the 2-core CI machine is shared
@@ -89,7 +89,7 @@ def _dataset(services: Services, cfg: Config, path: Path) -> ReferenceDataset:
 
 def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, dataset_copy: Path,
                                                                services: Services) -> None:  # fmt: skip
-    from common.kinematic_reference import load_kinematic_windows
+    from common.reference.kinematic_windows import load_kinematic_windows
 
     cfg = _cfg(router, "ppo.method=adp")  # not AMP: the sidecar is built lazily, on the first kinematic query
     assert not (dataset_copy / "kinematic_windows.json").exists()
@@ -154,7 +154,7 @@ def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, data
 
 def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(router: str, dataset_copy: Path,
                                                                          services: Services) -> None:  # fmt: skip
-    from common.kinematic_reference import load_kinematic_windows
+    from common.reference.kinematic_windows import load_kinematic_windows
     from services.actor.core import ActorCore
     from services.discriminator.client import RewardClient
     from services.discriminator.service import run as run_disc

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from common import checkpoint as ck
+from common.store import checkpoint as ck
 
 # this file exercises the legacy global numpy RNG on purpose (it is what rng_state saves)
 # ruff: noqa: NPY002
@@ -129,7 +129,7 @@ def test_rejected_checkpoints_are_moved_aside_with_their_reason_and_do_not_count
     raw = torch.load(flip, weights_only=True)
     raw["payload"]["lr"] = 0.5
     torch.save(raw, flip)
-    with caplog.at_level("WARNING", logger="common.checkpoint"):
+    with caplog.at_level("WARNING", logger="common.store.checkpoint"):
         found = ck.load_latest(tmp_path)
     assert found is not None and found[0] == good and found[1]["iteration"] == 1
     assert ck.list_checkpoints(tmp_path) == [good]

@@ -26,7 +26,7 @@ import pytest
 import yaml
 
 from common.config import load_config
-from common.transport import admin_key, free_port, open_session, query_all, wait_until
+from common.wire.transport import admin_key, free_port, open_session, query_all, wait_until
 from services.stack.supervisor import EmbeddedStack
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,8 +12,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from common.config import DatasetConfig
-from common.dataset import ReferenceDataset, build_dataset, make_jobs, reference_features
-from common.features import (
+from common.prior.features import (
     XI_LAYOUT,
     Z_LAYOUT,
     FeatureStats,
@@ -21,7 +20,9 @@ from common.features import (
     newton_residual,
     windows_from_sequence,
 )
-from common.srbd import SRBDTrajectory
+from common.reference.dataset import ReferenceDataset, build_dataset
+from common.reference.jobs import make_jobs, reference_features
+from common.reference.srbd import SRBDTrajectory
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +69,7 @@ def test_yawing_a_whole_trajectory_leaves_heading_features_unchanged(ds: Referen
 
 
 def test_reference_frame_pairs_state_with_the_incoming_force_hand_computed() -> None:
-    # 3 knots, dt = 0.1 s, m = 2 kg, g = 10 m/s^2 (m g = 20 N), yaw 0; the Euler steps of common/srbd.py:
+    # 3 knots, dt = 0.1 s, m = 2 kg, g = 10 m/s^2 (m g = 20 N), yaw 0; the Euler steps of common/reference/srbd.py:
     # f_0 = (2, 0, 20) + 0 N       -> a_0 = (1, 0, 10) - (0, 0, 10) = (1, 0, 0) -> v_1 = v_0 + 0.1 a_0 = (0.1, 0, 0)
     # f_1 = (0, 0, 10) + (0, 0, 10) -> a_1 = 0                                   -> v_2 = v_1
     # left foot 0.5 m to the left of the CoM: L-dot_0 = (0, 0.5, 0) x (2, 0, 20) = (10, 0, -1) N m,
@@ -206,7 +207,7 @@ def _damage(d: Path, how: str) -> str:
 @pytest.mark.parametrize("how", ["truncated_npz", "half_manifest", "missing_npz"])
 def test_a_corrupt_dataset_gives_one_error_naming_the_file_and_the_fix(quick_dataset: Path, tmp_path: Path,
                                                                         how: str) -> None:  # fmt: skip
-    from common.dataset import DatasetError
+    from common.reference.dataset import DatasetError
 
     d = _copy(quick_dataset, tmp_path / "ds")
     name = _damage(d, how)

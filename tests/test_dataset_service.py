@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from common.config import Config, load_config
-from common.dataset import ReferenceDataset
-from common.transport import (
+from common.reference.dataset import ReferenceDataset
+from common.wire.codec import WireError, decode, encode
+from common.wire.transport import (
     DATASET_QUERY,
     EmbeddedRouter,
     RemoteError,
@@ -23,7 +24,6 @@ from common.transport import (
     wait_for_queryable,
     wait_until,
 )
-from common.wire import WireError, decode, encode
 from services.dataset import service
 from services.dataset.core import DatasetServiceCore
 from services.runtime import ServiceRuntime

@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 
 from common.config import DatasetConfig
-from common.dataset import BuildCancelled, ReferenceDataset, build_dataset, make_jobs
-from common.dataset_worker import load_result, result_paths
+from common.reference.dataset import BuildCancelled, ReferenceDataset, build_dataset, make_jobs
+from common.reference.dataset_worker import load_result, result_paths
 
 WAIT = 60.0  # generous: the 2-core machine is shared
 
 
 def _worker_children() -> list[int]:
-    """pids of this process's ``common.dataset_worker`` children (from /proc: ppid field and cmdline)."""
+    """pids of this process's ``common.reference.dataset_worker`` children (from /proc: ppid field and cmdline)."""
     me, found = os.getpid(), []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -35,7 +35,7 @@ def _worker_children() -> list[int]:
             cmd = (d / "cmdline").read_bytes()
         except (OSError, IndexError, ValueError):  # exited while we looked
             continue
-        if ppid == me and b"common.dataset_worker" in cmd:
+        if ppid == me and b"common.reference.dataset_worker" in cmd:
             found.append(int(d.name))
     return found
 
@@ -171,7 +171,7 @@ def test_in_process_build_checks_stop_between_jobs(tmp_path: Path) -> None:
 
 def test_dataset_service_exits_cleanly_on_sigterm_mid_build(tmp_path: Path) -> None:
     """`adp serve dataset` building its dataset: SIGTERM -> exit 0, solver children gone, no scratch dir."""
-    from common.transport import EmbeddedRouter, wait_until
+    from common.wire.transport import EmbeddedRouter, wait_until
 
     data = tmp_path / "datasets"
     with EmbeddedRouter() as router:

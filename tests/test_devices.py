@@ -20,11 +20,11 @@ import torch
 from test_learner_core import DO, PointMass, _cfg, _core, _policy, rollout
 
 from cli.up_cmd import auto_actors, parse_actors
-from common import checkpoint as ck
 from common.config import ConfigError, DiscriminatorConfig, load_config
-from common.dataset import DatasetError
 from common.devices import DeviceError, autocast_device_type, resolve_device
-from common.discriminator import DiscriminatorTrainer
+from common.prior.discriminator import DiscriminatorTrainer
+from common.reference.dataset import DatasetError
+from common.store import checkpoint as ck
 from services.discriminator.core import RewardCore, weights_body
 
 NO_GPU = not torch.cuda.is_available()

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from common.config import DiscriminatorConfig
-from common.discriminator import (
+from common.prior.discriminator import (
     Discriminator,
     DiscriminatorTrainer,
     adp_reward,
@@ -18,7 +18,7 @@ from common.discriminator import (
     lsgan_terms,
     mlp,
 )
-from common.features import XI_LAYOUT, feature_mask
+from common.prior.features import XI_LAYOUT, feature_mask
 
 
 def small_cfg(**kw: object) -> DiscriminatorConfig:
@@ -77,7 +77,7 @@ def test_gradient_penalty_is_wrt_normalised_input() -> None:
 
 
 def test_d_body_is_the_shared_mlp_with_a_scalar_head_and_its_own_activation_set() -> None:
-    from common.networks import mlp as shared_mlp
+    from common.rl.networks import mlp as shared_mlp
 
     torch.manual_seed(5)
     net = mlp(5, (7, 6), "elu")

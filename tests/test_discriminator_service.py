@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import transport as tp
-from common.checkpoint import load_checkpoint
 from common.config import Config, DiscriminatorConfig, load_config
-from common.features import XI_DIM, XI_LAYOUT
-from common.transport import RemoteError
-from common.wire import Message, encode
+from common.prior.features import XI_DIM, XI_LAYOUT
+from common.store.checkpoint import load_checkpoint
+from common.wire import transport as tp
+from common.wire.codec import Message, encode
+from common.wire.transport import RemoteError
 from services.discriminator.client import RewardClient
 from services.discriminator.core import (
     BadWindows,
@@ -297,7 +297,7 @@ def test_trainer_and_two_replicas_over_router(router: str, tmp_path: Path) -> No
 
 
 def test_trainer_on_the_real_dataset_service(router: str, quick_dataset: Path) -> None:
-    from common.dataset import ReferenceDataset
+    from common.reference.dataset import ReferenceDataset
     from services.dataset.service import run as run_dataset
 
     ds = ReferenceDataset(quick_dataset)

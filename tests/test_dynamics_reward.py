@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.dynamics_reward import (
+from common.prior.dynamics_reward import (
     DynamicsRewardModel,
     command_weights,
     commands_from_windows,
     dynamics_reward,
 )
-from common.features import XI_DIM, XI_LAYOUT
+from common.prior.features import XI_DIM, XI_LAYOUT
 
 
 def test_single_cluster_hand_computed() -> None:
@@ -95,7 +95,7 @@ def test_configured_baseline_rewards_reference_windows(quick_dataset: object) ->
     from pathlib import Path
 
     from common.config import load_config
-    from common.dataset import ReferenceDataset
+    from common.reference.dataset import ReferenceDataset
 
     cfg = load_config()
     ds = ReferenceDataset(Path(str(quick_dataset)))

@@ -5,7 +5,7 @@ service as its own ``adp serve`` process: dataset (the session's quick dataset),
 ADP, one discriminator trainer and one reward replica. The learner stops itself once ``run.total_steps`` env steps
 are consumed; the test then reads what the run left on disk: ``metrics.jsonl`` (one line per update: finite
 losses, the method on every line, increasing policy versions, r^D present under ADP) and the final checkpoint
-(``torch.load(weights_only=True)`` through ``common.checkpoint.load_checkpoint``: method, version, and under ADP a
+(``torch.load(weights_only=True)`` through ``common.store.checkpoint.load_checkpoint``: method, version, and under ADP a
 reference to the discriminator trainer's own checkpoint). Stack control (status, killing an actor, scaling) is
 tests/test_stack.py; this file is about training correctness of both methods.
 
@@ -25,9 +25,9 @@ from typing import Any
 import pytest
 import torch
 
-from common.checkpoint import list_checkpoints, load_checkpoint
 from common.config import load_config
-from common.transport import free_port
+from common.store.checkpoint import list_checkpoints, load_checkpoint
+from common.wire.transport import free_port
 from services.stack.supervisor import EmbeddedStack
 
 WAIT_S = 300.0  # process start-up (torch + mujoco imports, 4-5 processes on 2 cores) dominates

@@ -153,7 +153,7 @@ def test_shapes_and_fixed_commands() -> None:
     for key in ("base_linvel_h", "roll", "pitch", "base_angvel_b", "z", "kin"):
         assert np.isfinite(d[key]).all()
     # the AMP features are those of the kinematic reference (one definition, two code paths)
-    from common.kinematic_reference import frame_features
+    from common.reference.kinematic import frame_features
 
     ref = frame_features(env.model0, env.state[:, env.qpos_sl], env.state[:, env.qvel_sl])
     np.testing.assert_allclose(d["kin"], ref, atol=1e-9)
@@ -282,8 +282,8 @@ def test_standing_robot_features_match_the_standing_reference(quick_dataset: obj
     """Tolerances (units of the feature interface): velocities 0.01 m/s, angular momentum 0.01 kg m^2/s and its
     rate 0.1 N m, normalised foot forces 0.01 (1 % of m g), contacts and command exact. (Measured: all within
     1.1e-4 -- the feet carry 0.4999 / 0.5001 m g.)"""
-    from common.dataset import ReferenceDataset
-    from common.features import XI_LAYOUT
+    from common.prior.features import XI_LAYOUT
+    from common.reference.dataset import ReferenceDataset
 
     ds = ReferenceDataset(str(quick_dataset))
     stand = [e["name"] for e, _ in ds.iter_trajectories() if not np.any(e["command"])]

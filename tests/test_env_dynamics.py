@@ -8,7 +8,7 @@ import pytest
 
 from common.config import load_config
 from common.env import dynamics, frames
-from common.features import Z_LAYOUT
+from common.prior.features import Z_LAYOUT
 from common.robot import model as robot_model
 from common.robot import names
 
@@ -130,7 +130,7 @@ def test_frames_against_mujoco(model: mujoco.MjModel) -> None:
 
 
 def test_newton_residual_in_rollout_frames_follows_the_reference_timing() -> None:
-    """The frame timing of common/features.py on the articulated robot: frame t's mean foot force over (t-1, t]
+    """The frame timing of common/prior/features.py on the articulated robot: frame t's mean foot force over (t-1, t]
     explains (v_t - v_{t-1}) / dt (eq. 2a) much better than the force of frame t-1 does (the old reference's
     pairing of a state with the force that leaves it). The SRBD reference meets it to 1e-13 g
     (tests/test_dataset.py); the robot is looser (joint-limit and actuator effects aside from the feet, contact
@@ -143,7 +143,7 @@ def test_newton_residual_in_rollout_frames_follows_the_reference_timing() -> Non
     with the sensor instant). Asserted: matching < 0.1, mismatched > 0.25, ratio < 0.3.
     """
     from common.env.env import G1Env
-    from common.features import heading_rotate, newton_residual
+    from common.prior.features import heading_rotate, newton_residual
 
     cfg = load_config(None, ["env.push_dv_start=0.0", "env.push_dv_end=0.0"])
     env = G1Env(cfg, num_envs=8, seed=0)

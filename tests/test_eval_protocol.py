@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import eval_protocol as proto
 from common.config import Config, load_config
+from common.eval import protocol as proto
 from services.eval import core, pool
 from services.eval.rollout import attitude_error, run_chunk
 
@@ -87,9 +87,9 @@ def test_push_changes_base_velocity_by_dv() -> None:
 
 
 def test_checkpoint_policy_runs(tmp_path: Path) -> None:
-    from common.checkpoint import save_checkpoint
     from common.config import config_to_dict
     from common.env.env import G1Env
+    from common.store.checkpoint import save_checkpoint
     from services.learner.core import LearnerCore
 
     cfg = _cfg("eval.dv_sweep=[0.0]", "eval.dv_unified=0.0", "eval.directions=['+x']",

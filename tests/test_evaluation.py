@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import evaluation as ev
+from common.eval import metrics as ev
 
 
 def test_success_rate_counts_non_fallen() -> None:
@@ -173,7 +173,7 @@ def test_median_iqr_ignores_nan() -> None:
 
 
 def test_markdown_tables_and_plots(tmp_path: Path) -> None:
-    from common import eval_plots
+    from common.eval import plots as eval_plots
 
     # Table I: success 0.914 -> "91.4", J80 115.5, recovery 2.48, vel 0.84 (the paper's ADP row)
     row = {"success_rate": 0.914, "j80_ns": 115.5, "recovery_time_s": 2.48, "vel_error_mps": 0.84}

@@ -23,9 +23,9 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path, np.nd
     """A freshly initialised learner checkpoint made non-trivial: the normaliser fitted to recorded observations
     of the PD stand under pushes (so mean / std are far from 0 / 1), the actor's last layer scaled up (so actions
     reach the action clip). Returns (config, checkpoint, recorded observations [N, Do])."""
-    from common.checkpoint import save_checkpoint
     from common.config import config_to_dict
     from common.env.env import G1Env
+    from common.store.checkpoint import save_checkpoint
     from services.learner.core import LearnerCore
 
     tmp = tmp_path_factory.mktemp("export")

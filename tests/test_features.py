@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.features import (
+from common.prior.features import (
     FEATURE_GROUPS,
     KIN_DIM,
     XI_DIM,

@@ -26,14 +26,14 @@ from fuzz_messages import Mutation, apply, batches
 from hypothesis import HealthCheck, given, settings
 from prometheus_client.parser import text_string_to_metric_families
 
-from common import features
-from common import messages as msgs
-from common import transport as tp
 from common.config import Config, load_config
-from common.dataset import ReferenceDataset
-from common.discriminator import Discriminator
-from common.networks import GaussianActor, param_spec
-from common.wire import WireError, decode, encode
+from common.prior import features
+from common.prior.discriminator import Discriminator
+from common.reference.dataset import ReferenceDataset
+from common.rl.networks import GaussianActor, param_spec
+from common.wire import messages as msgs
+from common.wire import transport as tp
+from common.wire.codec import WireError, decode, encode
 from services.actor.core import ActorCore
 from services.dataset.core import DatasetServiceCore
 from services.discriminator.core import RewardCore, TrainerCore, check_windows, weights_body

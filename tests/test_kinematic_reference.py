@@ -12,20 +12,18 @@ import numpy as np
 import pytest
 
 from common.config import Config, DatasetConfig
-from common.features import KIN_DIM, KIN_LAYOUT
-from common.kinematic_reference import (
-    META_FILE,
+from common.prior.features import KIN_DIM, KIN_LAYOUT
+from common.reference.kinematic import (
     IKParams,
-    build_kinematic_windows,
     finite_difference_qvel,
     foot_targets,
     heading_yaw,
     kinematic_reference,
-    load_kinematic_windows,
 )
+from common.reference.kinematic_windows import META_FILE, build_kinematic_windows, load_kinematic_windows
+from common.reference.srbd import Gait, SRBDParams, footholds, nominal_path
 from common.robot import names
 from common.robot.model import load_model
-from common.srbd import Gait, SRBDParams, footholds, nominal_path
 
 DT = 0.02
 SRBD_H = 0.70
@@ -162,7 +160,7 @@ def dataset_dir(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPat
         shutil.copytree(src, out, dirs_exist_ok=True)
         return out
     except pytest.FixtureLookupError:
-        from common.dataset import build_dataset
+        from common.reference.dataset import build_dataset
 
         out = tmp_path_factory.mktemp("kin_ds")
         empty: tuple[tuple[float, float, float], ...] = ()
@@ -173,7 +171,7 @@ def dataset_dir(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPat
 
 
 def test_build_and_load_windows(dataset_dir: Path) -> None:
-    from common.dataset import ReferenceDataset
+    from common.reference.dataset import ReferenceDataset
 
     path = build_kinematic_windows(dataset_dir, K=4)
     assert path == dataset_dir / "kinematic_windows.npz"

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-from common import checkpoint as ck
-from common import wire
 from common.config import Config, PPOConfig, RewardConfig, config_to_dict
-from common.networks import ActorPolicy
-from common.ppo import NonFiniteError
+from common.rl.networks import ActorPolicy
+from common.rl.ppo import NonFiniteError
+from common.store import checkpoint as ck
+from common.wire import codec as wire
 from services.learner.core import ChunkError, LearnerCore
 
 DO, DC, DA = 2, 4, 1

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from common import transport as tp
-from common.checkpoint import list_checkpoints, load_checkpoint
 from common.config import Config, load_config
+from common.store.checkpoint import list_checkpoints, load_checkpoint
+from common.wire import transport as tp
 from services.actor.core import ActorCore
 from services.learner.service import policy_dims, run
 from services.runtime import ServiceRuntime
@@ -110,7 +110,7 @@ def test_fresh_start_sets_old_checkpoints_aside_and_ends_a_torn_metrics_line(rou
     """A previous run left ckpt_000007.pt and a torn last line of metrics.jsonl (a crash mid-write). A fresh
     (non-resume) learner moves the checkpoint into checkpoints/previous-*/ (rotation would delete the new run's
     lower-numbered files first, --resume would pick the old run) and starts its first row on a line of its own."""
-    from common.checkpoint import save_checkpoint
+    from common.store.checkpoint import save_checkpoint
     from services.learner.service import LearnerService
 
     cfg = _cfg(router, iters=1)
@@ -137,7 +137,7 @@ def test_fresh_start_sets_old_checkpoints_aside_and_ends_a_torn_metrics_line(rou
 def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tmp_path: Path) -> None:
     """--resume with a truncated newest checkpoint (moved to checkpoints/rejected/) resumes from the one before,
     and metrics.jsonl loses the rows past the resumed iteration (the crashed run's) and its torn line."""
-    from common.checkpoint import REJECTED_DIR, save_checkpoint
+    from common.store.checkpoint import REJECTED_DIR, save_checkpoint
     from services.learner.core import LearnerCore
     from services.learner.service import LearnerService
 

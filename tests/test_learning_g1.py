@@ -41,7 +41,7 @@ import torch
 
 from common.config import Config, load_config
 from common.env.env import G1Env
-from common.networks import ActorPolicy
+from common.rl.networks import ActorPolicy
 from services.actor.core import ActorCore
 from services.learner.core import LearnerCore
 

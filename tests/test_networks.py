@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.networks import ActorPolicy, Critic, GaussianActor, RunningMeanStd
+from common.rl.networks import ActorPolicy, Critic, GaussianActor, RunningMeanStd
 
 
 def test_running_mean_std_matches_numpy_over_concatenation() -> None:

@@ -136,7 +136,7 @@ def test_compare_side_by_side_under_the_same_push(gl: str, cfg: Config) -> None:
 
 def test_eval_video_reproduces_the_evaluated_trial(gl: str, tmp_path: Path) -> None:
     """The representative lateral push is the same rollout as in the evaluation: the same fall step."""
-    from common import eval_protocol as proto
+    from common.eval import protocol as proto
     from services.eval.core import run_plan
     from services.play.core import eval_trial, representative_trial
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from common.config import PPOConfig
-from common.networks import Critic, GaussianActor, gaussian_entropy, resolve_precision
-from common.ppo import (
+from common.rl.networks import Critic, GaussianActor, gaussian_entropy, resolve_precision
+from common.rl.ppo import (
     PPO,
     NonFiniteError,
     PPOBatch,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.replay import ReplayBuffer
+from common.prior.replay import ReplayBuffer
 
 
 def rows(a: int, b: int, dim: int = 3) -> np.ndarray:

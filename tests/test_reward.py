@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.reward import compose_reward, effective_weights, prior_term
+from common.rl.reward import compose_reward, effective_weights, prior_term
 
 
 def _terms() -> dict[str, np.ndarray]:

@@ -9,7 +9,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from common.config import Config, load_config
-from common.transport import (
+from common.wire.transport import (
     EmbeddedRouter,
     RemoteError,
     admin_key,
@@ -67,7 +67,7 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         with pytest.raises(RemoteError, match="scale"):
             query_msg(client, admin_key("learner"), "admin", {"command": "scale"}, timeout=10.0, expect="ack")
         # args that are not a map: a bad_request naming 'args', counted; the handler is not called
-        from common.wire import WireError, decode, encode
+        from common.wire.codec import WireError, decode, encode
 
         with pytest.raises(WireError, match="args"):  # the sender's own encode refuses it (the admin check)
             query_msg(client, admin_key("learner"), "admin", {"command": "pause", "args": [1, 2]}, timeout=10.0,

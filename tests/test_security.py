@@ -1,7 +1,7 @@
 """Authentication and authorisation on a real zenoh router on loopback (mutual TLS + access control).
 
 The expected matrix below is written out by hand (who may do what on which key), independently of
-``common.security.PERMISSIONS``: the router built from PERMISSIONS must allow exactly these and deny the rest.
+``common.wire.security.PERMISSIONS``: the router built from PERMISSIONS must allow exactly these and deny the rest.
 Every identity of the system (``monitor`` included: it may only subscribe to rollout chunks), plus ``stranger`` (a certificate signed by the CA whose name is no role), is tried
 for every operation on every key of a table.
 
@@ -22,9 +22,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from common import transport as tp
 from common.config import TransportConfig
-from common.security import (
+from common.wire import transport as tp
+from common.wire.security import (
     IDENTITIES,
     PERMISSIONS,
     RELAY,
@@ -389,11 +389,11 @@ def test_a_service_runtime_runs_with_its_role_certificate(secure_router: tuple[A
 
 
 def test_the_compose_router_config_is_generated_and_enforces_the_rules(creds: Path) -> None:
-    """deploy/zenoh/router.json5 is what ``python -m common.security`` writes, and zenoh runs it: a router from
+    """deploy/zenoh/router.json5 is what ``python -m common.wire.security`` writes, and zenoh runs it: a router from
     it (paths pointed at a local credentials dir) accepts the learner's weights and drops an actor's."""
     root = Path(__file__).resolve().parents[1]
     text = (root / "deploy/zenoh/router.json5").read_text()
-    assert text == router_config_json5("/run/secrets", ("tls/0.0.0.0:7447",)), "regenerate: python -m common.security"
+    assert text == router_config_json5("/run/secrets", ("tls/0.0.0.0:7447",)), "regenerate: python -m common.wire.security"
     port = tp.free_port()
     local = text.replace("/run/secrets", str(creds)).replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}")
     conf = json.loads("\n".join(line for line in local.splitlines() if not line.startswith("//")))

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.dataset import ReferenceDataset
-from common.srbd import Gait, SRBDParams, footholds, nominal_path, solve_srbd_to
+from common.reference.dataset import ReferenceDataset
+from common.reference.srbd import Gait, SRBDParams, footholds, nominal_path, solve_srbd_to
 
 M, G, DT, MU = 33.34, 9.81, 0.02, 0.7
 W = M * G  # 327.07 N

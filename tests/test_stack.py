@@ -21,9 +21,9 @@ from typing import Any
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from common.checkpoint import list_checkpoints, load_checkpoint
 from common.config import Config, load_config
-from common.transport import admin_key, free_port, open_session, query_all, wait_until
+from common.store.checkpoint import list_checkpoints, load_checkpoint
+from common.wire.transport import admin_key, free_port, open_session, query_all, wait_until
 from services.stack.supervisor import EmbeddedStack
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -230,7 +230,7 @@ def test_admin_commands_fail_clearly_without_a_router() -> None:
 
 
 def test_admin_commands_fail_clearly_without_the_service() -> None:
-    from common.transport import EmbeddedRouter
+    from common.wire.transport import EmbeddedRouter
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with EmbeddedRouter(endpoint):

@@ -21,7 +21,7 @@ import pytest
 
 from cli.admin_cmd import stack_children
 from common.config import load_config
-from common.transport import (
+from common.wire.transport import (
     RemoteError,
     TransportError,
     admin_key,

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import transport as tp
 from common.config import TransportConfig
-from common.wire import Message, WireError, decode, encode
+from common.wire import transport as tp
+from common.wire.codec import Message, WireError, decode, encode
 
 WAIT = 10.0  # generous: events, not sleeps
 

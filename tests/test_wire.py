@@ -12,10 +12,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common import wire
 from common.config import TransportConfig
-from common.messages import ADMIN_COMMANDS, ALL_KINDS, ERROR_KINDS, METHODS
-from common.wire import Field, Schema, WireError, WireLimits, decode, encode
+from common.wire import codec as wire
+from common.wire.codec import Field, Schema, WireError, WireLimits, decode, encode
+from common.wire.messages import ADMIN_COMMANDS, ALL_KINDS, ERROR_KINDS, METHODS
 
 FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 KEYS = st.text(alphabet="abcdefghij_.", min_size=1, max_size=8)
@@ -81,7 +81,7 @@ def _body(draw: st.DrawFn, spec: Mapping[str, Field], dims: dict[str, int]) -> d
 
 
 def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
-    """Make a schema-valid random body pass its message's semantic check (``Schema.check``, common/messages.py),
+    """Make a schema-valid random body pass its message's semantic check (``Schema.check``, common/wire/messages.py),
     which these generic strategies know nothing of: symbolic sizes are >= 1 already; the rest is fixed here."""
     if kind == "rollout_chunk":
         b["timeouts"] = b["timeouts"] & b["dones"]
@@ -260,7 +260,7 @@ def test_wrong_shape_and_dtype_are_rejected_naming_the_field() -> None:
 
 
 def test_semantic_checks_of_the_messages_name_the_field() -> None:
-    """Schema-valid but meaningless bodies (common/messages.py ``Schema.check``): empty chunks, a chunk without an
+    """Schema-valid but meaningless bodies (common/wire/messages.py ``Schema.check``): empty chunks, a chunk without an
     incarnation, negative counters, time-outs without an episode end, meta of the wrong types."""
     for T, E in ((0, 3), (2, 0)):
         e = _rejected(_chunk(T, E))

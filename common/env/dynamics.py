@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from common import features
+from common.prior import features
 from common.robot import names
 
 
@@ -116,7 +116,7 @@ def dynamics_frame(
     mass: float,
     gravity: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(z_t [E, 16], xi_t [E, 22]) of eqs. (4) and (6) through the shared feature code (common/features.py)."""
+    """(z_t [E, 16], xi_t [E, 22]) of eqs. (4) and (6) through the shared feature code (common/prior/features.py)."""
     z = features.dynamics_features(v_com_w=v_com_w, L_com_w=L_com_w, Ldot_com_w=Ldot_w, f_L_w=f_feet_w[:, 0],
                                    f_R_w=f_feet_w[:, 1], contact=contact, yaw=yaw, mass=mass, gravity=gravity)
     return z, features.conditioned_features(z, command, yaw_rate)

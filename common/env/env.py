@@ -2,7 +2,7 @@
 
 Per control step: one rollout call over all E envs for ``substeps`` physics steps with per-env models (domain
 randomisation), then numpy over the env axis for observations, rewards, terminations and the dynamics-feature
-windows (eq. 7, via common/features.py). Pushes and resets edit the state array between calls. Done envs are
+windows (eq. 7, via common/prior/features.py). Pushes and resets edit the state array between calls. Done envs are
 reset automatically; ``StepResult`` carries the terminal critic observation for time-out bootstrapping.
 """
 
@@ -15,10 +15,10 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from common import features
 from common.config import Config
 from common.env import commands as cmd_mod
 from common.env import dynamics, frames, observations, perturbations, randomisation, rewards, terminations
+from common.prior import features
 from common.robot import model as robot_model
 from common.robot import names, pose
 
@@ -339,7 +339,7 @@ class G1Env:
     def _kinematic_features(self, k: dict[str, np.ndarray]) -> np.ndarray:
         """AMP features [E, 76]: joints, end effectors (sole sites, wrist_yaw bodies) in the base frame, base twist.
 
-        Same definition as common/kinematic_reference.py; end effectors by forward kinematics of the state at the
+        Same definition as common/reference/kinematic.py; end effectors by forward kinematics of the state at the
         end of the control step (a slow per-env path, only with kinematic=True: the AMP baseline, sensitivity)."""
         sites = [names.site_id(self.model0, s) for s in names.FOOT_SITES]
         hands = [names.body_id(self.model0, f"{s}_wrist_yaw_link") for s in ("left", "right")]

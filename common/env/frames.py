@@ -1,7 +1,7 @@
 """Batched rotations of the floating base: quaternion (w, x, y, z) -> matrix, yaw, projected gravity, frame changes.
 
 All functions take arrays over envs [E, ...] and avoid per-env Python loops (the actor's hot path). World ->
-heading frame is ``common.features.heading_rotate``, the one rotation shared with the dynamics features.
+heading frame is ``common.prior.features.heading_rotate``, the one rotation shared with the dynamics features.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Named reward terms of the actor environments: task reward r^G and regularisation r^R of paper eq. (1).
 
 Each term is a small pure function of batched arrays returning [E]. The env scales each by the ``cfg.env`` weight
-of the same name, sends it as ``task/<name>`` or ``reg/<name>`` (see common/reward.py) and logs it per term.
+of the same name, sends it as ``task/<name>`` or ``reg/<name>`` (see common/rl/reward.py) and logs it per term.
 The prior reward r^D (ADP, eq. 10) is not here: it comes from the discriminator replicas.
 """
 

@@ -30,7 +30,7 @@ def check_scaling(out: Path) -> list[str]:
 
 
 def check_train(out: Path) -> list[str]:
-    from common.checkpoint import CheckpointError, load_checkpoint
+    from common.store.checkpoint import CheckpointError, load_checkpoint
 
     errors = []
     rows = []

@@ -2,7 +2,7 @@
 
 ``ActorCore`` owns one batched ``G1Env``; ``load_weights`` takes a ``policy_weights`` body (params + obs
 normaliser + version) from the learner; ``rollout(T)`` runs T control steps on all envs and returns a
-``rollout_chunk`` body (common/messages.py). The prior reward r^D of the windows is asked for *here*, before the
+``rollout_chunk`` body (common/wire/messages.py). The prior reward r^D of the windows is asked for *here*, before the
 chunk is published, through an injected ``reward_fn`` (the service passes ``RewardClient.rewards``): see
 docs/actor.md for why the actor and not the learner asks.
 """
@@ -18,15 +18,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import features, wire
-from common import messages as msgs
 from common.config import Config
 from common.devices import resolve_device
-from common.dynamics_reward import DynamicsRewardModel, commands_from_windows
 from common.env.curriculum import SurvivalCurriculum
 from common.env.env import G1Env
-from common.networks import ActorPolicy, GaussianActor, RunningMeanStd, param_spec
-from common.wire import WireError
+from common.prior import features
+from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
+from common.rl.networks import ActorPolicy, GaussianActor, RunningMeanStd, param_spec
+from common.wire import codec as wire
+from common.wire import messages as msgs
+from common.wire.codec import WireError
 
 # r^D for raw windows [N, W] -> (rewards [N], D outputs [N], discriminator version)
 RewardFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]

@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from common import messages as _messages  # noqa: F401  (registers the schemas)
-from common import transport as tp
 from common.config import Config
-from common.wire import WireError, WireLimits
+from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
+from common.wire import transport as tp
+from common.wire.codec import WireError, WireLimits
 from services.actor.core import ActorCore, RewardFn
 from services.runtime import ServiceRuntime, flat_metrics
 
@@ -118,7 +118,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         reward_fn = timed(client.rewards, reward_latency, reward_hist)
     dynamics_model = None
     if cfg.ppo.method == "dynamics_reward":  # eq. 9 needs only the reference clusters: computed here, no D
-        from common.dynamics_reward import DynamicsRewardModel
+        from common.prior.dynamics_reward import DynamicsRewardModel
         from services.dataset.client import fetch_clusters
 
         # From the dataset service (the actor has no dataset on its disk under compose); waits while it is not up.

@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from common import messages as _messages  # noqa: F401  (registers the schemas)
-from common import transport as tp
 from common.config import Config
-from common.wire import WireLimits
+from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
+from common.wire import transport as tp
+from common.wire.codec import WireLimits
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ def fetch_clusters(session: Any, cfg: Config, *, stop: threading.Event | None = 
     until ``stop`` is set; then raises TimeoutError naming the key. A bad_request reply, or clusters whose
     window size is not ``dataset.window`` x 22, raises ValueError.
     """
-    from common.features import XI_DIM
+    from common.prior.features import XI_DIM
 
     deadline = time.monotonic() + wait_s
     while True:

@@ -1,7 +1,7 @@
 """Request handling of the dataset service, testable without a network: dataset_query body -> dataset_reply body.
 
 Two reference sets are served from one dataset directory: D_dyn (``features='dynamics'``, the default) and the
-AMP baseline's kinematic windows (``features='kinematic'``: the IK sidecar of ``common/kinematic_reference.py``,
+AMP baseline's kinematic windows (``features='kinematic'``: the IK sidecar of ``common/reference/kinematic.py``,
 built on first use). ``what='clusters'`` serves the per-trajectory window statistics of the Dynamics Reward
 baseline (paper eq. 9), so actors never need the dataset on their own disk.
 """
@@ -17,10 +17,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common import wire
-from common.dataset import ReferenceDataset, command_range_indices
-from common.messages import DATASET_FEATURES, DATASET_WHAT
-from common.wire import WireError
+from common.reference.dataset import ReferenceDataset, command_range_indices
+from common.wire import codec as wire
+from common.wire.codec import WireError
+from common.wire.messages import DATASET_FEATURES, DATASET_WHAT
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ class KinematicReference:
     @staticmethod
     def load(dataset_dir: str | Path) -> KinematicReference:
         """From the sidecar (``load_kinematic_windows``: dataset id and content hash checked)."""
-        from common.kinematic_reference import load_kinematic_windows
+        from common.reference.kinematic_windows import load_kinematic_windows
 
         windows, stats, meta = load_kinematic_windows(dataset_dir)
         summary: dict[str, Any] = {k: meta[k] for k in ("K", "kin_dim", "window_dim", "layout", "ee_order", "n_windows", "hash",
@@ -159,7 +159,7 @@ class KinematicSidecar:
 
 
 def _build_sidecar(dataset_dir: Path, K: int | None) -> object:
-    from common.kinematic_reference import build_kinematic_windows
+    from common.reference.kinematic_windows import build_kinematic_windows
 
     return build_kinematic_windows(dataset_dir, K=K)
 

@@ -11,11 +11,12 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from common import messages as _messages  # noqa: F401  (registers the schemas)
-from common import transport as tp
 from common.config import Config, DatasetConfig
-from common.dataset import FORMAT_VERSION, BuildCancelled, DatasetError, ReferenceDataset, build_dataset
-from common.wire import Message, WireLimits
+from common.reference.dataset import FORMAT_VERSION, DatasetError, ReferenceDataset, build_dataset
+from common.reference.dataset_worker import BuildCancelled
+from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
+from common.wire import transport as tp
+from common.wire.codec import Message, WireLimits
 from services.dataset.core import DatasetServiceCore, KinematicSidecar
 from services.runtime import ServiceRuntime
 

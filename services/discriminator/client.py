@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common import messages as _messages  # noqa: F401  (registers the schemas)
-from common import transport as tp
-from common.messages import check_reward_reply_for
-from common.transport import RemoteError, TransportError, TransportTimeout
-from common.wire import WireError
+from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
+from common.wire import transport as tp
+from common.wire.codec import WireError
+from common.wire.messages import check_reward_reply_for
+from common.wire.transport import RemoteError, TransportError, TransportTimeout
 
 MIN_ATTEMPT_S = 0.5  # an attempt's own timeout is never shorter (loopback replies take ~ms, a busy one ~100 ms)
 

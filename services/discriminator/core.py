@@ -12,15 +12,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import messages as msgs
-from common import wire
 from common.config import DiscriminatorConfig
 from common.devices import resolve_device, synchronize
-from common.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
-from common.features import XI_LAYOUT, feature_mask, layout_from_json
-from common.networks import mlp, param_spec, resolve_precision, time_best
-from common.replay import ReplayBuffer
-from common.wire import WireError
+from common.prior.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
+from common.prior.features import XI_LAYOUT, feature_mask, layout_from_json
+from common.prior.replay import ReplayBuffer
+from common.rl.networks import mlp, param_spec, resolve_precision, time_best
+from common.wire import codec as wire
+from common.wire import messages as msgs
+from common.wire.codec import WireError
 
 # problem -> counter name; the error reply names the problem and the offending field
 BAD_PROBLEMS = ("window_size", "batch_size", "non_finite", "shape")
@@ -313,7 +313,7 @@ class TrainerCore:
 def mask_from_manifest(manifest: Mapping[str, Any], drop_groups: tuple[str, ...], dim: int) -> np.ndarray | None:
     """Keep-mask [dim] dropping ``drop_groups`` (the ablations), from the manifest's K and feature layout.
 
-    Falls back to the xi layout of ``common.features`` when the manifest carries none.
+    Falls back to the xi layout of ``common.prior.features`` when the manifest carries none.
     """
     if not drop_groups:
         return None

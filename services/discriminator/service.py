@@ -18,11 +18,11 @@ from typing import Any
 
 from rich.progress import Progress
 
-from common import messages as _messages  # noqa: F401  (registers the schemas)
-from common import transport as tp
-from common.checkpoint import load_latest, save_checkpoint
 from common.config import Config
-from common.wire import Message, WireLimits
+from common.store.checkpoint import load_latest, save_checkpoint
+from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
+from common.wire import transport as tp
+from common.wire.codec import Message, WireLimits
 from services.discriminator.core import (
     DatasetQuery,
     RewardCore,
@@ -155,7 +155,7 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
     else:
         return None
     if features == "kinematic":
-        from common.kinematic_reference import AMP_WINDOW
+        from common.reference.kinematic import AMP_WINDOW
 
         if int(manifest.get("K", -1)) != AMP_WINDOW:
             raise ValueError(f"kinematic windows of dataset {dataset_id} have K={manifest.get('K')}, the actors "

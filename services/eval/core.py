@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from common import eval_plots
-from common import eval_protocol as proto
-from common.atomic import atomic_write_text
 from common.config import Config, config_to_dict
+from common.eval import plots as eval_plots
+from common.eval import protocol as proto
+from common.store.atomic import atomic_write_text
 from services.eval import pool
 from services.eval.rollout import run_chunk
 
@@ -128,8 +128,8 @@ def dyn_reference_for(cfg: Config, dataset_dir: str, command: Sequence[float] | 
     """z_t reference stats from the dataset's windows at the command nearest ``command``; None without a dataset."""
     if not dataset_dir:
         return None
-    from common.dataset import ReferenceDataset
-    from common.features import XI_DIM
+    from common.prior.features import XI_DIM
+    from common.reference.dataset import ReferenceDataset
 
     ds = ReferenceDataset(dataset_dir)
     return proto.dyn_reference(ds.windows, ds.commands, command, K=ds.K, xi_dim=XI_DIM,

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config, config_from_dict
-from common.eval_protocol import DIRECTIONS, Timing
+from common.eval.protocol import DIRECTIONS, Timing
 
 SCRIPTED = ("scripted:stand",)
 Controller = Callable[[np.ndarray], np.ndarray]
@@ -46,13 +46,13 @@ def _find_policy_state(obj: Any, depth: int = 0) -> tuple[Mapping[str, Any], Map
 
 def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> tuple[Any, Any]:
     """(GaussianActor in eval mode, RunningMeanStd with the checkpoint's obs clip) of a learner checkpoint
-    (torch.load(weights_only=True) via common.checkpoint).
+    (torch.load(weights_only=True) via common.store.checkpoint).
 
     Hidden sizes come from the stored weights; the activation from ``ppo.activation`` (the same config that
     trained it). Observation and action sizes must match the env (e.g. the same ``env.active_joints``).
     """
-    from common.checkpoint import load_checkpoint
-    from common.networks import GaussianActor, RunningMeanStd
+    from common.rl.networks import GaussianActor, RunningMeanStd
+    from common.store.checkpoint import load_checkpoint
 
     payload = load_checkpoint(path)
     found = _find_policy_state(payload)
@@ -121,7 +121,7 @@ def run_chunk(job: Mapping[str, Any], progress: Callable[[int], None]) -> dict[s
     """Roll out one chunk (see module docstring); job = {cfg, controller, chunk, timing}."""
     from common.env.env import G1Env
     from common.env.frames import yaw_of
-    from common.features import KIN_LAYOUT
+    from common.prior.features import KIN_LAYOUT
 
     timing = Timing(**job["timing"])
     cfg = eval_env_config(config_from_dict(job["cfg"]), timing)

@@ -31,10 +31,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.atomic import atomic_write_bytes, atomic_write_text
 from common.config import Config
 from common.env import observations
 from common.robot import names
+from common.store.atomic import atomic_write_bytes, atomic_write_text
 
 FORMAT = "adp-policy-onnx"
 FORMAT_VERSION = 1
@@ -84,8 +84,8 @@ class PolicyGraph(nn.Module):
 
 def build_graph(checkpoint: str, cfg: Config) -> tuple[PolicyGraph, int, int, dict[str, Any]]:
     """(graph, obs dim, action dim, facts about the checkpoint) for ``cfg``'s env (active joints, scales)."""
-    from common.checkpoint import load_checkpoint
     from common.robot.pose import standing_joint_targets
+    from common.store.checkpoint import load_checkpoint
     from services.eval.rollout import ControllerError, load_policy_parts
 
     active = np.array([names.JOINT_NAMES.index(j) for j in names.joint_group(cfg.env.active_joints)], np.int64)

@@ -20,15 +20,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import messages as msgs
-from common import wire
-from common.checkpoint import rng_state, set_rng_state
 from common.config import PPOConfig, RewardConfig
 from common.devices import resolve_device
-from common.networks import Critic, GaussianActor, RunningMeanStd
-from common.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
-from common.reward import check_method, compose_reward, prior_term
-from common.wire import WireError
+from common.rl.networks import Critic, GaussianActor, RunningMeanStd
+from common.rl.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
+from common.rl.reward import check_method, compose_reward, prior_term
+from common.store.checkpoint import rng_state, set_rng_state
+from common.wire import codec as wire
+from common.wire import messages as msgs
+from common.wire.codec import WireError
 
 
 class ChunkError(ValueError):
@@ -357,7 +357,7 @@ class LearnerCore:
         self, *, config: Mapping[str, Any], discriminator_state: Mapping[str, Any] | None = None,
         discriminator_ref: str | None = None,
     ) -> dict[str, Any]:
-        """Content of a learner checkpoint (``common.checkpoint.save_checkpoint``; the file name holds the
+        """Content of a learner checkpoint (``common.store.checkpoint.save_checkpoint``; the file name holds the
         iteration = version): learner state, process RNG states, method, the config dict and either the
         discriminator trainer's state dict or a reference (path / id) to its own atomic checkpoint."""
         return {

@@ -18,15 +18,15 @@ from typing import Any
 
 import torch
 
-from common import messages as _messages  # noqa: F401  (registers the schemas)
-from common import transport as tp
-from common.atomic import atomic_write_bytes
-from common.checkpoint import list_checkpoints, load_latest, save_checkpoint
 from common.config import Config, config_to_dict
 from common.env import observations
-from common.ppo import NonFiniteError
+from common.rl.ppo import NonFiniteError
 from common.robot.names import joint_group
-from common.wire import WireLimits
+from common.store.atomic import atomic_write_bytes
+from common.store.checkpoint import list_checkpoints, load_latest, save_checkpoint
+from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
+from common.wire import transport as tp
+from common.wire.codec import WireLimits
 from services.learner.core import LearnerCore
 from services.runtime import ServiceRuntime, flat_metrics
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config
-from common.eval_protocol import DIRECTIONS
+from common.eval.protocol import DIRECTIONS
 from services.play.render import CameraSpec, Overlay, SceneRenderer, side_by_side
 
 Progress = Callable[[int], None]
@@ -279,7 +279,7 @@ def play(cfg: Config, specs: Sequence[str], opts: PlayOptions, sink: FrameSink, 
 
 def representative_trial(cfg: Config) -> tuple[dict[str, Any], int]:
     """(chunk, env index) of trial 0 of the (eval.sens_direction, eval.dv_unified) cell in the push plan."""
-    from common.eval_protocol import plan_chunks
+    from common.eval.protocol import plan_chunks
 
     for chunk in plan_chunks(cfg.eval, envs_per_chunk=cfg.eval.envs_per_worker):
         for i, (d, dv) in enumerate(zip(chunk["direction"], chunk["dv"], strict=True)):
@@ -295,7 +295,7 @@ def eval_trial(cfg: Config, spec: str, sink: FrameSink, *, label: str = "", fps:
     """Render trial 0 of the lateral unified cell *as the evaluation ran it*: the same chunk (seed, batch of envs,
     every env's push) through the same steps, drawing only that trial's env. Its fall step equals the one in the
     evaluation's results for that trial."""
-    from common.eval_protocol import Timing
+    from common.eval.protocol import Timing
     from services.eval.rollout import eval_env_config
 
     t0 = time.perf_counter()

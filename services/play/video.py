@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from common.atomic import TMP_SUFFIX, fsync_dir
+from common.store.atomic import TMP_SUFFIX, fsync_dir
 
 FORMATS = (".mp4", ".gif")
 

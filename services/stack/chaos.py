@@ -42,11 +42,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common import messages as _messages  # noqa: F401  (registers the schemas)
-from common import transport as tp
-from common.checkpoint import checkpoint_iteration, list_checkpoints, load_checkpoint
 from common.config import TransportConfig
-from common.wire import WireError, decode
+from common.store.checkpoint import checkpoint_iteration, list_checkpoints, load_checkpoint
+from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
+from common.wire import transport as tp
+from common.wire.codec import WireError, decode
 from services.stack.supervisor import run_transport
 
 # A small, fast training configuration for chaos runs (as the stack tests use).

@@ -11,7 +11,7 @@ Needs root (CAP_NET_ADMIN, ``ip netns``). The orchestrator stays in the root nam
 through a probe process inside that namespace (JSON lines over its stdin / stdout).
 
 Secured like a real deployment: one CA and certificate set in ``<work>/credentials`` (``make_credentials``), every
-link is mutual TLS and both routers enforce ``common.security.PERMISSIONS`` on their clients. Each router listens
+link is mutual TLS and both routers enforce ``common.wire.security.PERMISSIONS`` on their clients. Each router listens
 with ``router.pem``; router B connects to router A presenting ``relay.pem`` (a client certificate), and the link
 between them may relay every message on ``adp/**`` (``access_control(peer_routers=...)``: A accepts ``relay`` as a
 peer router, B accepts A's ``router`` certificate). Services present their role's certificate, the probes
@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common.config import load_config, to_toml
-from common.security import IDENTITIES, RELAY, make_credentials
+from common.wire.security import IDENTITIES, RELAY, make_credentials
 from services.stack.chaos import SMALL, learner_balance, log
 
 SUBNET = "10.201.7"
@@ -132,8 +132,8 @@ class Probe:
 def _probe_main(connect: str, config: Path) -> int:
     """The probe: one request per stdin line, one JSON reply per stdout line, until stdin closes. It presents the
     ``admin`` certificate of the run's credentials (``transport.credentials_dir`` of ``config``)."""
-    from common import messages as _messages  # noqa: F401
-    from common import transport as tp
+    from common.wire import messages as _messages  # noqa: F401
+    from common.wire import transport as tp
 
     cfg = load_config(config, [f'transport.connect=["{connect}"]'])
     session = None
@@ -175,8 +175,8 @@ def _router_main(listen: list[str], connect: list[str], credentials: Path, peers
     ``relay.pem``."""
     import zenoh
 
-    from common import transport as tp
-    from common.security import access_control, require_tls, router_tls_section
+    from common.wire import transport as tp
+    from common.wire.security import access_control, require_tls, router_tls_section
 
     require_tls([*listen, *connect], "partition router endpoints")
     conf = tp.zenoh_config("router", listen=listen, connect=connect,

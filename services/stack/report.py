@@ -12,7 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from common.atomic import atomic_write_text, atomic_writer
+from common.store.atomic import atomic_write_text, atomic_writer
 
 # Panels of the learning-curve figure: (title, key prefixes, log y); a panel with no matching key is left out.
 PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (

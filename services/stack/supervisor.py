@@ -23,11 +23,17 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
-from common.atomic import atomic_write_text
 from common.config import Config, TransportConfig, load_config, to_toml
-from common.security import identity_for_role, make_credentials
-from common.transport import EmbeddedRouter, MessageQueryable, admin_listen_keys, declare_alive, open_session
-from common.wire import Message, WireError
+from common.store.atomic import atomic_write_text
+from common.wire.codec import Message, WireError
+from common.wire.security import identity_for_role, make_credentials
+from common.wire.transport import (
+    EmbeddedRouter,
+    MessageQueryable,
+    admin_listen_keys,
+    declare_alive,
+    open_session,
+)
 
 log = logging.getLogger(__name__)
 

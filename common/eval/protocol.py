@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from common import evaluation as ev
 from common.config import EvalConfig
+from common.eval import metrics as ev
 
 # Push directions in the heading frame (x forward, y left), unit planar vectors.
 DIRECTIONS: dict[str, tuple[float, float]] = {"+x": (1.0, 0.0), "-x": (-1.0, 0.0), "+y": (0.0, 1.0), "-y": (0.0, -1.0)}
@@ -216,7 +216,7 @@ def dyn_reference(windows: np.ndarray, commands: np.ndarray, command: Sequence[f
                   std_floor: float) -> tuple[np.ndarray, np.ndarray]:
     """Frame-level z_t reference (mean [16], std [16]) from the reference windows of the command nearest to
     ``command``: every frame of every such window, command and tracking-error columns dropped."""
-    from common.features import Z_DIM
+    from common.prior.features import Z_DIM
 
     c = np.asarray(commands, np.float64)
     dist = np.linalg.norm(c - np.asarray(command, np.float64), axis=1)

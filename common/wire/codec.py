@@ -1,6 +1,6 @@
 """The msgpack wire format: every message is ``{kind, v, body}``; numpy arrays travel as dtype + shape + raw bytes.
 
-``encode(kind, body)`` validates ``body`` against the schema registered under ``kind`` (``common.messages``) and
+``encode(kind, body)`` validates ``body`` against the schema registered under ``kind`` (``common.wire.messages``) and
 packs it; ``decode(data)`` unpacks with explicit size limits and validates again. Every failure — malformed bytes,
 an oversized message, an unknown kind, a wrong dtype / shape, a NaN — raises one error type, ``WireError``, whose
 ``.field`` names the offending field (dotted path, e.g. ``reward_terms.upright``). No pickle, no object dtypes.
@@ -135,7 +135,7 @@ class Schema:
 
     ``check(body)``: the message's semantic validation beyond the field specs (sizes >= 1, signs, typed ``meta``,
     cross-field rules), run by ``validate`` after the fields pass, so by ``encode`` and ``decode`` alike; it
-    raises WireError naming the field. Defined beside the schema in ``common.messages``."""
+    raises WireError naming the field. Defined beside the schema in ``common.wire.messages``."""
 
     name: str
     version: int
@@ -159,8 +159,8 @@ def register(schema: Schema) -> Schema:
 
 
 def schemas() -> dict[str, Schema]:
-    """All registered schemas by name (imports ``common.messages`` so the system's schemas are present)."""
-    import common.messages  # noqa: F401  (registers the system's schemas on first import)
+    """All registered schemas by name (imports ``common.wire.messages`` so the system's schemas are present)."""
+    import common.wire.messages  # noqa: F401  (registers the system's schemas on first import)
 
     return dict(_REGISTRY)
 

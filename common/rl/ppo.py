@@ -16,7 +16,7 @@ from torch import nn
 
 from common.config import PPOConfig
 from common.devices import autocast_device_type, synchronize
-from common.networks import Critic, GaussianActor, autocast, gaussian_entropy, resolve_precision, time_best
+from common.rl.networks import Critic, GaussianActor, autocast, gaussian_entropy, resolve_precision, time_best
 
 
 class NonFiniteError(RuntimeError):

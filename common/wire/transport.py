@@ -1,8 +1,8 @@
 """Zenoh transport: every key expression of the system, the session factory, the embedded router, and helpers.
 
 Services never build key strings by hand (use the functions below) and never call msgpack directly: ``put_msg`` /
-``query_msg`` / ``MessageSubscriber`` / ``MessageQueryable`` (the last two live in ``common.zenoh_wrappers`` and
-are re-exported here) encode and decode through ``common.wire``. Large messages go reliable with BLOCK congestion
+``query_msg`` / ``MessageSubscriber`` / ``MessageQueryable`` (the last two live in ``common.wire.zenoh_wrappers`` and
+are re-exported here) encode and decode through ``common.wire.codec``. Large messages go reliable with BLOCK congestion
 control (zenoh drops large fragmented messages under DROP); callbacks never block (bounded queues, drop-oldest,
 counted). See docs/transport.md.
 """
@@ -19,16 +19,16 @@ from typing import Any
 
 import zenoh
 
-from common.security import Credentials, access_control, require_tls, tls_section
-from common.wire import Message, WireError, WireLimits, decode, encode
+from common.wire.codec import Message, WireError, WireLimits, decode, encode
+from common.wire.security import Credentials, access_control, require_tls, tls_section
 
-# The subscriber / queryable wrappers live in common/zenoh_wrappers.py (it imports only common.wire, so no cycle);
-# re-exported here so callers keep importing them from common.transport.
-from common.zenoh_wrappers import Handler as Handler
-from common.zenoh_wrappers import MessageQueryable as MessageQueryable
-from common.zenoh_wrappers import MessageSubscriber as MessageSubscriber
-from common.zenoh_wrappers import Received as Received
-from common.zenoh_wrappers import Rejections as Rejections
+# The subscriber / queryable wrappers live in common/wire/zenoh_wrappers.py (it imports only common.wire.codec, so no cycle);
+# re-exported here so callers keep importing them from common.wire.transport.
+from common.wire.zenoh_wrappers import Handler as Handler
+from common.wire.zenoh_wrappers import MessageQueryable as MessageQueryable
+from common.wire.zenoh_wrappers import MessageSubscriber as MessageSubscriber
+from common.wire.zenoh_wrappers import Received as Received
+from common.wire.zenoh_wrappers import Rejections as Rejections
 
 # ---------------------------------------------------------------------------------------------------------------
 # Key expressions (the one place they are named)
@@ -141,8 +141,8 @@ def zenoh_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str
                  multicast_scouting: bool = False, tls: Mapping[str, Any] | None = None,
                  access_control: Mapping[str, Any] | None = None) -> zenoh.Config:  # fmt: skip
     """A zenoh config with explicit endpoints; multicast scouting off unless asked (it does not cross containers).
-    ``tls``: the ``transport/link/tls`` section (``common.security.tls_section``); ``access_control``: the
-    router's rules (``common.security.access_control``)."""
+    ``tls``: the ``transport/link/tls`` section (``common.wire.security.tls_section``); ``access_control``: the
+    router's rules (``common.wire.security.access_control``)."""
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"transport.mode {mode!r}: expected 'client', 'peer' or 'router'")
     conf = zenoh.Config()
@@ -174,7 +174,7 @@ def open_session(cfg: Any, *, mode: str | None = None, connect: Sequence[str] | 
                  listen: Sequence[str] | None = None, identity: str | None = None) -> zenoh.Session:  # fmt: skip
     """Open a zenoh session from a ``TransportConfig``. Clients and peers connect to ``cfg.connect``; only a
     router listens on ``cfg.listen`` by default (a peer listening on the router's port would clash). With
-    ``cfg.credentials_dir`` set the session presents ``identity``'s certificate (``common.security``: a service
+    ``cfg.credentials_dir`` set the session presents ``identity``'s certificate (``common.wire.security``: a service
     role, or ``admin`` for operator tools) over tls/ endpoints."""
     m = mode or cfg.mode
     eps_listen = listen if listen is not None else (cfg.listen if m == "router" else ())
@@ -196,7 +196,7 @@ def open_session(cfg: Any, *, mode: str | None = None, connect: Sequence[str] | 
 class EmbeddedRouter:
     """A zenoh router inside this process (a Python session in router mode), for the single-machine default.
     With ``credentials_dir`` it listens on tls/ only, requires client certificates signed by that directory's CA
-    and enforces ``common.security.PERMISSIONS`` (deny by default)."""
+    and enforces ``common.wire.security.PERMISSIONS`` (deny by default)."""
 
     def __init__(self, listen: str | Sequence[str] | None = None, *, multicast_scouting: bool = False,
                  credentials_dir: str | Path | None = None) -> None:  # fmt: skip

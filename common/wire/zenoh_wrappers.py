@@ -1,8 +1,8 @@
-"""Zenoh subscriber and queryable wrappers that decode through ``common.wire`` (re-exported by ``common.transport``).
+"""Zenoh subscriber and queryable wrappers that decode through ``common.wire.codec`` (re-exported by ``common.wire.transport``).
 
 The zenoh callbacks never block: they only enqueue into bounded queues (a subscriber drops the oldest sample when
 full, a queryable answers 'unavailable'), and every drop, malformed message and handler failure is counted. This
-module depends on ``common.wire`` only, so ``common.transport`` can import it without a cycle. See
+module depends on ``common.wire.codec`` only, so ``common.wire.transport`` can import it without a cycle. See
 docs/transport.md.
 """
 
@@ -18,9 +18,9 @@ from typing import Any
 
 import zenoh
 
-from common.wire import Message, WireError, WireLimits, decode, encode
+from common.wire.codec import Message, WireError, WireLimits, decode, encode
 
-log = logging.getLogger("common.transport")  # same logger name as before the split (log filters keep working)
+log = logging.getLogger("common.wire.transport")  # same logger name as before the split (log filters keep working)
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Child process of a parallel dataset build: SRBD solves in, npz + JSON files out, no pickle either way.
 
-``python -m common.dataset_worker RESULT_DIR`` reads one JSON request per stdin line,
-``{"id": i, "job": {Job fields}, "config": {dataset table}}``, solves it (``common.dataset.solve_job``), writes
+``python -m common.reference.dataset_worker RESULT_DIR`` reads one JSON request per stdin line,
+``{"id": i, "job": {Job fields}, "config": {dataset table}}``, solves it (``common.reference.jobs.solve_job``), writes
 ``RESULT_DIR/<id>.npz`` (the raw arrays, ``np.savez``) then ``RESULT_DIR/<id>.json`` (the status), each atomically,
 and answers ``{"id": i}`` on its protocol line. It exits 0 when stdin closes. The parent (``build_dataset``) keeps
 the solver processes alive across jobs so each builds its IPOPT problem once per horizon, as the old pool did.
@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from common.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
+from common.reference.jobs import Job, solve_job
+from common.store.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
 
 Result = tuple[dict[str, Any], dict[str, np.ndarray] | None]  # (status, raw arrays; None if the solve failed)
 
@@ -95,7 +96,7 @@ def solve_in_workers(jobs: Sequence[Mapping[str, Any]], table: dict[str, Any], n
     def start() -> None:
         log = scratch / f"worker{len(logs)}.log"
         with open(log, "wb") as err:  # the child keeps its own descriptor
-            p = subprocess.Popen([sys.executable, "-m", "common.dataset_worker", str(scratch)], stdin=subprocess.PIPE,
+            p = subprocess.Popen([sys.executable, "-m", "common.reference.dataset_worker", str(scratch)], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE, stderr=err, env=env)
         logs[p] = log
         sel.register(p.stdout, selectors.EVENT_READ, p)  # type: ignore[arg-type]
@@ -161,7 +162,7 @@ def solve_in_workers(jobs: Sequence[Mapping[str, Any]], table: dict[str, Any], n
 
 
 def main(argv: list[str]) -> int:
-    from common.dataset import Job, solve_job
+
 
     result_dir = Path(argv[0])
     # The protocol gets a private copy of stdout; fd 1 then points at stderr, so anything a C library prints

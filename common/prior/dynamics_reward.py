@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from common.features import XI_DIM, XI_LAYOUT
+from common.prior.features import XI_DIM, XI_LAYOUT
 
 
 def command_weights(v_cmd: np.ndarray, centers: np.ndarray, sigma_cmd: np.ndarray) -> np.ndarray:
@@ -46,7 +46,7 @@ def dynamics_reward(
 
 
 def commands_from_windows(windows: np.ndarray, K: int) -> np.ndarray:
-    """The command v_cmd of the newest frame of xi-windows [B, K*22] -> [B, 3] (the layout of common.features)."""
+    """The command v_cmd of the newest frame of xi-windows [B, K*22] -> [B, 3] (the layout of common.prior.features)."""
     w = np.asarray(windows).reshape(-1, K, XI_DIM)
     return w[:, -1, XI_LAYOUT["v_cmd"]]
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.atomic import atomic_write_text, atomic_writer, fsync_dir
+from common.store.atomic import atomic_write_text, atomic_writer, fsync_dir
 
 FORMAT = "adp-checkpoint"
 FORMAT_VERSION = 1

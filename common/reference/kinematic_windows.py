@@ -1,10 +1,9 @@
 """AMP baseline reference sidecar of a dataset directory: ``kinematic_windows.npz`` + ``kinematic_windows.json``.
 
-``build_kinematic_windows`` runs the whole-body IK of ``common.kinematic_reference`` (paper Sec. IV, Experiments)
+``build_kinematic_windows`` runs the whole-body IK of ``common.reference.kinematic`` (paper Sec. IV, Experiments)
 over every SRBD trajectory of a dataset and writes the K-step windows of AMP kinematic features (76 dims per frame)
 with their normaliser and a content hash; ``load_kinematic_windows`` reads them back, refusing a sidecar of another
-dataset id or a corrupt one. Both are re-exported by ``common.kinematic_reference``, which this module imports only
-inside its functions (no import cycle). File format and decisions: docs/amp.md.
+dataset id or a corrupt one. File format and decisions: docs/amp.md.
 """
 
 from __future__ import annotations
@@ -14,15 +13,23 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from common.features import KIN_DIM, KIN_LAYOUT, FeatureStats, layout_to_json, windows_from_sequence
-
-if TYPE_CHECKING:
-    from common.config import RobotConfig
-    from common.kinematic_reference import IKParams
+from common.config import RobotConfig
+from common.prior.features import KIN_DIM, KIN_LAYOUT, FeatureStats, layout_to_json, windows_from_sequence
+from common.reference.dataset import ReferenceDataset, content_hash
+from common.reference.kinematic import (
+    AMP_WINDOW,
+    EE_ORDER,
+    IKParams,
+    kinematic_reference,
+    residual_summary,
+    worst_residual,
+)
+from common.robot.model import load_model
+from common.store.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
 
 FORMAT = "adp-kinematic-windows"
 FORMAT_VERSION = 1
@@ -55,18 +62,6 @@ def build_kinematic_windows(
     """
     import mujoco  # noqa: F401 (fail early if missing)
 
-    from common.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
-    from common.config import RobotConfig
-    from common.dataset import ReferenceDataset, content_hash
-    from common.kinematic_reference import (
-        AMP_WINDOW,
-        EE_ORDER,
-        IKParams,
-        _worst,
-        kinematic_reference,
-        residual_summary,
-    )
-    from common.robot.model import load_model
 
     t0 = time.perf_counter()
     ds = ReferenceDataset(dataset_dir)
@@ -90,7 +85,7 @@ def build_kinematic_windows(
         name = entry["name"]
         ref = kinematic_reference(model, traj, params=params, srbd_com_height=srbd_h)
         summary = {**residual_summary(ref), "robot_com_height": float(ref["robot_com_height"])}
-        ok = _worst(ref) <= max_residual and len(ref["features"]) >= K and bool(np.isfinite(ref["features"]).all())
+        ok = worst_residual(ref) <= max_residual and len(ref["features"]) >= K and bool(np.isfinite(ref["features"]).all())
         if on_done is not None:
             on_done(name, ok, summary)
         if not ok:
@@ -134,8 +129,6 @@ def build_kinematic_windows(
 def load_kinematic_windows(dataset_dir: str | Path) -> tuple[np.ndarray, FeatureStats, dict[str, Any]]:
     """(windows [N, K*76] float32, their normaliser [K*76], the JSON meta + arrays 'command' [N, 3], 'mode' [N],
     'traj_index' [N] and 'frame_stats' (the per-frame normaliser [76], e.g. for the sensitivity analysis's d_kin)). Raises ValueError if the sidecar belongs to another dataset id or its content hash is off."""
-    from common.dataset import content_hash
-
     d = Path(dataset_dir)
     mpath = d / META_FILE
     if not mpath.is_file():

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from common.reward import METHODS as METHODS  # re-exported; the one definition of the learner methods
-from common.wire import (
+from common.rl.reward import METHODS as METHODS  # re-exported; the one definition of the learner methods
+from common.wire.codec import (
     Schema,
     array,
     array_map,
@@ -31,7 +31,7 @@ from common.wire import (
     struct_,
     tree,
 )
-from common.wire import WireError as WireError
+from common.wire.codec import WireError as WireError
 
 F32 = "float32"
 ADMIN_COMMANDS = ("status", "pause", "resume", "checkpoint", "scale", "stop")
@@ -233,7 +233,7 @@ def _check_disc_weights(b: Mapping[str, Any]) -> None:
         raise WireError(f"unknown keys {_short(unknown)} (known: {list(DISC_META_KEYS)})", "meta")
     act = meta.get("activation")
     if act is not None:
-        from common.networks import ACTIVATIONS  # lazily: torch only where weights are built
+        from common.rl.networks import ACTIVATIONS  # lazily: torch only where weights are built
 
         if not isinstance(act, str) or act not in ACTIVATIONS:
             raise WireError(f"{str(act)[:40]!r} is not one of {list(ACTIVATIONS)}", "meta.activation")
@@ -392,7 +392,7 @@ ALL_KINDS: tuple[str, ...] = (
     "error", "dataset_query", "dataset_reply", "status", "admin", "ack",
 )  # fmt: skip
 
-if __name__ == "__main__":  # python -m common.messages > the schema section of docs/transport.md
-    from common.wire import schema_table
+if __name__ == "__main__":  # python -m common.wire.messages > the schema section of docs/transport.md
+    from common.wire.codec import schema_table
 
     print(schema_table())

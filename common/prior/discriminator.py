@@ -17,10 +17,10 @@ from torch import nn
 
 from common.config import DiscriminatorConfig
 from common.devices import autocast_device_type, resolve_device, synchronize
-from common.networks import autocast, resolve_precision, time_best
-from common.networks import mlp as _mlp
+from common.rl.networks import autocast, resolve_precision, time_best
+from common.rl.networks import mlp as _mlp
 
-# discriminator.activation accepts these (a subset of common.networks' table, as its config doc says)
+# discriminator.activation accepts these (a subset of common.rl.networks' table, as its config doc says)
 ACTIVATIONS: tuple[str, ...] = ("elu", "relu", "tanh")
 
 
@@ -49,7 +49,7 @@ def gradient_penalty(net: nn.Module, x_ref: torch.Tensor) -> torch.Tensor:
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> nn.Sequential:
-    """D_phi body: common.networks.mlp with a scalar linear head (no output squashing: the LSGAN targets are +-1).
+    """D_phi body: common.rl.networks.mlp with a scalar linear head (no output squashing: the LSGAN targets are +-1).
 
     PyTorch's default Linear init, as the actor/critic hidden layers (D has no re-initialised last layer).
     """

@@ -3,7 +3,7 @@
 A dataset directory holds ``trajectories.npz`` (raw SRBD arrays per trajectory), ``windows.npz`` (flattened
 windows, their commands and trajectory index, normaliser stats) and ``manifest.json`` (written last). The dataset
 id is a content hash of the arrays. Everything loads with ``allow_pickle=False``. Parallel solves run in
-``common.dataset_worker`` child processes that take JSON jobs and hand back npz + JSON files: no pickle crosses
+``common.reference.dataset_worker`` child processes that take JSON jobs and hand back npz + JSON files: no pickle crosses
 the process boundary.
 """
 
@@ -18,87 +18,39 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from common.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
 from common.config import DatasetConfig, config_from_dict, config_to_dict
-from common.dataset_worker import BuildCancelled, Result, cancelled, failure, solve_in_workers
-from common.features import (
+from common.prior.features import (
     FEATURE_GROUPS,
     XI_DIM,
     XI_LAYOUT,
     Z_LAYOUT,
     FeatureStats,
-    conditioned_features,
-    dynamics_features,
     layout_to_json,
     windows_from_sequence,
 )
-from common.srbd import Gait, SRBDParams, SRBDTrajectory, solve_srbd_to
+from common.reference.dataset_worker import BuildCancelled, Result, cancelled, failure, solve_in_workers
+from common.reference.jobs import Job, make_jobs, reference_features, solve_job
+from common.reference.srbd import SRBDTrajectory
+from common.store.atomic import atomic_write_bytes, atomic_write_text, npz_bytes
 
 FORMAT = "adp-dataset"
-FORMAT_VERSION = 2  # 2: frame k pairs v_k, L_k with the force over [k-1, k) (common.features timing)
-MODES: tuple[str, ...] = ("stand", "walk", "run", "turn", "lateral", "backward")
-RAW_FIELDS: tuple[str, ...] = ("t", "p_com", "v_com", "L_com", "p_L", "p_R", "f_L", "f_R", "contact", "yaw")
+FORMAT_VERSION = 2  # 2: frame k pairs v_k, L_k with the force over [k-1, k) (common.prior.features timing)
 
 
-@dataclass(frozen=True)
-class Job:
-    """One TO solve of the grid: a mode, its gait, one command and the horizon."""
-
-    name: str
-    mode: str
-    command: tuple[float, float, float]
-    period: float
-    duty: float
-    n_knots: int
-    cut_start: int
-    cut_end: int
 
 
-def _mode_gait(cfg: DatasetConfig, mode: str) -> tuple[float, float]:
-    return (1.0, 1.0) if mode == "stand" else tuple(getattr(cfg, f"{mode}_gait"))  # type: ignore[return-value]
 
 
-def srbd_params(cfg: DatasetConfig, mode: str) -> SRBDParams:
-    """Model and cost constants for one mode (running softens the height terms, see docs/dataset.md)."""
-    q_z, q_vz = (cfg.run_q_z, cfg.run_q_vz) if mode == "run" else (cfg.q_z, cfg.q_vz)
-    return SRBDParams(mass=cfg.mass, gravity=cfg.gravity, dt=cfg.dt, com_height=cfg.com_height, mu=cfg.mu,
-                      f_max=cfg.f_max, stance_width=cfg.stance_width, min_stance_width=cfg.min_stance_width,
-                      swing_height=cfg.swing_height, q_v=cfg.q_v, q_L=cfg.q_L, r_f=cfg.r_f, q_z=q_z, q_vz=q_vz,
-                      max_iter=cfg.max_iter)
 
 
-def job_name(mode: str, command: tuple[float, float, float]) -> str:
-    return f"{mode}_vx{command[0]:+.2f}_vy{command[1]:+.2f}_wz{command[2]:+.2f}"
 
 
-def make_jobs(cfg: DatasetConfig, quick: bool = False) -> list[Job]:
-    """The grid of modes x commands; ``quick``: first command of each mode on a shorter horizon."""
-    jobs = []
-    for mode in MODES:
-        commands = list(getattr(cfg, f"{mode}_commands"))
-        if quick:
-            commands = commands[:1]
-        period, duty = _mode_gait(cfg, mode)
-        if mode == "stand":
-            horizon = cfg.stand_horizon_s * (0.5 if quick else 1.0)
-            cut_start, cut_end = round(0.25 * horizon / cfg.dt), max(1, round(0.1 * horizon / cfg.dt))
-        else:
-            horizon = (cfg.quick_horizon_periods if quick else cfg.horizon_periods) * period
-            cut_start = round(cfg.cut_start_periods * period / cfg.dt)
-            cut_end = max(1, round(cfg.cut_end_periods * period / cfg.dt))  # always drop the unconstrained last knot
-        n = round(horizon / cfg.dt) + 1
-        if n - cut_start - cut_end - 1 < cfg.window:  # T cut knots give T - 1 feature frames
-            raise ValueError(f"dataset horizon of mode '{mode}' leaves fewer than K={cfg.window} steps after cuts")
-        for c in commands:
-            cmd = (float(c[0]), float(c[1]), float(c[2]))
-            jobs.append(Job(job_name(mode, cmd), mode, cmd, float(period), float(duty), n, cut_start, cut_end))
-    return jobs
 
 
 def command_range_indices(commands: np.ndarray, command_lo: np.ndarray | None = None,
@@ -112,36 +64,8 @@ def command_range_indices(commands: np.ndarray, command_lo: np.ndarray | None = 
     return np.flatnonzero(keep)
 
 
-def reference_features(traj: SRBDTrajectory, mass: float, gravity: float) -> np.ndarray:
-    """xi [T-1, 22] of an SRBD trajectory on T knots, under the frame timing of ``common.features``.
-
-    Frame k (knots k = 1..T-1) = v_k, L_k, yaw_k and the command, with the force f_{k-1}, contact c_{k-1} and
-    L-dot_{k-1} = sum_i (p^i_{k-1} - p_{k-1}) x f^i_{k-1} that drove knot k-1 -> k (eq. 2b; equal to
-    (L_k - L_{k-1}) / dt under the Euler integration): the pairing a rollout frame has (state after the control
-    step, forces over it). Knot 0 has no incoming force and gives no frame. Heading = the integrated command yaw,
-    yaw rate = omega_z^cmd.
-    """
-    Ldot = traj.Ldot()  # [T, 3], the rate over [k, k+1)
-    z = dynamics_features(v_com_w=traj.v_com[1:], L_com_w=traj.L_com[1:], Ldot_com_w=Ldot[:-1], f_L_w=traj.f_L[:-1],
-                          f_R_w=traj.f_R[:-1], contact=traj.contact[:-1], yaw=traj.yaw[1:], mass=mass,
-                          gravity=gravity)  # [T-1, 16]
-    return conditioned_features(z, np.broadcast_to(traj.command, (len(traj.t) - 1, 3)), traj.command[2])
 
 
-def solve_job(job: Job, cfg_table: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Solve one job (eq. 3) and cut it; returns (JSON-able status dict, raw arrays RAW_FIELDS -> [T, ...]).
-
-    Runs in this process (workers=1) or in a ``common.dataset_worker`` child, which writes both out as files.
-    """
-    cfg = config_from_dict({"dataset": cfg_table}).dataset
-    traj = solve_srbd_to(np.array(job.command), Gait(job.period, job.duty), job.n_knots, srbd_params(cfg, job.mode))
-    cut = traj.slice(job.cut_start, job.n_knots - job.cut_end)
-    arrays = {f: getattr(cut, f) for f in RAW_FIELDS}
-    finite = all(bool(np.isfinite(a).all()) for a in arrays.values())
-    status = {"status": traj.status, "success": bool(traj.success and finite), "iterations": traj.iterations,
-              "solve_time_s": traj.solve_time_s, "cost": traj.cost if np.isfinite(traj.cost) else None,
-              "finite": finite}
-    return status, arrays
 
 
 def _cfg_table(cfg: DatasetConfig) -> dict[str, Any]:
@@ -165,7 +89,7 @@ def build_dataset(
 ) -> dict[str, Any]:
     """Solve the grid in parallel processes, drop failed solves (listed by name), write the dataset; returns manifest.
 
-    ``workers`` > 1: that many ``common.dataset_worker`` children (JSON jobs in, npz + JSON status files out in a
+    ``workers`` > 1: that many ``common.reference.dataset_worker`` children (JSON jobs in, npz + JSON status files out in a
     scratch directory under ``out``, removed afterwards); 1: in this process. A crashed child, a missing or
     unreadable result file count as a failed solve. ``on_done(name, ok, status)`` is called as each solve finishes
     (the CLI drives a progress bar with it). Results are assembled in grid order whatever the completion order.

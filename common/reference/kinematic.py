@@ -6,8 +6,8 @@ Per frame, damped least squares IK (warm-started from the previous frame) minimi
 over the 35 tangent dofs (free base + 29 hinges), tasks i: whole-body CoM position (the SRBD p_com, height shifted
 to the G1's, see ``com_targets``), both sole sites on the SRBD footholds (smooth swing between them), sole and
 pelvis orientation (roll = pitch = 0, yaw = heading). Joints are clipped to their ranges after every step.
-Velocities are central finite differences over the control step. The dataset sidecar of windows (build / load):
-``common.kinematic_windows``, re-exported here. Decisions: docs/amp.md.
+Velocities are central finite differences over the control step. The dataset sidecar of windows (build / load), which
+imports this module: ``common.reference.kinematic_windows``. Decisions: docs/amp.md.
 """
 
 from __future__ import annotations
@@ -18,16 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.features import kinematic_features
-
-# The dataset sidecar (build / load of the windows file) lives in common/kinematic_windows.py, which imports this
-# module only inside its functions (no cycle); re-exported here so callers keep importing from this module.
-from common.kinematic_windows import FORMAT as FORMAT
-from common.kinematic_windows import FORMAT_VERSION as FORMAT_VERSION
-from common.kinematic_windows import META_FILE as META_FILE
-from common.kinematic_windows import WINDOWS_FILE as WINDOWS_FILE
-from common.kinematic_windows import build_kinematic_windows as build_kinematic_windows
-from common.kinematic_windows import load_kinematic_windows as load_kinematic_windows
+from common.prior.features import kinematic_features
 from common.robot import names, pose
 
 if TYPE_CHECKING:
@@ -347,7 +338,7 @@ def track(model: mujoco.MjModel, traj: Mapping[str, np.ndarray], robot_com_heigh
             "robot_com_height": np.asarray(robot_com_height), **out}  # fmt: skip
 
 
-def _worst(ref: Mapping[str, np.ndarray]) -> float:
+def worst_residual(ref: Mapping[str, np.ndarray]) -> float:
     return float(max(np.max(ref["com_err"]), np.max(ref["foot_err"])))
 
 
@@ -376,9 +367,9 @@ def kinematic_reference(
     best: dict[str, np.ndarray] | None = None
     for drop in com_drops:
         ref = track(model, traj, h0 - drop, params, srbd_com_height)
-        if best is None or _worst(ref) < _worst(best):
+        if best is None or worst_residual(ref) < worst_residual(best):
             best = ref
-        if _worst(ref) < accept_tol:
+        if worst_residual(ref) < accept_tol:
             return ref
     assert best is not None, "com_drops must not be empty"
     return best

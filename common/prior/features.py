@@ -12,7 +12,7 @@ contact indicators and L-dot that drove the step t-1 -> t, so that inside a wind
 L-dot_t = (L_t - L_{t-1}) / dt (eq. 2b). Every vector of frame t is rotated by yaw_t.
 - Rollouts (``common/env/env.py``): v_t, L_t after the control step; f_t = the mean foot force over its
   substeps (impulse / dt), c_t from f_t, L-dot_t = (L_t - L_{t-1}) / dt.
-- SRBD reference (``common/dataset.py::reference_features``): knot k holds v_k, L_k and the force f_k applied
+- SRBD reference (``common/reference/dataset.py::reference_features``): knot k holds v_k, L_k and the force f_k applied
   over [k, k+1); frame k is v_k, L_k, yaw_k with f_{k-1}, c_{k-1} and sum_i (p^i - p)_{k-1} x f^i_{k-1}
   (= (L_k - L_{k-1}) / dt exactly under the Euler integration), so knot 0 gives no frame.
 """

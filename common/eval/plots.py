@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.atomic import atomic_writer
-from common.evaluation import median_iqr
+from common.eval.metrics import median_iqr
+from common.store.atomic import atomic_writer
 
 # The paper's colours: Vanilla RL red, Dynamics Reward orange, AMP blue, ADP green; other checkpoints cycle on.
 _COLORS = ("tab:green", "tab:blue", "tab:orange", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray")

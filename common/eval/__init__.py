@@ -1,0 +1,1 @@
+"""Evaluation: push-recovery metrics, the protocol, and its figures."""

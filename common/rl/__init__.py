@@ -1,0 +1,1 @@
+"""Reinforcement learning maths: asymmetric PPO, the networks and normalisers, reward composition."""

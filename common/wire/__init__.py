@@ -1,0 +1,1 @@
+"""The wire contract and its transport: msgpack codec, message schemas, zenoh sessions, TLS/ACL."""
