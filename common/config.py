@@ -119,7 +119,12 @@ class EnvConfig:
     feet_air_time: float = doc("reg: (air time - target) at touch-down, while moving, weight (0: its negative "
                                "pay for short steps made standing still the optimum, docs/learner.md)", 0.0)
     feet_single_stance: float = doc("reg: min(time in the current contact mode, target) while exactly one foot is "
-                                    "down and a motion is commanded, weight (dense pay for stepping)", 0.5)
+                                    "down and a motion is commanded, weight (dense pay for stepping)", 0.0)
+    gait_contact: float = doc("reg: mean over feet of +-1 (contact agrees with the gait clock's schedule or not) "
+                              "while a motion is commanded, weight", 0.5)
+    gait_clock: bool = doc("a gait clock runs in every env: phase = t / period mod 1 with the dataset's walking gait "
+                           "(dataset.walk_gait, the TO's own schedule); (sin, cos) of 2 pi phase join the actor obs "
+                           "(zeros when off) and gait_contact compares the contacts with it", True)
     feet_air_time_target: float = doc("target swing time in s of feet_air_time; the cap of feet_single_stance", 0.4)
     feet_slip: float = doc("reg: planar foot speed^2 while in contact weight", -0.1)
     pose_deviation: float = doc("reg: |q - q_default|^2 of hip roll/yaw, waist and arms weight", -0.1)

@@ -146,9 +146,9 @@ def test_shapes_and_fixed_commands() -> None:
     env.reset_envs(np.array([0, 1]), commands=np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]]))
     for _ in range(3):
         r = env.step(np.zeros((2, env.A)))
-    assert r.obs.shape == (2, env.obs_dim) == (2, 82) and r.critic_obs.shape == (2, env.critic_obs_dim)
+    assert r.obs.shape == (2, env.obs_dim) == (2, 84) and r.critic_obs.shape == (2, env.critic_obs_dim)
     assert r.window.shape == (2, env.K * 22) and r.kin is not None and r.kin.shape == (2, 76)
-    np.testing.assert_allclose(r.obs[:, -3:], [[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]], atol=1e-7)
+    np.testing.assert_allclose(r.obs[:, -5:-2], [[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]], atol=1e-7)  # command, clock
     d = env.diagnostics()
     for key in ("base_linvel_h", "roll", "pitch", "base_angvel_b", "z", "kin"):
         assert np.isfinite(d[key]).all()
@@ -204,7 +204,7 @@ def _reward_inputs(**kw: np.ndarray) -> rewards.RewardInputs:
                 soft_upper=np.full(29, 1.0), pose_error=np.zeros((E, 5)), first_contact=np.zeros((E, 2), bool),
                 air_time=np.zeros((E, 2)), swing_time=np.zeros((E, 2)), stance_time=np.zeros((E, 2)),
                 contact=np.zeros((E, 2), bool), foot_vel_xy=np.zeros((E, 2, 2)),
-                fell=np.zeros(E, bool))
+                fell=np.zeros(E, bool), stance_expected=np.zeros((E, 2), bool), clock_on=np.ones(E, bool))
     base.update(kw)
     return rewards.RewardInputs(**base)
 
@@ -240,6 +240,42 @@ def test_feet_single_stance_hand_computed() -> None:
     # single stance: min(0.30, 0.12) = 0.12; min(0.9, 0.7) = 0.7 capped at 0.4; double stance, flight: 0;
     # single stance but no motion commanded: 0
     np.testing.assert_allclose(r, [0.12, 0.4, 0.0, 0.0, 0.0])
+
+
+def test_gait_contact_hand_computed() -> None:
+    p = rewards.RewardParams(tracking_sigma=0.25, base_height_target=0.76, feet_air_time_target=0.4)
+    walk = np.array([0.5, 0.0, 0.0])
+    x = _reward_inputs(
+        command=np.array([walk, walk, walk, walk, [0.0, 0.0, 0.0]]),
+        contact=np.array([[1, 0], [1, 1], [0, 1], [1, 0], [1, 0]], bool),
+        stance_expected=np.array([[1, 0], [1, 0], [1, 0], [1, 0], [1, 0]], bool),
+        clock_on=np.array([True, True, True, False, True]))
+    # both match: +1; one of two: 0; neither: -1; no clock: 0; nothing commanded: 0
+    np.testing.assert_allclose(rewards.gait_contact(x, p), [1.0, 0.0, -1.0, 0.0, 0.0])
+
+
+def test_env_gait_clock_follows_the_walking_schedule() -> None:
+    env = G1Env(_cfg("env.num_envs=2"), num_envs=2, seed=0, randomise=False)
+    try:
+        env.reset()
+        period, duty = env.cfg.dataset.walk_gait
+        np.testing.assert_allclose(env.clock(), [[0.0, 1.0]] * 2)  # phase 0 at reset
+        steps = round(0.25 * period / env.dt)  # a quarter period
+        for _ in range(steps):
+            env.step(np.zeros((2, env.A)))
+        phase = steps * env.dt / period
+        np.testing.assert_allclose(env.clock()[0], [np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)])
+        obs, _ = env.observe()
+        np.testing.assert_allclose(obs[:, -2:], env.clock(), atol=1e-6)  # the last two actor-obs components
+        # left stance for phase < duty, right half a period later: at 0.25 both (0.25 < 0.6, 0.75 >= 0.6 -> no)
+        assert env._clock_stance().tolist() == [[True, False]] * 2
+    finally:
+        env.close()
+    off = G1Env(_cfg("env.num_envs=1", "env.gait_clock=false"), num_envs=1, seed=0, randomise=False)
+    try:
+        assert not off.clock().any() and not off._clock_stance().any()
+    finally:
+        off.close()
 
 
 def test_env_stance_and_swing_timers_follow_contacts() -> None:

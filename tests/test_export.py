@@ -108,8 +108,8 @@ def test_onnx_agrees_with_the_torch_policy(setup: tuple[Config, Path, np.ndarray
     assert {k: v for k, v in on_disk.items() if k not in ("onnx", "onnx_sha256")} == meta == {
         k: v for k, v in desc.items() if k not in ("onnx", "onnx_sha256")}
     terms = {t["name"]: (t["start"], t["stop"]) for t in meta["observation"]["terms"]}
-    assert terms["gyro"] == (0, 3) and terms["command"] == (Do - 3, Do)
-    assert terms["prev_action"] == (Do - 3 - len(meta["active_joints"]), Do - 3)
+    assert terms["gyro"] == (0, 3) and terms["command"] == (Do - 5, Do - 2) and terms["clock"] == (Do - 2, Do)
+    assert terms["prev_action"] == (Do - 5 - len(meta["active_joints"]), Do - 5)
     assert meta["action_scale"] == 0.3 and meta["control_dt"] == cfg.robot.control_dt
     assert len(meta["pd"]["kp"]) == len(meta["joint_names"]) == len(meta["default_pose"]) == 29
     assert all(k > 0 for k in meta["pd"]["kp"]) and all(d > 0 for d in meta["pd"]["kd"])

@@ -51,8 +51,8 @@ EVAL_E, EVAL_T = 32, 150  # 3 s from fresh resets
 COMMAND_VX = 0.5
 TERM = "task/tracking_lin_vel"
 ZEROED = ("tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "base_height", "torques", "joint_vel",
-          "action_rate", "joint_limits", "feet_air_time", "feet_single_stance", "feet_slip", "pose_deviation",
-          "alive")
+          "action_rate", "joint_limits", "feet_air_time", "feet_single_stance", "gait_contact", "feet_slip",
+          "pose_deviation", "alive")
 NO_DR = ("dr_friction", "dr_link_mass", "dr_payload", "dr_com_offset", "dr_kp", "dr_kd", "dr_motor_strength")
 
 

@@ -19,6 +19,7 @@ from common.config import Config
 from common.env import commands as cmd_mod
 from common.env import dynamics, frames, observations, perturbations, randomisation, rewards, terminations
 from common.prior import features
+from common.reference.srbd import Gait
 from common.robot import model as robot_model
 from common.robot import names, pose
 
@@ -94,6 +95,8 @@ class G1Env:
             f"{s}_hip_{j}_joint" for s in ("left", "right") for j in ("roll", "yaw")}
         self.pose_joints = np.array([i for i, j in enumerate(names.JOINT_NAMES) if j in held])
         self.reward_params = rewards.RewardParams(ec.tracking_sigma, ec.base_height_target, ec.feet_air_time_target)
+        # gait clock: the TO's walking schedule (dataset.walk_gait), phase = episode time / period mod 1
+        self.gait = Gait(*cfg.dataset.walk_gait) if ec.gait_clock else None
         self.weights = {n: float(getattr(ec, n)) for n in (*rewards.TASK_TERMS, *rewards.REG_TERMS)}
         # per-env runtime state
         self.dr = randomisation.DRParams.nominal(self.E, m0.nbody)
@@ -262,7 +265,8 @@ class G1Env:
             soft_lower=self.soft_lo, soft_upper=self.soft_hi,
             pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints], first_contact=first_contact,
             air_time=air, swing_time=self.air_time.copy(), stance_time=self.stance_time.copy(),
-            contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell)
+            contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell, stance_expected=self._clock_stance(),
+            clock_on=np.full(self.E, self.gait is not None))
         terms = rewards.weighted_terms(rin, self.reward_params, self.weights)
         self.prev_action = a
 
@@ -323,7 +327,8 @@ class G1Env:
             k = {**k, "base_linvel_b": frames.world_to_body(k["rot"], lin_w)}
         clean = observations.actor_obs(gyro=k["base_angvel_b"], gravity_b=k["gravity_b"],
                                        joint_pos_rel=k["joint_pos"] - self.q_default, joint_vel=k["joint_vel"],
-                                       prev_action=self.prev_action, command=self.commands.command)
+                                       prev_action=self.prev_action, command=self.commands.command,
+                                       clock=self.clock())
         obs = observations.add_noise(self.rng, clean, self.noise * self.level)
         contact = np.zeros((self.E, 2)) if contact is None else contact
         f_feet = np.zeros((self.E, 2, 3)) if f_feet is None else f_feet
@@ -335,6 +340,19 @@ class G1Env:
             push_dv_h=features.heading_rotate(self.pushes.last_dv, k["yaw"]),
             push_age_s=np.minimum(self.pushes.steps_since * self.dt, 10.0))
         return obs.astype(np.float32), cobs.astype(np.float32)
+
+    def clock(self) -> np.ndarray:
+        """[E, 2] (sin, cos) of 2 pi x the gait phase at the current episode time; zeros without a clock."""
+        if self.gait is None:
+            return np.zeros((self.E, 2))
+        phase = np.mod(self.episode_step * self.dt / self.gait.period, 1.0)  # [E]
+        return np.stack([np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)], axis=1)
+
+    def _clock_stance(self) -> np.ndarray:
+        """[E, 2] bool: the clock's stance feet (L, R) at the current episode time; all False without a clock."""
+        if self.gait is None:
+            return np.zeros((self.E, 2), dtype=bool)
+        return self.gait.contact(self.episode_step * self.dt) > 0.5
 
     def _kinematic_features(self, k: dict[str, np.ndarray]) -> np.ndarray:
         """AMP features [E, 76]: joints, end effectors (sole sites, wrist_yaw bodies) in the base frame, base twist.

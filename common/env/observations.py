@@ -1,7 +1,8 @@
 """Actor and critic observations of the asymmetric actor-critic (paper Sec. III-A), assembled over envs.
 
 Actor o_t: IMU angular velocity, projected gravity, joint positions relative to the default pose, joint
-velocities, previous action, command (no base linear velocity: not measurable on the robot). Critic s_t: the
+velocities, previous action, command, gait clock (sin, cos of the gait phase; zeros without a clock; no base
+linear velocity: not measurable on the robot). Critic s_t: the
 noise-free actor terms plus base linear velocity, base height, foot forces and contacts, the randomised physics
 and the push state (privileged).
 """
@@ -24,14 +25,14 @@ PRIVILEGED_FIELDS = (
 
 
 def actor_obs_dim(num_actions: int) -> int:
-    """3 + 3 + 29 + 29 + A + 3 (e.g. 82 for the 15 legs + waist joints)."""
-    return sum(n for _, n in ACTOR_FIELDS_FIXED) + num_actions + 3
+    """3 + 3 + 29 + 29 + A + 3 + 2 (e.g. 84 for the 15 legs + waist joints)."""
+    return sum(n for _, n in ACTOR_FIELDS_FIXED) + num_actions + 3 + 2
 
 
 def actor_obs_layout(num_actions: int) -> list[tuple[str, int, int]]:
     """(term, start, stop) of every actor-observation term in order; stop of the last = ``actor_obs_dim``."""
     out, start = [], 0
-    for name, n in (*ACTOR_FIELDS_FIXED, ("prev_action", num_actions), ("command", 3)):
+    for name, n in (*ACTOR_FIELDS_FIXED, ("prev_action", num_actions), ("command", 3), ("clock", 2)):
         out.append((name, start, start + n))
         start += n
     return out
@@ -49,16 +50,17 @@ def actor_obs(
     joint_vel: np.ndarray,
     prev_action: np.ndarray,
     command: np.ndarray,
+    clock: np.ndarray,
 ) -> np.ndarray:
     """Concatenation [E, Do] in the order of ``actor_obs_dim``."""
-    return np.concatenate([gyro, gravity_b, joint_pos_rel, joint_vel, prev_action, command], axis=1)
+    return np.concatenate([gyro, gravity_b, joint_pos_rel, joint_vel, prev_action, command, clock], axis=1)
 
 
 def noise_levels(num_actions: int, scale: float) -> np.ndarray:
-    """Uniform noise half-width per actor-obs component [Do]: sensor terms only; action and command are exact."""
+    """Uniform noise half-width per actor-obs component [Do]: sensor terms only; action, command, clock exact."""
     return np.concatenate([
         np.full(3, NOISE_GYRO), np.full(3, NOISE_GRAVITY), np.full(29, NOISE_JOINT_POS), np.full(29, NOISE_JOINT_VEL),
-        np.zeros(num_actions + 3),
+        np.zeros(num_actions + 3 + 2),
     ]) * scale  # fmt: skip
 
 

@@ -40,6 +40,8 @@ class RewardInputs:
     contact: FloatArray  # [E, 2] bool, foot in contact now
     foot_vel_xy: FloatArray  # [E, 2, 2] planar foot velocity (world), m/s
     fell: FloatArray  # [E] bool, terminated by a fall (not a time-out)
+    stance_expected: FloatArray  # [E, 2] bool, the gait clock's stance foot (all False without a clock)
+    clock_on: FloatArray  # [E] bool, the env runs a gait clock
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,17 @@ def feet_single_stance(x: RewardInputs, p: RewardParams) -> FloatArray:
     return np.minimum(t_mode, p.feet_air_time_target) * single * moving
 
 
+def gait_contact(x: RewardInputs, p: RewardParams) -> FloatArray:
+    """mean_feet (+1 if c_i = s_i(phi) else -1), while a motion is commanded and a clock runs; else 0.
+
+    s_i(phi) is the clock's stance indicator (``common.reference.srbd.Gait.contact``, the TO's schedule). Standing on both feet scores 2 d - 1 per foot
+    (d the duty factor, 0.2 at d = 0.6), stepping in time scores 1: the difference is what pays for a step.
+    """
+    match = np.where(x.contact == x.stance_expected, 1.0, -1.0)  # [E, 2]
+    moving = np.linalg.norm(x.command, axis=1) > 0.1  # [E]
+    return np.mean(match, axis=1) * moving * x.clock_on
+
+
 def feet_slip(x: RewardInputs, p: RewardParams) -> FloatArray:
     """sum_feet c_i |v_i,xy|^2: a foot in contact should not slide."""
     return np.sum(np.sum(np.square(x.foot_vel_xy), axis=2) * x.contact, axis=1)
@@ -169,6 +182,7 @@ REG_TERMS: dict[str, RewardFn] = {
     "joint_limits": joint_limits,
     "feet_air_time": feet_air_time,
     "feet_single_stance": feet_single_stance,
+    "gait_contact": gait_contact,
     "feet_slip": feet_slip,
     "pose_deviation": pose_deviation,
     "termination": termination,

@@ -48,6 +48,7 @@ OBS_TERMS: dict[str, tuple[str, str]] = {  # term -> (unit, meaning)
     "joint_vel": ("rad/s", "velocities of the 29 joints (joint_names order)"),
     "prev_action": ("1", "the graph's previous 'action' output (zeros after a reset)"),
     "command": ("m/s, m/s, rad/s", "command vx, vy in the heading (yaw-only) frame and yaw rate wz"),
+    "clock": ("1", "sin, cos of 2 pi phase, phase = (time since reset / gait_period_s) mod 1; zeros without a clock"),
 }
 
 
@@ -125,6 +126,7 @@ def description(cfg: Config, Do: int, A: int, facts: dict[str, Any]) -> dict[str
         "joint_names": list(names.JOINT_NAMES),
         "active_joints": active, "active_joint_indices": [names.JOINT_NAMES.index(j) for j in active],
         "default_pose": [float(x) for x in standing_joint_targets()],
+        "gait_period_s": float(cfg.dataset.walk_gait[0]) if cfg.env.gait_clock else 0.0,
         "pd": {"kp": [float(x) for x in model.actuator_gainprm[act, 0]],
                "kd": [float(x) for x in -model.actuator_biasprm[act, 2]],
                "torque_limit": [float(x) for x in model.actuator_forcerange[act, 1]],
