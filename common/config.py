@@ -214,10 +214,10 @@ class DiscriminatorConfig:
     max_reward_batch: int = doc("largest batch of windows one reward query may carry", 65_536)
     replicas: int = doc("reward replicas the launcher starts (more can join or leave at any time)", 1)
     reward_retries: int = doc("replicas a RewardClient tries before a reward query fails", 3)
-    dr_tau: float = doc("Dynamics Reward baseline (eq. 9): temperature tau (reference windows: median r ~ 0.5)",
+    dr_tau: float = doc("Dynamics Reward baseline (eq. 11): temperature tau (reference windows: median r ~ 0.5)",
                         1e-3)
     dr_sigma_rel_floor: float = doc("Dynamics Reward: floor of each cluster's sigma_k as a fraction of the pooled "
-                                    "per-dimension std (near-constant dims otherwise make eq. 9 underflow)", 0.25)
+                                    "per-dimension std (near-constant dims otherwise make eq. 11 underflow)", 0.25)
     dr_sigma_cmd: tuple[float, float, float] = doc("Dynamics Reward baseline: command scale sigma_cmd of w_k", (0.3, 0.3, 0.3))
 
 

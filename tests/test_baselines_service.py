@@ -219,7 +219,7 @@ def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_datas
     from services.learner.core import LearnerCore
     from services.learner.service import policy_dims
 
-    # no local dataset; a tiny tau keeps eq. 9 away from underflow for a random policy (the default 0.005 gives
+    # no local dataset; a tiny tau keeps eq. 11 away from underflow for a random policy (the default 0.005 gives
     # exp(-0.005 * |z|^2) = 0 for its far out-of-distribution windows), so the comparison below is not 0 == 0
     cfg = _cfg(router, "ppo.method=dynamics_reward", *SMALL_PPO, "dataset.dir=/nonexistent",
                "discriminator.dr_tau=1e-7")  # fmt: skip
@@ -243,7 +243,7 @@ def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_datas
         assert body is not None, "no rollout chunk with real windows from the dynamics_reward actor"
         r = body["reward_terms"]["prior/dynamics_reward"]  # [T, E]
         assert r.shape == (4, 2) and (r > 0.01).all() and (r <= 1).all() and r.std() > 0
-        # eq. 9 recomputed from the dataset on disk equals what the actor computed from the served clusters
+        # eq. 11 recomputed from the dataset on disk equals what the actor computed from the served clusters
         model = DynamicsRewardModel.from_config(ds.cluster_stats(), cfg.discriminator)
         flat = body["windows"].reshape(-1, 8 * XI_DIM)
         want = model.reward(flat, commands_from_windows(flat, 8)).reshape(4, 2)

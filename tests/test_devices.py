@@ -223,7 +223,7 @@ def test_auto_actors_rule() -> None:
     assert auto_actors(16, "adp", 16) == 14  # the GPU box: 16 cores - learner - D
     assert auto_actors(16, "amp", 16) == 14
     assert auto_actors(16, "vanilla", 16) == 15
-    assert auto_actors(16, "dynamics_reward", 16) == 15  # eq. 9 is computed in the actors: no D process
+    assert auto_actors(16, "dynamics_reward", 16) == 15  # eq. 11 is computed in the actors: no D process
     assert auto_actors(64, "adp", 16) == 16  # stack.max_actors
     assert parse_actors(None, method="adp", max_actors=16, cores=16) == 14
     assert parse_actors("AUTO", method="adp", max_actors=16, cores=4) == 2

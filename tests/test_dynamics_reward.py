@@ -1,4 +1,4 @@
-"""Dynamics Reward baseline (paper eq. 9) against hand-computed values and a direct computation."""
+"""Dynamics Reward baseline (paper eq. 11) against hand-computed values and a direct computation."""
 
 from __future__ import annotations
 
@@ -90,7 +90,7 @@ def test_relative_sigma_floor_uses_the_pooled_std() -> None:
 
 
 def test_configured_baseline_rewards_reference_windows(quick_dataset: object) -> None:
-    """With the configured floor and temperature, reference windows score well above 0 under eq. 9 (without the
+    """With the configured floor and temperature, reference windows score well above 0 under eq. 11 (without the
     floor, near-constant dimensions made every window -- reference ones included -- underflow to 0)."""
     from pathlib import Path
 

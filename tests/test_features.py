@@ -1,4 +1,4 @@
-"""Hand-computed checks of the dynamics-feature extractor (paper eqs. 4-7) and the kinematic feature layout."""
+"""Hand-computed checks of the dynamics-feature extractor (paper eqs. 4, 6-8) and the kinematic feature layout."""
 
 from __future__ import annotations
 

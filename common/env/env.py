@@ -2,7 +2,7 @@
 
 Per control step: one rollout call over all E envs for ``substeps`` physics steps with per-env models (domain
 randomisation), then numpy over the env axis for observations, rewards, terminations and the dynamics-feature
-windows (eq. 7, via common/prior/features.py). Pushes and resets edit the state array between calls. Done envs are
+windows (eq. 8, via common/prior/features.py). Pushes and resets edit the state array between calls. Done envs are
 reset automatically; ``StepResult`` carries the terminal critic observation for time-out bootstrapping.
 """
 
@@ -219,7 +219,7 @@ class G1Env:
         self.episode_step += 1
 
         k = self._kinematics()
-        # dynamics features (eqs. 4-7). Sensors are computed before each physics step, so v_com and L_com
+        # dynamics features (eqs. 4-8). Sensors are computed before each physics step, so v_com and L_com
         # describe the start of the last substep. The force window that moved them there since the previous
         # reading is (the previous control step's last substep, this step's substeps 0..S-2): average those, so
         # Delta v_com / dt = g + f / m holds frame to frame as in the SRBD reference (features.py convention).

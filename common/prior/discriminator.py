@@ -1,7 +1,7 @@
 """The least-squares dynamics discriminator D_phi of ADP (paper Sec. III-D) and its reward.
 
 ``Discriminator`` is the model a reward replica needs (normaliser + MLP, inference, numpy params);
-``DiscriminatorTrainer`` owns its optimiser and implements the paper's loss L_D (LSGAN + gradient penalty).
+``DiscriminatorTrainer`` owns its optimiser and implements the loss L_D of eq. (9) (LSGAN + gradient penalty).
 The same classes are the AMP baseline's discriminator when fed kinematic-feature windows instead of dynamics
 windows: only the input dimension and the normaliser statistics differ.
 """
@@ -25,7 +25,7 @@ ACTIVATIONS: tuple[str, ...] = ("elu", "relu", "tanh")
 
 
 def adp_reward(d: np.ndarray, c_d: float) -> np.ndarray:
-    """ADP reward, paper eq. (adp_reward): r^D = c_D * max(0, 1 - 1/4 (D(Xi_pi) - 1)^2)."""
+    """ADP reward, paper eq. (10): r^D = c_D * max(0, 1 - 1/4 (D(Xi_pi) - 1)^2)."""
     d = np.asarray(d, dtype=np.float64)
     return (c_d * np.maximum(0.0, 1.0 - 0.25 * (d - 1.0) ** 2)).astype(np.float32)
 
@@ -130,7 +130,7 @@ class Discriminator(nn.Module):
         return self(x).cpu().numpy().astype(np.float32)
 
     def reward(self, windows: np.ndarray, c_d: float) -> np.ndarray:
-        """r^D [B] for raw windows (paper eq. adp_reward)."""
+        """r^D [B] for raw windows (paper eq. 10)."""
         return adp_reward(self.score(windows), c_d)
 
     def to_numpy(self) -> dict[str, np.ndarray]:
@@ -226,7 +226,7 @@ class DiscriminatorTrainer:
         return time_best(step)
 
     def loss(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
-        """L_D (paper Sec. III-D) on raw reference [B, K*F] and policy [B', K*F] windows, with its metrics."""
+        """L_D (paper eq. 9) on raw reference [B, K*F] and policy [B', K*F] windows, with its metrics."""
         dev = self.device
         x_ref = self.disc.normalise(torch.as_tensor(np.asarray(ref, dtype=np.float32)).to(dev))  # [B, n]
         x_pi = self.disc.normalise(torch.as_tensor(np.asarray(policy, dtype=np.float32)).to(dev))  # [B', n]

@@ -1,4 +1,4 @@
-"""The Dynamics Reward baseline (paper eq. 9): a cluster-based Gaussian matching reward, no discriminator.
+"""The Dynamics Reward baseline (paper eq. 11): a cluster-based Gaussian matching reward, no discriminator.
 
 r^DR = exp(-tau * sum_k w_k(v_cmd) * ||(Xi_pi - mu_k) / sigma_k||^2),
 w_k(v_cmd) ∝ exp(-||(v_cmd - c_k) / sigma_cmd||^2), normalised so that sum_k w_k = 1.
@@ -16,7 +16,7 @@ from common.prior.features import XI_DIM, XI_LAYOUT
 
 
 def command_weights(v_cmd: np.ndarray, centers: np.ndarray, sigma_cmd: np.ndarray) -> np.ndarray:
-    """w_k(v_cmd) of eq. 9: v_cmd [B, 3], centers c_k [C, 3], sigma_cmd [3] -> [B, C], rows sum to 1."""
+    """w_k(v_cmd) of eq. 11: v_cmd [B, 3], centers c_k [C, 3], sigma_cmd [3] -> [B, C], rows sum to 1."""
     d = (np.asarray(v_cmd, np.float64)[:, None, :] - np.asarray(centers, np.float64)[None]) / np.asarray(sigma_cmd)
     logits = -np.sum(d * d, axis=-1)  # [B, C]: -||(v - c_k) / sigma_cmd||^2
     logits -= logits.max(axis=1, keepdims=True)  # softmax shift: far commands would underflow every exp to 0
@@ -34,7 +34,7 @@ def dynamics_reward(
     sigma_cmd: np.ndarray,
     tau: float,
 ) -> np.ndarray:
-    """r^DR of eq. 9: windows [B, D], v_cmd [B, 3]; clusters mu, sigma [C, D], centers [C, 3] -> [B] in (0, 1]."""
+    """r^DR of eq. 11: windows [B, D], v_cmd [B, 3]; clusters mu, sigma [C, D], centers [C, 3] -> [B] in (0, 1]."""
     x = np.asarray(windows, np.float64)  # [B, D]
     inv_var = 1.0 / np.square(sigma)  # [C, D]
     # ||(x - mu_k) ⊘ sigma_k||^2 = x^2·(1/s^2) - 2 x·(mu/s^2) + mu^2·(1/s^2), as matrix products: the direct
@@ -53,7 +53,7 @@ def commands_from_windows(windows: np.ndarray, K: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DynamicsRewardModel:
-    """Fitted clusters of eq. 9: mu, sigma [C, D], centers [C, 3], with sigma_cmd [3] and tau."""
+    """Fitted clusters of eq. 11: mu, sigma [C, D], centers [C, 3], with sigma_cmd [3] and tau."""
 
     mu: np.ndarray
     sigma: np.ndarray
@@ -94,7 +94,7 @@ class DynamicsRewardModel:
 
         ``rel_floor`` floors each sigma_k at that fraction of the pooled per-dimension std over all clusters:
         within one steady gait many dimensions are (nearly) constant (contacts while standing, the command), and
-        a near-zero sigma_k makes eq. 9 underflow to 0 for every window, reference windows included.
+        a near-zero sigma_k makes eq. 11 underflow to 0 for every window, reference windows included.
         """
         mu = np.asarray(stats["mean"], np.float64)  # [C, D]
         sigma = np.asarray(stats["std"], np.float64)  # [C, D]

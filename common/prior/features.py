@@ -1,7 +1,7 @@
-"""The one dynamics-feature extractor (paper Sec. III-C, eqs. 4-7) shared by the SRBD reference and MuJoCo rollouts.
+"""The one dynamics-feature extractor (paper Sec. III-C, eqs. 4, 6-8) shared by the SRBD reference and MuJoCo rollouts.
 
 Per step ``z_t`` (eq. 4, 16 dims), command-conditioned ``xi_t`` (eq. 6, 22 dims), flattened K-step windows
-``vec(Xi_t)`` (eq. 7), named feature groups for the ablations, the per-feature normaliser, and the AMP-style
+``vec(Xi_t)`` (eq. 8), named feature groups for the ablations, the per-feature normaliser, and the AMP-style
 kinematic feature layout. Pure numpy; every function takes arbitrary leading batch dimensions.
 
 Frame timing (the one convention, used by both sides of the discriminator):
@@ -131,7 +131,7 @@ def dynamics_features(
 def conditioned_features(z: FloatArray, v_cmd: FloatArray, yaw_rate: FloatArray | float) -> FloatArray:
     """Command-conditioned feature xi_t = [z_t, v_cmd, e_t] of eq. (6): z [..., 16], v_cmd [..., 3] -> [..., 22].
 
-    e_t = [v_x,h - v_x^cmd, v_y,h - v_y^cmd, omega_z - omega_z^cmd] (eq. 6); ``yaw_rate`` is the measured omega_z
+    e_t = [v_x,h - v_x^cmd, v_y,h - v_y^cmd, omega_z - omega_z^cmd] (eq. 7); ``yaw_rate`` is the measured omega_z
     (the base yaw rate for rollouts; the heading rate, i.e. omega_z^cmd, for the SRBD reference).
     """
     z = np.asarray(z, dtype=np.float64)
@@ -166,7 +166,7 @@ def newton_residual(z: FloatArray, yaw: FloatArray, dt: float, gravity: float) -
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Windows (eq. 7)
+# Windows (eq. 8)
 
 
 def windows_from_sequence(xi: FloatArray, K: int) -> FloatArray:
@@ -182,7 +182,7 @@ def windows_from_sequence(xi: FloatArray, K: int) -> FloatArray:
 
 
 class WindowBuffer:
-    """Batched per-env window of the last K frames, for the actor (eq. 7).
+    """Batched per-env window of the last K frames, for the actor (eq. 8).
 
     Fill policy: after ``reset(env_ids, xi_first)`` all K slots of those envs hold ``xi_first`` (the first frame
     is repeated, so the first K-1 windows of an episode are padded with the episode's first frame). With
@@ -276,7 +276,7 @@ class FeatureStats:
 
 
 def normalize(windows: FloatArray, stats: FeatureStats) -> FloatArray:
-    """Normalised windows bar-xi of eq. (7): (windows - mean) / std, [..., D]."""
+    """Normalised windows bar-xi of eq. (8): (windows - mean) / std, [..., D]."""
     w = np.asarray(windows, dtype=np.float64)
     if w.shape[-1] != stats.mean.shape[-1]:
         raise ValueError(f"windows last dim {w.shape[-1]} != stats dim {stats.mean.shape[-1]}")

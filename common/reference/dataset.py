@@ -289,7 +289,7 @@ class ReferenceDataset:
         return self.windows[pick], self.commands[pick]
 
     def cluster_stats(self, std_floor: float | None = None) -> dict[str, np.ndarray]:
-        """Per-trajectory (command cluster) centres [C, 3], window mean and std [C, D] (Dynamics Reward, eq. 9)."""
+        """Per-trajectory (command cluster) centres [C, 3], window mean and std [C, D] (Dynamics Reward, eq. 11)."""
         floor = float(self.manifest["stats_std_floor"]) if std_floor is None else std_floor
         C = len(self.manifest["trajectories"])
         centres = np.array([t["command"] for t in self.manifest["trajectories"]], np.float64)

@@ -121,7 +121,7 @@ ROLLOUT_CHUNK = register(Schema("rollout_chunk", 2, {
     "windows": array(F32, ("T", "E", "W"), doc="dynamics-feature window ending at step t (input of D_phi)"),
     "window_valid": array("bool", ("T", "E"), optional=True, doc="window lies inside one episode"),
     "kin_windows": array(F32, ("T", "E", "Wk"), optional=True, doc="kinematic-feature windows (ablations)"),
-    "adp_reward": array(F32, ("T", "E"), optional=True, doc="ADP reward r_D computed by the actor (Eq. reward)"),
+    "adp_reward": array(F32, ("T", "E"), optional=True, doc="ADP reward r_D computed by the actor (eq. 10)"),
     "d_version": integer(optional=True, doc="discriminator version that produced adp_reward"),
     "last_obs": array(F32, ("E", "Do"), optional=True, doc="o_{T}, after the last step"),
     "last_critic_obs": array(F32, ("E", "Dc"), doc="s_{T}, for bootstrapping V at the end of the chunk"),
@@ -337,7 +337,7 @@ def _check_dataset_query(b: Mapping[str, Any]) -> None:
 
 
 DATASET_QUERY = register(Schema("dataset_query", 1, {
-    "what": string(choices=DATASET_WHAT, doc="clusters: per-trajectory window mean/std (Dynamics Reward, eq. 9)"),
+    "what": string(choices=DATASET_WHAT, doc="clusters: per-trajectory window mean/std (Dynamics Reward, eq. 11)"),
     "features": string(choices=DATASET_FEATURES, optional=True,
                        doc="reference windows: dynamics (D_dyn, default) or kinematic (AMP baseline, IK of D_dyn)"),
     "n": integer(optional=True, doc="number of windows (what='windows')"),

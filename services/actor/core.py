@@ -88,7 +88,7 @@ class ActorCore:
             self.env.level = 0.0
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
-        self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 9) is computed in the actor
+        self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 11) is computed in the actor
         with torch.random.fork_rng(devices=[]):  # the template's init must not move the global RNG
             template = GaussianActor(self.env.obs_dim, self.A, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0)
         self.param_spec = param_spec(template)  # what published weights must match (names, shapes, dtypes)
@@ -261,7 +261,7 @@ class ActorCore:
 
     def add_prior_reward(self, body: dict[str, Any]) -> None:
         """r^D of every window: ADP via ``reward_fn`` (chunk's adp_reward + d_version), AMP via ``reward_fn``
-        ('prior/amp'), the Dynamics Reward baseline locally (eq. 9, 'prior/dynamics_reward'). r^D = 0 at steps
+        ('prior/amp'), the Dynamics Reward baseline locally (eq. 11, 'prior/dynamics_reward'). r^D = 0 at steps
         whose window is padded (an episode's first frames)."""
         if self.method == "dynamics_reward" and self.dynamics_model is not None:
             w = body["windows"]

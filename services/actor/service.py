@@ -117,7 +117,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
                                    buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0))
         reward_fn = timed(client.rewards, reward_latency, reward_hist)
     dynamics_model = None
-    if cfg.ppo.method == "dynamics_reward":  # eq. 9 needs only the reference clusters: computed here, no D
+    if cfg.ppo.method == "dynamics_reward":  # eq. 11 needs only the reference clusters: computed here, no D
         from common.prior.dynamics_reward import DynamicsRewardModel
         from services.dataset.client import fetch_clusters
 

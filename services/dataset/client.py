@@ -1,6 +1,6 @@
 """Asking the dataset service from another service: one query, or the Dynamics Reward clusters with waiting.
 
-Used by the actor under ``ppo.method='dynamics_reward'`` (eq. 9 needs the per-trajectory window statistics; the
+Used by the actor under ``ppo.method='dynamics_reward'`` (eq. 11 needs the per-trajectory window statistics; the
 actor's container has no dataset volume, so they come over zenoh instead of from a local directory).
 """
 

@@ -3,7 +3,7 @@
 Two reference sets are served from one dataset directory: D_dyn (``features='dynamics'``, the default) and the
 AMP baseline's kinematic windows (``features='kinematic'``: the IK sidecar of ``common/reference/kinematic.py``,
 built on first use). ``what='clusters'`` serves the per-trajectory window statistics of the Dynamics Reward
-baseline (paper eq. 9), so actors never need the dataset on their own disk.
+baseline (paper eq. 11), so actors never need the dataset on their own disk.
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ class DatasetServiceCore:
         elif what == "stats":
             out["stats"] = {"mean": self.ds.stats.mean, "std": self.ds.stats.std}
         elif what == "clusters":
-            if self._clusters is None:  # eq. 9's mu_k, sigma_k (floored), c_k: one cluster per trajectory
+            if self._clusters is None:  # eq. 11's mu_k, sigma_k (floored), c_k: one cluster per trajectory
                 self._clusters = self.ds.cluster_stats()
             out["clusters"] = self._clusters
         else:

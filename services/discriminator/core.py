@@ -181,7 +181,7 @@ class RewardCore:
             raise
         t0 = time.perf_counter()
         d = disc.score(w)  # [N]
-        r = adp_reward(d, c_d)  # [N], eq. adp_reward
+        r = adp_reward(d, c_d)  # [N], eq. 10
         self._busy_s += time.perf_counter() - t0
         self.counters.inc("requests_total")
         self.counters.inc("windows_total", float(w.shape[0]))
