@@ -120,8 +120,9 @@ class EnvConfig:
                                "pay for short steps made standing still the optimum, docs/learner.md)", 0.0)
     feet_single_stance: float = doc("reg: min(time in the current contact mode, target) while exactly one foot is "
                                     "down and a motion is commanded, weight (dense pay for stepping)", 0.0)
-    gait_contact: float = doc("reg: mean over feet of +-1 (contact agrees with the gait clock's schedule or not) "
-                              "while a motion is commanded, weight", 0.5)
+    gait_contact: float = doc("reg: mean over feet of the gait clock's score (stance foot: +-1 down / up; swing "
+                              "foot: 1 - 4 x its share of the weight, clipped to [-1, 1]) while a motion is "
+                              "commanded, weight", 1.0)
     gait_clock: bool = doc("a gait clock runs in every env: phase = t / period mod 1 with the dataset's walking gait "
                            "(dataset.walk_gait, the TO's own schedule); (sin, cos) of 2 pi phase join the actor obs "
                            "(zeros when off) and gait_contact compares the contacts with it", True)

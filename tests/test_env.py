@@ -204,7 +204,8 @@ def _reward_inputs(**kw: np.ndarray) -> rewards.RewardInputs:
                 soft_upper=np.full(29, 1.0), pose_error=np.zeros((E, 5)), first_contact=np.zeros((E, 2), bool),
                 air_time=np.zeros((E, 2)), swing_time=np.zeros((E, 2)), stance_time=np.zeros((E, 2)),
                 contact=np.zeros((E, 2), bool), foot_vel_xy=np.zeros((E, 2, 2)),
-                fell=np.zeros(E, bool), stance_expected=np.zeros((E, 2), bool), clock_on=np.ones(E, bool))
+                fell=np.zeros(E, bool), stance_expected=np.zeros((E, 2), bool), clock_on=np.ones(E, bool),
+                foot_load=np.zeros((E, 2)))
     base.update(kw)
     return rewards.RewardInputs(**base)
 
@@ -245,13 +246,19 @@ def test_feet_single_stance_hand_computed() -> None:
 def test_gait_contact_hand_computed() -> None:
     p = rewards.RewardParams(tracking_sigma=0.25, base_height_target=0.76, feet_air_time_target=0.4)
     walk = np.array([0.5, 0.0, 0.0])
+    left_stance = [[True, False]] * 5 + [[True, True]]
     x = _reward_inputs(
-        command=np.array([walk, walk, walk, walk, [0.0, 0.0, 0.0]]),
-        contact=np.array([[1, 0], [1, 1], [0, 1], [1, 0], [1, 0]], bool),
-        stance_expected=np.array([[1, 0], [1, 0], [1, 0], [1, 0], [1, 0]], bool),
-        clock_on=np.array([True, True, True, False, True]))
-    # both match: +1; one of two: 0; neither: -1; no clock: 0; nothing commanded: 0
-    np.testing.assert_allclose(rewards.gait_contact(x, p), [1.0, 0.0, -1.0, 0.0, 0.0])
+        command=np.array([walk, walk, walk, walk, [0.0, 0.0, 0.0], walk]),
+        contact=np.array([[1, 0], [1, 1], [0, 1], [1, 0], [1, 0], [1, 0]], bool),
+        foot_load=np.array([[1.0, 0.0], [0.5, 0.5], [0.2, 0.8], [1.0, 0.0], [1.0, 0.0], [0.9, 0.1]]),
+        stance_expected=np.array(left_stance, bool),
+        clock_on=np.array([True, True, True, False, True, True]))
+    # stepping in time: (1 + 1) / 2; even load: (1 + (1 - 2)) / 2 = 0; wrong foot down: (-1 + clip(1 - 3.2)) / 2;
+    # no clock: 0; nothing commanded: 0; double support wanted, right foot up: (1 - 1) / 2
+    np.testing.assert_allclose(rewards.gait_contact(x, p), [1.0, 0.0, -1.0, 0.0, 0.0, 0.0])
+    half = _reward_inputs(command=np.array([walk]), contact=np.array([[1, 1]], bool),
+                          foot_load=np.array([[0.9, 0.1]]), stance_expected=np.array([[True, False]]))
+    assert rewards.gait_contact(half, p)[0] == pytest.approx((1.0 + 0.6) / 2)  # 1 - 4 * 0.1 on the swing foot
 
 
 def test_env_gait_clock_follows_the_walking_schedule() -> None:

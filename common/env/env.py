@@ -266,6 +266,7 @@ class G1Env:
             pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints], first_contact=first_contact,
             air_time=air, swing_time=self.air_time.copy(), stance_time=self.stance_time.copy(),
             contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell, stance_expected=self._clock_stance(),
+            foot_load=f_feet[..., 2] / (self.mass * self.gravity),
             clock_on=np.full(self.E, self.gait is not None))
         terms = rewards.weighted_terms(rin, self.reward_params, self.weights)
         self.prev_action = a

@@ -41,6 +41,7 @@ class RewardInputs:
     foot_vel_xy: FloatArray  # [E, 2, 2] planar foot velocity (world), m/s
     fell: FloatArray  # [E] bool, terminated by a fall (not a time-out)
     stance_expected: FloatArray  # [E, 2] bool, the gait clock's stance foot (all False without a clock)
+    foot_load: FloatArray  # [E, 2] normal force of each foot over the robot's weight, f_z / (m g)
     clock_on: FloatArray  # [E] bool, the env runs a gait clock
 
 
@@ -135,14 +136,19 @@ def feet_single_stance(x: RewardInputs, p: RewardParams) -> FloatArray:
 
 
 def gait_contact(x: RewardInputs, p: RewardParams) -> FloatArray:
-    """mean_feet (+1 if c_i = s_i(phi) else -1), while a motion is commanded and a clock runs; else 0.
+    """mean_feet s_i while a motion is commanded and a clock runs (else 0), s_i in [-1, 1]:
 
-    s_i(phi) is the clock's stance indicator (``common.reference.srbd.Gait.contact``, the TO's schedule). Standing on both feet scores 2 d - 1 per foot
-    (d the duty factor, 0.2 at d = 0.6), stepping in time scores 1: the difference is what pays for a step.
+    a foot the clock wants in stance scores 2 c_i - 1 (+1 down, -1 up); a foot it wants in swing scores
+    clip(1 - 4 l_i, -1, 1) with l_i = f_z,i / (m g) its share of the weight: +1 unloaded, 0 at a quarter, -1 from
+    half the weight on. The swing score is graded so that shifting the weight onto the stance leg, the first part
+    of a step, pays before the foot leaves the floor. The schedule is the TO's (``srbd.Gait.contact``). Standing
+    evenly on both feet scores 0.2 on average at duty 0.6 (1 in double support, 0 in single), stepping in time 1.
     """
-    match = np.where(x.contact == x.stance_expected, 1.0, -1.0)  # [E, 2]
+    swing = np.clip(1.0 - 4.0 * x.foot_load, -1.0, 1.0)  # [E, 2]
+    stance = 2.0 * x.contact - 1.0  # [E, 2]
+    score = np.where(x.stance_expected, stance, swing)  # [E, 2]
     moving = np.linalg.norm(x.command, axis=1) > 0.1  # [E]
-    return np.mean(match, axis=1) * moving * x.clock_on
+    return np.mean(score, axis=1) * moving * x.clock_on
 
 
 def feet_slip(x: RewardInputs, p: RewardParams) -> FloatArray:
