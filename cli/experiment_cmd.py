@@ -19,12 +19,12 @@ import numpy as np
 import typer
 
 from cli.common_opts import SetOpt, resolve_config
+from common.config import DatasetConfig
 
 app = typer.Typer(help="Train the paper's presets through the stack and evaluate them (Tables I-III, Fig. 6).",
                   no_args_is_help=True)  # fmt: skip
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
-DEFAULT_K = 8  # DatasetConfig().window: the paper's K
 METHOD_LABELS = {"vanilla": "Vanilla RL", "adp": "ADP", "amp": "AMP", "dynamics_reward": "Dynamics Reward"}
 GROUP_LABELS = {"momentum": "Momentum", "contact_force": "Contact Force", "contact_indicator": "Contact Indicator"}
 Z_PEN = 5.0  # Table III: d_dyn assigned to fallen episodes (paper Sec. IV-C)
@@ -48,7 +48,7 @@ def label_for(cfg: Any) -> str:
     label = METHOD_LABELS.get(cfg.ppo.method, cfg.ppo.method)
     if cfg.discriminator.drop_groups:
         label += " w/o " + " + ".join(GROUP_LABELS.get(g, g) for g in cfg.discriminator.drop_groups)
-    if cfg.dataset.window != DEFAULT_K and cfg.ppo.method in ("adp", "dynamics_reward"):
+    if cfg.dataset.window != DatasetConfig().window and cfg.ppo.method in ("adp", "dynamics_reward"):
         label += f" (K={cfg.dataset.window})"
     return label
 
@@ -242,7 +242,7 @@ def evaluate(
     doc = evaluate_push(cfg, specs, out, workers=n_workers, labels=labels)
     reports: dict[str, dict[str, Any]] = doc["checkpoints"]
     ablation = {lab: c for lab, c in zip(labels, cfgs, strict=True)
-                if c.ppo.method == "adp" and c.dataset.window == DEFAULT_K}  # fmt: skip
+                if c.ppo.method == "adp" and c.dataset.window == DatasetConfig().window}  # fmt: skip
     dataset_dir = dataset or cfg.eval.dataset_dir
     notes: list[str] = []
     if sensitivity:

@@ -186,9 +186,9 @@ def register(app: typer.Typer) -> None:
                 resolve_device,  # 'cuda' without a GPU: say so before any process starts
             )
 
-            for key, name in (("ppo.device", cfg.ppo.device), ("discriminator.device", cfg.discriminator.device),
-                              ("env.device", cfg.env.device)):  # fmt: skip
-                resolve_device(name, key)
+            for key, device in (("ppo.device", cfg.ppo.device), ("discriminator.device", cfg.discriminator.device),
+                                ("env.device", cfg.env.device)):  # fmt: skip
+                resolve_device(device, key)
         except ValueError as e:
             console.print(f"[red]{e}[/red]")
             raise typer.Exit(2) from None

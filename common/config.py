@@ -3,7 +3,9 @@
 Each part (robot/env, dataset, discriminator, ppo, transport, run, eval) is a frozen dataclass whose fields carry
 a one-line doc in the ``doc`` metadata. ``load_config`` starts from the defaults, applies a TOML file, then
 ``--set section.key=value`` overrides; an unknown key or a value of the wrong type raises ``ConfigError`` naming
-the key.
+the key. Option strings are ``Literal`` types: a value outside the Literal's arguments is a ``ConfigError`` naming
+the key, the value and the allowed ones. ``check_config`` then runs the cross-field checks (each error names both
+keys) on every whole config that is read (``load_config``, ``config_from_dict``). Decisions: docs/CONTRIBUTING.md.
 """
 
 from __future__ import annotations
@@ -14,24 +16,47 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeVar
 
 
 class ConfigError(ValueError):
-    """A config key is unknown or its value has the wrong type; the message names the key."""
+    """A config key is unknown, its value has the wrong type or is not an allowed option, or two keys disagree;
+    the message names the key(s)."""
 
 
+# Option strings: one Literal per family, the one definition of its allowed values (the tuples are its arguments,
+# for code that checks values arriving other than through the config: wire messages, checkpoints, CLI options).
 # Where a role's torch work runs: 'auto' = 'cuda' when torch sees a GPU, else 'cpu' (common/devices.py).
-DEVICES = ("auto", "cpu", "cuda")
+Device = Literal["auto", "cpu", "cuda"]
+DEVICES: tuple[str, ...] = typing.get_args(Device)
+# bf16 autocast of a role's networks: 'auto' = bf16 when a start-up probe finds it >= 1.2x faster.
+Precision = Literal["auto", "fp32", "bf16"]
+PRECISIONS: tuple[str, ...] = typing.get_args(Precision)
+# The learner's training method (also a field of the wire's chunk / policy messages).
+Method = Literal["vanilla", "adp", "amp", "dynamics_reward"]
+METHODS: tuple[str, ...] = typing.get_args(Method)
+# Hidden activations: the policy / critic (common.rl.networks' table) and D_phi (a subset).
+PolicyActivation = Literal["elu", "relu", "tanh", "selu", "silu"]
+DiscActivation = Literal["elu", "relu", "tanh"]
+# Push directions in the heading frame (common.eval.protocol.DIRECTIONS holds their unit vectors).
+Direction = Literal["+x", "-x", "+y", "-y"]
+# Named joint groups of common.robot.names.JOINT_GROUPS.
+JointGroup = Literal["legs_waist", "all", "legs", "waist", "arms"]
+RobotModel = Literal["g1", "menagerie"]
+Integrator = Literal["implicitfast", "Euler", "implicit", "RK4"]
+Cone = Literal["pyramidal", "elliptic"]
+Curriculum = Literal["survival", "off"]
+DiscInput = Literal["dynamics", "kinematic"]
+UpdateTrigger = Literal["windows", "iteration"]
+Schedule = Literal["adaptive", "fixed"]
+ZenohMode = Literal["client", "peer", "router"]
+
+SectionT = TypeVar("SectionT")
 
 
-def doc(text: str, default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING,
-        choices: tuple[str, ...] | None = None) -> Any:  # fmt: skip
-    """A dataclass field with a one-line documentation string; ``choices``: the only values a str field may take
-    (checked when a config is loaded, ConfigError naming the key)."""
+def doc(text: str, default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field with a one-line documentation string."""
     meta: dict[str, Any] = {"doc": text}
-    if choices is not None:
-        meta["choices"] = tuple(choices)
     if factory is not dataclasses.MISSING:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -41,12 +66,13 @@ def doc(text: str, default: Any = dataclasses.MISSING, *, factory: Any = datacla
 class RobotConfig:
     """The simulated robot and its environment physics."""
 
-    model: str = doc("robot description: 'g1' (this project's MJCF) or 'menagerie' (needs mujoco-menagerie)", "g1")
+    model: RobotModel = doc("robot description: 'g1' (this project's MJCF) or 'menagerie' (needs "
+                            "mujoco-menagerie)", "g1")
     physics_dt: float = doc("physics step in seconds", 0.005)
     control_dt: float = doc("control period in seconds (50 Hz); substeps = control_dt / physics_dt", 0.02)
-    integrator: str = doc("MuJoCo integrator (MJCF keyword): 'implicitfast' (servo damping implicit), 'Euler', 'implicit', 'RK4'",
-                          "implicitfast")
-    cone: str = doc("friction cone: 'pyramidal' (faster Newton steps) or 'elliptic'", "pyramidal")
+    integrator: Integrator = doc("MuJoCo integrator (MJCF keyword): 'implicitfast' (servo damping implicit), 'Euler', 'implicit', 'RK4'",
+                                 "implicitfast")
+    cone: Cone = doc("friction cone: 'pyramidal' (faster Newton steps) or 'elliptic'", "pyramidal")
     solver_iterations: int = doc("Newton solver iterations per physics step", 4)
     ls_iterations: int = doc("line-search iterations per Newton iteration", 8)
     foot_friction: float = doc("sliding friction coefficient of the sole boxes (and the pelvis/torso geoms)", 1.0)
@@ -61,16 +87,17 @@ class EnvConfig:
 
     num_envs: int = doc("environments per actor process (128: Python overhead < 15 % of physics, bench_actor)", 128)
     episode_length_s: float = doc("episode time-out in seconds", 20.0)
-    active_joints: str = doc("joints the policy drives: 'legs_waist' (15) or 'all' (29)", "legs_waist")
+    active_joints: JointGroup = doc("joints the policy drives: 'legs_waist' (15) or 'all' (29); also 'legs', "
+                                    "'waist', 'arms' (common/robot/names.py JOINT_GROUPS)", "legs_waist")
     action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
     seed: int = doc("random seed of the environments", 0)
     nthread: int = doc("mujoco.rollout threads stepping this actor's envs (0: the calling thread)", 1)
     rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
     chunks_per_version: int = doc("chunks an actor sends per policy version before it waits for a newer one "
                                   "(0: ppo.max_policy_lag + 1, so nothing it sends goes stale)", 0)
-    device: str = doc("actor policy inference: 'cpu', 'cuda' or 'auto' (cuda if torch sees a GPU); cpu by default: "
-                      "one [num_envs, obs] forward per control step is launch-bound on a GPU (docs/operations.md)",
-                      "cpu", choices=DEVICES)
+    device: Device = doc("actor policy inference: 'cpu', 'cuda' or 'auto' (cuda if torch sees a GPU); cpu by default: "
+                         "one [num_envs, obs] forward per control step is launch-bound on a GPU (docs/operations.md)",
+                         "cpu")
     weights_wait_s: float = doc("how long an actor waits for the learner's first policy weights before warning", 30.0)
     action_clip: float = doc("clip of the raw policy action before scaling", 10.0)
     reset_joint_noise: float = doc("uniform +- noise in rad on the joint angles at reset (0: exact pose)", 0.05)
@@ -82,8 +109,8 @@ class EnvConfig:
     command_deadband: float = doc("sampled planar speeds / yaw rates below this are set to 0", 0.05)
     # Curriculum (common/env/curriculum.py): one level in [0, 1] scales DR half-widths, observation noise, the
     # largest action delay and the largest push; it follows the policy's measured survival time (time to a fall).
-    curriculum: str = doc("'survival' (level from 0, driven by the survival time) or 'off' (level 1 throughout)",
-                          "survival")
+    curriculum: Curriculum = doc("'survival' (level from 0, driven by the survival time) or 'off' (level 1 throughout)",
+                                 "survival")
     curriculum_up_s: float = doc("the level rises while the survival time (s) is at least this", 12.0)
     curriculum_down_s: float = doc("the level falls while the survival time (s) is below this", 6.0)
     curriculum_step: float = doc("level change per rollout chunk", 0.02)
@@ -131,10 +158,12 @@ class EnvConfig:
 class DatasetConfig:
     """SRBD trajectory optimisation and the reference dynamics-feature windows (D_dyn)."""
 
-    window: int = doc("window length K in control steps", 8)
-    mass: float = doc("total robot mass m in kg used by the SRBD model", 33.34)
-    gravity: float = doc("gravitational acceleration in m/s^2", 9.81)
-    dt: float = doc("knot spacing of the TO in seconds (the control step)", 0.02)
+    window: int = doc("window length K in control steps of the dynamics windows (reference, actors and D alike)", 8)
+    mass: float = doc("SRBD model mass m in kg of the TO and of the reference's f / (m g); rollouts divide by the "
+                      "robot model's nominal mass (33.341 kg, 'g1'), which the env requires within 5 % of this",
+                      33.34)
+    gravity: float = doc("gravitational acceleration in m/s^2 of the TO (the env requires the model's, 9.81)", 9.81)
+    dt: float = doc("knot spacing of the TO in seconds: the control step, must equal robot.control_dt", 0.02)
     com_height: float = doc("nominal SRBD CoM height h in m (G1 pelvis 0.793 m, CoM about 0.09 m below)", 0.70)
     mu: float = doc("friction coefficient of the 8-face friction pyramid (inscribed in the cone)", 0.7)
     f_max: float = doc("F_max of eq. (3): largest normal force per foot in N", 1000.0)
@@ -159,7 +188,7 @@ class DatasetConfig:
     walk_commands: tuple[tuple[float, float, float], ...] = doc(
         "forward walking commands (v_x, v_y, omega_z)",
         ((0.3, 0.0, 0.0), (0.5, 0.0, 0.0), (0.7, 0.0, 0.0), (0.9, 0.0, 0.0), (1.1, 0.0, 0.0), (0.5, 0.15, 0.0),
-         (0.5, -0.15, 0.0)))
+        (0.5, -0.15, 0.0)))
     run_commands: tuple[tuple[float, float, float], ...] = doc(
         "running commands (v_x, v_y, omega_z)", ((1.5, 0.0, 0.0), (1.8, 0.0, 0.0), (2.1, 0.0, 0.0), (2.4, 0.0, 0.0)))
     turn_commands: tuple[tuple[float, float, float], ...] = doc(
@@ -185,13 +214,13 @@ class DatasetConfig:
 class DiscriminatorConfig:
     """The least-squares dynamics discriminator D_phi and its reward server."""
 
-    device: str = doc("where the D trainer and the reward replicas run D: 'auto' (cuda if torch sees a GPU), 'cpu' "
-                      "or 'cuda'; published weights are CPU numpy arrays either way", "auto", choices=DEVICES)
+    device: Device = doc("where the D trainer and the reward replicas run D: 'auto' (cuda if torch sees a GPU), 'cpu' "
+                         "or 'cuda'; published weights are CPU numpy arrays either way", "auto")
     hidden: tuple[int, ...] = doc("hidden layer sizes of the discriminator MLP", (1024, 512))
     lambda_gp: float = doc("gradient-penalty weight lambda_gp on reference windows (AMP_for_hardware: 10)", 10.0)
     reward_scale: float = doc("ADP reward scale c_D", 1.0)
-    activation: str = doc("hidden activation of D_phi: 'elu', 'relu' or 'tanh'", "elu")
-    input: str = doc("window features D sees: 'dynamics' (ADP) or 'kinematic' (the AMP baseline)", "dynamics")
+    activation: DiscActivation = doc("hidden activation of D_phi: 'elu', 'relu' or 'tanh'", "elu")
+    input: DiscInput = doc("window features D sees: 'dynamics' (ADP) or 'kinematic' (the AMP baseline)", "dynamics")
     drop_groups: tuple[str, ...] = doc("feature groups removed from D's input (ablations), e.g. ['momentum']", ())
     std_floor: float = doc("lower bound on the normaliser std of each window dimension", 1e-2)
     input_clip: float = doc("clip normalised inputs to +-this (0: no clipping)", 10.0)
@@ -199,14 +228,15 @@ class DiscriminatorConfig:
     weight_decay: float = doc("Adam weight decay (L2) of D_phi's hidden layers", 1e-3)
     head_weight_decay: float = doc("Adam weight decay (L2) of D_phi's output layer (logit regularisation)", 1e-1)
     input_noise: float = doc("std of Gaussian instance noise added to D's normalised inputs while it trains", 0.05)
-    precision: str = doc("D trainer and reward replicas: 'auto' (bf16 autocast when a start-up probe finds it >= "
-                         "1.2x faster), 'fp32' or 'bf16'; parameters, Adam and losses stay fp32", "auto")
+    precision: Precision = doc("D trainer and reward replicas: 'auto' (bf16 autocast when a start-up probe finds it >= "
+                               "1.2x faster), 'fp32' or 'bf16'; parameters, Adam and losses stay fp32", "auto")
     max_grad_norm: float = doc("gradient-norm clip of D_phi updates (0: no clipping)", 0.0)
     batch_size: int = doc("reference and policy windows per D update (each)", 512)
     replay_capacity: int = doc("capacity of the policy-window replay buffer B_pi (windows; older policies too)",
                                500_000)
     min_policy_windows: int = doc("policy windows in B_pi before the first D update", 2048)
-    update_trigger: str = doc("when D trains: 'windows' (every windows_per_update new windows) or 'iteration'", "windows")
+    update_trigger: UpdateTrigger = doc("when D trains: 'windows' (every windows_per_update new windows) or "
+                                        "'iteration'", "windows")
     windows_per_update: int = doc("new policy windows that trigger one round of D updates ('windows' trigger)", 4096)
     updates_per_round: int = doc("D optimiser steps per round", 2)
     reference_cache: int = doc("reference windows fetched from the dataset service at start and cached", 100_000)
@@ -225,15 +255,15 @@ class DiscriminatorConfig:
 class PPOConfig:
     """Asymmetric actor-critic PPO of the learner."""
 
-    method: str = doc("training method: 'vanilla' (w_D = 0), 'adp', 'amp' or 'dynamics_reward'", "adp")
-    device: str = doc("where the learner's networks, optimisers and PPO batches live: 'auto' (cuda if torch sees a "
-                      "GPU), 'cpu' or 'cuda'; weights are published as CPU numpy arrays, checkpoints load on any "
-                      "device", "auto", choices=DEVICES)
+    method: Method = doc("training method: 'vanilla' (w_D = 0), 'adp', 'amp' or 'dynamics_reward'", "adp")
+    device: Device = doc("where the learner's networks, optimisers and PPO batches live: 'auto' (cuda if torch sees a "
+                         "GPU), 'cpu' or 'cuda'; weights are published as CPU numpy arrays, checkpoints load on any "
+                         "device", "auto")
     gamma: float = doc("discount factor", 0.99)
     lam: float = doc("GAE lambda", 0.95)
     actor_hidden: tuple[int, ...] = doc("hidden layer sizes of the Gaussian actor MLP", (512, 256, 128))
     critic_hidden: tuple[int, ...] = doc("hidden layer sizes of the critic MLP (privileged obs)", (512, 256, 128))
-    activation: str = doc("hidden activation of actor and critic: elu | relu | tanh | selu | silu", "elu")
+    activation: PolicyActivation = doc("hidden activation of actor and critic: elu | relu | tanh | selu | silu", "elu")
     init_log_std: float = doc("initial log-std of the actor's Gaussian (ln 0.5; sigma 1 makes the regularisation "
                               "outweigh the task reward, docs/learner.md)", -0.693)
     clip_ratio: float = doc("PPO surrogate clip epsilon", 0.2)
@@ -245,11 +275,11 @@ class PPOConfig:
     critic_learning_rate: float = doc("critic Adam learning rate, fixed (0: the actor's)", 1e-3)
     kl_early_stop: float = doc("the actor stops stepping for the rest of an update once its KL passes this x "
                                "desired_kl (the critic goes on; 0: never)", 2.0)
-    precision: str = doc("PPO forward/backward: 'auto' (bf16 autocast when a start-up probe finds it >= 1.2x "
-                         "faster on this device), 'fp32' or 'bf16'; weights, Adam, losses and GAE stay fp32", "auto",
-                         choices=("auto", "fp32", "bf16"))
-    schedule: str = doc("actor learning-rate schedule: 'adaptive' (the KL of each whole update drives it) or "
-                        "'fixed'", "adaptive")
+    precision: Precision = doc("PPO forward/backward: 'auto' (bf16 autocast when a start-up probe finds it >= 1.2x "
+                               "faster on this device), 'fp32' or 'bf16'; weights, Adam, losses and GAE stay fp32",
+                               "auto")
+    schedule: Schedule = doc("actor learning-rate schedule: 'adaptive' (the KL of each whole update drives it) or "
+                             "'fixed'", "adaptive")
     desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
     lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)
     lr_max: float = doc("upper bound of the adaptive learning rate", 1e-2)
@@ -264,7 +294,7 @@ class PPOConfig:
                                  "counted by liveliness before each update; docs/learner.md)", 0)
     max_nonfinite_in_row: int = doc("consecutive skipped (NaN/Inf) mini-batch updates that stop training", 10)
     num_threads: int = doc("torch.set_num_threads for the learner (0: leave torch's default; 1 shares cores "
-                            "with the actors best)", 1)
+                           "with the actors best)", 1)
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
     republish_s: float = doc("re-publish the current policy weights this often while idle (joining actors)", 2.0)
@@ -288,7 +318,7 @@ class RewardConfig:
 class TransportConfig:
     """Zenoh sessions and the wire-format limits."""
 
-    mode: str = doc("zenoh session mode: 'client', 'peer' or 'router'", "client")
+    mode: ZenohMode = doc("zenoh session mode: 'client', 'peer' or 'router'", "client")
     connect: tuple[str, ...] = doc("zenoh endpoints to connect to", ("tcp/127.0.0.1:7447",))
     listen: tuple[str, ...] = doc("zenoh endpoints to listen on (router mode)", ("tcp/127.0.0.1:7447",))
     multicast_scouting: bool = doc("enable zenoh multicast scouting (off: explicit endpoints only)", False)
@@ -340,8 +370,8 @@ class EvalConfig:
 
     trials: int = doc("trials per (direction, magnitude) cell; the paper uses 32", 32)
     seed: int = doc("random seed of the evaluation", 0)
-    directions: tuple[str, ...] = doc("push directions in the heading frame: '+x', '-x', '+y', '-y'",
-                                      ("+x", "-x", "+y", "-y"))
+    directions: tuple[Direction, ...] = doc("push directions in the heading frame: '+x', '-x', '+y', '-y'",
+                                            ("+x", "-x", "+y", "-y"))
     dv_sweep: tuple[float, ...] = doc("push magnitudes of the J80 sweep in m/s (paper: 1.5..4.5 step 0.5)",
                                       (1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5))
     dv_unified: float = doc("the unified push magnitude of Table I / Fig. 4 / Table II in m/s", 3.0)
@@ -362,7 +392,7 @@ class EvalConfig:
     plot_post_s: float = doc("post-push span shown in the Fig. 4 / Fig. 5 plots, s", 3.0)
     sens_pre_s: float = doc("pre-push window of the sensitivity baseline and separability AUC, s", 1.0)
     sens_post_s: float = doc("post-push window of peak, rise time, AUC and separability AUC, s", 1.0)
-    sens_direction: str = doc("push direction of the sensitivity analysis (paper: lateral)", "+y")
+    sens_direction: Direction = doc("push direction of the sensitivity analysis (paper: lateral)", "+y")
     sens_min_baseline: float = doc("floor of the pre-push mean deviation that divides d(t) (z-score units)", 0.1)
     dataset_dir: str = doc("reference dataset directory for d_dyn stats ('' = stats from the run's checkpoint)", "")
     out_dir: str = doc("directory for the evaluation outputs (JSON, Markdown, PNG)", "eval")
@@ -398,6 +428,10 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     args = typing.get_args(tp)
     if tp is Any:
         return value
+    if origin is typing.Literal:
+        if any(type(value) is type(a) and value == a for a in args):
+            return value
+        raise ConfigError(f"config key '{key}': {value!r} is not one of {list(args)}")
     if origin in (typing.Union, types.UnionType):
         errors = []
         for arg in args:
@@ -460,10 +494,44 @@ def _build(cls: type, table: dict[str, Any], prefix: str = "", base: Any = None)
             values[f.name] = _build(tp, table[f.name], full, getattr(current, f.name))
         else:
             values[f.name] = _coerce(table[f.name], tp, full)
-        choices = f.metadata.get("choices")
-        if choices is not None and f.name in values and values[f.name] not in choices:
-            raise ConfigError(f"config key '{full}': {values[f.name]!r} is not one of {list(choices)}")
     return dataclasses.replace(current, **values)
+
+
+def substeps_of(control_dt: float, physics_dt: float) -> int | None:
+    """Physics steps per control step, control_dt / physics_dt; None unless it is a whole number >= 1."""
+    n = round(control_dt / physics_dt) if physics_dt > 0.0 else 0
+    return n if n >= 1 and abs(n * physics_dt - control_dt) <= 1e-9 else None
+
+
+def check_config(cfg: Config) -> Config:
+    """The cross-field checks of a whole config; returns it, or raises ConfigError naming both keys.
+
+    Each pair is one whose disagreement otherwise shows up late or silently (docs/CONTRIBUTING.md, Config)."""
+    r, d, e, disc, ppo = cfg.robot, cfg.dataset, cfg.env, cfg.discriminator, cfg.ppo
+    if substeps_of(r.control_dt, r.physics_dt) is None:
+        raise ConfigError(f"config keys 'robot.control_dt' ({r.control_dt}) and 'robot.physics_dt' ({r.physics_dt}): "
+                          "the control period must be a whole multiple of the physics step")
+    if abs(d.dt - r.control_dt) > 1e-9:  # reference and rollout windows of the same K must span the same time
+        raise ConfigError(f"config keys 'dataset.dt' ({d.dt}) and 'robot.control_dt' ({r.control_dt}) differ: the "
+                          "reference's knot spacing must be the actors' control step (set both)")
+    kinematic = ppo.method == "amp" or (ppo.method == "adp" and disc.input == "kinematic")  # D sees AMP windows
+    if disc.drop_groups and kinematic:
+        raise ConfigError(f"config keys 'discriminator.drop_groups' ({list(disc.drop_groups)}) and "
+                          f"'discriminator.input' / 'ppo.method' ('{disc.input}' / '{ppo.method}'): the feature "
+                          "ablations drop dynamics-window groups, D sees kinematic windows here")
+    if disc.reference_chunk > d.max_batch:
+        raise ConfigError(f"config keys 'discriminator.reference_chunk' ({disc.reference_chunk}) and "
+                          f"'dataset.max_batch' ({d.max_batch}): the dataset service refuses queries of more "
+                          "windows than max_batch")
+    if disc.min_policy_windows > disc.replay_capacity:
+        raise ConfigError(f"config keys 'discriminator.min_policy_windows' ({disc.min_policy_windows}) and "
+                          f"'discriminator.replay_capacity' ({disc.replay_capacity}): B_pi never holds enough "
+                          "windows for a first D update")
+    if e.curriculum == "survival" and e.curriculum_up_s > e.episode_length_s:
+        raise ConfigError(f"config keys 'env.curriculum_up_s' ({e.curriculum_up_s}) and 'env.episode_length_s' "
+                          f"({e.episode_length_s}): the survival time is capped at the episode length, so the "
+                          "curriculum level would never rise")
+    return cfg
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -509,12 +577,19 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
     for text in overrides:
         keys, value = parse_override(text)
         table = _merge(table, _nest(keys, value))
-    return _build(Config, table)
+    return check_config(_build(Config, table))
 
 
 def config_from_dict(table: dict[str, Any]) -> Config:
-    """Rebuild a Config from ``config_to_dict`` output (e.g. a run directory's config file)."""
-    return _build(Config, table)
+    """Rebuild a Config from ``config_to_dict`` output (e.g. a run directory's config file); checked like a load."""
+    return check_config(_build(Config, table))
+
+
+def section_from_dict(cls: type[SectionT], table: dict[str, Any], key: str) -> SectionT:
+    """One section (e.g. ``DatasetConfig`` from a dataset manifest, ``key`` = 'dataset') over its defaults: types
+    and options checked, not the cross-field checks (they need the whole config)."""
+    out: SectionT = _build(cls, table, key)
+    return out
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

@@ -133,20 +133,20 @@ def test_dynamics_reward_baseline_is_computed_in_the_actor(quick_dataset: object
 
 
 def test_amp_windows_are_filtered_by_their_own_length() -> None:
-    """AMP windows are KIN_WINDOW (2) frames long: only an episode's first window is padded, not the first K-1."""
-    from services.actor.core import KIN_WINDOW
+    """AMP windows are AMP_WINDOW (2) frames long: only an episode's first window is padded, not the first K-1."""
+    K_AMP = features.AMP_WINDOW
 
     cfg = _cfg("amp")
-    W = KIN_WINDOW * features.KIN_DIM
+    W = K_AMP * features.KIN_DIM
     core = ActorCore(cfg, "a2", num_envs=E, seed=3, reward_fn=lambda w: (np.ones(len(w)), np.ones(len(w)), 0))
     core.init_policy(seed=0)
     body = core.rollout(T)
     wm = core.windows_message(body)
     # r^D (here 1 for every window) is 0 at the padded first window only: AMP's validity, not the K-frame one
-    np.testing.assert_array_equal(body["reward_terms"]["prior/amp"][: KIN_WINDOW - 1], 0.0)
-    np.testing.assert_array_equal(body["reward_terms"]["prior/amp"][KIN_WINDOW - 1 :], 1.0)
-    # a fresh episode at t = 0: windows from t >= KIN_WINDOW - 1 are real (no env has ended yet in T=6 steps)
+    np.testing.assert_array_equal(body["reward_terms"]["prior/amp"][: K_AMP - 1], 0.0)
+    np.testing.assert_array_equal(body["reward_terms"]["prior/amp"][K_AMP - 1 :], 1.0)
+    # a fresh episode at t = 0: windows from t >= K_AMP - 1 are real (no env has ended yet in T=6 steps)
     assert not body["dones"].any()
-    assert wm["windows"].shape == ((T - (KIN_WINDOW - 1)) * E, W)
-    np.testing.assert_array_equal(wm["windows"], body["kin_windows"][KIN_WINDOW - 1 :].reshape(-1, W))
+    assert wm["windows"].shape == ((T - (K_AMP - 1)) * E, W)
+    np.testing.assert_array_equal(wm["windows"], body["kin_windows"][K_AMP - 1 :].reshape(-1, W))
     core.close()

@@ -33,7 +33,8 @@ from services.runtime import ServiceRuntime
 def router_cfg() -> Iterator[Config]:
     ep = loopback_endpoint()
     with EmbeddedRouter(ep):
-        yield load_config(None, [f'transport.connect=["{ep}"]', "dataset.max_batch=1000"])
+        yield load_config(None, [f'transport.connect=["{ep}"]', "dataset.max_batch=1000",
+                                 "discriminator.reference_chunk=1000"])  # a trainer's chunk fits max_batch
 
 
 def test_core_rejects_bad_requests_naming_the_field(quick_dataset: Path) -> None:
@@ -104,6 +105,10 @@ def test_load_or_build_uses_the_cached_dataset(quick_dataset: Path, tmp_path: Pa
         (tmp_path / "quick" / f).write_bytes((quick_dataset / f).read_bytes())
     ds = service.load_or_build(load_config(), tmp_path, quick=True)
     assert ds.id == ReferenceDataset(quick_dataset).id
+    # a cached dataset of another knot spacing than the control step is refused, not served (same K, other time)
+    fast = load_config(None, ["robot.control_dt=0.01", "dataset.dt=0.01"])
+    with pytest.raises(ValueError, match=r"dataset.dt: .* 0.02 s apart.* 0.01 s"):
+        service.load_or_build(fast, tmp_path, quick=True, build=False)
 
 
 def test_serve_dataset_on_a_corrupt_cached_dataset_exits_with_one_clear_line(quick_dataset: Path,

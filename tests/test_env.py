@@ -74,7 +74,8 @@ def test_each_termination_fires_in_a_constructed_state_and_not_standing() -> Non
 
 
 def test_time_out_is_told_apart_from_a_fall() -> None:
-    env = G1Env(_cfg(*QUIET, "env.episode_length_s=0.1"), num_envs=2, randomise=False)  # 0.1 / 0.02 = 5 steps
+    # 0.1 / 0.02 = 5 steps; curriculum off: a survival curriculum needs curriculum_up_s <= episode_length_s
+    env = G1Env(_cfg(*QUIET, "env.episode_length_s=0.1", "env.curriculum=off"), num_envs=2, randomise=False)
     out = [env.step(np.zeros((2, env.A))) for _ in range(5)]
     assert not any(o.done.any() for o in out[:4])
     assert out[4].timeout.all() and out[4].done.all() and not out[4].fell.any()
@@ -300,3 +301,31 @@ def test_standing_robot_features_match_the_standing_reference(quick_dataset: obj
     ref_mean = ref.mean(axis=0)
     for name, sl in XI_LAYOUT.items():
         np.testing.assert_allclose(xi[sl], ref_mean[sl], atol=tol[name] + 1e-9, err_msg=name)
+
+
+def test_rollout_forces_are_divided_by_the_nominal_model_weight() -> None:
+    """f / (m g) of the rollout features uses the nominal model's mass (the sum of its MuJoCo body masses, no DR
+    payload), not dataset.mass; a dataset.mass more than 5 % off that mass is refused, naming the key."""
+    from common.config import ConfigError, RobotConfig
+    from common.prior.features import Z_LAYOUT
+    from common.robot import mjcf
+
+    independent = mujoco.MjModel.from_xml_string(mjcf.build_g1_xml(RobotConfig()))
+    m = sum(float(independent.body(b).mass[0]) for b in range(independent.nbody))  # 33.341142 kg
+    cfg = _cfg(*QUIET, "dataset.mass=32.0", "env.dr_payload=2.0", "env.dr_link_mass=0.1")  # 4 % off: accepted
+    env = G1Env(cfg, num_envs=2, randomise=True)
+    try:
+        assert env.mass == pytest.approx(m, abs=1e-9) and env.gravity == pytest.approx(9.81)
+        assert np.any(env.dr.payload != 0.0)  # randomised bodies, same divisor
+        env.step(np.zeros((2, env.A)))
+        d = env.diagnostics()
+        f = d["foot_force_w"].sum(axis=1)  # [E, 3] N, world frame
+        z = d["z"]
+        f_feat = z[:, Z_LAYOUT["f_L_h"]] + z[:, Z_LAYOUT["f_R_h"]]  # [E, 3] heading frame: same norm
+        np.testing.assert_allclose(np.linalg.norm(f_feat, axis=1), np.linalg.norm(f, axis=1) / (m * 9.81), rtol=1e-9)
+    finally:
+        env.close()
+    with pytest.raises(ConfigError, match=r"'dataset.mass' \(30.0 kg\).*33.341 kg"):
+        G1Env(_cfg(*QUIET, "dataset.mass=30.0"), num_envs=1, randomise=False)
+    with pytest.raises(ConfigError, match="'dataset.gravity'"):
+        G1Env(_cfg(*QUIET, "dataset.gravity=9.8"), num_envs=1, randomise=False)

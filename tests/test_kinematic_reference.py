@@ -3,6 +3,7 @@ finite-difference velocities, sidecar windows with the dataset-id check and the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ import pytest
 
 from common.config import Config, DatasetConfig
 from common.prior.features import KIN_DIM, KIN_LAYOUT
+from common.reference.jobs import srbd_params
 from common.reference.kinematic import (
     IKParams,
     finite_difference_qvel,
@@ -21,7 +23,7 @@ from common.reference.kinematic import (
     kinematic_reference,
 )
 from common.reference.kinematic_windows import META_FILE, build_kinematic_windows, load_kinematic_windows
-from common.reference.srbd import Gait, SRBDParams, footholds, nominal_path
+from common.reference.srbd import Gait, footholds, nominal_path
 from common.robot import names
 from common.robot.model import load_model
 
@@ -38,7 +40,7 @@ def synthetic_walk(command: tuple[float, float, float], seconds: float = 1.6) ->
     """CoM on the commanded path at constant speed, Raibert footholds of srbd.footholds (no TO solve)."""
     t = np.arange(round(seconds / DT) + 1) * DT
     cmd = np.array(command)
-    params = SRBDParams(com_height=SRBD_H)
+    params = dataclasses.replace(srbd_params(DatasetConfig(), "walk"), com_height=SRBD_H)
     p_L, p_R, contact = footholds(cmd, Gait(0.8, 0.6), t, params)
     p_com, yaw = nominal_path(cmd, t, SRBD_H)
     return {"t": t, "p_com": p_com, "p_L": p_L, "p_R": p_R, "contact": contact, "yaw": yaw, "command": cmd}

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from common.config import PPOConfig
+from common.config import PPOConfig, Precision
 from common.rl.networks import Critic, GaussianActor, gaussian_entropy, resolve_precision
 from common.rl.ppo import (
     PPO,
@@ -199,7 +199,7 @@ def _default_size_batch(n: int = 3072, do: int = 62, dc: int = 90, a: int = 15) 
     return cfg, PPOBatch(obs, cobs, act, torch.full((n,), -10.0), torch.zeros(n), adv, ret)
 
 
-def _fresh(cfg: PPOConfig, do: int, dc: int, a: int, precision: str) -> PPO:
+def _fresh(cfg: PPOConfig, do: int, dc: int, a: int, precision: Precision) -> PPO:
     torch.manual_seed(0)
     actor = GaussianActor(do, a, cfg.actor_hidden, cfg.activation, cfg.init_log_std)
     critic = Critic(dc, cfg.critic_hidden, cfg.activation)

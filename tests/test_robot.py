@@ -10,7 +10,7 @@ import pytest
 
 from common.config import RobotConfig
 from common.robot import mjcf, names, pose
-from common.robot.demo import foot_vertical_force, stand_demo, termination_contacts, total_mass
+from common.robot.demo import foot_vertical_force, stand_demo, termination_contacts
 from common.robot.model import (
     RobotModelError,
     as_position_servos,
@@ -18,6 +18,7 @@ from common.robot.model import (
     reset_standing,
     settle_standing,
     substeps,
+    total_mass,
 )
 
 
@@ -164,8 +165,7 @@ def test_menagerie_without_the_package_says_how_to_get_it() -> None:
         load_model(RobotConfig(model="menagerie"))
     with pytest.raises(RobotModelError, match="robot.menagerie_dir"):
         load_model(RobotConfig(model="menagerie", menagerie_dir="/nonexistent/unitree_g1"))
-    with pytest.raises(RobotModelError, match="unknown robot model 'h1'"):
-        load_model(RobotConfig(model="h1"))
+    # an unknown robot.model ('h1') is refused when the config is read: tests/test_config.py
 
 
 def test_torque_motors_become_the_sheets_position_servos(model: mujoco.MjModel) -> None:

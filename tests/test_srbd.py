@@ -7,10 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.config import DatasetConfig
 from common.reference.dataset import ReferenceDataset
-from common.reference.srbd import Gait, SRBDParams, footholds, nominal_path, solve_srbd_to
+from common.reference.jobs import srbd_params
+from common.reference.srbd import Gait, footholds, nominal_path, solve_srbd_to
 
-M, G, DT, MU = 33.34, 9.81, 0.02, 0.7
+M, G, DT, MU = 33.34, 9.81, 0.02, 0.7  # the DatasetConfig defaults (test_srbd_params_come_from_the_config)
 W = M * G  # 327.07 N
 
 
@@ -83,7 +85,7 @@ def test_running_has_flight_and_walking_has_double_support(ds: ReferenceDataset)
 def test_standing_static_equilibrium_hand_computed() -> None:
     # symmetric stance, no command: each foot carries m g / 2 = 163.53 N, no horizontal force, L = 0
     # (rtol 1e-3: R_f trades against Q_z, leaving a sub-millimetre sag that bends f_z by ~0.01 %)
-    tr = solve_srbd_to(np.zeros(3), Gait(1.0, 1.0), 30, SRBDParams())
+    tr = solve_srbd_to(np.zeros(3), Gait(1.0, 1.0), 30, srbd_params(DatasetConfig(), "stand"))
     # the last 5 knots are cut as in the dataset: with no future cost the solver unloads the feet at the end
     assert tr.success
     np.testing.assert_allclose(tr.f_L[:-5, 2], W / 2, rtol=1e-3)
@@ -106,7 +108,7 @@ def test_nominal_path_closed_form_matches_numerical_integration() -> None:
 
 
 def test_foothold_schedule_feet_fixed_in_stance_and_apart() -> None:
-    params = SRBDParams()
+    params = srbd_params(DatasetConfig(), "walk")
     t = np.arange(200) * DT
     for cmd in ([0.6, 0.0, 0.0], [0.0, 0.4, 0.0], [0.0, 0.0, 1.0]):
         pL, pR, c = footholds(np.array(cmd), Gait(0.8, 0.6), t, params)
@@ -117,3 +119,25 @@ def test_foothold_schedule_feet_fixed_in_stance_and_apart() -> None:
             assert not (moving & st[1:] & st[:-1]).any()  # a stance foot never slides
         both = (c[:, 0] > 0.5) & (c[:, 1] > 0.5)
         assert np.linalg.norm(pL[both, :2] - pR[both, :2], axis=1).min() >= params.min_stance_width - 1e-9
+
+
+def test_srbd_params_come_from_the_config() -> None:
+    """SRBDParams has no defaults of its own: each field is the dataset key of its name (running: run_q_z /
+    run_q_vz for the height terms), so a --set reaches the TO."""
+    import dataclasses
+
+    from common.config import load_config
+    from common.reference.srbd import SRBDParams
+
+    with pytest.raises(TypeError):
+        SRBDParams()  # type: ignore[call-arg]
+    cfg = DatasetConfig()
+    assert (cfg.mass, cfg.gravity, cfg.dt, cfg.mu) == (M, G, DT, MU)  # the constants this file computes with
+    walk = srbd_params(cfg, "walk")
+    assert all(getattr(walk, f.name) == getattr(cfg, f.name) for f in dataclasses.fields(SRBDParams))
+    run = srbd_params(cfg, "run")
+    assert (run.q_z, run.q_vz) == (cfg.run_q_z, cfg.run_q_vz) and (run.q_z, run.q_vz) != (walk.q_z, walk.q_vz)
+    assert dataclasses.replace(run, q_z=walk.q_z, q_vz=walk.q_vz) == walk
+    tuned = load_config(None, ["dataset.mu=0.5", "dataset.com_height=0.65", "dataset.max_iter=100"]).dataset
+    assert (srbd_params(tuned, "stand").mu, srbd_params(tuned, "stand").com_height) == (0.5, 0.65)
+    assert srbd_params(tuned, "lateral").max_iter == 100

@@ -62,7 +62,10 @@ class G1Env:
         self.noise = observations.noise_levels(self.A, ec.obs_noise)  # [Do]
         self.q_default = pose.standing_joint_targets()  # [29]
         self.settled = robot_model.settle_standing(self.model0)  # [nq] static equilibrium under the servos
-        self.mass, self.gravity = cfg.dataset.mass, cfg.dataset.gravity
+        # forces are divided by the nominal model's weight m g (no DR link masses / payload; common/prior/features.py);
+        # the SRBD reference divides by its own dataset.mass, required within 5 % of m
+        robot_model.check_reference_constants(self.model0, cfg.dataset)
+        self.mass, self.gravity = robot_model.total_mass(self.model0), robot_model.gravity(self.model0)
         self.max_steps = int(round(ec.episode_length_s / self.dt))
         m0 = self.model0
         self.models = [copy.copy(m0) for _ in range(self.E)]

@@ -90,8 +90,3 @@ def apply_to_model(model: mujoco.MjModel, nominal: mujoco.MjModel, p: DRParams, 
     model.actuator_biasprm[actuators, 2] = -kv
     model.actuator_forcerange[actuators] = nominal.actuator_forcerange[actuators] * s
     mujoco.mj_setConst(model, scratch)
-
-
-def total_mass(model: mujoco.MjModel) -> float:
-    """Sum of body masses in kg."""
-    return float(np.sum(model.body_mass))

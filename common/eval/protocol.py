@@ -17,7 +17,7 @@ import numpy as np
 from common.config import EvalConfig
 from common.eval import metrics as ev
 
-# Push directions in the heading frame (x forward, y left), unit planar vectors.
+# Push directions in the heading frame (x forward, y left), unit planar vectors; keys = the config's Direction.
 DIRECTIONS: dict[str, tuple[float, float]] = {"+x": (1.0, 0.0), "-x": (-1.0, 0.0), "+y": (0.0, 1.0), "-y": (0.0, -1.0)}
 
 
@@ -44,10 +44,8 @@ class Timing:
 
 
 def cells(ec: EvalConfig) -> list[tuple[str, float]]:
-    """(direction, Δv) cells: the J80 sweep plus the unified magnitude (once, if it is not already swept)."""
-    for d in ec.directions:
-        if d not in DIRECTIONS:
-            raise ValueError(f"eval.directions: unknown direction '{d}' (known: {sorted(DIRECTIONS)})")
+    """(direction, Δv) cells: the J80 sweep plus the unified magnitude (once, if it is not already swept).
+    ``eval.directions`` are checked against the config's Direction Literal when the config is read."""
     mags = sorted({float(m) for m in ec.dv_sweep} | {float(ec.dv_unified)})
     return [(d, m) for d in ec.directions for m in mags]
 

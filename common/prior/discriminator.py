@@ -8,6 +8,7 @@ windows: only the input dimension and the normaliser statistics differ.
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Mapping
 from typing import Any
 
@@ -15,13 +16,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.config import DiscriminatorConfig
+from common.config import DiscActivation, DiscriminatorConfig
 from common.devices import autocast_device_type, resolve_device, synchronize
 from common.rl.networks import autocast, resolve_precision, time_best
 from common.rl.networks import mlp as _mlp
 
-# discriminator.activation accepts these (a subset of common.rl.networks' table, as its config doc says)
-ACTIVATIONS: tuple[str, ...] = ("elu", "relu", "tanh")
+# discriminator.activation accepts these (a subset of common.rl.networks' table); checked again in ``mlp``, as
+# the activation of published weights arrives on the wire
+ACTIVATIONS: tuple[str, ...] = typing.get_args(DiscActivation)
 
 
 def adp_reward(d: np.ndarray, c_d: float) -> np.ndarray:

@@ -295,6 +295,9 @@ KIN_FIELDS: tuple[tuple[str, int], ...] = (
 )
 KIN_LAYOUT: dict[str, slice] = _layout(KIN_FIELDS)
 KIN_DIM: int = sum(n for _, n in KIN_FIELDS)  # 76
+# K of the AMP baseline's kinematic windows: AMP scores transitions (s_t, s_t+1). The one definition: the actors
+# window their kinematic features with it, the sidecar is built with it by default, D refuses any other.
+AMP_WINDOW = 2
 
 
 def kinematic_features(

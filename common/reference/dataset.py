@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import DatasetConfig, config_from_dict, config_to_dict
+from common.config import DatasetConfig, config_to_dict, section_from_dict
 from common.prior.features import (
     FEATURE_GROUPS,
     XI_DIM,
@@ -301,4 +301,4 @@ class ReferenceDataset:
 def config_from_manifest(manifest: Mapping[str, Any]) -> DatasetConfig:
     """The DatasetConfig a dataset was built with."""
     known = {f.name for f in dataclasses.fields(DatasetConfig)}
-    return config_from_dict({"dataset": {k: v for k, v in manifest["config"].items() if k in known}}).dataset
+    return section_from_dict(DatasetConfig, {k: v for k, v in manifest["config"].items() if k in known}, "dataset")

@@ -6,12 +6,12 @@ import it from here, so the dataset and its workers do not import each other.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 
-from common.config import DatasetConfig, config_from_dict
+from common.config import DatasetConfig, section_from_dict
 from common.prior.features import conditioned_features, dynamics_features
 from common.reference.srbd import Gait, SRBDParams, SRBDTrajectory, solve_srbd_to
 
@@ -38,12 +38,12 @@ def _mode_gait(cfg: DatasetConfig, mode: str) -> tuple[float, float]:
 
 
 def srbd_params(cfg: DatasetConfig, mode: str) -> SRBDParams:
-    """Model and cost constants for one mode (running softens the height terms, see docs/dataset.md)."""
-    q_z, q_vz = (cfg.run_q_z, cfg.run_q_vz) if mode == "run" else (cfg.q_z, cfg.q_vz)
-    return SRBDParams(mass=cfg.mass, gravity=cfg.gravity, dt=cfg.dt, com_height=cfg.com_height, mu=cfg.mu,
-                      f_max=cfg.f_max, stance_width=cfg.stance_width, min_stance_width=cfg.min_stance_width,
-                      swing_height=cfg.swing_height, q_v=cfg.q_v, q_L=cfg.q_L, r_f=cfg.r_f, q_z=q_z, q_vz=q_vz,
-                      max_iter=cfg.max_iter)
+    """Model and cost constants for one mode: every SRBDParams field is the dataset key of its name, except that
+    running takes ``run_q_z`` / ``run_q_vz`` for the height terms (see docs/dataset.md)."""
+    values = {f.name: getattr(cfg, f.name) for f in fields(SRBDParams)}
+    if mode == "run":
+        values.update(q_z=cfg.run_q_z, q_vz=cfg.run_q_vz)
+    return SRBDParams(**values)
 
 
 def job_name(mode: str, command: tuple[float, float, float]) -> str:
@@ -95,7 +95,7 @@ def solve_job(job: Job, cfg_table: dict[str, Any]) -> tuple[dict[str, Any], dict
 
     Runs in this process (workers=1) or in a ``common.reference.dataset_worker`` child, which writes both out as files.
     """
-    cfg = config_from_dict({"dataset": cfg_table}).dataset
+    cfg = section_from_dict(DatasetConfig, cfg_table, "dataset")
     traj = solve_srbd_to(np.array(job.command), Gait(job.period, job.duty), job.n_knots, srbd_params(cfg, job.mode))
     cut = traj.slice(job.cut_start, job.n_knots - job.cut_end)
     arrays = {f: getattr(cut, f) for f in RAW_FIELDS}

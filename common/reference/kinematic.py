@@ -24,7 +24,6 @@ from common.robot import names, pose
 if TYPE_CHECKING:
     import mujoco
 
-AMP_WINDOW = 2  # default K: AMP scores transitions (s_t, s_t+1); = services/actor/core.py KIN_WINDOW
 HAND_BODIES: tuple[str, str] = ("left_wrist_yaw_link", "right_wrist_yaw_link")  # no hand sites: body origins
 EE_ORDER: tuple[str, ...] = (*names.FOOT_SITES, *HAND_BODIES)  # order of the 4 x 3 ee_pos_b block
 

@@ -18,10 +18,16 @@ from typing import Any
 import numpy as np
 
 from common.config import RobotConfig
-from common.prior.features import KIN_DIM, KIN_LAYOUT, FeatureStats, layout_to_json, windows_from_sequence
-from common.reference.dataset import ReferenceDataset, content_hash
-from common.reference.kinematic import (
+from common.prior.features import (
     AMP_WINDOW,
+    KIN_DIM,
+    KIN_LAYOUT,
+    FeatureStats,
+    layout_to_json,
+    windows_from_sequence,
+)
+from common.reference.dataset import ReferenceDataset, config_from_manifest, content_hash
+from common.reference.kinematic import (
     EE_ORDER,
     IKParams,
     kinematic_reference,
@@ -68,7 +74,7 @@ def build_kinematic_windows(
     K = AMP_WINDOW if K is None else int(K)
     robot = RobotConfig() if robot is None else robot
     model = load_model(robot)
-    srbd_h = float(ds.manifest["config"].get("com_height", 0.70))
+    srbd_h = config_from_manifest(ds.manifest).com_height  # the dataset's own (absent keys: the config default)
     params = IKParams() if params is None else params
     params = replace(params, dt=float(ds.manifest.get("dt", params.dt)))
     arrays: dict[str, np.ndarray] = {}

@@ -42,23 +42,26 @@ class Gait:
 
 @dataclass(frozen=True)
 class SRBDParams:
-    """Model constants and cost weights of the TO (eq. 3) plus the additions documented in docs/dataset.md."""
+    """Model constants and cost weights of the TO (eq. 3) plus the additions documented in docs/dataset.md.
 
-    mass: float = 33.34
-    gravity: float = 9.81
-    dt: float = 0.02
-    com_height: float = 0.70
-    mu: float = 0.7
-    f_max: float = 1000.0  # N, per foot (F_max of eq. 3)
-    stance_width: float = 0.22  # m, nominal lateral foot separation
-    min_stance_width: float = 0.16  # m, lower bound on lateral separation of consecutive footholds
-    swing_height: float = 0.08  # m, apex of the (dynamically irrelevant) swing-foot path
-    q_v: float = 10.0  # Q_v on (v_xy - v_cmd_xy)^2
-    q_L: float = 0.3  # Q_L on L^2
-    r_f: float = 0.05  # R_f on (f / (m g))^2
-    q_z: float = 200.0  # addition: CoM height (p_z - h)^2, keeps the SRBD from sagging
-    q_vz: float = 5.0  # addition: vertical CoM velocity v_z^2, damps bouncing between double supports
-    max_iter: int = 500
+    No defaults: each field is the ``DatasetConfig`` key of the same name (its doc says what it means), and
+    ``common.reference.jobs.srbd_params`` builds one from the config, the one source of these values."""
+
+    mass: float  # kg
+    gravity: float  # m/s^2
+    dt: float  # s, knot spacing
+    com_height: float  # m, nominal CoM height h
+    mu: float  # friction coefficient of the pyramid
+    f_max: float  # N, per foot (F_max of eq. 3)
+    stance_width: float  # m, nominal lateral foot separation
+    min_stance_width: float  # m, lower bound on lateral separation of consecutive footholds
+    swing_height: float  # m, apex of the (dynamically irrelevant) swing-foot path
+    q_v: float  # Q_v on (v_xy - v_cmd_xy)^2
+    q_L: float  # Q_L on L^2
+    r_f: float  # R_f on (f / (m g))^2
+    q_z: float  # addition: CoM height (p_z - h)^2, keeps the SRBD from sagging
+    q_vz: float  # addition: vertical CoM velocity v_z^2, damps bouncing between double supports
+    max_iter: int  # IPOPT iteration limit
 
 
 @dataclass

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-PRECISIONS = ("auto", "fp32", "bf16")
+from common.config import PRECISIONS as PRECISIONS  # re-exported; defined by the config's Precision Literal
 
 
 def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
@@ -56,7 +56,7 @@ _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "selu": nn.SELU,
     "silu": nn.SiLU,
 }
-ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)
+ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)  # = the config's PolicyActivation (tests/test_config.py)
 
 
 def param_spec(module: nn.Module, prefix: str = "") -> dict[str, tuple[tuple[int, ...], str]]:

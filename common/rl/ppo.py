@@ -152,8 +152,6 @@ class PPO:
     """
 
     def __init__(self, actor: GaussianActor, critic: Critic, cfg: PPOConfig, *, seed: int = 0) -> None:
-        if cfg.schedule not in ("adaptive", "fixed"):
-            raise ValueError(f"ppo.schedule: '{cfg.schedule}' is not 'adaptive' or 'fixed'")
         if cfg.num_minibatches < 1 or cfg.num_epochs < 1:
             raise ValueError("ppo.num_epochs and ppo.num_minibatches must be >= 1")
         self.actor, self.critic, self.cfg = actor, critic, cfg

@@ -12,7 +12,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-METHODS: tuple[str, ...] = ("vanilla", "adp", "amp", "dynamics_reward")
+from common.config import METHODS as METHODS  # re-exported; the config's Method Literal defines them
+
 TASK_PREFIX = "task/"
 REG_PREFIX = "reg/"
 PRIOR_PREFIX = "prior/"

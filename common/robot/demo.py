@@ -13,17 +13,12 @@ import numpy as np
 
 from common.config import RobotConfig
 from common.robot import names
-from common.robot.model import load_model, reset_standing, settle_standing, substeps
+from common.robot.model import gravity, load_model, reset_standing, settle_standing, substeps, total_mass
 
 if TYPE_CHECKING:
     import mujoco
 
 MIN_BASE_HEIGHT = 0.7  # m; below this the robot counts as fallen (issue 2's criterion)
-
-
-def total_mass(model: mujoco.MjModel) -> float:
-    """Sum of the body masses in kg (world body has none)."""
-    return float(sum(float(model.body_mass[b]) for b in range(model.nbody)))
 
 
 def foot_vertical_force(model: mujoco.MjModel, data: mujoco.MjData) -> float:
@@ -78,7 +73,7 @@ def stand_demo(seconds: float = 5.0, cfg: RobotConfig | None = None) -> dict[str
         min_height = min(min_height, float(data.qpos[idx.base_qpos + 2]))
         torso_contact_steps += int(termination_contacts(model, data) > 0)
     wall = time.perf_counter() - t0
-    mg = total_mass(model) * -float(model.opt.gravity[2])
+    mg = total_mass(model) * gravity(model)
     final_height = float(data.qpos[idx.base_qpos + 2])
     return {
         "sim_seconds": n_ctrl * cfg.control_dt,

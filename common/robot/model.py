@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, assert_never
 
 import numpy as np
 
-from common.config import RobotConfig
+from common.config import ConfigError, DatasetConfig, RobotConfig, substeps_of
 from common.robot import mjcf, names, pose
 
 if TYPE_CHECKING:
@@ -35,12 +35,45 @@ class RobotModelError(RuntimeError):
 
 def substeps(cfg: RobotConfig) -> int:
     """Physics steps per control step (control_dt / physics_dt, e.g. 0.02 / 0.005 = 4)."""
-    n = round(cfg.control_dt / cfg.physics_dt)
-    if n < 1 or abs(n * cfg.physics_dt - cfg.control_dt) > 1e-9:
+    # a loaded config passed this check already (check_config); a RobotConfig built in code has not
+    n = substeps_of(cfg.control_dt, cfg.physics_dt)
+    if n is None:
         raise RobotModelError(
             f"robot.control_dt ({cfg.control_dt}) must be a whole multiple of robot.physics_dt ({cfg.physics_dt})"
         )
     return n
+
+
+# dataset.mass may differ from the model's nominal mass by at most this fraction (check_reference_constants)
+MASS_TOLERANCE = 0.05
+
+
+def total_mass(model: mujoco.MjModel) -> float:
+    """The model's total mass in kg: the sum of its body masses (the world body has none). Of the nominal model
+    (``load_model``) it is the robot's nominal mass, without domain-randomised link masses or payload."""
+    return float(np.sum(model.body_mass))
+
+
+def gravity(model: mujoco.MjModel) -> float:
+    """The model's gravitational acceleration g in m/s^2 (MuJoCo's default 9.81: -opt.gravity[2])."""
+    return -float(model.opt.gravity[2])
+
+
+def check_reference_constants(model: mujoco.MjModel, cfg: DatasetConfig) -> None:
+    """The SRBD reference's constants against the nominal robot model, or ConfigError naming the keys.
+
+    ``dataset.mass`` (the TO's m) must be within ``MASS_TOLERANCE`` of ``total_mass(model)``: both sides divide
+    forces by their own m g, but momentum is not normalised, so a reference of another mass would be told apart
+    by D; 5 % is about the torso payload's randomisation (env.dr_payload = 2 kg of 33.3). ``dataset.gravity``
+    must be the model's g."""
+    m = total_mass(model)
+    if abs(cfg.mass - m) > MASS_TOLERANCE * m:
+        raise ConfigError(f"config key 'dataset.mass' ({cfg.mass} kg) and the mass of the 'robot.model' model "
+                          f"({m:.3f} kg) differ by more than {MASS_TOLERANCE:.0%}: set dataset.mass to the robot's "
+                          "mass (and rebuild the dataset)")
+    g = gravity(model)
+    if abs(cfg.gravity - g) > 1e-6:
+        raise ConfigError(f"config key 'dataset.gravity' ({cfg.gravity}) is not the robot model's gravity ({g})")
 
 
 def load_model(cfg: RobotConfig) -> mujoco.MjModel:
@@ -55,7 +88,7 @@ def load_model(cfg: RobotConfig) -> mujoco.MjModel:
         as_position_servos(spec)
         spec.option.timestep = cfg.physics_dt
         return spec.compile()
-    raise RobotModelError(f"robot.model: unknown robot model '{cfg.model}' (known: 'g1', 'menagerie')")
+    assert_never(cfg.model)  # robot.model is a RobotModel Literal, checked when the config is read
 
 
 def as_position_servos(spec: mujoco.MjSpec) -> None:

@@ -32,8 +32,7 @@ from common.wire.codec import WireError
 # r^D for raw windows [N, W] -> (rewards [N], D outputs [N], discriminator version)
 RewardFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]
 
-KIN_WINDOW = 2
-LOCAL_INCARNATION = "local"  # the incarnation of a locally initialised policy (``init_policy``: tests, benches)  # AMP scores transitions (s_t, s_{t+1}) of kinematic features
+LOCAL_INCARNATION = "local"  # the incarnation of a locally initialised policy (``init_policy``: tests, benches)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -79,8 +78,6 @@ class ActorCore:
         base_seed = cfg.env.seed if seed is None else seed
         self.env = G1Env(cfg, num_envs=num_envs, seed=base_seed, kinematic=self.kinematic)
         ec = cfg.env
-        if ec.curriculum not in ("survival", "off"):
-            raise ValueError(f"env.curriculum: '{ec.curriculum}' is not 'survival' or 'off'")
         self.curriculum: SurvivalCurriculum | None = None
         if ec.curriculum == "survival":  # perturbations start off and follow the measured survival time
             self.curriculum = SurvivalCurriculum(dt=self.env.dt, cap_s=ec.episode_length_s, up_s=ec.curriculum_up_s,
@@ -96,7 +93,8 @@ class ActorCore:
         self.incarnation = ""  # of the learner process whose weights are loaded ('' = unknown / init_policy)
         self.sampler: FastSampler | None = None
         self.generator = torch.Generator().manual_seed(base_seed + 1)
-        self.kin_windows = features.WindowBuffer(self.E, KIN_WINDOW, features.KIN_DIM) if self.kinematic else None
+        self.kin_windows = (features.WindowBuffer(self.E, features.AMP_WINDOW, features.KIN_DIM) if self.kinematic
+                            else None)  # fmt: skip
         self.obs, self.critic_obs = self.env.reset()
         self.seq = 0
         self._kin_valid: dict[int, np.ndarray] = {}  # seq -> [T, E] validity of that chunk's AMP windows
@@ -179,7 +177,8 @@ class ActorCore:
         windows = np.empty((T, E, W), np.float32)
         valid = np.empty((T, E), bool)
         timeout_cobs = np.zeros((T, E, Dc), np.float32)
-        kin = np.empty((T, E, KIN_WINDOW * features.KIN_DIM), np.float32) if self.kin_windows is not None else None
+        kin = (np.empty((T, E, features.AMP_WINDOW * features.KIN_DIM), np.float32) if self.kin_windows is not None
+               else None)  # fmt: skip
         kin_valid = np.zeros((T, E), bool)
         terms: dict[str, np.ndarray] = {}
         finished_ret: list[float] = []
@@ -190,7 +189,7 @@ class ActorCore:
             a, lp = self.sampler.act(self.obs, self.generator)
             acts[t], logp[t] = a, lp
             valid[t] = env.episode_step >= env.K - 1  # the window after this step holds K real frames
-            kin_valid[t] = env.episode_step >= KIN_WINDOW - 1  # the same for the (shorter) AMP window
+            kin_valid[t] = env.episode_step >= features.AMP_WINDOW - 1  # the same for the (shorter) AMP window
             r = env.step(a)
             windows[t] = r.window
             dones[t], timeouts[t] = r.done, r.timeout
@@ -287,7 +286,7 @@ class ActorCore:
     def windows_message(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """A ``feature_windows`` body for the discriminator trainer: the chunk's full (unpadded) windows."""
         src = body["kin_windows"] if self.kinematic else body["windows"]
-        # AMP windows are KIN_WINDOW frames long, so fewer of an episode's first windows are padded
+        # AMP windows are AMP_WINDOW (2) frames long, so fewer of an episode's first windows are padded
         kin_valid = self._kin_valid.get(int(body["seq"])) if self.kinematic else None
         valid = np.asarray(body["window_valid"]) if kin_valid is None else kin_valid
         return {"actor_id": self.actor_id, "seq": int(body["seq"]), "policy_version": int(body["policy_version"]),

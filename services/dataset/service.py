@@ -69,6 +69,10 @@ def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False,
     if ds.K != cfg.dataset.window:
         raise ValueError(f"dataset.window: the dataset at {path} has K={ds.K}, the config says "
                          f"{cfg.dataset.window} (remove {path} to rebuild it)")
+    built_dt = float(ds.manifest.get("dt", cfg.dataset.dt))  # = robot.control_dt, checked at config load
+    if abs(built_dt - cfg.dataset.dt) > 1e-9:
+        raise ValueError(f"dataset.dt: the dataset at {path} has knots {built_dt} s apart, the config's control step "
+                         f"is {cfg.dataset.dt} s (remove {path} to rebuild it)")
     return ds
 
 

@@ -263,10 +263,7 @@ class TrainerCore:
             return False
         if self.cfg.update_trigger == "iteration":
             return self._iterations_pending > 0
-        if self.cfg.update_trigger == "windows":
-            return self.replay.total_added - self._trained_at >= self.cfg.windows_per_update
-        raise ValueError(f"discriminator.update_trigger: unknown '{self.cfg.update_trigger}' "
-                         "(expected 'windows' or 'iteration')")  # fmt: skip
+        return self.replay.total_added - self._trained_at >= self.cfg.windows_per_update  # 'windows'
 
     def train_round(self) -> dict[str, float]:
         """``updates_per_round`` L_D steps on fresh (ref, policy) batches; metrics averaged over the round."""

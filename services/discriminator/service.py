@@ -130,10 +130,7 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
     ADP: D_dyn windows. AMP (``uses_kinematic``): the kinematic windows of the same dataset, which the dataset
     service may still be building ('unavailable' replies are waited out like a missing service)."""
     dcfg = cfg.discriminator
-    features = "kinematic" if uses_kinematic(cfg) else "dynamics"
-    if features == "kinematic" and dcfg.drop_groups:
-        raise ValueError(f"discriminator.drop_groups={list(dcfg.drop_groups)}: the feature ablations apply to the "
-                         "dynamics windows, not to the AMP baseline's kinematic ones")  # fmt: skip
+    features = "kinematic" if uses_kinematic(cfg) else "dynamics"  # drop_groups with it: refused at config load
     query = _dataset_query(cfg, rt, limits)
     while not rt.stop.is_set():
         try:
@@ -155,7 +152,7 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
     else:
         return None
     if features == "kinematic":
-        from common.reference.kinematic import AMP_WINDOW
+        from common.prior.features import AMP_WINDOW
 
         if int(manifest.get("K", -1)) != AMP_WINDOW:
             raise ValueError(f"kinematic windows of dataset {dataset_id} have K={manifest.get('K')}, the actors "
@@ -172,8 +169,6 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
 def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path | None = None) -> None:
     """Fill B_pi from the actors' window stream, train D on schedule, publish versioned weights."""
     limits = WireLimits.from_config(cfg.transport)
-    if cfg.discriminator.input not in ("dynamics", "kinematic"):
-        raise ValueError(f"discriminator.input: expected 'dynamics' or 'kinematic', got {cfg.discriminator.input!r}")
     # B_pi takes whatever feature_windows the actors send: under AMP their kinematic windows (ActorCore.
     # windows_message), checked against the reference's dimension (K*76) by TrainerCore.add_policy_windows.
     core = _load_reference(cfg, rt, limits)

@@ -36,8 +36,7 @@ def robot_mass(cfg: Config) -> float:
     """eval.mass if set, else the total mass of the configured robot model (J = m Δv)."""
     if cfg.eval.mass > 0.0:
         return float(cfg.eval.mass)
-    from common.env.randomisation import total_mass
-    from common.robot.model import load_model
+    from common.robot.model import load_model, total_mass
 
     return total_mass(load_model(cfg.robot))
 
