@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -53,7 +55,8 @@ def test_dr_and_delay_scale_with_the_level() -> None:
 
 def test_alive_term_is_one_except_on_a_fall() -> None:
     fell = np.array([False, True, False])
-    x = rewards.RewardInputs(*([np.zeros(1)] * 18), fell=fell)  # type: ignore[arg-type, misc]
+    n_before_fell = len(dataclasses.fields(rewards.RewardInputs)) - 1  # every field but the last, 'fell'
+    x = rewards.RewardInputs(*([np.zeros(1)] * n_before_fell), fell=fell)  # type: ignore[arg-type, misc]
     np.testing.assert_array_equal(rewards.alive(x, rewards.RewardParams(0.25, 0.76, 0.4)), [1.0, 0.0, 1.0])
 
 
