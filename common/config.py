@@ -100,6 +100,11 @@ class EnvConfig:
     dr_kp: float = doc("PD stiffness scale ~ U(1 - x, 1 + x)", 0.1)
     dr_kd: float = doc("PD damping scale ~ U(1 - x, 1 + x)", 0.1)
     dr_motor_strength: float = doc("motor strength (torque and torque limit) scale ~ U(1 - x, 1 + x)", 0.1)
+    # Event terms (common/env/events.py): pushes, reset noise and domain randomisation, each switchable by name.
+    events_off: tuple[str, ...] = doc(
+        "event terms switched off: any of action_delay, dr_friction, dr_link_mass, dr_payload, dr_com_offset, dr_kp, "
+        "dr_kd, dr_motor_strength (randomisation), reset_joint_noise, reset_yaw (reset), push (interval); an off "
+        "term does nothing and draws no random numbers", ())
     obs_noise: float = doc("scale of the per-component uniform observation noise (0: none)", 1.0)
     action_delay_steps: int = doc("action delay ~ U{0..x} control steps per env episode (0: none)", 1)
     # Reward-term weights, one per term of common/env/rewards.py, named as the term (task: r^G, reg: r^R).

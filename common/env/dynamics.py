@@ -70,6 +70,14 @@ def contact_indicator(f_feet_w: np.ndarray, threshold: float) -> np.ndarray:
     return (f_feet_w[..., 2] > threshold).astype(np.float64)
 
 
+def force_window(f_sub: np.ndarray, f_last_prev: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+    """Mean foot force [E, 2, 3] over the physics steps between two sensor readings: the previous control step's
+    last substep ``f_last_prev`` [E, 2, 3] and this step's substeps 0..S-2 of ``f_sub`` [E, S, 2, 3]; where
+    ``fresh`` [E] (no step since a reset) the first substep stands in for the missing previous one."""
+    prev = np.where(fresh[:, None, None], f_sub[:, 0], f_last_prev)
+    return (prev + f_sub[:, :-1].sum(axis=1)) / f_sub.shape[1]
+
+
 def momentum_rate(L_now: np.ndarray, L_prev: np.ndarray, dt: float) -> np.ndarray:
     """dL/dt ~ (L_t - L_{t-1}) / dt over one control step, [E, 3]."""
     return (L_now - L_prev) / dt

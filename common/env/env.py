@@ -1,9 +1,13 @@
 """Batched G1 locomotion environments of one actor, stepped by ``mujoco.rollout`` (C threads, GIL released).
 
-Per control step: one rollout call over all E envs for ``substeps`` physics steps with per-env models (domain
-randomisation), then numpy over the env axis for observations, rewards, terminations and the dynamics-feature
-windows (eq. 7, via common/prior/features.py). Pushes and resets edit the state array between calls. Done envs are
-reset automatically; ``StepResult`` carries the terminal critic observation for time-out bootstrapping.
+``step`` is a fixed sequence of named stages, each a method with its own test (tests/test_env_stages.py):
+``_actions`` (clip, delay, joint targets) -> ``_physics`` (one rollout call over all E envs for ``substeps``
+physics steps, per-env models carrying the domain randomisation) -> ``_frames`` (base and joint quantities of the
+end state) -> ``_features`` (foot-force window, contacts, dynamics features and their windows, eq. 7 via
+common/prior/features.py) -> ``_terminations`` -> ``_rewards`` -> ``_record`` (diagnostics) -> ``_events``
+(command resampling, interval event terms: pushes) -> ``_observe_and_reset`` (observations; done envs are reset,
+``StepResult`` carries the terminal critic observation for time-out bootstrapping). Pushes, reset noise and
+domain randomisation are event terms (common/env/events.py) that ``cfg.env.events_off`` switches off by name.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import numpy as np
 from common.config import Config
 from common.env import commands as cmd_mod
 from common.env import dynamics, frames, observations, perturbations, randomisation, rewards, terminations
+from common.env.events import EventManager
 from common.prior import features
 from common.robot import model as robot_model
 from common.robot import names, pose
@@ -38,6 +43,17 @@ class StepResult:
     terminal_critic_obs: np.ndarray  # [E, Dc] critic obs before the reset (valid where done)
     window: np.ndarray  # [E, K*22] dynamics-feature window ending at this step
     kin: np.ndarray | None  # [E, 76] kinematic features (if enabled)
+
+
+@dataclass(frozen=True)
+class StepFeatures:
+    """What ``_features`` derives from one control step's sensors, [E, ...] each."""
+
+    f_feet: np.ndarray  # [E, 2, 3] mean floor-on-foot force over the sensor interval, world frame
+    contact: np.ndarray  # [E, 2] float 0/1
+    z: np.ndarray  # [E, 16] dynamics features (eq. 4)
+    xi: np.ndarray  # [E, 22] conditioned features (eq. 6)
+    window: np.ndarray  # [E, K*22] the window ending at this step
 
 
 class G1Env:
@@ -103,8 +119,9 @@ class G1Env:
         self.commands = cmd_mod.CommandState(
             self.E, cmd_mod.command_boxes(cfg.dataset), interval_s=ec.command_resample_s, dt=self.dt,
             zero_prob=ec.command_zero_prob, deadband=ec.command_deadband)
-        self.pushes = perturbations.PushState(self.E, ec.push_interval_s, self.dt)
-        self.push_enabled = max(ec.push_dv_start, ec.push_dv_end) > 0.0
+        self.pushes = perturbations.PushState(self.E)
+        # pushes, reset noise, domain randomisation (randomise=False: none of the last)
+        self.events = EventManager(ec, self.E, self.dt, randomise=randomise)
         self.hist = np.zeros((ec.action_delay_steps + 1, self.E, self.A))  # [D+1, E, A], newest first
         self.prev_action = np.zeros((self.E, self.A))
         self.episode_step = np.zeros(self.E, dtype=np.int64)
@@ -120,6 +137,7 @@ class G1Env:
         self.windows = features.WindowBuffer(self.E, self.K, features.XI_DIM)
         self.env_steps = 0
         self.last: dict[str, np.ndarray] = {}
+        self.events.startup(self)
         self.reset()
 
     # -----------------------------------------------------------------------------------------------------------
@@ -131,42 +149,20 @@ class G1Env:
         return self.observe()
 
     def reset_envs(self, env_ids: np.ndarray, commands: np.ndarray | None = None) -> None:
-        """Reset ``env_ids`` to the (noisy) standing pose with fresh randomisation; ``commands`` [n, 3] fixes
-        their commands until their next reset (evaluation), else commands are sampled."""
+        """Reset ``env_ids`` to the standing pose, then the reset event terms (randomisation, pose noise, yaw);
+        ``commands`` [n, 3] fixes their commands until their next reset (evaluation), else commands are sampled."""
         ids = np.asarray(env_ids, dtype=np.int64).reshape(-1)
         if ids.size == 0:
             return
-        ec, m0 = self.cfg.env, self.model0
-        if self.randomise:
-            randomisation.assign(self.dr, ids, randomisation.sample_dr(self.rng, ids.size, m0.nbody, ec,
-                                                                             self.level))
-            for i in ids:
-                randomisation.apply_to_model(self.models[i], m0, self.dr, int(i), torso=self.idx.torso,
-                                             actuators=self.idx.actuator, scratch=self._scratch)
-        act = self.idx.actuator
-        s = self.dr.strength[ids, None]
-        self.kp[ids] = m0.actuator_gainprm[act, 0] * self.dr.kp[ids, None] * s
-        self.kv[ids] = -m0.actuator_biasprm[act, 2] * self.dr.kd[ids, None] * s
-        self.tau_max[ids] = m0.actuator_forcerange[act, 1] * s
-        st = self.state[ids]
-        st[:] = 0.0
-        qpos = np.tile(self.settled, (ids.size, 1))  # [n, nq]
-        if ec.reset_joint_noise > 0.0:
-            qpos[:, self.idx.qpos] += self.rng.uniform(-ec.reset_joint_noise, ec.reset_joint_noise, (ids.size, 29))
-        bq = self.idx.base_qpos
-        if ec.reset_yaw:
-            yaw = self.rng.uniform(-np.pi, np.pi, ids.size)
-            qpos[:, bq + 3 : bq + 7] = frames.quat_mul(frames.yaw_quat(yaw), qpos[:, bq + 3 : bq + 7])
-            xy = qpos[:, bq : bq + 2].copy()  # rotate the base offset too, so the feet stay where they stood
-            c, sn = np.cos(yaw), np.sin(yaw)
-            qpos[:, bq], qpos[:, bq + 1] = c * xy[:, 0] - sn * xy[:, 1], sn * xy[:, 0] + c * xy[:, 1]
-        st[:, self.qpos_sl] = qpos
-        self.state[ids] = st
+        self.state[ids] = 0.0
+        self.state[ids, self.qpos_sl] = self.settled  # at rest in the servos' static equilibrium
+        self.events.reset(self, ids)
+        self._commit_randomisation(ids)
         if commands is None:
             self.commands.resample(self.rng, ids)
         else:
             self.commands.set(ids, commands)
-        self.pushes.rearm(self.rng, ids)
+        self.events.rearm(self.rng, ids)
         self.pushes.forget(ids)
         self.hist[:, ids] = 0.0
         self.prev_action[ids] = 0.0
@@ -176,6 +172,19 @@ class G1Env:
         self.stance_time[ids] = 0.0
         self.last_contact[ids] = False
         self.windows.reset(ids, None)  # filled with the episode's first frame on the next push
+
+    def _commit_randomisation(self, ids: np.ndarray) -> None:
+        """Write ``self.dr`` of ``ids`` into their models (when a term randomises one) and the servo gains the
+        torque penalty uses."""
+        m0, act = self.model0, self.idx.actuator
+        if self.events.writes_models:
+            for i in ids:
+                randomisation.apply_to_model(self.models[i], m0, self.dr, int(i), torso=self.idx.torso,
+                                             actuators=act, scratch=self._scratch)
+        s = self.dr.strength[ids, None]
+        self.kp[ids] = m0.actuator_gainprm[act, 0] * self.dr.kp[ids, None] * s
+        self.kv[ids] = -m0.actuator_biasprm[act, 2] * self.dr.kd[ids, None] * s
+        self.tau_max[ids] = m0.actuator_forcerange[act, 1] * s
 
     # -----------------------------------------------------------------------------------------------------------
     # Perturbations
@@ -187,72 +196,84 @@ class G1Env:
         perturbations.apply_push(self.state[:, self.base_linvel], ids, dv)  # a view: edits the state in place
         self.pushes.record(ids, dv)
 
-    def _training_pushes(self) -> None:
-        due = self.pushes.tick()
-        if not self.push_enabled or due.size == 0:
-            if due.size:
-                self.pushes.rearm(self.rng, due)
-            return
-        ec = self.cfg.env
-        max_dv = perturbations.curriculum_max_dv(self.level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end)
-        self.push(due, perturbations.sample_push(self.rng, due.size, max_dv, ec.push_dv_z))
-        self.pushes.rearm(self.rng, due)
-
     # -----------------------------------------------------------------------------------------------------------
     # Step
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Apply actions [E, A] for one control step (``substeps`` physics steps) and auto-reset done envs."""
+        a, target = self._actions(actions)
+        sens = self._physics(target)
+        k = self._frames()
+        f = self._features(k, sens)
+        term = self._terminations(k)
+        terms = self._rewards(k, f, term, a, target, sens)
+        self.prev_action = a
+        kin = self._kinematic_features(k) if self.kinematic else None
+        self._record(k, f, term, kin)
+        self._events()
+        done = term.done
+        obs, cobs, terminal = self._observe_and_reset(k, f, done)
+        return StepResult(obs=obs, critic_obs=cobs, reward_terms=terms, done=done, timeout=term.timeout,
+                          fell=term.fell, terminal_critic_obs=terminal, window=f.window, kin=kin)
+
+    def _actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(clipped actions a [E, A], joint targets [E, 29]): a enters the delay line; each env's servos get the
+        action ``dr.delay`` steps old, scaled onto the default pose (inactive joints hold it)."""
         ec = self.cfg.env
         a = np.clip(np.asarray(actions, dtype=np.float64).reshape(self.E, self.A), -ec.action_clip, ec.action_clip)
         self.hist[1:] = self.hist[:-1]
         self.hist[0] = a
-        applied = self.hist[self.dr.delay, np.arange(self.E)]  # [E, A] action delayed by each env's delay
-        target = np.tile(self.q_default, (self.E, 1))  # [E, 29]; inactive joints hold the default pose
+        applied = self.hist[self.dr.delay, np.arange(self.E)]  # [E, A]
+        target = np.tile(self.q_default, (self.E, 1))  # [E, 29]
         target[:, self.active] += ec.action_scale * applied
+        return a, target
+
+    def _physics(self, target: np.ndarray) -> np.ndarray:
+        """``substeps`` physics steps of every env holding ``target`` [E, 29]; the state becomes the end state.
+        Returns the sensordata [E, nsens] of the last substep (computed at its start, MuJoCo's convention);
+        ``sens_out`` keeps every substep's."""
         self.ctrl[:, :, self.idx.actuator] = target[:, None, :]
         self.pool.rollout(self.models, self.datas, self.state, self.ctrl, skip_checks=True, nstep=self.S,
                           initial_warmstart=self.warmstart, state=self.state_out, sensordata=self.sens_out)
         self.state[:] = self.state_out[:, -1]
-        sens = self.sens_out[:, -1]  # [E, nsens] at the start of the last physics step
         self.env_steps += self.E
         self.episode_step += 1
+        return self.sens_out[:, -1]
 
-        k = self._kinematics()
-        # dynamics features (eqs. 4-7). Sensors are computed before each physics step, so v_com and L_com
-        # describe the start of the last substep. The force window that moved them there since the previous
-        # reading is (the previous control step's last substep, this step's substeps 0..S-2): average those, so
-        # Delta v_com / dt = g + f / m holds frame to frame as in the SRBD reference (features.py convention).
+    def _features(self, k: dict[str, np.ndarray], sens: np.ndarray) -> StepFeatures:
+        """Contacts and dynamics features (eqs. 4-7) of this step, pushed into the windows.
+
+        Sensors are computed before each physics step, so v_com and L_com describe the start of the last substep;
+        the forces that moved them there since the previous reading are averaged (``dynamics.force_window``), so
+        Delta v_com / dt = g + f / m holds frame to frame as in the SRBD reference (features.py convention)."""
         f_sub = self.sensors.foot_forces(self.sens_out)  # [E, S, 2, 3]
-        prev = np.where(self.fresh[:, None, None], f_sub[:, 0], self.f_last_prev)  # after a reset: no history
-        f_feet = (prev + f_sub[:, :-1].sum(axis=1)) / self.S  # [E, 2, 3]
+        f_feet = dynamics.force_window(f_sub, self.f_last_prev, self.fresh)  # after a reset: no history
         self.f_last_prev[:] = f_sub[:, -1]
-        contact = dynamics.contact_indicator(f_feet, ec.contact_force_threshold)  # [E, 2]
-        v_com = sens[:, self.sensors.com_linvel]
+        contact = dynamics.contact_indicator(f_feet, self.cfg.env.contact_force_threshold)  # [E, 2]
         L = sens[:, self.sensors.com_angmom]
         Ldot = dynamics.momentum_rate(L, self.L_prev, self.dt)
         Ldot[self.fresh] = 0.0
         self.L_prev[:] = L
         self.fresh[:] = False
-        z, xi = dynamics.dynamics_frame(v_com_w=v_com, L_com_w=L, Ldot_w=Ldot, f_feet_w=f_feet, contact=contact,
-                                        yaw=k["yaw"], yaw_rate=k["yaw_rate"], command=self.commands.command,
-                                        mass=self.mass, gravity=self.gravity)
-        window = self.windows.push(xi)
+        z, xi = dynamics.dynamics_frame(v_com_w=sens[:, self.sensors.com_linvel], L_com_w=L, Ldot_w=Ldot,
+                                        f_feet_w=f_feet, contact=contact, yaw=k["yaw"], yaw_rate=k["yaw_rate"],
+                                        command=self.commands.command, mass=self.mass, gravity=self.gravity)
+        return StepFeatures(f_feet=f_feet, contact=contact, z=z, xi=xi, window=self.windows.push(xi))
 
-        # terminations (paper): torso contact in any substep, base height, tilt
+    def _terminations(self, k: dict[str, np.ndarray]) -> terminations.Terminations:
+        """The paper's: torso contact in any substep, base height, tilt; time-outs by the episode step."""
         torso_count = self.sens_out[:, :, self.sensors.torso_contact].max(axis=(1, 2))
-        term = terminations.terminations(torso_contact_count=torso_count, base_height=k["base_pos"][:, 2],
+        return terminations.terminations(torso_contact_count=torso_count, base_height=k["base_pos"][:, 2],
                                          gravity_b=k["gravity_b"], episode_step=self.episode_step,
                                          max_episode_steps=self.max_steps)
-        # rewards
-        in_contact = contact > 0.5
-        first_contact = in_contact & ~self.last_contact
-        self.air_time += self.dt
-        air = self.air_time.copy()
-        self.air_time[in_contact] = 0.0
-        self.stance_time += self.dt
-        self.stance_time[~in_contact] = 0.0
-        self.last_contact = in_contact
+
+    def _rewards(self, k: dict[str, np.ndarray], f: StepFeatures, term: terminations.Terminations, a: np.ndarray,
+                 target: np.ndarray, sens: np.ndarray) -> dict[str, np.ndarray]:  # fmt: skip
+        """The weighted reward terms of this step; advances the feet's contact-mode timers."""
+        in_contact = f.contact > 0.5
+        timers = rewards.advance_feet_timers(self.air_time, self.stance_time, self.last_contact, in_contact, self.dt)
+        self.air_time, self.stance_time, self.last_contact = timers.air_time, timers.stance_time, in_contact
+        # the servo law with this env's randomised gains, clipped at its limit
         tau = np.clip(self.kp * (target - k["joint_pos"]) - self.kv * k["joint_vel"], -self.tau_max, self.tau_max)
         foot_vel = np.stack([sens[:, sl][:, :2] for sl in self.sensors.foot_linvel], axis=1)  # [E, 2, 2]
         rin = rewards.RewardInputs(
@@ -260,40 +281,47 @@ class G1Env:
             gravity_b=k["gravity_b"], base_height=k["base_pos"][:, 2], command=self.commands.command,
             torques=tau, joint_vel=k["joint_vel"], joint_pos=k["joint_pos"], action=a, prev_action=self.prev_action,
             soft_lower=self.soft_lo, soft_upper=self.soft_hi,
-            pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints], first_contact=first_contact,
-            air_time=air, swing_time=self.air_time.copy(), stance_time=self.stance_time.copy(),
+            pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints], first_contact=timers.first_contact,
+            air_time=timers.air_before, swing_time=timers.air_time, stance_time=timers.stance_time,
             contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell)
-        terms = rewards.weighted_terms(rin, self.reward_params, self.weights)
-        self.prev_action = a
+        return rewards.weighted_terms(rin, self.reward_params, self.weights)
 
-        kin = self._kinematic_features(k) if self.kinematic else None
+    def _record(self, k: dict[str, np.ndarray], f: StepFeatures, term: terminations.Terminations,
+                kin: np.ndarray | None) -> None:  # fmt: skip
+        """``diagnostics()`` of this step (before pushes and resets)."""
         self.last = {
             "base_linvel_h": k["base_linvel_h"], "base_angvel_b": k["base_angvel_b"], "roll": k["roll"],
-            "pitch": k["pitch"], "yaw_rate": k["yaw_rate"], "command": self.commands.command.copy(), "z": z,
-            "xi": xi, "contact": contact, "foot_force_w": f_feet, "base_height": k["base_pos"][:, 2],
+            "pitch": k["pitch"], "yaw_rate": k["yaw_rate"], "command": self.commands.command.copy(), "z": f.z,
+            "xi": f.xi, "contact": f.contact, "foot_force_w": f.f_feet, "base_height": k["base_pos"][:, 2],
             "fell": term.fell, "timeout": term.timeout, "torso_contact": term.torso_contact,
             "base_low": term.base_low, "tilted": term.tilted,
         }  # fmt: skip
         if kin is not None:
             self.last["kin"] = kin
 
+    def _events(self) -> None:
+        """Between steps: commands resample on their clocks, push ages advance, interval event terms fire."""
         self.commands.tick(self.rng)
-        self._training_pushes()
-        obs, cobs = self.observe(contact=contact, f_feet=f_feet, kin=k)
-        done = term.done
+        self.pushes.advance()
+        self.events.interval(self)
+
+    def _observe_and_reset(self, k: dict[str, np.ndarray], f: StepFeatures,
+                           done: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """(obs, critic obs, terminal critic obs): observations of the end state (after pushes); ``done`` envs are
+        reset and observed afresh, their terminal critic obs kept for the time-out bootstrap."""
+        obs, cobs = self.observe(contact=f.contact, f_feet=f.f_feet, kin=k)
         terminal = cobs.copy()
         if done.any():
             ids = np.flatnonzero(done)
             self.reset_envs(ids)
             o2, c2 = self.observe()
             obs[ids], cobs[ids] = o2[ids], c2[ids]
-        return StepResult(obs=obs, critic_obs=cobs, reward_terms=terms, done=done, timeout=term.timeout,
-                          fell=term.fell, terminal_critic_obs=terminal, window=window, kin=kin)
+        return obs, cobs, terminal
 
     # -----------------------------------------------------------------------------------------------------------
     # Observations and diagnostics
 
-    def _kinematics(self) -> dict[str, np.ndarray]:
+    def _frames(self) -> dict[str, np.ndarray]:
         """Base and joint quantities from the state array (exact at the end of the control step)."""
         st = self.state
         quat = st[:, self.base_quat]
@@ -315,9 +343,9 @@ class G1Env:
                 kin: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(actor obs [E, Do] with noise, critic obs [E, Dc]) of the current state.
 
-        ``kin`` reuses this step's ``_kinematics`` (valid while only base linear velocities changed since: pushes
+        ``kin`` reuses this step's ``_frames`` (valid while only base linear velocities changed since: pushes
         enter the critic's base velocity through a fresh rotation below)."""
-        k = self._kinematics() if kin is None else kin
+        k = self._frames() if kin is None else kin
         if kin is not None:  # pushes may have changed the base velocity after k was computed
             lin_w = self.state[:, self.base_linvel]
             k = {**k, "base_linvel_b": frames.world_to_body(k["rot"], lin_w)}

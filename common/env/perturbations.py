@@ -1,8 +1,9 @@
 """External perturbations: instantaneous floating-base velocity impulses Delta v (paper, Experiments).
 
 A push adds Delta v to the base's linear velocity (the free joint's world-frame qvel[0:3]), i.e. an impulse
-J = m Delta v on the whole robot at its base. Training pushes come at random intervals with a random planar
-direction and a magnitude whose maximum follows the curriculum level; evaluation calls ``push(env_ids, dv)``.
+J = m Delta v on the whole robot at its base. Training pushes (the ``push`` event term, common/env/events.py) come at
+random intervals with a random planar direction and a magnitude whose maximum follows the curriculum level;
+evaluation calls ``G1Env.push(env_ids, dv)``.
 """
 
 from __future__ import annotations
@@ -32,22 +33,14 @@ def apply_push(base_linvel_w: np.ndarray, env_ids: np.ndarray, dv: np.ndarray) -
 
 
 class PushState:
-    """Countdown to the next training push, and the last push of each env (critic's privileged input)."""
+    """The last push of each env and its age in control steps: the critic's privileged push input.
 
-    def __init__(self, num_envs: int, interval_s: tuple[float, float], dt: float) -> None:
-        lo, hi = interval_s
-        if not 0.0 < lo <= hi:
-            raise ValueError(f"env.push_interval_s: need 0 < lo <= hi, got {interval_s}")
-        self.interval_s, self.dt = interval_s, dt
-        self.countdown = np.zeros(num_envs, dtype=np.int64)  # [E] steps to the next push
+    Training pushes (when they come) are the ``push`` event term of common/env/events.py, on its own interval
+    clock; evaluation pushes come through ``G1Env.push``. Both are recorded here."""
+
+    def __init__(self, num_envs: int) -> None:
         self.last_dv = np.zeros((num_envs, 3))  # [E, 3] last applied dv, world frame
         self.steps_since = np.full(num_envs, 10_000, dtype=np.int64)  # [E]
-
-    def rearm(self, rng: np.random.Generator, env_ids: np.ndarray) -> None:
-        """New countdown for ``env_ids`` (at reset and after each push); forget the last push."""
-        ids = np.asarray(env_ids, dtype=np.int64)
-        lo, hi = self.interval_s
-        self.countdown[ids] = np.maximum(1, np.round(rng.uniform(lo, hi, ids.size) / self.dt)).astype(np.int64)
 
     def forget(self, env_ids: np.ndarray) -> None:
         ids = np.asarray(env_ids, dtype=np.int64)
@@ -59,8 +52,6 @@ class PushState:
         self.last_dv[ids] = np.asarray(dv, dtype=np.float64).reshape(ids.size, 3)
         self.steps_since[ids] = 0
 
-    def tick(self) -> np.ndarray:
-        """Advance one step; ids whose push is due (the caller samples, applies, records and rearms them)."""
-        self.countdown -= 1
+    def advance(self) -> None:
+        """One control step has passed (before this step's pushes are recorded)."""
         self.steps_since += 1
-        return np.flatnonzero(self.countdown <= 0)

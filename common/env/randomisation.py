@@ -44,25 +44,42 @@ def _offset(rng: np.random.Generator, half: float, shape: tuple[int, ...]) -> np
     return rng.uniform(-half, half, shape) if half > 0.0 else np.zeros(shape)
 
 
-def sample_dr(rng: np.random.Generator, n: int, nbody: int, cfg: EnvConfig, level: float = 1.0) -> DRParams:
-    """``n`` independent draws, every half-width (and the largest delay) times the curriculum ``level``; a range of
-    0 gives the nominal value (and consumes no random numbers)."""
-    for name in ("dr_friction", "dr_link_mass", "dr_kp", "dr_kd", "dr_motor_strength"):
-        if not 0.0 <= getattr(cfg, name) < 1.0:
-            raise ValueError(f"env.{name}: a scale half-width must be in [0, 1), got {getattr(cfg, name)}")
+# DRParams field -> the cfg.env key of its range, in the order ``sample_dr`` draws them (the random stream of a
+# reset depends on it; common/env/events.py runs its randomisation terms in this order too)
+FIELD_KEYS: dict[str, str] = {
+    "delay": "action_delay_steps", "friction": "dr_friction", "link_mass": "dr_link_mass", "payload": "dr_payload",
+    "com_offset": "dr_com_offset", "kp": "dr_kp", "kd": "dr_kd", "strength": "dr_motor_strength",
+}  # fmt: skip
+SCALE_KEYS = ("dr_friction", "dr_link_mass", "dr_kp", "dr_kd", "dr_motor_strength")  # half-widths of a factor
+
+
+def _check_scale(cfg: EnvConfig, key: str) -> None:
+    if not 0.0 <= getattr(cfg, key) < 1.0:
+        raise ValueError(f"env.{key}: a scale half-width must be in [0, 1), got {getattr(cfg, key)}")
+
+
+def sample_field(rng: np.random.Generator, field: str, n: int, nbody: int, cfg: EnvConfig,
+                 level: float = 1.0) -> np.ndarray:  # fmt: skip
+    """``n`` draws of one ``DRParams`` field, its half-width (or largest delay) times the curriculum ``level``; a
+    range of 0 gives the nominal value and consumes no random numbers."""
+    key = FIELD_KEYS[field]
     lv = min(1.0, max(0.0, float(level)))
-    max_delay = int(np.floor(lv * cfg.action_delay_steps + 1e-9))
-    delay = rng.integers(0, max_delay + 1, n) if max_delay > 0 else np.zeros(n, dtype=np.int64)
-    return DRParams(
-        friction=_scale(rng, lv * cfg.dr_friction, (n,)),
-        link_mass=_scale(rng, lv * cfg.dr_link_mass, (n, nbody)),
-        payload=_offset(rng, lv * cfg.dr_payload, (n,)),
-        com_offset=_offset(rng, lv * cfg.dr_com_offset, (n, 3)),
-        kp=_scale(rng, lv * cfg.dr_kp, (n,)),
-        kd=_scale(rng, lv * cfg.dr_kd, (n,)),
-        strength=_scale(rng, lv * cfg.dr_motor_strength, (n,)),
-        delay=delay.astype(np.int64),
-    )
+    if field == "delay":
+        max_delay = int(np.floor(lv * cfg.action_delay_steps + 1e-9))
+        delay = rng.integers(0, max_delay + 1, n) if max_delay > 0 else np.zeros(n, dtype=np.int64)
+        return delay.astype(np.int64)
+    if key in SCALE_KEYS:
+        _check_scale(cfg, key)
+    shape = {"link_mass": (n, nbody), "com_offset": (n, 3)}.get(field, (n,))
+    draw = _offset if field in ("payload", "com_offset") else _scale
+    return draw(rng, lv * getattr(cfg, key), shape)
+
+
+def sample_dr(rng: np.random.Generator, n: int, nbody: int, cfg: EnvConfig, level: float = 1.0) -> DRParams:
+    """``n`` independent draws of every field (``sample_field`` in ``FIELD_KEYS`` order)."""
+    for key in SCALE_KEYS:
+        _check_scale(cfg, key)
+    return DRParams(**{f: sample_field(rng, f, n, nbody, cfg, level) for f in FIELD_KEYS})
 
 
 def assign(dst: DRParams, env_ids: np.ndarray, src: DRParams) -> None:

@@ -51,6 +51,25 @@ class RewardParams:
     feet_air_time_target: float
 
 
+@dataclass(frozen=True)
+class FeetTimers:
+    """Per-foot contact-mode timers [E, 2] after one control step (what the foot terms read)."""
+
+    first_contact: FloatArray  # bool, touched down in this step
+    air_before: FloatArray  # s in the air up to this step's touch-down (valid where first_contact)
+    air_time: FloatArray  # s in the air so far (0 in contact): RewardInputs.swing_time
+    stance_time: FloatArray  # s in contact so far (0 in the air)
+
+
+def advance_feet_timers(air_time: FloatArray, stance_time: FloatArray, last_contact: FloatArray,
+                        contact: FloatArray, dt: float) -> FeetTimers:  # fmt: skip
+    """Timers [E, 2] of the previous step and this step's ``contact`` (bool) -> this step's: the air time counts
+    up by dt and restarts at 0 on contact, the stance time counts up by dt in contact and is 0 in the air."""
+    air = air_time + dt
+    return FeetTimers(first_contact=contact & ~last_contact, air_before=air, air_time=np.where(contact, 0.0, air),
+                      stance_time=np.where(contact, stance_time + dt, 0.0))
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Task reward r^G
 
