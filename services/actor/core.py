@@ -157,6 +157,11 @@ class ActorCore:
     def version(self) -> int:
         return -1 if self.policy is None else int(self.policy.version)
 
+    @property
+    def policy_id(self) -> tuple[int, str] | None:
+        """(version, incarnation) of the policy loaded, None before any (services/actor/flow.py)."""
+        return None if self.policy is None else (int(self.policy.version), self.incarnation)
+
     # -----------------------------------------------------------------------------------------------------------
     # Rollout
 

@@ -24,6 +24,7 @@ from common.wire import messages as _messages  # noqa: F401  (registers the sche
 from common.wire import transport as tp
 from common.wire.codec import WireError, WireLimits
 from services.actor.core import ActorCore, RewardFn
+from services.actor.flow import NO_POLICY, ROLL_OUT, ChunkFlow, chunk_policy, is_republish
 from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
@@ -82,15 +83,13 @@ def timed(fn: Callable[[np.ndarray], Any], window: LatencyWindow, histogram: Any
 def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> str:
     """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones.
 
-    Weights are the ones in use when both version and incarnation match: a restarted learner (new incarnation)
-    counts its versions from 0 or its checkpoint again, so its weights are adopted whatever their version.
-    Returns 'new' (weights loaded), 'same' (a re-publish of the weights in use) or 'none'."""
+    Returns 'new' (weights loaded), 'same' (a re-publish of the weights in use: ``flow.is_republish``) or
+    'none'."""
     items = weights.drain()
     if not items and (item := weights.get(timeout=timeout)) is not None:
         items = [item]
     for item in reversed(items):  # newest first; fall back to an older one only if the newest is unusable
-        body = item.message.body
-        if int(body.get("version", -1)) == core.version and str(body.get("incarnation") or "") == core.incarnation:
+        if is_republish(item.message.body, core.policy_id):
             return "same"
         try:
             rt.version = core.load_weights(item.message.body)
@@ -139,10 +138,8 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
-    # chunks_sent_total: put to the learner (what the chaos test balances against the learner's counters)
-    sent = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "chunks_dropped_total": 0.0,
-            "chunks_sent_total": 0.0, "waits_for_policy_total": 0.0, "quota_resets_total": 0.0,
-            "pid": float(os.getpid())}
+    flow = ChunkFlow.from_config(cfg)  # quota, republish reset, drops (services/actor/flow.py)
+    io = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "pid": float(os.getpid())}
 
     def pause(_args: Any) -> dict[str, Any]:
         paused.set()
@@ -155,7 +152,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     rt.on_admin("pause", pause)
     rt.on_admin("resume", resume)
     rt.add_metrics(lambda: {
-        **flat_metrics(core.metrics(), "actor"), **sent,
+        **flat_metrics(core.metrics(), "actor"), **flow.counters, **io,
         "paused": float(paused.is_set()), **{f"weights_{k}": v for k, v in weights.stats().items()},
         **({f"reward_client_{k}": v for k, v in client.counters.items()} if client is not None else {}),
         **(reward_latency.metrics("reward_latency") if client is not None else {}),
@@ -163,30 +160,18 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     rollout_latency = rt.histogram("chunk_rollout_seconds", "time to roll out one chunk",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0))
     t_wait = [time.monotonic()]
-    # Flow control: chunks beyond max_policy_lag versions would be dropped by the learner, so producing more than
-    # `per_version` chunks with one policy version only burns the core. Wait for the next version instead, or for
-    # the learner's idle re-publish of this one (it needs more data than the quota gives: see below).
-    per_version = cfg.env.chunks_per_version or cfg.ppo.max_policy_lag + 1
-    produced: dict[str, Any] = {"policy": (-1, ""), "count": 0}  # (version, incarnation) -> chunks sent with it
 
     def _step() -> None:
-        """One iteration: adopt weights, roll out, send (``return`` = go round again)."""
-        behind = (core.policy is not None and produced["policy"] == (core.version, core.incarnation)
-                  and produced["count"] >= per_version)  # fmt: skip
-        got = _adopt_newest(core, weights, rt, timeout=0.5 if core.policy is None or behind else 0.0)
-        if behind and produced["policy"] == (core.version, core.incarnation):
-            if got != "same":
-                sent["waits_for_policy_total"] += 1
-                return
-            # The learner re-publishes the weights in use only after ppo.republish_s without an update: it is
-            # waiting for chunks the quota withholds (chunks_per_update > actors x quota, a lost or rejected
-            # chunk, a restart). Send another chunk per re-publish rather than deadlock.
-            produced["count"] = 0
-            sent["quota_resets_total"] += 1
-        if core.policy is None:
+        """One iteration: adopt weights, roll out, send (``return`` = go round again). Decisions: ``flow``."""
+        was_at_quota = flow.at_quota(core.policy_id)
+        got = _adopt_newest(core, weights, rt, timeout=flow.weights_timeout(core.policy_id))
+        verdict = flow.admit(was_at_quota, core.policy_id, got)
+        if verdict == NO_POLICY:
             if time.monotonic() - t_wait[0] > cfg.env.weights_wait_s:
                 log.warning("%s: still waiting for policy weights on %s", rt.id, tp.POLICY_WEIGHTS)
                 t_wait[0] = time.monotonic()
+            return
+        if verdict != ROLL_OUT:
             return
         if paused.is_set():
             rt.stop.wait(0.1)
@@ -197,22 +182,18 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
             if cfg.ppo.method in ("adp", "amp"):  # windows first: D trains on them even before it serves r^D
                 wm = core.windows_message(body)
                 if len(wm["windows"]):
-                    sent["window_bytes_total"] += tp.publish(windows_pub, "feature_windows", wm, limits=limits)
+                    io["window_bytes_total"] += tp.publish(windows_pub, "feature_windows", wm, limits=limits)
             try:
                 core.add_prior_reward(body)
             except tp.TransportError as e:  # no live replica answered: drop the chunk, go on
                 core.counters["reward_failures_total"] += 1
-                sent["chunks_dropped_total"] += 1
+                flow.dropped("no_prior_reward")
                 log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
                 return
-            sent["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
-            sent["chunks_sent_total"] += 1
-            policy = (int(body["policy_version"]), str(body.get("policy_incarnation") or ""))
-            if produced["policy"] != policy:
-                produced.update(policy=policy, count=0)
-            produced["count"] += 1
+            io["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
+            flow.sent(chunk_policy(body))
         except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
-            sent["chunks_dropped_total"] += 1
+            flow.dropped("unpublishable")
             log.error("%s: chunk not publishable: %s", rt.id, e)
 
     try:
