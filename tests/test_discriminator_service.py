@@ -38,7 +38,8 @@ WAIT = 60.0  # generous: the 2-core CI machine is shared
 def small(**kw: Any) -> DiscriminatorConfig:
     base: dict[str, Any] = dict(hidden=(32, 32), lambda_gp=0.1, lr=3e-3, weight_decay=0.0, batch_size=128,
                                 input_clip=0.0, replay_capacity=4096, min_policy_windows=256, windows_per_update=256,
-                                updates_per_round=25, reference_cache=2048, reference_chunk=1000)  # fmt: skip
+                                updates_per_round=25, reference_cache=2048, reference_chunk=1000,
+                                precision="fp32")  # fmt: skip  (auto probes per process: trainer and replica could differ)
     base.update(kw)
     return dataclasses.replace(DiscriminatorConfig(), **base)
 
