@@ -210,7 +210,7 @@ COMMITTED = sorted([*ROOT.glob("results/*/config.toml"), *ROOT.glob("experiments
 
 def test_there_are_committed_configs() -> None:
     names = {p.relative_to(ROOT).as_posix() for p in COMMITTED}
-    assert {"results/adp-seed0/config.toml", "experiments/adp.toml", "deploy/adp.toml"} <= names
+    assert {"results/adp-noclock-seed0/config.toml", "experiments/adp.toml", "deploy/adp.toml"} <= names
 
 
 @pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.relative_to(ROOT).as_posix())

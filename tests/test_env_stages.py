@@ -182,7 +182,7 @@ def test_registry_modes_and_config_doc() -> None:
     for name in events.EVENTS:
         assert name in doc, name
     # old run directories' configs (no events_off key) load unchanged, every event on
-    cfg = load_config(Path(__file__).resolve().parents[1] / "results" / "adp-seed0" / "config.toml")
+    cfg = load_config(Path(__file__).resolve().parents[1] / "results" / "adp-noclock-seed0" / "config.toml")
     assert cfg.env.events_off == ()
     with pytest.raises(ValueError, match="unknown event.*'pushes'"):
         events.EventManager(load_config(overrides=["env.events_off=['pushes']"]).env, 2, 0.02)
