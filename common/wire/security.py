@@ -359,7 +359,7 @@ def issue_certificate(directory: str | Path, name: str, *, cn: str | None = None
 
 def main() -> None:
     """Regenerate deploy/zenoh/router.json5 (the compose router's config) from PERMISSIONS."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]  # common/wire/security.py -> the repository root
     path = root / "deploy" / "zenoh" / "router.json5"
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_writer(path) as f:
