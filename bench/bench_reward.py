@@ -25,6 +25,7 @@ from rich.table import Table
 from common.config import load_config
 from common.prior.features import XI_DIM
 from common.wire import transport as tp
+from common.wire import zenoh_wrappers as zw
 from services.discriminator.client import RewardClient
 from services.discriminator.core import RewardCore, TrainerCore
 from services.discriminator.service import run
@@ -70,7 +71,7 @@ def main() -> None:
     local.load_weights(body)
     side = tp.open_session(cfg.transport)
     # stands in for the trainer: answers the replica's disc_weights_query with the same weights
-    weights_q = tp.MessageQueryable(side, tp.DISC_WEIGHTS, lambda _m: ("disc_weights", body),
+    weights_q = zw.MessageQueryable(side, tp.DISC_WEIGHTS, lambda _m: ("disc_weights", body),
                                     expect="disc_weights_query")  # fmt: skip
     rt = ServiceRuntime(cfg, role="reward", instance_id="bench-replica", connect=[router.endpoint])
     thread = threading.Thread(target=run, args=(cfg, rt), kwargs={"role": "reward"}, daemon=True)

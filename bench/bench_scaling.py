@@ -51,6 +51,7 @@ def reward_latency(status: dict[str, dict[str, float]]) -> tuple[float, float, i
 
 
 def measure(args: argparse.Namespace, n: int) -> dict[str, Any]:
+    from common import methods
     from common.config import load_config
 
     cfg = load_config(None, list(args.set))
@@ -60,7 +61,7 @@ def measure(args: argparse.Namespace, n: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix=f"bench-scaling-{n}-") as tmp:
         res = run_up(Path(tmp), total_steps=per_update * (args.updates + args.skip), method=args.method,
                      actors=n, data_dir=args.data_dir, sets=args.set, extra=extra, timeout_s=args.timeout,
-                     poll_roles=("actor",) if args.method in ("adp", "amp") else ())  # fmt: skip
+                     poll_roles=("actor",) if methods.spec(args.method).has_discriminator else ())  # fmt: skip
         if args.keep_metrics is not None and res.run_dir is not None:
             args.keep_metrics.mkdir(parents=True, exist_ok=True)
             (args.keep_metrics / f"metrics_{n}_actors.jsonl").write_bytes((res.run_dir / "metrics.jsonl").read_bytes())

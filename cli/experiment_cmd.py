@@ -19,13 +19,13 @@ import numpy as np
 import typer
 
 from cli.common_opts import SetOpt, resolve_config
+from common import methods
 
 app = typer.Typer(help="Train the paper's presets through the stack and evaluate them (Tables I-III, Fig. 6).",
                   no_args_is_help=True)  # fmt: skip
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
 DEFAULT_K = 8  # DatasetConfig().window: the paper's K
-METHOD_LABELS = {"vanilla": "Vanilla RL", "adp": "ADP", "amp": "AMP", "dynamics_reward": "Dynamics Reward"}
 GROUP_LABELS = {"momentum": "Momentum", "contact_force": "Contact Force", "contact_indicator": "Contact Indicator"}
 Z_PEN = 5.0  # Table III: d_dyn assigned to fallen episodes (paper Sec. IV-C)
 
@@ -45,10 +45,10 @@ def preset_path(name: str) -> Path:
 
 def label_for(cfg: Any) -> str:
     """The paper's row name of a run from its config: method, dropped groups, window K."""
-    label = METHOD_LABELS.get(cfg.ppo.method, cfg.ppo.method)
+    label = methods.spec(cfg.ppo.method).label
     if cfg.discriminator.drop_groups:
         label += " w/o " + " + ".join(GROUP_LABELS.get(g, g) for g in cfg.discriminator.drop_groups)
-    if cfg.dataset.window != DEFAULT_K and cfg.ppo.method in ("adp", "dynamics_reward"):
+    if cfg.dataset.window != DEFAULT_K and methods.prior_input_for(cfg) == "dynamics":  # K is its window length
         label += f" (K={cfg.dataset.window})"
     return label
 
@@ -88,8 +88,7 @@ def train_preset(cfg: Any, run_dir: Path, *, endpoint: str, actors: int, reward_
     from services.stack.supervisor import EmbeddedStack
 
     stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=actors, reward_replicas=reward_replicas,
-                          data_dir=data_dir, quick_dataset=quick_dataset, resume=resume,
-                          with_discriminator=cfg.ppo.method in ("adp", "amp"))  # fmt: skip
+                          data_dir=data_dir, quick_dataset=quick_dataset, resume=resume)  # fmt: skip
     rc: int | None = None
     stack.start()
     session = open_session(stack.cfg.transport, mode="client", connect=[stack.endpoint], identity="admin")
@@ -242,7 +241,7 @@ def evaluate(
     doc = evaluate_push(cfg, specs, out, workers=n_workers, labels=labels)
     reports: dict[str, dict[str, Any]] = doc["checkpoints"]
     ablation = {lab: c for lab, c in zip(labels, cfgs, strict=True)
-                if c.ppo.method == "adp" and c.dataset.window == DEFAULT_K}  # fmt: skip
+                if methods.spec(c.ppo.method).ablations and c.dataset.window == DEFAULT_K}  # fmt: skip
     dataset_dir = dataset or cfg.eval.dataset_dir
     notes: list[str] = []
     if sensitivity:
@@ -262,7 +261,7 @@ def evaluate(
         md += ["## Table III: dynamics-feature component ablation\n",
                table3_markdown({lab: reports[lab] for lab in ablation})]  # fmt: skip
     windows = {c.dataset.window: lab for lab, c in zip(labels, cfgs, strict=True)
-               if c.ppo.method == "adp" and not c.discriminator.drop_groups}  # fmt: skip
+               if methods.spec(c.ppo.method).ablations and not c.discriminator.drop_groups}  # fmt: skip
     if len(windows) > 1:
         keys = {"Success": "success_rate", "J80": "j80_ns", "Recovery time": "recovery_time_s",
                 "Vel. error": "vel_error_mps"}  # fmt: skip

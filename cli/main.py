@@ -10,6 +10,7 @@ from cli import (
     certs_cmd,
     config_cmd,
     dataset_cmd,
+    docs_cmd,
     eval_cmd,
     experiment_cmd,
     export_cmd,
@@ -35,6 +36,7 @@ app.add_typer(eval_cmd.app, name="eval")
 app.add_typer(experiment_cmd.app, name="experiment")
 play_cmd.register(app)
 export_cmd.register(app)
+docs_cmd.register(app)
 
 if __name__ == "__main__":  # pragma: no cover
     app()

@@ -14,16 +14,18 @@ from typing import Annotated, Any
 import typer
 
 from cli.common_opts import ConfigOpt, SetOpt, resolve_config
+from common import methods
 
 
 def auto_actors(cores: int | None, method: str, max_actors: int) -> int:
-    """``--actors auto``: the cores left after the learner (one) and, for methods with a discriminator (adp,
-    amp), one for the D trainer and its reward replicas; at least 1, at most ``stack.max_actors``.
+    """``--actors auto``: the cores left after the learner (one) and, for methods with a discriminator
+    (common/methods.py: adp, amp), one for the D trainer and its reward replicas; at least 1, at most
+    ``stack.max_actors``.
 
     Each actor steps its MuJoCo envs on one core; the learner and D keep a core each to feed their device (on
     a GPU) or to compute (on the CPU). The dataset service is idle once it has served the reference set, so it
     gets none. 2 cores: 1 actor (ADP) or 1 (vanilla: 2 - 1); 16 cores: 14 (ADP) or 15 (vanilla)."""
-    reserved = 1 + (1 if method in ("adp", "amp") else 0)
+    reserved = 1 + (1 if methods.spec(method).has_discriminator else 0)
     return max(1, min(int(max_actors), int(cores or 1) - reserved))
 
 
@@ -146,7 +148,8 @@ def register(app: typer.Typer) -> None:
                                                    "cores left after the learner and the discriminator)")] = None,
         total_steps: Annotated[int | None, typer.Option("--total-steps", help="env steps budget")] = None,
         resume: Annotated[Path | None, typer.Option("--resume", help="continue the run in RUN_DIR")] = None,
-        method: Annotated[str | None, typer.Option("--method", help="vanilla | adp (default: config)")] = None,
+        method: Annotated[str | None, typer.Option("--method", help=f"{' | '.join(methods.NAMES)} (default: config; "
+                                                   "what each runs: docs/architecture.md)")] = None,
         reward_replicas: Annotated[int, typer.Option("--reward-replicas", help="discriminator reward replicas")] = 1,
         data_dir: Annotated[Path, typer.Option("--data-dir", help="dataset cache")] = Path("datasets"),
         quick_dataset: Annotated[bool, typer.Option("--quick-dataset", help="use the quick dataset")] = False,
@@ -194,8 +197,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(2) from None
         stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=n_actors, reward_replicas=reward_replicas,
                               data_dir=data_dir, quick_dataset=quick_dataset, resume=resume is not None,
-                              build_dataset=not no_dataset_build,
-                              with_discriminator=cfg.ppo.method in ("adp", "amp"))  # fmt: skip
+                              build_dataset=not no_dataset_build)  # fmt: skip
         per_update = (f"{cfg.ppo.chunks_per_update}" if cfg.ppo.chunks_per_update > 0
                       else "auto = one per live actor")  # fmt: skip
         console.print(f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s) "
@@ -219,7 +221,7 @@ def register(app: typer.Typer) -> None:
                     last_line = 0.0
                     while (rc := stack.learner_done()) is None:
                         learner = _status(session, "learner")
-                        disc = _status(session, "disc_trainer") if cfg.ppo.method in ("adp", "amp") else None
+                        disc = _status(session, "disc_trainer") if "disc_trainer" in stack.roles else None
                         if console.is_terminal:
                             live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps,
                                                         started))  # fmt: skip

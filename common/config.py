@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common import methods
+
 
 class ConfigError(ValueError):
     """A config key is unknown or its value has the wrong type; the message names the key."""
@@ -225,7 +227,8 @@ class DiscriminatorConfig:
 class PPOConfig:
     """Asymmetric actor-critic PPO of the learner."""
 
-    method: str = doc("training method: 'vanilla' (w_D = 0), 'adp', 'amp' or 'dynamics_reward'", "adp")
+    method: str = doc(f"training method, one of {' | '.join(methods.NAMES)} (common/methods.py: what each needs)",
+                      "adp", choices=methods.NAMES)
     device: str = doc("where the learner's networks, optimisers and PPO batches live: 'auto' (cuda if torch sees a "
                       "GPU), 'cpu' or 'cuda'; weights are published as CPU numpy arrays, checkpoints load on any "
                       "device", "auto", choices=DEVICES)
@@ -268,7 +271,7 @@ class PPOConfig:
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
     republish_s: float = doc("re-publish the current policy weights this often while idle (joining actors)", 2.0)
-    max_abs_reward: float = doc("a rollout chunk with a reward term (or adp_reward) beyond +-this is rejected", 1e4)
+    max_abs_reward: float = doc("a rollout chunk with a reward term (the prior term too) beyond +-this is rejected", 1e4)
     max_abs_obs: float = doc("a rollout chunk with an (critic) observation or action beyond +-this is rejected", 1e6)
     max_abs_log_prob: float = doc("a rollout chunk with a behaviour log-prob beyond +-this is rejected", 1e4)
 
@@ -278,7 +281,8 @@ class RewardConfig:
     """Top-level weights of the total reward r = w_G r^G + w_D r^D + w_R r^R (paper eq. 1)."""
 
     w_G: float = doc("weight w_G of the task reward r^G (sum of 'task/*' terms)", 1.0)
-    w_D: float = doc("weight w_D of the prior reward r^D (ADP / AMP / dynamics reward); 0 under 'vanilla'", 1.0)
+    w_D: float = doc("weight w_D of the prior reward r^D (the method's prior term); 0 for a method without a prior",
+                     1.0)
     w_R: float = doc("weight w_R of the regularisation reward r^R (sum of 'reg/*' terms)", 1.0)
     only_positive: bool = doc("clip each step's total at 0 before adding the fall penalty (legged_gym's "
                               "only_positive_rewards): otherwise a negative per-step sum teaches falling early", True)

@@ -25,13 +25,12 @@ from common.config import Config
 from common.wire.codec import Message
 from common.wire.security import identity_for_role
 from common.wire.transport import (
-    MessageQueryable,
-    Rejections,
     admin_listen_keys,
     declare_alive,
     open_session,
     status_key,
 )
+from common.wire.zenoh_wrappers import MessageQueryable, Rejections
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 from hypothesis import strategies as st
 
-from common.wire.codec import WireError, encode
+from common.wire.codec import WireError
+from common.wire.messages import encode
 
 FIELD_OPS = ("type", "shape", "size", "sign", "finite", "dtype", "delete", "extra")
 RAW_OPS = ("raw", "bitflip", "truncate")

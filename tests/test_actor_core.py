@@ -7,12 +7,14 @@ import numpy as np
 import pytest
 import torch
 
+from common import methods
 from common.config import Config, load_config
 from common.prior import features
 from common.prior.discriminator import Discriminator
 from common.rl.networks import ActorPolicy
-from common.wire import codec as wire
 from common.wire import messages
+from common.wire import messages as wire
+from common.wire.codec import WireError
 from services.actor.core import LOCAL_INCARNATION, ActorCore
 from services.learner.core import LearnerCore
 
@@ -58,7 +60,7 @@ def test_chunk_from_learner_weights_passes_the_wire_and_the_learner() -> None:
     if len(wm["windows"]):
         wire.encode("feature_windows", wm)
     else:  # an episode's first K-1 windows are all padded: the service sends no empty batch (N >= 1)
-        with pytest.raises(wire.WireError, match="'N' is 0"):
+        with pytest.raises(WireError, match="'N' is 0"):
             wire.encode("feature_windows", wm)
     core.close()
 
@@ -76,19 +78,46 @@ def test_adp_reward_from_a_discriminator_before_publishing() -> None:
     core.init_policy(seed=0)
     T2 = 12  # K = 8: the windows of steps 0..6 are padded, 7..11 real (no env falls in 12 steps)
     body = core.rollout(T2)
-    assert body["d_version"] == 7 and body["adp_reward"].shape == (T2, E)
+    r_d = body["reward_terms"]["prior/adp"]  # the table's reward_term, like every method's prior
+    assert body["d_version"] == 7 and r_d.shape == (T2, E) and "adp_reward" not in body
     valid = body["window_valid"]
     assert not valid[:7].any() and valid[7:].all()
     # eq. (10): r^D = c_D max(0, 1 - (D - 1)^2 / 4), recomputed from D of the same windows; 0 on padded windows
     d = disc.score(body["windows"].reshape(T2 * E, -1)).reshape(T2, E)
     expected = np.where(valid, np.maximum(0.0, 1 - (d - 1) ** 2 / 4), 0.0)
-    np.testing.assert_allclose(body["adp_reward"], expected, atol=1e-5)
-    assert body["adp_reward"][7:].max() > 0  # the real windows do get a reward
+    np.testing.assert_allclose(r_d, expected, atol=1e-5)
+    assert r_d[7:].max() > 0  # the real windows do get a reward
     wire.encode("rollout_chunk", body)
     learner = _learner(cfg, core)
     assert body["policy_incarnation"] == LOCAL_INCARNATION  # init_policy: no learner's weights
     # relabelled as if the learner had published this policy: the learner takes r^D from the chunk
     assert learner.submit({**body, "policy_incarnation": learner.incarnation})
+    core.close()
+
+
+@pytest.mark.parametrize("method", methods.NAMES)
+def test_every_method_puts_its_prior_into_reward_terms_under_the_table_name(method: str) -> None:
+    """The actor asks the method table (common/methods.py): r^D under ``reward_term`` for every method, the
+    discriminator version only for an adversarial prior, kinematic windows exactly when the prior scores them."""
+    spec = methods.spec(method)
+    cfg = _cfg(method)
+
+    class Clusters:  # stands in for eq. 9's model: 0.25 everywhere
+        def reward(self, w: np.ndarray, _cmd: np.ndarray) -> np.ndarray:
+            return np.full(len(w), 0.25)
+
+    core = ActorCore(cfg, "a5", num_envs=2, seed=5, dynamics_model=Clusters(),  # type: ignore[arg-type]
+                     reward_fn=lambda w: (np.full(len(w), 0.5), np.zeros(len(w)), 3))
+    core.init_policy()
+    body = core.rollout(10)
+    priors = {k for k in body["reward_terms"] if k.startswith("prior/")}
+    assert priors == ({spec.reward_term} if spec.reward_term else set())
+    assert ("d_version" in body) == spec.has_discriminator
+    assert ("kin_windows" in body) == (spec.prior_input == "kinematic")
+    if spec.reward_term:
+        got = body["reward_terms"][spec.reward_term]
+        assert set(np.unique(got)) <= {0.0, 0.5 if spec.has_discriminator else 0.25} and got.max() > 0
+    wire.encode("rollout_chunk", body)
     core.close()
 
 

@@ -18,6 +18,7 @@ import torch
 
 from common.config import Config, load_config
 from common.wire import transport as tp
+from common.wire import zenoh_wrappers as zw
 from services.actor.core import ActorCore
 from services.actor.service import actor_seed, run
 from services.discriminator.core import weights_body
@@ -47,7 +48,7 @@ def _weights(cfg: Config) -> dict:
     return core.export_weights()
 
 
-def _next_chunk(side: object, pub_key: str, weights: dict, chunks: tp.MessageSubscriber) -> dict:
+def _next_chunk(side: object, pub_key: str, weights: dict, chunks: zw.MessageSubscriber) -> dict:
     """Put ``weights`` until a chunk arrives (a put before the actor subscribed is lost, so repeat)."""
     deadline = WAIT
     while deadline > 0:
@@ -63,7 +64,7 @@ def test_actor_service_streams_chunks_and_stops_cleanly(router: str) -> None:
     cfg = _cfg(router)
     side = tp.open_session(cfg.transport, connect=[router])
     watcher = tp.AliveWatcher(side, "actor")
-    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    chunks = zw.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
     rt = ServiceRuntime(cfg, role="actor", instance_id="actor-t0", connect=[router])
     thread = threading.Thread(target=run, args=(cfg, rt), daemon=True)
     thread.start()
@@ -113,7 +114,7 @@ def test_actor_seed_is_stable_and_differs_per_actor() -> None:
     assert not np.allclose(acts[0], acts[1])
 
 
-def _chunk_where(side: object, weights: dict, chunks: tp.MessageSubscriber, pred: object) -> dict:
+def _chunk_where(side: object, weights: dict, chunks: zw.MessageSubscriber, pred: object) -> dict:
     """Put ``weights`` about once a second until a chunk satisfying ``pred`` arrives (earlier ones skipped)."""
     for _ in range(int(WAIT)):
         tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", weights)  # type: ignore[arg-type]
@@ -130,7 +131,7 @@ def test_actor_adopts_a_restarted_learner_whatever_its_version(router: str) -> N
     with the old learner's version 0 loads it (same version, other weights) and tags its chunks with it."""
     cfg = _cfg(router)
     side = tp.open_session(cfg.transport, connect=[router])
-    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    chunks = zw.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
     rt = ServiceRuntime(cfg, role="actor", instance_id="actor-r0", connect=[router])
     thread = threading.Thread(target=run, args=(cfg, rt), daemon=True)
     thread.start()
@@ -209,15 +210,16 @@ def test_adp_actor_asks_a_reward_replica_and_streams_windows(router: str) -> Non
     from common.prior.discriminator import Discriminator
     from common.prior.features import XI_DIM
 
+    # fp32: under 'auto' the replica's start-up probe may pick bf16 on a busy CPU, 4e-4 off the fp32 recomputation
     cfg = load_config(overrides=[*OVERRIDES, "ppo.method=adp", "discriminator.hidden=[16]",
-                                 f'transport.connect=["{router}"]'])
+                                 "discriminator.precision=fp32", f'transport.connect=["{router}"]'])
     W = cfg.dataset.window * XI_DIM
     torch.manual_seed(0)
     disc = Discriminator(np.zeros(W), np.ones(W), hidden=(16,))
     dw = weights_body(disc, version=3, dataset_id="ds-test", reward_scale=1.0)
     side = tp.open_session(cfg.transport, connect=[router])
-    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
-    windows = tp.MessageSubscriber(side, tp.WINDOWS_ALL, expect="feature_windows", maxsize=16)
+    chunks = zw.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    windows = zw.MessageSubscriber(side, tp.WINDOWS_ALL, expect="feature_windows", maxsize=16)
     rts = [ServiceRuntime(cfg, role="reward", instance_id="rep-0", connect=[router]),
            ServiceRuntime(cfg, role="actor", instance_id="actor-adp", connect=[router])]
     threads = [threading.Thread(target=run_discriminator, args=(cfg, rts[0]), kwargs={"role": "reward"},
@@ -237,11 +239,11 @@ def test_adp_actor_asks_a_reward_replica_and_streams_windows(router: str) -> Non
                 got = item.message.body
                 break
         assert got is not None, "no ADP chunk with a real window"
-        assert got["d_version"] == 3 and got["adp_reward"].shape == (4, 2)
+        assert got["d_version"] == 3 and got["reward_terms"]["prior/adp"].shape == (4, 2)
         win = got["windows"].reshape(8, -1)
         d = disc.score(win)
         expected = np.where(got["window_valid"].reshape(-1), np.maximum(0.0, 1 - (d - 1) ** 2 / 4), 0.0)
-        np.testing.assert_allclose(got["adp_reward"].reshape(-1), expected, atol=1e-5)
+        np.testing.assert_allclose(got["reward_terms"]["prior/adp"].reshape(-1), expected, atol=1e-5)
         fw = windows.get(timeout=WAIT)
         assert fw is not None and fw.message.body["actor_id"] == "actor-adp"
         assert fw.message.body["windows"].shape[1] == W

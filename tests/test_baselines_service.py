@@ -19,7 +19,9 @@ from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_wind
 from common.prior.features import KIN_DIM, XI_DIM
 from common.reference.dataset import ReferenceDataset
 from common.wire import transport as tp
-from common.wire.codec import decode, encode
+from common.wire import zenoh_wrappers as zw
+from common.wire.codec import WireError
+from common.wire.messages import decode, encode
 from services.runtime import ServiceRuntime
 
 WAIT = 120.0  # generous: the 2-core CI machine is shared
@@ -144,9 +146,14 @@ def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, data
         err = decode(replies[0].ok.payload.to_bytes(), expect="error")
         assert err.body["error"] == "bad_request" and err.body["field"] == "features"
         assert "joints" in err.body["message"]
-        with pytest.raises(tp.RemoteError) as e:
+        with pytest.raises(WireError) as we:  # a rule of the dataset_query schema: refused before sending...
             ask({"what": "clusters", "features": "kinematic"})
-        assert e.value.error == "bad_request" and e.value.field == "features"
+        assert we.value.field == "features"
+        forged = encode("dataset_query", {"what": "clusters", "features": "kinematic"}, validate_body=False)
+        replies = list(client.get(tp.DATASET_QUERY, payload=forged, timeout=WAIT))  # ...and by the service
+        assert replies and replies[0].ok is not None
+        err = decode(replies[0].ok.payload.to_bytes(), expect="error")
+        assert err.body["error"] == "bad_request" and err.body["field"] == "features"
         assert ask({"what": "windows", "n": 3})["windows"].shape == (3, 8 * XI_DIM)  # still serving
     finally:
         client.close()
@@ -224,7 +231,7 @@ def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_datas
     cfg = _cfg(router, "ppo.method=dynamics_reward", *SMALL_PPO, "dataset.dir=/nonexistent",
                "discriminator.dr_tau=1e-7")  # fmt: skip
     side = tp.open_session(cfg.transport)
-    chunks = tp.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
+    chunks = zw.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
     actor = services.start(cfg, "actor", "actor-dr", run_actor)  # before the dataset service: it waits
     try:
         assert tp.wait_until(lambda: "actor-dr" in {t.name for t in threading.enumerate()}, WAIT)

@@ -12,7 +12,8 @@ import pytest
 
 from common.config import Config, load_config
 from common.reference.dataset import ReferenceDataset
-from common.wire.codec import WireError, decode, encode
+from common.wire.codec import WireError
+from common.wire.messages import decode, encode
 from common.wire.transport import (
     DATASET_QUERY,
     EmbeddedRouter,

@@ -17,7 +17,9 @@ from common.config import Config, DiscriminatorConfig, load_config
 from common.prior.features import XI_DIM, XI_LAYOUT
 from common.store.checkpoint import load_checkpoint
 from common.wire import transport as tp
-from common.wire.codec import Message, encode
+from common.wire import zenoh_wrappers as zw
+from common.wire.codec import Message
+from common.wire.messages import encode
 from common.wire.transport import RemoteError
 from services.discriminator.client import RewardClient
 from services.discriminator.core import (
@@ -182,7 +184,7 @@ class Service:
         self.rt.close()
 
 
-def serve_dataset(session: zenoh.Session) -> tp.MessageQueryable:
+def serve_dataset(session: zenoh.Session) -> zw.MessageQueryable:
     """A stand-in for the dataset service's queryable (same schema): reference-like windows."""
     rng = np.random.default_rng(5)
 
@@ -197,7 +199,7 @@ def serve_dataset(session: zenoh.Session) -> tp.MessageQueryable:
             out["windows"] = ref_like(rng, int(req.body["n"]))
         return "dataset_reply", out
 
-    return tp.MessageQueryable(session, tp.DATASET_QUERY, handle, expect="dataset_query")
+    return zw.MessageQueryable(session, tp.DATASET_QUERY, handle, expect="dataset_query")
 
 
 def test_trainer_and_two_replicas_over_router(router: str, tmp_path: Path) -> None:
@@ -349,7 +351,7 @@ def test_client_skips_a_hung_and_a_malformed_replica_within_its_budget(router: s
     served = [replicas.declare_queryable(tp.reward_key("rep-hung"), held.append),
               replicas.declare_queryable(tp.reward_key("rep-bad"),
                                          lambda q: q.reply(tp.reward_key("rep-bad"), b"\x93not-a-message"))]
-    good = tp.MessageQueryable(replicas, tp.reward_key("rep-ok"), lambda req: core.handle(req.body),
+    good = zw.MessageQueryable(replicas, tp.reward_key("rep-ok"), lambda req: core.handle(req.body),
                                expect="reward_request")
     tokens = [tp.declare_alive(replicas, "reward", rid) for rid in ("rep-hung", "rep-bad", "rep-ok")]
     client = RewardClient(side, cfg, client_id="t")

@@ -25,6 +25,7 @@ from typing import Any
 import pytest
 import torch
 
+from common import methods
 from common.config import load_config
 from common.store.checkpoint import list_checkpoints, load_checkpoint
 from common.wire.transport import free_port
@@ -60,7 +61,7 @@ def _run_stack(method: str, data_dir: Path, run_dir: Path) -> int:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = _config(method, endpoint, run_dir.parent)
     stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=1, reward_replicas=1, data_dir=data_dir,
-                          quick_dataset=True, with_discriminator=method != "vanilla", metrics_ports=False)
+                          quick_dataset=True, metrics_ports=False)  # the method's processes (common/methods.py)
     stack.start()
     try:
         deadline = time.monotonic() + WAIT_S
@@ -102,7 +103,8 @@ def test_stack_trains_a_few_iterations(method: str, data_dir: Path, tmp_path: Pa
         assert r["ppo/minibatch_updates"] > 0 and r["ppo/nonfinite_skipped"] == 0
         assert r["learner/batch_steps"] == T * E
     assert rows[-1]["learner/env_steps_total"] >= ITERS * T * E
-    if method == "adp":  # r^D from the reward replica reached the learner and entered eq. 1
+    spec = methods.spec(method)
+    if spec.has_discriminator:  # r^D from the reward replica reached the learner and entered eq. 1
         assert all(r["reward/r_D"] is not None and r["reward/r_D"] != 0.0 for r in rows)
     else:  # vanilla: no prior term at all
         assert all(r["reward/r_D"] == 0.0 for r in rows)
@@ -117,7 +119,7 @@ def test_stack_trains_a_few_iterations(method: str, data_dir: Path, tmp_path: Pa
     assert payload["version"] == payload["iteration"] == len(rows)
     assert payload["config"]["ppo"]["method"] == method
     ref = payload["discriminator_ref"]
-    if method == "adp":  # the trainer wrote its own atomic checkpoint and the learner points at it
+    if spec.has_discriminator:  # the trainer wrote its own atomic checkpoint and the learner points at it
         assert ref is not None and Path(ref).is_file(), ref
         disc = load_checkpoint(ref)
         # D trained inside the run: the first two chunks' valid windows (4 x 9 + 4 x 16 = 100 >= 64) trigger a

@@ -33,7 +33,8 @@ from common.reference.dataset import ReferenceDataset
 from common.rl.networks import GaussianActor, param_spec
 from common.wire import messages as msgs
 from common.wire import transport as tp
-from common.wire.codec import WireError, decode, encode
+from common.wire.codec import WireError
+from common.wire.messages import decode, encode
 from services.actor.core import ActorCore
 from services.dataset.core import DatasetServiceCore
 from services.discriminator.core import RewardCore, TrainerCore, check_windows, weights_body
@@ -67,9 +68,9 @@ def _bases(cfg: Config, incarnation: str) -> dict[str, dict[str, Any]]:
     chunk = {"actor_id": "fuzz", "seq": 0, "policy_version": 0, "policy_incarnation": incarnation,
              "obs": rng.standard_normal((T, E, do)).astype(f), "critic_obs": np.zeros((T, E, dc), f),
              "actions": np.zeros((T, E, da), f), "log_probs": np.full((T, E), -1.0, f),
-             "reward_terms": {"task/x": np.ones((T, E), f)}, "dones": np.array([[False, True], [False, False]]),
-             "timeouts": np.zeros((T, E), bool), "windows": np.zeros((T, E, W), f),
-             "adp_reward": np.full((T, E), 0.5, f), "last_critic_obs": np.zeros((E, dc), f),
+             "reward_terms": {"task/x": np.ones((T, E), f), "prior/adp": np.full((T, E), 0.5, f)},
+             "dones": np.array([[False, True], [False, False]]), "timeouts": np.zeros((T, E), bool),
+             "windows": np.zeros((T, E, W), f), "d_version": 2, "last_critic_obs": np.zeros((E, dc), f),
              "episode_stats": {"return": 1.0}}  # fmt: skip
     core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, incarnation=incarnation)
     disc = Discriminator(np.zeros(W), np.ones(W), hidden=tuple(cfg.discriminator.hidden))
@@ -80,7 +81,7 @@ def _bases(cfg: Config, incarnation: str) -> dict[str, dict[str, Any]]:
         "feature_windows": {"actor_id": "fuzz", "seq": 1, "policy_version": 0, "windows": np.zeros((3, W), f)},
         "reward_request": {"request_id": "fuzz-1", "windows": np.zeros((3, W), f), "actor_id": "fuzz"},
         "dataset_query": {"what": "windows", "n": 4, "seed": 1},
-        "disc_weights_query": {"min_version": 0, "replica_id": "fuzz"},
+        "disc_weights_query": {"replica_id": "fuzz"},
         "admin": {"command": "status", "args": {"x": 1}},
     }
 
@@ -190,7 +191,7 @@ def test_known_killers_are_rejected_not_raised() -> None:
         empty = {k: (v[:T, :E] if isinstance(v, np.ndarray) and v.ndim >= 2 and k != "last_critic_obs" else v)
                  for k, v in c.items()}  # fmt: skip
         empty["last_critic_obs"] = c["last_critic_obs"][:E]
-        empty["reward_terms"] = {"task/x": c["reward_terms"]["task/x"][:T, :E]}
+        empty["reward_terms"] = {k: v[:T, :E] for k, v in c["reward_terms"].items()}
         with pytest.raises(ValueError, match="must be >= 1"):
             learner.submit(empty)
     assert learner.counters["chunks_rejected"] == 2 and not learner.queue

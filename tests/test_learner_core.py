@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
+from common import methods
 from common.config import Config, PPOConfig, RewardConfig, config_to_dict
 from common.rl.networks import ActorPolicy
 from common.rl.ppo import NonFiniteError
 from common.store import checkpoint as ck
-from common.wire import codec as wire
+from common.wire import messages as wire
 from services.learner.core import ChunkError, LearnerCore
 
 DO, DC, DA = 2, 4, 1
@@ -84,8 +85,8 @@ def rollout(env: PointMass, pol: ActorPolicy, steps: int, adp: bool = False) -> 
         body["timeout_critic_obs"][t] = env.critic_obs()  # the state the episode was cut in (pre-reset)
         env.reset(done)
     body["last_critic_obs"] = env.critic_obs()
-    if adp:
-        body["adp_reward"] = np.full((T, E), 0.5, np.float32)
+    if adp:  # the ADP prior: a term of reward_terms under the method table's name, like every method's
+        body["reward_terms"]["prior/adp"] = np.full((T, E), 0.5, np.float32)
     del ret
     return body
 
@@ -219,7 +220,8 @@ def test_bad_chunks_raise_naming_field_are_counted_and_learner_keeps_serving() -
         "obs": {**good, "obs": good["obs"][:, :, :1]},
         "log_probs": {**good, "log_probs": np.full((4, 3), np.nan, np.float32)},
         "timeouts": {**good, "timeouts": np.ones((4, 3), bool), "dones": np.zeros((4, 3), bool)},
-        "reward_terms": {k: v for k, v in good.items() if k != "adp_reward"},  # adp needs prior/adp
+        "reward_terms": {**good, "reward_terms": {k: v for k, v in good["reward_terms"].items()
+                                                  if k != "prior/adp"}},  # adp needs prior/adp  # fmt: skip
         "reward_terms.task/track": {**good, "reward_terms": {"task/track": np.zeros((4, 2), np.float32)}},
         "policy_version": {**good, "policy_version": 5},
         "last_critic_obs": {k: v for k, v in good.items() if k != "last_critic_obs"},
@@ -285,7 +287,8 @@ def test_extreme_but_finite_chunks_are_rejected_naming_the_field() -> None:
     big = np.full((3, 2), 1e38, np.float32)
     cases = {
         "reward_terms.task/track": {**good, "reward_terms": {**good["reward_terms"], "task/track": big}},
-        "adp_reward": {**good, "adp_reward": np.full((3, 2), 2e4, np.float32)},  # > max_abs_reward = 1e4
+        "reward_terms.prior/adp": {**good, "reward_terms": {**good["reward_terms"],  # > max_abs_reward = 1e4
+                                                            "prior/adp": np.full((3, 2), 2e4, np.float32)}},
         "obs": {**good, "obs": np.full_like(good["obs"], 2e6)},  # > max_abs_obs = 1e6
         "critic_obs": {**good, "critic_obs": np.full_like(good["critic_obs"], -2e6)},
         "log_probs": {**good, "log_probs": np.full((3, 2), -2e4, np.float32)},  # > max_abs_log_prob = 1e4
@@ -319,3 +322,26 @@ def test_batch_without_a_finite_step_is_skipped_not_fatal() -> None:
         next(core.critic.parameters()).fill_(float("nan"))  # the parameters themselves went bad: fatal
     with pytest.raises(NonFiniteError, match="non-finite"):
         core.update()
+
+
+@pytest.mark.parametrize("method", methods.NAMES)
+def test_the_prior_term_is_composed_the_same_way_for_every_method(method: str) -> None:
+    """Eq. 1 for every method of the table: r^D is the chunk's term under ``reward_term``, weighted by w_D (0
+    without a prior), logged as reward/r_D; a method with a prior rejects a chunk without its term."""
+    spec = methods.spec(method)
+    reward = dataclasses.replace(RewardConfig(), w_G=2.0, w_D=0.5, w_R=1.0, only_positive=False)
+    core = LearnerCore(_cfg(method=method), reward, obs_dim=DO, critic_obs_dim=DC, action_dim=DA, seed=0)
+    env = PointMass(2)
+    body = rollout(env, _policy(core), 3)
+    track, action = body["reward_terms"]["task/track"], body["reward_terms"]["reg/action"]
+    if spec.reward_term is not None:
+        with pytest.raises(ChunkError, match="needs the prior reward term") as info:
+            core.submit(body)
+        assert info.value.field == "reward_terms"
+        body["reward_terms"][spec.reward_term] = np.full((3, 2), 0.75, np.float32)
+    assert core.submit(body)
+    chunk = core.queue[-1]
+    r_d = 0.75 if spec.reward_term else 0.0
+    np.testing.assert_allclose(chunk.rewards, 2.0 * track + 1.0 * action + (0.5 if spec.reward_term else 0) * r_d,
+                               rtol=1e-6)  # fmt: skip
+    assert chunk.reward_metrics["reward/r_D"] == pytest.approx(r_d)

@@ -14,6 +14,7 @@ import pytest
 from common.config import Config, load_config
 from common.store.checkpoint import list_checkpoints, load_checkpoint
 from common.wire import transport as tp
+from common.wire import zenoh_wrappers as zw
 from services.actor.core import ActorCore
 from services.learner.service import policy_dims, run
 from services.runtime import ServiceRuntime
@@ -54,7 +55,7 @@ def _drive(cfg: Config, endpoint: str, actor: ActorCore, until_version: int) -> 
     side = tp.open_session(cfg.transport, connect=[endpoint])
     seen: list[int] = []
     try:
-        with tp.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
+        with zw.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
             while not seen or seen[-1] < until_version:
                 item = weights.get(timeout=WAIT)
                 assert item is not None, f"no policy weights after {seen}"
@@ -92,7 +93,7 @@ def test_learner_service_trains_checkpoints_and_resumes(router: str, tmp_path: P
     learner2 = Learner(cfg2, router, tmp_path, resume=True)
     side = tp.open_session(cfg2.transport, connect=[router])
     try:
-        with tp.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
+        with zw.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
             first = weights.get(timeout=WAIT)  # the loop is up (admin handlers registered) once it publishes
         assert first is not None and first.message.body["version"] == 3
         acks = tp.query_all(side, tp.admin_key("learner"), "admin", {"command": "checkpoint",
@@ -180,7 +181,7 @@ def test_auto_chunks_per_update_follows_the_live_actors(router: str, tmp_path: P
         m = learner.rt.metrics
         assert tp.wait_until(lambda: m().get("chunks_per_update") == 2.0, WAIT), m()
         actors = [ActorCore(cfg, f"actor-{i}", num_envs=E, seed=i) for i in range(2)]
-        with tp.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
+        with zw.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
             item = weights.get(timeout=WAIT)
             assert item is not None and item.message.body["version"] == 0
             for a in actors:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common import methods
 from common.rl.reward import compose_reward, effective_weights, prior_term
 
 
@@ -50,6 +51,7 @@ def test_prior_term_per_method() -> None:
     assert prior_term("dynamics_reward") == "prior/dynamics_reward"
     with pytest.raises(ValueError, match="ppo.method"):
         prior_term("gail")
+    assert all(prior_term(m) == methods.spec(m).reward_term for m in methods.NAMES)  # the table's, not its own
 
 
 def test_bad_terms_raise_naming_the_term() -> None:
@@ -59,11 +61,8 @@ def test_bad_terms_raise_naming_the_term() -> None:
         compose_reward(_terms(), method="amp", w_G=1, w_D=1, w_R=1)
     with pytest.raises(ValueError, match=r"\['lin_vel'\]: name must start"):
         compose_reward({"lin_vel": np.zeros((1, 2))}, method="vanilla", w_G=1, w_D=1, w_R=1)
-    with pytest.raises(ValueError, match=r"\['reg/b'\]: shape"):
-        compose_reward({"task/a": np.zeros((1, 2)), "reg/b": np.zeros((2, 2))}, method="vanilla",
-                       w_G=1, w_D=1, w_R=1)
-    with pytest.raises(ValueError, match="empty"):
-        compose_reward({}, method="vanilla", w_G=1, w_D=1, w_R=1)
+    # no term, or terms of different shapes, are rules of the rollout_chunk schema (tests/test_wire.py), checked
+    # when a chunk is decoded; compose_reward does not check them again
 
 
 def test_total_overflowing_float32_raises() -> None:

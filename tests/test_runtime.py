@@ -67,7 +67,8 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         with pytest.raises(RemoteError, match="scale"):
             query_msg(client, admin_key("learner"), "admin", {"command": "scale"}, timeout=10.0, expect="ack")
         # args that are not a map: a bad_request naming 'args', counted; the handler is not called
-        from common.wire.codec import WireError, decode, encode
+        from common.wire.codec import WireError
+        from common.wire.messages import decode, encode
 
         with pytest.raises(WireError, match="args"):  # the sender's own encode refuses it (the admin check)
             query_msg(client, admin_key("learner"), "admin", {"command": "pause", "args": [1, 2]}, timeout=10.0,

@@ -12,7 +12,9 @@ import zenoh
 
 from common.config import TransportConfig
 from common.wire import transport as tp
-from common.wire.codec import Message, WireError, decode, encode
+from common.wire import zenoh_wrappers as zw
+from common.wire.codec import Message, WireError
+from common.wire.messages import decode, encode
 
 WAIT = 10.0  # generous: events, not sleeps
 
@@ -45,7 +47,7 @@ def _reward_handler(req: Message) -> tuple[str, Mapping[str, Any]]:
 def test_put_through_router(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     key = tp.status_key("actor", "a0")
-    with tp.MessageSubscriber(b, tp.STATUS_ALL, expect="status") as sub:
+    with zw.MessageSubscriber(b, tp.STATUS_ALL, expect="status") as sub:
         pub = tp.declare_publisher(a, key)
         assert tp.wait_for_subscribers(pub, WAIT)
         n = tp.publish(pub, "status", {"role": "actor", "id": "a0", "version": 3, "metrics": {"fps": 1200.0}})
@@ -55,7 +57,7 @@ def test_put_through_router(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
         pub.undeclare()
     # Large messages (4 MiB of windows each) cross intact and in order with BLOCK congestion control.
     w = np.random.default_rng(0).standard_normal((32768, 32)).astype(np.float32)
-    with tp.MessageSubscriber(b, tp.WINDOWS_ALL, expect="feature_windows") as wsub:
+    with zw.MessageSubscriber(b, tp.WINDOWS_ALL, expect="feature_windows") as wsub:
         pub = tp.declare_publisher(a, tp.windows_key("a0"))
         assert tp.wait_for_subscribers(pub, WAIT)
         tp.publish(pub, "feature_windows", {"actor_id": "a0", "seq": 1, "windows": w})
@@ -71,7 +73,7 @@ def test_put_through_router(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
 def test_subscriber_counts_malformed_and_drops_oldest(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     key = tp.status_key("learner", "l0")
-    with tp.MessageSubscriber(b, key, expect="status", maxsize=2) as sub:
+    with zw.MessageSubscriber(b, key, expect="status", maxsize=2) as sub:
         pub = a.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         assert tp.wait_for_subscribers(pub, WAIT)
         pub.put(b"\x93garbage")  # malformed: counted, not queued
@@ -84,9 +86,30 @@ def test_subscriber_counts_malformed_and_drops_oldest(pair: tuple[zenoh.Session,
         pub.undeclare()
 
 
+def test_a_chunk_of_an_older_schema_version_is_rejected_and_counted(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    """A rollout_chunk v2 (before issue 14: ADP's r^D in its own adp_reward field) from a stale actor: the
+    subscriber refuses it and counts it as (rollout_chunk, UnsupportedVersion), what the learner exposes as
+    ``adp_learner_messages_rejected_total{kind="rollout_chunk", error="UnsupportedVersion"}``."""
+    import msgpack
+
+    a, b = pair
+    key = tp.rollout_key("stale-actor")
+    old = {"kind": "rollout_chunk", "v": 2, "body": {"actor_id": "stale-actor", "seq": 0, "policy_version": 0,
+           "adp_reward": [[0.5, 0.5]]}}  # fmt: skip  # the version is checked first: the body is not looked at
+    rejections = zw.Rejections()
+    with zw.MessageSubscriber(b, key, expect="rollout_chunk", rejections=rejections) as sub:
+        pub = tp.declare_publisher(a, key)
+        assert tp.wait_for_subscribers(pub, WAIT)
+        pub.put(msgpack.packb(old))
+        assert tp.wait_until(lambda: sub.stats()["decode_errors_total"] == 1, WAIT)
+        assert rejections.snapshot() == {("rollout_chunk", "UnsupportedVersion"): 1.0}
+        assert sub.stats()["received_total"] == 0
+        pub.undeclare()
+
+
 def test_query_through_router(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
-    with tp.MessageQueryable(b, [tp.REWARD_SHARED, tp.reward_key("r0")], _reward_handler, expect="reward_request"):
+    with zw.MessageQueryable(b, [tp.REWARD_SHARED, tp.reward_key("r0")], _reward_handler, expect="reward_request"):
         assert tp.wait_for_queryable(a, tp.REWARD_SHARED, WAIT)
         w = np.array([[1.0, 2.0], [3.0, -4.0]], np.float32)
         m = tp.query_msg(a, tp.REWARD_SHARED, "reward_request", {"request_id": "q1", "windows": w},
@@ -116,7 +139,7 @@ def test_queryable_answers_bad_requests_and_keeps_serving(pair: tuple[zenoh.Sess
             raise RuntimeError("handler bug")
         return _reward_handler(req)
 
-    with tp.MessageQueryable(b, key, handler, expect="reward_request") as q:
+    with zw.MessageQueryable(b, key, handler, expect="reward_request") as q:
         assert tp.wait_for_queryable(a, key, WAIT)
         # Garbage bytes: an error reply, decodable as the 'error' message.
         replies = list(a.get(key, payload=b"\xc1\xc1not msgpack", timeout=WAIT))

@@ -12,10 +12,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from common import methods
 from common.config import TransportConfig
 from common.wire import codec as wire
-from common.wire.codec import Field, Schema, WireError, WireLimits, decode, encode
-from common.wire.messages import ADMIN_COMMANDS, ALL_KINDS, ERROR_KINDS, METHODS
+from common.wire import messages as msgs
+from common.wire.codec import Field, Schema, UnsupportedVersion, WireError, WireLimits
+from common.wire.messages import ADMIN_COMMANDS, ALL_KINDS, ERROR_KINDS, PRIOR_TERMS, decode, encode
 
 FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 KEYS = st.text(alphabet="abcdefghij_.", min_size=1, max_size=8)
@@ -85,7 +87,8 @@ def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
     which these generic strategies know nothing of: symbolic sizes are >= 1 already; the rest is fixed here."""
     if kind == "rollout_chunk":
         b["timeouts"] = b["timeouts"] & b["dones"]
-        b["reward_terms"] = b["reward_terms"] or {"task/x": np.zeros(b["dones"].shape, np.float32)}
+        b["reward_terms"] = {f"task/{k}": v for k, v in b["reward_terms"].items()} or {
+            "task/x": np.zeros(b["dones"].shape, np.float32)}
     if kind in ("policy_weights", "disc_weights"):
         b["params"] = b["params"] or {"w": np.zeros(2, np.float32)}
     if kind == "policy_weights":
@@ -97,6 +100,10 @@ def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
         b["meta"] = {"activation": "elu", "input_clip": 10.0, "reward_scale": 1.0}
     if kind == "dataset_query" and "n" in b:
         b["n"] = max(1, b["n"])
+    if kind == "dataset_query" and b["what"] == "windows":
+        b.setdefault("n", 1)
+    if kind == "dataset_query" and b["what"] == "clusters":
+        b.pop("features", None)
     if kind == "dataset_query" and "command_range" in b:
         b["command_range"] = np.sort(b["command_range"], axis=1)
     return b
@@ -105,7 +112,7 @@ def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
 @st.composite
 def messages(draw: st.DrawFn, kind: str | None = None) -> tuple[str, dict[str, Any]]:
     k = kind or draw(st.sampled_from(ALL_KINDS))
-    return k, _semantic(k, _body(draw, wire.schema(k).fields, {}))
+    return k, _semantic(k, _body(draw, msgs.schema(k).fields, {}))
 
 
 def assert_same(a: Any, b: Any, where: str = "body") -> None:
@@ -129,8 +136,25 @@ def assert_same(a: Any, b: Any, where: str = "body") -> None:
 
 
 def test_every_kind_is_registered_and_documented() -> None:
-    assert set(wire.schemas()) == set(ALL_KINDS)
-    assert all(s.version >= 1 and s.doc for s in wire.schemas().values())
+    assert tuple(msgs.REGISTRY) == ALL_KINDS and len(ALL_KINDS) == 13
+    assert all(s.version >= 1 and s.doc and s.name == k for k, s in msgs.REGISTRY.items())
+
+
+def test_no_registry_by_import_order_and_no_reexports() -> None:
+    """The codec imports nothing of the schemas (it takes them explicitly), the by-kind lookup lives beside the
+    registry literal, and no module re-exports another's names (issue 14, item 2)."""
+    import subprocess
+    import sys
+
+    probe = ("import sys, common.wire.codec as c; assert 'common.wire.messages' not in sys.modules; "
+             "assert not hasattr(c, 'encode') and not hasattr(c, 'schema')")  # fmt: skip
+    subprocess.run([sys.executable, "-c", probe], check=True)
+    from common.wire import transport
+
+    for name in ("Handler", "MessageQueryable", "MessageSubscriber", "Received", "Rejections"):
+        assert not hasattr(transport, name), name
+    for name in ("METHODS", "NAMES"):
+        assert not hasattr(msgs, name), name
 
 
 @pytest.mark.parametrize("kind", ALL_KINDS)
@@ -139,7 +163,7 @@ def test_every_kind_is_registered_and_documented() -> None:
 def test_every_message_type_round_trips(kind: str, data: st.DataObject) -> None:
     _, body = data.draw(messages(kind))
     out = decode(encode(kind, body), expect=kind)
-    assert out.kind == kind and out.version == wire.schema(kind).version
+    assert out.kind == kind and out.version == msgs.schema(kind).version
     assert_same(body, out.body)
     for a in _arrays(out.body):
         assert a.flags.writeable and a.dtype.isnative  # ready for torch.from_numpy
@@ -194,7 +218,8 @@ def test_corrupted_messages_raise_only_wire_error(msg: tuple[str, dict[str, Any]
 @FAST
 @given(_TREE)
 def test_arbitrary_msgpack_objects_raise_only_wire_error(obj: Any) -> None:
-    for envelope in (obj, {"kind": "status", "v": 1, "body": obj}, {"kind": "admin", "v": 1, "body": {"args": obj}}):
+    admin = {"kind": "admin", "v": msgs.ADMIN.version, "body": {"args": obj}}
+    for envelope in (obj, {"kind": "status", "v": 1, "body": obj}, admin):
         try:
             raw = msgpack.packb(envelope, default=wire._default)
         except (TypeError, ValueError, OverflowError):
@@ -209,7 +234,7 @@ def _chunk(T: int = 2, E: int = 3) -> dict[str, Any]:
     f = np.float32
     return {"actor_id": "a0", "seq": 0, "policy_version": 1, "obs": np.zeros((T, E, 4), f),
             "critic_obs": np.zeros((T, E, 6), f), "actions": np.zeros((T, E, 2), f), "log_probs": np.zeros((T, E), f),
-            "reward_terms": {"upright": np.ones((T, E), f)}, "dones": np.zeros((T, E), bool),
+            "reward_terms": {"task/upright": np.ones((T, E), f)}, "dones": np.zeros((T, E), bool),
             "timeouts": np.zeros((T, E), bool), "windows": np.zeros((T, E, 5), f),
             "last_critic_obs": np.zeros((E, 6), f), "policy_incarnation": "7c4e" * 8}  # fmt: skip
 
@@ -235,8 +260,8 @@ def test_nan_is_rejected_naming_the_field(name: str) -> None:
 
 def test_nested_nan_and_inf_name_the_nested_field() -> None:
     body = _chunk()
-    body["reward_terms"] = {"upright": np.full((2, 3), np.inf, np.float32)}
-    assert _rejected(body).field == "reward_terms.upright"
+    body["reward_terms"] = {"task/upright": np.full((2, 3), np.inf, np.float32)}
+    assert _rejected(body).field == "reward_terms.task/upright"
     pw = {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float32)},
           "obs_norm": {"mean": np.zeros(4), "var": np.array([1.0, np.nan, 1.0, 1.0]), "count": 5.0}}  # fmt: skip
     assert _rejected(pw, "policy_weights").field == "obs_norm.var"
@@ -281,6 +306,30 @@ def test_semantic_checks_of_the_messages_name_the_field() -> None:
     assert _rejected(pw, "policy_weights").field == "obs_norm.var"
     assert _rejected({"request_id": "r", "windows": np.zeros((0, 4), np.float32)}, "reward_request").field == "windows"
     assert _rejected({"what": "windows", "n": 0}, "dataset_query").field == "n"
+    assert _rejected({"what": "windows"}, "dataset_query").field == "n"  # n is required for windows
+    assert _rejected({"what": "clusters", "features": "kinematic"}, "dataset_query").field == "features"
+
+
+def test_reward_term_names_are_checked_by_the_schema() -> None:
+    """One way for every method's prior (issue 14): task/<name>, reg/<name> or one method's prior term (its
+    reward_term in common/methods.py); one prior term at most."""
+    f = np.ones((2, 3), np.float32)
+    assert PRIOR_TERMS == tuple(m.reward_term for m in methods.TABLE if m.reward_term)
+    for terms in ({"task/a": f, "reg/b": f}, *({"task/a": f, p: f} for p in PRIOR_TERMS)):
+        encode("rollout_chunk", {**_chunk(), "reward_terms": terms})
+    for bad in ("upright", "task/", "prior/gail", "reward/x"):
+        assert _rejected({**_chunk(), "reward_terms": {"task/a": f, bad: f}}).field == f"reward_terms.{bad}"
+    assert _rejected({**_chunk(), "reward_terms": {"task/a": f, "prior/adp": f, "prior/amp": f}}).field == \
+        "reward_terms"
+
+
+def test_an_older_rollout_chunk_is_rejected_as_an_unsupported_version() -> None:
+    """A v2 chunk (ADP's r^D in its own adp_reward field) is refused with its own error class, so the learner's
+    ``messages_rejected_total{kind="rollout_chunk", error="UnsupportedVersion"}`` counts it apart."""
+    v2 = msgpack.unpackb(encode("rollout_chunk", _chunk()), ext_hook=lambda c, d: msgpack.ExtType(c, d)) | {"v": 2}
+    with pytest.raises(UnsupportedVersion, match="'rollout_chunk' version 2 is not supported .*v3") as ei:
+        decode(msgpack.packb(v2))
+    assert ei.value.field == "v" and isinstance(ei.value, WireError)
 
 
 def test_structure_errors_name_the_field() -> None:
@@ -293,6 +342,10 @@ def test_structure_errors_name_the_field() -> None:
         encode("rollout_chunk", {**_chunk(), "seq": 2**70})
     assert ei.value.field == "seq"
     assert _rejected({"what": "everything"}, "dataset_query").field == "what"
+    for kind, field in (("rollout_chunk", "values"), ("ack", "blob"), ("admin", "target"),
+                        ("admin", "request_id"), ("disc_weights_query", "min_version"),
+                        ("dataset_query", "request_id")):  # fmt: skip
+        assert field not in msgs.schema(kind).fields, f"{kind}.{field}: never sent, removed (issue 14)"
     with pytest.raises(WireError, match="float16") as ei:
         encode("policy_weights", {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float16)},
                                   "obs_norm": {"mean": np.zeros(1), "var": np.ones(1), "count": 1.0}})  # fmt: skip
@@ -307,9 +360,9 @@ def test_envelope_errors() -> None:
     with pytest.raises(WireError, match="expected 'reward_reply'") as ei:
         decode(raw, expect=("reward_reply", "error"))
     assert ei.value.field == "kind"
-    v2 = msgpack.unpackb(raw) | {"v": 2}
-    with pytest.raises(WireError, match="version 2") as ei:
-        decode(msgpack.packb(v2))
+    v9 = msgpack.unpackb(raw) | {"v": 9}
+    with pytest.raises(UnsupportedVersion, match="version 9") as ei:
+        decode(msgpack.packb(v9))
     assert ei.value.field == "v"
     with pytest.raises(WireError, match="unknown message kind") as ei:
         decode(msgpack.packb({"kind": "nope", "v": 1, "body": {}}))
@@ -324,7 +377,7 @@ def test_envelope_errors() -> None:
         decode(msgpack.packb(forged))
     forged["body"] = {"command": "pause", "args": {"b": msgpack.ExtType(1, bytes([9, 1]) + (2).to_bytes(8, "little")
                                                                         + bytes([1, 7]))}}  # fmt: skip
-    forged["kind"] = "admin"
+    forged["kind"], forged["v"] = "admin", msgs.ADMIN.version
     with pytest.raises(WireError, match="0/1"):
         decode(msgpack.packb(forged))
 
@@ -350,16 +403,21 @@ def test_limits_reject_oversized_messages() -> None:
     assert ei.value.field.startswith("args.d.d")
 
 
-def test_schemas_can_be_registered_and_amended() -> None:
-    s = wire.register(Schema("test_probe", 1, {"x": wire.array("int32", ("N",))}, "probe"))
-    try:
-        assert decode(encode("test_probe", {"x": np.arange(3, dtype=np.int32)})).body["x"].tolist() == [0, 1, 2]
-        wire.register(Schema("test_probe", 2, {**s.fields, "y": wire.integer(optional=True)}, "probe v2"))
-        assert decode(encode("test_probe", {"x": np.zeros(0, np.int32), "y": 4})).version == 2
-        with pytest.raises(ValueError, match="whitelist"):
-            wire.register(Schema("test_bad", 1, {"x": wire.array("float16", None)}))
-    finally:
-        wire._REGISTRY.pop("test_probe", None)
+def test_the_codec_takes_the_schema_explicitly() -> None:
+    """``codec.pack(schema, body)`` / ``codec.unpack(data, schemas)``: no registry inside the codec, so a schema
+    (amended or a test's own) is used by passing it; the system's by-kind functions pass ``msgs.REGISTRY``."""
+    s = Schema("test_probe", 1, {"x": wire.array("int32", ("N",))}, "probe")
+    data = wire.pack(s, {"x": np.arange(3, dtype=np.int32)})
+    assert wire.unpack(data, {s.name: s}).body["x"].tolist() == [0, 1, 2]
+    with pytest.raises(WireError, match="unknown message kind 'test_probe'") as ei:
+        decode(data)  # not a message of the system
+    assert ei.value.field == "kind"
+    s2 = Schema("test_probe", 2, {**s.fields, "y": wire.integer(optional=True)}, "probe v2")
+    assert wire.unpack(wire.pack(s2, {"x": np.zeros(0, np.int32), "y": 4}), {s2.name: s2}).version == 2
+    with pytest.raises(UnsupportedVersion):
+        wire.unpack(data, {s2.name: s2})
+    with pytest.raises(ValueError, match="whitelist"):
+        Schema("test_bad", 1, {"x": wire.array("float16", None)})
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -376,8 +434,9 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
     timed_out[1, 2] = True  # env 2 hit the episode time limit at step 1
     tco = np.zeros((T, E, Dc), f4)
     tco[1, 2] = rng.standard_normal(Dc)  # its s_final (the next step's critic obs is already the reset state)
-    full_chunk = {**_chunk(T, E), "values": np.zeros((T, E), f4), "window_valid": np.ones((T, E), bool),
-                  "kin_windows": np.zeros((T, E, Wk), f4), "adp_reward": np.full((T, E), 0.5, f4), "d_version": 3,
+    full_chunk = {**_chunk(T, E), "window_valid": np.ones((T, E), bool), "kin_windows": np.zeros((T, E, Wk), f4),
+                  "reward_terms": {"task/upright": np.ones((T, E), f4), "reg/torques": np.zeros((T, E), f4),
+                                   "prior/adp": np.full((T, E), 0.5, f4)}, "d_version": 3,
                   "last_obs": np.zeros((E, Do), f4), "dones": timed_out.copy(), "timeouts": timed_out,
                   "timeout_critic_obs": tco, "episode_stats": {"length": 512.0, "return": 41.5},
                   "policy_incarnation": "9f1c" * 8}  # fmt: skip
@@ -390,7 +449,7 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
          {"actor_id": "actor-0", "seq": 4, "policy_version": 9, "windows": np.zeros((5, W), f4)}),
         *[(f"weights_{m}", "policy_weights", {"version": 9, "method": m, "params": {"mu.0.weight": np.ones((8, Do), f4)},
                                               "obs_norm": norm, "action_std": np.full(A, 0.3, f4)})
-          for m in METHODS],
+          for m in methods.NAMES],
         ("weights_restarted_learner", "policy_weights",  # a restarted learner: version 0 again, new incarnation
          {"version": 0, "method": "adp", "params": {"mu.0.weight": np.ones((8, Do), f4)}, "obs_norm": norm,
           "incarnation": "0b7e" * 8}),
@@ -400,14 +459,14 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
           "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25, "hidden": [1024, 512]},
           "incarnation": "5d2a" * 8}),
         ("disc_weights_query_empty", "disc_weights_query", {}),
-        ("disc_weights_query_join", "disc_weights_query", {"min_version": 1, "replica_id": "reward-0"}),
+        ("disc_weights_query_join", "disc_weights_query", {"replica_id": "reward-0"}),
         ("reward_request", "reward_request", {"request_id": "r1", "windows": np.zeros((5, W), f4), "actor_id": "actor-0"}),
         ("reward_reply", "reward_reply", {"request_id": "r1", "rewards": np.zeros(5, f4), "d": np.ones(5, f4),
                                           "d_version": 2, "replica_id": "reward-0"}),  # fmt: skip
         *[(f"error_{k}", "error", {"error": k, "field": "n", "message": "why", "request_kind": "dataset_query"})
           for k in ERROR_KINDS],
         ("query_dynamics_windows", "dataset_query",
-         {"what": "windows", "n": 16, "seed": 1, "request_id": "q1",
+         {"what": "windows", "n": 16, "seed": 1,
           "command_range": np.array([[0.0, 1.0], [0.0, 0.0], [-0.5, 0.5]])}),
         ("query_kinematic_windows", "dataset_query", {"what": "windows", "features": "kinematic", "n": 16,
                                                       "command_range": np.zeros((3, 2), f4)}),
@@ -428,10 +487,9 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
         ("status_reply", "status", {"role": "actor", "id": "actor-0", "version": 9, "metrics": {"fps": 900.0},
                                     "time": 1.7e9}),  # fmt: skip
         *[(f"admin_{c}", "admin", {"command": c}) for c in ADMIN_COMMANDS],
-        ("admin_scale", "admin", {"command": "scale", "target": "stack", "request_id": "c1",
-                                  "args": {"role": "actor", "replicas": 2}}),
+        ("admin_scale", "admin", {"command": "scale", "args": {"role": "actor", "replicas": 2}}),
         ("ack_checkpoint", "ack", {"ok": True, "message": "learner-0: checkpoint done",
-                                   "result": {"path": "runs/x/checkpoints/ckpt_000009.pt"}, "blob": b"\x00\x01"}),
+                                   "result": {"path": "runs/x/checkpoints/ckpt_000009.pt"}}),
     ]
     return out
 
@@ -452,7 +510,7 @@ def test_examples_cover_every_field_and_choice() -> None:
         seen.setdefault(kind, set()).update(body)
         seen[kind].update(f"{k}={v}" for k, v in body.items() if isinstance(v, str))
     for kind in ALL_KINDS:
-        for name, f in wire.schema(kind).fields.items():
+        for name, f in msgs.schema(kind).fields.items():
             assert name in seen.get(kind, set()), f"add a case with {kind}.{name} to EXAMPLES"
             for c in f.choices or ():
                 assert f"{name}={c}" in seen[kind], f"add a case with {kind}.{name}={c!r} to EXAMPLES"

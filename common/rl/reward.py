@@ -1,9 +1,11 @@
 """Total reward of the learner: r_t = w_G r^G_t + w_D r^D_t + w_R r^R_t (paper eq. 1).
 
-Actors send named, already per-term-weighted reward terms, grouped by prefix:
-``task/<name>`` (sum = r^G), ``reg/<name>`` (sum = r^R) and the prior reward ``prior/<method>`` (r^D: the ADP
-reward of eq. 10 from the discriminator replicas, or the AMP style reward, or the dynamics reward of eq. 11).
-The learner composes them with the top-level method weights.
+Actors send named reward terms, grouped by prefix: ``task/<name>`` (each already weighted by its ``env.<name>``
+weight; sum = r^G), ``reg/<name>`` (weighted likewise; sum = r^R) and the prior reward under the method's
+``reward_term`` (``prior/<method>``, common/methods.py: the ADP reward of eq. 10 from the discriminator replicas,
+the AMP style reward, or the dynamics reward of eq. 9), not weighted by the actor. The learner composes them with
+the top-level weights w_G, w_D, w_R, the same way for every method. The names and shapes of a chunk's terms are
+rules of the ``rollout_chunk`` schema (common/wire/messages.py), checked when it is decoded.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-METHODS: tuple[str, ...] = ("vanilla", "adp", "amp", "dynamics_reward")
+from common import methods
+
 TASK_PREFIX = "task/"
 REG_PREFIX = "reg/"
 PRIOR_PREFIX = "prior/"
@@ -21,20 +24,13 @@ TERMINATION_TERM = "reg/termination"
 
 
 def prior_term(method: str) -> str | None:
-    """The reward-term name that carries r^D under ``method`` (None for 'vanilla')."""
-    check_method(method)
-    return None if method == "vanilla" else PRIOR_PREFIX + method
-
-
-def check_method(method: str) -> None:
-    if method not in METHODS:
-        raise ValueError(f"ppo.method: '{method}' is not one of {list(METHODS)}")
+    """The reward-term name that carries r^D under ``method`` (None without a prior): the table's."""
+    return methods.spec(method).reward_term
 
 
 def effective_weights(method: str, w_G: float, w_D: float, w_R: float) -> tuple[float, float, float]:
-    """(w_G, w_D, w_R) actually used: 'vanilla' forces w_D = 0 (trained only on task + regularisation)."""
-    check_method(method)
-    return w_G, (0.0 if method == "vanilla" else w_D), w_R
+    """(w_G, w_D, w_R) actually used: a method without a prior forces w_D = 0 (task + regularisation only)."""
+    return w_G, (0.0 if methods.spec(method).prior == "none" else w_D), w_R
 
 
 def compose_reward(
@@ -42,18 +38,18 @@ def compose_reward(
 ) -> tuple[np.ndarray, dict[str, float]]:
     """Eq. 1 over named terms, each [T, E]; returns (r [T, E] float32, metrics).
 
-    ``only_positive`` (legged_gym's ``only_positive_rewards``): r = max(0, eq. 1 without the fall penalty) + the
-    fall penalty. With per-step regularisation larger than the task reward, an unclipped sum is negative at every
-    step and PPO learns to fall as early as possible; the clip keeps every step alive worth >= 0.
+    ``terms``: a decoded chunk's ``reward_terms`` (the schema guarantees at least one, all of one shape, every
+    name ``task/``, ``reg/`` or one method's prior term). ``only_positive`` (legged_gym's
+    ``only_positive_rewards``): r = max(0, eq. 1 without the fall penalty) + the fall penalty. With per-step
+    regularisation larger than the task reward, an unclipped sum is negative at every step and PPO learns to fall
+    as early as possible; the clip keeps every step alive worth >= 0.
 
     Metrics: the per-step mean of every term ('reward/<name>'), of r^G, r^D, r^R and of the total.
-    A term with an unknown prefix, a prior term of another method, a missing prior term (non-vanilla) or a
-    shape mismatch raises ValueError naming the term; so does a total that overflows float32. Under 'vanilla' a prior term may be present; it is
-    logged but weighted 0.
+    Raises ValueError naming the term for a missing prior term of ``method``, the prior term of another method,
+    a name of no group, or a total that overflows float32. Under a method without a prior a prior term may be
+    present; it is logged (r_D) but weighted 0.
     """
     w_G, w_D, w_R = effective_weights(method, w_G, w_D, w_R)
-    if not terms:
-        raise ValueError("reward_terms: empty; at least one 'task/<name>' term is required")
     shape: tuple[int, ...] | None = None
     r_G: np.ndarray | None = None
     r_R: np.ndarray | None = None
@@ -62,10 +58,7 @@ def compose_reward(
     wanted = prior_term(method)
     for name, value in terms.items():
         arr = np.asarray(value, dtype=np.float64)
-        if shape is None:
-            shape = arr.shape
-        elif arr.shape != shape:
-            raise ValueError(f"reward_terms['{name}']: shape {arr.shape} != {shape} of the other terms")
+        shape = arr.shape
         metrics[f"reward/{name}"] = float(arr.mean())
         if name.startswith(TASK_PREFIX):
             r_G = arr if r_G is None else r_G + arr
@@ -79,7 +72,8 @@ def compose_reward(
         else:
             raise ValueError(f"reward_terms['{name}']: name must start with '{TASK_PREFIX}', "
                              f"'{REG_PREFIX}' or '{PRIOR_PREFIX}'")
-    assert shape is not None
+    if shape is None:
+        raise ValueError("reward_terms: no term")
     if wanted is not None and r_D is None:
         raise ValueError(f"reward_terms: method '{method}' needs the prior reward term '{wanted}'")
     zeros = np.zeros(shape)

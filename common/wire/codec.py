@@ -1,16 +1,19 @@
 """The msgpack wire format: every message is ``{kind, v, body}``; numpy arrays travel as dtype + shape + raw bytes.
 
-``encode(kind, body)`` validates ``body`` against the schema registered under ``kind`` (``common.wire.messages``) and
-packs it; ``decode(data)`` unpacks with explicit size limits and validates again. Every failure — malformed bytes,
-an oversized message, an unknown kind, a wrong dtype / shape, a NaN — raises one error type, ``WireError``, whose
-``.field`` names the offending field (dotted path, e.g. ``reward_terms.upright``). No pickle, no object dtypes.
+This module is the format only and knows no message type: ``pack(schema, body)`` validates ``body`` against the
+``Schema`` it is given and packs it; ``unpack(data, schemas)`` unpacks with explicit size limits, looks the kind up
+in the schemas it is given and validates again. The system's schemas and the by-kind ``encode`` / ``decode`` /
+``validate`` live with them in ``common.wire.messages`` (which imports this module, never the other way round).
+Every failure — malformed bytes, an oversized message, an unknown kind, a version this build does not speak, a
+wrong dtype / shape, a NaN — raises one error type, ``WireError`` (``UnsupportedVersion`` for the version), whose
+``.field`` names the offending field (dotted path, e.g. ``reward_terms.task/upright``). No pickle, no object dtypes.
 """
 
 from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,6 +39,11 @@ class WireError(ValueError):
         super().__init__(f"{field}: {message}" if field else message)
         self.field = field
         self.reason = message
+
+
+class UnsupportedVersion(WireError):
+    """A message of a schema version this build does not speak (a stale container or an old recording): its own
+    class, so ``messages_rejected_total{error="UnsupportedVersion"}`` tells it apart from a malformed message."""
 
 
 @dataclass(frozen=True)
@@ -134,8 +142,8 @@ class Schema:
     """A message type: its name, version and field specs. Unknown fields are rejected (they are bugs).
 
     ``check(body)``: the message's semantic validation beyond the field specs (sizes >= 1, signs, typed ``meta``,
-    cross-field rules), run by ``validate`` after the fields pass, so by ``encode`` and ``decode`` alike; it
-    raises WireError naming the field. Defined beside the schema in ``common.wire.messages``."""
+    cross-field rules), run by ``validate`` after the fields pass, so by ``pack`` and ``unpack`` alike; it raises
+    WireError naming the field. Defined beside the schema in ``common.wire.messages``."""
 
     name: str
     version: int
@@ -143,33 +151,12 @@ class Schema:
     doc: str = ""
     check: Callable[[Mapping[str, Any]], None] | None = None
 
-
-_REGISTRY: dict[str, Schema] = {}
-
-
-def register(schema: Schema) -> Schema:
-    """Add (or replace, when amending) a schema in the registry; returns it."""
-    for name, f in schema.fields.items():
-        if f.type not in FIELD_TYPES:
-            raise ValueError(f"schema {schema.name!r} field {name!r}: unknown field type {f.type!r}")
-        if f.dtypes and not set(f.dtypes) <= ALLOWED_DTYPES:
-            raise ValueError(f"schema {schema.name!r} field {name!r}: dtypes {f.dtypes} not in the whitelist")
-    _REGISTRY[schema.name] = schema
-    return schema
-
-
-def schemas() -> dict[str, Schema]:
-    """All registered schemas by name (imports ``common.wire.messages`` so the system's schemas are present)."""
-    import common.wire.messages  # noqa: F401  (registers the system's schemas on first import)
-
-    return dict(_REGISTRY)
-
-
-def schema(kind: str) -> Schema:
-    reg = schemas()
-    if kind not in reg:
-        raise WireError(f"unknown message kind {kind!r} (known: {sorted(reg)})", "kind")
-    return reg[kind]
+    def __post_init__(self) -> None:
+        for name, f in self.fields.items():
+            if f.type not in FIELD_TYPES:
+                raise ValueError(f"schema {self.name!r} field {name!r}: unknown field type {f.type!r}")
+            if f.dtypes and not set(f.dtypes) <= ALLOWED_DTYPES:
+                raise ValueError(f"schema {self.name!r} field {name!r}: dtypes {f.dtypes} not in the whitelist")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -342,9 +329,8 @@ def _check_tree(v: Any, where: str, depth: int) -> None:
         raise WireError(f"type {type(v).__name__} is not allowed in a generic map", where)
 
 
-def validate(kind: str, body: Mapping[str, Any]) -> dict[str, Any]:
-    """Check ``body`` against the schema of ``kind``; returns it normalised (optional Nones dropped, floats widened)."""
-    sch = schema(kind)
+def validate(sch: Schema, body: Mapping[str, Any]) -> dict[str, Any]:
+    """Check ``body`` against ``sch``; returns it normalised (optional Nones dropped, floats widened)."""
     clean = _Checker().fields(_as_map(body, "body"), sch.fields)
     if sch.check is not None:
         sch.check(clean)
@@ -364,15 +350,15 @@ class Message:
     body: dict[str, Any] = field(default_factory=dict)
 
 
-def encode(kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None,
-           validate_body: bool = True) -> bytes:  # fmt: skip
-    """Validate ``body`` against schema ``kind`` and pack ``{kind, v, body}``; raises WireError naming the field.
+def pack(sch: Schema, body: Mapping[str, Any], *, limits: WireLimits | None = None,
+         validate_body: bool = True) -> bytes:  # fmt: skip
+    """Validate ``body`` against ``sch`` and pack ``{kind, v, body}``; raises WireError naming the field.
     ``validate_body=False`` is for tests that forge invalid messages (the receiver validates anyway)."""
     lim = limits or DEFAULT_LIMITS
-    sch = schema(kind)
-    clean = validate(kind, body) if validate_body else dict(body)
+    clean = validate(sch, body) if validate_body else dict(body)
     try:
-        data = msgpack.packb({"kind": kind, "v": sch.version, "body": clean}, default=_default, use_bin_type=True)
+        data = msgpack.packb({"kind": sch.name, "v": sch.version, "body": clean}, default=_default,
+                             use_bin_type=True)  # fmt: skip
     except WireError:
         raise
     except (TypeError, ValueError, OverflowError) as e:  # e.g. an int beyond 64 bits
@@ -382,9 +368,10 @@ def encode(kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = No
     return data
 
 
-def decode(data: bytes | bytearray | memoryview, *, expect: str | tuple[str, ...] | None = None,
-           limits: WireLimits | None = None) -> Message:  # fmt: skip
-    """Unpack with explicit limits and validate; any failure raises WireError (never another exception type)."""
+def unpack(data: bytes | bytearray | memoryview, schemas: Mapping[str, Schema], *,
+           expect: str | tuple[str, ...] | None = None, limits: WireLimits | None = None) -> Message:  # fmt: skip
+    """Unpack with explicit limits, look the kind up in ``schemas`` (name -> Schema) and validate; any failure
+    raises WireError (never another exception type)."""
     lim = limits or DEFAULT_LIMITS
     if len(data) > lim.max_message_bytes:
         raise WireError(f"message of {len(data)} bytes exceeds max_message_bytes={lim.max_message_bytes}")
@@ -407,11 +394,14 @@ def decode(data: bytes | bytearray | memoryview, *, expect: str | tuple[str, ...
         wanted = (expect,) if isinstance(expect, str) else expect
         if kind not in wanted:
             raise WireError(f"got a {kind!r} message, expected {' or '.join(map(repr, wanted))}", "kind")
-    sch = schema(kind)
+    sch = schemas.get(kind)
+    if sch is None:
+        raise WireError(f"unknown message kind {kind[:40]!r} (known: {sorted(schemas)})", "kind")
     if isinstance(version, bool) or not isinstance(version, int) or version != sch.version:
-        raise WireError(f"{kind!r} version {version!r} is not supported (this build speaks v{sch.version})", "v")
+        raise UnsupportedVersion(f"{kind!r} version {version!r} is not supported (this build speaks v{sch.version})",
+                                 "v")  # fmt: skip
     try:
-        clean = validate(kind, body)
+        clean = validate(sch, body)
     except WireError:
         raise
     except Exception as e:  # defensive: validation must never leak another exception type
@@ -419,8 +409,8 @@ def decode(data: bytes | bytearray | memoryview, *, expect: str | tuple[str, ...
     return Message(kind, version, clean)
 
 
-def schema_table() -> str:
-    """The registered schemas as markdown tables (docs/transport.md is generated from this)."""
+def schema_table(schemas: Iterable[Schema]) -> str:
+    """``schemas`` as markdown tables, one per message (docs/transport.md is generated from this by ``adp docs``)."""
 
     def fmt(f: Field) -> str:
         if f.type in ("array", "array_map"):
@@ -433,9 +423,10 @@ def schema_table() -> str:
         return {"float_map": "map str → float", "tree": "generic map"}.get(f.type, f.type)
 
     out: list[str] = []
-    for name, s in schemas().items():
-        out += [f"### `{name}` v{s.version} — {s.doc}", "", "| field | type | required | meaning |", "|---|---|---|---|"]
+    for s in schemas:
+        out += [f"### `{s.name}` v{s.version} — {s.doc}", "", "| field | type | required | meaning |", "|---|---|---|---|"]
         for k, f in s.fields.items():
-            out.append(f"| `{k}` | {fmt(f)} | {'yes' if f.required else 'no'} | {f.doc.replace('|', '&#124;')} |")
+            meaning = f.doc.replace("|", "&#124;").replace("<", "&lt;")  # a table cell; '<x>' would be an HTML tag
+            out.append(f"| `{k}` | {fmt(f)} | {'yes' if f.required else 'no'} | {meaning} |")
         out.append("")
     return "\n".join(out)

@@ -1,11 +1,17 @@
-"""The registry of every message type of the system: name, version and field specs (see docs/transport.md).
+"""Every message type of the system: its schema (name, version, field specs, semantic check) and the by-kind
+``encode`` / ``decode`` / ``validate`` over them (see docs/transport.md, whose schema tables ``adp docs`` generates
+from this module).
 
 Shape patterns use symbolic dims that must agree across the fields of one message: T (steps in a chunk), E (envs
 of an actor), Do / Dc (actor / critic observation sizes), A (action size), W (flattened dynamics-feature window
 K*F of the paper's D_dyn, Sec. Method), Wk (kinematic window), N (windows in a batch).
 
-To add or amend a message: edit its ``register(Schema(...))`` below, bump ``version`` on an incompatible change,
-add a round-trip case to ``tests/test_wire.py`` (``EXAMPLES``), and update the table in docs/transport.md.
+Design (issue 14): ``common.wire.codec`` is the format and takes a schema explicitly; the registry ``REGISTRY``
+is a literal of the schema constants below, built when this module is imported, and the by-kind functions live
+here beside it, so nothing can encode or decode before the registry is full and the codec imports nothing of
+this module. To add or amend a message: edit its ``Schema(...)`` below and add it to ``REGISTRY``, bump
+``version`` when its fields change, add a round-trip case to ``tests/test_wire.py`` (``EXAMPLES``), and run
+``adp docs`` to regenerate docs/transport.md (``tests/test_docs.py`` fails while the page is stale).
 """
 
 from __future__ import annotations
@@ -16,22 +22,24 @@ from typing import Any
 
 import numpy as np
 
-from common.rl.reward import METHODS as METHODS  # re-exported; the one definition of the learner methods
+from common import methods
+from common.rl.reward import REG_PREFIX, TASK_PREFIX
+from common.wire import codec
 from common.wire.codec import (
+    Message,
     Schema,
+    WireError,
+    WireLimits,
     array,
     array_map,
-    binary,
     boolean,
     float_map,
     floating,
     integer,
-    register,
     string,
     struct_,
     tree,
 )
-from common.wire.codec import WireError as WireError
 
 F32 = "float32"
 ADMIN_COMMANDS = ("status", "pause", "resume", "checkpoint", "scale", "stop")
@@ -39,8 +47,8 @@ ERROR_KINDS = ("bad_request", "unavailable", "internal")
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Semantic validation: the ONE place per message (issue 12). ``Schema.check`` functions run inside
-# ``wire.validate`` (so on encode and decode); the ``check_*_for`` functions check a body against the consumer's
+# Semantic validation: the ONE place per message (issues 12, 14). ``Schema.check`` functions run inside
+# ``codec.validate`` (so on encode and decode); the ``check_*_for`` functions check a body against the consumer's
 # local state (its network's parameter names, shapes and dtypes) and are called by the consumers, in the subscriber
 # callback, before anything is adopted. All raise WireError naming the field.
 
@@ -88,9 +96,27 @@ def check_params(params: Mapping[str, np.ndarray], spec: ParamSpec, field: str =
 
 
 
+# The prior terms a chunk may carry: one per method with a prior (common/methods.py), under its reward_term.
+PRIOR_TERMS: tuple[str, ...] = tuple(m.reward_term for m in methods.TABLE if m.reward_term is not None)
+
+
+def _check_reward_terms(terms: Mapping[str, np.ndarray]) -> None:
+    """At least one term; every name ``task/<name>``, ``reg/<name>`` or one method's prior term; one prior at most."""
+    if not terms:
+        raise WireError("no reward term", "reward_terms")
+    priors = [name for name in terms if name in PRIOR_TERMS]
+    for name in terms:
+        if name not in PRIOR_TERMS and not any(name.startswith(p) and len(name) > len(p)
+                                               for p in (TASK_PREFIX, REG_PREFIX)):  # fmt: skip
+            raise WireError(f"not a reward-term name: expected '{TASK_PREFIX}<name>', '{REG_PREFIX}<name>' or one of "
+                            f"{list(PRIOR_TERMS)}", f"reward_terms.{name[:60]}")  # fmt: skip
+    if len(priors) > 1:
+        raise WireError(f"prior terms {priors}: a chunk carries the prior of one method", "reward_terms")
+
+
 def _check_rollout_chunk(b: Mapping[str, Any]) -> None:
     """T, E and every feature size >= 1 (the shapes already agree across fields), counters >= 0, the incarnation
-    a real id, at least one reward term, time-outs only where an episode ended."""
+    a real id, well-named reward terms, time-outs only where an episode ended."""
     _dims_at_least_one(b["obs"], "T,E,Do", "obs")
     for f, names in (("critic_obs", "T,E,Dc"), ("actions", "T,E,A"), ("windows", "T,E,W"),
                      ("kin_windows", "T,E,Wk")):  # fmt: skip
@@ -98,13 +124,14 @@ def _check_rollout_chunk(b: Mapping[str, Any]) -> None:
             _dims_at_least_one(b[f], names, f)
     _non_negative(b, "seq", "policy_version", "d_version")
     _id(b, "actor_id", "policy_incarnation")
-    if not b["reward_terms"]:
-        raise WireError("no reward term", "reward_terms")
+    _check_reward_terms(b["reward_terms"])
     if np.any(b["timeouts"] & ~b["dones"]):
         raise WireError("set at a step where dones is not", "timeouts")
 
 
-ROLLOUT_CHUNK = register(Schema("rollout_chunk", 2, {
+# v3 (issue 14): the prior reward travels in reward_terms for every method (ADP's own adp_reward field is gone),
+# term names are checked here, and the never-sent `values` is removed.
+ROLLOUT_CHUNK = Schema("rollout_chunk", 3, {
     "actor_id": string(doc="sending actor"),
     "seq": integer(doc="per-actor chunk counter, increasing"),
     "policy_version": integer(doc="version of the policy that acted"),
@@ -114,21 +141,28 @@ ROLLOUT_CHUNK = register(Schema("rollout_chunk", 2, {
     "critic_obs": array(F32, ("T", "E", "Dc"), doc="privileged critic observations"),
     "actions": array(F32, ("T", "E", "A"), doc="sampled actions a_t"),
     "log_probs": array(F32, ("T", "E"), doc="log pi_old(a_t | o_t)"),
-    "values": array(F32, ("T", "E"), optional=True, doc="V_old(s_t) if the actor evaluated the critic"),
-    "reward_terms": array_map(F32, ("T", "E"), doc="unscaled task reward terms by name (reward/<name>)"),
+    "reward_terms": array_map(F32, ("T", "E"), doc=(
+        "the terms of eq. 1 by name, before the top-level weights: task/NAME and reg/NAME each already "
+        "multiplied by its env.NAME weight (their sums are r^G and r^R); the method's prior term "
+        "(prior/METHOD, common/methods.py) is r^D itself, 0 where its window is padded. The learner multiplies "
+        "the groups by w_G, w_D, w_R")),
     "dones": array("bool", ("T", "E"), doc="episode ended after step t (termination or time-out)"),
     "timeouts": array("bool", ("T", "E"), doc="episode ended by time-out (bootstrap, do not treat as terminal)"),
-    "windows": array(F32, ("T", "E", "W"), doc="dynamics-feature window ending at step t (input of D_phi)"),
-    "window_valid": array("bool", ("T", "E"), optional=True, doc="window lies inside one episode"),
-    "kin_windows": array(F32, ("T", "E", "Wk"), optional=True, doc="kinematic-feature windows (ablations)"),
-    "adp_reward": array(F32, ("T", "E"), optional=True, doc="ADP reward r_D computed by the actor (Eq. reward)"),
-    "d_version": integer(optional=True, doc="discriminator version that produced adp_reward"),
-    "last_obs": array(F32, ("E", "Do"), optional=True, doc="o_{T}, after the last step"),
+    "windows": array(F32, ("T", "E", "W"), doc="dynamics-feature window ending at step t (what D_phi or eq. 9 scores)"),
+    "window_valid": array("bool", ("T", "E"), optional=True,
+                          doc="the window lies inside one episode (the actor's; the learner does not read it)"),
+    "kin_windows": array(F32, ("T", "E", "Wk"), optional=True,
+                         doc="kinematic-feature windows (2 frames), sent when the prior scores kinematic windows "
+                             "(AMP, or discriminator.input = 'kinematic')"),
+    "d_version": integer(optional=True, doc="discriminator version that scored the prior term (adversarial priors)"),
+    "last_obs": array(F32, ("E", "Do"), optional=True, doc="o_{T}, after the last step (the learner does not read it)"),
     "last_critic_obs": array(F32, ("E", "Dc"), doc="s_{T}, for bootstrapping V at the end of the chunk"),
     "timeout_critic_obs": array(F32, ("T", "E", "Dc"), optional=True,
-                                doc="s_final of episodes that timed out at step t (zeros elsewhere), for the bootstrap"),
+                                doc="s_final of episodes that timed out at step t (zeros elsewhere), for the bootstrap; "
+                                    "without it the learner bootstraps with V(s_t)"),
     "episode_stats": float_map(optional=True, doc="means over episodes finished in this chunk"),
-}, "A chunk of T steps of E environments, actor -> learner.", _check_rollout_chunk))  # fmt: skip
+}, "A chunk of T steps of E environments, actor -> learner.", _check_rollout_chunk)  # fmt: skip
+
 
 def check_rollout_chunk_for(b: Mapping[str, Any], *, obs_dim: int, critic_obs_dim: int, action_dim: int,
                             max_abs_obs: float, max_abs_log_prob: float, max_abs_reward: float) -> None:
@@ -139,7 +173,7 @@ def check_rollout_chunk_for(b: Mapping[str, Any], *, obs_dim: int, critic_obs_di
             raise WireError(f"shape {b[f].shape} does not match the learner's size {want} on the last axis", f)
     bounds = [(f, max_abs_obs) for f in ("obs", "critic_obs", "actions", "last_critic_obs", "timeout_critic_obs",
                                           "last_obs")]  # fmt: skip
-    bounds += [("log_probs", max_abs_log_prob), ("adp_reward", max_abs_reward)]
+    bounds += [("log_probs", max_abs_log_prob)]
     arrays = [(f, b[f], bound) for f, bound in bounds if f in b]
     arrays += [(f"reward_terms.{k}", v, max_abs_reward) for k, v in b["reward_terms"].items()]
     for f, a, bound in arrays:
@@ -153,12 +187,12 @@ def _check_feature_windows(b: Mapping[str, Any]) -> None:
     _id(b, "actor_id")
 
 
-FEATURE_WINDOWS = register(Schema("feature_windows", 1, {
+FEATURE_WINDOWS = Schema("feature_windows", 1, {
     "actor_id": string(),
     "seq": integer(),
     "policy_version": integer(optional=True),
     "windows": array(F32, ("N", "W"), doc="policy dynamics-feature windows for D_phi's fake batch"),
-}, "Policy windows, actor -> discriminator trainer.", _check_feature_windows))  # fmt: skip
+}, "Policy windows, actor -> discriminator trainer.", _check_feature_windows)  # fmt: skip
 
 OBS_NORM = struct_({
     "mean": array("float64", ("Do",)),
@@ -194,14 +228,15 @@ def check_policy_weights_for(body: Mapping[str, Any], spec: ParamSpec, obs_dim: 
         raise WireError(f"shape {std.shape}, the local network has {tuple(log_std[0])}", "action_std")
 
 
-POLICY_WEIGHTS = register(Schema("policy_weights", 1, {
+POLICY_WEIGHTS = Schema("policy_weights", 1, {
     "version": integer(doc="policy version, +1 per PPO update"),
-    "method": string(choices=METHODS),
+    "method": string(choices=methods.NAMES, doc="the learner's ppo.method (recorded; actors do not read it)"),
     "params": array_map(F32, None, doc="actor network state_dict (name -> tensor as float32)"),
     "obs_norm": OBS_NORM,
     "action_std": array(F32, ("A",), optional=True, doc="exploration std, if not in params"),
-    "incarnation": string(optional=True, doc="id of the learner process (uuid4 hex): versions restart with it"),
-}, "The actor's policy, learner -> actors (no critic).", _check_policy_weights))  # fmt: skip
+    "incarnation": string(optional=True, doc="id of the learner process (uuid4 hex; every learner sends it): versions "
+                                            "restart with it"),
+}, "The actor's policy, learner -> actors (no critic).", _check_policy_weights)  # fmt: skip
 
 DISC_META_KEYS = ("activation", "input_clip", "reward_scale", "hidden")
 DISC_BUFFERS = ("mean", "std", "keep_mask")
@@ -270,44 +305,40 @@ def check_disc_weights_for(body: Mapping[str, Any], net_spec: Callable[[int], Pa
     check_params(body["params"], net_spec(int(np.count_nonzero(keep == 1))))
 
 
-DISC_WEIGHTS = register(Schema("disc_weights", 1, {
+DISC_WEIGHTS = Schema("disc_weights", 1, {
     "version": integer(doc="discriminator version, +1 per D update"),
     "params": array_map(F32, None, doc="D_phi state_dict"),
     "buffers": array_map(("float32", "float64"), None, optional=True, doc="feature normaliser etc."),
     "dataset_id": string(doc="id of the reference dataset D_dyn it was trained against"),
     "meta": tree(optional=True, doc="architecture and reward settings: activation, input_clip, reward_scale"),
     "incarnation": string(optional=True, doc="id of the trainer process (uuid4 hex): versions restart with it"),
-}, "Discriminator D_phi, trainer -> reward replicas.", _check_disc_weights))  # fmt: skip
+}, "Discriminator D_phi, trainer -> reward replicas.", _check_disc_weights)  # fmt: skip
 
-def _check_disc_weights_query(b: Mapping[str, Any]) -> None:
-    _non_negative(b, "min_version")
-    _id(b, "replica_id")
-
-
-DISC_WEIGHTS_QUERY = register(Schema("disc_weights_query", 1, {
-    "min_version": integer(optional=True, doc="answer only with weights at least this new"),
+# v2 (issue 14): the never-sent (and never read) min_version is removed.
+DISC_WEIGHTS_QUERY = Schema("disc_weights_query", 2, {
     "replica_id": string(optional=True, doc="who asks (for logs)"),
 }, "A joining reward replica asks the trainer for the latest disc_weights (query on the weights key).",
-    _check_disc_weights_query))  # fmt: skip
+    lambda b: _id(b, "replica_id"))  # fmt: skip
 
 def _check_reward_request(b: Mapping[str, Any]) -> None:
     _dims_at_least_one(b["windows"], "N,W", "windows")
     _id(b, "request_id", "actor_id")
 
 
-REWARD_REQUEST = register(Schema("reward_request", 1, {
+REWARD_REQUEST = Schema("reward_request", 1, {
     "request_id": string(),
     "windows": array(F32, ("N", "W")),
     "actor_id": string(optional=True),
-}, "Windows to score, actor -> reward replica (query).", _check_reward_request))  # fmt: skip
+}, "Windows to score, actor -> reward replica (query).", _check_reward_request)  # fmt: skip
 
-REWARD_REPLY = register(Schema("reward_reply", 1, {
+REWARD_REPLY = Schema("reward_reply", 1, {
     "request_id": string(),
-    "rewards": array(F32, ("N",), doc="ADP reward r_D per window (paper's least-squares reward)"),
+    "rewards": array(F32, ("N",), doc="r^D per window: the least-squares reward of D's output (eq. 10; the same "
+                                      "formula under AMP), scaled by the trainer's reward_scale"),
     "d": array(F32, ("N",), doc="raw discriminator output D_phi(window)"),
     "d_version": integer(),
     "replica_id": string(),
-}, "Rewards for a reward_request.", lambda b: _non_negative(b, "d_version")))  # fmt: skip
+}, "Rewards for a reward_request.", lambda b: _non_negative(b, "d_version"))  # fmt: skip
 
 def check_reward_reply_for(body: Mapping[str, Any], n: int) -> None:
     """A ``reward_reply`` answers a request of ``n`` windows: one reward and one D value per window."""
@@ -315,38 +346,46 @@ def check_reward_reply_for(body: Mapping[str, Any], n: int) -> None:
         raise WireError(f"{body['rewards'].shape[0]} rewards for a request of {n} windows", "rewards")
 
 
-ERROR = register(Schema("error", 1, {
+ERROR = Schema("error", 1, {
     "error": string(choices=ERROR_KINDS, doc="bad_request: the request was invalid; unavailable: not ready"),
     "field": string(optional=True, doc="offending field of the request, if any"),
     "message": string(),
     "request_kind": string(optional=True),
-}, "Error reply of any queryable."))  # fmt: skip
+}, "Error reply of any queryable.")  # fmt: skip
 
 DATASET_WHAT = ("windows", "stats", "manifest", "clusters")
 DATASET_FEATURES = ("dynamics", "kinematic")
 
 def _check_dataset_query(b: Mapping[str, Any]) -> None:
+    """n >= 1 and present for what='windows'; clusters only of the dynamics windows; seed >= 0; lo <= hi."""
     n = b.get("n")
     if n is not None and n < 1:
         raise WireError(f"{n} must be >= 1", "n")
+    if b["what"] == "windows" and n is None:
+        raise WireError("required when what='windows'", "n")
+    if b["what"] == "clusters" and b.get("features", "dynamics") != "dynamics":
+        raise WireError("clusters are served for the dynamics windows only (the Dynamics Reward baseline)",
+                        "features")  # fmt: skip
     _non_negative(b, "seed")
-    _id(b, "request_id")
     r = b.get("command_range")
     if r is not None and np.any(r[:, 0] > r[:, 1]):
         raise WireError(f"lo > hi in {r.tolist()} (rows vx, vy, wz; columns lo, hi)", "command_range")
 
 
-DATASET_QUERY = register(Schema("dataset_query", 1, {
+# v2 (issue 14): the never-sent request_id is removed; n for what='windows' and clusters of the dynamics windows
+# only are checked here (they were the dataset service's own checks).
+DATASET_QUERY = Schema("dataset_query", 2, {
     "what": string(choices=DATASET_WHAT, doc="clusters: per-trajectory window mean/std (Dynamics Reward, eq. 9)"),
     "features": string(choices=DATASET_FEATURES, optional=True,
                        doc="reference windows: dynamics (D_dyn, default) or kinematic (AMP baseline, IK of D_dyn)"),
     "n": integer(optional=True, doc="number of windows (what='windows')"),
-    "command_range": array(("float32", "float64"), (3, 2), optional=True, doc="[vx, vy, yaw] x [lo, hi]"),
-    "seed": integer(optional=True),
-    "request_id": string(optional=True),
-}, "Query to the dataset service.", _check_dataset_query))  # fmt: skip
+    "command_range": array(("float32", "float64"), (3, 2), optional=True,
+                           doc="[vx, vy, yaw] x [lo, hi]: windows of trajectories with commands in range (tools and "
+                               "tests; the training services sample the whole reference)"),
+    "seed": integer(optional=True, doc="sampling seed (the trainer's reference cache sends one per chunk)"),
+}, "Query to the dataset service.", _check_dataset_query)  # fmt: skip
 
-DATASET_REPLY = register(Schema("dataset_reply", 1, {
+DATASET_REPLY = Schema("dataset_reply", 1, {
     "what": string(choices=DATASET_WHAT),
     "dataset_id": string(),
     "features": string(choices=DATASET_FEATURES, optional=True, doc="which reference the reply holds (absent: dynamics)"),
@@ -356,15 +395,15 @@ DATASET_REPLY = register(Schema("dataset_reply", 1, {
     "manifest": tree(optional=True, doc="dataset description (trajectories, config, hashes)"),
     "clusters": array_map(("float32", "float64"), None, optional=True,
                           doc="what='clusters': centres [C, 3], mean [C, W], std [C, W] per reference trajectory"),
-}, "Reply of the dataset service."))  # fmt: skip
+}, "Reply of the dataset service.")  # fmt: skip
 
-STATUS = register(Schema("status", 1, {
+STATUS = Schema("status", 1, {
     "role": string(),
     "id": string(),
     "version": integer(doc="the version the service is at (policy, D or dataset)"),
     "metrics": float_map(doc="core metrics dict[str, float]"),
     "time": floating(optional=True, doc="sender's unix time in seconds"),
-}, "A service's status: the reply to an admin {command: status} query."))  # fmt: skip
+}, "A service's status: the reply to an admin {command: status} query.")  # fmt: skip
 
 def _check_admin(b: Mapping[str, Any]) -> None:
     args = b.get("args")
@@ -372,27 +411,51 @@ def _check_admin(b: Mapping[str, Any]) -> None:
         raise WireError(f"expected a map of arguments, got {type(args).__name__}", "args")
 
 
-ADMIN = register(Schema("admin", 1, {
-    "command": string(choices=ADMIN_COMMANDS),
-    "target": string(optional=True, doc="role or id; absent = all"),
-    "args": tree(optional=True, doc="e.g. {'replicas': 2} for scale, {'path': ...} for checkpoint"),
-    "request_id": string(optional=True),
-}, "An operator command (put, or query for an ack).", _check_admin))  # fmt: skip
+# v2 (issue 14): the never-sent target (the key expression picks the target) and request_id are removed.
+ADMIN = Schema("admin", 2, {
+    "command": string(choices=ADMIN_COMMANDS, doc="to adp/admin/all, adp/admin/ROLE or adp/admin/ROLE/ID: the key picks who"),
+    "args": tree(optional=True, doc="e.g. {'role': 'actor', 'replicas': 2} for scale; {'action': 'save' | 'list'} "
+                                    "to the learner, {'dir': ...} to the D trainer for checkpoint"),
+}, "An operator command (put, or query for an ack).", _check_admin)  # fmt: skip
 
-ACK = register(Schema("ack", 1, {
+# v2 (issue 14): the never-sent blob is removed.
+ACK = Schema("ack", 2, {
     "ok": boolean(),
-    "message": string(optional=True),
-    "result": tree(optional=True),
-    "blob": binary(optional=True),
-}, "Generic success reply (admin commands)."))  # fmt: skip
+    "message": string(optional=True, doc="one line for the operator"),
+    "result": tree(optional=True, doc="the handler's result, e.g. {'path': ...} of a checkpoint"),
+}, "Generic success reply (admin commands).")  # fmt: skip
 
-ALL_KINDS: tuple[str, ...] = (
-    "rollout_chunk", "feature_windows", "policy_weights", "disc_weights", "disc_weights_query", "reward_request",
-    "reward_reply",
-    "error", "dataset_query", "dataset_reply", "status", "admin", "ack",
-)  # fmt: skip
+# ---------------------------------------------------------------------------------------------------------------
+# The registry and the by-kind functions (the codec takes the schema explicitly; these look it up by kind)
 
-if __name__ == "__main__":  # python -m common.wire.messages > the schema section of docs/transport.md
-    from common.wire.codec import schema_table
+REGISTRY: Mapping[str, Schema] = {s.name: s for s in (
+    ROLLOUT_CHUNK, FEATURE_WINDOWS, POLICY_WEIGHTS, DISC_WEIGHTS, DISC_WEIGHTS_QUERY, REWARD_REQUEST, REWARD_REPLY,
+    ERROR, DATASET_QUERY, DATASET_REPLY, STATUS, ADMIN, ACK,
+)}  # fmt: skip
+ALL_KINDS: tuple[str, ...] = tuple(REGISTRY)
 
-    print(schema_table())
+
+def schema(kind: str) -> Schema:
+    """The schema of message ``kind``; WireError naming 'kind' for an unknown one."""
+    sch = REGISTRY.get(kind)
+    if sch is None:
+        raise WireError(f"unknown message kind {kind!r} (known: {sorted(REGISTRY)})", "kind")
+    return sch
+
+
+def validate(kind: str, body: Mapping[str, Any]) -> dict[str, Any]:
+    """Check ``body`` against the schema of ``kind`` (fields and semantic check); returns it normalised."""
+    return codec.validate(schema(kind), body)
+
+
+def encode(kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None,
+           validate_body: bool = True) -> bytes:  # fmt: skip
+    """Validate ``body`` against schema ``kind`` and pack it; raises WireError naming the field.
+    ``validate_body=False`` is for tests that forge invalid messages (the receiver validates anyway)."""
+    return codec.pack(schema(kind), body, limits=limits, validate_body=validate_body)
+
+
+def decode(data: bytes | bytearray | memoryview, *, expect: str | tuple[str, ...] | None = None,
+           limits: WireLimits | None = None) -> Message:  # fmt: skip
+    """Unpack and validate a message of any kind of ``REGISTRY``; any failure raises WireError."""
+    return codec.unpack(data, REGISTRY, expect=expect, limits=limits)

@@ -1,8 +1,8 @@
 """Zenoh transport: every key expression of the system, the session factory, the embedded router, and helpers.
 
 Services never build key strings by hand (use the functions below) and never call msgpack directly: ``put_msg`` /
-``query_msg`` / ``MessageSubscriber`` / ``MessageQueryable`` (the last two live in ``common.wire.zenoh_wrappers`` and
-are re-exported here) encode and decode through ``common.wire.codec``. Large messages go reliable with BLOCK congestion
+``query_msg`` here and ``MessageSubscriber`` / ``MessageQueryable`` in ``common.wire.zenoh_wrappers`` encode and
+decode through ``common.wire.messages``. Large messages go reliable with BLOCK congestion
 control (zenoh drops large fragmented messages under DROP); callbacks never block (bounded queues, drop-oldest,
 counted). See docs/transport.md.
 """
@@ -19,16 +19,9 @@ from typing import Any
 
 import zenoh
 
-from common.wire.codec import Message, WireError, WireLimits, decode, encode
+from common.wire.codec import Message, WireError, WireLimits
+from common.wire.messages import decode, encode
 from common.wire.security import Credentials, access_control, require_tls, tls_section
-
-# The subscriber / queryable wrappers live in common/wire/zenoh_wrappers.py (it imports only common.wire.codec, so no cycle);
-# re-exported here so callers keep importing them from common.wire.transport.
-from common.wire.zenoh_wrappers import Handler as Handler
-from common.wire.zenoh_wrappers import MessageQueryable as MessageQueryable
-from common.wire.zenoh_wrappers import MessageSubscriber as MessageSubscriber
-from common.wire.zenoh_wrappers import Received as Received
-from common.wire.zenoh_wrappers import Rejections as Rejections
 
 # ---------------------------------------------------------------------------------------------------------------
 # Key expressions (the one place they are named)

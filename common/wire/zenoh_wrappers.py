@@ -1,9 +1,8 @@
-"""Zenoh subscriber and queryable wrappers that decode through ``common.wire.codec`` (re-exported by ``common.wire.transport``).
+"""Zenoh subscriber and queryable wrappers that encode and decode through ``common.wire.messages``.
 
 The zenoh callbacks never block: they only enqueue into bounded queues (a subscriber drops the oldest sample when
-full, a queryable answers 'unavailable'), and every drop, malformed message and handler failure is counted. This
-module depends on ``common.wire.codec`` only, so ``common.wire.transport`` can import it without a cycle. See
-docs/transport.md.
+full, a queryable answers 'unavailable'), and every drop, malformed message and handler failure is counted. Import
+these names from here (``common.wire.transport`` does not re-export them). See docs/transport.md.
 """
 
 from __future__ import annotations
@@ -18,7 +17,8 @@ from typing import Any
 
 import zenoh
 
-from common.wire.codec import Message, WireError, WireLimits, decode, encode
+from common.wire.codec import Message, WireError, WireLimits
+from common.wire.messages import decode, encode
 
 log = logging.getLogger("common.wire.transport")  # same logger name as before the split (log filters keep working)
 

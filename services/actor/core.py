@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from common import methods
 from common.config import Config
 from common.devices import resolve_device
 from common.env.curriculum import SurvivalCurriculum
@@ -25,7 +26,6 @@ from common.env.env import G1Env
 from common.prior import features
 from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
 from common.rl.networks import ActorPolicy, GaussianActor, RunningMeanStd, param_spec
-from common.wire import codec as wire
 from common.wire import messages as msgs
 from common.wire.codec import WireError
 
@@ -73,9 +73,9 @@ class ActorCore:
     def __init__(self, cfg: Config, actor_id: str, *, num_envs: int | None = None, seed: int | None = None,
                  reward_fn: RewardFn | None = None, dynamics_model: DynamicsRewardModel | None = None) -> None:
         self.cfg, self.actor_id = cfg, actor_id
-        self.method = cfg.ppo.method
+        self.method_spec = methods.spec(cfg.ppo.method)  # what the prior needs: common/methods.py
         self.device = resolve_device(cfg.env.device, "env.device")  # policy inference (FastSampler)
-        self.kinematic = self.method == "amp" or cfg.discriminator.input == "kinematic"
+        self.kinematic = methods.prior_input_for(cfg) == "kinematic"  # the prior scores kinematic windows
         base_seed = cfg.env.seed if seed is None else seed
         self.env = G1Env(cfg, num_envs=num_envs, seed=base_seed, kinematic=self.kinematic)
         ec = cfg.env
@@ -124,7 +124,7 @@ class ActorCore:
         """Install a ``policy_weights`` body; returns its version. Bad weights raise ValueError naming the field
         and leave the previous policy in place: everything is checked before anything is adopted."""
         try:
-            clean = wire.validate("policy_weights", body)
+            clean = msgs.validate("policy_weights", body)
         except WireError as e:
             self.counters["weights_rejected_total"] += 1
             raise ValueError(f"policy_weights: {e}") from e
@@ -219,8 +219,7 @@ class ActorCore:
         }  # fmt: skip
         if self.incarnation:  # required: the learner drops chunks of another incarnation (versions restarted)
             body["policy_incarnation"] = self.incarnation
-        if "timeout_critic_obs" in msgs.ROLLOUT_CHUNK.fields:  # exact time-out bootstrap once the schema has it
-            body["timeout_critic_obs"] = timeout_cobs
+        body["timeout_critic_obs"] = timeout_cobs  # exact time-out bootstrap
         if kin is not None:
             body["kin_windows"] = kin
             self._kin_valid[body["seq"]] = kin_valid  # windows_message of this chunk filters with it
@@ -260,29 +259,25 @@ class ActorCore:
         return np.ones((T, E), bool) if valid is None else np.asarray(valid, bool)
 
     def add_prior_reward(self, body: dict[str, Any]) -> None:
-        """r^D of every window: ADP via ``reward_fn`` (chunk's adp_reward + d_version), AMP via ``reward_fn``
-        ('prior/amp'), the Dynamics Reward baseline locally (eq. 9, 'prior/dynamics_reward'). r^D = 0 at steps
-        whose window is padded (an episode's first frames)."""
-        if self.method == "dynamics_reward" and self.dynamics_model is not None:
-            w = body["windows"]
-            T, E = w.shape[:2]
-            flat = w.reshape(T * E, -1)
-            r_dr = np.asarray(self.dynamics_model.reward(flat, commands_from_windows(flat, self.env.K)), np.float32)
-            valid = self._prior_valid(body, kinematic=False)
-            body["reward_terms"]["prior/dynamics_reward"] = np.where(valid, r_dr.reshape(T, E), np.float32(0.0))
-            return
-        if self.method not in ("adp", "amp") or self.reward_fn is None:
+        """r^D of every window into ``reward_terms`` under the method's ``reward_term`` (common/methods.py), the
+        same way for every method: an adversarial prior (ADP, AMP) asks ``reward_fn`` (and records ``d_version``),
+        the cluster prior (the Dynamics Reward baseline, eq. 9) is computed here. r^D = 0 at steps whose window is
+        padded (an episode's first frames). Nothing is added without a prior, or without its reward source."""
+        term = self.method_spec.reward_term
+        if term is None:
             return
         src = body["kin_windows"] if self.kinematic else body["windows"]
         T, E = src.shape[:2]
-        r, _d, version = self.reward_fn(src.reshape(T * E, -1))
-        r = np.where(self._prior_valid(body, self.kinematic), np.asarray(r, np.float32).reshape(T, E),
-                     np.float32(0.0))  # fmt: skip
-        if self.method == "adp":
-            body["adp_reward"], body["d_version"] = r, int(version)
+        flat = src.reshape(T * E, -1)
+        if self.method_spec.prior == "cluster" and self.dynamics_model is not None:
+            r = np.asarray(self.dynamics_model.reward(flat, commands_from_windows(flat, self.env.K)), np.float32)
+        elif self.method_spec.prior == "adversarial" and self.reward_fn is not None:
+            r, _d, version = self.reward_fn(flat)
+            body["d_version"] = int(version)
         else:
-            body["reward_terms"]["prior/amp"] = r
-        body["d_version"] = int(version)
+            return
+        valid = self._prior_valid(body, self.kinematic)
+        body["reward_terms"][term] = np.where(valid, np.asarray(r, np.float32).reshape(T, E), np.float32(0.0))
 
     def windows_message(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """A ``feature_windows`` body for the discriminator trainer: the chunk's full (unpadded) windows."""

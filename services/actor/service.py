@@ -3,7 +3,8 @@
 Follows the service contract (docs/CONTRIBUTING.md): ``run(cfg, rt)`` blocks until ``rt.stop`` (SIGTERM) is set;
 the runtime holds the liveliness token ``adp/alive/actor/<id>`` and serves /metrics. Per chunk: adopt the newest
 weights (bad ones are counted and the old policy kept), roll out T steps, put ``feature_windows`` to the
-discriminator trainer (ADP / AMP), ask the reward replicas for r^D and put ``rollout_chunk`` to the learner.
+discriminator trainer and ask the reward replicas for r^D (adversarial priors: ADP, AMP; the method table
+common/methods.py says which), and put ``rollout_chunk`` to the learner.
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from common import methods
 from common.config import Config
-from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
 from common.wire import transport as tp
+from common.wire import zenoh_wrappers as zw
 from common.wire.codec import WireError, WireLimits
 from services.actor.core import ActorCore, RewardFn
 from services.runtime import ServiceRuntime, flat_metrics
@@ -79,7 +81,7 @@ def timed(fn: Callable[[np.ndarray], Any], window: LatencyWindow, histogram: Any
     return call
 
 
-def _adopt_newest(core: ActorCore, weights: tp.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> str:
+def _adopt_newest(core: ActorCore, weights: zw.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> str:
     """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones.
 
     Weights are the ones in use when both version and incarnation match: a restarted learner (new incarnation)
@@ -109,7 +111,8 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     reward_fn: RewardFn | None = None
     client = None
     reward_latency = LatencyWindow()
-    if cfg.ppo.method in ("adp", "amp"):
+    method = methods.spec(cfg.ppo.method)
+    if method.prior == "adversarial":  # r^D from the reward replicas
         from services.discriminator.client import RewardClient
 
         client = RewardClient(rt.session, cfg, client_id=rt.id)
@@ -117,7 +120,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
                                    buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0))
         reward_fn = timed(client.rewards, reward_latency, reward_hist)
     dynamics_model = None
-    if cfg.ppo.method == "dynamics_reward":  # eq. 9 needs only the reference clusters: computed here, no D
+    if method.prior == "cluster":  # eq. 9 needs only the reference clusters: computed here, no D
         from common.prior.dynamics_reward import DynamicsRewardModel
         from services.dataset.client import fetch_clusters
 
@@ -134,7 +137,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     seed = actor_seed(cfg.env.seed, rt.id)
     log.info("%s: seed %d (env.seed %d and the actor id)", rt.id, seed, cfg.env.seed)
     core = ActorCore(cfg, rt.id, seed=seed, reward_fn=reward_fn, dynamics_model=dynamics_model)
-    weights = tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits,
+    weights = zw.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits,
                                    check=lambda m: core.check_weights(m.body), rejections=rt.rejections)
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
@@ -194,7 +197,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         with rollout_latency.time():
             body = core.rollout(cfg.env.rollout_steps, prior=False)
         try:
-            if cfg.ppo.method in ("adp", "amp"):  # windows first: D trains on them even before it serves r^D
+            if method.has_discriminator:  # windows first: D trains on them even before it serves r^D
                 wm = core.windows_message(body)
                 if len(wm["windows"]):
                     sent["window_bytes_total"] += tp.publish(windows_pub, "feature_windows", wm, limits=limits)

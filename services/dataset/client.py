@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from common.config import Config
-from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
 from common.wire import transport as tp
 from common.wire.codec import WireLimits
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -18,9 +18,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from common.reference.dataset import ReferenceDataset, command_range_indices
-from common.wire import codec as wire
 from common.wire.codec import WireError
-from common.wire.messages import DATASET_FEATURES, DATASET_WHAT
+from common.wire.messages import DATASET_FEATURES, DATASET_WHAT, validate
 
 log = logging.getLogger(__name__)
 
@@ -180,19 +179,31 @@ class DatasetServiceCore:
         self._rng = np.random.default_rng(seed)
         self._manifest = served_manifest(ds)
         self._clusters: dict[str, np.ndarray] | None = None
+        self.prepared: tuple[str, ...] = ()
         self.counts = {"windows_served_total": 0.0, "kinematic_windows_served_total": 0.0,
                        "queries_not_ready_total": 0.0,
                        **{f"queries_{w}_total": 0.0 for w in DATASET_WHAT},
                        **{f"queries_{f}_total": 0.0 for f in DATASET_FEATURES}}  # fmt: skip
 
+    def prepare(self, parts: Iterable[str]) -> None:
+        """Get ready at start the dataset parts the configured method needs (``methods.dataset_parts_for``):
+        ``kinematic_windows`` starts loading (or building, in the background) the IK sidecar, ``clusters``
+        computes eq. 9's per-trajectory statistics; ``dynamics_windows`` are loaded with the dataset. Parts not
+        prepared are still served, built on their first query."""
+        self.prepared = tuple(parts)
+        if "kinematic_windows" in self.prepared and self.kinematic is not None:
+            self.kinematic.start()
+        if "clusters" in self.prepared:
+            self._cluster_stats()
+
+    def _cluster_stats(self) -> dict[str, np.ndarray]:
+        if self._clusters is None:  # eq. 9's mu_k, sigma_k (floored), c_k: one cluster per trajectory
+            self._clusters = self.ds.cluster_stats()
+        return self._clusters
+
     def handle(self, body: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
-        body = wire.validate("dataset_query", body)  # idempotent after decode; bodies from tests get it too
-        what = body.get("what")
-        if what not in DATASET_WHAT:
-            raise WireError(f"{what!r} is not one of {list(DATASET_WHAT)}", "what")
-        features = body.get("features") or "dynamics"
-        if features not in DATASET_FEATURES:
-            raise WireError(f"{features!r} is not one of {list(DATASET_FEATURES)}", "features")
+        body = validate("dataset_query", body)  # idempotent after decode; bodies from tests get it too
+        what, features = body["what"], body.get("features") or "dynamics"  # choices and cross-field rules: the schema's
         self.counts[f"queries_{what}_total"] += 1
         self.counts[f"queries_{features}_total"] += 1
         if features == "kinematic":
@@ -203,18 +214,13 @@ class DatasetServiceCore:
         elif what == "stats":
             out["stats"] = {"mean": self.ds.stats.mean, "std": self.ds.stats.std}
         elif what == "clusters":
-            if self._clusters is None:  # eq. 9's mu_k, sigma_k (floored), c_k: one cluster per trajectory
-                self._clusters = self.ds.cluster_stats()
-            out["clusters"] = self._clusters
+            out["clusters"] = self._cluster_stats()
         else:
             out["windows"], out["commands"] = self._sample(self.ds, body)
             self.counts["windows_served_total"] += len(out["windows"])
         return "dataset_reply", out
 
     def _kinematic(self, what: str, body: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
-        if what == "clusters":
-            raise WireError("clusters are served for the dynamics windows only (the Dynamics Reward baseline)",
-                            "features")  # fmt: skip
         if self.kinematic is None:
             raise WireError("this dataset service serves no kinematic windows", "features")
         try:
@@ -233,9 +239,7 @@ class DatasetServiceCore:
         return "dataset_reply", out
 
     def _sample(self, src: WindowSource, body: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        n = body.get("n")
-        if n is None:
-            raise WireError("required when what='windows'", "n")
+        n = body["n"]  # present for what='windows' (dataset_query's check)
         if not 1 <= int(n) <= self.max_batch:
             raise WireError(f"{n} is outside [1, {self.max_batch}] (dataset.max_batch)", "n")
         lo = hi = None
@@ -254,4 +258,5 @@ class DatasetServiceCore:
 
     def metrics(self) -> dict[str, float]:
         ready = self.kinematic is not None and self.kinematic._ref is not None
-        return {**self.counts, "windows": float(len(self.ds.windows)), "kinematic_ready": float(ready)}
+        return {**self.counts, "windows": float(len(self.ds.windows)), "kinematic_ready": float(ready),
+                "clusters_ready": float(self._clusters is not None)}

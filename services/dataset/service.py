@@ -11,11 +11,12 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from common import methods
 from common.config import Config, DatasetConfig
 from common.reference.dataset import FORMAT_VERSION, DatasetError, ReferenceDataset, build_dataset
 from common.reference.dataset_worker import BuildCancelled
-from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
 from common.wire import transport as tp
+from common.wire import zenoh_wrappers as zw
 from common.wire.codec import Message, WireLimits
 from services.dataset.core import DatasetServiceCore, KinematicSidecar
 from services.runtime import ServiceRuntime
@@ -76,8 +77,9 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
         dataset: ReferenceDataset | None = None, build: bool = True, **_: Any) -> None:
     """Serve windows, stats, manifest and clusters until ``rt.stop`` is set (``dataset`` skips the load, for tests).
 
-    The kinematic (AMP) windows are built from the dataset on first use; under ``ppo.method='amp'`` (or
-    ``discriminator.input='kinematic'``) the build starts at once, so they are ready when the trainer asks.
+    The dataset parts the configured method needs (``common.methods.dataset_parts_for``: the kinematic windows
+    of AMP or ``discriminator.input='kinematic'``, the clusters of the Dynamics Reward baseline) are prepared at
+    once, so they are ready when the trainer or the actors ask; the others are built on first use.
     A stop during the dataset build (SIGTERM) cancels it: children ended, scratch removed, and ``run`` returns."""
     try:
         ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick, stop=rt.stop,
@@ -87,16 +89,15 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
         return
     except DatasetError as e:  # a corrupt cached dataset: one clear line (file + fix), non-zero exit, no traceback
         raise SystemExit(f"{rt.id}: cannot serve the dataset: {e}") from None
-    kin = KinematicSidecar(ds.path)
-    if cfg.ppo.method == "amp" or cfg.discriminator.input == "kinematic":
-        kin.start()
-    core = DatasetServiceCore(ds, max_batch=cfg.dataset.max_batch, seed=cfg.run.seed, kinematic=kin)
+    core = DatasetServiceCore(ds, max_batch=cfg.dataset.max_batch, seed=cfg.run.seed,
+                              kinematic=KinematicSidecar(ds.path))  # fmt: skip
+    core.prepare(methods.dataset_parts_for(cfg))
     limits = WireLimits.from_config(cfg.transport)
 
     def handle(req: Message) -> tuple[str, dict[str, Any]]:
         return core.handle(req.body)
 
-    served = tp.MessageQueryable(rt.session, tp.DATASET_QUERY, handle, expect="dataset_query", limits=limits,
+    served = zw.MessageQueryable(rt.session, tp.DATASET_QUERY, handle, expect="dataset_query", limits=limits,
                                  name=f"dataset:{rt.id}", rejections=rt.rejections)
     rt.add_metrics(lambda: {**core.metrics(), **{f"queries_{k}": v for k, v in served.stats().items()}})
     rt.version = 1

@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
 from common.wire import transport as tp
 from common.wire.codec import WireError
 from common.wire.messages import check_reward_reply_for

@@ -18,7 +18,6 @@ from common.prior.discriminator import Discriminator, DiscriminatorTrainer, adp_
 from common.prior.features import XI_LAYOUT, feature_mask, layout_from_json
 from common.prior.replay import ReplayBuffer
 from common.rl.networks import mlp, param_spec, resolve_precision, time_best
-from common.wire import codec as wire
 from common.wire import messages as msgs
 from common.wire.codec import WireError
 
@@ -135,7 +134,7 @@ class RewardCore:
             self.counters.inc("weights_stale_total")
             return False
         try:
-            body = wire.validate("disc_weights", body)  # idempotent after decode; bodies from tests get it too
+            body = msgs.validate("disc_weights", body)  # idempotent after decode; bodies from tests get it too
             self.check_weights(body)
             meta = body.get("meta") or {}
             arrays = {**body["params"], **(body.get("buffers") or {})}

@@ -18,10 +18,11 @@ from typing import Any
 
 from rich.progress import Progress
 
+from common import methods
 from common.config import Config
 from common.store.checkpoint import load_latest, save_checkpoint
-from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
 from common.wire import transport as tp
+from common.wire import zenoh_wrappers as zw
 from common.wire.codec import Message, WireLimits
 from services.discriminator.core import (
     DatasetQuery,
@@ -55,9 +56,9 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
     limits = WireLimits.from_config(cfg.transport)
     core = RewardCore(cfg.discriminator, rt.id)
     # maxsize 2, drop-oldest: only the newest weights matter
-    weights = tp.MessageSubscriber(rt.session, tp.DISC_WEIGHTS, expect="disc_weights", maxsize=2, limits=limits,
+    weights = zw.MessageSubscriber(rt.session, tp.DISC_WEIGHTS, expect="disc_weights", maxsize=2, limits=limits,
                                    check=lambda m: core.check_weights(m.body), rejections=rt.rejections)
-    served: list[tp.MessageQueryable] = []
+    served: list[zw.MessageQueryable] = []
     rt.add_metrics(lambda: {**core.metrics(), **{f"weights_{k}": v for k, v in weights.stats().items()},
                             **{f"queries_{k}": v for q in served for k, v in q.stats().items()}})  # fmt: skip
 
@@ -93,7 +94,7 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
             return core.handle(req.body)  # BadWindows is a WireError: the queryable replies bad_request + counts
 
     # Declared only once weights are loaded: until then clients find no route here and try another replica.
-    served.append(tp.MessageQueryable(rt.session, [tp.reward_key(rt.id), tp.REWARD_SHARED], handle,
+    served.append(zw.MessageQueryable(rt.session, [tp.reward_key(rt.id), tp.REWARD_SHARED], handle,
                                       expect="reward_request", limits=limits, name=f"reward:{rt.id}",
                                       rejections=rt.rejections))  # fmt: skip
     try:
@@ -119,18 +120,14 @@ def _dataset_query(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Datas
     return query
 
 
-def uses_kinematic(cfg: Config) -> bool:
-    """The AMP baseline's D: kinematic windows (the actor decides the same way, services/actor/core.py)."""
-    return cfg.ppo.method == "amp" or cfg.discriminator.input == "kinematic"
-
-
 def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> TrainerCore | None:
     """Wait for the dataset service, fetch and cache the reference windows, build the core (None if stopped).
 
-    ADP: D_dyn windows. AMP (``uses_kinematic``): the kinematic windows of the same dataset, which the dataset
-    service may still be building ('unavailable' replies are waited out like a missing service)."""
+    The windows the method's prior scores (``methods.prior_input_for``; the actors ask the same): ADP's D_dyn
+    windows, or AMP's kinematic windows of the same dataset, which the dataset service may still be building
+    ('unavailable' replies are waited out like a missing service)."""
     dcfg = cfg.discriminator
-    features = "kinematic" if uses_kinematic(cfg) else "dynamics"
+    features = methods.prior_input_for(cfg) or "dynamics"
     if features == "kinematic" and dcfg.drop_groups:
         raise ValueError(f"discriminator.drop_groups={list(dcfg.drop_groups)}: the feature ablations apply to the "
                          "dynamics windows, not to the AMP baseline's kinematic ones")  # fmt: skip
@@ -190,12 +187,12 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
     def answer_weights(_req: Message) -> tuple[str, Mapping[str, Any]]:
         return "disc_weights", latest["body"]
 
-    serve_weights = tp.MessageQueryable(rt.session, tp.DISC_WEIGHTS, answer_weights, expect="disc_weights_query",
+    serve_weights = zw.MessageQueryable(rt.session, tp.DISC_WEIGHTS, answer_weights, expect="disc_weights_query",
                                         limits=limits, name=f"weights:{rt.id}", rejections=rt.rejections)  # fmt: skip
-    windows = tp.MessageSubscriber(rt.session, tp.WINDOWS_ALL, expect="feature_windows", maxsize=256, limits=limits,
+    windows = zw.MessageSubscriber(rt.session, tp.WINDOWS_ALL, expect="feature_windows", maxsize=256, limits=limits,
                                    check=lambda m: core.check_policy_windows(m.body["windows"]),
                                    rejections=rt.rejections)  # fmt: skip
-    policy = (tp.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits,
+    policy = (zw.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits,
                                    rejections=rt.rejections)
               if cfg.discriminator.update_trigger == "iteration" else None)  # fmt: skip
     rt.add_metrics(lambda: {**flat_metrics(core.metrics(), "disc"), **timing,

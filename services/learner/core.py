@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from common import methods
 from common.config import PPOConfig, RewardConfig
 from common.devices import resolve_device
 from common.rl.networks import Critic, GaussianActor, RunningMeanStd
 from common.rl.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
-from common.rl.reward import check_method, compose_reward, prior_term
+from common.rl.reward import compose_reward
 from common.store.checkpoint import rng_state, set_rng_state
-from common.wire import codec as wire
 from common.wire import messages as msgs
 from common.wire.codec import WireError
 
@@ -68,7 +68,7 @@ class LearnerCore:
         self, ppo: PPOConfig, reward: RewardConfig, *, obs_dim: int, critic_obs_dim: int, action_dim: int,
         seed: int = 0, incarnation: str | None = None,
     ) -> None:
-        check_method(ppo.method)
+        methods.spec(ppo.method)  # ValueError naming ppo.method for an unknown one
         # Versions restart at 0 (or at a checkpoint's) when the learner restarts: the incarnation tells the
         # actors that weights of a lower or equal version are new, and tells us which chunks another run made.
         self.incarnation = incarnation or uuid.uuid4().hex
@@ -112,17 +112,14 @@ class LearnerCore:
         re-checked here. Safe to call from a subscriber callback (reads only immutable settings)."""
         c = self.cfg
         try:
-            b = wire.validate("rollout_chunk", body)
+            b = msgs.validate("rollout_chunk", body)
             msgs.check_rollout_chunk_for(b, obs_dim=self.dims[0], critic_obs_dim=self.dims[1],
                                          action_dim=self.dims[2], max_abs_obs=c.max_abs_obs,
                                          max_abs_log_prob=c.max_abs_log_prob, max_abs_reward=c.max_abs_reward)
         except WireError as e:
             raise ChunkError(e.field or "body", e.reason) from e
-        terms = dict(b["reward_terms"])
-        if b.get("adp_reward") is not None:  # r^D of the ADP method travels in its own field (eq. 10)
-            terms[prior_term("adp") or ""] = b["adp_reward"]
-        try:
-            rewards, reward_metrics = compose_reward(terms, method=self.method, w_G=self.reward_cfg.w_G,
+        try:  # every method's r^D is a term of reward_terms (common/methods.py: reward_term)
+            rewards, reward_metrics = compose_reward(b["reward_terms"], method=self.method, w_G=self.reward_cfg.w_G,
                                                      w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R,
                                                      only_positive=self.reward_cfg.only_positive)
         except ValueError as e:

@@ -18,14 +18,15 @@ from typing import Any
 
 import torch
 
+from common import methods
 from common.config import Config, config_to_dict
 from common.env import observations
 from common.rl.ppo import NonFiniteError
 from common.robot.names import joint_group
 from common.store.atomic import atomic_write_bytes
 from common.store.checkpoint import list_checkpoints, load_latest, save_checkpoint
-from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
 from common.wire import transport as tp
+from common.wire import zenoh_wrappers as zw
 from common.wire.codec import WireLimits
 from services.learner.core import LearnerCore
 from services.runtime import ServiceRuntime, flat_metrics
@@ -128,7 +129,8 @@ class LearnerService:
 
     def save(self) -> Path:
         """Checkpoint now (the discriminator trainer checkpoints itself; we keep a reference to its file)."""
-        ref = self._disc_checkpoint() if self.core.method != "vanilla" else None
+        # the discriminator trainer checkpoints itself beside us (methods with one: common/methods.py)
+        ref = self._disc_checkpoint() if methods.spec(self.core.method).has_discriminator else None
         payload = self.core.checkpoint_payload(config=config_to_dict(self.cfg), discriminator_ref=ref)
         path = save_checkpoint(self.ckpt_dir, self.core.version, payload, keep_last=self.cfg.ppo.keep_checkpoints)
         self.published["checkpoints_total"] += 1
@@ -198,7 +200,7 @@ class LearnerService:
         if cfg.ppo.num_threads > 0:
             torch.set_num_threads(cfg.ppo.num_threads)
         pub = tp.declare_publisher(rt.session, tp.POLICY_WEIGHTS)
-        chunks = tp.MessageSubscriber(rt.session, tp.ROLLOUT_ALL, expect="rollout_chunk",
+        chunks = zw.MessageSubscriber(rt.session, tp.ROLLOUT_ALL, expect="rollout_chunk",
                                       maxsize=cfg.ppo.max_queue_chunks, limits=self.limits,
                                       check=lambda m: core.check_chunk(m.body), rejections=rt.rejections)
         # the subscriber's counters (samples decoded, pushed out of its full queue, undecodable) are 'inbox_*':

@@ -44,9 +44,9 @@ from typing import Any
 
 from common.config import TransportConfig
 from common.store.checkpoint import checkpoint_iteration, list_checkpoints, load_checkpoint
-from common.wire import messages as _messages  # noqa: F401  (registers the schemas)
 from common.wire import transport as tp
-from common.wire.codec import WireError, decode
+from common.wire.codec import WireError
+from common.wire.messages import decode
 from services.stack.supervisor import run_transport
 
 # A small, fast training configuration for chaos runs (as the stack tests use).

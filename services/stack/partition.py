@@ -132,7 +132,6 @@ class Probe:
 def _probe_main(connect: str, config: Path) -> int:
     """The probe: one request per stdin line, one JSON reply per stdout line, until stdin closes. It presents the
     ``admin`` certificate of the run's credentials (``transport.credentials_dir`` of ``config``)."""
-    from common.wire import messages as _messages  # noqa: F401
     from common.wire import transport as tp
 
     cfg = load_config(config, [f'transport.connect=["{connect}"]'])

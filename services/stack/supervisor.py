@@ -1,7 +1,7 @@
 """The embedded stack of ``adp up``: an in-process zenoh router and every service as its own process.
 
 Processes are ``adp serve <role>`` children with deterministic ids and one log file each under
-``<run_dir>/logs``. The stack holds a liveliness token (role ``stack``) and answers ``adp scale actor N`` on its
+``<run_dir>/logs``; which roles run is the method's ``processes`` (common/methods.py). The stack holds a liveliness token (role ``stack``) and answers ``adp scale actor N`` on its
 admin key (1..``stack.max_actors``). A supervision thread restarts a crashed actor or reward replica under its id
 after a back-off that doubles per crash in a row, at most ``stack.max_restarts`` times in a row; the learner,
 the discriminator trainer and the dataset are not restarted (their death ends the run, see ``cli/up_cmd.py``).
@@ -23,17 +23,18 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
+from common import methods
 from common.config import Config, TransportConfig, load_config, to_toml
 from common.store.atomic import atomic_write_text
 from common.wire.codec import Message, WireError
 from common.wire.security import identity_for_role, make_credentials
 from common.wire.transport import (
     EmbeddedRouter,
-    MessageQueryable,
     admin_listen_keys,
     declare_alive,
     open_session,
 )
+from common.wire.zenoh_wrappers import MessageQueryable
 
 log = logging.getLogger(__name__)
 
@@ -119,12 +120,12 @@ def adp_argv() -> list[str]:
 
 
 class EmbeddedStack:
-    """Router + dataset + discriminator trainer + reward replicas + learner + actors, on one machine."""
+    """Router + the processes of ``cfg.ppo.method`` (common/methods.py: dataset, discriminator trainer, reward
+    replicas, learner, actors, as the method needs them), on one machine."""
 
     def __init__(self, cfg: Config, run_dir: Path, *, endpoint: str, actors: int, reward_replicas: int = 1,
                  data_dir: Path = Path("datasets"), quick_dataset: bool = False, resume: bool = False,
-                 with_discriminator: bool = True, metrics_ports: bool = True, secure: bool = True,
-                 build_dataset: bool = True) -> None:  # fmt: skip
+                 metrics_ports: bool = True, secure: bool = True, build_dataset: bool = True) -> None:  # fmt: skip
         self.run_dir, self.secure = Path(run_dir), secure
         if secure:
             # mutual TLS + access control: a fresh CA and one certificate per role in <run_dir>/credentials
@@ -140,7 +141,8 @@ class EmbeddedStack:
         self.want_actors, self.reward_replicas = actors, reward_replicas
         self.data_dir, self.quick_dataset, self.resume = Path(data_dir), quick_dataset, resume
         self.build_dataset = build_dataset
-        self.with_discriminator, self.metrics_ports = with_discriminator, metrics_ports
+        self.roles = methods.spec(cfg.ppo.method).processes  # what the method needs (ValueError if unknown)
+        self.metrics_ports = metrics_ports
         self.children: list[Child] = []
         self._next_actor = 0
         self._lock = threading.RLock()
@@ -239,18 +241,27 @@ class EmbeddedStack:
         self._watcher.start()
         return self
 
+    def plan(self) -> list[tuple[str, str, list[str]]]:
+        """(role, id, ``adp serve`` args) of every process ``start`` spawns before the actors, in start order:
+        the roles of the method's ``processes`` (the actors, also one of them, come from ``scale_actors``)."""
+        out: list[tuple[str, str, list[str]]] = []
+        if "dataset" in self.roles:
+            out.append(("dataset", "dataset-0", ["dataset", "--data-dir", str(self.data_dir)]
+                        + (["--quick"] if self.quick_dataset else []) + ([] if self.build_dataset else ["--no-build"])))
+        if "disc_trainer" in self.roles:
+            out.append(("disc_trainer", "disc-trainer-0",
+                        ["discriminator", "--role", "trainer", "--checkpoint-dir", str(self.run_dir / "disc")]))
+        if "reward" in self.roles:
+            out += [("reward", f"reward-{j}", ["discriminator", "--role", "reward"])
+                    for j in range(self.reward_replicas)]  # fmt: skip
+        out.append(("learner", "learner-0", ["learner", "--run-dir", str(self.run_dir)]
+                    + (["--resume"] if self.resume else [])))  # fmt: skip
+        return out
+
     def start(self) -> EmbeddedStack:
         self.start_control()
-        dataset_args = (["dataset", "--data-dir", str(self.data_dir)] + (["--quick"] if self.quick_dataset else [])
-                        + ([] if self.build_dataset else ["--no-build"]))  # fmt: skip
-        self._spawn("dataset", "dataset-0", dataset_args)
-        if self.with_discriminator:
-            self._spawn("disc_trainer", "disc-trainer-0",
-                        ["discriminator", "--role", "trainer", "--checkpoint-dir", str(self.run_dir / "disc")])
-            for j in range(self.reward_replicas):
-                self._spawn("reward", f"reward-{j}", ["discriminator", "--role", "reward"])
-        self._spawn("learner", "learner-0",
-                    ["learner", "--run-dir", str(self.run_dir)] + (["--resume"] if self.resume else []))  # fmt: skip
+        for role, sid, args in self.plan():
+            self._spawn(role, sid, args)
         self.scale_actors(self.want_actors)
         return self
 
@@ -285,9 +296,7 @@ class EmbeddedStack:
                     "stopped": stopped, "retired": retired, "max": self.cfg.stack.max_actors}  # fmt: skip
 
     def _on_admin(self, req: Message) -> tuple[str, dict[str, Any]]:
-        command, args = req.body["command"], req.body.get("args") or {}
-        if not isinstance(args, Mapping):
-            raise WireError(f"expected a map of arguments, got {type(args).__name__}", "args")
+        command, args = req.body["command"], req.body.get("args") or {}  # a map: the admin schema's check
         if command == "status":
             return "status", {"role": "stack", "id": "stack-0", "version": 0, "metrics": self.metrics(),
                               "time": time.time()}  # fmt: skip
