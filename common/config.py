@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from common import methods
+from common.methods import MethodName
+
 
 class ConfigError(ValueError):
     """A config key is unknown, its value has the wrong type or is not an allowed option, or two keys disagree;
@@ -32,9 +35,8 @@ DEVICES: tuple[str, ...] = typing.get_args(Device)
 # bf16 autocast of a role's networks: 'auto' = bf16 when a start-up probe finds it >= 1.2x faster.
 Precision = Literal["auto", "fp32", "bf16"]
 PRECISIONS: tuple[str, ...] = typing.get_args(Precision)
-# The learner's training method (also a field of the wire's chunk / policy messages).
-Method = Literal["vanilla", "adp", "amp", "dynamics_reward"]
-METHODS: tuple[str, ...] = typing.get_args(Method)
+# The learner's training method: the names of the method table (common/methods.py, their one definition).
+METHODS: tuple[str, ...] = typing.get_args(MethodName)
 # Hidden activations: the policy / critic (common.rl.networks' table) and D_phi (a subset).
 PolicyActivation = Literal["elu", "relu", "tanh", "selu", "silu"]
 DiscActivation = Literal["elu", "relu", "tanh"]
@@ -266,7 +268,8 @@ class DiscriminatorConfig:
 class PPOConfig:
     """Asymmetric actor-critic PPO of the learner."""
 
-    method: Method = doc("training method: 'vanilla' (w_D = 0), 'adp', 'amp' or 'dynamics_reward'", "adp")
+    method: MethodName = doc(f"training method, one of {' | '.join(methods.NAMES)} (common/methods.py: what each "
+                             "needs)", "adp")
     device: Device = doc("where the learner's networks, optimisers and PPO batches live: 'auto' (cuda if torch sees a "
                          "GPU), 'cpu' or 'cuda'; weights are published as CPU numpy arrays, checkpoints load on any "
                          "device", "auto")
@@ -309,7 +312,7 @@ class PPOConfig:
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
     republish_s: float = doc("re-publish the current policy weights this often while idle (joining actors)", 2.0)
-    max_abs_reward: float = doc("a rollout chunk with a reward term (or adp_reward) beyond +-this is rejected", 1e4)
+    max_abs_reward: float = doc("a rollout chunk with a reward term (the prior term too) beyond +-this is rejected", 1e4)
     max_abs_obs: float = doc("a rollout chunk with an (critic) observation or action beyond +-this is rejected", 1e6)
     max_abs_log_prob: float = doc("a rollout chunk with a behaviour log-prob beyond +-this is rejected", 1e4)
 
@@ -319,7 +322,8 @@ class RewardConfig:
     """Top-level weights of the total reward r = w_G r^G + w_D r^D + w_R r^R (paper eq. 1)."""
 
     w_G: float = doc("weight w_G of the task reward r^G (sum of 'task/*' terms)", 1.0)
-    w_D: float = doc("weight w_D of the prior reward r^D (ADP / AMP / dynamics reward); 0 under 'vanilla'", 1.0)
+    w_D: float = doc("weight w_D of the prior reward r^D (the method's prior term); 0 for a method without a prior",
+                     1.0)
     w_R: float = doc("weight w_R of the regularisation reward r^R (sum of 'reg/*' terms)", 1.0)
     only_positive: bool = doc("clip each step's total at 0 before adding the fall penalty (legged_gym's "
                               "only_positive_rewards): otherwise a negative per-step sum teaches falling early", True)
@@ -525,8 +529,7 @@ def check_config(cfg: Config) -> Config:
     if abs(d.dt - r.control_dt) > 1e-9:  # reference and rollout windows of the same K must span the same time
         raise ConfigError(f"config keys 'dataset.dt' ({d.dt}) and 'robot.control_dt' ({r.control_dt}) differ: the "
                           "reference's knot spacing must be the actors' control step (set both)")
-    kinematic = ppo.method == "amp" or (ppo.method == "adp" and disc.input == "kinematic")  # D sees AMP windows
-    if disc.drop_groups and kinematic:
+    if disc.drop_groups and methods.prior_input(ppo.method, disc.input) == "kinematic":  # D sees AMP windows
         raise ConfigError(f"config keys 'discriminator.drop_groups' ({list(disc.drop_groups)}) and "
                           f"'discriminator.input' / 'ppo.method' ('{disc.input}' / '{ppo.method}'): the feature "
                           "ablations drop dynamics-window groups, D sees kinematic windows here")

@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 
 from common import config as config_mod
+from common import methods
 from common.config import (
     Config,
     ConfigError,
@@ -153,14 +154,13 @@ def test_the_runtime_tables_match_the_literals() -> None:
     """Code that maps an option to something (a module, a vector, a joint list) has exactly the Literal's keys."""
     from common.eval.protocol import DIRECTIONS
     from common.prior import discriminator
-    from common.rl import networks, reward
+    from common.rl import networks
     from common.robot.names import JOINT_GROUPS
-    from common.wire import messages
 
     assert set(networks.ACTIVATIONS) == set(LITERALS["ppo.activation"])
     assert discriminator.ACTIVATIONS == LITERALS["discriminator.activation"]
     assert set(discriminator.ACTIVATIONS) <= set(networks.ACTIVATIONS)
-    assert reward.METHODS == messages.METHODS == LITERALS["ppo.method"]
+    assert set(methods.NAMES) == set(LITERALS["ppo.method"])
     assert networks.PRECISIONS == LITERALS["ppo.precision"] == LITERALS["discriminator.precision"]
     assert set(DIRECTIONS) == set(LITERALS["eval.directions"]) == set(LITERALS["eval.sens_direction"])
     assert set(JOINT_GROUPS) == set(LITERALS["env.active_joints"])

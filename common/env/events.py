@@ -22,18 +22,37 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
+import mujoco
 import numpy as np
 
-from common.config import EnvConfig
+from common.config import Config, EnvConfig
 from common.env import frames, perturbations, randomisation
 
-if TYPE_CHECKING:
-    from common.env.env import G1Env
-
 MODES = ("startup", "reset", "interval")
-EventFn = Callable[["G1Env", np.ndarray], None]
+
+
+class EventTarget(Protocol):
+    """What an event term may read and change of the env (``G1Env`` is one): the batched state array and its
+    column slices, the randomisation parameters, the random stream, the curriculum level and the push entry point.
+    A protocol rather than the class, so that this module does not import the env that imports it."""
+
+    E: int
+    cfg: Config
+    state: np.ndarray  # [E, nstate]
+    base_pos: slice
+    base_quat: slice
+    joint_qpos: np.ndarray  # [29] state columns
+    dr: randomisation.DRParams
+    model0: mujoco.MjModel
+    rng: np.random.Generator
+    level: float
+
+    def push(self, env_ids: np.ndarray, dv: np.ndarray) -> None: ...
+
+
+EventFn = Callable[[EventTarget, np.ndarray], None]
 
 
 @dataclass(frozen=True)
@@ -78,21 +97,21 @@ class IntervalClock:
 def _randomise(field: str) -> EventFn:
     """Redraw one ``DRParams`` field of ``env_ids`` (range times the curriculum level, randomisation.py)."""
 
-    def fn(env: G1Env, ids: np.ndarray) -> None:
+    def fn(env: EventTarget, ids: np.ndarray) -> None:
         getattr(env.dr, field)[ids] = randomisation.sample_field(env.rng, field, ids.size, env.model0.nbody,
                                                                  env.cfg.env, env.level)
 
     return fn
 
 
-def reset_joint_noise(env: G1Env, ids: np.ndarray) -> None:
+def reset_joint_noise(env: EventTarget, ids: np.ndarray) -> None:
     """Joint angles += U(-x, x) rad, x = ``env.reset_joint_noise`` (0: exact pose, no draws)."""
     x = env.cfg.env.reset_joint_noise
     if x > 0.0:
         env.state[ids[:, None], env.joint_qpos] += env.rng.uniform(-x, x, (ids.size, env.joint_qpos.size))
 
 
-def reset_yaw(env: G1Env, ids: np.ndarray) -> None:
+def reset_yaw(env: EventTarget, ids: np.ndarray) -> None:
     """Base yaw ~ U(-pi, pi) about world z, the base position rotated with it so the feet stay where they stood
     (``env.reset_yaw`` false: no rotation, no draws)."""
     if not env.cfg.env.reset_yaw:
@@ -105,7 +124,7 @@ def reset_yaw(env: G1Env, ids: np.ndarray) -> None:
     env.state[ids, x0], env.state[ids, x0 + 1] = c * xy[:, 0] - sn * xy[:, 1], sn * xy[:, 0] + c * xy[:, 1]
 
 
-def push(env: G1Env, ids: np.ndarray) -> None:
+def push(env: EventTarget, ids: np.ndarray) -> None:
     """Base velocity impulse, uniform planar direction, |dv_xy| ~ U(0, max) with max following the curriculum level
     from ``push_dv_start`` to ``push_dv_end``, dv_z ~ U(-push_dv_z, push_dv_z) (both maxima 0: no push, no draws)."""
     ec = env.cfg.env
@@ -164,12 +183,12 @@ class EventManager:
     def enabled(self, name: str) -> bool:
         return name in self.names
 
-    def startup(self, env: G1Env) -> None:
+    def startup(self, env: EventTarget) -> None:
         ids = np.arange(env.E)
         for t in self._by_mode["startup"]:
             t.fn(env, ids)
 
-    def reset(self, env: G1Env, env_ids: np.ndarray) -> None:
+    def reset(self, env: EventTarget, env_ids: np.ndarray) -> None:
         """The reset terms on ``env_ids`` (registry order)."""
         for t in self._by_mode["reset"]:
             t.fn(env, env_ids)
@@ -180,7 +199,7 @@ class EventManager:
         for clock in self.clocks.values():
             clock.rearm(rng, ids)
 
-    def interval(self, env: G1Env) -> None:
+    def interval(self, env: EventTarget) -> None:
         """One control step of every interval clock: the due envs get the term, then a new interval."""
         for t in self._by_mode["interval"]:
             clock = self.clocks[t.name]

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.config import PRECISIONS as PRECISIONS  # re-exported; defined by the config's Precision Literal
+from common.config import PRECISIONS
 
 
 def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
