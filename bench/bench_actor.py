@@ -27,10 +27,18 @@ from common.robot import names, pose
 from services.actor.core import ActorCore
 
 
-def raw_mj_step(model: mujoco.MjModel, settled: np.ndarray, seconds: float, *, active: np.ndarray,
-                action_scale: float, substeps: int) -> tuple[float, float]:
-    """(wall, CPU) mj_step/s of one MjData on this core, on the actor's workload: servo targets = default pose + action_scale *
-    N(0, 1) on the active joints (a fresh policy's sigma = 1), new every control step; reset when it falls."""
+def raw_mj_step(
+    model: mujoco.MjModel,
+    settled: np.ndarray,
+    seconds: float,
+    *,
+    active: np.ndarray,
+    action_scale: float,
+    substeps: int,
+) -> tuple[float, float]:
+    """(wall, CPU) mj_step/s of one MjData on this core, on the actor's workload: servo targets = default pose
+    + action_scale * N(0, 1) on the active joints (a fresh policy's sigma = 1), new every control step; reset
+    when it falls."""
     d = mujoco.MjData(model)
     idx = names.RobotIndex.from_model(model)
     rng = np.random.default_rng(0)
@@ -84,29 +92,39 @@ def main() -> None:
     active = names.RobotIndex.from_model(model).group(cfg.env.active_joints)
     S = robot_model.substeps(cfg.robot)
     th = max(1, args.threads)
-    print(f"model: nq={model.nq} nv={model.nv} nu={model.nu} nsensordata={model.nsensordata} "
-          f"dt={model.opt.timestep}; {S} substeps; rollout threads={args.threads}; policy "
-          f"{cfg.ppo.actor_hidden} with 1 torch thread")
+    print(
+        f"model: nq={model.nq} nv={model.nv} nu={model.nu} nsensordata={model.nsensordata} "
+        f"dt={model.opt.timestep}; {S} substeps; rollout threads={args.threads}; policy "
+        f"{cfg.ppo.actor_hidden} with 1 torch thread"
+    )
     print("raw = mj_step of one MjData on one core, same model, servo targets default + 0.25 N(0, 1)")
-    print(f"{'envs':>5} {'raw mj_step/s':>14} {'actor ctrl steps/s':>19} {'ratio wall':>11} "
-          f"{'raw /CPU-s':>11} {'actor /CPU-s':>13} {'ratio CPU':>10}   (medians over rounds; CPU ratio range)")
+    print(
+        f"{'envs':>5} {'raw mj_step/s':>14} {'actor ctrl steps/s':>19} {'ratio wall':>11} "
+        f"{'raw /CPU-s':>11} {'actor /CPU-s':>13} {'ratio CPU':>10}   (medians over rounds; CPU ratio range)"
+    )
     for E in args.envs:
-        core = ActorCore(load_config(overrides=[f"env.nthread={args.threads}", "ppo.method=vanilla",
-                                                f"env.num_envs={E}"]), "bench", seed=0)
+        core = ActorCore(
+            load_config(overrides=[f"env.nthread={args.threads}", "ppo.method=vanilla", f"env.num_envs={E}"]),
+            "bench",
+            seed=0,
+        )
         core.init_policy(seed=0)
         core.rollout(5)  # warm-up (allocations, torch kernels)
         chunks = max(1, round(2 * 2400 / (E * args.chunk)))  # ~2 s of actor work per round
         res = []
         for _ in range(args.rounds):  # alternate, so load changes on a shared machine hit both sides
-            rw, rc = raw_mj_step(model, settled, args.raw_seconds, active=active,
-                                 action_scale=cfg.env.action_scale, substeps=S)
+            rw, rc = raw_mj_step(
+                model, settled, args.raw_seconds, active=active, action_scale=cfg.env.action_scale, substeps=S
+            )
             aw, ac = actor_rate(core, chunks, args.chunk)
             res.append((rw, aw, aw * S / (rw * th), rc, ac, ac * S / rc))
         core.close()
         m = np.median(np.array(res), axis=0)
         lo, hi = min(r[5] for r in res), max(r[5] for r in res)
-        print(f"{E:>5} {m[0]:>14,.0f} {m[1]:>19,.0f} {m[2]:>11.3f} {m[3]:>11,.0f} {m[4]:>13,.0f} {m[5]:>10.3f}"
-              f"   [{lo:.3f}, {hi:.3f}]")
+        print(
+            f"{E:>5} {m[0]:>14,.0f} {m[1]:>19,.0f} {m[2]:>11.3f} {m[3]:>11,.0f} {m[4]:>13,.0f} {m[5]:>10.3f}"
+            f"   [{lo:.3f}, {hi:.3f}]"
+        )
 
 
 if __name__ == "__main__":

@@ -43,15 +43,29 @@ def raw_worker(seconds: float) -> None:
     model = robot_model.load_model(cfg.robot)
     settled = robot_model.settle_standing(model)
     active = names.RobotIndex.from_model(model).group(cfg.env.active_joints)
-    wall, cpu = raw_mj_step(model, settled, seconds, active=active, action_scale=cfg.env.action_scale,
-                            substeps=robot_model.substeps(cfg.robot))
+    wall, cpu = raw_mj_step(
+        model,
+        settled,
+        seconds,
+        active=active,
+        action_scale=cfg.env.action_scale,
+        substeps=robot_model.substeps(cfg.robot),
+    )
     print(json.dumps({"wall": wall, "cpu": cpu}))
 
 
 def ceiling(procs: int, seconds: float) -> float:
     """Summed raw mj_step/s of ``procs`` concurrent processes (one per core)."""
-    children = [subprocess.Popen([sys.executable, "-m", "bench.bench_e2e", "--raw-worker", str(seconds)],
-                                 cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, text=True) for _ in range(procs)]
+    children = [
+        subprocess.Popen(
+            [sys.executable, "-m", "bench.bench_e2e", "--raw-worker", str(seconds)],
+            cwd=ROOT,
+            env=child_env(),
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(procs)
+    ]
     total = 0.0
     for c in children:
         out, _ = c.communicate(timeout=seconds + 120)
@@ -72,8 +86,15 @@ def run_stack(args: argparse.Namespace, out: Path) -> dict[str, float]:
 
         n_actors = parse_actors(None, method=args.method, max_actors=cfg.stack.max_actors)
     steps_per_update = cfg.env.num_envs * cfg.env.rollout_steps * chunks_per_update(cfg, n_actors)
-    res = run_up(out, total_steps=steps_per_update * (args.updates + args.skip), method=args.method,
-                 actors=n_actors, data_dir=args.data_dir, sets=args.set, timeout_s=args.timeout)
+    res = run_up(
+        out,
+        total_steps=steps_per_update * (args.updates + args.skip),
+        method=args.method,
+        actors=n_actors,
+        data_dir=args.data_dir,
+        sets=args.set,
+        timeout_s=args.timeout,
+    )
     return throughput(res.rows, args.skip)
 
 
@@ -104,11 +125,15 @@ def main() -> None:
         wall = time.time() - t0
     after = ceiling(cores, args.raw_seconds) / substeps
     ceil = 0.5 * (before + after)
-    print(f"physics ceiling: {cores} raw mj_step processes, {substeps} substeps/control step: "
-          f"{before:,.0f} (before) / {after:,.0f} (after) control steps/s")
-    print(f"adp up ({args.method}, {res['updates']:.0f} timed updates, {wall:.0f} s in all): "
-          f"{res['env_steps_per_s']:,.0f} env steps/s; learner update share {res['update_share']:.2f}; "
-          f"PPO bf16 {res['bf16']:.0f}; mean policy lag {res['lag']:.2f}")
+    print(
+        f"physics ceiling: {cores} raw mj_step processes, {substeps} substeps/control step: "
+        f"{before:,.0f} (before) / {after:,.0f} (after) control steps/s"
+    )
+    print(
+        f"adp up ({args.method}, {res['updates']:.0f} timed updates, {wall:.0f} s in all): "
+        f"{res['env_steps_per_s']:,.0f} env steps/s; learner update share {res['update_share']:.2f}; "
+        f"PPO bf16 {res['bf16']:.0f}; mean policy lag {res['lag']:.2f}"
+    )
     print(f"ratio e2e / ceiling: {res['env_steps_per_s'] / ceil:.3f}")
 
 

@@ -41,18 +41,23 @@ def chunk(rng: np.random.Generator, T: int, E: int, version: int) -> dict[str, A
     """A synthetic ``rollout_chunk`` body of the real shapes (values do not change the work done)."""
     dones = rng.random((T, E)) < 0.01
     return {
-        "actor_id": "bench", "seq": 0, "policy_version": version, "policy_incarnation": "bench",
+        "actor_id": "bench",
+        "seq": 0,
+        "policy_version": version,
+        "policy_incarnation": "bench",
         "windows": np.zeros((T, E, 176), np.float32),  # K*F of D_dyn: only the schema needs it (vanilla)
         "obs": rng.normal(size=(T, E, OBS)).astype(np.float32),
         "critic_obs": rng.normal(size=(T, E, COBS)).astype(np.float32),
         "actions": rng.normal(size=(T, E, ACT)).astype(np.float32),
         "log_probs": rng.normal(-14.0, 1.0, size=(T, E)).astype(np.float32),
-        "reward_terms": {"task/tracking_lin_vel": rng.random((T, E)).astype(np.float32),
-                         "reg/termination": (-10.0 * dones).astype(np.float32)},
+        "reward_terms": {
+            "task/tracking_lin_vel": rng.random((T, E)).astype(np.float32),
+            "reg/termination": (-10.0 * dones).astype(np.float32),
+        },
         "dones": dones,
         "timeouts": dones & (rng.random((T, E)) < 0.5),
         "last_critic_obs": rng.normal(size=(E, COBS)).astype(np.float32),
-    }  # fmt: skip
+    }
 
 
 class RawTrainer:
@@ -74,7 +79,8 @@ class RawTrainer:
             for j in range(k):
                 idx = perm[j * mb : (j + 1) * mb] if j < k - 1 else perm[j * mb :]
                 loss = (self.actor(obs[idx]) - actions[idx]).square().mean() + (
-                    self.critic(cobs[idx]) - returns[idx]).square().mean()  # fmt: skip
+                    self.critic(cobs[idx]) - returns[idx]
+                ).square().mean()
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.opt.step()
@@ -98,10 +104,19 @@ def main() -> None:
     cfg = load_config(overrides=["ppo.method=vanilla", *args.overrides])
     p = cfg.ppo
     rng = np.random.default_rng(0)
-    table = Table(title=f"LearnerCore.update vs raw fwd+bwd+Adam, actor/critic {list(p.actor_hidden)}, "
-                        f"{p.num_epochs} epochs x {p.num_minibatches} mini-batches, 1 torch thread")  # fmt: skip
-    for col in ("batch (T x E)", "raw samples/s", "learner samples/s", "ratio (wall)", "ratio (CPU)",
-                "update ms", "submit samples/s"):  # fmt: skip
+    table = Table(
+        title=f"LearnerCore.update vs raw fwd+bwd+Adam, actor/critic {list(p.actor_hidden)}, "
+        f"{p.num_epochs} epochs x {p.num_minibatches} mini-batches, 1 torch thread"
+    )
+    for col in (
+        "batch (T x E)",
+        "raw samples/s",
+        "learner samples/s",
+        "ratio (wall)",
+        "ratio (CPU)",
+        "update ms",
+        "submit samples/s",
+    ):
         table.add_column(col, justify="right")
     for E in args.envs:
         N = args.steps * E
@@ -125,10 +140,19 @@ def main() -> None:
                 for out, v in ((rw, a[0]), (rc, a[1]), (lw, b[0]), (lc, b[1]), (sw, s_wall)):
                     out.append(v)
         raw_w, raw_c, l_w, l_c = (float(np.median(x)) for x in (rw, rc, lw, lc))
-        table.add_row(f"{N:,} ({args.steps} x {E})", f"{N / raw_w:,.0f}", f"{N / l_w:,.0f}", f"{raw_w / l_w:.2f}",
-                      f"{raw_c / l_c:.2f}", f"{1e3 * l_w:.0f}", f"{N / float(np.median(sw)):,.0f}")  # fmt: skip
-        console.print(f"batch {N}: raw {N / raw_w:,.0f} samples/s, learner {N / l_w:,.0f} samples/s, "
-                      f"ratio {raw_w / l_w:.2f} (wall) {raw_c / l_c:.2f} (CPU)")  # fmt: skip
+        table.add_row(
+            f"{N:,} ({args.steps} x {E})",
+            f"{N / raw_w:,.0f}",
+            f"{N / l_w:,.0f}",
+            f"{raw_w / l_w:.2f}",
+            f"{raw_c / l_c:.2f}",
+            f"{1e3 * l_w:.0f}",
+            f"{N / float(np.median(sw)):,.0f}",
+        )
+        console.print(
+            f"batch {N}: raw {N / raw_w:,.0f} samples/s, learner {N / l_w:,.0f} samples/s, "
+            f"ratio {raw_w / l_w:.2f} (wall) {raw_c / l_c:.2f} (CPU)"
+        )
     console.print(table)
 
 

@@ -32,8 +32,9 @@ from services.discriminator.service import run
 from services.runtime import ServiceRuntime
 
 
-def measure_pair(a: Callable[[], object], b: Callable[[], object], seconds: float,
-                 min_iters: int = 5) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def measure_pair(
+    a: Callable[[], object], b: Callable[[], object], seconds: float, min_iters: int = 5
+) -> tuple[np.ndarray, np.ndarray]:
     """Latencies (s) of ``a`` and ``b`` called alternately for about ``seconds``: interleaving makes both paths
     see the same background load (the machine is shared), so their ratio is fair even when absolute figures drift."""
     for _ in range(3):  # warm-up: allocator, zenoh routes
@@ -61,8 +62,12 @@ def main() -> None:
     W = args.window * XI_DIM
     router = tp.EmbeddedRouter().start()
     cfg = load_config(overrides=[f'transport.connect=["{router.endpoint}"]'])
-    cfg = dataclasses.replace(cfg, discriminator=dataclasses.replace(
-        cfg.discriminator, hidden=tuple(args.hidden), max_reward_batch=max(args.batches)))  # fmt: skip
+    cfg = dataclasses.replace(
+        cfg,
+        discriminator=dataclasses.replace(
+            cfg.discriminator, hidden=tuple(args.hidden), max_reward_batch=max(args.batches)
+        ),
+    )
     rng = np.random.default_rng(0)
     ref = rng.normal(size=(1024, W)).astype(np.float32)
     body = TrainerCore(cfg.discriminator, ref, ref.mean(0), ref.std(0), "bench").weights_body()
@@ -71,8 +76,9 @@ def main() -> None:
     local.load_weights(body)
     side = tp.open_session(cfg.transport)
     # stands in for the trainer: answers the replica's disc_weights_query with the same weights
-    weights_q = zw.MessageQueryable(side, tp.DISC_WEIGHTS, lambda _m: ("disc_weights", body),
-                                    expect="disc_weights_query")  # fmt: skip
+    weights_q = zw.MessageQueryable(
+        side, tp.DISC_WEIGHTS, lambda _m: ("disc_weights", body), expect="disc_weights_query"
+    )
     rt = ServiceRuntime(cfg, role="reward", instance_id="bench-replica", connect=[router.endpoint])
     thread = threading.Thread(target=run, args=(cfg, rt), kwargs={"role": "reward"}, daemon=True)
     thread.start()
@@ -81,19 +87,36 @@ def main() -> None:
         raise SystemExit("the reward replica did not come up")
 
     table = Table(title=f"ADP reward serving, D hidden {args.hidden}, window {W}, 1 torch thread")
-    for col in ("batch", "in-proc win/s", "in-proc p50 ms", "in-proc p99 ms", "zenoh win/s", "zenoh p50 ms",
-                "zenoh p99 ms", "zenoh/in-proc throughput"):  # fmt: skip
+    for col in (
+        "batch",
+        "in-proc win/s",
+        "in-proc p50 ms",
+        "in-proc p99 ms",
+        "zenoh win/s",
+        "zenoh p50 ms",
+        "zenoh p99 ms",
+        "zenoh/in-proc throughput",
+    ):
         table.add_column(col, justify="right")
     try:
         for B in args.batches:
             w = rng.normal(size=(B, W)).astype(np.float32)
             np.testing.assert_allclose(client.rewards(w)[0], local.rewards(w)[0], rtol=1e-5, atol=1e-6)
-            ll, lz = measure_pair(functools.partial(local.rewards, w), functools.partial(client.rewards, w),
-                                  2 * args.seconds)  # fmt: skip
+            ll, lz = measure_pair(
+                functools.partial(local.rewards, w), functools.partial(client.rewards, w), 2 * args.seconds
+            )
             (p50_l, p99_l), (p50_z, p99_z) = np.percentile(ll, [50, 99]), np.percentile(lz, [50, 99])
             tl, tz = B / ll.mean(), B / lz.mean()  # windows/s over back-to-back calls
-            table.add_row(str(B), f"{tl:,.0f}", f"{1e3 * p50_l:.3f}", f"{1e3 * p99_l:.3f}", f"{tz:,.0f}",
-                          f"{1e3 * p50_z:.3f}", f"{1e3 * p99_z:.3f}", f"{tz / tl:.2f}")  # fmt: skip
+            table.add_row(
+                str(B),
+                f"{tl:,.0f}",
+                f"{1e3 * p50_l:.3f}",
+                f"{1e3 * p99_l:.3f}",
+                f"{tz:,.0f}",
+                f"{1e3 * p50_z:.3f}",
+                f"{1e3 * p99_z:.3f}",
+                f"{tz / tl:.2f}",
+            )
             console.print(f"batch {B}: in-process {tl:,.0f} win/s, zenoh {tz:,.0f} win/s, ratio {tz / tl:.2f}")
     finally:
         console.print(table)

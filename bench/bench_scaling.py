@@ -46,8 +46,11 @@ def reward_latency(status: dict[str, dict[str, float]]) -> tuple[float, float, i
     per = [m for sid, m in status.items() if sid.startswith("actor-") and m.get("reward_latency_samples", 0) > 0]
     if not per:
         return float("nan"), float("nan"), 0
-    return (statistics.median(m["reward_latency_p50_seconds"] for m in per),
-            max(m["reward_latency_p99_seconds"] for m in per), len(per))  # fmt: skip
+    return (
+        statistics.median(m["reward_latency_p50_seconds"] for m in per),
+        max(m["reward_latency_p99_seconds"] for m in per),
+        len(per),
+    )
 
 
 def measure(args: argparse.Namespace, n: int) -> dict[str, Any]:
@@ -56,12 +59,22 @@ def measure(args: argparse.Namespace, n: int) -> dict[str, Any]:
 
     cfg = load_config(None, list(args.set))
     per_update = cfg.env.num_envs * cfg.env.rollout_steps * chunks_per_update(cfg, n)
-    extra = [*(["--quick-dataset"] if args.quick_dataset else []),
-             *(["--no-dataset-build"] if args.no_dataset_build else [])]  # fmt: skip
+    extra = [
+        *(["--quick-dataset"] if args.quick_dataset else []),
+        *(["--no-dataset-build"] if args.no_dataset_build else []),
+    ]
     with tempfile.TemporaryDirectory(prefix=f"bench-scaling-{n}-") as tmp:
-        res = run_up(Path(tmp), total_steps=per_update * (args.updates + args.skip), method=args.method,
-                     actors=n, data_dir=args.data_dir, sets=args.set, extra=extra, timeout_s=args.timeout,
-                     poll_roles=("actor",) if methods.spec(args.method).has_discriminator else ())  # fmt: skip
+        res = run_up(
+            Path(tmp),
+            total_steps=per_update * (args.updates + args.skip),
+            method=args.method,
+            actors=n,
+            data_dir=args.data_dir,
+            sets=args.set,
+            extra=extra,
+            timeout_s=args.timeout,
+            poll_roles=("actor",) if methods.spec(args.method).has_discriminator else (),
+        )
         if args.keep_metrics is not None and res.run_dir is not None:
             args.keep_metrics.mkdir(parents=True, exist_ok=True)
             (args.keep_metrics / f"metrics_{n}_actors.jsonl").write_bytes((res.run_dir / "metrics.jsonl").read_bytes())
@@ -90,21 +103,31 @@ def main() -> None:
     for n in counts:
         r = measure(args, n)
         results.append(r)
-        print(f"{n:3d} actor(s): {r['env_steps_per_s']:9,.0f} env steps/s  update share {r['update_share']:.2f}  "
-              f"update {r['update_s']:.2f} s  chunks/update {r['chunks_per_update']:.1f}  lag {r['lag']:.2f}  "
-              f"reward query p50 {1e3 * r['reward_p50_s']:.1f} ms p99 {1e3 * r['reward_p99_s']:.1f} ms "
-              f"({r['reward_actors']} actors)", flush=True)  # fmt: skip
+        print(
+            f"{n:3d} actor(s): {r['env_steps_per_s']:9,.0f} env steps/s  update share {r['update_share']:.2f}  "
+            f"update {r['update_s']:.2f} s  chunks/update {r['chunks_per_update']:.1f}  lag {r['lag']:.2f}  "
+            f"reward query p50 {1e3 * r['reward_p50_s']:.1f} ms p99 {1e3 * r['reward_p99_s']:.1f} ms "
+            f"({r['reward_actors']} actors)",
+            flush=True,
+        )
     base = next((r["env_steps_per_s"] for r in results if r["actors"] == 1), None)
-    print("\n| actors | env steps/s | efficiency vs 1 | update share | reward p50 / p99 ms |\n|---:|---:|---:|---:|---:|")
+    print(
+        "\n| actors | env steps/s | efficiency vs 1 | update share | reward p50 / p99 ms |\n|---:|---:|---:|---:|---:|"
+    )
     for r in results:
         r["efficiency"] = r["env_steps_per_s"] / (r["actors"] * base) if base else float("nan")
-        print(f"| {r['actors']} | {r['env_steps_per_s']:,.0f} | {r['efficiency']:.2f} | {r['update_share']:.2f} | "
-              f"{1e3 * r['reward_p50_s']:.1f} / {1e3 * r['reward_p99_s']:.1f} |")
+        print(
+            f"| {r['actors']} | {r['env_steps_per_s']:,.0f} | {r['efficiency']:.2f} | {r['update_share']:.2f} | "
+            f"{1e3 * r['reward_p50_s']:.1f} / {1e3 * r['reward_p99_s']:.1f} |"
+        )
     if args.json is not None:
         from common.store.atomic import atomic_write_text
 
-        atomic_write_text(args.json, json.dumps({"method": args.method, "sets": args.set, "cores": os.cpu_count(),
-                                                 "results": results}, indent=2) + "\n")  # fmt: skip
+        atomic_write_text(
+            args.json,
+            json.dumps({"method": args.method, "sets": args.set, "cores": os.cpu_count(), "results": results}, indent=2)
+            + "\n",
+        )
 
 
 if __name__ == "__main__":

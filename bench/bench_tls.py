@@ -71,8 +71,10 @@ def main() -> None:
         creds = make_credentials(Path(tmp) / "creds")
         tcp = measure(None, size, args.messages, args.queries)
         tls = measure(creds, size, args.messages, args.queries)
-    print(f"put {args.mib:g} MiB x {args.messages}: tcp {tcp[0]:,.0f} MB/s, tls {tls[0]:,.0f} MB/s, "
-          f"ratio tls/tcp {tls[0] / tcp[0]:.2f}")
+    print(
+        f"put {args.mib:g} MiB x {args.messages}: tcp {tcp[0]:,.0f} MB/s, tls {tls[0]:,.0f} MB/s, "
+        f"ratio tls/tcp {tls[0] / tcp[0]:.2f}"
+    )
     print(f"query round trips: tcp {tcp[1]:,.0f}/s, tls {tls[1]:,.0f}/s, ratio tls/tcp {tls[1] / tcp[1]:.2f}")
 
 

@@ -39,8 +39,9 @@ def child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 
-def _poll_status(out: Path, roles: Sequence[str], every_s: float, stop: threading.Event,
-                 into: dict[str, dict[str, float]]) -> None:  # fmt: skip
+def _poll_status(
+    out: Path, roles: Sequence[str], every_s: float, stop: threading.Event, into: dict[str, dict[str, float]]
+) -> None:
     """Every ``every_s`` ask each role's services for their status over the run's router, keep the last reply."""
     from common.config import load_config
     from common.wire.transport import TransportError, admin_key, open_session, query_all
@@ -59,8 +60,9 @@ def _poll_status(out: Path, roles: Sequence[str], every_s: float, stop: threadin
                     continue
             for role in roles:
                 try:
-                    replies = query_all(session, admin_key(role), "admin", {"command": "status"}, timeout=2.0,
-                                        expect="status")  # fmt: skip
+                    replies = query_all(
+                        session, admin_key(role), "admin", {"command": "status"}, timeout=2.0, expect="status"
+                    )
                 except TransportError:
                     continue
                 for r in replies:
@@ -70,12 +72,35 @@ def _poll_status(out: Path, roles: Sequence[str], every_s: float, stop: threadin
             session.close()
 
 
-def run_up(out: Path, *, total_steps: int, method: str, actors: int | str | None, data_dir: Path,
-           sets: Sequence[str] = (), extra: Sequence[str] = (), timeout_s: float = 1800.0,
-           poll_roles: Sequence[str] = (), poll_every_s: float = 3.0) -> UpResult:  # fmt: skip
+def run_up(
+    out: Path,
+    *,
+    total_steps: int,
+    method: str,
+    actors: int | str | None,
+    data_dir: Path,
+    sets: Sequence[str] = (),
+    extra: Sequence[str] = (),
+    timeout_s: float = 1800.0,
+    poll_roles: Sequence[str] = (),
+    poll_every_s: float = 3.0,
+) -> UpResult:
     """Run ``adp up`` into ``out`` (a fresh directory) until the learner has consumed ``total_steps``."""
-    cmd = [sys.executable, "-m", "cli.main", "up", "--total-steps", str(total_steps), "--method", method,
-           "--data-dir", str(data_dir), "--set", f'run.out_dir="{out}"', *extra]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "cli.main",
+        "up",
+        "--total-steps",
+        str(total_steps),
+        "--method",
+        method,
+        "--data-dir",
+        str(data_dir),
+        "--set",
+        f'run.out_dir="{out}"',
+        *extra,
+    ]
     if actors is not None:
         cmd += ["--actors", str(actors)]
     for s in sets:
@@ -84,13 +109,21 @@ def run_up(out: Path, *, total_steps: int, method: str, actors: int | str | None
     stop = threading.Event()
     poller = None
     if poll_roles:
-        poller = threading.Thread(target=_poll_status, args=(out, tuple(poll_roles), poll_every_s, stop, status),
-                                  daemon=True)  # fmt: skip
+        poller = threading.Thread(
+            target=_poll_status, args=(out, tuple(poll_roles), poll_every_s, stop, status), daemon=True
+        )
         poller.start()
     t0 = time.time()
     try:
-        proc = subprocess.run(cmd, cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True, timeout=timeout_s)  # fmt: skip
+        proc = subprocess.run(
+            cmd,
+            cwd=ROOT,
+            env=child_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            timeout=timeout_s,
+        )
     finally:
         stop.set()
         if poller is not None:
@@ -131,7 +164,12 @@ def throughput(rows: list[dict[str, Any]], skip: int) -> dict[str, float]:
         counts = {int(k.rsplit("/", 1)[1]): float(v or 0.0) for k, v in r.items() if k.startswith("policy_lag/")}
         return sum(k * n for k, n in counts.items()) / max(1e-9, sum(counts.values()))
 
-    return {"env_steps_per_s": steps / wall, "update_share": upd / wall, "updates": float(len(rows) - 1),
-            "bf16": float(rows[-1].get("ppo/bf16", float("nan"))), "lag": statistics.mean(lag(r) for r in rows[1:]),
-            "chunks_per_update": statistics.mean(float(r.get("learner/batch_chunks", 1.0)) for r in rows[1:]),
-            "update_s": statistics.median(float(r.get("perf/update_seconds", 0.0)) for r in rows[1:])}  # fmt: skip
+    return {
+        "env_steps_per_s": steps / wall,
+        "update_share": upd / wall,
+        "updates": float(len(rows) - 1),
+        "bf16": float(rows[-1].get("ppo/bf16", float("nan"))),
+        "lag": statistics.mean(lag(r) for r in rows[1:]),
+        "chunks_per_update": statistics.mean(float(r.get("learner/batch_chunks", 1.0)) for r in rows[1:]),
+        "update_s": statistics.median(float(r.get("perf/update_seconds", 0.0)) for r in rows[1:]),
+    }

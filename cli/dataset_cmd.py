@@ -30,8 +30,14 @@ def build(
     cfg = resolve_config(config, set_).dataset
     console = Console()
     n = len(make_jobs(cfg, quick=quick))
-    with Progress(TextColumn("[bold]SRBD TO"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.description}"), console=console) as progress:
+    with Progress(
+        TextColumn("[bold]SRBD TO"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.description}"),
+        console=console,
+    ) as progress:
         task = progress.add_task("", total=n)
 
         def on_done(name: str, ok: bool, status: dict[str, Any]) -> None:
@@ -40,9 +46,11 @@ def build(
             progress.update(task, advance=1, description=name)
 
         manifest = build_dataset(cfg, out, quick=quick, workers=workers or None, on_done=on_done)
-    console.print(f"dataset [bold]{manifest['id']}[/bold] -> {out}: {manifest['n_trajectories']} trajectories, "
-                  f"{manifest['n_windows']} windows, {len(manifest['failed'])} failed, "
-                  f"{manifest['build_time_s']:.1f} s")
+    console.print(
+        f"dataset [bold]{manifest['id']}[/bold] -> {out}: {manifest['n_trajectories']} trajectories, "
+        f"{manifest['n_windows']} windows, {len(manifest['failed'])} failed, "
+        f"{manifest['build_time_s']:.1f} s"
+    )
     if manifest["failed"]:
         console.print("[red]left out:[/red] " + ", ".join(f["name"] for f in manifest["failed"]))
 
@@ -68,21 +76,49 @@ def inspect(path: Path = typer.Argument(..., help="dataset directory")) -> None:
     ds = _open(path)
     m = ds.manifest
     table = Table(title=f"dataset {m['id']}  K={m['K']}  window dim={m['window_dim']}  windows={m['n_windows']}")
-    for col in ("name", "mode", "command (vx, vy, wz)", "steps", "windows", "status", "iter", "solve s",
-                "mean v_h (x, y)"):
+    for col in (
+        "name",
+        "mode",
+        "command (vx, vy, wz)",
+        "steps",
+        "windows",
+        "status",
+        "iter",
+        "solve s",
+        "mean v_h (x, y)",
+    ):
         table.add_column(col, no_wrap=True)
     for entry, tr in ds.iter_trajectories():
         vh = tr["xi"][:, 0:2].mean(0)
-        table.add_row(entry["name"], entry["mode"], "({:+.2f}, {:+.2f}, {:+.2f})".format(*entry["command"]),
-                      str(entry["n_steps"]), str(entry["n_windows"]), entry["status"], str(entry["iterations"]),
-                      f"{entry['solve_time_s']:.2f}", f"({vh[0]:+.3f}, {vh[1]:+.3f})")
+        table.add_row(
+            entry["name"],
+            entry["mode"],
+            "({:+.2f}, {:+.2f}, {:+.2f})".format(*entry["command"]),
+            str(entry["n_steps"]),
+            str(entry["n_windows"]),
+            entry["status"],
+            str(entry["iterations"]),
+            f"{entry['solve_time_s']:.2f}",
+            f"({vh[0]:+.3f}, {vh[1]:+.3f})",
+        )
     for f in m["failed"]:
-        table.add_row(f["name"], f["mode"], "({:+.2f}, {:+.2f}, {:+.2f})".format(*f["command"]), "-", "-",
-                      f"[red]{f['status']}[/red]", str(f.get("iterations", "-")), "-", "-")
+        table.add_row(
+            f["name"],
+            f["mode"],
+            "({:+.2f}, {:+.2f}, {:+.2f})".format(*f["command"]),
+            "-",
+            "-",
+            f"[red]{f['status']}[/red]",
+            str(f.get("iterations", "-")),
+            "-",
+            "-",
+        )
     console = Console(width=max(Console().width, 150))  # the table is wide; do not wrap it under pipes
     console.print(table)
-    console.print(f"build time {m['build_time_s']:.1f} s on {m['workers']} workers; "
-                  f"normaliser std range [{float(np.min(ds.stats.std)):.3g}, {float(np.max(ds.stats.std)):.3g}]")
+    console.print(
+        f"build time {m['build_time_s']:.1f} s on {m['workers']} workers; "
+        f"normaliser std range [{float(np.min(ds.stats.std)):.3g}, {float(np.max(ds.stats.std)):.3g}]"
+    )
 
 
 def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, gravity: float, path: Path) -> None:
@@ -97,7 +133,7 @@ def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, grav
 
     t = tr["t"] - tr["t"][0]
     xi = tr["xi"]
-    t_xi = t[len(t) - len(xi):]  # feature frame k sits at knot k; knot 0 gives no frame (common.prior.features timing)
+    t_xi = t[len(t) - len(xi) :]  # feature frame k sits at knot k; knot 0 gives no frame (common.prior.features timing)
     cmd = tr["command"]
     weight = mass * gravity
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
@@ -112,8 +148,18 @@ def plot_trajectory(entry: dict[str, Any], tr: dict[str, Any], mass: float, grav
         ax[1].plot(t, np.hypot(tr[key][:, 0], tr[key][:, 1]) / weight, color=col, ls=":", label=f"{side} |f_xy| / mg")
     for j, (col, lab) in enumerate((("C2", "left stance"), ("C3", "right stance"))):
         c = tr["contact"][:, j] > 0.5
-        ax[1].fill_between(t, j * 0.0, 1.0, where=c, transform=ax[1].get_xaxis_transform(), color=col, alpha=0.12,
-                           step="mid", lw=0, label=lab)
+        ax[1].fill_between(
+            t,
+            j * 0.0,
+            1.0,
+            where=c,
+            transform=ax[1].get_xaxis_transform(),
+            color=col,
+            alpha=0.12,
+            step="mid",
+            lw=0,
+            label=lab,
+        )
     ax[1].set_ylabel("contact force / weight")
     ax[1].legend(loc="upper right", fontsize=8, ncol=3)
     for i, lab in enumerate(("L_x,h", "L_y,h", "L_z,h")):

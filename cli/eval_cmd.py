@@ -24,8 +24,13 @@ WorkersOpt = typer.Option(-1, "--workers", help="worker processes (-1: eval.work
 def _progress() -> Iterator[Callable[[str, int], Callable[[int], None]]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("env steps"), TimeElapsedColumn()) as progress:
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("env steps"),
+        TimeElapsedColumn(),
+    ) as progress:
 
         def factory(name: str, total: int) -> Callable[[int], None]:
             task = progress.add_task(name, total=total)
@@ -57,9 +62,13 @@ def push(
     label: list[str] | None = LabelOpt,
     out: Path | None = OutOpt,
     workers: int = WorkersOpt,
-    video: Path | None = typer.Option(None, "--video", help="also render each checkpoint's representative lateral "
-                                      "push (trial 0 of the eval.sens_direction cell at eval.dv_unified) to "
-                                      "DIR/<label>.mp4"),
+    video: Path | None = typer.Option(
+        None,
+        "--video",
+        help="also render each checkpoint's representative lateral "
+        "push (trial 0 of the eval.sens_direction cell at eval.dv_unified) to "
+        "DIR/<label>.mp4",
+    ),
     config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
@@ -79,8 +88,14 @@ def push(
     out_dir = out or Path(cfg.eval.out_dir)
     names = _labels(label, specs)
     with _progress() as factory:
-        doc = evaluate_push(cfg, specs, out_dir, workers=cfg.eval.workers if workers < 0 else workers,
-                            labels=names, progress_factory=factory)
+        doc = evaluate_push(
+            cfg,
+            specs,
+            out_dir,
+            workers=cfg.eval.workers if workers < 0 else workers,
+            labels=names,
+            progress_factory=factory,
+        )
     typer.echo((out_dir / "push.md").read_text())
     typer.echo(f"wrote {out_dir / 'push.json'}, {out_dir / 'push.md'}, {out_dir / 'fig4_push_recovery.png'}")
     if video is not None:
@@ -102,16 +117,18 @@ def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> N
                 res = eval_trial(cfg, spec, writer.append, label=name, progress=factory(f"video {name}", steps))
             fell = res.fell_at_s[0]
             outcome = f"fell at {fell:.2f} s" if fell is not None else "stood"
-            typer.echo(f"wrote {path}: {cfg.eval.sens_direction} push of {cfg.eval.dv_unified} m/s, trial 0 "
-                       f"({outcome})")
+            typer.echo(
+                f"wrote {path}: {cfg.eval.sens_direction} push of {cfg.eval.dv_unified} m/s, trial 0 ({outcome})"
+            )
 
 
 @app.command("sensitivity")
 def sensitivity(
     checkpoints: list[str] = typer.Argument(..., help="checkpoints (or scripted:stand) whose episodes are pooled"),
     label: list[str] | None = LabelOpt,
-    dataset: Path | None = typer.Option(None, "--dataset", help="reference dataset for d_dyn (default: "
-                                        "eval.dataset_dir; none: pre-push statistics)"),
+    dataset: Path | None = typer.Option(
+        None, "--dataset", help="reference dataset for d_dyn (default: eval.dataset_dir; none: pre-push statistics)"
+    ),
     out: Path | None = OutOpt,
     workers: int = WorkersOpt,
     config: ConfigOpt = None,
@@ -125,7 +142,14 @@ def sensitivity(
     out_dir = out or Path(cfg.eval.out_dir)
     ds = str(dataset) if dataset is not None else cfg.eval.dataset_dir
     with _progress() as factory:
-        evaluate_sensitivity(cfg, specs, out_dir, workers=cfg.eval.workers if workers < 0 else workers,
-                             dataset_dir=ds, labels=_labels(label, specs), progress_factory=factory)
+        evaluate_sensitivity(
+            cfg,
+            specs,
+            out_dir,
+            workers=cfg.eval.workers if workers < 0 else workers,
+            dataset_dir=ds,
+            labels=_labels(label, specs),
+            progress_factory=factory,
+        )
     typer.echo((out_dir / "sensitivity.md").read_text())
     typer.echo(f"wrote {out_dir / 'sensitivity.json'}, {out_dir / 'fig5_sensitivity.png'}")

@@ -34,5 +34,7 @@ def register(app: typer.Typer) -> None:
         except ExportError as e:
             typer.secho(str(e), fg=typer.colors.RED, err=True)
             raise typer.Exit(2) from e
-        typer.echo(f"wrote {out} (obs {desc['observation']['dim']} -> joint_targets 29, action "
-                   f"{len(desc['active_joints'])}) and {side}")
+        typer.echo(
+            f"wrote {out} (obs {desc['observation']['dim']} -> joint_targets 29, action "
+            f"{len(desc['active_joints'])}) and {side}"
+        )

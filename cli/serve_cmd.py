@@ -29,8 +29,15 @@ SERVICES: dict[str, tuple[str, str]] = {
 }
 
 
-def _serve(service: str, config: Path | None, set_: list[str] | None, connect: list[str] | None,
-           metrics_port: int | None, instance_id: str | None, **options: Any) -> None:  # fmt: skip
+def _serve(
+    service: str,
+    config: Path | None,
+    set_: list[str] | None,
+    connect: list[str] | None,
+    metrics_port: int | None,
+    instance_id: str | None,
+    **options: Any,
+) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = resolve_config(config, set_)
     module_name, role = SERVICES[service]
@@ -56,21 +63,33 @@ def serve_dataset(
         "datasets"
     ),
     quick: Annotated[bool, typer.Option("--quick", help="build the quick dataset if none is cached")] = False,
-    no_build: Annotated[bool, typer.Option("--no-build", help="serve a prebuilt dataset only: a missing one is an "
-                                           "error, never built (no CasADi needed)")] = False,
-    config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
-    metrics_port: MetricsPortOpt = None, instance_id: IdOpt = None,
-) -> None:  # fmt: skip
+    no_build: Annotated[
+        bool,
+        typer.Option(
+            "--no-build",
+            help="serve a prebuilt dataset only: a missing one is an error, never built (no CasADi needed)",
+        ),
+    ] = False,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    connect: ConnectOpt = None,
+    metrics_port: MetricsPortOpt = None,
+    instance_id: IdOpt = None,
+) -> None:
     """Serve the reference windows D_dyn (building the dataset first if none is cached, unless --no-build)."""
-    _serve("dataset", config, set_, connect, metrics_port, instance_id, data_dir=data_dir, quick=quick,
-           build=not no_build)
+    _serve(
+        "dataset", config, set_, connect, metrics_port, instance_id, data_dir=data_dir, quick=quick, build=not no_build
+    )
 
 
 @app.command("actor")
 def serve_actor(
-    config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
-    metrics_port: MetricsPortOpt = None, instance_id: IdOpt = None,
-) -> None:  # fmt: skip
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    connect: ConnectOpt = None,
+    metrics_port: MetricsPortOpt = None,
+    instance_id: IdOpt = None,
+) -> None:
     """Run batched G1 environments and stream rollout chunks and feature windows."""
     _serve("actor", config, set_, connect, metrics_port, instance_id)
 
@@ -81,9 +100,12 @@ def serve_learner(
         "runs/default"
     ),
     resume: Annotated[bool, typer.Option("--resume", help="continue from the newest checkpoint in run-dir")] = False,
-    config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
-    metrics_port: MetricsPortOpt = None, instance_id: IdOpt = None,
-) -> None:  # fmt: skip
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    connect: ConnectOpt = None,
+    metrics_port: MetricsPortOpt = None,
+    instance_id: IdOpt = None,
+) -> None:
     """Run PPO on incoming rollout chunks and broadcast policy weights."""
     _serve("learner", config, set_, connect, metrics_port, instance_id, run_dir=run_dir, resume=resume)
 
@@ -92,9 +114,12 @@ def serve_learner(
 def serve_discriminator(
     role: Annotated[str, typer.Option("--role", help="'trainer' (one) or 'reward' (replicas)")] = "reward",
     checkpoint_dir: Annotated[Path | None, typer.Option("--checkpoint-dir", help="trainer: save/resume D here")] = None,
-    config: ConfigOpt = None, set_: SetOpt = None, connect: ConnectOpt = None,
-    metrics_port: MetricsPortOpt = None, instance_id: IdOpt = None,
-) -> None:  # fmt: skip
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    connect: ConnectOpt = None,
+    metrics_port: MetricsPortOpt = None,
+    instance_id: IdOpt = None,
+) -> None:
     """Train D_phi (role trainer) or answer ADP reward queries with the newest D weights (role reward)."""
     if role not in ("trainer", "reward"):
         typer.secho(f"--role: expected 'trainer' or 'reward', got {role!r}", fg=typer.colors.RED, err=True)

@@ -47,15 +47,19 @@ def _status(session: Any, role: str, timeout: float = 2.0) -> dict[str, Any] | N
     from common.wire.transport import TransportError, admin_key, query_all
 
     try:
-        replies = query_all(session, admin_key(role), "admin", {"command": "status"}, timeout=timeout,
-                            expect="status")  # fmt: skip
+        replies = query_all(session, admin_key(role), "admin", {"command": "status"}, timeout=timeout, expect="status")
     except TransportError:
         return None
     return replies[0].body if replies else None
 
 
-def _progress_table(learner: dict[str, Any] | None, disc: dict[str, Any] | None, stack: dict[str, float],
-                    total_steps: int, started: float) -> Any:  # fmt: skip
+def _progress_table(
+    learner: dict[str, Any] | None,
+    disc: dict[str, Any] | None,
+    stack: dict[str, float],
+    total_steps: int,
+    started: float,
+) -> Any:
     from rich.table import Table
 
     m = learner["metrics"] if learner else {}
@@ -66,35 +70,45 @@ def _progress_table(learner: dict[str, Any] | None, disc: dict[str, Any] | None,
     t = Table(title="adp up", show_header=False, expand=False)
     t.add_column("what")
     t.add_column("value")
-    t.add_row("iteration / policy version", f"{int(m.get('updates_total', 0))} / {learner['version'] if learner else '-'}")
+    t.add_row(
+        "iteration / policy version", f"{int(m.get('updates_total', 0))} / {learner['version'] if learner else '-'}"
+    )
     t.add_row("env steps", f"{int(steps):,} / {total_steps:,} ({100 * steps / max(total_steps, 1):.1f} %)")
     t.add_row("env steps/s (last iteration)", f"{rate:,.0f}")
-    t.add_row("episode return / length", f"{m.get('episode_return', float('nan')):.3f} / {m.get('episode_length', float('nan')):.1f}")
+    t.add_row(
+        "episode return / length",
+        f"{m.get('episode_return', float('nan')):.3f} / {m.get('episode_length', float('nan')):.1f}",
+    )
     rewards = {k: v for k, v in m.items() if k.startswith("reward_")}
     for k in sorted(rewards)[:10]:
         t.add_row(k, f"{rewards[k]:+.4f}")
     if disc is not None:
         d = disc["metrics"]
         t.add_row("D loss / D version", f"{d.get('loss', float('nan')):.4f} / {disc['version']}")
-        t.add_row("D(ref) / D(policy) / accuracy",
-                  f"{d.get('d_ref_mean', float('nan')):+.3f} / {d.get('d_policy_mean', float('nan')):+.3f} / "
-                  f"{d.get('accuracy', float('nan')):.3f}")
+        t.add_row(
+            "D(ref) / D(policy) / accuracy",
+            f"{d.get('d_ref_mean', float('nan')):+.3f} / {d.get('d_policy_mean', float('nan')):+.3f} / "
+            f"{d.get('accuracy', float('nan')):.3f}",
+        )
         t.add_row("ADP reward (mean r_D)", f"{m.get('reward_r_D', d.get('reward_policy_mean', float('nan'))):.4f}")
     t.add_row("processes (actors)", f"{int(stack.get('children_running', 0))} ({int(stack.get('actor_running', 0))})")
     t.add_row("elapsed / ETA", f"{elapsed:,.0f} s / {eta:,.0f} s")
     return t
 
 
-def _progress_line(learner: dict[str, Any] | None, disc: dict[str, Any] | None, total_steps: int,
-                   started: float) -> str:  # fmt: skip
+def _progress_line(
+    learner: dict[str, Any] | None, disc: dict[str, Any] | None, total_steps: int, started: float
+) -> str:
     m = learner["metrics"] if learner else {}
     d = disc["metrics"] if disc else {}
     steps = float(m.get("env_steps_total", 0.0))
-    return (f"[{time.time() - started:6.0f} s] version {learner['version'] if learner else '-'} "
-            f"steps {int(steps):,}/{total_steps:,} ({float(m.get('perf_env_steps_per_s', 0.0)):,.0f}/s) "
-            f"return {m.get('episode_return', float('nan')):.2f} len {m.get('episode_length', float('nan')):.0f} "
-            f"r_G {m.get('reward_r_G', float('nan')):.3f} r_D {m.get('reward_r_D', float('nan')):.3f} "
-            f"D loss {d.get('loss', float('nan')):.3f}")  # fmt: skip
+    return (
+        f"[{time.time() - started:6.0f} s] version {learner['version'] if learner else '-'} "
+        f"steps {int(steps):,}/{total_steps:,} ({float(m.get('perf_env_steps_per_s', 0.0)):,.0f}/s) "
+        f"return {m.get('episode_return', float('nan')):.2f} len {m.get('episode_length', float('nan')):.0f} "
+        f"r_G {m.get('reward_r_G', float('nan')):.3f} r_D {m.get('reward_r_D', float('nan')):.3f} "
+        f"D loss {d.get('loss', float('nan')):.3f}"
+    )
 
 
 class _StopSignals:
@@ -136,28 +150,45 @@ class _StopSignals:
 
 
 def _restarts_text(stack: Any) -> str:
-    done = [f"{c.id} x{c.restarts}" + (" (left down)" if c.gave_up else "") for c in stack.children
-            if c.restarts or c.gave_up]  # fmt: skip
+    done = [
+        f"{c.id} x{c.restarts}" + (" (left down)" if c.gave_up else "")
+        for c in stack.children
+        if c.restarts or c.gave_up
+    ]
     return ", ".join(done) if done else "none"
 
 
 def register(app: typer.Typer) -> None:
     @app.command("up")
     def up(
-        actors: Annotated[str | None, typer.Option("--actors", help="actor processes: N or 'auto' (default: the "
-                                                   "cores left after the learner and the discriminator)")] = None,
+        actors: Annotated[
+            str | None,
+            typer.Option(
+                "--actors",
+                help="actor processes: N or 'auto' (default: the cores left after the learner and the discriminator)",
+            ),
+        ] = None,
         total_steps: Annotated[int | None, typer.Option("--total-steps", help="env steps budget")] = None,
         resume: Annotated[Path | None, typer.Option("--resume", help="continue the run in RUN_DIR")] = None,
-        method: Annotated[str | None, typer.Option("--method", help=f"{' | '.join(methods.NAMES)} (default: config; "
-                                                   "what each runs: docs/architecture.md)")] = None,
+        method: Annotated[
+            str | None,
+            typer.Option(
+                "--method", help=f"{' | '.join(methods.NAMES)} (default: config; what each runs: docs/architecture.md)"
+            ),
+        ] = None,
         reward_replicas: Annotated[int, typer.Option("--reward-replicas", help="discriminator reward replicas")] = 1,
         data_dir: Annotated[Path, typer.Option("--data-dir", help="dataset cache")] = Path("datasets"),
         quick_dataset: Annotated[bool, typer.Option("--quick-dataset", help="use the quick dataset")] = False,
-        no_dataset_build: Annotated[bool, typer.Option("--no-dataset-build", help="serve the prebuilt dataset "
-                                                       "under --data-dir only; never build one")] = False,
+        no_dataset_build: Annotated[
+            bool,
+            typer.Option(
+                "--no-dataset-build", help="serve the prebuilt dataset under --data-dir only; never build one"
+            ),
+        ] = False,
         port: Annotated[int | None, typer.Option("--port", help="router port (default: from config / free)")] = None,
-        config: ConfigOpt = None, set_: SetOpt = None,
-    ) -> None:  # fmt: skip
+        config: ConfigOpt = None,
+        set_: SetOpt = None,
+    ) -> None:
         """Run the whole system on this machine until the step budget is spent; writes a run directory."""
         import logging
 
@@ -189,22 +220,34 @@ def register(app: typer.Typer) -> None:
                 resolve_device,  # 'cuda' without a GPU: say so before any process starts
             )
 
-            for key, device in (("ppo.device", cfg.ppo.device), ("discriminator.device", cfg.discriminator.device),
-                                ("env.device", cfg.env.device)):  # fmt: skip
+            for key, device in (
+                ("ppo.device", cfg.ppo.device),
+                ("discriminator.device", cfg.discriminator.device),
+                ("env.device", cfg.env.device),
+            ):
                 resolve_device(device, key)
         except ValueError as e:
             console.print(f"[red]{e}[/red]")
             raise typer.Exit(2) from None
-        stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=n_actors, reward_replicas=reward_replicas,
-                              data_dir=data_dir, quick_dataset=quick_dataset, resume=resume is not None,
-                              build_dataset=not no_dataset_build)  # fmt: skip
-        per_update = (f"{cfg.ppo.chunks_per_update}" if cfg.ppo.chunks_per_update > 0
-                      else "auto = one per live actor")  # fmt: skip
-        console.print(f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s) "
-                      f"(chunks per update: {per_update}; devices: learner {cfg.ppo.device}, D "
-                      f"{cfg.discriminator.device}, actors {cfg.env.device}), "
-                      f"{cfg.run.total_steps:,} env steps, router {stack.endpoint} (mutual TLS), run dir {run_dir}\n"
-                      f"admin commands: adp status --config {stack.config_path}")  # fmt: skip
+        stack = EmbeddedStack(
+            cfg,
+            run_dir,
+            endpoint=endpoint,
+            actors=n_actors,
+            reward_replicas=reward_replicas,
+            data_dir=data_dir,
+            quick_dataset=quick_dataset,
+            resume=resume is not None,
+            build_dataset=not no_dataset_build,
+        )
+        per_update = f"{cfg.ppo.chunks_per_update}" if cfg.ppo.chunks_per_update > 0 else "auto = one per live actor"
+        console.print(
+            f"[bold]adp up[/bold]: method {cfg.ppo.method}, {n_actors} actor(s) "
+            f"(chunks per update: {per_update}; devices: learner {cfg.ppo.device}, D "
+            f"{cfg.discriminator.device}, actors {cfg.env.device}), "
+            f"{cfg.run.total_steps:,} env steps, router {stack.endpoint} (mutual TLS), run dir {run_dir}\n"
+            f"admin commands: adp status --config {stack.config_path}"
+        )
         started = time.time()
         interrupted: str | None = None  # the signal that stopped the run
         rc: int | None = None
@@ -216,15 +259,15 @@ def register(app: typer.Typer) -> None:
                 stack.start()
                 session = open_session(stack.cfg.transport, mode="client", connect=[stack.endpoint], identity="admin")
                 # A terminal gets a live table; a log (CI, nohup) gets one progress line every 10 s.
-                with Live(console=console, refresh_per_second=1, transient=False,
-                          auto_refresh=console.is_terminal) as live:  # fmt: skip
+                with Live(
+                    console=console, refresh_per_second=1, transient=False, auto_refresh=console.is_terminal
+                ) as live:
                     last_line = 0.0
                     while (rc := stack.learner_done()) is None:
                         learner = _status(session, "learner")
                         disc = _status(session, "disc_trainer") if "disc_trainer" in stack.roles else None
                         if console.is_terminal:
-                            live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps,
-                                                        started))  # fmt: skip
+                            live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started))
                         elif time.time() - last_line > 10.0:
                             last_line = time.time()
                             console.print(_progress_line(learner, disc, cfg.run.total_steps, started), soft_wrap=True)
@@ -237,8 +280,11 @@ def register(app: typer.Typer) -> None:
                         time.sleep(1.0)
                     else:
                         (learner_child,) = stack.by_role("learner")
-                        ended = ("learner finished: step budget spent (exit 0)" if rc == 0
-                                 else f"learner died: {stack.end_reason(learner_child)}")  # fmt: skip
+                        ended = (
+                            "learner finished: step budget spent (exit 0)"
+                            if rc == 0
+                            else f"learner died: {stack.end_reason(learner_child)}"
+                        )
         except KeyboardInterrupt:
             interrupted = signals.received or "SIGINT"
             ended = f"interrupted ({interrupted})"
@@ -248,8 +294,10 @@ def register(app: typer.Typer) -> None:
                 if session is not None:
                     session.close()
                 stack.stop()
-        paths = finalise_run(run_dir, extra={"method": cfg.ppo.method, "actors": n_actors, "ended": ended,
-                                             "restarts": _restarts_text(stack)})  # fmt: skip
+        paths = finalise_run(
+            run_dir,
+            extra={"method": cfg.ppo.method, "actors": n_actors, "ended": ended, "restarts": _restarts_text(stack)},
+        )
         console.print(f"run directory: [bold]{run_dir}[/bold]")
         for name, p in paths.items():
             console.print(f"  {name}: {p}")

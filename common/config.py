@@ -68,19 +68,24 @@ def doc(text: str, default: Any = dataclasses.MISSING, *, factory: Any = datacla
 class RobotConfig:
     """The simulated robot and its environment physics."""
 
-    model: RobotModel = doc("robot description: 'g1' (this project's MJCF) or 'menagerie' (needs "
-                            "mujoco-menagerie)", "g1")
+    model: RobotModel = doc(
+        "robot description: 'g1' (this project's MJCF) or 'menagerie' (needs mujoco-menagerie)", "g1"
+    )
     physics_dt: float = doc("physics step in seconds", 0.005)
     control_dt: float = doc("control period in seconds (50 Hz); substeps = control_dt / physics_dt", 0.02)
-    integrator: Integrator = doc("MuJoCo integrator (MJCF keyword): 'implicitfast' (servo damping implicit), 'Euler', 'implicit', 'RK4'",
-                                 "implicitfast")
+    integrator: Integrator = doc(
+        "MuJoCo integrator (MJCF keyword): 'implicitfast' (servo damping implicit), 'Euler', 'implicit', 'RK4'",
+        "implicitfast",
+    )
     cone: Cone = doc("friction cone: 'pyramidal' (faster Newton steps) or 'elliptic'", "pyramidal")
     solver_iterations: int = doc("Newton solver iterations per physics step", 4)
     ls_iterations: int = doc("line-search iterations per Newton iteration", 8)
     foot_friction: float = doc("sliding friction coefficient of the sole boxes (and the pelvis/torso geoms)", 1.0)
     visual_geoms: bool = doc("add massless, non-colliding limb capsules for viewing (cost ~4% of mj_step)", False)
-    menagerie_dir: str = doc("unitree_g1 folder of a mujoco_menagerie clone for model='menagerie' ('' = use the "
-                             "mujoco-menagerie package)", "")
+    menagerie_dir: str = doc(
+        "unitree_g1 folder of a mujoco_menagerie clone for model='menagerie' ('' = use the mujoco-menagerie package)",
+        "",
+    )
 
 
 @dataclass(frozen=True)
@@ -89,17 +94,25 @@ class EnvConfig:
 
     num_envs: int = doc("environments per actor process (128: Python overhead < 15 % of physics, bench_actor)", 128)
     episode_length_s: float = doc("episode time-out in seconds", 20.0)
-    active_joints: JointGroup = doc("joints the policy drives: 'legs_waist' (15) or 'all' (29); also 'legs', "
-                                    "'waist', 'arms' (common/robot/names.py JOINT_GROUPS)", "legs_waist")
+    active_joints: JointGroup = doc(
+        "joints the policy drives: 'legs_waist' (15) or 'all' (29); also 'legs', "
+        "'waist', 'arms' (common/robot/names.py JOINT_GROUPS)",
+        "legs_waist",
+    )
     action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
     seed: int = doc("random seed of the environments", 0)
     nthread: int = doc("mujoco.rollout threads stepping this actor's envs (0: the calling thread)", 1)
     rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
-    chunks_per_version: int = doc("chunks an actor sends per policy version before it waits for a newer one "
-                                  "(0: ppo.max_policy_lag + 1, so nothing it sends goes stale)", 0)
-    device: Device = doc("actor policy inference: 'cpu', 'cuda' or 'auto' (cuda if torch sees a GPU); cpu by default: "
-                         "one [num_envs, obs] forward per control step is launch-bound on a GPU (docs/operations.md)",
-                         "cpu")
+    chunks_per_version: int = doc(
+        "chunks an actor sends per policy version before it waits for a newer one "
+        "(0: ppo.max_policy_lag + 1, so nothing it sends goes stale)",
+        0,
+    )
+    device: Device = doc(
+        "actor policy inference: 'cpu', 'cuda' or 'auto' (cuda if torch sees a GPU); cpu by default: "
+        "one [num_envs, obs] forward per control step is launch-bound on a GPU (docs/operations.md)",
+        "cpu",
+    )
     weights_wait_s: float = doc("how long an actor waits for the learner's first policy weights before warning", 30.0)
     action_clip: float = doc("clip of the raw policy action before scaling", 10.0)
     reset_joint_noise: float = doc("uniform +- noise in rad on the joint angles at reset (0: exact pose)", 0.05)
@@ -111,8 +124,9 @@ class EnvConfig:
     command_deadband: float = doc("sampled planar speeds / yaw rates below this are set to 0", 0.05)
     # Curriculum (common/env/curriculum.py): one level in [0, 1] scales DR half-widths, observation noise, the
     # largest action delay and the largest push; it follows the policy's measured survival time (time to a fall).
-    curriculum: Curriculum = doc("'survival' (level from 0, driven by the survival time) or 'off' (level 1 throughout)",
-                                 "survival")
+    curriculum: Curriculum = doc(
+        "'survival' (level from 0, driven by the survival time) or 'off' (level 1 throughout)", "survival"
+    )
     curriculum_up_s: float = doc("the level rises while the survival time (s) is at least this", 12.0)
     curriculum_down_s: float = doc("the level falls while the survival time (s) is below this", 6.0)
     curriculum_step: float = doc("level change per rollout chunk", 0.02)
@@ -133,7 +147,9 @@ class EnvConfig:
     events_off: tuple[str, ...] = doc(
         "event terms switched off: any of action_delay, dr_friction, dr_link_mass, dr_payload, dr_com_offset, dr_kp, "
         "dr_kd, dr_motor_strength (randomisation), reset_joint_noise, reset_yaw (reset), push (interval); an off "
-        "term does nothing and draws no random numbers", ())
+        "term does nothing and draws no random numbers",
+        (),
+    )
     obs_noise: float = doc("scale of the per-component uniform observation noise (0: none)", 1.0)
     action_delay_steps: int = doc("action delay ~ U{0..x} control steps per env episode (0: none)", 1)
     # Reward-term weights, one per term of common/env/rewards.py, named as the term (task: r^G, reg: r^R).
@@ -150,16 +166,28 @@ class EnvConfig:
     action_rate: float = doc("reg: sum of (a_t - a_{t-1})^2 weight", -0.01)
     joint_limits: float = doc("reg: joint positions beyond the soft limit weight", -5.0)
     soft_limit: float = doc("fraction of each joint range inside which joint_limits is 0", 0.9)
-    feet_air_time: float = doc("reg: (air time - target) at touch-down, while moving, weight (0: its negative "
-                               "pay for short steps made standing still the optimum, docs/learner.md)", 0.0)
-    feet_single_stance: float = doc("reg: min(time in the current contact mode, target) while exactly one foot is "
-                                    "down and a motion is commanded, weight (dense pay for stepping)", 0.0)
-    gait_contact: float = doc("reg: mean over feet of the gait clock's score (stance foot: +-1 down / up; swing "
-                              "foot: 1 - 4 x its share of the weight, clipped to [-1, 1]) while a motion is "
-                              "commanded, weight", 1.0)
-    gait_clock: bool = doc("a gait clock runs in every env: phase = t / period mod 1 with the dataset's walking gait "
-                           "(dataset.walk_gait, the TO's own schedule); (sin, cos) of 2 pi phase join the actor obs "
-                           "(zeros when off) and gait_contact compares the contacts with it", True)
+    feet_air_time: float = doc(
+        "reg: (air time - target) at touch-down, while moving, weight (0: its negative "
+        "pay for short steps made standing still the optimum, docs/learner.md)",
+        0.0,
+    )
+    feet_single_stance: float = doc(
+        "reg: min(time in the current contact mode, target) while exactly one foot is "
+        "down and a motion is commanded, weight (dense pay for stepping)",
+        0.0,
+    )
+    gait_contact: float = doc(
+        "reg: mean over feet of the gait clock's score (stance foot: +-1 down / up; swing "
+        "foot: 1 - 4 x its share of the weight, clipped to [-1, 1]) while a motion is "
+        "commanded, weight",
+        1.0,
+    )
+    gait_clock: bool = doc(
+        "a gait clock runs in every env: phase = t / period mod 1 with the dataset's walking gait "
+        "(dataset.walk_gait, the TO's own schedule); (sin, cos) of 2 pi phase join the actor obs "
+        "(zeros when off) and gait_contact compares the contacts with it",
+        True,
+    )
     feet_air_time_target: float = doc("target swing time in s of feet_air_time; the cap of feet_single_stance", 0.4)
     feet_slip: float = doc("reg: planar foot speed^2 while in contact weight", -0.1)
     pose_deviation: float = doc("reg: |q - q_default|^2 of hip roll/yaw, waist and arms weight", -0.1)
@@ -172,9 +200,11 @@ class DatasetConfig:
     """SRBD trajectory optimisation and the reference dynamics-feature windows (D_dyn)."""
 
     window: int = doc("window length K in control steps of the dynamics windows (reference, actors and D alike)", 8)
-    mass: float = doc("SRBD model mass m in kg of the TO and of the reference's f / (m g); rollouts divide by the "
-                      "robot model's nominal mass (33.341 kg, 'g1'), which the env requires within 5 % of this",
-                      33.34)
+    mass: float = doc(
+        "SRBD model mass m in kg of the TO and of the reference's f / (m g); rollouts divide by the "
+        "robot model's nominal mass (33.341 kg, 'g1'), which the env requires within 5 % of this",
+        33.34,
+    )
     gravity: float = doc("gravitational acceleration in m/s^2 of the TO (the env requires the model's, 9.81)", 9.81)
     dt: float = doc("knot spacing of the TO in seconds: the control step, must equal robot.control_dt", 0.02)
     com_height: float = doc("nominal SRBD CoM height h in m (G1 pelvis 0.793 m, CoM about 0.09 m below)", 0.70)
@@ -197,21 +227,34 @@ class DatasetConfig:
     lateral_gait: tuple[float, float] = doc("lateral stepping gait (period s, duty factor)", (0.8, 0.6))
     backward_gait: tuple[float, float] = doc("backward walking gait (period s, duty factor)", (0.8, 0.6))
     stand_commands: tuple[tuple[float, float, float], ...] = doc(
-        "standing commands (v_x, v_y, omega_z)", ((0.0, 0.0, 0.0),))
+        "standing commands (v_x, v_y, omega_z)", ((0.0, 0.0, 0.0),)
+    )
     walk_commands: tuple[tuple[float, float, float], ...] = doc(
         "forward walking commands (v_x, v_y, omega_z)",
-        ((0.3, 0.0, 0.0), (0.5, 0.0, 0.0), (0.7, 0.0, 0.0), (0.9, 0.0, 0.0), (1.1, 0.0, 0.0), (0.5, 0.15, 0.0),
-        (0.5, -0.15, 0.0)))
+        (
+            (0.3, 0.0, 0.0),
+            (0.5, 0.0, 0.0),
+            (0.7, 0.0, 0.0),
+            (0.9, 0.0, 0.0),
+            (1.1, 0.0, 0.0),
+            (0.5, 0.15, 0.0),
+            (0.5, -0.15, 0.0),
+        ),
+    )
     run_commands: tuple[tuple[float, float, float], ...] = doc(
-        "running commands (v_x, v_y, omega_z)", ((1.5, 0.0, 0.0), (1.8, 0.0, 0.0), (2.1, 0.0, 0.0), (2.4, 0.0, 0.0)))
+        "running commands (v_x, v_y, omega_z)", ((1.5, 0.0, 0.0), (1.8, 0.0, 0.0), (2.1, 0.0, 0.0), (2.4, 0.0, 0.0))
+    )
     turn_commands: tuple[tuple[float, float, float], ...] = doc(
         "turning commands (v_x, v_y, omega_z)",
-        ((0.0, 0.0, 0.5), (0.0, 0.0, -0.5), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.5, 0.0, 0.5), (0.5, 0.0, -0.5)))
+        ((0.0, 0.0, 0.5), (0.0, 0.0, -0.5), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.5, 0.0, 0.5), (0.5, 0.0, -0.5)),
+    )
     lateral_commands: tuple[tuple[float, float, float], ...] = doc(
         "lateral stepping commands (v_x, v_y, omega_z)",
-        ((0.0, 0.2, 0.0), (0.0, -0.2, 0.0), (0.0, 0.4, 0.0), (0.0, -0.4, 0.0)))
+        ((0.0, 0.2, 0.0), (0.0, -0.2, 0.0), (0.0, 0.4, 0.0), (0.0, -0.4, 0.0)),
+    )
     backward_commands: tuple[tuple[float, float, float], ...] = doc(
-        "backward walking commands (v_x, v_y, omega_z)", ((-0.2, 0.0, 0.0), (-0.4, 0.0, 0.0), (-0.6, 0.0, 0.0)))
+        "backward walking commands (v_x, v_y, omega_z)", ((-0.2, 0.0, 0.0), (-0.4, 0.0, 0.0), (-0.6, 0.0, 0.0))
+    )
     horizon_periods: float = doc("TO horizon in gait periods (standing: stand_horizon_s)", 4.0)
     stand_horizon_s: float = doc("TO horizon of the standing mode in s", 2.0)
     cut_start_periods: float = doc("start transient cut from each trajectory, in gait periods", 1.0)
@@ -227,8 +270,11 @@ class DatasetConfig:
 class DiscriminatorConfig:
     """The least-squares dynamics discriminator D_phi and its reward server."""
 
-    device: Device = doc("where the D trainer and the reward replicas run D: 'auto' (cuda if torch sees a GPU), 'cpu' "
-                         "or 'cuda'; published weights are CPU numpy arrays either way", "auto")
+    device: Device = doc(
+        "where the D trainer and the reward replicas run D: 'auto' (cuda if torch sees a GPU), 'cpu' "
+        "or 'cuda'; published weights are CPU numpy arrays either way",
+        "auto",
+    )
     hidden: tuple[int, ...] = doc("hidden layer sizes of the discriminator MLP", (1024, 512))
     lambda_gp: float = doc("gradient-penalty weight lambda_gp on reference windows (AMP_for_hardware: 10)", 10.0)
     reward_scale: float = doc("ADP reward scale c_D", 1.0)
@@ -241,15 +287,20 @@ class DiscriminatorConfig:
     weight_decay: float = doc("Adam weight decay (L2) of D_phi's hidden layers", 1e-3)
     head_weight_decay: float = doc("Adam weight decay (L2) of D_phi's output layer (logit regularisation)", 1e-1)
     input_noise: float = doc("std of Gaussian instance noise added to D's normalised inputs while it trains", 0.05)
-    precision: Precision = doc("D trainer and reward replicas: 'auto' (bf16 autocast when a start-up probe finds it >= "
-                               "1.2x faster), 'fp32' or 'bf16'; parameters, Adam and losses stay fp32", "auto")
+    precision: Precision = doc(
+        "D trainer and reward replicas: 'auto' (bf16 autocast when a start-up probe finds it >= "
+        "1.2x faster), 'fp32' or 'bf16'; parameters, Adam and losses stay fp32",
+        "auto",
+    )
     max_grad_norm: float = doc("gradient-norm clip of D_phi updates (0: no clipping)", 0.0)
     batch_size: int = doc("reference and policy windows per D update (each)", 512)
-    replay_capacity: int = doc("capacity of the policy-window replay buffer B_pi (windows; older policies too)",
-                               500_000)
+    replay_capacity: int = doc(
+        "capacity of the policy-window replay buffer B_pi (windows; older policies too)", 500_000
+    )
     min_policy_windows: int = doc("policy windows in B_pi before the first D update", 2048)
-    update_trigger: UpdateTrigger = doc("when D trains: 'windows' (every windows_per_update new windows) or "
-                                        "'iteration'", "windows")
+    update_trigger: UpdateTrigger = doc(
+        "when D trains: 'windows' (every windows_per_update new windows) or 'iteration'", "windows"
+    )
     windows_per_update: int = doc("new policy windows that trigger one round of D updates ('windows' trigger)", 4096)
     updates_per_round: int = doc("D optimiser steps per round", 2)
     reference_cache: int = doc("reference windows fetched from the dataset service at start and cached", 100_000)
@@ -257,43 +308,61 @@ class DiscriminatorConfig:
     max_reward_batch: int = doc("largest batch of windows one reward query may carry", 65_536)
     replicas: int = doc("reward replicas the launcher starts (more can join or leave at any time)", 1)
     reward_retries: int = doc("replicas a RewardClient tries before a reward query fails", 3)
-    dr_tau: float = doc("Dynamics Reward baseline (eq. 11): temperature tau (reference windows: median r ~ 0.5)",
-                        1e-3)
-    dr_sigma_rel_floor: float = doc("Dynamics Reward: floor of each cluster's sigma_k as a fraction of the pooled "
-                                    "per-dimension std (near-constant dims otherwise make eq. 11 underflow)", 0.25)
-    dr_sigma_cmd: tuple[float, float, float] = doc("Dynamics Reward baseline: command scale sigma_cmd of w_k", (0.3, 0.3, 0.3))
+    dr_tau: float = doc("Dynamics Reward baseline (eq. 11): temperature tau (reference windows: median r ~ 0.5)", 1e-3)
+    dr_sigma_rel_floor: float = doc(
+        "Dynamics Reward: floor of each cluster's sigma_k as a fraction of the pooled "
+        "per-dimension std (near-constant dims otherwise make eq. 11 underflow)",
+        0.25,
+    )
+    dr_sigma_cmd: tuple[float, float, float] = doc(
+        "Dynamics Reward baseline: command scale sigma_cmd of w_k", (0.3, 0.3, 0.3)
+    )
 
 
 @dataclass(frozen=True)
 class PPOConfig:
     """Asymmetric actor-critic PPO of the learner."""
 
-    method: MethodName = doc(f"training method, one of {' | '.join(methods.NAMES)} (common/methods.py: what each "
-                             "needs)", "adp")
-    device: Device = doc("where the learner's networks, optimisers and PPO batches live: 'auto' (cuda if torch sees a "
-                         "GPU), 'cpu' or 'cuda'; weights are published as CPU numpy arrays, checkpoints load on any "
-                         "device", "auto")
+    method: MethodName = doc(
+        f"training method, one of {' | '.join(methods.NAMES)} (common/methods.py: what each needs)", "adp"
+    )
+    device: Device = doc(
+        "where the learner's networks, optimisers and PPO batches live: 'auto' (cuda if torch sees a "
+        "GPU), 'cpu' or 'cuda'; weights are published as CPU numpy arrays, checkpoints load on any "
+        "device",
+        "auto",
+    )
     gamma: float = doc("discount factor", 0.99)
     lam: float = doc("GAE lambda", 0.95)
     actor_hidden: tuple[int, ...] = doc("hidden layer sizes of the Gaussian actor MLP", (512, 256, 128))
     critic_hidden: tuple[int, ...] = doc("hidden layer sizes of the critic MLP (privileged obs)", (512, 256, 128))
     activation: PolicyActivation = doc("hidden activation of actor and critic: elu | relu | tanh | selu | silu", "elu")
-    init_log_std: float = doc("initial log-std of the actor's Gaussian (ln 0.5; sigma 1 makes the regularisation "
-                              "outweigh the task reward, docs/learner.md)", -0.693)
+    init_log_std: float = doc(
+        "initial log-std of the actor's Gaussian (ln 0.5; sigma 1 makes the regularisation "
+        "outweigh the task reward, docs/learner.md)",
+        -0.693,
+    )
     clip_ratio: float = doc("PPO surrogate clip epsilon", 0.2)
     value_clip: float = doc("clip of the value change around the rollout value (<= 0 disables)", 0.2)
     value_loss_coef: float = doc("weight of the value loss", 1.0)
-    entropy_coef: float = doc("weight of the entropy bonus (0.01, rsl_rl's, made sigma grow here: docs/learner.md)",
-                              0.002)
+    entropy_coef: float = doc(
+        "weight of the entropy bonus (0.01, rsl_rl's, made sigma grow here: docs/learner.md)", 0.002
+    )
     learning_rate: float = doc("actor Adam learning rate (initial value under the adaptive schedule)", 1e-3)
     critic_learning_rate: float = doc("critic Adam learning rate, fixed (0: the actor's)", 1e-3)
-    kl_early_stop: float = doc("the actor stops stepping for the rest of an update once its KL passes this x "
-                               "desired_kl (the critic goes on; 0: never)", 2.0)
-    precision: Precision = doc("PPO forward/backward: 'auto' (bf16 autocast when a start-up probe finds it >= 1.2x "
-                               "faster on this device), 'fp32' or 'bf16'; weights, Adam, losses and GAE stay fp32",
-                               "auto")
-    schedule: Schedule = doc("actor learning-rate schedule: 'adaptive' (the KL of each whole update drives it) or "
-                             "'fixed'", "adaptive")
+    kl_early_stop: float = doc(
+        "the actor stops stepping for the rest of an update once its KL passes this x "
+        "desired_kl (the critic goes on; 0: never)",
+        2.0,
+    )
+    precision: Precision = doc(
+        "PPO forward/backward: 'auto' (bf16 autocast when a start-up probe finds it >= 1.2x "
+        "faster on this device), 'fp32' or 'bf16'; weights, Adam, losses and GAE stay fp32",
+        "auto",
+    )
+    schedule: Schedule = doc(
+        "actor learning-rate schedule: 'adaptive' (the KL of each whole update drives it) or 'fixed'", "adaptive"
+    )
     desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
     lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)
     lr_max: float = doc("upper bound of the adaptive learning rate", 1e-2)
@@ -304,15 +373,21 @@ class PPOConfig:
     obs_clip: float = doc("clip of normalised observations (actor and critic)", 10.0)
     max_policy_lag: int = doc("drop rollout chunks produced more than this many versions ago (0: synchronous)", 1)
     max_queue_chunks: int = doc("bound of the learner's chunk queue; the oldest chunk is dropped when full", 64)
-    chunks_per_update: int = doc("rollout chunks gathered into one PPO batch (0: auto = one per live actor, "
-                                 "counted by liveliness before each update; docs/learner.md)", 0)
+    chunks_per_update: int = doc(
+        "rollout chunks gathered into one PPO batch (0: auto = one per live actor, "
+        "counted by liveliness before each update; docs/learner.md)",
+        0,
+    )
     max_nonfinite_in_row: int = doc("consecutive skipped (NaN/Inf) mini-batch updates that stop training", 10)
-    num_threads: int = doc("torch.set_num_threads for the learner (0: leave torch's default; 1 shares cores "
-                           "with the actors best)", 1)
+    num_threads: int = doc(
+        "torch.set_num_threads for the learner (0: leave torch's default; 1 shares cores with the actors best)", 1
+    )
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
     republish_s: float = doc("re-publish the current policy weights this often while idle (joining actors)", 2.0)
-    max_abs_reward: float = doc("a rollout chunk with a reward term (the prior term too) beyond +-this is rejected", 1e4)
+    max_abs_reward: float = doc(
+        "a rollout chunk with a reward term (the prior term too) beyond +-this is rejected", 1e4
+    )
     max_abs_obs: float = doc("a rollout chunk with an (critic) observation or action beyond +-this is rejected", 1e6)
     max_abs_log_prob: float = doc("a rollout chunk with a behaviour log-prob beyond +-this is rejected", 1e4)
 
@@ -322,11 +397,15 @@ class RewardConfig:
     """Top-level weights of the total reward r = w_G r^G + w_D r^D + w_R r^R (paper eq. 1)."""
 
     w_G: float = doc("weight w_G of the task reward r^G (sum of 'task/*' terms)", 1.0)
-    w_D: float = doc("weight w_D of the prior reward r^D (the method's prior term); 0 for a method without a prior",
-                     1.0)
+    w_D: float = doc(
+        "weight w_D of the prior reward r^D (the method's prior term); 0 for a method without a prior", 1.0
+    )
     w_R: float = doc("weight w_R of the regularisation reward r^R (sum of 'reg/*' terms)", 1.0)
-    only_positive: bool = doc("clip each step's total at 0 before adding the fall penalty (legged_gym's "
-                              "only_positive_rewards): otherwise a negative per-step sum teaches falling early", True)
+    only_positive: bool = doc(
+        "clip each step's total at 0 before adding the fall penalty (legged_gym's "
+        "only_positive_rewards): otherwise a negative per-step sum teaches falling early",
+        True,
+    )
 
 
 @dataclass(frozen=True)
@@ -346,9 +425,12 @@ class TransportConfig:
     max_ext_len: int = doc("msgpack unpack limit: largest ext payload (one numpy array) in bytes", 64 * 1024 * 1024)
     embedded_router: bool = doc("adp starts a zenoh router in-process on `listen` (single-machine default)", True)
     queue_size: int = doc("bounded queue length of each subscriber / queryable wrapper (overflow drops)", 64)
-    credentials_dir: str = doc("mutual TLS + access control: directory with ca.pem and <identity>.pem/.key "
-                               "(`adp certs init`); endpoints must then be tls/; '' = plain TCP, no "
-                               "authentication (tests, a trusted single host)", "")
+    credentials_dir: str = doc(
+        "mutual TLS + access control: directory with ca.pem and <identity>.pem/.key "
+        "(`adp certs init`); endpoints must then be tls/; '' = plain TCP, no "
+        "authentication (tests, a trusted single host)",
+        "",
+    )
 
 
 @dataclass(frozen=True)
@@ -357,13 +439,19 @@ class RunConfig:
 
     out_dir: str = doc("directory under which run directories are created", "runs")
     seed: int = doc("global random seed", 0)
-    total_steps: int = doc("environment steps after which training stops (about 10 min of adp up on 2 cores)",
-                           1_000_000)
-    metrics_host: str = doc("address every service's /metrics HTTP endpoint binds to (loopback: only this host "
-                            "can scrape; compose sets 0.0.0.0 on its internal network)", "127.0.0.1")
-    tensorboard: bool = doc("the learner also writes every metrics.jsonl scalar as TensorBoard event files in "
-                            "<run dir>/tensorboard (needs the tensorboard package: pip install 'adp[tensorboard]')",
-                            False)
+    total_steps: int = doc(
+        "environment steps after which training stops (about 10 min of adp up on 2 cores)", 1_000_000
+    )
+    metrics_host: str = doc(
+        "address every service's /metrics HTTP endpoint binds to (loopback: only this host "
+        "can scrape; compose sets 0.0.0.0 on its internal network)",
+        "127.0.0.1",
+    )
+    tensorboard: bool = doc(
+        "the learner also writes every metrics.jsonl scalar as TensorBoard event files in "
+        "<run dir>/tensorboard (needs the tensorboard package: pip install 'adp[tensorboard]')",
+        False,
+    )
 
 
 @dataclass(frozen=True)
@@ -372,11 +460,11 @@ class StackConfig:
 
     max_actors: int = doc("most actor processes `adp scale actor N` may ask for (each takes about one core)", 16)
     max_restarts: int = doc("restarts of one crashed actor / reward replica in a row before it is left down", 5)
-    restart_backoff_s: float = doc("wait before the first restart of a crashed child; doubles per restart in a row",
-                                   1.0)
+    restart_backoff_s: float = doc(
+        "wait before the first restart of a crashed child; doubles per restart in a row", 1.0
+    )
     restart_backoff_max_s: float = doc("longest wait between restarts of a crash-looping child, in s", 30.0)
-    restart_reset_s: float = doc("a child that ran this long before crashing starts its restart count afresh, s",
-                                 60.0)
+    restart_reset_s: float = doc("a child that ran this long before crashing starts its restart count afresh, s", 60.0)
 
 
 @dataclass(frozen=True)
@@ -385,13 +473,16 @@ class EvalConfig:
 
     trials: int = doc("trials per (direction, magnitude) cell; the paper uses 32", 32)
     seed: int = doc("random seed of the evaluation", 0)
-    directions: tuple[Direction, ...] = doc("push directions in the heading frame: '+x', '-x', '+y', '-y'",
-                                            ("+x", "-x", "+y", "-y"))
-    dv_sweep: tuple[float, ...] = doc("push magnitudes of the J80 sweep in m/s (paper: 1.5..4.5 step 0.5)",
-                                      (1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5))
+    directions: tuple[Direction, ...] = doc(
+        "push directions in the heading frame: '+x', '-x', '+y', '-y'", ("+x", "-x", "+y", "-y")
+    )
+    dv_sweep: tuple[float, ...] = doc(
+        "push magnitudes of the J80 sweep in m/s (paper: 1.5..4.5 step 0.5)", (1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5)
+    )
     dv_unified: float = doc("the unified push magnitude of Table I / Fig. 4 / Table II in m/s", 3.0)
-    command: tuple[float, float, float] = doc("walking command [v_x, v_y, omega_z] during the protocol",
-                                              (0.5, 0.0, 0.0))
+    command: tuple[float, float, float] = doc(
+        "walking command [v_x, v_y, omega_z] during the protocol", (0.5, 0.0, 0.0)
+    )
     push_time_s: float = doc("time after reset at which the impulse is applied, in s", 2.0)
     post_window_s: float = doc("post-push window in s (success = no termination inside it)", 10.0)
     vel_threshold_mps: float = doc("recovery threshold on the planar velocity error, m/s", 0.3)
@@ -524,27 +615,39 @@ def check_config(cfg: Config) -> Config:
     Each pair is one whose disagreement otherwise shows up late or silently (docs/CONTRIBUTING.md, Config)."""
     r, d, e, disc, ppo = cfg.robot, cfg.dataset, cfg.env, cfg.discriminator, cfg.ppo
     if substeps_of(r.control_dt, r.physics_dt) is None:
-        raise ConfigError(f"config keys 'robot.control_dt' ({r.control_dt}) and 'robot.physics_dt' ({r.physics_dt}): "
-                          "the control period must be a whole multiple of the physics step")
+        raise ConfigError(
+            f"config keys 'robot.control_dt' ({r.control_dt}) and 'robot.physics_dt' ({r.physics_dt}): "
+            "the control period must be a whole multiple of the physics step"
+        )
     if abs(d.dt - r.control_dt) > 1e-9:  # reference and rollout windows of the same K must span the same time
-        raise ConfigError(f"config keys 'dataset.dt' ({d.dt}) and 'robot.control_dt' ({r.control_dt}) differ: the "
-                          "reference's knot spacing must be the actors' control step (set both)")
+        raise ConfigError(
+            f"config keys 'dataset.dt' ({d.dt}) and 'robot.control_dt' ({r.control_dt}) differ: the "
+            "reference's knot spacing must be the actors' control step (set both)"
+        )
     if disc.drop_groups and methods.prior_input(ppo.method, disc.input) == "kinematic":  # D sees AMP windows
-        raise ConfigError(f"config keys 'discriminator.drop_groups' ({list(disc.drop_groups)}) and "
-                          f"'discriminator.input' / 'ppo.method' ('{disc.input}' / '{ppo.method}'): the feature "
-                          "ablations drop dynamics-window groups, D sees kinematic windows here")
+        raise ConfigError(
+            f"config keys 'discriminator.drop_groups' ({list(disc.drop_groups)}) and "
+            f"'discriminator.input' / 'ppo.method' ('{disc.input}' / '{ppo.method}'): the feature "
+            "ablations drop dynamics-window groups, D sees kinematic windows here"
+        )
     if disc.reference_chunk > d.max_batch:
-        raise ConfigError(f"config keys 'discriminator.reference_chunk' ({disc.reference_chunk}) and "
-                          f"'dataset.max_batch' ({d.max_batch}): the dataset service refuses queries of more "
-                          "windows than max_batch")
+        raise ConfigError(
+            f"config keys 'discriminator.reference_chunk' ({disc.reference_chunk}) and "
+            f"'dataset.max_batch' ({d.max_batch}): the dataset service refuses queries of more "
+            "windows than max_batch"
+        )
     if disc.min_policy_windows > disc.replay_capacity:
-        raise ConfigError(f"config keys 'discriminator.min_policy_windows' ({disc.min_policy_windows}) and "
-                          f"'discriminator.replay_capacity' ({disc.replay_capacity}): B_pi never holds enough "
-                          "windows for a first D update")
+        raise ConfigError(
+            f"config keys 'discriminator.min_policy_windows' ({disc.min_policy_windows}) and "
+            f"'discriminator.replay_capacity' ({disc.replay_capacity}): B_pi never holds enough "
+            "windows for a first D update"
+        )
     if e.curriculum == "survival" and e.curriculum_up_s > e.episode_length_s:
-        raise ConfigError(f"config keys 'env.curriculum_up_s' ({e.curriculum_up_s}) and 'env.episode_length_s' "
-                          f"({e.episode_length_s}): the survival time is capped at the episode length, so the "
-                          "curriculum level would never rise")
+        raise ConfigError(
+            f"config keys 'env.curriculum_up_s' ({e.curriculum_up_s}) and 'env.episode_length_s' "
+            f"({e.episode_length_s}): the survival time is capped at the episode length, so the "
+            "curriculum level would never rise"
+        )
     return cfg
 
 

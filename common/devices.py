@@ -24,8 +24,10 @@ def resolve_device(name: str, key: str = "device") -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise DeviceError(f"config key '{key}': 'cuda' asked for, but torch sees no CUDA device here "
-                          f"(torch {torch.__version__}); use 'auto' or 'cpu'")  # fmt: skip
+        raise DeviceError(
+            f"config key '{key}': 'cuda' asked for, but torch sees no CUDA device here "
+            f"(torch {torch.__version__}); use 'auto' or 'cpu'"
+        )
     return torch.device(name)
 
 

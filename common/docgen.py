@@ -46,10 +46,11 @@ def render(text: str, blocks: Mapping[str, Callable[[], str]], *, page: str = "p
         begin = re.search(rf"^<!-- BEGIN GENERATED {re.escape(name)}\b[^\n]*-->\n", text, re.M)
         end = re.search(rf"^<!-- END GENERATED {re.escape(name)} -->$", text, re.M)
         if begin is None or end is None or end.start() < begin.end():
-            raise ValueError(f"{page}: no '<!-- BEGIN GENERATED {name} ... -->' ... '<!-- END GENERATED {name} -->' "
-                             "marker pair")  # fmt: skip
+            raise ValueError(
+                f"{page}: no '<!-- BEGIN GENERATED {name} ... -->' ... '<!-- END GENERATED {name} -->' marker pair"
+            )
         body = make().rstrip("\n") + "\n"
-        text = text[: begin.end()] + "\n" + body + "\n" + text[end.start():]
+        text = text[: begin.end()] + "\n" + body + "\n" + text[end.start() :]
     return text
 
 

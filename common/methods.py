@@ -40,6 +40,7 @@ class Configured(Protocol):
     @property
     def discriminator(self) -> Any: ...
 
+
 PRIOR_KINDS = ("none", "adversarial", "cluster")
 PRIOR_INPUTS = ("dynamics", "kinematic")
 ROLES = ("dataset", "disc_trainer", "reward", "learner", "actor")  # in the order `adp up` starts them
@@ -68,7 +69,8 @@ class Method:
         if (self.prior == "none") != (self.prior_input is None) or (self.prior_input not in (None, *PRIOR_INPUTS)):
             raise ValueError(f"{where}: prior_input {self.prior_input!r} does not fit prior {self.prior!r}")
         if (self.prior == "none") != (self.reward_term is None) or (
-                self.reward_term is not None and self.reward_term != f"prior/{self.name}"):  # fmt: skip
+            self.reward_term is not None and self.reward_term != f"prior/{self.name}"
+        ):
             raise ValueError(f"{where}: reward_term {self.reward_term!r} (expected 'prior/{self.name}' or None)")
         if unknown := set(self.processes) - set(ROLES):
             raise ValueError(f"{where}: unknown processes {sorted(unknown)}")
@@ -88,20 +90,48 @@ class Method:
 
 
 TABLE: tuple[Method, ...] = (
-    Method("vanilla", "Vanilla RL", prior="none", prior_input=None, processes=("learner", "actor"),
-           dataset_parts=(), reward_term=None,
-           doc="PPO on task + regularisation (w_D = 0); no reference data"),
-    Method("adp", "ADP", prior="adversarial", prior_input="dynamics", processes=ROLES,
-           dataset_parts=("dynamics_windows",), reward_term="prior/adp", ablations=True,
-           doc="the paper: a least-squares D on dynamics-feature windows from SRBD trajectory optimisation (eq. 10)"),
-    Method("amp", "AMP", prior="adversarial", prior_input="kinematic", processes=ROLES,
-           dataset_parts=("kinematic_windows",), reward_term="prior/amp",
-           doc="baseline: the same D machinery on kinematic windows (IK of the reference), docs/amp.md"),
-    Method("dynamics_reward", "Dynamics Reward", prior="cluster", prior_input="dynamics",
-           processes=("dataset", "learner", "actor"), dataset_parts=("clusters",),
-           reward_term="prior/dynamics_reward",
-           doc="baseline: eq. 11 against per-trajectory window clusters, computed in the actor; no D"),
-)  # fmt: skip
+    Method(
+        "vanilla",
+        "Vanilla RL",
+        prior="none",
+        prior_input=None,
+        processes=("learner", "actor"),
+        dataset_parts=(),
+        reward_term=None,
+        doc="PPO on task + regularisation (w_D = 0); no reference data",
+    ),
+    Method(
+        "adp",
+        "ADP",
+        prior="adversarial",
+        prior_input="dynamics",
+        processes=ROLES,
+        dataset_parts=("dynamics_windows",),
+        reward_term="prior/adp",
+        ablations=True,
+        doc="the paper: a least-squares D on dynamics-feature windows from SRBD trajectory optimisation (eq. 10)",
+    ),
+    Method(
+        "amp",
+        "AMP",
+        prior="adversarial",
+        prior_input="kinematic",
+        processes=ROLES,
+        dataset_parts=("kinematic_windows",),
+        reward_term="prior/amp",
+        doc="baseline: the same D machinery on kinematic windows (IK of the reference), docs/amp.md",
+    ),
+    Method(
+        "dynamics_reward",
+        "Dynamics Reward",
+        prior="cluster",
+        prior_input="dynamics",
+        processes=("dataset", "learner", "actor"),
+        dataset_parts=("clusters",),
+        reward_term="prior/dynamics_reward",
+        doc="baseline: eq. 11 against per-trajectory window clusters, computed in the actor; no D",
+    ),
+)
 METHODS: dict[str, Method] = {m.name: m for m in TABLE}
 NAMES: tuple[str, ...] = tuple(METHODS)
 if NAMES != typing.get_args(MethodName):
@@ -140,11 +170,22 @@ def dataset_parts_for(cfg: Configured) -> tuple[str, ...]:
 
 def markdown_table() -> str:
     """The table as markdown (docs/architecture.md is generated from it by ``adp docs``)."""
-    rows = ["| method | paper row | prior | prior input | processes (`adp up`) | dataset parts | reward term | "
-            "Table III / Fig. 6 | what |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    rows = [
+        "| method | paper row | prior | prior input | processes (`adp up`) | dataset parts | reward term | "
+        "Table III / Fig. 6 | what |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for m in TABLE:
-        cells = [f"`{m.name}`", m.label, m.prior, m.prior_input or "—", ", ".join(m.processes),
-                 ", ".join(m.dataset_parts) or "—", f"`{m.reward_term}`" if m.reward_term else "—",
-                 "yes" if m.ablations else "—", m.doc]  # fmt: skip
+        cells = [
+            f"`{m.name}`",
+            m.label,
+            m.prior,
+            m.prior_input or "—",
+            ", ".join(m.processes),
+            ", ".join(m.dataset_parts) or "—",
+            f"`{m.reward_term}`" if m.reward_term else "—",
+            "yes" if m.ablations else "—",
+            m.doc,
+        ]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"

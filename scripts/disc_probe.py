@@ -27,8 +27,13 @@ from common.reference.dataset import ReferenceDataset  # noqa: E402
 from common.store.atomic import atomic_writer  # noqa: E402
 
 SETTINGS: dict[str, dict[str, float]] = {
-    "before (lr 1e-4, gp 5, L2 1e-4, no noise)": {"lr": 1e-4, "lambda_gp": 5.0, "weight_decay": 1e-4,
-                                                  "head_weight_decay": 1e-4, "input_noise": 0.0},
+    "before (lr 1e-4, gp 5, L2 1e-4, no noise)": {
+        "lr": 1e-4,
+        "lambda_gp": 5.0,
+        "weight_decay": 1e-4,
+        "head_weight_decay": 1e-4,
+        "input_noise": 0.0,
+    },
     "defaults (lr 5e-5, gp 10, L2 1e-3, head 0.1, noise 0.05)": {},
     "defaults + lr 1e-5": {"lr": 1e-5},
     "defaults + gp 50": {"lambda_gp": 50.0},
@@ -74,8 +79,10 @@ def main() -> None:
         rng = np.random.default_rng(0)
         xs, r_med, aucs = [], [], []
         for s in range(1, args.steps + 1):
-            m = tr.update(ds.windows[rng.integers(0, len(ds.windows), dc.batch_size)],
-                          pol[rng.integers(0, len(pol), dc.batch_size)])
+            m = tr.update(
+                ds.windows[rng.integers(0, len(ds.windows), dc.batch_size)],
+                pol[rng.integers(0, len(pol), dc.batch_size)],
+            )
             if s % args.every == 0:
                 xs.append(s)
                 r_med.append(float(np.median(tr.reward(pol[:5000]))))

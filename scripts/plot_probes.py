@@ -20,12 +20,14 @@ sys.path.insert(0, str(ROOT))
 
 from common.store.atomic import atomic_writer  # noqa: E402
 
-PANELS = (("episode/length", "episode length (control steps, 50 Hz)", False),
-          ("reward/clipped_fraction", "steps clipped to 0 (only-positive)", False),
-          ("ppo/learning_rate", "actor learning rate", True),
-          ("ppo/kl", "KL of the update (desired 0.01)", True),
-          ("ppo/explained_variance", "critic explained variance", False),
-          ("ppo/value", "value loss", True))
+PANELS = (
+    ("episode/length", "episode length (control steps, 50 Hz)", False),
+    ("reward/clipped_fraction", "steps clipped to 0 (only-positive)", False),
+    ("ppo/learning_rate", "actor learning rate", True),
+    ("ppo/kl", "KL of the update (desired 0.01)", True),
+    ("ppo/explained_variance", "critic explained variance", False),
+    ("ppo/value", "value loss", True),
+)
 
 
 def main() -> None:
@@ -63,11 +65,16 @@ def main() -> None:
     print("|---" * (len(keys) + 2) + "|")
     for label, rows in runs:
         rows = [r for r in rows if r["env_steps"] <= budget]
-        med = [statistics.median([r[k] for r in rows if k in r]) if any(k in r for r in rows) else float("nan")
-               for k in keys]
+        med = [
+            statistics.median([r[k] for r in rows if k in r]) if any(k in r for r in rows) else float("nan")
+            for k in keys
+        ]
         tail = [r["episode/length"] for r in rows[-20:] if "episode/length" in r]
-        print(f"| {label} | " + " | ".join(f"{v:.3g}" for v in med) +
-              f" | {statistics.mean(tail) if tail else float('nan'):.0f} |")
+        print(
+            f"| {label} | "
+            + " | ".join(f"{v:.3g}" for v in med)
+            + f" | {statistics.mean(tail) if tail else float('nan'):.0f} |"
+        )
 
 
 if __name__ == "__main__":

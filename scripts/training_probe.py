@@ -32,8 +32,14 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = load_config(overrides=["ppo.max_policy_lag=0", *args.set])
     actor = ActorCore(cfg, "probe", seed=args.seed)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=actor.env.obs_dim, critic_obs_dim=actor.env.critic_obs_dim,
-                          action_dim=actor.A, seed=args.seed)  # fmt: skip
+    learner = LearnerCore(
+        cfg.ppo,
+        cfg.reward,
+        obs_dim=actor.env.obs_dim,
+        critic_obs_dim=actor.env.critic_obs_dim,
+        action_dim=actor.A,
+        seed=args.seed,
+    )
     actor.load_weights(learner.export_weights())
     steps, t0 = 0, time.time()
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -44,8 +50,12 @@ def main() -> None:
             m = learner.update()
             actor.load_weights(learner.export_weights())
             steps += cfg.env.rollout_steps * actor.E
-            row = {"label": args.label, "env_steps": steps, "wall_s": time.time() - t0,
-                   **{k: v for k, v in m.items() if isinstance(v, int | float)}}
+            row = {
+                "label": args.label,
+                "env_steps": steps,
+                "wall_s": time.time() - t0,
+                **{k: v for k, v in m.items() if isinstance(v, int | float)},
+            }
             f.write(json.dumps(row) + "\n")
             f.flush()
     actor.close()

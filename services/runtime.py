@@ -59,8 +59,9 @@ class RejectionsCollector(Collector):
         self._name, self._rejections = metric_name(role, "messages_rejected"), rejections
 
     def collect(self) -> Iterator[Metric]:
-        c = CounterMetricFamily(self._name, "messages refused or failed on, by message kind and error class",
-                                labels=["kind", "error"])  # fmt: skip
+        c = CounterMetricFamily(
+            self._name, "messages refused or failed on, by message kind and error class", labels=["kind", "error"]
+        )
         for (kind, error), n in sorted(self._rejections.snapshot().items()):
             c.add_metric([kind, error], n)
         yield c
@@ -104,8 +105,15 @@ def default_instance_id(role: str) -> str:
 class ServiceRuntime:
     """Session, liveliness token, metrics server, status/admin queryables and a stop event for one service."""
 
-    def __init__(self, cfg: Config, *, role: str, instance_id: str | None = None, metrics_port: int | None = None,
-                 connect: Sequence[str] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        role: str,
+        instance_id: str | None = None,
+        metrics_port: int | None = None,
+        connect: Sequence[str] | None = None,
+    ) -> None:
         self.cfg, self.role = cfg, role
         self.id = instance_id or default_instance_id(role)
         self.stop = threading.Event()
@@ -126,8 +134,12 @@ class ServiceRuntime:
             self._http, _ = start_http_server(metrics_port, addr=cfg.run.metrics_host, registry=self.registry)
             self.metrics_port = int(self._http.server_port)
         self._queryable = MessageQueryable(
-            self.session, [status_key(role, self.id), *admin_listen_keys(role, self.id)], self._on_admin,
-            expect="admin", name=f"admin:{self.id}", rejections=self.rejections,
+            self.session,
+            [status_key(role, self.id), *admin_listen_keys(role, self.id)],
+            self._on_admin,
+            expect="admin",
+            name=f"admin:{self.id}",
+            rejections=self.rejections,
         )
         self._token = declare_alive(self.session, role, self.id)
         log.info("%s up (metrics port %s)", self.id, self.metrics_port or "off")
@@ -143,8 +155,12 @@ class ServiceRuntime:
         return Histogram(metric_name(self.role, name), doc, registry=self.registry, **kwargs)
 
     def metrics(self) -> dict[str, float]:
-        out: dict[str, float] = {"up": 1.0, "uptime_seconds": time.time() - self.started,
-                                 "version": float(self.version), "metrics_port": float(self.metrics_port)}  # fmt: skip
+        out: dict[str, float] = {
+            "up": 1.0,
+            "uptime_seconds": time.time() - self.started,
+            "version": float(self.version),
+            "metrics_port": float(self.metrics_port),
+        }
         for src in self._metric_sources:
             out.update(src())
         out["rejected_messages"] = self.rejections.total()  # sum; /metrics has it by kind and error
@@ -161,8 +177,13 @@ class ServiceRuntime:
     def _on_admin(self, req: Message) -> tuple[str, dict[str, Any]]:
         command = req.body["command"]
         if command == "status":
-            return "status", {"role": self.role, "id": self.id, "version": int(self.version),
-                              "metrics": {k: float(v) for k, v in self.metrics().items()}, "time": time.time()}  # fmt: skip
+            return "status", {
+                "role": self.role,
+                "id": self.id,
+                "version": int(self.version),
+                "metrics": {k: float(v) for k, v in self.metrics().items()},
+                "time": time.time(),
+            }
         handler = self._admin.get(command)
         if handler is None:
             raise ValueError(f"command: {self.role} does not handle '{command}'")

@@ -37,7 +37,8 @@ def secure_router(tmp_path: Path) -> Iterator[tuple[Any, Callable[..., Any]]]:
     with EmbeddedRouter(credentials_dir=creds) as router:
 
         def make_cfg(*overrides: str) -> Any:
-            return load_config(None, [f'transport.connect=["{router.endpoint}"]',
-                                      f'transport.credentials_dir="{creds}"', *overrides])  # fmt: skip
+            return load_config(
+                None, [f'transport.connect=["{router.endpoint}"]', f'transport.credentials_dir="{creds}"', *overrides]
+            )
 
         yield router, make_cfg

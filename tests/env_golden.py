@@ -5,7 +5,8 @@ and its pushes, resets and randomisation became event terms (issue 14); tests/te
 asks for bitwise equality. Re-recorded once since, for two intended changes: the gait clock (two more actor-obs
 columns, so two more noise draws per env and step: every later draw moves) and forces over the model's mass
 (33.341142 kg, was dataset.mass 33.34). With the two draws left out, the new code reproduced the old recording
-except xi and the critic's foot forces, which moved by 3e-6 of their scale: the mass ratio. Re-record (only for an intended change of the numbers, e.g. a MuJoCo upgrade):
+except xi and the critic's foot forces, which moved by 3e-6 of their scale: the mass ratio.
+Re-record (only for an intended change of the numbers, e.g. a MuJoCo upgrade):
 
     PYTHONPATH=. python tests/env_golden.py
 """
@@ -35,10 +36,16 @@ def _run(env: G1Env, steps: int, action_scale: float, prefix: str, eval_calls: b
             env.push(np.array([1, 2]), np.array([[1.0, -0.5, 0.0], [0.0, 2.0, 0.1]]))
         r = env.step(action_scale * rng.normal(size=(env.E, env.A)))
         d = env.diagnostics()
-        row = {"obs": r.obs, "critic_obs": r.critic_obs, "done": r.done, "timeout": r.timeout, "fell": r.fell,
-               "terminal_critic_obs": np.where(r.done[:, None], r.terminal_critic_obs, 0.0).astype(np.float32),
-               "xi": r.window[:, -d["xi"].shape[1]:],
-               **{f"term:{k}": v for k, v in r.reward_terms.items()}}  # fmt: skip
+        row = {
+            "obs": r.obs,
+            "critic_obs": r.critic_obs,
+            "done": r.done,
+            "timeout": r.timeout,
+            "fell": r.fell,
+            "terminal_critic_obs": np.where(r.done[:, None], r.terminal_critic_obs, 0.0).astype(np.float32),
+            "xi": r.window[:, -d["xi"].shape[1] :],
+            **{f"term:{k}": v for k, v in r.reward_terms.items()},
+        }
         if r.kin is not None:
             row["kin"] = r.kin
         for k, v in row.items():
@@ -53,14 +60,30 @@ def scenarios() -> dict[str, np.ndarray]:
     'train': DR, observation noise, a 2-step action delay, pushes every 0.1-0.2 s at curriculum level 0.7,
     episodes of 0.4 s (time-outs) and large actions (falls), kinematic features, a fixed-command reset and an
     evaluation push mid-rollout. 'eval': ``randomise=False`` with reset noise and yaw, pushes off by dv = 0."""
-    train = G1Env(load_config(overrides=["env.push_interval_s=[0.1, 0.2]", "env.episode_length_s=0.4", "env.curriculum=off",
-                                         "env.action_delay_steps=2", "env.push_dv_z=0.3"]),
-                  num_envs=3, seed=5, kinematic=True)  # fmt: skip
+    train = G1Env(
+        load_config(
+            overrides=[
+                "env.push_interval_s=[0.1, 0.2]",
+                "env.episode_length_s=0.4",
+                "env.curriculum=off",
+                "env.action_delay_steps=2",
+                "env.push_dv_z=0.3",
+            ]
+        ),
+        num_envs=3,
+        seed=5,
+        kinematic=True,
+    )
     train.level = 0.7
     out = _run(train, STEPS, 4.0, "train", eval_calls=True)
-    ev = G1Env(load_config(overrides=["env.push_dv_start=0.0", "env.push_dv_end=0.0", "env.episode_length_s=0.2",
-                                      "env.curriculum=off"]),
-               num_envs=2, seed=6, randomise=False)
+    ev = G1Env(
+        load_config(
+            overrides=["env.push_dv_start=0.0", "env.push_dv_end=0.0", "env.episode_length_s=0.2", "env.curriculum=off"]
+        ),
+        num_envs=2,
+        seed=6,
+        randomise=False,
+    )
     out |= _run(ev, 15, 0.5, "eval", eval_calls=False)
     return out
 

@@ -44,8 +44,18 @@ def mutations(body: Mapping[str, Any]) -> st.SearchStrategy[Mutation]:
 
 
 def _other_type(v: Any, rng: random.Random) -> Any:
-    pool: list[Any] = ["x", 7, -3, 1.5, True, b"\x00\x01", [1, 2], {"a": 1}, np.zeros(2, np.float32),
-                       np.zeros((2, 2), np.int32)]  # fmt: skip
+    pool: list[Any] = [
+        "x",
+        7,
+        -3,
+        1.5,
+        True,
+        b"\x00\x01",
+        [1, 2],
+        {"a": 1},
+        np.zeros(2, np.float32),
+        np.zeros((2, 2), np.int32),
+    ]
     pool = [p for p in pool if type(p) is not type(v)]
     return copy.deepcopy(rng.choice(pool))
 
@@ -55,8 +65,12 @@ def _mutate_value(v: Any, op: str, rng: random.Random) -> Any:
         return _other_type(v, rng)
     if isinstance(v, np.ndarray):
         if op == "shape":
-            choices: list[Callable[[np.ndarray], np.ndarray]] = [lambda a: a.reshape(-1), lambda a: a[..., None],
-                                                                  lambda a: a.T.copy(), lambda a: np.asarray(a.flat[0])]
+            choices: list[Callable[[np.ndarray], np.ndarray]] = [
+                lambda a: a.reshape(-1),
+                lambda a: a[..., None],
+                lambda a: a.T.copy(),
+                lambda a: np.asarray(a.flat[0]),
+            ]
             if v.ndim >= 2:
                 choices.append(lambda a: a.reshape(a.shape[0], -1)[:, :1].copy())
             return rng.choice(choices)(v) if v.size else v[..., None]
@@ -81,11 +95,15 @@ def _mutate_value(v: Any, op: str, rng: random.Random) -> Any:
     if isinstance(v, bool):
         return not v if op == "sign" else _other_type(v, rng)
     if isinstance(v, int):
-        return {"sign": -v - 1, "size": rng.choice([2**63 - 1, 2**64 + 5, -(2**63)]),
-                "finite": float("nan")}.get(op, _other_type(v, rng))  # fmt: skip
+        return {"sign": -v - 1, "size": rng.choice([2**63 - 1, 2**64 + 5, -(2**63)]), "finite": float("nan")}.get(
+            op, _other_type(v, rng)
+        )
     if isinstance(v, float):
-        return {"sign": -abs(v) - 1.0, "size": 1e308 * rng.choice([1, -1]),
-                "finite": rng.choice([float("nan"), float("inf")])}.get(op, _other_type(v, rng))  # fmt: skip
+        return {
+            "sign": -abs(v) - 1.0,
+            "size": 1e308 * rng.choice([1, -1]),
+            "finite": rng.choice([float("nan"), float("inf")]),
+        }.get(op, _other_type(v, rng))
     if isinstance(v, str):
         return {"size": rng.choice(["", "x" * 300]), "sign": "-" + v}.get(op, _other_type(v, rng))
     if isinstance(v, Mapping):

@@ -22,13 +22,20 @@ T, E = 6, 3
 
 
 def _cfg(method: str = "vanilla") -> Config:
-    return load_config(overrides=[f"ppo.method={method}", "ppo.actor_hidden=[64, 32]", "ppo.critic_hidden=[64, 32]",
-                                  "env.push_interval_s=[0.04, 0.06]"])
+    return load_config(
+        overrides=[
+            f"ppo.method={method}",
+            "ppo.actor_hidden=[64, 32]",
+            "ppo.critic_hidden=[64, 32]",
+            "env.push_interval_s=[0.04, 0.06]",
+        ]
+    )
 
 
 def _learner(cfg: Config, core: ActorCore) -> LearnerCore:
-    return LearnerCore(cfg.ppo, cfg.reward, obs_dim=core.env.obs_dim, critic_obs_dim=core.env.critic_obs_dim,
-                       action_dim=core.A, seed=0)
+    return LearnerCore(
+        cfg.ppo, cfg.reward, obs_dim=core.env.obs_dim, critic_obs_dim=core.env.critic_obs_dim, action_dim=core.A, seed=0
+    )
 
 
 def test_chunk_from_learner_weights_passes_the_wire_and_the_learner() -> None:
@@ -49,8 +56,9 @@ def test_chunk_from_learner_weights_passes_the_wire_and_the_learner() -> None:
     back = wire.decode(wire.encode("rollout_chunk", body), expect="rollout_chunk").body
     assert learner.submit(back)
     # behaviour log-probs equal log pi(a|o) of the same version recomputed independently of the sampling path
-    pol = ActorPolicy.from_weights(weights, hidden=cfg.ppo.actor_hidden, activation=cfg.ppo.activation,
-                                   obs_clip=cfg.ppo.obs_clip)
+    pol = ActorPolicy.from_weights(
+        weights, hidden=cfg.ppo.actor_hidden, activation=cfg.ppo.activation, obs_clip=cfg.ppo.obs_clip
+    )
     with torch.no_grad():
         o = pol.obs_norm.normalize_torch(torch.from_numpy(body["obs"].reshape(T * E, -1)))
         lp = pol.actor.distribution(o).log_prob(torch.from_numpy(body["actions"].reshape(T * E, -1))).sum(-1)
@@ -106,8 +114,14 @@ def test_every_method_puts_its_prior_into_reward_terms_under_the_table_name(meth
         def reward(self, w: np.ndarray, _cmd: np.ndarray) -> np.ndarray:
             return np.full(len(w), 0.25)
 
-    core = ActorCore(cfg, "a5", num_envs=2, seed=5, dynamics_model=Clusters(),  # type: ignore[arg-type]
-                     reward_fn=lambda w: (np.full(len(w), 0.5), np.zeros(len(w)), 3))
+    core = ActorCore(
+        cfg,
+        "a5",
+        num_envs=2,
+        seed=5,
+        dynamics_model=Clusters(),  # type: ignore[arg-type]
+        reward_fn=lambda w: (np.full(len(w), 0.5), np.zeros(len(w)), 3),
+    )
     core.init_policy()
     body = core.rollout(10)
     priors = {k for k in body["reward_terms"] if k.startswith("prior/")}
@@ -153,9 +167,11 @@ def test_dynamics_reward_baseline_is_computed_in_the_actor(quick_dataset: object
     w = body["windows"].reshape(T2 * E, -1)
     valid = body["window_valid"].reshape(-1)
     assert valid.any() and not valid.all()
-    np.testing.assert_allclose(body["reward_terms"]["prior/dynamics_reward"].reshape(-1),
-                               np.where(valid, model.reward(w, commands_from_windows(w, core.env.K)), 0.0),
-                               rtol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        body["reward_terms"]["prior/dynamics_reward"].reshape(-1),
+        np.where(valid, model.reward(w, commands_from_windows(w, core.env.K)), 0.0),
+        rtol=1e-5,
+    )
     learner = _learner(cfg, core)
     assert learner.submit({**body, "policy_incarnation": learner.incarnation})  # relabelled: see above
     core.close()

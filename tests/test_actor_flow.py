@@ -21,8 +21,9 @@ V0, V1 = (0, "learner-a"), (1, "learner-a")
 RESTARTED = (0, "learner-b")  # a restarted learner counts from version 0 again
 
 
-def _iteration(flow: ChunkFlow, policy: tuple[int, str] | None, got: str, after: tuple[int, str] | None = None,
-               send: bool = True) -> str:  # fmt: skip
+def _iteration(
+    flow: ChunkFlow, policy: tuple[int, str] | None, got: str, after: tuple[int, str] | None = None, send: bool = True
+) -> str:
     """One loop iteration: ``policy`` loaded before the adoption, ``after`` (default: the same) after it."""
     was = flow.at_quota(policy)
     now = policy if after is None else after
@@ -87,8 +88,12 @@ def test_drops_are_counted_by_reason_and_use_no_quota() -> None:
     flow.dropped("unpublishable")
     assert _iteration(flow, V0, "none") == ROLL_OUT
     c = flow.counters
-    assert (c["chunks_dropped_total"], c["chunks_dropped_no_prior_reward_total"],
-            c["chunks_dropped_unpublishable_total"], c["chunks_sent_total"]) == (2, 1, 1, 1)  # fmt: skip
+    assert (
+        c["chunks_dropped_total"],
+        c["chunks_dropped_no_prior_reward_total"],
+        c["chunks_dropped_unpublishable_total"],
+        c["chunks_sent_total"],
+    ) == (2, 1, 1, 1)
     assert flow.at_quota(V0)
     with pytest.raises(ValueError, match="unknown drop reason"):
         flow.dropped("lost")

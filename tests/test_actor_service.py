@@ -28,8 +28,14 @@ from services.learner.service import policy_dims
 from services.runtime import ServiceRuntime
 
 WAIT = 120.0  # generous: the 2-core CI machine is shared
-OVERRIDES = ["ppo.method=vanilla", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "env.num_envs=2",
-             "env.rollout_steps=4", "transport.query_timeout_s=5.0"]
+OVERRIDES = [
+    "ppo.method=vanilla",
+    "ppo.actor_hidden=[32, 32]",
+    "ppo.critic_hidden=[32, 32]",
+    "env.num_envs=2",
+    "env.rollout_steps=4",
+    "transport.query_timeout_s=5.0",
+]
 
 
 @pytest.fixture()
@@ -75,8 +81,11 @@ def test_actor_service_streams_chunks_and_stops_cleanly(router: str) -> None:
         assert body["actor_id"] == "actor-t0" and body["policy_version"] == w["version"]
         assert body["obs"].shape[:2] == (4, 2)
         # unusable weights (wrong obs size) are counted; the actor keeps streaming with its policy
-        bad = dict(w, version=w["version"] + 1,
-                   params={**w["params"], "mean_net.0.weight": w["params"]["mean_net.0.weight"][:, :-1]})
+        bad = dict(
+            w,
+            version=w["version"] + 1,
+            params={**w["params"], "mean_net.0.weight": w["params"]["mean_net.0.weight"][:, :-1]},
+        )
         tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", bad)
         assert tp.wait_until(lambda: rt.metrics().get("weights_rejected_total", 0.0) >= 1.0, WAIT)
         later = chunks.get(timeout=WAIT)
@@ -157,13 +166,26 @@ def test_actor_quota_below_the_learners_batch_still_makes_progress(router: str, 
     re-publish of its weights resets the actor's quota, so versions keep coming (it used to deadlock at 0)."""
     from services.learner.service import run as run_learner
 
-    cfg = load_config(overrides=[*OVERRIDES, f'transport.connect=["{router}"]', "env.chunks_per_version=1",
-                                 "ppo.chunks_per_update=3", "ppo.max_policy_lag=0", "ppo.republish_s=0.2",
-                                 "ppo.checkpoint_every=0", "ppo.num_threads=1"])  # fmt: skip
-    rts = [ServiceRuntime(cfg, role="learner", instance_id="learner-q", connect=[router]),
-           ServiceRuntime(cfg, role="actor", instance_id="actor-q", connect=[router])]
-    threads = [threading.Thread(target=run_learner, args=(cfg, rts[0]), kwargs={"run_dir": tmp_path}, daemon=True),
-               threading.Thread(target=run, args=(cfg, rts[1]), daemon=True)]  # fmt: skip
+    cfg = load_config(
+        overrides=[
+            *OVERRIDES,
+            f'transport.connect=["{router}"]',
+            "env.chunks_per_version=1",
+            "ppo.chunks_per_update=3",
+            "ppo.max_policy_lag=0",
+            "ppo.republish_s=0.2",
+            "ppo.checkpoint_every=0",
+            "ppo.num_threads=1",
+        ]
+    )
+    rts = [
+        ServiceRuntime(cfg, role="learner", instance_id="learner-q", connect=[router]),
+        ServiceRuntime(cfg, role="actor", instance_id="actor-q", connect=[router]),
+    ]
+    threads = [
+        threading.Thread(target=run_learner, args=(cfg, rts[0]), kwargs={"run_dir": tmp_path}, daemon=True),
+        threading.Thread(target=run, args=(cfg, rts[1]), daemon=True),
+    ]
     for t in threads:
         t.start()
     try:
@@ -186,8 +208,12 @@ def test_adp_serve_actor_exits_on_sigterm(router: str) -> None:
     args = [sys.executable, "-m", "cli.main", "serve", "actor", "--connect", router, "--id", "actor-p0"]
     for o in OVERRIDES:
         args += ["--set", o]
-    proc = subprocess.Popen(args, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        args,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     try:
         assert watcher.wait_for(lambda s: ("actor", "actor-p0") in s, WAIT), "actor never declared its token"
         proc.send_signal(signal.SIGTERM)
@@ -211,8 +237,15 @@ def test_adp_actor_asks_a_reward_replica_and_streams_windows(router: str) -> Non
     from common.prior.features import XI_DIM
 
     # fp32: under 'auto' the replica's start-up probe may pick bf16 on a busy CPU, 4e-4 off the fp32 recomputation
-    cfg = load_config(overrides=[*OVERRIDES, "ppo.method=adp", "discriminator.hidden=[16]",
-                                 "discriminator.precision=fp32", f'transport.connect=["{router}"]'])
+    cfg = load_config(
+        overrides=[
+            *OVERRIDES,
+            "ppo.method=adp",
+            "discriminator.hidden=[16]",
+            "discriminator.precision=fp32",
+            f'transport.connect=["{router}"]',
+        ]
+    )
     W = cfg.dataset.window * XI_DIM
     torch.manual_seed(0)
     disc = Discriminator(np.zeros(W), np.ones(W), hidden=(16,))
@@ -220,10 +253,14 @@ def test_adp_actor_asks_a_reward_replica_and_streams_windows(router: str) -> Non
     side = tp.open_session(cfg.transport, connect=[router])
     chunks = zw.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
     windows = zw.MessageSubscriber(side, tp.WINDOWS_ALL, expect="feature_windows", maxsize=16)
-    rts = [ServiceRuntime(cfg, role="reward", instance_id="rep-0", connect=[router]),
-           ServiceRuntime(cfg, role="actor", instance_id="actor-adp", connect=[router])]
-    threads = [threading.Thread(target=run_discriminator, args=(cfg, rts[0]), kwargs={"role": "reward"},
-                                daemon=True), threading.Thread(target=run, args=(cfg, rts[1]), daemon=True)]
+    rts = [
+        ServiceRuntime(cfg, role="reward", instance_id="rep-0", connect=[router]),
+        ServiceRuntime(cfg, role="actor", instance_id="actor-adp", connect=[router]),
+    ]
+    threads = [
+        threading.Thread(target=run_discriminator, args=(cfg, rts[0]), kwargs={"role": "reward"}, daemon=True),
+        threading.Thread(target=run, args=(cfg, rts[1]), daemon=True),
+    ]
     for t in threads:
         t.start()
     try:

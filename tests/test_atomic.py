@@ -67,8 +67,11 @@ def test_missing_directory_is_an_error_not_a_stray_file(tmp_path: Path) -> None:
 
 
 def test_npz_bytes_round_trips_without_pickle() -> None:
-    arrays = {"a/x": np.arange(6, dtype=np.float64).reshape(2, 3), "mode": np.array(["walk", "run"]),
-              "i": np.array([1, 2], np.int32)}
+    arrays = {
+        "a/x": np.arange(6, dtype=np.float64).reshape(2, 3),
+        "mode": np.array(["walk", "run"]),
+        "i": np.array([1, 2], np.int32),
+    }
     with np.load(io.BytesIO(npz_bytes(arrays)), allow_pickle=False) as z:
         assert sorted(z.files) == ["a/x", "i", "mode"]
         for k, a in arrays.items():

@@ -25,13 +25,26 @@ from common.wire.messages import decode, encode
 from services.runtime import ServiceRuntime
 
 WAIT = 120.0  # generous: the 2-core CI machine is shared
-SMALL_D = ["discriminator.hidden=[32, 32]", "discriminator.lambda_gp=0.1", "discriminator.lr=3e-3",
-           "discriminator.weight_decay=0.0", "discriminator.batch_size=128", "discriminator.reference_cache=2048",
-           "discriminator.reference_chunk=1000", "discriminator.min_policy_windows=256",
-           "discriminator.windows_per_update=256", "discriminator.updates_per_round=25",
-           "discriminator.replay_capacity=4096"]  # fmt: skip
-SMALL_PPO = ["ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "env.num_envs=2", "env.rollout_steps=4",
-             "transport.query_timeout_s=10.0"]  # fmt: skip
+SMALL_D = [
+    "discriminator.hidden=[32, 32]",
+    "discriminator.lambda_gp=0.1",
+    "discriminator.lr=3e-3",
+    "discriminator.weight_decay=0.0",
+    "discriminator.batch_size=128",
+    "discriminator.reference_cache=2048",
+    "discriminator.reference_chunk=1000",
+    "discriminator.min_policy_windows=256",
+    "discriminator.windows_per_update=256",
+    "discriminator.updates_per_round=25",
+    "discriminator.replay_capacity=4096",
+]
+SMALL_PPO = [
+    "ppo.actor_hidden=[32, 32]",
+    "ppo.critic_hidden=[32, 32]",
+    "env.num_envs=2",
+    "env.rollout_steps=4",
+    "transport.query_timeout_s=10.0",
+]
 
 
 @pytest.fixture()
@@ -89,8 +102,9 @@ def _dataset(services: Services, cfg: Config, path: Path) -> ReferenceDataset:
     return ds
 
 
-def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, dataset_copy: Path,
-                                                               services: Services) -> None:  # fmt: skip
+def test_dataset_service_serves_kinematic_windows_and_clusters(
+    router: str, dataset_copy: Path, services: Services
+) -> None:
     from common.reference.kinematic_windows import load_kinematic_windows
 
     cfg = _cfg(router, "ppo.method=adp")  # not AMP: the sidecar is built lazily, on the first kinematic query
@@ -101,8 +115,9 @@ def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, data
         assert tp.wait_for_queryable(client, tp.DATASET_QUERY, WAIT)
 
         def ask(body: dict[str, Any]) -> dict[str, Any]:
-            return dict(tp.query_msg(client, tp.DATASET_QUERY, "dataset_query", body, timeout=WAIT,
-                                     expect="dataset_reply").body)  # fmt: skip
+            return dict(
+                tp.query_msg(client, tp.DATASET_QUERY, "dataset_query", body, timeout=WAIT, expect="dataset_reply").body
+            )
 
         # first use: the build starts, the reply says 'unavailable' (retry), the service keeps serving D_dyn
         with pytest.raises(tp.RemoteError) as first:
@@ -130,8 +145,14 @@ def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, data
         stored = {w.tobytes() for w in kin_w}
         assert all(w.tobytes() in stored for w in rep["windows"])
         # a command range selects the running trajectory's kinematic windows only (quick grid: v_x 1.5 m/s)
-        rep = ask({"what": "windows", "features": "kinematic", "n": 20,
-                   "command_range": np.array([[1.0, 3.0], [-1.0, 1.0], [-1.0, 1.0]])})  # fmt: skip
+        rep = ask(
+            {
+                "what": "windows",
+                "features": "kinematic",
+                "n": 20,
+                "command_range": np.array([[1.0, 3.0], [-1.0, 1.0], [-1.0, 1.0]]),
+            }
+        )
         assert (rep["commands"][:, 0] >= 1.0).all()
         # the Dynamics Reward clusters: one per trajectory, exactly ReferenceDataset.cluster_stats()
         cl = ask({"what": "clusters"})["clusters"]
@@ -159,8 +180,9 @@ def test_dataset_service_serves_kinematic_windows_and_clusters(router: str, data
         client.close()
 
 
-def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(router: str, dataset_copy: Path,
-                                                                         services: Services) -> None:  # fmt: skip
+def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(
+    router: str, dataset_copy: Path, services: Services
+) -> None:
     from common.reference.kinematic_windows import load_kinematic_windows
     from services.actor.core import ActorCore
     from services.discriminator.client import RewardClient
@@ -220,16 +242,16 @@ def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(router:
         side.close()
 
 
-def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_dataset: Path,
-                                                        services: Services) -> None:  # fmt: skip
+def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_dataset: Path, services: Services) -> None:
     from services.actor.service import run as run_actor
     from services.learner.core import LearnerCore
     from services.learner.service import policy_dims
 
     # no local dataset; a tiny tau keeps eq. 11 away from underflow for a random policy (the default 0.005 gives
     # exp(-0.005 * |z|^2) = 0 for its far out-of-distribution windows), so the comparison below is not 0 == 0
-    cfg = _cfg(router, "ppo.method=dynamics_reward", *SMALL_PPO, "dataset.dir=/nonexistent",
-               "discriminator.dr_tau=1e-7")  # fmt: skip
+    cfg = _cfg(
+        router, "ppo.method=dynamics_reward", *SMALL_PPO, "dataset.dir=/nonexistent", "discriminator.dr_tau=1e-7"
+    )
     side = tp.open_session(cfg.transport)
     chunks = zw.MessageSubscriber(side, tp.ROLLOUT_ALL, expect="rollout_chunk", maxsize=16)
     actor = services.start(cfg, "actor", "actor-dr", run_actor)  # before the dataset service: it waits
@@ -272,10 +294,17 @@ def test_dyn_distance_and_labels() -> None:
     # push at step 1, post window 2 steps: episode means (1+2)/2 = 1.5 and (4+4)/2 = 4; the third fell -> Z_pen 5
     # Dyn. Dist. = (1.5 + 4 + 5) / 3 = 3.5
     assert dyn_distance(d, np.array([False, False, True]), push_step=1, post_steps=2, penalty=5.0) == 3.5
-    names = {p: label_for(load_config(preset_path(p))) for p in ("vanilla", "amp", "dynamics_reward",
-                                                                 "adp_no_contact_indicator", "adp_k16")}  # fmt: skip
-    assert names == {"vanilla": "Vanilla RL", "amp": "AMP", "dynamics_reward": "Dynamics Reward",
-                     "adp_no_contact_indicator": "ADP w/o Contact Indicator", "adp_k16": "ADP (K=16)"}  # fmt: skip
+    names = {
+        p: label_for(load_config(preset_path(p)))
+        for p in ("vanilla", "amp", "dynamics_reward", "adp_no_contact_indicator", "adp_k16")
+    }
+    assert names == {
+        "vanilla": "Vanilla RL",
+        "amp": "AMP",
+        "dynamics_reward": "Dynamics Reward",
+        "adp_no_contact_indicator": "ADP w/o Contact Indicator",
+        "adp_k16": "ADP (K=16)",
+    }
     assert load_config(preset_path("adp_k16")).dataset.window == 16
 
 
@@ -289,14 +318,39 @@ def test_experiment_run_and_eval_amp_preset(quick_dataset: Path, tmp_path: Path)
     data.mkdir(parents=True)
     for f in ("trajectories.npz", "windows.npz", "manifest.json"):
         shutil.copy(quick_dataset / f, data / f)
-    small = [*SMALL_D, "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "env.num_envs=4",
-             "env.rollout_steps=16", "ppo.num_epochs=1"]  # fmt: skip
+    small = [
+        *SMALL_D,
+        "ppo.actor_hidden=[32, 32]",
+        "ppo.critic_hidden=[32, 32]",
+        "env.num_envs=4",
+        "env.rollout_steps=16",
+        "ppo.num_epochs=1",
+    ]
     sets = [a for s in small for a in ("--set", s)]
     repo = Path(__file__).resolve().parent.parent
-    run = subprocess.run([sys.executable, "-m", "cli.main", "experiment", "run", "amp", "--total-steps", "192",
-                          "--quick-dataset", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"),
-                          *sets], cwd=repo, capture_output=True, text=True, timeout=300,
-                         env=dict(os.environ, OMP_NUM_THREADS="1"))  # fmt: skip
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "experiment",
+            "run",
+            "amp",
+            "--total-steps",
+            "192",
+            "--quick-dataset",
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--out",
+            str(tmp_path / "runs"),
+            *sets,
+        ],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     run_dir = tmp_path / "runs" / "amp"
     assert (run_dir / "summary.md").is_file() and list((run_dir / "checkpoints").glob("ckpt_*.pt"))
@@ -305,15 +359,42 @@ def test_experiment_run_and_eval_amp_preset(quick_dataset: Path, tmp_path: Path)
     assert rows[-1]["learner/env_steps_total"] >= 192
     assert (data / "kinematic_windows.json").is_file()  # built by the dataset service on first use
     # a second run of the same preset refuses to overwrite it
-    again = subprocess.run([sys.executable, "-m", "cli.main", "experiment", "run", "amp", "--out",
-                            str(tmp_path / "runs")], cwd=repo, capture_output=True, text=True, timeout=120)
+    again = subprocess.run(
+        [sys.executable, "-m", "cli.main", "experiment", "run", "amp", "--out", str(tmp_path / "runs")],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert again.returncode == 2 and "--resume" in again.stderr
     # evaluation on the newest checkpoint: one lateral cell, one trial, 1 s after the push (tiny)
-    tiny = ["eval.trials=1", 'eval.directions=["+y"]', "eval.dv_sweep=[3.0]", "eval.post_window_s=1.0",
-            "eval.push_time_s=1.0", "eval.sens_pre_s=0.5"]  # fmt: skip
-    ev = subprocess.run([sys.executable, "-m", "cli.main", "experiment", "eval", str(run_dir), "--workers", "0",
-                         "--out", str(tmp_path / "eval"), *[a for s in tiny for a in ("--set", s)]], cwd=repo,
-                        capture_output=True, text=True, timeout=300)  # fmt: skip
+    tiny = [
+        "eval.trials=1",
+        'eval.directions=["+y"]',
+        "eval.dv_sweep=[3.0]",
+        "eval.post_window_s=1.0",
+        "eval.push_time_s=1.0",
+        "eval.sens_pre_s=0.5",
+    ]
+    ev = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "experiment",
+            "eval",
+            str(run_dir),
+            "--workers",
+            "0",
+            "--out",
+            str(tmp_path / "eval"),
+            *[a for s in tiny for a in ("--set", s)],
+        ],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert ev.returncode == 0, ev.stdout[-3000:] + ev.stderr[-3000:]
     md = (tmp_path / "eval" / "experiments.md").read_text()
     assert "Table I" in md and "| AMP |" in md

@@ -15,19 +15,32 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_tap_runs_go_to_the_process_seen_last_before_their_first_chunk() -> None:
-    incs = {("actor-0", 10): Incarnation("actor-0", 10, first_seen=0.0),
-            ("actor-0", 11): Incarnation("actor-0", 11, first_seen=5.0)}  # fmt: skip
+    incs = {
+        ("actor-0", 10): Incarnation("actor-0", 10, first_seen=0.0),
+        ("actor-0", 11): Incarnation("actor-0", 11, first_seen=5.0),
+    }
     # two runs of rising seqs: 4 chunks from t=1 (pid 10), 3 from t=9 (pid 11); one from a never-seen id
     orphans = attribute_tap(incs, {"actor-0": [[1.0, 4.0], [9.0, 3.0]], "actor-9": [[2.0, 1.0]]})
     assert (incs[("actor-0", 10)].tap, incs[("actor-0", 11)].tap, orphans) == (4, 3, 1)
 
 
 def test_learner_balance_names_every_bucket() -> None:
-    m = {"inbox_received_total": 20, "inbox_dropped_total": 1, "inbox_decode_errors_total": 2, "inbox_queue_len": 1,
-         "chunks_received_total": 18, "chunks_rejected_total": 1, "chunks_dropped_stale_total": 6,
-         "chunks_dropped_incarnation_total": 2, "chunks_expired_total": 3, "chunks_accepted_total": 14,
-         "chunks_used_total": 8, "chunks_dropped_queue_full_total": 1, "chunks_dropped_nonfinite_total": 0,
-         "queue_depth": 2}  # fmt: skip
+    m = {
+        "inbox_received_total": 20,
+        "inbox_dropped_total": 1,
+        "inbox_decode_errors_total": 2,
+        "inbox_queue_len": 1,
+        "chunks_received_total": 18,
+        "chunks_rejected_total": 1,
+        "chunks_dropped_stale_total": 6,
+        "chunks_dropped_incarnation_total": 2,
+        "chunks_expired_total": 3,
+        "chunks_accepted_total": 14,
+        "chunks_used_total": 8,
+        "chunks_dropped_queue_full_total": 1,
+        "chunks_dropped_nonfinite_total": 0,
+        "queue_depth": 2,
+    }
     b = learner_balance(m)
     # 6 stale = 2 other incarnation + 3 expired after acceptance + 1 at arrival; 18 = 1 + (6 - 3) + 14
     assert (b["dropped_stale_at_arrival"], b["dropped_incarnation"], b["dropped_expired"]) == (1, 2, 3)
@@ -48,9 +61,28 @@ def test_chaos_script_shortened(quick_dataset: Path, tmp_path: Path) -> None:
     data_dir.mkdir()
     (data_dir / "quick").symlink_to(quick_dataset, target_is_directory=True)
     figures = tmp_path / "chaos.json"
-    res = subprocess.run(["bash", "scripts/chaos.sh", "--duration", "15", "--kill-every", "3", "--learner-kills", "2",
-                          "--data-dir", str(data_dir), "--runs", str(tmp_path / "runs"), "--json", str(figures)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=900)  # fmt: skip
+    res = subprocess.run(
+        [
+            "bash",
+            "scripts/chaos.sh",
+            "--duration",
+            "15",
+            "--kill-every",
+            "3",
+            "--learner-kills",
+            "2",
+            "--data-dir",
+            str(data_dir),
+            "--runs",
+            str(tmp_path / "runs"),
+            "--json",
+            str(figures),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     out = res.stdout + res.stderr
     assert res.returncode == 0, out
     fig = json.loads(figures.read_text())

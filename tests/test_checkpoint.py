@@ -16,8 +16,13 @@ from common.store import checkpoint as ck
 
 
 def _payload(scale: float = 1.0) -> dict[str, object]:
-    return {"actor": {"w": torch.arange(6.0).reshape(2, 3) * scale}, "method": "adp", "lr": 1e-3,
-            "config": {"ppo": {"gamma": 0.99, "hidden": [8, 8]}}, "rng": ck.rng_state()}
+    return {
+        "actor": {"w": torch.arange(6.0).reshape(2, 3) * scale},
+        "method": "adp",
+        "lr": 1e-3,
+        "config": {"ppo": {"gamma": 0.99, "hidden": [8, 8]}},
+        "rng": ck.rng_state(),
+    }
 
 
 def test_round_trip_weights_only(tmp_path: Path) -> None:
@@ -113,9 +118,9 @@ def test_rng_state_round_trip_through_file(tmp_path: Path) -> None:
     assert expect[2] == got[2]
 
 
-def test_rejected_checkpoints_are_moved_aside_with_their_reason_and_do_not_count(tmp_path: Path,
-                                                                                  caplog: pytest.LogCaptureFixture
-                                                                                  ) -> None:  # fmt: skip
+def test_rejected_checkpoints_are_moved_aside_with_their_reason_and_do_not_count(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     """A truncated file, a plain pickle named like a checkpoint and a digest mismatch are skipped on resume,
     logged with their reason, moved into rejected/ (reason file beside each) and no longer count against
     keep_last: the next save keeps the good files."""
@@ -134,8 +139,9 @@ def test_rejected_checkpoints_are_moved_aside_with_their_reason_and_do_not_count
     assert found is not None and found[0] == good and found[1]["iteration"] == 1
     assert ck.list_checkpoints(tmp_path) == [good]
     rejected = tmp_path / ck.REJECTED_DIR
-    reasons = {n: (rejected / f"{n}.reason.txt").read_text() for n in ("ckpt_000002.pt", "ckpt_000003.pt",
-                                                                       "ckpt_000004.pt")}  # fmt: skip
+    reasons = {
+        n: (rejected / f"{n}.reason.txt").read_text() for n in ("ckpt_000002.pt", "ckpt_000003.pt", "ckpt_000004.pt")
+    }
     assert all((rejected / n).is_file() for n in reasons)
     assert "unreadable" in reasons["ckpt_000002.pt"] and "unreadable" in reasons["ckpt_000003.pt"]
     assert "digest mismatch" in reasons["ckpt_000004.pt"]

@@ -23,8 +23,14 @@ from common.config import load_config
 ROOT = Path(__file__).resolve().parents[1]
 ADP_SERVICES = ("dataset", "discriminator-trainer", "discriminator", "learner", "actor")
 # compose service -> the identity (certificate) it presents
-IDENTITY = {"dataset": "dataset", "discriminator-trainer": "disc_trainer", "discriminator": "reward",
-            "learner": "learner", "actor": "actor", "router": "router"}  # fmt: skip
+IDENTITY = {
+    "dataset": "dataset",
+    "discriminator-trainer": "disc_trainer",
+    "discriminator": "reward",
+    "learner": "learner",
+    "actor": "actor",
+    "router": "router",
+}
 # the variables compose requires (credentials from `adp certs init`, the Grafana admin password)
 REQUIRED = {"ADP_CREDENTIALS": "/srv/adp/credentials", "GRAFANA_ADMIN_PASSWORD": "s3cret"}
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:-|:\?)([^}]*))?\}")
@@ -45,7 +51,8 @@ def _overlay(base: Any, extra: Any) -> Any:
     """Compose's merge of an override file: maps merge, sequences (ports, networks) add up."""
     if isinstance(base, dict) and isinstance(extra, dict):
         return {k: _overlay(base[k], v) if k in base else v for k, v in extra.items()} | {
-            k: v for k, v in base.items() if k not in extra}  # fmt: skip
+            k: v for k, v in base.items() if k not in extra
+        }
     if isinstance(base, list) and isinstance(extra, list):
         return base + [x for x in extra if x not in base]
     return extra
@@ -247,8 +254,11 @@ def test_every_service_mounts_only_its_own_credentials_and_the_router_requires_t
     for name, identity in IDENTITY.items():
         mounted = {m["target"]: secrets[m["source"]]["file"] for m in services[name]["secrets"]}
         creds = REQUIRED["ADP_CREDENTIALS"]
-        assert mounted == {"ca.pem": f"{creds}/ca.pem", f"{identity}.pem": f"{creds}/{identity}.pem",
-                           f"{identity}.key": f"{creds}/{identity}.key"}, name  # fmt: skip
+        assert mounted == {
+            "ca.pem": f"{creds}/ca.pem",
+            f"{identity}.pem": f"{creds}/{identity}.pem",
+            f"{identity}.key": f"{creds}/{identity}.key",
+        }, name
     assert not any(f.endswith("ca.key") for f in (s["file"] for s in secrets.values())), "the CA key is mounted"
     router = _json5(ROOT / "deploy/zenoh/router.json5")
     assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]

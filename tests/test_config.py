@@ -116,11 +116,26 @@ LITERALS = _literal_fields()
 def test_every_option_string_is_a_literal() -> None:
     """The option fields (their docs list the alternatives); a new one should be a Literal too."""
     assert set(LITERALS) == {
-        "robot.model", "robot.integrator", "robot.cone", "env.active_joints", "env.device", "env.curriculum",
-        "discriminator.device", "discriminator.activation", "discriminator.input", "discriminator.precision",
-        "discriminator.update_trigger", "ppo.method", "ppo.device", "ppo.activation", "ppo.precision",
-        "ppo.schedule", "transport.mode", "eval.directions", "eval.sens_direction",
-    }  # fmt: skip
+        "robot.model",
+        "robot.integrator",
+        "robot.cone",
+        "env.active_joints",
+        "env.device",
+        "env.curriculum",
+        "discriminator.device",
+        "discriminator.activation",
+        "discriminator.input",
+        "discriminator.precision",
+        "discriminator.update_trigger",
+        "ppo.method",
+        "ppo.device",
+        "ppo.activation",
+        "ppo.precision",
+        "ppo.schedule",
+        "transport.mode",
+        "eval.directions",
+        "eval.sens_direction",
+    }
 
 
 @pytest.mark.parametrize("key", sorted(LITERALS))
@@ -145,7 +160,9 @@ def test_literal_fields_take_their_options_and_refuse_anything_else(key: str) ->
 
 
 def test_literal_checks_apply_to_a_single_section_too() -> None:
-    with pytest.raises(ConfigError, match=r"'ppo.method': 'ppo' is not one of \['vanilla', 'adp', 'amp', 'dynamics_reward'\]"):
+    with pytest.raises(
+        ConfigError, match=r"'ppo.method': 'ppo' is not one of \['vanilla', 'adp', 'amp', 'dynamics_reward'\]"
+    ):
         section_from_dict(PPOConfig, {"method": "ppo"}, "ppo")
     assert section_from_dict(DatasetConfig, {"dt": 0.01}, "dataset").dt == 0.01  # no cross-field checks here
 
@@ -175,11 +192,15 @@ def test_the_runtime_tables_match_the_literals() -> None:
         (["robot.control_dt=0.01"], ("dataset.dt", "robot.control_dt")),
         (["robot.control_dt=0.013", "dataset.dt=0.013"], ("robot.control_dt", "robot.physics_dt")),
         (["ppo.method=amp", "discriminator.drop_groups=['momentum']"], ("discriminator.drop_groups", "ppo.method")),
-        (["discriminator.input=kinematic", "discriminator.drop_groups=['momentum']"],
-         ("discriminator.drop_groups", "discriminator.input")),
+        (
+            ["discriminator.input=kinematic", "discriminator.drop_groups=['momentum']"],
+            ("discriminator.drop_groups", "discriminator.input"),
+        ),
         (["discriminator.reference_chunk=70000"], ("discriminator.reference_chunk", "dataset.max_batch")),
-        (["discriminator.min_policy_windows=600000"],
-         ("discriminator.min_policy_windows", "discriminator.replay_capacity")),
+        (
+            ["discriminator.min_policy_windows=600000"],
+            ("discriminator.min_policy_windows", "discriminator.replay_capacity"),
+        ),
         (["env.episode_length_s=10.0"], ("env.curriculum_up_s", "env.episode_length_s")),
     ],
 )

@@ -31,19 +31,33 @@ from services.stack.supervisor import EmbeddedStack
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = [
-    "env.num_envs=8", "env.rollout_steps=16", "ppo.actor_hidden=[64, 64]", "ppo.critic_hidden=[64, 64]",
-    "ppo.num_epochs=2", "ppo.num_minibatches=2", "discriminator.hidden=[64, 64]",
-    "discriminator.windows_per_update=256", "discriminator.min_policy_windows=128", "discriminator.batch_size=128",
-    "ppo.checkpoint_every=0", "run.total_steps=100000000",
-]  # fmt: skip
+    "env.num_envs=8",
+    "env.rollout_steps=16",
+    "ppo.actor_hidden=[64, 64]",
+    "ppo.critic_hidden=[64, 64]",
+    "ppo.num_epochs=2",
+    "ppo.num_minibatches=2",
+    "discriminator.hidden=[64, 64]",
+    "discriminator.windows_per_update=256",
+    "discriminator.min_policy_windows=128",
+    "discriminator.batch_size=128",
+    "ppo.checkpoint_every=0",
+    "run.total_steps=100000000",
+]
 WAIT = 300.0
 # compose service name (deploy/prometheus/prometheus.yml's DNS names) -> the role whose processes it runs
-COMPOSE_ROLE = {"actor": "actor", "discriminator": "reward", "discriminator-trainer": "disc_trainer",
-                "learner": "learner", "dataset": "dataset"}
+COMPOSE_ROLE = {
+    "actor": "actor",
+    "discriminator": "reward",
+    "discriminator-trainer": "disc_trainer",
+    "learner": "learner",
+    "dataset": "dataset",
+}
 
-pytestmark = pytest.mark.skipif(shutil.which("prometheus") is None,
-                                reason="the prometheus binary is missing: bash scripts/test.sh installs it "
-                                       "(apt-get install prometheus)")
+pytestmark = pytest.mark.skipif(
+    shutil.which("prometheus") is None,
+    reason="the prometheus binary is missing: bash scripts/test.sh installs it (apt-get install prometheus)",
+)
 
 
 def dashboard_queries() -> list[tuple[str, str]]:
@@ -68,8 +82,14 @@ def scrape_config(ports: dict[str, list[int]]) -> dict[str, Any]:
         names = [n for sd in job["dns_sd_configs"] for n in sd["names"]]
         targets = [f"127.0.0.1:{p}" for n in names for p in ports.get(COMPOSE_ROLE[n], [])]
         assert targets, f"job {job['job_name']}: no running process of {names}"
-        jobs.append({"job_name": job["job_name"], "scrape_interval": "1s", "scrape_timeout": "1s",
-                     "static_configs": [{"targets": targets}]})
+        jobs.append(
+            {
+                "job_name": job["job_name"],
+                "scrape_interval": "1s",
+                "scrape_timeout": "1s",
+                "static_configs": [{"targets": targets}],
+            }
+        )
     return {"global": {"scrape_interval": "1s", "evaluation_interval": "1s"}, "scrape_configs": jobs}
 
 
@@ -84,10 +104,16 @@ class Prometheus:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = open(workdir / "prometheus.log", "wb")  # noqa: SIM115 (closed in stop)
-        self.proc = subprocess.Popen(["prometheus", f"--config.file={workdir / 'prometheus.yml'}",
-                                      f"--storage.tsdb.path={workdir / 'data'}",
-                                      f"--web.listen-address=127.0.0.1:{self.port}"],
-                                     stdout=self.log, stderr=subprocess.STDOUT)  # fmt: skip
+        self.proc = subprocess.Popen(
+            [
+                "prometheus",
+                f"--config.file={workdir / 'prometheus.yml'}",
+                f"--storage.tsdb.path={workdir / 'data'}",
+                f"--web.listen-address=127.0.0.1:{self.port}",
+            ],
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
         self.logfile = workdir / "prometheus.log"
 
     def ready(self) -> bool:
@@ -132,8 +158,9 @@ def stack(quick_dataset: Path, tmp_path: Path) -> Iterator[EmbeddedStack]:
     data_dir.mkdir()
     (data_dir / "quick").symlink_to(quick_dataset, target_is_directory=True)
     cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]'])
-    st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=1, reward_replicas=1, data_dir=data_dir,
-                       quick_dataset=True)
+    st = EmbeddedStack(
+        cfg, tmp_path / "run", endpoint=endpoint, actors=1, reward_replicas=1, data_dir=data_dir, quick_dataset=True
+    )
     st.start()
     try:
         yield st
@@ -146,6 +173,7 @@ def test_every_dashboard_query_answers_from_a_real_prometheus(stack: EmbeddedSta
     session = open_session(st.cfg.transport, mode="client", connect=[st.endpoint], identity="admin")
     prom: Prometheus | None = None
     try:
+
         def statuses() -> dict[str, dict[str, Any]]:
             replies = query_all(session, admin_key(), "admin", {"command": "status"}, timeout=3.0, expect="status")
             return {m.body["id"]: m.body for m in replies}
@@ -171,8 +199,15 @@ def test_every_dashboard_query_answers_from_a_real_prometheus(stack: EmbeddedSta
 
         assert wait_until(all_up, 60.0), f"targets not up: {prom.query('up')}"
         # rate() needs two samples of each series: wait until every target has been scraped three times
-        assert wait_until(lambda: all(float(r["value"][1]) >= 3 for r in prom.query(  # type: ignore[union-attr]
-            'count_over_time(up{job=~"adp-.*"}[1m])')), 60.0)
+        assert wait_until(
+            lambda: all(
+                float(r["value"][1]) >= 3
+                for r in prom.query(  # type: ignore[union-attr]
+                    'count_over_time(up{job=~"adp-.*"}[1m])'
+                )
+            ),
+            60.0,
+        )
 
         queries = dashboard_queries()
         assert len(queries) >= 20, queries
@@ -189,11 +224,16 @@ def test_every_dashboard_query_answers_from_a_real_prometheus(stack: EmbeddedSta
 
         t0 = time.monotonic()
         ok = wait_until(answered, 90.0)
-        bad = [f"panel '{title}': {expr} -> {answers.get(expr)}" for title, expr in queries
-               if not finite_answer(answers.get(expr))]
+        bad = [
+            f"panel '{title}': {expr} -> {answers.get(expr)}"
+            for title, expr in queries
+            if not finite_answer(answers.get(expr))
+        ]
         assert ok and not bad, "dashboard queries with no (finite) answer:\n" + "\n".join(bad)
-        print(f"{len(queries)} dashboard queries answered by Prometheus ({n_targets} targets) in "
-              f"{time.monotonic() - t0:.1f} s after three scrapes")
+        print(
+            f"{len(queries)} dashboard queries answered by Prometheus ({n_targets} targets) in "
+            f"{time.monotonic() - t0:.1f} s after three scrapes"
+        )
         # the per-job queries see every job of the scrape config
         jobs = {r["metric"].get("job") for r in prom.query('sum by (job) (up{job=~"adp-.*"})')}
         assert jobs == {j["job_name"] for j in config["scrape_configs"]}

@@ -43,8 +43,9 @@ def test_manifest_layout_and_shapes(ds: ReferenceDataset) -> None:
         assert entry["n_windows"] == T - 8 + 1
         # stored windows are the windows of the stored xi, at the recorded offset
         a = entry["window_offset"]
-        np.testing.assert_allclose(ds.windows[a:a + entry["n_windows"]],
-                                   windows_from_sequence(tr["xi"], 8).astype(np.float32))
+        np.testing.assert_allclose(
+            ds.windows[a : a + entry["n_windows"]], windows_from_sequence(tr["xi"], 8).astype(np.float32)
+        )
         # binary contact indicators and the SRBD yaw-rate error (heading turns at exactly omega_cmd)
         assert set(np.unique(tr["xi"][:, 14:16])) <= {0.0, 1.0}
         np.testing.assert_allclose(tr["xi"][:, 21], 0.0, atol=1e-12)
@@ -76,10 +77,18 @@ def test_reference_frame_pairs_state_with_the_incoming_force_hand_computed() -> 
     # L_1 = 0.1 (10, 0, -1) = (1, 0, -0.1); L-dot_1 = (0, 0.5, 0) x (0, 0, 10) = (5, 0, 0), L_2 = (1.5, 0, -0.1)
     z3 = np.zeros((3, 3))
     traj = SRBDTrajectory(
-        t=np.array([0.0, 0.1, 0.2]), p_com=z3, v_com=np.array([[0.0, 0, 0], [0.1, 0, 0], [0.1, 0, 0]]),
-        L_com=np.array([[0.0, 0, 0], [1.0, 0, -0.1], [1.5, 0, -0.1]]), p_L=np.array([[0.0, 0.5, 0]] * 3), p_R=z3,
-        f_L=np.array([[2.0, 0, 20], [0, 0, 10], [0, 0, 10]]), f_R=np.array([[0.0, 0, 0], [0, 0, 10], [0, 0, 10]]),
-        contact=np.array([[1.0, 0], [1, 1], [1, 1]]), yaw=np.zeros(3), command=np.array([0.1, 0.0, 0.0]))
+        t=np.array([0.0, 0.1, 0.2]),
+        p_com=z3,
+        v_com=np.array([[0.0, 0, 0], [0.1, 0, 0], [0.1, 0, 0]]),
+        L_com=np.array([[0.0, 0, 0], [1.0, 0, -0.1], [1.5, 0, -0.1]]),
+        p_L=np.array([[0.0, 0.5, 0]] * 3),
+        p_R=z3,
+        f_L=np.array([[2.0, 0, 20], [0, 0, 10], [0, 0, 10]]),
+        f_R=np.array([[0.0, 0, 0], [0, 0, 10], [0, 0, 10]]),
+        contact=np.array([[1.0, 0], [1, 1], [1, 1]]),
+        yaw=np.zeros(3),
+        command=np.array([0.1, 0.0, 0.0]),
+    )
     xi = reference_features(traj, 2.0, 10.0)
     assert xi.shape == (2, 22)  # knot 0 has no incoming force: no frame
     # frame 1 = v_1, L_1 with f_0 / (m g) = (0.1, 0, 1) and (0, 0, 0), c_0 = (1, 0), L-dot_0 = (10, 0) N m
@@ -139,12 +148,20 @@ def test_sampling_uniform_and_within_a_command_range(ds: ReferenceDataset) -> No
 
 def test_failed_solve_is_reported_by_name_and_left_out(tmp_path: Path) -> None:
     # walking needs ~29 IPOPT iterations, standing 7: a limit of 15 makes exactly the walk fail
-    cfg = dataclasses.replace(DatasetConfig(), max_iter=15, run_commands=(), turn_commands=(), lateral_commands=(),
-                              backward_commands=(), walk_commands=((0.5, 0.0, 0.0),))
+    cfg = dataclasses.replace(
+        DatasetConfig(),
+        max_iter=15,
+        run_commands=(),
+        turn_commands=(),
+        lateral_commands=(),
+        backward_commands=(),
+        walk_commands=((0.5, 0.0, 0.0),),
+    )
     man = build_dataset(cfg, tmp_path, quick=True, workers=1)
     assert [t["name"] for t in man["trajectories"]] == ["stand_vx+0.00_vy+0.00_wz+0.00"]
     assert [(f["name"], f["status"]) for f in man["failed"]] == [
-        ("walk_vx+0.50_vy+0.00_wz+0.00", "Maximum_Iterations_Exceeded")]
+        ("walk_vx+0.50_vy+0.00_wz+0.00", "Maximum_Iterations_Exceeded")
+    ]
     assert ReferenceDataset(tmp_path).names() == ["stand_vx+0.00_vy+0.00_wz+0.00"]
 
 
@@ -159,8 +176,9 @@ def test_cli_inspect_and_plot(quick_dataset: Path, tmp_path: Path) -> None:
     res = runner.invoke(app, ["dataset", "inspect", str(quick_dataset)])
     assert res.exit_code == 0, res.output
     assert "run_vx+1.50" in res.output and "Solve_Succeeded" in res.output
-    res = runner.invoke(app, ["dataset", "plot", str(quick_dataset), "--out", str(tmp_path),
-                              "--only", "run_vx+1.50_vy+0.00_wz+0.00"])
+    res = runner.invoke(
+        app, ["dataset", "plot", str(quick_dataset), "--out", str(tmp_path), "--only", "run_vx+1.50_vy+0.00_wz+0.00"]
+    )
     assert res.exit_code == 0, res.output
     png = tmp_path / "run_vx+1.50_vy+0.00_wz+0.00.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -205,8 +223,9 @@ def _damage(d: Path, how: str) -> str:
 
 
 @pytest.mark.parametrize("how", ["truncated_npz", "half_manifest", "missing_npz"])
-def test_a_corrupt_dataset_gives_one_error_naming_the_file_and_the_fix(quick_dataset: Path, tmp_path: Path,
-                                                                        how: str) -> None:  # fmt: skip
+def test_a_corrupt_dataset_gives_one_error_naming_the_file_and_the_fix(
+    quick_dataset: Path, tmp_path: Path, how: str
+) -> None:
     from common.reference.dataset import DatasetError
 
     d = _copy(quick_dataset, tmp_path / "ds")

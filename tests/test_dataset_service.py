@@ -34,8 +34,9 @@ from services.runtime import ServiceRuntime
 def router_cfg() -> Iterator[Config]:
     ep = loopback_endpoint()
     with EmbeddedRouter(ep):
-        yield load_config(None, [f'transport.connect=["{ep}"]', "dataset.max_batch=1000",
-                                 "discriminator.reference_chunk=1000"])  # a trainer's chunk fits max_batch
+        yield load_config(
+            None, [f'transport.connect=["{ep}"]', "dataset.max_batch=1000", "discriminator.reference_chunk=1000"]
+        )  # a trainer's chunk fits max_batch
 
 
 def test_core_rejects_bad_requests_naming_the_field(quick_dataset: Path) -> None:
@@ -112,8 +113,9 @@ def test_load_or_build_uses_the_cached_dataset(quick_dataset: Path, tmp_path: Pa
         service.load_or_build(fast, tmp_path, quick=True, build=False)
 
 
-def test_serve_dataset_on_a_corrupt_cached_dataset_exits_with_one_clear_line(quick_dataset: Path,
-                                                                              tmp_path: Path) -> None:  # fmt: skip
+def test_serve_dataset_on_a_corrupt_cached_dataset_exits_with_one_clear_line(
+    quick_dataset: Path, tmp_path: Path
+) -> None:
     """``adp serve dataset`` over a real router, its cached dataset's windows.npz cut in half: a non-zero exit and
     one message naming the file and the rebuild command, no traceback."""
     import subprocess
@@ -127,9 +129,24 @@ def test_serve_dataset_on_a_corrupt_cached_dataset_exits_with_one_clear_line(qui
     (d / "windows.npz").write_bytes(data[: len(data) // 2])
     root = Path(__file__).resolve().parents[1]
     with EmbeddedRouter() as router:
-        res = subprocess.run([sys.executable, "-m", "cli.main", "serve", "dataset", "--quick", "--data-dir",
-                              str(tmp_path), "--connect", router.endpoint], capture_output=True, text=True,
-                             timeout=300, cwd=root)  # fmt: skip
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "cli.main",
+                "serve",
+                "dataset",
+                "--quick",
+                "--data-dir",
+                str(tmp_path),
+                "--connect",
+                router.endpoint,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=root,
+        )
     out = res.stdout + res.stderr
     assert res.returncode != 0, out
     assert str(d / "windows.npz") in out and f"adp dataset build --out {d}" in out, out

@@ -71,8 +71,11 @@ def test_parallel_build_matches_in_process_and_cleans_up(quick_dataset: Path, tm
     man = build_dataset(DatasetConfig(), tmp_path, quick=True, workers=1)
     par = ReferenceDataset(quick_dataset)
     assert man["id"] == par.id and man["workers"] == 1 and par.manifest["workers"] == 2
-    assert [t["name"] for t in man["trajectories"]] == par.names() == [j.name for j in make_jobs(DatasetConfig(),
-                                                                                                   quick=True)]
+    assert (
+        [t["name"] for t in man["trajectories"]]
+        == par.names()
+        == [j.name for j in make_jobs(DatasetConfig(), quick=True)]
+    )
     for a, b in zip(man["trajectories"], par.manifest["trajectories"], strict=True):
         assert a["iterations"] == b["iterations"] and a["status"] == b["status"]
     # only the dataset files remain: the scratch directory of the children is gone
@@ -175,10 +178,23 @@ def test_dataset_service_exits_cleanly_on_sigterm_mid_build(tmp_path: Path) -> N
 
     data = tmp_path / "datasets"
     with EmbeddedRouter() as router:
-        args = [sys.executable, "-m", "cli.main", "serve", "dataset", "--connect", router.endpoint, "--id", "ds-p0",
-                "--data-dir", str(data), "--quick"]
-        proc = subprocess.Popen(args, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT)
+        args = [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "serve",
+            "dataset",
+            "--connect",
+            router.endpoint,
+            "--id",
+            "ds-p0",
+            "--data-dir",
+            str(data),
+            "--quick",
+        ]
+        proc = subprocess.Popen(
+            args, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+        )
         try:
             # the build has started once its scratch dir exists and a solver child has it on its command line
             scratch: list[Path] = []

@@ -266,8 +266,6 @@ def test_dataset_no_build_serves_prebuilt_or_names_the_path(tmp_path: Path, quic
     assert ds.K == cfg.dataset.window and len(ds.windows) > 0
 
 
-
-
 # --- the scaling benchmark's pieces ----------------------------------------------------------------------------
 def test_actor_counts_and_latency_window() -> None:
     from bench.bench_scaling import actor_counts, reward_latency
@@ -281,7 +279,11 @@ def test_actor_counts_and_latency_window() -> None:
         window.add(ms / 1e3)
     m = window.metrics("q")
     # numpy's linear quantile of 1..100: p50 = 50.5, p99 = 99 + 0.01 * (100 - 99) = 99.01
-    assert m["q_samples"] == 100 and m["q_p50_seconds"] == pytest.approx(0.0505) and m["q_p99_seconds"] == pytest.approx(0.09901)
+    assert (
+        m["q_samples"] == 100
+        and m["q_p50_seconds"] == pytest.approx(0.0505)
+        and m["q_p99_seconds"] == pytest.approx(0.09901)
+    )
 
     class Hist:
         def __init__(self) -> None:
@@ -294,11 +296,12 @@ def test_actor_counts_and_latency_window() -> None:
     fn = timed(lambda x: x * 2, w2, hist, skip_first=1)
     assert [fn(np.ones(1))[0] for _ in range(3)] == [2.0, 2.0, 2.0]
     assert len(hist.seen) == 2 and w2.metrics("r")["r_samples"] == 2  # the cold first call is left out
-    status: dict[str, dict[str, float]] = {"actor-0": {"reward_latency_samples": 5, "reward_latency_p50_seconds": 0.1,
-                          "reward_latency_p99_seconds": 0.3},
-              "actor-1": {"reward_latency_samples": 5, "reward_latency_p50_seconds": 0.2,
-                          "reward_latency_p99_seconds": 0.9},
-              "actor-2": {"reward_latency_samples": 0}, "learner-0": {"reward_latency_samples": 9}}  # fmt: skip
+    status: dict[str, dict[str, float]] = {
+        "actor-0": {"reward_latency_samples": 5, "reward_latency_p50_seconds": 0.1, "reward_latency_p99_seconds": 0.3},
+        "actor-1": {"reward_latency_samples": 5, "reward_latency_p50_seconds": 0.2, "reward_latency_p99_seconds": 0.9},
+        "actor-2": {"reward_latency_samples": 0},
+        "learner-0": {"reward_latency_samples": 9},
+    }
     assert reward_latency(status) == (pytest.approx(0.15), 0.9, 2)
 
 

@@ -22,8 +22,17 @@ from common.prior.features import XI_LAYOUT, feature_mask
 
 
 def small_cfg(**kw: object) -> DiscriminatorConfig:
-    base = dict(hidden=(32, 32), lambda_gp=0.1, lr=3e-3, weight_decay=0.0, head_weight_decay=0.0, input_noise=0.0, precision="fp32",
-                batch_size=128, input_clip=0.0)
+    base = dict(
+        hidden=(32, 32),
+        lambda_gp=0.1,
+        lr=3e-3,
+        weight_decay=0.0,
+        head_weight_decay=0.0,
+        input_noise=0.0,
+        precision="fp32",
+        batch_size=128,
+        input_clip=0.0,
+    )
     base.update(kw)
     return dataclasses.replace(DiscriminatorConfig(), **base)  # type: ignore[arg-type]
 

@@ -38,10 +38,21 @@ WAIT = 60.0  # generous: the 2-core CI machine is shared
 
 
 def small(**kw: Any) -> DiscriminatorConfig:
-    base: dict[str, Any] = dict(hidden=(32, 32), lambda_gp=0.1, lr=3e-3, weight_decay=0.0, batch_size=128,
-                                input_clip=0.0, replay_capacity=4096, min_policy_windows=256, windows_per_update=256,
-                                updates_per_round=25, reference_cache=2048, reference_chunk=1000,
-                                precision="fp32")  # fmt: skip  (auto probes per process: trainer and replica could differ)
+    base: dict[str, Any] = dict(
+        hidden=(32, 32),
+        lambda_gp=0.1,
+        lr=3e-3,
+        weight_decay=0.0,
+        batch_size=128,
+        input_clip=0.0,
+        replay_capacity=4096,
+        min_policy_windows=256,
+        windows_per_update=256,
+        updates_per_round=25,
+        reference_cache=2048,
+        reference_chunk=1000,
+        precision="fp32",
+    )  # auto probes per process: trainer and replica could differ
     base.update(kw)
     return dataclasses.replace(DiscriminatorConfig(), **base)
 
@@ -116,8 +127,12 @@ def test_bad_windows_named_and_counted() -> None:
     replica.load_weights(TrainerCore(small(), ref, ref.mean(0), ref.std(0), "ds").weights_body())
     nan = np.zeros((2, W), np.float32)
     nan[1, 3] = np.inf
-    for windows, problem in [(np.zeros((2, W + 1)), "window_size"), (np.zeros((9, W)), "batch_size"),
-                             (nan, "non_finite"), (np.zeros(W), "shape")]:  # fmt: skip
+    for windows, problem in [
+        (np.zeros((2, W + 1)), "window_size"),
+        (np.zeros((9, W)), "batch_size"),
+        (nan, "non_finite"),
+        (np.zeros(W), "shape"),
+    ]:
         with pytest.raises(BadWindows, match="windows") as e:
             replica.handle({"request_id": "a", "windows": windows})
         assert e.value.problem == problem and e.value.field == "windows"
@@ -174,8 +189,7 @@ class Service:
 
     def __init__(self, cfg: Config, role: str, rt_role: str, sid: str, endpoint: str, **options: Any) -> None:
         self.rt = ServiceRuntime(cfg, role=rt_role, instance_id=sid, connect=[endpoint])
-        self.thread = threading.Thread(target=run, args=(cfg, self.rt), kwargs={"role": role, **options},
-                                       daemon=True)  # fmt: skip
+        self.thread = threading.Thread(target=run, args=(cfg, self.rt), kwargs={"role": role, **options}, daemon=True)
         self.thread.start()
 
     def stop(self) -> None:
@@ -229,8 +243,12 @@ def test_trainer_and_two_replicas_over_router(router: str, tmp_path: Path) -> No
                     if pred(v, seen):
                         return r, v, seen
                     # an actor's window stream keeps the trainer going
-                    tp.put_msg(side, tp.windows_key("actor-0"), "feature_windows",
-                               {"actor_id": "actor-0", "seq": 0, "windows": policy_like(rng, 256)})
+                    tp.put_msg(
+                        side,
+                        tp.windows_key("actor-0"),
+                        "feature_windows",
+                        {"actor_id": "actor-0", "seq": 0, "windows": policy_like(rng, 256)},
+                    )
             finally:
                 timer.cancel()
             raise AssertionError(f"timed out waiting for {what}")
@@ -242,17 +260,32 @@ def test_trainer_and_two_replicas_over_router(router: str, tmp_path: Path) -> No
         # on-demand checkpoints while windows keep the trainer training (admin thread vs. its loop, one lock);
         # only under its checkpoint dir
         for i in range(3):
-            tp.put_msg(side, tp.windows_key("actor-0"), "feature_windows",
-                       {"actor_id": "actor-0", "seq": i, "windows": policy_like(rng, 256)})
-            acks = tp.query_all(side, tp.admin_key("disc_trainer"), "admin",
-                                {"command": "checkpoint", "args": {"dir": str(tmp_path / "disc" / "on-demand")}},
-                                timeout=WAIT, expect="ack")  # fmt: skip
+            tp.put_msg(
+                side,
+                tp.windows_key("actor-0"),
+                "feature_windows",
+                {"actor_id": "actor-0", "seq": i, "windows": policy_like(rng, 256)},
+            )
+            acks = tp.query_all(
+                side,
+                tp.admin_key("disc_trainer"),
+                "admin",
+                {"command": "checkpoint", "args": {"dir": str(tmp_path / "disc" / "on-demand")}},
+                timeout=WAIT,
+                expect="ack",
+            )
             saved = load_checkpoint(acks[0].body["result"]["path"])  # digest checked: written whole
             assert saved["version"] == saved["iteration"] >= 4 and saved["dataset_id"] == "ds-test"
         for bad_dir in (tmp_path / "elsewhere", tmp_path / "disc" / ".." / "escape"):
             with pytest.raises(RemoteError, match="args.dir") as err:
-                tp.query_all(side, tp.admin_key("disc_trainer"), "admin",
-                             {"command": "checkpoint", "args": {"dir": str(bad_dir)}}, timeout=WAIT, expect="ack")
+                tp.query_all(
+                    side,
+                    tp.admin_key("disc_trainer"),
+                    "admin",
+                    {"command": "checkpoint", "args": {"dir": str(bad_dir)}},
+                    timeout=WAIT,
+                    expect="ack",
+                )
             assert err.value.error == "bad_request"
         assert not (tmp_path / "elsewhere").exists() and not (tmp_path / "escape").exists()
         r_ref, _, _ = client.rewards(ref_like(rng, 256))
@@ -260,11 +293,19 @@ def test_trainer_and_two_replicas_over_router(router: str, tmp_path: Path) -> No
         assert r_ref.mean() > r_pol.mean() + 0.2, (r_ref.mean(), r_pol.mean())
 
         # bad input: an error reply naming the problem, counted; the replica keeps serving
-        for windows, text in [(np.zeros((4, W + 3), np.float32), "window size"),
-                              (np.zeros((cfg.discriminator.max_reward_batch + 1, W), np.float32), "outside")]:  # fmt: skip
+        for windows, text in [
+            (np.zeros((4, W + 3), np.float32), "window size"),
+            (np.zeros((cfg.discriminator.max_reward_batch + 1, W), np.float32), "outside"),
+        ]:
             with pytest.raises(RemoteError, match=text) as e:
-                tp.query_msg(side, tp.reward_key("rep-a"), "reward_request", {"request_id": "x", "windows": windows},
-                             timeout=WAIT, expect="reward_reply")  # fmt: skip
+                tp.query_msg(
+                    side,
+                    tp.reward_key("rep-a"),
+                    "reward_request",
+                    {"request_id": "x", "windows": windows},
+                    timeout=WAIT,
+                    expect="reward_reply",
+                )
             assert e.value.error == "bad_request" and e.value.field == "windows"
         nan = np.zeros((4, W), np.float32)
         nan[0, 0] = np.nan
@@ -339,8 +380,9 @@ def test_client_skips_a_hung_and_a_malformed_replica_within_its_budget(router: s
     """Three live replica keys: one holds every query without ever answering (a real zenoh queryable), one
     answers garbage bytes, one is a real RewardCore. Every batch still gets its rewards, each within the total
     query timeout, because an attempt gets only total / reward_retries of it (old: the hung replica took all)."""
-    cfg = load_config(overrides=[f'transport.connect=["{router}"]', "transport.query_timeout_s=4.0",
-                                 "discriminator.reward_retries=3"])  # fmt: skip
+    cfg = load_config(
+        overrides=[f'transport.connect=["{router}"]', "transport.query_timeout_s=4.0", "discriminator.reward_retries=3"]
+    )
     cfg = dataclasses.replace(cfg, discriminator=dataclasses.replace(small(), reward_retries=3))
     replicas = tp.open_session(cfg.transport)
     side = tp.open_session(cfg.transport)
@@ -349,11 +391,15 @@ def test_client_skips_a_hung_and_a_malformed_replica_within_its_budget(router: s
     ref = ref_like(rng, 256)
     core = RewardCore(cfg.discriminator, "rep-ok")
     core.load_weights(TrainerCore(cfg.discriminator, ref, ref.mean(0), ref.std(0), "ds").weights_body())
-    served = [replicas.declare_queryable(tp.reward_key("rep-hung"), held.append),
-              replicas.declare_queryable(tp.reward_key("rep-bad"),
-                                         lambda q: q.reply(tp.reward_key("rep-bad"), b"\x93not-a-message"))]
-    good = zw.MessageQueryable(replicas, tp.reward_key("rep-ok"), lambda req: core.handle(req.body),
-                               expect="reward_request")
+    served = [
+        replicas.declare_queryable(tp.reward_key("rep-hung"), held.append),
+        replicas.declare_queryable(
+            tp.reward_key("rep-bad"), lambda q: q.reply(tp.reward_key("rep-bad"), b"\x93not-a-message")
+        ),
+    ]
+    good = zw.MessageQueryable(
+        replicas, tp.reward_key("rep-ok"), lambda req: core.handle(req.body), expect="reward_request"
+    )
     tokens = [tp.declare_alive(replicas, "reward", rid) for rid in ("rep-hung", "rep-bad", "rep-ok")]
     client = RewardClient(side, cfg, client_id="t")
     try:

@@ -16,12 +16,26 @@ from common.prior.features import XI_DIM, XI_LAYOUT
 
 def test_single_cluster_hand_computed() -> None:
     # ||([1, 1] - 0) / 1||^2 = 2; tau = 0.5 -> exp(-1) = 0.367879
-    r = dynamics_reward(np.array([[1.0, 1.0]]), np.zeros((1, 3)), mu=np.zeros((1, 2)), sigma=np.ones((1, 2)),
-                        centers=np.zeros((1, 3)), sigma_cmd=np.ones(3), tau=0.5)
+    r = dynamics_reward(
+        np.array([[1.0, 1.0]]),
+        np.zeros((1, 3)),
+        mu=np.zeros((1, 2)),
+        sigma=np.ones((1, 2)),
+        centers=np.zeros((1, 3)),
+        sigma_cmd=np.ones(3),
+        tau=0.5,
+    )
     assert float(r[0]) == pytest.approx(np.exp(-1.0), rel=1e-6)
     # sigma = 2 halves each deviation: ||[1, 1] / 2||^2 = 0.5 -> exp(-0.25)
-    r = dynamics_reward(np.array([[1.0, 1.0]]), np.zeros((1, 3)), mu=np.zeros((1, 2)), sigma=np.full((1, 2), 2.0),
-                        centers=np.zeros((1, 3)), sigma_cmd=np.ones(3), tau=0.5)
+    r = dynamics_reward(
+        np.array([[1.0, 1.0]]),
+        np.zeros((1, 3)),
+        mu=np.zeros((1, 2)),
+        sigma=np.full((1, 2), 2.0),
+        centers=np.zeros((1, 3)),
+        sigma_cmd=np.ones(3),
+        tau=0.5,
+    )
     assert float(r[0]) == pytest.approx(np.exp(-0.25), rel=1e-6)
 
 
@@ -31,8 +45,9 @@ def test_two_clusters_command_weights_hand_computed() -> None:
     # logits [0, -1] -> w = [1, e^-1] / (1 + e^-1) = [0.731059, 0.268941]
     np.testing.assert_allclose(w[0], [0.731059, 0.268941], atol=1e-6)
     mu = np.array([[0.0, 0.0], [2.0, 0.0]])
-    r = dynamics_reward(np.zeros((1, 2)), np.zeros((1, 3)), mu=mu, sigma=np.ones((2, 2)), centers=centers,
-                        sigma_cmd=np.ones(3), tau=1.0)
+    r = dynamics_reward(
+        np.zeros((1, 2)), np.zeros((1, 3)), mu=mu, sigma=np.ones((2, 2)), centers=centers, sigma_cmd=np.ones(3), tau=1.0
+    )
     # distances [0, 4]; sum_k w_k d_k = 0.268941 * 4 = 1.075766 -> exp(-1.075766) = 0.341037
     assert float(r[0]) == pytest.approx(0.341037, abs=1e-6)
 
@@ -56,8 +71,9 @@ def test_fit_groups_by_label_and_rewards_matching_cluster() -> None:
     b = rng.normal(3.0, 1.0, size=(500, 4))
     b[:, 3] = 1.0  # constant in its cluster (a contact indicator): std floored, not zero
     cmds = np.concatenate([np.tile([0.0, 0, 0], (500, 1)), np.tile([1.0, 0, 0], (500, 1))])
-    model = DynamicsRewardModel.fit(np.concatenate([a, b]), np.repeat([0, 1], 500), cmds, sigma_cmd=(0.2, 0.2, 0.2),
-                                    tau=0.1, sigma_floor=0.05)
+    model = DynamicsRewardModel.fit(
+        np.concatenate([a, b]), np.repeat([0, 1], 500), cmds, sigma_cmd=(0.2, 0.2, 0.2), tau=0.1, sigma_floor=0.05
+    )
     np.testing.assert_allclose(model.centers, [[0, 0, 0], [1, 0, 0]])
     assert model.sigma[1, 3] == pytest.approx(0.05)
     # under command 0 a window from cluster 0 scores higher than one from cluster 1, and vice versa
@@ -68,8 +84,9 @@ def test_fit_groups_by_label_and_rewards_matching_cluster() -> None:
     clone = DynamicsRewardModel.from_numpy(model.to_numpy())
     np.testing.assert_array_equal(clone.reward(x, np.zeros((2, 3))), r0)
     # the dataset's per-trajectory cluster statistics give the same model
-    same = DynamicsRewardModel.from_cluster_stats({"centres": model.centers, "mean": model.mu, "std": model.sigma},
-                                                  sigma_cmd=(0.2, 0.2, 0.2), tau=0.1)  # fmt: skip
+    same = DynamicsRewardModel.from_cluster_stats(
+        {"centres": model.centers, "mean": model.mu, "std": model.sigma}, sigma_cmd=(0.2, 0.2, 0.2), tau=0.1
+    )
     np.testing.assert_array_equal(same.reward(x, np.zeros((2, 3))), r0)
 
 

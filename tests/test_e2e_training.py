@@ -37,16 +37,30 @@ LOSSES = ("ppo/surrogate", "ppo/value", "ppo/entropy", "ppo/kl", "ppo/grad_norm"
 
 
 def _config(method: str, endpoint: str, out_dir: Path) -> Any:
-    return load_config(overrides=[
-        f'ppo.method="{method}"', f'transport.connect=["{endpoint}"]', f'run.out_dir="{out_dir}"',
-        f"run.total_steps={ITERS * T * E}", f"env.num_envs={E}", f"env.rollout_steps={T}",
-        "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "ppo.num_minibatches=2", "ppo.num_epochs=2",
-        "ppo.checkpoint_every=2", "ppo.republish_s=0.5",
-        # a small D that trains inside the run: 64 valid windows per chunk once the episodes are K steps old
-        "discriminator.hidden=[32, 32]", "discriminator.batch_size=64", "discriminator.min_policy_windows=64",
-        "discriminator.windows_per_update=64", "discriminator.updates_per_round=1",
-        "discriminator.reference_cache=4096", "discriminator.reference_chunk=2048",
-    ])  # fmt: skip
+    return load_config(
+        overrides=[
+            f'ppo.method="{method}"',
+            f'transport.connect=["{endpoint}"]',
+            f'run.out_dir="{out_dir}"',
+            f"run.total_steps={ITERS * T * E}",
+            f"env.num_envs={E}",
+            f"env.rollout_steps={T}",
+            "ppo.actor_hidden=[32, 32]",
+            "ppo.critic_hidden=[32, 32]",
+            "ppo.num_minibatches=2",
+            "ppo.num_epochs=2",
+            "ppo.checkpoint_every=2",
+            "ppo.republish_s=0.5",
+            # a small D that trains inside the run: 64 valid windows per chunk once the episodes are K steps old
+            "discriminator.hidden=[32, 32]",
+            "discriminator.batch_size=64",
+            "discriminator.min_policy_windows=64",
+            "discriminator.windows_per_update=64",
+            "discriminator.updates_per_round=1",
+            "discriminator.reference_cache=4096",
+            "discriminator.reference_chunk=2048",
+        ]
+    )
 
 
 def _log_tail(run_dir: Path, n: int = 3000) -> str:
@@ -60,14 +74,25 @@ def _run_stack(method: str, data_dir: Path, run_dir: Path) -> int:
     """Start the stack, wait until the learner exits (its step budget spent), stop everything; the learner's rc."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = _config(method, endpoint, run_dir.parent)
-    stack = EmbeddedStack(cfg, run_dir, endpoint=endpoint, actors=1, reward_replicas=1, data_dir=data_dir,
-                          quick_dataset=True, metrics_ports=False)  # the method's processes (common/methods.py)
+    stack = EmbeddedStack(
+        cfg,
+        run_dir,
+        endpoint=endpoint,
+        actors=1,
+        reward_replicas=1,
+        data_dir=data_dir,
+        quick_dataset=True,
+        metrics_ports=False,
+    )  # the method's processes (common/methods.py)
     stack.start()
     try:
         deadline = time.monotonic() + WAIT_S
         while (rc := stack.learner_done()) is None:
-            dead = {c.id: c.proc.returncode for c in stack.children
-                    if c.role in ("dataset", "disc_trainer", "reward", "actor") and not c.running}  # fmt: skip
+            dead = {
+                c.id: c.proc.returncode
+                for c in stack.children
+                if c.role in ("dataset", "disc_trainer", "reward", "actor") and not c.running
+            }
             assert not dead, f"{method}: {dead} exited before the learner finished\n{_log_tail(run_dir)}"
             assert time.monotonic() < deadline, f"{method}: learner not done after {WAIT_S} s\n{_log_tail(run_dir)}"
             time.sleep(0.2)  # polling the process table: the event waited on is the learner's exit

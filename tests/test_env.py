@@ -13,8 +13,14 @@ from common.env import commands, perturbations, randomisation, rewards, terminat
 from common.env.env import G1Env
 from common.robot import names
 
-QUIET = ["env.reset_joint_noise=0.0", "env.reset_yaw=false", "env.push_dv_start=0.0", "env.push_dv_end=0.0",
-         "env.obs_noise=0.0", "env.action_delay_steps=0"]
+QUIET = [
+    "env.reset_joint_noise=0.0",
+    "env.reset_yaw=false",
+    "env.push_dv_start=0.0",
+    "env.push_dv_end=0.0",
+    "env.obs_noise=0.0",
+    "env.action_delay_steps=0",
+]
 
 
 def _cfg(*overrides: str) -> Config:
@@ -36,17 +42,25 @@ def test_termination_conditions_on_arrays() -> None:
     g_pitch = [0.81, 0.0, -0.587]  # |g_x| = 0.81 > 0.8 (pitch ~ 54 deg)
     g_roll = [0.0, -0.79, -0.613]  # |g_y| = 0.79 < 0.8: not yet
     t = terminations.terminations(
-        torso_contact_count=np.array([0, 1, 0, 0, 0]), base_height=np.array([0.76, 0.76, 0.29, 0.76, 0.76]),
-        gravity_b=np.array([g_level, g_level, g_level, g_pitch, g_roll]), episode_step=np.array([5, 5, 5, 5, 1000]),
-        max_episode_steps=1000)
+        torso_contact_count=np.array([0, 1, 0, 0, 0]),
+        base_height=np.array([0.76, 0.76, 0.29, 0.76, 0.76]),
+        gravity_b=np.array([g_level, g_level, g_level, g_pitch, g_roll]),
+        episode_step=np.array([5, 5, 5, 5, 1000]),
+        max_episode_steps=1000,
+    )
     np.testing.assert_array_equal(t.torso_contact, [0, 1, 0, 0, 0])
     np.testing.assert_array_equal(t.base_low, [0, 0, 1, 0, 0])
     np.testing.assert_array_equal(t.tilted, [0, 0, 0, 1, 0])
     np.testing.assert_array_equal(t.fell, [0, 1, 1, 1, 0])
     np.testing.assert_array_equal(t.timeout, [0, 0, 0, 0, 1])  # last env: time-out, not a fall
     # a fall on the last step of an episode is a fall, not a time-out
-    t2 = terminations.terminations(torso_contact_count=np.array([1]), base_height=np.array([0.76]),
-                                   gravity_b=np.array([g_level]), episode_step=np.array([1000]), max_episode_steps=1000)
+    t2 = terminations.terminations(
+        torso_contact_count=np.array([1]),
+        base_height=np.array([0.76]),
+        gravity_b=np.array([g_level]),
+        episode_step=np.array([1000]),
+        max_episode_steps=1000,
+    )
     assert t2.fell[0] and not t2.timeout[0]
 
 
@@ -165,11 +179,16 @@ def test_shapes_and_fixed_commands() -> None:
 
 
 def test_commands_from_the_dataset_grid_resampling_and_fixed() -> None:
-    ds = SimpleNamespace(walk_commands=((0.3, 0.0, 0.0), (0.9, 0.15, 0.0)), turn_commands=((0.0, 0.0, -1.0),
-                         (0.5, 0.0, 1.0)), stand_commands=((0.0, 0.0, 0.0),), window=8)
+    ds = SimpleNamespace(
+        walk_commands=((0.3, 0.0, 0.0), (0.9, 0.15, 0.0)),
+        turn_commands=((0.0, 0.0, -1.0), (0.5, 0.0, 1.0)),
+        stand_commands=((0.0, 0.0, 0.0),),
+        window=8,
+    )
     boxes = commands.command_boxes(ds)  # modes in name order: stand, turn, walk
-    np.testing.assert_array_equal(boxes, [[[0, 0], [0, 0], [0, 0]], [[0, 0.5], [0, 0], [-1, 1]],
-                                          [[0.3, 0.9], [0, 0.15], [0, 0]]])
+    np.testing.assert_array_equal(
+        boxes, [[[0, 0], [0, 0], [0, 0]], [[0, 0.5], [0, 0], [-1, 1]], [[0.3, 0.9], [0, 0.15], [0, 0]]]
+    )
     rng = np.random.default_rng(0)
     c = commands.sample_commands(rng, 3000, boxes, zero_prob=0.0, deadband=0.0)
     turning = c[:, 2] != 0.0
@@ -198,33 +217,55 @@ def test_push_curriculum_and_sampling() -> None:
 
 def _reward_inputs(**kw: np.ndarray) -> rewards.RewardInputs:
     E = 1
-    base = dict(base_linvel_h=np.zeros((E, 3)), base_angvel_b=np.zeros((E, 3)), yaw_rate=np.zeros(E),
-                gravity_b=np.array([[0.0, 0.0, -1.0]]), base_height=np.full(E, 0.76), command=np.zeros((E, 3)),
-                torques=np.zeros((E, 29)), joint_vel=np.zeros((E, 29)), joint_pos=np.zeros((E, 29)),
-                action=np.zeros((E, 15)), prev_action=np.zeros((E, 15)), soft_lower=np.full(29, -1.0),
-                soft_upper=np.full(29, 1.0), pose_error=np.zeros((E, 5)), first_contact=np.zeros((E, 2), bool),
-                air_time=np.zeros((E, 2)), swing_time=np.zeros((E, 2)), stance_time=np.zeros((E, 2)),
-                contact=np.zeros((E, 2), bool), foot_vel_xy=np.zeros((E, 2, 2)),
-                fell=np.zeros(E, bool), stance_expected=np.zeros((E, 2), bool), clock_on=np.ones(E, bool),
-                foot_load=np.zeros((E, 2)))
+    base = dict(
+        base_linvel_h=np.zeros((E, 3)),
+        base_angvel_b=np.zeros((E, 3)),
+        yaw_rate=np.zeros(E),
+        gravity_b=np.array([[0.0, 0.0, -1.0]]),
+        base_height=np.full(E, 0.76),
+        command=np.zeros((E, 3)),
+        torques=np.zeros((E, 29)),
+        joint_vel=np.zeros((E, 29)),
+        joint_pos=np.zeros((E, 29)),
+        action=np.zeros((E, 15)),
+        prev_action=np.zeros((E, 15)),
+        soft_lower=np.full(29, -1.0),
+        soft_upper=np.full(29, 1.0),
+        pose_error=np.zeros((E, 5)),
+        first_contact=np.zeros((E, 2), bool),
+        air_time=np.zeros((E, 2)),
+        swing_time=np.zeros((E, 2)),
+        stance_time=np.zeros((E, 2)),
+        contact=np.zeros((E, 2), bool),
+        foot_vel_xy=np.zeros((E, 2, 2)),
+        fell=np.zeros(E, bool),
+        stance_expected=np.zeros((E, 2), bool),
+        clock_on=np.ones(E, bool),
+        foot_load=np.zeros((E, 2)),
+    )
     base.update(kw)
     return rewards.RewardInputs(**base)
 
 
 def test_reward_terms_hand_computed() -> None:
     p = rewards.RewardParams(tracking_sigma=0.25, base_height_target=0.76, feet_air_time_target=0.4)
-    x = _reward_inputs(base_linvel_h=np.array([[0.5, 0.0, 0.1]]), command=np.array([[1.0, 0.0, 0.5]]),
-                       yaw_rate=np.array([0.0]), joint_pos=np.full((1, 29), 1.5), first_contact=np.array([[1, 0]]),
-                       air_time=np.array([[0.6, 0.0]]), contact=np.array([[1, 0]]),
-                       foot_vel_xy=np.array([[[0.3, 0.4], [9.0, 9.0]]]))
+    x = _reward_inputs(
+        base_linvel_h=np.array([[0.5, 0.0, 0.1]]),
+        command=np.array([[1.0, 0.0, 0.5]]),
+        yaw_rate=np.array([0.0]),
+        joint_pos=np.full((1, 29), 1.5),
+        first_contact=np.array([[1, 0]]),
+        air_time=np.array([[0.6, 0.0]]),
+        contact=np.array([[1, 0]]),
+        foot_vel_xy=np.array([[[0.3, 0.4], [9.0, 9.0]]]),
+    )
     assert rewards.tracking_lin_vel(x, p)[0] == pytest.approx(np.exp(-1.0))  # exp(-0.5^2 / 0.25)
     assert rewards.tracking_ang_vel(x, p)[0] == pytest.approx(np.exp(-1.0))  # exp(-0.5^2 / 0.25)
     assert rewards.lin_vel_z(x, p)[0] == pytest.approx(0.01)  # 0.1^2
     assert rewards.joint_limits(x, p)[0] == pytest.approx(29 * 0.5)  # each 0.5 beyond +1
     assert rewards.feet_air_time(x, p)[0] == pytest.approx(0.2)  # (0.6 - 0.4) on the left touch-down
     assert rewards.feet_slip(x, p)[0] == pytest.approx(0.25)  # 0.3^2 + 0.4^2, right foot not in contact
-    weights = {n: 0.0 for n in (*rewards.TASK_TERMS, *rewards.REG_TERMS)} | {"tracking_lin_vel": 2.0,
-                                                                            "lin_vel_z": -1.0}
+    weights = {n: 0.0 for n in (*rewards.TASK_TERMS, *rewards.REG_TERMS)} | {"tracking_lin_vel": 2.0, "lin_vel_z": -1.0}
     terms = rewards.weighted_terms(x, p, weights)
     assert set(terms) == {"task/tracking_lin_vel", "reg/lin_vel_z"}
     assert terms["reg/lin_vel_z"][0] == pytest.approx(-0.01)
@@ -237,7 +278,8 @@ def test_feet_single_stance_hand_computed() -> None:
         command=np.vstack([walk, np.zeros((1, 3))]),
         contact=np.array([[1, 0], [1, 0], [1, 1], [0, 0], [0, 1]], bool),
         stance_time=np.array([[0.30, 0.0], [0.90, 0.0], [0.5, 0.5], [0.0, 0.0], [0.0, 0.3]]),
-        swing_time=np.array([[0.0, 0.12], [0.0, 0.70], [0.0, 0.0], [0.3, 0.3], [0.3, 0.0]]))
+        swing_time=np.array([[0.0, 0.12], [0.0, 0.70], [0.0, 0.0], [0.3, 0.3], [0.3, 0.0]]),
+    )
     r = rewards.feet_single_stance(x, p)
     # single stance: min(0.30, 0.12) = 0.12; min(0.9, 0.7) = 0.7 capped at 0.4; double stance, flight: 0;
     # single stance but no motion commanded: 0
@@ -253,12 +295,17 @@ def test_gait_contact_hand_computed() -> None:
         contact=np.array([[1, 0], [1, 1], [0, 1], [1, 0], [1, 0], [1, 0]], bool),
         foot_load=np.array([[1.0, 0.0], [0.5, 0.5], [0.2, 0.8], [1.0, 0.0], [1.0, 0.0], [0.9, 0.1]]),
         stance_expected=np.array(left_stance, bool),
-        clock_on=np.array([True, True, True, False, True, True]))
+        clock_on=np.array([True, True, True, False, True, True]),
+    )
     # stepping in time: (1 + 1) / 2; even load: (1 + (1 - 2)) / 2 = 0; wrong foot down: (-1 + clip(1 - 3.2)) / 2;
     # no clock: 0; nothing commanded: 0; double support wanted, right foot up: (1 - 1) / 2
     np.testing.assert_allclose(rewards.gait_contact(x, p), [1.0, 0.0, -1.0, 0.0, 0.0, 0.0])
-    half = _reward_inputs(command=np.array([walk]), contact=np.array([[1, 1]], bool),
-                          foot_load=np.array([[0.9, 0.1]]), stance_expected=np.array([[True, False]]))
+    half = _reward_inputs(
+        command=np.array([walk]),
+        contact=np.array([[1, 1]], bool),
+        foot_load=np.array([[0.9, 0.1]]),
+        stance_expected=np.array([[True, False]]),
+    )
     assert rewards.gait_contact(half, p)[0] == pytest.approx((1.0 + 0.6) / 2)  # 1 - 4 * 0.1 on the swing foot
 
 
@@ -301,8 +348,16 @@ def test_env_stance_and_swing_timers_follow_contacts() -> None:
 
 def test_domain_randomisation_zero_disables_and_applies() -> None:
     cfg = _cfg()
-    env_cfg_off = _cfg("env.dr_friction=0", "env.dr_link_mass=0", "env.dr_payload=0", "env.dr_com_offset=0",
-                       "env.dr_kp=0", "env.dr_kd=0", "env.dr_motor_strength=0", "env.action_delay_steps=0").env
+    env_cfg_off = _cfg(
+        "env.dr_friction=0",
+        "env.dr_link_mass=0",
+        "env.dr_payload=0",
+        "env.dr_com_offset=0",
+        "env.dr_kp=0",
+        "env.dr_kd=0",
+        "env.dr_motor_strength=0",
+        "env.action_delay_steps=0",
+    ).env
     rng = np.random.default_rng(0)
     off = randomisation.sample_dr(rng, 4, 31, env_cfg_off)
     nominal = randomisation.DRParams.nominal(4, 31)
@@ -339,8 +394,17 @@ def test_standing_robot_features_match_the_standing_reference(quick_dataset: obj
         r = env.step(np.zeros((1, env.A)))
     xi = env.diagnostics()["xi"][0]
     assert r.window.shape[1] == ds.K * xi.shape[0] == ds.windows.shape[1]  # same interface
-    tol = {"v_com_h": 0.01, "L_com_h": 0.01, "Ldot_xy_h": 0.1, "f_L_h": 0.01, "f_R_h": 0.01, "c_L": 0.0, "c_R": 0.0,
-           "v_cmd": 0.0, "e": 0.01}
+    tol = {
+        "v_com_h": 0.01,
+        "L_com_h": 0.01,
+        "Ldot_xy_h": 0.1,
+        "f_L_h": 0.01,
+        "f_R_h": 0.01,
+        "c_L": 0.0,
+        "c_R": 0.0,
+        "v_cmd": 0.0,
+        "e": 0.01,
+    }
     ref_mean = ref.mean(axis=0)
     for name, sl in XI_LAYOUT.items():
         np.testing.assert_allclose(xi[sl], ref_mean[sl], atol=tol[name] + 1e-9, err_msg=name)

@@ -36,6 +36,7 @@ def _moving_data(model: mujoco.MjModel, seed: int = 0) -> mujoco.MjData:
 def _link_states_fd(model: mujoco.MjModel, d: mujoco.MjData, eps: float = 1e-6) -> tuple[np.ndarray, ...]:
     """Link CoM positions, velocities and angular velocities by central differences of the kinematics along
     qvel: independent of MuJoCo's velocity kinematics (cvel) and of its subtree sensors."""
+
     def kin(sign: float) -> tuple[np.ndarray, np.ndarray]:
         q = np.array(d.qpos)
         mujoco.mj_integratePos(model, q, np.array(d.qvel), sign * eps)
@@ -74,8 +75,7 @@ def test_centroidal_momentum_matches_link_sum_and_sensors(model: mujoco.MjModel)
     sd = d.sensordata
     np.testing.assert_allclose(sd[names.sensor_slice(model, names.Sensor.COM_POS)], p_com, atol=1e-12)
     np.testing.assert_allclose(sd[names.sensor_slice(model, names.Sensor.COM_LINVEL)], v_com, atol=1e-6)
-    np.testing.assert_allclose(sd[names.sensor_slice(model, names.Sensor.COM_ANGMOM)], L,
-                               atol=tol)
+    np.testing.assert_allclose(sd[names.sensor_slice(model, names.Sensor.COM_ANGMOM)], L, atol=tol)
 
 
 def test_foot_forces_sensor_equals_contact_sum_and_weight(model: mujoco.MjModel) -> None:
@@ -96,8 +96,9 @@ def test_foot_forces_sensor_equals_contact_sum_and_weight(model: mujoco.MjModel)
 
 def test_momentum_rate_and_contact_threshold_hand_computed() -> None:
     # (L_t - L_{t-1}) / dt = ([1, 2, 3] - [0, 1, 1]) / 0.02 = [50, 50, 100]
-    np.testing.assert_allclose(dynamics.momentum_rate(np.array([[1.0, 2, 3]]), np.array([[0.0, 1, 1]]), 0.02),
-                               [[50.0, 50.0, 100.0]])
+    np.testing.assert_allclose(
+        dynamics.momentum_rate(np.array([[1.0, 2, 3]]), np.array([[0.0, 1, 1]]), 0.02), [[50.0, 50.0, 100.0]]
+    )
     f = np.array([[[0.0, 0.0, 9.9], [5.0, 0.0, 10.1]]])  # normal forces 9.9 N and 10.1 N vs threshold 10 N
     np.testing.assert_array_equal(dynamics.contact_indicator(f, 10.0), [[0.0, 1.0]])
 
@@ -106,10 +107,18 @@ def test_dynamics_frame_heading_and_weight_normalisation() -> None:
     # robot facing +y (yaw = 90 deg) moving at 1 m/s along world +y: heading-frame v_x = 1
     yaw = np.array([np.pi / 2])
     f = np.array([[[0.0, 0.0, 163.5], [0.0, 10.0, 163.5]]])  # each foot half of 33.34 * 9.81 = 327 N
-    z, xi = dynamics.dynamics_frame(v_com_w=np.array([[0.0, 1.0, 0.0]]), L_com_w=np.zeros((1, 3)),
-                                    Ldot_w=np.zeros((1, 3)), f_feet_w=f, contact=np.ones((1, 2)), yaw=yaw,
-                                    yaw_rate=np.array([0.2]), command=np.array([[0.8, 0.0, 0.0]]),
-                                    mass=33.34, gravity=9.81)
+    z, xi = dynamics.dynamics_frame(
+        v_com_w=np.array([[0.0, 1.0, 0.0]]),
+        L_com_w=np.zeros((1, 3)),
+        Ldot_w=np.zeros((1, 3)),
+        f_feet_w=f,
+        contact=np.ones((1, 2)),
+        yaw=yaw,
+        yaw_rate=np.array([0.2]),
+        command=np.array([[0.8, 0.0, 0.0]]),
+        mass=33.34,
+        gravity=9.81,
+    )
     np.testing.assert_allclose(z[0, Z_LAYOUT["v_com_h"]], [1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(z[0, Z_LAYOUT["f_L_h"]], [0.0, 0.0, 163.5 / (33.34 * 9.81)], atol=1e-12)
     # heading frame = R_z(-90 deg): world (0, 10, 0) N -> (10, 0, 0) N, divided by m g = 327.07 N
@@ -163,7 +172,7 @@ def test_newton_residual_in_rollout_frames_follows_the_reference_timing() -> Non
     match = newton_residual(z, yaw, dt, g)[ok]  # [n, 3]
     # mismatched: the same accelerations against frame t-1's force
     f_w = heading_rotate(z[..., Z_LAYOUT["f_L_h"]] + z[..., Z_LAYOUT["f_R_h"]], -yaw)  # [E, T, 3], units of m g
-    mis = (match + f_w[:, 1:][ok] - f_w[:, :-1][ok])  # acc / g - f_{t-1} + z_hat
+    mis = match + f_w[:, 1:][ok] - f_w[:, :-1][ok]  # acc / g - f_{t-1} + z_hat
 
     def rms(x: np.ndarray) -> float:
         return float(np.sqrt((x**2).sum(-1).mean()))

@@ -21,8 +21,10 @@ def test_step_reproduces_the_recorded_rollout_bitwise() -> None:
     from the env before its step was split into stages) come out identical."""
     ref = np.load(GOLDEN)
     if str(ref["mujoco_version"]) != mujoco.__version__:
-        pytest.skip(f"golden recorded with MuJoCo {ref['mujoco_version']}, this is {mujoco.__version__}: "
-                    "re-record with tests/env_golden.py")
+        pytest.skip(
+            f"golden recorded with MuJoCo {ref['mujoco_version']}, this is {mujoco.__version__}: "
+            "re-record with tests/env_golden.py"
+        )
     got = scenarios()
     assert set(got) == set(ref.files) - {"mujoco_version"}
     for k, v in got.items():
@@ -32,8 +34,14 @@ def test_step_reproduces_the_recorded_rollout_bitwise() -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Stages of G1Env.step
 
-QUIET = ["env.reset_joint_noise=0.0", "env.reset_yaw=false", "env.push_dv_start=0.0", "env.push_dv_end=0.0",
-         "env.obs_noise=0.0", "env.action_delay_steps=0"]
+QUIET = [
+    "env.reset_joint_noise=0.0",
+    "env.reset_yaw=false",
+    "env.push_dv_start=0.0",
+    "env.push_dv_end=0.0",
+    "env.obs_noise=0.0",
+    "env.action_delay_steps=0",
+]
 
 
 def _env(*overrides: str, num_envs: int = 2, **kw: Any) -> G1Env:
@@ -96,10 +104,18 @@ def test_features_stage_on_a_hand_made_sensor_record() -> None:
     expected = (100.0 + 100.0 * np.arange(1, S).sum()) / S
     np.testing.assert_allclose(f.f_feet[:, 0, 2], expected)
     np.testing.assert_array_equal(f.contact, [[1.0, 0.0], [1.0, 0.0]])  # threshold 10 N
-    z0, _ = dynamics.dynamics_frame(v_com_w=np.zeros((2, 3)), L_com_w=np.tile([1.0, 2.0, 3.0], (2, 1)),
-                                    Ldot_w=np.zeros((2, 3)), f_feet_w=f.f_feet, contact=f.contact, yaw=k["yaw"],
-                                    yaw_rate=k["yaw_rate"], command=env.commands.command, mass=env.mass,
-                                    gravity=env.gravity)  # fmt: skip
+    z0, _ = dynamics.dynamics_frame(
+        v_com_w=np.zeros((2, 3)),
+        L_com_w=np.tile([1.0, 2.0, 3.0], (2, 1)),
+        Ldot_w=np.zeros((2, 3)),
+        f_feet_w=f.f_feet,
+        contact=f.contact,
+        yaw=k["yaw"],
+        yaw_rate=k["yaw_rate"],
+        command=env.commands.command,
+        mass=env.mass,
+        gravity=env.gravity,
+    )
     np.testing.assert_array_equal(f.z, z0)  # L-dot := 0 on an episode's first step
     np.testing.assert_array_equal(f.window[:, -22:], f.xi)
     # next step: the previous step's last substep (100 S N) joins this step's first S-1 substeps (50 N each)
@@ -107,10 +123,18 @@ def test_features_stage_on_a_hand_made_sensor_record() -> None:
     env.sens_out[:, -1, env.sensors.com_angmom] = [1.5, 2.0, 3.0]
     f2 = env._features(k, env.sens_out[:, -1])
     np.testing.assert_allclose(f2.f_feet[:, 0, 2], (100.0 * S + 50.0 * (S - 1)) / S)
-    z1, _ = dynamics.dynamics_frame(v_com_w=np.zeros((2, 3)), L_com_w=np.tile([1.5, 2.0, 3.0], (2, 1)),
-                                    Ldot_w=np.tile([0.5 / dt, 0.0, 0.0], (2, 1)), f_feet_w=f2.f_feet,
-                                    contact=f2.contact, yaw=k["yaw"], yaw_rate=k["yaw_rate"],
-                                    command=env.commands.command, mass=env.mass, gravity=env.gravity)  # fmt: skip
+    z1, _ = dynamics.dynamics_frame(
+        v_com_w=np.zeros((2, 3)),
+        L_com_w=np.tile([1.5, 2.0, 3.0], (2, 1)),
+        Ldot_w=np.tile([0.5 / dt, 0.0, 0.0], (2, 1)),
+        f_feet_w=f2.f_feet,
+        contact=f2.contact,
+        yaw=k["yaw"],
+        yaw_rate=k["yaw_rate"],
+        command=env.commands.command,
+        mass=env.mass,
+        gravity=env.gravity,
+    )
     np.testing.assert_allclose(f2.z, z1, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(f2.window[:, -44:-22], f.xi)  # the window moved on by one frame
     env.close()
@@ -141,8 +165,14 @@ def test_feet_timers_hand_worked_sequence() -> None:
         t = rewards.advance_feet_timers(air, stance, last, now, dt)
         air, stance, last = t.air_time, t.stance_time, now
         rows.append((bool(t.first_contact[0, 0]), t.air_before[0, 0], t.air_time[0, 0], t.stance_time[0, 0]))
-    expected = [(False, 0.02, 0.02, 0.0), (True, 0.04, 0.0, 0.02), (False, 0.02, 0.0, 0.04),
-                (False, 0.02, 0.02, 0.0), (False, 0.04, 0.04, 0.0), (True, 0.06, 0.0, 0.02)]
+    expected = [
+        (False, 0.02, 0.02, 0.0),
+        (True, 0.04, 0.0, 0.02),
+        (False, 0.02, 0.0, 0.04),
+        (False, 0.02, 0.02, 0.0),
+        (False, 0.04, 0.04, 0.0),
+        (True, 0.06, 0.0, 0.02),
+    ]
     for got, want in zip(rows, expected, strict=True):
         assert got[0] == want[0]
         np.testing.assert_allclose(got[1:], want[1:], atol=1e-15)
@@ -174,8 +204,19 @@ def test_rewards_stage_torques_and_timers() -> None:
 
 
 def test_registry_modes_and_config_doc() -> None:
-    assert list(events.EVENTS) == ["action_delay", "dr_friction", "dr_link_mass", "dr_payload", "dr_com_offset",
-                                   "dr_kp", "dr_kd", "dr_motor_strength", "reset_joint_noise", "reset_yaw", "push"]
+    assert list(events.EVENTS) == [
+        "action_delay",
+        "dr_friction",
+        "dr_link_mass",
+        "dr_payload",
+        "dr_com_offset",
+        "dr_kp",
+        "dr_kd",
+        "dr_motor_strength",
+        "reset_joint_noise",
+        "reset_yaw",
+        "push",
+    ]
     assert {t.mode for t in events.EVENTS.values()} == {"reset", "interval"}
     assert [n for n, t in events.EVENTS.items() if t.randomisation][0] == "action_delay"
     doc = next(f for f in dataclasses.fields(EnvConfig) if f.name == "events_off").metadata["doc"]
@@ -208,10 +249,12 @@ def test_manager_runs_startup_once_reset_on_ids_and_intervals_on_schedule() -> N
     def note(tag: str) -> events.EventFn:
         return lambda env, ids: env.log.append((tag, ids.tolist()))  # type: ignore[attr-defined]
 
-    registry = {"s": events.EventTerm("s", "startup", note("s"), ""),
-                "r": events.EventTerm("r", "reset", note("r"), ""),
-                "i": events.EventTerm("i", "interval", note("i"), "", interval_key="push_interval_s"),
-                "off": events.EventTerm("off", "reset", note("off"), "")}  # fmt: skip
+    registry = {
+        "s": events.EventTerm("s", "startup", note("s"), ""),
+        "r": events.EventTerm("r", "reset", note("r"), ""),
+        "i": events.EventTerm("i", "interval", note("i"), "", interval_key="push_interval_s"),
+        "off": events.EventTerm("off", "reset", note("off"), ""),
+    }
     ec = load_config(overrides=["env.push_interval_s=[0.04, 0.08]", "env.events_off=['off']"]).env
     mgr = events.EventManager(ec, 3, 0.02, registry=registry)  # type: ignore[arg-type]
     env = _FakeEnv(3)
@@ -238,10 +281,17 @@ def test_manager_runs_startup_once_reset_on_ids_and_intervals_on_schedule() -> N
 
 
 def test_push_event_fires_on_its_interval_and_can_be_switched_off() -> None:
-    on = _env(*QUIET, "env.push_dv_start=1.0", "env.push_dv_end=1.0", "env.push_interval_s=[0.04, 0.04]",
-              randomise=False)
-    off = _env(*QUIET, "env.push_dv_start=1.0", "env.push_dv_end=1.0", "env.push_interval_s=[0.04, 0.04]",
-               "env.events_off=['push']", randomise=False)
+    on = _env(
+        *QUIET, "env.push_dv_start=1.0", "env.push_dv_end=1.0", "env.push_interval_s=[0.04, 0.04]", randomise=False
+    )
+    off = _env(
+        *QUIET,
+        "env.push_dv_start=1.0",
+        "env.push_dv_end=1.0",
+        "env.push_interval_s=[0.04, 0.04]",
+        "env.events_off=['push']",
+        randomise=False,
+    )
     assert "push" not in off.events.clocks
     zero = np.zeros((2, on.A))
     pushed = []
@@ -262,8 +312,9 @@ def test_push_event_fires_on_its_interval_and_can_be_switched_off() -> None:
 
 
 def test_switched_off_randomisation_and_reset_terms_stay_nominal() -> None:
-    env = _env("env.events_off=['dr_friction', 'action_delay', 'reset_yaw']", "env.action_delay_steps=2",
-               num_envs=3, seed=1)
+    env = _env(
+        "env.events_off=['dr_friction', 'action_delay', 'reset_yaw']", "env.action_delay_steps=2", num_envs=3, seed=1
+    )
     m0 = env.model0
     assert np.all(env.dr.friction == 1.0) and np.all(env.dr.delay == 0)
     for m in env.models:

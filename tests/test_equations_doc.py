@@ -83,8 +83,7 @@ def numbered_equations(tex: str) -> int:
     if re.search(r"\\(nonumber|notag|tag)\b", tex):
         raise ValueError("\\nonumber / \\tag in the paper: numbered_equations does not handle them")
     n, depth = 0, 0
-    for m in re.finditer(r"\\(begin|end)\{(equation|subequations|align|gather|multline|eqnarray|flalign)(\*?)\}",
-                         tex):
+    for m in re.finditer(r"\\(begin|end)\{(equation|subequations|align|gather|multline|eqnarray|flalign)(\*?)\}", tex):
         kind, env, star = m.groups()
         if env not in ("equation", "subequations"):
             if kind == "begin" and not star:
@@ -111,7 +110,7 @@ def sections(text: str) -> dict[int, str]:
     out: dict[int, str] = {}
     for k, h in enumerate(heads):
         end = heads[k + 1].start() if k + 1 < len(heads) else text.find("\n---", h.end())
-        out[int(h.group(1))] = text[h.end():end if end > 0 else len(text)]
+        out[int(h.group(1))] = text[h.end() : end if end > 0 else len(text)]
     return out
 
 
@@ -125,10 +124,12 @@ def test_every_named_function_test_and_link_exists() -> None:
 
 
 def test_the_checker_reports_missing_names() -> None:
-    text = ("[`common.prior.features.no_such_function`](../common/prior/features.py) "
-            "`common.no_such_module.f` `common.prior.features.dynamics_features` "
-            "`tests/test_features.py::test_no_such_test` `tests/test_features.py::test_dynamics_features_hand_computed` "
-            "`tests/test_nope.py::test_x` [gone](../docs/gone.md)")
+    text = (
+        "[`common.prior.features.no_such_function`](../common/prior/features.py) "
+        "`common.no_such_module.f` `common.prior.features.dynamics_features` "
+        "`tests/test_features.py::test_no_such_test` `tests/test_features.py::test_dynamics_features_hand_computed` "
+        "`tests/test_nope.py::test_x` [gone](../docs/gone.md)"
+    )
     problems = doc_problems(text, ROOT, DOC.parent)
     assert len(problems) == 5, problems
     for missing in ("no_such_function", "no_such_module", "test_no_such_test", "test_nope.py", "gone.md"):
@@ -160,8 +161,12 @@ def test_numbered_equations_counts_like_latex() -> None:
 
 def test_comments_cite_equations_by_the_doc_numbers() -> None:
     n_eq = len(sections(DOC.read_text(encoding="utf-8")))
-    files = [p for d in ("common", "services", "cli", "tests", "docs", "bench", "scripts")
-             for p in (ROOT / d).rglob("*") if p.suffix in (".py", ".md")] + [ROOT / "README.md"]
+    files = [
+        p
+        for d in ("common", "services", "cli", "tests", "docs", "bench", "scripts")
+        for p in (ROOT / d).rglob("*")
+        if p.suffix in (".py", ".md")
+    ] + [ROOT / "README.md"]
     bad: list[str] = []
     for path in files:
         if path in (DOC, Path(__file__).resolve()):
@@ -171,6 +176,9 @@ def test_comments_cite_equations_by_the_doc_numbers() -> None:
             bad += [f"{where}: by name: {m.group(0)!r}" for m in LABEL_CITE.finditer(line)]
             for m in NUMBER_CITE.finditer(line):
                 bad += [f"{where}: eq. {k} > {n_eq}" for k in m.groups() if k is not None and int(k) > n_eq]
-            bad += [f"{where}: Dynamics Reward is eq. {DYN_REWARD_EQ}, not {m.group(1)}"
-                    for m in DYN_REWARD_CITE.finditer(line) if int(m.group(1)) != DYN_REWARD_EQ]
+            bad += [
+                f"{where}: Dynamics Reward is eq. {DYN_REWARD_EQ}, not {m.group(1)}"
+                for m in DYN_REWARD_CITE.finditer(line)
+                if int(m.group(1)) != DYN_REWARD_EQ
+            ]
     assert bad == [], "\n".join(bad)

@@ -16,9 +16,18 @@ from services.eval.rollout import attitude_error, run_chunk
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 # The PD stand is an unstable equilibrium under DR (docs/evaluation.md): these runs use the exact model.
-SHORT = ["eval.trials=2", "eval.push_time_s=0.4", "eval.post_window_s=0.6", "eval.randomise=false",
-         "env.reset_joint_noise=0.0", "eval.envs_per_worker=8", "eval.sens_pre_s=0.2", "eval.sens_post_s=0.3",
-         "eval.plot_pre_s=0.2", "eval.plot_post_s=0.6"]
+SHORT = [
+    "eval.trials=2",
+    "eval.push_time_s=0.4",
+    "eval.post_window_s=0.6",
+    "eval.randomise=false",
+    "env.reset_joint_noise=0.0",
+    "eval.envs_per_worker=8",
+    "eval.sens_pre_s=0.2",
+    "eval.sens_post_s=0.3",
+    "eval.plot_pre_s=0.2",
+    "eval.plot_post_s=0.6",
+]
 
 
 def _cfg(*extra: str) -> Config:
@@ -92,11 +101,15 @@ def test_checkpoint_policy_runs(tmp_path: Path) -> None:
     from common.store.checkpoint import save_checkpoint
     from services.learner.core import LearnerCore
 
-    cfg = _cfg("eval.dv_sweep=[0.0]", "eval.dv_unified=0.0", "eval.directions=['+x']",
-               "ppo.actor_hidden=[16]", "ppo.critic_hidden=[16]")
+    cfg = _cfg(
+        "eval.dv_sweep=[0.0]",
+        "eval.dv_unified=0.0",
+        "eval.directions=['+x']",
+        "ppo.actor_hidden=[16]",
+        "ppo.critic_hidden=[16]",
+    )
     env = G1Env(cfg, num_envs=1, randomise=False)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim,
-                          action_dim=env.A)
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
     env.close()
     path = save_checkpoint(tmp_path, 0, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1)
     run, timing = _run(cfg, spec=str(path))
@@ -105,8 +118,7 @@ def test_checkpoint_policy_runs(tmp_path: Path) -> None:
 
 
 def test_worker_pool_matches_in_process() -> None:
-    cfg = _cfg("eval.dv_sweep=[0.5]", "eval.dv_unified=0.5", "eval.directions=['+x', '-y']",
-               "eval.envs_per_worker=2")
+    cfg = _cfg("eval.dv_sweep=[0.5]", "eval.dv_unified=0.5", "eval.directions=['+x', '-y']", "eval.envs_per_worker=2")
     timing = proto.Timing.from_config(cfg.eval, cfg.robot.control_dt)
     chunks = proto.plan_chunks(cfg.eval, envs_per_chunk=2)
     steps: list[int] = []
@@ -118,8 +130,12 @@ def test_worker_pool_matches_in_process() -> None:
 
 
 def test_pool_reports_worker_errors() -> None:
-    job = {"cfg": {}, "controller": "scripted:nope", "chunk": proto.plan_chunks(_cfg().eval, envs_per_chunk=1)[0],
-           "timing": {"dt": 0.02, "push_step": 1, "post_steps": 1, "smooth_steps": 1}}
+    job = {
+        "cfg": {},
+        "controller": "scripted:nope",
+        "chunk": proto.plan_chunks(_cfg().eval, envs_per_chunk=1)[0],
+        "timing": {"dt": 0.02, "push_step": 1, "post_steps": 1, "smooth_steps": 1},
+    }
     with pytest.raises(pool.WorkerError, match="unknown scripted controller"):
         pool.run_jobs([job], workers=1)
     with pytest.raises(ValueError, match="unknown scripted"):
@@ -133,8 +149,25 @@ def test_cli_push_and_sensitivity_outputs(tmp_path: Path, quick_dataset: Path) -
 
     sets = [x for s in [*SHORT, "eval.dv_sweep=[0.2, 0.3]", "eval.dv_unified=0.3"] for x in ("--set", s)]
     out = tmp_path / "eval"
-    r = CliRunner().invoke(app, ["eval", "push", "scripted:stand", "--compare", "scripted:stand", "--label", "a",
-                                 "--label", "b", "--out", str(out), "--workers", "0", *sets])
+    r = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            "push",
+            "scripted:stand",
+            "--compare",
+            "scripted:stand",
+            "--label",
+            "a",
+            "--label",
+            "b",
+            "--out",
+            str(out),
+            "--workers",
+            "0",
+            *sets,
+        ],
+    )
     assert r.exit_code == 0, r.output
     doc = json.loads((out / "push.json").read_text())
     assert set(doc["checkpoints"]) == {"a", "b"}
@@ -147,8 +180,21 @@ def test_cli_push_and_sensitivity_outputs(tmp_path: Path, quick_dataset: Path) -
     assert "| Method | Success Rate (%) ↑ | J80 (N·s) ↑ | Recovery Time (s) ↓ | Vel. Error (m/s) ↓ |" in md
     assert (out / "fig4_push_recovery.png").read_bytes()[:8] == PNG_MAGIC
 
-    r = CliRunner().invoke(app, ["eval", "sensitivity", "scripted:stand", "--dataset", str(quick_dataset),
-                                 "--out", str(out), "--workers", "0", *sets])
+    r = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            "sensitivity",
+            "scripted:stand",
+            "--dataset",
+            str(quick_dataset),
+            "--out",
+            str(out),
+            "--workers",
+            "0",
+            *sets,
+        ],
+    )
     assert r.exit_code == 0, r.output
     sens = json.loads((out / "sensitivity.json").read_text())
     assert set(sens["table"]) == {"Kinematic", "Dynamics"} and sens["protocol"]["dyn_reference"] == "dataset"

@@ -19,12 +19,14 @@ def test_success_rate_counts_non_fallen() -> None:
 def test_j80_hand_made_table() -> None:
     mags = [1.5, 2.0, 2.5, 3.0, 3.5]
     # rows = 4 directions, cols = magnitudes
-    success = np.array([
-        [1.0, 1.0, 0.9, 0.8, 0.9],
-        [1.0, 0.9, 0.9, 0.7, 0.9],
-        [1.0, 0.9, 0.8, 0.7, 0.9],
-        [1.0, 0.8, 0.7, 0.6, 0.9],
-    ])
+    success = np.array(
+        [
+            [1.0, 1.0, 0.9, 0.8, 0.9],
+            [1.0, 0.9, 0.9, 0.7, 0.9],
+            [1.0, 0.9, 0.8, 0.7, 0.9],
+            [1.0, 0.8, 0.7, 0.6, 0.9],
+        ]
+    )
     # direction means: 1.0, 0.9, 0.825, 0.7, 0.9 -> pass (> 0.8): T, T, T, F, T
     # contiguous: largest passing before the first failure is 2.5 -> J80 = 33.0 * 2.5 = 82.5
     assert ev.j80(mags, success, mass=33.0) == pytest.approx(82.5)
@@ -66,8 +68,9 @@ def test_recovery_time_smoothing() -> None:
     # sample 1 on; sample 0 averages only itself (0.5) -> last violation j = 0 -> (0 + 1) * 0.1 = 0.1 s
     vel = np.array([[0.5, 0.0] * 5])
     att = np.zeros((1, 10))
-    assert ev.recovery_time(vel, att, dt=0.1, vel_threshold=0.3, att_threshold=1.0,
-                            smooth_steps=2).tolist() == pytest.approx([0.1])
+    assert ev.recovery_time(
+        vel, att, dt=0.1, vel_threshold=0.3, att_threshold=1.0, smooth_steps=2
+    ).tolist() == pytest.approx([0.1])
     # unsmoothed, the last violation is sample 8 -> 0.9 s
     assert ev.recovery_time(vel, att, dt=0.1, vel_threshold=0.3, att_threshold=1.0).tolist() == pytest.approx([0.9])
 
@@ -92,8 +95,17 @@ def test_cell_metrics_mixes_penalties() -> None:
     fallen = np.array([False, True])
     vel = np.array([[1.0, 0.0, 0.0, 0.0], [np.nan, np.nan, np.nan, np.nan]])
     att = np.zeros((2, 4))
-    m = ev.cell_metrics(fallen=fallen, vel_err=vel, att_err=att, dt=dt, vel_threshold=0.3, att_threshold=0.1,
-                        smooth_steps=1, penalty_recovery_s=11.0, penalty_vel_mps=3.0)
+    m = ev.cell_metrics(
+        fallen=fallen,
+        vel_err=vel,
+        att_err=att,
+        dt=dt,
+        vel_threshold=0.3,
+        att_threshold=0.1,
+        smooth_steps=1,
+        penalty_recovery_s=11.0,
+        penalty_vel_mps=3.0,
+    )
     # success 1/2; trial 0 recovers after (0 + 1) * 0.5 = 0.5 s, trial 1 gets 11 -> mean 5.75
     # RMS of trial 0 = sqrt(1 / 4) = 0.5, trial 1 gets 3.0 -> mean 1.75
     assert m["success_rate"] == pytest.approx(0.5)
@@ -187,11 +199,14 @@ def test_markdown_tables_and_plots(tmp_path: Path) -> None:
     s["vel_err"][0, 10:] = np.nan  # a fallen trial
     files = [
         eval_plots.plot_recovery_timeseries(tmp_path / "f4.png", t, {"a": s, "b": s}, title="t", vel_threshold=0.3),
-        eval_plots.plot_sensitivity(tmp_path / "f5.png", t, {"Dynamics": s["vel_err"], "Kinematic": s["att_err_deg"]},
-                                    title="t"),
-        eval_plots.plot_window_ablation(tmp_path / "f6.png", {"K=1": {"success": 0.28, "recovery_s": 8.0},
-                                                              "K=8": {"success": 0.91, "recovery_s": 2.5}},
-                                        lower_is_better=("recovery_s",)),
+        eval_plots.plot_sensitivity(
+            tmp_path / "f5.png", t, {"Dynamics": s["vel_err"], "Kinematic": s["att_err_deg"]}, title="t"
+        ),
+        eval_plots.plot_window_ablation(
+            tmp_path / "f6.png",
+            {"K=1": {"success": 0.28, "recovery_s": 8.0}, "K=8": {"success": 0.91, "recovery_s": 2.5}},
+            lower_is_better=("recovery_s",),
+        ),
     ]
     for f in files:
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

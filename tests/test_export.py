@@ -40,8 +40,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path, np.nd
         recorded.append(obs)
         obs = env.step(rng.normal(0.0, 0.5, (8, env.A))).obs
     rec = np.concatenate(recorded).astype(np.float32)  # [480, Do]
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim,
-                          action_dim=env.A)
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
     env.close()
     learner.obs_norm.update(rec)
     learner.norm_history[learner.version] = learner.obs_norm.copy()
@@ -54,8 +53,9 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path, np.nd
 
 
 @pytest.fixture(scope="module")
-def exported(setup: tuple[Config, Path, np.ndarray], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path,
-                                                                                                        dict]:
+def exported(
+    setup: tuple[Config, Path, np.ndarray], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, Path, dict]:
     from services.export.core import export_onnx
 
     cfg, ckpt, _ = setup
@@ -76,8 +76,9 @@ def reference(cfg: Config, path: Path, obs: np.ndarray) -> tuple[np.ndarray, np.
     return targets, a
 
 
-def test_onnx_agrees_with_the_torch_policy(setup: tuple[Config, Path, np.ndarray],
-                                           exported: tuple[Path, Path, dict]) -> None:
+def test_onnx_agrees_with_the_torch_policy(
+    setup: tuple[Config, Path, np.ndarray], exported: tuple[Path, Path, dict]
+) -> None:
     import onnxruntime as ort
 
     from services.export.core import read_metadata
@@ -105,8 +106,11 @@ def test_onnx_agrees_with_the_torch_policy(setup: tuple[Config, Path, np.ndarray
     # the sidecar and the embedded metadata agree and describe the env's layout
     meta = read_metadata(out)
     on_disk = json.loads(side.read_text())
-    assert {k: v for k, v in on_disk.items() if k not in ("onnx", "onnx_sha256")} == meta == {
-        k: v for k, v in desc.items() if k not in ("onnx", "onnx_sha256")}
+    assert (
+        {k: v for k, v in on_disk.items() if k not in ("onnx", "onnx_sha256")}
+        == meta
+        == {k: v for k, v in desc.items() if k not in ("onnx", "onnx_sha256")}
+    )
     terms = {t["name"]: (t["start"], t["stop"]) for t in meta["observation"]["terms"]}
     assert terms["gyro"] == (0, 3) and terms["command"] == (Do - 5, Do - 2) and terms["clock"] == (Do - 2, Do)
     assert terms["prev_action"] == (Do - 5 - len(meta["active_joints"]), Do - 5)
@@ -118,17 +122,37 @@ def test_onnx_agrees_with_the_torch_policy(setup: tuple[Config, Path, np.ndarray
     assert np.allclose(np.linalg.norm(g, axis=1), 1.0, atol=0.2)  # noisy (obs_noise) unit vectors
 
 
-def test_play_runs_the_exported_file(setup: tuple[Config, Path, np.ndarray], exported: tuple[Path, Path, dict],
-                                     tmp_path: Path) -> None:
+def test_play_runs_the_exported_file(
+    setup: tuple[Config, Path, np.ndarray], exported: tuple[Path, Path, dict], tmp_path: Path
+) -> None:
     from services.export.core import onnx_controller
 
     cfg, ckpt, rec = setup
     out = exported[0]
     act = onnx_controller(out, rec.shape[1], 15)
     assert np.abs(act(rec[:7]) - reference(cfg, ckpt, rec[:7])[1]).max() <= TOL
-    res = subprocess.run([sys.executable, "-m", "cli.main", "play", "--onnx", str(out), "--video",
-                          str(tmp_path / "o.gif"), "--duration", "0.2", "--size", "64x48", "--set",
-                          "env.action_scale=0.3"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "play",
+            "--onnx",
+            str(out),
+            "--video",
+            str(tmp_path / "o.gif"),
+            "--duration",
+            "0.2",
+            "--size",
+            "64x48",
+            "--set",
+            "env.action_scale=0.3",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     assert "6 frames" in res.stdout
     # a graph for another obs size is refused with the reason
@@ -141,10 +165,20 @@ def test_play_runs_the_exported_file(setup: tuple[Config, Path, np.ndarray], exp
 def test_cli_export(setup: tuple[Config, Path, np.ndarray], tmp_path: Path) -> None:
     cfg, ckpt, _ = setup
     out = tmp_path / "cli.onnx"
-    res = subprocess.run([sys.executable, "-m", "cli.main", "export", str(ckpt), "--onnx", str(out), "--set",
-                          "env.action_scale=0.3"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "cli.main", "export", str(ckpt), "--onnx", str(out), "--set", "env.action_scale=0.3"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     assert out.is_file() and out.with_suffix(".json").is_file()
-    res = subprocess.run([sys.executable, "-m", "cli.main", "export", str(ckpt), "--onnx", str(out), "--set",
-                          "env.active_joints=all"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "cli.main", "export", str(ckpt), "--onnx", str(out), "--set", "env.active_joints=all"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert res.returncode == 2 and "active_joints" in res.stderr

@@ -28,11 +28,23 @@ from common.prior.features import (
 def test_layout_dims_and_order() -> None:
     assert Z_DIM == 16 and XI_DIM == 22
     assert [(k, s.start, s.stop) for k, s in Z_LAYOUT.items()] == [
-        ("v_com_h", 0, 3), ("L_com_h", 3, 6), ("Ldot_xy_h", 6, 8), ("f_L_h", 8, 11), ("f_R_h", 11, 14),
-        ("c_L", 14, 15), ("c_R", 15, 16)]
+        ("v_com_h", 0, 3),
+        ("L_com_h", 3, 6),
+        ("Ldot_xy_h", 6, 8),
+        ("f_L_h", 8, 11),
+        ("f_R_h", 11, 14),
+        ("c_L", 14, 15),
+        ("c_R", 15, 16),
+    ]
     assert XI_LAYOUT["v_cmd"] == slice(16, 19) and XI_LAYOUT["e"] == slice(19, 22)
-    assert set(FEATURE_GROUPS) >= {"momentum", "contact_force", "contact_indicator", "com_velocity", "command",
-                                   "tracking_error"}
+    assert set(FEATURE_GROUPS) >= {
+        "momentum",
+        "contact_force",
+        "contact_indicator",
+        "com_velocity",
+        "command",
+        "tracking_error",
+    }
 
 
 def test_heading_rotate_hand_computed() -> None:
@@ -46,11 +58,18 @@ def test_heading_rotate_hand_computed() -> None:
 def test_dynamics_features_hand_computed() -> None:
     m, g = 10.0, 10.0  # weight 100 N
     z = dynamics_features(
-        v_com_w=np.array([0.0, 1.0, 0.1]), L_com_w=np.array([1.0, 0.0, 3.0]), Ldot_com_w=np.array([0.0, 2.0, 9.0]),
-        f_L_w=np.array([0.0, 10.0, 100.0]), f_R_w=np.array([0.0, 0.0, 0.0]), contact=np.array([1.0, 0.0]),
-        yaw=np.pi / 2, mass=m, gravity=g)
+        v_com_w=np.array([0.0, 1.0, 0.1]),
+        L_com_w=np.array([1.0, 0.0, 3.0]),
+        Ldot_com_w=np.array([0.0, 2.0, 9.0]),
+        f_L_w=np.array([0.0, 10.0, 100.0]),
+        f_R_w=np.array([0.0, 0.0, 0.0]),
+        contact=np.array([1.0, 0.0]),
+        yaw=np.pi / 2,
+        mass=m,
+        gravity=g,
+    )
     # rotate by -90 deg: (x, y, z) -> (y, -x, z)
-    expected = [1.0, 0.0, 0.1,  0.0, -1.0, 3.0,  2.0, 0.0,  0.1, 0.0, 1.0,  0.0, 0.0, 0.0,  1.0, 0.0]
+    expected = [1.0, 0.0, 0.1, 0.0, -1.0, 3.0, 2.0, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
     np.testing.assert_allclose(z, expected, atol=1e-12)
 
 
@@ -107,7 +126,7 @@ def test_feature_mask_drops_groups_in_every_frame() -> None:
     assert mask.shape == (44,)
     # momentum = L (3) + Ldot_xy (2) = 5 dims per frame -> 17 kept per frame
     assert mask.sum() == 2 * 17
-    assert not mask[3:8].any() and not mask[22 + 3:22 + 8].any() and mask[:3].all()
+    assert not mask[3:8].any() and not mask[22 + 3 : 22 + 8].any() and mask[:3].all()
     assert feature_mask(XI_LAYOUT, ["contact_force", "contact_indicator"], K=1).sum() == 22 - 8
     with pytest.raises(ValueError, match="unknown feature group 'nope'"):
         feature_mask(XI_LAYOUT, ["nope"], K=1)
@@ -126,7 +145,12 @@ def test_feature_stats_floor_and_normalize() -> None:
 
 
 def test_kinematic_features_layout() -> None:
-    out = kinematic_features(qpos_j=np.ones((4, 29)), qvel_j=2 * np.ones((4, 29)), ee_pos_b=3 * np.ones((4, 4, 3)),
-                             base_linvel_b=4 * np.ones((4, 3)), base_angvel_b=5 * np.ones((4, 3)))
+    out = kinematic_features(
+        qpos_j=np.ones((4, 29)),
+        qvel_j=2 * np.ones((4, 29)),
+        ee_pos_b=3 * np.ones((4, 4, 3)),
+        base_linvel_b=4 * np.ones((4, 3)),
+        base_angvel_b=5 * np.ones((4, 3)),
+    )
     assert out.shape == (4, KIN_DIM) and KIN_DIM == 76
     np.testing.assert_array_equal(out[0, [0, 29, 58, 70, 73]], [1, 2, 3, 4, 5])

@@ -44,11 +44,21 @@ from services.stack.supervisor import EmbeddedStack
 
 W = 8 * features.XI_DIM  # the quick dataset's window (K = 8)
 SMALL = [
-    "ppo.method=adp", "env.num_envs=4", "env.rollout_steps=8", "ppo.actor_hidden=[32, 32]",
-    "ppo.critic_hidden=[32, 32]", "ppo.num_epochs=1", "ppo.num_minibatches=1", "discriminator.hidden=[32, 32]",
-    "discriminator.windows_per_update=64", "discriminator.min_policy_windows=32", "discriminator.batch_size=32",
-    "discriminator.reference_cache=256", "ppo.checkpoint_every=0", "ppo.num_threads=1",
-]  # fmt: skip
+    "ppo.method=adp",
+    "env.num_envs=4",
+    "env.rollout_steps=8",
+    "ppo.actor_hidden=[32, 32]",
+    "ppo.critic_hidden=[32, 32]",
+    "ppo.num_epochs=1",
+    "ppo.num_minibatches=1",
+    "discriminator.hidden=[32, 32]",
+    "discriminator.windows_per_update=64",
+    "discriminator.min_policy_windows=32",
+    "discriminator.batch_size=32",
+    "discriminator.reference_cache=256",
+    "ppo.checkpoint_every=0",
+    "ppo.num_threads=1",
+]
 BATCH = 20  # mutations drawn per hypothesis example
 VARIANTS = 5  # messages per drawn mutation: seeds s..s+4 pick other values (type, element, axis); draws are the cost
 IN_PROCESS_EXAMPLES = 150  # x BATCH x VARIANTS x 7 kinds = 105,000 messages
@@ -65,13 +75,23 @@ def _bases(cfg: Config, incarnation: str) -> dict[str, dict[str, Any]]:
     do, dc, da = policy_dims(cfg)
     T, E, f = 2, 2, np.float32
     rng = np.random.default_rng(0)
-    chunk = {"actor_id": "fuzz", "seq": 0, "policy_version": 0, "policy_incarnation": incarnation,
-             "obs": rng.standard_normal((T, E, do)).astype(f), "critic_obs": np.zeros((T, E, dc), f),
-             "actions": np.zeros((T, E, da), f), "log_probs": np.full((T, E), -1.0, f),
-             "reward_terms": {"task/x": np.ones((T, E), f), "prior/adp": np.full((T, E), 0.5, f)},
-             "dones": np.array([[False, True], [False, False]]), "timeouts": np.zeros((T, E), bool),
-             "windows": np.zeros((T, E, W), f), "d_version": 2, "last_critic_obs": np.zeros((E, dc), f),
-             "episode_stats": {"return": 1.0}}  # fmt: skip
+    chunk = {
+        "actor_id": "fuzz",
+        "seq": 0,
+        "policy_version": 0,
+        "policy_incarnation": incarnation,
+        "obs": rng.standard_normal((T, E, do)).astype(f),
+        "critic_obs": np.zeros((T, E, dc), f),
+        "actions": np.zeros((T, E, da), f),
+        "log_probs": np.full((T, E), -1.0, f),
+        "reward_terms": {"task/x": np.ones((T, E), f), "prior/adp": np.full((T, E), 0.5, f)},
+        "dones": np.array([[False, True], [False, False]]),
+        "timeouts": np.zeros((T, E), bool),
+        "windows": np.zeros((T, E, W), f),
+        "d_version": 2,
+        "last_critic_obs": np.zeros((E, dc), f),
+        "episode_stats": {"return": 1.0},
+    }
     core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, incarnation=incarnation)
     disc = Discriminator(np.zeros(W), np.ones(W), hidden=tuple(cfg.discriminator.hidden))
     return {
@@ -122,17 +142,26 @@ def _handlers(cfg: Config, quick_dataset: Path, incarnation: str) -> dict[str, C
         trainer.add_policy_windows(body["windows"])
 
     return {
-        "rollout_chunk": chunk, "policy_weights": pw, "disc_weights": dw, "feature_windows": fw,
+        "rollout_chunk": chunk,
+        "policy_weights": pw,
+        "disc_weights": dw,
+        "feature_windows": fw,
         "reward_request": lambda d: None if replica.handle(decode(d, expect="reward_request").body) else None,
         "dataset_query": lambda d: None if dataset.handle(decode(d, expect="dataset_query").body) else None,
         "disc_weights_query": lambda d: None if decode(d, expect="disc_weights_query") else None,
-    }  # fmt: skip
+    }
 
 
-def _fuzzer(kind: str, body: dict[str, Any], handle: Callable[[bytes], None], sent: Counter[str],
-            rejected: Counter[str]) -> Callable[[], None]:  # fmt: skip
-    @settings(max_examples=IN_PROCESS_EXAMPLES, deadline=None, database=None, derandomize=True,
-              suppress_health_check=list(HealthCheck))  # fmt: skip
+def _fuzzer(
+    kind: str, body: dict[str, Any], handle: Callable[[bytes], None], sent: Counter[str], rejected: Counter[str]
+) -> Callable[[], None]:
+    @settings(
+        max_examples=IN_PROCESS_EXAMPLES,
+        deadline=None,
+        database=None,
+        derandomize=True,
+        suppress_health_check=list(HealthCheck),
+    )
     @given(batch=batches(body, BATCH))
     def run(batch: list[Mutation]) -> None:
         for path, op, seed in batch:
@@ -188,8 +217,10 @@ def test_known_killers_are_rejected_not_raised() -> None:
     learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, incarnation=inc)
     c = bases["rollout_chunk"]
     for T, E in ((0, 2), (2, 0)):
-        empty = {k: (v[:T, :E] if isinstance(v, np.ndarray) and v.ndim >= 2 and k != "last_critic_obs" else v)
-                 for k, v in c.items()}  # fmt: skip
+        empty = {
+            k: (v[:T, :E] if isinstance(v, np.ndarray) and v.ndim >= 2 and k != "last_critic_obs" else v)
+            for k, v in c.items()
+        }
         empty["last_critic_obs"] = c["last_critic_obs"][:E]
         empty["reward_terms"] = {k: v[:T, :E] for k, v in c["reward_terms"].items()}
         with pytest.raises(ValueError, match="must be >= 1"):
@@ -202,8 +233,7 @@ def test_known_killers_are_rejected_not_raised() -> None:
 
 
 def _status(session: Any, role: str) -> dict[str, Any]:
-    replies = tp.query_all(session, tp.admin_key(role), "admin", {"command": "status"}, timeout=10.0,
-                           expect="status")  # fmt: skip
+    replies = tp.query_all(session, tp.admin_key(role), "admin", {"command": "status"}, timeout=10.0, expect="status")
     return {m.body["id"]: m.body for m in replies}
 
 
@@ -255,8 +285,13 @@ def _draw(kind: str, body: dict[str, Any], n: int, rejects: Callable[[bytes], bo
     out: list[bytes] = []
 
     # hypothesis runs every example it is given: ask for about 2n candidates (most mutations are rejected)
-    @settings(max_examples=max(4, 2 * n // 50), deadline=None, database=None, derandomize=True,
-              suppress_health_check=list(HealthCheck))  # fmt: skip
+    @settings(
+        max_examples=max(4, 2 * n // 50),
+        deadline=None,
+        database=None,
+        derandomize=True,
+        suppress_health_check=list(HealthCheck),
+    )
     @given(batch=batches(body, 50))
     def draw(batch: list[Mutation]) -> None:
         for m in batch:
@@ -275,11 +310,13 @@ def test_router_fuzz_every_process_survives_counts_and_trains(quick_dataset: Pat
     endpoint = tp.loopback_endpoint(tp.free_port())
     cfg = _cfg(["run.total_steps=100000000", f'transport.connect=["{endpoint}"]'])
     t_start = time.perf_counter()
-    with EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=1, data_dir=data_dir,
-                       quick_dataset=True) as stack:  # fmt: skip
+    with EmbeddedStack(
+        cfg, tmp_path / "run", endpoint=endpoint, actors=1, data_dir=data_dir, quick_dataset=True
+    ) as stack:
         s = stack.session
-        assert tp.wait_until(lambda: any(b["version"] >= 1 for b in _status(s, "learner").values()), WAIT), \
+        assert tp.wait_until(lambda: any(b["version"] >= 1 for b in _status(s, "learner").values()), WAIT), (
             f"no PPO update: {stack.exited()}"
+        )
         roles = ("learner", "actor", "reward", "disc_trainer", "dataset")
         ports = {r: int(next(iter(_status(s, r).values()))["metrics"]["metrics_port"]) for r in roles}
         before = {r: _rejections(p) for r, p in ports.items()}
@@ -287,17 +324,34 @@ def test_router_fuzz_every_process_survives_counts_and_trains(quick_dataset: Pat
         bases = _bases(cfg, "a" * 32)  # the chunks' incarnation does not matter: only rejected ones are sent
         oracles = _must_reject(cfg, quick_dataset)
         t_fuzz = time.perf_counter()
-        puts = {"rollout_chunk": (tp.rollout_key("fuzz"), "learner"), "policy_weights": (tp.POLICY_WEIGHTS, "actor"),
-                "disc_weights": (tp.DISC_WEIGHTS, "reward"), "feature_windows": (tp.windows_key("fuzz"), "disc_trainer")}
-        queries = {"reward_request": (tp.REWARD_SHARED, "reward"), "dataset_query": (tp.DATASET_QUERY, "dataset"),
-                   "disc_weights_query": (tp.DISC_WEIGHTS, "disc_trainer"), "admin": (tp.admin_key("learner"), "learner")}
+        puts = {
+            "rollout_chunk": (tp.rollout_key("fuzz"), "learner"),
+            "policy_weights": (tp.POLICY_WEIGHTS, "actor"),
+            "disc_weights": (tp.DISC_WEIGHTS, "reward"),
+            "feature_windows": (tp.windows_key("fuzz"), "disc_trainer"),
+        }
+        queries = {
+            "reward_request": (tp.REWARD_SHARED, "reward"),
+            "dataset_query": (tp.DATASET_QUERY, "dataset"),
+            "disc_weights_query": (tp.DISC_WEIGHTS, "disc_trainer"),
+            "admin": (tp.admin_key("learner"), "learner"),
+        }
         # under the stack's access control each kind comes from the role allowed to send it: the fuzz is an
         # authenticated peer gone wrong (a stranger is refused at the router: tests/test_security.py)
-        sender = {"rollout_chunk": "actor", "feature_windows": "actor", "reward_request": "actor",
-                  "dataset_query": "actor", "policy_weights": "learner", "disc_weights": "disc_trainer",
-                  "disc_weights_query": "reward", "admin": "admin"}
-        sessions = {ident: tp.open_session(stack.cfg.transport, mode="client", connect=[stack.endpoint],
-                                           identity=ident) for ident in set(sender.values())}  # fmt: skip
+        sender = {
+            "rollout_chunk": "actor",
+            "feature_windows": "actor",
+            "reward_request": "actor",
+            "dataset_query": "actor",
+            "policy_weights": "learner",
+            "disc_weights": "disc_trainer",
+            "disc_weights_query": "reward",
+            "admin": "admin",
+        }
+        sessions = {
+            ident: tp.open_session(stack.cfg.transport, mode="client", connect=[stack.endpoint], identity=ident)
+            for ident in set(sender.values())
+        }
         sent: Counter[tuple[str, str]] = Counter()
         for kind, (key, role) in puts.items():
             pub = tp.declare_publisher(sessions[sender[kind]], key)
@@ -319,14 +373,18 @@ def test_router_fuzz_every_process_survives_counts_and_trains(quick_dataset: Pat
             now = {r: _rejections(p) for r, p in ports.items()}
             return {(r, k): now[r].get(k, 0.0) - before[r].get(k, 0.0) for (r, k) in sent}
 
-        assert tp.wait_until(lambda: counted() == {k: float(v) for k, v in sent.items()}, 60.0, interval=0.5), \
-            (counted(), dict(sent))
+        assert tp.wait_until(lambda: counted() == {k: float(v) for k, v in sent.items()}, 60.0, interval=0.5), (
+            counted(),
+            dict(sent),
+        )
         v1 = next(iter(_status(s, "learner").values()))["version"]
         assert tp.wait_until(lambda: next(iter(_status(s, "learner").values()))["version"] >= v1 + 2, WAIT)
         assert stack.exited() == {}, stack.exited()  # every process is alive
         for role in roles:
             assert _status(s, role), role  # and answers
         total = time.perf_counter() - t_start
-    print(f"\nrouter fuzz: {sum(sent.values())} must-reject messages in {fuzz_s:.1f} s (test {total:.0f} s); "
-          f"counted by kind: {dict(sent)}; learner version {v0} -> {v1} during, >= {v1 + 2} after")
+    print(
+        f"\nrouter fuzz: {sum(sent.values())} must-reject messages in {fuzz_s:.1f} s (test {total:.0f} s); "
+        f"counted by kind: {dict(sent)}; learner version {v0} -> {v1} during, >= {v1 + 2} after"
+    )
     assert v1 > v0, "no training during the fuzz"

@@ -118,8 +118,14 @@ def upward(g: Mapping[str, Iterable[str]]) -> list[tuple[str, str]]:
 
 
 def test_cycle_and_layer_checks_find_what_they_look_for() -> None:
-    g = {"common.a": {"common.b"}, "common.b": {"common.c"}, "common.c": {"common.a"}, "common.d": {"common.a"},
-         "services.x": {"common.d"}, "common.e": {"services.x"}}
+    g = {
+        "common.a": {"common.b"},
+        "common.b": {"common.c"},
+        "common.c": {"common.a"},
+        "common.d": {"common.a"},
+        "services.x": {"common.d"},
+        "common.e": {"services.x"},
+    }
     assert cycles(g) == [["common.a", "common.b", "common.c"]]
     assert upward(g) == [("common.e", "services.x")]
     assert cycles({"common.a": {"common.b"}, "common.b": set()}) == []
@@ -135,7 +141,8 @@ def test_resolution_sees_function_local_and_submodule_imports(tmp_path: Path) ->
 def test_no_import_cycles() -> None:
     found = cycles(graph())
     assert not found, "modules that import each other (directly or round a loop): " + "; ".join(
-        " <-> ".join(c) for c in found)
+        " <-> ".join(c) for c in found
+    )
 
 
 def test_layers_import_downwards_only() -> None:

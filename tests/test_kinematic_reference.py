@@ -166,8 +166,14 @@ def dataset_dir(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPat
 
         out = tmp_path_factory.mktemp("kin_ds")
         empty: tuple[tuple[float, float, float], ...] = ()
-        cfg = DatasetConfig(stand_commands=empty, run_commands=empty, turn_commands=empty, lateral_commands=empty,
-                            backward_commands=empty, quick_horizon_periods=2.5)
+        cfg = DatasetConfig(
+            stand_commands=empty,
+            run_commands=empty,
+            turn_commands=empty,
+            lateral_commands=empty,
+            backward_commands=empty,
+            quick_horizon_periods=2.5,
+        )
         build_dataset(cfg, out, quick=True, workers=1)
         return out
 

@@ -55,8 +55,11 @@ class PointMass:
         return terms, fall | timeout, timeout
 
     def state(self) -> dict[str, torch.Tensor]:
-        return {"x": torch.from_numpy(self.x.copy()), "g": torch.from_numpy(self.g.copy()),
-                "t": torch.from_numpy(self.t.copy())}
+        return {
+            "x": torch.from_numpy(self.x.copy()),
+            "g": torch.from_numpy(self.g.copy()),
+            "t": torch.from_numpy(self.t.copy()),
+        }
 
     def load(self, s: dict[str, torch.Tensor]) -> None:
         self.x, self.g, self.t = s["x"].numpy().copy(), s["g"].numpy().copy(), s["t"].numpy().copy()
@@ -66,11 +69,18 @@ def rollout(env: PointMass, pol: ActorPolicy, steps: int, adp: bool = False) -> 
     """One rollout_chunk body of ``steps`` steps (actions sampled from torch's global RNG)."""
     T, E = steps, env.E
     body: dict[str, Any] = {
-        "actor_id": "a0", "seq": 0, "policy_version": pol.version, "policy_incarnation": pol.incarnation,
-        "obs": np.zeros((T, E, DO), np.float32), "critic_obs": np.zeros((T, E, DC), np.float32),
-        "actions": np.zeros((T, E, DA), np.float32), "log_probs": np.zeros((T, E), np.float32),
-        "dones": np.zeros((T, E), bool), "timeouts": np.zeros((T, E), bool),
-        "timeout_critic_obs": np.zeros((T, E, DC), np.float32), "windows": np.zeros((T, E, 3), np.float32),
+        "actor_id": "a0",
+        "seq": 0,
+        "policy_version": pol.version,
+        "policy_incarnation": pol.incarnation,
+        "obs": np.zeros((T, E, DO), np.float32),
+        "critic_obs": np.zeros((T, E, DC), np.float32),
+        "actions": np.zeros((T, E, DA), np.float32),
+        "log_probs": np.zeros((T, E), np.float32),
+        "dones": np.zeros((T, E), bool),
+        "timeouts": np.zeros((T, E), bool),
+        "timeout_critic_obs": np.zeros((T, E, DC), np.float32),
+        "windows": np.zeros((T, E, 3), np.float32),
         "reward_terms": {"task/track": np.zeros((T, E), np.float32), "reg/action": np.zeros((T, E), np.float32)},
     }
     ret = np.zeros(E)
@@ -104,22 +114,27 @@ def evaluate(pol: ActorPolicy, num_envs: int = 256, seed: int = 123) -> float:
 
 
 def _cfg(**over: Any) -> PPOConfig:
-    base: dict[str, Any] = {"method": "vanilla", "actor_hidden": (32, 32), "critic_hidden": (32, 32),
-                            "max_policy_lag": 0, "precision": "fp32"}
+    base: dict[str, Any] = {
+        "method": "vanilla",
+        "actor_hidden": (32, 32),
+        "critic_hidden": (32, 32),
+        "max_policy_lag": 0,
+        "precision": "fp32",
+    }
     return dataclasses.replace(PPOConfig(), **{**base, **over})
 
 
 def _core(cfg: PPOConfig, seed: int = 0) -> LearnerCore:
     # the synthetic tasks here have all-negative rewards (-distance): eq. 1 exactly as written, no
     # only-positive clip (that clip is for the locomotion reward, tests/test_reward.py)
-    return LearnerCore(cfg, RewardConfig(only_positive=False), obs_dim=DO, critic_obs_dim=DC, action_dim=DA,
-                       seed=seed)
+    return LearnerCore(cfg, RewardConfig(only_positive=False), obs_dim=DO, critic_obs_dim=DC, action_dim=DA, seed=seed)
 
 
 def _policy(core: LearnerCore) -> ActorPolicy:
     c = core.cfg
-    return ActorPolicy.from_weights(core.export_weights(), hidden=c.actor_hidden, activation=c.activation,
-                                    obs_clip=c.obs_clip)
+    return ActorPolicy.from_weights(
+        core.export_weights(), hidden=c.actor_hidden, activation=c.activation, obs_clip=c.obs_clip
+    )
 
 
 def test_ppo_learns_point_mass_reaching() -> None:
@@ -220,8 +235,10 @@ def test_bad_chunks_raise_naming_field_are_counted_and_learner_keeps_serving() -
         "obs": {**good, "obs": good["obs"][:, :, :1]},
         "log_probs": {**good, "log_probs": np.full((4, 3), np.nan, np.float32)},
         "timeouts": {**good, "timeouts": np.ones((4, 3), bool), "dones": np.zeros((4, 3), bool)},
-        "reward_terms": {**good, "reward_terms": {k: v for k, v in good["reward_terms"].items()
-                                                  if k != "prior/adp"}},  # adp needs prior/adp  # fmt: skip
+        "reward_terms": {
+            **good,
+            "reward_terms": {k: v for k, v in good["reward_terms"].items() if k != "prior/adp"},
+        },  # adp needs prior/adp
         "reward_terms.task/track": {**good, "reward_terms": {"task/track": np.zeros((4, 2), np.float32)}},
         "policy_version": {**good, "policy_version": 5},
         "last_critic_obs": {k: v for k, v in good.items() if k != "last_critic_obs"},
@@ -254,8 +271,9 @@ def test_normaliser_frozen_within_version_and_published() -> None:
 def test_weights_and_chunk_pass_the_wire_schemas() -> None:
     core, env = _core(_cfg(method="adp")), PointMass(3)
     body = wire.decode(wire.encode("policy_weights", core.export_weights()), expect="policy_weights").body
-    pol = ActorPolicy.from_weights(body, hidden=core.cfg.actor_hidden, activation=core.cfg.activation,
-                                   obs_clip=core.cfg.obs_clip)
+    pol = ActorPolicy.from_weights(
+        body, hidden=core.cfg.actor_hidden, activation=core.cfg.activation, obs_clip=core.cfg.obs_clip
+    )
     chunk = rollout(env, pol, 4, adp=True)
     chunk.pop("timeout_critic_obs")  # not (yet) a field of rollout_chunk v1: the learner falls back to V(s_t)
     decoded = wire.decode(wire.encode("rollout_chunk", chunk), expect="rollout_chunk").body
@@ -287,8 +305,13 @@ def test_extreme_but_finite_chunks_are_rejected_naming_the_field() -> None:
     big = np.full((3, 2), 1e38, np.float32)
     cases = {
         "reward_terms.task/track": {**good, "reward_terms": {**good["reward_terms"], "task/track": big}},
-        "reward_terms.prior/adp": {**good, "reward_terms": {**good["reward_terms"],  # > max_abs_reward = 1e4
-                                                            "prior/adp": np.full((3, 2), 2e4, np.float32)}},
+        "reward_terms.prior/adp": {
+            **good,
+            "reward_terms": {
+                **good["reward_terms"],  # > max_abs_reward = 1e4
+                "prior/adp": np.full((3, 2), 2e4, np.float32),
+            },
+        },
         "obs": {**good, "obs": np.full_like(good["obs"], 2e6)},  # > max_abs_obs = 1e6
         "critic_obs": {**good, "critic_obs": np.full_like(good["critic_obs"], -2e6)},
         "log_probs": {**good, "log_probs": np.full((3, 2), -2e4, np.float32)},  # > max_abs_log_prob = 1e4
@@ -342,6 +365,7 @@ def test_the_prior_term_is_composed_the_same_way_for_every_method(method: str) -
     assert core.submit(body)
     chunk = core.queue[-1]
     r_d = 0.75 if spec.reward_term else 0.0
-    np.testing.assert_allclose(chunk.rewards, 2.0 * track + 1.0 * action + (0.5 if spec.reward_term else 0) * r_d,
-                               rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        chunk.rewards, 2.0 * track + 1.0 * action + (0.5 if spec.reward_term else 0) * r_d, rtol=1e-6
+    )
     assert chunk.reward_metrics["reward/r_D"] == pytest.approx(r_d)

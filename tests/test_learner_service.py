@@ -30,18 +30,28 @@ def router() -> Iterator[str]:
 
 
 def _cfg(endpoint: str, iters: int) -> Config:
-    return load_config(overrides=[
-        f'transport.connect=["{endpoint}"]', "transport.query_timeout_s=5.0", "ppo.method=vanilla",
-        "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "ppo.max_policy_lag=0", "ppo.checkpoint_every=2",
-        "ppo.republish_s=0.5", "ppo.num_threads=1", f"run.total_steps={iters * T * E}",
-    ])  # fmt: skip
+    return load_config(
+        overrides=[
+            f'transport.connect=["{endpoint}"]',
+            "transport.query_timeout_s=5.0",
+            "ppo.method=vanilla",
+            "ppo.actor_hidden=[32, 32]",
+            "ppo.critic_hidden=[32, 32]",
+            "ppo.max_policy_lag=0",
+            "ppo.checkpoint_every=2",
+            "ppo.republish_s=0.5",
+            "ppo.num_threads=1",
+            f"run.total_steps={iters * T * E}",
+        ]
+    )
 
 
 class Learner:
     def __init__(self, cfg: Config, endpoint: str, run_dir: Path, resume: bool = False) -> None:
         self.rt = ServiceRuntime(cfg, role="learner", instance_id="learner-0", connect=[endpoint])
-        self.thread = threading.Thread(target=run, args=(cfg, self.rt),
-                                       kwargs={"run_dir": run_dir, "resume": resume}, daemon=True)
+        self.thread = threading.Thread(
+            target=run, args=(cfg, self.rt), kwargs={"run_dir": run_dir, "resume": resume}, daemon=True
+        )
         self.thread.start()
 
     def join(self) -> None:
@@ -96,8 +106,14 @@ def test_learner_service_trains_checkpoints_and_resumes(router: str, tmp_path: P
         with zw.MessageSubscriber(side, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4) as weights:
             first = weights.get(timeout=WAIT)  # the loop is up (admin handlers registered) once it publishes
         assert first is not None and first.message.body["version"] == 3
-        acks = tp.query_all(side, tp.admin_key("learner"), "admin", {"command": "checkpoint",
-                            "args": {"action": "list"}}, timeout=10.0, expect="ack")  # fmt: skip
+        acks = tp.query_all(
+            side,
+            tp.admin_key("learner"),
+            "admin",
+            {"command": "checkpoint", "args": {"action": "list"}},
+            timeout=10.0,
+            expect="ack",
+        )
         assert acks and acks[0].body["result"]["paths"][-1].endswith("ckpt_000003.pt")
     finally:
         side.close()
@@ -169,11 +185,20 @@ def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tm
 def test_auto_chunks_per_update_follows_the_live_actors(router: str, tmp_path: Path) -> None:
     # ppo.chunks_per_update = 0: the learner counts actors by their liveliness tokens (adp/alive/actor/*) and
     # gathers one chunk from each per update; a token leaving shrinks the batch at the next update
-    cfg = load_config(overrides=[
-        f'transport.connect=["{router}"]', "transport.query_timeout_s=5.0", "ppo.method=vanilla",
-        "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]", "ppo.max_policy_lag=0", "ppo.checkpoint_every=0",
-        "ppo.republish_s=0.5", "ppo.chunks_per_update=0", f"run.total_steps={3 * T * E}",
-    ])  # fmt: skip
+    cfg = load_config(
+        overrides=[
+            f'transport.connect=["{router}"]',
+            "transport.query_timeout_s=5.0",
+            "ppo.method=vanilla",
+            "ppo.actor_hidden=[32, 32]",
+            "ppo.critic_hidden=[32, 32]",
+            "ppo.max_policy_lag=0",
+            "ppo.checkpoint_every=0",
+            "ppo.republish_s=0.5",
+            "ppo.chunks_per_update=0",
+            f"run.total_steps={3 * T * E}",
+        ]
+    )
     side = tp.open_session(cfg.transport, connect=[router])
     tokens = [tp.declare_alive(side, "actor", f"actor-{i}") for i in range(2)]
     learner = Learner(cfg, router, tmp_path)
@@ -211,11 +236,21 @@ def test_tensorboard_event_files_hold_the_metrics_jsonl_scalars(router: str, tmp
     """run.tensorboard = true: every scalar of every metrics.jsonl row is in the event file, at step = iteration."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    cfg = load_config(overrides=[f'transport.connect=["{router}"]',
-                                 "transport.query_timeout_s=5.0", "ppo.method=vanilla", "ppo.actor_hidden=[32, 32]",
-                                 "ppo.critic_hidden=[32, 32]", "ppo.max_policy_lag=0", "ppo.checkpoint_every=0",
-                                 "ppo.republish_s=0.5", "ppo.num_threads=1", f"run.total_steps={2 * T * E}",
-                                 "run.tensorboard=true"])  # fmt: skip
+    cfg = load_config(
+        overrides=[
+            f'transport.connect=["{router}"]',
+            "transport.query_timeout_s=5.0",
+            "ppo.method=vanilla",
+            "ppo.actor_hidden=[32, 32]",
+            "ppo.critic_hidden=[32, 32]",
+            "ppo.max_policy_lag=0",
+            "ppo.checkpoint_every=0",
+            "ppo.republish_s=0.5",
+            "ppo.num_threads=1",
+            f"run.total_steps={2 * T * E}",
+            "run.tensorboard=true",
+        ]
+    )
     actor = ActorCore(cfg, "actor-tb", num_envs=E, seed=5)
     learner = Learner(cfg, router, tmp_path)
     _drive(cfg, router, actor, until_version=2)

@@ -50,23 +50,53 @@ E, T, ITERS = 32, 24, 50  # 768 env steps per update, 38 400 in all
 EVAL_E, EVAL_T = 32, 150  # 3 s from fresh resets
 COMMAND_VX = 0.5
 TERM = "task/tracking_lin_vel"
-ZEROED = ("tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "base_height", "torques", "joint_vel",
-          "action_rate", "joint_limits", "feet_air_time", "feet_single_stance", "gait_contact", "feet_slip",
-          "pose_deviation", "alive")
+ZEROED = (
+    "tracking_ang_vel",
+    "lin_vel_z",
+    "ang_vel_xy",
+    "orientation",
+    "base_height",
+    "torques",
+    "joint_vel",
+    "action_rate",
+    "joint_limits",
+    "feet_air_time",
+    "feet_single_stance",
+    "gait_contact",
+    "feet_slip",
+    "pose_deviation",
+    "alive",
+)
 NO_DR = ("dr_friction", "dr_link_mass", "dr_payload", "dr_com_offset", "dr_kp", "dr_kd", "dr_motor_strength")
 
 
 def _config(*extra: str) -> Config:
-    return load_config(overrides=[
-        "ppo.method=vanilla", "ppo.actor_hidden=[64, 64]", "ppo.critic_hidden=[64, 64]", "ppo.max_policy_lag=0",
-        "ppo.init_log_std=-1.0", "ppo.schedule=fixed", "ppo.learning_rate=0.002", "ppo.critic_learning_rate=0.002",
-        "ppo.kl_early_stop=0.0", "ppo.entropy_coef=0.01", "ppo.precision=fp32", "env.curriculum=off",
-        "env.episode_length_s=4.0", "env.reset_joint_noise=0.0", "env.action_delay_steps=0",
-        "env.push_dv_start=0.0", "env.push_dv_end=0.0", *(f"env.{k}=0.0" for k in NO_DR + ZEROED),
-        # the command grid the env samples from: forward walking at 0.5 m/s only
-        *(f"dataset.{m}_commands=[]" for m in ("stand", "run", "turn", "lateral", "backward")),
-        f"dataset.walk_commands=[[{COMMAND_VX}, 0.0, 0.0]]", *extra,
-    ])  # fmt: skip
+    return load_config(
+        overrides=[
+            "ppo.method=vanilla",
+            "ppo.actor_hidden=[64, 64]",
+            "ppo.critic_hidden=[64, 64]",
+            "ppo.max_policy_lag=0",
+            "ppo.init_log_std=-1.0",
+            "ppo.schedule=fixed",
+            "ppo.learning_rate=0.002",
+            "ppo.critic_learning_rate=0.002",
+            "ppo.kl_early_stop=0.0",
+            "ppo.entropy_coef=0.01",
+            "ppo.precision=fp32",
+            "env.curriculum=off",
+            "env.episode_length_s=4.0",
+            "env.reset_joint_noise=0.0",
+            "env.action_delay_steps=0",
+            "env.push_dv_start=0.0",
+            "env.push_dv_end=0.0",
+            *(f"env.{k}=0.0" for k in NO_DR + ZEROED),
+            # the command grid the env samples from: forward walking at 0.5 m/s only
+            *(f"dataset.{m}_commands=[]" for m in ("stand", "run", "turn", "lateral", "backward")),
+            f"dataset.walk_commands=[[{COMMAND_VX}, 0.0, 0.0]]",
+            *extra,
+        ]
+    )
 
 
 @pytest.fixture()
@@ -79,8 +109,9 @@ def one_thread() -> Iterator[None]:
 
 def evaluate(cfg: Config, weights: dict[str, Any]) -> dict[str, float]:
     """Sampled rollout of ``weights`` on fresh envs (same env and sampling seeds for every policy evaluated)."""
-    policy = ActorPolicy.from_weights(weights, hidden=cfg.ppo.actor_hidden, activation=cfg.ppo.activation,
-                                      obs_clip=cfg.ppo.obs_clip)  # fmt: skip
+    policy = ActorPolicy.from_weights(
+        weights, hidden=cfg.ppo.actor_hidden, activation=cfg.ppo.activation, obs_clip=cfg.ppo.obs_clip
+    )
     env = G1Env(cfg, num_envs=EVAL_E, seed=EVAL_SEED)
     gen = torch.Generator().manual_seed(EVAL_SEED)
     obs, _ = env.reset()
@@ -105,8 +136,14 @@ def test_ppo_improves_velocity_tracking_on_the_g1(one_thread: None) -> None:
     cfg = _config()
     assert cfg.env.tracking_lin_vel == 1.0  # the measured term is the raw exp kernel
     actor = ActorCore(cfg, "actor-learn", num_envs=E, seed=SEED)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=actor.env.obs_dim, critic_obs_dim=actor.env.critic_obs_dim,
-                          action_dim=actor.A, seed=SEED)  # fmt: skip
+    learner = LearnerCore(
+        cfg.ppo,
+        cfg.reward,
+        obs_dim=actor.env.obs_dim,
+        critic_obs_dim=actor.env.critic_obs_dim,
+        action_dim=actor.A,
+        seed=SEED,
+    )
     try:
         w0 = learner.export_weights()
         before = evaluate(cfg, w0)
@@ -135,8 +172,14 @@ def test_default_ppo_keeps_lr_off_its_floor_and_kl_near_target(one_thread: None)
     the last 10 updates 0.9+, clipped fraction 0.1-0.3."""
     cfg = load_config(overrides=["ppo.method=vanilla", "ppo.max_policy_lag=0"])
     actor = ActorCore(cfg, "actor-learn-default", num_envs=64, seed=SEED)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=actor.env.obs_dim, critic_obs_dim=actor.env.critic_obs_dim,
-                          action_dim=actor.A, seed=SEED)  # fmt: skip
+    learner = LearnerCore(
+        cfg.ppo,
+        cfg.reward,
+        obs_dim=actor.env.obs_dim,
+        critic_obs_dim=actor.env.critic_obs_dim,
+        action_dim=actor.A,
+        seed=SEED,
+    )
     rows = []
     try:
         actor.load_weights(learner.export_weights())

@@ -36,10 +36,17 @@ def test_four_methods_one_row_each_and_the_wire_and_config_take_them_from_the_ta
 
 def test_rows_that_contradict_themselves_are_refused() -> None:
     adp = methods.spec("adp")
-    kw = {k: getattr(adp, k) for k in ("name", "label", "prior", "prior_input", "processes", "dataset_parts",
-                                       "reward_term")}  # fmt: skip
-    for bad in ({"processes": ("dataset", "learner", "actor")}, {"reward_term": "prior/amp"},
-                {"prior": "none"}, {"dataset_parts": ()}, {"processes": ("disc_trainer", "reward", "learner")}):
+    kw = {
+        k: getattr(adp, k)
+        for k in ("name", "label", "prior", "prior_input", "processes", "dataset_parts", "reward_term")
+    }
+    for bad in (
+        {"processes": ("dataset", "learner", "actor")},
+        {"reward_term": "prior/amp"},
+        {"prior": "none"},
+        {"dataset_parts": ()},
+        {"processes": ("disc_trainer", "reward", "learner")},
+    ):
         with pytest.raises(ValueError, match="method 'adp'"):
             methods.Method(**{**kw, **bad})
 
@@ -48,11 +55,14 @@ def test_rows_that_contradict_themselves_are_refused() -> None:
 def test_adp_up_starts_exactly_the_processes_of_the_table(method: str, tmp_path: Path) -> None:
     from services.stack.supervisor import EmbeddedStack
 
-    stack = EmbeddedStack(_cfg(method), tmp_path / "run", endpoint="tcp/127.0.0.1:7447", actors=2,
-                          reward_replicas=2, secure=False)  # fmt: skip
+    stack = EmbeddedStack(
+        _cfg(method), tmp_path / "run", endpoint="tcp/127.0.0.1:7447", actors=2, reward_replicas=2, secure=False
+    )
     planned = [role for role, _sid, _args in stack.plan()]
     spec = methods.spec(method)
-    assert "actor" not in planned and set(planned) | {"actor"} == set(spec.processes)  # the actors come from scale_actors
+    assert "actor" not in planned and set(planned) | {"actor"} == set(
+        spec.processes
+    )  # the actors come from scale_actors
     assert planned.count("reward") == (2 if spec.has_discriminator else 0)
     assert [r for r in methods.ROLES if r in planned] == list(dict.fromkeys(planned))  # in the table's order
 
@@ -87,8 +97,12 @@ def test_the_dataset_service_prepares_the_parts_of_the_table(method: str, quick_
 
 def test_discriminator_input_kinematic_switches_only_an_adversarial_prior() -> None:
     kin = "discriminator.input=kinematic"
-    assert [methods.prior_input_for(_cfg(m, kin)) for m in methods.NAMES] == [None, "kinematic", "kinematic",
-                                                                               "dynamics"]  # fmt: skip
+    assert [methods.prior_input_for(_cfg(m, kin)) for m in methods.NAMES] == [
+        None,
+        "kinematic",
+        "kinematic",
+        "dynamics",
+    ]
     assert methods.dataset_parts_for(_cfg("adp", kin)) == ("kinematic_windows",)
     assert [methods.prior_input_for(_cfg(m)) for m in methods.NAMES] == [None, "dynamics", "kinematic", "dynamics"]
 
@@ -97,7 +111,8 @@ def test_paper_labels_and_ablation_rows_come_from_the_table() -> None:
     from cli.experiment_cmd import label_for, preset_path
 
     assert {m: label_for(load_config(preset_path(m))) for m in methods.NAMES} == {
-        m.name: m.label for m in methods.TABLE}  # fmt: skip
+        m.name: m.label for m in methods.TABLE
+    }
     assert label_for(load_config(preset_path("adp_k4"))) == "ADP (K=4)"
     assert [m.name for m in methods.TABLE if m.ablations] == ["adp"]
 
@@ -112,7 +127,9 @@ def test_the_cli_help_lists_every_method() -> None:
 
 
 # A method name compared as a string: `method == "adp"`, `.method in ("adp", "amp")`, `!= 'vanilla'`, ...
-_COMPARISON = re.compile(r"""method\w*\)?\s*(==|!=|(\bnot\s+)?\bin\b)\s*[^\n#]*?["'](vanilla|adp|amp|dynamics_reward)["']""")
+_COMPARISON = re.compile(
+    r"""method\w*\)?\s*(==|!=|(\bnot\s+)?\bin\b)\s*[^\n#]*?["'](vanilla|adp|amp|dynamics_reward)["']"""
+)
 
 
 def test_no_method_name_is_compared_outside_the_table() -> None:

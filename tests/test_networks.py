@@ -51,8 +51,9 @@ def test_normaliser_std_is_floored_for_constant_inputs() -> None:
     # that caches the statistics as tensors must compute to match the learner bit for bit
     mean32 = torch.as_tensor(rms.mean, dtype=torch.float32)
     std32 = torch.as_tensor(rms.std(), dtype=torch.float32)
-    assert torch.equal(((torch.from_numpy(x) - mean32) / std32).clamp(-10.0, 10.0), rms.normalize_torch(
-        torch.from_numpy(x)))
+    assert torch.equal(
+        ((torch.from_numpy(x) - mean32) / std32).clamp(-10.0, 10.0), rms.normalize_torch(torch.from_numpy(x))
+    )
 
 
 def test_normaliser_state_round_trips_and_rejects_bad_fields() -> None:

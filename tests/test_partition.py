@@ -25,9 +25,24 @@ def test_partition_heals_without_restarts(quick_dataset: Path, tmp_path: Path) -
     data_dir.mkdir()
     (data_dir / "quick").symlink_to(quick_dataset, target_is_directory=True)
     figures = tmp_path / "partition.json"
-    res = subprocess.run(["bash", "scripts/partition.sh", "--cut", "10", "--data-dir", str(data_dir), "--work",
-                          str(tmp_path / "work"), "--json", str(figures)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=600)  # fmt: skip
+    res = subprocess.run(
+        [
+            "bash",
+            "scripts/partition.sh",
+            "--cut",
+            "10",
+            "--data-dir",
+            str(data_dir),
+            "--work",
+            str(tmp_path / "work"),
+            "--json",
+            str(figures),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     out = res.stdout + res.stderr
     assert res.returncode == 0, out
     fig = json.loads(figures.read_text())

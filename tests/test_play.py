@@ -80,10 +80,12 @@ def test_robot_pixels_move_when_the_robot_moves(gl: str, cfg: Config) -> None:
     base = names.RobotIndex.from_model(robot_model.load_model(cfg.robot)).base_qpos
     q1[base] += 0.5  # 0.5 m along world +x
     # fixed camera looking along +y (azimuth 90): world +x is screen right
-    fixed = SceneRenderer(cfg.robot, width=320, height=240,
-                          camera=CameraSpec(mode="fixed", azimuth=90.0, elevation=0.0, distance=3.2))
-    track = SceneRenderer(cfg.robot, width=320, height=240,
-                          camera=CameraSpec(mode="track", azimuth=90.0, elevation=0.0, distance=3.2))
+    fixed = SceneRenderer(
+        cfg.robot, width=320, height=240, camera=CameraSpec(mode="fixed", azimuth=90.0, elevation=0.0, distance=3.2)
+    )
+    track = SceneRenderer(
+        cfg.robot, width=320, height=240, camera=CameraSpec(mode="track", azimuth=90.0, elevation=0.0, distance=3.2)
+    )
     try:
         cols = np.arange(320)
         cx = {}
@@ -140,15 +142,26 @@ def test_eval_video_reproduces_the_evaluated_trial(gl: str, tmp_path: Path) -> N
     from services.eval.core import run_plan
     from services.play.core import eval_trial, representative_trial
 
-    cfg = load_config(None, [*STILL, "eval.trials=3", "eval.envs_per_worker=4", "eval.directions=['+x', '+y']",
-                             "eval.dv_sweep=[0.3, 3.0]", "eval.dv_unified=3.0", "eval.push_time_s=0.4",
-                             "eval.post_window_s=1.0", "env.obs_noise=1.0"])
+    cfg = load_config(
+        None,
+        [
+            *STILL,
+            "eval.trials=3",
+            "eval.envs_per_worker=4",
+            "eval.directions=['+x', '+y']",
+            "eval.dv_sweep=[0.3, 3.0]",
+            "eval.dv_unified=3.0",
+            "eval.push_time_s=0.4",
+            "eval.post_window_s=1.0",
+            "env.obs_noise=1.0",
+        ],
+    )
     timing = proto.Timing.from_config(cfg.eval, cfg.robot.control_dt)
     chunks = proto.plan_chunks(cfg.eval, envs_per_chunk=cfg.eval.envs_per_worker)
     run = run_plan(cfg, "scripted:stand", chunks, timing, workers=0)
     chunk, index = representative_trial(cfg)
     assert chunk["direction"][index] == "+y" and chunk["dv"][index] == 3.0 and index > 0  # not trivially env 0
-    row = sum(len(c["dv"]) for c in chunks[:chunk["chunk"]]) + index
+    row = sum(len(c["dv"]) for c in chunks[: chunk["chunk"]]) + index
     expected = int(np.asarray(run["fall_step"])[row])
     assert expected >= timing.push_step  # a 3 m/s lateral push topples the PD stand after the push
     frames: list[np.ndarray] = []
@@ -159,27 +172,85 @@ def test_eval_video_reproduces_the_evaluated_trial(gl: str, tmp_path: Path) -> N
 
 def test_cli_play_and_a_clear_error_without_gl(tmp_path: Path) -> None:
     out = tmp_path / "stand.gif"
-    res = subprocess.run([sys.executable, "-m", "cli.main", "play", "scripted:stand", "--video", str(out),
-                          "--duration", "0.2", "--size", "96x64", "--push", "+y:0.5@0.1", "--no-randomise"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=300)  # fmt: skip
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "play",
+            "scripted:stand",
+            "--video",
+            str(out),
+            "--duration",
+            "0.2",
+            "--size",
+            "96x64",
+            "--push",
+            "+y:0.5@0.1",
+            "--no-randomise",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     assert "6 frames" in res.stdout and out.is_file()
-    bad = subprocess.run([sys.executable, "-m", "cli.main", "play", "scripted:stand", "--video", str(out)],
-                         capture_output=True, text=True, cwd=ROOT, timeout=120,
-                         env={"PATH": "/usr/bin:/bin", "MUJOCO_GL": "glfw", "PYTHONPATH": str(ROOT)})
+    bad = subprocess.run(
+        [sys.executable, "-m", "cli.main", "play", "scripted:stand", "--video", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        env={"PATH": "/usr/bin:/bin", "MUJOCO_GL": "glfw", "PYTHONPATH": str(ROOT)},
+    )
     assert bad.returncode == 3 and "egl" in bad.stderr and "apt-get install" in bad.stderr, bad.stderr
-    res = subprocess.run([sys.executable, "-m", "cli.main", "play", "scripted:stand", "--push", "sideways"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "cli.main", "play", "scripted:stand", "--push", "sideways"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert res.returncode == 2 and "DIR:DV@T" in res.stderr
 
 
 def test_cli_eval_push_video(tmp_path: Path) -> None:
-    sets = [a for s in [*STILL, "eval.trials=1", "eval.directions=['+y']", "eval.dv_sweep=[3.0]",
-                        "eval.dv_unified=3.0", "eval.envs_per_worker=1", "eval.push_time_s=0.2",
-                        "eval.post_window_s=0.4"] for a in ("--set", s)]
-    res = subprocess.run([sys.executable, "-m", "cli.main", "eval", "push", "scripted:stand", "--workers", "0",
-                          "--out", str(tmp_path / "eval"), "--video", str(tmp_path / "videos"), *sets],
-                         capture_output=True, text=True, cwd=ROOT, timeout=300)  # fmt: skip
+    sets = [
+        a
+        for s in [
+            *STILL,
+            "eval.trials=1",
+            "eval.directions=['+y']",
+            "eval.dv_sweep=[3.0]",
+            "eval.dv_unified=3.0",
+            "eval.envs_per_worker=1",
+            "eval.push_time_s=0.2",
+            "eval.post_window_s=0.4",
+        ]
+        for a in ("--set", s)
+    ]
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "eval",
+            "push",
+            "scripted:stand",
+            "--workers",
+            "0",
+            "--out",
+            str(tmp_path / "eval"),
+            "--video",
+            str(tmp_path / "videos"),
+            *sets,
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     from services.play.video import read_video
 

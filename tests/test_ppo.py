@@ -81,8 +81,9 @@ def test_surrogate_clipping_hand_computed() -> None:
     # s0: min(1.5*1, 1.2*1) = 1.2;  s1: min(0.5, 0.8) = 0.5;  s2: min(1.1*-2, 1.1*-2) = -2.2
     # loss = -(1.2 + 0.5 - 2.2)/3 = 0.5/3; clipped fraction: |0.5| > 0.2 twice, |0.1| not -> 2/3
     ratio = torch.tensor([1.5, 0.5, 1.1], dtype=torch.float64)
-    loss, frac = surrogate_loss(ratio.log(), torch.zeros(3, dtype=torch.float64),
-                                torch.tensor([1.0, 1.0, -2.0], dtype=torch.float64), 0.2)
+    loss, frac = surrogate_loss(
+        ratio.log(), torch.zeros(3, dtype=torch.float64), torch.tensor([1.0, 1.0, -2.0], dtype=torch.float64), 0.2
+    )
     assert float(loss) == pytest.approx(0.5 / 3)
     assert float(frac) == pytest.approx(2 / 3)
 
@@ -121,8 +122,13 @@ def test_adaptive_lr_rule() -> None:
 
 
 def _setup(**over: object) -> tuple[PPO, PPOBatch]:
-    fields: dict[str, object] = {"actor_hidden": (8,), "critic_hidden": (8,), "num_epochs": 2, "num_minibatches": 3,
-                                 "precision": "fp32"}
+    fields: dict[str, object] = {
+        "actor_hidden": (8,),
+        "critic_hidden": (8,),
+        "num_epochs": 2,
+        "num_minibatches": 3,
+        "precision": "fp32",
+    }
     cfg = dataclasses.replace(PPOConfig(), **{**fields, **over})  # type: ignore[arg-type]
     torch.manual_seed(0)
     actor, critic = GaussianActor(3, 2, cfg.actor_hidden, cfg.activation, 0.0), Critic(4, cfg.critic_hidden, "elu")

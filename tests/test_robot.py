@@ -144,9 +144,11 @@ def test_names_and_index_lookups(model: mujoco.MjModel) -> None:
     assert names.body_id(model, "torso_link") == idx.torso
     assert len(idx.group("legs_waist")) == 15 and len(names.JOINT_GROUPS["all"]) == 29
     assert set(names.BODY_NAMES) == {b["name"] for b in mjcf.figures()["bodies"]}
-    assert names.sensor_slice(model, names.Sensor.LEFT_FOOT_FORCE).stop - names.sensor_slice(
-        model, names.Sensor.LEFT_FOOT_FORCE
-    ).start == 4  # found + force xyz
+    assert (
+        names.sensor_slice(model, names.Sensor.LEFT_FOOT_FORCE).stop
+        - names.sensor_slice(model, names.Sensor.LEFT_FOOT_FORCE).start
+        == 4
+    )  # found + force xyz
     for sensor in names.SENSOR_NAMES:
         names.sensor_slice(model, sensor)
     for site in names.SITE_NAMES:

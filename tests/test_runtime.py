@@ -49,6 +49,7 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
     latency = rt.histogram("update_seconds", "time of one update")
     latency.observe(0.2)
     paused: list[bool] = []
+
     def pause(_args: object) -> dict[str, bool]:
         paused.append(True)
         return {"paused": True}
@@ -71,8 +72,9 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         from common.wire.messages import decode, encode
 
         with pytest.raises(WireError, match="args"):  # the sender's own encode refuses it (the admin check)
-            query_msg(client, admin_key("learner"), "admin", {"command": "pause", "args": [1, 2]}, timeout=10.0,
-                      expect="ack")  # fmt: skip
+            query_msg(
+                client, admin_key("learner"), "admin", {"command": "pause", "args": [1, 2]}, timeout=10.0, expect="ack"
+            )
         forged = encode("admin", {"command": "pause", "args": [1, 2]}, validate_body=False)
         raw = list(client.get(admin_key("learner"), payload=forged, timeout=10.0))
         assert raw and raw[0].ok is not None
@@ -87,10 +89,16 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         assert samples["adp_learner_update_seconds_sum"] == pytest.approx(0.2)
         assert samples["adp_learner_admin_bad_requests_total"] == 2.0
         text = urllib.request.urlopen(f"http://127.0.0.1:{rt.metrics_port}/metrics", timeout=10).read().decode()
-        rejected = {tuple(sorted(x.labels.items())): x.value for fam in text_string_to_metric_families(text)
-                    for x in fam.samples if x.name == "adp_learner_messages_rejected_total"}  # fmt: skip
-        assert rejected == {(("error", "ValueError"), ("kind", "admin")): 1.0,  # the unhandled 'scale'
-                            (("error", "WireError"), ("kind", "admin")): 1.0}  # fmt: skip
+        rejected = {
+            tuple(sorted(x.labels.items())): x.value
+            for fam in text_string_to_metric_families(text)
+            for x in fam.samples
+            if x.name == "adp_learner_messages_rejected_total"
+        }
+        assert rejected == {
+            (("error", "ValueError"), ("kind", "admin")): 1.0,  # the unhandled 'scale'
+            (("error", "WireError"), ("kind", "admin")): 1.0,
+        }
     finally:
         rt.close()
     try:

@@ -2,8 +2,8 @@
 
 The expected matrix below is written out by hand (who may do what on which key), independently of
 ``common.wire.security.PERMISSIONS``: the router built from PERMISSIONS must allow exactly these and deny the rest.
-Every identity of the system (``monitor`` included: it may only subscribe to rollout chunks), plus ``stranger`` (a certificate signed by the CA whose name is no role), is tried
-for every operation on every key of a table.
+Every identity of the system (``monitor`` included: it may only subscribe to rollout chunks), plus ``stranger``
+(a certificate signed by the CA whose name is no role), is tried for every operation on every key of a table.
 
 Waiting: an allowed operation is waited for as an event (a sample, a reply, a token) with a generous timeout. A
 denial cannot send an event, so it is the absence of one for ``DENY_WINDOW`` after the allowed operations of the
@@ -80,9 +80,13 @@ SERVE = {
 }
 # liveliness role -> identities that may declare adp/alive/<role>/<id>
 TOKEN = {
-    "actor": {"actor"}, "learner": {"learner"}, "disc_trainer": {"disc_trainer"}, "reward": {"reward"},
-    "dataset": {"dataset"}, "stack": {"admin"},
-}  # fmt: skip
+    "actor": {"actor"},
+    "learner": {"learner"},
+    "disc_trainer": {"disc_trainer"},
+    "reward": {"reward"},
+    "dataset": {"dataset"},
+    "stack": {"admin"},
+}
 # liveliness pattern -> (whose token is under it, identities that see it by subscription and by get)
 WATCH = {
     "adp/alive/reward/*": ("reward", {"admin", "actor"}),
@@ -246,8 +250,11 @@ def test_serve_matrix(sessions: Sessions, key: str) -> None:
     querier = sessions(querier_id)
 
     def ask() -> set[str]:
-        return _replies(querier.get(key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                                    timeout=QUERY_TIMEOUT))  # fmt: skip
+        return _replies(
+            querier.get(
+                key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=QUERY_TIMEOUT
+            )
+        )
 
     # the declarations reach the router one by one: ask until every allowed server has answered
     got = tp.wait_until(lambda: allowed <= ask(), EVENT_TIMEOUT, interval=0.05)
@@ -260,6 +267,7 @@ def test_serve_matrix(sessions: Sessions, key: str) -> None:
 
 def test_token_matrix(sessions: Sessions) -> None:
     seen = Inbox()
+
     def on_change(role: str, sid: str, joined: bool) -> None:
         if joined:
             seen.add(sid)
@@ -285,8 +293,9 @@ def test_token_matrix(sessions: Sessions) -> None:
 def test_watch_matrix(sessions: Sessions, pattern: str) -> None:
     owner, allowed = WATCH[pattern]
     inboxes = {who: Inbox() for who in WHO}
-    subs = [sessions(who).liveliness().declare_subscriber(pattern, _adder(inboxes[who], who), history=True)
-            for who in WHO]  # fmt: skip
+    subs = [
+        sessions(who).liveliness().declare_subscriber(pattern, _adder(inboxes[who], who), history=True) for who in WHO
+    ]
     token = tp.declare_alive(sessions(owner), owner, "w1")
     for who in allowed:
         assert inboxes[who].wait_for({who}), f"{pattern}: {who} never saw the token"
@@ -337,8 +346,7 @@ def test_a_client_refuses_an_impostor_router(creds: Path, tmp_path: Path) -> Non
     fake = make_credentials(tmp_path / "fake", identities=("router",))
     with tp.EmbeddedRouter(credentials_dir=fake) as impostor:
         with pytest.raises(tp.TransportError):
-            tp.open_session(TransportConfig(connect=(impostor.endpoint,), credentials_dir=str(creds)),
-                            identity="actor")  # fmt: skip
+            tp.open_session(TransportConfig(connect=(impostor.endpoint,), credentials_dir=str(creds)), identity="actor")
 
 
 def test_credentials_require_tls_endpoints_and_an_identity(creds: Path) -> None:
@@ -349,8 +357,7 @@ def test_credentials_require_tls_endpoints_and_an_identity(creds: Path) -> None:
     with pytest.raises(tp.TransportError, match="tls/"):
         tp.EmbeddedRouter("tcp/127.0.0.1:1", credentials_dir=creds).start()
     with pytest.raises(tp.TransportError, match="missing"):
-        tp.open_session(TransportConfig(connect=("tls/127.0.0.1:1",), credentials_dir=str(creds)),
-                        identity="nobody")  # fmt: skip
+        tp.open_session(TransportConfig(connect=("tls/127.0.0.1:1",), credentials_dir=str(creds)), identity="nobody")
 
 
 def test_credential_files_and_permissions(creds: Path) -> None:
@@ -377,12 +384,19 @@ def test_a_service_runtime_runs_with_its_role_certificate(secure_router: tuple[A
         with tp.AliveWatcher(admin, "learner") as watcher, ServiceRuntime(cfg, role="learner", instance_id="l-9"):
             assert watcher.wait_for(lambda a: ("learner", "l-9") in a, EVENT_TIMEOUT)
             assert tp.wait_for_queryable(admin, tp.admin_key("learner", "l-9"), EVENT_TIMEOUT)
-            reply = tp.query_msg(admin, tp.admin_key("learner", "l-9"), "admin", {"command": "status"},
-                                 timeout=EVENT_TIMEOUT, expect="status")  # fmt: skip
+            reply = tp.query_msg(
+                admin,
+                tp.admin_key("learner", "l-9"),
+                "admin",
+                {"command": "status"},
+                timeout=EVENT_TIMEOUT,
+                expect="status",
+            )
             assert reply.body["id"] == "l-9"
             with pytest.raises(tp.TransportTimeout):  # an actor cannot pause the learner
-                tp.query_msg(actor, tp.admin_key("learner"), "admin", {"command": "pause"}, timeout=QUERY_TIMEOUT,
-                             expect="ack")  # fmt: skip
+                tp.query_msg(
+                    actor, tp.admin_key("learner"), "admin", {"command": "pause"}, timeout=QUERY_TIMEOUT, expect="ack"
+                )
     finally:
         admin.close()
         actor.close()
@@ -393,7 +407,9 @@ def test_the_compose_router_config_is_generated_and_enforces_the_rules(creds: Pa
     it (paths pointed at a local credentials dir) accepts the learner's weights and drops an actor's."""
     root = Path(__file__).resolve().parents[1]
     text = (root / "deploy/zenoh/router.json5").read_text()
-    assert text == router_config_json5("/run/secrets", ("tls/0.0.0.0:7447",)), "regenerate: python -m common.wire.security"
+    assert text == router_config_json5("/run/secrets", ("tls/0.0.0.0:7447",)), (
+        "regenerate: python -m common.wire.security"
+    )
     port = tp.free_port()
     local = text.replace("/run/secrets", str(creds)).replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}")
     conf = json.loads("\n".join(line for line in local.splitlines() if not line.startswith("//")))
@@ -424,9 +440,15 @@ def test_the_compose_router_config_is_generated_and_enforces_the_rules(creds: Pa
 
 
 def _router(creds: Path, listen: str, *, connect: str | None = None, peers: tuple[str, ...] = ()) -> zenoh.Session:
-    return zenoh.open(tp.zenoh_config("router", listen=[listen], connect=[connect] if connect else [],
-                                      tls=router_tls_section(creds, relay=connect is not None),
-                                      access_control=access_control(peer_routers=peers)))  # fmt: skip
+    return zenoh.open(
+        tp.zenoh_config(
+            "router",
+            listen=[listen],
+            connect=[connect] if connect else [],
+            tls=router_tls_section(creds, relay=connect is not None),
+            access_control=access_control(peer_routers=peers),
+        )
+    )
 
 
 def test_two_routers_relay_for_each_other_and_still_enforce_the_rules(tmp_path: Path) -> None:
@@ -441,18 +463,17 @@ def test_two_routers_relay_for_each_other_and_still_enforce_the_rules(tmp_path: 
     opened: list[zenoh.Session] = [ra, rb, rc]
 
     def client(endpoint: str, identity: str) -> zenoh.Session:
-        opened.append(tp.open_session(TransportConfig(connect=(endpoint,), credentials_dir=str(d)),
-                                      identity=identity))  # fmt: skip
+        opened.append(tp.open_session(TransportConfig(connect=(endpoint,), credentials_dir=str(d)), identity=identity))
         return opened[-1]
 
     try:
         chunks, weights, on_c = Inbox(), Inbox(), Inbox()
         learner = client(ea, "learner")
         learner.declare_subscriber("adp/rollout/*", lambda s: chunks.add(s.payload.to_bytes().decode()))
-        client(eb, "actor").declare_subscriber("adp/policy/weights",
-                                                 lambda s: weights.add(s.payload.to_bytes().decode()))
-        client(ec, "actor").declare_subscriber("adp/policy/weights",
-                                                 lambda s: on_c.add(s.payload.to_bytes().decode()))
+        client(eb, "actor").declare_subscriber(
+            "adp/policy/weights", lambda s: weights.add(s.payload.to_bytes().decode())
+        )
+        client(ec, "actor").declare_subscriber("adp/policy/weights", lambda s: on_c.add(s.payload.to_bytes().decode()))
         actor_b = client(eb, "actor")
         forger_b = client(eb, "actor")  # an actor on B publishing policy weights: denied by B
         pub = tp.declare_publisher(actor_b, "adp/rollout/b1")

@@ -39,8 +39,14 @@ def test_finite_difference_residuals_of_both_srbd_equations(ds: ReferenceDataset
         rL, rR = tr["p_L"][:-1] - p[:-1], tr["p_R"][:-1] - p[:-1]
 
         def cross(r: np.ndarray, f: np.ndarray) -> np.ndarray:
-            return np.stack([r[:, 1] * f[:, 2] - r[:, 2] * f[:, 1], r[:, 2] * f[:, 0] - r[:, 0] * f[:, 2],
-                             r[:, 0] * f[:, 1] - r[:, 1] * f[:, 0]], axis=1)
+            return np.stack(
+                [
+                    r[:, 1] * f[:, 2] - r[:, 2] * f[:, 1],
+                    r[:, 2] * f[:, 0] - r[:, 0] * f[:, 2],
+                    r[:, 0] * f[:, 1] - r[:, 1] * f[:, 0],
+                ],
+                axis=1,
+            )
 
         res_b = np.diff(L, axis=0) / DT - (cross(rL, fL[:-1]) + cross(rR, fR[:-1]))
         assert np.abs(res_b).max() < 1e-5 * W

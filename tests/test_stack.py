@@ -29,17 +29,25 @@ from services.stack.supervisor import EmbeddedStack
 ROOT = Path(__file__).resolve().parents[1]
 # A small, fast configuration: few envs, short chunks, small networks.
 SMALL = [
-    "env.num_envs=8", "env.rollout_steps=16", "ppo.actor_hidden=[64, 64]", "ppo.critic_hidden=[64, 64]",
-    "ppo.num_epochs=2", "ppo.num_minibatches=2", "discriminator.hidden=[64, 64]",
-    "discriminator.windows_per_update=256", "discriminator.min_policy_windows=128", "discriminator.batch_size=128",
+    "env.num_envs=8",
+    "env.rollout_steps=16",
+    "ppo.actor_hidden=[64, 64]",
+    "ppo.critic_hidden=[64, 64]",
+    "ppo.num_epochs=2",
+    "ppo.num_minibatches=2",
+    "discriminator.hidden=[64, 64]",
+    "discriminator.windows_per_update=256",
+    "discriminator.min_policy_windows=128",
+    "discriminator.batch_size=128",
     "ppo.checkpoint_every=2",
-]  # fmt: skip
+]
 WAIT = 300.0
 
 
 def adp(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "cli.main", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
 
 
 def data_dir_with(quick_dataset: Path, tmp: Path) -> Path:
@@ -67,9 +75,26 @@ def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> Non
     data_dir = data_dir_with(quick_dataset, tmp_path)
     runs = tmp_path / "runs"
     sets = [a for s in [*SMALL, f'run.out_dir="{runs}"'] for a in ("--set", s)]
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "up", "--quick-dataset", "--data-dir", str(data_dir),
-                             "--actors", "1", "--total-steps", "10000000", *sets],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "up",
+            "--quick-dataset",
+            "--data-dir",
+            str(data_dir),
+            "--actors",
+            "1",
+            "--total-steps",
+            "10000000",
+            *sets,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         assert wait_until(lambda: any(len(metrics_rows(p)) >= 3 for p in runs.glob("*")), WAIT), "no iterations"
         proc.send_signal(signal.SIGINT)  # Ctrl-C
@@ -93,8 +118,19 @@ def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> Non
 
     # resume: the same run directory continues from the newest checkpoint until the new budget
     budget = int(last_steps) + 2 * 8 * 16
-    done = adp("up", "--resume", str(run_dir), "--data-dir", str(data_dir), "--quick-dataset", "--actors", "1",
-               "--total-steps", str(budget), timeout=WAIT)  # fmt: skip
+    done = adp(
+        "up",
+        "--resume",
+        str(run_dir),
+        "--data-dir",
+        str(data_dir),
+        "--quick-dataset",
+        "--actors",
+        "1",
+        "--total-steps",
+        str(budget),
+        timeout=WAIT,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     rows = metrics_rows(run_dir)
     assert rows[-1]["iteration"] > last_iteration
@@ -107,10 +143,25 @@ def stack(quick_dataset: Path, tmp_path: Path) -> Iterator[tuple[EmbeddedStack, 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # checkpoints only on demand here, so the one `adp checkpoint save` writes is not rotated out before `list`
     # no restarts here: the killed actor stays down (restarts: tests/test_supervision.py)
-    cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "run.total_steps=100000000",
-                             "ppo.checkpoint_every=0", "stack.max_restarts=0"])
-    st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=2, reward_replicas=1,
-                       data_dir=data_dir_with(quick_dataset, tmp_path), quick_dataset=True)  # fmt: skip
+    cfg = load_config(
+        None,
+        [
+            *SMALL,
+            f'transport.connect=["{endpoint}"]',
+            "run.total_steps=100000000",
+            "ppo.checkpoint_every=0",
+            "stack.max_restarts=0",
+        ],
+    )
+    st = EmbeddedStack(
+        cfg,
+        tmp_path / "run",
+        endpoint=endpoint,
+        actors=2,
+        reward_replicas=1,
+        data_dir=data_dir_with(quick_dataset, tmp_path),
+        quick_dataset=True,
+    )
     st.start()  # secure by default: mutual TLS and access control, credentials in <run>/credentials
     try:
         yield st, st.cfg
@@ -139,7 +190,7 @@ def dashboard_metric_names() -> set[str]:
     names: set[str] = set()
     for panel in board["panels"]:
         for t in panel.get("targets", []):
-            expr = re.sub(r'\{[^}]*\}', "", t["expr"])  # drop label matchers (and regex selectors)
+            expr = re.sub(r"\{[^}]*\}", "", t["expr"])  # drop label matchers (and regex selectors)
             names |= set(re.findall(r"\badp_[a-z0-9_]+", expr))
     return names
 
@@ -152,8 +203,9 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
     try:
         assert wait_until(lambda: learner_version(session) >= 2, WAIT), "the learner never updated"
         # episode metrics exist once some episode has ended (they are kept between episodes afterwards)
-        assert wait_until(lambda: "episode_return" in statuses(session).get("learner-0", {}).get("metrics", {}),
-                          WAIT), "no episode ever ended"  # fmt: skip
+        assert wait_until(
+            lambda: "episode_return" in statuses(session).get("learner-0", {}).get("metrics", {}), WAIT
+        ), "no episode ever ended"
 
         # adp status lists every service with an answer
         res = adp("status", "--json", *admin)
@@ -196,8 +248,9 @@ def test_status_kill_scale_pause_and_metrics(stack: tuple[EmbeddedStack, Config]
         # adp scale actor 2 adds an actor that contributes chunks
         res = adp("scale", "actor", "2", *admin)
         assert res.returncode == 0, res.stderr
-        assert wait_until(lambda: statuses(session).get("actor-2", {}).get("metrics", {}).get("chunks_total", 0) >= 1,
-                          WAIT), "the new actor sent no chunk"  # fmt: skip
+        assert wait_until(
+            lambda: statuses(session).get("actor-2", {}).get("metrics", {}).get("chunks_total", 0) >= 1, WAIT
+        ), "the new actor sent no chunk"
         received = statuses(session)["learner-0"]["metrics"]["chunks_received_total"]
         assert wait_until(lambda: statuses(session)["learner-0"]["metrics"]["chunks_received_total"] > received, WAIT)
 

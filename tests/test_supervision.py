@@ -34,11 +34,23 @@ from common.wire.transport import (
 from services.stack.supervisor import EmbeddedStack, exit_reason, restart_delay, run_transport
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = ["env.num_envs=4", "env.rollout_steps=8", "ppo.actor_hidden=[32, 32]", "ppo.critic_hidden=[32, 32]",
-         "ppo.num_epochs=1", "ppo.num_minibatches=1", "discriminator.hidden=[32, 32]"]  # fmt: skip
+SMALL = [
+    "env.num_envs=4",
+    "env.rollout_steps=8",
+    "ppo.actor_hidden=[32, 32]",
+    "ppo.critic_hidden=[32, 32]",
+    "ppo.num_epochs=1",
+    "ppo.num_minibatches=1",
+    "discriminator.hidden=[32, 32]",
+]
 WAIT = 240.0
-ROLES = {"dataset": "dataset-0", "disc_trainer": "disc-trainer-0", "reward": "reward-0", "learner": "learner-0",
-         "actor": "actor-0"}  # fmt: skip
+ROLES = {
+    "dataset": "dataset-0",
+    "disc_trainer": "disc-trainer-0",
+    "reward": "reward-0",
+    "learner": "learner-0",
+    "actor": "actor-0",
+}
 
 
 def test_restart_delay_doubles_up_to_the_cap() -> None:
@@ -66,8 +78,9 @@ def child_info(session: Any) -> dict[str, dict[str, float]]:
 
 
 def adp(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True, timeout=timeout,
-                          cwd=ROOT)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "cli.main", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
 
 
 @pytest.fixture()
@@ -80,9 +93,28 @@ def data_dir(quick_dataset: Path, tmp_path: Path) -> Path:
 
 def start_up(data_dir: Path, runs: Path, port: int, *sets: str) -> subprocess.Popen[str]:
     args = [a for s in [*SMALL, f'run.out_dir="{runs}"', *sets] for a in ("--set", s)]
-    return subprocess.Popen([sys.executable, "-m", "cli.main", "up", "--quick-dataset", "--data-dir", str(data_dir),
-                             "--actors", "1", "--total-steps", "100000000", "--port", str(port), *args],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "up",
+            "--quick-dataset",
+            "--data-dir",
+            str(data_dir),
+            "--actors",
+            "1",
+            "--total-steps",
+            "100000000",
+            "--port",
+            str(port),
+            *args,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 class UpSession:
@@ -155,8 +187,9 @@ def kill_if_running(proc: subprocess.Popen[str]) -> None:
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
-def test_sigterm_and_sighup_stop_every_child(signum: int, data_dir: Path, tmp_path: Path,
-                                             up_session: UpSession) -> None:  # fmt: skip
+def test_sigterm_and_sighup_stop_every_child(
+    signum: int, data_dir: Path, tmp_path: Path, up_session: UpSession
+) -> None:
     proc = start_up(data_dir, tmp_path / "runs", up_session.port)
     try:
         pids = wait_all_up(up_session, proc, tmp_path / "runs")
@@ -168,8 +201,9 @@ def test_sigterm_and_sighup_stop_every_child(signum: int, data_dir: Path, tmp_pa
     name = signal.Signals(signum).name
     assert f"{name}: stopping every process" in out
     # every child has ended: adp up waited for them, so none is left running or reparented to init
-    assert wait_until(lambda: all(pid_gone(p) for p in pids.values()), 60.0), \
-        {sid: p for sid, p in pids.items() if not pid_gone(p)}
+    assert wait_until(lambda: all(pid_gone(p) for p in pids.values()), 60.0), {
+        sid: p for sid, p in pids.items() if not pid_gone(p)
+    }
     (run_dir,) = list((tmp_path / "runs").glob("*"))
     assert f"interrupted ({name})" in (run_dir / "summary.md").read_text()
 
@@ -178,8 +212,14 @@ def test_crashed_replicas_restart_bounded_and_learner_death_ends_the_run(
     data_dir: Path, tmp_path: Path, up_session: UpSession
 ) -> None:
     backoff = 0.3
-    proc = start_up(data_dir, tmp_path / "runs", up_session.port, f"stack.restart_backoff_s={backoff}",
-                    "stack.max_restarts=2", "stack.restart_reset_s=600")  # fmt: skip
+    proc = start_up(
+        data_dir,
+        tmp_path / "runs",
+        up_session.port,
+        f"stack.restart_backoff_s={backoff}",
+        "stack.max_restarts=2",
+        "stack.restart_reset_s=600",
+    )
     seen_pids: set[int] = set()
     try:
         pids = wait_all_up(up_session, proc, tmp_path / "runs")
@@ -231,17 +271,21 @@ def test_crashed_replicas_restart_bounded_and_learner_death_ends_the_run(
 
 def test_scale_limits_and_live_counts(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "stack.max_actors=2",
-                             "stack.max_restarts=0"])  # fmt: skip
+    cfg = load_config(None, [*SMALL, f'transport.connect=["{endpoint}"]', "stack.max_actors=2", "stack.max_restarts=0"])
     st = EmbeddedStack(cfg, tmp_path / "run", endpoint=endpoint, actors=0).start_control()
     assert st.endpoint.startswith("tls/")  # secure by default: only the run's certificates get in
     session = open_session(st.cfg.transport, mode="client", identity="admin")
     config = ("--config", str(st.config_path))  # the CLI presents the run's admin certificate
 
     def scale(replicas: Any, role: str = "actor") -> dict[str, Any]:
-        (ack,) = query_all(session, admin_key("stack"), "admin",
-                           {"command": "scale", "args": {"role": role, "replicas": replicas}}, timeout=30.0,
-                           expect="ack")  # fmt: skip
+        (ack,) = query_all(
+            session,
+            admin_key("stack"),
+            "admin",
+            {"command": "scale", "args": {"role": role, "replicas": replicas}},
+            timeout=30.0,
+            expect="ack",
+        )
         return dict(ack.body["result"])
 
     try:

@@ -40,8 +40,13 @@ def pair(cfg: TransportConfig) -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
 
 def _reward_handler(req: Message) -> tuple[str, Mapping[str, Any]]:
     w = req.body["windows"]  # [N, W]
-    return "reward_reply", {"request_id": req.body["request_id"], "rewards": w.sum(axis=1), "d": w[:, 0].copy(),
-                            "d_version": 7, "replica_id": "r0"}  # fmt: skip
+    return "reward_reply", {
+        "request_id": req.body["request_id"],
+        "rewards": w.sum(axis=1),
+        "d": w[:, 0].copy(),
+        "d_version": 7,
+        "replica_id": "r0",
+    }
 
 
 def test_put_through_router(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
@@ -94,8 +99,11 @@ def test_a_chunk_of_an_older_schema_version_is_rejected_and_counted(pair: tuple[
 
     a, b = pair
     key = tp.rollout_key("stale-actor")
-    old = {"kind": "rollout_chunk", "v": 2, "body": {"actor_id": "stale-actor", "seq": 0, "policy_version": 0,
-           "adp_reward": [[0.5, 0.5]]}}  # fmt: skip  # the version is checked first: the body is not looked at
+    old = {
+        "kind": "rollout_chunk",
+        "v": 2,
+        "body": {"actor_id": "stale-actor", "seq": 0, "policy_version": 0, "adp_reward": [[0.5, 0.5]]},
+    }  # the version is checked first: the body is not looked at
     rejections = zw.Rejections()
     with zw.MessageSubscriber(b, key, expect="rollout_chunk", rejections=rejections) as sub:
         pub = tp.declare_publisher(a, key)
@@ -112,12 +120,24 @@ def test_query_through_router(pair: tuple[zenoh.Session, zenoh.Session]) -> None
     with zw.MessageQueryable(b, [tp.REWARD_SHARED, tp.reward_key("r0")], _reward_handler, expect="reward_request"):
         assert tp.wait_for_queryable(a, tp.REWARD_SHARED, WAIT)
         w = np.array([[1.0, 2.0], [3.0, -4.0]], np.float32)
-        m = tp.query_msg(a, tp.REWARD_SHARED, "reward_request", {"request_id": "q1", "windows": w},
-                         timeout=WAIT, expect="reward_reply")  # fmt: skip
+        m = tp.query_msg(
+            a,
+            tp.REWARD_SHARED,
+            "reward_request",
+            {"request_id": "q1", "windows": w},
+            timeout=WAIT,
+            expect="reward_reply",
+        )
         assert m.kind == "reward_reply" and m.body["d_version"] == 7
         np.testing.assert_array_equal(m.body["rewards"], [3.0, -1.0])  # 1+2, 3-4
-        m2 = tp.query_msg(a, tp.reward_key("r0"), "reward_request", {"request_id": "q2", "windows": w},
-                          timeout=WAIT, expect="reward_reply")  # fmt: skip
+        m2 = tp.query_msg(
+            a,
+            tp.reward_key("r0"),
+            "reward_request",
+            {"request_id": "q2", "windows": w},
+            timeout=WAIT,
+            expect="reward_reply",
+        )
         assert m2.body["request_id"] == "q2"
 
 
@@ -125,8 +145,14 @@ def test_query_nobody_serves_times_out(pair: tuple[zenoh.Session, zenoh.Session]
     a, _ = pair
     key = tp.reward_key("nobody")
     with pytest.raises(tp.TransportTimeout, match="adp/disc/reward/nobody") as ei:
-        tp.query_msg(a, key, "reward_request", {"request_id": "x", "windows": np.zeros((1, 2), np.float32)},
-                     timeout=0.5, expect="reward_reply")  # fmt: skip
+        tp.query_msg(
+            a,
+            key,
+            "reward_request",
+            {"request_id": "x", "windows": np.zeros((1, 2), np.float32)},
+            timeout=0.5,
+            expect="reward_reply",
+        )
     assert ei.value.key == key and isinstance(ei.value, TimeoutError)
 
 
@@ -156,15 +182,33 @@ def test_queryable_answers_bad_requests_and_keeps_serving(pair: tuple[zenoh.Sess
         assert body["field"] == "windows" and "non-finite" in body["message"]
         # The wrong message kind: RemoteError naming the key and the field.
         with pytest.raises(tp.RemoteError, match=key) as ei:
-            tp.query_msg(a, key, "status", {"role": "x", "id": "y", "version": 0, "metrics": {}},
-                         timeout=WAIT, expect="reward_reply")  # fmt: skip
+            tp.query_msg(
+                a,
+                key,
+                "status",
+                {"role": "x", "id": "y", "version": 0, "metrics": {}},
+                timeout=WAIT,
+                expect="reward_reply",
+            )
         assert ei.value.error == "bad_request" and ei.value.field == "kind"
         with pytest.raises(tp.RemoteError, match="internal"):
-            tp.query_msg(a, key, "reward_request", {"request_id": "boom", "windows": np.zeros((1, 2), np.float32)},
-                         timeout=WAIT, expect="reward_reply")  # fmt: skip
+            tp.query_msg(
+                a,
+                key,
+                "reward_request",
+                {"request_id": "boom", "windows": np.zeros((1, 2), np.float32)},
+                timeout=WAIT,
+                expect="reward_reply",
+            )
         # ...and it still serves good requests.
-        ok = tp.query_msg(a, key, "reward_request", {"request_id": "good", "windows": np.ones((3, 2), np.float32)},
-                          timeout=WAIT, expect="reward_reply")  # fmt: skip
+        ok = tp.query_msg(
+            a,
+            key,
+            "reward_request",
+            {"request_id": "good", "windows": np.ones((3, 2), np.float32)},
+            timeout=WAIT,
+            expect="reward_reply",
+        )
         np.testing.assert_array_equal(ok.body["rewards"], [2.0, 2.0, 2.0])
         s = q.stats()
         assert s == {"requests_total": 5.0, "bad_requests_total": 3.0, "errors_total": 1.0, "rejected_total": 0.0}

@@ -41,17 +41,28 @@ def _array(draw: st.DrawFn, f: Field, dims: dict[str, int]) -> np.ndarray:
     if f.shape is None:
         shape = tuple(draw(st.lists(st.integers(0, 3), max_size=3)))
     else:
-        shape = tuple(d if isinstance(d, int) else dims.setdefault(d, draw(st.integers(1, 3))) if isinstance(d, str)
-                      else draw(st.integers(0, 3)) for d in f.shape)  # fmt: skip
+        shape = tuple(
+            d
+            if isinstance(d, int)
+            else dims.setdefault(d, draw(st.integers(1, 3)))
+            if isinstance(d, str)
+            else draw(st.integers(0, 3))
+            for d in f.shape
+        )
     return draw(hnp.arrays(np.dtype(dtype), shape, elements=_elements(dtype)))
 
 
 _TREE = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats(allow_nan=False) | st.text(max_size=8)
-    | st.binary(max_size=8) | hnp.arrays(np.float32, (2,), elements=_elements("float32")),
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats(allow_nan=False)
+    | st.text(max_size=8)
+    | st.binary(max_size=8)
+    | hnp.arrays(np.float32, (2,), elements=_elements("float32")),
     lambda kids: st.lists(kids, max_size=3) | st.dictionaries(KEYS, kids, max_size=3),
     max_leaves=6,
-)  # fmt: skip
+)
 
 
 def _value(draw: st.DrawFn, f: Field, dims: dict[str, int]) -> Any:
@@ -88,7 +99,8 @@ def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
     if kind == "rollout_chunk":
         b["timeouts"] = b["timeouts"] & b["dones"]
         b["reward_terms"] = {f"task/{k}": v for k, v in b["reward_terms"].items()} or {
-            "task/x": np.zeros(b["dones"].shape, np.float32)}
+            "task/x": np.zeros(b["dones"].shape, np.float32)
+        }
     if kind in ("policy_weights", "disc_weights"):
         b["params"] = b["params"] or {"w": np.zeros(2, np.float32)}
     if kind == "policy_weights":
@@ -146,8 +158,10 @@ def test_no_registry_by_import_order_and_no_reexports() -> None:
     import subprocess
     import sys
 
-    probe = ("import sys, common.wire.codec as c; assert 'common.wire.messages' not in sys.modules; "
-             "assert not hasattr(c, 'encode') and not hasattr(c, 'schema')")  # fmt: skip
+    probe = (
+        "import sys, common.wire.codec as c; assert 'common.wire.messages' not in sys.modules; "
+        "assert not hasattr(c, 'encode') and not hasattr(c, 'schema')"
+    )
     subprocess.run([sys.executable, "-c", probe], check=True)
     from common.wire import transport
 
@@ -232,11 +246,21 @@ def test_arbitrary_msgpack_objects_raise_only_wire_error(obj: Any) -> None:
 
 def _chunk(T: int = 2, E: int = 3) -> dict[str, Any]:
     f = np.float32
-    return {"actor_id": "a0", "seq": 0, "policy_version": 1, "obs": np.zeros((T, E, 4), f),
-            "critic_obs": np.zeros((T, E, 6), f), "actions": np.zeros((T, E, 2), f), "log_probs": np.zeros((T, E), f),
-            "reward_terms": {"task/upright": np.ones((T, E), f)}, "dones": np.zeros((T, E), bool),
-            "timeouts": np.zeros((T, E), bool), "windows": np.zeros((T, E, 5), f),
-            "last_critic_obs": np.zeros((E, 6), f), "policy_incarnation": "7c4e" * 8}  # fmt: skip
+    return {
+        "actor_id": "a0",
+        "seq": 0,
+        "policy_version": 1,
+        "obs": np.zeros((T, E, 4), f),
+        "critic_obs": np.zeros((T, E, 6), f),
+        "actions": np.zeros((T, E, 2), f),
+        "log_probs": np.zeros((T, E), f),
+        "reward_terms": {"task/upright": np.ones((T, E), f)},
+        "dones": np.zeros((T, E), bool),
+        "timeouts": np.zeros((T, E), bool),
+        "windows": np.zeros((T, E, 5), f),
+        "last_critic_obs": np.zeros((E, 6), f),
+        "policy_incarnation": "7c4e" * 8,
+    }
 
 
 def _rejected(body: dict[str, Any], kind: str = "rollout_chunk") -> WireError:
@@ -262,8 +286,12 @@ def test_nested_nan_and_inf_name_the_nested_field() -> None:
     body = _chunk()
     body["reward_terms"] = {"task/upright": np.full((2, 3), np.inf, np.float32)}
     assert _rejected(body).field == "reward_terms.task/upright"
-    pw = {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float32)},
-          "obs_norm": {"mean": np.zeros(4), "var": np.array([1.0, np.nan, 1.0, 1.0]), "count": 5.0}}  # fmt: skip
+    pw = {
+        "version": 1,
+        "method": "adp",
+        "params": {"w": np.ones(2, np.float32)},
+        "obs_norm": {"mean": np.zeros(4), "var": np.array([1.0, np.nan, 1.0, 1.0]), "count": 5.0},
+    }
     assert _rejected(pw, "policy_weights").field == "obs_norm.var"
 
 
@@ -301,8 +329,12 @@ def test_semantic_checks_of_the_messages_name_the_field() -> None:
     assert _rejected({**disc, "meta": {"reward_scale": -1.0}}, "disc_weights").field == "meta.reward_scale"
     assert _rejected({**disc, "meta": {"activation": "gelu"}}, "disc_weights").field == "meta.activation"
     assert _rejected({**disc, "meta": {"bogus": 1}}, "disc_weights").field == "meta"
-    pw = {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float32)},
-          "obs_norm": {"mean": np.zeros(2), "var": np.array([1.0, -1.0]), "count": 5.0}}  # fmt: skip
+    pw = {
+        "version": 1,
+        "method": "adp",
+        "params": {"w": np.ones(2, np.float32)},
+        "obs_norm": {"mean": np.zeros(2), "var": np.array([1.0, -1.0]), "count": 5.0},
+    }
     assert _rejected(pw, "policy_weights").field == "obs_norm.var"
     assert _rejected({"request_id": "r", "windows": np.zeros((0, 4), np.float32)}, "reward_request").field == "windows"
     assert _rejected({"what": "windows", "n": 0}, "dataset_query").field == "n"
@@ -319,8 +351,9 @@ def test_reward_term_names_are_checked_by_the_schema() -> None:
         encode("rollout_chunk", {**_chunk(), "reward_terms": terms})
     for bad in ("upright", "task/", "prior/gail", "reward/x"):
         assert _rejected({**_chunk(), "reward_terms": {"task/a": f, bad: f}}).field == f"reward_terms.{bad}"
-    assert _rejected({**_chunk(), "reward_terms": {"task/a": f, "prior/adp": f, "prior/amp": f}}).field == \
-        "reward_terms"
+    assert (
+        _rejected({**_chunk(), "reward_terms": {"task/a": f, "prior/adp": f, "prior/amp": f}}).field == "reward_terms"
+    )
 
 
 def test_an_older_rollout_chunk_is_rejected_as_an_unsupported_version() -> None:
@@ -342,13 +375,25 @@ def test_structure_errors_name_the_field() -> None:
         encode("rollout_chunk", {**_chunk(), "seq": 2**70})
     assert ei.value.field == "seq"
     assert _rejected({"what": "everything"}, "dataset_query").field == "what"
-    for kind, field in (("rollout_chunk", "values"), ("ack", "blob"), ("admin", "target"),
-                        ("admin", "request_id"), ("disc_weights_query", "min_version"),
-                        ("dataset_query", "request_id")):  # fmt: skip
+    for kind, field in (
+        ("rollout_chunk", "values"),
+        ("ack", "blob"),
+        ("admin", "target"),
+        ("admin", "request_id"),
+        ("disc_weights_query", "min_version"),
+        ("dataset_query", "request_id"),
+    ):
         assert field not in msgs.schema(kind).fields, f"{kind}.{field}: never sent, removed (issue 14)"
     with pytest.raises(WireError, match="float16") as ei:
-        encode("policy_weights", {"version": 1, "method": "adp", "params": {"w": np.ones(2, np.float16)},
-                                  "obs_norm": {"mean": np.zeros(1), "var": np.ones(1), "count": 1.0}})  # fmt: skip
+        encode(
+            "policy_weights",
+            {
+                "version": 1,
+                "method": "adp",
+                "params": {"w": np.ones(2, np.float16)},
+                "obs_norm": {"mean": np.zeros(1), "var": np.ones(1), "count": 1.0},
+            },
+        )
     assert ei.value.field == "params.w"
     for bad in (np.array(["a"], object), np.ones(2, np.complex64)):
         with pytest.raises(WireError):
@@ -367,16 +412,21 @@ def test_envelope_errors() -> None:
     with pytest.raises(WireError, match="unknown message kind") as ei:
         decode(msgpack.packb({"kind": "nope", "v": 1, "body": {}}))
     assert ei.value.field == "kind"
-    forged: dict[str, Any] = {"kind": "feature_windows", "v": 1, "body": {"actor_id": "a", "seq": 0,
-              "windows": msgpack.ExtType(1, bytes([9, 2]) + bytes(16))}}  # bool (code 9), 0x0 dims
+    forged: dict[str, Any] = {
+        "kind": "feature_windows",
+        "v": 1,
+        "body": {"actor_id": "a", "seq": 0, "windows": msgpack.ExtType(1, bytes([9, 2]) + bytes(16))},
+    }  # bool (code 9), 0x0 dims
     with pytest.raises(WireError, match="dtype bool, expected float32") as ei:
         decode(msgpack.packb(forged))
     assert ei.value.field == "windows"
     forged["body"]["windows"] = msgpack.ExtType(1, bytes([0, 1]) + (10**6).to_bytes(8, "little") + bytes(8))
     with pytest.raises(WireError, match="needs 4000000 bytes"):  # a forged shape does not allocate
         decode(msgpack.packb(forged))
-    forged["body"] = {"command": "pause", "args": {"b": msgpack.ExtType(1, bytes([9, 1]) + (2).to_bytes(8, "little")
-                                                                        + bytes([1, 7]))}}  # fmt: skip
+    forged["body"] = {
+        "command": "pause",
+        "args": {"b": msgpack.ExtType(1, bytes([9, 1]) + (2).to_bytes(8, "little") + bytes([1, 7]))},
+    }
     forged["kind"], forged["v"] = "admin", msgs.ADMIN.version
     with pytest.raises(WireError, match="0/1"):
         decode(msgpack.packb(forged))
@@ -434,62 +484,164 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
     timed_out[1, 2] = True  # env 2 hit the episode time limit at step 1
     tco = np.zeros((T, E, Dc), f4)
     tco[1, 2] = rng.standard_normal(Dc)  # its s_final (the next step's critic obs is already the reset state)
-    full_chunk = {**_chunk(T, E), "window_valid": np.ones((T, E), bool), "kin_windows": np.zeros((T, E, Wk), f4),
-                  "reward_terms": {"task/upright": np.ones((T, E), f4), "reg/torques": np.zeros((T, E), f4),
-                                   "prior/adp": np.full((T, E), 0.5, f4)}, "d_version": 3,
-                  "last_obs": np.zeros((E, Do), f4), "dones": timed_out.copy(), "timeouts": timed_out,
-                  "timeout_critic_obs": tco, "episode_stats": {"length": 512.0, "return": 41.5},
-                  "policy_incarnation": "9f1c" * 8}  # fmt: skip
+    full_chunk = {
+        **_chunk(T, E),
+        "window_valid": np.ones((T, E), bool),
+        "kin_windows": np.zeros((T, E, Wk), f4),
+        "reward_terms": {
+            "task/upright": np.ones((T, E), f4),
+            "reg/torques": np.zeros((T, E), f4),
+            "prior/adp": np.full((T, E), 0.5, f4),
+        },
+        "d_version": 3,
+        "last_obs": np.zeros((E, Do), f4),
+        "dones": timed_out.copy(),
+        "timeouts": timed_out,
+        "timeout_critic_obs": tco,
+        "episode_stats": {"length": 512.0, "return": 41.5},
+        "policy_incarnation": "9f1c" * 8,
+    }
     norm = {"mean": np.zeros(Do), "var": np.ones(Do), "count": 1e4}
     C = 3  # reference trajectories = Dynamics Reward clusters
     out: list[tuple[str, str, dict[str, Any]]] = [
         ("chunk_required_only", "rollout_chunk", _chunk(T, E)),
         ("chunk_every_field", "rollout_chunk", full_chunk),
-        ("windows_to_trainer", "feature_windows",
-         {"actor_id": "actor-0", "seq": 4, "policy_version": 9, "windows": np.zeros((5, W), f4)}),
-        *[(f"weights_{m}", "policy_weights", {"version": 9, "method": m, "params": {"mu.0.weight": np.ones((8, Do), f4)},
-                                              "obs_norm": norm, "action_std": np.full(A, 0.3, f4)})
-          for m in methods.NAMES],
-        ("weights_restarted_learner", "policy_weights",  # a restarted learner: version 0 again, new incarnation
-         {"version": 0, "method": "adp", "params": {"mu.0.weight": np.ones((8, Do), f4)}, "obs_norm": norm,
-          "incarnation": "0b7e" * 8}),
-        ("disc_weights_with_meta", "disc_weights",
-         {"version": 2, "params": {"net.0.weight": np.ones((4, W), f4)}, "dataset_id": "ds-abc",
-          "buffers": {"norm.mean": np.zeros(W, f8), "norm.std": np.ones(W, f4)},
-          "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25, "hidden": [1024, 512]},
-          "incarnation": "5d2a" * 8}),
+        (
+            "windows_to_trainer",
+            "feature_windows",
+            {"actor_id": "actor-0", "seq": 4, "policy_version": 9, "windows": np.zeros((5, W), f4)},
+        ),
+        *[
+            (
+                f"weights_{m}",
+                "policy_weights",
+                {
+                    "version": 9,
+                    "method": m,
+                    "params": {"mu.0.weight": np.ones((8, Do), f4)},
+                    "obs_norm": norm,
+                    "action_std": np.full(A, 0.3, f4),
+                },
+            )
+            for m in methods.NAMES
+        ],
+        (
+            "weights_restarted_learner",
+            "policy_weights",  # a restarted learner: version 0 again, new incarnation
+            {
+                "version": 0,
+                "method": "adp",
+                "params": {"mu.0.weight": np.ones((8, Do), f4)},
+                "obs_norm": norm,
+                "incarnation": "0b7e" * 8,
+            },
+        ),
+        (
+            "disc_weights_with_meta",
+            "disc_weights",
+            {
+                "version": 2,
+                "params": {"net.0.weight": np.ones((4, W), f4)},
+                "dataset_id": "ds-abc",
+                "buffers": {"norm.mean": np.zeros(W, f8), "norm.std": np.ones(W, f4)},
+                "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25, "hidden": [1024, 512]},
+                "incarnation": "5d2a" * 8,
+            },
+        ),
         ("disc_weights_query_empty", "disc_weights_query", {}),
         ("disc_weights_query_join", "disc_weights_query", {"replica_id": "reward-0"}),
-        ("reward_request", "reward_request", {"request_id": "r1", "windows": np.zeros((5, W), f4), "actor_id": "actor-0"}),
-        ("reward_reply", "reward_reply", {"request_id": "r1", "rewards": np.zeros(5, f4), "d": np.ones(5, f4),
-                                          "d_version": 2, "replica_id": "reward-0"}),  # fmt: skip
-        *[(f"error_{k}", "error", {"error": k, "field": "n", "message": "why", "request_kind": "dataset_query"})
-          for k in ERROR_KINDS],
-        ("query_dynamics_windows", "dataset_query",
-         {"what": "windows", "n": 16, "seed": 1,
-          "command_range": np.array([[0.0, 1.0], [0.0, 0.0], [-0.5, 0.5]])}),
-        ("query_kinematic_windows", "dataset_query", {"what": "windows", "features": "kinematic", "n": 16,
-                                                      "command_range": np.zeros((3, 2), f4)}),
+        (
+            "reward_request",
+            "reward_request",
+            {"request_id": "r1", "windows": np.zeros((5, W), f4), "actor_id": "actor-0"},
+        ),
+        (
+            "reward_reply",
+            "reward_reply",
+            {
+                "request_id": "r1",
+                "rewards": np.zeros(5, f4),
+                "d": np.ones(5, f4),
+                "d_version": 2,
+                "replica_id": "reward-0",
+            },
+        ),
+        *[
+            (f"error_{k}", "error", {"error": k, "field": "n", "message": "why", "request_kind": "dataset_query"})
+            for k in ERROR_KINDS
+        ],
+        (
+            "query_dynamics_windows",
+            "dataset_query",
+            {"what": "windows", "n": 16, "seed": 1, "command_range": np.array([[0.0, 1.0], [0.0, 0.0], [-0.5, 0.5]])},
+        ),
+        (
+            "query_kinematic_windows",
+            "dataset_query",
+            {"what": "windows", "features": "kinematic", "n": 16, "command_range": np.zeros((3, 2), f4)},
+        ),
         ("query_clusters", "dataset_query", {"what": "clusters"}),
         ("query_dynamics_stats", "dataset_query", {"what": "stats", "features": "dynamics"}),
         ("query_manifest", "dataset_query", {"what": "manifest"}),
-        ("reply_clusters", "dataset_reply",
-         {"what": "clusters", "dataset_id": "ds-abc", "clusters": {"centres": rng.standard_normal((C, 3)),
-                                                                   "mean": rng.standard_normal((C, W)),
-                                                                   "std": np.ones((C, W), f4)}}),  # fmt: skip
-        ("reply_kinematic_windows", "dataset_reply",
-         {"what": "windows", "dataset_id": "ds-abc", "features": "kinematic", "windows": np.zeros((4, Wk), f4),
-          "commands": np.zeros((4, 3), f4)}),
-        ("reply_stats", "dataset_reply", {"what": "stats", "dataset_id": "ds-abc", "features": "dynamics",
-                                          "stats": {"mean": np.zeros(W, f8), "std": np.ones(W, f4)}}),
-        ("reply_manifest", "dataset_reply", {"what": "manifest", "dataset_id": "ds-abc",
-                                             "manifest": {"K": 2, "trajectories": [{"name": "walk", "command": [0.5, 0, 0]}]}}),
-        ("status_reply", "status", {"role": "actor", "id": "actor-0", "version": 9, "metrics": {"fps": 900.0},
-                                    "time": 1.7e9}),  # fmt: skip
+        (
+            "reply_clusters",
+            "dataset_reply",
+            {
+                "what": "clusters",
+                "dataset_id": "ds-abc",
+                "clusters": {
+                    "centres": rng.standard_normal((C, 3)),
+                    "mean": rng.standard_normal((C, W)),
+                    "std": np.ones((C, W), f4),
+                },
+            },
+        ),
+        (
+            "reply_kinematic_windows",
+            "dataset_reply",
+            {
+                "what": "windows",
+                "dataset_id": "ds-abc",
+                "features": "kinematic",
+                "windows": np.zeros((4, Wk), f4),
+                "commands": np.zeros((4, 3), f4),
+            },
+        ),
+        (
+            "reply_stats",
+            "dataset_reply",
+            {
+                "what": "stats",
+                "dataset_id": "ds-abc",
+                "features": "dynamics",
+                "stats": {"mean": np.zeros(W, f8), "std": np.ones(W, f4)},
+            },
+        ),
+        (
+            "reply_manifest",
+            "dataset_reply",
+            {
+                "what": "manifest",
+                "dataset_id": "ds-abc",
+                "manifest": {"K": 2, "trajectories": [{"name": "walk", "command": [0.5, 0, 0]}]},
+            },
+        ),
+        (
+            "status_reply",
+            "status",
+            {"role": "actor", "id": "actor-0", "version": 9, "metrics": {"fps": 900.0}, "time": 1.7e9},
+        ),
         *[(f"admin_{c}", "admin", {"command": c}) for c in ADMIN_COMMANDS],
         ("admin_scale", "admin", {"command": "scale", "args": {"role": "actor", "replicas": 2}}),
-        ("ack_checkpoint", "ack", {"ok": True, "message": "learner-0: checkpoint done",
-                                   "result": {"path": "runs/x/checkpoints/ckpt_000009.pt"}}),
+        (
+            "ack_checkpoint",
+            "ack",
+            {
+                "ok": True,
+                "message": "learner-0: checkpoint done",
+                "result": {"path": "runs/x/checkpoints/ckpt_000009.pt"},
+            },
+        ),
     ]
     return out
 
@@ -523,6 +675,10 @@ def test_new_optional_fields_are_validated() -> None:
     body["timeout_critic_obs"] = np.full((2, 3, 6), np.nan, np.float32)
     assert _rejected(body).field == "timeout_critic_obs"
     assert _rejected({"what": "windows", "features": "joints"}, "dataset_query").field == "features"
-    assert _rejected({"what": "clusters", "dataset_id": "d", "clusters": {"mean": np.ones(2, np.int32)}},
-                     "dataset_reply").field == "clusters.mean"  # fmt: skip
+    assert (
+        _rejected(
+            {"what": "clusters", "dataset_id": "d", "clusters": {"mean": np.ones(2, np.int32)}}, "dataset_reply"
+        ).field
+        == "clusters.mean"
+    )
     assert _rejected({"command": "status", "args": {"x": 1}, "extra": 1}, "admin").field == "extra"

@@ -55,8 +55,16 @@ def sample_intervals(rng: np.random.Generator, n: int, interval_s: tuple[float, 
 class CommandState:
     """Current command and resample countdown of every env [E]; ``fixed`` envs keep their command (evaluation)."""
 
-    def __init__(self, num_envs: int, boxes: np.ndarray, *, interval_s: tuple[float, float], dt: float,
-                 zero_prob: float, deadband: float) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        boxes: np.ndarray,
+        *,
+        interval_s: tuple[float, float],
+        dt: float,
+        zero_prob: float,
+        deadband: float,
+    ) -> None:
         self.boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 3, 2)
         self.interval_s, self.dt = interval_s, dt
         self.zero_prob, self.deadband = zero_prob, deadband
@@ -69,8 +77,7 @@ class CommandState:
         ids = np.asarray(env_ids, dtype=np.int64)
         if ids.size == 0:
             return
-        self.command[ids] = sample_commands(rng, ids.size, self.boxes, zero_prob=self.zero_prob,
-                                            deadband=self.deadband)
+        self.command[ids] = sample_commands(rng, ids.size, self.boxes, zero_prob=self.zero_prob, deadband=self.deadband)
         self.countdown[ids] = sample_intervals(rng, ids.size, self.interval_s, self.dt)
         self.fixed[ids] = False
 

@@ -99,7 +99,9 @@ class SensorReadout:
     def from_model(model: mujoco.MjModel) -> SensorReadout:
         s, sl = names.Sensor, names.sensor_slice
         return SensorReadout(
-            com_pos=sl(model, s.COM_POS), com_linvel=sl(model, s.COM_LINVEL), com_angmom=sl(model, s.COM_ANGMOM),
+            com_pos=sl(model, s.COM_POS),
+            com_linvel=sl(model, s.COM_LINVEL),
+            com_angmom=sl(model, s.COM_ANGMOM),
             foot_force=(sl(model, s.LEFT_FOOT_FORCE), sl(model, s.RIGHT_FOOT_FORCE)),
             foot_linvel=(sl(model, s.LEFT_FOOT_LINVEL), sl(model, s.RIGHT_FOOT_LINVEL)),
             foot_pos=(sl(model, s.LEFT_FOOT_POS), sl(model, s.RIGHT_FOOT_POS)),
@@ -125,6 +127,15 @@ def dynamics_frame(
     gravity: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(z_t [E, 16], xi_t [E, 22]) of eqs. (4) and (6) through the shared feature code (common/prior/features.py)."""
-    z = features.dynamics_features(v_com_w=v_com_w, L_com_w=L_com_w, Ldot_com_w=Ldot_w, f_L_w=f_feet_w[:, 0],
-                                   f_R_w=f_feet_w[:, 1], contact=contact, yaw=yaw, mass=mass, gravity=gravity)
+    z = features.dynamics_features(
+        v_com_w=v_com_w,
+        L_com_w=L_com_w,
+        Ldot_com_w=Ldot_w,
+        f_L_w=f_feet_w[:, 0],
+        f_R_w=f_feet_w[:, 1],
+        contact=contact,
+        yaw=yaw,
+        mass=mass,
+        gravity=gravity,
+    )
     return z, features.conditioned_features(z, command, yaw_rate)

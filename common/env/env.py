@@ -60,8 +60,15 @@ class StepFeatures:
 class G1Env:
     """E G1 envs. ``step(actions [E, A])`` -> StepResult; ``push``, ``reset_envs`` and ``diagnostics`` for eval."""
 
-    def __init__(self, cfg: Config, *, num_envs: int | None = None, seed: int | None = None,
-                 randomise: bool = True, kinematic: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        num_envs: int | None = None,
+        seed: int | None = None,
+        randomise: bool = True,
+        kinematic: bool = False,
+    ) -> None:
         self.cfg, ec = cfg, cfg.env
         self.E = int(num_envs if num_envs is not None else ec.num_envs)
         self.rng = np.random.default_rng(ec.seed if seed is None else seed)
@@ -111,7 +118,8 @@ class G1Env:
         mid, half = (lo + hi) / 2, (hi - lo) / 2
         self.soft_lo, self.soft_hi = mid - ec.soft_limit * half, mid + ec.soft_limit * half
         held = set(names.JOINT_GROUPS["waist"] + names.JOINT_GROUPS["arms"]) | {
-            f"{s}_hip_{j}_joint" for s in ("left", "right") for j in ("roll", "yaw")}
+            f"{s}_hip_{j}_joint" for s in ("left", "right") for j in ("roll", "yaw")
+        }
         self.pose_joints = np.array([i for i, j in enumerate(names.JOINT_NAMES) if j in held])
         self.reward_params = rewards.RewardParams(ec.tracking_sigma, ec.base_height_target, ec.feet_air_time_target)
         # gait clock: the TO's walking schedule (dataset.walk_gait), phase = episode time / period mod 1
@@ -123,8 +131,13 @@ class G1Env:
         self.kv = np.zeros((self.E, 29))
         self.tau_max = np.zeros((self.E, 29))
         self.commands = cmd_mod.CommandState(
-            self.E, cmd_mod.command_boxes(cfg.dataset), interval_s=ec.command_resample_s, dt=self.dt,
-            zero_prob=ec.command_zero_prob, deadband=ec.command_deadband)
+            self.E,
+            cmd_mod.command_boxes(cfg.dataset),
+            interval_s=ec.command_resample_s,
+            dt=self.dt,
+            zero_prob=ec.command_zero_prob,
+            deadband=ec.command_deadband,
+        )
         self.pushes = perturbations.PushState(self.E)
         # pushes, reset noise, domain randomisation (randomise=False: none of the last)
         self.events = EventManager(ec, self.E, self.dt, randomise=randomise)
@@ -185,8 +198,9 @@ class G1Env:
         m0, act = self.model0, self.idx.actuator
         if self.events.writes_models:
             for i in ids:
-                randomisation.apply_to_model(self.models[i], m0, self.dr, int(i), torso=self.idx.torso,
-                                             actuators=act, scratch=self._scratch)
+                randomisation.apply_to_model(
+                    self.models[i], m0, self.dr, int(i), torso=self.idx.torso, actuators=act, scratch=self._scratch
+                )
         s = self.dr.strength[ids, None]
         self.kp[ids] = m0.actuator_gainprm[act, 0] * self.dr.kp[ids, None] * s
         self.kv[ids] = -m0.actuator_biasprm[act, 2] * self.dr.kd[ids, None] * s
@@ -219,8 +233,17 @@ class G1Env:
         self._events()
         done = term.done
         obs, cobs, terminal = self._observe_and_reset(k, f, done)
-        return StepResult(obs=obs, critic_obs=cobs, reward_terms=terms, done=done, timeout=term.timeout,
-                          fell=term.fell, terminal_critic_obs=terminal, window=f.window, kin=kin)
+        return StepResult(
+            obs=obs,
+            critic_obs=cobs,
+            reward_terms=terms,
+            done=done,
+            timeout=term.timeout,
+            fell=term.fell,
+            terminal_critic_obs=terminal,
+            window=f.window,
+            kin=kin,
+        )
 
     def _actions(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(clipped actions a [E, A], joint targets [E, 29]): a enters the delay line; each env's servos get the
@@ -239,8 +262,17 @@ class G1Env:
         Returns the sensordata [E, nsens] of the last substep (computed at its start, MuJoCo's convention);
         ``sens_out`` keeps every substep's."""
         self.ctrl[:, :, self.idx.actuator] = target[:, None, :]
-        self.pool.rollout(self.models, self.datas, self.state, self.ctrl, skip_checks=True, nstep=self.S,
-                          initial_warmstart=self.warmstart, state=self.state_out, sensordata=self.sens_out)
+        self.pool.rollout(
+            self.models,
+            self.datas,
+            self.state,
+            self.ctrl,
+            skip_checks=True,
+            nstep=self.S,
+            initial_warmstart=self.warmstart,
+            state=self.state_out,
+            sensordata=self.sens_out,
+        )
         self.state[:] = self.state_out[:, -1]
         self.env_steps += self.E
         self.episode_step += 1
@@ -261,20 +293,40 @@ class G1Env:
         Ldot[self.fresh] = 0.0
         self.L_prev[:] = L
         self.fresh[:] = False
-        z, xi = dynamics.dynamics_frame(v_com_w=sens[:, self.sensors.com_linvel], L_com_w=L, Ldot_w=Ldot,
-                                        f_feet_w=f_feet, contact=contact, yaw=k["yaw"], yaw_rate=k["yaw_rate"],
-                                        command=self.commands.command, mass=self.mass, gravity=self.gravity)
+        z, xi = dynamics.dynamics_frame(
+            v_com_w=sens[:, self.sensors.com_linvel],
+            L_com_w=L,
+            Ldot_w=Ldot,
+            f_feet_w=f_feet,
+            contact=contact,
+            yaw=k["yaw"],
+            yaw_rate=k["yaw_rate"],
+            command=self.commands.command,
+            mass=self.mass,
+            gravity=self.gravity,
+        )
         return StepFeatures(f_feet=f_feet, contact=contact, z=z, xi=xi, window=self.windows.push(xi))
 
     def _terminations(self, k: dict[str, np.ndarray]) -> terminations.Terminations:
         """The paper's: torso contact in any substep, base height, tilt; time-outs by the episode step."""
         torso_count = self.sens_out[:, :, self.sensors.torso_contact].max(axis=(1, 2))
-        return terminations.terminations(torso_contact_count=torso_count, base_height=k["base_pos"][:, 2],
-                                         gravity_b=k["gravity_b"], episode_step=self.episode_step,
-                                         max_episode_steps=self.max_steps)
+        return terminations.terminations(
+            torso_contact_count=torso_count,
+            base_height=k["base_pos"][:, 2],
+            gravity_b=k["gravity_b"],
+            episode_step=self.episode_step,
+            max_episode_steps=self.max_steps,
+        )
 
-    def _rewards(self, k: dict[str, np.ndarray], f: StepFeatures, term: terminations.Terminations, a: np.ndarray,
-                 target: np.ndarray, sens: np.ndarray) -> dict[str, np.ndarray]:  # fmt: skip
+    def _rewards(
+        self,
+        k: dict[str, np.ndarray],
+        f: StepFeatures,
+        term: terminations.Terminations,
+        a: np.ndarray,
+        target: np.ndarray,
+        sens: np.ndarray,
+    ) -> dict[str, np.ndarray]:
         """The weighted reward terms of this step; advances the feet's contact-mode timers."""
         in_contact = f.contact > 0.5
         timers = rewards.advance_feet_timers(self.air_time, self.stance_time, self.last_contact, in_contact, self.dt)
@@ -283,26 +335,55 @@ class G1Env:
         tau = np.clip(self.kp * (target - k["joint_pos"]) - self.kv * k["joint_vel"], -self.tau_max, self.tau_max)
         foot_vel = np.stack([sens[:, sl][:, :2] for sl in self.sensors.foot_linvel], axis=1)  # [E, 2, 2]
         rin = rewards.RewardInputs(
-            base_linvel_h=k["base_linvel_h"], base_angvel_b=k["base_angvel_b"], yaw_rate=k["yaw_rate"],
-            gravity_b=k["gravity_b"], base_height=k["base_pos"][:, 2], command=self.commands.command,
-            torques=tau, joint_vel=k["joint_vel"], joint_pos=k["joint_pos"], action=a, prev_action=self.prev_action,
-            soft_lower=self.soft_lo, soft_upper=self.soft_hi,
-            pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints], first_contact=timers.first_contact,
-            air_time=timers.air_before, swing_time=timers.air_time, stance_time=timers.stance_time,
-            contact=in_contact, foot_vel_xy=foot_vel, fell=term.fell, stance_expected=self._clock_stance(),
-            foot_load=f.f_feet[..., 2] / (self.mass * self.gravity), clock_on=np.full(self.E, self.gait is not None))
+            base_linvel_h=k["base_linvel_h"],
+            base_angvel_b=k["base_angvel_b"],
+            yaw_rate=k["yaw_rate"],
+            gravity_b=k["gravity_b"],
+            base_height=k["base_pos"][:, 2],
+            command=self.commands.command,
+            torques=tau,
+            joint_vel=k["joint_vel"],
+            joint_pos=k["joint_pos"],
+            action=a,
+            prev_action=self.prev_action,
+            soft_lower=self.soft_lo,
+            soft_upper=self.soft_hi,
+            pose_error=(k["joint_pos"] - self.q_default)[:, self.pose_joints],
+            first_contact=timers.first_contact,
+            air_time=timers.air_before,
+            swing_time=timers.air_time,
+            stance_time=timers.stance_time,
+            contact=in_contact,
+            foot_vel_xy=foot_vel,
+            fell=term.fell,
+            stance_expected=self._clock_stance(),
+            foot_load=f.f_feet[..., 2] / (self.mass * self.gravity),
+            clock_on=np.full(self.E, self.gait is not None),
+        )
         return rewards.weighted_terms(rin, self.reward_params, self.weights)
 
-    def _record(self, k: dict[str, np.ndarray], f: StepFeatures, term: terminations.Terminations,
-                kin: np.ndarray | None) -> None:  # fmt: skip
+    def _record(
+        self, k: dict[str, np.ndarray], f: StepFeatures, term: terminations.Terminations, kin: np.ndarray | None
+    ) -> None:
         """``diagnostics()`` of this step (before pushes and resets)."""
         self.last = {
-            "base_linvel_h": k["base_linvel_h"], "base_angvel_b": k["base_angvel_b"], "roll": k["roll"],
-            "pitch": k["pitch"], "yaw_rate": k["yaw_rate"], "command": self.commands.command.copy(), "z": f.z,
-            "xi": f.xi, "contact": f.contact, "foot_force_w": f.f_feet, "base_height": k["base_pos"][:, 2],
-            "fell": term.fell, "timeout": term.timeout, "torso_contact": term.torso_contact,
-            "base_low": term.base_low, "tilted": term.tilted,
-        }  # fmt: skip
+            "base_linvel_h": k["base_linvel_h"],
+            "base_angvel_b": k["base_angvel_b"],
+            "roll": k["roll"],
+            "pitch": k["pitch"],
+            "yaw_rate": k["yaw_rate"],
+            "command": self.commands.command.copy(),
+            "z": f.z,
+            "xi": f.xi,
+            "contact": f.contact,
+            "foot_force_w": f.f_feet,
+            "base_height": k["base_pos"][:, 2],
+            "fell": term.fell,
+            "timeout": term.timeout,
+            "torso_contact": term.torso_contact,
+            "base_low": term.base_low,
+            "tilted": term.tilted,
+        }
         if kin is not None:
             self.last["kin"] = kin
 
@@ -312,8 +393,9 @@ class G1Env:
         self.pushes.advance()
         self.events.interval(self)
 
-    def _observe_and_reset(self, k: dict[str, np.ndarray], f: StepFeatures,
-                           done: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    def _observe_and_reset(
+        self, k: dict[str, np.ndarray], f: StepFeatures, done: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(obs, critic obs, terminal critic obs): observations of the end state (after pushes); ``done`` envs are
         reset and observed afresh, their terminal critic obs kept for the time-out bootstrap."""
         obs, cobs = self.observe(contact=f.contact, f_feet=f.f_feet, kin=k)
@@ -338,16 +420,28 @@ class G1Env:
         ang_b = st[:, self.base_angvel]
         g_b = frames.projected_gravity(rot)
         return {
-            "base_pos": st[:, self.base_pos], "rot": rot, "yaw": yaw, "gravity_b": g_b,
-            "base_linvel_w": lin_w, "base_linvel_h": features.heading_rotate(lin_w, yaw),
-            "base_linvel_b": frames.world_to_body(rot, lin_w), "base_angvel_b": ang_b,
+            "base_pos": st[:, self.base_pos],
+            "rot": rot,
+            "yaw": yaw,
+            "gravity_b": g_b,
+            "base_linvel_w": lin_w,
+            "base_linvel_h": features.heading_rotate(lin_w, yaw),
+            "base_linvel_b": frames.world_to_body(rot, lin_w),
+            "base_angvel_b": ang_b,
             "yaw_rate": frames.body_to_world(rot, ang_b)[:, 2],
-            "roll": np.arctan2(-g_b[:, 1], -g_b[:, 2]), "pitch": np.arcsin(np.clip(g_b[:, 0], -1.0, 1.0)),
-            "joint_pos": st[:, self.joint_qpos], "joint_vel": st[:, self.joint_qvel],
-        }  # fmt: skip
+            "roll": np.arctan2(-g_b[:, 1], -g_b[:, 2]),
+            "pitch": np.arcsin(np.clip(g_b[:, 0], -1.0, 1.0)),
+            "joint_pos": st[:, self.joint_qpos],
+            "joint_vel": st[:, self.joint_qvel],
+        }
 
-    def observe(self, *, contact: np.ndarray | None = None, f_feet: np.ndarray | None = None,
-                kin: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def observe(
+        self,
+        *,
+        contact: np.ndarray | None = None,
+        f_feet: np.ndarray | None = None,
+        kin: dict[str, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(actor obs [E, Do] with noise, critic obs [E, Dc]) of the current state.
 
         ``kin`` reuses this step's ``_frames`` (valid while only base linear velocities changed since: pushes
@@ -356,20 +450,30 @@ class G1Env:
         if kin is not None:  # pushes may have changed the base velocity after k was computed
             lin_w = self.state[:, self.base_linvel]
             k = {**k, "base_linvel_b": frames.world_to_body(k["rot"], lin_w)}
-        clean = observations.actor_obs(gyro=k["base_angvel_b"], gravity_b=k["gravity_b"],
-                                       joint_pos_rel=k["joint_pos"] - self.q_default, joint_vel=k["joint_vel"],
-                                       prev_action=self.prev_action, command=self.commands.command,
-                                       clock=self.clock())
+        clean = observations.actor_obs(
+            gyro=k["base_angvel_b"],
+            gravity_b=k["gravity_b"],
+            joint_pos_rel=k["joint_pos"] - self.q_default,
+            joint_vel=k["joint_vel"],
+            prev_action=self.prev_action,
+            command=self.commands.command,
+            clock=self.clock(),
+        )
         obs = observations.add_noise(self.rng, clean, self.noise * self.level)
         contact = np.zeros((self.E, 2)) if contact is None else contact
         f_feet = np.zeros((self.E, 2, 3)) if f_feet is None else f_feet
         cobs = observations.critic_obs(
-            clean, base_linvel_b=k["base_linvel_b"], base_height=k["base_pos"][:, 2],
-            foot_force_h=features.heading_rotate(f_feet, k["yaw"][:, None]) / (self.mass * self.gravity), contact=contact,
-            friction=self.dr.friction, payload=self.dr.payload,
+            clean,
+            base_linvel_b=k["base_linvel_b"],
+            base_height=k["base_pos"][:, 2],
+            foot_force_h=features.heading_rotate(f_feet, k["yaw"][:, None]) / (self.mass * self.gravity),
+            contact=contact,
+            friction=self.dr.friction,
+            payload=self.dr.payload,
             gains=np.stack([self.dr.kp, self.dr.kd, self.dr.strength], axis=1),
             push_dv_h=features.heading_rotate(self.pushes.last_dv, k["yaw"]),
-            push_age_s=np.minimum(self.pushes.steps_since * self.dt, 10.0))
+            push_age_s=np.minimum(self.pushes.steps_since * self.dt, 10.0),
+        )
         return obs.astype(np.float32), cobs.astype(np.float32)
 
     def clock(self) -> np.ndarray:
@@ -401,8 +505,13 @@ class G1Env:
             ee_w[e, 2:] = d.xpos[hands]
         rel = ee_w - k["base_pos"][:, None, :]
         ee_b = np.einsum("eji,ekj->eki", k["rot"], rel)  # R^T (p - p_base)
-        return features.kinematic_features(qpos_j=k["joint_pos"], qvel_j=k["joint_vel"], ee_pos_b=ee_b,
-                                           base_linvel_b=k["base_linvel_b"], base_angvel_b=k["base_angvel_b"])
+        return features.kinematic_features(
+            qpos_j=k["joint_pos"],
+            qvel_j=k["joint_vel"],
+            ee_pos_b=ee_b,
+            base_linvel_b=k["base_linvel_b"],
+            base_angvel_b=k["base_angvel_b"],
+        )
 
     def diagnostics(self) -> dict[str, np.ndarray]:
         """Per-env quantities of the last step (eval): base_linvel_h, roll, pitch, base_angvel_b, z, xi, kin, ..."""

@@ -98,8 +98,9 @@ def _randomise(field: str) -> EventFn:
     """Redraw one ``DRParams`` field of ``env_ids`` (range times the curriculum level, randomisation.py)."""
 
     def fn(env: EventTarget, ids: np.ndarray) -> None:
-        getattr(env.dr, field)[ids] = randomisation.sample_field(env.rng, field, ids.size, env.model0.nbody,
-                                                                 env.cfg.env, env.level)
+        getattr(env.dr, field)[ids] = randomisation.sample_field(
+            env.rng, field, ids.size, env.model0.nbody, env.cfg.env, env.level
+        )
 
     return fn
 
@@ -148,19 +149,30 @@ _DR_DOCS = {
 _DR_NAMES = {f: ("action_delay" if f == "delay" else k) for f, k in randomisation.FIELD_KEYS.items()}
 
 EVENTS: dict[str, EventTerm] = {
-    **{_DR_NAMES[f]: EventTerm(_DR_NAMES[f], "reset", _randomise(f), _DR_DOCS[f], randomisation=True,
-                               model=f != "delay") for f in randomisation.FIELD_KEYS},
+    **{
+        _DR_NAMES[f]: EventTerm(
+            _DR_NAMES[f], "reset", _randomise(f), _DR_DOCS[f], randomisation=True, model=f != "delay"
+        )
+        for f in randomisation.FIELD_KEYS
+    },
     "reset_joint_noise": EventTerm("reset_joint_noise", "reset", reset_joint_noise, "joint angle noise at reset"),
     "reset_yaw": EventTerm("reset_yaw", "reset", reset_yaw, "random heading at reset"),
     "push": EventTerm("push", "interval", push, "training pushes", interval_key="push_interval_s"),
-}  # fmt: skip
+}
 
 
 class EventManager:
     """The enabled terms of one env, by mode, and the clocks of its interval terms."""
 
-    def __init__(self, cfg: EnvConfig, num_envs: int, dt: float, *, randomise: bool = True,
-                 registry: dict[str, EventTerm] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        cfg: EnvConfig,
+        num_envs: int,
+        dt: float,
+        *,
+        randomise: bool = True,
+        registry: dict[str, EventTerm] | None = None,
+    ) -> None:
         table = EVENTS if registry is None else registry
         off = set(cfg.events_off)
         unknown = sorted(off - set(table))
@@ -171,8 +183,10 @@ class EventManager:
                 raise ValueError(f"event '{t.name}': mode '{t.mode}' is not one of {MODES}")
         self.terms = [t for t in table.values() if t.name not in off and (randomise or not t.randomisation)]
         self._by_mode = {m: [t for t in self.terms if t.mode == m] for m in MODES}
-        self.clocks = {t.name: IntervalClock(num_envs, getattr(cfg, t.interval_key), dt, t.interval_key)
-                       for t in self._by_mode["interval"]}  # fmt: skip
+        self.clocks = {
+            t.name: IntervalClock(num_envs, getattr(cfg, t.interval_key), dt, t.interval_key)
+            for t in self._by_mode["interval"]
+        }
         self.writes_models = any(t.model for t in self.terms)  # the models need rewriting after a reset
 
     @property

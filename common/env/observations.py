@@ -19,9 +19,16 @@ NOISE_JOINT_VEL = 1.5  # rad/s
 
 ACTOR_FIELDS_FIXED = (("gyro", 3), ("gravity", 3), ("joint_pos", 29), ("joint_vel", 29))
 PRIVILEGED_FIELDS = (
-    ("base_linvel_b", 3), ("base_height", 1), ("foot_force_h", 6), ("contact", 2), ("friction", 1),
-    ("payload", 1), ("gains", 3), ("push_dv_h", 3), ("push_age_s", 1),
-)  # fmt: skip
+    ("base_linvel_b", 3),
+    ("base_height", 1),
+    ("foot_force_h", 6),
+    ("contact", 2),
+    ("friction", 1),
+    ("payload", 1),
+    ("gains", 3),
+    ("push_dv_h", 3),
+    ("push_age_s", 1),
+)
 
 
 def actor_obs_dim(num_actions: int) -> int:
@@ -58,10 +65,18 @@ def actor_obs(
 
 def noise_levels(num_actions: int, scale: float) -> np.ndarray:
     """Uniform noise half-width per actor-obs component [Do]: sensor terms only; action, command, clock exact."""
-    return np.concatenate([
-        np.full(3, NOISE_GYRO), np.full(3, NOISE_GRAVITY), np.full(29, NOISE_JOINT_POS), np.full(29, NOISE_JOINT_VEL),
-        np.zeros(num_actions + 3 + 2),
-    ]) * scale  # fmt: skip
+    return (
+        np.concatenate(
+            [
+                np.full(3, NOISE_GYRO),
+                np.full(3, NOISE_GRAVITY),
+                np.full(29, NOISE_JOINT_POS),
+                np.full(29, NOISE_JOINT_VEL),
+                np.zeros(num_actions + 3 + 2),
+            ]
+        )
+        * scale
+    )
 
 
 def add_noise(rng: np.random.Generator, obs: np.ndarray, levels: np.ndarray) -> np.ndarray:
@@ -86,7 +101,18 @@ def critic_obs(
 ) -> np.ndarray:
     """[E, Dc]: noise-free actor obs then the privileged terms of ``PRIVILEGED_FIELDS``."""
     E = actor_clean.shape[0]
-    return np.concatenate([
-        actor_clean, base_linvel_b, base_height.reshape(E, 1), foot_force_h.reshape(E, 6), contact,
-        friction.reshape(E, 1), payload.reshape(E, 1), gains.reshape(E, 3), push_dv_h, push_age_s.reshape(E, 1),
-    ], axis=1)  # fmt: skip
+    return np.concatenate(
+        [
+            actor_clean,
+            base_linvel_b,
+            base_height.reshape(E, 1),
+            foot_force_h.reshape(E, 6),
+            contact,
+            friction.reshape(E, 1),
+            payload.reshape(E, 1),
+            gains.reshape(E, 3),
+            push_dv_h,
+            push_age_s.reshape(E, 1),
+        ],
+        axis=1,
+    )

@@ -31,9 +31,16 @@ class DRParams:
     @staticmethod
     def nominal(num_envs: int, nbody: int) -> DRParams:
         ones = np.ones(num_envs)
-        return DRParams(friction=ones.copy(), link_mass=np.ones((num_envs, nbody)), payload=np.zeros(num_envs),
-                        com_offset=np.zeros((num_envs, 3)), kp=ones.copy(), kd=ones.copy(), strength=ones.copy(),
-                        delay=np.zeros(num_envs, dtype=np.int64))
+        return DRParams(
+            friction=ones.copy(),
+            link_mass=np.ones((num_envs, nbody)),
+            payload=np.zeros(num_envs),
+            com_offset=np.zeros((num_envs, 3)),
+            kp=ones.copy(),
+            kd=ones.copy(),
+            strength=ones.copy(),
+            delay=np.zeros(num_envs, dtype=np.int64),
+        )
 
 
 def _scale(rng: np.random.Generator, half: float, shape: tuple[int, ...]) -> np.ndarray:
@@ -47,9 +54,15 @@ def _offset(rng: np.random.Generator, half: float, shape: tuple[int, ...]) -> np
 # DRParams field -> the cfg.env key of its range, in the order ``sample_dr`` draws them (the random stream of a
 # reset depends on it; common/env/events.py runs its randomisation terms in this order too)
 FIELD_KEYS: dict[str, str] = {
-    "delay": "action_delay_steps", "friction": "dr_friction", "link_mass": "dr_link_mass", "payload": "dr_payload",
-    "com_offset": "dr_com_offset", "kp": "dr_kp", "kd": "dr_kd", "strength": "dr_motor_strength",
-}  # fmt: skip
+    "delay": "action_delay_steps",
+    "friction": "dr_friction",
+    "link_mass": "dr_link_mass",
+    "payload": "dr_payload",
+    "com_offset": "dr_com_offset",
+    "kp": "dr_kp",
+    "kd": "dr_kd",
+    "strength": "dr_motor_strength",
+}
 SCALE_KEYS = ("dr_friction", "dr_link_mass", "dr_kp", "dr_kd", "dr_motor_strength")  # half-widths of a factor
 
 
@@ -58,8 +71,9 @@ def _check_scale(cfg: EnvConfig, key: str) -> None:
         raise ValueError(f"env.{key}: a scale half-width must be in [0, 1), got {getattr(cfg, key)}")
 
 
-def sample_field(rng: np.random.Generator, field: str, n: int, nbody: int, cfg: EnvConfig,
-                 level: float = 1.0) -> np.ndarray:  # fmt: skip
+def sample_field(
+    rng: np.random.Generator, field: str, n: int, nbody: int, cfg: EnvConfig, level: float = 1.0
+) -> np.ndarray:
     """``n`` draws of one ``DRParams`` field, its half-width (or largest delay) times the curriculum ``level``; a
     range of 0 gives the nominal value and consumes no random numbers."""
     key = FIELD_KEYS[field]
@@ -88,8 +102,16 @@ def assign(dst: DRParams, env_ids: np.ndarray, src: DRParams) -> None:
         getattr(dst, f)[env_ids] = getattr(src, f)
 
 
-def apply_to_model(model: mujoco.MjModel, nominal: mujoco.MjModel, p: DRParams, i: int, *, torso: int,
-                   actuators: np.ndarray, scratch: mujoco.MjData) -> None:
+def apply_to_model(
+    model: mujoco.MjModel,
+    nominal: mujoco.MjModel,
+    p: DRParams,
+    i: int,
+    *,
+    torso: int,
+    actuators: np.ndarray,
+    scratch: mujoco.MjData,
+) -> None:
     """Write env ``i``'s parameters into its own ``model`` from the ``nominal`` one, then recompute the derived
     constants (``mj_setConst``: subtree masses feed the CoM sensors)."""
     model.geom_friction[:, 0] = nominal.geom_friction[:, 0] * p.friction[i]

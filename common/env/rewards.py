@@ -64,13 +64,18 @@ class FeetTimers:
     stance_time: FloatArray  # s in contact so far (0 in the air)
 
 
-def advance_feet_timers(air_time: FloatArray, stance_time: FloatArray, last_contact: FloatArray,
-                        contact: FloatArray, dt: float) -> FeetTimers:  # fmt: skip
+def advance_feet_timers(
+    air_time: FloatArray, stance_time: FloatArray, last_contact: FloatArray, contact: FloatArray, dt: float
+) -> FeetTimers:
     """Timers [E, 2] of the previous step and this step's ``contact`` (bool) -> this step's: the air time counts
     up by dt and restarts at 0 on contact, the stance time counts up by dt in contact and is 0 in the air."""
     air = air_time + dt
-    return FeetTimers(first_contact=contact & ~last_contact, air_before=air, air_time=np.where(contact, 0.0, air),
-                      stance_time=np.where(contact, stance_time + dt, 0.0))
+    return FeetTimers(
+        first_contact=contact & ~last_contact,
+        air_before=air,
+        air_time=np.where(contact, 0.0, air),
+        stance_time=np.where(contact, stance_time + dt, 0.0),
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -215,9 +220,7 @@ REG_TERMS: dict[str, RewardFn] = {
 }
 
 
-def weighted_terms(
-    x: RewardInputs, p: RewardParams, weights: dict[str, float]
-) -> dict[str, FloatArray]:
+def weighted_terms(x: RewardInputs, p: RewardParams, weights: dict[str, float]) -> dict[str, FloatArray]:
     """Every term times its weight, keyed 'task/<name>' (sum = r^G) or 'reg/<name>' (sum = r^R); [E] each.
 
     Terms of weight 0 are skipped (not computed, not sent). ``weights`` must hold every term name.

@@ -60,7 +60,7 @@ def j80(
         fails = np.flatnonzero(~passed)
         passed = passed.copy()
         if fails.size:
-            passed[fails[0]:] = False
+            passed[fails[0] :] = False
     if not passed.any():
         return 0.0
     return float(mass * mags[np.flatnonzero(passed)[-1]])
@@ -148,8 +148,9 @@ def cell_metrics(
     f = np.asarray(fallen, dtype=bool)  # [N]
     v = np.nan_to_num(np.asarray(vel_err, dtype=np.float64))  # [N, T]
     a = np.nan_to_num(np.asarray(att_err, dtype=np.float64))  # [N, T]
-    rec = recovery_time(v, a, dt=dt, vel_threshold=vel_threshold, att_threshold=att_threshold,
-                        smooth_steps=smooth_steps)
+    rec = recovery_time(
+        v, a, dt=dt, vel_threshold=vel_threshold, att_threshold=att_threshold, smooth_steps=smooth_steps
+    )
     rms = rms_velocity_error(v)
     return {
         "success_rate": float(success_rate(f)),
@@ -189,14 +190,14 @@ def fold_change(d: FloatArray, push_index: int, pre_steps: int, min_baseline: fl
     da = np.asarray(d, dtype=np.float64)
     if not 1 <= pre_steps <= push_index:
         raise ValueError(f"need 1 <= pre_steps <= push_index, got {pre_steps}, {push_index}")
-    base = da[..., push_index - pre_steps:push_index].mean(axis=-1, keepdims=True)  # [N, 1]
+    base = da[..., push_index - pre_steps : push_index].mean(axis=-1, keepdims=True)  # [N, 1]
     return da / np.maximum(base, max(min_baseline, 1e-12))
 
 
 def peak_fold_change(curve: FloatArray, push_index: int, post_steps: int) -> float:
     """Maximum of a (median) fold-change curve [T] over the post-push window."""
     c = np.asarray(curve, dtype=np.float64)
-    return float(c[push_index:push_index + post_steps].max())
+    return float(c[push_index : push_index + post_steps].max())
 
 
 def rise_time_50(curve: FloatArray, push_index: int, pre_steps: int, post_steps: int, dt: float) -> float:
@@ -205,8 +206,8 @@ def rise_time_50(curve: FloatArray, push_index: int, pre_steps: int, post_steps:
     Sample push_index + k sits at (k + 1) dt after the push, so the fastest possible answer is one control step.
     """
     c = np.asarray(curve, dtype=np.float64)
-    b = float(c[push_index - pre_steps:push_index].mean())
-    post = c[push_index:push_index + post_steps]
+    b = float(c[push_index - pre_steps : push_index].mean())
+    post = c[push_index : push_index + post_steps]
     level = b + 0.5 * (float(post.max()) - b)
     k = int(np.argmax(post >= level))
     return (k + 1) * dt
@@ -215,7 +216,7 @@ def rise_time_50(curve: FloatArray, push_index: int, pre_steps: int, post_steps:
 def post_push_auc(curve: FloatArray, push_index: int, post_steps: int, dt: float) -> float:
     """Post-push AUC: excess over the pre-push baseline 1, integrated over the window, dt * sum_k (c_k - 1)."""
     c = np.asarray(curve, dtype=np.float64)
-    return float(dt * np.sum(c[push_index:push_index + post_steps] - 1.0))
+    return float(dt * np.sum(c[push_index : push_index + post_steps] - 1.0))
 
 
 def roc_auc(negatives: ArrayLike, positives: ArrayLike) -> float:
@@ -229,15 +230,15 @@ def roc_auc(negatives: ArrayLike, positives: ArrayLike) -> float:
     if neg.size == 0 or pos.size == 0:
         raise ValueError("roc_auc needs at least one negative and one positive sample")
     ranks = rankdata(np.concatenate([neg, pos]))  # average ranks for ties
-    u = ranks[neg.size:].sum() - pos.size * (pos.size + 1) / 2.0
+    u = ranks[neg.size :].sum() - pos.size * (pos.size + 1) / 2.0
     return float(u / (pos.size * neg.size))
 
 
 def separability_auc(fold: FloatArray, push_index: int, pre_steps: int, post_steps: int) -> float:
     """Pre/post separability: ROC AUC of pooled post-push samples (positives) against pre-push samples, [N, T]."""
     f = np.asarray(fold, dtype=np.float64)
-    pre = f[..., push_index - pre_steps:push_index]
-    post = f[..., push_index:push_index + post_steps]
+    pre = f[..., push_index - pre_steps : push_index]
+    post = f[..., push_index : push_index + post_steps]
     return roc_auc(pre, post)
 
 

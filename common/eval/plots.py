@@ -132,9 +132,7 @@ def plot_recovery_timeseries(
     return out
 
 
-def plot_sensitivity(
-    path: str | Path, t: np.ndarray, curves: Mapping[str, np.ndarray], *, title: str
-) -> Path:
+def plot_sensitivity(path: str | Path, t: np.ndarray, curves: Mapping[str, np.ndarray], *, title: str) -> Path:
     """Fig. 5: median and IQR of the fold-change curves d(t) / pre-push mean, one line per representation.
 
     ``t`` [T] in s relative to the push; ``curves[name]`` is [N, T] over pooled non-fallen episodes.

@@ -58,17 +58,19 @@ def plan_chunks(ec: EvalConfig, *, envs_per_chunk: int, sensitivity: bool = Fals
     rows = [(c, d, m, t) for c, (d, m) in enumerate(cells(ec)) for t in range(ec.trials)]
     chunks: list[dict[str, Any]] = []
     for i, start in enumerate(range(0, len(rows), envs_per_chunk)):
-        part = rows[start:start + envs_per_chunk]
+        part = rows[start : start + envs_per_chunk]
         feats = sensitivity and any(d == ec.sens_direction and m == float(ec.dv_unified) for _, d, m, _ in part)
-        chunks.append({
-            "chunk": i,
-            "seed": int(np.random.SeedSequence([ec.seed, i]).generate_state(1)[0]),
-            "cell": np.array([r[0] for r in part], np.int64),
-            "direction": [r[1] for r in part],
-            "dv": np.array([r[2] for r in part], np.float64),
-            "trial": np.array([r[3] for r in part], np.int64),
-            "features": bool(feats),
-        })
+        chunks.append(
+            {
+                "chunk": i,
+                "seed": int(np.random.SeedSequence([ec.seed, i]).generate_state(1)[0]),
+                "cell": np.array([r[0] for r in part], np.int64),
+                "direction": [r[1] for r in part],
+                "dv": np.array([r[2] for r in part], np.float64),
+                "trial": np.array([r[3] for r in part], np.int64),
+                "features": bool(feats),
+            }
+        )
     return chunks
 
 
@@ -78,9 +80,11 @@ def merge_chunks(chunks: Sequence[Mapping[str, Any]], results: Sequence[Mapping[
     The feature arrays ``z`` [n, T, 16] and ``qj`` [n, T, 58] exist only for chunks that recorded them; their
     trial rows are kept in ``z_rows`` [n].
     """
-    out: dict[str, Any] = {"cell": np.concatenate([c["cell"] for c in chunks]),
-                           "direction": [d for c in chunks for d in c["direction"]],
-                           "dv": np.concatenate([c["dv"] for c in chunks])}
+    out: dict[str, Any] = {
+        "cell": np.concatenate([c["cell"] for c in chunks]),
+        "direction": [d for c in chunks for d in c["direction"]],
+        "dv": np.concatenate([c["dv"] for c in chunks]),
+    }
     for k in ("fall_step", "vel_err", "att_err", "roll_rate", "pitch_rate"):
         out[k] = np.concatenate([np.asarray(r[k]) for r in results])
     rows, z, qj, offset = [], [], [], 0
@@ -113,8 +117,8 @@ def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass:
     fall = np.asarray(run["fall_step"], np.int64)
     fallen = fall >= 0
     p, post = timing.push_step, timing.post_steps
-    vel = np.asarray(run["vel_err"], np.float64)[:, p:p + post]
-    att = np.asarray(run["att_err"], np.float64)[:, p:p + post]
+    vel = np.asarray(run["vel_err"], np.float64)[:, p : p + post]
+    att = np.asarray(run["att_err"], np.float64)[:, p : p + post]
     dirs = np.array(run["direction"])
     dvs = np.asarray(run["dv"], np.float64)
     mags = [float(m) for m in ec.dv_sweep]
@@ -124,16 +128,27 @@ def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass:
     for d in ec.directions:
         sel = (dirs == d) & (dvs == float(ec.dv_unified))
         unified[d] = ev.cell_metrics(
-            fallen=fallen[sel], vel_err=vel[sel], att_err=att[sel], dt=timing.dt,
-            vel_threshold=ec.vel_threshold_mps, att_threshold=np.deg2rad(ec.att_threshold_deg),
-            smooth_steps=timing.smooth_steps, penalty_recovery_s=ec.penalty_recovery_s,
-            penalty_vel_mps=ec.penalty_vel_mps)
+            fallen=fallen[sel],
+            vel_err=vel[sel],
+            att_err=att[sel],
+            dt=timing.dt,
+            vel_threshold=ec.vel_threshold_mps,
+            att_threshold=np.deg2rad(ec.att_threshold_deg),
+            smooth_steps=timing.smooth_steps,
+            penalty_recovery_s=ec.penalty_recovery_s,
+            penalty_vel_mps=ec.penalty_vel_mps,
+        )
     # sanity of the thresholds: the unperturbed second before the push should already count as "recovered"
     pre = slice(max(0, p - int(round(1.0 / timing.dt))), p)
     ok = ~fallen
-    pre_rec = ev.recovery_time(np.asarray(run["vel_err"])[ok, pre], np.asarray(run["att_err"])[ok, pre],
-                               dt=timing.dt, vel_threshold=ec.vel_threshold_mps,
-                               att_threshold=np.deg2rad(ec.att_threshold_deg), smooth_steps=timing.smooth_steps)
+    pre_rec = ev.recovery_time(
+        np.asarray(run["vel_err"])[ok, pre],
+        np.asarray(run["att_err"])[ok, pre],
+        dt=timing.dt,
+        vel_threshold=ec.vel_threshold_mps,
+        att_threshold=np.deg2rad(ec.att_threshold_deg),
+        smooth_steps=timing.smooth_steps,
+    )
     return {
         "success_rate": ev.direction_average([unified[d]["success_rate"] for d in ec.directions]),
         "j80_ns": ev.j80(mags, np.array(sweep_avg), mass=mass) if mags else float("nan"),
@@ -160,8 +175,13 @@ def timeseries(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, direction
         return _mask_after_fall(np.asarray(run[key], np.float64)[sel], fall)[:, lo:hi] * scale
 
     deg = float(np.rad2deg(1.0))
-    return {"t": t, "vel_err": cut("vel_err", 1.0), "att_err_deg": cut("att_err", deg),
-            "roll_rate_dps": cut("roll_rate", deg), "pitch_rate_dps": cut("pitch_rate", deg)}
+    return {
+        "t": t,
+        "vel_err": cut("vel_err", 1.0),
+        "att_err_deg": cut("att_err", deg),
+        "roll_rate_dps": cut("roll_rate", deg),
+        "pitch_rate_dps": cut("pitch_rate", deg),
+    }
 
 
 def sensitivity_curves(
@@ -186,8 +206,11 @@ def sensitivity_curves(
             raise ValueError(f"run '{name}' recorded no dynamics features (sensitivity needs features=True)")
         rows = np.asarray(run["z_rows"])
         fall = np.asarray(run["fall_step"], np.int64)[rows]
-        sel = (np.array(run["direction"])[rows] == ec.sens_direction) & (
-            np.asarray(run["dv"])[rows] == float(ec.dv_unified)) & (fall < 0)
+        sel = (
+            (np.array(run["direction"])[rows] == ec.sens_direction)
+            & (np.asarray(run["dv"])[rows] == float(ec.dv_unified))
+            & (fall < 0)
+        )
         mean, std = dyn_refs[name]
         d_dyn.append(ev.normalized_deviation(np.asarray(run["z"])[sel], mean, std))  # [n, T]
         qj.append(np.asarray(run["qj"], np.float64)[sel])  # [n, T, 58]
@@ -195,7 +218,7 @@ def sensitivity_curves(
         raise ValueError("no non-fallen episodes to pool for the sensitivity analysis")
     dyn = np.concatenate(d_dyn)
     q = np.concatenate(qj)
-    ref = q[:, p - pre:p].reshape(-1, q.shape[-1])
+    ref = q[:, p - pre : p].reshape(-1, q.shape[-1])
     kin = ev.normalized_deviation(q, ref.mean(0), np.maximum(ref.std(0), 1e-2))
     t = (np.arange(q.shape[1]) - p + 1) * timing.dt
     floor = ec.sens_min_baseline
@@ -206,12 +229,23 @@ def sensitivity_table(curves: Mapping[str, np.ndarray], ec: EvalConfig, timing: 
     """Table II rows {'Kinematic': ..., 'Dynamics': ...} from ``sensitivity_curves`` output."""
     pre = int(round(ec.sens_pre_s / timing.dt))
     post = min(int(round(ec.sens_post_s / timing.dt)), timing.post_steps)
-    return {name: ev.sensitivity_metrics(curves[name], push_index=timing.push_step, pre_steps=pre,
-                                         post_steps=post, dt=timing.dt) for name in ("Kinematic", "Dynamics")}
+    return {
+        name: ev.sensitivity_metrics(
+            curves[name], push_index=timing.push_step, pre_steps=pre, post_steps=post, dt=timing.dt
+        )
+        for name in ("Kinematic", "Dynamics")
+    }
 
 
-def dyn_reference(windows: np.ndarray, commands: np.ndarray, command: Sequence[float] | np.ndarray, *, K: int, xi_dim: int,
-                  std_floor: float) -> tuple[np.ndarray, np.ndarray]:
+def dyn_reference(
+    windows: np.ndarray,
+    commands: np.ndarray,
+    command: Sequence[float] | np.ndarray,
+    *,
+    K: int,
+    xi_dim: int,
+    std_floor: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """Frame-level z_t reference (mean [16], std [16]) from the reference windows of the command nearest to
     ``command``: every frame of every such window, command and tracking-error columns dropped."""
     from common.prior.features import Z_DIM

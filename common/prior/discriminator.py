@@ -144,23 +144,35 @@ class Discriminator(nn.Module):
         return out
 
     @classmethod
-    def from_numpy(cls, params: Mapping[str, np.ndarray], *, activation: str = "elu",
-                   input_clip: float = 10.0) -> Discriminator:  # fmt: skip
+    def from_numpy(
+        cls, params: Mapping[str, np.ndarray], *, activation: str = "elu", input_clip: float = 10.0
+    ) -> Discriminator:
         """Rebuild from ``to_numpy`` output; hidden sizes are read off the weight shapes."""
         for name in ("mean", "std", "keep_mask"):
             if name not in params:
                 raise ValueError(f"discriminator params: missing '{name}'")
-        names = sorted((k for k in params if k.startswith("net.") and k.endswith(".weight")),
-                       key=lambda k: int(k.split(".")[1]))  # fmt: skip
+        names = sorted(
+            (k for k in params if k.startswith("net.") and k.endswith(".weight")), key=lambda k: int(k.split(".")[1])
+        )
         if not names:
             raise ValueError("discriminator params: no 'net.<i>.weight' layers")
         hidden = tuple(int(params[k].shape[0]) for k in names[:-1])
         keep = np.asarray(params["keep_mask"]) > 0.5
         # std_floor=0: the published std is already floored by the trainer.
-        disc = cls(params["mean"], params["std"], hidden=hidden, activation=activation, mask=keep,
-                   std_floor=0.0, input_clip=input_clip)  # fmt: skip
-        state = {k[len("net."):]: torch.from_numpy(np.asarray(v, dtype=np.float32).copy())
-                 for k, v in params.items() if k.startswith("net.")}  # fmt: skip
+        disc = cls(
+            params["mean"],
+            params["std"],
+            hidden=hidden,
+            activation=activation,
+            mask=keep,
+            std_floor=0.0,
+            input_clip=input_clip,
+        )
+        state = {
+            k[len("net.") :]: torch.from_numpy(np.asarray(v, dtype=np.float32).copy())
+            for k, v in params.items()
+            if k.startswith("net.")
+        }
         try:
             disc.net.load_state_dict(state)
         except RuntimeError as e:  # wrong or missing layer shapes
@@ -193,19 +205,30 @@ class DiscriminatorTrainer:
     ) -> None:
         self.cfg = cfg
         # discriminator.device unless given: D, its Adam state and every batch live there
-        self.device = torch.device(device) if device is not None else resolve_device(cfg.device,
-                                                                                      "discriminator.device")
+        self.device = torch.device(device) if device is not None else resolve_device(cfg.device, "discriminator.device")
         torch.manual_seed(seed)  # deterministic initial phi for a given seed (drawn on the CPU: any device)
-        self.disc = Discriminator(mean, std, hidden=tuple(cfg.hidden), activation=cfg.activation, mask=mask,
-                                  std_floor=cfg.std_floor, input_clip=cfg.input_clip).to(self.device)
+        self.disc = Discriminator(
+            mean,
+            std,
+            hidden=tuple(cfg.hidden),
+            activation=cfg.activation,
+            mask=mask,
+            std_floor=cfg.std_floor,
+            input_clip=cfg.input_clip,
+        ).to(self.device)
         # AMP practice: a light L2 on the trunk and a strong one on the output layer (logit regularisation), so D
         # cannot saturate its outputs on the easily told apart windows of an early policy
         params = list(self.disc.net.parameters())
         head = list(self.disc.net[-1].parameters())
         head_ids = {id(p) for p in head}
         trunk = [p for p in params if id(p) not in head_ids]
-        self.optimizer = torch.optim.Adam([{"params": trunk, "weight_decay": cfg.weight_decay},
-                                           {"params": head, "weight_decay": cfg.head_weight_decay}], lr=cfg.lr)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": trunk, "weight_decay": cfg.weight_decay},
+                {"params": head, "weight_decay": cfg.head_weight_decay},
+            ],
+            lr=cfg.lr,
+        )
         self.noise_generator = torch.Generator().manual_seed(seed + 1)
         self.updates = 0
         # bf16 autocast for the forward passes and the gradient penalty's double backward (AMX: ~10x here),
@@ -227,7 +250,9 @@ class DiscriminatorTrainer:
 
         return time_best(step)
 
-    def loss(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(
+        self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         """L_D (paper eq. 9) on raw reference [B, K*F] and policy [B', K*F] windows, with its metrics."""
         dev = self.device
         x_ref = self.disc.normalise(torch.as_tensor(np.asarray(ref, dtype=np.float32)).to(dev))  # [B, n]

@@ -88,8 +88,9 @@ class DynamicsRewardModel:
         return DynamicsRewardModel(mu, sigma, centers, np.asarray(sigma_cmd, np.float64), float(tau))
 
     @staticmethod
-    def from_cluster_stats(stats: dict[str, np.ndarray], *, sigma_cmd: np.ndarray | tuple[float, ...],
-                           tau: float, rel_floor: float = 0.0) -> DynamicsRewardModel:  # fmt: skip
+    def from_cluster_stats(
+        stats: dict[str, np.ndarray], *, sigma_cmd: np.ndarray | tuple[float, ...], tau: float, rel_floor: float = 0.0
+    ) -> DynamicsRewardModel:
         """From ``ReferenceDataset.cluster_stats()`` ({'centres' [C, 3], 'mean' [C, D], 'std' [C, D]}).
 
         ``rel_floor`` floors each sigma_k at that fraction of the pooled per-dimension std over all clusters:
@@ -101,26 +102,39 @@ class DynamicsRewardModel:
         if rel_floor > 0.0:
             pooled = np.sqrt(np.maximum(np.mean(sigma**2 + mu**2, 0) - np.mean(mu, 0) ** 2, 0.0))  # [D]
             sigma = np.maximum(sigma, rel_floor * pooled[None])
-        return DynamicsRewardModel(mu, sigma, np.asarray(stats["centres"], np.float64),
-                                   np.asarray(sigma_cmd, np.float64), float(tau))  # fmt: skip
+        return DynamicsRewardModel(
+            mu, sigma, np.asarray(stats["centres"], np.float64), np.asarray(sigma_cmd, np.float64), float(tau)
+        )
 
     @staticmethod
     def from_config(stats: dict[str, np.ndarray], cfg: Any) -> DynamicsRewardModel:
         """The baseline as configured (``DiscriminatorConfig``: dr_sigma_cmd, dr_tau, dr_sigma_rel_floor)."""
-        return DynamicsRewardModel.from_cluster_stats(stats, sigma_cmd=cfg.dr_sigma_cmd, tau=cfg.dr_tau,
-                                                      rel_floor=cfg.dr_sigma_rel_floor)  # fmt: skip
+        return DynamicsRewardModel.from_cluster_stats(
+            stats, sigma_cmd=cfg.dr_sigma_cmd, tau=cfg.dr_tau, rel_floor=cfg.dr_sigma_rel_floor
+        )
 
     def reward(self, windows: np.ndarray, v_cmd: np.ndarray) -> np.ndarray:
         """r^DR [B] for windows [B, D] under commands [B, 3]."""
-        return dynamics_reward(windows, v_cmd, mu=self.mu, sigma=self.sigma, centers=self.centers,
-                               sigma_cmd=self.sigma_cmd, tau=self.tau)
+        return dynamics_reward(
+            windows, v_cmd, mu=self.mu, sigma=self.sigma, centers=self.centers, sigma_cmd=self.sigma_cmd, tau=self.tau
+        )
 
     def to_numpy(self) -> dict[str, np.ndarray]:
         """Arrays for the wire or an npz file (no pickle)."""
-        return {"mu": self.mu, "sigma": self.sigma, "centers": self.centers, "sigma_cmd": self.sigma_cmd,
-                "tau": np.asarray(self.tau)}
+        return {
+            "mu": self.mu,
+            "sigma": self.sigma,
+            "centers": self.centers,
+            "sigma_cmd": self.sigma_cmd,
+            "tau": np.asarray(self.tau),
+        }
 
     @staticmethod
     def from_numpy(p: dict[str, np.ndarray]) -> DynamicsRewardModel:
-        return DynamicsRewardModel(np.asarray(p["mu"]), np.asarray(p["sigma"]), np.asarray(p["centers"]),
-                                   np.asarray(p["sigma_cmd"]), float(p["tau"]))
+        return DynamicsRewardModel(
+            np.asarray(p["mu"]),
+            np.asarray(p["sigma"]),
+            np.asarray(p["centers"]),
+            np.asarray(p["sigma_cmd"]),
+            float(p["tau"]),
+        )

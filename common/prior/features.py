@@ -312,8 +312,13 @@ def kinematic_features(
     ee = np.asarray(ee_pos_b, dtype=np.float64)
     if ee.shape[-2:] == (4, 3):
         ee = ee.reshape(*ee.shape[:-2], 12)
-    parts = [np.asarray(qpos_j, np.float64), np.asarray(qvel_j, np.float64), ee,
-             np.asarray(base_linvel_b, np.float64), np.asarray(base_angvel_b, np.float64)]
+    parts = [
+        np.asarray(qpos_j, np.float64),
+        np.asarray(qvel_j, np.float64),
+        ee,
+        np.asarray(base_linvel_b, np.float64),
+        np.asarray(base_angvel_b, np.float64),
+    ]
     for (name, n), p in zip(KIN_FIELDS, parts, strict=True):
         if p.shape[-1] != n:
             raise ValueError(f"{name} must have last dim {n}, got shape {p.shape}")

@@ -35,7 +35,7 @@ class ReplayBuffer:
         n = w.shape[0]
         self.total_added += n
         if n >= self.capacity:
-            w = w[-self.capacity:]
+            w = w[-self.capacity :]
             n = self.capacity
         idx = (self._next + np.arange(n)) % self.capacity  # wraps around the ring
         self._data[idx] = w
@@ -53,4 +53,4 @@ class ReplayBuffer:
         """All windows held [size, dim], oldest first (for checks and checkpoints)."""
         if self._size < self.capacity:
             return self._data[: self._size].copy()
-        return np.concatenate([self._data[self._next:], self._data[: self._next]], axis=0)
+        return np.concatenate([self._data[self._next :], self._data[: self._next]], axis=0)

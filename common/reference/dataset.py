@@ -3,8 +3,8 @@
 A dataset directory holds ``trajectories.npz`` (raw SRBD arrays per trajectory), ``windows.npz`` (flattened
 windows, their commands and trajectory index, normaliser stats) and ``manifest.json`` (written last). The dataset
 id is a content hash of the arrays. Everything loads with ``allow_pickle=False``. Parallel solves run in
-``common.reference.dataset_worker`` child processes that take JSON jobs and hand back npz + JSON files: no pickle crosses
-the process boundary.
+``common.reference.dataset_worker`` child processes that take JSON jobs and hand back npz + JSON files: no
+pickle crosses the process boundary.
 """
 
 from __future__ import annotations
@@ -43,18 +43,9 @@ FORMAT = "adp-dataset"
 FORMAT_VERSION = 2  # 2: frame k pairs v_k, L_k with the force over [k-1, k) (common.prior.features timing)
 
 
-
-
-
-
-
-
-
-
-
-
-def command_range_indices(commands: np.ndarray, command_lo: np.ndarray | None = None,
-                          command_hi: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+def command_range_indices(
+    commands: np.ndarray, command_lo: np.ndarray | None = None, command_hi: np.ndarray | None = None
+) -> np.ndarray:
     """Indices of rows of ``commands`` [N, 3] inside [lo, hi] (inclusive per component, 1e-6 slack)."""
     keep = np.ones(len(commands), dtype=bool)
     if command_lo is not None:
@@ -62,10 +53,6 @@ def command_range_indices(commands: np.ndarray, command_lo: np.ndarray | None = 
     if command_hi is not None:
         keep &= (commands <= np.asarray(command_hi, np.float32) + 1e-6).all(1)
     return np.flatnonzero(keep)
-
-
-
-
 
 
 def _cfg_table(cfg: DatasetConfig) -> dict[str, Any]:
@@ -84,19 +71,24 @@ def content_hash(arrays: Mapping[str, np.ndarray], extra: Mapping[str, Any]) -> 
 
 
 def build_dataset(
-    cfg: DatasetConfig, out: str | Path, *, quick: bool = False, workers: int | None = None,
-    on_done: Callable[[str, bool, dict[str, Any]], None] | None = None, stop: threading.Event | None = None,
+    cfg: DatasetConfig,
+    out: str | Path,
+    *,
+    quick: bool = False,
+    workers: int | None = None,
+    on_done: Callable[[str, bool, dict[str, Any]], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> dict[str, Any]:
     """Solve the grid in parallel processes, drop failed solves (listed by name), write the dataset; returns manifest.
 
-    ``workers`` > 1: that many ``common.reference.dataset_worker`` children (JSON jobs in, npz + JSON status files out in a
-    scratch directory under ``out``, removed afterwards); 1: in this process. A crashed child, a missing or
+    ``workers`` > 1: that many ``common.reference.dataset_worker`` children (JSON jobs in, npz + JSON status files
+    out in a scratch directory under ``out``, removed afterwards); 1: in this process. A crashed child, a missing or
     unreadable result file count as a failed solve. ``on_done(name, ok, status)`` is called as each solve finishes
     (the CLI drives a progress bar with it). Results are assembled in grid order whatever the completion order.
 
     ``stop`` (the service passes ``rt.stop``): checked between jobs (in-process) or every
-    ``dataset_worker.STOP_POLL_S`` (workers, mid-solve too); once set, the children are terminated, the scratch directory removed, ``out`` left as it was
-    (removed if this call created it), and ``BuildCancelled`` raised.
+    ``dataset_worker.STOP_POLL_S`` (workers, mid-solve too); once set, the children are terminated, the scratch
+    directory removed, ``out`` left as it was (removed if this call created it), and ``BuildCancelled`` raised.
     """
     t0 = time.perf_counter()
     out = Path(out)
@@ -111,9 +103,16 @@ def build_dataset(
         raise
 
 
-def _build(cfg: DatasetConfig, out: Path, t0: float, *, quick: bool, workers: int | None,
-           on_done: Callable[[str, bool, dict[str, Any]], None] | None,
-           stop: threading.Event | None) -> dict[str, Any]:  # fmt: skip
+def _build(
+    cfg: DatasetConfig,
+    out: Path,
+    t0: float,
+    *,
+    quick: bool,
+    workers: int | None,
+    on_done: Callable[[str, bool, dict[str, Any]], None] | None,
+    stop: threading.Event | None,
+) -> dict[str, Any]:
     """The body of ``build_dataset`` (``out`` exists)."""
     jobs = make_jobs(cfg, quick=quick)
     table = _cfg_table(cfg)
@@ -138,8 +137,9 @@ def _build(cfg: DatasetConfig, out: Path, t0: float, *, quick: bool, workers: in
     else:
         scratch = Path(tempfile.mkdtemp(dir=out, prefix=".solves-"))
         try:
-            solve_in_workers([asdict(j) for j in jobs], table, n_workers, scratch,
-                             lambda i, result: record(jobs[i], result), stop)
+            solve_in_workers(
+                [asdict(j) for j in jobs], table, n_workers, scratch, lambda i, result: record(jobs[i], result), stop
+            )
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
     raw: dict[str, np.ndarray] = {}
@@ -163,28 +163,57 @@ def _build(cfg: DatasetConfig, out: Path, t0: float, *, quick: bool, workers: in
         win_parts.append(w.astype(np.float32))
         cmd_parts.append(np.broadcast_to(np.array(job.command, np.float32), (len(w), 3)))
         idx_parts.append(np.full(len(w), ti, np.int32))
-        entries.append({"name": job.name, "mode": job.mode, "command": list(job.command), "period": job.period,
-                        "duty": job.duty, "n_steps": int(len(xi)), "n_windows": int(len(w)),
-                        "window_offset": offset, **status})
+        entries.append(
+            {
+                "name": job.name,
+                "mode": job.mode,
+                "command": list(job.command),
+                "period": job.period,
+                "duty": job.duty,
+                "n_steps": int(len(xi)),
+                "n_windows": int(len(w)),
+                "window_offset": offset,
+                **status,
+            }
+        )
         offset += len(w)
     if not entries:
         raise RuntimeError(f"every solve failed: {[f['name'] for f in failed]}")
     windows = np.concatenate(win_parts)  # [N_w, K*22]
     stats = FeatureStats.from_windows(windows, std_floor=cfg.std_floor)
-    win_arrays = {"windows": windows, "command": np.concatenate(cmd_parts), "traj_index": np.concatenate(idx_parts),
-                  "stats_mean": stats.mean, "stats_std": stats.std}
+    win_arrays = {
+        "windows": windows,
+        "command": np.concatenate(cmd_parts),
+        "traj_index": np.concatenate(idx_parts),
+        "stats_mean": stats.mean,
+        "stats_std": stats.std,
+    }
     meta = {"K": cfg.window, "xi_dim": XI_DIM, "quick": quick, "config": table}
     ds_id = content_hash({**raw, **win_arrays}, meta)
     atomic_write_bytes(out / "trajectories.npz", npz_bytes(raw))
     atomic_write_bytes(out / "windows.npz", npz_bytes(win_arrays))
     manifest = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "id": ds_id, "created_unix": time.time(),
-        "K": cfg.window, "xi_dim": XI_DIM, "window_dim": cfg.window * XI_DIM, "quick": quick,
-        "xi_layout": layout_to_json(XI_LAYOUT), "z_layout": layout_to_json(Z_LAYOUT),
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "id": ds_id,
+        "created_unix": time.time(),
+        "K": cfg.window,
+        "xi_dim": XI_DIM,
+        "window_dim": cfg.window * XI_DIM,
+        "quick": quick,
+        "xi_layout": layout_to_json(XI_LAYOUT),
+        "z_layout": layout_to_json(Z_LAYOUT),
         "feature_groups": {k: list(v) for k, v in FEATURE_GROUPS.items()},
-        "mass": cfg.mass, "gravity": cfg.gravity, "dt": cfg.dt, "n_windows": int(len(windows)),
-        "n_trajectories": len(entries), "trajectories": entries, "failed": failed,
-        "build_time_s": time.perf_counter() - t0, "workers": n_workers, "config": table,
+        "mass": cfg.mass,
+        "gravity": cfg.gravity,
+        "dt": cfg.dt,
+        "n_windows": int(len(windows)),
+        "n_trajectories": len(entries),
+        "trajectories": entries,
+        "failed": failed,
+        "build_time_s": time.perf_counter() - t0,
+        "workers": n_workers,
+        "config": table,
         "files": {"trajectories": "trajectories.npz", "windows": "windows.npz"},
         "stats_std_floor": cfg.std_floor,
     }
@@ -222,8 +251,10 @@ class ReferenceDataset:
         self.path = Path(path)
         mpath = self.path / "manifest.json"
         if not mpath.is_file():
-            raise FileNotFoundError(f"no dataset at '{self.path}' (manifest.json missing); build one with "
-                                    f"`adp dataset build --out {self.path}`")  # fmt: skip
+            raise FileNotFoundError(
+                f"no dataset at '{self.path}' (manifest.json missing); build one with "
+                f"`adp dataset build --out {self.path}`"
+            )
         try:
             manifest = json.loads(mpath.read_bytes())
         except (OSError, ValueError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
@@ -235,12 +266,19 @@ class ReferenceDataset:
             raise DatasetError(mpath, f"not an {FORMAT} v{FORMAT_VERSION} manifest", self.path)
         self._win = _load_npz(self.path / "windows.npz", self.path)
         self._raw = _load_npz(self.path / "trajectories.npz", self.path)
-        absent = [k for k in ("id", "K", "xi_dim", "quick", "config", "trajectories", "stats_std_floor")
-                  if k not in self.manifest]  # fmt: skip
+        absent = [
+            k
+            for k in ("id", "K", "xi_dim", "quick", "config", "trajectories", "stats_std_floor")
+            if k not in self.manifest
+        ]
         if absent:
             raise DatasetError(mpath, f"lacks the fields {absent}", self.path)
-        meta = {"K": self.manifest["K"], "xi_dim": self.manifest["xi_dim"], "quick": self.manifest["quick"],
-                "config": self.manifest["config"]}
+        meta = {
+            "K": self.manifest["K"],
+            "xi_dim": self.manifest["xi_dim"],
+            "quick": self.manifest["quick"],
+            "config": self.manifest["config"],
+        }
         missing = [k for k in ("windows", "command", "traj_index", "stats_mean", "stats_std") if k not in self._win]
         if missing:
             raise DatasetError(self.path / "windows.npz", f"lacks the arrays {missing}", self.path)
@@ -269,7 +307,7 @@ class ReferenceDataset:
         if name not in self.names():
             raise KeyError(f"unknown trajectory '{name}'")
         prefix = f"{name}/"
-        return {k[len(prefix):]: v for k, v in self._raw.items() if k.startswith(prefix)}
+        return {k[len(prefix) :]: v for k, v in self._raw.items() if k.startswith(prefix)}
 
     def iter_trajectories(self) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray]]]:
         for entry in self.manifest["trajectories"]:
@@ -279,8 +317,13 @@ class ReferenceDataset:
         """Indices of windows whose command lies in [lo, hi] (inclusive, per component)."""
         return command_range_indices(self.commands, command_lo, command_hi)
 
-    def sample(self, rng: np.random.Generator, n: int, command_lo: np.ndarray | None = None,
-               command_hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def sample(
+        self,
+        rng: np.random.Generator,
+        n: int,
+        command_lo: np.ndarray | None = None,
+        command_hi: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """n windows drawn uniformly (with replacement) from those in the command range: ([n, K*F], [n, 3])."""
         idx = self.select(command_lo, command_hi)
         if len(idx) == 0:

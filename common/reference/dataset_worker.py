@@ -76,8 +76,14 @@ def cancelled(stop: threading.Event | None, done: int, total: int) -> BuildCance
     return BuildCancelled(f"dataset build cancelled after {done}/{total} solves (stop requested); nothing written")
 
 
-def solve_in_workers(jobs: Sequence[Mapping[str, Any]], table: dict[str, Any], n_workers: int, scratch: Path,
-                     record: Callable[[int, Result], None], stop: threading.Event | None = None) -> None:
+def solve_in_workers(
+    jobs: Sequence[Mapping[str, Any]],
+    table: dict[str, Any],
+    n_workers: int,
+    scratch: Path,
+    record: Callable[[int, Result], None],
+    stop: threading.Event | None = None,
+) -> None:
     """Parent side: run ``jobs`` (Job fields as JSON) on ``n_workers`` children of this module, one job in flight
     per child; ``record(job_index, result)`` as each finishes.
 
@@ -96,8 +102,13 @@ def solve_in_workers(jobs: Sequence[Mapping[str, Any]], table: dict[str, Any], n
     def start() -> None:
         log = scratch / f"worker{len(logs)}.log"
         with open(log, "wb") as err:  # the child keeps its own descriptor
-            p = subprocess.Popen([sys.executable, "-m", "common.reference.dataset_worker", str(scratch)], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, stderr=err, env=env)
+            p = subprocess.Popen(
+                [sys.executable, "-m", "common.reference.dataset_worker", str(scratch)],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=err,
+                env=env,
+            )
         logs[p] = log
         sel.register(p.stdout, selectors.EVENT_READ, p)  # type: ignore[arg-type]
         feed(p)
@@ -162,7 +173,6 @@ def solve_in_workers(jobs: Sequence[Mapping[str, Any]], table: dict[str, Any], n
 
 
 def main(argv: list[str]) -> int:
-
 
     result_dir = Path(argv[0])
     # The protocol gets a private copy of stdout; fd 1 then points at stderr, so anything a C library prints

@@ -84,9 +84,17 @@ def reference_features(traj: SRBDTrajectory, mass: float, gravity: float) -> np.
     yaw rate = omega_z^cmd.
     """
     Ldot = traj.Ldot()  # [T, 3], the rate over [k, k+1)
-    z = dynamics_features(v_com_w=traj.v_com[1:], L_com_w=traj.L_com[1:], Ldot_com_w=Ldot[:-1], f_L_w=traj.f_L[:-1],
-                          f_R_w=traj.f_R[:-1], contact=traj.contact[:-1], yaw=traj.yaw[1:], mass=mass,
-                          gravity=gravity)  # [T-1, 16]
+    z = dynamics_features(
+        v_com_w=traj.v_com[1:],
+        L_com_w=traj.L_com[1:],
+        Ldot_com_w=Ldot[:-1],
+        f_L_w=traj.f_L[:-1],
+        f_R_w=traj.f_R[:-1],
+        contact=traj.contact[:-1],
+        yaw=traj.yaw[1:],
+        mass=mass,
+        gravity=gravity,
+    )  # [T-1, 16]
     return conditioned_features(z, np.broadcast_to(traj.command, (len(traj.t) - 1, 3)), traj.command[2])
 
 
@@ -100,7 +108,12 @@ def solve_job(job: Job, cfg_table: dict[str, Any]) -> tuple[dict[str, Any], dict
     cut = traj.slice(job.cut_start, job.n_knots - job.cut_end)
     arrays = {f: getattr(cut, f) for f in RAW_FIELDS}
     finite = all(bool(np.isfinite(a).all()) for a in arrays.values())
-    status = {"status": traj.status, "success": bool(traj.success and finite), "iterations": traj.iterations,
-              "solve_time_s": traj.solve_time_s, "cost": traj.cost if np.isfinite(traj.cost) else None,
-              "finite": finite}
+    status = {
+        "status": traj.status,
+        "success": bool(traj.success and finite),
+        "iterations": traj.iterations,
+        "solve_time_s": traj.solve_time_s,
+        "cost": traj.cost if np.isfinite(traj.cost) else None,
+        "finite": finite,
+    }
     return status, arrays

@@ -64,8 +64,9 @@ def _intervals(c: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True))
 
 
-def foot_targets(p_foot: np.ndarray, contact: np.ndarray, yaw: np.ndarray, swing_height: float,
-                 ease: float = 0.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def foot_targets(
+    p_foot: np.ndarray, contact: np.ndarray, yaw: np.ndarray, swing_height: float, ease: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Sole-site position [T, 3] and yaw [T] targets of one foot.
 
     Stance frames keep the SRBD foothold. Each swing runs from one foothold to the next: horizontally at the
@@ -195,20 +196,27 @@ class WholeBodyIK:
             free[self.idx.dof[push]] = False
         return dq
 
-    def errors(self, com: np.ndarray, feet: np.ndarray, foot_yaw: np.ndarray, yaw: float,
-               ) -> dict[str, np.ndarray]:  # fmt: skip
+    def errors(
+        self,
+        com: np.ndarray,
+        feet: np.ndarray,
+        foot_yaw: np.ndarray,
+        yaw: float,
+    ) -> dict[str, np.ndarray]:
         """Task errors at the current ``forward`` state: com [3], feet [2, 3], foot_rot [2, 3], pelvis_rot [3]."""
         d = self.d
         return {
             "com": com - d.subtree_com[self.idx.pelvis],
             "feet": feet - d.site_xpos[self.sites],
-            "foot_rot": np.stack([rot_error(_rz(float(foot_yaw[i])), d.site_xmat[s].reshape(3, 3))
-                                  for i, s in enumerate(self.sites)]),
+            "foot_rot": np.stack(
+                [rot_error(_rz(float(foot_yaw[i])), d.site_xmat[s].reshape(3, 3)) for i, s in enumerate(self.sites)]
+            ),
             "pelvis_rot": rot_error(_rz(yaw), d.xmat[self.idx.pelvis].reshape(3, 3)),
-        }  # fmt: skip
+        }
 
-    def solve(self, q0: np.ndarray, com: np.ndarray, feet: np.ndarray, foot_yaw: np.ndarray, yaw: float,
-              max_iter: int) -> tuple[np.ndarray, int]:  # fmt: skip
+    def solve(
+        self, q0: np.ndarray, com: np.ndarray, feet: np.ndarray, foot_yaw: np.ndarray, yaw: float, max_iter: int
+    ) -> tuple[np.ndarray, int]:
         """Iterate DLS steps from q0 [nq]; returns (q [nq], iterations used)."""
         import mujoco
 
@@ -298,12 +306,22 @@ def frame_features(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray) ->
         ee_b[t] = (ee_w - qpos[t, b : b + 3]) @ r  # R^T (p - p_base), row-wise
         rot[t] = r
     lin_b = np.einsum("tji,tj->ti", rot, qvel[:, idx.base_dof : idx.base_dof + 3])  # R^T v_world
-    return kinematic_features(qpos_j=qpos[:, idx.qpos], qvel_j=qvel[:, idx.dof], ee_pos_b=ee_b,
-                              base_linvel_b=lin_b, base_angvel_b=qvel[:, idx.base_dof + 3 : idx.base_dof + 6])
+    return kinematic_features(
+        qpos_j=qpos[:, idx.qpos],
+        qvel_j=qvel[:, idx.dof],
+        ee_pos_b=ee_b,
+        base_linvel_b=lin_b,
+        base_angvel_b=qvel[:, idx.base_dof + 3 : idx.base_dof + 6],
+    )
 
 
-def track(model: mujoco.MjModel, traj: Mapping[str, np.ndarray], robot_com_height: float,
-          params: IKParams = IKParams(), srbd_com_height: float = 0.70) -> dict[str, np.ndarray]:
+def track(
+    model: mujoco.MjModel,
+    traj: Mapping[str, np.ndarray],
+    robot_com_height: float,
+    params: IKParams = IKParams(),
+    srbd_com_height: float = 0.70,
+) -> dict[str, np.ndarray]:
     """One IK pass over a trajectory with a fixed G1 CoM height (see ``kinematic_reference``)."""
     p_com = np.asarray(traj["p_com"], np.float64)
     contact = np.asarray(traj["contact"], np.float64)
@@ -313,16 +331,26 @@ def track(model: mujoco.MjModel, traj: Mapping[str, np.ndarray], robot_com_heigh
     feet = np.zeros((T, 2, 3))
     foot_yaw = np.zeros((T, 2))
     for i, key in enumerate(("p_L", "p_R")):
-        feet[:, i], foot_yaw[:, i] = foot_targets(np.asarray(traj[key]), contact[:, i], yaw, params.swing_height,
-                                                  params.swing_ease)  # fmt: skip
+        feet[:, i], foot_yaw[:, i] = foot_targets(
+            np.asarray(traj[key]), contact[:, i], yaw, params.swing_height, params.swing_ease
+        )
     ik = WholeBodyIK(model, params)
     qpos = np.zeros((T, model.nq))
-    out = {k: np.zeros(s) for k, s in (("com_err", T), ("foot_err", (T, 2)), ("foot_rot_err", (T, 2)),
-                                       ("pelvis_rot_err", T), ("iterations", T))}  # fmt: skip
+    out = {
+        k: np.zeros(s)
+        for k, s in (
+            ("com_err", T),
+            ("foot_err", (T, 2)),
+            ("foot_rot_err", (T, 2)),
+            ("pelvis_rot_err", T),
+            ("iterations", T),
+        )
+    }
     q = initial_qpos(model, com[0], float(yaw[0]))
     for t in range(T):
-        q, it = ik.solve(q, com[t], feet[t], foot_yaw[t], float(yaw[t]),
-                         params.first_iter if t == 0 else params.max_iter)  # fmt: skip
+        q, it = ik.solve(
+            q, com[t], feet[t], foot_yaw[t], float(yaw[t]), params.first_iter if t == 0 else params.max_iter
+        )
         ik.forward(q)
         e = ik.errors(com[t], feet[t], foot_yaw[t], float(yaw[t]))
         qpos[t] = q
@@ -332,9 +360,17 @@ def track(model: mujoco.MjModel, traj: Mapping[str, np.ndarray], robot_com_heigh
         out["pelvis_rot_err"][t] = np.linalg.norm(e["pelvis_rot"])
         out["iterations"][t] = it
     qvel = finite_difference_qvel(model, qpos, params.dt)
-    return {"qpos": qpos, "qvel": qvel, "features": frame_features(model, qpos, qvel), "com_target": com,
-            "foot_target": feet, "foot_yaw": foot_yaw, "yaw": yaw,
-            "robot_com_height": np.asarray(robot_com_height), **out}  # fmt: skip
+    return {
+        "qpos": qpos,
+        "qvel": qvel,
+        "features": frame_features(model, qpos, qvel),
+        "com_target": com,
+        "foot_target": feet,
+        "foot_yaw": foot_yaw,
+        "yaw": yaw,
+        "robot_com_height": np.asarray(robot_com_height),
+        **out,
+    }
 
 
 def worst_residual(ref: Mapping[str, np.ndarray]) -> float:
@@ -379,6 +415,5 @@ def residual_summary(ref: Mapping[str, np.ndarray]) -> dict[str, float]:
     out: dict[str, float] = {}
     for k in ("com_err", "foot_err", "foot_rot_err", "pelvis_rot_err"):
         v = np.asarray(ref[k]).reshape(-1)
-        out.update({f"{k}_max": float(v.max()), f"{k}_mean": float(v.mean()),
-                    f"{k}_p95": float(np.percentile(v, 95))})  # fmt: skip
+        out.update({f"{k}_max": float(v.max()), f"{k}_mean": float(v.mean()), f"{k}_p95": float(np.percentile(v, 95))})
     return out

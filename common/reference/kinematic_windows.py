@@ -68,7 +68,6 @@ def build_kinematic_windows(
     """
     import mujoco  # noqa: F401 (fail early if missing)
 
-
     t0 = time.perf_counter()
     ds = ReferenceDataset(dataset_dir)
     K = AMP_WINDOW if K is None else int(K)
@@ -91,7 +90,11 @@ def build_kinematic_windows(
         name = entry["name"]
         ref = kinematic_reference(model, traj, params=params, srbd_com_height=srbd_h)
         summary = {**residual_summary(ref), "robot_com_height": float(ref["robot_com_height"])}
-        ok = worst_residual(ref) <= max_residual and len(ref["features"]) >= K and bool(np.isfinite(ref["features"]).all())
+        ok = (
+            worst_residual(ref) <= max_residual
+            and len(ref["features"]) >= K
+            and bool(np.isfinite(ref["features"]).all())
+        )
         if on_done is not None:
             on_done(name, ok, summary)
         if not ok:
@@ -105,8 +108,16 @@ def build_kinematic_windows(
         tidx.append(np.full(len(w), len(entries), np.int32))
         resid.append(ref)
         frames.append(ref["features"])
-        entries.append({"name": name, "mode": entry["mode"], "command": entry["command"], "n_windows": len(w),
-                        "window_offset": offset, **summary})  # fmt: skip
+        entries.append(
+            {
+                "name": name,
+                "mode": entry["mode"],
+                "command": entry["command"],
+                "n_windows": len(w),
+                "window_offset": offset,
+                **summary,
+            }
+        )
         offset += len(w)
     if not entries:
         raise RuntimeError(f"IK failed on every trajectory: {[f['name'] for f in failed]}")
@@ -114,18 +125,40 @@ def build_kinematic_windows(
     floor = float(ds.manifest.get("stats_std_floor", 1e-2))
     stats = FeatureStats.from_windows(windows, std_floor=floor)
     fstats = FeatureStats.from_windows(np.concatenate(frames), std_floor=floor)  # per frame [76], for d_kin
-    arrays.update({"windows": windows, "command": np.concatenate(cmd), "mode": np.concatenate(mode),
-                   "traj_index": np.concatenate(tidx), "stats_mean": stats.mean, "stats_std": stats.std,
-                   "frame_mean": fstats.mean, "frame_std": fstats.std})  # fmt: skip
+    arrays.update(
+        {
+            "windows": windows,
+            "command": np.concatenate(cmd),
+            "mode": np.concatenate(mode),
+            "traj_index": np.concatenate(tidx),
+            "stats_mean": stats.mean,
+            "stats_std": stats.std,
+            "frame_mean": fstats.mean,
+            "frame_std": fstats.std,
+        }
+    )
     info = {"dataset_id": ds.id, "K": K, "kin_dim": KIN_DIM, "ik": asdict(params), "robot": asdict(robot)}
     meta = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, **info, "hash": content_hash(arrays, info),
-        "window_dim": K * KIN_DIM, "layout": layout_to_json(KIN_LAYOUT), "ee_order": list(EE_ORDER),
-        "n_windows": int(len(windows)), "trajectories": entries, "failed": failed, "max_residual": max_residual,
-        "residuals": residual_summary({k: np.concatenate([np.reshape(r[k], -1) for r in resid])
-                                       for k in ("com_err", "foot_err", "foot_rot_err", "pelvis_rot_err")}),
-        "build_time_s": time.perf_counter() - t0, "files": {"windows": WINDOWS_FILE},
-    }  # fmt: skip
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        **info,
+        "hash": content_hash(arrays, info),
+        "window_dim": K * KIN_DIM,
+        "layout": layout_to_json(KIN_LAYOUT),
+        "ee_order": list(EE_ORDER),
+        "n_windows": int(len(windows)),
+        "trajectories": entries,
+        "failed": failed,
+        "max_residual": max_residual,
+        "residuals": residual_summary(
+            {
+                k: np.concatenate([np.reshape(r[k], -1) for r in resid])
+                for k in ("com_err", "foot_err", "foot_rot_err", "pelvis_rot_err")
+            }
+        ),
+        "build_time_s": time.perf_counter() - t0,
+        "files": {"windows": WINDOWS_FILE},
+    }
     out = Path(dataset_dir)
     atomic_write_bytes(out / WINDOWS_FILE, npz_bytes(arrays))
     atomic_write_text(out / META_FILE, json.dumps(meta, indent=1))  # written last: marks completion
@@ -134,7 +167,8 @@ def build_kinematic_windows(
 
 def load_kinematic_windows(dataset_dir: str | Path) -> tuple[np.ndarray, FeatureStats, dict[str, Any]]:
     """(windows [N, K*76] float32, their normaliser [K*76], the JSON meta + arrays 'command' [N, 3], 'mode' [N],
-    'traj_index' [N] and 'frame_stats' (the per-frame normaliser [76], e.g. for the sensitivity analysis's d_kin)). Raises ValueError if the sidecar belongs to another dataset id or its content hash is off."""
+    'traj_index' [N] and 'frame_stats' (the per-frame normaliser [76], e.g. for the sensitivity analysis's
+    d_kin)). Raises ValueError if the sidecar belongs to another dataset id or its content hash is off."""
     d = Path(dataset_dir)
     mpath = d / META_FILE
     if not mpath.is_file():
@@ -144,14 +178,21 @@ def load_kinematic_windows(dataset_dir: str | Path) -> tuple[np.ndarray, Feature
         raise ValueError(f"'{mpath}' is not an {FORMAT} v{FORMAT_VERSION} file")
     ds_id = _dataset_id(d)
     if meta["dataset_id"] != ds_id:
-        raise ValueError(f"kinematic windows in '{d}' were built from dataset {meta['dataset_id']}, the dataset "
-                         f"is now {ds_id}: rebuild with `adp dataset-kin build {d}`")  # fmt: skip
+        raise ValueError(
+            f"kinematic windows in '{d}' were built from dataset {meta['dataset_id']}, the dataset "
+            f"is now {ds_id}: rebuild with `adp dataset-kin build {d}`"
+        )
     with np.load(d / WINDOWS_FILE, allow_pickle=False) as z:
         arrays = {k: np.asarray(z[k]) for k in z.files}
     info = {k: meta[k] for k in ("dataset_id", "K", "kin_dim", "ik", "robot")}
     if content_hash(arrays, info) != meta["hash"]:
         raise ValueError(f"'{d / WINDOWS_FILE}' content hash does not match '{mpath}' (corrupt or partial)")
     stats = FeatureStats(mean=arrays["stats_mean"], std=arrays["stats_std"])
-    meta = {**meta, "command": arrays["command"], "mode": arrays["mode"], "traj_index": arrays["traj_index"],
-            "frame_stats": FeatureStats(mean=arrays["frame_mean"], std=arrays["frame_std"])}  # fmt: skip
+    meta = {
+        **meta,
+        "command": arrays["command"],
+        "mode": arrays["mode"],
+        "traj_index": arrays["traj_index"],
+        "frame_stats": FeatureStats(mean=arrays["frame_mean"], std=arrays["frame_std"]),
+    }
     return arrays["windows"], stats, meta

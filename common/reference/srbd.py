@@ -18,8 +18,12 @@ import numpy as np
 # Inscribed 8-face friction pyramid: n_j . f_xy <= mu cos(pi/8) f_z keeps every force inside the exact cone.
 PYRAMID_FACES = 8
 PYRAMID_NORMALS = np.stack(
-    [np.cos(np.arange(PYRAMID_FACES) * 2 * np.pi / PYRAMID_FACES + np.pi / PYRAMID_FACES),
-     np.sin(np.arange(PYRAMID_FACES) * 2 * np.pi / PYRAMID_FACES + np.pi / PYRAMID_FACES)], axis=1)  # [8, 2]
+    [
+        np.cos(np.arange(PYRAMID_FACES) * 2 * np.pi / PYRAMID_FACES + np.pi / PYRAMID_FACES),
+        np.sin(np.arange(PYRAMID_FACES) * 2 * np.pi / PYRAMID_FACES + np.pi / PYRAMID_FACES),
+    ],
+    axis=1,
+)  # [8, 2]
 PYRAMID_SCALE = float(np.cos(np.pi / PYRAMID_FACES))
 
 
@@ -90,10 +94,24 @@ class SRBDTrajectory:
         """Knots [start, stop) (used to cut the start transient and the end effect)."""
         s = np.s_[start:stop]
         return SRBDTrajectory(
-            t=self.t[s], p_com=self.p_com[s], v_com=self.v_com[s], L_com=self.L_com[s], p_L=self.p_L[s],
-            p_R=self.p_R[s], f_L=self.f_L[s], f_R=self.f_R[s], contact=self.contact[s], yaw=self.yaw[s],
-            command=self.command, status=self.status, success=self.success, iterations=self.iterations,
-            solve_time_s=self.solve_time_s, cost=self.cost, extra=dict(self.extra))
+            t=self.t[s],
+            p_com=self.p_com[s],
+            v_com=self.v_com[s],
+            L_com=self.L_com[s],
+            p_L=self.p_L[s],
+            p_R=self.p_R[s],
+            f_L=self.f_L[s],
+            f_R=self.f_R[s],
+            contact=self.contact[s],
+            yaw=self.yaw[s],
+            command=self.command,
+            status=self.status,
+            success=self.success,
+            iterations=self.iterations,
+            solve_time_s=self.solve_time_s,
+            cost=self.cost,
+            extra=dict(self.extra),
+        )
 
     def Ldot(self) -> np.ndarray:
         """Angular momentum rate of eq. (2b) at each knot: sum_i (p^i - p_com) x f^i, [N, 3]."""
@@ -164,7 +182,7 @@ def footholds(command: np.ndarray, gait: Gait, t: np.ndarray, params: SRBDParams
             p[a:b, 2] = 4 * params.swing_height * s * (1 - s)
         if intervals:  # before the first / after the last stance: hold the nearest foothold
             p[: intervals[0][0]] = holds[0]
-            p[intervals[-1][1]:] = holds[-1]
+            p[intervals[-1][1] :] = holds[-1]
         feet.append(p)
     return feet[0], feet[1], contact
 
@@ -173,8 +191,11 @@ def _cross(a: Any, b: Any) -> Any:
     """Column-wise cross product of 3 x N CasADi matrices."""
     import casadi as ca
 
-    return ca.vertcat(a[1, :] * b[2, :] - a[2, :] * b[1, :], a[2, :] * b[0, :] - a[0, :] * b[2, :],
-                      a[0, :] * b[1, :] - a[1, :] * b[0, :])
+    return ca.vertcat(
+        a[1, :] * b[2, :] - a[2, :] * b[1, :],
+        a[2, :] * b[0, :] - a[0, :] * b[2, :],
+        a[0, :] * b[1, :] - a[1, :] * b[0, :],
+    )
 
 
 _SOLVERS: dict[tuple[int, SRBDParams], Any] = {}
@@ -201,20 +222,35 @@ def _build_solver(N: int, params: SRBDParams) -> Any:
     fL, fR = mg * U[0:3, :], mg * U[3:6, :]
     a = (fL + fR) / m - ca.repmat(ca.DM([0.0, 0.0, g]), 1, N - 1)  # eq. (2a): m a = m g + sum f
     Ldot = _cross(PL - p, fL) + _cross(PR - p, fR)  # eq. (2b)
-    dyn = ca.vertcat(X[0:3, 1:] - (p + dt * v + 0.5 * dt**2 * a), X[3:6, 1:] - (v + dt * a), X[6:9, 1:] - (L + dt * Ldot))
+    dyn = ca.vertcat(
+        X[0:3, 1:] - (p + dt * v + 0.5 * dt**2 * a), X[3:6, 1:] - (v + dt * a), X[6:9, 1:] - (L + dt * Ldot)
+    )
     force_cap = ca.vertcat(U[2, :] - params.f_max / mg * Rho[0, :], U[5, :] - params.f_max / mg * Rho[1, :])  # <= 0
     cone = []
     for off in (0, 3):  # inscribed 8-face pyramid: n_j . f_xy - mu cos(pi/8) f_z <= 0
         for n in PYRAMID_NORMALS:
             cone.append(n[0] * U[off, :] + n[1] * U[off + 1, :] - params.mu * PYRAMID_SCALE * U[off + 2, :])
     G = ca.vertcat(ca.vec(dyn), ca.vec(force_cap), ca.vec(ca.vertcat(*cone)), X[:, 0] - X0)
-    J = (params.q_v * ca.sumsqr(X[3:5, :] - Vref) + params.q_L * ca.sumsqr(X[6:9, :])
-         + params.q_z * ca.sumsqr(X[2, :] - params.com_height) + params.q_vz * ca.sumsqr(X[5, :])
-         + params.r_f * ca.sumsqr(U))
+    J = (
+        params.q_v * ca.sumsqr(X[3:5, :] - Vref)
+        + params.q_L * ca.sumsqr(X[6:9, :])
+        + params.q_z * ca.sumsqr(X[2, :] - params.com_height)
+        + params.q_vz * ca.sumsqr(X[5, :])
+        + params.r_f * ca.sumsqr(U)
+    )
     w = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(Rho))
     P = ca.vertcat(ca.vec(PL), ca.vec(PR), ca.vec(Vref), X0)
-    opts: dict[str, Any] = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": params.max_iter,
-                                           "linear_solver": "mumps", "tol": 1e-8, "constr_viol_tol": 1e-9}}
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "ipopt": {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": params.max_iter,
+            "linear_solver": "mumps",
+            "tol": 1e-8,
+            "constr_viol_tol": 1e-9,
+        },
+    }
     solver = ca.nlpsol("srbd_to", "ipopt", {"x": w, "p": P, "f": J, "g": G}, opts)
     n_eq = 9 * (N - 1)
     return solver, n_eq, G.shape[0]
@@ -228,8 +264,10 @@ def solve_srbd_to(command: np.ndarray, gait: Gait, n_knots: int, params: SRBDPar
     t = np.arange(N) * dt
     p_L, p_R, contact = footholds(command, gait, t, params)
     p_nom, yaw = nominal_path(command, t, params.com_height)
-    v_ref = np.stack([np.cos(yaw) * command[0] - np.sin(yaw) * command[1],
-                      np.sin(yaw) * command[0] + np.cos(yaw) * command[1]], axis=1)  # [N, 2] world frame
+    v_ref = np.stack(
+        [np.cos(yaw) * command[0] - np.sin(yaw) * command[1], np.sin(yaw) * command[0] + np.cos(yaw) * command[1]],
+        axis=1,
+    )  # [N, 2] world frame
     key = (N, params)
     if key not in _SOLVERS:
         _SOLVERS[key] = _build_solver(N, params)
@@ -245,9 +283,9 @@ def solve_srbd_to(command: np.ndarray, gait: Gait, n_knots: int, params: SRBDPar
     ubx = np.full_like(lbx, np.inf)
     lbU = np.full((6, N - 1), -np.inf)
     lbU[[2, 5]] = 0.0
-    lbx[nx:nx + nu] = lbU.T.reshape(-1)
-    lbx[nx + nu:] = 0.0
-    ubx[nx + nu:] = contact[:-1].reshape(-1)  # column-major vec of Rho [2, N-1]
+    lbx[nx : nx + nu] = lbU.T.reshape(-1)
+    lbx[nx + nu :] = 0.0
+    ubx[nx + nu :] = contact[:-1].reshape(-1)  # column-major vec of Rho [2, N-1]
     x0_state = np.r_[p_nom[0], v_ref[0], 0.0, 0.0, 0.0, 0.0]  # on the path, at the command, no momentum
     par = np.concatenate([p_L[:-1].reshape(-1), p_R[:-1].reshape(-1), v_ref.reshape(-1), x0_state])
 
@@ -267,10 +305,23 @@ def solve_srbd_to(command: np.ndarray, gait: Gait, n_knots: int, params: SRBDPar
     stats = solver.stats()
     w = np.asarray(sol["x"]).reshape(-1)
     Xv = w[:nx].reshape(N, 9)
-    Uv = mg * w[nx:nx + nu].reshape(N - 1, 6)
+    Uv = mg * w[nx : nx + nu].reshape(N - 1, 6)
     Uv = np.concatenate([Uv, Uv[-1:]], axis=0)  # hold the last force on the final knot (cut later)
     return SRBDTrajectory(
-        t=t, p_com=Xv[:, 0:3].copy(), v_com=Xv[:, 3:6].copy(), L_com=Xv[:, 6:9].copy(), p_L=p_L, p_R=p_R,
-        f_L=Uv[:, 0:3].copy(), f_R=Uv[:, 3:6].copy(), contact=contact, yaw=yaw, command=command,
-        status=str(stats.get("return_status", "unknown")), success=bool(stats.get("success", False)),
-        iterations=int(stats.get("iter_count", -1)), solve_time_s=elapsed, cost=float(sol["f"]))
+        t=t,
+        p_com=Xv[:, 0:3].copy(),
+        v_com=Xv[:, 3:6].copy(),
+        L_com=Xv[:, 6:9].copy(),
+        p_L=p_L,
+        p_R=p_R,
+        f_L=Uv[:, 0:3].copy(),
+        f_R=Uv[:, 3:6].copy(),
+        contact=contact,
+        yaw=yaw,
+        command=command,
+        status=str(stats.get("return_status", "unknown")),
+        success=bool(stats.get("success", False)),
+        iterations=int(stats.get("iter_count", -1)),
+        solve_time_s=elapsed,
+        cost=float(sol["f"]),
+    )

@@ -232,13 +232,21 @@ class RunningMeanStd:
 
     def torch_state(self) -> dict[str, Any]:
         """Checkpoint form: tensors and floats only (torch.load(weights_only=True) can read it)."""
-        return {"mean": torch.from_numpy(self.mean.copy()), "var": torch.from_numpy(self.var.copy()),
-                "count": float(self.count), "clip": self.clip, "eps": self.eps}
+        return {
+            "mean": torch.from_numpy(self.mean.copy()),
+            "var": torch.from_numpy(self.var.copy()),
+            "count": float(self.count),
+            "clip": self.clip,
+            "eps": self.eps,
+        }
 
     @classmethod
     def from_torch_state(cls, state: Mapping[str, Any]) -> RunningMeanStd:
-        return cls.from_state({"mean": state["mean"].numpy(), "var": state["var"].numpy(), "count": state["count"]},
-                              clip=float(state["clip"]), eps=float(state["eps"]))
+        return cls.from_state(
+            {"mean": state["mean"].numpy(), "var": state["var"].numpy(), "count": state["count"]},
+            clip=float(state["clip"]),
+            eps=float(state["eps"]),
+        )
 
 
 class ActorPolicy:

@@ -102,9 +102,7 @@ def gaussian_kl(
     ).sum(-1)
 
 
-def adaptive_lr(
-    lr: float, kl: float, desired_kl: float, lr_min: float, lr_max: float, factor: float = 1.5
-) -> float:
+def adaptive_lr(lr: float, kl: float, desired_kl: float, lr_min: float, lr_max: float, factor: float = 1.5) -> float:
     """rsl_rl's KL rule: kl > 2 kl* -> lr / 1.5 (floored at lr_min); kl < kl*/2 -> lr * 1.5 (capped); else same.
 
     Applied once per update to the KL the whole update caused (see ``PPO.update``), not per mini-batch."""
@@ -233,8 +231,16 @@ class PPO:
             sigma0 = self.actor.log_std.exp().expand_as(mu0)  # [N, A]
         n = batch.size
         mb = max(1, n // cfg.num_minibatches)
-        sums = {"surrogate": 0.0, "value": 0.0, "entropy": 0.0, "kl": 0.0, "approx_kl_behaviour": 0.0,
-                "clip_fraction": 0.0, "grad_norm": 0.0, "critic_grad_norm": 0.0}
+        sums = {
+            "surrogate": 0.0,
+            "value": 0.0,
+            "entropy": 0.0,
+            "kl": 0.0,
+            "approx_kl_behaviour": 0.0,
+            "clip_fraction": 0.0,
+            "grad_norm": 0.0,
+            "critic_grad_norm": 0.0,
+        }
         steps = actor_steps = skipped = 0
         actor_on = True  # False once the update's KL passed the early-stop bound: the critic trains on
         stop_kl = cfg.kl_early_stop * cfg.desired_kl if cfg.kl_early_stop > 0.0 else float("inf")
@@ -268,8 +274,9 @@ class PPO:
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(self.actor_params, cfg.max_grad_norm) if actor_on else \
-                    torch.zeros(())
+                grad_norm = (
+                    nn.utils.clip_grad_norm_(self.actor_params, cfg.max_grad_norm) if actor_on else torch.zeros(())
+                )
                 critic_norm = nn.utils.clip_grad_norm_(self.critic_params, cfg.max_grad_norm)
                 if not (torch.isfinite(grad_norm) and torch.isfinite(critic_norm)):
                     skipped += 1
@@ -281,9 +288,16 @@ class PPO:
                 self.critic_opt.step()
                 self.nonfinite_in_row = 0
                 steps += 1
-                for key, val in (("surrogate", surr), ("value", v_loss), ("entropy", entropy), ("kl", kl),
-                                 ("approx_kl_behaviour", approx_kl), ("clip_fraction", clip_frac),
-                                 ("grad_norm", grad_norm), ("critic_grad_norm", critic_norm)):
+                for key, val in (
+                    ("surrogate", surr),
+                    ("value", v_loss),
+                    ("entropy", entropy),
+                    ("kl", kl),
+                    ("approx_kl_behaviour", approx_kl),
+                    ("clip_fraction", clip_frac),
+                    ("grad_norm", grad_norm),
+                    ("critic_grad_norm", critic_norm),
+                ):
                     sums[key] += float(val.detach())
         out = {f"ppo/{k}": v / max(steps, 1) for k, v in sums.items()}
         with torch.no_grad():  # KL(pi_before || pi_after) over the whole batch: what the lr rule controls

@@ -66,12 +66,14 @@ def compose_reward(
             r_R = arr if r_R is None else r_R + arr
         elif name.startswith(PRIOR_PREFIX):
             if wanted is not None and name != wanted:
-                raise ValueError(f"reward_terms['{name}']: prior term of another method; method '{method}' "
-                                 f"expects '{wanted}'")
+                raise ValueError(
+                    f"reward_terms['{name}']: prior term of another method; method '{method}' expects '{wanted}'"
+                )
             r_D = arr
         else:
-            raise ValueError(f"reward_terms['{name}']: name must start with '{TASK_PREFIX}', "
-                             f"'{REG_PREFIX}' or '{PRIOR_PREFIX}'")
+            raise ValueError(
+                f"reward_terms['{name}']: name must start with '{TASK_PREFIX}', '{REG_PREFIX}' or '{PRIOR_PREFIX}'"
+            )
     if shape is None:
         raise ValueError("reward_terms: no term")
     if wanted is not None and r_D is None:
@@ -88,8 +90,10 @@ def compose_reward(
     f32_max = float(np.finfo(np.float32).max)
     if not np.all(np.isfinite(total)) or float(np.max(np.abs(total), initial=0.0)) > f32_max:
         # finite terms can still sum (or weight) past float32: the learner would train on inf
-        raise ValueError(f"reward_terms: the total reward (eq. 1) overflows float32 (|r| > {f32_max:.3g}); "
-                         "check the terms' magnitudes and w_G / w_D / w_R")
+        raise ValueError(
+            f"reward_terms: the total reward (eq. 1) overflows float32 (|r| > {f32_max:.3g}); "
+            "check the terms' magnitudes and w_G / w_D / w_R"
+        )
     metrics["reward/r_G"] = float(r_G.mean())
     metrics["reward/r_D"] = float(r_D.mean())
     metrics["reward/r_R"] = float(r_R.mean())

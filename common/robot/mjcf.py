@@ -62,25 +62,48 @@ def _sub(parent: ET.Element, tag: str, **attrs: str) -> ET.Element:
 def _visual_capsule(body: ET.Element, to: np.ndarray, radius: float) -> None:
     if float(np.linalg.norm(to)) < 1e-3:
         return
-    _sub(body, "geom", type="capsule", fromto=_fmt([0, 0, 0, *to]), size=repr(radius), rgba="0.6 0.6 0.65 1",
-         **_VISUAL_BITS)
+    _sub(
+        body,
+        "geom",
+        type="capsule",
+        fromto=_fmt([0, 0, 0, *to]),
+        size=repr(radius),
+        rgba="0.6 0.6 0.65 1",
+        **_VISUAL_BITS,
+    )
 
 
-def _add_body(parent: ET.Element, body: dict[str, Any], children: dict[str, list[dict[str, Any]]], *,
-              visual: bool) -> None:
+def _add_body(
+    parent: ET.Element, body: dict[str, Any], children: dict[str, list[dict[str, Any]]], *, visual: bool
+) -> None:
     el = _sub(parent, "body", name=body["name"], pos=_fmt(body["pos"]))
     if "quat" in body:
         el.set("quat", _fmt(body["quat"]))
     inertial = body["inertial"]
-    _sub(el, "inertial", pos=_fmt(inertial["pos"]), quat=_fmt(inertial["quat"]), mass=repr(float(inertial["mass"])),
-         diaginertia=_fmt(inertial["diaginertia"]))
+    _sub(
+        el,
+        "inertial",
+        pos=_fmt(inertial["pos"]),
+        quat=_fmt(inertial["quat"]),
+        mass=repr(float(inertial["mass"])),
+        diaginertia=_fmt(inertial["diaginertia"]),
+    )
     if body["joint"] == "free":
         _sub(el, "freejoint", name="floating_base")
     else:
         name = body["joint"]["name"]
         spec = joint_spec(name)
-        _sub(el, "joint", name=name, type="hinge", axis=_fmt(spec["axis"]), range=_fmt(spec["range"]),
-             limited="true", armature=repr(float(spec["armature"])), frictionloss=repr(float(spec["frictionloss"])))
+        _sub(
+            el,
+            "joint",
+            name=name,
+            type="hinge",
+            axis=_fmt(spec["axis"]),
+            range=_fmt(spec["range"]),
+            limited="true",
+            armature=repr(float(spec["armature"])),
+            frictionloss=repr(float(spec["frictionloss"])),
+        )
     _add_collision_and_sites(el, body["name"])
     kids = children.get(body["name"], [])
     if visual:
@@ -96,19 +119,43 @@ def _add_collision_and_sites(el: ET.Element, body: str) -> None:
     fig = figures()
     if body == names.PELVIS:
         # Sphere around the pelvis block: touches the floor only after a fall.
-        _sub(el, "geom", name="pelvis_collision", type="sphere", size="0.07", pos="0 0 -0.05", rgba="0.2 0.2 0.8 0.3",
-             **_ROBOT_BITS)
+        _sub(
+            el,
+            "geom",
+            name="pelvis_collision",
+            type="sphere",
+            size="0.07",
+            pos="0 0 -0.05",
+            rgba="0.2 0.2 0.8 0.3",
+            **_ROBOT_BITS,
+        )
         _sub(el, "site", name=names.IMU_PELVIS_SITE, pos=_fmt(fig["imu_pelvis_site"]["pos"]), size="0.01")
     elif body == names.TORSO:
         # Capsule from the waist to the head: its floor contact marks a fall.
-        _sub(el, "geom", name="torso_collision", type="capsule", fromto="0 0 0.08 0 0 0.36", size="0.09",
-             rgba="0.2 0.2 0.8 0.3", **_ROBOT_BITS)
+        _sub(
+            el,
+            "geom",
+            name="torso_collision",
+            type="capsule",
+            fromto="0 0 0.08 0 0 0.36",
+            size="0.09",
+            rgba="0.2 0.2 0.8 0.3",
+            **_ROBOT_BITS,
+        )
         _sub(el, "site", name=names.IMU_TORSO_SITE, pos=_fmt(fig["imu_torso_site"]["pos"]), size="0.01")
     elif body in names.FOOT_BODIES:
         side = 0 if body == names.FOOT_BODIES[0] else 1
         box = fig["foot_box"]
-        _sub(el, "geom", name=names.FOOT_GEOMS[side], type="box", size=_fmt(box["half_size"]), pos=_fmt(box["pos"]),
-             rgba="0.8 0.3 0.2 1", **_ROBOT_BITS)
+        _sub(
+            el,
+            "geom",
+            name=names.FOOT_GEOMS[side],
+            type="box",
+            size=_fmt(box["half_size"]),
+            pos=_fmt(box["pos"]),
+            rgba="0.8 0.3 0.2 1",
+            **_ROBOT_BITS,
+        )
         _sub(el, "site", name=names.FOOT_SITES[side], pos=_fmt(fig["foot_site"]["pos"]), size="0.01")
 
 
@@ -127,18 +174,26 @@ def _add_sensors(root: ET.Element) -> None:
     _sub(sens, "subtreecom", name=s.COM_POS, body=names.PELVIS)
     _sub(sens, "subtreelinvel", name=s.COM_LINVEL, body=names.PELVIS)
     _sub(sens, "subtreeangmom", name=s.COM_ANGMOM, body=names.PELVIS)
-    for site, pos, vel in zip(names.FOOT_SITES, (s.LEFT_FOOT_POS, s.RIGHT_FOOT_POS),
-                              (s.LEFT_FOOT_LINVEL, s.RIGHT_FOOT_LINVEL), strict=True):
+    for site, pos, vel in zip(
+        names.FOOT_SITES, (s.LEFT_FOOT_POS, s.RIGHT_FOOT_POS), (s.LEFT_FOOT_LINVEL, s.RIGHT_FOOT_LINVEL), strict=True
+    ):
         _sub(sens, "framepos", name=pos, objtype="site", objname=site)
         _sub(sens, "framelinvel", name=vel, objtype="site", objname=site)
     # Net force of all foot-floor contacts in the world frame (reduce="netforce"); "found" = number of contacts.
     # geom1 = floor, geom2 = foot: the force is the one the floor exerts on the foot (+z when standing).
     for geom, sname in zip(names.FOOT_GEOMS, (s.LEFT_FOOT_FORCE, s.RIGHT_FOOT_FORCE), strict=True):
-        _sub(sens, "contact", name=sname, geom1=names.FLOOR_GEOM, geom2=geom, num="1", data="found force",
-             reduce="netforce")
+        _sub(
+            sens,
+            "contact",
+            name=sname,
+            geom1=names.FLOOR_GEOM,
+            geom2=geom,
+            num="1",
+            data="found force",
+            reduce="netforce",
+        )
     for geom, sname in zip(names.TERMINATION_GEOMS, (s.PELVIS_CONTACT, s.TORSO_CONTACT), strict=True):
-        _sub(sens, "contact", name=sname, geom1=names.FLOOR_GEOM, geom2=geom, num="1", data="found",
-             reduce="mindist")
+        _sub(sens, "contact", name=sname, geom1=names.FLOOR_GEOM, geom2=geom, num="1", data="found", reduce="mindist")
 
 
 def build_g1_xml(cfg: RobotConfig) -> str:
@@ -146,8 +201,16 @@ def build_g1_xml(cfg: RobotConfig) -> str:
     fig = figures()
     root = ET.Element("mujoco", model="adp_g1_29dof")
     _sub(root, "compiler", angle="radian", inertiafromgeom="false", autolimits="true")
-    opt = _sub(root, "option", timestep=repr(cfg.physics_dt), integrator=cfg.integrator, cone=cfg.cone,
-               solver="Newton", iterations=str(cfg.solver_iterations), ls_iterations=str(cfg.ls_iterations))
+    opt = _sub(
+        root,
+        "option",
+        timestep=repr(cfg.physics_dt),
+        integrator=cfg.integrator,
+        cone=cfg.cone,
+        solver="Newton",
+        iterations=str(cfg.solver_iterations),
+        ls_iterations=str(cfg.ls_iterations),
+    )
     _sub(opt, "flag", energy="disable")
     default = _sub(root, "default")
     _sub(default, "geom", condim="3", friction=_fmt([cfg.foot_friction, 0.005, 0.0001]))
@@ -166,8 +229,16 @@ def build_g1_xml(cfg: RobotConfig) -> str:
         spec = joint_spec(joint)
         # Position servo tau = kp (q* - q) - kv qdot, clamped to +-torque (the motor's limit); the kv term is
         # integrated implicitly by implicitfast. ctrl is the joint target, limited to the joint's range.
-        _sub(act, "position", name=actuator, joint=joint, kp=repr(float(spec["kp"])), kv=repr(float(spec["kv"])),
-             ctrlrange=_fmt(spec["range"]), forcerange=_fmt([-spec["torque"], spec["torque"]]))
+        _sub(
+            act,
+            "position",
+            name=actuator,
+            joint=joint,
+            kp=repr(float(spec["kp"])),
+            kv=repr(float(spec["kv"])),
+            ctrlrange=_fmt(spec["range"]),
+            forcerange=_fmt([-spec["torque"], spec["torque"]]),
+        )
     _add_sensors(root)
 
     qpos = [0.0, 0.0, pose.STANDING_BASE_HEIGHT, 1.0, 0.0, 0.0, 0.0, *pose.standing_joint_targets()]

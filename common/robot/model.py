@@ -68,9 +68,11 @@ def check_reference_constants(model: mujoco.MjModel, cfg: DatasetConfig) -> None
     must be the model's g."""
     m = total_mass(model)
     if abs(cfg.mass - m) > MASS_TOLERANCE * m:
-        raise ConfigError(f"config key 'dataset.mass' ({cfg.mass} kg) and the mass of the 'robot.model' model "
-                          f"({m:.3f} kg) differ by more than {MASS_TOLERANCE:.0%}: set dataset.mass to the robot's "
-                          "mass (and rebuild the dataset)")
+        raise ConfigError(
+            f"config key 'dataset.mass' ({cfg.mass} kg) and the mass of the 'robot.model' model "
+            f"({m:.3f} kg) differ by more than {MASS_TOLERANCE:.0%}: set dataset.mass to the robot's "
+            "mass (and rebuild the dataset)"
+        )
     g = gravity(model)
     if abs(cfg.gravity - g) > 1e-6:
         raise ConfigError(f"config key 'dataset.gravity' ({cfg.gravity}) is not the robot model's gravity ({g})")

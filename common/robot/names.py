@@ -32,8 +32,15 @@ STAND_KEYFRAME = "stand"  # MJCF keyframe: nominal standing pose, soles on the f
 
 # Kinematic chains by part; a joint is '<side>_<part>_joint' and moves the body '<side>_<part>_link'.
 LEG_PARTS: tuple[str, ...] = ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-ARM_PARTS: tuple[str, ...] = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch",
-                              "wrist_yaw")  # fmt: skip
+ARM_PARTS: tuple[str, ...] = (
+    "shoulder_pitch",
+    "shoulder_roll",
+    "shoulder_yaw",
+    "elbow",
+    "wrist_roll",
+    "wrist_pitch",
+    "wrist_yaw",
+)
 SIDES: tuple[str, str] = ("left", "right")
 
 LEG_JOINTS: tuple[str, ...] = tuple(f"{side}_{j}_joint" for side in SIDES for j in LEG_PARTS)

@@ -26,8 +26,17 @@ MAX_NDIM = 8
 MAX_TREE_DEPTH = 8  # nesting of generic maps (params / manifests); deeper is almost surely a bug or an attack
 
 _DTYPES: tuple[str, ...] = (
-    "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "bool",
-)  # fmt: skip
+    "float32",
+    "float64",
+    "int8",
+    "int16",
+    "int32",
+    "int64",
+    "uint8",
+    "uint16",
+    "uint32",
+    "bool",
+)
 _CODE_OF = {name: i for i, name in enumerate(_DTYPES)}
 ALLOWED_DTYPES = frozenset(_DTYPES)
 
@@ -88,15 +97,27 @@ class Field:
     doc: str = ""
 
 
-def array(dtype: str | tuple[str, ...], shape: tuple[Dim, ...] | None, *, finite: bool = True,
-          optional: bool = False, doc: str = "") -> Field:  # fmt: skip
+def array(
+    dtype: str | tuple[str, ...],
+    shape: tuple[Dim, ...] | None,
+    *,
+    finite: bool = True,
+    optional: bool = False,
+    doc: str = "",
+) -> Field:
     """A numpy array of one of ``dtype`` with a shape pattern (ints exact, names shared across fields, None any)."""
     dts = (dtype,) if isinstance(dtype, str) else tuple(dtype)
     return Field("array", dts, shape, finite and any(d.startswith("float") for d in dts), not optional, doc=doc)
 
 
-def array_map(dtype: str | tuple[str, ...], shape: tuple[Dim, ...] | None = None, *, finite: bool = True,
-              optional: bool = False, doc: str = "") -> Field:  # fmt: skip
+def array_map(
+    dtype: str | tuple[str, ...],
+    shape: tuple[Dim, ...] | None = None,
+    *,
+    finite: bool = True,
+    optional: bool = False,
+    doc: str = "",
+) -> Field:
     """A map name -> array; every value obeys the same dtype and shape pattern (e.g. reward terms [T, E])."""
     dts = (dtype,) if isinstance(dtype, str) else tuple(dtype)
     return Field("array_map", dts, shape, finite, not optional, doc=doc)
@@ -231,8 +252,7 @@ class _Checker:
                 if bound is None:
                     self.dims[want] = (size, where)
                 elif bound[0] != size:
-                    raise WireError(f"dim {i} ('{want}') is {size}, but '{want}' = {bound[0]} from '{bound[1]}'",
-                                    where)  # fmt: skip
+                    raise WireError(f"dim {i} ('{want}') is {size}, but '{want}' = {bound[0]} from '{bound[1]}'", where)
 
     def array(self, v: Any, f: Field, where: str) -> None:
         if not isinstance(v, np.ndarray):
@@ -350,15 +370,15 @@ class Message:
     body: dict[str, Any] = field(default_factory=dict)
 
 
-def pack(sch: Schema, body: Mapping[str, Any], *, limits: WireLimits | None = None,
-         validate_body: bool = True) -> bytes:  # fmt: skip
+def pack(
+    sch: Schema, body: Mapping[str, Any], *, limits: WireLimits | None = None, validate_body: bool = True
+) -> bytes:
     """Validate ``body`` against ``sch`` and pack ``{kind, v, body}``; raises WireError naming the field.
     ``validate_body=False`` is for tests that forge invalid messages (the receiver validates anyway)."""
     lim = limits or DEFAULT_LIMITS
     clean = validate(sch, body) if validate_body else dict(body)
     try:
-        data = msgpack.packb({"kind": sch.name, "v": sch.version, "body": clean}, default=_default,
-                             use_bin_type=True)  # fmt: skip
+        data = msgpack.packb({"kind": sch.name, "v": sch.version, "body": clean}, default=_default, use_bin_type=True)
     except WireError:
         raise
     except (TypeError, ValueError, OverflowError) as e:  # e.g. an int beyond 64 bits
@@ -368,8 +388,13 @@ def pack(sch: Schema, body: Mapping[str, Any], *, limits: WireLimits | None = No
     return data
 
 
-def unpack(data: bytes | bytearray | memoryview, schemas: Mapping[str, Schema], *,
-           expect: str | tuple[str, ...] | None = None, limits: WireLimits | None = None) -> Message:  # fmt: skip
+def unpack(
+    data: bytes | bytearray | memoryview,
+    schemas: Mapping[str, Schema],
+    *,
+    expect: str | tuple[str, ...] | None = None,
+    limits: WireLimits | None = None,
+) -> Message:
     """Unpack with explicit limits, look the kind up in ``schemas`` (name -> Schema) and validate; any failure
     raises WireError (never another exception type)."""
     lim = limits or DEFAULT_LIMITS
@@ -377,10 +402,18 @@ def unpack(data: bytes | bytearray | memoryview, schemas: Mapping[str, Schema], 
         raise WireError(f"message of {len(data)} bytes exceeds max_message_bytes={lim.max_message_bytes}")
     try:
         obj = msgpack.unpackb(
-            bytes(data), raw=False, strict_map_key=True, use_list=True, ext_hook=_unpack_array,
-            max_str_len=lim.max_str_len, max_bin_len=lim.max_bin_len, max_array_len=lim.max_array_len,
-            max_map_len=lim.max_map_len, max_ext_len=lim.max_ext_len, timestamp=0,
-        )  # fmt: skip
+            bytes(data),
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            ext_hook=_unpack_array,
+            max_str_len=lim.max_str_len,
+            max_bin_len=lim.max_bin_len,
+            max_array_len=lim.max_array_len,
+            max_map_len=lim.max_map_len,
+            max_ext_len=lim.max_ext_len,
+            timestamp=0,
+        )
     except WireError:
         raise
     except Exception as e:  # msgpack raises many types (ExtraData, FormatError, StackError, UnicodeDecodeError...)
@@ -398,8 +431,9 @@ def unpack(data: bytes | bytearray | memoryview, schemas: Mapping[str, Schema], 
     if sch is None:
         raise WireError(f"unknown message kind {kind[:40]!r} (known: {sorted(schemas)})", "kind")
     if isinstance(version, bool) or not isinstance(version, int) or version != sch.version:
-        raise UnsupportedVersion(f"{kind!r} version {version!r} is not supported (this build speaks v{sch.version})",
-                                 "v")  # fmt: skip
+        raise UnsupportedVersion(
+            f"{kind!r} version {version!r} is not supported (this build speaks v{sch.version})", "v"
+        )
     try:
         clean = validate(sch, body)
     except WireError:
@@ -424,7 +458,12 @@ def schema_table(schemas: Iterable[Schema]) -> str:
 
     out: list[str] = []
     for s in schemas:
-        out += [f"### `{s.name}` v{s.version} — {s.doc}", "", "| field | type | required | meaning |", "|---|---|---|---|"]
+        out += [
+            f"### `{s.name}` v{s.version} — {s.doc}",
+            "",
+            "| field | type | required | meaning |",
+            "|---|---|---|---|",
+        ]
         for k, f in s.fields.items():
             meaning = f.doc.replace("|", "&#124;").replace("<", "&lt;")  # a table cell; '<x>' would be an HTML tag
             out.append(f"| `{k}` | {fmt(f)} | {'yes' if f.required else 'no'} | {meaning} |")

@@ -55,8 +55,10 @@ OPERATIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 
 def _service_common(role: str) -> list[tuple[str, tuple[str, ...]]]:
     """What every service's runtime does: serve its status / admin keys, hold its liveliness token."""
-    return [("serve", (f"adp/status/{role}/*", "adp/admin/all", f"adp/admin/{role}", f"adp/admin/{role}/*")),
-            ("token", (f"adp/alive/{role}/*",))]  # fmt: skip
+    return [
+        ("serve", (f"adp/status/{role}/*", "adp/admin/all", f"adp/admin/{role}", f"adp/admin/{role}/*")),
+        ("token", (f"adp/alive/{role}/*",)),
+    ]
 
 
 # identity -> [(operation, key expressions)]. The one table of who may do what (docs/transport.md mirrors it;
@@ -109,8 +111,17 @@ PERMISSIONS: dict[str, list[tuple[str, tuple[str, ...]]]] = {
 
 # Every message type a zenoh router forwards, both flows: what a link between two routers of one deployment
 # carries (each router enforces PERMISSIONS on its own clients; the link relays their traffic).
-ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
-                "declare_liveliness_subscriber", "liveliness_query")  # fmt: skip
+ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
 
 
 def identity_for_role(role: str) -> str:
@@ -130,8 +141,9 @@ def common_name(identity: str) -> str:
 # Zenoh configuration
 
 
-def access_control(permissions: Mapping[str, Sequence[tuple[str, Sequence[str]]]] = PERMISSIONS, *,
-                   peer_routers: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
+def access_control(
+    permissions: Mapping[str, Sequence[tuple[str, Sequence[str]]]] = PERMISSIONS, *, peer_routers: Sequence[str] = ()
+) -> dict[str, Any]:
     """zenoh's ``access_control`` section: deny by default, one subject (certificate common name) and one
     policy per identity, one rule per (identity, operation, flow).
 
@@ -148,8 +160,15 @@ def access_control(permissions: Mapping[str, Sequence[tuple[str, Sequence[str]]]
             raise ValueError(f"peer router identity {peer!r} is a client role of PERMISSIONS")
         subjects.append({"id": f"peer-{peer}", "cert_common_names": [common_name(peer)]})
         rid = f"peer-{peer}-relay"
-        rules.append({"id": rid, "permission": "allow", "flows": ["ingress", "egress"],
-                      "messages": list(ALL_MESSAGES), "key_exprs": ["adp/**"]})  # fmt: skip
+        rules.append(
+            {
+                "id": rid,
+                "permission": "allow",
+                "flows": ["ingress", "egress"],
+                "messages": list(ALL_MESSAGES),
+                "key_exprs": ["adp/**"],
+            }
+        )
         policies.append({"id": f"peer-{peer}-policy", "subjects": [f"peer-{peer}"], "rules": [rid]})
     for identity, grants in permissions.items():
         subjects.append({"id": identity, "cert_common_names": [common_name(identity)]})
@@ -160,12 +179,18 @@ def access_control(permissions: Mapping[str, Sequence[tuple[str, Sequence[str]]]
                 if not messages:
                     continue
                 rid = f"{identity}-{i}-{op}-{flow}"
-                rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages),
-                              "key_exprs": list(keys)})  # fmt: skip
+                rules.append(
+                    {
+                        "id": rid,
+                        "permission": "allow",
+                        "flows": [flow],
+                        "messages": list(messages),
+                        "key_exprs": list(keys),
+                    }
+                )
                 rule_ids.append(rid)
         policies.append({"id": f"{identity}-policy", "subjects": [identity], "rules": rule_ids})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}  # fmt: skip
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 @dataclass(frozen=True)
@@ -191,8 +216,10 @@ class Credentials:
         """Raise ``FileNotFoundError`` naming every missing file (and how to make them)."""
         missing = [str(p) for p in (self.ca, self.cert, self.key) if not p.is_file()]
         if missing:
-            raise FileNotFoundError(f"credentials of '{self.identity}' incomplete, missing: {', '.join(missing)} "
-                                    "(make them with `adp certs init DIR`)")  # fmt: skip
+            raise FileNotFoundError(
+                f"credentials of '{self.identity}' incomplete, missing: {', '.join(missing)} "
+                "(make them with `adp certs init DIR`)"
+            )
         return self
 
 
@@ -200,10 +227,19 @@ def tls_section(creds: Credentials, *, listen: bool) -> dict[str, Any]:
     """``transport/link/tls`` for a client (``listen=False``) or the router (``listen=True``)."""
     creds.check()
     if listen:
-        return {"root_ca_certificate": str(creds.ca), "listen_private_key": str(creds.key),
-                "listen_certificate": str(creds.cert), "enable_mtls": True}  # fmt: skip
-    return {"root_ca_certificate": str(creds.ca), "connect_private_key": str(creds.key),
-            "connect_certificate": str(creds.cert), "enable_mtls": True, "verify_name_on_connect": True}  # fmt: skip
+        return {
+            "root_ca_certificate": str(creds.ca),
+            "listen_private_key": str(creds.key),
+            "listen_certificate": str(creds.cert),
+            "enable_mtls": True,
+        }
+    return {
+        "root_ca_certificate": str(creds.ca),
+        "connect_private_key": str(creds.key),
+        "connect_certificate": str(creds.cert),
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+    }
 
 
 def router_tls_section(directory: str | Path, *, relay: bool = False) -> dict[str, Any]:
@@ -235,14 +271,25 @@ def router_config_json5(cert_dir: str, listen: Sequence[str], *, rest_http: str 
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tls": {"root_ca_certificate": str(creds.ca), "listen_private_key": str(creds.key),
-                                       "listen_certificate": str(creds.cert), "enable_mtls": True}}},
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": str(creds.ca),
+                    "listen_private_key": str(creds.key),
+                    "listen_certificate": str(creds.cert),
+                    "enable_mtls": True,
+                }
+            }
+        },
         "access_control": access_control(),
-    }  # fmt: skip
+    }
     if rest_http is not None:
         conf["plugins"] = {"rest": {"http_port": rest_http}}
-    header = ("// Generated by `python -m common.wire.security` from common/wire/security.py (PERMISSIONS); do not edit by hand.\n"
-              f"// Certificates are read from {cert_dir} (ca.pem, router.pem, router.key).\n")  # fmt: skip
+    header = (
+        "// Generated by `python -m common.wire.security` from common/wire/security.py (PERMISSIONS); "
+        "do not edit by hand.\n"
+        f"// Certificates are read from {cert_dir} (ca.pem, router.pem, router.key).\n"
+    )
     return header + json.dumps(conf, indent=2) + "\n"
 
 
@@ -270,8 +317,9 @@ def _sans(hosts: Sequence[str]) -> list[Any]:
 def _pem_key(key: Any) -> bytes:
     from cryptography.hazmat.primitives import serialization
 
-    return bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                   serialization.NoEncryption()))  # fmt: skip
+    return bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
 
 
 def _validity(days: int) -> tuple[datetime.datetime, datetime.datetime]:
@@ -281,8 +329,7 @@ def _validity(days: int) -> tuple[datetime.datetime, datetime.datetime]:
     return now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)  # 5 min: clock skew
 
 
-def _issue(directory: Path, name: str, ca_cert: Any, ca_key: Any, *, cn: str, hosts: Sequence[str],
-           days: int) -> None:  # fmt: skip
+def _issue(directory: Path, name: str, ca_cert: Any, ca_key: Any, *, cn: str, hosts: Sequence[str], days: int) -> None:
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -291,14 +338,18 @@ def _issue(directory: Path, name: str, ca_cert: Any, ca_key: Any, *, cn: str, ho
     start, end = _validity(days)
     key = ec.generate_private_key(ec.SECP256R1())
     usage = ExtendedKeyUsageOID.SERVER_AUTH if name == "router" else ExtendedKeyUsageOID.CLIENT_AUTH
-    builder = (x509.CertificateBuilder()
-               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
-               .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-               .not_valid_before(start).not_valid_after(end)
-               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-               .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
-               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
-                              critical=False))  # fmt: skip
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+    )
     if name == "router":  # clients check the router's name (verify_name_on_connect)
         builder = builder.add_extension(x509.SubjectAlternativeName(_sans(hosts)), critical=False)
     cert = builder.sign(ca_key, hashes.SHA256())
@@ -306,9 +357,14 @@ def _issue(directory: Path, name: str, ca_cert: Any, ca_key: Any, *, cn: str, ho
     _write(directory / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM), 0o644)
 
 
-def make_credentials(directory: str | Path, *, identities: Sequence[str] = IDENTITIES,
-                     hosts: Sequence[str] = ("localhost", "127.0.0.1"), days: int = 365,
-                     write_ca_key: bool = True) -> Path:  # fmt: skip
+def make_credentials(
+    directory: str | Path,
+    *,
+    identities: Sequence[str] = IDENTITIES,
+    hosts: Sequence[str] = ("localhost", "127.0.0.1"),
+    days: int = 365,
+    write_ca_key: bool = True,
+) -> Path:
     """A fresh CA and one certificate per identity in ``directory`` (created 0700). ``hosts`` (names or IP
     addresses clients use to reach the router) go into the router certificate's subjectAltName. Private keys
     are written 0600; the CA key only if ``write_ca_key`` (keep it offline: no process needs it at run time,
@@ -327,14 +383,32 @@ def make_credentials(directory: str | Path, *, identities: Sequence[str] = IDENT
     out.chmod(0o700)
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"{CN_PREFIX}ca")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
-          .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
-          .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
-          .sign(ca_key, hashes.SHA256()))  # fmt: skip
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
     for identity in identities:
         _issue(out, identity, ca, ca_key, cn=common_name(identity), hosts=hosts, days=days)
     if write_ca_key:
@@ -343,8 +417,14 @@ def make_credentials(directory: str | Path, *, identities: Sequence[str] = IDENT
     return out
 
 
-def issue_certificate(directory: str | Path, name: str, *, cn: str | None = None,
-                      hosts: Sequence[str] = ("localhost", "127.0.0.1"), days: int = 365) -> Credentials:  # fmt: skip
+def issue_certificate(
+    directory: str | Path,
+    name: str,
+    *,
+    cn: str | None = None,
+    hosts: Sequence[str] = ("localhost", "127.0.0.1"),
+    days: int = 365,
+) -> Credentials:
     """One more certificate ``<name>.pem`` / ``.key`` signed by the CA in ``directory`` (needs its ``ca.key``):
     a replacement, a router certificate for other host names, or (tests) a name that is no role."""
     from cryptography import x509

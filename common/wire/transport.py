@@ -130,9 +130,15 @@ def loopback_endpoint(port: int | None = None) -> str:
     return f"tcp/127.0.0.1:{free_port() if port is None else port}"
 
 
-def zenoh_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
-                 multicast_scouting: bool = False, tls: Mapping[str, Any] | None = None,
-                 access_control: Mapping[str, Any] | None = None) -> zenoh.Config:  # fmt: skip
+def zenoh_config(
+    mode: str,
+    *,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast_scouting: bool = False,
+    tls: Mapping[str, Any] | None = None,
+    access_control: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
     """A zenoh config with explicit endpoints; multicast scouting off unless asked (it does not cross containers).
     ``tls``: the ``transport/link/tls`` section (``common.wire.security.tls_section``); ``access_control``: the
     router's rules (``common.wire.security.access_control``)."""
@@ -163,8 +169,14 @@ def client_tls(credentials_dir: str | Path, identity: str | None, endpoints: Seq
         raise TransportError(str(e)) from e
 
 
-def open_session(cfg: Any, *, mode: str | None = None, connect: Sequence[str] | None = None,
-                 listen: Sequence[str] | None = None, identity: str | None = None) -> zenoh.Session:  # fmt: skip
+def open_session(
+    cfg: Any,
+    *,
+    mode: str | None = None,
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    identity: str | None = None,
+) -> zenoh.Session:
     """Open a zenoh session from a ``TransportConfig``. Clients and peers connect to ``cfg.connect``; only a
     router listens on ``cfg.listen`` by default (a peer listening on the router's port would clash). With
     ``cfg.credentials_dir`` set the session presents ``identity``'s certificate (``common.wire.security``: a service
@@ -176,14 +188,14 @@ def open_session(cfg: Any, *, mode: str | None = None, connect: Sequence[str] | 
     creds_dir = getattr(cfg, "credentials_dir", "")
     if creds_dir:
         tls = client_tls(creds_dir, identity, [*eps_connect, *eps_listen])
-    conf = zenoh_config(m, connect=eps_connect, listen=eps_listen, multicast_scouting=cfg.multicast_scouting,
-                        tls=tls)  # fmt: skip
+    conf = zenoh_config(m, connect=eps_connect, listen=eps_listen, multicast_scouting=cfg.multicast_scouting, tls=tls)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as e:
         who = f" as '{identity}'" if tls is not None else ""
-        raise TransportError(f"cannot open a zenoh {m} session{who} (connect={list(eps_connect)}, "
-                             f"listen={list(eps_listen)}): {e}") from e  # fmt: skip
+        raise TransportError(
+            f"cannot open a zenoh {m} session{who} (connect={list(eps_connect)}, listen={list(eps_listen)}): {e}"
+        ) from e
 
 
 class EmbeddedRouter:
@@ -191,8 +203,13 @@ class EmbeddedRouter:
     With ``credentials_dir`` it listens on tls/ only, requires client certificates signed by that directory's CA
     and enforces ``common.wire.security.PERMISSIONS`` (deny by default)."""
 
-    def __init__(self, listen: str | Sequence[str] | None = None, *, multicast_scouting: bool = False,
-                 credentials_dir: str | Path | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        listen: str | Sequence[str] | None = None,
+        *,
+        multicast_scouting: bool = False,
+        credentials_dir: str | Path | None = None,
+    ) -> None:
         scheme = "tls" if credentials_dir else "tcp"
         eps = [listen] if isinstance(listen, str) else list(listen or [f"{scheme}/127.0.0.1:{free_port()}"])
         self.endpoints: tuple[str, ...] = tuple(eps)
@@ -214,8 +231,9 @@ class EmbeddedRouter:
             except (ValueError, FileNotFoundError) as e:
                 raise TransportError(f"cannot start the embedded zenoh router: {e}") from e
             acl = access_control()
-        conf = zenoh_config("router", listen=self.endpoints, multicast_scouting=self._multicast, tls=tls,
-                            access_control=acl)  # fmt: skip
+        conf = zenoh_config(
+            "router", listen=self.endpoints, multicast_scouting=self._multicast, tls=tls, access_control=acl
+        )
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:
@@ -250,8 +268,9 @@ def wait_until(pred: Callable[[], bool], timeout: float, interval: float = 0.01)
 
 def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A reliable, BLOCK publisher (large fragmented messages are dropped under DROP)."""
-    return session.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
-                                     congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+    return session.declare_publisher(
+        key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK
+    )
 
 
 def publish(pub: zenoh.Publisher, kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None) -> int:
@@ -261,8 +280,9 @@ def publish(pub: zenoh.Publisher, kind: str, body: Mapping[str, Any], *, limits:
     return len(data)
 
 
-def put_msg(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *,
-            limits: WireLimits | None = None) -> int:  # fmt: skip
+def put_msg(
+    session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *, limits: WireLimits | None = None
+) -> int:
     """Encode and put with BLOCK congestion control; returns the bytes sent."""
     data = encode(kind, body, limits=limits)
     session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -298,34 +318,74 @@ def _reply_message(key: str, reply: zenoh.Reply, expect: tuple[str, ...], limits
     return msg
 
 
-def query_msg(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *, timeout: float,
-              expect: str | tuple[str, ...], target: zenoh.QueryTarget | None = None,
-              limits: WireLimits | None = None) -> Message:  # fmt: skip
+def query_msg(
+    session: zenoh.Session,
+    key: str,
+    kind: str,
+    body: Mapping[str, Any],
+    *,
+    timeout: float,
+    expect: str | tuple[str, ...],
+    target: zenoh.QueryTarget | None = None,
+    limits: WireLimits | None = None,
+) -> Message:
     """Send one request, return the first reply decoded as ``expect``. Raises ``TransportTimeout`` when nobody
     answers, ``RemoteError`` on an error reply, ``WireError`` on a malformed reply."""
     return _query(session, key, kind, body, timeout=timeout, expect=expect, target=target, limits=limits, first=True)[0]
 
 
-def query_all(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *, timeout: float,
-              expect: str | tuple[str, ...], limits: WireLimits | None = None) -> list[Message]:  # fmt: skip
+def query_all(
+    session: zenoh.Session,
+    key: str,
+    kind: str,
+    body: Mapping[str, Any],
+    *,
+    timeout: float,
+    expect: str | tuple[str, ...],
+    limits: WireLimits | None = None,
+) -> list[Message]:
     """Send one request to every matching queryable; all replies (error replies raise). Empty list if none."""
     try:
-        return _query(session, key, kind, body, timeout=timeout, expect=expect, target=zenoh.QueryTarget.ALL,
-                      limits=limits, first=False)  # fmt: skip
+        return _query(
+            session,
+            key,
+            kind,
+            body,
+            timeout=timeout,
+            expect=expect,
+            target=zenoh.QueryTarget.ALL,
+            limits=limits,
+            first=False,
+        )
     except TransportTimeout:
         return []
 
 
-def _query(session: zenoh.Session, key: str, kind: str, body: Mapping[str, Any], *, timeout: float,
-           expect: str | tuple[str, ...], target: zenoh.QueryTarget | None, limits: WireLimits | None,
-           first: bool) -> list[Message]:  # fmt: skip
+def _query(
+    session: zenoh.Session,
+    key: str,
+    kind: str,
+    body: Mapping[str, Any],
+    *,
+    timeout: float,
+    expect: str | tuple[str, ...],
+    target: zenoh.QueryTarget | None,
+    limits: WireLimits | None,
+    first: bool,
+) -> list[Message]:
     wanted = (expect,) if isinstance(expect, str) else tuple(expect)
     data = encode(kind, body, limits=limits)
     # query_all: every replier answers on the same key (e.g. adp/admin/all), which zenoh's default consolidation
     # would fold into one reply; keep them all.
     consolidation = None if first else zenoh.ConsolidationMode.NONE
-    replies = session.get(key, payload=data, timeout=timeout, target=target, consolidation=consolidation,
-                          congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+    replies = session.get(
+        key,
+        payload=data,
+        timeout=timeout,
+        target=target,
+        consolidation=consolidation,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    )
     out: list[Message] = []
     for reply in replies:
         out.append(_reply_message(key, reply, wanted, limits))
@@ -360,8 +420,9 @@ def list_alive(session: zenoh.Session, role: str | None = None, *, timeout: floa
 class AliveWatcher:
     """Tracks live (role, id) pairs from liveliness join / leave events (current tokens included)."""
 
-    def __init__(self, session: zenoh.Session, role: str | None = None,
-                 on_change: Callable[[str, str, bool], None] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, session: zenoh.Session, role: str | None = None, on_change: Callable[[str, str, bool], None] | None = None
+    ) -> None:
         self._cond = threading.Condition()
         self._alive: set[tuple[str, str]] = set()
         self._on_change = on_change

@@ -79,8 +79,14 @@ class Rejections:
             skipped = 0 if last is None else n - last[1] - 1
             more = f" (+{skipped} more since the last report)" if skipped > 0 else ""
             text = str(error)  # may quote the message (a field name): bounded in the log
-            self._log.warning("rejected a %s%s: %s: %s%s", kind, f" on {where}" if where else "",
-                              type(error).__name__, text if len(text) <= 500 else text[:500] + "...", more)  # fmt: skip
+            self._log.warning(
+                "rejected a %s%s: %s: %s%s",
+                kind,
+                f" on {where}" if where else "",
+                type(error).__name__,
+                text if len(text) <= 500 else text[:500] + "...",
+                more,
+            )
 
     def snapshot(self) -> dict[tuple[str, str], float]:
         """(kind, error class) -> count."""
@@ -102,9 +108,17 @@ class MessageSubscriber:
     """Decodes samples of ``key`` into a bounded queue; the zenoh callback never blocks. When the queue is full
     the OLDEST sample is dropped (fresh weights / rollouts matter more than stale ones) and counted."""
 
-    def __init__(self, session: zenoh.Session, key: str, *, expect: str | tuple[str, ...],
-                 maxsize: int = 64, limits: WireLimits | None = None, check: Check | None = None,
-                 rejections: Rejections | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        *,
+        expect: str | tuple[str, ...],
+        maxsize: int = 64,
+        limits: WireLimits | None = None,
+        check: Check | None = None,
+        rejections: Rejections | None = None,
+    ) -> None:
         """``check(message)`` (the consumer's semantic check against its local state, e.g. its network's
         parameter shapes) runs in the callback after decoding: a message it raises on is rejected there, before
         it can take a queue slot from a good one. Rejections are counted in ``rejections`` (by kind and error
@@ -179,10 +193,19 @@ class MessageQueryable:
     counted and the queryable keeps serving. A full queue answers 'unavailable' at once (the client tries
     another replica)."""
 
-    def __init__(self, session: zenoh.Session, keys: str | Sequence[str], handler: Handler, *,
-                 expect: str | tuple[str, ...], complete: bool = True, maxsize: int = 64,
-                 limits: WireLimits | None = None, name: str = "",
-                 rejections: Rejections | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: str | Sequence[str],
+        handler: Handler,
+        *,
+        expect: str | tuple[str, ...],
+        complete: bool = True,
+        maxsize: int = 64,
+        limits: WireLimits | None = None,
+        name: str = "",
+        rejections: Rejections | None = None,
+    ) -> None:
         self._handler, self._expect, self._limits = handler, expect, limits
         self._kind = _kind_label(expect)
         self.rejections = rejections if rejections is not None else Rejections()

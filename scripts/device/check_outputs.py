@@ -23,9 +23,11 @@ def check_scaling(out: Path) -> list[str]:
         return [f"{path}: no results"]
     bad = [r["actors"] for r in results if not math.isfinite(float(r["env_steps_per_s"]))]
     for r in results:
-        print(f"scaling: {r['actors']:3d} actors {r['env_steps_per_s']:9,.0f} env steps/s  efficiency "
-              f"{r.get('efficiency', float('nan')):.2f}  update share {r['update_share']:.2f}  reward p50/p99 "
-              f"{1e3 * r['reward_p50_s']:.1f}/{1e3 * r['reward_p99_s']:.1f} ms")  # fmt: skip
+        print(
+            f"scaling: {r['actors']:3d} actors {r['env_steps_per_s']:9,.0f} env steps/s  efficiency "
+            f"{r.get('efficiency', float('nan')):.2f}  update share {r['update_share']:.2f}  reward p50/p99 "
+            f"{1e3 * r['reward_p50_s']:.1f}/{1e3 * r['reward_p99_s']:.1f} ms"
+        )
     return [f"{path}: non-finite throughput at {bad} actors"] if bad else []
 
 
@@ -50,10 +52,12 @@ def check_train(out: Path) -> list[str]:
         first, last = rows[0], rows[-1]
         wall = last["time"] - first["time"]
         steps = last["learner/env_steps_total"] - first["learner/env_steps_total"]
-        print(f"train: {len(rows)} updates, {int(last['learner/env_steps_total']):,} env steps, "
-              f"{steps / max(wall, 1e-9):,.0f} env steps/s, chunks/update {last.get('learner/batch_chunks')}, "
-              f"return {last.get('episode/return')}, length {last.get('episode/length')}, "
-              f"r_D {last.get('reward/r_D')}")  # fmt: skip
+        print(
+            f"train: {len(rows)} updates, {int(last['learner/env_steps_total']):,} env steps, "
+            f"{steps / max(wall, 1e-9):,.0f} env steps/s, chunks/update {last.get('learner/batch_chunks')}, "
+            f"return {last.get('episode/return')}, length {last.get('episode/length')}, "
+            f"r_D {last.get('reward/r_D')}"
+        )
     for name in ("ckpt_final.pt", "disc_ckpt_final.pt"):
         p = out / name
         if not p.is_file():

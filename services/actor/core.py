@@ -69,8 +69,16 @@ class FastSampler:
 class ActorCore:
     """E envs + the current policy; ``rollout(T)`` -> chunk body. Metrics via ``metrics()``."""
 
-    def __init__(self, cfg: Config, actor_id: str, *, num_envs: int | None = None, seed: int | None = None,
-                 reward_fn: RewardFn | None = None, dynamics_model: DynamicsRewardModel | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        actor_id: str,
+        *,
+        num_envs: int | None = None,
+        seed: int | None = None,
+        reward_fn: RewardFn | None = None,
+        dynamics_model: DynamicsRewardModel | None = None,
+    ) -> None:
         self.cfg, self.actor_id = cfg, actor_id
         self.method_spec = methods.spec(cfg.ppo.method)  # what the prior needs: common/methods.py
         self.device = resolve_device(cfg.env.device, "env.device")  # policy inference (FastSampler)
@@ -80,8 +88,13 @@ class ActorCore:
         ec = cfg.env
         self.curriculum: SurvivalCurriculum | None = None
         if ec.curriculum == "survival":  # perturbations start off and follow the measured survival time
-            self.curriculum = SurvivalCurriculum(dt=self.env.dt, cap_s=ec.episode_length_s, up_s=ec.curriculum_up_s,
-                                                 down_s=ec.curriculum_down_s, step=ec.curriculum_step)
+            self.curriculum = SurvivalCurriculum(
+                dt=self.env.dt,
+                cap_s=ec.episode_length_s,
+                up_s=ec.curriculum_up_s,
+                down_s=ec.curriculum_down_s,
+                step=ec.curriculum_step,
+            )
             self.env.level = 0.0
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
@@ -93,16 +106,24 @@ class ActorCore:
         self.incarnation = ""  # of the learner process whose weights are loaded ('' = unknown / init_policy)
         self.sampler: FastSampler | None = None
         self.generator = torch.Generator().manual_seed(base_seed + 1)
-        self.kin_windows = (features.WindowBuffer(self.E, features.AMP_WINDOW, features.KIN_DIM) if self.kinematic
-                            else None)  # fmt: skip
+        self.kin_windows = (
+            features.WindowBuffer(self.E, features.AMP_WINDOW, features.KIN_DIM) if self.kinematic else None
+        )
         self.obs, self.critic_obs = self.env.reset()
         self.seq = 0
         self._kin_valid: dict[int, np.ndarray] = {}  # seq -> [T, E] validity of that chunk's AMP windows
         self.ep_return = np.zeros(self.E)
         self.ep_length = np.zeros(self.E, dtype=np.int64)
-        self.counters: dict[str, float] = {"chunks_total": 0.0, "env_steps_total": 0.0, "episodes_total": 0.0,
-                                           "falls_total": 0.0, "timeouts_total": 0.0, "weights_loaded_total": 0.0,
-                                           "weights_rejected_total": 0.0, "reward_failures_total": 0.0}
+        self.counters: dict[str, float] = {
+            "chunks_total": 0.0,
+            "env_steps_total": 0.0,
+            "episodes_total": 0.0,
+            "falls_total": 0.0,
+            "timeouts_total": 0.0,
+            "weights_loaded_total": 0.0,
+            "weights_rejected_total": 0.0,
+            "reward_failures_total": 0.0,
+        }
         self.last: dict[str, float] = {}
 
     # -----------------------------------------------------------------------------------------------------------
@@ -131,8 +152,12 @@ class ActorCore:
         except WireError as e:
             raise ValueError(f"policy_weights: {e}") from e
         try:
-            policy = ActorPolicy.from_weights(clean, hidden=self.cfg.ppo.actor_hidden,
-                                              activation=self.cfg.ppo.activation, obs_clip=self.cfg.ppo.obs_clip)
+            policy = ActorPolicy.from_weights(
+                clean,
+                hidden=self.cfg.ppo.actor_hidden,
+                activation=self.cfg.ppo.activation,
+                obs_clip=self.cfg.ppo.obs_clip,
+            )
         except (KeyError, ValueError, RuntimeError) as e:  # not expected after the checks above
             self.counters["weights_rejected_total"] += 1
             raise ValueError(f"policy_weights: {e}") from e
@@ -145,8 +170,9 @@ class ActorCore:
         """A fresh version-0 policy (tests, benchmarks; a service waits for the learner's weights instead)."""
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            actor = GaussianActor(self.env.obs_dim, self.A, self.cfg.ppo.actor_hidden, self.cfg.ppo.activation,
-                                  self.cfg.ppo.init_log_std)
+            actor = GaussianActor(
+                self.env.obs_dim, self.A, self.cfg.ppo.actor_hidden, self.cfg.ppo.activation, self.cfg.ppo.init_log_std
+            )
         self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
         self.sampler = FastSampler(self.policy, self.device)
         self.incarnation = LOCAL_INCARNATION  # chunks must name one (rollout_chunk v2); no learner has this one
@@ -182,8 +208,11 @@ class ActorCore:
         windows = np.empty((T, E, W), np.float32)
         valid = np.empty((T, E), bool)
         timeout_cobs = np.zeros((T, E, Dc), np.float32)
-        kin = (np.empty((T, E, features.AMP_WINDOW * features.KIN_DIM), np.float32) if self.kin_windows is not None
-               else None)  # fmt: skip
+        kin = (
+            np.empty((T, E, features.AMP_WINDOW * features.KIN_DIM), np.float32)
+            if self.kin_windows is not None
+            else None
+        )
         kin_valid = np.zeros((T, E), bool)
         terms: dict[str, np.ndarray] = {}
         finished_ret: list[float] = []
@@ -216,11 +245,21 @@ class ActorCore:
                 self.ep_length[ids] = 0
             self.obs, self.critic_obs = r.obs, r.critic_obs
         body: dict[str, Any] = {
-            "actor_id": self.actor_id, "seq": self.seq, "policy_version": self.version, "obs": obs,
-            "critic_obs": cobs, "actions": acts, "log_probs": logp, "reward_terms": terms, "dones": dones,
-            "timeouts": timeouts, "windows": windows, "window_valid": valid, "last_obs": self.obs.copy(),
+            "actor_id": self.actor_id,
+            "seq": self.seq,
+            "policy_version": self.version,
+            "obs": obs,
+            "critic_obs": cobs,
+            "actions": acts,
+            "log_probs": logp,
+            "reward_terms": terms,
+            "dones": dones,
+            "timeouts": timeouts,
+            "windows": windows,
+            "window_valid": valid,
+            "last_obs": self.obs.copy(),
             "last_critic_obs": self.critic_obs.copy(),
-        }  # fmt: skip
+        }
         if self.incarnation:  # required: the learner drops chunks of another incarnation (versions restarted)
             body["policy_incarnation"] = self.incarnation
         body["timeout_critic_obs"] = timeout_cobs  # exact time-out bootstrap
@@ -247,9 +286,13 @@ class ActorCore:
         self.counters["episodes_total"] += len(finished_len)
         self.counters["falls_total"] += falls
         self.counters["timeouts_total"] += float(timeouts.sum())
-        self.last = {"rollout_seconds": dt, "env_steps_per_second": T * E / dt, "policy_version": self.version,
-                     **{f"reward/{k}": float(v.mean()) for k, v in terms.items()},
-                     **{f"episode/{k}": v for k, v in stats.items()}}
+        self.last = {
+            "rollout_seconds": dt,
+            "env_steps_per_second": T * E / dt,
+            "policy_version": self.version,
+            **{f"reward/{k}": float(v.mean()) for k, v in terms.items()},
+            **{f"episode/{k}": v for k, v in stats.items()},
+        }
         return body
 
     def _prior_valid(self, body: Mapping[str, Any], kinematic: bool) -> np.ndarray:
@@ -289,11 +332,18 @@ class ActorCore:
         # AMP windows are AMP_WINDOW (2) frames long, so fewer of an episode's first windows are padded
         kin_valid = self._kin_valid.get(int(body["seq"])) if self.kinematic else None
         valid = np.asarray(body["window_valid"]) if kin_valid is None else kin_valid
-        return {"actor_id": self.actor_id, "seq": int(body["seq"]), "policy_version": int(body["policy_version"]),
-                "windows": np.ascontiguousarray(src[valid], dtype=np.float32)}
+        return {
+            "actor_id": self.actor_id,
+            "seq": int(body["seq"]),
+            "policy_version": int(body["policy_version"]),
+            "windows": np.ascontiguousarray(src[valid], dtype=np.float32),
+        }
 
     def metrics(self) -> dict[str, float]:
-        return {**{f"actor/{k}": v for k, v in self.counters.items()}, **{f"actor/{k}": v for k, v in self.last.items()}}
+        return {
+            **{f"actor/{k}": v for k, v in self.counters.items()},
+            **{f"actor/{k}": v for k, v in self.last.items()},
+        }
 
     def close(self) -> None:
         self.env.close()

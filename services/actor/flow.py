@@ -56,9 +56,13 @@ class ChunkFlow:
         self.per_version = int(per_version)
         self.policy: Policy | None = None  # the policy of the chunks counted
         self.count = 0  # chunks sent with it since its first one or the last quota reset
-        self.counters: dict[str, float] = {"chunks_sent_total": 0.0, "chunks_dropped_total": 0.0,
-                                           "waits_for_policy_total": 0.0, "quota_resets_total": 0.0,
-                                           **{f"chunks_dropped_{r}_total": 0.0 for r in DROP_REASONS}}
+        self.counters: dict[str, float] = {
+            "chunks_sent_total": 0.0,
+            "chunks_dropped_total": 0.0,
+            "waits_for_policy_total": 0.0,
+            "quota_resets_total": 0.0,
+            **{f"chunks_dropped_{r}_total": 0.0 for r in DROP_REASONS},
+        }
 
     @classmethod
     def from_config(cls, cfg: Config) -> ChunkFlow:

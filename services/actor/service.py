@@ -56,13 +56,17 @@ class LatencyWindow:
         """``<prefix>_p50_seconds``, ``<prefix>_p99_seconds`` (NaN before the first sample), ``<prefix>_samples``."""
         with self._lock:
             v = np.asarray(self._values, dtype=np.float64)
-        p50, p99 = (np.quantile(v, [0.5, 0.99]) if v.size else (float("nan"), float("nan")))
-        return {f"{prefix}_p50_seconds": float(p50), f"{prefix}_p99_seconds": float(p99),
-                f"{prefix}_samples": float(v.size)}  # fmt: skip
+        p50, p99 = np.quantile(v, [0.5, 0.99]) if v.size else (float("nan"), float("nan"))
+        return {
+            f"{prefix}_p50_seconds": float(p50),
+            f"{prefix}_p99_seconds": float(p99),
+            f"{prefix}_samples": float(v.size),
+        }
 
 
-def timed(fn: Callable[[np.ndarray], Any], window: LatencyWindow, histogram: Any,
-          skip_first: int = 1) -> Callable[[np.ndarray], Any]:  # fmt: skip
+def timed(
+    fn: Callable[[np.ndarray], Any], window: LatencyWindow, histogram: Any, skip_first: int = 1
+) -> Callable[[np.ndarray], Any]:
     """``fn`` whose successful calls' wall time goes into ``window`` and ``histogram`` (the actor's side of a
     reward query: the round trip through the router, queueing at the replica and its scoring). The first
     ``skip_first`` calls are left out: the first query of a process waits until some replica holds D weights
@@ -115,8 +119,11 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
         from services.discriminator.client import RewardClient
 
         client = RewardClient(rt.session, cfg, client_id=rt.id)
-        reward_hist = rt.histogram("reward_query_seconds", "actor side of one chunk's reward query (round trip)",
-                                   buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0))
+        reward_hist = rt.histogram(
+            "reward_query_seconds",
+            "actor side of one chunk's reward query (round trip)",
+            buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0),
+        )
         reward_fn = timed(client.rewards, reward_latency, reward_hist)
     dynamics_model = None
     if method.prior == "cluster":  # eq. 11 needs only the reference clusters: computed here, no D
@@ -136,8 +143,15 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     seed = actor_seed(cfg.env.seed, rt.id)
     log.info("%s: seed %d (env.seed %d and the actor id)", rt.id, seed, cfg.env.seed)
     core = ActorCore(cfg, rt.id, seed=seed, reward_fn=reward_fn, dynamics_model=dynamics_model)
-    weights = zw.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=2, limits=limits,
-                                   check=lambda m: core.check_weights(m.body), rejections=rt.rejections)
+    weights = zw.MessageSubscriber(
+        rt.session,
+        tp.POLICY_WEIGHTS,
+        expect="policy_weights",
+        maxsize=2,
+        limits=limits,
+        check=lambda m: core.check_weights(m.body),
+        rejections=rt.rejections,
+    )
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
@@ -154,14 +168,22 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
 
     rt.on_admin("pause", pause)
     rt.on_admin("resume", resume)
-    rt.add_metrics(lambda: {
-        **flat_metrics(core.metrics(), "actor"), **flow.counters, **io,
-        "paused": float(paused.is_set()), **{f"weights_{k}": v for k, v in weights.stats().items()},
-        **({f"reward_client_{k}": v for k, v in client.counters.items()} if client is not None else {}),
-        **(reward_latency.metrics("reward_latency") if client is not None else {}),
-    })  # fmt: skip
-    rollout_latency = rt.histogram("chunk_rollout_seconds", "time to roll out one chunk",
-                                   buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0))
+    rt.add_metrics(
+        lambda: {
+            **flat_metrics(core.metrics(), "actor"),
+            **flow.counters,
+            **io,
+            "paused": float(paused.is_set()),
+            **{f"weights_{k}": v for k, v in weights.stats().items()},
+            **({f"reward_client_{k}": v for k, v in client.counters.items()} if client is not None else {}),
+            **(reward_latency.metrics("reward_latency") if client is not None else {}),
+        }
+    )
+    rollout_latency = rt.histogram(
+        "chunk_rollout_seconds",
+        "time to roll out one chunk",
+        buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0),
+    )
     t_wait = [time.monotonic()]
 
     def _step() -> None:

@@ -21,16 +21,25 @@ from common.wire.codec import WireLimits
 log = logging.getLogger(__name__)
 
 
-def query_dataset(session: Any, cfg: Config, body: Mapping[str, Any], *, timeout: float | None = None) -> dict[str, Any]:
+def query_dataset(
+    session: Any, cfg: Config, body: Mapping[str, Any], *, timeout: float | None = None
+) -> dict[str, Any]:
     """One ``dataset_query`` -> the ``dataset_reply`` body; raises TransportTimeout / RemoteError."""
-    msg = tp.query_msg(session, tp.DATASET_QUERY, "dataset_query", body,
-                       timeout=cfg.transport.query_timeout_s if timeout is None else timeout,
-                       expect="dataset_reply", limits=WireLimits.from_config(cfg.transport))  # fmt: skip
+    msg = tp.query_msg(
+        session,
+        tp.DATASET_QUERY,
+        "dataset_query",
+        body,
+        timeout=cfg.transport.query_timeout_s if timeout is None else timeout,
+        expect="dataset_reply",
+        limits=WireLimits.from_config(cfg.transport),
+    )
     return dict(msg.body)
 
 
-def fetch_clusters(session: Any, cfg: Config, *, stop: threading.Event | None = None, wait_s: float = 600.0,
-                   who: str = "") -> tuple[dict[str, np.ndarray], str]:  # fmt: skip
+def fetch_clusters(
+    session: Any, cfg: Config, *, stop: threading.Event | None = None, wait_s: float = 600.0, who: str = ""
+) -> tuple[dict[str, np.ndarray], str]:
     """The Dynamics Reward clusters ({'centres' [C, 3], 'mean' [C, K*22], 'std' [C, K*22]}) and the dataset id.
 
     Waits (logging every try) while no dataset service answers or it is not ready, up to ``wait_s`` seconds or
@@ -63,6 +72,8 @@ def fetch_clusters(session: Any, cfg: Config, *, stop: threading.Event | None = 
         raise ValueError(f"dataset_reply.clusters lacks {sorted(missing)}")
     want = cfg.dataset.window * XI_DIM
     if clusters["mean"].ndim != 2 or clusters["mean"].shape[1] != want:
-        raise ValueError(f"dataset.window: the served clusters have windows of {clusters['mean'].shape[-1]} "
-                         f"values, the actor's K={cfg.dataset.window} windows have {want}")  # fmt: skip
+        raise ValueError(
+            f"dataset.window: the served clusters have windows of {clusters['mean'].shape[-1]} "
+            f"values, the actor's K={cfg.dataset.window} windows have {want}"
+        )
     return clusters, str(rep["dataset_id"])

@@ -28,14 +28,27 @@ def served_manifest(ds: ReferenceDataset) -> dict[str, Any]:
     """The manifest as served: id, K, feature layout, sizes, trajectory summary (not the full build record)."""
     m = ds.manifest
     return {
-        "id": m["id"], "format": m["format"], "format_version": m["format_version"], "K": m["K"],
-        "xi_dim": m["xi_dim"], "window_dim": m["window_dim"], "layout": m["xi_layout"], "z_layout": m["z_layout"],
-        "feature_groups": m["feature_groups"], "n_windows": m["n_windows"], "mass": m["mass"],
-        "gravity": m["gravity"], "dt": m["dt"], "quick": m["quick"], "stats_std_floor": m["stats_std_floor"],
-        "trajectories": [{"name": t["name"], "mode": t["mode"], "command": t["command"], "n_windows": t["n_windows"]}
-                         for t in m["trajectories"]],
+        "id": m["id"],
+        "format": m["format"],
+        "format_version": m["format_version"],
+        "K": m["K"],
+        "xi_dim": m["xi_dim"],
+        "window_dim": m["window_dim"],
+        "layout": m["xi_layout"],
+        "z_layout": m["z_layout"],
+        "feature_groups": m["feature_groups"],
+        "n_windows": m["n_windows"],
+        "mass": m["mass"],
+        "gravity": m["gravity"],
+        "dt": m["dt"],
+        "quick": m["quick"],
+        "stats_std_floor": m["stats_std_floor"],
+        "trajectories": [
+            {"name": t["name"], "mode": t["mode"], "command": t["command"], "n_windows": t["n_windows"]}
+            for t in m["trajectories"]
+        ],
         "failed": [f["name"] for f in m["failed"]],
-    }  # fmt: skip
+    }
 
 
 class WindowSource(Protocol):
@@ -46,8 +59,13 @@ class WindowSource(Protocol):
 
     def select(self, command_lo: np.ndarray | None = None, command_hi: np.ndarray | None = None) -> np.ndarray: ...
 
-    def sample(self, rng: np.random.Generator, n: int, command_lo: np.ndarray | None = None,
-               command_hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]: ...  # fmt: skip
+    def sample(
+        self,
+        rng: np.random.Generator,
+        n: int,
+        command_lo: np.ndarray | None = None,
+        command_hi: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @dataclass
@@ -66,21 +84,51 @@ class KinematicReference:
         from common.reference.kinematic_windows import load_kinematic_windows
 
         windows, stats, meta = load_kinematic_windows(dataset_dir)
-        summary: dict[str, Any] = {k: meta[k] for k in ("K", "kin_dim", "window_dim", "layout", "ee_order", "n_windows", "hash",
-                                        "residuals", "max_residual") if k in meta}  # fmt: skip
-        summary.update(id=meta["dataset_id"], features="kinematic", format=meta["format"],
-                       format_version=meta["format_version"], failed=[f["name"] for f in meta.get("failed", [])],
-                       trajectories=[{"name": t["name"], "mode": t["mode"], "command": t["command"],
-                                      "n_windows": t["n_windows"]} for t in meta.get("trajectories", [])])  # fmt: skip
-        return KinematicReference(np.asarray(windows, np.float32), np.asarray(meta["command"], np.float32),
-                                  np.asarray(stats.mean), np.asarray(stats.std), summary)  # fmt: skip
+        summary: dict[str, Any] = {
+            k: meta[k]
+            for k in (
+                "K",
+                "kin_dim",
+                "window_dim",
+                "layout",
+                "ee_order",
+                "n_windows",
+                "hash",
+                "residuals",
+                "max_residual",
+            )
+            if k in meta
+        }
+        summary.update(
+            id=meta["dataset_id"],
+            features="kinematic",
+            format=meta["format"],
+            format_version=meta["format_version"],
+            failed=[f["name"] for f in meta.get("failed", [])],
+            trajectories=[
+                {"name": t["name"], "mode": t["mode"], "command": t["command"], "n_windows": t["n_windows"]}
+                for t in meta.get("trajectories", [])
+            ],
+        )
+        return KinematicReference(
+            np.asarray(windows, np.float32),
+            np.asarray(meta["command"], np.float32),
+            np.asarray(stats.mean),
+            np.asarray(stats.std),
+            summary,
+        )
 
     def select(self, command_lo: np.ndarray | None = None, command_hi: np.ndarray | None = None) -> np.ndarray:
         """Indices of windows whose command lies in [lo, hi] (inclusive), as ``ReferenceDataset.select``."""
         return command_range_indices(self.commands, command_lo, command_hi)
 
-    def sample(self, rng: np.random.Generator, n: int, command_lo: np.ndarray | None = None,
-               command_hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    def sample(
+        self,
+        rng: np.random.Generator,
+        n: int,
+        command_lo: np.ndarray | None = None,
+        command_hi: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         idx = self.select(command_lo, command_hi)
         if len(idx) == 0:
             raise ValueError(f"command range [{command_lo}, {command_hi}] holds no kinematic windows")
@@ -97,8 +145,13 @@ class KinematicSidecar:
     or stale (rebuilt dataset) — like ``load_or_build`` does for D_dyn, but without blocking the queryable:
     until it is ready ``get()`` raises ``NotReady``; a failed build raises RuntimeError with the reason."""
 
-    def __init__(self, dataset_dir: str | Path, *, K: int | None = None,
-                 build: Callable[[Path, int | None], object] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        dataset_dir: str | Path,
+        *,
+        K: int | None = None,
+        build: Callable[[Path, int | None], object] | None = None,
+    ) -> None:
         self.dir = Path(dataset_dir)
         self.K = K
         self._build = build or _build_sidecar
@@ -114,8 +167,12 @@ class KinematicSidecar:
                 return
             try:
                 self._ref = KinematicReference.load(self.dir)
-                log.info("kinematic windows of %s loaded (%d windows, K=%d)", self.dir, len(self._ref.windows),
-                         self._ref.manifest["K"])  # fmt: skip
+                log.info(
+                    "kinematic windows of %s loaded (%d windows, K=%d)",
+                    self.dir,
+                    len(self._ref.windows),
+                    self._ref.manifest["K"],
+                )
                 return
             except (FileNotFoundError, ValueError) as e:
                 log.info("kinematic windows of %s: %s; building them (IK of every trajectory)", self.dir, e)
@@ -171,8 +228,9 @@ class DatasetServiceCore:
     A kinematic query while the sidecar is being built gets an 'unavailable' error reply (retry).
     """
 
-    def __init__(self, ds: ReferenceDataset, *, max_batch: int, seed: int = 0,
-                 kinematic: KinematicSidecar | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, ds: ReferenceDataset, *, max_batch: int, seed: int = 0, kinematic: KinematicSidecar | None = None
+    ) -> None:
         self.ds = ds
         self.max_batch = int(max_batch)
         self.kinematic = kinematic
@@ -180,10 +238,13 @@ class DatasetServiceCore:
         self._manifest = served_manifest(ds)
         self._clusters: dict[str, np.ndarray] | None = None
         self.prepared: tuple[str, ...] = ()
-        self.counts = {"windows_served_total": 0.0, "kinematic_windows_served_total": 0.0,
-                       "queries_not_ready_total": 0.0,
-                       **{f"queries_{w}_total": 0.0 for w in DATASET_WHAT},
-                       **{f"queries_{f}_total": 0.0 for f in DATASET_FEATURES}}  # fmt: skip
+        self.counts = {
+            "windows_served_total": 0.0,
+            "kinematic_windows_served_total": 0.0,
+            "queries_not_ready_total": 0.0,
+            **{f"queries_{w}_total": 0.0 for w in DATASET_WHAT},
+            **{f"queries_{f}_total": 0.0 for f in DATASET_FEATURES},
+        }
 
     def prepare(self, parts: Iterable[str]) -> None:
         """Get ready at start the dataset parts the configured method needs (``methods.dataset_parts_for``):
@@ -248,9 +309,11 @@ class DatasetServiceCore:
             r = np.asarray(rng_, dtype=np.float64)  # [3, 2]: (vx, vy, wz) x (lo, hi), lo <= hi (dataset_query)
             lo, hi = r[:, 0], r[:, 1]
             if len(src.select(lo, hi)) == 0:
-                raise WireError(f"{r.tolist()} holds no reference windows (commands in the dataset: "
-                                f"{sorted({tuple(t['command']) for t in self._manifest['trajectories']})})",
-                                "command_range")  # fmt: skip
+                raise WireError(
+                    f"{r.tolist()} holds no reference windows (commands in the dataset: "
+                    f"{sorted({tuple(t['command']) for t in self._manifest['trajectories']})})",
+                    "command_range",
+                )
         seed = body.get("seed")
         rng = np.random.default_rng(int(seed)) if seed is not None else self._rng
         w, c = src.sample(rng, int(n), lo, hi)
@@ -258,5 +321,9 @@ class DatasetServiceCore:
 
     def metrics(self) -> dict[str, float]:
         ready = self.kinematic is not None and self.kinematic._ref is not None
-        return {**self.counts, "windows": float(len(self.ds.windows)), "kinematic_ready": float(ready),
-                "clusters_ready": float(self._clusters is not None)}
+        return {
+            **self.counts,
+            "windows": float(len(self.ds.windows)),
+            "kinematic_ready": float(ready),
+            "clusters_ready": float(self._clusters is not None),
+        }

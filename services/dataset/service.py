@@ -41,8 +41,9 @@ def _stale_format(manifest_path: Path) -> bool:
         return False  # unreadable: let ReferenceDataset raise its clear error
 
 
-def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False,
-                  stop: threading.Event | None = None, build: bool = True) -> ReferenceDataset:
+def load_or_build(
+    cfg: Config, data_dir: str | Path, *, quick: bool = False, stop: threading.Event | None = None, build: bool = True
+) -> ReferenceDataset:
     """The dataset under ``dataset_path(cfg, data_dir)``, built there first when no manifest exists yet (or the
     manifest is of an older format version, e.g. v1's feature timing).
 
@@ -53,8 +54,7 @@ def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False,
     path = dataset_path(cfg, data_dir, quick=quick)
     manifest = path / "manifest.json"
     if not build and (not manifest.is_file() or _stale_format(manifest)):
-        raise DatasetError(manifest, "no prebuilt dataset of this format here (--no-build: nothing is built)",
-                           path)  # fmt: skip
+        raise DatasetError(manifest, "no prebuilt dataset of this format here (--no-build: nothing is built)", path)
     if manifest.is_file() and _stale_format(manifest):
         log.warning("dataset at %s has an old format version: rebuilding it (format v%d)", path, FORMAT_VERSION)
         manifest.unlink()  # first: a directory without a manifest is incomplete, whatever happens next
@@ -64,21 +64,38 @@ def load_or_build(cfg: Config, data_dir: str | Path, *, quick: bool = False,
         log.info("no dataset at %s: building (%s, K=%d)", path, "quick" if quick else "full grid", cfg.dataset.window)
         with Progress(transient=True) as bar:
             task = bar.add_task("SRBD TO solves", total=None)
-            build_dataset(cfg.dataset, path, quick=quick, stop=stop,
-                          on_done=lambda name, ok, _s: bar.update(task, advance=1, description=name))
+            build_dataset(
+                cfg.dataset,
+                path,
+                quick=quick,
+                stop=stop,
+                on_done=lambda name, ok, _s: bar.update(task, advance=1, description=name),
+            )
     ds = ReferenceDataset(path)
     if ds.K != cfg.dataset.window:
-        raise ValueError(f"dataset.window: the dataset at {path} has K={ds.K}, the config says "
-                         f"{cfg.dataset.window} (remove {path} to rebuild it)")
+        raise ValueError(
+            f"dataset.window: the dataset at {path} has K={ds.K}, the config says "
+            f"{cfg.dataset.window} (remove {path} to rebuild it)"
+        )
     built_dt = float(ds.manifest.get("dt", cfg.dataset.dt))  # = robot.control_dt, checked at config load
     if abs(built_dt - cfg.dataset.dt) > 1e-9:
-        raise ValueError(f"dataset.dt: the dataset at {path} has knots {built_dt} s apart, the config's control step "
-                         f"is {cfg.dataset.dt} s (remove {path} to rebuild it)")
+        raise ValueError(
+            f"dataset.dt: the dataset at {path} has knots {built_dt} s apart, the config's control step "
+            f"is {cfg.dataset.dt} s (remove {path} to rebuild it)"
+        )
     return ds
 
 
-def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", quick: bool = False,
-        dataset: ReferenceDataset | None = None, build: bool = True, **_: Any) -> None:
+def run(
+    cfg: Config,
+    rt: ServiceRuntime,
+    *,
+    data_dir: str | Path = "datasets",
+    quick: bool = False,
+    dataset: ReferenceDataset | None = None,
+    build: bool = True,
+    **_: Any,
+) -> None:
     """Serve windows, stats, manifest and clusters until ``rt.stop`` is set (``dataset`` skips the load, for tests).
 
     The dataset parts the configured method needs (``common.methods.dataset_parts_for``: the kinematic windows
@@ -86,23 +103,30 @@ def run(cfg: Config, rt: ServiceRuntime, *, data_dir: str | Path = "datasets", q
     once, so they are ready when the trainer or the actors ask; the others are built on first use.
     A stop during the dataset build (SIGTERM) cancels it: children ended, scratch removed, and ``run`` returns."""
     try:
-        ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick, stop=rt.stop,
-                                                               build=build)
+        ds = dataset if dataset is not None else load_or_build(cfg, data_dir, quick=quick, stop=rt.stop, build=build)
     except BuildCancelled as e:
         log.info("%s: %s", rt.id, e)
         return
     except DatasetError as e:  # a corrupt cached dataset: one clear line (file + fix), non-zero exit, no traceback
         raise SystemExit(f"{rt.id}: cannot serve the dataset: {e}") from None
-    core = DatasetServiceCore(ds, max_batch=cfg.dataset.max_batch, seed=cfg.run.seed,
-                              kinematic=KinematicSidecar(ds.path))  # fmt: skip
+    core = DatasetServiceCore(
+        ds, max_batch=cfg.dataset.max_batch, seed=cfg.run.seed, kinematic=KinematicSidecar(ds.path)
+    )
     core.prepare(methods.dataset_parts_for(cfg))
     limits = WireLimits.from_config(cfg.transport)
 
     def handle(req: Message) -> tuple[str, dict[str, Any]]:
         return core.handle(req.body)
 
-    served = zw.MessageQueryable(rt.session, tp.DATASET_QUERY, handle, expect="dataset_query", limits=limits,
-                                 name=f"dataset:{rt.id}", rejections=rt.rejections)
+    served = zw.MessageQueryable(
+        rt.session,
+        tp.DATASET_QUERY,
+        handle,
+        expect="dataset_query",
+        limits=limits,
+        name=f"dataset:{rt.id}",
+        rejections=rt.rejections,
+    )
     rt.add_metrics(lambda: {**core.metrics(), **{f"queries_{k}": v for k, v in served.stats().items()}})
     rt.version = 1
     log.info("%s: serving dataset %s (%d windows, K=%d)", rt.id, ds.id, len(ds.windows), ds.K)

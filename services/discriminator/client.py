@@ -45,8 +45,13 @@ class RewardClient:
         self._lock = threading.Lock()
         self._seq = itertools.count()
         self.last_replica = ""
-        self.counters: dict[str, float] = {"queries_total": 0.0, "windows_total": 0.0, "retries_total": 0.0,
-                                           "failures_total": 0.0, "bad_replies_total": 0.0}  # fmt: skip
+        self.counters: dict[str, float] = {
+            "queries_total": 0.0,
+            "windows_total": 0.0,
+            "retries_total": 0.0,
+            "failures_total": 0.0,
+            "bad_replies_total": 0.0,
+        }
 
     def replicas(self) -> list[str]:
         """Ids of the reward replicas alive now, sorted."""
@@ -90,9 +95,14 @@ class RewardClient:
                 attempt += 1
                 body = {"request_id": f"{self._id}-{next(self._seq)}", "windows": windows, "actor_id": self._id}
                 try:
-                    msg = tp.query_msg(self._session, tp.reward_key(rid), "reward_request", body,
-                                       timeout=max(0.1, min(per_attempt, deadline - time.monotonic())),
-                                       expect="reward_reply")  # fmt: skip
+                    msg = tp.query_msg(
+                        self._session,
+                        tp.reward_key(rid),
+                        "reward_request",
+                        body,
+                        timeout=max(0.1, min(per_attempt, deadline - time.monotonic())),
+                        expect="reward_reply",
+                    )
                 except RemoteError as e:
                     if e.error == "bad_request":
                         raise  # the batch itself is wrong: another replica would say the same
@@ -136,9 +146,8 @@ class RewardClient:
         step = max(1, int(self._dcfg.max_reward_batch))
         if w.shape[0] <= step:
             return self._one(w)
-        parts = [self._one(w[i:i + step]) for i in range(0, w.shape[0], step)]
-        return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
-                min(p[2] for p in parts))  # fmt: skip
+        parts = [self._one(w[i : i + step]) for i in range(0, w.shape[0], step)]
+        return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), min(p[2] for p in parts))
 
     def close(self) -> None:
         self._shared.undeclare()

@@ -43,11 +43,13 @@ def check_windows(windows: Any, *, dim: int, max_batch: int, field: str = "windo
     if w.ndim != 2:
         raise BadWindows(f"expected a [N, {dim}] array of flattened windows, got shape {w.shape}", "shape", field)
     if w.shape[1] != dim:
-        raise BadWindows(f"window size {w.shape[1]} does not match the discriminator's {dim} (K*F)",
-                         "window_size", field)  # fmt: skip
+        raise BadWindows(
+            f"window size {w.shape[1]} does not match the discriminator's {dim} (K*F)", "window_size", field
+        )
     if not 1 <= w.shape[0] <= max_batch:
-        raise BadWindows(f"batch of {w.shape[0]} windows is outside 1..{max_batch} (max_reward_batch)",
-                         "batch_size", field)  # fmt: skip
+        raise BadWindows(
+            f"batch of {w.shape[0]} windows is outside 1..{max_batch} (max_reward_batch)", "batch_size", field
+        )
     bad = int(np.size(w) - np.count_nonzero(np.isfinite(w)))
     if bad:
         raise BadWindows(f"{bad} non-finite values (NaN/Inf)", "non_finite", field)
@@ -62,8 +64,9 @@ class _Counters:
         self.c[name] = self.c.get(name, 0.0) + by
 
 
-def weights_body(disc: Discriminator, *, version: int, dataset_id: str, reward_scale: float,
-                 incarnation: str | None = None) -> dict[str, Any]:  # fmt: skip
+def weights_body(
+    disc: Discriminator, *, version: int, dataset_id: str, reward_scale: float, incarnation: str | None = None
+) -> dict[str, Any]:
     """A ``disc_weights`` message body: net params, normaliser buffers, and what a replica needs to rebuild D
     (``incarnation``: the trainer process, whose versions restart with it)."""
     arrays = disc.to_numpy()
@@ -87,9 +90,15 @@ class RewardCore:
         self._model: tuple[Discriminator, int, float] | None = None
         self.dataset_id = ""
         self.incarnation = ""  # of the trainer whose weights are in use
-        self.counters = _Counters("requests_total", "windows_total", "not_ready_total", "weights_loaded_total",
-                                  "weights_stale_total", "weights_bad_total",
-                                  *(f"bad_{p}_total" for p in BAD_PROBLEMS))  # fmt: skip
+        self.counters = _Counters(
+            "requests_total",
+            "windows_total",
+            "not_ready_total",
+            "weights_loaded_total",
+            "weights_stale_total",
+            "weights_bad_total",
+            *(f"bad_{p}_total" for p in BAD_PROBLEMS),
+        )
         self._last_reward_mean = float("nan")
         self._busy_s = 0.0
         self._spec1: msgs.ParamSpec | None = None
@@ -138,8 +147,11 @@ class RewardCore:
             self.check_weights(body)
             meta = body.get("meta") or {}
             arrays = {**body["params"], **(body.get("buffers") or {})}
-            disc = Discriminator.from_numpy(arrays, activation=str(meta.get("activation", self.cfg.activation)),
-                                            input_clip=float(meta.get("input_clip", self.cfg.input_clip)))  # fmt: skip
+            disc = Discriminator.from_numpy(
+                arrays,
+                activation=str(meta.get("activation", self.cfg.activation)),
+                input_clip=float(meta.get("input_clip", self.cfg.input_clip)),
+            )
         except WireError:
             raise  # counted by check_weights / the schema
         except ValueError:
@@ -151,6 +163,7 @@ class RewardCore:
 
             def probe(bf16: bool) -> float:
                 disc.bf16 = bf16
+
                 def score() -> None:
                     with torch.no_grad():
                         disc(x)
@@ -193,12 +206,21 @@ class RewardCore:
             r, d, version = self.rewards(body["windows"])
         except NotReady as e:
             return "error", {"error": "unavailable", "message": str(e), "request_kind": "reward_request"}
-        return "reward_reply", {"request_id": body["request_id"], "rewards": r, "d": d, "d_version": version,
-                                "replica_id": self.replica_id}  # fmt: skip
+        return "reward_reply", {
+            "request_id": body["request_id"],
+            "rewards": r,
+            "d": d,
+            "d_version": version,
+            "replica_id": self.replica_id,
+        }
 
     def metrics(self) -> dict[str, float]:
-        return {**self.counters.c, "d_version": float(self.version), "reward_mean_last": self._last_reward_mean,
-                "busy_seconds_total": self._busy_s}  # fmt: skip
+        return {
+            **self.counters.c,
+            "d_version": float(self.version),
+            "reward_mean_last": self._last_reward_mean,
+            "busy_seconds_total": self._busy_s,
+        }
 
 
 class TrainerCore:
@@ -208,12 +230,23 @@ class TrainerCore:
     every training round adds one.
     """
 
-    def __init__(self, cfg: DiscriminatorConfig, reference: np.ndarray, mean: np.ndarray, std: np.ndarray,
-                 dataset_id: str, *, mask: np.ndarray | None = None, seed: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        cfg: DiscriminatorConfig,
+        reference: np.ndarray,
+        mean: np.ndarray,
+        std: np.ndarray,
+        dataset_id: str,
+        *,
+        mask: np.ndarray | None = None,
+        seed: int = 0,
+    ) -> None:
         ref = np.asarray(reference, dtype=np.float32)
         if ref.ndim != 2 or ref.shape[0] < 1 or ref.shape[1] != np.asarray(mean).reshape(-1).shape[0]:
-            raise ValueError(f"reference windows: shape {ref.shape} does not match the normaliser dim "
-                             f"{np.asarray(mean).reshape(-1).shape[0]}")  # fmt: skip
+            raise ValueError(
+                f"reference windows: shape {ref.shape} does not match the normaliser dim "
+                f"{np.asarray(mean).reshape(-1).shape[0]}"
+            )
         self.cfg = cfg
         self.reference = ref  # [N_ref, K*F] cached D_dyn sample
         self.dataset_id = dataset_id
@@ -224,8 +257,13 @@ class TrainerCore:
         self.incarnation = uuid.uuid4().hex  # this trainer process: replicas adopt a new one whatever its version
         self._trained_at = 0  # replay.total_added at the last round
         self._iterations_pending = 0
-        self.counters = _Counters("policy_windows_total", "policy_messages_total", "rounds_total",
-                                  "skipped_updates_total", *(f"bad_{p}_total" for p in BAD_PROBLEMS))  # fmt: skip
+        self.counters = _Counters(
+            "policy_windows_total",
+            "policy_messages_total",
+            "rounds_total",
+            "skipped_updates_total",
+            *(f"bad_{p}_total" for p in BAD_PROBLEMS),
+        )
         self.last: dict[str, float] = {}
 
     @property
@@ -287,12 +325,21 @@ class TrainerCore:
         return self.train_round() if self.due() else None
 
     def weights_body(self) -> dict[str, Any]:
-        return weights_body(self.trainer.disc, version=self.version, dataset_id=self.dataset_id,
-                            reward_scale=self.cfg.reward_scale, incarnation=self.incarnation)  # fmt: skip
+        return weights_body(
+            self.trainer.disc,
+            version=self.version,
+            dataset_id=self.dataset_id,
+            reward_scale=self.cfg.reward_scale,
+            incarnation=self.incarnation,
+        )
 
     def metrics(self) -> dict[str, float]:
-        return {**self.last, **{f"disc/{k}": v for k, v in self.counters.c.items()},
-                "disc/version": float(self.version), "disc/replay_size": float(len(self.replay))}  # fmt: skip
+        return {
+            **self.last,
+            **{f"disc/{k}": v for k, v in self.counters.c.items()},
+            "disc/version": float(self.version),
+            "disc/replay_size": float(len(self.replay)),
+        }
 
     def state_dict(self) -> dict[str, Any]:
         """Trainer (D, optimiser) and version, for an atomic torch checkpoint (B_pi is not kept: it refills)."""
@@ -300,8 +347,9 @@ class TrainerCore:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         if state["dataset_id"] != self.dataset_id:
-            raise ValueError(f"checkpoint was trained on dataset {state['dataset_id']!r}, "
-                             f"this trainer has {self.dataset_id!r}")  # fmt: skip
+            raise ValueError(
+                f"checkpoint was trained on dataset {state['dataset_id']!r}, this trainer has {self.dataset_id!r}"
+            )
         self.trainer.load_state_dict(state["trainer"])
         self.version = int(state["version"])
 
@@ -325,10 +373,15 @@ def mask_from_manifest(manifest: Mapping[str, Any], drop_groups: tuple[str, ...]
 DatasetQuery = Callable[[dict[str, Any]], Mapping[str, Any]]
 
 
-def fetch_reference(query: DatasetQuery, *, n: int, chunk: int, seed: int = 0,
-                    progress: Callable[[int, int], None] | None = None,
-                    features: str = "dynamics") -> tuple[np.ndarray, dict[str, np.ndarray], str,
-                                                          Mapping[str, Any]]:  # fmt: skip
+def fetch_reference(
+    query: DatasetQuery,
+    *,
+    n: int,
+    chunk: int,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+    features: str = "dynamics",
+) -> tuple[np.ndarray, dict[str, np.ndarray], str, Mapping[str, Any]]:
     """Fill the reference cache from the dataset service: manifest, stats, then ``n`` windows in chunks.
 
     ``query(dataset_query body) -> dataset_reply body``. Every reply's dataset id must equal the manifest's

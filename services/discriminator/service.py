@@ -36,8 +36,9 @@ from services.runtime import ServiceRuntime, flat_metrics
 log = logging.getLogger(__name__)
 
 
-def run(cfg: Config, rt: ServiceRuntime, *, role: str = "reward", checkpoint_dir: str | Path | None = None,
-        **_: Any) -> None:  # fmt: skip
+def run(
+    cfg: Config, rt: ServiceRuntime, *, role: str = "reward", checkpoint_dir: str | Path | None = None, **_: Any
+) -> None:
     """Run the trainer or a reward replica until ``rt.stop`` is set."""
     if role == "trainer":
         run_trainer(cfg, rt, checkpoint_dir=checkpoint_dir)
@@ -56,11 +57,23 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
     limits = WireLimits.from_config(cfg.transport)
     core = RewardCore(cfg.discriminator, rt.id)
     # maxsize 2, drop-oldest: only the newest weights matter
-    weights = zw.MessageSubscriber(rt.session, tp.DISC_WEIGHTS, expect="disc_weights", maxsize=2, limits=limits,
-                                   check=lambda m: core.check_weights(m.body), rejections=rt.rejections)
+    weights = zw.MessageSubscriber(
+        rt.session,
+        tp.DISC_WEIGHTS,
+        expect="disc_weights",
+        maxsize=2,
+        limits=limits,
+        check=lambda m: core.check_weights(m.body),
+        rejections=rt.rejections,
+    )
     served: list[zw.MessageQueryable] = []
-    rt.add_metrics(lambda: {**core.metrics(), **{f"weights_{k}": v for k, v in weights.stats().items()},
-                            **{f"queries_{k}": v for q in served for k, v in q.stats().items()}})  # fmt: skip
+    rt.add_metrics(
+        lambda: {
+            **core.metrics(),
+            **{f"weights_{k}": v for k, v in weights.stats().items()},
+            **{f"queries_{k}": v for q in served for k, v in q.stats().items()},
+        }
+    )
 
     def adopt(body: Mapping[str, Any]) -> None:
         try:
@@ -73,8 +86,15 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
     # Ask the trainer for what it has (it may have published before we subscribed), else wait for a put.
     while not rt.stop.is_set() and core.version < 0:
         try:
-            msg = tp.query_msg(rt.session, tp.DISC_WEIGHTS, "disc_weights_query", {"replica_id": rt.id},
-                               timeout=2.0, expect="disc_weights", limits=limits)  # fmt: skip
+            msg = tp.query_msg(
+                rt.session,
+                tp.DISC_WEIGHTS,
+                "disc_weights_query",
+                {"replica_id": rt.id},
+                timeout=2.0,
+                expect="disc_weights",
+                limits=limits,
+            )
             adopt(msg.body)
         except (tp.TransportTimeout, tp.RemoteError) as e:
             log.debug("%s: no weights from the trainer yet: %s", rt.id, e)
@@ -86,17 +106,28 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
         weights.close()
         return
 
-    latency = rt.histogram("query_seconds", "time to score one reward request",
-                           buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0))
+    latency = rt.histogram(
+        "query_seconds",
+        "time to score one reward request",
+        buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0),
+    )
 
     def handle(req: Message) -> tuple[str, Mapping[str, Any]]:
         with latency.time():
             return core.handle(req.body)  # BadWindows is a WireError: the queryable replies bad_request + counts
 
     # Declared only once weights are loaded: until then clients find no route here and try another replica.
-    served.append(zw.MessageQueryable(rt.session, [tp.reward_key(rt.id), tp.REWARD_SHARED], handle,
-                                      expect="reward_request", limits=limits, name=f"reward:{rt.id}",
-                                      rejections=rt.rejections))  # fmt: skip
+    served.append(
+        zw.MessageQueryable(
+            rt.session,
+            [tp.reward_key(rt.id), tp.REWARD_SHARED],
+            handle,
+            expect="reward_request",
+            limits=limits,
+            name=f"reward:{rt.id}",
+            rejections=rt.rejections,
+        )
+    )
     try:
         while not rt.stop.is_set():
             item = weights.get(timeout=0.2)
@@ -113,8 +144,15 @@ def run_reward(cfg: Config, rt: ServiceRuntime) -> None:
 
 def _dataset_query(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> DatasetQuery:
     def query(body: dict[str, Any]) -> Mapping[str, Any]:
-        msg = tp.query_msg(rt.session, tp.DATASET_QUERY, "dataset_query", body, timeout=cfg.transport.query_timeout_s,
-                           expect="dataset_reply", limits=limits)  # fmt: skip
+        msg = tp.query_msg(
+            rt.session,
+            tp.DATASET_QUERY,
+            "dataset_query",
+            body,
+            timeout=cfg.transport.query_timeout_s,
+            expect="dataset_reply",
+            limits=limits,
+        )
         return msg.body
 
     return query
@@ -134,9 +172,13 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
             with Progress(transient=True) as bar:
                 task = bar.add_task(f"{features} reference windows", total=dcfg.reference_cache)
                 ref, stats, dataset_id, manifest = fetch_reference(
-                    query, n=dcfg.reference_cache, chunk=dcfg.reference_chunk, seed=cfg.run.seed,
+                    query,
+                    n=dcfg.reference_cache,
+                    chunk=dcfg.reference_chunk,
+                    seed=cfg.run.seed,
                     progress=lambda got, _n, t=task: bar.update(t, completed=got),  # type: ignore[misc]
-                    features=features)  # fmt: skip
+                    features=features,
+                )
             break
         except tp.TransportTimeout as e:
             log.info("%s: waiting for the dataset service: %s", rt.id, e)
@@ -152,14 +194,17 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
         from common.prior.features import AMP_WINDOW
 
         if int(manifest.get("K", -1)) != AMP_WINDOW:
-            raise ValueError(f"kinematic windows of dataset {dataset_id} have K={manifest.get('K')}, the actors "
-                             f"window kinematic features with K={AMP_WINDOW}: rebuild the sidecar with "
-                             f"`adp dataset-kin build DIR -K {AMP_WINDOW}`")  # fmt: skip
+            raise ValueError(
+                f"kinematic windows of dataset {dataset_id} have K={manifest.get('K')}, the actors "
+                f"window kinematic features with K={AMP_WINDOW}: rebuild the sidecar with "
+                f"`adp dataset-kin build DIR -K {AMP_WINDOW}`"
+            )
         mask = None
     else:
         mask = mask_from_manifest(manifest, tuple(dcfg.drop_groups), ref.shape[1])
-    log.info("%s: %d %s reference windows of dim %d from dataset %s", rt.id, ref.shape[0], features, ref.shape[1],
-             dataset_id)  # fmt: skip
+    log.info(
+        "%s: %d %s reference windows of dim %d from dataset %s", rt.id, ref.shape[0], features, ref.shape[1], dataset_id
+    )
     return TrainerCore(dcfg, ref, stats["mean"], stats["std"], dataset_id, mask=mask, seed=cfg.run.seed)
 
 
@@ -182,16 +227,38 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
     def answer_weights(_req: Message) -> tuple[str, Mapping[str, Any]]:
         return "disc_weights", latest["body"]
 
-    serve_weights = zw.MessageQueryable(rt.session, tp.DISC_WEIGHTS, answer_weights, expect="disc_weights_query",
-                                        limits=limits, name=f"weights:{rt.id}", rejections=rt.rejections)  # fmt: skip
-    windows = zw.MessageSubscriber(rt.session, tp.WINDOWS_ALL, expect="feature_windows", maxsize=256, limits=limits,
-                                   check=lambda m: core.check_policy_windows(m.body["windows"]),
-                                   rejections=rt.rejections)  # fmt: skip
-    policy = (zw.MessageSubscriber(rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits,
-                                   rejections=rt.rejections)
-              if cfg.discriminator.update_trigger == "iteration" else None)  # fmt: skip
-    rt.add_metrics(lambda: {**flat_metrics(core.metrics(), "disc"), **timing,
-                            **{f"windows_{k}": v for k, v in windows.stats().items()}})  # fmt: skip
+    serve_weights = zw.MessageQueryable(
+        rt.session,
+        tp.DISC_WEIGHTS,
+        answer_weights,
+        expect="disc_weights_query",
+        limits=limits,
+        name=f"weights:{rt.id}",
+        rejections=rt.rejections,
+    )
+    windows = zw.MessageSubscriber(
+        rt.session,
+        tp.WINDOWS_ALL,
+        expect="feature_windows",
+        maxsize=256,
+        limits=limits,
+        check=lambda m: core.check_policy_windows(m.body["windows"]),
+        rejections=rt.rejections,
+    )
+    policy = (
+        zw.MessageSubscriber(
+            rt.session, tp.POLICY_WEIGHTS, expect="policy_weights", maxsize=4, limits=limits, rejections=rt.rejections
+        )
+        if cfg.discriminator.update_trigger == "iteration"
+        else None
+    )
+    rt.add_metrics(
+        lambda: {
+            **flat_metrics(core.metrics(), "disc"),
+            **timing,
+            **{f"windows_{k}": v for k, v in windows.stats().items()},
+        }
+    )
     # The admin queryable runs on its own thread while this loop trains: a round and a state snapshot never
     # interleave (the snapshot is a deep copy, so the file is written outside the lock).
     lock = threading.Lock()
@@ -208,6 +275,7 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
     rt.on_admin("checkpoint", on_checkpoint)
     timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
     last_policy: list[Any] = ["", -1]  # (learner incarnation, version) of the last iteration counted
+
     def step() -> None:
         for item in windows.drain(64) or ([] if (x := windows.get(timeout=0.1)) is None else [x]):
             try:

@@ -53,8 +53,7 @@ def pack(obj: Any) -> bytes:
 
 
 def unpack(data: bytes) -> Any:
-    return msgpack.unpackb(data, object_hook=_hook, raw=False, max_bin_len=MAX_FRAME_BYTES,
-                           strict_map_key=False)
+    return msgpack.unpackb(data, object_hook=_hook, raw=False, max_bin_len=MAX_FRAME_BYTES, strict_map_key=False)
 
 
 def write_frame(stream: IO[bytes], obj: Any) -> None:
@@ -105,8 +104,9 @@ def run_jobs(
     results: list[dict[str, Any] | None] = [None] * len(jobs)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")  # one core per worker, no oversubscription
     procs = [
-        subprocess.Popen([sys.executable, "-m", "services.eval.pool"], stdin=subprocess.PIPE,
-                         stdout=subprocess.PIPE, env=env)
+        subprocess.Popen(
+            [sys.executable, "-m", "services.eval.pool"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env
+        )
         for _ in range(min(workers, max(1, len(jobs))))
     ]
 
@@ -176,8 +176,9 @@ def run_jobs(
 # Worker side
 
 
-def serve(stdin: IO[bytes], stdout: IO[bytes], runner: Callable[[Mapping[str, Any], Callable[[int], None]],
-                                                                 dict[str, Any]]) -> None:
+def serve(
+    stdin: IO[bytes], stdout: IO[bytes], runner: Callable[[Mapping[str, Any], Callable[[int], None]], dict[str, Any]]
+) -> None:
     """Answer job frames until stdin closes; each job emits progress frames then one result (or error) frame."""
     while True:
         msg = read_frame(stdin)

@@ -61,14 +61,17 @@ def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> 
     if found is None:
         raise ControllerError(f"checkpoint '{path}': no actor state dict with an obs_norm beside it")
     actor_sd, norm_state = found
-    layers = sorted((int(m.group(1)), v) for k, v in actor_sd.items()
-                    if (m := re.fullmatch(r"mean_net\.(\d+)\.weight", k)))
+    layers = sorted(
+        (int(m.group(1)), v) for k, v in actor_sd.items() if (m := re.fullmatch(r"mean_net\.(\d+)\.weight", k))
+    )
     if not layers:
         raise ControllerError(f"checkpoint '{path}': actor has no mean_net linear layers")
     in_dim, out_dim = int(layers[0][1].shape[1]), int(layers[-1][1].shape[0])
     if (in_dim, out_dim) != (obs_dim, action_dim):
-        raise ControllerError(f"checkpoint '{path}': policy is obs {in_dim} -> action {out_dim}, env needs "
-                              f"{obs_dim} -> {action_dim} (check env.active_joints)")
+        raise ControllerError(
+            f"checkpoint '{path}': policy is obs {in_dim} -> action {out_dim}, env needs "
+            f"{obs_dim} -> {action_dim} (check env.active_joints)"
+        )
     hidden = [int(w.shape[0]) for _, w in layers[:-1]]
     actor = GaussianActor(in_dim, out_dim, hidden, cfg.ppo.activation, 0.0)
     actor.load_state_dict(dict(actor_sd))
@@ -107,8 +110,12 @@ def make_controller(spec: str, cfg: Config, obs_dim: int, action_dim: int) -> tu
 
 def eval_env_config(cfg: Config, timing: Timing) -> Config:
     """The env config of an evaluation: no training pushes, an episode longer than the trial (no time-outs)."""
-    env = dataclasses.replace(cfg.env, push_dv_start=0.0, push_dv_end=0.0,
-                              episode_length_s=max(cfg.env.episode_length_s, (timing.total_steps + 10) * timing.dt))
+    env = dataclasses.replace(
+        cfg.env,
+        push_dv_start=0.0,
+        push_dv_end=0.0,
+        episode_length_s=max(cfg.env.episode_length_s, (timing.total_steps + 10) * timing.dt),
+    )
     return dataclasses.replace(cfg, env=env)
 
 
@@ -139,8 +146,10 @@ def run_chunk(job: Mapping[str, Any], progress: Callable[[int], None]) -> dict[s
             out["z"] = np.zeros((E, T, 16), np.float32)
             out["qj"] = np.zeros((E, T, 58), np.float32)
         fall_step = np.full(E, -1, np.int64)
-        jsl = np.r_[np.arange(KIN_LAYOUT["qpos_j"].start, KIN_LAYOUT["qpos_j"].stop),
-                    np.arange(KIN_LAYOUT["qvel_j"].start, KIN_LAYOUT["qvel_j"].stop)]
+        jsl = np.r_[
+            np.arange(KIN_LAYOUT["qpos_j"].start, KIN_LAYOUT["qpos_j"].stop),
+            np.arange(KIN_LAYOUT["qvel_j"].start, KIN_LAYOUT["qvel_j"].stop),
+        ]
         for k in range(T):
             if k == timing.push_step:
                 yaw = yaw_of(env.state[:, env.base_quat])  # [E]
@@ -161,7 +170,7 @@ def run_chunk(job: Mapping[str, Any], progress: Callable[[int], None]) -> dict[s
             fall_step[(fall_step < 0) & res.fell] = k
             if np.all(fall_step >= 0):  # every trial is decided; later samples would be masked anyway
                 for key in out:
-                    out[key][:, k + 1:] = np.nan
+                    out[key][:, k + 1 :] = np.nan
                 progress(E * (T - 1 - k + (k % 10) + 1))
                 break
             if k % 10 == 9 or k == T - 1:

@@ -59,8 +59,17 @@ class ExportError(ValueError):
 class PolicyGraph(nn.Module):
     """Normaliser + actor mean + action clip / scale / default pose -> (joint targets [N, 29], action [N, A])."""
 
-    def __init__(self, mean_net: nn.Module, mean: np.ndarray, std: np.ndarray, obs_clip: float, action_clip: float,
-                 action_scale: float, default_pose: np.ndarray, active: np.ndarray) -> None:
+    def __init__(
+        self,
+        mean_net: nn.Module,
+        mean: np.ndarray,
+        std: np.ndarray,
+        obs_clip: float,
+        action_clip: float,
+        action_scale: float,
+        default_pose: np.ndarray,
+        active: np.ndarray,
+    ) -> None:
         super().__init__()
         self.mean_net = mean_net
         self.register_buffer("obs_mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32))
@@ -97,10 +106,23 @@ def build_graph(checkpoint: str, cfg: Config) -> tuple[PolicyGraph, int, int, di
     except ControllerError as e:
         raise ExportError(str(e)) from e
     payload = load_checkpoint(checkpoint)
-    graph = PolicyGraph(actor.mean_net, norm.mean, norm.std(), norm.clip, cfg.env.action_clip,
-                        cfg.env.action_scale, standing_joint_targets(), active).eval()
-    facts = {"checkpoint": str(checkpoint), "iteration": int(payload.get("iteration", -1)),
-             "activation": actor.activation, "hidden": list(actor.hidden), "obs_clip": norm.clip}
+    graph = PolicyGraph(
+        actor.mean_net,
+        norm.mean,
+        norm.std(),
+        norm.clip,
+        cfg.env.action_clip,
+        cfg.env.action_scale,
+        standing_joint_targets(),
+        active,
+    ).eval()
+    facts = {
+        "checkpoint": str(checkpoint),
+        "iteration": int(payload.get("iteration", -1)),
+        "activation": actor.activation,
+        "hidden": list(actor.hidden),
+        "obs_clip": norm.clip,
+    }
     return graph, Do, A, facts
 
 
@@ -116,30 +138,50 @@ def description(cfg: Config, Do: int, A: int, facts: dict[str, Any]) -> dict[str
     terms = []
     for name, start, stop in observations.actor_obs_layout(A):
         unit, meaning = OBS_TERMS[name]
-        terms.append({"name": name, "start": start, "stop": stop, "size": stop - start, "scale": 1.0, "unit": unit,
-                      "meaning": meaning})
+        terms.append(
+            {
+                "name": name,
+                "start": start,
+                "stop": stop,
+                "size": stop - start,
+                "scale": 1.0,
+                "unit": unit,
+                "meaning": meaning,
+            }
+        )
     return {
-        "format": FORMAT, "format_version": FORMAT_VERSION, **facts,
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        **facts,
         "inputs": {"obs": {"shape": ["N", Do], "dtype": "float32"}},
-        "outputs": {"joint_targets": {"shape": ["N", 29], "dtype": "float32", "unit": "rad"},
-                    "action": {"shape": ["N", A], "dtype": "float32"}},
+        "outputs": {
+            "joint_targets": {"shape": ["N", 29], "dtype": "float32", "unit": "rad"},
+            "action": {"shape": ["N", A], "dtype": "float32"},
+        },
         "joint_names": list(names.JOINT_NAMES),
-        "active_joints": active, "active_joint_indices": [names.JOINT_NAMES.index(j) for j in active],
+        "active_joints": active,
+        "active_joint_indices": [names.JOINT_NAMES.index(j) for j in active],
         "default_pose": [float(x) for x in standing_joint_targets()],
         "gait_period_s": float(cfg.dataset.walk_gait[0]) if cfg.env.gait_clock else 0.0,
-        "pd": {"kp": [float(x) for x in model.actuator_gainprm[act, 0]],
-               "kd": [float(x) for x in -model.actuator_biasprm[act, 2]],
-               "torque_limit": [float(x) for x in model.actuator_forcerange[act, 1]],
-               "law": "tau = clip(kp (joint_target - q) - kd qdot, -torque_limit, torque_limit)"},
-        "action_scale": float(cfg.env.action_scale), "action_clip": float(cfg.env.action_clip),
-        "control_dt": float(cfg.robot.control_dt), "physics_dt": float(cfg.robot.physics_dt),
+        "pd": {
+            "kp": [float(x) for x in model.actuator_gainprm[act, 0]],
+            "kd": [float(x) for x in -model.actuator_biasprm[act, 2]],
+            "torque_limit": [float(x) for x in model.actuator_forcerange[act, 1]],
+            "law": "tau = clip(kp (joint_target - q) - kd qdot, -torque_limit, torque_limit)",
+        },
+        "action_scale": float(cfg.env.action_scale),
+        "action_clip": float(cfg.env.action_clip),
+        "control_dt": float(cfg.robot.control_dt),
+        "physics_dt": float(cfg.robot.physics_dt),
         "observation": {
-            "dim": Do, "terms": terms,
+            "dim": Do,
+            "terms": terms,
             "normalisation": "inside the graph: clip((obs - mean) / std, -obs_clip, obs_clip); feed raw values "
-                             "(each term's scale is 1: observations are SI units, not pre-scaled)"},
+            "(each term's scale is 1: observations are SI units, not pre-scaled)",
+        },
         "default_command": [float(x) for x in cfg.eval.command],
         "loop": "every control_dt: build obs from the terms, run the graph, send joint_targets to the PD servos, "
-                "keep action for the next obs's prev_action",
+        "keep action for the next obs's prev_action",
     }
 
 
@@ -154,9 +196,18 @@ def export_onnx(checkpoint: str, cfg: Config, out: str | Path) -> tuple[Path, Pa
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exporter's deprecation chatter about its own internals
         tmp_path = Path(tmp) / "policy.onnx"
-        torch.onnx.export(graph, (example,), str(tmp_path), input_names=["obs"],
-                          output_names=["joint_targets", "action"], opset_version=OPSET, dynamo=True,
-                          dynamic_shapes={"obs": {0: torch.export.Dim("N")}}, verbose=False, external_data=False)
+        torch.onnx.export(
+            graph,
+            (example,),
+            str(tmp_path),
+            input_names=["obs"],
+            output_names=["joint_targets", "action"],
+            opset_version=OPSET,
+            dynamo=True,
+            dynamic_shapes={"obs": {0: torch.export.Dim("N")}},
+            verbose=False,
+            external_data=False,
+        )
         proto = onnx.load(str(tmp_path))
     onnx.checker.check_model(proto)
     del proto.metadata_props[:]
@@ -191,8 +242,9 @@ def onnx_controller(path: str | Path, obs_dim: int, action_dim: int) -> Callable
     (inp,) = sess.get_inputs()
     outs = [o.name for o in sess.get_outputs()]
     if "action" not in outs or inp.name != "obs":
-        raise ExportError(f"'{path}': expected input 'obs' and output 'action' (an `adp export` file), got "
-                          f"{inp.name} -> {outs}")
+        raise ExportError(
+            f"'{path}': expected input 'obs' and output 'action' (an `adp export` file), got {inp.name} -> {outs}"
+        )
     d_in = inp.shape[1]
     if isinstance(d_in, int) and d_in != obs_dim:
         raise ExportError(f"'{path}': graph takes obs of {d_in}, the env gives {obs_dim} (check env.active_joints)")

@@ -65,8 +65,15 @@ class LearnerCore:
     """Asymmetric actor-critic PPO learner over versioned rollout chunks (paper Sec. III-A, III-D)."""
 
     def __init__(
-        self, ppo: PPOConfig, reward: RewardConfig, *, obs_dim: int, critic_obs_dim: int, action_dim: int,
-        seed: int = 0, incarnation: str | None = None,
+        self,
+        ppo: PPOConfig,
+        reward: RewardConfig,
+        *,
+        obs_dim: int,
+        critic_obs_dim: int,
+        action_dim: int,
+        seed: int = 0,
+        incarnation: str | None = None,
     ) -> None:
         methods.spec(ppo.method)  # ValueError naming ppo.method for an unknown one
         # Versions restart at 0 (or at a checkpoint's) when the learner restarts: the incarnation tells the
@@ -93,10 +100,23 @@ class LearnerCore:
         # of the version that produced them, so the ratio pi/pi_old compares the same inputs
         self.norm_history: dict[int, RunningMeanStd] = {0: self.obs_norm.copy()}
         self.queue: deque[Chunk] = deque()
-        self.counters = {k: 0 for k in ("chunks_received", "chunks_accepted", "chunks_dropped_stale",
-                                        "chunks_dropped_incarnation", "chunks_dropped_nonfinite",
-                                        "batches_skipped_nonfinite", "chunks_used", "chunks_expired",
-                                        "chunks_dropped_queue_full", "chunks_rejected", "env_steps", "updates")}
+        self.counters = {
+            k: 0
+            for k in (
+                "chunks_received",
+                "chunks_accepted",
+                "chunks_dropped_stale",
+                "chunks_dropped_incarnation",
+                "chunks_dropped_nonfinite",
+                "batches_skipped_nonfinite",
+                "chunks_used",
+                "chunks_expired",
+                "chunks_dropped_queue_full",
+                "chunks_rejected",
+                "env_steps",
+                "updates",
+            )
+        }
         # Every received chunk ends exactly one way: rejected, dropped at arrival (stale, of which incarnation),
         # or accepted; an accepted one is used in an update, expires in the queue (too old: also counted in
         # dropped_stale), is pushed out of a full queue, dropped with a non-finite batch, or is still queued.
@@ -113,21 +133,43 @@ class LearnerCore:
         c = self.cfg
         try:
             b = msgs.validate("rollout_chunk", body)
-            msgs.check_rollout_chunk_for(b, obs_dim=self.dims[0], critic_obs_dim=self.dims[1],
-                                         action_dim=self.dims[2], max_abs_obs=c.max_abs_obs,
-                                         max_abs_log_prob=c.max_abs_log_prob, max_abs_reward=c.max_abs_reward)
+            msgs.check_rollout_chunk_for(
+                b,
+                obs_dim=self.dims[0],
+                critic_obs_dim=self.dims[1],
+                action_dim=self.dims[2],
+                max_abs_obs=c.max_abs_obs,
+                max_abs_log_prob=c.max_abs_log_prob,
+                max_abs_reward=c.max_abs_reward,
+            )
         except WireError as e:
             raise ChunkError(e.field or "body", e.reason) from e
         try:  # every method's r^D is a term of reward_terms (common/methods.py: reward_term)
-            rewards, reward_metrics = compose_reward(b["reward_terms"], method=self.method, w_G=self.reward_cfg.w_G,
-                                                     w_D=self.reward_cfg.w_D, w_R=self.reward_cfg.w_R,
-                                                     only_positive=self.reward_cfg.only_positive)
+            rewards, reward_metrics = compose_reward(
+                b["reward_terms"],
+                method=self.method,
+                w_G=self.reward_cfg.w_G,
+                w_D=self.reward_cfg.w_D,
+                w_R=self.reward_cfg.w_R,
+                only_positive=self.reward_cfg.only_positive,
+            )
         except ValueError as e:
             raise ChunkError("reward_terms", str(e)) from e
         stats = {str(k): float(v) for k, v in (b.get("episode_stats") or {}).items() if math.isfinite(float(v))}
-        return Chunk(int(b["policy_version"]), b["obs"], b["critic_obs"], b["actions"], b["log_probs"], rewards,
-                     reward_metrics, b["dones"], b["timeouts"], b["last_critic_obs"], b.get("timeout_critic_obs"),
-                     stats)  # fmt: skip
+        return Chunk(
+            int(b["policy_version"]),
+            b["obs"],
+            b["critic_obs"],
+            b["actions"],
+            b["log_probs"],
+            rewards,
+            reward_metrics,
+            b["dones"],
+            b["timeouts"],
+            b["last_critic_obs"],
+            b.get("timeout_critic_obs"),
+            stats,
+        )
 
     def check_chunk(self, body: Mapping[str, Any]) -> None:
         """Raise ChunkError (counted as received and rejected) unless ``parse_chunk`` takes the body: the service
@@ -206,9 +248,15 @@ class LearnerCore:
         rewards = timeout_bootstrap(dev(c.rewards), timeouts, timeout_values, gamma)
         adv, ret = gae(rewards, values, last_values, dev(c.dones), gamma, lam)
         n = c.steps
-        return {"obs": obs.reshape(n, -1), "critic_obs": cobs.reshape(n, -1),
-                "actions": dev(c.actions).reshape(n, -1), "old_log_probs": dev(c.log_probs).reshape(n),
-                "old_values": values.reshape(n), "advantages": adv.reshape(n), "returns": ret.reshape(n)}
+        return {
+            "obs": obs.reshape(n, -1),
+            "critic_obs": cobs.reshape(n, -1),
+            "actions": dev(c.actions).reshape(n, -1),
+            "old_log_probs": dev(c.log_probs).reshape(n),
+            "old_values": values.reshape(n),
+            "advantages": adv.reshape(n),
+            "returns": ret.reshape(n),
+        }
 
     def update(self) -> dict[str, float]:
         """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics.
@@ -253,8 +301,11 @@ class LearnerCore:
 
     def _snapshot(self) -> dict[str, Any]:
         """Parameters, optimiser and lr before an update (small MLPs: a copy costs far less than the update)."""
-        return {"actor": copy.deepcopy(self.actor.state_dict()), "critic": copy.deepcopy(self.critic.state_dict()),
-                "ppo": copy.deepcopy(self.ppo.state_dict())}
+        return {
+            "actor": copy.deepcopy(self.actor.state_dict()),
+            "critic": copy.deepcopy(self.critic.state_dict()),
+            "ppo": copy.deepcopy(self.ppo.state_dict()),
+        }
 
     def _skip_batch(self, before: Mapping[str, Any], chunks: list[Chunk]) -> dict[str, float]:
         """A batch with no finite PPO step is dropped, counted, and leaves the learner as it was (steps applied
@@ -269,9 +320,12 @@ class LearnerCore:
         self.counters["chunks_dropped_nonfinite"] += len(chunks)
         self._purge_stale()
         out = {f"learner/{k}_total": float(v) for k, v in self.counters.items()}
-        out |= {"learner/batch_skipped": 1.0, "learner/version": float(self.version),
-                "learner/queue_depth": float(len(self.queue)), "ppo/nonfinite_skipped_total": float(
-                    self.ppo.nonfinite_total)}  # fmt: skip
+        out |= {
+            "learner/batch_skipped": 1.0,
+            "learner/version": float(self.version),
+            "learner/queue_depth": float(len(self.queue)),
+            "ppo/nonfinite_skipped_total": float(self.ppo.nonfinite_total),
+        }
         return out
 
     def _batch_metrics(self, chunks: list[Chunk], steps: int, lags: list[int]) -> dict[str, float]:
@@ -351,7 +405,10 @@ class LearnerCore:
         self.queue.clear()
 
     def checkpoint_payload(
-        self, *, config: Mapping[str, Any], discriminator_state: Mapping[str, Any] | None = None,
+        self,
+        *,
+        config: Mapping[str, Any],
+        discriminator_state: Mapping[str, Any] | None = None,
         discriminator_ref: str | None = None,
     ) -> dict[str, Any]:
         """Content of a learner checkpoint (``common.store.checkpoint.save_checkpoint``; the file name holds the

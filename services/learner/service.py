@@ -48,8 +48,10 @@ def tensorboard_writer(log_dir: Path) -> Any:
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError as e:
-        raise RuntimeError("run.tensorboard = true needs the tensorboard package: pip install 'adp[tensorboard]' "
-                           "(or pip install tensorboard)") from e
+        raise RuntimeError(
+            "run.tensorboard = true needs the tensorboard package: pip install 'adp[tensorboard]' "
+            "(or pip install tensorboard)"
+        ) from e
     log_dir.mkdir(parents=True, exist_ok=True)
     return SummaryWriter(log_dir=str(log_dir))
 
@@ -75,8 +77,11 @@ class LearnerService:
                 log.info("%s: resumed version %d from %s", rt.id, self.core.version, found[0])
             self._cut_metrics(self.core.version)
         self.paused = threading.Event()
-        self.update_latency = rt.histogram("update_duration_seconds", "time of one PPO update",
-                                           buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0))
+        self.update_latency = rt.histogram(
+            "update_duration_seconds",
+            "time of one PPO update",
+            buckets=(0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0),
+        )
         self.lock = threading.Lock()  # admin handlers run on the queryable's thread
         self.last: dict[str, float] = {}
         self._tail_checked = False
@@ -100,8 +105,9 @@ class LearnerService:
         dest.mkdir(parents=True)
         for p in old:
             p.rename(dest / p.name)
-        log.warning("%s: fresh start (no --resume): moved %d checkpoints of a previous run to %s", self.rt.id,
-                    len(old), dest)  # fmt: skip
+        log.warning(
+            "%s: fresh start (no --resume): moved %d checkpoints of a previous run to %s", self.rt.id, len(old), dest
+        )
 
     def _cut_metrics(self, iteration: int) -> None:
         """On resume, ``metrics.jsonl`` loses every row past ``iteration`` (the crashed run's updates after its
@@ -124,8 +130,9 @@ class LearnerService:
                 cut += 1
         if cut:
             atomic_write_bytes(path, b"".join(line + b"\n" for line in kept))
-            log.warning("%s: resumed at iteration %d: cut %d rows of %s past it (or torn)", self.rt.id, iteration,
-                        cut, path)  # fmt: skip
+            log.warning(
+                "%s: resumed at iteration %d: cut %d rows of %s past it (or torn)", self.rt.id, iteration, cut, path
+            )
 
     def save(self) -> Path:
         """Checkpoint now (the discriminator trainer checkpoints itself; we keep a reference to its file)."""
@@ -139,9 +146,15 @@ class LearnerService:
 
     def _disc_checkpoint(self) -> str | None:
         try:
-            acks = tp.query_all(self.rt.session, tp.admin_key("disc_trainer"), "admin",
-                                {"command": "checkpoint", "args": {"dir": str(self.run_dir / "disc")}},
-                                timeout=self.cfg.transport.query_timeout_s, expect="ack", limits=self.limits)
+            acks = tp.query_all(
+                self.rt.session,
+                tp.admin_key("disc_trainer"),
+                "admin",
+                {"command": "checkpoint", "args": {"dir": str(self.run_dir / "disc")}},
+                timeout=self.cfg.transport.query_timeout_s,
+                expect="ack",
+                limits=self.limits,
+            )
         except (tp.RemoteError, tp.TransportTimeout, ValueError) as e:
             log.warning("%s: discriminator trainer did not checkpoint: %s", self.rt.id, e)
             return None
@@ -149,9 +162,13 @@ class LearnerService:
         return next((p for p in paths if p), None)
 
     def _log_metrics(self, metrics: Mapping[str, float]) -> None:
-        row = {"iteration": self.core.version, "time": time.time(), "method": self.core.method,
-               "incarnation": self.core.incarnation,
-               **{k: (v if math.isfinite(v) else None) for k, v in metrics.items()}}
+        row = {
+            "iteration": self.core.version,
+            "time": time.time(),
+            "method": self.core.method,
+            "incarnation": self.core.incarnation,
+            **{k: (v if math.isfinite(v) else None) for k, v in metrics.items()},
+        }
         self.run_dir.mkdir(parents=True, exist_ok=True)
         path = self.run_dir / "metrics.jsonl"
         with open(path, "ab") as f:
@@ -200,9 +217,15 @@ class LearnerService:
         if cfg.ppo.num_threads > 0:
             torch.set_num_threads(cfg.ppo.num_threads)
         pub = tp.declare_publisher(rt.session, tp.POLICY_WEIGHTS)
-        chunks = zw.MessageSubscriber(rt.session, tp.ROLLOUT_ALL, expect="rollout_chunk",
-                                      maxsize=cfg.ppo.max_queue_chunks, limits=self.limits,
-                                      check=lambda m: core.check_chunk(m.body), rejections=rt.rejections)
+        chunks = zw.MessageSubscriber(
+            rt.session,
+            tp.ROLLOUT_ALL,
+            expect="rollout_chunk",
+            maxsize=cfg.ppo.max_queue_chunks,
+            limits=self.limits,
+            check=lambda m: core.check_chunk(m.body),
+            rejections=rt.rejections,
+        )
         # the subscriber's counters (samples decoded, pushed out of its full queue, undecodable) are 'inbox_*':
         # as 'chunks_*' they hid the core's chunks_received_total (chunks that reached core.submit)
         rt.add_metrics(lambda: {**self.metrics(), **{f"inbox_{k}": v for k, v in chunks.stats().items()}})
@@ -215,8 +238,12 @@ class LearnerService:
         actors = tp.AliveWatcher(rt.session, "actor") if cfg.ppo.chunks_per_update <= 0 else None
         live = {"actors_live": 0.0, "chunks_per_update": float(core.chunks_per_update)}
         rt.add_metrics(lambda: dict(live))
-        log.info("%s: device %s, chunks per update %s", rt.id, core.device,
-                 "auto (one per live actor)" if actors is not None else cfg.ppo.chunks_per_update)
+        log.info(
+            "%s: device %s, chunks per update %s",
+            rt.id,
+            core.device,
+            "auto (one per live actor)" if actors is not None else cfg.ppo.chunks_per_update,
+        )
         last_pub = 0.0
         try:
             while not rt.stop.is_set():
@@ -248,8 +275,12 @@ class LearnerService:
                         rt.rejections.record("learner_update", e)
                         continue
                     if metrics.get("learner/batch_skipped"):  # every PPO step non-finite: dropped, counted, go on
-                        log.warning("%s: a batch had no finite PPO step; skipped (%d so far), version stays %d",
-                                    rt.id, core.counters["batches_skipped_nonfinite"], core.version)
+                        log.warning(
+                            "%s: a batch had no finite PPO step; skipped (%d so far), version stays %d",
+                            rt.id,
+                            core.counters["batches_skipped_nonfinite"],
+                            core.version,
+                        )
                         continue
                     # an update whose chunks finished no episode has no episode/* keys: keep the last known
                     # ones so status and /metrics do not lose the return and length between episodes
@@ -289,7 +320,8 @@ class LearnerService:
         self.published["weights_published_total"] += 1
 
 
-def run(cfg: Config, rt: ServiceRuntime, *, run_dir: str | Path = "runs/default", resume: bool = False,
-        **_: Any) -> None:  # fmt: skip
+def run(
+    cfg: Config, rt: ServiceRuntime, *, run_dir: str | Path = "runs/default", resume: bool = False, **_: Any
+) -> None:
     """Run the learner until ``rt.stop`` is set or ``run.total_steps`` env steps have been consumed."""
     LearnerService(cfg, rt, run_dir, resume).loop()

@@ -51,8 +51,10 @@ class Push:
         """'DIR:DV@T', e.g. '+y:3.0@2.0' = 3 m/s to the robot's left at t = 2 s."""
         m = _PUSH.match(text)
         if not m:
-            raise PlayError(f"--push '{text}': expected DIR:DV@T with DIR one of {', '.join(DIRECTIONS)}, "
-                            f"e.g. '+y:3.0@2.0' (3 m/s to the left at 2 s)")
+            raise PlayError(
+                f"--push '{text}': expected DIR:DV@T with DIR one of {', '.join(DIRECTIONS)}, "
+                f"e.g. '+y:3.0@2.0' (3 m/s to the left at 2 s)"
+            )
         return cls(m.group(1), float(m.group(2)), float(m.group(3)))
 
 
@@ -96,8 +98,9 @@ def frame_stride(fps: float, dt: float) -> int:
 
 def play_config(cfg: Config, duration_s: float) -> Config:
     """Evaluation's env settings: no training pushes, an episode longer than the clip (no time-outs)."""
-    env = dataclasses.replace(cfg.env, push_dv_start=0.0, push_dv_end=0.0,
-                              episode_length_s=max(cfg.env.episode_length_s, duration_s + 1.0))
+    env = dataclasses.replace(
+        cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=max(cfg.env.episode_length_s, duration_s + 1.0)
+    )
     return dataclasses.replace(cfg, env=env)
 
 
@@ -109,8 +112,9 @@ def label_of(spec: str) -> str:
     return eval_label(spec)
 
 
-def controller(spec: str, cfg: Config, obs_dim: int, action_dim: int) -> tuple[Callable[[np.ndarray], np.ndarray],
-                                                                                np.ndarray]:
+def controller(
+    spec: str, cfg: Config, obs_dim: int, action_dim: int
+) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
     """(obs [E, Do] -> actions [E, A], default command [3]) for a checkpoint, scripted:stand or an .onnx file."""
     if spec.endswith(".onnx"):
         from services.export.core import onnx_controller
@@ -124,9 +128,20 @@ def controller(spec: str, cfg: Config, obs_dim: int, action_dim: int) -> tuple[C
 class Panel:
     """One controller in its own batched env; env ``index`` is the one drawn."""
 
-    def __init__(self, cfg: Config, spec: str, *, num_envs: int, seed: int, index: int, randomise: bool,
-                 command: Sequence[float] | None, renderer: SceneRenderer, label: str,
-                 kinematic: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        spec: str,
+        *,
+        num_envs: int,
+        seed: int,
+        index: int,
+        randomise: bool,
+        command: Sequence[float] | None,
+        renderer: SceneRenderer,
+        label: str,
+        kinematic: bool = False,
+    ) -> None:
         from common.env.env import G1Env
 
         self.cfg, self.spec, self.index, self.label = cfg, spec, int(index), label
@@ -183,13 +198,22 @@ class Panel:
         from common.env.frames import yaw_of
 
         dt = self.env.dt
-        yaw = float(yaw_of(self.qpos[None, self.env.idx.base_qpos + 3:self.env.idx.base_qpos + 7])[0])
+        yaw = float(yaw_of(self.qpos[None, self.env.idx.base_qpos + 3 : self.env.idx.base_qpos + 7])[0])
         c, s = np.cos(yaw), np.sin(yaw)
         cw = np.array([c * self.command[0] - s * self.command[1], s * self.command[0] + c * self.command[1], 0.0])
         age = None if self.push_step < 0 else (self.step_count - self.push_step) * dt
-        return Overlay(time_s=self.step_count * dt, label=self.label, command_h=self.command, command_w=cw,
-                       velocity_w=self.vel_w, velocity_h=self.vel_h, push_dv=self.push_dv_w, push_age_s=age,
-                       push_text=self.push_text, fell_at_s=(self.fall_step + 1) * dt if self.fell else None)
+        return Overlay(
+            time_s=self.step_count * dt,
+            label=self.label,
+            command_h=self.command,
+            command_w=cw,
+            velocity_w=self.vel_w,
+            velocity_h=self.vel_h,
+            push_dv=self.push_dv_w,
+            push_age_s=age,
+            push_text=self.push_text,
+            fell_at_s=(self.fall_step + 1) * dt if self.fell else None,
+        )
 
     def frame(self) -> np.ndarray:
         if self.fell and self._frozen is not None:  # nothing moves any more: the terminal frame again
@@ -203,8 +227,14 @@ class Panel:
         self.env.close()
 
 
-def _run(panels: Sequence[Panel], steps: int, stride: int, pushes: Mapping[int, tuple[np.ndarray, str]],
-         sink: FrameSink, progress: Progress | None) -> tuple[int, float]:
+def _run(
+    panels: Sequence[Panel],
+    steps: int,
+    stride: int,
+    pushes: Mapping[int, tuple[np.ndarray, str]],
+    sink: FrameSink,
+    progress: Progress | None,
+) -> tuple[int, float]:
     """Step every panel ``steps`` times with the pushes due, sending a side-by-side frame every ``stride`` steps."""
     render_s, frames = 0.0, 0
 
@@ -228,8 +258,15 @@ def _run(panels: Sequence[Panel], steps: int, stride: int, pushes: Mapping[int, 
     return frames, render_s
 
 
-def play(cfg: Config, specs: Sequence[str], opts: PlayOptions, sink: FrameSink, *,
-         labels: Sequence[str] | None = None, progress: Progress | None = None) -> PlayResult:
+def play(
+    cfg: Config,
+    specs: Sequence[str],
+    opts: PlayOptions,
+    sink: FrameSink,
+    *,
+    labels: Sequence[str] | None = None,
+    progress: Progress | None = None,
+) -> PlayResult:
     """Render ``specs`` (one, or several side by side) under ``opts``; frames go to ``sink``."""
     t0 = time.perf_counter()
     cfg = play_config(cfg, opts.duration_s)
@@ -256,11 +293,21 @@ def play(cfg: Config, specs: Sequence[str], opts: PlayOptions, sink: FrameSink, 
     renderers: list[SceneRenderer] = []
     try:
         for spec, name in zip(specs, names, strict=True):
-            r = SceneRenderer(cfg.robot, width=opts.width, height=opts.height, camera=opts.camera,
-                              shadows=opts.shadows)
+            r = SceneRenderer(cfg.robot, width=opts.width, height=opts.height, camera=opts.camera, shadows=opts.shadows)
             renderers.append(r)
-            panels.append(Panel(cfg, spec, num_envs=1, seed=seed, index=0, randomise=randomise,
-                                command=opts.command, renderer=r, label=name))
+            panels.append(
+                Panel(
+                    cfg,
+                    spec,
+                    num_envs=1,
+                    seed=seed,
+                    index=0,
+                    randomise=randomise,
+                    command=opts.command,
+                    renderer=r,
+                    label=name,
+                )
+            )
         frames, render_s = _run(panels, steps, stride, pushes, sink, progress)
     finally:
         for panel in panels:
@@ -268,9 +315,14 @@ def play(cfg: Config, specs: Sequence[str], opts: PlayOptions, sink: FrameSink, 
         for r in renderers:
             r.close()
     dt_ = cfg.robot.control_dt
-    return PlayResult(frames=frames, steps=steps, fell_at_s=[(p.fall_step + 1) * dt_ if p.fell else None
-                                                            for p in panels],
-                      fall_step=[p.fall_step for p in panels], render_s=render_s, wall_s=time.perf_counter() - t0)
+    return PlayResult(
+        frames=frames,
+        steps=steps,
+        fell_at_s=[(p.fall_step + 1) * dt_ if p.fell else None for p in panels],
+        fall_step=[p.fall_step for p in panels],
+        render_s=render_s,
+        wall_s=time.perf_counter() - t0,
+    )
 
 
 # -----------------------------------------------------------------------------------------------------------------
@@ -285,13 +337,24 @@ def representative_trial(cfg: Config) -> tuple[dict[str, Any], int]:
         for i, (d, dv) in enumerate(zip(chunk["direction"], chunk["dv"], strict=True)):
             if d == cfg.eval.sens_direction and float(dv) == float(cfg.eval.dv_unified):
                 return chunk, i
-    raise PlayError(f"eval plan has no {cfg.eval.sens_direction} push of {cfg.eval.dv_unified} m/s "
-                    f"(eval.directions / eval.dv_unified)")
+    raise PlayError(
+        f"eval plan has no {cfg.eval.sens_direction} push of {cfg.eval.dv_unified} m/s "
+        f"(eval.directions / eval.dv_unified)"
+    )
 
 
-def eval_trial(cfg: Config, spec: str, sink: FrameSink, *, label: str = "", fps: float = 25.0, width: int = 640,
-               height: int = 480, camera: CameraSpec | None = None,
-               progress: Progress | None = None) -> PlayResult:
+def eval_trial(
+    cfg: Config,
+    spec: str,
+    sink: FrameSink,
+    *,
+    label: str = "",
+    fps: float = 25.0,
+    width: int = 640,
+    height: int = 480,
+    camera: CameraSpec | None = None,
+    progress: Progress | None = None,
+) -> PlayResult:
     """Render trial 0 of the lateral unified cell *as the evaluation ran it*: the same chunk (seed, batch of envs,
     every env's push) through the same steps, drawing only that trial's env. Its fall step equals the one in the
     evaluation's results for that trial."""
@@ -310,14 +373,28 @@ def eval_trial(cfg: Config, spec: str, sink: FrameSink, *, label: str = "", fps:
     r = SceneRenderer(cfg.robot, width=width, height=height, camera=camera)
     panel = None
     try:
-        panel = Panel(ecfg, spec, num_envs=len(dv), seed=int(chunk["seed"]), index=index,
-                      randomise=ecfg.eval.randomise, command=None, renderer=r, label=label or label_of(spec),
-                      kinematic=bool(chunk["features"]))
+        panel = Panel(
+            ecfg,
+            spec,
+            num_envs=len(dv),
+            seed=int(chunk["seed"]),
+            index=index,
+            randomise=ecfg.eval.randomise,
+            command=None,
+            renderer=r,
+            label=label or label_of(spec),
+            kinematic=bool(chunk["features"]),
+        )
         frames, render_s = _run([panel], timing.total_steps, stride, pushes, sink, progress)
     finally:
         if panel is not None:
             panel.close()
         r.close()
-    return PlayResult(frames=frames, steps=timing.total_steps,
-                      fell_at_s=[(panel.fall_step + 1) * timing.dt if panel.fell else None],
-                      fall_step=[panel.fall_step], render_s=render_s, wall_s=time.perf_counter() - t0)
+    return PlayResult(
+        frames=frames,
+        steps=timing.total_steps,
+        fell_at_s=[(panel.fall_step + 1) * timing.dt if panel.fell else None],
+        fall_step=[panel.fall_step],
+        render_s=render_s,
+        wall_s=time.perf_counter() - t0,
+    )

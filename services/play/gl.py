@@ -20,10 +20,12 @@ import sys
 BACKENDS = ("egl", "osmesa")
 LIBRARIES = {"egl": "EGL", "osmesa": "OSMesa"}  # ctypes.util.find_library names
 EGL_VENDORS = ("EGL_mesa", "EGL_nvidia")
-FIX = ("offscreen rendering needs EGL or OSMesa. Fix: `bash scripts/test.sh` or `bash scripts/up.sh` as root "
-       "installs it (scripts/system_deps.sh), or by hand on Debian/Ubuntu `apt-get install libosmesa6` "
-       "(software OSMesa) or `apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri` (Mesa EGL); then "
-       "MUJOCO_GL=osmesa or MUJOCO_GL=egl selects it")
+FIX = (
+    "offscreen rendering needs EGL or OSMesa. Fix: `bash scripts/test.sh` or `bash scripts/up.sh` as root "
+    "installs it (scripts/system_deps.sh), or by hand on Debian/Ubuntu `apt-get install libosmesa6` "
+    "(software OSMesa) or `apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri` (Mesa EGL); then "
+    "MUJOCO_GL=osmesa or MUJOCO_GL=egl selects it"
+)
 
 
 class GLError(RuntimeError):
@@ -46,8 +48,10 @@ def choose_backend(env: dict[str, str] | None = None) -> str:
     asked = env.get("MUJOCO_GL", "").strip().lower()
     if asked:
         if asked not in BACKENDS:
-            raise GLError(f"MUJOCO_GL={asked!r}: offscreen rendering here needs 'egl' or 'osmesa' (glfw/glx need "
-                          f"a display). {FIX}")
+            raise GLError(
+                f"MUJOCO_GL={asked!r}: offscreen rendering here needs 'egl' or 'osmesa' (glfw/glx need "
+                f"a display). {FIX}"
+            )
         if not library_present(asked):
             raise GLError(f"MUJOCO_GL={asked} but lib{LIBRARIES[asked]} is not installed. {FIX}")
         return asked
@@ -72,8 +76,10 @@ def configure_gl(*, export_env: bool = True) -> str:
     saved = {k: os.environ.get(k) for k in names}
     platform = saved["PYOPENGL_PLATFORM"] or ""
     if "OpenGL" in sys.modules and platform and platform != backend:
-        raise GLError(f"PyOpenGL was already imported for PYOPENGL_PLATFORM={platform}; rendering needs "
-                      f"{backend}: set MUJOCO_GL={backend} PYOPENGL_PLATFORM={backend} before starting Python")
+        raise GLError(
+            f"PyOpenGL was already imported for PYOPENGL_PLATFORM={platform}; rendering needs "
+            f"{backend}: set MUJOCO_GL={backend} PYOPENGL_PLATFORM={backend} before starting Python"
+        )
     os.environ["MUJOCO_GL"] = backend
     os.environ["PYOPENGL_PLATFORM"] = backend
     try:

@@ -32,8 +32,8 @@ BLUE = np.array([0.15, 0.45, 1.0, 1.0], np.float32)
 RED = np.array([0.95, 0.1, 0.1, 1.0], np.float32)
 ARROW_M_PER_MPS = 0.6  # velocity arrows: 0.6 m on the floor per m/s
 PUSH_M_PER_MPS = 0.25  # push arrow: 0.25 m per m/s of Δv
-PUSH_SHOW_S = 0.5
-ARROW_HEIGHT = 0.75  # m above the pelvis: where the command / velocity arrows start  # the push arrow stays this long after the push instant
+PUSH_SHOW_S = 0.5  # s: the push arrow stays this long after the push instant
+ARROW_HEIGHT = 0.75  # m above the pelvis: where the command / velocity arrows start
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,12 +77,31 @@ def render_xml(cfg: RobotConfig, width: int, height: int) -> str:
     ET.SubElement(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.5 0.5 0.5", specular="0.1 0.1 0.1")
     ET.SubElement(visual, "quality", shadowsize="1024")
     asset = ET.SubElement(root, "asset")
-    ET.SubElement(asset, "texture", name="skybox", type="skybox", builtin="gradient", rgb1="0.55 0.7 0.85",
-                  rgb2="0.1 0.12 0.15", width="256", height="256")
-    ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", rgb1="0.32 0.36 0.32",
-                  rgb2="0.22 0.25 0.22", mark="edge", markrgb="0.6 0.6 0.6", width="512", height="512")
-    ET.SubElement(asset, "material", name="grid", texture="grid", texrepeat="1 1", texuniform="true",
-                  reflectance="0")
+    ET.SubElement(
+        asset,
+        "texture",
+        name="skybox",
+        type="skybox",
+        builtin="gradient",
+        rgb1="0.55 0.7 0.85",
+        rgb2="0.1 0.12 0.15",
+        width="256",
+        height="256",
+    )
+    ET.SubElement(
+        asset,
+        "texture",
+        name="grid",
+        type="2d",
+        builtin="checker",
+        rgb1="0.32 0.36 0.32",
+        rgb2="0.22 0.25 0.22",
+        mark="edge",
+        markrgb="0.6 0.6 0.6",
+        width="512",
+        height="512",
+    )
+    ET.SubElement(asset, "material", name="grid", texture="grid", texrepeat="1 1", texuniform="true", reflectance="0")
     for geom in root.iter("geom"):
         if geom.get("name") == names.FLOOR_GEOM:
             geom.set("material", "grid")
@@ -105,16 +124,24 @@ def _arrow(scene: mujoco.MjvScene, start: np.ndarray, end: np.ndarray, rgba: np.
         return
     g = scene.geoms[scene.ngeom]
     mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_ARROW, np.zeros(3), np.zeros(3), np.eye(3).reshape(-1), rgba)
-    mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_ARROW, width, np.asarray(start, np.float64),
-                         np.asarray(end, np.float64))
+    mujoco.mjv_connector(
+        g, mujoco.mjtGeom.mjGEOM_ARROW, width, np.asarray(start, np.float64), np.asarray(end, np.float64)
+    )
     scene.ngeom += 1
 
 
 class SceneRenderer:
     """Frames [H, W, 3] uint8 of one robot from qpos, with overlays; ``close()`` frees the GL context."""
 
-    def __init__(self, cfg: RobotConfig, *, width: int = 640, height: int = 480,
-                 camera: CameraSpec | None = None, shadows: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        *,
+        width: int = 640,
+        height: int = 480,
+        camera: CameraSpec | None = None,
+        shadows: bool = False,
+    ) -> None:
         self.width, self.height = int(width), int(height)
         self.shadows = bool(shadows)  # off by default: 2.4x the render time on llvmpipe (docs/play.md)
         self.camera = camera or CameraSpec()

@@ -36,8 +36,9 @@ class VideoWriter:
         self.frames = 0
         self.size: tuple[int, int] | None = None  # (width, height)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
-                                   suffix=TMP_SUFFIX + self.kind)  # ffmpeg picks the container by extension
+        fd, tmp = tempfile.mkstemp(
+            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=TMP_SUFFIX + self.kind
+        )  # ffmpeg picks the container by extension
         os.close(fd)
         self.tmp = Path(tmp)
         self._writer: Any = None
@@ -56,9 +57,17 @@ class VideoWriter:
                 import imageio.v2 as iio
 
                 # macro_block_size=1: keep the exact size (imageio-ffmpeg would otherwise pad to 16)
-                self._writer = iio.get_writer(str(self.tmp), format="FFMPEG", mode="I", fps=self.fps,
-                                              codec="libx264", pixelformat="yuv420p", quality=7,
-                                              macro_block_size=1, ffmpeg_log_level="error")
+                self._writer = iio.get_writer(
+                    str(self.tmp),
+                    format="FFMPEG",
+                    mode="I",
+                    fps=self.fps,
+                    codec="libx264",
+                    pixelformat="yuv420p",
+                    quality=7,
+                    macro_block_size=1,
+                    ffmpeg_log_level="error",
+                )
         elif (w, h) != self.size:
             raise VideoError(f"frame {self.frames}: size {w}x{h} != {self.size[0]}x{self.size[1]}")
         if self.kind == ".mp4":
@@ -78,8 +87,15 @@ class VideoWriter:
             self._writer.close()
         else:
             first, rest = self._gif[0], self._gif[1:]
-            first.save(self.tmp, format="GIF", save_all=True, append_images=rest, loop=0,
-                       duration=int(round(1000.0 / self.fps)), disposal=1)
+            first.save(
+                self.tmp,
+                format="GIF",
+                save_all=True,
+                append_images=rest,
+                loop=0,
+                duration=int(round(1000.0 / self.fps)),
+                disposal=1,
+            )
             self._gif = []
         with open(self.tmp, "rb+") as fh:
             os.fsync(fh.fileno())

@@ -50,10 +50,18 @@ from common.wire.messages import decode
 from services.stack.supervisor import run_transport
 
 # A small, fast training configuration for chaos runs (as the stack tests use).
-SMALL = ["env.num_envs=8", "env.rollout_steps=16", "ppo.actor_hidden=[64, 64]", "ppo.critic_hidden=[64, 64]",
-         "ppo.num_epochs=2", "ppo.num_minibatches=2", "discriminator.hidden=[64, 64]",
-         "discriminator.windows_per_update=256", "discriminator.min_policy_windows=128",
-         "discriminator.batch_size=128"]  # fmt: skip
+SMALL = [
+    "env.num_envs=8",
+    "env.rollout_steps=16",
+    "ppo.actor_hidden=[64, 64]",
+    "ppo.critic_hidden=[64, 64]",
+    "ppo.num_epochs=2",
+    "ppo.num_minibatches=2",
+    "discriminator.hidden=[64, 64]",
+    "discriminator.windows_per_update=256",
+    "discriminator.min_policy_windows=128",
+    "discriminator.batch_size=128",
+]
 
 
 def log(msg: str) -> None:
@@ -67,16 +75,41 @@ def log(msg: str) -> None:
 class Up:
     """One ``adp up`` process, a client session to its router and helpers to ask its services."""
 
-    def __init__(self, data_dir: Path, runs: Path, *, actors: int, reward_replicas: int = 1, method: str = "adp",
-                 resume: Path | None = None, sets: Sequence[str] = (), quick_dataset: bool = True,
-                 log_path: Path | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        data_dir: Path,
+        runs: Path,
+        *,
+        actors: int,
+        reward_replicas: int = 1,
+        method: str = "adp",
+        resume: Path | None = None,
+        sets: Sequence[str] = (),
+        quick_dataset: bool = True,
+        log_path: Path | None = None,
+    ) -> None:
         self.port = tp.free_port()
         self.endpoint = f"tls/127.0.0.1:{self.port}"  # adp up --port P secures it: mutual TLS + access control
         args = [a for s in [*SMALL, f'run.out_dir="{runs}"', *sets] for a in ("--set", s)]
-        argv = [sys.executable, "-m", "cli.main", "up", "--data-dir", str(data_dir), "--actors", str(actors),
-                "--reward-replicas", str(reward_replicas), "--port", str(self.port), "--method", method,
-                *(["--quick-dataset"] if quick_dataset else []), *(["--resume", str(resume)] if resume else []),
-                *args]  # fmt: skip
+        argv = [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "up",
+            "--data-dir",
+            str(data_dir),
+            "--actors",
+            str(actors),
+            "--reward-replicas",
+            str(reward_replicas),
+            "--port",
+            str(self.port),
+            "--method",
+            method,
+            *(["--quick-dataset"] if quick_dataset else []),
+            *(["--resume", str(resume)] if resume else []),
+            *args,
+        ]
         self.log_path = log_path or runs / f"up-{self.port}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._out = open(self.log_path, "ab")  # noqa: SIM115 - closed in wait()
@@ -132,8 +165,9 @@ class Up:
 
     def statuses(self, role: str | None = None, timeout: float = 3.0) -> dict[str, dict[str, Any]]:
         try:
-            replies = tp.query_all(self.session, tp.admin_key(role), "admin", {"command": "status"}, timeout=timeout,
-                                   expect="status")  # fmt: skip
+            replies = tp.query_all(
+                self.session, tp.admin_key(role), "admin", {"command": "status"}, timeout=timeout, expect="status"
+            )
         except tp.TransportError:
             return {}
         return {m.body["id"]: m.body for m in replies}
@@ -149,8 +183,14 @@ class Up:
         return out
 
     def admin(self, role: str, command: str, args: dict[str, Any] | None = None, timeout: float = 10.0) -> int:
-        acks = tp.query_all(self.session, tp.admin_key(role), "admin", {"command": command, "args": args or {}},
-                            timeout=timeout, expect="ack")  # fmt: skip
+        acks = tp.query_all(
+            self.session,
+            tp.admin_key(role),
+            "admin",
+            {"command": command, "args": args or {}},
+            timeout=timeout,
+            expect="ack",
+        )
         return len(acks)
 
     def wait(self, timeout: float = 300.0) -> int:
@@ -299,29 +339,56 @@ def attribute_tap(incarnations: dict[tuple[str, int], Incarnation], tap: dict[st
 
 def learner_balance(m: Mapping[str, float]) -> dict[str, int]:
     """The learner's chunk counters, each chunk in exactly one bucket (see LearnerCore.counters)."""
-    g = {k: int(m.get(k, 0)) for k in (
-        "inbox_received_total", "inbox_dropped_total", "inbox_decode_errors_total", "inbox_queue_len",
-        "chunks_received_total", "chunks_accepted_total", "chunks_rejected_total", "chunks_dropped_stale_total",
-        "chunks_dropped_incarnation_total", "chunks_expired_total", "chunks_used_total",
-        "chunks_dropped_queue_full_total", "chunks_dropped_nonfinite_total", "queue_depth")}  # fmt: skip
+    g = {
+        k: int(m.get(k, 0))
+        for k in (
+            "inbox_received_total",
+            "inbox_dropped_total",
+            "inbox_decode_errors_total",
+            "inbox_queue_len",
+            "chunks_received_total",
+            "chunks_accepted_total",
+            "chunks_rejected_total",
+            "chunks_dropped_stale_total",
+            "chunks_dropped_incarnation_total",
+            "chunks_expired_total",
+            "chunks_used_total",
+            "chunks_dropped_queue_full_total",
+            "chunks_dropped_nonfinite_total",
+            "queue_depth",
+        )
+    }
     stale_at_arrival = g["chunks_dropped_stale_total"] - g["chunks_expired_total"]
     return {
         "inbox_total": g["inbox_received_total"] + g["inbox_decode_errors_total"],
-        "accepted": g["chunks_accepted_total"], "used": g["chunks_used_total"], "queued": g["queue_depth"],
+        "accepted": g["chunks_accepted_total"],
+        "used": g["chunks_used_total"],
+        "queued": g["queue_depth"],
         "dropped_stale_at_arrival": stale_at_arrival - g["chunks_dropped_incarnation_total"],
-        "dropped_incarnation": g["chunks_dropped_incarnation_total"], "dropped_expired": g["chunks_expired_total"],
+        "dropped_incarnation": g["chunks_dropped_incarnation_total"],
+        "dropped_expired": g["chunks_expired_total"],
         "dropped_queue_full": g["chunks_dropped_queue_full_total"],
-        "dropped_nonfinite": g["chunks_dropped_nonfinite_total"], "rejected": g["chunks_rejected_total"],
-        "inbox_dropped_full": g["inbox_dropped_total"], "inbox_undecodable": g["inbox_decode_errors_total"],
+        "dropped_nonfinite": g["chunks_dropped_nonfinite_total"],
+        "rejected": g["chunks_rejected_total"],
+        "inbox_dropped_full": g["inbox_dropped_total"],
+        "inbox_undecodable": g["inbox_decode_errors_total"],
         "inbox_queued": g["inbox_queue_len"],
         # the learner's own identities (0 when its counters are consistent)
-        "unbalanced_inbox": g["inbox_received_total"] - g["inbox_dropped_total"] - g["inbox_queue_len"]
+        "unbalanced_inbox": g["inbox_received_total"]
+        - g["inbox_dropped_total"]
+        - g["inbox_queue_len"]
         - g["chunks_received_total"],
-        "unbalanced_received": g["chunks_received_total"] - g["chunks_rejected_total"] - stale_at_arrival
+        "unbalanced_received": g["chunks_received_total"]
+        - g["chunks_rejected_total"]
+        - stale_at_arrival
         - g["chunks_accepted_total"],
-        "unbalanced_accepted": g["chunks_accepted_total"] - g["chunks_used_total"] - g["chunks_expired_total"]
-        - g["chunks_dropped_queue_full_total"] - g["chunks_dropped_nonfinite_total"] - g["queue_depth"],
-    }  # fmt: skip
+        "unbalanced_accepted": g["chunks_accepted_total"]
+        - g["chunks_used_total"]
+        - g["chunks_expired_total"]
+        - g["chunks_dropped_queue_full_total"]
+        - g["chunks_dropped_nonfinite_total"]
+        - g["queue_depth"],
+    }
 
 
 @dataclass
@@ -365,14 +432,35 @@ class ReplicaChaos:
         return out
 
 
-def kill_replicas(data_dir: Path, runs: Path, *, duration_s: float, kill_every_s: float, actors: int = 2,
-                  reward_replicas: int = 2, seed: int = 0, sets: Sequence[str] = (),
-                  quick_dataset: bool = True) -> ReplicaChaos:  # fmt: skip
+def kill_replicas(
+    data_dir: Path,
+    runs: Path,
+    *,
+    duration_s: float,
+    kill_every_s: float,
+    actors: int = 2,
+    reward_replicas: int = 2,
+    seed: int = 0,
+    sets: Sequence[str] = (),
+    quick_dataset: bool = True,
+) -> ReplicaChaos:
     """Phase A (module docstring). Returns the figures; raises only when the stack cannot be run at all."""
     rng = random.Random(seed)
-    up = Up(data_dir, runs, actors=actors, reward_replicas=reward_replicas, quick_dataset=quick_dataset,
-            sets=["stack.restart_backoff_s=0.5", "stack.restart_backoff_max_s=2.0", "stack.max_restarts=1000",
-                  "ppo.checkpoint_every=0", "run.total_steps=1000000000", *sets])  # fmt: skip
+    up = Up(
+        data_dir,
+        runs,
+        actors=actors,
+        reward_replicas=reward_replicas,
+        quick_dataset=quick_dataset,
+        sets=[
+            "stack.restart_backoff_s=0.5",
+            "stack.restart_backoff_max_s=2.0",
+            "stack.max_restarts=1000",
+            "ppo.checkpoint_every=0",
+            "run.total_steps=1000000000",
+            *sets,
+        ],
+    )
     fig = ReplicaChaos(duration_s=duration_s, kills={"actor": 0, "reward": 0})
     tap: RolloutTap | None = None
     poller: Poller | None = None
@@ -381,6 +469,7 @@ def kill_replicas(data_dir: Path, runs: Path, *, duration_s: float, kill_every_s
         tap = RolloutTap(up.monitor())  # before any actor can send: the learner has published no weights yet
         poller = Poller(up).start()
         log(f"adp up on {up.endpoint}; waiting for training to start")
+
         def training() -> bool:
             up.check_running()
             return poller.version() >= 2
@@ -393,8 +482,11 @@ def kill_replicas(data_dir: Path, runs: Path, *, duration_s: float, kill_every_s
         while time.monotonic() < t_end:
             time.sleep(kill_every_s * rng.uniform(0.5, 1.5))  # the pace of the chaos, not a wait for an event
             up.check_running()
-            victims = [(sid, c) for sid, c in sorted(up.children().items())
-                       if c["role"] in ("actor", "reward") and c.get("running")]  # fmt: skip
+            victims = [
+                (sid, c)
+                for sid, c in sorted(up.children().items())
+                if c["role"] in ("actor", "reward") and c.get("running")
+            ]
             if not victims:
                 continue
             sid, child = rng.choice(victims)
@@ -445,8 +537,16 @@ def kill_replicas(data_dir: Path, runs: Path, *, duration_s: float, kill_every_s
             fig.not_sent_by_actors += inc.not_sent
         fig.learner = learner_balance(learner)
         b = fig.learner
-        accounted = (b["accepted"] + b["dropped_stale_at_arrival"] + b["dropped_incarnation"] + b["rejected"]
-                     + b["inbox_dropped_full"] + b["inbox_undecodable"] + b["inbox_queued"] + fig.lost_at_kill)
+        accounted = (
+            b["accepted"]
+            + b["dropped_stale_at_arrival"]
+            + b["dropped_incarnation"]
+            + b["rejected"]
+            + b["inbox_dropped_full"]
+            + b["inbox_undecodable"]
+            + b["inbox_queued"]
+            + fig.lost_at_kill
+        )
         fig.unaccounted = fig.sent - accounted
         up.admin("actor", "resume")
     finally:
@@ -481,8 +581,11 @@ def _quiesce(up: Up, poller: Poller, tap: RolloutTap, timeout: float = 120.0) ->
         if learner is None:
             return False
         m = learner["metrics"]
-        now = (tuple(sorted((k, i.sent) for k, i in poller.incarnations.items())), tap.snapshot()[0],
-               tuple(sorted((k, v) for k, v in m.items() if k.startswith(("chunks_", "inbox_", "queue_depth")))))
+        now = (
+            tuple(sorted((k, i.sent) for k, i in poller.incarnations.items())),
+            tap.snapshot()[0],
+            tuple(sorted((k, v) for k, v in m.items() if k.startswith(("chunks_", "inbox_", "queue_depth")))),
+        )
         same = now == state["last"] and m.get("inbox_queue_len", 1) == 0
         state["last"] = now
         return bool(same)
@@ -520,7 +623,7 @@ class Inotify:
             i = 0
             while i < len(data):
                 _wd, _mask, _cookie, n = struct.unpack_from("iIII", data, i)
-                yield data[i + 16: i + 16 + n].rstrip(b"\0").decode(errors="replace")
+                yield data[i + 16 : i + 16 + n].rstrip(b"\0").decode(errors="replace")
                 i += 16 + n
 
     def close(self) -> None:
@@ -546,8 +649,9 @@ def newest_complete(ckpt_dir: Path) -> int | None:
     return checkpoint_iteration(ckpts[-1])
 
 
-def kill_learner_in_saves(data_dir: Path, runs: Path, *, kills: int, quick_dataset: bool = True, seed: int = 0,
-                          sets: Sequence[str] = ()) -> list[LearnerKill]:  # fmt: skip
+def kill_learner_in_saves(
+    data_dir: Path, runs: Path, *, kills: int, quick_dataset: bool = True, seed: int = 0, sets: Sequence[str] = ()
+) -> list[LearnerKill]:
     """Phase B (module docstring). Each start lets 0-2 saves complete before the kill, so runs move on."""
     rng = random.Random(seed)
     out: list[LearnerKill] = []
@@ -555,8 +659,16 @@ def kill_learner_in_saves(data_dir: Path, runs: Path, *, kills: int, quick_datas
     common_sets = ["ppo.checkpoint_every=1", "ppo.keep_checkpoints=3", "run.total_steps=1000000000", *sets]
     for attempt in range(kills + 1):
         expected = newest_complete(run_dir / "checkpoints") if run_dir else None
-        up = Up(data_dir, runs, actors=1, method="vanilla", resume=run_dir, quick_dataset=quick_dataset,
-                sets=common_sets, log_path=runs / "chaos-learner-up.log")  # fmt: skip
+        up = Up(
+            data_dir,
+            runs,
+            actors=1,
+            method="vanilla",
+            resume=run_dir,
+            quick_dataset=quick_dataset,
+            sets=common_sets,
+            log_path=runs / "chaos-learner-up.log",
+        )
         try:
             up.connect()
             fresh = run_dir is None
@@ -570,8 +682,13 @@ def kill_learner_in_saves(data_dir: Path, runs: Path, *, kills: int, quick_datas
             offset = learner_log.stat().st_size if learner_log.exists() else 0
             said: dict[str, Any] = {}
 
-            def started(log_file: Path = learner_log, skip: int = offset, note: dict[str, Any] = said,
-                        fresh: bool = fresh, up: Up = up) -> bool:  # fmt: skip
+            def started(
+                log_file: Path = learner_log,
+                skip: int = offset,
+                note: dict[str, Any] = said,
+                fresh: bool = fresh,
+                up: Up = up,
+            ) -> bool:
                 up.check_running()
                 if not log_file.exists():
                     return False
@@ -614,8 +731,10 @@ def kill_learner_in_saves(data_dir: Path, runs: Path, *, kills: int, quick_datas
             m = re.search(r"\*\*ended\*\*: (.*)", summary)
             reason = m.group(1) if m else ""
             out.append(LearnerKill(attempt, said["from"], expected, (ckpt_dir / tmp).exists(), reason))
-            log(f"learner kill {attempt + 1}/{kills}: started from {said['from']} (newest complete {expected}), "
-                f"killed {'mid-write' if out[-1].killed_mid_write else 'after the write'}; ended: {reason}")
+            log(
+                f"learner kill {attempt + 1}/{kills}: started from {said['from']} (newest complete {expected}), "
+                f"killed {'mid-write' if out[-1].killed_mid_write else 'after the write'}; ended: {reason}"
+            )
         finally:
             if up.proc.poll() is None:
                 up.stop()
@@ -645,36 +764,60 @@ def main(argv: Sequence[str] | None = None) -> int:
     figures: dict[str, Any] = {}
     problems: list[str] = []
     if a.duration > 0:
-        fig = kill_replicas(a.data_dir, a.runs / "replicas", duration_s=a.duration, kill_every_s=a.kill_every,
-                            actors=a.actors, reward_replicas=a.reward_replicas, seed=a.seed, sets=a.sets,
-                            quick_dataset=not a.full_dataset)  # fmt: skip
+        fig = kill_replicas(
+            a.data_dir,
+            a.runs / "replicas",
+            duration_s=a.duration,
+            kill_every_s=a.kill_every,
+            actors=a.actors,
+            reward_replicas=a.reward_replicas,
+            seed=a.seed,
+            sets=a.sets,
+            quick_dataset=not a.full_dataset,
+        )
         figures["replicas"] = asdict(fig)
         problems += fig.problems(a.max_stall)
         b = fig.learner
-        print(f"\n== chaos A: {fig.kills['actor']} actor and {fig.kills['reward']} reward-replica kills in "
-              f"{fig.duration_s:.0f} s, {fig.incarnations} actor incarnations")
-        print(f"   chunks sent {fig.sent} = accepted {b['accepted']} (used {b['used']}, expired {b['dropped_expired']},"
-              f" pushed out {b['dropped_queue_full']}, non-finite {b['dropped_nonfinite']}, queued {b['queued']})"
-              f" + dropped at arrival: stale {b['dropped_stale_at_arrival']}, other learner incarnation "
-              f"{b['dropped_incarnation']}, rejected {b['rejected']}, inbox full {b['inbox_dropped_full']}, "
-              f"undecodable {b['inbox_undecodable']}, inbox queued {b['inbox_queued']}"
-              f" + lost in flight at a kill {fig.lost_at_kill}; unaccounted {fig.unaccounted}")
-        print(f"   tap {fig.tap_total} / learner inbox {b['inbox_total']}; chunks actors made but could not send"
-              f" (no reward replica answered, ...) {fig.not_sent_by_actors}")
-        print(f"   learner version {fig.version_start} -> {fig.version_end}, longest time without an update "
-              f"{fig.longest_stall_s:.1f} s")
+        print(
+            f"\n== chaos A: {fig.kills['actor']} actor and {fig.kills['reward']} reward-replica kills in "
+            f"{fig.duration_s:.0f} s, {fig.incarnations} actor incarnations"
+        )
+        print(
+            f"   chunks sent {fig.sent} = accepted {b['accepted']} (used {b['used']}, expired {b['dropped_expired']},"
+            f" pushed out {b['dropped_queue_full']}, non-finite {b['dropped_nonfinite']}, queued {b['queued']})"
+            f" + dropped at arrival: stale {b['dropped_stale_at_arrival']}, other learner incarnation "
+            f"{b['dropped_incarnation']}, rejected {b['rejected']}, inbox full {b['inbox_dropped_full']}, "
+            f"undecodable {b['inbox_undecodable']}, inbox queued {b['inbox_queued']}"
+            f" + lost in flight at a kill {fig.lost_at_kill}; unaccounted {fig.unaccounted}"
+        )
+        print(
+            f"   tap {fig.tap_total} / learner inbox {b['inbox_total']}; chunks actors made but could not send"
+            f" (no reward replica answered, ...) {fig.not_sent_by_actors}"
+        )
+        print(
+            f"   learner version {fig.version_start} -> {fig.version_end}, longest time without an update "
+            f"{fig.longest_stall_s:.1f} s"
+        )
     if a.learner_kills > 0:
-        kills = kill_learner_in_saves(a.data_dir, a.runs / "learner", kills=a.learner_kills, seed=a.seed,
-                                      quick_dataset=not a.full_dataset, sets=a.sets)  # fmt: skip
+        kills = kill_learner_in_saves(
+            a.data_dir,
+            a.runs / "learner",
+            kills=a.learner_kills,
+            seed=a.seed,
+            quick_dataset=not a.full_dataset,
+            sets=a.sets,
+        )
         figures["learner"] = [asdict(k) for k in kills]
         wrong = [k for k in kills if k.resumed_from != k.expected]
         no_reason = [k for k in kills[:-1] if "killed by SIGKILL" not in k.summary_reason]
         mid = sum(k.killed_mid_write for k in kills)
         problems += [f"start {k.attempt} resumed from {k.resumed_from}, newest complete {k.expected}" for k in wrong]
         problems += [f"kill {k.attempt}: summary.md says {k.summary_reason!r}" for k in no_reason]
-        print(f"\n== chaos B: {len(kills) - 1} learner SIGKILLs during checkpoint saves ({mid} with the temp file "
-              f"still there, i.e. mid-write); {len(kills) - len(wrong)}/{len(kills)} starts resumed from the newest "
-              f"complete checkpoint")
+        print(
+            f"\n== chaos B: {len(kills) - 1} learner SIGKILLs during checkpoint saves ({mid} with the temp file "
+            f"still there, i.e. mid-write); {len(kills) - len(wrong)}/{len(kills)} starts resumed from the newest "
+            f"complete checkpoint"
+        )
     if a.json is not None:
         a.json.write_text(json.dumps({**figures, "problems": problems}, indent=2))
     for pr in problems:

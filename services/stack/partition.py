@@ -98,10 +98,26 @@ class Probe:
     """A process inside one namespace with a client session to that side's router; answers JSON requests."""
 
     def __init__(self, ns: str, endpoint: str, config: Path, log_file: IO[bytes]) -> None:
-        self.proc = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "services.stack.partition",
-                                      "probe", "--connect", endpoint, "--config", str(config)],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log_file,
-                                     text=True)  # fmt: skip
+        self.proc = subprocess.Popen(
+            [
+                "ip",
+                "netns",
+                "exec",
+                ns,
+                sys.executable,
+                "-m",
+                "services.stack.partition",
+                "probe",
+                "--connect",
+                endpoint,
+                "--config",
+                str(config),
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=log_file,
+            text=True,
+        )
         self._lock = threading.Lock()
 
     def ask(self, **request: Any) -> Any:
@@ -148,13 +164,22 @@ def _probe_main(connect: str, config: Path) -> int:
         req = json.loads(line)
         try:
             if req["op"] == "status":
-                replies = tp.query_all(session, tp.admin_key(req.get("role")), "admin", {"command": "status"},
-                                       timeout=3.0, expect="status")  # fmt: skip
-                result: Any = {m.body["id"]: {"role": m.body["role"], "version": m.body["version"],
-                                              "metrics": m.body["metrics"]} for m in replies}  # fmt: skip
+                replies = tp.query_all(
+                    session, tp.admin_key(req.get("role")), "admin", {"command": "status"}, timeout=3.0, expect="status"
+                )
+                result: Any = {
+                    m.body["id"]: {"role": m.body["role"], "version": m.body["version"], "metrics": m.body["metrics"]}
+                    for m in replies
+                }
             elif req["op"] == "admin":
-                acks = tp.query_all(session, tp.admin_key(req["role"]), "admin",
-                                    {"command": req["command"], "args": {}}, timeout=10.0, expect="ack")
+                acks = tp.query_all(
+                    session,
+                    tp.admin_key(req["role"]),
+                    "admin",
+                    {"command": req["command"], "args": {}},
+                    timeout=10.0,
+                    expect="ack",
+                )
                 result = len(acks)
             else:
                 raise ValueError(f"unknown op {req['op']!r}")
@@ -178,9 +203,13 @@ def _router_main(listen: list[str], connect: list[str], credentials: Path, peers
     from common.wire.security import access_control, require_tls, router_tls_section
 
     require_tls([*listen, *connect], "partition router endpoints")
-    conf = tp.zenoh_config("router", listen=listen, connect=connect,
-                           tls=router_tls_section(credentials, relay=bool(connect)),
-                           access_control=access_control(peer_routers=peers))  # fmt: skip
+    conf = tp.zenoh_config(
+        "router",
+        listen=listen,
+        connect=connect,
+        tls=router_tls_section(credentials, relay=bool(connect)),
+        access_control=access_control(peer_routers=peers),
+    )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     session = zenoh.open(conf)
@@ -209,8 +238,9 @@ class PartitionFigures:
         if self.restarted:
             out.append(f"processes ended or restarted: {self.restarted}")
         if self.version_end <= self.version_at_restore:
-            out.append(f"training did not continue after the link came back ({self.version_at_restore} -> "
-                       f"{self.version_end})")  # fmt: skip
+            out.append(
+                f"training did not continue after the link came back ({self.version_at_restore} -> {self.version_end})"
+            )
         if self.resumed <= 0:
             out.append("no chunk accepted after the link came back")
         for k in ("unbalanced_inbox", "unbalanced_received", "unbalanced_accepted"):
@@ -221,12 +251,21 @@ class PartitionFigures:
         return out
 
 
-DROP_KEYS = ("dropped_stale_at_arrival", "dropped_incarnation", "dropped_expired", "dropped_queue_full",
-             "dropped_nonfinite", "rejected", "inbox_dropped_full", "inbox_undecodable")  # fmt: skip
+DROP_KEYS = (
+    "dropped_stale_at_arrival",
+    "dropped_incarnation",
+    "dropped_expired",
+    "dropped_queue_full",
+    "dropped_nonfinite",
+    "rejected",
+    "inbox_dropped_full",
+    "inbox_undecodable",
+)
 
 
-def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: int = 2,
-                  sets: Sequence[str] = ()) -> PartitionFigures:  # fmt: skip
+def run_partition(
+    data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: int = 2, sets: Sequence[str] = ()
+) -> PartitionFigures:
     """Set the hosts up, train, cut the link for ``cut_s`` s, restore it, measure (module docstring)."""
     work.mkdir(parents=True, exist_ok=True)
     hosts = Hosts()
@@ -236,10 +275,24 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
     fig = PartitionFigures(cut_s=cut_s)
     local = f"tls/127.0.0.1:{PORT}"
     # one CA for both hosts; the router certificate names every address clients and router B use for a router
-    creds = make_credentials(work / "credentials", identities=(*IDENTITIES, RELAY),
-                             hosts=("localhost", "127.0.0.1", hosts.addr_a), days=2, write_ca_key=False)  # fmt: skip
-    cfg = load_config(None, [*SMALL, f'transport.connect=["{local}"]', f'transport.credentials_dir="{creds}"',
-                             "run.total_steps=1000000000", "ppo.checkpoint_every=0", *sets])  # fmt: skip
+    creds = make_credentials(
+        work / "credentials",
+        identities=(*IDENTITIES, RELAY),
+        hosts=("localhost", "127.0.0.1", hosts.addr_a),
+        days=2,
+        write_ca_key=False,
+    )
+    cfg = load_config(
+        None,
+        [
+            *SMALL,
+            f'transport.connect=["{local}"]',
+            f'transport.credentials_dir="{creds}"',
+            "run.total_steps=1000000000",
+            "ppo.checkpoint_every=0",
+            *sets,
+        ],
+    )
     config = work / "config.toml"
     config.write_text(to_toml(cfg))
 
@@ -247,30 +300,50 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
         f = open(work / f"{name}.log", "ab")  # noqa: SIM115 - closed at the end
         logs.append(f)
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-        procs[name] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], stdout=f,
-                                       stderr=subprocess.STDOUT, env=env)  # fmt: skip
+        procs[name] = subprocess.Popen(
+            ["ip", "netns", "exec", ns, sys.executable, *argv], stdout=f, stderr=subprocess.STDOUT, env=env
+        )
 
     def serve(name: str, ns: str, *args: str) -> None:
-        start(name, ns, ["-m", "cli.main", "serve", *args, "--connect", local, "--id", name, "--config", str(config),
-                         "--metrics-port", "0"])  # fmt: skip
+        start(
+            name,
+            ns,
+            [
+                "-m",
+                "cli.main",
+                "serve",
+                *args,
+                "--connect",
+                local,
+                "--id",
+                name,
+                "--config",
+                str(config),
+                "--metrics-port",
+                "0",
+            ],
+        )
 
     try:
         hosts.up()
         log(f"namespaces {hosts.a} ({hosts.addr_a}) and {hosts.b} ({hosts.addr_b}) joined by a veth pair")
         router = ["-m", "services.stack.partition", "router", "--credentials", str(creds)]
         # A accepts B's relay certificate as a peer router; B, which connects, sees A's router certificate
-        start("router-a", hosts.a, [*router, "--listen", local, "--listen", f"tls/{hosts.addr_a}:{PORT}",
-                                    "--peer", RELAY])  # fmt: skip
-        start("router-b", hosts.b, [*router, "--listen", local, "--connect", f"tls/{hosts.addr_a}:{PORT}",
-                                    "--peer", "router"])  # fmt: skip
+        start(
+            "router-a", hosts.a, [*router, "--listen", local, "--listen", f"tls/{hosts.addr_a}:{PORT}", "--peer", RELAY]
+        )
+        start(
+            "router-b",
+            hosts.b,
+            [*router, "--listen", local, "--connect", f"tls/{hosts.addr_a}:{PORT}", "--peer", "router"],
+        )
         probe_log = open(work / "probes.log", "ab")  # noqa: SIM115
         logs.append(probe_log)
         pa, pb = Probe(hosts.a, local, config, probe_log), Probe(hosts.b, local, config, probe_log)
         probes += [pa, pb]
         pa.statuses(), pb.statuses()  # each probe answers once its session to its side's router is open
         serve("dataset-0", hosts.a, "dataset", "--data-dir", str(data_dir), "--quick")
-        serve("disc-trainer-0", hosts.a, "discriminator", "--role", "trainer", "--checkpoint-dir",
-              str(work / "disc"))  # fmt: skip
+        serve("disc-trainer-0", hosts.a, "discriminator", "--role", "trainer", "--checkpoint-dir", str(work / "disc"))
         serve("learner-0", hosts.a, "learner", "--run-dir", str(work / "run"))
         serve("reward-0", hosts.b, "discriminator", "--role", "reward")
         for i in range(actors):
@@ -301,8 +374,9 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
         hosts.restore()
         t_restore = time.monotonic()
         fig.version_at_restore = int(at_restore["version"])
-        fig.accepted_during_cut = int(at_restore["metrics"].get("chunks_accepted_total", 0)
-                                      - at_cut["metrics"].get("chunks_accepted_total", 0))  # fmt: skip
+        fig.accepted_during_cut = int(
+            at_restore["metrics"].get("chunks_accepted_total", 0) - at_cut["metrics"].get("chunks_accepted_total", 0)
+        )
         log(f"link restored (learner version {fig.version_at_restore}); waiting for training to go on")
         if not wait_version(fig.version_at_restore + 3, 180.0):
             raise TimeoutError("training did not continue after the link came back")
@@ -325,8 +399,10 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
         deadline = time.monotonic() + 120.0
         while True:  # quiesce: the actors' sent counters and the learner's counters alike in two polls
             st_b, end = pb.statuses("actor"), learner()
-            now = (sorted((k, v["metrics"].get("chunks_sent_total")) for k, v in st_b.items()),
-                   sorted((k, v) for k, v in end["metrics"].items() if k.startswith(("chunks_", "inbox_"))))
+            now = (
+                sorted((k, v["metrics"].get("chunks_sent_total")) for k, v in st_b.items()),
+                sorted((k, v) for k, v in end["metrics"].items() if k.startswith(("chunks_", "inbox_"))),
+            )
             if now == last and end["metrics"].get("inbox_queue_len") == 0:
                 break
             if time.monotonic() > deadline:
@@ -339,8 +415,9 @@ def run_partition(data_dir: Path, work: Path, *, cut_s: float = 10.0, actors: in
         fig.lost = fig.sent - b["inbox_total"]
         before = learner_balance(at_cut["metrics"])
         fig.dropped = {k: b[k] - before[k] for k in DROP_KEYS}
-        fig.resumed = int(end["metrics"].get("chunks_accepted_total", 0)
-                          - at_restore["metrics"].get("chunks_accepted_total", 0))  # fmt: skip
+        fig.resumed = int(
+            end["metrics"].get("chunks_accepted_total", 0) - at_restore["metrics"].get("chunks_accepted_total", 0)
+        )
         # no process restarted: every one we started still runs, and each service has been up since before the cut
         fig.restarted = [n for n, p in procs.items() if p.poll() is not None]
         ups = {**pa.statuses(), **pb.statuses()}
@@ -394,11 +471,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     fig = run_partition(a.data_dir.resolve(), a.work.resolve(), cut_s=a.cut, actors=a.actors, sets=a.sets)
     problems = fig.problems()
     d = fig.dropped
-    print(f"\n== partition: link down {fig.cut_s:.0f} s; learner version {fig.version_at_cut} at the cut, "
-          f"{fig.version_at_restore} at the restore, {fig.version_end} at the end (training went on "
-          f"{fig.resume_after_s:.1f} s after the restore)")
-    print(f"   chunks sent {fig.sent}, lost {fig.lost} (sent, never received), accepted during the cut "
-          f"{fig.accepted_during_cut}, resumed {fig.resumed} (accepted after the restore)")
+    print(
+        f"\n== partition: link down {fig.cut_s:.0f} s; learner version {fig.version_at_cut} at the cut, "
+        f"{fig.version_at_restore} at the restore, {fig.version_end} at the end (training went on "
+        f"{fig.resume_after_s:.1f} s after the restore)"
+    )
+    print(
+        f"   chunks sent {fig.sent}, lost {fig.lost} (sent, never received), accepted during the cut "
+        f"{fig.accepted_during_cut}, resumed {fig.resumed} (accepted after the restore)"
+    )
     print("   dropped from the cut on: " + ", ".join(f"{k} {v}" for k, v in d.items()))
     print(f"   processes restarted: {fig.restarted or 'none'}")
     if a.json is not None:

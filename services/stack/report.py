@@ -29,9 +29,21 @@ PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("throughput (env steps/s)", ("perf/env_steps_per_s",), False),
 )
 STEP_KEYS = ("env_steps", "learner/env_steps_total")  # the x axis: env steps (older rows: 'env_steps')
-HEADLINE = ("episode/length", "episode/survival_s", "episode/curriculum_level", "reward/task/tracking_lin_vel",
-            "reward/r_G", "reward/r_D", "reward/r_R", "reward/clipped_fraction", "ppo/learning_rate", "ppo/kl",
-            "ppo/explained_variance", "ppo/action_std", "perf/env_steps_per_s")
+HEADLINE = (
+    "episode/length",
+    "episode/survival_s",
+    "episode/curriculum_level",
+    "reward/task/tracking_lin_vel",
+    "reward/r_G",
+    "reward/r_D",
+    "reward/r_R",
+    "reward/clipped_fraction",
+    "ppo/learning_rate",
+    "ppo/kl",
+    "ppo/explained_variance",
+    "ppo/action_std",
+    "perf/env_steps_per_s",
+)
 
 
 def smooth(ys: list[float], window: int) -> list[float]:
@@ -103,7 +115,7 @@ def plot_learning_curves(rows: list[dict[str, Any]], out: Path, *, title: str = 
         ax.set_xlabel("iteration" if x_key == "iteration" else "environment steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     if title:
         fig.suptitle(title)
@@ -131,22 +143,34 @@ def write_summary(run_dir: Path, rows: list[dict[str, Any]], *, extra: dict[str,
     lines = [f"# Run {run_dir.name}", ""]
     for k, v in (extra or {}).items():
         lines.append(f"- **{k}**: {v}")
-    lines += [f"- **iterations**: {last.get('iteration', len(rows))}",
-              f"- **environment steps**: {_steps_text(last)}",
-              f"- **wall time**: {_fmt(float(last.get('time', 0.0)) - float(first.get('time', 0.0)))} s", ""]  # fmt: skip
+    lines += [
+        f"- **iterations**: {last.get('iteration', len(rows))}",
+        f"- **environment steps**: {_steps_text(last)}",
+        f"- **wall time**: {_fmt(float(last.get('time', 0.0)) - float(first.get('time', 0.0)))} s",
+        "",
+    ]
     if headline:
-        tail = rows[-min(len(rows), 50):]  # the last iteration alone is one noisy chunk
+        tail = rows[-min(len(rows), 50) :]  # the last iteration alone is one noisy chunk
         lines += ["| metric | first iteration | mean of the last 50 | median over the run |", "|---|---|---|---|"]
         for k in headline:
             vals = [float(r[k]) for r in rows if isinstance(r.get(k), int | float)]
             recent = [float(r[k]) for r in tail if isinstance(r.get(k), int | float)]
-            lines.append(f"| {k} | {_fmt(first.get(k, ''))} | {_fmt(sum(recent) / max(1, len(recent)))} | "
-                         f"{_fmt(sorted(vals)[len(vals) // 2] if vals else float('nan'))} |")
+            lines.append(
+                f"| {k} | {_fmt(first.get(k, ''))} | {_fmt(sum(recent) / max(1, len(recent)))} | "
+                f"{_fmt(sorted(vals)[len(vals) // 2] if vals else float('nan'))} |"
+            )
         lines.append("")
     ckpts = sorted((run_dir / "checkpoints").glob("*.pt")) if (run_dir / "checkpoints").is_dir() else []
-    lines += ["## Files", "", "- `config.toml` — the effective config", "- `metrics.jsonl` — one line per iteration",
-              "- `learning_curves.png` — the curves", f"- `checkpoints/` — {len(ckpts)} checkpoint(s)"
-              + (f", newest `{ckpts[-1].name}`" if ckpts else ""), "- `logs/` — one log per service process", ""]  # fmt: skip
+    lines += [
+        "## Files",
+        "",
+        "- `config.toml` — the effective config",
+        "- `metrics.jsonl` — one line per iteration",
+        "- `learning_curves.png` — the curves",
+        f"- `checkpoints/` — {len(ckpts)} checkpoint(s)" + (f", newest `{ckpts[-1].name}`" if ckpts else ""),
+        "- `logs/` — one log per service process",
+        "",
+    ]
     path = run_dir / "summary.md"
     atomic_write_text(path, "\n".join(lines))
     return path

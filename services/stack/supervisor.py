@@ -1,10 +1,11 @@
 """The embedded stack of ``adp up``: an in-process zenoh router and every service as its own process.
 
 Processes are ``adp serve <role>`` children with deterministic ids and one log file each under
-``<run_dir>/logs``; which roles run is the method's ``processes`` (common/methods.py). The stack holds a liveliness token (role ``stack``) and answers ``adp scale actor N`` on its
-admin key (1..``stack.max_actors``). A supervision thread restarts a crashed actor or reward replica under its id
-after a back-off that doubles per crash in a row, at most ``stack.max_restarts`` times in a row; the learner,
-the discriminator trainer and the dataset are not restarted (their death ends the run, see ``cli/up_cmd.py``).
+``<run_dir>/logs``; which roles run is the method's ``processes`` (common/methods.py). The stack holds a
+liveliness token (role ``stack``) and answers ``adp scale actor N`` on its admin key (1..``stack.max_actors``). A
+supervision thread restarts a crashed actor or reward replica under its id after a back-off that doubles per
+crash in a row, at most ``stack.max_restarts`` times in a row; the learner, the discriminator trainer and the
+dataset are not restarted (their death ends the run, see ``cli/up_cmd.py``).
 Stopping sends SIGTERM to actors first (they stop producing), then the learner (it writes a final checkpoint),
 then the discriminator and the dataset; what is still alive after a grace period is killed.
 """
@@ -94,8 +95,12 @@ def last_error_line(log_path: Path, max_bytes: int = 65536) -> str:
         return ""
     for line in reversed(lines):
         text = line.strip()
-        if text and (" ERROR " in text or " CRITICAL " in text or "Error" in text.split(":")[0]
-                     or text.startswith(("SystemExit", "Traceback"))):  # fmt: skip
+        if text and (
+            " ERROR " in text
+            or " CRITICAL " in text
+            or "Error" in text.split(":")[0]
+            or text.startswith(("SystemExit", "Traceback"))
+        ):
             return text[:300]
     return ""
 
@@ -123,9 +128,21 @@ class EmbeddedStack:
     """Router + the processes of ``cfg.ppo.method`` (common/methods.py: dataset, discriminator trainer, reward
     replicas, learner, actors, as the method needs them), on one machine."""
 
-    def __init__(self, cfg: Config, run_dir: Path, *, endpoint: str, actors: int, reward_replicas: int = 1,
-                 data_dir: Path = Path("datasets"), quick_dataset: bool = False, resume: bool = False,
-                 metrics_ports: bool = True, secure: bool = True, build_dataset: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        cfg: Config,
+        run_dir: Path,
+        *,
+        endpoint: str,
+        actors: int,
+        reward_replicas: int = 1,
+        data_dir: Path = Path("datasets"),
+        quick_dataset: bool = False,
+        resume: bool = False,
+        metrics_ports: bool = True,
+        secure: bool = True,
+        build_dataset: bool = True,
+    ) -> None:
         self.run_dir, self.secure = Path(run_dir), secure
         if secure:
             # mutual TLS + access control: a fresh CA and one certificate per role in <run_dir>/credentials
@@ -135,8 +152,9 @@ class EmbeddedStack:
                 raise ValueError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
             endpoint = f"tls/{rest}"
             self.credentials_dir = (self.run_dir / "credentials").resolve()
-            cfg = replace(cfg, transport=replace(cfg.transport, credentials_dir=str(self.credentials_dir),
-                                                 connect=(endpoint,)))  # fmt: skip
+            cfg = replace(
+                cfg, transport=replace(cfg.transport, credentials_dir=str(self.credentials_dir), connect=(endpoint,))
+            )
         self.cfg, self.endpoint = cfg, endpoint
         self.want_actors, self.reward_replicas = actors, reward_replicas
         self.data_dir, self.quick_dataset, self.resume = Path(data_dir), quick_dataset, resume
@@ -163,13 +181,13 @@ class EmbeddedStack:
         self.log_path(sid).parent.mkdir(parents=True, exist_ok=True)
         log_file = open(self.log_path(sid), "ab")  # noqa: SIM115 - closed in stop() or at a restart
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
-        proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True)  # fmt: skip  # own group: Ctrl-C reaches us, not them
+        proc = subprocess.Popen(
+            argv, stdout=log_file, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )  # own group: Ctrl-C reaches us, not them
         return proc, log_file
 
     def _spawn(self, role: str, sid: str, args: Sequence[str]) -> Child:
-        argv = [*adp_argv(), "serve", *args, "--connect", self.endpoint, "--id", sid, "--config",
-                str(self.config_path)]  # fmt: skip
+        argv = [*adp_argv(), "serve", *args, "--connect", self.endpoint, "--id", sid, "--config", str(self.config_path)]
         if self.metrics_ports:
             argv += ["--metrics-port", "0"]
         with self._lock:
@@ -199,8 +217,14 @@ class EmbeddedStack:
                     why = exit_reason(c.proc.returncode)
                     if c.streak >= sc.max_restarts:
                         c.gave_up = True
-                        log.error("%s %s after %.1f s; %d restarts in a row: left down (see %s)", c.id, why, ran,
-                                  c.streak, self.log_path(c.id))  # fmt: skip
+                        log.error(
+                            "%s %s after %.1f s; %d restarts in a row: left down (see %s)",
+                            c.id,
+                            why,
+                            ran,
+                            c.streak,
+                            self.log_path(c.id),
+                        )
                         continue
                     delay = restart_delay(c.streak, sc.restart_backoff_s, sc.restart_backoff_max_s)
                     c.restart_at = now + delay
@@ -230,13 +254,16 @@ class EmbeddedStack:
             # never written, so no one can issue another certificate for this router.
             creds = make_credentials(self.credentials_dir, write_ca_key=False, days=CREDENTIALS_DAYS)
         atomic_write_text(self.config_path, to_toml(self.cfg))  # every child reads it: never half a file
-        self.router = EmbeddedRouter(self.endpoint, multicast_scouting=self.cfg.transport.multicast_scouting,
-                                     credentials_dir=creds).start()  # fmt: skip
-        self.session = open_session(self.cfg.transport, mode="client", connect=[self.endpoint],
-                                    identity=identity_for_role("stack"))  # fmt: skip
+        self.router = EmbeddedRouter(
+            self.endpoint, multicast_scouting=self.cfg.transport.multicast_scouting, credentials_dir=creds
+        ).start()
+        self.session = open_session(
+            self.cfg.transport, mode="client", connect=[self.endpoint], identity=identity_for_role("stack")
+        )
         self._token = declare_alive(self.session, "stack", "stack-0")
-        self._admin = MessageQueryable(self.session, list(admin_listen_keys("stack", "stack-0")), self._on_admin,
-                                       expect="admin", name="stack")  # fmt: skip
+        self._admin = MessageQueryable(
+            self.session, list(admin_listen_keys("stack", "stack-0")), self._on_admin, expect="admin", name="stack"
+        )
         self._watcher = threading.Thread(target=self._watch, name="stack-supervisor", daemon=True)
         self._watcher.start()
         return self
@@ -246,16 +273,34 @@ class EmbeddedStack:
         the roles of the method's ``processes`` (the actors, also one of them, come from ``scale_actors``)."""
         out: list[tuple[str, str, list[str]]] = []
         if "dataset" in self.roles:
-            out.append(("dataset", "dataset-0", ["dataset", "--data-dir", str(self.data_dir)]
-                        + (["--quick"] if self.quick_dataset else []) + ([] if self.build_dataset else ["--no-build"])))
+            out.append(
+                (
+                    "dataset",
+                    "dataset-0",
+                    ["dataset", "--data-dir", str(self.data_dir)]
+                    + (["--quick"] if self.quick_dataset else [])
+                    + ([] if self.build_dataset else ["--no-build"]),
+                )
+            )
         if "disc_trainer" in self.roles:
-            out.append(("disc_trainer", "disc-trainer-0",
-                        ["discriminator", "--role", "trainer", "--checkpoint-dir", str(self.run_dir / "disc")]))
+            out.append(
+                (
+                    "disc_trainer",
+                    "disc-trainer-0",
+                    ["discriminator", "--role", "trainer", "--checkpoint-dir", str(self.run_dir / "disc")],
+                )
+            )
         if "reward" in self.roles:
-            out += [("reward", f"reward-{j}", ["discriminator", "--role", "reward"])
-                    for j in range(self.reward_replicas)]  # fmt: skip
-        out.append(("learner", "learner-0", ["learner", "--run-dir", str(self.run_dir)]
-                    + (["--resume"] if self.resume else [])))  # fmt: skip
+            out += [
+                ("reward", f"reward-{j}", ["discriminator", "--role", "reward"]) for j in range(self.reward_replicas)
+            ]
+        out.append(
+            (
+                "learner",
+                "learner-0",
+                ["learner", "--run-dir", str(self.run_dir)] + (["--resume"] if self.resume else []),
+            )
+        )
         return out
 
     def start(self) -> EmbeddedStack:
@@ -292,22 +337,36 @@ class EmbeddedStack:
                 c.proc.send_signal(signal.SIGTERM)
                 stopped.append(c.id)
             self.want_actors = n
-            return {"before": before, "after": before + len(started) - len(stopped), "started": started,
-                    "stopped": stopped, "retired": retired, "max": self.cfg.stack.max_actors}  # fmt: skip
+            return {
+                "before": before,
+                "after": before + len(started) - len(stopped),
+                "started": started,
+                "stopped": stopped,
+                "retired": retired,
+                "max": self.cfg.stack.max_actors,
+            }
 
     def _on_admin(self, req: Message) -> tuple[str, dict[str, Any]]:
         command, args = req.body["command"], req.body.get("args") or {}  # a map: the admin schema's check
         if command == "status":
-            return "status", {"role": "stack", "id": "stack-0", "version": 0, "metrics": self.metrics(),
-                              "time": time.time()}  # fmt: skip
+            return "status", {
+                "role": "stack",
+                "id": "stack-0",
+                "version": 0,
+                "metrics": self.metrics(),
+                "time": time.time(),
+            }
         if command == "scale":
             if args.get("role") != "actor":
                 raise WireError(f"only 'actor' scales, not {args.get('role')!r}", "args.role")
             replicas, most = args.get("replicas"), self.cfg.stack.max_actors
             # bool is an int subclass in Python and msgpack keeps true apart from 1: refuse it explicitly
             if isinstance(replicas, bool) or not isinstance(replicas, int) or not 1 <= replicas <= most:
-                raise WireError(f"expected an integer from 1 to {most} (stack.max_actors), got "
-                                f"{type(replicas).__name__} {replicas!r}", "args.replicas")  # fmt: skip
+                raise WireError(
+                    f"expected an integer from 1 to {most} (stack.max_actors), got "
+                    f"{type(replicas).__name__} {replicas!r}",
+                    "args.replicas",
+                )
             r = self.scale_actors(replicas)
             message = f"actors: {r['before']} live -> {r['after']}"
             if r["started"]:
@@ -333,8 +392,12 @@ class EmbeddedStack:
                 if c.stopping and not c.running:
                     continue  # scaled away: no longer part of the stack
                 pre = f"child/{c.role}/{c.id}/"
-                out |= {pre + "pid": float(c.proc.pid), pre + "running": float(c.running),
-                        pre + "restarts": float(c.restarts), pre + "gave_up": float(c.gave_up)}  # fmt: skip
+                out |= {
+                    pre + "pid": float(c.proc.pid),
+                    pre + "running": float(c.running),
+                    pre + "restarts": float(c.restarts),
+                    pre + "gave_up": float(c.gave_up),
+                }
             return out
 
     def by_role(self, role: str) -> list[Child]:
@@ -377,8 +440,11 @@ class EmbeddedStack:
                     except subprocess.TimeoutExpired:
                         pass
                 if c.proc.poll() is None:
-                    log.warning("%s did not stop%s: killing its process group", c.id,
-                                " (hurried)" if self.hurry.is_set() else f" in {grace_s:.0f} s")  # fmt: skip
+                    log.warning(
+                        "%s did not stop%s: killing its process group",
+                        c.id,
+                        " (hurried)" if self.hurry.is_set() else f" in {grace_s:.0f} s",
+                    )
                     try:  # start_new_session=True: pgid == pid, so this also ends its own children (solvers)
                         os.killpg(c.proc.pid, signal.SIGKILL)
                     except ProcessLookupError:  # the group is already gone
@@ -386,8 +452,11 @@ class EmbeddedStack:
                     c.proc.wait()
         for c in self.children:
             c.log_file.close()
-        for close in (getattr(self._admin, "close", None), getattr(self._token, "undeclare", None),
-                      getattr(self.session, "close", None)):  # fmt: skip
+        for close in (
+            getattr(self._admin, "close", None),
+            getattr(self._token, "undeclare", None),
+            getattr(self.session, "close", None),
+        ):
             if close is not None:
                 try:
                     close()
