@@ -180,7 +180,7 @@ class EnvConfig:
         "reg: mean over feet of the gait clock's score (stance foot: +-1 down / up; swing "
         "foot: 1 - 4 x its share of the weight, clipped to [-1, 1]) while a motion is "
         "commanded, weight",
-        1.0,
+        1.5,
     )
     gait_clock: bool = doc(
         "a gait clock runs in every env: phase = t / period mod 1 with the dataset's walking gait "
@@ -192,7 +192,11 @@ class EnvConfig:
     feet_slip: float = doc("reg: planar foot speed^2 while in contact weight", -0.1)
     pose_deviation: float = doc("reg: |q - q_default|^2 of hip roll/yaw, waist and arms weight", -0.1)
     termination: float = doc("reg: penalty on a fall (not on a time-out) weight", -10.0)
-    alive: float = doc("reg: 1 per step not ended by a fall, weight (keeps early totals above the clip)", 0.5)
+    alive: float = doc(
+        "reg: 1 per step not ended by a fall, weight (0.5 kept early totals above the clip; 0.2: a fall costs less, "
+        "so a first step is worth trying, docs/learner.md (f))",
+        0.2,
+    )
 
 
 @dataclass(frozen=True)
