@@ -4,10 +4,10 @@
     python scripts/snapshot_run.py restore results/NAME RUN_DIR  # make a run directory `adp up --resume` takes
 
 ``save`` copies ``config.toml``, ``summary.md``, ``learning_curves.png``, the newest *valid* learner checkpoint
-(``checkpoints/``) and discriminator checkpoint (``disc/``), and ``metrics.jsonl`` gzip-compressed (the plain file
-passes 10 MB after a few thousand updates); older checkpoints and logs stay out (git keeps every version of
-every file). Every file is written atomically. ``restore`` does the reverse, so the next session continues with
-``adp up --resume RUN_DIR`` from the last committed state.
+(``checkpoints/``) and discriminator checkpoint (``disc/``), and ``metrics.jsonl`` and ``disc/metrics.jsonl``
+gzip-compressed (the plain file passes 10 MB after a few thousand updates); older checkpoints and logs stay out
+(git keeps every version of every file). Every file is written atomically. ``restore`` does the reverse, so the
+next session continues with ``adp up --resume RUN_DIR`` from the last committed state.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from common.store.checkpoint import load_latest  # noqa: E402
 
 PLAIN = ("config.toml", "summary.md", "learning_curves.png")
 CKPT_DIRS = ("checkpoints", "disc")
+METRICS = ("metrics.jsonl", "disc/metrics.jsonl")
 LIMIT = 10 * 1024 * 1024
 
 
@@ -49,11 +50,12 @@ def save(run: Path, dest: Path) -> None:
             if old.name != path.name:
                 old.unlink()
         _copy(path, dest / sub / path.name)
-    metrics = run / "metrics.jsonl"
-    if metrics.is_file():
-        with metrics.open("rb") as f, atomic_writer(dest / "metrics.jsonl.gz") as g:
-            with gzip.GzipFile(fileobj=g, mode="wb", mtime=0) as z:
-                shutil.copyfileobj(f, z)
+    for log in METRICS:  # the learner's per-update rows, the discriminator trainer's per-round rows
+        if (run / log).is_file():
+            (dest / log).parent.mkdir(parents=True, exist_ok=True)
+            with (run / log).open("rb") as f, atomic_writer(dest / f"{log}.gz") as g:
+                with gzip.GzipFile(fileobj=g, mode="wb", mtime=0) as z:
+                    shutil.copyfileobj(f, z)
     for p in dest.rglob("*"):
         if p.is_file():
             size = p.stat().st_size
@@ -69,9 +71,11 @@ def restore(src: Path, run: Path) -> None:
     for sub in CKPT_DIRS:
         for p in sorted((src / sub).glob("*.pt")) if (src / sub).is_dir() else []:
             _copy(p, run / sub / p.name)
-    if (src / "metrics.jsonl.gz").is_file():
-        with gzip.open(src / "metrics.jsonl.gz", "rb") as z, atomic_writer(run / "metrics.jsonl") as g:
-            shutil.copyfileobj(z, g)
+    for log in METRICS:
+        if (src / f"{log}.gz").is_file():
+            (run / log).parent.mkdir(parents=True, exist_ok=True)
+            with gzip.open(src / f"{log}.gz", "rb") as z, atomic_writer(run / log) as g:
+                shutil.copyfileobj(z, g)
     print(f"restored {src} -> {run}; continue with: adp up --resume {run}")
 
 

@@ -21,6 +21,7 @@ from rich.progress import Progress
 from common import methods
 from common.config import Config
 from common.store.checkpoint import load_latest, save_checkpoint
+from common.store.jsonl import JsonlLog
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
 from common.wire.codec import Message, WireLimits
@@ -34,6 +35,7 @@ from services.discriminator.core import (
 from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
+ROUNDS_FILE = "metrics.jsonl"  # in the trainer's checkpoint directory (<run dir>/disc/)
 
 
 def run(
@@ -252,6 +254,9 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
         if cfg.discriminator.update_trigger == "iteration"
         else None
     )
+    # one row per training round: D's loss terms, its outputs on both sides and the separation AUC (docs/
+    # discriminator.md), next to its checkpoints; `adp up`'s report plots it
+    rounds_log = JsonlLog(Path(checkpoint_dir) / ROUNDS_FILE) if checkpoint_dir is not None else None
     rt.add_metrics(
         lambda: {
             **flat_metrics(core.metrics(), "disc"),
@@ -292,9 +297,11 @@ def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path |
         if core.due():
             t0 = time.perf_counter()
             with lock:
-                core.train_round()
+                round_metrics = core.train_round()
                 latest["body"] = core.weights_body()
             timing["round_seconds_total"] += time.perf_counter() - t0
+            if rounds_log is not None:
+                rounds_log.append({"version": core.version, "time": time.time(), **round_metrics})
             timing["publish_bytes_total"] += tp.publish(pub, "disc_weights", latest["body"], limits=limits)
             rt.version = core.version
 

@@ -25,6 +25,7 @@ from common.rl.ppo import NonFiniteError
 from common.robot.names import joint_group
 from common.store.atomic import atomic_write_bytes
 from common.store.checkpoint import list_checkpoints, load_latest, save_checkpoint
+from common.store.jsonl import JsonlLog
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
 from common.wire.codec import WireLimits
@@ -84,7 +85,7 @@ class LearnerService:
         )
         self.lock = threading.Lock()  # admin handlers run on the queryable's thread
         self.last: dict[str, float] = {}
-        self._tail_checked = False
+        self.metrics_log = JsonlLog(self.run_dir / "metrics.jsonl")
         self.published = {"publish_bytes_total": 0.0, "weights_published_total": 0.0, "checkpoints_total": 0.0}
         self.tensorboard = tensorboard_writer(self.run_dir / TENSORBOARD_DIR) if cfg.run.tensorboard else None
 
@@ -167,20 +168,9 @@ class LearnerService:
             "time": time.time(),
             "method": self.core.method,
             "incarnation": self.core.incarnation,
-            **{k: (v if math.isfinite(v) else None) for k, v in metrics.items()},
+            **metrics,
         }
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        path = self.run_dir / "metrics.jsonl"
-        with open(path, "ab") as f:
-            if not self._tail_checked:  # a crash mid-write leaves a torn last line: end it, keep the next row whole
-                self._tail_checked = True
-                if f.tell() > 0:
-                    with open(path, "rb") as r:
-                        r.seek(-1, 2)
-                        if r.read(1) != b"\n":
-                            f.write(b"\n")
-                            log.warning("%s: %s ended in a torn line; terminated it", self.rt.id, path)
-            f.write((json.dumps(row) + "\n").encode())
+        self.metrics_log.append(row)
         if self.tensorboard is not None:  # the same scalars, step = iteration (= policy version)
             for k, v in metrics.items():
                 if isinstance(v, int | float) and math.isfinite(v):

@@ -6,13 +6,15 @@ The learner appends one JSON object per iteration to ``<run_dir>/metrics.jsonl``
 
 from __future__ import annotations
 
-import json
 import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from common.store.atomic import atomic_write_text, atomic_writer
+from common.store.jsonl import read_rows
 
 # Panels of the learning-curve figure: (title, key prefixes, log y); a panel with no matching key is left out.
 PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
@@ -26,6 +28,7 @@ PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("update KL and actor learning rate", ("ppo/kl", "ppo/learning_rate"), True),
     ("critic explained variance", ("ppo/explained_variance",), False),
     ("discriminator", ("disc/", "adp/"), False),
+    ("discriminator rounds: separation AUC, mean D(ref), D(policy)", ("disc_round/",), False),
     ("throughput (env steps/s)", ("perf/env_steps_per_s",), False),
 )
 STEP_KEYS = ("env_steps", "learner/env_steps_total")  # the x axis: env steps (older rows: 'env_steps')
@@ -59,17 +62,7 @@ def smooth(ys: list[float], window: int) -> list[float]:
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """Every complete JSON line of ``metrics.jsonl`` (a torn last line after a crash is skipped)."""
-    rows: list[dict[str, Any]] = []
-    if not path.is_file():
-        return rows
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict):
-            rows.append(row)
-    return rows
+    return list(read_rows(path)) if path.is_file() else []
 
 
 def _series(rows: list[dict[str, Any]], x_key: str) -> dict[str, tuple[list[float], list[float]]]:
@@ -83,8 +76,38 @@ def _series(rows: list[dict[str, Any]], x_key: str) -> dict[str, tuple[list[floa
     return out
 
 
-def plot_learning_curves(rows: list[dict[str, Any]], out: Path, *, title: str = "") -> Path | None:
-    """One PNG with a panel per metric group against environment steps; None if there is nothing to plot."""
+DISC_ROUND_KEYS = ("disc/auc", "disc/d_ref_mean", "disc/d_policy_mean")
+
+
+def disc_rounds_on_steps(rows: list[dict[str, Any]], disc_rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The trainer's per-round rows (``<run>/disc/metrics.jsonl``) as rows of the learner's x axis: each round
+    placed at the env-step count the learner had reached at its wall time (linear in between), its AUC and mean
+    outputs under ``disc_round/``. Rounds before the first or after the last learner row are left out."""
+    x_key = next((k for k in STEP_KEYS if rows and k in rows[-1]), None)
+    if x_key is None:
+        return []
+    pts = [(float(r["time"]), float(r[x_key])) for r in rows if isinstance(r.get(x_key), int | float)]
+    if not pts:
+        return []
+    ts, xs = zip(*sorted(pts), strict=True)
+    out = []
+    for d in disc_rows:
+        t = d.get("time")
+        if not isinstance(t, int | float) or not ts[0] <= t <= ts[-1]:
+            continue
+        row: dict[str, Any] = {x_key: float(np.interp(t, ts, xs))}
+        for k in DISC_ROUND_KEYS:
+            if isinstance(d.get(k), int | float):
+                row["disc_round/" + k.split("/", 1)[1]] = d[k]
+        out.append(row)
+    return out
+
+
+def plot_learning_curves(
+    rows: list[dict[str, Any]], out: Path, *, title: str = "", extra_rows: list[dict[str, Any]] | None = None
+) -> Path | None:
+    """One PNG with a panel per metric group against environment steps; None if there is nothing to plot.
+    ``extra_rows``: more rows on the same x axis (the discriminator's rounds, ``disc_rounds_on_steps``)."""
     if not rows:
         return None
     import matplotlib
@@ -93,7 +116,7 @@ def plot_learning_curves(rows: list[dict[str, Any]], out: Path, *, title: str = 
     import matplotlib.pyplot as plt
 
     x_key = next((k for k in STEP_KEYS if k in rows[-1]), "iteration")
-    series = _series(rows, x_key)
+    series = _series(rows + list(extra_rows or []), x_key)
     panels = []
     for name, prefixes, log in PANELS:
         keys = sorted(k for k in series if k.startswith(prefixes) and not k.endswith("_total"))
@@ -179,6 +202,7 @@ def write_summary(run_dir: Path, rows: list[dict[str, Any]], *, extra: dict[str,
 def finalise_run(run_dir: Path, *, extra: dict[str, Any] | None = None) -> dict[str, Path | None]:
     """Write the plots and the summary of a run directory; returns their paths."""
     rows = read_metrics(run_dir / "metrics.jsonl")
-    png = plot_learning_curves(rows, run_dir / "learning_curves.png", title=run_dir.name)
+    disc = disc_rounds_on_steps(rows, read_metrics(run_dir / "disc" / "metrics.jsonl"))
+    png = plot_learning_curves(rows, run_dir / "learning_curves.png", title=run_dir.name, extra_rows=disc)
     md = write_summary(run_dir, rows, extra=extra)
     return {"learning_curves": png, "summary": md}

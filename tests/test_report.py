@@ -1,0 +1,67 @@
+"""The run report: JSON-lines logs that survive a torn line, the discriminator's rounds on the learner's x axis,
+and the PNG / summary a run directory gets."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from common.store.jsonl import JsonlLog, read_rows
+from services.stack import report
+
+
+def test_jsonl_log_ends_a_torn_line_and_writes_non_finite_as_null(tmp_path: Path) -> None:
+    path = tmp_path / "m.jsonl"
+    path.write_bytes(b'{"a": 1}\n{"a": 2, "b"')  # a crash mid-write
+    log = JsonlLog(path)
+    log.append({"a": 3, "x": math.nan, "y": math.inf, "s": "ok"})
+    log.append({"a": 4})
+    assert path.read_bytes().count(b"\n") == 4  # the torn line was ended, then two whole rows
+    rows = list(read_rows(path))
+    assert [r["a"] for r in rows] == [1, 3, 4]
+    assert rows[1] == {"a": 3, "x": None, "y": None, "s": "ok"}
+
+
+def test_disc_rounds_are_placed_at_the_learners_env_steps() -> None:
+    learner = [{"time": 100.0, "learner/env_steps_total": 1000}, {"time": 200.0, "learner/env_steps_total": 3000}]
+    disc = [
+        {"time": 50.0, "disc/auc": 0.9},  # before the first learner row: left out
+        {"time": 150.0, "disc/auc": 0.8, "disc/d_ref_mean": 0.5, "disc/d_policy_mean": -0.7, "disc/loss": 1.0},
+        {"time": 200.0, "disc/auc": 1.0},
+        {"time": 250.0, "disc/auc": 0.7},  # after the last: left out
+    ]
+    out = report.disc_rounds_on_steps(learner, disc)
+    assert out == [
+        {
+            "learner/env_steps_total": 2000.0,
+            "disc_round/auc": 0.8,
+            "disc_round/d_ref_mean": 0.5,
+            "disc_round/d_policy_mean": -0.7,
+        },
+        {"learner/env_steps_total": 3000.0, "disc_round/auc": 1.0},
+    ]
+    assert report.disc_rounds_on_steps([], disc) == []
+
+
+def test_finalise_run_plots_the_discriminator_rounds_panel(tmp_path: Path) -> None:
+    rows = [
+        {
+            "iteration": i,
+            "time": 10.0 * i,
+            "learner/env_steps_total": 3072 * i,
+            "episode/length": 50.0 + i,
+            "reward/r_D": 0.5 - 0.01 * i,
+        }
+        for i in range(1, 30)
+    ]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    disc = tmp_path / "disc" / "metrics.jsonl"
+    JsonlLog(disc).append({"version": 1, "time": 55.0, "disc/auc": 0.99})
+    out = report.finalise_run(tmp_path)
+    png, md = out["learning_curves"], out["summary"]
+    assert png is not None and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert md is not None and "environment steps**: 89,088" in md.read_text()
+    without = tmp_path / "no_disc.png"
+    report.plot_learning_curves(rows, without)
+    assert png.stat().st_size != without.stat().st_size  # the extra panel is drawn
