@@ -22,7 +22,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from common.config import load_config
+from common.config import DatasetConfig, load_config
 from common.prior.features import XI_DIM
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
@@ -55,7 +55,7 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 8192])
     ap.add_argument("--seconds", type=float, default=2.0, help="measuring time per batch size and path")
     ap.add_argument("--hidden", type=int, nargs="+", default=[1024, 512])
-    ap.add_argument("--window", type=int, default=8, help="K; windows have K * 22 values")
+    ap.add_argument("--window", type=int, default=DatasetConfig().window, help="K; windows have K * 22 values")
     args = ap.parse_args()
     torch.set_num_threads(1)
     console = Console()

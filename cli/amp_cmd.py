@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from cli.common_opts import ConfigOpt, SetOpt, resolve_config
+from common.prior.features import AMP_WINDOW
 
 app = typer.Typer(help="Build and inspect the AMP kinematic reference windows of a dataset.", no_args_is_help=True)
 
@@ -14,7 +15,9 @@ app = typer.Typer(help="Build and inspect the AMP kinematic reference windows of
 @app.command("build")
 def build(
     dataset_dir: Path = typer.Argument(..., help="dataset directory (from `adp dataset build`)"),
-    window: int = typer.Option(0, "--window", "-K", help="window length K (0: 2, AMP's (s_t, s_t+1) transitions)"),
+    window: int = typer.Option(
+        0, "--window", "-K", help=f"window length K (0: {AMP_WINDOW}, AMP's (s_t, s_t+1) transitions)"
+    ),
     max_residual: float = typer.Option(0.02, "--max-residual", help="worst CoM / foot IK error kept, m"),
     config: ConfigOpt = None,
     set_: SetOpt = None,

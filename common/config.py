@@ -35,8 +35,6 @@ DEVICES: tuple[str, ...] = typing.get_args(Device)
 # bf16 autocast of a role's networks: 'auto' = bf16 when a start-up probe finds it >= 1.2x faster.
 Precision = Literal["auto", "fp32", "bf16"]
 PRECISIONS: tuple[str, ...] = typing.get_args(Precision)
-# The learner's training method: the names of the method table (common/methods.py, their one definition).
-METHODS: tuple[str, ...] = typing.get_args(MethodName)
 # Hidden activations: the policy / critic (common.rl.networks' table) and D_phi (a subset).
 PolicyActivation = Literal["elu", "relu", "tanh", "selu", "silu"]
 DiscActivation = Literal["elu", "relu", "tanh"]

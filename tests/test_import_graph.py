@@ -145,6 +145,34 @@ def test_no_import_cycles() -> None:
     )
 
 
+def concepts(g: Mapping[str, Iterable[str]]) -> dict[str, set[str]]:
+    """The graph between ``common``'s concepts: a module of a subpackage stands for it (``common.wire.codec`` ->
+    ``common.wire``), a top-level module for itself (``common.config``); edges inside one concept dropped."""
+
+    def concept(m: str) -> str:
+        return ".".join(m.split(".")[:2])
+
+    out: dict[str, set[str]] = {}
+    for a, targets in g.items():
+        if a.startswith("common."):
+            out.setdefault(concept(a), set()).update(
+                concept(b) for b in targets if b.startswith("common.") and concept(b) != concept(a)
+            )
+    return out
+
+
+def test_concept_graph_check_finds_a_loop_between_subpackages() -> None:
+    g = {"common.wire.codec": {"common.rl.reward"}, "common.rl.ppo": {"common.wire.messages"}}
+    assert cycles(concepts(g)) == [["common.rl", "common.wire"]]  # no module cycle, a concept cycle
+
+
+def test_common_subpackages_import_each_other_one_way() -> None:
+    """No two concepts of ``common`` depend on each other (e.g. wire -> rl and rl -> wire), even when no single pair of
+    modules forms a cycle: the subpackages stay layers."""
+    found = cycles(concepts(graph()))
+    assert not found, "subpackages that import each other: " + "; ".join(" <-> ".join(c) for c in found)
+
+
 def test_layers_import_downwards_only() -> None:
     bad = upward(graph())
     assert not bad, "upward imports: " + ", ".join(f"{a} -> {b}" for a, b in bad)

@@ -328,6 +328,9 @@ def test_semantic_checks_of_the_messages_name_the_field() -> None:
     assert _rejected({**disc, "meta": {"input_clip": "x"}}, "disc_weights").field == "meta.input_clip"
     assert _rejected({**disc, "meta": {"reward_scale": -1.0}}, "disc_weights").field == "meta.reward_scale"
     assert _rejected({**disc, "meta": {"activation": "gelu"}}, "disc_weights").field == "meta.activation"
+    # a policy activation D_phi cannot build is refused on the wire, not when a replica adopts the weights
+    assert _rejected({**disc, "meta": {"activation": "silu"}}, "disc_weights").field == "meta.activation"
+    assert _rejected({**disc, "meta": {"hidden": [8]}}, "disc_weights").field == "meta"  # never sent: not accepted
     assert _rejected({**disc, "meta": {"bogus": 1}}, "disc_weights").field == "meta"
     pw = {
         "version": 1,
@@ -544,7 +547,7 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
                 "params": {"net.0.weight": np.ones((4, W), f4)},
                 "dataset_id": "ds-abc",
                 "buffers": {"norm.mean": np.zeros(W, f8), "norm.std": np.ones(W, f4)},
-                "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25, "hidden": [1024, 512]},
+                "meta": {"activation": "elu", "input_clip": 5.0, "reward_scale": 0.25},
                 "incarnation": "5d2a" * 8,
             },
         ),

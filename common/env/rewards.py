@@ -2,7 +2,8 @@
 
 Each term is a small pure function of batched arrays returning [E]. The env scales each by the ``cfg.env`` weight
 of the same name, sends it as ``task/<name>`` or ``reg/<name>`` (see common/rl/reward.py) and logs it per term.
-The prior reward r^D (ADP, eq. 10) is not here: it comes from the discriminator replicas.
+The prior reward r^D is not here: the actor adds it (ADP / AMP from the discriminator replicas, eq. 10; the
+Dynamics Reward baseline's eq. 11 computed in the actor).
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from common.config import DatasetConfig
 from common.prior.features import kinematic_features
 from common.robot import names, pose
 
@@ -44,7 +45,7 @@ class IKParams:
     step_tol: float = 1e-7  # stop when ||dq|| falls below this
     swing_height: float = 0.08  # m, apex of the re-shaped swing between two known footholds
     swing_ease: float = 0.0  # horizontal swing profile: 0 = constant speed (the SRBD's), 1 = smoothstep
-    dt: float = 0.02  # s, control step of the SRBD knots
+    dt: float = DatasetConfig().dt  # s, the SRBD knot spacing (the build takes the dataset manifest's)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -320,7 +321,7 @@ def track(
     traj: Mapping[str, np.ndarray],
     robot_com_height: float,
     params: IKParams = IKParams(),
-    srbd_com_height: float = 0.70,
+    srbd_com_height: float = DatasetConfig().com_height,
 ) -> dict[str, np.ndarray]:
     """One IK pass over a trajectory with a fixed G1 CoM height (see ``kinematic_reference``)."""
     p_com = np.asarray(traj["p_com"], np.float64)
@@ -382,7 +383,7 @@ def kinematic_reference(
     traj: Mapping[str, np.ndarray],
     *,
     params: IKParams = IKParams(),
-    srbd_com_height: float = 0.70,
+    srbd_com_height: float = DatasetConfig().com_height,
     robot_com_height: float | None = None,
     com_drops: tuple[float, ...] = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10),
     accept_tol: float = 0.01,

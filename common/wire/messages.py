@@ -17,12 +17,14 @@ this module. To add or amend a message: edit its ``Schema(...)`` below and add i
 from __future__ import annotations
 
 import math
+import typing
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 
 from common import methods
+from common.config import DiscActivation
 from common.rl.reward import REG_PREFIX, TASK_PREFIX
 from common.wire import codec
 from common.wire.codec import (
@@ -293,7 +295,9 @@ POLICY_WEIGHTS = Schema(
         "method": string(choices=methods.NAMES, doc="the learner's ppo.method (recorded; actors do not read it)"),
         "params": array_map(F32, None, doc="actor network state_dict (name -> tensor as float32)"),
         "obs_norm": OBS_NORM,
-        "action_std": array(F32, ("A",), optional=True, doc="exploration std, if not in params"),
+        "action_std": array(
+            F32, ("A",), optional=True, doc="exploration std exp(log_std) (also in params; for tools, actors ignore it)"
+        ),
         "incarnation": string(
             optional=True, doc="id of the learner process (uuid4 hex; every learner sends it): versions restart with it"
         ),
@@ -302,7 +306,8 @@ POLICY_WEIGHTS = Schema(
     _check_policy_weights,
 )
 
-DISC_META_KEYS = ("activation", "input_clip", "reward_scale", "hidden")
+DISC_META_KEYS = ("activation", "input_clip", "reward_scale")
+DISC_ACTIVATIONS: tuple[str, ...] = typing.get_args(DiscActivation)  # what D_phi builds (common/prior/discriminator)
 DISC_BUFFERS = ("mean", "std", "keep_mask")
 # Finite is not enough: an input_clip of 1e308 overflows the float32 clamp in D, a c_D of 1e308 makes r^D inf.
 MAX_INPUT_CLIP = 1e6
@@ -331,21 +336,12 @@ def _check_disc_weights(b: Mapping[str, Any]) -> None:
     if unknown:
         raise WireError(f"unknown keys {_short(unknown)} (known: {list(DISC_META_KEYS)})", "meta")
     act = meta.get("activation")
-    if act is not None:
-        from common.rl.networks import ACTIVATIONS  # lazily: torch only where weights are built
-
-        if not isinstance(act, str) or act not in ACTIVATIONS:
-            raise WireError(f"{str(act)[:40]!r} is not one of {list(ACTIVATIONS)}", "meta.activation")
+    if act is not None and (not isinstance(act, str) or act not in DISC_ACTIVATIONS):
+        raise WireError(f"{str(act)[:40]!r} is not one of {list(DISC_ACTIVATIONS)}", "meta.activation")
     if meta.get("input_clip") is not None:
         _finite_number(meta["input_clip"], "meta.input_clip", lo=0.0, hi=MAX_INPUT_CLIP)  # 0: no clipping
     if meta.get("reward_scale") is not None:
         _finite_number(meta["reward_scale"], "meta.reward_scale", lo=0.0, hi=MAX_REWARD_SCALE)
-    hidden = meta.get("hidden")
-    if hidden is not None and (
-        not isinstance(hidden, list)
-        or not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden)
-    ):
-        raise WireError("expected a list of layer sizes >= 1", "meta.hidden")
 
 
 def check_disc_weights_for(body: Mapping[str, Any], net_spec: Callable[[int], ParamSpec]) -> None:

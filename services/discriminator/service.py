@@ -20,6 +20,7 @@ from rich.progress import Progress
 
 from common import methods
 from common.config import Config
+from common.prior.features import AMP_WINDOW
 from common.store.checkpoint import load_latest, save_checkpoint
 from common.store.jsonl import JsonlLog
 from common.wire import transport as tp
@@ -193,8 +194,6 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
     else:
         return None
     if features == "kinematic":
-        from common.prior.features import AMP_WINDOW
-
         if int(manifest.get("K", -1)) != AMP_WINDOW:
             raise ValueError(
                 f"kinematic windows of dataset {dataset_id} have K={manifest.get('K')}, the actors "
