@@ -5,7 +5,8 @@ and its pushes, resets and randomisation became event terms (issue 14); tests/te
 asks for bitwise equality. Re-recorded once since, for two intended changes: the gait clock (two more actor-obs
 columns, so two more noise draws per env and step: every later draw moves) and forces over the model's mass
 (33.341142 kg, was dataset.mass 33.34). With the two draws left out, the new code reproduced the old recording
-except xi and the critic's foot forces, which moved by 3e-6 of their scale: the mass ratio.
+except xi and the critic's foot forces, which moved by 3e-6 of their scale: the mass ratio. A second
+re-record changed only the terms gait_contact and alive (weights 1.5 and 0.2).
 Re-record (only for an intended change of the numbers, e.g. a MuJoCo upgrade):
 
     PYTHONPATH=. python tests/env_golden.py

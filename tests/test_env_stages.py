@@ -203,6 +203,60 @@ def test_rewards_stage_torques_and_timers() -> None:
 # Event terms
 
 
+def _step_parts(env: G1Env) -> tuple[dict[str, np.ndarray], Any, Any]:
+    a, target = env._actions(np.zeros((env.E, env.A)))
+    sens = env._physics(target)
+    k = env._frames()
+    return k, env._features(k, sens), env._terminations(k)
+
+
+def test_record_stage_keeps_this_steps_quantities_before_resets() -> None:
+    env = _env(*QUIET, num_envs=2, randomise=False)
+    try:
+        k, f, term = _step_parts(env)
+        term = dataclasses.replace(term, fell=np.array([True, False]))
+        env._record(k, f, term, kin=None)
+        d = env.diagnostics()
+        np.testing.assert_array_equal(d["base_height"], k["base_pos"][:, 2])
+        np.testing.assert_array_equal(d["contact"], f.contact)
+        np.testing.assert_array_equal(d["xi"], f.xi)
+        assert d["fell"].tolist() == [True, False] and "kin" not in d
+        env.commands.command[:] = 9.0  # a copy was recorded: later command changes do not reach it
+        assert not np.any(d["command"] == 9.0)
+    finally:
+        env.close()
+
+
+def test_events_stage_ticks_commands_and_push_ages() -> None:
+    env = _env(*QUIET, "env.command_resample_s=[0.02, 0.02]", num_envs=3, randomise=False)
+    try:
+        before = env.commands.command.copy()
+        age = env.pushes.steps_since.copy()
+        env._events()  # a 1-step resample interval: every env draws a new command now
+        assert not np.array_equal(env.commands.command, before)
+        np.testing.assert_array_equal(env.pushes.steps_since, age + 1)
+    finally:
+        env.close()
+
+
+def test_observe_and_reset_stage_resets_done_envs_and_keeps_their_terminal_obs() -> None:
+    env = _env(*QUIET, num_envs=2, randomise=False)
+    try:
+        for _ in range(5):
+            env.step(np.zeros((2, env.A)))
+        k, f, _ = _step_parts(env)
+        steps = env.episode_step.copy()
+        obs, cobs, terminal = env._observe_and_reset(k, f, np.array([False, True]))
+        assert env.episode_step[1] == 0 and env.episode_step[0] == steps[0]  # only the done env was reset
+        np.testing.assert_array_equal(terminal[0], cobs[0])  # not done: terminal = the observation itself
+        assert not np.array_equal(terminal[1], cobs[1])  # done: the pre-reset state is kept for the bootstrap
+        fresh_obs, fresh_cobs = env.observe()
+        np.testing.assert_array_equal(cobs[1], fresh_cobs[1])  # ... and the observation is the fresh episode's
+        np.testing.assert_array_equal(obs[1], fresh_obs[1])
+    finally:
+        env.close()
+
+
 def test_registry_modes_and_config_doc() -> None:
     assert list(events.EVENTS) == [
         "action_delay",
