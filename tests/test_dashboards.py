@@ -27,23 +27,11 @@ import yaml
 
 from common.config import load_config
 from common.wire.transport import admin_key, free_port, open_session, query_all, wait_until
+from services.stack.presets import SMALL_TRAINING
 from services.stack.supervisor import EmbeddedStack
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = [
-    "env.num_envs=8",
-    "env.rollout_steps=16",
-    "ppo.actor_hidden=[64, 64]",
-    "ppo.critic_hidden=[64, 64]",
-    "ppo.num_epochs=2",
-    "ppo.num_minibatches=2",
-    "discriminator.hidden=[64, 64]",
-    "discriminator.windows_per_update=256",
-    "discriminator.min_policy_windows=128",
-    "discriminator.batch_size=128",
-    "ppo.checkpoint_every=0",
-    "run.total_steps=100000000",
-]
+SMALL = [*SMALL_TRAINING, "ppo.checkpoint_every=0", "run.total_steps=100000000"]
 WAIT = 300.0
 # compose service name (deploy/prometheus/prometheus.yml's DNS names) -> the role whose processes it runs
 COMPOSE_ROLE = {

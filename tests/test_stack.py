@@ -24,23 +24,11 @@ from prometheus_client.parser import text_string_to_metric_families
 from common.config import Config, load_config
 from common.store.checkpoint import list_checkpoints, load_checkpoint
 from common.wire.transport import admin_key, free_port, open_session, query_all, wait_until
+from services.stack.presets import SMALL_TRAINING
 from services.stack.supervisor import EmbeddedStack
 
 ROOT = Path(__file__).resolve().parents[1]
-# A small, fast configuration: few envs, short chunks, small networks.
-SMALL = [
-    "env.num_envs=8",
-    "env.rollout_steps=16",
-    "ppo.actor_hidden=[64, 64]",
-    "ppo.critic_hidden=[64, 64]",
-    "ppo.num_epochs=2",
-    "ppo.num_minibatches=2",
-    "discriminator.hidden=[64, 64]",
-    "discriminator.windows_per_update=256",
-    "discriminator.min_policy_windows=128",
-    "discriminator.batch_size=128",
-    "ppo.checkpoint_every=2",
-]
+SMALL = [*SMALL_TRAINING, "ppo.checkpoint_every=2"]
 WAIT = 300.0
 
 

@@ -55,6 +55,25 @@ def command_range_indices(
     return np.flatnonzero(keep)
 
 
+def sample_in_range(
+    rng: np.random.Generator,
+    windows: np.ndarray,
+    commands: np.ndarray,
+    n: int,
+    command_lo: np.ndarray | None = None,
+    command_hi: np.ndarray | None = None,
+    *,
+    what: str = "reference windows",
+) -> tuple[np.ndarray, np.ndarray]:
+    """n rows drawn uniformly (with replacement) from those whose command is in [lo, hi]: (windows [n, W],
+    commands [n, 3]); ValueError naming ``what`` when the range holds none."""
+    idx = command_range_indices(commands, command_lo, command_hi)
+    if len(idx) == 0:
+        raise ValueError(f"command range [{command_lo}, {command_hi}] holds no {what}")
+    pick = idx[rng.integers(0, len(idx), size=n)]
+    return windows[pick], commands[pick]
+
+
 def _cfg_table(cfg: DatasetConfig) -> dict[str, Any]:
     return config_to_dict(cfg)
 
@@ -325,11 +344,7 @@ class ReferenceDataset:
         command_hi: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """n windows drawn uniformly (with replacement) from those in the command range: ([n, K*F], [n, 3])."""
-        idx = self.select(command_lo, command_hi)
-        if len(idx) == 0:
-            raise ValueError(f"command range [{command_lo}, {command_hi}] holds no reference windows")
-        pick = idx[rng.integers(0, len(idx), size=n)]
-        return self.windows[pick], self.commands[pick]
+        return sample_in_range(rng, self.windows, self.commands, n, command_lo, command_hi)
 
     def cluster_stats(self, std_floor: float | None = None) -> dict[str, np.ndarray]:
         """Per-trajectory (command cluster) centres [C, 3], window mean and std [C, D] (Dynamics Reward, eq. 11)."""

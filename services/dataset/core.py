@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common.reference.dataset import ReferenceDataset, command_range_indices
+from common.reference.dataset import ReferenceDataset, command_range_indices, sample_in_range
 from common.wire.codec import WireError
 from common.wire.messages import DATASET_FEATURES, DATASET_WHAT, validate
 
@@ -129,11 +129,7 @@ class KinematicReference:
         command_lo: np.ndarray | None = None,
         command_hi: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        idx = self.select(command_lo, command_hi)
-        if len(idx) == 0:
-            raise ValueError(f"command range [{command_lo}, {command_hi}] holds no kinematic windows")
-        pick = idx[rng.integers(0, len(idx), size=n)]
-        return self.windows[pick], self.commands[pick]
+        return sample_in_range(rng, self.windows, self.commands, n, command_lo, command_hi, what="kinematic windows")
 
 
 class NotReady(RuntimeError):

@@ -47,21 +47,8 @@ from common.store.checkpoint import checkpoint_iteration, list_checkpoints, load
 from common.wire import transport as tp
 from common.wire.codec import WireError
 from common.wire.messages import decode
+from services.stack.presets import SMALL_TRAINING
 from services.stack.supervisor import run_transport
-
-# A small, fast training configuration for chaos runs (as the stack tests use).
-SMALL = [
-    "env.num_envs=8",
-    "env.rollout_steps=16",
-    "ppo.actor_hidden=[64, 64]",
-    "ppo.critic_hidden=[64, 64]",
-    "ppo.num_epochs=2",
-    "ppo.num_minibatches=2",
-    "discriminator.hidden=[64, 64]",
-    "discriminator.windows_per_update=256",
-    "discriminator.min_policy_windows=128",
-    "discriminator.batch_size=128",
-]
 
 
 def log(msg: str) -> None:
@@ -90,7 +77,7 @@ class Up:
     ) -> None:
         self.port = tp.free_port()
         self.endpoint = f"tls/127.0.0.1:{self.port}"  # adp up --port P secures it: mutual TLS + access control
-        args = [a for s in [*SMALL, f'run.out_dir="{runs}"', *sets] for a in ("--set", s)]
+        args = [a for s in [*SMALL_TRAINING, f'run.out_dir="{runs}"', *sets] for a in ("--set", s)]
         argv = [
             sys.executable,
             "-m",

@@ -35,7 +35,8 @@ from typing import IO, Any
 
 from common.config import load_config, to_toml
 from common.wire.security import IDENTITIES, RELAY, make_credentials
-from services.stack.chaos import SMALL, learner_balance, log
+from services.stack.chaos import learner_balance, log
+from services.stack.presets import SMALL_TRAINING
 
 SUBNET = "10.201.7"
 PORT = 7447
@@ -285,7 +286,7 @@ def run_partition(
     cfg = load_config(
         None,
         [
-            *SMALL,
+            *SMALL_TRAINING,
             f'transport.connect=["{local}"]',
             f'transport.credentials_dir="{creds}"',
             "run.total_steps=1000000000",
