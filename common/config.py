@@ -46,6 +46,7 @@ RobotModel = Literal["g1", "menagerie"]
 Integrator = Literal["implicitfast", "Euler", "implicit", "RK4"]
 Cone = Literal["pyramidal", "elliptic"]
 Curriculum = Literal["survival", "off"]
+CommandCurriculum = Literal["tracking", "off"]
 DiscInput = Literal["dynamics", "kinematic"]
 UpdateTrigger = Literal["windows", "iteration"]
 Schedule = Literal["adaptive", "fixed"]
@@ -120,6 +121,26 @@ class EnvConfig:
     command_resample_s: tuple[float, float] = doc("commands are resampled after U(lo, hi) seconds", (4.0, 8.0))
     command_zero_prob: float = doc("extra probability that a command is zero (the stand mode already gives zeros)", 0.0)
     command_deadband: float = doc("sampled planar speeds / yaw rates below this are set to 0", 0.05)
+    # Command curriculum (common/env/curriculum.py CommandCurriculum): the dataset's command modes join one at a
+    # time, as the policy tracks the ones it has; pure PPO does not find a step from a command it cannot reach.
+    command_curriculum: CommandCurriculum = doc(
+        "'tracking' (modes join in command_mode_order as the tracking quality reaches command_curriculum_up) or "
+        "'off' (every mode of the dataset from the start)",
+        "tracking",
+    )
+    command_mode_order: tuple[str, ...] = doc(
+        "the order in which the dataset's command modes (its '<mode>_commands' fields) join",
+        ("stand", "walk", "turn", "lateral", "backward", "run"),
+    )
+    command_modes_start: int = doc(
+        "command modes sampled from the start: the first of command_mode_order that the dataset has", 2
+    )
+    command_curriculum_up: float = doc(
+        "the next mode joins when the mean of exp(-(|v_xy error|^2 + yaw-rate error^2) / tracking_sigma) over "
+        "moving commands reaches this (0.6: about a 0.36 m/s error at sigma 0.25)",
+        0.6,
+    )
+    command_curriculum_hold: int = doc("rollout chunks at least between two modes joining", 50)
     # Curriculum (common/env/curriculum.py): one level in [0, 1] scales DR half-widths, observation noise, the
     # largest action delay and the largest push; it follows the policy's measured survival time (time to a fall).
     curriculum: Curriculum = doc(
@@ -151,8 +172,12 @@ class EnvConfig:
     obs_noise: float = doc("scale of the per-component uniform observation noise (0: none)", 1.0)
     action_delay_steps: int = doc("action delay ~ U{0..x} control steps per env episode (0: none)", 1)
     # Reward-term weights, one per term of common/env/rewards.py, named as the term (task: r^G, reg: r^R).
-    tracking_lin_vel: float = doc("task: exp(-|v_xy,h - v_cmd,xy|^2 / sigma) weight", 1.0)
-    tracking_ang_vel: float = doc("task: exp(-(omega_z - omega_cmd)^2 / sigma) weight", 0.5)
+    tracking_lin_vel: float = doc(
+        "task: exp(-|v_xy,h - v_cmd,xy|^2 / sigma) weight (2: the task outweighs the gait shaping, "
+        "docs/learner.md (g))",
+        2.0,
+    )
+    tracking_ang_vel: float = doc("task: exp(-(omega_z - omega_cmd)^2 / sigma) weight", 1.0)
     tracking_sigma: float = doc("kernel width sigma of the tracking terms, (m/s)^2", 0.25)
     lin_vel_z: float = doc("reg: base vertical velocity^2 weight", -0.5)
     ang_vel_xy: float = doc("reg: base roll/pitch rate^2 weight", -0.05)
@@ -644,6 +669,21 @@ def check_config(cfg: Config) -> Config:
             f"'discriminator.replay_capacity' ({disc.replay_capacity}): B_pi never holds enough "
             "windows for a first D update"
         )
+    if e.command_curriculum == "tracking":
+        modes = sorted(
+            f.name.removesuffix("_commands")
+            for f in dataclasses.fields(d)
+            if f.name.endswith("_commands") and getattr(d, f.name)
+        )
+        missing = [m for m in modes if m not in e.command_mode_order]
+        if missing or len(set(e.command_mode_order)) != len(e.command_mode_order):
+            raise ConfigError(
+                f"config keys 'env.command_mode_order' ({list(e.command_mode_order)}) and 'dataset.*_commands' "
+                f"(modes {modes}): the order must name each command mode of the dataset once "
+                f"(missing: {missing}; a mode the dataset lacks is skipped)"
+            )
+        if e.command_modes_start < 1:
+            raise ConfigError(f"config key 'env.command_modes_start' ({e.command_modes_start}): start with 1 or more")
     if e.curriculum == "survival" and e.curriculum_up_s > e.episode_length_s:
         raise ConfigError(
             f"config keys 'env.curriculum_up_s' ({e.curriculum_up_s}) and 'env.episode_length_s' "

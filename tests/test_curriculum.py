@@ -1,4 +1,5 @@
-"""The perturbation curriculum (common/env/curriculum.py) and what its level scales in the env."""
+"""The curricula (common/env/curriculum.py): the perturbation level and what it scales in the env, and the command
+modes that join as the policy tracks."""
 
 from __future__ import annotations
 
@@ -7,9 +8,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from common.config import load_config
-from common.env import randomisation, rewards
-from common.env.curriculum import SurvivalCurriculum, next_level, survival_time_s
+from common.config import ConfigError, load_config
+from common.env import commands, randomisation, rewards
+from common.env.curriculum import (
+    CommandCurriculum,
+    SurvivalCurriculum,
+    next_level,
+    survival_time_s,
+    tracking_quality,
+)
 
 
 def test_survival_time_hand_computed() -> None:
@@ -88,3 +95,84 @@ def test_curriculum_off_keeps_level_one() -> None:
         assert actor.env.level == 1.0 and "curriculum_level" not in actor.rollout(2).get("episode_stats", {})
     finally:
         actor.close()
+
+
+# --- command modes -------------------------------------------------------------------------------------------------
+
+
+def test_tracking_quality_hand_computed() -> None:
+    v = np.array([[0.5, 0.0], [0.0, 0.0], [0.3, 0.4], [0.0, 0.0]])
+    yaw = np.array([0.0, 0.0, 0.5, 0.0])
+    cmd = np.array([[0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    q, moving = tracking_quality(v, yaw, cmd, 0.25)
+    # exact; 0.5 m/s short: exp(-0.25 / 0.25); |(0.3, 0.4)|^2 + 0.5^2 = 0.5 -> exp(-2); standing still: 1
+    np.testing.assert_allclose(q, [1.0, np.exp(-1.0), np.exp(-2.0), 1.0])
+    np.testing.assert_array_equal(moving, [True, True, False, False])  # a zero command says nothing of tracking
+
+
+def test_command_curriculum_adds_a_mode_when_tracking_is_good_after_the_hold() -> None:
+    c = CommandCurriculum(n_modes=3, active=1, up=0.6, hold=3)
+    assert c.observe(50.0, 100) == 1 and c.observe(70.0, 100) == 1  # (0.9 * 50 + 70) / 190 = 0.605: 2 chunks held
+    assert c.observe(70.0, 100) == 2  # (0.81 * 50 + 0.9 * 70 + 70) / 271 = 0.640 >= 0.6 after 3 chunks
+    assert c.q_count == 0.0 and c.since == 0  # the average restarts: the new mode is measured from here
+    for _ in range(10):  # tracks badly now: no further mode, none removed
+        assert c.observe(30.0, 100) == 2
+    assert c.quality == pytest.approx(0.3)
+    c2 = CommandCurriculum(n_modes=2, active=2, up=0.0, hold=1)
+    assert c2.observe(100.0, 100) == 2  # all modes in: nothing more joins
+    assert CommandCurriculum(n_modes=2, active=1, up=0.1, hold=1).observe(0.0, 0) == 1  # no moving step: q = 0
+
+
+def test_sample_commands_only_from_active_modes() -> None:
+    names, boxes = commands.command_modes(load_config().dataset)
+    assert names == ("backward", "lateral", "run", "stand", "turn", "walk")
+    rng = np.random.default_rng(0)
+    active = np.array([m in ("stand", "walk") for m in names])
+    c = commands.sample_commands(rng, 4000, boxes, zero_prob=0.0, deadband=0.0, active=active)
+    walking = np.any(c != 0.0, axis=1)
+    assert 0.45 < walking.mean() < 0.55  # half stand, half walk
+    w = boxes[names.index("walk")]
+    assert np.all((c[walking] >= w[:, 0]) & (c[walking] <= w[:, 1]))  # inside the walk box: no run, no turn
+    with pytest.raises(ValueError, match="no active command mode"):
+        commands.sample_commands(rng, 1, boxes, zero_prob=0.0, deadband=0.0, active=np.zeros(6, bool))
+
+
+def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:
+    from services.actor.core import ActorCore
+
+    cfg = load_config(None, ["env.command_curriculum_up=0.0", "env.command_curriculum_hold=1"])
+    actor = ActorCore(cfg, "command-curriculum", num_envs=8, seed=0)
+    try:
+        actor.init_policy(seed=0)
+        modes = actor.env.command_modes
+        assert {m for m, on in zip(modes, actor.env.commands.active, strict=True) if on} == {"stand", "walk"}
+        stats = actor.rollout(3)["episode_stats"]
+        assert stats["command_modes"] == 2.0 and 0.0 <= stats["tracking_quality"] <= 1.0
+        assert {m for m, on in zip(modes, actor.env.commands.active, strict=True) if on} == {"stand", "walk", "turn"}
+        actor.env.commands.resample(actor.env.rng, np.arange(8))
+        on = actor.env.commands.command
+        assert np.all(on[:, 0] >= 0.0) and np.all(np.abs(on[:, 1]) <= 0.15)  # stand, walk, turn boxes only
+    finally:
+        actor.close()
+
+
+def test_command_curriculum_config_checks_and_off() -> None:
+    with pytest.raises(ConfigError, match="missing: \\['walk'\\]"):
+        load_config(None, ['env.command_mode_order=["stand", "turn", "lateral", "backward", "run"]'])
+    with pytest.raises(ConfigError, match="command_modes_start"):
+        load_config(None, ["env.command_modes_start=0"])
+    # a dataset without some modes: the order skips them
+    cfg = load_config(None, [*(f"dataset.{m}_commands=[]" for m in ("stand", "run", "lateral", "backward"))])
+    from services.actor.core import ActorCore
+
+    actor = ActorCore(cfg, "command-order", num_envs=2, seed=0)
+    try:
+        assert actor.command_order == ["walk", "turn"] and actor.env.commands.active.tolist() == [True, True]
+    finally:
+        actor.close()
+    off = ActorCore(load_config(None, ["env.command_curriculum=off"]), "command-off", num_envs=2, seed=0)
+    try:
+        off.init_policy(seed=0)
+        assert off.env.commands.active.all() and "command_modes" not in off.rollout(2)["episode_stats"]
+    finally:
+        off.close()

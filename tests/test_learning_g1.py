@@ -85,6 +85,8 @@ def _config(*extra: str) -> Config:
             "ppo.entropy_coef=0.01",
             "ppo.precision=fp32",
             "env.curriculum=off",
+            "env.command_curriculum=off",
+            "env.tracking_lin_vel=1.0",
             "env.episode_length_s=4.0",
             "env.reset_joint_noise=0.0",
             "env.action_delay_steps=0",
@@ -134,7 +136,7 @@ def evaluate(cfg: Config, weights: dict[str, Any]) -> dict[str, float]:
 
 def test_ppo_improves_velocity_tracking_on_the_g1(one_thread: None) -> None:
     cfg = _config()
-    assert cfg.env.tracking_lin_vel == 1.0  # the measured term is the raw exp kernel
+    assert cfg.env.tracking_lin_vel == 1.0  # the measured term is the raw exp kernel (set in _config)
     actor = ActorCore(cfg, "actor-learn", num_envs=E, seed=SEED)
     learner = LearnerCore(
         cfg.ppo,

@@ -13,28 +13,47 @@ import numpy as np
 DEFAULT_BOXES = np.array([[[-0.5, 1.5], [-0.5, 0.5], [-1.0, 1.0]]])
 
 
-def command_boxes(dataset_cfg: Any) -> np.ndarray:
-    """[M, 3, 2]: per locomotion mode of the dataset (fields ``<mode>_commands``), the (lo, hi) box of its grid.
+def command_modes(dataset_cfg: Any) -> tuple[tuple[str, ...], np.ndarray]:
+    """(mode names, boxes [M, 3, 2]): per locomotion mode of the dataset (fields ``<mode>_commands``, in name
+    order), the (lo, hi) box of its grid; ``(("any",), DEFAULT_BOXES)`` if the section names no grid.
 
     Sampling a mode and then a command inside its box keeps the policy's commands where D_dyn has reference
     windows (the discriminator is command-conditioned), e.g. no 2.4 m/s run with a 1 rad/s turn.
     """
-    boxes = []
-    for name in sorted(vars(dataset_cfg)):
-        if not name.endswith("_commands"):
+    names, boxes = [], []
+    for field in sorted(vars(dataset_cfg)):
+        if not field.endswith("_commands"):
             continue
-        grid = np.asarray(getattr(dataset_cfg, name), dtype=np.float64).reshape(-1, 3)  # [n, 3]
+        grid = np.asarray(getattr(dataset_cfg, field), dtype=np.float64).reshape(-1, 3)  # [n, 3]
         if grid.size:
+            names.append(field.removesuffix("_commands"))
             boxes.append(np.stack([grid.min(axis=0), grid.max(axis=0)], axis=1))
-    return np.stack(boxes) if boxes else DEFAULT_BOXES.copy()
+    if not boxes:
+        return ("any",), DEFAULT_BOXES.copy()
+    return tuple(names), np.stack(boxes)
+
+
+def command_boxes(dataset_cfg: Any) -> np.ndarray:
+    """[M, 3, 2]: the boxes of ``command_modes``."""
+    return command_modes(dataset_cfg)[1]
 
 
 def sample_commands(
-    rng: np.random.Generator, n: int, boxes: np.ndarray, *, zero_prob: float, deadband: float
+    rng: np.random.Generator,
+    n: int,
+    boxes: np.ndarray,
+    *,
+    zero_prob: float,
+    deadband: float,
+    active: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``n`` commands [n, 3]: a mode uniformly, then uniform in its box of ``boxes`` [M, 3, 2]; a fraction
-    ``zero_prob`` is exactly zero and planar speed / yaw rate below ``deadband`` snap to zero."""
-    b = boxes[rng.integers(0, boxes.shape[0], n)]  # [n, 3, 2]
+    """``n`` commands [n, 3]: a mode uniformly among the ``active`` ones ([M] bool; None: all), then uniform in
+    its box of ``boxes`` [M, 3, 2]; a fraction ``zero_prob`` is exactly zero and planar speed / yaw rate below
+    ``deadband`` snap to zero."""
+    modes = np.flatnonzero(active) if active is not None else np.arange(boxes.shape[0])
+    if modes.size == 0:
+        raise ValueError("sample_commands: no active command mode")
+    b = boxes[modes[rng.integers(0, modes.size, n)]]  # [n, 3, 2]
     lo, hi = b[..., 0], b[..., 1]
     cmd = lo + (hi - lo) * rng.random((n, 3))  # [n, 3]
     planar = np.linalg.norm(cmd[:, :2], axis=1) < deadband
@@ -71,13 +90,16 @@ class CommandState:
         self.command = np.zeros((num_envs, 3))  # [E, 3]
         self.countdown = np.ones(num_envs, dtype=np.int64)  # [E]
         self.fixed = np.zeros(num_envs, dtype=bool)  # [E]
+        self.active = np.ones(self.boxes.shape[0], dtype=bool)  # [M] modes sampled (the command curriculum's)
 
     def resample(self, rng: np.random.Generator, env_ids: np.ndarray) -> None:
         """New random commands and intervals for ``env_ids`` (the fixed flag is cleared)."""
         ids = np.asarray(env_ids, dtype=np.int64)
         if ids.size == 0:
             return
-        self.command[ids] = sample_commands(rng, ids.size, self.boxes, zero_prob=self.zero_prob, deadband=self.deadband)
+        self.command[ids] = sample_commands(
+            rng, ids.size, self.boxes, zero_prob=self.zero_prob, deadband=self.deadband, active=self.active
+        )
         self.countdown[ids] = sample_intervals(rng, ids.size, self.interval_s, self.dt)
         self.fixed[ids] = False
 

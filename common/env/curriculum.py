@@ -1,4 +1,7 @@
-"""Curriculum of the training perturbations, driven by a measured quantity (issue: training that works).
+"""Curricula of the actor environments, each driven by a measured quantity (issue: training that works).
+
+Perturbations (``SurvivalCurriculum``) follow the survival time; the command modes sampled
+(``CommandCurriculum``) follow how well the policy tracks the commands it is already given.
 
 One level l in [0, 1] scales every perturbation of the actor environments: domain-randomisation half-widths,
 observation noise, the largest action delay and the largest push. The level follows the policy's *survival time*:
@@ -10,6 +13,8 @@ per chunk while the survival time is above ``up_s``, falls by ``step`` while it 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import numpy as np
 
 
 def survival_time_s(falls: float, env_steps: float, dt: float, cap_s: float) -> float:
@@ -52,3 +57,51 @@ class SurvivalCurriculum:
     @property
     def survival_s(self) -> float:
         return survival_time_s(self.falls, self.steps, self.dt, self.cap_s)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Command modes
+
+
+def tracking_quality(
+    v_xy: np.ndarray, yaw_rate: np.ndarray, command: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(q [E], moving [E] bool): q = exp(-(|v_xy - v^cmd_xy|^2 + (omega_z - omega^cmd_z)^2) / sigma), the product of
+    the two tracking kernels of r^G (1: perfect, exp(-1) at a 0.5 m/s error with sigma 0.25); ``moving`` marks
+    the envs with a non-zero command, the only ones whose q says anything about tracking a motion."""
+    err = np.sum(np.square(v_xy - command[:, :2]), axis=1) + np.square(yaw_rate - command[:, 2])  # [E]
+    return np.exp(-err / sigma), np.any(command != 0.0, axis=1)
+
+
+@dataclass
+class CommandCurriculum:
+    """How many command modes are sampled: the first ``active`` of an unlock order (e.g. stand, walk first; run
+    last). One more mode joins each time the exponentially weighted mean tracking quality of the commanded
+    motions (``tracking_quality`` over moving envs and steps, decay per chunk) reaches ``up``, at least ``hold``
+    chunks after the last change; the average restarts after each change, so the new mode is measured too.
+    Modes never leave: a policy that tracks worse on a harder mode keeps training on it."""
+
+    n_modes: int
+    active: int
+    up: float
+    hold: int
+    decay: float = 0.9
+    q_sum: float = 0.0
+    q_count: float = 0.0
+    since: int = 0
+
+    def observe(self, q_sum: float, q_count: int) -> int:
+        """Fold one chunk's summed quality and its count of moving env steps in; returns the active mode count."""
+        self.q_sum = self.decay * self.q_sum + float(q_sum)
+        self.q_count = self.decay * self.q_count + float(q_count)
+        self.since += 1
+        if self.active < self.n_modes and self.since >= self.hold and self.quality >= self.up:
+            self.active += 1
+            self.q_sum = self.q_count = 0.0
+            self.since = 0
+        return self.active
+
+    @property
+    def quality(self) -> float:
+        """The weighted mean quality (0 before any moving step)."""
+        return self.q_sum / self.q_count if self.q_count > 0.0 else 0.0

@@ -130,9 +130,10 @@ class G1Env:
         self.kp = np.zeros((self.E, 29))
         self.kv = np.zeros((self.E, 29))
         self.tau_max = np.zeros((self.E, 29))
+        self.command_modes, boxes = cmd_mod.command_modes(cfg.dataset)  # every mode sampled unless a curriculum says
         self.commands = cmd_mod.CommandState(
             self.E,
-            cmd_mod.command_boxes(cfg.dataset),
+            boxes,
             interval_s=ec.command_resample_s,
             dt=self.dt,
             zero_prob=ec.command_zero_prob,

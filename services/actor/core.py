@@ -21,7 +21,7 @@ import torch
 from common import methods
 from common.config import Config
 from common.devices import resolve_device
-from common.env.curriculum import SurvivalCurriculum
+from common.env.curriculum import CommandCurriculum, SurvivalCurriculum, tracking_quality
 from common.env.env import G1Env
 from common.prior import features
 from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
@@ -96,6 +96,17 @@ class ActorCore:
                 step=ec.curriculum_step,
             )
             self.env.level = 0.0
+        self.command_curriculum: CommandCurriculum | None = None
+        # the unlock order of the dataset's command modes (a mode the dataset lacks is skipped)
+        self.command_order = [m for m in ec.command_mode_order if m in self.env.command_modes]
+        if ec.command_curriculum == "tracking":  # command modes join as the policy tracks the ones it has
+            self.command_curriculum = CommandCurriculum(
+                n_modes=len(self.command_order),
+                active=min(ec.command_modes_start, len(self.command_order)),
+                up=ec.command_curriculum_up,
+                hold=ec.command_curriculum_hold,
+            )
+            self._set_command_modes(self.command_curriculum.active)
         self.E, self.A = self.env.E, self.env.A
         self.reward_fn = reward_fn
         self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 11) is computed in the actor
@@ -125,6 +136,11 @@ class ActorCore:
             "reward_failures_total": 0.0,
         }
         self.last: dict[str, float] = {}
+
+    def _set_command_modes(self, n: int) -> None:
+        """Sample the first ``n`` modes of env.command_mode_order (from the next command resample on)."""
+        first = set(self.command_order[:n])
+        self.env.commands.active = np.array([m in first for m in self.env.command_modes])
 
     # -----------------------------------------------------------------------------------------------------------
     # Policy
@@ -218,6 +234,7 @@ class ActorCore:
         finished_ret: list[float] = []
         finished_len: list[int] = []
         falls = 0
+        q_sum, q_count = 0.0, 0  # tracking quality of the moving commands (the command curriculum's measure)
         for t in range(T):
             obs[t], cobs[t] = self.obs, self.critic_obs
             a, lp = self.sampler.act(self.obs, self.generator)
@@ -225,6 +242,12 @@ class ActorCore:
             valid[t] = env.episode_step >= env.K - 1  # the window after this step holds K real frames
             kin_valid[t] = env.episode_step >= features.AMP_WINDOW - 1  # the same for the (shorter) AMP window
             r = env.step(a)
+            d = env.last  # this step's diagnostics, before resets
+            q, moving = tracking_quality(
+                d["base_linvel_h"][:, :2], d["yaw_rate"], d["command"], self.cfg.env.tracking_sigma
+            )
+            q_sum += float(q[moving].sum())
+            q_count += int(moving.sum())
             windows[t] = r.window
             dones[t], timeouts[t] = r.done, r.timeout
             timeout_cobs[t][r.timeout] = r.terminal_critic_obs[r.timeout]
@@ -277,6 +300,11 @@ class ActorCore:
             stats["curriculum_level"] = self.env.level
             self.env.level = self.curriculum.observe(falls, T * E)
             stats["survival_s"] = self.curriculum.survival_s
+        if q_count:
+            stats["tracking_quality"] = q_sum / q_count
+        if self.command_curriculum is not None:
+            stats["command_modes"] = float(self.command_curriculum.active)
+            self._set_command_modes(self.command_curriculum.observe(q_sum, q_count))
         if stats:
             body["episode_stats"] = stats
         self.seq += 1

@@ -20,6 +20,7 @@ from common.store.jsonl import read_rows
 PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("episode length (control steps)", ("episode/length",), False),
     ("survival time (s) and curriculum level", ("episode/survival_s", "episode/curriculum_level"), False),
+    ("command tracking quality and modes sampled", ("episode/tracking_quality", "episode/command_modes"), False),
     ("eq. 1 parts (per step)", ("reward/r_G", "reward/r_D", "reward/r_R", "reward/total"), False),
     ("task and prior terms (per step)", ("reward/task/", "reward/prior/"), False),
     ("regularisation terms (per step)", ("reward/reg/",), False),
@@ -37,6 +38,8 @@ HEADLINE = (
     "episode/survival_s",
     "episode/curriculum_level",
     "reward/task/tracking_lin_vel",
+    "episode/tracking_quality",
+    "episode/command_modes",
     "reward/r_G",
     "reward/r_D",
     "reward/r_R",
