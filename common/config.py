@@ -146,8 +146,12 @@ class EnvConfig:
     curriculum: Curriculum = doc(
         "'survival' (level from 0, driven by the survival time) or 'off' (level 1 throughout)", "survival"
     )
-    curriculum_up_s: float = doc("the level rises while the survival time (s) is at least this", 12.0)
-    curriculum_down_s: float = doc("the level falls while the survival time (s) is below this", 6.0)
+    curriculum_up_s: float = doc(
+        "the level rises while the survival time (s) is at least this (18: the episode-length target, so training "
+        "never gets harder than a policy that meets it can stand; docs/learner.md (g))",
+        18.0,
+    )
+    curriculum_down_s: float = doc("the level falls while the survival time (s) is below this", 12.0)
     curriculum_step: float = doc("level change per rollout chunk", 0.02)
     # Pushes: instantaneous base velocity impulses dv (paper: Experiments); the max |dv| follows the level.
     push_interval_s: tuple[float, float] = doc("time between pushes ~ U(lo, hi) seconds", (5.0, 10.0))
