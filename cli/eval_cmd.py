@@ -1,5 +1,6 @@
-"""``adp eval``: the paper's push-recovery protocol (Table I, Fig. 4) and representation sensitivity (Table II,
-Fig. 5) for learner checkpoints or the scripted PD stand (``scripted:stand``)."""
+"""``adp eval``: the paper's push-recovery protocol (Table I, Fig. 4), representation sensitivity (Table II,
+Fig. 5) and velocity tracking without pushes, for learner checkpoints or the scripted PD stand
+(``scripted:stand``)."""
 
 from __future__ import annotations
 
@@ -7,16 +8,21 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import typer
 
 from cli.common_opts import ConfigOpt, SetOpt, resolve_config
 from common.config import Config
 
-app = typer.Typer(help="Evaluate checkpoints: push recovery and representation sensitivity.", no_args_is_help=True)
+app = typer.Typer(
+    help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking.", no_args_is_help=True
+)
 
 CompareOpt = typer.Option(None, "--compare", help="further checkpoints (or scripted:stand) in the same table")
 LabelOpt = typer.Option(None, "--label", help="row names, one per checkpoint in order (default: from the path)")
 OutOpt = typer.Option(None, "--out", "-o", help="output directory (default: eval.out_dir)")
+# adp eval track's commands after eval.command: standing, faster, turning, sideways, backward (the dataset's modes)
+DEFAULT_TRACK_COMMANDS = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 0.5), (0.0, 0.3, 0.0), (-0.3, 0.0, 0.0))
 WorkersOpt = typer.Option(-1, "--workers", help="worker processes (-1: eval.workers; 0: in this process)")
 
 
@@ -100,6 +106,60 @@ def push(
     typer.echo(f"wrote {out_dir / 'push.json'}, {out_dir / 'push.md'}, {out_dir / 'fig4_push_recovery.png'}")
     if video is not None:
         _videos(cfg, specs, list(doc["checkpoints"]), video)
+
+
+def _command(text: str) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(np.isfinite(vals)):
+        typer.secho(f"--command '{text}': need three numbers vx,vy,wz", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    return (vals[0], vals[1], vals[2])
+
+
+@app.command("track")
+def track(
+    checkpoint: str = typer.Argument(..., help="checkpoint file (ckpt_*.pt) or scripted:stand"),
+    command: list[str] | None = typer.Option(
+        None,
+        "--command",
+        help="vx,vy,wz to hold (repeatable; default: eval.command, standing, 1 m/s, a 0.5 rad/s turn, 0.3 m/s "
+        "sideways, 0.3 m/s back)",
+    ),
+    envs: int = typer.Option(16, "--envs", min=1, help="envs per (command, condition) cell"),
+    duration: float = typer.Option(10.0, "--duration", min=0.1, help="seconds each command is held"),
+    settle: float = typer.Option(1.0, "--settle", min=0.0, help="first seconds left out of the errors"),
+    label: str | None = typer.Option(None, "--label", help="name in track.md (default: the file stem)"),
+    out: Path | None = OutOpt,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Velocity tracking without pushes, nominal and fully randomised: RMS velocity / yaw-rate error, falls, gait;
+    writes track.json, track.md."""
+    from services.eval.track import evaluate_track
+
+    cfg = resolve_config(config, set_)
+    spec = _specs(checkpoint, None)[0]
+    if settle >= duration:
+        typer.secho(f"--settle {settle} must be shorter than --duration {duration}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    cmds = [_command(c) for c in command] if command else [tuple(cfg.eval.command), *DEFAULT_TRACK_COMMANDS]
+    out_dir = out or Path(cfg.eval.out_dir)
+    evaluate_track(
+        cfg,
+        spec,
+        cmds,
+        out_dir,
+        envs=envs,
+        duration_s=duration,
+        settle_s=settle,
+        label=label,
+        progress=lambda what: typer.echo(f"tracking: {what}", err=True),
+    )
+    typer.echo((out_dir / "track.md").read_text())
+    typer.echo(f"wrote {out_dir / 'track.json'}, {out_dir / 'track.md'}")
 
 
 def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> None:

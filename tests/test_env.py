@@ -323,12 +323,12 @@ def test_env_gait_clock_follows_the_walking_schedule() -> None:
         obs, _ = env.observe()
         np.testing.assert_allclose(obs[:, -2:], env.clock(), atol=1e-6)  # the last two actor-obs components
         # left stance for phase < duty, right half a period later: at 0.25 both (0.25 < 0.6, 0.75 >= 0.6 -> no)
-        assert env._clock_stance().tolist() == [[True, False]] * 2
+        assert env.clock_stance().tolist() == [[True, False]] * 2
     finally:
         env.close()
     off = G1Env(_cfg("env.num_envs=1", "env.gait_clock=false"), num_envs=1, seed=0, randomise=False)
     try:
-        assert not off.clock().any() and not off._clock_stance().any()
+        assert not off.clock().any() and not off.clock_stance().any()
     finally:
         off.close()
 

@@ -357,7 +357,7 @@ class G1Env:
             contact=in_contact,
             foot_vel_xy=foot_vel,
             fell=term.fell,
-            stance_expected=self._clock_stance(),
+            stance_expected=self.clock_stance(),
             foot_load=f.f_feet[..., 2] / (self.mass * self.gravity),
             clock_on=np.full(self.E, self.gait is not None),
         )
@@ -484,7 +484,7 @@ class G1Env:
         phase = np.mod(self.episode_step * self.dt / self.gait.period, 1.0)  # [E]
         return np.stack([np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)], axis=1)
 
-    def _clock_stance(self) -> np.ndarray:
+    def clock_stance(self) -> np.ndarray:
         """[E, 2] bool: the clock's stance feet (L, R) at the current episode time; all False without a clock."""
         if self.gait is None:
             return np.zeros((self.E, 2), dtype=bool)

@@ -116,6 +116,16 @@ def rms_velocity_error(vel_err: FloatArray) -> FloatArray:
     return np.sqrt(sq.mean(axis=-1))
 
 
+def pooled_rms(err: FloatArray, valid: FloatArray) -> float:
+    """sqrt(mean over the valid samples of |e|^2): ``err`` [T, E, k] error vectors, ``valid`` [T, E] bool; NaN if
+    no sample is valid (every env fell before the first counted step)."""
+    e = np.asarray(err, dtype=np.float64)
+    m = np.asarray(valid, dtype=bool)
+    if not m.any():
+        return float("nan")
+    return float(np.sqrt(np.mean(np.sum(e[m] ** 2, axis=-1))))
+
+
 def apply_fall_penalty(values: FloatArray, fallen: FloatArray, penalty: float) -> FloatArray:
     """Fallen trials get the fixed ``penalty`` in place of their metric, [N] -> [N]."""
     return np.where(np.asarray(fallen, dtype=bool), float(penalty), np.asarray(values, dtype=np.float64))
