@@ -125,8 +125,9 @@ def track(
     command: list[str] | None = typer.Option(
         None,
         "--command",
-        help="vx,vy,wz to hold (repeatable; default: eval.command, standing, 1 m/s, a 0.5 rad/s turn, 0.3 m/s "
-        "sideways, 0.3 m/s back)",
+        help="vx,vy,wz to hold (repeatable; default: eval.command, then "
+        + " ".join(",".join(f"{v:g}" for v in c) for c in DEFAULT_TRACK_COMMANDS)
+        + ")",
     ),
     envs: int = typer.Option(16, "--envs", min=1, help="envs per (command, condition) cell"),
     duration: float = typer.Option(10.0, "--duration", min=0.1, help="seconds each command is held"),
@@ -138,13 +139,15 @@ def track(
 ) -> None:
     """Velocity tracking without pushes, nominal and fully randomised: RMS velocity / yaw-rate error, falls, gait;
     writes track.json, track.md."""
-    from services.eval.track import evaluate_track
+    from services.eval.track import evaluate_track, track_steps
 
     cfg = resolve_config(config, set_)
     spec = _specs(checkpoint, None)[0]
-    if settle >= duration:
-        typer.secho(f"--settle {settle} must be shorter than --duration {duration}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2)
+    try:
+        track_steps(duration, settle, cfg.robot.control_dt)
+    except ValueError as e:
+        typer.secho(f"--settle / --duration: {e}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
     cmds = [_command(c) for c in command] if command else [tuple(cfg.eval.command), *DEFAULT_TRACK_COMMANDS]
     out_dir = out or Path(cfg.eval.out_dir)
     evaluate_track(

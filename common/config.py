@@ -686,8 +686,19 @@ def check_config(cfg: Config) -> Config:
                 f"(modes {modes}): the order must name each command mode of the dataset once "
                 f"(missing: {missing}; a mode the dataset lacks is skipped)"
             )
+        if not modes:
+            raise ConfigError(
+                "config keys 'env.command_curriculum' ('tracking') and 'dataset.*_commands' (all empty): there are "
+                "no command modes to add one at a time; set env.command_curriculum = 'off'"
+            )
         if e.command_modes_start < 1:
             raise ConfigError(f"config key 'env.command_modes_start' ({e.command_modes_start}): start with 1 or more")
+        if not 0.0 < e.command_curriculum_up <= 1.0 or e.command_curriculum_hold < 1:
+            raise ConfigError(
+                f"config keys 'env.command_curriculum_up' ({e.command_curriculum_up}) and "
+                f"'env.command_curriculum_hold' ({e.command_curriculum_hold}): need 0 < up <= 1 (the quality is in "
+                "[0, 1]) and hold >= 1 chunk"
+            )
     if e.curriculum == "survival" and e.curriculum_up_s > e.episode_length_s:
         raise ConfigError(
             f"config keys 'env.curriculum_up_s' ({e.curriculum_up_s}) and 'env.episode_length_s' "

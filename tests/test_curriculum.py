@@ -140,20 +140,35 @@ def test_sample_commands_only_from_active_modes() -> None:
 def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:
     from services.actor.core import ActorCore
 
-    cfg = load_config(None, ["env.command_curriculum_up=0.0", "env.command_curriculum_hold=1"])
-    actor = ActorCore(cfg, "command-curriculum", num_envs=8, seed=0)
+    def on(actor: ActorCore) -> set[str]:
+        return {m for m, a in zip(actor.env.command_modes, actor.env.commands.active, strict=True) if a}
+
+    easy = load_config(None, ["env.command_curriculum_up=1e-9", "env.command_curriculum_hold=1"])
+    hard = load_config(None, ["env.command_curriculum_up=1.0", "env.command_curriculum_hold=1"])
+    actor = ActorCore(easy, "command-curriculum", num_envs=8, seed=0)
+    strict = ActorCore(hard, "command-curriculum-strict", num_envs=8, seed=0)
     try:
         actor.init_policy(seed=0)
-        modes = actor.env.command_modes
-        assert {m for m, on in zip(modes, actor.env.commands.active, strict=True) if on} == {"stand", "walk"}
-        stats = actor.rollout(3)["episode_stats"]
-        assert stats["command_modes"] == 2.0 and 0.0 <= stats["tracking_quality"] <= 1.0
-        assert {m for m, on in zip(modes, actor.env.commands.active, strict=True) if on} == {"stand", "walk", "turn"}
-        actor.env.commands.resample(actor.env.rng, np.arange(8))
-        on = actor.env.commands.command
-        assert np.all(on[:, 0] >= 0.0) and np.all(np.abs(on[:, 1]) <= 0.15)  # stand, walk, turn boxes only
+        strict.init_policy(seed=0)
+        assert on(actor) == {"stand", "walk"}
+        c = actor.env.commands.command  # the reset's commands: stand or walk, 0 <= v_x <= 1.1, no turn
+        assert np.all((c[:, 0] >= 0.0) & (c[:, 0] <= 1.1)) and np.all(c[:, 2] == 0.0) and np.any(c != 0.0)
+        body = actor.rollout(3)
+        stats = body["episode_stats"]
+        assert stats["command_modes"] == 2.0 and 0.0 < stats["tracking_quality"] < 1.0
+        assert on(actor) == {"stand", "walk", "turn"}  # any quality > 0 after one chunk adds the next mode
+        for _ in range(3):  # no policy tracks perfectly: at up = 1 nothing joins
+            assert strict.rollout(3)["episode_stats"]["command_modes"] == 2.0
+        assert on(strict) == {"stand", "walk"}
+        # the quality is the product of the chunk's two tracking kernels (reward terms / weights) over moving envs
+        lin = body["reward_terms"]["task/tracking_lin_vel"] / easy.env.tracking_lin_vel  # [T, E]
+        ang = body["reward_terms"]["task/tracking_ang_vel"] / easy.env.tracking_ang_vel
+        moving = np.any(body["obs"][..., -5:-2] != 0.0, axis=2)  # the command entries of the actor obs [T, E]
+        assert moving.any()
+        np.testing.assert_allclose(stats["tracking_quality"], float((lin * ang)[moving].mean()), rtol=1e-5)
     finally:
         actor.close()
+        strict.close()
 
 
 def test_command_curriculum_config_checks_and_off() -> None:
@@ -161,6 +176,12 @@ def test_command_curriculum_config_checks_and_off() -> None:
         load_config(None, ['env.command_mode_order=["stand", "turn", "lateral", "backward", "run"]'])
     with pytest.raises(ConfigError, match="command_modes_start"):
         load_config(None, ["env.command_modes_start=0"])
+    with pytest.raises(ConfigError, match="'env.command_curriculum_up' \\(1.5\\) and 'env.command_curriculum_hold'"):
+        load_config(None, ["env.command_curriculum_up=1.5"])
+    with pytest.raises(ConfigError, match="need 0 < up <= 1"):
+        load_config(None, ["env.command_curriculum_hold=0"])
+    with pytest.raises(ConfigError, match="no command modes"):
+        load_config(None, [f"dataset.{m}_commands=[]" for m in ("stand", "walk", "run", "turn", "lateral", "backward")])
     # a dataset without some modes: the order skips them
     cfg = load_config(None, [*(f"dataset.{m}_commands=[]" for m in ("stand", "run", "lateral", "backward"))])
     from services.actor.core import ActorCore

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,18 +27,30 @@ def test_a_standing_robot_misses_a_walk_command_by_the_command() -> None:
     """The PD stand holds still for its first 0.3 s (it tips over after about 1 s, docs/robot.md): its velocity
     error is then the command itself, and its contacts agree with the clock where the clock wants a foot down."""
     cfg = load_config()
-    kw = {"randomise": False, "envs": 2, "duration_s": 0.3, "settle_s": 0.1, "seed": 0}
-    walk = track_one(cfg, "scripted:stand", (0.5, 0.0, 0.0), **kw)
-    still = track_one(cfg, "scripted:stand", (0.0, 0.0, 0.0), **kw)
+
+    def stand(command: tuple[float, float, float]) -> dict[str, Any]:
+        return track_one(cfg, "scripted:stand", command, randomise=False, envs=2, duration_s=0.3, settle_s=0.1, seed=0)
+
+    walk, still = stand((0.5, 0.0, 0.0)), stand((0.0, 0.0, 0.0))
     assert walk["fell"] == 0 and walk["samples"] == 2 * 10  # 0.2 s of 0.02 s steps, both envs up
     assert abs(walk["mean_velocity"][0]) < 0.1
     assert walk["rms_vel_error"] == pytest.approx(0.5, abs=0.07)
     assert still["rms_vel_error"] < 0.1 and still["rms_yaw_rate_error"] < 0.1
     assert still["single_stance"] == 0.0  # both feet down throughout
-    # both feet down: the agreement is the share of feet the schedule (the TO's walking gait) wants down
-    steps = np.arange(6, 16)  # the counted steps' episode steps (settle 5, duration 15)
-    wanted = Gait(*cfg.dataset.walk_gait).contact(steps * cfg.robot.control_dt) > 0.5  # [10, 2]
-    assert walk["clock_agreement"] == pytest.approx(float(wanted.mean()))
+
+
+def test_clock_agreement_counts_the_schedule_of_each_counted_step() -> None:
+    """Both feet down: the agreement is the share of feet the schedule (the TO's walking gait) wants down. The window
+    (episode steps 11-20) holds the right foot's scheduled touch-down at step 20 (0.40 s): an off-by-one shows."""
+    cfg = load_config()
+    cell = track_one(
+        cfg, "scripted:stand", (0.0, 0.0, 0.0), randomise=False, envs=1, duration_s=0.4, settle_s=0.2, seed=0
+    )
+    dt = cfg.robot.control_dt
+    wanted = lambda first: Gait(*cfg.dataset.walk_gait).contact(np.arange(first, first + 10) * dt) > 0.5  # noqa: E731
+    assert wanted(11).mean() != wanted(10).mean() and wanted(11).mean() != wanted(12).mean()  # the window discriminates
+    assert cell["single_stance"] == 0.0 and cell["fell"] == 0
+    assert cell["clock_agreement"] == pytest.approx(float(wanted(11).mean()))
 
 
 def test_cli_track_writes_json_and_markdown_and_refuses_bad_input(tmp_path: Path) -> None:
@@ -57,5 +70,7 @@ def test_cli_track_writes_json_and_markdown_and_refuses_bad_input(tmp_path: Path
     assert bad.exit_code == 2 and "three numbers" in bad.output
     late = CliRunner().invoke(app, ["eval", "track", "scripted:stand", "--duration", "1", "--settle", "2"])
     assert late.exit_code == 2 and "shorter" in late.output
+    rounded = CliRunner().invoke(app, ["eval", "track", "scripted:stand", "--duration", "0.1", "--settle", "0.095"])
+    assert rounded.exit_code == 2 and "5 steps" in rounded.output  # equal once rounded to control steps
     missing = CliRunner().invoke(app, ["eval", "track", str(tmp_path / "nope.pt")])
     assert missing.exit_code == 2 and "does not exist" in missing.output

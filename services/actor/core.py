@@ -246,8 +246,9 @@ class ActorCore:
             q, moving = tracking_quality(
                 d["base_linvel_h"][:, :2], d["yaw_rate"], d["command"], self.cfg.env.tracking_sigma
             )
-            q_sum += float(q[moving].sum())
-            q_count += int(moving.sum())
+            counted = moving & np.isfinite(q)  # a non-finite state must not freeze the curriculum's average
+            q_sum += float(q[counted].sum())
+            q_count += int(counted.sum())
             windows[t] = r.window
             dones[t], timeouts[t] = r.done, r.timeout
             timeout_cobs[t][r.timeout] = r.terminal_critic_obs[r.timeout]

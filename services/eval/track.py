@@ -27,6 +27,18 @@ from services.eval.rollout import make_controller
 CONDITIONS = (("nominal", False), ("randomised", True))
 
 
+def track_steps(duration_s: float, settle_s: float, dt: float) -> tuple[int, int]:
+    """(control steps run, steps left out) of ``duration_s`` and ``settle_s`` at period ``dt``, rounded; raises
+    ValueError unless at least one step counts."""
+    steps, settle = int(round(duration_s / dt)), int(round(settle_s / dt))
+    if not 0 <= settle < steps:
+        raise ValueError(
+            f"eval track: the settle time ({settle_s} s = {settle} steps) must be shorter than the duration "
+            f"({duration_s} s = {steps} steps of {dt} s)"
+        )
+    return steps, settle
+
+
 def track_one(
     cfg: Config,
     spec: str,
@@ -39,12 +51,9 @@ def track_one(
     seed: int,
 ) -> dict[str, Any]:
     """One (command, condition) cell: the metrics of the module docstring over ``envs`` envs."""
-    steps = int(round(duration_s / cfg.robot.control_dt))
-    settle = int(round(settle_s / cfg.robot.control_dt))
-    if not 0 <= settle < steps:
-        raise ValueError(f"eval track: need 0 <= settle ({settle_s} s) < duration ({duration_s} s)")
+    steps, settle = track_steps(duration_s, settle_s, cfg.robot.control_dt)
     env_cfg = dataclasses.replace(
-        cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=duration_s + 10 * cfg.robot.control_dt
+        cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=(steps + 10) * cfg.robot.control_dt
     )
     env = G1Env(dataclasses.replace(cfg, env=env_cfg), num_envs=envs, seed=seed, randomise=randomise)
     try:
@@ -75,7 +84,8 @@ def track_one(
             vel[t] = np.c_[d["base_linvel_h"][:, :2], d["yaw_rate"]]
             contact = d["contact"] > 0.5  # [E, 2]
             single[t] = contact.sum(axis=1) == 1
-            if env.gait is not None:  # the schedule gait_contact scored this step against (no resets: no falls)
+            if env.gait is not None:  # the schedule gait_contact scored this step against (a fallen env was
+                # reset, its clock restarted: it is masked out by ``valid``)
                 agree[t] = np.mean(contact == env.clock_stance(), axis=1)
     finally:
         env.close()
@@ -111,6 +121,8 @@ def evaluate_track(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Every command under both conditions; writes ``track.json`` and ``track.md`` into ``out_dir``."""
+    dt = cfg.robot.control_dt
+    track_steps(duration_s, settle_s, dt)  # refuse before any env is built
     cells = []
     for command in commands:
         for name, randomise in CONDITIONS:
@@ -131,7 +143,12 @@ def evaluate_track(
     doc = {
         "checkpoint": spec,
         "label": label or Path(spec).stem,
-        "protocol": {"envs": envs, "duration_s": duration_s, "settle_s": settle_s, "seed": cfg.eval.seed},
+        "protocol": {  # as run: whole control steps
+            "envs": envs,
+            "duration_s": track_steps(duration_s, settle_s, dt)[0] * dt,
+            "settle_s": track_steps(duration_s, settle_s, dt)[1] * dt,
+            "seed": cfg.eval.seed,
+        },
         "cells": cells,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
