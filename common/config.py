@@ -48,6 +48,7 @@ Cone = Literal["pyramidal", "elliptic"]
 Curriculum = Literal["survival", "off"]
 CommandCurriculum = Literal["tracking", "off"]
 DiscInput = Literal["dynamics", "kinematic"]
+DiscNormaliser = Literal["reference", "pooled"]
 UpdateTrigger = Literal["windows", "iteration"]
 Schedule = Literal["adaptive", "fixed"]
 ZenohMode = Literal["client", "peer", "router"]
@@ -313,6 +314,12 @@ class DiscriminatorConfig:
     input: DiscInput = doc("window features D sees: 'dynamics' (ADP) or 'kinematic' (the AMP baseline)", "dynamics")
     drop_groups: tuple[str, ...] = doc("feature groups removed from D's input (ablations), e.g. ['momentum']", ())
     std_floor: float = doc("lower bound on the normaliser std of each window dimension", 1e-2)
+    normaliser: DiscNormaliser = doc(
+        "statistics D normalises its input by: 'pooled' (running mean / std of every reference and policy window "
+        "it trains on, AMP practice) or 'reference' (the dataset's, fixed); with 'reference' a walking policy's "
+        "limb momentum lies 10-400 reference sds out and r^D vanishes (docs/learner.md (c))",
+        "pooled",
+    )
     input_clip: float = doc("clip normalised inputs to +-this (0: no clipping)", 10.0)
     lr: float = doc("Adam learning rate of D_phi", 5e-5)
     weight_decay: float = doc("Adam weight decay (L2) of D_phi's hidden layers", 1e-3)

@@ -126,6 +126,7 @@ def test_every_option_string_is_a_literal() -> None:
         "discriminator.device",
         "discriminator.activation",
         "discriminator.input",
+        "discriminator.normaliser",
         "discriminator.precision",
         "discriminator.update_trigger",
         "ppo.method",

@@ -196,3 +196,59 @@ def test_bf16_trainer_and_scores_match_fp32() -> None:
     (l32, s32), (l16, s16) = out["fp32"], out["bf16"]
     assert abs(l32 - l16) < 0.02 * abs(l32), (l32, l16)
     assert float(np.max(np.abs(s32 - s16))) < 0.02
+
+
+def test_pooled_normaliser_is_the_running_mean_and_std_of_every_window_trained_on() -> None:
+    rng = np.random.default_rng(3)
+    a_ref, a_pol = rng.normal(0.0, 0.1, (64, 6)), rng.normal(2.0, 3.0, (32, 6))  # a policy with a wide spread
+    b_ref, b_pol = rng.normal(0.0, 0.1, (64, 6)), rng.normal(1.0, 1.0, (48, 6))
+    tr = DiscriminatorTrainer(small_cfg(std_floor=1e-2), np.zeros(6), np.full(6, 0.1), seed=0)
+    tr.update(a_ref, a_pol)
+    first = np.concatenate([a_ref, a_pol])
+    np.testing.assert_allclose(tr.disc.mean.numpy(), first.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(tr.disc.std.numpy(), first.std(0), rtol=1e-5)
+    tr.update(b_ref, b_pol)
+    every = np.concatenate([a_ref, a_pol, b_ref, b_pol])  # the merge equals the statistics of all 208 windows
+    np.testing.assert_allclose(tr.disc.mean.numpy(), every.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(tr.disc.std.numpy(), every.std(0), rtol=1e-5)
+    tr.observe_normaliser(np.full((5, 6), 7.0))
+    tr.observe_normaliser(np.full((5, 6), np.nan))  # non-finite rows are left out
+    np.testing.assert_allclose(tr.disc.mean.numpy(), np.concatenate([every, np.full((5, 6), 7.0)]).mean(0), rtol=1e-5)
+    published = Discriminator.from_numpy(tr.disc.to_numpy(), activation="elu", input_clip=0.0)  # replicas get it
+    np.testing.assert_array_equal(published.mean.numpy(), tr.disc.mean.numpy())
+    # a checkpoint carries the statistics: the restored trainer pools on exactly as the original
+    buf = io.BytesIO()
+    torch.save(tr.state_dict(), buf)
+    buf.seek(0)
+    tr2 = DiscriminatorTrainer(small_cfg(std_floor=1e-2), np.zeros(6), np.ones(6), seed=5)
+    tr2.load_state_dict(torch.load(buf, weights_only=True))
+    c = rng.normal(size=(16, 6))
+    tr.observe_normaliser(c)
+    tr2.observe_normaliser(c)
+    np.testing.assert_allclose(tr2.disc.std.numpy(), tr.disc.std.numpy(), rtol=1e-6)
+    # 'reference' keeps the dataset's statistics
+    fixed = DiscriminatorTrainer(small_cfg(normaliser="reference"), np.zeros(6), np.full(6, 0.1), seed=0)
+    fixed.update(a_ref, a_pol)
+    np.testing.assert_array_equal(fixed.disc.mean.numpy(), np.zeros(6))
+    np.testing.assert_allclose(fixed.disc.std.numpy(), 0.1)
+
+
+def test_pooled_normaliser_keeps_r_d_alive_where_the_reference_one_saturates() -> None:
+    """The session-4 finding in miniature: reference windows with a tiny spread in some dims, policy windows with a
+    1000x wider one there (a walking robot's yaw momentum). Normalised by the reference, the policy lies far out and
+    D drives its r^D to 0 within 100 steps; pooled, D still separates (AUC > 0.9) but r^D stays above 0.3 (measured:
+    0.0 / AUC 1.0 against 0.69 / AUC 0.98, seed 0)."""
+    rng = np.random.default_rng(0)
+    sd_ref = np.r_[np.full(4, 0.3), np.full(4, 0.001)]
+    sd_pol = np.r_[np.full(4, 0.3), np.full(4, 1.0)]
+    ref = rng.normal(0.0, sd_ref, (4096, 8))
+    pol = rng.normal(0.0, sd_pol, (4096, 8)) + np.r_[np.full(4, 0.2), np.zeros(4)]
+    out = {}
+    for kind in ("reference", "pooled"):
+        cfg = dataclasses.replace(DiscriminatorConfig(), hidden=(32, 32), normaliser=kind, precision="fp32", lr=1e-3)
+        tr = DiscriminatorTrainer(cfg, ref.mean(0), ref.std(0), seed=0)
+        for _ in range(100):
+            tr.update(ref[rng.integers(0, 4096, 256)], pol[rng.integers(0, 4096, 256)])
+        out[kind] = (float(np.median(tr.reward(pol[:2000]))), tr.loss(ref[:1000], pol[:1000])[1]["disc/auc"])
+    assert out["reference"][0] < 0.05, out
+    assert out["pooled"][0] > 0.3 and out["pooled"][1] > 0.9, out

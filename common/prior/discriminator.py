@@ -231,6 +231,11 @@ class DiscriminatorTrainer:
         )
         self.noise_generator = torch.Generator().manual_seed(seed + 1)
         self.updates = 0
+        # 'pooled': running count / mean / M2 (float64) of every raw window D trains on, both sides (Welford)
+        self.pooled = cfg.normaliser == "pooled"
+        self.norm_count = 0.0
+        self.norm_mean = np.zeros(self.disc.window_dim)
+        self.norm_m2 = np.zeros(self.disc.window_dim)
         # bf16 autocast for the forward passes and the gradient penalty's double backward (AMX: ~10x here),
         # decided once by a timing probe under 'auto'; parameters, Adam state and the loss stay fp32
         self.bf16 = resolve_precision(cfg.precision, self._probe if cfg.precision == "auto" else None)
@@ -287,9 +292,32 @@ class DiscriminatorTrainer:
         }
         return total, metrics
 
+    def observe_normaliser(self, windows: np.ndarray) -> None:
+        """Fold raw windows [B, K*F] into the pooled statistics (Chan et al.'s parallel merge) and set D's
+        normaliser buffers to them: mean, and std = sqrt(M2 / n) floored at ``std_floor``. Non-finite rows
+        are left out."""
+        x = np.asarray(windows, dtype=np.float64).reshape(len(windows), -1)
+        x = x[np.all(np.isfinite(x), axis=1)]
+        if len(x) == 0:
+            return
+        nb, mb = float(len(x)), x.mean(axis=0)
+        m2b = np.sum(np.square(x - mb), axis=0)
+        n = self.norm_count + nb
+        delta = mb - self.norm_mean
+        self.norm_mean = self.norm_mean + delta * (nb / n)
+        self.norm_m2 = self.norm_m2 + m2b + np.square(delta) * (self.norm_count * nb / n)
+        self.norm_count = n
+        std = np.maximum(np.sqrt(self.norm_m2 / n), self.cfg.std_floor)
+        with torch.no_grad():
+            self.disc.mean.copy_(torch.as_tensor(self.norm_mean, dtype=torch.float32))
+            self.disc.std.copy_(torch.as_tensor(std, dtype=torch.float32))
+
     def update(self, ref: torch.Tensor | np.ndarray, policy: torch.Tensor | np.ndarray) -> dict[str, float]:
-        """One optimiser step on L_D; a non-finite loss or gradient skips the step (parameters unchanged)."""
+        """One optimiser step on L_D; a non-finite loss or gradient skips the step (parameters unchanged).
+        With the pooled normaliser both batches join its statistics first."""
         self.disc.train()
+        if self.pooled:
+            self.observe_normaliser(np.concatenate([np.asarray(ref), np.asarray(policy)]))
         total, metrics = self.loss(ref, policy)
         self.optimizer.zero_grad(set_to_none=True)
         if not torch.isfinite(total):
@@ -318,11 +346,27 @@ class DiscriminatorTrainer:
         return adp_reward(self.score(windows), self.cfg.reward_scale)
 
     def state_dict(self) -> dict[str, Any]:
-        """Model, optimiser and update count, for a ``torch.save`` checkpoint (load with weights_only=True)."""
-        return {"disc": self.disc.state_dict(), "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+        """Model, optimiser, update count and the pooled normaliser's statistics, for a ``torch.save`` checkpoint
+        (load with weights_only=True)."""
+        return {
+            "disc": self.disc.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+            "normaliser": {
+                "count": self.norm_count,
+                "mean": torch.from_numpy(self.norm_mean.copy()),
+                "m2": torch.from_numpy(self.norm_m2.copy()),
+            },
+        }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore from ``state_dict`` output."""
+        """Restore from ``state_dict`` output. A checkpoint without pooled statistics (older, or of a reference
+        normaliser) keeps its stored normaliser buffers; pooling then starts afresh from the next batches."""
         self.disc.load_state_dict(state["disc"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates = int(state["updates"])
+        norm = state.get("normaliser")
+        if norm is not None and int(norm["mean"].numel()) == self.disc.window_dim:
+            self.norm_count = float(norm["count"])
+            self.norm_mean = norm["mean"].double().numpy().copy()
+            self.norm_m2 = norm["m2"].double().numpy().copy()
