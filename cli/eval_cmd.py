@@ -138,7 +138,7 @@ def track(
     set_: SetOpt = None,
 ) -> None:
     """Velocity tracking without pushes, nominal and fully randomised: RMS velocity / yaw-rate error, falls, gait;
-    writes track.json, track.md."""
+    writes track.json, track.md, track.png."""
     from services.eval.track import evaluate_track, track_steps
 
     cfg = resolve_config(config, set_)
@@ -162,7 +162,7 @@ def track(
         progress=lambda what: typer.echo(f"tracking: {what}", err=True),
     )
     typer.echo((out_dir / "track.md").read_text())
-    typer.echo(f"wrote {out_dir / 'track.json'}, {out_dir / 'track.md'}")
+    typer.echo(f"wrote {out_dir / 'track.json'}, {out_dir / 'track.md'}, {out_dir / 'track.png'}")
 
 
 def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> None:

@@ -66,6 +66,7 @@ def test_cli_track_writes_json_and_markdown_and_refuses_bad_input(tmp_path: Path
     assert [c["condition"] for c in doc["cells"]] == ["nominal", "randomised"]
     assert doc["cells"][0]["command"] == [0.5, 0.0, 0.0] and doc["label"] == "stand"
     assert "| (+0.50, +0.00, +0.00) | nominal |" in (out / "track.md").read_text()
+    assert (out / "track.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     bad = CliRunner().invoke(app, [*args, "--command", "0.5,zero"])
     assert bad.exit_code == 2 and "three numbers" in bad.output
     late = CliRunner().invoke(app, ["eval", "track", "scripted:stand", "--duration", "1", "--settle", "2"])

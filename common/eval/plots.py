@@ -7,6 +7,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -193,5 +194,41 @@ def plot_window_ablation(
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_writer(out) as f:  # a reader never sees half a PNG
         fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=120)
+    plt.close(fig)
+    return out
+
+
+def _command_label(command: Sequence[float]) -> str:
+    return f"({command[0]:+.1f}, {command[1]:+.1f}, {command[2]:+.1f})"
+
+
+def plot_tracking(path: str | Path, cells: Sequence[Mapping[str, Any]], *, title: str) -> Path:
+    """``adp eval track``'s picture: per command (x axis), commanded against reached v_x, v_y and omega_z, one
+    marker per condition; cells are ``services.eval.track`` dicts (command, condition, mean_velocity)."""
+    plt = _pyplot()
+    labels = list(dict.fromkeys(_command_label(c["command"]) for c in cells))
+    x = np.arange(len(labels))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharex=True)
+    for k, (ax, name) in enumerate(zip(axes, ("v_x (m/s)", "v_y (m/s)", "ω_z (rad/s)"), strict=True)):
+        commanded = np.full(len(labels), np.nan)
+        for j, cond in enumerate(("nominal", "randomised")):
+            reached = np.full(len(labels), np.nan)
+            for c in cells:
+                if c["condition"] == cond:
+                    i = labels.index(_command_label(c["command"]))
+                    commanded[i] = float(c["command"][k])
+                    reached[i] = float(c["mean_velocity"][k])
+            ax.plot(x + (j - 0.5) * 0.15, reached, "os"[j], color=_COLORS[j], label=f"reached, {cond}")
+        ax.plot(x, commanded, "_", color="k", markersize=18, mew=2, label="commanded")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+        ax.set_xticks(x, labels, rotation=30, fontsize=7)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_writer(out) as f:
+        fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     return out

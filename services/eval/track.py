@@ -21,6 +21,7 @@ import numpy as np
 from common.config import Config
 from common.env.env import G1Env
 from common.eval.metrics import pooled_rms
+from common.eval.plots import plot_tracking
 from common.store.atomic import atomic_write_text
 from services.eval.rollout import make_controller
 
@@ -120,7 +121,8 @@ def evaluate_track(
     label: str | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Every command under both conditions; writes ``track.json`` and ``track.md`` into ``out_dir``."""
+    """Every command under both conditions; writes ``track.json``, ``track.md`` and ``track.png`` (commanded
+    against reached velocity per command) into ``out_dir``."""
     dt = cfg.robot.control_dt
     track_steps(duration_s, settle_s, dt)  # refuse before any env is built
     cells = []
@@ -154,6 +156,7 @@ def evaluate_track(
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "track.json", json.dumps(_finite(doc), indent=1) + "\n")
     atomic_write_text(out_dir / "track.md", track_markdown(doc))
+    plot_tracking(out_dir / "track.png", cells, title=f"velocity tracking: {doc['label']} (no pushes)")
     return doc
 
 
