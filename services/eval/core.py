@@ -47,13 +47,14 @@ def atomic_write(path: Path, text: str) -> None:
     atomic_write_text(path, text)
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
+    """Plain JSON types: numpy scalars and arrays converted, NaN and inf as null (JSON has neither)."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     if isinstance(x, float | np.floating):
         return float(x) if np.isfinite(x) else None  # JSON has no NaN
     if isinstance(x, np.integer):
@@ -130,7 +131,7 @@ def evaluate_push(
         series[name] = proto.timeseries(run, cfg.eval, timing, cfg.eval.sens_direction)
     out_dir.mkdir(parents=True, exist_ok=True)
     doc = {"protocol": protocol_json(cfg, timing, mass), "checkpoints": reports}
-    atomic_write(out_dir / "push.json", json.dumps(_jsonable(doc), indent=2))
+    atomic_write(out_dir / "push.json", json.dumps(jsonable(doc), indent=2))
     md = [
         "# Push recovery (Table I)\n",
         f"Unified push Δv = {cfg.eval.dv_unified} m/s (J = {mass * cfg.eval.dv_unified:.1f} N·s), "
@@ -223,7 +224,7 @@ def evaluate_sensitivity(
         "table": table,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / "sensitivity.json", json.dumps(_jsonable(doc), indent=2))
+    atomic_write(out_dir / "sensitivity.json", json.dumps(jsonable(doc), indent=2))
     n = int(table["Dynamics"]["episodes"])
     md = [
         "# Representation sensitivity (Table II)\n",

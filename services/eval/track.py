@@ -23,6 +23,7 @@ from common.env.env import G1Env
 from common.eval.metrics import pooled_rms
 from common.eval.plots import plot_tracking
 from common.store.atomic import atomic_write_text
+from services.eval.core import jsonable
 from services.eval.rollout import make_controller
 
 CONDITIONS = (("nominal", False), ("randomised", True))
@@ -124,7 +125,7 @@ def evaluate_track(
     """Every command under both conditions; writes ``track.json``, ``track.md`` and ``track.png`` (commanded
     against reached velocity per command) into ``out_dir``."""
     dt = cfg.robot.control_dt
-    track_steps(duration_s, settle_s, dt)  # refuse before any env is built
+    steps, settle = track_steps(duration_s, settle_s, dt)  # refuse before any env is built
     cells = []
     for command in commands:
         for name, randomise in CONDITIONS:
@@ -147,28 +148,17 @@ def evaluate_track(
         "label": label or Path(spec).stem,
         "protocol": {  # as run: whole control steps
             "envs": envs,
-            "duration_s": track_steps(duration_s, settle_s, dt)[0] * dt,
-            "settle_s": track_steps(duration_s, settle_s, dt)[1] * dt,
+            "duration_s": steps * dt,
+            "settle_s": settle * dt,
             "seed": cfg.eval.seed,
         },
         "cells": cells,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out_dir / "track.json", json.dumps(_finite(doc), indent=1) + "\n")
+    atomic_write_text(out_dir / "track.json", json.dumps(jsonable(doc), indent=1) + "\n")
     atomic_write_text(out_dir / "track.md", track_markdown(doc))
     plot_tracking(out_dir / "track.png", cells, title=f"velocity tracking: {doc['label']} (no pushes)")
     return doc
-
-
-def _finite(x: Any) -> Any:
-    """NaN (no valid sample) as null: JSON has no NaN."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 def track_markdown(doc: dict[str, Any]) -> str:
