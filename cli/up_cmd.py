@@ -29,6 +29,13 @@ def auto_actors(cores: int | None, method: str, max_actors: int) -> int:
     return max(1, min(int(max_actors), int(cores or 1) - reserved))
 
 
+def auto_nthread(cores: int | None, actors: int) -> int:
+    """``env.nthread = -1`` under ``adp up``: the mujoco.rollout threads of each actor, min(2, cores // actors),
+    at least 1. A lone actor on 2 cores steps its physics on both, on the time the learner and D leave the second
+    core idle (measured: +30 % env steps/s at equal steps, same seed, docs/actor.md); 14 actors on 16 cores: 1."""
+    return max(1, min(2, int(cores or 1) // max(1, int(actors))))
+
+
 def parse_actors(value: str | None, *, method: str, max_actors: int, cores: int | None = None) -> int:
     """The ``--actors`` option: 'auto' (default) or an integer >= 1; ValueError names the option otherwise."""
     text = "auto" if value is None else str(value).strip().lower()
@@ -229,6 +236,10 @@ def register(app: typer.Typer) -> None:
         except ValueError as e:
             console.print(f"[red]{e}[/red]")
             raise typer.Exit(2) from None
+        if cfg.env.nthread == -1:  # auto: fixed into the run's config.toml, so a resumed run keeps it
+            threads = auto_nthread(os.cpu_count(), n_actors)
+            overrides.append(f"env.nthread={threads}")
+            cfg = resolve_config(config, [*overrides, f'transport.connect=["{endpoint}"]'])
         stack = EmbeddedStack(
             cfg,
             run_dir,

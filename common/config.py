@@ -101,7 +101,12 @@ class EnvConfig:
     )
     action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
     seed: int = doc("random seed of the environments", 0)
-    nthread: int = doc("mujoco.rollout threads stepping this actor's envs (0: the calling thread)", 1)
+    nthread: int = doc(
+        "mujoco.rollout threads stepping this actor's envs: N >= 1, 0 = the calling thread, -1 = auto (adp up: "
+        "min(2, cores // actors), so a lone actor on 2 cores also steps physics on the core the learner leaves "
+        "idle: +30 % env steps/s, docs/actor.md; elsewhere 1)",
+        -1,
+    )
     rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
     chunks_per_version: int = doc(
         "chunks an actor sends per policy version before it waits for a newer one "
@@ -706,6 +711,8 @@ def check_config(cfg: Config) -> Config:
                 f"'env.command_curriculum_hold' ({e.command_curriculum_hold}): need 0 < up <= 1 (the quality is in "
                 "[0, 1]) and hold >= 1 chunk"
             )
+    if e.nthread < -1:
+        raise ConfigError(f"config key 'env.nthread' ({e.nthread}): N >= 1 threads, 0 (calling thread) or -1 (auto)")
     if e.curriculum == "survival" and e.curriculum_up_s > e.episode_length_s:
         raise ConfigError(
             f"config keys 'env.curriculum_up_s' ({e.curriculum_up_s}) and 'env.episode_length_s' "

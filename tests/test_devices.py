@@ -19,7 +19,7 @@ import pytest
 import torch
 from test_learner_core import DO, PointMass, _cfg, _core, _policy, rollout
 
-from cli.up_cmd import auto_actors, parse_actors
+from cli.up_cmd import auto_actors, auto_nthread, parse_actors
 from common.config import ConfigError, DiscriminatorConfig, load_config
 from common.devices import DeviceError, autocast_device_type, resolve_device
 from common.prior.discriminator import DiscriminatorTrainer
@@ -231,6 +231,16 @@ def test_auto_actors_rule() -> None:
     for bad in ("0", "-2", "many", "1.5"):
         with pytest.raises(ValueError, match="--actors"):
             parse_actors(bad, method="adp", max_actors=16)
+
+
+def test_auto_rollout_threads_rule() -> None:
+    assert auto_nthread(2, 1) == 2  # this machine: the lone actor also steps on the learner's idle time
+    assert auto_nthread(2, 2) == 1
+    assert auto_nthread(16, 14) == 1  # the GPU box
+    assert auto_nthread(16, 4) == 2  # capped at 2, the count measured (docs/actor.md)
+    assert auto_nthread(None, 1) == 1
+    with pytest.raises(ConfigError, match="env.nthread"):
+        load_config(overrides=["env.nthread=-2"])
 
 
 def test_auto_chunks_per_update_gathers_one_chunk_per_actor() -> None:

@@ -156,6 +156,27 @@ def test_same_seed_same_rollout() -> None:
     assert any(not np.array_equal(x, y) for x, y in zip(a, c, strict=True))
 
 
+def test_rollout_threads_do_not_change_the_rollout() -> None:
+    """env.nthread only spreads the envs over threads: 2 threads (what adp up picks for a lone actor on 2 cores),
+    1 thread and the calling thread give bit-identical rollouts, randomisation and pushes on."""
+
+    def run(nthread: int) -> list[np.ndarray]:
+        env = G1Env(_cfg("env.push_interval_s=[0.1, 0.2]", f"env.nthread={nthread}"), num_envs=5, seed=4)
+        assert env.nthread == (1 if nthread < 0 else nthread)
+        rng = np.random.default_rng(3)
+        out = []
+        for _ in range(20):
+            r = env.step(rng.normal(size=(5, env.A)))
+            out += [r.obs, r.critic_obs, r.window]
+        env.close()
+        return out
+
+    ref = run(1)
+    for n in (2, 0, -1):
+        for x, y in zip(ref, run(n), strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
 def test_shapes_and_fixed_commands() -> None:
     env = G1Env(_cfg(*QUIET), num_envs=2, randomise=False, kinematic=True)
     env.reset_envs(np.array([0, 1]), commands=np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]]))

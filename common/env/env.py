@@ -93,7 +93,7 @@ class G1Env:
         self.max_steps = int(round(ec.episode_length_s / self.dt))
         m0 = self.model0
         self.models = [copy.copy(m0) for _ in range(self.E)]
-        self.nthread = max(0, int(ec.nthread))
+        self.nthread = 1 if int(ec.nthread) < 0 else int(ec.nthread)  # -1 (auto) outside adp up: one thread
         self.datas = [mujoco.MjData(m0) for _ in range(max(1, self.nthread))]
         self._scratch = mujoco.MjData(m0)
         self.pool = mujoco.rollout.Rollout(nthread=self.nthread)
