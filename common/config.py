@@ -326,6 +326,10 @@ class DiscriminatorConfig:
         "pooled",
     )
     input_clip: float = doc("clip normalised inputs to +-this (0: no clipping)", 10.0)
+    symmetry_augment: bool = doc(
+        "add the left-right mirror of every reference and policy window of a D batch (common/env/symmetry.py)",
+        False,
+    )
     lr: float = doc("Adam learning rate of D_phi", 5e-5)
     weight_decay: float = doc("Adam weight decay (L2) of D_phi's hidden layers", 1e-3)
     head_weight_decay: float = doc("Adam weight decay (L2) of D_phi's output layer (logit regularisation)", 1e-1)
@@ -405,6 +409,11 @@ class PPOConfig:
     )
     schedule: Schedule = doc(
         "actor learning-rate schedule: 'adaptive' (the KL of each whole update drives it) or 'fixed'", "adaptive"
+    )
+    symmetry_augment: bool = doc(
+        "train each batch on its samples and their left-right mirrors (common/env/symmetry.py: observations, "
+        "actions, same advantages and behaviour log-probs; the normalisers see both); doubles the update's work",
+        False,
     )
     desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
     lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)

@@ -11,9 +11,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 
 from common.config import Config, DiscriminatorConfig, load_config
+from common.env import symmetry
+from common.prior.discriminator import separation_auc
 from common.prior.features import XI_DIM, XI_LAYOUT
 from common.store.checkpoint import load_checkpoint
 from common.wire import transport as tp
@@ -90,6 +93,32 @@ def test_trainer_core_trains_on_window_trigger_and_replica_serves_its_weights() 
     r_pol, _, _ = replica.rewards(policy_like(rng, 256))
     assert v == 6 and r_ref.mean() > r_pol.mean() + 0.3
     np.testing.assert_array_equal(d_ref, core.trainer.score(probe))  # the replica scores exactly as the trainer
+
+
+def test_symmetry_augmentation_gives_d_both_sides_of_the_mirror() -> None:
+    """Reference windows all drift one way (v_y > 0 in every step), the policy's are their exact mirrors: without
+    augmentation D tells them apart at once (AUC -> 1); with ``discriminator.symmetry_augment`` both batches hold
+    the same mirror-closed distribution and D cannot (AUC stays near 0.5)."""
+    dim = 8 * XI_DIM
+    mirror = symmetry.window(dim)
+    vy = np.zeros(dim, np.float32)
+    vy[[k * XI_DIM + XI_LAYOUT["v_com_h"].start + 1 for k in range(8)]] = 1.0
+    aucs = {}
+    for augment in (False, True):
+        rng = np.random.default_rng(5)
+        ref = (rng.normal(0.0, 0.5, size=(2048, dim)) + vy).astype(np.float32)
+        core = TrainerCore(small(), ref, ref.mean(0), ref.std(0), "ds", mirror=mirror if augment else None, seed=1)
+        for _ in range(4):
+            core.add_policy_windows(mirror((rng.normal(0.0, 0.5, size=(256, dim)) + vy).astype(np.float32)))
+            core.train_round()
+        # held-out windows of each side (D may memorise some of the finite training sets, not fresh draws)
+        fresh = (rng.normal(0.0, 0.5, size=(2, 1024, dim)) + vy).astype(np.float32)
+        d_ref, d_pol = core.trainer.score(fresh[0]), core.trainer.score(mirror(fresh[1]))
+        aucs[augment] = separation_auc(torch.from_numpy(d_ref), torch.from_numpy(d_pol))
+    print("held-out AUC without / with augmentation:", aucs)
+    assert aucs[False] > 0.95 and abs(aucs[True] - 0.5) < 0.1, aucs
+    with pytest.raises(ValueError, match="mirror"):
+        TrainerCore(small(), ref, ref.mean(0), ref.std(0), "ds", mirror=symmetry.window(2 * XI_DIM))
 
 
 def test_replica_adopts_a_restarted_trainer_whatever_its_version() -> None:

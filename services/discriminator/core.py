@@ -14,6 +14,7 @@ import torch
 
 from common.config import DiscriminatorConfig
 from common.devices import resolve_device, synchronize
+from common.env.symmetry import SignedPermutation
 from common.prior.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
 from common.prior.features import XI_LAYOUT, feature_mask, layout_from_json
 from common.prior.replay import ReplayBuffer
@@ -240,13 +241,19 @@ class TrainerCore:
         *,
         mask: np.ndarray | None = None,
         seed: int = 0,
+        mirror: SignedPermutation | None = None,
     ) -> None:
+        """``mirror``: the windows' left-right map; given (``discriminator.symmetry_augment``), every D batch also
+        holds the mirror of each of its reference and policy windows."""
         ref = np.asarray(reference, dtype=np.float32)
         if ref.ndim != 2 or ref.shape[0] < 1 or ref.shape[1] != np.asarray(mean).reshape(-1).shape[0]:
             raise ValueError(
                 f"reference windows: shape {ref.shape} does not match the normaliser dim "
                 f"{np.asarray(mean).reshape(-1).shape[0]}"
             )
+        if mirror is not None and mirror.dim != ref.shape[1]:
+            raise ValueError(f"window mirror of dim {mirror.dim} for reference windows of dim {ref.shape[1]}")
+        self.mirror = mirror
         self.cfg = cfg
         self.reference = ref  # [N_ref, K*F] cached D_dyn sample
         self.dataset_id = dataset_id
@@ -309,6 +316,8 @@ class TrainerCore:
         for _ in range(steps):
             ref = self.reference[self._rng.integers(0, self.reference.shape[0], self.cfg.batch_size)]
             pol = self.replay.sample(self.cfg.batch_size)
+            if self.mirror is not None:  # symmetry augmentation: both sides' mirrors join the batch
+                ref, pol = np.concatenate([ref, self.mirror(ref)]), np.concatenate([pol, self.mirror(pol)])
             m = self.trainer.update(ref, pol)
             self.counters.inc("skipped_updates_total", m.get("disc/skipped_nonfinite", 0.0))
             for k, v in m.items():

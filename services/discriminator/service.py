@@ -20,6 +20,7 @@ from rich.progress import Progress
 
 from common import methods
 from common.config import Config
+from common.env import symmetry
 from common.prior.features import AMP_WINDOW
 from common.store.checkpoint import load_latest, save_checkpoint
 from common.store.jsonl import JsonlLog
@@ -206,7 +207,8 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
     log.info(
         "%s: %d %s reference windows of dim %d from dataset %s", rt.id, ref.shape[0], features, ref.shape[1], dataset_id
     )
-    return TrainerCore(dcfg, ref, stats["mean"], stats["std"], dataset_id, mask=mask, seed=cfg.run.seed)
+    mirror = symmetry.window(ref.shape[1], kinematic=features == "kinematic") if dcfg.symmetry_augment else None
+    return TrainerCore(dcfg, ref, stats["mean"], stats["std"], dataset_id, mask=mask, seed=cfg.run.seed, mirror=mirror)
 
 
 def run_trainer(cfg: Config, rt: ServiceRuntime, *, checkpoint_dir: str | Path | None = None) -> None:

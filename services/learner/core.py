@@ -23,6 +23,7 @@ import torch
 from common import methods
 from common.config import PPOConfig, RewardConfig
 from common.devices import resolve_device
+from common.env.symmetry import PolicyMirror
 from common.rl.networks import Critic, GaussianActor, RunningMeanStd
 from common.rl.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
 from common.rl.reward import compose_reward
@@ -74,13 +75,22 @@ class LearnerCore:
         action_dim: int,
         seed: int = 0,
         incarnation: str | None = None,
+        mirror: PolicyMirror | None = None,
     ) -> None:
+        """``mirror``: the left-right maps of the G1 task; with it the learner reports the policy's asymmetry
+        (``ppo/mirror_error``) and, under ``ppo.symmetry_augment``, trains on the mirrored samples too."""
         methods.spec(ppo.method)  # ValueError naming ppo.method for an unknown one
         # Versions restart at 0 (or at a checkpoint's) when the learner restarts: the incarnation tells the
         # actors that weights of a lower or equal version are new, and tells us which chunks another run made.
         self.incarnation = incarnation or uuid.uuid4().hex
         self.cfg, self.reward_cfg, self.method = ppo, reward, ppo.method
         self.dims = (obs_dim, critic_obs_dim, action_dim)
+        if mirror is not None and (mirror.obs.dim, mirror.critic_obs.dim, mirror.actions.dim) != self.dims:
+            raise ValueError(f"learner: mirror dims {mirror.obs.dim, mirror.critic_obs.dim} != {self.dims}")
+        if ppo.symmetry_augment and mirror is None:
+            raise ValueError("ppo.symmetry_augment needs the task's mirror maps (LearnerCore(mirror=...))")
+        self.mirror = mirror
+        self.augment = bool(ppo.symmetry_augment)
         # ppo.device: networks, optimisers and batches live there; the init is drawn on the CPU first, so a seed
         # gives the same initial policy on every device
         self.device = resolve_device(ppo.device, "ppo.device")
@@ -248,7 +258,7 @@ class LearnerCore:
         rewards = timeout_bootstrap(dev(c.rewards), timeouts, timeout_values, gamma)
         adv, ret = gae(rewards, values, last_values, dev(c.dones), gamma, lam)
         n = c.steps
-        return {
+        out = {
             "obs": obs.reshape(n, -1),
             "critic_obs": cobs.reshape(n, -1),
             "actions": dev(c.actions).reshape(n, -1),
@@ -257,6 +267,29 @@ class LearnerCore:
             "advantages": adv.reshape(n),
             "returns": ret.reshape(n),
         }
+        if self.augment and self.mirror is not None:
+            # symmetry augmentation (rsl_rl's): the mirrored samples, normalised by the same statistics, keep
+            # the originals' advantages, returns, values and behaviour log-probs -- the mirrored behaviour policy
+            # gives the mirrored action the same probability, and the reward is mirror-invariant
+            mo = self.norm_history[c.policy_version].normalize_torch(dev(self.mirror.obs(c.obs)))
+            mc = self.critic_norm.normalize_torch(dev(self.mirror.critic_obs(c.critic_obs)))
+            mirrored = {"obs": mo.reshape(n, -1), "critic_obs": mc.reshape(n, -1)}
+            mirrored["actions"] = dev(self.mirror.actions(c.actions)).reshape(n, -1)
+            out = {k: torch.cat([v, mirrored.get(k, v)]) for k, v in out.items()}
+        return out
+
+    @torch.no_grad()
+    def mirror_error(self, obs: torch.Tensor) -> float:
+        """Mean |mu(M o) - M_a mu(o)| over raw observations [N, Do] (normalised as the current policy does):
+        0 for a left-right symmetric policy. Reported with or without augmentation, to compare runs."""
+        if self.mirror is None:
+            return float("nan")
+        o = obs.detach().cpu().numpy()
+        mu = self.actor.mean_net(self.obs_norm.normalize_torch(torch.from_numpy(o).to(self.device)))
+        mu_m = self.actor.mean_net(self.obs_norm.normalize_torch(torch.from_numpy(self.mirror.obs(o)).to(self.device)))
+        perm = torch.from_numpy(self.mirror.actions.perm).to(self.device)
+        sign = torch.from_numpy(self.mirror.actions.sign).to(self.device)
+        return float((mu_m - mu[:, perm] * sign).abs().mean())
 
     def update(self) -> dict[str, float]:
         """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics.
@@ -280,8 +313,11 @@ class LearnerCore:
             return self._skip_batch(before, chunks)
         # normalisers move only between versions: the next version is published with the updated stats
         for c in chunks:
-            self.obs_norm.update(c.obs.reshape(-1, c.obs.shape[-1]))
-            self.critic_norm.update(c.critic_obs.reshape(-1, c.critic_obs.shape[-1]))
+            o, co = c.obs.reshape(-1, c.obs.shape[-1]), c.critic_obs.reshape(-1, c.critic_obs.shape[-1])
+            if self.augment and self.mirror is not None:  # symmetric statistics: M normalise = normalise M
+                o, co = np.concatenate([o, self.mirror.obs(o)]), np.concatenate([co, self.mirror.critic_obs(co)])
+            self.obs_norm.update(o)
+            self.critic_norm.update(co)
         lags = [self.version - c.policy_version for c in chunks]
         self.version += 1
         self.norm_history[self.version] = self.obs_norm.copy()
@@ -294,6 +330,11 @@ class LearnerCore:
         self.counters["updates"] += 1
         now = time.monotonic()
         metrics.update(self._batch_metrics(chunks, steps, lags))
+        if self.mirror is not None:
+            sample = chunks[0].obs.reshape(-1, chunks[0].obs.shape[-1])[:: max(1, chunks[0].steps // 512)]
+            metrics["ppo/mirror_error"] = self.mirror_error(torch.from_numpy(sample))
+        metrics["ppo/symmetry_augment"] = float(self.augment)
+        metrics["ppo/samples"] = float(batch.size)  # env steps, twice that with the mirrors
         metrics["perf/update_seconds"] = now - t0
         metrics["perf/env_steps_per_s"] = steps / max(now - self._last_update_end, 1e-9)
         self._last_update_end = now

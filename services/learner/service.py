@@ -21,6 +21,7 @@ import torch
 from common import methods
 from common.config import Config, config_to_dict
 from common.env import observations
+from common.env.symmetry import PolicyMirror
 from common.rl.ppo import NonFiniteError
 from common.robot.names import joint_group
 from common.store.atomic import atomic_write_bytes
@@ -66,7 +67,15 @@ class LearnerService:
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.limits = WireLimits.from_config(cfg.transport)
         do, dc, da = policy_dims(cfg)
-        self.core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, seed=cfg.run.seed)
+        self.core = LearnerCore(
+            cfg.ppo,
+            cfg.reward,
+            obs_dim=do,
+            critic_obs_dim=dc,
+            action_dim=da,
+            seed=cfg.run.seed,
+            mirror=PolicyMirror.for_joints(joint_group(cfg.env.active_joints)),
+        )
         if not resume:
             self._set_aside_previous_run()
         if resume:
