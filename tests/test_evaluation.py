@@ -193,6 +193,8 @@ def test_markdown_tables_and_plots(tmp_path: Path) -> None:
     t2 = {"peak_fold_change": 6.0, "rise_time_50_ms": 20.0, "post_push_auc": 3.9, "separability_auc": 1.0}
     assert "| Dynamics | 6.0× | 20 | 3.90 | 1.00 |" in eval_plots.table2_markdown({"Dynamics": t2})
     assert "n/a" in eval_plots.table1_markdown({"x": {**row, "recovery_time_s": float("nan")}})
+    sweep = eval_plots.sweep_markdown([0.25, 1.5, 2.0], {"ADP": [1.0, 0.5, 0.0]})
+    assert "| Method | 0.25 m/s | 1.5 m/s | 2.0 m/s |" in sweep and "| ADP | 100.0 | 50.0 | 0.0 |" in sweep
     t = np.arange(-5, 20) * 0.02
     rng = np.random.default_rng(0)
     s = {k: rng.normal(size=(6, t.size)) for k in ("vel_err", "att_err_deg", "roll_rate_dps", "pitch_rate_dps")}

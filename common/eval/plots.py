@@ -53,7 +53,8 @@ def directions_markdown(per_direction: Mapping[str, Mapping[str, Mapping[str, fl
 
 def sweep_markdown(magnitudes: Sequence[float], sweep: Mapping[str, Sequence[float]]) -> str:
     """Direction-averaged success rate (%) per swept Δv: {checkpoint: [M]}."""
-    head = "| Method | " + " | ".join(f"{m:.1f} m/s" for m in magnitudes) + " |"
+    # one decimal as in the paper's sweep, more where the magnitude has them (0.25 must not read 0.2)
+    head = "| Method | " + " | ".join(f"{m:.1f} m/s" if round(m, 1) == m else f"{m:g} m/s" for m in magnitudes) + " |"
     lines = [head, "|---|" + "---:|" * len(magnitudes)]
     for name, rates in sweep.items():
         lines.append(f"| {name} | " + " | ".join(_fmt(100.0 * r, 1) for r in rates) + " |")
