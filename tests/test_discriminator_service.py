@@ -32,6 +32,7 @@ from services.discriminator.core import (
     fetch_reference,
     mask_from_manifest,
     weights_body,
+    window_mirror,
 )
 from services.discriminator.service import run
 from services.runtime import ServiceRuntime
@@ -119,6 +120,22 @@ def test_symmetry_augmentation_gives_d_both_sides_of_the_mirror() -> None:
     assert aucs[False] > 0.95 and abs(aucs[True] - 0.5) < 0.1, aucs
     with pytest.raises(ValueError, match="mirror"):
         TrainerCore(small(), ref, ref.mean(0), ref.std(0), "ds", mirror=symmetry.window(2 * XI_DIM))
+
+
+def test_window_mirror_refuses_a_one_sided_mask_and_a_foreign_layout() -> None:
+    dim = 8 * XI_DIM
+    on = small(symmetry_augment=True)
+    assert window_mirror(small(), "dynamics", {}, None, dim) is None  # off
+    assert window_mirror(on, "dynamics", {}, None, dim) is not None
+    both = mask_from_manifest({}, ("contact_force",), dim)  # both feet: mirror-closed
+    assert window_mirror(dataclasses.replace(on, drop_groups=("contact_force",)), "dynamics", {}, both, dim)
+    left = mask_from_manifest({}, ("f_L_h",), dim)
+    with pytest.raises(ValueError, match="drop both sides"):
+        window_mirror(dataclasses.replace(on, drop_groups=("f_L_h",)), "dynamics", {}, left, dim)
+    foreign = {"xi_layout": {"v_com_h": [0, 3], "c_L": [3, 4]}}
+    with pytest.raises(ValueError, match="feature layout"):
+        window_mirror(on, "dynamics", foreign, None, dim)
+    assert window_mirror(on, "kinematic", {}, None, 2 * 76) is not None
 
 
 def test_replica_adopts_a_restarted_trainer_whatever_its_version() -> None:

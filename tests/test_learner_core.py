@@ -193,6 +193,45 @@ def test_symmetry_augmentation_trains_on_the_mirrors_and_makes_the_policy_symmet
         LearnerCore(_cfg(symmetry_augment=True), RewardConfig(), obs_dim=DO, critic_obs_dim=DC, action_dim=DA)
 
 
+def test_augmented_batch_holds_the_mirrors_normalised_by_the_producing_version() -> None:
+    """The batch builder itself, with a mirror that also permutes (swaps x and g; the critic's four entries in
+    pairs) and a chunk two versions old: the second half is the mirrored obs normalised with the stats version 0
+    was published with, the mirrored actions, the critic's values of the mirrored states, and the first half's
+    advantages, returns and behaviour log-probs."""
+    mirror = PolicyMirror(
+        SignedPermutation(np.array([1, 0]), np.array([1.0, -1.0], np.float32)),
+        SignedPermutation(np.array([2, 3, 0, 1]), np.array([1.0, -1.0, 1.0, 1.0], np.float32)),
+        SignedPermutation(np.arange(1), np.array([-1.0], np.float32)),
+    )
+    torch.manual_seed(3)
+    np.random.seed(3)  # noqa: NPY002
+    core = LearnerCore(
+        _cfg(symmetry_augment=True, max_policy_lag=2),
+        RewardConfig(only_positive=False),
+        obs_dim=DO,
+        critic_obs_dim=DC,
+        action_dim=DA,
+        mirror=mirror,
+    )
+    env = PointMass(16)
+    old = rollout(env, _policy(core), 8)  # by version 0
+    _train(core, env, 2)
+    assert core.version == 2 and not np.allclose(core.norm_history[0].mean, core.obs_norm.mean)
+    chunk = core.parse_chunk(old)
+    b = core._chunk_batch(chunk)
+    n = chunk.steps
+    assert b["obs"].shape[0] == 2 * n
+    want_obs = core.norm_history[0].normalize_torch(torch.from_numpy(mirror.obs(chunk.obs))).reshape(n, -1)
+    want_cobs = core.critic_norm.normalize_torch(torch.from_numpy(mirror.critic_obs(chunk.critic_obs))).reshape(n, -1)
+    torch.testing.assert_close(b["obs"][n:], want_obs)
+    torch.testing.assert_close(b["critic_obs"][n:], want_cobs)
+    torch.testing.assert_close(b["actions"][n:], -b["actions"][:n])
+    with torch.no_grad():
+        torch.testing.assert_close(b["old_values"][n:], core.critic(want_cobs))
+    for k in ("advantages", "returns", "old_log_probs"):
+        torch.testing.assert_close(b[k][n:], b[k][:n])
+
+
 def _train(core: LearnerCore, env: PointMass, iters: int) -> None:
     for _ in range(iters):
         core.submit(rollout(env, _policy(core), 8))

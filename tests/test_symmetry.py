@@ -1,4 +1,4 @@
-"""The left-right mirror (common/robot/symmetry.py): hand-computed entries, the joint rule against the compiled
+"""The left-right mirror (common/env/symmetry.py): hand-computed entries, the joint rule against the compiled
 model's axes, and physics: a state and its mirror simulated side by side (bare MuJoCo, then the whole env with
 its observations and feature windows) stay each other's mirror."""
 
@@ -218,10 +218,17 @@ def test_env_observations_and_windows_of_a_mirrored_rollout_are_the_mirrors(monk
     kin_m = symmetry.kinematic_step()
     worst = {"obs": 0.0, "critic": 0.0, "window": 0.0, "amp": 0.0}
     asym = 0.0  # how far env 0's own rollout is from being symmetric (the test is not about mirror-invariant data)
+    reward_gap = 0.0
     for t in range(25):
+        if t == 8:  # a push and its mirror (world frame: env 1's world is env 0's mirrored)
+            dv = np.array([0.3, 0.4, 0.0])
+            env.push(np.array([0]), dv[None])
+            env.push(np.array([1]), (R @ dv)[None])
         a0 = 0.5 * np.sin(0.3 * t + np.arange(A))  # smooth, asymmetric
         r = env.step(np.stack([a0, act_m(a0)]))
         assert not r.done.any(), t
+        # the reward is mirror-invariant: every term the same for the two
+        reward_gap = max(reward_gap, max(abs(float(v[0] - v[1])) for v in r.reward_terms.values()))
         assert r.kin is not None
         for key, x, mp in (
             ("obs", r.obs, obs_m),
@@ -233,5 +240,19 @@ def test_env_observations_and_windows_of_a_mirrored_rollout_are_the_mirrors(monk
             worst[key] = max(worst[key], float(np.abs(x[1] - mp(x[0])).max()))
             asym = max(asym, float(np.abs(x[0] - mp(x[0])).max()))
     assert asym > 0.5
-    for key, w in worst.items():
+    assert reward_gap < 1e-3, reward_gap
+    push = slice(observations.critic_obs_dim(A) - 4, observations.critic_obs_dim(A) - 1)  # push_dv_h
+    assert np.abs(r.critic_obs[0, push]).max() > 0.2  # the push state is in what was compared
+    print("largest gaps:", worst, "reward", reward_gap)
+    for key, w in worst.items():  # measured ~1e-5 (see above); asserted with room for other BLAS / CPUs
         assert w < 1e-3, (key, w)
+
+
+def test_the_clock_mirror_assumes_the_right_foot_half_a_period_behind() -> None:
+    """(sin, cos) -> -(sin, cos) is the mirror only for a right-foot offset of half a period (o = -o mod 1)."""
+    from common.reference.srbd import Gait
+
+    gait = Gait(*load_config().dataset.walk_gait)
+    assert gait.offset == 0.5
+    t = np.arange(100) * 0.02 + 0.005  # off the schedule's switching instants
+    np.testing.assert_array_equal(gait.contact(t)[:, ::-1], gait.contact(t + gait.period / 2))

@@ -14,6 +14,7 @@ import torch
 
 from common.config import DiscriminatorConfig
 from common.devices import resolve_device, synchronize
+from common.env import symmetry
 from common.env.symmetry import SignedPermutation
 from common.prior.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
 from common.prior.features import XI_LAYOUT, feature_mask, layout_from_json
@@ -361,6 +362,35 @@ class TrainerCore:
             )
         self.trainer.load_state_dict(state["trainer"])
         self.version = int(state["version"])
+
+
+def window_mirror(
+    cfg: DiscriminatorConfig,
+    features: str,
+    manifest: Mapping[str, Any],
+    mask: np.ndarray | None,
+    dim: int,
+    dataset_id: str = "",
+) -> SignedPermutation | None:
+    """The left-right map of D's windows under ``discriminator.symmetry_augment`` (None when off). ValueError when
+    the dataset's feature layout is not the one the maps are built on, or the ablation mask keeps a feature whose
+    mirror it drops (e.g. ``drop_groups = ['f_L_h']``: real windows would keep the left foot, mirrored ones the
+    right)."""
+    if not cfg.symmetry_augment:
+        return None
+    table = manifest.get("xi_layout") or manifest.get("layout") or manifest.get("feature_layout")
+    if features != "kinematic" and table and layout_from_json(table) != XI_LAYOUT:
+        raise ValueError(
+            f"discriminator.symmetry_augment: dataset {dataset_id} has a feature layout the mirror maps do not "
+            "know (common/env/symmetry.py is built on common.prior.features.XI_LAYOUT)"
+        )
+    mirror = symmetry.window(dim, kinematic=features == "kinematic")
+    if mask is not None and not np.array_equal(mask[mirror.perm], mask):
+        raise ValueError(
+            f"discriminator.symmetry_augment with drop_groups {list(cfg.drop_groups)}: the mask keeps a feature "
+            "whose mirror it drops; drop both sides (groups, not single feet)"
+        )
+    return mirror
 
 
 def mask_from_manifest(manifest: Mapping[str, Any], drop_groups: tuple[str, ...], dim: int) -> np.ndarray | None:

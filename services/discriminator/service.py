@@ -20,7 +20,6 @@ from rich.progress import Progress
 
 from common import methods
 from common.config import Config
-from common.env import symmetry
 from common.prior.features import AMP_WINDOW
 from common.store.checkpoint import load_latest, save_checkpoint
 from common.store.jsonl import JsonlLog
@@ -33,6 +32,7 @@ from services.discriminator.core import (
     TrainerCore,
     fetch_reference,
     mask_from_manifest,
+    window_mirror,
 )
 from services.runtime import ServiceRuntime, flat_metrics
 
@@ -207,7 +207,7 @@ def _load_reference(cfg: Config, rt: ServiceRuntime, limits: WireLimits) -> Trai
     log.info(
         "%s: %d %s reference windows of dim %d from dataset %s", rt.id, ref.shape[0], features, ref.shape[1], dataset_id
     )
-    mirror = symmetry.window(ref.shape[1], kinematic=features == "kinematic") if dcfg.symmetry_augment else None
+    mirror = window_mirror(dcfg, features, manifest, mask, ref.shape[1], dataset_id)
     return TrainerCore(dcfg, ref, stats["mean"], stats["std"], dataset_id, mask=mask, seed=cfg.run.seed, mirror=mirror)
 
 

@@ -86,7 +86,9 @@ class LearnerCore:
         self.cfg, self.reward_cfg, self.method = ppo, reward, ppo.method
         self.dims = (obs_dim, critic_obs_dim, action_dim)
         if mirror is not None and (mirror.obs.dim, mirror.critic_obs.dim, mirror.actions.dim) != self.dims:
-            raise ValueError(f"learner: mirror dims {mirror.obs.dim, mirror.critic_obs.dim} != {self.dims}")
+            raise ValueError(
+                f"learner: mirror dims {mirror.obs.dim, mirror.critic_obs.dim, mirror.actions.dim} != {self.dims}"
+            )
         if ppo.symmetry_augment and mirror is None:
             raise ValueError("ppo.symmetry_augment needs the task's mirror maps (LearnerCore(mirror=...))")
         self.mirror = mirror
@@ -269,12 +271,14 @@ class LearnerCore:
         }
         if self.augment and self.mirror is not None:
             # symmetry augmentation (rsl_rl's): the mirrored samples, normalised by the same statistics, keep
-            # the originals' advantages, returns, values and behaviour log-probs -- the mirrored behaviour policy
-            # gives the mirrored action the same probability, and the reward is mirror-invariant
+            # the originals' advantages, returns and behaviour log-probs -- the mirrored behaviour policy gives
+            # the mirrored action the same probability, and the reward is mirror-invariant. The value-clip anchor
+            # is the critic's own value of the mirrored state (the clip bounds how far V moves at that input).
             mo = self.norm_history[c.policy_version].normalize_torch(dev(self.mirror.obs(c.obs)))
             mc = self.critic_norm.normalize_torch(dev(self.mirror.critic_obs(c.critic_obs)))
             mirrored = {"obs": mo.reshape(n, -1), "critic_obs": mc.reshape(n, -1)}
             mirrored["actions"] = dev(self.mirror.actions(c.actions)).reshape(n, -1)
+            mirrored["old_values"] = self.critic(mc).reshape(n)
             out = {k: torch.cat([v, mirrored.get(k, v)]) for k, v in out.items()}
         return out
 
