@@ -15,7 +15,8 @@ from cli.common_opts import ConfigOpt, SetOpt, resolve_config
 from common.config import Config
 
 app = typer.Typer(
-    help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking.", no_args_is_help=True
+    help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking; compare runs' curves.",
+    no_args_is_help=True,
 )
 
 CompareOpt = typer.Option(None, "--compare", help="further checkpoints (or scripted:stand) in the same table")
@@ -216,3 +217,37 @@ def sensitivity(
         )
     typer.echo((out_dir / "sensitivity.md").read_text())
     typer.echo(f"wrote {out_dir / 'sensitivity.json'}, {out_dir / 'fig5_sensitivity.png'}")
+
+
+@app.command("curves")
+def curves(
+    runs: list[Path] = typer.Argument(..., help="run directories (each with metrics.jsonl or metrics.jsonl.gz)"),
+    label: list[str] | None = typer.Option(None, "--label", help="one name per run (default: the folder name)"),
+    out: Path = typer.Option(Path("curves"), "--out", "-o", help="output directory: curves.png, curves.md"),
+    bin_steps: float = typer.Option(2e6, "--bin", help="env steps per bin of the medians"),
+) -> None:
+    """Runs side by side at equal env steps: per-bin medians of episode length, survival, curriculum level,
+    tracking quality, r^D, clipped fraction, lr, KL, policy asymmetry and throughput (a PNG and a table)."""
+    from services.stack.report import compare_runs, read_metrics
+
+    names = label or [r.name for r in runs]
+    if len(names) != len(runs):
+        typer.secho(f"--label given {len(names)} times for {len(runs)} runs", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    if bin_steps <= 0:
+        typer.secho("--bin must be > 0 env steps", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    rows = {}
+    for name, run in zip(names, runs, strict=True):
+        got = read_metrics(run / "metrics.jsonl")
+        if not got:
+            typer.secho(f"{run}: no metrics.jsonl(.gz) rows", fg=typer.colors.RED, err=True)
+            raise typer.Exit(2)
+        rows[name] = got
+    png, table = compare_runs(rows, out / "curves.png", bin_steps=bin_steps, title=" vs ".join(names))
+    from common.store.atomic import atomic_write_text
+
+    head = f"# {' vs '.join(names)}\n\nMedians per {bin_steps / 1e6:g}M env steps (`adp eval curves`).\n\n"
+    atomic_write_text(out / "curves.md", head + table)
+    typer.echo(table)
+    typer.echo(f"wrote {png}, {out / 'curves.md'}")

@@ -7,6 +7,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from common.store.jsonl import JsonlLog, read_rows
 from services.stack import report
 
@@ -65,3 +67,31 @@ def test_finalise_run_plots_the_discriminator_rounds_panel(tmp_path: Path) -> No
     without = tmp_path / "no_disc.png"
     report.plot_learning_curves(rows, without)
     assert png.stat().st_size != without.stat().st_size  # the extra panel is drawn
+
+
+def test_compare_runs_bins_medians_at_equal_env_steps(tmp_path: Path) -> None:
+    """Two synthetic runs: run A's episode length is 50 control steps (1 s) below 2M env steps and 500 (10 s)
+    above, run B's 100 (2 s) throughout and only to 3M; bins of 2M; a bin with fewer than 5 rows is left empty."""
+    a = [
+        {"learner/env_steps_total": s, "episode/length": 50.0 if s < 2e6 else 500.0}
+        for s in range(0, 4_000_000, 100_000)
+    ]
+    b = [{"learner/env_steps_total": s, "episode/length": 100.0, "ppo/kl": 0.01} for s in range(0, 3_000_000, 100_000)]
+    b.append({"learner/env_steps_total": 4_100_000, "episode/length": 9999.0})  # one row past 4M: no bin
+    png, table = report.compare_runs({"A": a, "B": b}, tmp_path / "c.png", bin_steps=2e6)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| 0–2M | A | 1.0 |" in table and "| 2–4M | A | 10.0 |" in table
+    assert "| 0–2M | B | 2.0 | 0.0100 |" in table and "| 2–4M | B | 2.0 | 0.0100 |" in table
+    assert "4–6M" not in table and "200.0" not in table
+    edges = [0.0, 2e6, 4e6, 6e6]
+    med = report.binned_medians(b, "episode/length", np.array(edges))
+    assert med[0] == 100.0 and med[1] == 100.0 and math.isnan(med[2])
+
+
+def test_read_metrics_reads_a_committed_gzipped_log(tmp_path: Path) -> None:
+    import gzip
+
+    with gzip.open(tmp_path / "metrics.jsonl.gz", "wt") as f:
+        f.write(json.dumps({"a": 1}) + "\n{torn\n" + json.dumps({"a": 2}) + "\n")
+    assert report.read_metrics(tmp_path / "metrics.jsonl") == [{"a": 1}, {"a": 2}]
+    assert report.read_metrics(tmp_path / "absent.jsonl") == []

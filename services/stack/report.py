@@ -6,6 +6,8 @@ The learner appends one JSON object per iteration to ``<run_dir>/metrics.jsonl``
 
 from __future__ import annotations
 
+import gzip
+import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -64,8 +66,23 @@ def smooth(ys: list[float], window: int) -> list[float]:
 
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """Every complete JSON line of ``metrics.jsonl`` (a torn last line after a crash is skipped)."""
-    return list(read_rows(path)) if path.is_file() else []
+    """Every complete JSON line of ``metrics.jsonl`` (a torn last line after a crash is skipped); a committed
+    run's ``metrics.jsonl.gz`` is read when only it exists."""
+    if path.is_file():
+        return list(read_rows(path))
+    gz = path.with_name(path.name + ".gz")
+    if gz.is_file():
+        with gzip.open(gz, "rt", encoding="utf-8", errors="replace") as f:
+            rows = []
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(row, dict):
+                    rows.append(row)
+            return rows
+    return []
 
 
 def _series(rows: list[dict[str, Any]], x_key: str) -> dict[str, tuple[list[float], list[float]]]:
@@ -209,3 +226,91 @@ def finalise_run(run_dir: Path, *, extra: dict[str, Any] | None = None) -> dict[
     png = plot_learning_curves(rows, run_dir / "learning_curves.png", title=run_dir.name, extra_rows=disc)
     md = write_summary(run_dir, rows, extra=extra)
     return {"learning_curves": png, "summary": md}
+
+
+# Run comparison at equal env steps (``adp eval curves``): (title, key, scale, format) per column / panel.
+COMPARE: tuple[tuple[str, str, float, str], ...] = (
+    ("episode length (s)", "episode/length", 0.02, "{:.1f}"),
+    ("survival (s)", "episode/survival_s", 1.0, "{:.1f}"),
+    ("curriculum level", "episode/curriculum_level", 1.0, "{:.2f}"),
+    ("tracking quality q", "episode/tracking_quality", 1.0, "{:.3f}"),
+    ("r^D", "reward/r_D", 1.0, "{:.3f}"),
+    ("clipped fraction", "reward/clipped_fraction", 1.0, "{:.3f}"),
+    ("actor lr", "ppo/learning_rate", 1.0, "{:.1e}"),
+    ("update KL", "ppo/kl", 1.0, "{:.4f}"),
+    ("policy asymmetry", "ppo/mirror_error", 1.0, "{:.3f}"),
+    ("env steps/s", "perf/env_steps_per_s", 1.0, "{:.0f}"),
+)
+
+
+def binned_medians(rows: list[dict[str, Any]], key: str, edges: np.ndarray, min_rows: int = 5) -> np.ndarray:
+    """Median of ``key`` over the rows whose env-step count falls in each [edges[i], edges[i + 1]); NaN where fewer
+    than ``min_rows`` (a run's last few updates past a bin edge are not a bin's worth)."""
+    x_key = next((k for k in STEP_KEYS if rows and k in rows[-1]), None)
+    out = np.full(len(edges) - 1, np.nan)
+    if x_key is None:
+        return out
+    pts = [(float(r[x_key]), float(r[key])) for r in rows if isinstance(r.get(key), int | float)]
+    if not pts:
+        return out
+    xs, ys = np.array(pts).T
+    for i in range(len(edges) - 1):
+        sel = ys[(xs >= edges[i]) & (xs < edges[i + 1])]
+        sel = sel[np.isfinite(sel)]
+        if sel.size >= min_rows:
+            out[i] = float(np.median(sel))
+    return out
+
+
+def compare_runs(
+    runs: dict[str, list[dict[str, Any]]], out_png: Path, *, bin_steps: float = 2e6, title: str = ""
+) -> tuple[Path, str]:
+    """Per-bin medians of the ``COMPARE`` metrics of several runs on one env-step axis: a PNG (one panel per
+    metric, one line per run) and a Markdown table (one row per bin and run), up to the longest run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def last_steps(rows: list[dict[str, Any]]) -> float:
+        return max((float(r[k]) for r in rows for k in STEP_KEYS if isinstance(r.get(k), int | float)), default=0.0)
+
+    top = max((last_steps(r) for r in runs.values()), default=0.0)
+    edges = np.arange(0.0, top + bin_steps, bin_steps)
+    if edges.size < 2:
+        edges = np.array([0.0, bin_steps])
+    mids = (edges[:-1] + edges[1:]) / 2
+    med = {name: {key: binned_medians(rows, key, edges) for _, key, _, _ in COMPARE} for name, rows in runs.items()}
+    shown = [c for c in COMPARE if any(np.isfinite(med[n][c[1]]).any() for n in runs)]
+    cols = min(3, len(shown)) or 1
+    nrows = max(1, math.ceil(len(shown) / cols))
+    fig, axes = plt.subplots(nrows, cols, figsize=(5.0 * cols, 3.3 * nrows), squeeze=False)
+    for ax, (label, key, scale, _) in zip(axes.flat, shown, strict=False):
+        for name in runs:
+            ys = med[name][key] * scale
+            ok = np.isfinite(ys)
+            ax.plot(mids[ok] / 1e6, ys[ok], marker="o", ms=3, lw=1.4, label=name)
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel("environment steps (M)")
+        if key in ("ppo/learning_rate", "ppo/kl"):
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(shown) :]:
+        ax.axis("off")
+    fig.suptitle(title or f"medians per {bin_steps / 1e6:g}M env steps")
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_writer(out_png) as f:
+        fig.savefig(f, format="png", dpi=100)
+    plt.close(fig)
+    head = "| env steps | run | " + " | ".join(c[0] for c in shown) + " |"
+    lines = [head, "|---|---|" + "---:|" * len(shown)]
+    for i in range(len(mids)):
+        for name in runs:
+            vals = [med[name][key][i] * scale for _, key, scale, _ in shown]
+            if not any(np.isfinite(v) for v in vals):
+                continue
+            cells = [fmt.format(v) if np.isfinite(v) else "" for v, (_, _, _, fmt) in zip(vals, shown, strict=True)]
+            lines.append(f"| {edges[i] / 1e6:g}–{edges[i + 1] / 1e6:g}M | {name} | " + " | ".join(cells) + " |")
+    return out_png, "\n".join(lines) + "\n"
