@@ -6,6 +6,7 @@ line stays unparseable on its own (readers skip it) instead of swallowing the ne
 
 from __future__ import annotations
 
+import gzip
 import json
 import logging
 import math
@@ -43,8 +44,10 @@ class JsonlLog:
 
 
 def read_rows(path: str | Path) -> Iterator[dict[str, Any]]:
-    """The parseable object rows of ``path`` in order (torn or foreign lines skipped)."""
-    with open(path, encoding="utf-8", errors="replace") as f:
+    """The parseable object rows of ``path`` in order (torn or foreign lines skipped); a ``.gz`` path (a committed
+    run's log) is read through gzip."""
+    opener = gzip.open if str(path).endswith(".gz") else open
+    with opener(path, "rt", encoding="utf-8", errors="replace") as f:
         for line in f:
             try:
                 row = json.loads(line)

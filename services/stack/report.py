@@ -6,8 +6,6 @@ The learner appends one JSON object per iteration to ``<run_dir>/metrics.jsonl``
 
 from __future__ import annotations
 
-import gzip
-import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -68,21 +66,9 @@ def smooth(ys: list[float], window: int) -> list[float]:
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """Every complete JSON line of ``metrics.jsonl`` (a torn last line after a crash is skipped); a committed
     run's ``metrics.jsonl.gz`` is read when only it exists."""
-    if path.is_file():
-        return list(read_rows(path))
     gz = path.with_name(path.name + ".gz")
-    if gz.is_file():
-        with gzip.open(gz, "rt", encoding="utf-8", errors="replace") as f:
-            rows = []
-            for line in f:
-                try:
-                    row = json.loads(line)
-                except ValueError:
-                    continue
-                if isinstance(row, dict):
-                    rows.append(row)
-            return rows
-    return []
+    src = path if path.is_file() else gz if gz.is_file() else None
+    return list(read_rows(src)) if src is not None else []
 
 
 def _series(rows: list[dict[str, Any]], x_key: str) -> dict[str, tuple[list[float], list[float]]]:
