@@ -104,7 +104,7 @@ def _symmetrised(m: mujoco.MjModel) -> mujoco.MjModel:
         if i == k:  # a centre body: its CoM on the plane
             out.body_ipos[i, 1] = 0.0
             w, x, y, z = m.body_iquat[i]
-            out.body_iquat[i] = (w, 0.0, y, 0.0) / np.linalg.norm((w, y))
+            out.body_iquat[i] = np.array([w, 0.0, y, 0.0]) / np.linalg.norm([w, y])
             continue
         out.body_pos[k] = R @ m.body_pos[i]
         w, x, y, z = m.body_quat[i]
