@@ -67,6 +67,13 @@ class LearnerService:
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.limits = WireLimits.from_config(cfg.transport)
         do, dc, da = policy_dims(cfg)
+        try:  # every joint group is mirror-closed; without augmentation a map that cannot be built only costs
+            mirror: PolicyMirror | None = PolicyMirror.for_joints(joint_group(cfg.env.active_joints))
+        except ValueError as e:  # the ppo/mirror_error metric
+            if cfg.ppo.symmetry_augment:
+                raise
+            log.warning("%s: no mirror maps for env.active_joints (%s); ppo/mirror_error not reported", rt.id, e)
+            mirror = None
         self.core = LearnerCore(
             cfg.ppo,
             cfg.reward,
@@ -74,7 +81,7 @@ class LearnerService:
             critic_obs_dim=dc,
             action_dim=da,
             seed=cfg.run.seed,
-            mirror=PolicyMirror.for_joints(joint_group(cfg.env.active_joints)),
+            mirror=mirror,
         )
         if not resume:
             self._set_aside_previous_run()
