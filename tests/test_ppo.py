@@ -235,6 +235,15 @@ def test_precision_rule_and_auto_probe_choice() -> None:
     assert resolve_precision("fp32") is False and resolve_precision("bf16") is True
     assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 3.0) is True  # 3x faster: bf16
     assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 1.1) is False  # under 1.2x: not worth it
+    # a load burst on the first bf16 timing (3 s instead of 1) does not decide: the rounds alternate, best kept
+    calls: list[bool] = []
+
+    def bursty(bf16: bool) -> float:
+        calls.append(bf16)
+        return (3.0 if len(calls) == 1 else 1.0) if bf16 else 2.0
+
+    assert resolve_precision("auto", bursty) is True
+    assert calls == [True, False] * 3
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16")
 

@@ -20,16 +20,24 @@ from torch import nn
 from common.config import PRECISIONS
 
 
-def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None) -> bool:
+def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None, rounds: int = 3) -> bool:
     """True when a role should run its networks in bf16 autocast: 'bf16' yes, 'fp32' no, 'auto' when
-    ``probe(bf16)`` (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU."""
+    ``probe(bf16)`` (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU.
+
+    The two are timed in ``rounds`` alternating rounds and each keeps its best: a burst of load from a process
+    starting beside it (an actor building its envs) lands on one round of one precision, not on the decision.
+    With one block each, a bench run's learner once chose fp32 that way and ran at 0.73x (bench_e2e)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision: '{precision}' is not one of {list(PRECISIONS)}")
     if precision != "auto":
         return precision == "bf16"
     if probe is None:
         return False
-    return probe(True) * 1.2 < probe(False)
+    best = {True: float("inf"), False: float("inf")}
+    for _ in range(max(1, rounds)):
+        for bf16 in (True, False):
+            best[bf16] = min(best[bf16], probe(bf16))
+    return best[True] * 1.2 < best[False]
 
 
 def autocast(bf16: bool, device_type: str = "cpu") -> contextlib.AbstractContextManager[object]:
