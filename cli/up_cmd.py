@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import time
@@ -237,9 +238,8 @@ def register(app: typer.Typer) -> None:
             console.print(f"[red]{e}[/red]")
             raise typer.Exit(2) from None
         if cfg.env.nthread == -1:  # auto: fixed into the run's config.toml, so a resumed run keeps it
-            threads = auto_nthread(os.cpu_count(), n_actors)
-            overrides.append(f"env.nthread={threads}")
-            cfg = resolve_config(config, [*overrides, f'transport.connect=["{endpoint}"]'])
+            env_cfg = dataclasses.replace(cfg.env, nthread=auto_nthread(os.cpu_count(), n_actors))
+            cfg = dataclasses.replace(cfg, env=env_cfg)
         stack = EmbeddedStack(
             cfg,
             run_dir,

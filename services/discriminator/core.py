@@ -378,8 +378,7 @@ def window_mirror(
     right)."""
     if not cfg.symmetry_augment:
         return None
-    table = manifest.get("xi_layout") or manifest.get("layout") or manifest.get("feature_layout")
-    if features != "kinematic" and table and layout_from_json(table) != XI_LAYOUT:
+    if features != "kinematic" and manifest_layout(manifest) != XI_LAYOUT:
         raise ValueError(
             f"discriminator.symmetry_augment: dataset {dataset_id} has a feature layout the mirror maps do not "
             "know (common/env/symmetry.py is built on common.prior.features.XI_LAYOUT)"
@@ -393,6 +392,13 @@ def window_mirror(
     return mirror
 
 
+def manifest_layout(manifest: Mapping[str, Any]) -> dict[str, slice]:
+    """The per-step feature layout a dataset manifest declares (the service's ``layout``, a file's ``xi_layout``),
+    or the xi layout of ``common.prior.features`` when it carries none."""
+    table = manifest.get("layout") or manifest.get("xi_layout") or manifest.get("feature_layout")
+    return layout_from_json(table) if table else XI_LAYOUT
+
+
 def mask_from_manifest(manifest: Mapping[str, Any], drop_groups: tuple[str, ...], dim: int) -> np.ndarray | None:
     """Keep-mask [dim] dropping ``drop_groups`` (the ablations), from the manifest's K and feature layout.
 
@@ -400,8 +406,7 @@ def mask_from_manifest(manifest: Mapping[str, Any], drop_groups: tuple[str, ...]
     """
     if not drop_groups:
         return None
-    table = manifest.get("layout") or manifest.get("feature_layout")
-    layout = layout_from_json(table) if table else XI_LAYOUT
+    layout = manifest_layout(manifest)
     F = max(int(sl.stop) for sl in layout.values())
     K = int(manifest.get("K") or manifest.get("window") or dim // F)
     if K * F != dim:

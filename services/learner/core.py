@@ -283,17 +283,16 @@ class LearnerCore:
         return out
 
     @torch.no_grad()
-    def mirror_error(self, obs: torch.Tensor) -> float:
+    def mirror_error(self, obs: np.ndarray) -> float:
         """Mean |mu(M o) - M_a mu(o)| over raw observations [N, Do] (normalised as the current policy does):
         0 for a left-right symmetric policy. Reported with or without augmentation, to compare runs."""
         if self.mirror is None:
             return float("nan")
-        o = obs.detach().cpu().numpy()
-        mu = self.actor.mean_net(self.obs_norm.normalize_torch(torch.from_numpy(o).to(self.device)))
-        mu_m = self.actor.mean_net(self.obs_norm.normalize_torch(torch.from_numpy(self.mirror.obs(o)).to(self.device)))
-        perm = torch.from_numpy(self.mirror.actions.perm).to(self.device)
-        sign = torch.from_numpy(self.mirror.actions.sign).to(self.device)
-        return float((mu_m - mu[:, perm] * sign).abs().mean())
+
+        def mean(o: np.ndarray) -> np.ndarray:
+            return self.actor.mean_net(self.obs_norm.normalize_torch(torch.from_numpy(o).to(self.device))).cpu().numpy()
+
+        return float(np.abs(mean(self.mirror.obs(obs)) - self.mirror.actions(mean(obs))).mean())
 
     def update(self) -> dict[str, float]:
         """One PPO update on the next ``chunks_per_update`` chunks; returns the iteration's metrics.
@@ -336,7 +335,7 @@ class LearnerCore:
         metrics.update(self._batch_metrics(chunks, steps, lags))
         if self.mirror is not None:
             sample = chunks[0].obs.reshape(-1, chunks[0].obs.shape[-1])[:: max(1, chunks[0].steps // 512)]
-            metrics["ppo/mirror_error"] = self.mirror_error(torch.from_numpy(sample))
+            metrics["ppo/mirror_error"] = self.mirror_error(sample)
         metrics["ppo/symmetry_augment"] = float(self.augment)
         metrics["ppo/samples"] = float(batch.size)  # env steps, twice that with the mirrors
         metrics["perf/update_seconds"] = now - t0
