@@ -12,7 +12,7 @@ import numpy as np
 import typer
 
 from cli.common_opts import ConfigOpt, SetOpt, resolve_config
-from common.config import Config
+from common.config import Config, RobotConfig
 
 app = typer.Typer(
     help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking; compare runs' curves.",
@@ -237,14 +237,16 @@ def curves(
     if bin_steps <= 0:
         typer.secho("--bin must be > 0 env steps", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
-    rows = {}
+    rows, dts = {}, {}
     for name, run in zip(names, runs, strict=True):
         got = read_metrics(run / "metrics.jsonl")
         if not got:
             typer.secho(f"{run}: no metrics.jsonl(.gz) rows", fg=typer.colors.RED, err=True)
             raise typer.Exit(2)
         rows[name] = got
-    png, table = compare_runs(rows, out / "curves.png", bin_steps=bin_steps, title=" vs ".join(names))
+        cfg_file = run / "config.toml"  # the run's own control period converts its episode lengths to seconds
+        dts[name] = (resolve_config(cfg_file, None).robot if cfg_file.is_file() else RobotConfig()).control_dt
+    png, table = compare_runs(rows, out / "curves.png", control_dt=dts, bin_steps=bin_steps, title=" vs ".join(names))
     from common.store.atomic import atomic_write_text
 
     head = f"# {' vs '.join(names)}\n\nMedians per {bin_steps / 1e6:g}M env steps (`adp eval curves`).\n\n"

@@ -78,7 +78,9 @@ def test_compare_runs_bins_medians_at_equal_env_steps(tmp_path: Path) -> None:
     ]
     b = [{"learner/env_steps_total": s, "episode/length": 100.0, "ppo/kl": 0.01} for s in range(0, 3_000_000, 100_000)]
     b.append({"learner/env_steps_total": 4_100_000, "episode/length": 9999.0})  # one row past 4M: no bin
-    png, table = report.compare_runs({"A": a, "B": b}, tmp_path / "c.png", bin_steps=2e6)
+    png, table = report.compare_runs(
+        {"A": a, "B": b}, tmp_path / "c.png", control_dt={"A": 0.02, "B": 0.02}, bin_steps=2e6
+    )
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| 0–2M | A | 1.0 |" in table and "| 2–4M | A | 10.0 |" in table
     assert "| 0–2M | B | 2.0 | 0.0100 |" in table and "| 2–4M | B | 2.0 | 0.0100 |" in table

@@ -214,9 +214,10 @@ def finalise_run(run_dir: Path, *, extra: dict[str, Any] | None = None) -> dict[
     return {"learning_curves": png, "summary": md}
 
 
-# Run comparison at equal env steps (``adp eval curves``): (title, key, scale, format) per column / panel.
-COMPARE: tuple[tuple[str, str, float, str], ...] = (
-    ("episode length (s)", "episode/length", 0.02, "{:.1f}"),
+# Run comparison at equal env steps (``adp eval curves``): (title, key, scale, format) per column / panel; a scale
+# of None is the run's control period (episode lengths are in control steps).
+COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
+    ("episode length (s)", "episode/length", None, "{:.1f}"),
     ("survival (s)", "episode/survival_s", 1.0, "{:.1f}"),
     ("curriculum level", "episode/curriculum_level", 1.0, "{:.2f}"),
     ("tracking quality q", "episode/tracking_quality", 1.0, "{:.3f}"),
@@ -249,10 +250,16 @@ def binned_medians(rows: list[dict[str, Any]], key: str, edges: np.ndarray, min_
 
 
 def compare_runs(
-    runs: dict[str, list[dict[str, Any]]], out_png: Path, *, bin_steps: float = 2e6, title: str = ""
+    runs: dict[str, list[dict[str, Any]]],
+    out_png: Path,
+    *,
+    control_dt: dict[str, float],
+    bin_steps: float = 2e6,
+    title: str = "",
 ) -> tuple[Path, str]:
     """Per-bin medians of the ``COMPARE`` metrics of several runs on one env-step axis: a PNG (one panel per
-    metric, one line per run) and a Markdown table (one row per bin and run), up to the longest run."""
+    metric, one line per run) and a Markdown table (one row per bin and run), up to the longest run.
+    ``control_dt``: each run's control period in s (its config's ``robot.control_dt``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -266,14 +273,20 @@ def compare_runs(
     if edges.size < 2:
         edges = np.array([0.0, bin_steps])
     mids = (edges[:-1] + edges[1:]) / 2
-    med = {name: {key: binned_medians(rows, key, edges) for _, key, _, _ in COMPARE} for name, rows in runs.items()}
+    med = {
+        name: {
+            key: binned_medians(rows, key, edges) * (control_dt[name] if scale is None else scale)
+            for _, key, scale, _ in COMPARE
+        }
+        for name, rows in runs.items()
+    }
     shown = [c for c in COMPARE if any(np.isfinite(med[n][c[1]]).any() for n in runs)]
     cols = min(3, len(shown)) or 1
     nrows = max(1, math.ceil(len(shown) / cols))
     fig, axes = plt.subplots(nrows, cols, figsize=(5.0 * cols, 3.3 * nrows), squeeze=False)
-    for ax, (label, key, scale, _) in zip(axes.flat, shown, strict=False):
+    for ax, (label, key, _, _) in zip(axes.flat, shown, strict=False):
         for name in runs:
-            ys = med[name][key] * scale
+            ys = med[name][key]
             ok = np.isfinite(ys)
             ax.plot(mids[ok] / 1e6, ys[ok], marker="o", ms=3, lw=1.4, label=name)
         ax.set_title(label, fontsize=10)
@@ -294,7 +307,7 @@ def compare_runs(
     lines = [head, "|---|---|" + "---:|" * len(shown)]
     for i in range(len(mids)):
         for name in runs:
-            vals = [med[name][key][i] * scale for _, key, scale, _ in shown]
+            vals = [med[name][key][i] for _, key, _, _ in shown]
             if not any(np.isfinite(v) for v in vals):
                 continue
             cells = [fmt.format(v) if np.isfinite(v) else "" for v, (_, _, _, fmt) in zip(vals, shown, strict=True)]
