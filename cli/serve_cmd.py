@@ -46,11 +46,12 @@ def _serve(
     from services.runtime import ServiceRuntime
 
     try:
-        rt = ServiceRuntime(cfg, role=role, instance_id=instance_id, metrics_port=metrics_port, connect=connect)
+        rt = ServiceRuntime(
+            cfg, role=role, instance_id=instance_id, metrics_port=metrics_port, connect=connect, handle_signals=True
+        )
     except TransportError as e:
         typer.secho(f"cannot reach the zenoh router: {e}", fg=typer.colors.RED, err=True)
         raise typer.Exit(3) from e
-    rt.install_signal_handlers()
     try:
         module.run(cfg, rt, **options)
     finally:

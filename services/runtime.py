@@ -113,10 +113,13 @@ class ServiceRuntime:
         instance_id: str | None = None,
         metrics_port: int | None = None,
         connect: Sequence[str] | None = None,
+        handle_signals: bool = False,
     ) -> None:
         self.cfg, self.role = cfg, role
         self.id = instance_id or default_instance_id(role)
         self.stop = threading.Event()
+        if handle_signals:  # before the liveliness token: whoever sees the token may SIGTERM us at once
+            self.install_signal_handlers()
         self.started = time.time()
         self.version = 0
         self._metric_sources: list[Callable[[], Mapping[str, float]]] = []

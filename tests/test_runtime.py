@@ -105,3 +105,36 @@ def test_runtime_liveliness_status_admin_and_metrics(router_cfg: Config) -> None
         assert wait_until(lambda: ("learner", "learner-t") not in list_alive(client, timeout=1.0), 20.0)
     finally:
         client.close()
+
+
+def test_signal_handlers_are_in_place_before_the_liveliness_token(
+    router_cfg: Config, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Whoever sees a service's token may SIGTERM it at once (a supervisor, a test): the handler that turns the
+    signal into ``rt.stop`` must already be installed, or the default action kills the process mid-start (exit -15).
+    """
+    import signal
+
+    import services.runtime as runtime
+
+    seen: list[object] = []
+    real_declare = runtime.declare_alive
+
+    def declare(*a: object, **kw: object) -> object:
+        seen.append(signal.getsignal(signal.SIGTERM))
+        return real_declare(*a, **kw)  # type: ignore[arg-type]
+
+    old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    monkeypatch.setattr(runtime, "declare_alive", declare)
+    try:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        rt = ServiceRuntime(router_cfg, role="actor", instance_id="actor-sig", handle_signals=True)
+        try:
+            assert seen and seen[0] is not signal.SIG_DFL, "token declared while SIGTERM still had its default action"
+            signal.raise_signal(signal.SIGTERM)  # the handler now only sets stop
+            assert rt.stop.is_set()
+        finally:
+            rt.close()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
