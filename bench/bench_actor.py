@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -27,18 +28,28 @@ from common.robot import names, pose
 from services.actor.core import ActorCore
 
 
+def env_action_scales(cfg: Any, model: mujoco.MjModel) -> np.ndarray:
+    """The env's rad-per-unit-action of the driven joints (common/env/actions.py), for the raw workload."""
+    from common.env.actions import model_action_scales
+
+    idx = names.RobotIndex.from_model(model)
+    return model_action_scales(
+        cfg.env.action_scale_mode, cfg.env.action_scale, model, idx.actuator[idx.group(cfg.env.active_joints)]
+    )
+
+
 def raw_mj_step(
     model: mujoco.MjModel,
     settled: np.ndarray,
     seconds: float,
     *,
     active: np.ndarray,
-    action_scale: float,
+    action_scales: np.ndarray,
     substeps: int,
 ) -> tuple[float, float]:
     """(wall, CPU) mj_step/s of one MjData on this core, on the actor's workload: servo targets = default pose
-    + action_scale * N(0, 1) on the active joints (a fresh policy's sigma = 1), new every control step; reset
-    when it falls."""
+    + s_j N(0, 1) on the active joints (s_j: the env's per-joint action scales; sigma 1), new every control
+    step; reset when it falls."""
     d = mujoco.MjData(model)
     idx = names.RobotIndex.from_model(model)
     rng = np.random.default_rng(0)
@@ -52,7 +63,7 @@ def raw_mj_step(
         d.ctrl[idx.actuator] = q_default
 
     reset()
-    noise = rng.normal(size=(4096, active.size)) * action_scale  # drawn up front: time only the physics
+    noise = rng.normal(size=(4096, active.size)) * np.asarray(action_scales)  # drawn up front: time only the physics
     n, k, t0, c0 = 0, 0, time.perf_counter(), time.process_time()
     zq, zz = idx.base_qpos + 2, idx.pelvis
     while time.perf_counter() - t0 < seconds:
@@ -114,7 +125,7 @@ def main() -> None:
         res = []
         for _ in range(args.rounds):  # alternate, so load changes on a shared machine hit both sides
             rw, rc = raw_mj_step(
-                model, settled, args.raw_seconds, active=active, action_scale=cfg.env.action_scale, substeps=S
+                model, settled, args.raw_seconds, active=active, action_scales=env_action_scales(cfg, model), substeps=S
             )
             aw, ac = actor_rate(core, chunks, args.chunk)
             res.append((rw, aw, aw * S / (rw * th), rc, ac, ac * S / rc))

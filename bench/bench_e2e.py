@@ -34,7 +34,7 @@ from bench.stack_run import ROOT, child_env, chunks_per_update, run_up, throughp
 
 def raw_worker(seconds: float) -> None:
     """One core's raw mj_step/s on the actor workload, printed as JSON (run as a child process)."""
-    from bench.bench_actor import raw_mj_step
+    from bench.bench_actor import env_action_scales, raw_mj_step
     from common.config import load_config
     from common.robot import model as robot_model
     from common.robot import names
@@ -48,7 +48,7 @@ def raw_worker(seconds: float) -> None:
         settled,
         seconds,
         active=active,
-        action_scale=cfg.env.action_scale,
+        action_scales=env_action_scales(cfg, model),
         substeps=robot_model.substeps(cfg.robot),
     )
     print(json.dumps({"wall": wall, "cpu": cpu}))

@@ -43,6 +43,8 @@ Direction = Literal["+x", "-x", "+y", "-y"]
 # Named joint groups of common.robot.names.JOINT_GROUPS.
 JointGroup = Literal["legs_waist", "all", "legs", "waist", "arms"]
 RobotModel = Literal["g1", "menagerie"]
+# Policy action -> joint target offset (common/env/actions.py): one scale for all joints, or per joint by torque.
+ActionScaleMode = Literal["uniform", "effort"]
 Integrator = Literal["implicitfast", "Euler", "implicit", "RK4"]
 Cone = Literal["pyramidal", "elliptic"]
 Curriculum = Literal["survival", "off"]
@@ -100,6 +102,11 @@ class EnvConfig:
         "legs_waist",
     )
     action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
+    action_scale_mode: ActionScaleMode = doc(
+        "uniform: every joint's offset is action_scale * a; effort: action_scale * tau_max / kp * a per joint "
+        "(a unit action asks the same share of each motor's limit, mjlab's G1; common/env/actions.py)",
+        "uniform",
+    )
     seed: int = doc("random seed of the environments", 0)
     nthread: int = doc(
         "mujoco.rollout threads stepping this actor's envs: N >= 1, 0 = the calling thread, -1 = auto (adp up: "

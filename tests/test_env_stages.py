@@ -14,6 +14,7 @@ from env_golden import GOLDEN, scenarios
 from common.config import EnvConfig, load_config
 from common.env import dynamics, events, randomisation, rewards
 from common.env.env import G1Env
+from common.robot import names
 
 
 def test_step_reproduces_the_recorded_rollout_bitwise() -> None:
@@ -62,6 +63,30 @@ def test_actions_stage_clips_delays_and_targets() -> None:
     np.testing.assert_array_equal(target[1, env.active], env.q_default[env.active] + scale * 0.4)
     inactive = np.setdiff1d(np.arange(29), env.active)
     np.testing.assert_array_equal(target[:, inactive], np.tile(env.q_default[inactive], (2, 1)))
+    env.close()
+
+
+def test_effort_action_scale_asks_the_same_share_of_every_motor_limit() -> None:
+    """env.action_scale_mode = effort: q* = q_default + action_scale * tau_max / kp * a, per driven joint; by
+    hand from the figures sheet: a hip pitch (tau_max 88, kp 75) moves 0.25 * 88 / 75 = 0.29333 rad per unit
+    action, a knee (139, 75) 0.46333, an ankle (50, 20) 0.625, the waist roll (50, 75) 0.16667."""
+    env = _env(*QUIET, 'env.action_scale_mode="effort"', randomise=False)
+    a, target = env._actions(np.ones((2, env.A)))
+    joints = [names.JOINT_NAMES[j] for j in env.active]
+    by_hand = {
+        "left_hip_pitch_joint": 0.25 * 88 / 75,
+        "left_knee_joint": 0.25 * 139 / 75,
+        "right_ankle_pitch_joint": 0.25 * 50 / 20,
+        "right_ankle_roll_joint": 0.25 * 50 / 20,
+        "waist_roll_joint": 0.25 * 50 / 75,
+    }
+    for name, s in by_hand.items():
+        j = joints.index(name)
+        assert target[0, env.active[j]] - env.q_default[env.active[j]] == pytest.approx(s, rel=1e-12)
+    # at unit action the servo from rest asks kp * s = 0.25 tau_max of every driven motor
+    kp = env.model0.actuator_gainprm[env.idx.actuator[env.active], 0]
+    tau = env.model0.actuator_forcerange[env.idx.actuator[env.active], 1]
+    np.testing.assert_allclose(kp * (target[0, env.active] - env.q_default[env.active]), 0.25 * tau, rtol=1e-12)
     env.close()
 
 

@@ -29,7 +29,15 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path, np.nd
     from services.learner.core import LearnerCore
 
     tmp = tmp_path_factory.mktemp("export")
-    cfg = load_config(None, ["ppo.actor_hidden=[64, 32]", "ppo.critic_hidden=[16]", "env.action_scale=0.3"])
+    cfg = load_config(
+        None,
+        [
+            "ppo.actor_hidden=[64, 32]",
+            "ppo.critic_hidden=[16]",
+            "env.action_scale=0.3",
+            'env.action_scale_mode="effort"',
+        ],
+    )
     env = G1Env(cfg, num_envs=8, seed=3)
     rng = np.random.default_rng(0)
     recorded = []
@@ -72,8 +80,17 @@ def reference(cfg: Config, path: Path, obs: np.ndarray) -> tuple[np.ndarray, np.
     act = load_policy(str(path), cfg, obs.shape[1], len(active))
     a = np.clip(act(obs).astype(np.float64), -cfg.env.action_clip, cfg.env.action_clip)
     targets = np.tile(standing_joint_targets(), (obs.shape[0], 1))
-    targets[:, active] += cfg.env.action_scale * a
+    targets[:, active] += sheet_scales(cfg) * a
     return targets, a
+
+
+def sheet_scales(cfg: Config) -> np.ndarray:
+    """s_j = action_scale * tau_max / kp from the figures sheet itself (not the compiled model the env reads)."""
+    from common.robot import names
+    from common.robot.mjcf import joint_spec
+
+    specs = [joint_spec(j) for j in names.joint_group(cfg.env.active_joints)]
+    return np.array([cfg.env.action_scale * float(sp["torque"]) / float(sp["kp"]) for sp in specs])
 
 
 def test_onnx_agrees_with_the_torch_policy(
@@ -114,7 +131,9 @@ def test_onnx_agrees_with_the_torch_policy(
     terms = {t["name"]: (t["start"], t["stop"]) for t in meta["observation"]["terms"]}
     assert terms["gyro"] == (0, 3) and terms["command"] == (Do - 5, Do - 2) and terms["clock"] == (Do - 2, Do)
     assert terms["prev_action"] == (Do - 5 - len(meta["active_joints"]), Do - 5)
-    assert meta["action_scale"] == 0.3 and meta["control_dt"] == cfg.robot.control_dt
+    assert np.allclose(meta["action_scale"], sheet_scales(cfg)) and meta["action_scale_mode"] == "effort"
+    assert meta["action_scale"][4] == pytest.approx(0.3 * 50 / 20)  # left ankle pitch: tau_max 50 N m, kp 20
+    assert meta["control_dt"] == cfg.robot.control_dt
     assert len(meta["pd"]["kp"]) == len(meta["joint_names"]) == len(meta["default_pose"]) == 29
     assert all(k > 0 for k in meta["pd"]["kp"]) and all(d > 0 for d in meta["pd"]["kd"])
     # the recorded obs really follow the layout: gravity is a unit vector, joint_pos is relative to the default
@@ -147,6 +166,8 @@ def test_play_runs_the_exported_file(
             "64x48",
             "--set",
             "env.action_scale=0.3",
+            "--set",
+            'env.action_scale_mode="effort"',
         ],
         capture_output=True,
         text=True,
@@ -160,13 +181,29 @@ def test_play_runs_the_exported_file(
 
     with pytest.raises(ExportError, match="active_joints"):
         onnx_controller(out, rec.shape[1] + 14, 29)
+    # and a graph for other action scales (the uniform 0.3 of the same config without the effort mode)
+    with pytest.raises(ExportError, match="action_scale_mode"):
+        onnx_controller(out, rec.shape[1], 15, np.full(15, 0.3))
+    onnx_controller(out, rec.shape[1], 15, sheet_scales(cfg))  # its own scales pass
 
 
 def test_cli_export(setup: tuple[Config, Path, np.ndarray], tmp_path: Path) -> None:
     cfg, ckpt, _ = setup
     out = tmp_path / "cli.onnx"
     res = subprocess.run(
-        [sys.executable, "-m", "cli.main", "export", str(ckpt), "--onnx", str(out), "--set", "env.action_scale=0.3"],
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "export",
+            str(ckpt),
+            "--onnx",
+            str(out),
+            "--set",
+            "env.action_scale=0.3",
+            "--set",
+            'env.action_scale_mode="effort"',
+        ],
         capture_output=True,
         text=True,
         cwd=ROOT,

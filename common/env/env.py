@@ -20,8 +20,8 @@ import mujoco.rollout
 import numpy as np
 
 from common.config import Config
+from common.env import actions, dynamics, frames, observations, perturbations, randomisation, rewards, terminations
 from common.env import commands as cmd_mod
-from common.env import dynamics, frames, observations, perturbations, randomisation, rewards, terminations
 from common.env.events import EventManager
 from common.prior import features
 from common.reference.srbd import Gait
@@ -83,6 +83,9 @@ class G1Env:
         self.sensors = dynamics.SensorReadout.from_model(self.model0)
         self.active = self.idx.group(ec.active_joints)  # [A] positions within the 29 joints
         self.A = int(self.active.size)
+        self.action_scales = actions.model_action_scales(  # [A] rad per unit action, nominal servo figures
+            ec.action_scale_mode, ec.action_scale, self.model0, self.idx.actuator[self.active]
+        )
         self.noise = observations.noise_levels(self.A, ec.obs_noise)  # [Do]
         self.q_default = pose.standing_joint_targets()  # [29]
         self.settled = robot_model.settle_standing(self.model0)  # [nq] static equilibrium under the servos
@@ -255,7 +258,7 @@ class G1Env:
         self.hist[0] = a
         applied = self.hist[self.dr.delay, np.arange(self.E)]  # [E, A]
         target = np.tile(self.q_default, (self.E, 1))  # [E, 29]
-        target[:, self.active] += ec.action_scale * applied
+        target[:, self.active] += self.action_scales * applied  # q* = q_default + s_j a_j
         return a, target
 
     def _physics(self, target: np.ndarray) -> np.ndarray:

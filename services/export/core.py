@@ -2,7 +2,7 @@
 
 The graph maps the raw actor observation o [N, Do] (common/env/observations.py, unnormalised, SI units) to
 
-    joint_targets [N, 29] = default_pose + action_scale · S(clip(mu(clip((o - mean) / std, ±obs_clip)), ±action_clip))
+    joint_targets [N, 29] = default_pose + S(s ⊙ clip(mu(clip((o - mean) / std, ±obs_clip)), ±action_clip))
     action        [N, A]  = clip(mu(...), ±action_clip)
 
 exactly what ``G1Env.step`` does with a policy action (S scatters the A active joints into the 29 in
@@ -66,7 +66,7 @@ class PolicyGraph(nn.Module):
         std: np.ndarray,
         obs_clip: float,
         action_clip: float,
-        action_scale: float,
+        action_scale: np.ndarray,
         default_pose: np.ndarray,
         active: np.ndarray,
     ) -> None:
@@ -76,8 +76,10 @@ class PolicyGraph(nn.Module):
         self.register_buffer("obs_std", torch.as_tensor(np.asarray(std), dtype=torch.float32))
         A = int(np.asarray(active).size)
         scatter = torch.zeros(A, 29)
-        scatter[torch.arange(A), torch.as_tensor(np.asarray(active), dtype=torch.long)] = float(action_scale)
-        self.register_buffer("scatter", scatter)  # [A, 29]: action_scale on (i, active[i]), exact zeros elsewhere
+        scales = np.broadcast_to(np.asarray(action_scale, np.float64), (A,))
+        scales_t = torch.as_tensor(scales.copy(), dtype=torch.float32)
+        scatter[torch.arange(A), torch.as_tensor(np.asarray(active), dtype=torch.long)] = scales_t
+        self.register_buffer("scatter", scatter)  # [A, 29]: s_i on (i, active[i]), exact zeros elsewhere
         self.register_buffer("default_pose", torch.as_tensor(np.asarray(default_pose), dtype=torch.float32))
         self.obs_clip, self.action_clip = float(obs_clip), float(action_clip)
 
@@ -90,6 +92,18 @@ class PolicyGraph(nn.Module):
         o = ((obs - self.obs_mean) / self.obs_std).clamp(-self.obs_clip, self.obs_clip)  # [N, Do]
         a = self.mean_net(o).clamp(-self.action_clip, self.action_clip)  # [N, A]
         return self.default_pose + a @ self.scatter, a  # [N, 29], [N, A]
+
+
+def action_scales(cfg: Config) -> np.ndarray:
+    """s [A], rad per unit action of the driven joints, exactly as the env scales them (common/env/actions.py)."""
+    from common.env.actions import model_action_scales
+    from common.robot.model import load_model
+
+    model = load_model(cfg.robot)
+    idx = names.RobotIndex.from_model(model)
+    return model_action_scales(
+        cfg.env.action_scale_mode, cfg.env.action_scale, model, idx.actuator[idx.group(cfg.env.active_joints)]
+    )
 
 
 def build_graph(checkpoint: str, cfg: Config) -> tuple[PolicyGraph, int, int, dict[str, Any]]:
@@ -112,7 +126,7 @@ def build_graph(checkpoint: str, cfg: Config) -> tuple[PolicyGraph, int, int, di
         norm.std(),
         norm.clip,
         cfg.env.action_clip,
-        cfg.env.action_scale,
+        action_scales(cfg),
         standing_joint_targets(),
         active,
     ).eval()
@@ -169,7 +183,8 @@ def description(cfg: Config, Do: int, A: int, facts: dict[str, Any]) -> dict[str
             "torque_limit": [float(x) for x in model.actuator_forcerange[act, 1]],
             "law": "tau = clip(kp (joint_target - q) - kd qdot, -torque_limit, torque_limit)",
         },
-        "action_scale": float(cfg.env.action_scale),
+        "action_scale": [float(x) for x in action_scales(cfg)],  # rad per unit action, per active joint
+        "action_scale_mode": cfg.env.action_scale_mode,
         "action_clip": float(cfg.env.action_clip),
         "control_dt": float(cfg.robot.control_dt),
         "physics_dt": float(cfg.robot.physics_dt),
@@ -234,8 +249,12 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return out
 
 
-def onnx_controller(path: str | Path, obs_dim: int, action_dim: int) -> Callable[[np.ndarray], np.ndarray]:
-    """obs [E, Do] -> the graph's ``action`` [E, A] through onnxruntime (``adp play --onnx``)."""
+def onnx_controller(
+    path: str | Path, obs_dim: int, action_dim: int, action_scales: np.ndarray | None = None
+) -> Callable[[np.ndarray], np.ndarray]:
+    """obs [E, Do] -> the graph's ``action`` [E, A] through onnxruntime (``adp play --onnx``). With
+    ``action_scales`` (the env's, rad per unit action) a graph exported for other scales is refused: its actions
+    would drive the joints by the wrong amounts."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -251,6 +270,16 @@ def onnx_controller(path: str | Path, obs_dim: int, action_dim: int) -> Callable
     a_out = next(o for o in sess.get_outputs() if o.name == "action").shape[1]
     if isinstance(a_out, int) and a_out != action_dim:
         raise ExportError(f"'{path}': graph gives {a_out} actions, the env takes {action_dim}")
+    if action_scales is not None:
+        meta = sess.get_modelmeta().custom_metadata_map
+        if METADATA_KEY in meta:
+            theirs = np.atleast_1d(np.asarray(json.loads(meta[METADATA_KEY]).get("action_scale"), np.float64))
+            ours = np.asarray(action_scales, np.float64)
+            if theirs.size not in (1, ours.size) or not np.allclose(np.broadcast_to(theirs, ours.shape), ours):
+                raise ExportError(
+                    f"'{path}': graph was exported for action scales {np.round(theirs, 3).tolist()}, the env uses "
+                    f"{np.round(ours, 3).tolist()} (check env.action_scale and env.action_scale_mode)"
+                )
 
     def act(obs: np.ndarray) -> np.ndarray:
         out = sess.run(["action"], {"obs": np.asarray(obs, np.float32)})[0]

@@ -117,9 +117,10 @@ def controller(
 ) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
     """(obs [E, Do] -> actions [E, A], default command [3]) for a checkpoint, scripted:stand or an .onnx file."""
     if spec.endswith(".onnx"):
-        from services.export.core import onnx_controller
+        from services.export.core import action_scales, onnx_controller
 
-        return onnx_controller(spec, obs_dim, action_dim), np.asarray(cfg.eval.command, np.float64)
+        act = onnx_controller(spec, obs_dim, action_dim, action_scales(cfg))
+        return act, np.asarray(cfg.eval.command, np.float64)
     from services.eval.rollout import make_controller
 
     return make_controller(spec, cfg, obs_dim, action_dim)
