@@ -120,6 +120,7 @@ def test_every_option_string_is_a_literal() -> None:
         "robot.integrator",
         "robot.cone",
         "env.active_joints",
+        "env.action_scale_mode",
         "env.command_curriculum",
         "env.device",
         "env.curriculum",
