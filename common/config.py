@@ -49,6 +49,7 @@ Integrator = Literal["implicitfast", "Euler", "implicit", "RK4"]
 Cone = Literal["pyramidal", "elliptic"]
 Curriculum = Literal["survival", "off"]
 CommandCurriculum = Literal["tracking", "off"]
+PushCurriculumMode = Literal["level", "success"]
 DiscInput = Literal["dynamics", "kinematic"]
 DiscNormaliser = Literal["reference", "pooled"]
 UpdateTrigger = Literal["windows", "iteration"]
@@ -171,6 +172,19 @@ class EnvConfig:
     push_dv_start: float = doc("max planar push |dv| in m/s at curriculum level 0 (0 with end: off)", 0.0)
     push_dv_end: float = doc("max planar push |dv| in m/s at curriculum level 1", 3.0)
     push_dv_z: float = doc("max vertical push |dv_z| in m/s (0: planar pushes only)", 0.0)
+    push_curriculum: PushCurriculumMode = doc(
+        "what sets the largest push: 'level' (the survival curriculum's level, with DR and noise) or 'success' (its "
+        "own level p, max |dv| = push_dv_start + (push_dv_end - push_dv_start) p, following the fraction of "
+        "pushes survived; common/env/curriculum.py PushCurriculum)",
+        "level",
+    )
+    push_success_window_s: float = doc(
+        "a push of at least push_success_min_dv is failed by a fall within this many seconds, else survived", 2.0
+    )
+    push_success_min_dv: float = doc("pushes below this |dv| (m/s) are not counted as recovery trials", 0.25)
+    push_success_up: float = doc("the push level rises while at least this fraction of pushes is survived", 0.8)
+    push_success_down: float = doc("the push level falls while less than this fraction is survived", 0.6)
+    push_curriculum_step: float = doc("push level change per rollout chunk ('success' mode)", 0.005)
     # Domain randomisation: each a half-width; 0 disables it.
     dr_friction: float = doc("floor/foot friction scale ~ U(1 - x, 1 + x)", 0.3)
     dr_link_mass: float = doc("every link mass (and inertia) scale ~ U(1 - x, 1 + x)", 0.1)

@@ -12,8 +12,10 @@ from common.config import ConfigError, load_config
 from common.env import commands, randomisation, rewards
 from common.env.curriculum import (
     CommandCurriculum,
+    PushCurriculum,
     SurvivalCurriculum,
     next_level,
+    push_outcomes,
     survival_time_s,
     tracking_quality,
 )
@@ -93,6 +95,77 @@ def test_curriculum_off_keeps_level_one() -> None:
     try:
         actor.init_policy(seed=0)
         assert actor.env.level == 1.0 and "curriculum_level" not in actor.rollout(2).get("episode_stats", {})
+    finally:
+        actor.close()
+
+
+# --- push recovery -------------------------------------------------------------------------------------------------
+
+
+def test_push_outcomes_decide_each_push_once() -> None:
+    # window 100 steps, pushes below 0.25 m/s not counted. Envs: 0 falls 30 steps after a 1 m/s push (failed);
+    # 1 reaches 100 steps after one without a fall (survived); 2 falls 101 steps after (not the push's fall);
+    # 3 falls 10 steps after a 0.2 m/s push (too small to count); 4 is at step 99, undecided; 5 falls at 100 (failed)
+    age = np.array([30, 100, 101, 10, 99, 100])
+    fell = np.array([True, False, True, True, False, True])
+    dv = np.array([1.0, 1.5, 1.0, 0.2, 2.0, 0.25])
+    assert push_outcomes(age, fell, dv, window_steps=100, min_dv=0.25) == (1, 2)
+    # the same push one step later: env 1 is past its window (already counted), env 4 now survives
+    assert push_outcomes(age + 1, np.zeros(6, bool), dv, window_steps=100, min_dv=0.25) == (1, 0)
+
+
+def test_push_curriculum_rises_while_pushes_are_survived_and_backs_off() -> None:
+    c = PushCurriculum(up=0.8, down=0.6, step=0.1)
+    assert c.observe(0, 0) == pytest.approx(0.1)  # nothing decided yet: no failure seen, p leaves 0
+    for _ in range(3):
+        c.observe(9, 1)  # 90 % survived
+    assert c.level == pytest.approx(0.4) and c.success == pytest.approx(0.9)
+    # counts (decay 0.9): survived 9 + 8.1 + 7.29 = 24.39 of 10 + 9 + 8.1 = 27.1; then 20 pushes all failed:
+    # 0.9 * 24.39 = 21.951 of 0.9 * 27.1 + 20 = 44.39, a rate of 0.4945 < 0.6: down
+    c.observe(0, 20)
+    assert c.success == pytest.approx(21.951 / 44.39) and c.level == pytest.approx(0.3)
+    # 20 survived: (0.9 * 21.951 + 20) / (0.9 * 44.39 + 20) = 39.756 / 59.951 = 0.663, in [0.6, 0.8): unchanged
+    c.observe(20, 0)
+    assert c.success == pytest.approx(39.7559 / 59.951) and c.level == pytest.approx(0.3)
+    lo = PushCurriculum(up=0.8, down=0.6, step=0.5, level=0.2)
+    assert lo.observe(0, 5) == 0.0  # clipped at 0
+
+
+def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:
+    from services.actor.core import ActorCore
+
+    # pushes due every step or two; the perturbation level is 1 (curriculum off: pushes up to 3 m/s in level
+    # mode), so the push size comes from the push level alone
+    cfg = load_config(None, ["env.push_interval_s=[0.02, 0.04]", 'env.push_curriculum="success"', "env.curriculum=off"])
+    actor = ActorCore(cfg, "push-curriculum", num_envs=16, seed=0)
+    try:
+        actor.init_policy(seed=0)
+        assert actor.env.push_level == 0.0 and actor.env.level == 1.0
+        stats = actor.rollout(10)["episode_stats"]
+        assert stats["push_level"] == 0.0
+        assert np.all(actor.env.pushes.last_dv == 0.0)  # p = 0: pushes of size 0, none counted as a trial
+        assert actor.env.push_level > 0.0  # nothing failed: p rose after the chunk
+        actor.env.push_level = 0.5  # max |dv| 1.5 m/s (level 1 alone would give U(0, 3): P(16 below 1.5) = 2^-16)
+        actor.rollout(10)
+        dv = np.linalg.norm(actor.env.pushes.last_dv[:, :2], axis=1)
+        assert np.all(dv <= 1.5) and np.any(dv > 0.5)
+    finally:
+        actor.close()
+
+
+def test_push_success_is_reported_in_level_mode_too() -> None:
+    from services.actor.core import ActorCore
+
+    # every push large, a window of one step: with a random policy the trials are decided within a few chunks
+    cfg = load_config(
+        None, ["env.push_interval_s=[0.02, 0.04]", "env.curriculum=off", "env.push_success_window_s=0.02"]
+    )
+    actor = ActorCore(cfg, "push-success", num_envs=4, seed=0)
+    try:
+        actor.init_policy(seed=0)
+        stats = actor.rollout(20)["episode_stats"]
+        assert "push_level" not in stats and actor.env.push_level is None
+        assert 0.0 <= stats["push_success"] <= 1.0 and stats["push_trials"] >= 1.0
     finally:
         actor.close()
 

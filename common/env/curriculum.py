@@ -1,7 +1,9 @@
 """Curricula of the actor environments, each driven by a measured quantity (issue: training that works).
 
 Perturbations (``SurvivalCurriculum``) follow the survival time; the command modes sampled
-(``CommandCurriculum``) follow how well the policy tracks the commands it is already given.
+(``CommandCurriculum``) follow how well the policy tracks the commands it is already given; with
+``env.push_curriculum = "success"`` the push magnitude has its own level (``PushCurriculum``), which follows the
+fraction of pushes the policy survives.
 
 One level l in [0, 1] scales every perturbation of the actor environments: domain-randomisation half-widths,
 observation noise, the largest action delay and the largest push. The level follows the policy's *survival time*:
@@ -57,6 +59,59 @@ class SurvivalCurriculum:
     @property
     def survival_s(self) -> float:
         return survival_time_s(self.falls, self.steps, self.dt, self.cap_s)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Push recovery
+
+
+def push_outcomes(
+    age_steps: np.ndarray, fell: np.ndarray, dv: np.ndarray, *, window_steps: int, min_dv: float
+) -> tuple[int, int]:
+    """(survived, failed) pushes decided at this control step. ``age_steps`` [E]: control steps since each env's
+    last push, counted at this step (1 on the first step after it); ``fell`` [E]: this step ended in a fall;
+    ``dv`` [E]: that push's planar |dv| (m/s). A push of at least ``min_dv`` fails when a fall comes within
+    ``window_steps`` of it and is survived when its age reaches ``window_steps`` without one; each push is
+    decided once (a fall resets the env, which forgets its push)."""
+    age, fell, dv = np.asarray(age_steps), np.asarray(fell, bool), np.asarray(dv)
+    counted = dv >= min_dv
+    failed = counted & fell & (age <= window_steps)
+    survived = counted & ~fell & (age == window_steps)
+    return int(survived.sum()), int(failed.sum())
+
+
+@dataclass
+class PushCurriculum:
+    """The push level p in [0, 1] (largest push p * env.push_dv_end) and the exponentially weighted counts of
+    survived and decided pushes (decay per chunk). p rises by ``step`` per chunk while the success rate is at
+    least ``up``, falls while it is below ``down``: the policy trains on the pushes at the edge of what it
+    recovers from, whatever else makes it fall. Before any push of note is decided the rate counts as 1 (no
+    failure seen), so p leaves 0."""
+
+    up: float
+    down: float
+    step: float
+    decay: float = 0.9
+    level: float = 0.0
+    survived: float = 0.0
+    decided: float = 0.0
+
+    def observe(self, survived: int, failed: int) -> float:
+        """Fold one chunk's push outcomes in; returns the new level."""
+        self.survived = self.decay * self.survived + float(survived)
+        self.decided = self.decay * self.decided + float(survived + failed)
+        rate = self.success
+        if rate >= self.up:
+            self.level += self.step
+        elif rate < self.down:
+            self.level -= self.step
+        self.level = float(min(1.0, max(0.0, self.level)))
+        return self.level
+
+    @property
+    def success(self) -> float:
+        """Weighted fraction of decided pushes survived (1 before any was decided)."""
+        return self.survived / self.decided if self.decided > 0.0 else 1.0
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -76,6 +76,7 @@ class G1Env:
         # curriculum level in [0, 1] scaling DR, observation noise, action delay and pushes (common/env/curriculum.py);
         # 1 unless the actor's curriculum sets it
         self.level = 1.0
+        self.push_level: float | None = None  # set by a push curriculum of its own (env.push_curriculum)
         self.model0 = robot_model.load_model(cfg.robot)
         self.S = robot_model.substeps(cfg.robot)
         self.dt = cfg.robot.control_dt

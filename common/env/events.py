@@ -48,6 +48,7 @@ class EventTarget(Protocol):
     model0: mujoco.MjModel
     rng: np.random.Generator
     level: float
+    push_level: float | None  # the push curriculum's own level (None: pushes follow ``level``)
 
     def push(self, env_ids: np.ndarray, dv: np.ndarray) -> None: ...
 
@@ -127,11 +128,13 @@ def reset_yaw(env: EventTarget, ids: np.ndarray) -> None:
 
 def push(env: EventTarget, ids: np.ndarray) -> None:
     """Base velocity impulse, uniform planar direction, |dv_xy| ~ U(0, max) with max following the curriculum level
-    from ``push_dv_start`` to ``push_dv_end``, dv_z ~ U(-push_dv_z, push_dv_z) (both maxima 0: no push, no draws)."""
+    (or the push curriculum's own, ``env.push_level``, when it is set) from ``push_dv_start`` to ``push_dv_end``,
+    dv_z ~ U(-push_dv_z, push_dv_z) (both maxima 0: no push, no draws)."""
     ec = env.cfg.env
     if max(ec.push_dv_start, ec.push_dv_end) <= 0.0:
         return
-    max_dv = perturbations.curriculum_max_dv(env.level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end)
+    level = env.level if env.push_level is None else env.push_level
+    max_dv = perturbations.curriculum_max_dv(level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end)
     env.push(ids, perturbations.sample_push(env.rng, ids.size, max_dv, ec.push_dv_z))
 
 

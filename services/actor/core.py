@@ -21,7 +21,13 @@ import torch
 from common import methods
 from common.config import Config
 from common.devices import resolve_device
-from common.env.curriculum import CommandCurriculum, SurvivalCurriculum, tracking_quality
+from common.env.curriculum import (
+    CommandCurriculum,
+    PushCurriculum,
+    SurvivalCurriculum,
+    push_outcomes,
+    tracking_quality,
+)
 from common.env.env import G1Env
 from common.prior import features
 from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
@@ -96,6 +102,13 @@ class ActorCore:
                 step=ec.curriculum_step,
             )
             self.env.level = 0.0
+        self.push_curriculum: PushCurriculum | None = None
+        if ec.push_curriculum == "success":  # the push magnitude follows the fraction of pushes survived
+            self.push_curriculum = PushCurriculum(
+                up=ec.push_success_up, down=ec.push_success_down, step=ec.push_curriculum_step
+            )
+            self.env.push_level = 0.0
+        self.push_window_steps = max(1, int(round(ec.push_success_window_s / self.env.dt)))
         self.command_curriculum: CommandCurriculum | None = None
         # the unlock order of the dataset's command modes (a mode the dataset lacks is skipped)
         self.command_order = [m for m in ec.command_mode_order if m in self.env.command_modes]
@@ -235,13 +248,24 @@ class ActorCore:
         finished_len: list[int] = []
         falls = 0
         q_sum, q_count = 0.0, 0  # tracking quality of the moving commands (the command curriculum's measure)
+        pushes_survived, pushes_failed = 0, 0  # recovery trials decided in this chunk (the push curriculum's measure)
         for t in range(T):
             obs[t], cobs[t] = self.obs, self.critic_obs
             a, lp = self.sampler.act(self.obs, self.generator)
             acts[t], logp[t] = a, lp
             valid[t] = env.episode_step >= env.K - 1  # the window after this step holds K real frames
             kin_valid[t] = env.episode_step >= features.AMP_WINDOW - 1  # the same for the (shorter) AMP window
+            push_age = env.pushes.steps_since + 1  # at this step, read before a fall's reset forgets the push
+            push_dv = np.linalg.norm(env.pushes.last_dv[:, :2], axis=1)
             r = env.step(a)
+            won, lost = push_outcomes(
+                push_age,
+                r.fell,
+                push_dv,
+                window_steps=self.push_window_steps,
+                min_dv=self.cfg.env.push_success_min_dv,
+            )
+            pushes_survived, pushes_failed = pushes_survived + won, pushes_failed + lost
             d = env.last  # this step's diagnostics, before resets
             q, moving = tracking_quality(
                 d["base_linvel_h"][:, :2], d["yaw_rate"], d["command"], self.cfg.env.tracking_sigma
@@ -301,6 +325,12 @@ class ActorCore:
             stats["curriculum_level"] = self.env.level
             self.env.level = self.curriculum.observe(falls, T * E)
             stats["survival_s"] = self.curriculum.survival_s
+        if pushes_survived + pushes_failed:
+            stats["push_success"] = pushes_survived / (pushes_survived + pushes_failed)
+            stats["push_trials"] = float(pushes_survived + pushes_failed)
+        if self.push_curriculum is not None and self.env.push_level is not None:
+            stats["push_level"] = self.env.push_level
+            self.env.push_level = self.push_curriculum.observe(pushes_survived, pushes_failed)
         if q_count:
             stats["tracking_quality"] = q_sum / q_count
         if self.command_curriculum is not None:
