@@ -153,6 +153,29 @@ def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:
         actor.close()
 
 
+def test_survival_level_leaves_failed_push_trials_to_the_push_curriculum() -> None:
+    from services.actor.core import ActorCore
+
+    # large pushes every step or two, a 1-step window: most falls of a random policy follow a push of note
+    over = ["env.push_interval_s=[0.02, 0.04]", "env.push_success_window_s=0.1", "env.push_success_min_dv=0.0"]
+    seen = {}
+    for mode in ("level", "success"):
+        actor = ActorCore(load_config(None, [*over, f'env.push_curriculum="{mode}"']), f"pc-{mode}", num_envs=8, seed=0)
+        try:
+            actor.init_policy(seed=0)
+            actor.env.level = 1.0
+            if actor.push_curriculum is not None:
+                actor.env.push_level = 1.0
+            assert actor.curriculum is not None
+            for _ in range(6):
+                stats = actor.rollout(24).get("episode_stats", {})
+            seen[mode] = (actor.curriculum.falls, stats.get("push_trials", 0.0))
+        finally:
+            actor.close()
+    # same seed, same pushes (level 1 either way): the survival curriculum saw fewer falls where they were trials
+    assert seen["level"][0] > 0.0 and seen["success"][0] < seen["level"][0], seen
+
+
 def test_push_success_is_reported_in_level_mode_too() -> None:
     from services.actor.core import ActorCore
 

@@ -323,7 +323,10 @@ class ActorCore:
             stats |= {"return": float(np.mean(finished_ret)), "length": float(np.mean(finished_len))}
         if self.curriculum is not None:  # the level of this chunk's resets, then the next chunk's
             stats["curriculum_level"] = self.env.level
-            self.env.level = self.curriculum.observe(falls, T * E)
+            # with a push curriculum of its own, the falls it measures (within a push's window) are its business:
+            # the perturbation level follows the survival time of the other falls
+            own = falls - pushes_failed if self.push_curriculum is not None else falls
+            self.env.level = self.curriculum.observe(own, T * E)
             stats["survival_s"] = self.curriculum.survival_s
         if pushes_survived + pushes_failed:
             stats["push_success"] = pushes_survived / (pushes_survived + pushes_failed)
