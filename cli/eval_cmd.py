@@ -55,6 +55,25 @@ def _specs(checkpoint: str, compare: list[str] | None) -> list[str]:
     return specs
 
 
+def _check_policies(cfg: Config, specs: list[str]) -> None:
+    """Load each checkpoint's policy here, before any worker starts: one that does not fit this config's env
+    (other active joints, other action scales) is a clear error, not a worker's traceback."""
+    from common.env import observations
+    from common.robot import names
+    from common.store.checkpoint import CheckpointError
+    from services.eval.rollout import ControllerError, load_policy
+
+    A = len(names.joint_group(cfg.env.active_joints))
+    for s in specs:
+        if s.startswith("scripted:"):
+            continue
+        try:
+            load_policy(s, cfg, observations.actor_obs_dim(A), A)
+        except (ControllerError, CheckpointError) as e:
+            typer.secho(str(e), fg=typer.colors.RED, err=True)
+            raise typer.Exit(2) from None
+
+
 def _labels(labels: list[str] | None, specs: list[str]) -> list[str] | None:
     if labels and len(labels) != len(specs):
         typer.secho(f"--label given {len(labels)} times for {len(specs)} checkpoints", fg=typer.colors.RED, err=True)
@@ -92,6 +111,7 @@ def push(
 
     cfg = resolve_config(config, set_)
     specs = _specs(checkpoint, compare)
+    _check_policies(cfg, specs)
     out_dir = out or Path(cfg.eval.out_dir)
     names = _labels(label, specs)
     with _progress() as factory:
@@ -144,6 +164,7 @@ def track(
 
     cfg = resolve_config(config, set_)
     spec = _specs(checkpoint, None)[0]
+    _check_policies(cfg, [spec])
     try:
         track_steps(duration, settle, cfg.robot.control_dt)
     except ValueError as e:
@@ -203,6 +224,7 @@ def sensitivity(
 
     cfg = resolve_config(config, set_)
     specs = _specs(checkpoints[0], checkpoints[1:])
+    _check_policies(cfg, specs)
     out_dir = out or Path(cfg.eval.out_dir)
     ds = str(dataset) if dataset is not None else cfg.eval.dataset_dir
     with _progress() as factory:

@@ -743,6 +743,31 @@ def check_config(cfg: Config) -> Config:
             )
     if e.nthread < -1:
         raise ConfigError(f"config key 'env.nthread' ({e.nthread}): N >= 1 threads, 0 (calling thread) or -1 (auto)")
+    if e.push_success_window_s < cfg.robot.control_dt or e.push_success_min_dv <= 0.0:
+        raise ConfigError(
+            f"config keys 'env.push_success_window_s' ({e.push_success_window_s}) and 'env.push_success_min_dv' "
+            f"({e.push_success_min_dv}): a recovery trial needs a window of at least one control step "
+            f"({cfg.robot.control_dt} s) and a push of more than 0 m/s"
+        )
+    if e.push_curriculum == "success":
+        if not 0.0 <= e.push_success_down <= e.push_success_up <= 1.0 or e.push_curriculum_step <= 0.0:
+            raise ConfigError(
+                f"config keys 'env.push_success_down' ({e.push_success_down}), 'env.push_success_up' "
+                f"({e.push_success_up}) and 'env.push_curriculum_step' ({e.push_curriculum_step}): need "
+                "0 <= down <= up <= 1 (a fraction of pushes) and a step > 0"
+            )
+        if e.push_dv_end <= e.push_dv_start or "push" in e.events_off:
+            raise ConfigError(
+                "config key 'env.push_curriculum' ('success'): there are no pushes to grow (needs "
+                f"env.push_dv_end ({e.push_dv_end}) > env.push_dv_start ({e.push_dv_start}) and 'push' not in "
+                "env.events_off)"
+            )
+        if e.push_interval_s[0] < e.push_success_window_s:
+            raise ConfigError(
+                f"config keys 'env.push_interval_s' ({list(e.push_interval_s)}) and 'env.push_success_window_s' "
+                f"({e.push_success_window_s}): a push could land inside the last one's window and hide its trial "
+                "from the push curriculum"
+            )
     if e.curriculum == "survival" and e.curriculum_up_s > e.episode_length_s:
         raise ConfigError(
             f"config keys 'env.curriculum_up_s' ({e.curriculum_up_s}) and 'env.episode_length_s' "

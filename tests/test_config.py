@@ -121,6 +121,7 @@ def test_every_option_string_is_a_literal() -> None:
         "robot.cone",
         "env.active_joints",
         "env.action_scale_mode",
+        "env.push_curriculum",
         "env.command_curriculum",
         "env.device",
         "env.curriculum",

@@ -112,6 +112,31 @@ def test_push_outcomes_decide_each_push_once() -> None:
     assert push_outcomes(age, fell, dv, window_steps=100, min_dv=0.25) == (1, 2)
     # the same push one step later: env 1 is past its window (already counted), env 4 now survives
     assert push_outcomes(age + 1, np.zeros(6, bool), dv, window_steps=100, min_dv=0.25) == (1, 0)
+    # a time-out inside the window: survived from half the window on (env 1, age 50), not counted before (env 0,
+    # age 49); a time-out never hides a fall (env 2 falls, failed)
+    age, fell, dv = np.array([49, 50, 20]), np.array([False, False, True]), np.ones(3)
+    timeout = np.array([True, True, False])
+    assert push_outcomes(age, fell, dv, window_steps=100, min_dv=0.25, timeout=timeout) == (1, 1)
+
+
+def test_push_trial_is_decided_at_the_window_in_the_real_env() -> None:
+    """G1Env timing: push with env.push, step (zero actions, no fall within 0.1 s); the trial is undecided for the
+    first 4 steps and survived at step 5 = round(0.1 s / 0.02 s), the age read as the actor reads it."""
+    from common.env.env import G1Env
+
+    env = G1Env(load_config(None, ["env.push_dv_end=0.0"]), num_envs=2, seed=0, randomise=False)
+    try:
+        env.push(np.arange(2), np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]))
+        decided = []
+        for _ in range(7):
+            age = env.pushes.steps_since + 1
+            dv = np.linalg.norm(env.pushes.last_dv[:, :2], axis=1)
+            r = env.step(np.zeros((2, env.A)))
+            assert not r.fell.any()
+            decided.append(push_outcomes(age, r.fell, dv, window_steps=5, min_dv=0.25, timeout=r.timeout))
+        assert decided == [(0, 0)] * 4 + [(2, 0)] + [(0, 0)] * 2
+    finally:
+        env.close()
 
 
 def test_push_curriculum_rises_while_pushes_are_survived_and_backs_off() -> None:
@@ -136,7 +161,8 @@ def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:
 
     # pushes due every step or two; the perturbation level is 1 (curriculum off: pushes up to 3 m/s in level
     # mode), so the push size comes from the push level alone
-    cfg = load_config(None, ["env.push_interval_s=[0.02, 0.04]", 'env.push_curriculum="success"', "env.curriculum=off"])
+    over = ["env.push_interval_s=[0.02, 0.04]", "env.push_success_window_s=0.02", "env.curriculum=off"]
+    cfg = load_config(None, [*over, 'env.push_curriculum="success"'])
     actor = ActorCore(cfg, "push-curriculum", num_envs=16, seed=0)
     try:
         actor.init_policy(seed=0)
@@ -156,8 +182,8 @@ def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:
 def test_survival_level_leaves_failed_push_trials_to_the_push_curriculum() -> None:
     from services.actor.core import ActorCore
 
-    # large pushes every step or two, a 1-step window: most falls of a random policy follow a push of note
-    over = ["env.push_interval_s=[0.02, 0.04]", "env.push_success_window_s=0.1", "env.push_success_min_dv=0.0"]
+    # large pushes every step or two, a one-step window (0.02 s): most falls of a random policy follow a push of note
+    over = ["env.push_interval_s=[0.02, 0.04]", "env.push_success_window_s=0.02", "env.push_success_min_dv=0.01"]
     seen = {}
     for mode in ("level", "success"):
         actor = ActorCore(load_config(None, [*over, f'env.push_curriculum="{mode}"']), f"pc-{mode}", num_envs=8, seed=0)
@@ -167,13 +193,31 @@ def test_survival_level_leaves_failed_push_trials_to_the_push_curriculum() -> No
             if actor.push_curriculum is not None:
                 actor.env.push_level = 1.0
             assert actor.curriculum is not None
+            trials = 0.0
             for _ in range(6):
-                stats = actor.rollout(24).get("episode_stats", {})
-            seen[mode] = (actor.curriculum.falls, stats.get("push_trials", 0.0))
+                trials += actor.rollout(24).get("episode_stats", {}).get("push_trials", 0.0)
+            seen[mode] = (actor.curriculum.falls, trials)
         finally:
             actor.close()
     # same seed, same pushes (level 1 either way): the survival curriculum saw fewer falls where they were trials
     assert seen["level"][0] > 0.0 and seen["success"][0] < seen["level"][0], seen
+    assert seen["level"][1] >= 1.0 and seen["success"][1] >= 1.0  # trials were decided in both modes
+
+
+def test_push_curriculum_config_is_checked() -> None:
+    bad = [
+        ['env.push_curriculum="success"', "env.push_success_down=0.9", "env.push_success_up=0.8"],
+        ['env.push_curriculum="success"', "env.push_curriculum_step=0.0"],
+        ['env.push_curriculum="success"', "env.push_dv_end=0.0"],
+        ['env.push_curriculum="success"', 'env.events_off=["push"]'],
+        ['env.push_curriculum="success"', "env.push_interval_s=[1.0, 2.0]"],  # inside the 2 s window
+        ["env.push_success_window_s=0.0"],
+        ["env.push_success_min_dv=0.0"],
+    ]
+    for over in bad:
+        with pytest.raises(ConfigError, match="push"):
+            load_config(None, over)
+    load_config(None, ['env.push_curriculum="success"'])  # the defaults are consistent
 
 
 def test_push_success_is_reported_in_level_mode_too() -> None:

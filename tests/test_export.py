@@ -219,3 +219,24 @@ def test_cli_export(setup: tuple[Config, Path, np.ndarray], tmp_path: Path) -> N
         timeout=300,
     )
     assert res.returncode == 2 and "active_joints" in res.stderr
+
+
+def test_checkpoint_refused_in_an_env_with_other_action_scales(
+    setup: tuple[Config, Path, np.ndarray],
+) -> None:
+    """The .pt path refuses what the ONNX path refuses: the checkpoint (effort, 0.3) under the default config
+    (uniform, 0.25) would drive its joints by other amounts. In process, then as `adp eval track` sees it."""
+    from services.eval.rollout import ControllerError, load_policy
+
+    cfg, ckpt, rec = setup
+    with pytest.raises(ControllerError, match="action_scale_mode"):
+        load_policy(str(ckpt), load_config(None), rec.shape[1], 15)
+    load_policy(str(ckpt), cfg, rec.shape[1], 15)  # its own config passes
+    res = subprocess.run(
+        [sys.executable, "-m", "cli.main", "eval", "track", str(ckpt), "--envs", "1", "--duration", "0.2"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert res.returncode == 2 and "action_scale_mode" in res.stderr and "Traceback" not in res.stderr

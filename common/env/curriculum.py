@@ -66,27 +66,38 @@ class SurvivalCurriculum:
 
 
 def push_outcomes(
-    age_steps: np.ndarray, fell: np.ndarray, dv: np.ndarray, *, window_steps: int, min_dv: float
+    age_steps: np.ndarray,
+    fell: np.ndarray,
+    dv: np.ndarray,
+    *,
+    window_steps: int,
+    min_dv: float,
+    timeout: np.ndarray | None = None,
 ) -> tuple[int, int]:
     """(survived, failed) pushes decided at this control step. ``age_steps`` [E]: control steps since each env's
     last push, counted at this step (1 on the first step after it); ``fell`` [E]: this step ended in a fall;
     ``dv`` [E]: that push's planar |dv| (m/s). A push of at least ``min_dv`` fails when a fall comes within
     ``window_steps`` of it and is survived when its age reaches ``window_steps`` without one; each push is
-    decided once (a fall resets the env, which forgets its push)."""
+    decided once (a fall resets the env, which forgets its push). An episode that times out (``timeout`` [E])
+    inside a window ends the trial early: survived if at least half the window had passed (most push falls come
+    within the first second), else not counted, so neither censoring nor a guess biases the rate much."""
     age, fell, dv = np.asarray(age_steps), np.asarray(fell, bool), np.asarray(dv)
     counted = dv >= min_dv
     failed = counted & fell & (age <= window_steps)
-    survived = counted & ~fell & (age == window_steps)
+    reached = age == window_steps
+    if timeout is not None:
+        reached = reached | (np.asarray(timeout, bool) & (age < window_steps) & (2 * age >= window_steps))
+    survived = counted & ~fell & reached
     return int(survived.sum()), int(failed.sum())
 
 
 @dataclass
 class PushCurriculum:
-    """The push level p in [0, 1] (largest push p * env.push_dv_end) and the exponentially weighted counts of
-    survived and decided pushes (decay per chunk). p rises by ``step`` per chunk while the success rate is at
-    least ``up``, falls while it is below ``down``: the policy trains on the pushes at the edge of what it
-    recovers from, whatever else makes it fall. Before any push of note is decided the rate counts as 1 (no
-    failure seen), so p leaves 0."""
+    """The push level p in [0, 1] (largest push push_dv_start + (push_dv_end - push_dv_start) p) and the
+    exponentially weighted counts of survived and decided pushes (decay per chunk). p rises by ``step`` per
+    chunk while the success rate is at least ``up``, falls while it is below ``down``: the policy trains on the
+    pushes at the edge of what it recovers from, whatever else makes it fall. Before any push of note is decided
+    the rate counts as 1 (no failure seen), so p leaves 0."""
 
     up: float
     down: float

@@ -264,6 +264,7 @@ class ActorCore:
                 push_dv,
                 window_steps=self.push_window_steps,
                 min_dv=self.cfg.env.push_success_min_dv,
+                timeout=r.timeout,
             )
             pushes_survived, pushes_failed = pushes_survived + won, pushes_failed + lost
             d = env.last  # this step's diagnostics, before resets

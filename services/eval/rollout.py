@@ -44,6 +44,19 @@ def _find_policy_state(obj: Any, depth: int = 0) -> tuple[Mapping[str, Any], Map
     return None
 
 
+def check_action_space(path: str, trained: Config, cfg: Config) -> None:
+    """Refuse to run a policy in an env that turns its actions into other joint targets than training did: the
+    actions would drive the joints by the wrong amounts, silently (an effort-scaled policy on uniform scales)."""
+    t, e = trained.env, cfg.env
+    mine = (e.action_scale_mode, float(e.action_scale), e.active_joints)
+    theirs = (t.action_scale_mode, float(t.action_scale), t.active_joints)
+    if mine != theirs:
+        raise ControllerError(
+            f"checkpoint '{path}' was trained with env.action_scale_mode / action_scale / active_joints = {theirs}, "
+            f"this env has {mine}: pass the run's config (--config RUN/config.toml) or the same --set overrides"
+        )
+
+
 def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> tuple[Any, Any]:
     """(GaussianActor in eval mode, RunningMeanStd with the checkpoint's obs clip) of a learner checkpoint
     (torch.load(weights_only=True) via common.store.checkpoint).
@@ -57,7 +70,9 @@ def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> 
     payload = load_checkpoint(path)
     found = _find_policy_state(payload)
     if isinstance(payload.get("config"), Mapping):  # the trained network's own activation / clip
-        cfg = config_from_dict(dict(payload["config"]))
+        trained = config_from_dict(dict(payload["config"]))
+        check_action_space(path, trained, cfg)
+        cfg = trained
     if found is None:
         raise ControllerError(f"checkpoint '{path}': no actor state dict with an obs_norm beside it")
     actor_sd, norm_state = found

@@ -20,7 +20,7 @@ from common.store.jsonl import read_rows
 PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("episode length (control steps)", ("episode/length",), False),
     ("survival time (s) and curriculum level", ("episode/survival_s", "episode/curriculum_level"), False),
-    ("training pushes survived (2 s) and push level", ("episode/push_success", "episode/push_level"), False),
+    ("training pushes survived (their window) and push level", ("episode/push_success", "episode/push_level"), False),
     ("command tracking quality and modes sampled", ("episode/tracking_quality", "episode/command_modes"), False),
     ("eq. 1 parts (per step)", ("reward/r_G", "reward/r_D", "reward/r_R", "reward/total"), False),
     ("task and prior terms (per step)", ("reward/task/", "reward/prior/"), False),
