@@ -105,8 +105,9 @@ class EnvConfig:
     action_scale: float = doc("scale from policy action to joint target offset in rad", 0.25)
     action_scale_mode: ActionScaleMode = doc(
         "uniform: every joint's offset is action_scale * a; effort: action_scale * tau_max / kp * a per joint "
-        "(a unit action asks the same share of each motor's limit, mjlab's G1; common/env/actions.py)",
-        "uniform",
+        "(a unit action asks the same share of each motor's limit, mjlab's G1; common/env/actions.py). effort: "
+        "0 -> 25 % push success at 1.5 m/s at 30M steps, curriculum level 0.84 against 0.62 (docs/learner.md (i))",
+        "effort",
     )
     seed: int = doc("random seed of the environments", 0)
     nthread: int = doc(

@@ -69,6 +69,7 @@ def scenarios() -> dict[str, np.ndarray]:
                 "env.curriculum=off",
                 "env.action_delay_steps=2",
                 "env.push_dv_z=0.3",
+                'env.action_scale_mode="uniform"',  # as recorded (the default became "effort" in session 6)
             ]
         ),
         num_envs=3,
@@ -79,7 +80,13 @@ def scenarios() -> dict[str, np.ndarray]:
     out = _run(train, STEPS, 4.0, "train", eval_calls=True)
     ev = G1Env(
         load_config(
-            overrides=["env.push_dv_start=0.0", "env.push_dv_end=0.0", "env.episode_length_s=0.2", "env.curriculum=off"]
+            overrides=[
+                "env.push_dv_start=0.0",
+                "env.push_dv_end=0.0",
+                "env.episode_length_s=0.2",
+                "env.curriculum=off",
+                'env.action_scale_mode="uniform"',
+            ]
         ),
         num_envs=2,
         seed=6,

@@ -57,7 +57,7 @@ def test_actions_stage_clips_delays_and_targets() -> None:
     env._actions(a1)
     a, target = env._actions(a2)
     np.testing.assert_array_equal(a, np.full((2, env.A), -env.cfg.env.action_clip))  # clipped to -10
-    scale = env.cfg.env.action_scale
+    scale = env.action_scales  # [A] per driven joint (common/env/actions.py)
     # env 0 acts on this step's action, env 1 on the previous one; inactive joints hold the default pose
     np.testing.assert_array_equal(target[0, env.active], env.q_default[env.active] + scale * -10.0)
     np.testing.assert_array_equal(target[1, env.active], env.q_default[env.active] + scale * 0.4)

@@ -240,3 +240,23 @@ def test_checkpoint_refused_in_an_env_with_other_action_scales(
         timeout=300,
     )
     assert res.returncode == 2 and "action_scale_mode" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_checkpoint_from_before_the_option_counts_as_uniform(
+    setup: tuple[Config, Path, np.ndarray], tmp_path: Path
+) -> None:
+    """A checkpoint whose stored config has no env.action_scale_mode was trained before the option existed, with
+    the uniform scale: it runs under a uniform config and is refused under the default (effort) one."""
+    from common.store.checkpoint import load_checkpoint, save_checkpoint
+    from services.eval.rollout import ControllerError, load_policy
+
+    cfg, ckpt, rec = setup
+    payload = load_checkpoint(str(ckpt))
+    env_cfg = dict(payload["config"]["env"])
+    del env_cfg["action_scale_mode"]
+    payload["config"] = {**payload["config"], "env": env_cfg}
+    old = save_checkpoint(tmp_path, 7, payload, keep_last=1)
+    uniform = load_config(None, ["env.action_scale=0.3", 'env.action_scale_mode="uniform"'])
+    load_policy(str(old), uniform, rec.shape[1], 15)
+    with pytest.raises(ControllerError, match="uniform"):
+        load_policy(str(old), load_config(None, ["env.action_scale=0.3"]), rec.shape[1], 15)
