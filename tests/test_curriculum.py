@@ -141,7 +141,8 @@ def test_push_trial_is_decided_at_the_window_in_the_real_env() -> None:
 
 def test_push_curriculum_rises_while_pushes_are_survived_and_backs_off() -> None:
     c = PushCurriculum(up=0.8, down=0.6, step=0.1)
-    assert c.observe(0, 0) == pytest.approx(0.1)  # nothing decided yet: no failure seen, p leaves 0
+    assert c.observe(0, 0, counting=False) == pytest.approx(0.1)  # pushes too small to be trials: grow
+    assert c.observe(0, 0) == pytest.approx(0.1)  # big enough, none decided (a young policy fell first): hold
     for _ in range(3):
         c.observe(9, 1)  # 90 % survived
     assert c.level == pytest.approx(0.4) and c.success == pytest.approx(0.9)
@@ -154,6 +155,8 @@ def test_push_curriculum_rises_while_pushes_are_survived_and_backs_off() -> None
     assert c.success == pytest.approx(39.7559 / 59.951) and c.level == pytest.approx(0.3)
     lo = PushCurriculum(up=0.8, down=0.6, step=0.5, level=0.2)
     assert lo.observe(0, 5) == 0.0  # clipped at 0
+    # at 0 the pushes are below trial size: p leaves 0 again instead of freezing on its old failures
+    assert lo.observe(0, 0, counting=False) == 0.5
 
 
 def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:
@@ -170,7 +173,7 @@ def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:
         stats = actor.rollout(10)["episode_stats"]
         assert stats["push_level"] == 0.0
         assert np.all(actor.env.pushes.last_dv == 0.0)  # p = 0: pushes of size 0, none counted as a trial
-        assert actor.env.push_level > 0.0  # nothing failed: p rose after the chunk
+        assert actor.env.push_level > 0.0  # pushes below trial size: p rose after the chunk
         actor.env.push_level = 0.5  # max |dv| 1.5 m/s (level 1 alone would give U(0, 3): P(16 below 1.5) = 2^-16)
         actor.rollout(10)
         dv = np.linalg.norm(actor.env.pushes.last_dv[:, :2], axis=1)

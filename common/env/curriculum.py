@@ -96,8 +96,7 @@ class PushCurriculum:
     """The push level p in [0, 1] (largest push push_dv_start + (push_dv_end - push_dv_start) p) and the
     exponentially weighted counts of survived and decided pushes (decay per chunk). p rises by ``step`` per
     chunk while the success rate is at least ``up``, falls while it is below ``down``: the policy trains on the
-    pushes at the edge of what it recovers from, whatever else makes it fall. Before any push of note is decided
-    the rate counts as 1 (no failure seen), so p leaves 0."""
+    pushes at the edge of what it recovers from, whatever else makes it fall."""
 
     up: float
     down: float
@@ -107,14 +106,20 @@ class PushCurriculum:
     survived: float = 0.0
     decided: float = 0.0
 
-    def observe(self, survived: int, failed: int) -> float:
-        """Fold one chunk's push outcomes in; returns the new level."""
+    def observe(self, survived: int, failed: int, *, counting: bool = True) -> float:
+        """Fold one chunk's push outcomes in; returns the new level. Only a chunk that decided trials moves p by
+        the success rate; one that decided none holds p, unless ``counting`` is False (the largest push is below
+        the size a trial needs, e.g. at p = 0): then p rises, or it could never produce the trials that move it.
+        Without this rule p would climb blindly while a young policy falls before any push comes, and freeze
+        at 0 once it got there."""
         self.survived = self.decay * self.survived + float(survived)
         self.decided = self.decay * self.decided + float(survived + failed)
-        rate = self.success
-        if rate >= self.up:
+        if survived + failed == 0:
+            if not counting:
+                self.level += self.step
+        elif self.success >= self.up:
             self.level += self.step
-        elif rate < self.down:
+        elif self.success < self.down:
             self.level -= self.step
         self.level = float(min(1.0, max(0.0, self.level)))
         return self.level

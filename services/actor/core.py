@@ -21,6 +21,7 @@ import torch
 from common import methods
 from common.config import Config
 from common.devices import resolve_device
+from common.env import perturbations
 from common.env.curriculum import (
     CommandCurriculum,
     PushCurriculum,
@@ -334,7 +335,13 @@ class ActorCore:
             stats["push_trials"] = float(pushes_survived + pushes_failed)
         if self.push_curriculum is not None and self.env.push_level is not None:
             stats["push_level"] = self.env.push_level
-            self.env.push_level = self.push_curriculum.observe(pushes_survived, pushes_failed)
+            ec = self.cfg.env
+            largest = perturbations.curriculum_max_dv(
+                self.env.push_level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end
+            )
+            self.env.push_level = self.push_curriculum.observe(
+                pushes_survived, pushes_failed, counting=largest >= ec.push_success_min_dv
+            )
         if q_count:
             stats["tracking_quality"] = q_sum / q_count
         if self.command_curriculum is not None:
