@@ -86,6 +86,9 @@ def _config(*extra: str) -> Config:
             "ppo.precision=fp32",
             "env.curriculum=off",
             "env.command_curriculum=off",
+            # the margins above were measured over 5 seeds with one 0.25 rad scale for every joint; the per-joint
+            # effort scale (the default from session 6) is measured by the 30M run instead (docs/learner.md (i))
+            'env.action_scale_mode="uniform"',
             "env.tracking_lin_vel=1.0",
             "env.episode_length_s=4.0",
             "env.reset_joint_noise=0.0",
