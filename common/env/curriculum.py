@@ -108,10 +108,10 @@ class PushCurriculum:
 
     def observe(self, survived: int, failed: int, *, counting: bool = True) -> float:
         """Fold one chunk's push outcomes in; returns the new level. Only a chunk that decided trials moves p by
-        the success rate; one that decided none holds p, unless ``counting`` is False (the largest push is below
-        the size a trial needs, e.g. at p = 0): then p rises, or it could never produce the trials that move it.
-        Without this rule p would climb blindly while a young policy falls before any push comes, and freeze
-        at 0 once it got there."""
+        the success rate; one that decided none holds p, unless ``counting`` is False (the pushes are too small
+        for trials to be common, e.g. at p = 0; the actor uses largest < 2 min_dv): then p rises, or it could
+        never produce the trials that move it. Without this rule p would climb blindly while a young policy
+        falls before any push comes, and freeze at 0 once it got there."""
         self.survived = self.decay * self.survived + float(survived)
         self.decided = self.decay * self.decided + float(survived + failed)
         if survived + failed == 0:

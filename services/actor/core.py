@@ -340,7 +340,8 @@ class ActorCore:
                 self.env.push_level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end
             )
             self.env.push_level = self.push_curriculum.observe(
-                pushes_survived, pushes_failed, counting=largest >= ec.push_success_min_dv
+                # trials are common only once half the pushes are of trial size (U(0, largest) >= min_dv)
+                pushes_survived, pushes_failed, counting=largest >= 2.0 * ec.push_success_min_dv
             )
         if q_count:
             stats["tracking_quality"] = q_sum / q_count
