@@ -341,7 +341,9 @@ class ActorCore:
             )
             self.env.push_level = self.push_curriculum.observe(
                 # trials are common only once half the pushes are of trial size (U(0, largest) >= min_dv)
-                pushes_survived, pushes_failed, counting=largest >= 2.0 * ec.push_success_min_dv
+                pushes_survived,
+                pushes_failed,
+                counting=largest >= 2.0 * ec.push_success_min_dv,
             )
         if q_count:
             stats["tracking_quality"] = q_sum / q_count
