@@ -30,7 +30,7 @@ def test_survival_time_hand_computed() -> None:
 
 
 def test_next_level_moves_by_step_with_a_dead_band_and_clips() -> None:
-    kw = {"up_s": 12.0, "down_s": 6.0, "step": 0.25}
+    kw = {"up": 12.0, "down": 6.0, "step": 0.25}
     assert next_level(0.5, 12.0, **kw) == 0.75  # at the up threshold: up
     assert next_level(0.5, 8.0, **kw) == 0.5  # between: unchanged
     assert next_level(0.5, 5.9, **kw) == 0.25

@@ -26,11 +26,12 @@ def survival_time_s(falls: float, env_steps: float, dt: float, cap_s: float) -> 
     return float(min(cap_s, dt * env_steps / falls))
 
 
-def next_level(level: float, survival_s: float, *, up_s: float, down_s: float, step: float) -> float:
-    """l + step if survival >= up_s, l - step if survival < down_s, else l; clipped to [0, 1]."""
-    if survival_s >= up_s:
+def next_level(level: float, measure: float, *, up: float, down: float, step: float) -> float:
+    """l + step if measure >= up, l - step if measure < down, else l; clipped to [0, 1] (the dead-band rule of
+    both curricula: the survival time in s, the fraction of pushes survived)."""
+    if measure >= up:
         level += step
-    elif survival_s < down_s:
+    elif measure < down:
         level -= step
     return float(min(1.0, max(0.0, level)))
 
@@ -53,7 +54,7 @@ class SurvivalCurriculum:
         """Fold one chunk's falls and env steps in; returns the new level."""
         self.falls = self.decay * self.falls + float(falls)
         self.steps = self.decay * self.steps + float(env_steps)
-        self.level = next_level(self.level, self.survival_s, up_s=self.up_s, down_s=self.down_s, step=self.step)
+        self.level = next_level(self.level, self.survival_s, up=self.up_s, down=self.down_s, step=self.step)
         return self.level
 
     @property
@@ -114,14 +115,10 @@ class PushCurriculum:
         falls before any push comes, and freeze at 0 once it got there."""
         self.survived = self.decay * self.survived + float(survived)
         self.decided = self.decay * self.decided + float(survived + failed)
-        if survived + failed == 0:
-            if not counting:
-                self.level += self.step
-        elif self.success >= self.up:
-            self.level += self.step
-        elif self.success < self.down:
-            self.level -= self.step
-        self.level = float(min(1.0, max(0.0, self.level)))
+        if survived + failed:
+            self.level = next_level(self.level, self.success, up=self.up, down=self.down, step=self.step)
+        elif not counting:
+            self.level = float(min(1.0, self.level + self.step))
         return self.level
 
     @property
