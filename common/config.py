@@ -118,8 +118,8 @@ class EnvConfig:
     )
     rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
     chunks_per_version: int = doc(
-        "chunks an actor sends per policy version before it waits for a newer one "
-        "(0: ppo.max_policy_lag + 1, so nothing it sends goes stale)",
+        "chunk credit of an actor: it runs at most this many chunks ahead of the learner (one credit back per "
+        "newer policy version; services/actor/flow.py) (0: ppo.max_policy_lag + 1, so nothing it sends goes stale)",
         0,
     )
     device: Device = doc(

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from common.config import PPOConfig, Precision
-from common.rl.networks import Critic, GaussianActor, gaussian_entropy, resolve_precision
+from common.rl.networks import Critic, GaussianActor, cpu_has_native_bf16, gaussian_entropy, resolve_precision
 from common.rl.ppo import (
     PPO,
     NonFiniteError,
@@ -231,10 +231,28 @@ def test_bf16_update_matches_fp32_update() -> None:
     assert abs(m_a["ppo/value"] - m_b["ppo/value"]) < 0.05 * abs(m_a["ppo/value"]) + 1e-3
 
 
+def test_auto_precision_skips_the_probe_on_a_cpu_without_native_bf16(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[bool] = []
+
+    def probe(bf16: bool) -> float:
+        calls.append(bf16)
+        return 1.0 if bf16 else 3.0  # the probe would say bf16
+
+    for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
+        monkeypatch.setattr(torch.cpu, name, lambda: False)
+    assert not cpu_has_native_bf16()
+    assert resolve_precision("auto", probe) is False and calls == []  # emulated bf16: fp32, nothing timed
+    assert resolve_precision("bf16") is True  # an explicit setting is obeyed
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert cpu_has_native_bf16() and resolve_precision("auto", probe) is True and calls
+
+
 def test_precision_rule_and_auto_probe_choice() -> None:
+    # the rule itself, where the probe decides (a GPU: no CPU-feature gate)
+    gpu = {"device_type": "cuda"}
     assert resolve_precision("fp32") is False and resolve_precision("bf16") is True
-    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 3.0) is True  # 3x faster: bf16
-    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 1.1) is False  # under 1.2x: not worth it
+    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 3.0, **gpu) is True  # 3x faster: bf16
+    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 1.1, **gpu) is False  # under 1.2x: not worth it
     # a load burst on the first bf16 timing (3 s instead of 1) does not decide: the rounds alternate, best kept
     calls: list[bool] = []
 
@@ -242,7 +260,7 @@ def test_precision_rule_and_auto_probe_choice() -> None:
         calls.append(bf16)
         return (3.0 if len(calls) == 1 else 1.0) if bf16 else 2.0
 
-    assert resolve_precision("auto", bursty) is True
+    assert resolve_precision("auto", bursty, **gpu) is True
     assert calls == [True, False] * 3
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16")

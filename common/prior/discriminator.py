@@ -238,7 +238,11 @@ class DiscriminatorTrainer:
         self.norm_m2 = np.zeros(self.disc.window_dim)
         # bf16 autocast for the forward passes and the gradient penalty's double backward (AMX: ~10x here),
         # decided once by a timing probe under 'auto'; parameters, Adam state and the loss stay fp32
-        self.bf16 = resolve_precision(cfg.precision, self._probe if cfg.precision == "auto" else None)
+        self.bf16 = resolve_precision(
+            cfg.precision,
+            self._probe if cfg.precision == "auto" else None,
+            device_type=autocast_device_type(self.device),
+        )
         self.disc.bf16 = self.bf16
 
     def _probe(self, bf16: bool) -> float:

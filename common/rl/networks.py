@@ -20,18 +20,33 @@ from torch import nn
 from common.config import PRECISIONS
 
 
-def resolve_precision(precision: str, probe: Callable[[bool], float] | None = None, rounds: int = 3) -> bool:
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU runs bf16 matmuls natively (AVX512-BF16 or AMX tiles). Without either, oneDNN emulates
+    bf16 and autocast is several times *slower* than fp32 (4x for D's forward on a 2-core AVX2 EPYC), so there is
+    nothing to probe. True where this torch build cannot tell (the probe then decides)."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    if any(c is None for c in checks):
+        return True
+    return any(bool(c()) for c in checks if c is not None)
+
+
+def resolve_precision(
+    precision: str, probe: Callable[[bool], float] | None = None, rounds: int = 3, device_type: str = "cpu"
+) -> bool:
     """True when a role should run its networks in bf16 autocast: 'bf16' yes, 'fp32' no, 'auto' when
-    ``probe(bf16)`` (seconds of a representative step) says bf16 is at least 1.2x faster on this CPU.
+    ``probe(bf16)`` (seconds of a representative step) says bf16 is at least 1.2x faster on this device.
 
     The two are timed in ``rounds`` alternating rounds and each keeps its best: a burst of load from a process
     starting beside it (an actor building its envs) lands on one round of one precision, not on the decision.
-    With one block each, a bench run's learner once chose fp32 that way and ran at 0.73x (bench_e2e)."""
+    With one block each, a bench run's learner once chose fp32 that way and ran at 0.73x (bench_e2e).
+    On a CPU without native bf16 (``cpu_has_native_bf16``) 'auto' is fp32 without a probe: emulated bf16 made the
+    discriminator trainer's probe (gradient penalty, double backward) take 100 s at every start on such a machine,
+    while its reward replicas answered nothing."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision: '{precision}' is not one of {list(PRECISIONS)}")
     if precision != "auto":
         return precision == "bf16"
-    if probe is None:
+    if probe is None or (device_type == "cpu" and not cpu_has_native_bf16()):
         return False
     best = {True: float("inf"), False: float("inf")}
     for _ in range(max(1, rounds)):

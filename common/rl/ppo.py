@@ -216,7 +216,7 @@ class PPO:
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
 
-        return resolve_precision("auto", run)
+        return resolve_precision("auto", run, device_type=autocast_device_type(self.device))
 
     def update(self, batch: PPOBatch) -> dict[str, float]:
         """Run the PPO epochs on ``batch``; returns mean losses, KL, entropy, lr and guard counters."""

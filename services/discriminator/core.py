@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from common.config import DiscriminatorConfig
-from common.devices import resolve_device, synchronize
+from common.devices import autocast_device_type, resolve_device, synchronize
 from common.env import symmetry
 from common.env.symmetry import SignedPermutation
 from common.prior.discriminator import Discriminator, DiscriminatorTrainer, adp_reward
@@ -173,7 +173,7 @@ class RewardCore:
 
                 return time_best(score)
 
-            self._bf16 = resolve_precision("auto", probe)
+            self._bf16 = resolve_precision("auto", probe, device_type=autocast_device_type(self.device))
         disc.bf16 = self._bf16
         self._model = (disc, version, float(meta.get("reward_scale", self.cfg.reward_scale)))
         self.dataset_id = str(body["dataset_id"])
