@@ -183,9 +183,9 @@ def test_mirrored_state_and_controls_give_the_mirrored_motion(g1: mujoco.MjModel
 def test_env_observations_and_windows_of_a_mirrored_rollout_are_the_mirrors(monkeypatch: pytest.MonkeyPatch) -> None:
     """The whole env on the floor, contacts included: env 1 starts as env 0's mirror (state, command, half a gait
     period on) and gets the mirrored actions; its actor and critic observations, dynamics windows and AMP features are
-    the maps applied to env 0's. On the symmetrised model they agree to ~1e-5 for 0.6 s of random stepping; later a
-    touch-down a few 1e-5 apart starts to amplify it (x10 per step), so the test stops at 25 steps. A wrong sign
-    or partner is an O(1) error. (On the figures sheet's own model, the 0.7 mm torso CoM asymmetry shows most in
+    the maps applied to env 0's. On the symmetrised model, with a converged contact solve and each step started from
+    the exact mirror of env 0's state, they agree to ~1e-5 (free-running, the two drift apart chaotically after a
+    few steps, how soon depending on the CPU). A wrong sign or partner is an O(1) error. (On the figures sheet's own model, the 0.7 mm torso CoM asymmetry shows most in
     the finite-difference L-dot: 0.2 N m after 5 steps.)"""
     load = robot_model.load_model
     monkeypatch.setattr(robot_model, "load_model", lambda rc: _symmetrised(load(rc)))
@@ -197,6 +197,11 @@ def test_env_observations_and_windows_of_a_mirrored_rollout_are_the_mirrors(monk
             "env.curriculum=off",
             "env.command_curriculum=off",
             "env.command_resample_s=[100.0, 100.0]",
+            # a converged contact solve: the training default (4 Newton iterations) stops early, and where it stops
+            # depends on the order of the contacts, which the mirror swaps (left foot first in one env, right in
+            # the other): one step from mirrored states then came out up to 0.5 apart on an AVX2 EPYC
+            "robot.solver_iterations=100",
+            "robot.ls_iterations=50",
         ]
     )
     env = G1Env(cfg, num_envs=2, seed=0, randomise=False, kinematic=True)
@@ -220,6 +225,12 @@ def test_env_observations_and_windows_of_a_mirrored_rollout_are_the_mirrors(monk
     asym = 0.0  # how far env 0's own rollout is from being symmetric (the test is not about mirror-invariant data)
     reward_gap = 0.0
     for t in range(25):
+        # each step starts env 1 in the exact mirror of env 0's state: the two simulations are chaotic (a touch-down
+        # a few 1e-5 apart amplifies x10 per step; on an AVX2 EPYC the free-running rewards were 0.03 apart within
+        # 25 steps even with the converged solve), so what is compared is one step of the maps, with the histories
+        # (windows, L-dot, previous actions, contact timers) carried along
+        env.state[1, env.qpos_sl] = _mirror_qpos(m, env.state[0, env.qpos_sl])
+        env.state[1, env.qvel_sl] = _mirror_qvel(m, env.state[0, env.qvel_sl])
         if t == 8:  # a push and its mirror (world frame: env 1's world is env 0's mirrored)
             dv = np.array([0.3, 0.4, 0.0])
             env.push(np.array([0]), dv[None])
