@@ -250,7 +250,7 @@ def curves(
 ) -> None:
     """Runs side by side at equal env steps: per-bin medians of episode length, survival, curriculum level,
     tracking quality, r^D, clipped fraction, lr, KL, policy asymmetry and throughput (a PNG and a table)."""
-    from services.stack.report import compare_runs, read_metrics
+    from services.stack.report import compare_runs, read_metrics, with_largest_push
 
     names = label or [r.name for r in runs]
     if len(names) != len(runs):
@@ -265,9 +265,19 @@ def curves(
         if not got:
             typer.secho(f"{run}: no metrics.jsonl(.gz) rows", fg=typer.colors.RED, err=True)
             raise typer.Exit(2)
-        rows[name] = got
         cfg_file = run / "config.toml"  # the run's own control period converts its episode lengths to seconds
-        dts[name] = (resolve_config(cfg_file, None).robot if cfg_file.is_file() else RobotConfig()).control_dt
+        run_cfg = resolve_config(cfg_file, None) if cfg_file.is_file() else None
+        dts[name] = (run_cfg.robot if run_cfg is not None else RobotConfig()).control_dt
+        if run_cfg is not None:  # the largest training push, from the level that sets it in the run's mode
+            e = run_cfg.env
+            off = "push" in e.events_off  # pushes switched off: the largest is 0 whatever the level
+            got = with_largest_push(
+                got,
+                push_curriculum=e.push_curriculum,
+                dv_start=0.0 if off else e.push_dv_start,
+                dv_end=0.0 if off else e.push_dv_end,
+            )
+        rows[name] = got
     png, table = compare_runs(rows, out / "curves.png", control_dt=dts, bin_steps=bin_steps, title=" vs ".join(names))
     from common.store.atomic import atomic_write_text
 

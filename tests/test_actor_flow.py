@@ -70,11 +70,13 @@ def _simulate(rollout_s: float, update_s: float, horizon_s: float = 200.0) -> di
     """Event-driven timeline of one actor (this flow, capacity 2 = max lag 1 + 1) and a learner with the service's
     rules (FIFO queue, one chunk per update, chunks more than 1 version old dropped): chunks sent, used, stale and
     the actor's time spent waiting for weights."""
-    flow, version, queue = ChunkFlow(2), 0, []  # queue: policy versions of the chunks waiting
+    flow, version = ChunkFlow(2), 0
+    queue: list[int] = []  # policy versions of the chunks waiting
     used = stale = 0
-    waited, wait_from = 0.0, None
-    actor_done, actor_policy = rollout_s, (0, "L")  # first rollout with v0 (published at t = 0)
-    learner_done = None  # end of the update in progress
+    waited = wait_from = 0.0
+    actor_done: float | None = rollout_s  # first rollout with v0 (published at t = 0)
+    actor_policy = (0, "L")
+    learner_done: float | None = None  # end of the update in progress
     t = 0.0
     while t < horizon_s:
         t = min(x for x in (actor_done, learner_done) if x is not None)

@@ -249,10 +249,11 @@ def test_auto_precision_skips_the_probe_on_a_cpu_without_native_bf16(monkeypatch
 
 def test_precision_rule_and_auto_probe_choice() -> None:
     # the rule itself, where the probe decides (a GPU: no CPU-feature gate)
-    gpu = {"device_type": "cuda"}
     assert resolve_precision("fp32") is False and resolve_precision("bf16") is True
-    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 3.0, **gpu) is True  # 3x faster: bf16
-    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 1.1, **gpu) is False  # under 1.2x: not worth it
+    assert resolve_precision("auto", lambda bf16: 1.0 if bf16 else 3.0, device_type="cuda") is True  # 3x faster: bf16
+    assert (
+        resolve_precision("auto", lambda bf16: 1.0 if bf16 else 1.1, device_type="cuda") is False
+    )  # under 1.2x: not worth it
     # a load burst on the first bf16 timing (3 s instead of 1) does not decide: the rounds alternate, best kept
     calls: list[bool] = []
 
@@ -260,7 +261,7 @@ def test_precision_rule_and_auto_probe_choice() -> None:
         calls.append(bf16)
         return (3.0 if len(calls) == 1 else 1.0) if bf16 else 2.0
 
-    assert resolve_precision("auto", bursty, **gpu) is True
+    assert resolve_precision("auto", bursty, device_type="cuda") is True
     assert calls == [True, False] * 3
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16")

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from common.store.jsonl import JsonlLog, read_rows
 from services.stack import report
@@ -88,6 +89,20 @@ def test_compare_runs_bins_medians_at_equal_env_steps(tmp_path: Path) -> None:
     edges = [0.0, 2e6, 4e6, 6e6]
     med = report.binned_medians(b, "episode/length", np.array(edges))
     assert med[0] == 100.0 and med[1] == 100.0 and math.isnan(med[2])
+
+
+def test_largest_push_comes_from_the_level_that_sets_it_in_each_mode() -> None:
+    rows = [
+        {"episode/curriculum_level": 0.5, "episode/push_level": 0.1},
+        {"episode/curriculum_level": 0.2},  # a chunk that reported no push level
+        {"other": 1.0},
+    ]
+    level = report.with_largest_push(rows, push_curriculum="level", dv_start=0.0, dv_end=3.0)
+    lp = report.LARGEST_PUSH
+    assert level[0][lp] == 1.5 and level[1][lp] == pytest.approx(0.6) and lp not in level[2]  # 3.0 x level
+    succ = report.with_largest_push(rows, push_curriculum="success", dv_start=0.5, dv_end=3.0)
+    assert succ[0][report.LARGEST_PUSH] == 0.75 and report.LARGEST_PUSH not in succ[1]  # 0.5 + 2.5 x 0.1
+    assert report.LARGEST_PUSH not in rows[0]  # the caller's rows are not changed
 
 
 def test_read_metrics_reads_a_committed_gzipped_log(tmp_path: Path) -> None:

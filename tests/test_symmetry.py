@@ -182,11 +182,12 @@ def test_mirrored_state_and_controls_give_the_mirrored_motion(g1: mujoco.MjModel
 
 def test_env_observations_and_windows_of_a_mirrored_rollout_are_the_mirrors(monkeypatch: pytest.MonkeyPatch) -> None:
     """The whole env on the floor, contacts included: env 1 starts as env 0's mirror (state, command, half a gait
-    period on) and gets the mirrored actions; its actor and critic observations, dynamics windows and AMP features are
-    the maps applied to env 0's. On the symmetrised model, with a converged contact solve and each step started from
-    the exact mirror of env 0's state, they agree to ~1e-5 (free-running, the two drift apart chaotically after a
-    few steps, how soon depending on the CPU). A wrong sign or partner is an O(1) error. (On the figures sheet's own model, the 0.7 mm torso CoM asymmetry shows most in
-    the finite-difference L-dot: 0.2 N m after 5 steps.)"""
+    period on) and gets the mirrored actions; its actor and critic observations, dynamics windows and AMP features
+    are the maps applied to env 0's. On the symmetrised model, with a converged contact solve and each step started
+    from the exact mirror of env 0's state, they agree to ~1e-5 (free-running, the two drift apart chaotically
+    after a few steps, how soon depending on the CPU). A wrong sign or partner is an O(1) error. (On the figures
+    sheet's own model, the 0.7 mm torso CoM asymmetry shows most in the finite-difference L-dot: 0.2 N m after 5
+    steps.)"""
     load = robot_model.load_model
     monkeypatch.setattr(robot_model, "load_model", lambda rc: _symmetrised(load(rc)))
     cfg = load_config(

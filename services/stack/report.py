@@ -224,6 +224,7 @@ COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
     ("survival (s)", "episode/survival_s", 1.0, "{:.1f}"),
     ("curriculum level", "episode/curriculum_level", 1.0, "{:.2f}"),
     ("pushes survived", "episode/push_success", 1.0, "{:.2f}"),
+    ("largest training push (m/s)", "episode/largest_push_dv", 1.0, "{:.2f}"),
     ("tracking quality q", "episode/tracking_quality", 1.0, "{:.3f}"),
     ("r^D", "reward/r_D", 1.0, "{:.3f}"),
     ("clipped fraction", "reward/clipped_fraction", 1.0, "{:.3f}"),
@@ -232,6 +233,28 @@ COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
     ("policy asymmetry", "ppo/mirror_error", 1.0, "{:.3f}"),
     ("env steps/s", "perf/env_steps_per_s", 1.0, "{:.0f}"),
 )
+
+
+LARGEST_PUSH = "episode/largest_push_dv"
+
+
+def with_largest_push(
+    rows: list[dict[str, Any]], *, push_curriculum: str, dv_start: float, dv_end: float
+) -> list[dict[str, Any]]:
+    """``rows`` with ``LARGEST_PUSH`` added where it can be known: the largest planar push (m/s) the chunk's
+    resets drew from, dv_start + (dv_end - dv_start) x level, the level being the push level under
+    ``env.push_curriculum = 'success'`` and the survival curriculum's level under 'level'. It puts runs of the
+    two modes on one axis (their levels are not the same quantity)."""
+    from common.env.perturbations import curriculum_max_dv
+
+    key = "episode/push_level" if push_curriculum == "success" else "episode/curriculum_level"
+    out = []
+    for r in rows:
+        v = r.get(key)
+        if isinstance(v, int | float) and math.isfinite(v):
+            r = {**r, LARGEST_PUSH: curriculum_max_dv(float(v), dv_start=dv_start, dv_end=dv_end)}
+        out.append(r)
+    return out
 
 
 def binned_medians(rows: list[dict[str, Any]], key: str, edges: np.ndarray, min_rows: int = 5) -> np.ndarray:
