@@ -118,8 +118,8 @@ class EnvConfig:
     )
     rollout_steps: int = doc("control steps T per rollout chunk (per env)", 24)
     chunks_per_version: int = doc(
-        "chunk credit of an actor: it runs at most this many chunks ahead of the learner (one credit back per "
-        "newer policy version; services/actor/flow.py) (0: ppo.max_policy_lag + 1, so nothing it sends goes stale)",
+        "chunks an actor keeps in flight: sent and not yet reported done in the learner's weights (done_seq; "
+        "services/actor/flow.py) (0: ppo.max_policy_lag + 1, so nothing it sends goes stale)",
         0,
     )
     device: Device = doc(

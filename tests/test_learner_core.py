@@ -295,6 +295,32 @@ def test_stale_chunks_dropped_and_lag_histogram() -> None:
     assert core.version == 3 and len(core.queue) == 0 and core.counters["chunks_dropped_stale"] == 2
 
 
+def test_done_seq_reports_each_actors_chunks_that_wait_no_longer() -> None:
+    """What the actors' flow control reads (services/actor/flow.py): per actor the highest seq used or dropped."""
+    core, env = _core(_cfg(max_policy_lag=1, chunks_per_update=2, max_queue_chunks=3)), PointMass(2)
+
+    def chunk(actor: str, seq: int) -> dict[str, Any]:
+        return {**rollout(env, _policy(core), 2), "actor_id": actor, "seq": seq}
+
+    old = chunk("a", 0)  # version 0
+    for body in (old, chunk("b", 0), chunk("a", 1)):
+        core.submit(body)
+    assert core.done_seq == {} and "done_seq" in core.export_weights()
+    core.update()  # -> version 1; used a:0 and b:0, a:1 still queued
+    assert core.export_weights()["done_seq"] == {"a": 0.0, "b": 0.0}
+    core.submit(chunk("b", 1))
+    core.update()  # -> version 2: used a:1, b:1
+    assert core.done_seq == {"a": 1, "b": 1}
+    assert not core.submit({**old, "seq": 2})  # made with version 0: stale on arrival, done all the same
+    assert core.done_seq["a"] == 2
+    core.submit(chunk("a", 0))  # actor a restarted (its counter began again): its old report is void
+    assert "a" not in core.done_seq
+    for seq in (2, 3, 4):  # a full queue (a:0, b:2, b:3) pushes its oldest out: done too
+        core.submit(chunk("b", seq))
+    assert core.counters["chunks_dropped_queue_full"] == 1 and core.done_seq == {"b": 1, "a": 0}
+    wire.validate("policy_weights", core.export_weights())
+
+
 def test_bounded_queue_drops_oldest_and_reports_depth() -> None:
     core, env = _core(_cfg(max_queue_chunks=3)), PointMass(2)
     chunks = [rollout(env, _policy(core), 2) for _ in range(5)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -108,6 +109,8 @@ def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
         b["obs_norm"]["count"] = abs(b["obs_norm"]["count"])
         if "action_std" in b:
             b["action_std"] = np.abs(b["action_std"]) + np.float32(0.5)
+        if "done_seq" in b:
+            b["done_seq"] = {k: float(abs(int(v))) for k, v in b["done_seq"].items()}
     if kind == "disc_weights" and "meta" in b:
         b["meta"] = {"activation": "elu", "input_clip": 10.0, "reward_scale": 1.0}
     if kind == "dataset_query" and "n" in b:
@@ -293,6 +296,20 @@ def test_nested_nan_and_inf_name_the_nested_field() -> None:
         "obs_norm": {"mean": np.zeros(4), "var": np.array([1.0, np.nan, 1.0, 1.0]), "count": 5.0},
     }
     assert _rejected(pw, "policy_weights").field == "obs_norm.var"
+
+
+def test_a_done_seq_that_is_not_a_chunk_counter_is_rejected() -> None:
+    pw = {
+        "version": 1,
+        "method": "adp",
+        "params": {"w": np.ones(2, np.float32)},
+        "obs_norm": {"mean": np.zeros(4), "var": np.ones(4), "count": 5.0},
+        "done_seq": {"actor-0": 3.0},
+    }
+    assert msgs.validate("policy_weights", pw)["done_seq"] == {"actor-0": 3.0}
+    for bad in (-1.0, 2.5, math.inf):
+        pw["done_seq"] = {"actor-0": bad}
+        assert str(_rejected(pw, "policy_weights").field).startswith("done_seq")  # inf: the finite check, by key
 
 
 def test_wrong_shape_and_dtype_are_rejected_naming_the_field() -> None:
@@ -537,6 +554,18 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
                 "params": {"mu.0.weight": np.ones((8, Do), f4)},
                 "obs_norm": norm,
                 "incarnation": "0b7e" * 8,
+            },
+        ),
+        (
+            "weights_with_done_seq",
+            "policy_weights",  # what each actor's chunks done at the learner are (services/actor/flow.py)
+            {
+                "version": 12,
+                "method": "adp",
+                "params": {"mu.0.weight": np.ones((8, Do), f4)},
+                "obs_norm": norm,
+                "incarnation": "0b7e" * 8,
+                "done_seq": {"actor-0": 41.0, "actor-1": 38.0},
             },
         ),
         (

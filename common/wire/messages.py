@@ -272,6 +272,9 @@ def _check_policy_weights(b: Mapping[str, Any]) -> None:
     std = b.get("action_std")
     if std is not None and (std.size < 1 or np.any(std <= 0)):
         raise WireError("must hold one std > 0 per action", "action_std")
+    for actor, seq in (b.get("done_seq") or {}).items():
+        if seq < 0 or seq != int(seq):
+            raise WireError(f"{seq} for '{actor}' is not a chunk seq (an integer >= 0)", "done_seq")
 
 
 def check_policy_weights_for(body: Mapping[str, Any], spec: ParamSpec, obs_dim: int) -> None:
@@ -300,6 +303,12 @@ POLICY_WEIGHTS = Schema(
         ),
         "incarnation": string(
             optional=True, doc="id of the learner process (uuid4 hex; every learner sends it): versions restart with it"
+        ),
+        "done_seq": float_map(
+            finite=True,
+            optional=True,
+            doc="actor id -> the highest seq of its chunks that no longer wait at the learner (used or dropped); "
+            "an actor keeps at most env.chunks_per_version of its chunks past it in flight (services/actor/flow.py)",
         ),
     },
     "The actor's policy, learner -> actors (no critic).",

@@ -3,26 +3,29 @@
 The service loop (services/actor/service.py) asks and tells ``ChunkFlow`` at each iteration; it does the waiting,
 the publishing and the logging. The rules (docs/actor.md, "Flow control"):
 
-1. **Credit.** Each chunk sent costs one credit; an actor out of credit does not roll out. The credit is capped
-   at ``capacity`` (``env.chunks_per_version``, 0: ``ppo.max_policy_lag + 1``). Weights of a newer version of the
-   same learner add ``refill`` credits per version they advance (the learner takes one chunk per actor per
-   update under ``ppo.chunks_per_update = 0``); weights of another learner incarnation restore the full capacity.
-   So an actor keeps at most ``capacity`` chunks ahead of what the learner has used: when the learner is the
-   bottleneck the actor waits instead of rolling out chunks that would turn stale in the learner's queue (they
-   burned 41 % of the physics on a 2-core machine whose PPO update took longer than a rollout), and the core
-   it frees goes to the learner. When the actors are the bottleneck every chunk is followed by a new version, so
-   the credit never runs out and rollouts overlap the updates as before.
-2. **Wait.** Out of credit (or before any policy) the loop blocks up to ``WAIT_S`` on the weights queue; otherwise
-   it only polls it. Still out of credit after that, it waits again (``waits_for_policy_total``).
-3. **Republish reset.** A re-publish of the weights in use (same version *and* incarnation) received out of credit
-   restores the full capacity (``quota_resets_total``): the learner re-publishes only after ``ppo.republish_s``
-   without an update, i.e. while it waits for data the credit withholds.
+1. **Chunks in flight.** An actor keeps at most ``capacity`` chunks in flight (``env.chunks_per_version``, 0:
+   ``ppo.max_policy_lag + 1``): sent, and not yet reported done by the learner. Each ``policy_weights`` carries
+   ``done_seq``, per actor the highest seq of its chunks that no longer wait at the learner (used in an update,
+   or dropped for any reason); the chunks up to it leave the count. So an actor never rolls out what the
+   learner could only drop: when the learner is the bottleneck the actor waits, and the core it frees goes to
+   the learner (a fresh quota per policy version, the rule before, left one chunk over per update on a 2-core
+   machine whose PPO update took longer than a rollout: 41 % of the chunks went stale); when the actors are the
+   bottleneck each update reports their chunks done and they never wait. Weights from another learner
+   incarnation clear the count (that learner's queue is gone); weights without ``done_seq`` clear it at each new
+   version (the old rule).
+2. **Wait.** At capacity (or before any policy) the loop blocks up to ``WAIT_S`` on the weights queue; otherwise it
+   only polls it. Still at capacity after that, it waits again (``waits_for_policy_total``).
+3. **Republish reset.** A re-publish of the weights in use (same version *and* incarnation) received at capacity
+   clears the count (``quota_resets_total``): the learner re-publishes only after ``ppo.republish_s`` without an
+   update, i.e. while it waits for data the count withholds (chunks lost on the way, or more chunks per update
+   than the live actors may have in flight).
 4. **Drops.** A chunk that gets no prior reward (no reward replica answered) or cannot be encoded is dropped and
-   counted (``chunks_dropped_total``, by reason too); a dropped chunk costs no credit.
+   counted (``chunks_dropped_total``, by reason too); it was never in flight.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
@@ -54,15 +57,15 @@ def is_republish(body: Mapping[str, Any], in_use: Policy | None) -> bool:
 
 
 class ChunkFlow:
-    """Credit, republish reset and drop counting of one actor (rules in the module docstring)."""
+    """Chunks in flight, republish reset and drop counting of one actor (rules in the module docstring)."""
 
-    def __init__(self, per_version: int, refill: int = 1) -> None:
-        if per_version < 1 or refill < 1:
-            raise ValueError(f"chunk credit capacity and refill must be >= 1, got {per_version} and {refill}")
+    def __init__(self, per_version: int, actor_id: str = "") -> None:
+        if per_version < 1:
+            raise ValueError(f"chunks in flight per actor must be >= 1, got {per_version}")
         self.per_version = int(per_version)  # the capacity
-        self.refill = int(refill)
-        self.policy: Policy | None = None  # the policy of the last chunk sent
-        self.credit = self.per_version  # chunks that may still be sent with it
+        self.actor_id = actor_id
+        self.pending: deque[int] = deque()  # seqs of the chunks sent and not yet reported done, oldest first
+        self.seen: Policy | None = None  # the newest weights observed
         self.counters: dict[str, float] = {
             "chunks_sent_total": 0.0,
             "chunks_dropped_total": 0.0,
@@ -72,42 +75,53 @@ class ChunkFlow:
         }
 
     @classmethod
-    def from_config(cls, cfg: Config) -> ChunkFlow:
-        """Capacity ``env.chunks_per_version`` (0: ``ppo.max_policy_lag + 1``); refill per version: an explicit
-        ``ppo.chunks_per_update`` (what one update takes, all from this actor if it is the only one), else 1."""
-        return cls(cfg.env.chunks_per_version or cfg.ppo.max_policy_lag + 1, max(1, cfg.ppo.chunks_per_update))
+    def from_config(cls, cfg: Config, actor_id: str = "") -> ChunkFlow:
+        """Capacity ``env.chunks_per_version`` (0: ``ppo.max_policy_lag + 1``)."""
+        return cls(cfg.env.chunks_per_version or cfg.ppo.max_policy_lag + 1, actor_id)
 
-    def credit_for(self, policy: Policy) -> int:
-        """Rule 1: the credit rolling out with ``policy`` would have."""
-        if self.policy is None or policy == self.policy:
-            return self.credit
-        if policy[1] == self.policy[1] and policy[0] > self.policy[0]:  # newer version, same learner
-            return min(self.per_version, self.credit + self.refill * (policy[0] - self.policy[0]))
-        return self.per_version  # another incarnation (or an older version: a learner restarted from a checkpoint)
+    @property
+    def in_flight(self) -> int:
+        return len(self.pending)
 
-    def at_quota(self, policy: Policy | None) -> bool:
-        """Rule 1: ``policy`` (the one loaded; None: none yet) has no credit left."""
-        return policy is not None and self.credit_for(policy) < 1
+    def observe(self, body: Mapping[str, Any]) -> None:
+        """Rule 1: a ``policy_weights`` body seen (adopted or not): its ``done_seq`` for this actor retires the
+        chunks up to it; another incarnation's weights clear the count, and so does a new version without it."""
+        policy = weights_policy(body)
+        if self.seen is not None and policy[1] != self.seen[1]:
+            self.pending.clear()  # another learner process: what the old one had queued is gone
+        done = body.get("done_seq")
+        if done is None:
+            if policy != self.seen:
+                self.pending.clear()
+        elif (d := done.get(self.actor_id)) is not None:
+            while self.pending and self.pending[0] <= d:
+                self.pending.popleft()
+        self.seen = policy
+
+    def at_quota(self, policy: Policy | None = None) -> bool:
+        """Rule 1: ``capacity`` chunks in flight (``policy``: the one loaded; None: none yet, never at capacity)."""
+        return policy is not None and len(self.pending) >= self.per_version
 
     def weights_timeout(self, policy: Policy | None) -> float:
         """Rule 2: seconds to block on the weights queue before deciding (0: just poll)."""
         return WAIT_S if policy is None or self.at_quota(policy) else 0.0
 
     def admit(self, was_at_quota: bool, policy: Policy | None, got: str) -> str:
-        """After the loop adopted weights (``got``: 'new', 'same' = a re-publish of those in use, 'none'): may it
-        roll out with ``policy`` (the one loaded now)? ROLL_OUT, AT_QUOTA (rules 2, 3) or NO_POLICY."""
-        if policy is not None and self.at_quota(policy):
+        """After the loop adopted weights (``got``: 'new', 'same' = a re-publish of those in use, 'none') and
+        observed them: may it roll out with ``policy`` (the one loaded now)? ROLL_OUT, AT_QUOTA or NO_POLICY."""
+        if policy is None:
+            return NO_POLICY
+        if self.at_quota(policy):
             if not (was_at_quota and got == "same"):
                 self.counters["waits_for_policy_total"] += 1
                 return AT_QUOTA
-            self.credit = self.per_version  # rule 3
+            self.pending.clear()  # rule 3
             self.counters["quota_resets_total"] += 1
-        return NO_POLICY if policy is None else ROLL_OUT
+        return ROLL_OUT
 
-    def sent(self, policy: Policy) -> None:
-        """A chunk rolled out with ``policy`` was published (rule 1 charges it)."""
-        self.credit = self.credit_for(policy) - 1
-        self.policy = policy
+    def sent(self, seq: int) -> None:
+        """The chunk with ``seq`` was published: it is in flight (rule 1)."""
+        self.pending.append(int(seq))
         self.counters["chunks_sent_total"] += 1
 
     def dropped(self, reason: str) -> None:

@@ -26,7 +26,7 @@ from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
 from common.wire.codec import WireError, WireLimits
 from services.actor.core import ActorCore, RewardFn
-from services.actor.flow import NO_POLICY, ROLL_OUT, ChunkFlow, chunk_policy, is_republish
+from services.actor.flow import NO_POLICY, ROLL_OUT, ChunkFlow, is_republish
 from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
@@ -86,14 +86,19 @@ def timed(
     return call
 
 
-def _adopt_newest(core: ActorCore, weights: zw.MessageSubscriber, rt: ServiceRuntime, timeout: float) -> str:
-    """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones.
+def _adopt_newest(
+    core: ActorCore, weights: zw.MessageSubscriber, rt: ServiceRuntime, timeout: float, flow: ChunkFlow
+) -> str:
+    """Load the newest weights waiting (older queued ones are skipped); counts and logs unusable ones. Every body
+    received is shown to ``flow`` (the learner's report of this actor's chunks done), oldest first.
 
     Returns 'new' (weights loaded), 'same' (a re-publish of the weights in use: ``flow.is_republish``) or
     'none'."""
     items = weights.drain()
     if not items and (item := weights.get(timeout=timeout)) is not None:
         items = [item]
+    for item in items:
+        flow.observe(item.message.body)
     for item in reversed(items):  # newest first; fall back to an older one only if the newest is unusable
         if is_republish(item.message.body, core.policy_id):
             return "same"
@@ -155,7 +160,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     chunks_pub = tp.declare_publisher(rt.session, tp.rollout_key(rt.id))
     windows_pub = tp.declare_publisher(rt.session, tp.windows_key(rt.id))
     paused = threading.Event()
-    flow = ChunkFlow.from_config(cfg)  # quota, republish reset, drops (services/actor/flow.py)
+    flow = ChunkFlow.from_config(cfg, rt.id)  # chunks in flight, republish reset, drops (services/actor/flow.py)
     io = {"chunk_bytes_total": 0.0, "window_bytes_total": 0.0, "pid": float(os.getpid())}
 
     def pause(_args: Any) -> dict[str, Any]:
@@ -189,7 +194,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
     def _step() -> None:
         """One iteration: adopt weights, roll out, send (``return`` = go round again). Decisions: ``flow``."""
         was_at_quota = flow.at_quota(core.policy_id)
-        got = _adopt_newest(core, weights, rt, timeout=flow.weights_timeout(core.policy_id))
+        got = _adopt_newest(core, weights, rt, timeout=flow.weights_timeout(core.policy_id), flow=flow)
         verdict = flow.admit(was_at_quota, core.policy_id, got)
         if verdict == NO_POLICY:
             if time.monotonic() - t_wait[0] > cfg.env.weights_wait_s:
@@ -216,7 +221,7 @@ def run(cfg: Config, rt: ServiceRuntime, **_: Any) -> None:
                 log.warning("%s: no prior reward for a chunk, dropped: %s", rt.id, e)
                 return
             io["chunk_bytes_total"] += tp.publish(chunks_pub, "rollout_chunk", body, limits=limits)
-            flow.sent(chunk_policy(body))
+            flow.sent(int(body["seq"]))
         except WireError as e:  # a bug on our side (shape, NaN): say which field, keep serving
             flow.dropped("unpublishable")
             log.error("%s: chunk not publishable: %s", rt.id, e)

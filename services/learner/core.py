@@ -40,6 +40,16 @@ class ChunkError(ValueError):
         self.field = field
 
 
+MAX_TRACKED_ACTORS = 1024  # actors whose done_seq is published (the most recently heard from)
+
+
+def _keep_newest(d: dict[str, int]) -> dict[str, int]:
+    """``d`` (insertion-ordered, the newest last after a re-insert) cut to its newest MAX_TRACKED_ACTORS."""
+    if len(d) <= MAX_TRACKED_ACTORS:
+        return d
+    return dict(list(d.items())[-MAX_TRACKED_ACTORS:])
+
+
 @dataclass
 class Chunk:
     """A validated rollout chunk (numpy, float32 / bool)."""
@@ -56,6 +66,8 @@ class Chunk:
     last_critic_obs: np.ndarray  # [E, Dc]
     timeout_critic_obs: np.ndarray | None  # [T, E, Dc] s_final where timeouts, optional
     episode_stats: dict[str, float]
+    actor_id: str = ""  # who sent it, and its per-actor counter (the actors' flow control: ``done_seq``)
+    seq: int = -1
 
     @property
     def steps(self) -> int:
@@ -112,6 +124,11 @@ class LearnerCore:
         # of the version that produced them, so the ratio pi/pi_old compares the same inputs
         self.norm_history: dict[int, RunningMeanStd] = {0: self.obs_norm.copy()}
         self.queue: deque[Chunk] = deque()
+        # per actor: the highest seq of its chunks that no longer wait here (used, or dropped for any reason),
+        # published with the weights so that each actor keeps at most its credit of chunks in flight
+        # (services/actor/flow.py); the most recently heard-from MAX_TRACKED_ACTORS are kept
+        self.done_seq: dict[str, int] = {}
+        self._last_seq: dict[str, int] = {}
         self.counters = {
             k: 0
             for k in (
@@ -181,6 +198,8 @@ class LearnerCore:
             b["last_critic_obs"],
             b.get("timeout_critic_obs"),
             stats,
+            str(b["actor_id"]),
+            int(b["seq"]),
         )
 
     def check_chunk(self, body: Mapping[str, Any]) -> None:
@@ -204,26 +223,44 @@ class LearnerCore:
         except ChunkError:
             self.counters["chunks_rejected"] += 1
             raise
+        if chunk.seq < self._last_seq.get(chunk.actor_id, -1):  # the actor restarted: its counter began again
+            self.done_seq.pop(chunk.actor_id, None)
+        self._last_seq.pop(chunk.actor_id, None)
+        self._last_seq[chunk.actor_id] = chunk.seq
+        self._last_seq = _keep_newest(self._last_seq)
         if body["policy_incarnation"] != self.incarnation:
             # acted with weights of another learner process (before a restart): its version numbers are not ours
             self.counters["chunks_dropped_stale"] += 1
             self.counters["chunks_dropped_incarnation"] += 1
+            self._done(chunk)
             return False
         if chunk.policy_version > self.version:
             self.counters["chunks_rejected"] += 1
+            self._done(chunk)
             raise ChunkError("policy_version", f"{chunk.policy_version} is ahead of the learner ({self.version})")
         if self.version - chunk.policy_version > self.cfg.max_policy_lag:
             self.counters["chunks_dropped_stale"] += 1
+            self._done(chunk)
             return False
         if len(self.queue) >= self.cfg.max_queue_chunks:
-            self.queue.popleft()
+            self._done(self.queue.popleft())
             self.counters["chunks_dropped_queue_full"] += 1
         self.queue.append(chunk)
         self.counters["chunks_accepted"] += 1
         return True
 
+    def _done(self, chunk: Chunk) -> None:
+        """``chunk`` waits here no longer (used or dropped): its actor may send another (``done_seq``)."""
+        if chunk.actor_id:
+            seq = max(chunk.seq, self.done_seq.pop(chunk.actor_id, -1))  # re-inserted: the newest come last
+            self.done_seq[chunk.actor_id] = seq
+            self.done_seq = _keep_newest(self.done_seq)
+
     def _purge_stale(self) -> None:
         keep = [c for c in self.queue if self.version - c.policy_version <= self.cfg.max_policy_lag]
+        for c in self.queue:
+            if self.version - c.policy_version > self.cfg.max_policy_lag:
+                self._done(c)
         self.counters["chunks_dropped_stale"] += len(self.queue) - len(keep)
         self.counters["chunks_expired"] += len(self.queue) - len(keep)
         self.queue = deque(keep)
@@ -303,6 +340,8 @@ class LearnerCore:
             raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.chunks_per_update} needed")
         t0 = time.monotonic()
         chunks = [self.queue.popleft() for _ in range(self.chunks_per_update)]
+        for c in chunks:  # used (or, with a non-finite batch, dropped): either way they wait no longer
+            self._done(c)
         parts = [self._chunk_batch(c) for c in chunks]
         batch = PPOBatch(**{k: torch.cat([p[k] for p in parts]) for k in parts[0]})
         before = self._snapshot()
@@ -416,6 +455,7 @@ class LearnerCore:
             "obs_norm": self.norm_history[self.version].state(),
             "action_std": self.actor.log_std.detach().exp().cpu().numpy().astype(np.float32),
             "incarnation": self.incarnation,
+            "done_seq": {a: float(q) for a, q in self.done_seq.items()},
         }
 
     def state_dict(self) -> dict[str, Any]:
