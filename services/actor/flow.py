@@ -98,7 +98,7 @@ class ChunkFlow:
                 self.pending.popleft()
         self.seen = policy
 
-    def at_quota(self, policy: Policy | None = None) -> bool:
+    def at_quota(self, policy: Policy | None) -> bool:
         """Rule 1: ``capacity`` chunks in flight (``policy``: the one loaded; None: none yet, never at capacity)."""
         return policy is not None and len(self.pending) >= self.per_version
 

@@ -125,10 +125,9 @@ class LearnerCore:
         self.norm_history: dict[int, RunningMeanStd] = {0: self.obs_norm.copy()}
         self.queue: deque[Chunk] = deque()
         # per actor: the highest seq of its chunks that no longer wait here (used, or dropped for any reason),
-        # published with the weights so that each actor keeps at most its credit of chunks in flight
+        # published with the weights so that each actor keeps at most its capacity of chunks in flight
         # (services/actor/flow.py); the most recently heard-from MAX_TRACKED_ACTORS are kept
         self.done_seq: dict[str, int] = {}
-        self._last_seq: dict[str, int] = {}
         self.counters = {
             k: 0
             for k in (
@@ -223,11 +222,9 @@ class LearnerCore:
         except ChunkError:
             self.counters["chunks_rejected"] += 1
             raise
-        if chunk.seq < self._last_seq.get(chunk.actor_id, -1):  # the actor restarted: its counter began again
-            self.done_seq.pop(chunk.actor_id, None)
-        self._last_seq.pop(chunk.actor_id, None)
-        self._last_seq[chunk.actor_id] = chunk.seq
-        self._last_seq = _keep_newest(self._last_seq)
+        if chunk.seq <= self.done_seq.get(chunk.actor_id, -1):
+            # an actor's chunks arrive in order, each once: a seq already done means it restarted and counts anew
+            self.done_seq.pop(chunk.actor_id)
         if body["policy_incarnation"] != self.incarnation:
             # acted with weights of another learner process (before a restart): its version numbers are not ours
             self.counters["chunks_dropped_stale"] += 1
@@ -257,13 +254,15 @@ class LearnerCore:
             self.done_seq = _keep_newest(self.done_seq)
 
     def _purge_stale(self) -> None:
-        keep = [c for c in self.queue if self.version - c.policy_version <= self.cfg.max_policy_lag]
+        keep: deque[Chunk] = deque()
         for c in self.queue:
-            if self.version - c.policy_version > self.cfg.max_policy_lag:
+            if self.version - c.policy_version <= self.cfg.max_policy_lag:
+                keep.append(c)
+            else:
                 self._done(c)
-        self.counters["chunks_dropped_stale"] += len(self.queue) - len(keep)
-        self.counters["chunks_expired"] += len(self.queue) - len(keep)
-        self.queue = deque(keep)
+                self.counters["chunks_dropped_stale"] += 1
+                self.counters["chunks_expired"] += 1
+        self.queue = keep
 
     def ready(self) -> bool:
         """Enough fresh chunks queued for one update."""
