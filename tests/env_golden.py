@@ -1,13 +1,22 @@
 """A short recorded G1Env rollout with every perturbation on: the numerical regression guard of the env's step.
 
-``tests/data/env_golden.npz`` holds what ``scenarios()`` produced before ``G1Env.step`` was split into stages
-and its pushes, resets and randomisation became event terms (issue 14); tests/test_env_stages.py replays it and
-asks for bitwise equality. Re-recorded once since, for two intended changes: the gait clock (two more actor-obs
-columns, so two more noise draws per env and step: every later draw moves) and forces over the model's mass
-(33.341142 kg, was dataset.mass 33.34). With the two draws left out, the new code reproduced the old recording
-except xi and the critic's foot forces, which moved by 3e-6 of their scale: the mass ratio. A second
-re-record changed only the terms gait_contact and alive (weights 1.5 and 0.2).
-Re-record (only for an intended change of the numbers, e.g. a MuJoCo upgrade):
+``tests/data/env_golden.npz`` holds what ``scenarios()`` produced; tests/test_env_stages.py replays it and asks
+for agreement to 1e-5 of each field's scale, with dones, falls and time-outs exact. It runs everywhere: the
+physics of the recording is free of constraints (``mjDSBL_CONSTRAINT``: no contacts, joint limits or friction
+loss), so the rollout is a smooth function of its inputs. Measured (session 8): a 1e-13 relative change of the
+initial qpos moves no field by more than 3e-13 of its scale, and MuJoCo 4.0.1 against 4.2.0 differ by at most
+1.4e-6 (the settled standing pose, solved with contacts, differs by 4e-7). With constraints on, the same change
+moved the fields by 2e-3 (friction loss and joint limits alone) to 0.3 (contacts): the Newton solve stops on a
+tolerance, so its result jumps with its iteration count, and the recording before this one (contacts on,
+compared bit for bit) failed on an AVX2 EPYC with the MuJoCo version it was recorded with. Contacts, foot
+forces and the contact rewards are checked stage by stage on hand-made sensor records (test_env_stages.py) and
+against MuJoCo's own contact forces (test_dynamics.py).
+
+What still moves with the constraints off: the actions stage (clip, 2-step delay, targets), 4 substeps of PD
+servos under implicitfast, every DR field of the model (mass, inertia, CoM, payload, gains, motor strength),
+observation noise, interval pushes with a vertical part, falls (the robot drops through the floor: base too
+low), time-outs, resets with joint noise and yaw, kinematic features and feature windows.
+Re-record (only for an intended change of the numbers):
 
     PYTHONPATH=. python tests/env_golden.py
 """
@@ -34,7 +43,7 @@ def _run(env: G1Env, steps: int, action_scale: float, prefix: str, eval_calls: b
         if eval_calls and t == 3:  # evaluation's entry points between steps
             env.reset_envs(np.array([0]), commands=np.array([[0.6, 0.0, 0.2]]))
         if eval_calls and t == 9:
-            env.push(np.array([1, 2]), np.array([[1.0, -0.5, 0.0], [0.0, 2.0, 0.1]]))
+            env.push(np.array([1, 2]), np.array([[1.0, -0.5, 0.0], [0.0, 2.0, -2.0]]))
         r = env.step(action_scale * rng.normal(size=(env.E, env.A)))
         d = env.diagnostics()
         row = {
@@ -55,21 +64,28 @@ def _run(env: G1Env, steps: int, action_scale: float, prefix: str, eval_calls: b
     return {f"{prefix}/{k}": np.stack(v) for k, v in rec.items()}
 
 
-def scenarios() -> dict[str, np.ndarray]:
-    """{'<scenario>/<field>': [T, E, ...]} of two short rollouts.
+def without_constraints(env: G1Env) -> G1Env:
+    """Switch off every constraint of the env's physics (contacts, joint limits, friction loss): a smooth rollout."""
+    for m in (env.model0, *env.models):
+        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    return env
 
-    'train': DR, observation noise, a 2-step action delay, pushes every 0.1-0.2 s at curriculum level 0.7,
-    episodes of 0.4 s (time-outs) and large actions (falls), kinematic features, a fixed-command reset and an
-    evaluation push mid-rollout. 'eval': ``randomise=False`` with reset noise and yaw, pushes off by dv = 0."""
+
+def scenarios() -> dict[str, np.ndarray]:
+    """{'<scenario>/<field>': [T, E, ...]} of two short rollouts, both without constraints.
+
+    'train': DR, observation noise, a 2-step action delay, pushes every 0.1-0.2 s with a vertical part at
+    curriculum level 0.7, episodes of 0.3 s (time-outs), a downward evaluation push that drops env 2 below the fall
+    height, kinematic features, a fixed-command reset and an evaluation push mid-rollout. 'eval':
+    ``randomise=False`` with reset noise and yaw, pushes off by dv = 0, a free fall (falls)."""
     train = G1Env(
         load_config(
             overrides=[
                 "env.push_interval_s=[0.1, 0.2]",
-                "env.episode_length_s=0.4",
+                "env.episode_length_s=0.3",
                 "env.curriculum=off",
                 "env.action_delay_steps=2",
                 "env.push_dv_z=0.3",
-                'env.action_scale_mode="uniform"',  # as recorded (the default became "effort" in session 6)
             ]
         ),
         num_envs=3,
@@ -77,22 +93,14 @@ def scenarios() -> dict[str, np.ndarray]:
         kinematic=True,
     )
     train.level = 0.7
-    out = _run(train, STEPS, 4.0, "train", eval_calls=True)
+    out = _run(without_constraints(train), STEPS, 1.0, "train", eval_calls=True)
     ev = G1Env(
-        load_config(
-            overrides=[
-                "env.push_dv_start=0.0",
-                "env.push_dv_end=0.0",
-                "env.episode_length_s=0.2",
-                "env.curriculum=off",
-                'env.action_scale_mode="uniform"',
-            ]
-        ),
+        load_config(overrides=["env.push_dv_start=0.0", "env.push_dv_end=0.0", "env.curriculum=off"]),
         num_envs=2,
         seed=6,
         randomise=False,
     )
-    out |= _run(ev, 15, 0.5, "eval", eval_calls=False)
+    out |= _run(without_constraints(ev), 20, 0.5, "eval", eval_calls=False)
     return out
 
 

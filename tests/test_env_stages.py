@@ -1,4 +1,4 @@
-"""G1Env.step's stages and event terms, and the recorded rollout they must reproduce bit for bit."""
+"""G1Env.step's stages and event terms, and the recorded rollout they must reproduce (tests/env_golden.py)."""
 
 from __future__ import annotations
 
@@ -17,19 +17,21 @@ from common.env.env import G1Env
 from common.robot import names
 
 
-def test_step_reproduces_the_recorded_rollout_bitwise() -> None:
-    """obs, critic obs, reward terms, dones, windows, kinematic features of tests/data/env_golden.npz (recorded
-    from the env before its step was split into stages) come out identical."""
+def test_step_reproduces_the_recorded_rollout() -> None:
+    """obs, critic obs, reward terms, dones, windows, kinematic features of tests/data/env_golden.npz come out the
+    same: every float field within 1e-5 of its scale (MuJoCo 4.0.1 against 4.2.0 differ by 1.4e-6; a wrong index,
+    sign or scale moves a field by far more), dones, falls and time-outs exactly."""
     ref = np.load(GOLDEN)
-    if str(ref["mujoco_version"]) != mujoco.__version__:
-        pytest.skip(
-            f"golden recorded with MuJoCo {ref['mujoco_version']}, this is {mujoco.__version__}: "
-            "re-record with tests/env_golden.py"
-        )
     got = scenarios()
     assert set(got) == set(ref.files) - {"mujoco_version"}
     for k, v in got.items():
-        np.testing.assert_array_equal(v, ref[k], err_msg=k)
+        want = ref[k]
+        assert v.shape == want.shape and v.dtype == want.dtype, k
+        if v.dtype == np.bool_:
+            np.testing.assert_array_equal(v, want, err_msg=k)
+        else:
+            scale = max(1.0, float(np.abs(want).max()))
+            np.testing.assert_allclose(v, want, rtol=0.0, atol=1e-5 * scale, err_msg=k)
 
 
 # ---------------------------------------------------------------------------------------------------------------
