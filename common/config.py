@@ -186,6 +186,13 @@ class EnvConfig:
     push_success_up: float = doc("the push level rises while at least this fraction of pushes is survived", 0.8)
     push_success_down: float = doc("the push level falls while less than this fraction is survived", 0.6)
     push_curriculum_step: float = doc("push level change per rollout chunk ('success' mode)", 0.005)
+    push_success_baseline: bool = doc(
+        "'success' mode: the level follows the fraction of pushes survived divided by the chance of getting through "
+        "the window without the push (from the fall rate outside push trials; common/env/curriculum.py "
+        "baseline_corrected_success), so falls that would have come anyway do not hold the pushes back; false: the "
+        "raw fraction (results/adp-pushsucc-seed0)",
+        True,
+    )
     # Domain randomisation: each a half-width; 0 disables it.
     dr_friction: float = doc("floor/foot friction scale ~ U(1 - x, 1 + x)", 0.3)
     dr_link_mass: float = doc("every link mass (and inertia) scale ~ U(1 - x, 1 + x)", 0.1)

@@ -195,3 +195,52 @@ def test_amp_windows_are_filtered_by_their_own_length() -> None:
     assert wm["windows"].shape == ((T - (K_AMP - 1)) * E, W)
     np.testing.assert_array_equal(wm["windows"], body["kin_windows"][K_AMP - 1 :].reshape(-1, W))
     core.close()
+
+
+def test_the_curriculum_state_goes_actor_learner_checkpoint_fresh_actor() -> None:
+    """A chunk carries its actor's curriculum state; the learner keeps the newest accepted one, checkpoints it and
+    publishes it with its weights; a fresh actor (a resumed run, a restarted replica) starts from it, one that has
+    rolled out keeps its own. Before, every resume began again at level 0 (results/adp-pushsucc-seed0: DR level
+    0.78 -> 0 at its fourth start)."""
+    cfg = load_config(
+        overrides=[
+            "ppo.method=vanilla",
+            "ppo.actor_hidden=[64, 32]",
+            "ppo.critic_hidden=[64, 32]",
+            'env.push_curriculum="success"',
+            "env.curriculum_up_s=0.0",  # the survival level rises every chunk
+            "env.curriculum_down_s=0.0",
+        ]
+    )
+    a = ActorCore(cfg, "cur-a", num_envs=E, seed=1)
+    learner = _learner(cfg, a)
+    a.load_weights(learner.export_weights())
+    assert a.adopt_curriculum({"survival/level": 0.5, "push/level": 0.3, "command/active": 2.0})
+    assert (a.env.level, a.env.push_level) == (0.5, 0.3)
+    body = a.rollout(T)
+    state = body["curriculum"]
+    assert state == a.curriculum_state() and state["survival/level"] == pytest.approx(0.52)  # 0.5 + one step
+    assert state["survival/steps"] == T * E and "push/exposure_s" in state and "command/active" in state
+    assert learner.submit(wire.decode(wire.encode("rollout_chunk", body), expect="rollout_chunk").body)
+    assert learner.curriculum == state
+    # checkpointed: a learner restored from it publishes the same state (an older checkpoint has none)
+    restored = _learner(cfg, a)
+    restored.load_state_dict(learner.state_dict())
+    assert restored.curriculum == state
+    old = learner.state_dict()
+    del old["curriculum"]
+    restored.load_state_dict(old)
+    assert restored.curriculum == {} and "curriculum" not in restored.export_weights()
+    weights = wire.decode(wire.encode("policy_weights", learner.export_weights()), expect="policy_weights").body
+    assert weights["curriculum"] == state
+    b = ActorCore(cfg, "cur-b", num_envs=E, seed=2)
+    b.load_weights(weights)
+    assert b.curriculum_state() == state and b.env.level == state["survival/level"]
+    assert b.env.push_level == state["push/level"] and b.counters["curriculum_adopted_total"] == 1
+    assert b.env.commands.active.sum() == 2  # the command modes it had reached
+    b.rollout(T)
+    mine = b.curriculum_state()
+    b.load_weights(weights)  # after its first chunk its own state is the newer one
+    assert b.curriculum_state() == mine and b.counters["curriculum_adopted_total"] == 1
+    a.close()
+    b.close()

@@ -11,13 +11,18 @@ import pytest
 from common.config import ConfigError, load_config
 from common.env import commands, randomisation, rewards
 from common.env.curriculum import (
+    STATE_BOUNDS,
     CommandCurriculum,
     PushCurriculum,
     SurvivalCurriculum,
+    baseline_corrected_success,
+    check_state,
     next_level,
     push_outcomes,
+    state_from_stats,
     survival_time_s,
     tracking_quality,
+    window_survival,
 )
 
 
@@ -157,6 +162,58 @@ def test_push_curriculum_rises_while_pushes_are_survived_and_backs_off() -> None
     assert lo.observe(0, 5) == 0.0  # clipped at 0
     # at 0 the pushes are below trial size: p leaves 0 again instead of freezing on its old failures
     assert lo.observe(0, 0, counting=False) == 0.5
+
+
+def test_baseline_corrected_push_success_hand_computed() -> None:
+    # 2 falls outside trials in 30 s: h = 1/15 per s, B = exp(-2 s / 15 s) = 0.875173 for a 2 s window
+    assert window_survival(2.0, 30.0, 2.0) == pytest.approx(0.8751733)
+    assert window_survival(2.0, 0.0, 2.0) == 1.0 and window_survival(2.0, 30.0, 0.0) == 1.0  # nothing measured
+    assert baseline_corrected_success(0.7, 0.8751733) == pytest.approx(0.7998416)  # just below an 80 % bar
+    assert baseline_corrected_success(0.95, 0.9) == 1.0  # clipped: more survived than the baseline predicts
+    assert baseline_corrected_success(0.5, 1.0) == 0.5  # no unrelated falls: the raw rate
+
+
+def test_push_curriculum_with_the_baseline_rises_where_the_raw_rate_holds() -> None:
+    """75 % of the trials survived, while one env in 20 falls within 2 s of no push at all (2.5 falls per 100 s
+    outside trials, B = exp(-2 * 0.025) = 0.951): raw 0.75 < 0.8 holds p, corrected 0.75 / 0.951 = 0.789 holds
+    too; at 3.5 falls per 100 s (B = 0.932) the corrected 0.805 rises."""
+    raw = PushCurriculum(up=0.8, down=0.6, step=0.1)
+    low = PushCurriculum(up=0.8, down=0.6, step=0.1, window_s=2.0)
+    high = PushCurriculum(up=0.8, down=0.6, step=0.1, window_s=2.0)
+    for c, falls in ((raw, 3.5), (low, 2.5), (high, 3.5)):
+        c.observe(15, 5, other_falls=falls, other_s=100.0)
+    assert raw.level == 0.0 and raw.rate == pytest.approx(0.75)
+    assert low.level == 0.0 and low.rate == pytest.approx(0.75 / np.exp(-0.05))
+    assert high.level == pytest.approx(0.1) and high.rate == pytest.approx(0.75 / np.exp(-0.07))
+    assert high.state()["push/falls"] == 3.5 and high.state()["push/exposure_s"] == 100.0
+
+
+def test_curriculum_states_round_trip_and_bad_ones_are_refused() -> None:
+    s = SurvivalCurriculum(dt=0.02, cap_s=20.0, up_s=12.0, down_s=6.0, step=0.1)
+    p = PushCurriculum(up=0.8, down=0.6, step=0.1, window_s=2.0)
+    c = CommandCurriculum(n_modes=3, active=3, up=0.6, hold=1)
+    s.observe(0, 1000)
+    p.observe(9, 1, other_falls=1, other_s=40.0)
+    c.observe(5.0, 10)
+    state = s.state() | p.state() | c.state()
+    assert set(state) == set(STATE_BOUNDS) and check_state(state) is None
+    s2 = SurvivalCurriculum(dt=0.02, cap_s=20.0, up_s=12.0, down_s=6.0, step=0.1)
+    p2 = PushCurriculum(up=0.8, down=0.6, step=0.1, window_s=2.0)
+    c2 = CommandCurriculum(n_modes=2, active=1, up=0.0, hold=1)  # this run has fewer modes
+    assert s2.load(state) and p2.load(state) and c2.load(state)
+    assert s2 == s and p2 == p and (c2.active, c2.q_sum, c2.since) == (2, 5.0, 1)  # 3 modes -> at most 2
+    assert isinstance(c2.active, int) and isinstance(c2.since, int)
+    assert not SurvivalCurriculum(dt=0.02, cap_s=20.0, up_s=12.0, down_s=6.0, step=0.1).load(p.state())  # not its
+    for bad in ({"survival/level": 2.0}, {"level": 0.3}, {"command/since": 0.5}):
+        with pytest.raises(ValueError, match="curriculum state"):
+            s2.load(bad)
+    assert s2 == s  # nothing taken from a refused state
+
+
+def test_levels_from_a_metrics_row_of_an_older_run() -> None:
+    row = {"episode/curriculum_level": 0.78, "episode/push_level": 1.2, "episode/command_modes": 2.4, "x": 1.0}
+    assert state_from_stats(row) == {"survival/level": 0.78, "push/level": 1.0, "command/active": 2.0}
+    assert state_from_stats({"curriculum_level": float("nan")}) == {} and state_from_stats({"ppo/kl": 0.01}) == {}
 
 
 def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:

@@ -182,6 +182,36 @@ def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tm
     assert its == [1, 2, 3]  # no iteration twice
 
 
+def test_resume_of_a_checkpoint_without_curriculum_takes_the_levels_from_metrics(router: str, tmp_path: Path) -> None:
+    """A run checkpointed before curriculum states were: --resume publishes the levels of the newest metrics row
+    that has them (kept rows only: the row past the checkpoint is cut first), so its actors do not start at 0."""
+    from common.store.checkpoint import save_checkpoint
+    from services.learner.core import LearnerCore
+    from services.learner.service import LearnerService
+
+    cfg = _cfg(router, iters=1)
+    do, dc, da = policy_dims(cfg)
+    core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da)
+    core.version, core.norm_history[3] = 3, core.obs_norm.copy()  # as after three updates
+    payload = core.checkpoint_payload(config={})
+    del payload["learner"]["curriculum"]  # as written before
+    save_checkpoint(tmp_path / "checkpoints", 3, payload, keep_last=5)
+    rows = [
+        {"iteration": 1, "episode/curriculum_level": 0.2},
+        {"iteration": 2, "episode/curriculum_level": 0.62, "episode/push_level": 0.15, "episode/command_modes": 2.0},
+        {"iteration": 3, "ppo/kl": 0.01},
+        {"iteration": 4, "episode/curriculum_level": 0.9},  # past the checkpoint: cut, not used
+    ]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    rt = ServiceRuntime(cfg, role="learner", instance_id="learner-c", connect=[router])
+    try:
+        svc = LearnerService(cfg, rt, tmp_path, resume=True)
+        want = {"survival/level": 0.62, "push/level": 0.15, "command/active": 2.0}
+        assert svc.core.curriculum == want and svc.core.export_weights()["curriculum"] == want
+    finally:
+        rt.close()
+
+
 def test_auto_chunks_per_update_follows_the_live_actors(router: str, tmp_path: Path) -> None:
     # ppo.chunks_per_update = 0: the learner counts actors by their liveliness tokens (adp/alive/actor/*) and
     # gathers one chunk from each per update; a token leaving shrinks the batch at the next update

@@ -62,7 +62,9 @@ def metrics_rows(run_dir: Path) -> list[dict[str, Any]]:
 def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> None:
     data_dir = data_dir_with(quick_dataset, tmp_path)
     runs = tmp_path / "runs"
-    sets = [a for s in [*SMALL, f'run.out_dir="{runs}"'] for a in ("--set", s)]
+    # the survival level rises every chunk (survival >= 0 s), so the resumed run must go on from a level > 0
+    rising = ["env.curriculum_up_s=0.0", "env.curriculum_down_s=0.0", "env.curriculum_step=0.05"]
+    sets = [a for s in [*SMALL, *rising, f'run.out_dir="{runs}"'] for a in ("--set", s)]
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -103,6 +105,8 @@ def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> Non
     last_iteration, last_steps = rows[-1]["iteration"], rows[-1]["learner/env_steps_total"]
     payload = load_checkpoint(ckpts[-1])
     assert payload["learner"]["version"] >= 1
+    saved_level = payload["learner"]["curriculum"]["survival/level"]
+    assert saved_level >= 0.1  # at least two chunks of 0.05
 
     # resume: the same run directory continues from the newest checkpoint until the new budget
     budget = int(last_steps) + 2 * 8 * 16
@@ -123,6 +127,9 @@ def test_adp_up_interrupt_and_resume(quick_dataset: Path, tmp_path: Path) -> Non
     rows = metrics_rows(run_dir)
     assert rows[-1]["iteration"] > last_iteration
     assert rows[-1]["learner/env_steps_total"] >= budget
+    # the fresh actor started from the checkpoint's curriculum level (before: from 0 at every resume)
+    resumed = [r for r in rows if r["iteration"] > payload["learner"]["version"] and "episode/curriculum_level" in r]
+    assert resumed and resumed[0]["episode/curriculum_level"] >= saved_level - 1e-9
     assert len(list_checkpoints(run_dir / "checkpoints")) >= len(ckpts)
 
 

@@ -15,6 +15,7 @@ from hypothesis.extra import numpy as hnp
 
 from common import methods
 from common.config import TransportConfig
+from common.env import curriculum
 from common.wire import codec as wire
 from common.wire import messages as msgs
 from common.wire.codec import Field, Schema, UnsupportedVersion, WireError, WireLimits
@@ -102,6 +103,9 @@ def _semantic(kind: str, b: dict[str, Any]) -> dict[str, Any]:
         b["reward_terms"] = {f"task/{k}": v for k, v in b["reward_terms"].items()} or {
             "task/x": np.zeros(b["dones"].shape, np.float32)
         }
+    if kind in ("rollout_chunk", "policy_weights") and "curriculum" in b:  # keys of curriculum.STATE_BOUNDS
+        keys = sorted(curriculum.STATE_BOUNDS)
+        b["curriculum"] = {keys[i % len(keys)]: 1.0 for i in range(len(b["curriculum"]))}
     if kind in ("policy_weights", "disc_weights"):
         b["params"] = b["params"] or {"w": np.zeros(2, np.float32)}
     if kind == "policy_weights":
@@ -312,6 +316,30 @@ def test_a_done_seq_that_is_not_a_chunk_counter_is_rejected() -> None:
         assert str(_rejected(pw, "policy_weights").field).startswith("done_seq")  # inf: the finite check, by key
 
 
+def test_a_curriculum_state_out_of_its_bounds_is_rejected() -> None:
+    """Known keys only, each finite and in its bounds, integer counts whole, survived <= decided: a bad state
+    cannot set an actor's difficulty (policy_weights) or the learner's checkpointed one (rollout_chunk)."""
+    pw = {
+        "version": 1,
+        "method": "adp",
+        "params": {"w": np.ones(2, np.float32)},
+        "obs_norm": {"mean": np.zeros(4), "var": np.ones(4), "count": 5.0},
+        "curriculum": {"survival/level": 0.4, "push/survived": 3.0, "push/decided": 4.0, "command/active": 2.0},
+    }
+    assert msgs.validate("policy_weights", pw)["curriculum"]["survival/level"] == 0.4
+    for bad in (
+        {"survival/level": 1.5},
+        {"push/level": -0.1},
+        {"survival/level": math.nan},
+        {"command/active": 1.5},
+        {"command/active": 0.0},
+        {"push/survived": 5.0, "push/decided": 4.0},
+        {"level": 0.5},
+    ):
+        pw["curriculum"] = bad
+        assert str(_rejected(pw, "policy_weights").field).startswith("curriculum"), bad
+
+
 def test_wrong_shape_and_dtype_are_rejected_naming_the_field() -> None:
     body = _chunk()
     body["actions"] = np.zeros((3, 3, 2), np.float32)  # T = 3 here, but obs fixed T = 2
@@ -519,6 +547,7 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
         "timeouts": timed_out,
         "timeout_critic_obs": tco,
         "episode_stats": {"length": 512.0, "return": 41.5},
+        "curriculum": {"survival/level": 0.3, "push/level": 0.12, "command/active": 2.0},
         "policy_incarnation": "9f1c" * 8,
     }
     norm = {"mean": np.zeros(Do), "var": np.ones(Do), "count": 1e4}
@@ -566,6 +595,18 @@ def _examples() -> list[tuple[str, str, dict[str, Any]]]:
                 "obs_norm": norm,
                 "incarnation": "0b7e" * 8,
                 "done_seq": {"actor-0": 41.0, "actor-1": 38.0},
+            },
+        ),
+        (
+            "weights_with_curriculum",
+            "policy_weights",  # the newest curriculum state the learner has: a fresh actor starts from it
+            {
+                "version": 12,
+                "method": "adp",
+                "params": {"mu.0.weight": np.ones((8, Do), f4)},
+                "obs_norm": norm,
+                "incarnation": "0b7e" * 8,
+                "curriculum": {"survival/level": 0.62, "survival/falls": 3.1, "survival/steps": 25000.0},
             },
         ),
         (

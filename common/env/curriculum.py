@@ -10,11 +10,19 @@ observation noise, the largest action delay and the largest push. The level foll
 the expected time to a fall, estimated from an exponentially weighted count of falls over env steps (an unbiased
 rate estimate, unlike the mean length of finished episodes, which short episodes dominate). It rises by ``step``
 per chunk while the survival time is above ``up_s``, falls by ``step`` while it is below ``down_s``.
+
+Each curriculum's state (level and running counts) is a flat map of floats, ``state()`` / ``load()``, keyed as in
+``STATE_BOUNDS``: the actor sends it with every chunk, the learner checkpoints the newest and publishes it with the
+weights, and a fresh actor starts from it, so a resumed or restarted run goes on at the difficulty it reached
+instead of starting again from level 0.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -36,9 +44,86 @@ def next_level(level: float, measure: float, *, up: float, down: float, step: fl
     return float(min(1.0, max(0.0, level)))
 
 
+INF = math.inf
+# every key of a curriculum state -> its (lo, hi) bounds; one source for the curricula, the wire check and the tests
+STATE_BOUNDS: dict[str, tuple[float, float]] = {
+    "survival/level": (0.0, 1.0),
+    "survival/falls": (0.0, INF),
+    "survival/steps": (0.0, INF),
+    "push/level": (0.0, 1.0),
+    "push/survived": (0.0, INF),
+    "push/decided": (0.0, INF),
+    "push/falls": (0.0, INF),
+    "push/exposure_s": (0.0, INF),
+    "command/active": (1.0, INF),
+    "command/q_sum": (0.0, INF),
+    "command/q_count": (0.0, INF),
+    "command/since": (0.0, INF),
+}
+INTEGER_KEYS = frozenset({"command/active", "command/since"})  # counts of modes and chunks
+
+
+def check_state(state: Mapping[str, float]) -> str | None:
+    """None if every key of ``state`` is a key of ``STATE_BOUNDS`` with a finite value in its bounds, and
+    the weighted counts agree (survived <= decided); else the reason, naming the key."""
+    for k, v in state.items():
+        if k not in STATE_BOUNDS:
+            return f"'{str(k)[:60]}' is not a curriculum state key (expected one of {sorted(STATE_BOUNDS)})"
+        lo, hi = STATE_BOUNDS[k]
+        if not (math.isfinite(v) and lo <= v <= hi):
+            return f"'{k}' = {v}: must be finite and in [{lo:g}, {hi:g}]"
+        if k in INTEGER_KEYS and v != int(v):
+            return f"'{k}' = {v}: must be an integer"
+    if state.get("push/survived", 0.0) > state.get("push/decided", INF):
+        return "'push/survived' exceeds 'push/decided'"
+    return None
+
+
+# the actor's episode_stats that report a curriculum's level -> its state key
+LEVEL_STATS = {"curriculum_level": "survival/level", "push_level": "push/level", "command_modes": "command/active"}
+
+
+def state_from_stats(stats: Mapping[str, float]) -> dict[str, float]:
+    """The levels in a metrics row's episode stats (``curriculum_level`` etc., with or without the ``episode/``
+    prefix), without running counts: how a run from before curriculum states were checkpointed resumes at the
+    difficulty it had reached. Values out of bounds are clipped, a mode count rounded."""
+    out: dict[str, float] = {}
+    for name, key in LEVEL_STATS.items():
+        v = stats.get(name, stats.get(f"episode/{name}"))
+        if v is None or not math.isfinite(float(v)):
+            continue
+        lo, hi = STATE_BOUNDS[key]
+        v = float(round(v)) if key in INTEGER_KEYS else float(v)
+        out[key] = min(hi, max(lo, v))
+    return out
+
+
+class _Stateful:
+    """``state()`` / ``load()`` over the fields in ``STATE`` under ``PREFIX`` (keys of ``STATE_BOUNDS``)."""
+
+    PREFIX: ClassVar[str]
+    STATE: ClassVar[tuple[str, ...]]
+
+    def state(self) -> dict[str, float]:
+        return {f"{self.PREFIX}/{name}": float(getattr(self, name)) for name in self.STATE}
+
+    def load(self, state: Mapping[str, float]) -> bool:
+        """Take this curriculum's keys of ``state`` (checked with ``check_state``; ValueError otherwise); True if
+        it had any."""
+        if (why := check_state(state)) is not None:
+            raise ValueError(f"curriculum state: {why}")
+        mine = {name: float(state[f"{self.PREFIX}/{name}"]) for name in self.STATE if f"{self.PREFIX}/{name}" in state}
+        for name, v in mine.items():
+            setattr(self, name, type(getattr(self, name))(v))  # int fields stay int
+        return bool(mine)
+
+
 @dataclass
-class SurvivalCurriculum:
+class SurvivalCurriculum(_Stateful):
     """The level and its exponentially weighted fall / step counts (decay per chunk)."""
+
+    PREFIX: ClassVar[str] = "survival"
+    STATE: ClassVar[tuple[str, ...]] = ("level", "falls", "steps")
 
     dt: float
     cap_s: float
@@ -92,31 +177,68 @@ def push_outcomes(
     return int(survived.sum()), int(failed.sum())
 
 
+def window_survival(falls: float, exposure_s: float, window_s: float) -> float:
+    """B = exp(-h W), h = falls / exposure_s: the chance of getting through a window of W s at the fall rate of
+    the time outside push trials (1 with no exposure yet or W = 0)."""
+    if exposure_s <= 0.0 or window_s <= 0.0:
+        return 1.0
+    return float(math.exp(-window_s * falls / exposure_s))
+
+
+def baseline_corrected_success(success: float, baseline: float) -> float:
+    """min(1, S / B): S the fraction of push trials survived, B the chance of surviving the window anyway
+    (``window_survival``). With independent causes S = S_push B, so S / B is the fraction of pushes survived,
+    net of the falls that would have come without the push (at a 15 s survival time B = 0.88 for a 2 s
+    window: an 80 % threshold on S alone asks for 91 % of the pushes)."""
+    if baseline <= 0.0:
+        return 1.0
+    return float(min(1.0, success / baseline))
+
+
 @dataclass
-class PushCurriculum:
+class PushCurriculum(_Stateful):
     """The push level p in [0, 1] (largest push push_dv_start + (push_dv_end - push_dv_start) p) and the
     exponentially weighted counts of survived and decided pushes (decay per chunk). p rises by ``step`` per
     chunk while the success rate is at least ``up``, falls while it is below ``down``: the policy trains on the
-    pushes at the edge of what it recovers from, whatever else makes it fall."""
+    pushes at the edge of what it recovers from, whatever else makes it fall. With ``window_s`` > 0 the rate is
+    ``baseline_corrected_success``, from weighted counts of the falls outside push trials and of the time they
+    were counted over (``falls``, ``exposure_s``); with 0 it is the raw fraction."""
+
+    PREFIX: ClassVar[str] = "push"
+    STATE: ClassVar[tuple[str, ...]] = ("level", "survived", "decided", "falls", "exposure_s")
 
     up: float
     down: float
     step: float
     decay: float = 0.9
+    window_s: float = 0.0
     level: float = 0.0
     survived: float = 0.0
     decided: float = 0.0
+    falls: float = 0.0
+    exposure_s: float = 0.0
 
-    def observe(self, survived: int, failed: int, *, counting: bool = True) -> float:
+    def observe(
+        self,
+        survived: int,
+        failed: int,
+        *,
+        counting: bool = True,
+        other_falls: float = 0.0,
+        other_s: float = 0.0,
+    ) -> float:
         """Fold one chunk's push outcomes in; returns the new level. Only a chunk that decided trials moves p by
         the success rate; one that decided none holds p, unless ``counting`` is False (the pushes are too small
         for trials to be common, e.g. at p = 0; the actor uses largest < 2 min_dv): then p rises, or it could
         never produce the trials that move it. Without this rule p would climb blindly while a young policy
-        falls before any push comes, and freeze at 0 once it got there."""
+        falls before any push comes, and freeze at 0 once it got there. ``other_falls`` / ``other_s``: the falls
+        outside trial windows and the env time outside them (s) in this chunk, the baseline's measure."""
         self.survived = self.decay * self.survived + float(survived)
         self.decided = self.decay * self.decided + float(survived + failed)
+        self.falls = self.decay * self.falls + float(other_falls)
+        self.exposure_s = self.decay * self.exposure_s + float(other_s)
         if survived + failed:
-            self.level = next_level(self.level, self.success, up=self.up, down=self.down, step=self.step)
+            self.level = next_level(self.level, self.rate, up=self.up, down=self.down, step=self.step)
         elif not counting:
             self.level = float(min(1.0, self.level + self.step))
         return self.level
@@ -125,6 +247,16 @@ class PushCurriculum:
     def success(self) -> float:
         """Weighted fraction of decided pushes survived (1 before any was decided)."""
         return self.survived / self.decided if self.decided > 0.0 else 1.0
+
+    @property
+    def baseline(self) -> float:
+        """The chance of getting through a trial window without the push (1 without the correction)."""
+        return window_survival(self.falls, self.exposure_s, self.window_s)
+
+    @property
+    def rate(self) -> float:
+        """What the level follows: the success rate, baseline-corrected when ``window_s`` > 0."""
+        return baseline_corrected_success(self.success, self.baseline) if self.window_s > 0.0 else self.success
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -142,12 +274,15 @@ def tracking_quality(
 
 
 @dataclass
-class CommandCurriculum:
+class CommandCurriculum(_Stateful):
     """How many command modes are sampled: the first ``active`` of an unlock order (e.g. stand, walk first; run
     last). One more mode joins each time the exponentially weighted mean tracking quality of the commanded
     motions (``tracking_quality`` over moving envs and steps, decay per chunk) reaches ``up``, at least ``hold``
     chunks after the last change; the average restarts after each change, so the new mode is measured too.
     Modes never leave: a policy that tracks worse on a harder mode keeps training on it."""
+
+    PREFIX: ClassVar[str] = "command"
+    STATE: ClassVar[tuple[str, ...]] = ("active", "q_sum", "q_count", "since")
 
     n_modes: int
     active: int
@@ -168,6 +303,12 @@ class CommandCurriculum:
             self.q_sum = self.q_count = 0.0
             self.since = 0
         return self.active
+
+    def load(self, state: Mapping[str, float]) -> bool:
+        """As ``_Stateful.load``; at most this run's ``n_modes`` modes (the dataset may have fewer now)."""
+        had = super().load(state)
+        self.active = min(self.active, self.n_modes)
+        return had
 
     @property
     def quality(self) -> float:

@@ -25,6 +25,7 @@ import numpy as np
 
 from common import methods
 from common.config import DiscActivation
+from common.env import curriculum
 from common.rl.reward import REG_PREFIX, TASK_PREFIX
 from common.wire import codec
 from common.wire.codec import (
@@ -133,6 +134,14 @@ def _check_rollout_chunk(b: Mapping[str, Any]) -> None:
     _check_reward_terms(b["reward_terms"])
     if np.any(b["timeouts"] & ~b["dones"]):
         raise WireError("set at a step where dones is not", "timeouts")
+    _check_curriculum(b)
+
+
+def _check_curriculum(b: Mapping[str, Any]) -> None:
+    """A curriculum state (``rollout_chunk`` and ``policy_weights``): known keys, values in their bounds."""
+    state = b.get("curriculum")
+    if state and (why := curriculum.check_state(state)) is not None:
+        raise WireError(why, "curriculum")
 
 
 # v3 (issue 14): the prior reward travels in reward_terms for every method (ADP's own adp_reward field is gone),
@@ -197,6 +206,12 @@ ROLLOUT_CHUNK = Schema(
             "without it the learner bootstraps with V(s_t)",
         ),
         "episode_stats": float_map(optional=True, doc="means over episodes finished in this chunk"),
+        "curriculum": float_map(
+            finite=True,
+            optional=True,
+            doc="the actor's curriculum state after this chunk (levels and running counts, keys of "
+            "common/env/curriculum.py STATE_BOUNDS); the learner checkpoints the newest",
+        ),
     },
     "A chunk of T steps of E environments, actor -> learner.",
     _check_rollout_chunk,
@@ -275,6 +290,7 @@ def _check_policy_weights(b: Mapping[str, Any]) -> None:
     for actor, seq in (b.get("done_seq") or {}).items():
         if seq < 0 or seq != int(seq):
             raise WireError(f"{seq} for '{actor}' is not a chunk seq (an integer >= 0)", "done_seq")
+    _check_curriculum(b)
 
 
 def check_policy_weights_for(body: Mapping[str, Any], spec: ParamSpec, obs_dim: int) -> None:
@@ -309,6 +325,12 @@ POLICY_WEIGHTS = Schema(
             optional=True,
             doc="actor id -> the highest seq of its chunks that no longer wait at the learner (used or dropped); "
             "an actor keeps at most env.chunks_per_version of its chunks past it in flight (services/actor/flow.py)",
+        ),
+        "curriculum": float_map(
+            finite=True,
+            optional=True,
+            doc="the newest curriculum state the learner has (from a chunk, or its checkpoint): an actor starts from "
+            "it before its first chunk, so a resumed run goes on at the difficulty it reached",
         ),
     },
     "The actor's policy, learner -> actors (no critic).",

@@ -29,6 +29,7 @@ from common.env.curriculum import (
     push_outcomes,
     tracking_quality,
 )
+from common.env.curriculum import check_state as check_curriculum_state
 from common.env.env import G1Env
 from common.prior import features
 from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
@@ -106,7 +107,10 @@ class ActorCore:
         self.push_curriculum: PushCurriculum | None = None
         if ec.push_curriculum == "success":  # the push magnitude follows the fraction of pushes survived
             self.push_curriculum = PushCurriculum(
-                up=ec.push_success_up, down=ec.push_success_down, step=ec.push_curriculum_step
+                up=ec.push_success_up,
+                down=ec.push_success_down,
+                step=ec.push_curriculum_step,
+                window_s=ec.push_success_window_s if ec.push_success_baseline else 0.0,
             )
             self.env.push_level = 0.0
         self.push_window_steps = max(1, int(round(ec.push_success_window_s / self.env.dt)))
@@ -148,6 +152,7 @@ class ActorCore:
             "weights_loaded_total": 0.0,
             "weights_rejected_total": 0.0,
             "reward_failures_total": 0.0,
+            "curriculum_adopted_total": 0.0,
         }
         self.last: dict[str, float] = {}
 
@@ -193,8 +198,37 @@ class ActorCore:
             raise ValueError(f"policy_weights: {e}") from e
         self.policy, self.sampler = policy, FastSampler(policy, self.device)
         self.incarnation = str(body.get("incarnation") or "")
+        self.adopt_curriculum(clean.get("curriculum") or {})  # checked on decode: cannot raise here
         self.counters["weights_loaded_total"] += 1
         return policy.version
+
+    def curriculum_state(self) -> dict[str, float]:
+        """The state of every curriculum this actor runs (common/env/curriculum.py ``STATE_BOUNDS`` keys)."""
+        out: dict[str, float] = {}
+        for c in (self.curriculum, self.push_curriculum, self.command_curriculum):
+            if c is not None:
+                out |= c.state()
+        return out
+
+    def adopt_curriculum(self, state: Mapping[str, float]) -> bool:
+        """Go on from a curriculum state (the learner's newest, published with its weights), but only before this
+        actor's first chunk: a running actor's own state is newer. Keys of curricula this actor does not run
+        are ignored. ValueError for a bad state (nothing adopted); True if anything was."""
+        if self.seq > 0 or not state:
+            return False
+        if (why := check_curriculum_state(state)) is not None:
+            raise ValueError(f"curriculum: {why}")
+        took = False
+        if self.curriculum is not None and self.curriculum.load(state):
+            self.env.level, took = self.curriculum.level, True
+        if self.push_curriculum is not None and self.push_curriculum.load(state):
+            self.env.push_level, took = self.push_curriculum.level, True
+        if self.command_curriculum is not None and self.command_curriculum.load(state):
+            self._set_command_modes(self.command_curriculum.active)
+            took = True
+        if took:
+            self.counters["curriculum_adopted_total"] += 1
+        return took
 
     def init_policy(self, seed: int = 0) -> None:
         """A fresh version-0 policy (tests, benchmarks; a service waits for the learner's weights instead)."""
@@ -250,6 +284,7 @@ class ActorCore:
         falls = 0
         q_sum, q_count = 0.0, 0  # tracking quality of the moving commands (the command curriculum's measure)
         pushes_survived, pushes_failed = 0, 0  # recovery trials decided in this chunk (the push curriculum's measure)
+        free_steps = 0  # env steps outside push-trial windows (the push curriculum's baseline exposure)
         for t in range(T):
             obs[t], cobs[t] = self.obs, self.critic_obs
             a, lp = self.sampler.act(self.obs, self.generator)
@@ -258,6 +293,8 @@ class ActorCore:
             kin_valid[t] = env.episode_step >= features.AMP_WINDOW - 1  # the same for the (shorter) AMP window
             push_age = env.pushes.steps_since + 1  # at this step, read before a fall's reset forgets the push
             push_dv = np.linalg.norm(env.pushes.last_dv[:, :2], axis=1)
+            in_trial = (push_age <= self.push_window_steps) & (push_dv >= self.cfg.env.push_success_min_dv)
+            free_steps += int(np.count_nonzero(~in_trial))
             r = env.step(a)
             won, lost = push_outcomes(
                 push_age,
@@ -344,7 +381,11 @@ class ActorCore:
                 pushes_survived,
                 pushes_failed,
                 counting=largest >= 2.0 * ec.push_success_min_dv,
+                other_falls=falls - pushes_failed,  # the falls outside trial windows
+                other_s=free_steps * self.env.dt,
             )
+            if self.push_curriculum.window_s > 0.0:
+                stats["push_baseline"] = self.push_curriculum.baseline
         if q_count:
             stats["tracking_quality"] = q_sum / q_count
         if self.command_curriculum is not None:
@@ -352,6 +393,8 @@ class ActorCore:
             self._set_command_modes(self.command_curriculum.observe(q_sum, q_count))
         if stats:
             body["episode_stats"] = stats
+        if state := self.curriculum_state():  # after this chunk: where a fresh actor goes on from (the learner's)
+            body["curriculum"] = state
         self.seq += 1
         dt = time.perf_counter() - t0
         self.counters["chunks_total"] += 1

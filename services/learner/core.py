@@ -68,6 +68,7 @@ class Chunk:
     episode_stats: dict[str, float]
     actor_id: str = ""  # who sent it, and its per-actor counter (the actors' flow control: ``done_seq``)
     seq: int = -1
+    curriculum: dict[str, float] | None = None  # the actor's curriculum state after this chunk
 
     @property
     def steps(self) -> int:
@@ -128,6 +129,9 @@ class LearnerCore:
         # published with the weights so that each actor keeps at most its capacity of chunks in flight
         # (services/actor/flow.py); the most recently heard-from MAX_TRACKED_ACTORS are kept
         self.done_seq: dict[str, int] = {}
+        # the newest curriculum state an accepted chunk carried (or the checkpoint's): checkpointed and published
+        # with the weights, so actors that start fresh (a resume, a restarted replica) go on from it
+        self.curriculum: dict[str, float] = {}
         self.counters = {
             k: 0
             for k in (
@@ -199,6 +203,7 @@ class LearnerCore:
             stats,
             str(b["actor_id"]),
             int(b["seq"]),
+            {str(k): float(v) for k, v in b["curriculum"].items()} if b.get("curriculum") else None,
         )
 
     def check_chunk(self, body: Mapping[str, Any]) -> None:
@@ -244,6 +249,8 @@ class LearnerCore:
             self.counters["chunks_dropped_queue_full"] += 1
         self.queue.append(chunk)
         self.counters["chunks_accepted"] += 1
+        if chunk.curriculum:
+            self.curriculum = dict(chunk.curriculum)
         return True
 
     def _done(self, chunk: Chunk) -> None:
@@ -455,7 +462,7 @@ class LearnerCore:
             "action_std": self.actor.log_std.detach().exp().cpu().numpy().astype(np.float32),
             "incarnation": self.incarnation,
             "done_seq": {a: float(q) for a, q in self.done_seq.items()},
-        }
+        } | ({"curriculum": dict(self.curriculum)} if self.curriculum else {})
 
     def state_dict(self) -> dict[str, Any]:
         """Everything to resume exactly (tensors / primitives only); the queue is not saved (stale on resume)."""
@@ -470,6 +477,7 @@ class LearnerCore:
             "critic_norm": self.critic_norm.torch_state(),
             "norm_history": {str(v): n.torch_state() for v, n in self.norm_history.items()},
             "counters": dict(self.counters),
+            "curriculum": dict(self.curriculum),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -485,6 +493,7 @@ class LearnerCore:
         self.critic_norm = RunningMeanStd.from_torch_state(state["critic_norm"])
         self.norm_history = {int(v): RunningMeanStd.from_torch_state(n) for v, n in state["norm_history"].items()}
         self.counters.update({k: int(v) for k, v in state["counters"].items()})
+        self.curriculum = {str(k): float(v) for k, v in (state.get("curriculum") or {}).items()}  # older: none
         self.queue.clear()
 
     def checkpoint_payload(

@@ -21,6 +21,7 @@ import torch
 from common import methods
 from common.config import Config, config_to_dict
 from common.env import observations
+from common.env.curriculum import state_from_stats
 from common.env.symmetry import PolicyMirror
 from common.rl.ppo import NonFiniteError
 from common.robot.names import joint_group
@@ -93,6 +94,9 @@ class LearnerService:
                 self.core.restore(found[1])
                 log.info("%s: resumed version %d from %s", rt.id, self.core.version, found[0])
             self._cut_metrics(self.core.version)
+            if found is not None and not self.core.curriculum:  # a checkpoint from before curriculum states
+                self.core.curriculum = self._curriculum_from_metrics()
+                log.info("%s: curriculum levels from metrics.jsonl: %s", rt.id, self.core.curriculum)
         self.paused = threading.Event()
         self.update_latency = rt.histogram(
             "update_duration_seconds",
@@ -150,6 +154,22 @@ class LearnerService:
             log.warning(
                 "%s: resumed at iteration %d: cut %d rows of %s past it (or torn)", self.rt.id, iteration, cut, path
             )
+
+    def _curriculum_from_metrics(self) -> dict[str, float]:
+        """The curriculum levels of the newest ``metrics.jsonl`` row that has any (``state_from_stats``); {} when
+        none does or the file is missing. Torn or odd rows are skipped."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.is_file():
+            return {}
+        for line in reversed(path.read_bytes().splitlines()):
+            try:
+                row = json.loads(line)
+                state = state_from_stats(row) if isinstance(row, dict) else {}
+            except (ValueError, TypeError):
+                continue
+            if state:
+                return state
+        return {}
 
     def save(self) -> Path:
         """Checkpoint now (the discriminator trainer checkpoints itself; we keep a reference to its file)."""
