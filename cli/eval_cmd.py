@@ -15,7 +15,8 @@ from cli.common_opts import ConfigOpt, SetOpt, resolve_config
 from common.config import Config, RobotConfig
 
 app = typer.Typer(
-    help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking; compare runs' curves.",
+    help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking, survival in training "
+    "conditions; compare runs' curves.",
     no_args_is_help=True,
 )
 
@@ -185,6 +186,60 @@ def track(
     )
     typer.echo((out_dir / "track.md").read_text())
     typer.echo(f"wrote {out_dir / 'track.json'}, {out_dir / 'track.md'}, {out_dir / 'track.png'}")
+
+
+@app.command("survival")
+def survival(
+    checkpoint: str = typer.Argument(..., help="checkpoint file (ckpt_*.pt) or scripted:stand"),
+    level: float = typer.Option(1.0, "--level", min=0.0, max=1.0, help="curriculum level (1: full training range)"),
+    modes: int = typer.Option(
+        -1,
+        "--modes",
+        min=-1,
+        help="command modes sampled: the first N of env.command_mode_order (0: all the dataset has; -1: as many as "
+        "the checkpoint's run had reached)",
+    ),
+    envs: int = typer.Option(32, "--envs", min=1, help="envs per condition"),
+    seconds: float = typer.Option(60.0, "--seconds", min=0.1, help="simulated seconds per env (>= one episode)"),
+    push_window: float = typer.Option(1.5, "--push-window", min=0.0, help="a fall this soon after a push is near it"),
+    label: str | None = typer.Option(None, "--label", help="name in survival.md (default: the file stem)"),
+    out: Path | None = OutOpt,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Survival in training conditions at a fixed level, with the training pushes and without: episode lengths,
+    falls and their causes, push trials by |dv|; writes survival.json, survival.md, survival.png."""
+    from services.eval.survival import evaluate_survival, trained_modes
+
+    cfg = resolve_config(config, set_)
+    spec = _specs(checkpoint, None)[0]
+    _check_policies(cfg, [spec])
+    if seconds < cfg.env.episode_length_s:
+        typer.secho(
+            f"--seconds {seconds:g} is shorter than one episode ({cfg.env.episode_length_s:g} s): only episodes that "
+            "start one episode length before the end are counted",
+            fg=typer.colors.RED,
+            err=True,
+        )
+        raise typer.Exit(2)
+    out_dir = out or Path(cfg.eval.out_dir)
+    if modes < 0:
+        modes = trained_modes(cfg, spec)
+    with _progress() as factory:
+        evaluate_survival(
+            cfg,
+            spec,
+            out_dir,
+            level=level,
+            modes=modes,
+            envs=envs,
+            seconds=seconds,
+            push_window_s=push_window,
+            label=label,
+            progress=factory,
+        )
+    typer.echo((out_dir / "survival.md").read_text())
+    typer.echo(f"wrote {out_dir / 'survival.json'}, {out_dir / 'survival.md'}, {out_dir / 'survival.png'}")
 
 
 def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> None:

@@ -217,6 +217,8 @@ def test_the_curriculum_state_goes_actor_learner_checkpoint_fresh_actor() -> Non
     a.load_weights(learner.export_weights())
     assert a.adopt_curriculum({"survival/level": 0.5, "push/level": 0.3, "command/active": 2.0})
     assert (a.env.level, a.env.push_level) == (0.5, 0.3)
+    # the envs were reset at the adopted level: their link masses are randomised (at level 0 they were nominal)
+    assert any(not np.array_equal(m.body_mass, a.env.model0.body_mass) for m in a.env.models)
     body = a.rollout(T)
     state = body["curriculum"]
     assert state == a.curriculum_state() and state["survival/level"] == pytest.approx(0.52)  # 0.5 + one step
@@ -231,6 +233,10 @@ def test_the_curriculum_state_goes_actor_learner_checkpoint_fresh_actor() -> Non
     del old["curriculum"]
     restored.load_state_dict(old)
     assert restored.curriculum == {} and "curriculum" not in restored.export_weights()
+    # a checkpointed state that no longer passes the check (bounds narrowed, file edited) is dropped, not published
+    old["curriculum"] = {**state, "survival/level": 1.5}
+    restored.load_state_dict(old)
+    assert restored.curriculum == {}
     weights = wire.decode(wire.encode("policy_weights", learner.export_weights()), expect="policy_weights").body
     assert weights["curriculum"] == state
     b = ActorCore(cfg, "cur-b", num_envs=E, seed=2)

@@ -171,6 +171,9 @@ def test_baseline_corrected_push_success_hand_computed() -> None:
     assert baseline_corrected_success(0.7, 0.8751733) == pytest.approx(0.7998416)  # just below an 80 % bar
     assert baseline_corrected_success(0.95, 0.9) == 1.0  # clipped: more survived than the baseline predicts
     assert baseline_corrected_success(0.5, 1.0) == 0.5  # no unrelated falls: the raw rate
+    # a policy that falls every second (B = exp(-2) = 0.135) and survives 30 % of its trials: the floor 0.75
+    # reads 0.4 (< 0.6: p falls), where S / B would read 1 and raise p blindly
+    assert baseline_corrected_success(0.3, float(np.exp(-2.0))) == pytest.approx(0.4)
 
 
 def test_push_curriculum_with_the_baseline_rises_where_the_raw_rate_holds() -> None:
@@ -204,7 +207,14 @@ def test_curriculum_states_round_trip_and_bad_ones_are_refused() -> None:
     assert s2 == s and p2 == p and (c2.active, c2.q_sum, c2.since) == (2, 5.0, 1)  # 3 modes -> at most 2
     assert isinstance(c2.active, int) and isinstance(c2.since, int)
     assert not SurvivalCurriculum(dt=0.02, cap_s=20.0, up_s=12.0, down_s=6.0, step=0.1).load(p.state())  # not its
-    for bad in ({"survival/level": 2.0}, {"level": 0.3}, {"command/since": 0.5}):
+    for bad in (
+        {"survival/level": 2.0},
+        {"level": 0.3},
+        {"command/since": 0.5},
+        {"push/decided": 1e300},  # beyond MAX_COUNT: would hold a fresh actor's level for thousands of chunks
+        {"survival/falls": 10.0, "survival/steps": 5.0},  # more falls than steps
+        {"command/q_sum": 3.0, "command/q_count": 2.0},  # a mean quality above 1
+    ):
         with pytest.raises(ValueError, match="curriculum state"):
             s2.load(bad)
     assert s2 == s  # nothing taken from a refused state
@@ -212,7 +222,7 @@ def test_curriculum_states_round_trip_and_bad_ones_are_refused() -> None:
 
 def test_levels_from_a_metrics_row_of_an_older_run() -> None:
     row = {"episode/curriculum_level": 0.78, "episode/push_level": 1.2, "episode/command_modes": 2.4, "x": 1.0}
-    assert state_from_stats(row) == {"survival/level": 0.78, "push/level": 1.0, "command/active": 2.0}
+    assert state_from_stats(row) == {"survival/level": 0.78, "push/level": 1.0, "command/active": 3.0}  # ceil
     assert state_from_stats({"curriculum_level": float("nan")}) == {} and state_from_stats({"ppo/kl": 0.01}) == {}
 
 

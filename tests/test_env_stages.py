@@ -19,8 +19,8 @@ from common.robot import names
 
 def test_step_reproduces_the_recorded_rollout() -> None:
     """obs, critic obs, reward terms, dones, windows, kinematic features of tests/data/env_golden.npz come out the
-    same: every float field within 1e-5 of its scale (MuJoCo 4.0.1 against 4.2.0 differ by 1.4e-6; a wrong index,
-    sign or scale moves a field by far more), dones, falls and time-outs exactly."""
+    same: every float field within 1e-5 of max(1, its largest |value|) (MuJoCo 4.0.1 against 4.2.0 differ by 1.4e-6;
+    a wrong index, sign or scale moves a field by far more), dones, falls and time-outs exactly."""
     ref = np.load(GOLDEN)
     got = scenarios()
     assert set(got) == set(ref.files) - {"mujoco_version"}

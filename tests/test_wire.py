@@ -408,7 +408,7 @@ def test_an_older_rollout_chunk_is_rejected_as_an_unsupported_version() -> None:
     """A v2 chunk (ADP's r^D in its own adp_reward field) is refused with its own error class, so the learner's
     ``messages_rejected_total{kind="rollout_chunk", error="UnsupportedVersion"}`` counts it apart."""
     v2 = msgpack.unpackb(encode("rollout_chunk", _chunk()), ext_hook=lambda c, d: msgpack.ExtType(c, d)) | {"v": 2}
-    with pytest.raises(UnsupportedVersion, match="'rollout_chunk' version 2 is not supported .*v3") as ei:
+    with pytest.raises(UnsupportedVersion, match="'rollout_chunk' version 2 is not supported .*v4") as ei:
         decode(msgpack.packb(v2))
     assert ei.value.field == "v" and isinstance(ei.value, WireError)
 

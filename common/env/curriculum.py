@@ -44,28 +44,37 @@ def next_level(level: float, measure: float, *, up: float, down: float, step: fl
     return float(min(1.0, max(0.0, level)))
 
 
-INF = math.inf
+# The running counts are exponentially weighted sums (decay 0.9 per chunk: about 10 chunks' worth), so a real one
+# stays far below MAX_COUNT for any actor size; the cap bounds how long a forged state can hold a fresh actor's
+# level (1e9 over a real 3e4 decays away in about 100 chunks)
+MAX_COUNT = 1e9
 # every key of a curriculum state -> its (lo, hi) bounds; one source for the curricula, the wire check and the tests
 STATE_BOUNDS: dict[str, tuple[float, float]] = {
     "survival/level": (0.0, 1.0),
-    "survival/falls": (0.0, INF),
-    "survival/steps": (0.0, INF),
+    "survival/falls": (0.0, MAX_COUNT),
+    "survival/steps": (0.0, MAX_COUNT),
     "push/level": (0.0, 1.0),
-    "push/survived": (0.0, INF),
-    "push/decided": (0.0, INF),
-    "push/falls": (0.0, INF),
-    "push/exposure_s": (0.0, INF),
-    "command/active": (1.0, INF),
-    "command/q_sum": (0.0, INF),
-    "command/q_count": (0.0, INF),
-    "command/since": (0.0, INF),
+    "push/survived": (0.0, MAX_COUNT),
+    "push/decided": (0.0, MAX_COUNT),
+    "push/falls": (0.0, MAX_COUNT),
+    "push/exposure_s": (0.0, MAX_COUNT),
+    "command/active": (1.0, 1024.0),
+    "command/q_sum": (0.0, MAX_COUNT),
+    "command/q_count": (0.0, MAX_COUNT),
+    "command/since": (0.0, MAX_COUNT),
 }
 INTEGER_KEYS = frozenset({"command/active", "command/since"})  # counts of modes and chunks
+# (part, whole): a count of events can not exceed the count it is a share of (a fall per step at most; q <= 1)
+CONSISTENT = (
+    ("push/survived", "push/decided"),
+    ("survival/falls", "survival/steps"),
+    ("command/q_sum", "command/q_count"),
+)
 
 
 def check_state(state: Mapping[str, float]) -> str | None:
-    """None if every key of ``state`` is a key of ``STATE_BOUNDS`` with a finite value in its bounds, and
-    the weighted counts agree (survived <= decided); else the reason, naming the key."""
+    """None if every key of ``state`` is a key of ``STATE_BOUNDS`` with a finite value in its bounds, integer
+    where it counts modes or chunks, and no part exceeds its whole (``CONSISTENT``); else the reason."""
     for k, v in state.items():
         if k not in STATE_BOUNDS:
             return f"'{str(k)[:60]}' is not a curriculum state key (expected one of {sorted(STATE_BOUNDS)})"
@@ -74,8 +83,9 @@ def check_state(state: Mapping[str, float]) -> str | None:
             return f"'{k}' = {v}: must be finite and in [{lo:g}, {hi:g}]"
         if k in INTEGER_KEYS and v != int(v):
             return f"'{k}' = {v}: must be an integer"
-    if state.get("push/survived", 0.0) > state.get("push/decided", INF):
-        return "'push/survived' exceeds 'push/decided'"
+    for part, whole in CONSISTENT:
+        if part in state and state[part] > state.get(whole, math.inf):
+            return f"'{part}' ({state[part]:g}) exceeds '{whole}' ({state[whole]:g})"
     return None
 
 
@@ -86,14 +96,15 @@ LEVEL_STATS = {"curriculum_level": "survival/level", "push_level": "push/level",
 def state_from_stats(stats: Mapping[str, float]) -> dict[str, float]:
     """The levels in a metrics row's episode stats (``curriculum_level`` etc., with or without the ``episode/``
     prefix), without running counts: how a run from before curriculum states were checkpointed resumes at the
-    difficulty it had reached. Values out of bounds are clipped, a mode count rounded."""
+    difficulty it had reached. Values out of bounds are clipped; a mode count, a mean over the update's chunks,
+    is rounded up (modes never leave, so the newest chunk had the most)."""
     out: dict[str, float] = {}
     for name, key in LEVEL_STATS.items():
         v = stats.get(name, stats.get(f"episode/{name}"))
         if v is None or not math.isfinite(float(v)):
             continue
         lo, hi = STATE_BOUNDS[key]
-        v = float(round(v)) if key in INTEGER_KEYS else float(v)
+        v = float(math.ceil(v - 1e-9)) if key in INTEGER_KEYS else float(v)  # modes never leave: the newest
         out[key] = min(hi, max(lo, v))
     return out
 
@@ -114,7 +125,7 @@ class _Stateful:
             raise ValueError(f"curriculum state: {why}")
         mine = {name: float(state[f"{self.PREFIX}/{name}"]) for name in self.STATE if f"{self.PREFIX}/{name}" in state}
         for name, v in mine.items():
-            setattr(self, name, type(getattr(self, name))(v))  # int fields stay int
+            setattr(self, name, int(v) if f"{self.PREFIX}/{name}" in INTEGER_KEYS else float(v))
         return bool(mine)
 
 
@@ -151,6 +162,33 @@ class SurvivalCurriculum(_Stateful):
 # Push recovery
 
 
+def push_outcome_masks(
+    age_steps: np.ndarray,
+    fell: np.ndarray,
+    dv: np.ndarray,
+    *,
+    window_steps: int,
+    min_dv: float,
+    timeout: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(survived [E], failed [E]) bool: the envs whose push was decided at this control step. ``age_steps`` [E]:
+    control steps since each env's last push, counted at this step (1 on the first step after it); ``fell`` [E]:
+    this step ended in a fall; ``dv`` [E]: that push's planar |dv| (m/s). A push of at least ``min_dv`` fails
+    when a fall comes within ``window_steps`` of it and is survived when its age reaches ``window_steps`` without
+    one; each push is decided once (a fall resets the env, which forgets its push). An episode that times out
+    (``timeout`` [E]) inside a window ends the trial early: survived if at least half the window had passed (most
+    push falls come within the first second), else not counted, so neither censoring nor a guess biases the
+    rate much."""
+    age, fell, dv = np.asarray(age_steps), np.asarray(fell, bool), np.asarray(dv)
+    counted = dv >= min_dv
+    failed = counted & fell & (age <= window_steps)
+    reached = age == window_steps
+    if timeout is not None:
+        reached = reached | (np.asarray(timeout, bool) & (age < window_steps) & (2 * age >= window_steps))
+    survived = counted & ~fell & reached
+    return survived, failed
+
+
 def push_outcomes(
     age_steps: np.ndarray,
     fell: np.ndarray,
@@ -160,20 +198,10 @@ def push_outcomes(
     min_dv: float,
     timeout: np.ndarray | None = None,
 ) -> tuple[int, int]:
-    """(survived, failed) pushes decided at this control step. ``age_steps`` [E]: control steps since each env's
-    last push, counted at this step (1 on the first step after it); ``fell`` [E]: this step ended in a fall;
-    ``dv`` [E]: that push's planar |dv| (m/s). A push of at least ``min_dv`` fails when a fall comes within
-    ``window_steps`` of it and is survived when its age reaches ``window_steps`` without one; each push is
-    decided once (a fall resets the env, which forgets its push). An episode that times out (``timeout`` [E])
-    inside a window ends the trial early: survived if at least half the window had passed (most push falls come
-    within the first second), else not counted, so neither censoring nor a guess biases the rate much."""
-    age, fell, dv = np.asarray(age_steps), np.asarray(fell, bool), np.asarray(dv)
-    counted = dv >= min_dv
-    failed = counted & fell & (age <= window_steps)
-    reached = age == window_steps
-    if timeout is not None:
-        reached = reached | (np.asarray(timeout, bool) & (age < window_steps) & (2 * age >= window_steps))
-    survived = counted & ~fell & reached
+    """(survived, failed) pushes decided at this control step: the counts of ``push_outcome_masks``."""
+    survived, failed = push_outcome_masks(
+        age_steps, fell, dv, window_steps=window_steps, min_dv=min_dv, timeout=timeout
+    )
     return int(survived.sum()), int(failed.sum())
 
 
@@ -185,14 +213,18 @@ def window_survival(falls: float, exposure_s: float, window_s: float) -> float:
     return float(math.exp(-window_s * falls / exposure_s))
 
 
+MIN_BASELINE = 0.75  # the correction at most divides by this: ×4/3
+
+
 def baseline_corrected_success(success: float, baseline: float) -> float:
-    """min(1, S / B): S the fraction of push trials survived, B the chance of surviving the window anyway
-    (``window_survival``). With independent causes S = S_push B, so S / B is the fraction of pushes survived,
-    net of the falls that would have come without the push (at a 15 s survival time B = 0.88 for a 2 s
-    window: an 80 % threshold on S alone asks for 91 % of the pushes)."""
-    if baseline <= 0.0:
-        return 1.0
-    return float(min(1.0, success / baseline))
+    """min(1, S / max(B, MIN_BASELINE)): S the fraction of push trials survived, B the chance of surviving the
+    window anyway (``window_survival``). With independent causes S = S_push B, so S / B is the fraction of
+    pushes survived, net of the falls that would have come without the push (at a 15 s survival time B = 0.88
+    for a 2 s window: an 80 % threshold on S alone asks for 91 % of the pushes). The floor: a young policy that
+    falls every second has B = 0.14, and pushes reach only envs that have lived 5 s since the last (a selected,
+    sturdier set), so S / B would read 1 at 30 % survived and climb p blindly; with the floor the level needs
+    at least 60 % survived (0.8 x 0.75) to rise."""
+    return float(min(1.0, success / max(baseline, MIN_BASELINE)))
 
 
 @dataclass

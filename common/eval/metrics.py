@@ -280,3 +280,23 @@ def median_iqr(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         warnings.simplefilter("ignore", RuntimeWarning)
         q = np.nanpercentile(a, [50.0, 25.0, 75.0], axis=0)
     return q[0], q[1], q[2]
+
+
+def uncensored_lengths(starts: np.ndarray, lengths: np.ndarray, *, max_steps: int, run_steps: int) -> np.ndarray:
+    """The lengths of the episodes that started at step ``start`` <= ``run_steps - max_steps``: every one of them
+    ended inside a run of ``run_steps`` (an episode lasts at most ``max_steps``). Keeping all finished episodes
+    would over-count short ones, whose end is more likely to fall inside the run."""
+    starts, lengths = np.asarray(starts), np.asarray(lengths)
+    return lengths[starts <= run_steps - max_steps]
+
+
+def binned_success(dv: np.ndarray, survived: np.ndarray, edges: Sequence[float]) -> list[dict[str, float]]:
+    """Per |dv| bin [edges[i], edges[i+1]) (the last open above): trials, survived, their fraction (NaN if none)."""
+    dv, survived = np.asarray(dv, float), np.asarray(survived, bool)
+    out = []
+    for i, lo in enumerate(edges):
+        hi = edges[i + 1] if i + 1 < len(edges) else np.inf
+        sel = (dv >= lo) & (dv < hi)
+        n, k = int(sel.sum()), int(survived[sel].sum())
+        out.append({"lo": float(lo), "hi": float(hi), "trials": n, "survived": k, "rate": k / n if n else np.nan})
+    return out

@@ -233,3 +233,44 @@ def plot_tracking(path: str | Path, cells: Sequence[Mapping[str, Any]], *, title
         fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_survival(path: str | Path, doc: Mapping[str, Any]) -> Path:
+    """Left: the episode lengths of both conditions (the time-out marked). Right: push trials survived by |dv|."""
+    plt = _pyplot()
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
+    T = doc["cells"][0]["episode_length_s"]
+    bins = np.linspace(0.0, T, 21)
+    for c, colour in zip(doc["cells"], ("tab:red", "tab:blue"), strict=False):
+        if c["lengths_s"]:
+            ax0.hist(
+                c["lengths_s"],
+                bins=bins,
+                alpha=0.55,
+                color=colour,
+                label=f"{c['condition']}: median {c['median_episode_s']:.1f} s",
+            )
+    ax0.axvline(T, color="k", ls=":", lw=1)
+    ax0.set_xlabel("episode length (s)")
+    ax0.set_ylabel("episodes")
+    ax0.legend(loc="upper left", fontsize=8)
+    ax0.set_title("episodes at a fixed level")
+    by = [b for b in doc["cells"][0]["trials_by_dv"] if b["trials"]]
+    if by:
+        x = np.arange(len(by))
+        ax1.bar(x, [100 * b["rate"] for b in by], color="tab:green")
+        for xi, b in zip(x, by, strict=True):
+            ax1.text(xi, 100 * b["rate"] + 1, f"n={b['trials']}", ha="center", fontsize=7)
+        ax1.set_xticks(x, [f"{b['lo']:g}+" if b["hi"] == float("inf") else f"{b['lo']:g}–{b['hi']:g}" for b in by])
+    ax1.set_ylim(0, 105)
+    ax1.set_xlabel("training push |dv| (m/s)")
+    ax1.set_ylabel("survived (%)")
+    ax1.set_title("push trials (training pushes)")
+    fig.suptitle(f"survival in training conditions: {doc['label']} (level {doc['cells'][0]['level']:g})")
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_writer(out) as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+    return out

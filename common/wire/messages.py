@@ -146,9 +146,10 @@ def _check_curriculum(b: Mapping[str, Any]) -> None:
 
 # v3 (issue 14): the prior reward travels in reward_terms for every method (ADP's own adp_reward field is gone),
 # term names are checked here, and the never-sent `values` is removed.
+# v4 (session 8): the optional curriculum state.
 ROLLOUT_CHUNK = Schema(
     "rollout_chunk",
-    3,
+    4,
     {
         "actor_id": string(doc="sending actor"),
         "seq": integer(doc="per-actor chunk counter, increasing"),
@@ -306,9 +307,11 @@ def check_policy_weights_for(body: Mapping[str, Any], spec: ParamSpec, obs_dim: 
         raise WireError(f"shape {std.shape}, the local network has {tuple(log_std[0])}", "action_std")
 
 
+# v2 (sessions 7-8): the optional done_seq and curriculum; a v1 actor would reject them as unknown fields, so the
+# version says why.
 POLICY_WEIGHTS = Schema(
     "policy_weights",
-    1,
+    2,
     {
         "version": integer(doc="policy version, +1 per PPO update"),
         "method": string(choices=methods.NAMES, doc="the learner's ppo.method (recorded; actors do not read it)"),

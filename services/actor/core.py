@@ -228,6 +228,10 @@ class ActorCore:
             took = True
         if took:
             self.counters["curriculum_adopted_total"] += 1
+            # every env was reset at construction, at level 0: draw their DR, noise and delay again at this level
+            self.obs, self.critic_obs = self.env.reset()
+            if self.kin_windows is not None:
+                self.kin_windows.reset(np.arange(self.E), None)
         return took
 
     def init_policy(self, seed: int = 0) -> None:

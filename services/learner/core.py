@@ -9,6 +9,7 @@ the ``policy_weights`` body. See docs/learner.md for the data-flow decisions.
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import time
 import uuid
@@ -23,6 +24,7 @@ import torch
 from common import methods
 from common.config import PPOConfig, RewardConfig
 from common.devices import resolve_device
+from common.env.curriculum import check_state as check_curriculum_state
 from common.env.symmetry import PolicyMirror
 from common.rl.networks import Critic, GaussianActor, RunningMeanStd
 from common.rl.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
@@ -30,6 +32,8 @@ from common.rl.reward import compose_reward
 from common.store.checkpoint import rng_state, set_rng_state
 from common.wire import messages as msgs
 from common.wire.codec import WireError
+
+log = logging.getLogger(__name__)
 
 
 class ChunkError(ValueError):
@@ -493,7 +497,11 @@ class LearnerCore:
         self.critic_norm = RunningMeanStd.from_torch_state(state["critic_norm"])
         self.norm_history = {int(v): RunningMeanStd.from_torch_state(n) for v, n in state["norm_history"].items()}
         self.counters.update({k: int(v) for k, v in state["counters"].items()})
-        self.curriculum = {str(k): float(v) for k, v in (state.get("curriculum") or {}).items()}  # older: none
+        curriculum = {str(k): float(v) for k, v in (state.get("curriculum") or {}).items()}  # older: none
+        if (why := check_curriculum_state(curriculum)) is not None:  # e.g. bounds narrowed since it was written
+            log.warning("learner: checkpointed curriculum state dropped (%s)", why)
+            curriculum = {}
+        self.curriculum = curriculum
         self.queue.clear()
 
     def checkpoint_payload(
