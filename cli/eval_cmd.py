@@ -199,6 +199,13 @@ def survival(
         help="command modes sampled: the first N of env.command_mode_order (0: all the dataset has; -1: as many as "
         "the checkpoint's run had reached)",
     ),
+    push_level: float | None = typer.Option(
+        None,
+        "--push-level",
+        min=0.0,
+        max=1.0,
+        help="push size level of a run with env.push_curriculum = 'success' (default: the pushes follow --level)",
+    ),
     envs: int = typer.Option(32, "--envs", min=1, help="envs per condition"),
     seconds: float = typer.Option(60.0, "--seconds", min=0.1, help="simulated seconds per env (>= one episode)"),
     push_window: float = typer.Option(1.5, "--push-window", min=0.0, help="a fall this soon after a push is near it"),
@@ -231,6 +238,7 @@ def survival(
             spec,
             out_dir,
             level=level,
+            push_level=push_level,
             modes=modes,
             envs=envs,
             seconds=seconds,

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config
+from common.env import perturbations
 from common.env.curriculum import push_outcome_masks
 from common.env.env import G1Env
 from common.eval.metrics import binned_success, uncensored_lengths
@@ -49,9 +50,14 @@ def trained_modes(cfg: Config, spec: str) -> int:
     if not spec.startswith("scripted:"):
         from common.store.checkpoint import load_checkpoint
 
-        state = (load_checkpoint(spec).get("learner") or {}).get("curriculum") or {}
+        payload = load_checkpoint(spec)
+        state = (payload.get("learner") or {}).get("curriculum") or {}
         if "command/active" in state:
             return int(state["command/active"])
+        env = (payload.get("config") or {}).get("env") or {}  # the run's own settings, not the eval's config
+        if env.get("command_curriculum", cfg.env.command_curriculum) != "tracking":
+            return 0
+        return int(env.get("command_modes_start", cfg.env.command_modes_start))
     return cfg.env.command_modes_start if cfg.env.command_curriculum == "tracking" else 0
 
 
@@ -61,6 +67,7 @@ def survival_one(
     *,
     pushes: bool,
     level: float,
+    push_level: float | None,
     modes: int,
     envs: int,
     seconds: float,
@@ -76,12 +83,14 @@ def survival_one(
         used = order[:modes] if modes > 0 else order
         env.commands.active = np.array([m in set(used) for m in env.command_modes])
         env.level = level
+        env.push_level = push_level  # None: the pushes follow the level (as in 'level' mode)
         act, _ = make_controller(spec, cfg, env.obs_dim, env.A)
         obs, _ = env.reset()
         dt, steps, max_steps = env.dt, int(round(seconds / env.dt)), env.max_steps
         window = max(1, int(round(ec.push_success_window_s / dt)))
         start = np.zeros(envs, np.int64)  # step at which each env's current episode began
-        last_cmd, since_cmd = env.commands.command.copy(), np.zeros(envs, np.int64)
+        never = np.iinfo(np.int64).max // 2  # "no command change yet in this episode"
+        last_cmd, since_cmd = env.commands.command.copy(), np.full(envs, never, np.int64)
         ep_starts: list[int] = []
         ep_lengths: list[int] = []
         ep_timeout: list[bool] = []
@@ -98,17 +107,18 @@ def survival_one(
                 age, r.fell, dv, window_steps=window, min_dv=ec.push_success_min_dv, timeout=r.timeout
             )
             for e in np.flatnonzero(won | lost):
-                trial_dv.append(float(dv[e]))
-                trial_ok.append(bool(won[e]))
+                if k + 1 - int(age[e]) <= steps - window:  # only pushes whose window fits the run: near the
+                    trial_dv.append(float(dv[e]))  # end only failures could be decided
+                    trial_ok.append(bool(won[e]))
             cmd = d["command"]
-            since_cmd = np.where(np.any(cmd != last_cmd, axis=1), 0, since_cmd + 1)
+            since_cmd = np.where(np.any(cmd != last_cmd, axis=1), 0, np.minimum(since_cmd + 1, never))
             last_cmd = cmd.copy()
             for e in np.flatnonzero(r.fell):
                 cause = "torso contact" if d["torso_contact"][e] else ("base low" if d["base_low"][e] else "tilt")
                 falls.append(
                     {
                         "cause": cause,
-                        "moving": bool(np.linalg.norm(cmd[e]) > 0.1),
+                        "moving": bool(np.any(cmd[e] != 0.0)),  # as the curricula tell it
                         "push_age_s": float(age[e] * dt),
                         "push_dv": float(dv[e]),
                         "since_command_s": float(since_cmd[e] * dt),
@@ -119,7 +129,7 @@ def survival_one(
                 ep_lengths.append(k + 1 - int(start[e]))
                 ep_timeout.append(bool(r.timeout[e]))
             start[r.done] = k + 1
-            since_cmd[r.fell] = 0
+            since_cmd[r.done] = never  # a new episode: its first command is not a change
             if progress is not None:
                 progress(envs)
     finally:
@@ -128,10 +138,14 @@ def survival_one(
     keep = starts_a <= steps - max_steps if len(starts_a) else np.zeros(0, bool)
     lengths_s = uncensored_lengths(starts_a, lengths_a, max_steps=max_steps, run_steps=steps) * dt
     env_s = steps * envs * dt
-    near = [f for f in falls if f["push_age_s"] < push_window_s]
+    near = [f for f in falls if f["push_age_s"] < push_window_s and f["push_dv"] >= ec.push_success_min_dv]
     return {
         "condition": "pushes" if pushes else "no pushes",
         "level": level,
+        "push_level": push_level,
+        "largest_push": perturbations.curriculum_max_dv(
+            level if push_level is None else push_level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end
+        ),
         "modes": used,
         "envs": envs,
         "seconds": steps * dt,
@@ -162,6 +176,7 @@ def evaluate_survival(
     out_dir: Path,
     *,
     level: float = 1.0,
+    push_level: float | None = None,
     modes: int = 0,
     envs: int = 32,
     seconds: float = 60.0,
@@ -171,8 +186,9 @@ def evaluate_survival(
 ) -> dict[str, Any]:
     """Both conditions; writes ``survival.json``, ``survival.md`` and ``survival.png`` into ``out_dir``.
     ``progress(description, total env steps)`` returns a per-step callback (env steps done)."""
-    if not 0.0 <= level <= 1.0:
-        raise ValueError(f"level {level}: the curriculum level is in [0, 1]")
+    for name, v in (("level", level), ("push level", push_level)):
+        if v is not None and not 0.0 <= v <= 1.0:
+            raise ValueError(f"{name} {v}: a curriculum level is in [0, 1]")
     if seconds < cfg.env.episode_length_s:
         raise ValueError(
             f"{seconds:g} s is shorter than one episode ({cfg.env.episode_length_s:g} s): no episode would be "
@@ -187,6 +203,7 @@ def evaluate_survival(
                 spec,
                 pushes=name == "pushes",
                 level=level,
+                push_level=push_level,
                 modes=modes,
                 envs=envs,
                 seconds=seconds,
@@ -209,11 +226,14 @@ def _f(x: float, digits: int = 1) -> str:
 
 def survival_markdown(doc: dict[str, Any]) -> str:
     c0 = doc["cells"][0]
+    pushes = f"pushes up to {c0['largest_push']:g} m/s" + (
+        f" (push level {c0['push_level']:g})" if c0["push_level"] is not None else " (from the level)"
+    )
     lines = [
         f"# Survival in training conditions: {doc['label']}",
         "",
-        f"`{doc['checkpoint']}`, deterministic policy, curriculum level {c0['level']:g} (DR, observation noise, "
-        f"delay{', pushes' if c0['level'] else ''} at that share of their training range), command modes "
+        f"`{doc['checkpoint']}`, deterministic policy. DR, observation noise and delay at curriculum level "
+        f"{c0['level']:g} (1: their full training range), {pushes} on the training interval clock, command modes "
         f"{', '.join(c0['modes'])}, {c0['envs']} envs x {c0['seconds']:g} s per condition. Episodes: those that "
         f"started at least {c0['episode_length_s']:g} s (one time-out) before the end, all of which ended.",
         "",
@@ -224,14 +244,16 @@ def survival_markdown(doc: dict[str, Any]) -> str:
     for c in doc["cells"]:
         near = f"{c['falls_near_push']} of {c['falls']}" if c["falls"] else "0"
         trials = f"{_f(100 * c['trials_survived'], 0)} % of {c['trials']}" if c["trials"] else "—"
+        timed_out = "—" if c["timed_out"] != c["timed_out"] else f"{100 * c['timed_out']:.0f} %"
         lines.append(
             f"| {c['condition']} | {c['episodes']} | {_f(c['median_episode_s'])} | {_f(c['mean_episode_s'])} "
-            f"| {_f(100 * c['timed_out'], 0)} % | {c['falls_per_min']:.2f} | {near} | {trials} |"
+            f"| {timed_out} | {c['falls_per_min']:.2f} | {near} | {trials} |"
         )
-    lines += ["", f"Falls within {c0['push_window_s']:g} s of a push count as near it. Causes:", ""]
+    lines += ["", f"A fall within {c0['push_window_s']:g} s of a push of trial size is near it. Causes:", ""]
     for c in doc["cells"]:
+        causes = ", ".join(f"{k} {v}" for k, v in sorted(c["causes"].items())) or "no falls"
         lines.append(
-            f"- {c['condition']}: {c['causes'] or 'no falls'}; {c['falls_moving']} under a moving command, "
+            f"- {c['condition']}: {causes}; {c['falls_moving']} under a moving command, "
             f"{c['falls'] - c['falls_moving']} standing; {c['falls_near_command_change']} within 1 s of a command "
             "change"
         )
@@ -239,9 +261,10 @@ def survival_markdown(doc: dict[str, Any]) -> str:
     if by_dv:
         lines += [
             "",
-            "Push trials with the training pushes, by |dv| (survived: no fall within the push curriculum's window):",
+            "Push trials by \\|dv\\| (survived: no fall within the push curriculum's window; pushes whose window "
+            "ends after the run are left out):",
             "",
-            "| |dv| (m/s) | trials | survived |",
+            "| \\|dv\\| (m/s) | trials | survived |",
             "|---|---:|---:|",
         ]
         for b in by_dv:
