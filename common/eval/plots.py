@@ -84,6 +84,17 @@ def _pyplot():  # type: ignore[no-untyped-def]
     return plt
 
 
+def _save(plt: Any, fig: Any, path: str | Path, *, dpi: int) -> Path:
+    """Lay out, write atomically (a reader never sees half a PNG; the format from the suffix) and close ``fig``."""
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_writer(out) as f:
+        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=dpi)
+    plt.close(fig)
+    return out
+
+
 def plot_recovery_timeseries(
     path: str | Path,
     t: np.ndarray,
@@ -125,13 +136,7 @@ def plot_recovery_timeseries(
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
     fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_writer(out) as f:  # a reader never sees half a PNG
-        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=120)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path, dpi=120)
 
 
 def plot_sensitivity(path: str | Path, t: np.ndarray, curves: Mapping[str, np.ndarray], *, title: str) -> Path:
@@ -155,13 +160,7 @@ def plot_sensitivity(path: str | Path, t: np.ndarray, curves: Mapping[str, np.nd
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_writer(out) as f:  # a reader never sees half a PNG
-        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=120)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path, dpi=120)
 
 
 def plot_window_ablation(
@@ -190,13 +189,7 @@ def plot_window_ablation(
     ax.set_ylabel("normalised score (higher = better)")
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_writer(out) as f:  # a reader never sees half a PNG
-        fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=120)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path, dpi=120)
 
 
 def _command_label(command: Sequence[float]) -> str:
@@ -226,13 +219,7 @@ def plot_tracking(path: str | Path, cells: Sequence[Mapping[str, Any]], *, title
         ax.set_xticks(x, labels, rotation=30, fontsize=7)
     axes[0].legend(fontsize=7)
     fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_writer(out) as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path, dpi=110)
 
 
 def plot_survival(path: str | Path, doc: Mapping[str, Any]) -> Path:
@@ -267,10 +254,4 @@ def plot_survival(path: str | Path, doc: Mapping[str, Any]) -> Path:
     ax1.set_ylabel("survived (%)")
     ax1.set_title("push trials (training pushes)")
     fig.suptitle(f"survival in training conditions: {doc['label']} (level {doc['cells'][0]['level']:g})")
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_writer(out) as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path, dpi=110)

@@ -135,8 +135,8 @@ def survival_one(
     finally:
         env.close()
     starts_a, lengths_a, timeout_a = np.array(ep_starts), np.array(ep_lengths), np.array(ep_timeout, bool)
-    keep = starts_a <= steps - max_steps if len(starts_a) else np.zeros(0, bool)
     lengths_s = uncensored_lengths(starts_a, lengths_a, max_steps=max_steps, run_steps=steps) * dt
+    timed_out = uncensored_lengths(starts_a, timeout_a, max_steps=max_steps, run_steps=steps)  # the same episodes
     env_s = steps * envs * dt
     near = [f for f in falls if f["push_age_s"] < push_window_s and f["push_dv"] >= ec.push_success_min_dv]
     return {
@@ -154,7 +154,7 @@ def survival_one(
         "episodes": int(lengths_s.size),
         "median_episode_s": float(np.median(lengths_s)) if lengths_s.size else float("nan"),
         "mean_episode_s": float(np.mean(lengths_s)) if lengths_s.size else float("nan"),
-        "timed_out": float(timeout_a[keep].mean()) if keep.any() else float("nan"),
+        "timed_out": float(timed_out.mean()) if timed_out.size else float("nan"),
         "lengths_s": lengths_s.tolist(),
         "falls": len(falls),
         "falls_per_min": 60.0 * len(falls) / env_s,
