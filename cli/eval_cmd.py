@@ -69,7 +69,7 @@ def _check_policies(cfg: Config, specs: list[str]) -> None:
         if s.startswith("scripted:"):
             continue
         try:
-            load_policy(s, cfg, observations.actor_obs_dim(A), A)
+            load_policy(s, cfg, observations.policy_obs_dim(A, cfg.env.obs_history), A)
         except (ControllerError, CheckpointError) as e:
             typer.secho(str(e), fg=typer.colors.RED, err=True)
             raise typer.Exit(2) from None

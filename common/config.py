@@ -209,6 +209,11 @@ class EnvConfig:
         (),
     )
     obs_noise: float = doc("scale of the per-component uniform observation noise (0: none)", 1.0)
+    obs_history: int = doc(
+        "actor observation frames the policy sees, newest first (1: the current frame, the paper's actor input; "
+        "H > 1 stacks the last H control steps' noisy frames, docs/actor.md)",
+        1,
+    )
     action_delay_steps: int = doc("action delay ~ U{0..x} control steps per env episode (0: none)", 1)
     # Reward-term weights, one per term of common/env/rewards.py, named as the term (task: r^G, reg: r^R).
     tracking_lin_vel: float = doc(
@@ -749,6 +754,8 @@ def check_config(cfg: Config) -> Config:
                 f"'env.command_curriculum_hold' ({e.command_curriculum_hold}): need 0 < up <= 1 (the quality is in "
                 "[0, 1]) and hold >= 1 chunk"
             )
+    if not 1 <= e.obs_history <= 50:
+        raise ConfigError(f"config key 'env.obs_history' ({e.obs_history}): stack 1 to 50 actor frames")
     if e.nthread < -1:
         raise ConfigError(f"config key 'env.nthread' ({e.nthread}): N >= 1 threads, 0 (calling thread) or -1 (auto)")
     if e.push_success_window_s < cfg.robot.control_dt or e.push_success_min_dv <= 0.0:

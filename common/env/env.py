@@ -148,6 +148,9 @@ class G1Env:
         self.events = EventManager(ec, self.E, self.dt, randomise=randomise)
         self.hist = np.zeros((ec.action_delay_steps + 1, self.E, self.A))  # [D+1, E, A], newest first
         self.prev_action = np.zeros((self.E, self.A))
+        # the policy's input: env.obs_history actor frames, newest first (observations.stack_frame)
+        self.obs_hist = np.zeros((ec.obs_history, self.E, observations.actor_obs_dim(self.A)), np.float32)
+        self._obs_at = -1  # env_steps when obs_hist last took a frame: a second observe() of a step replaces it
         self.episode_step = np.zeros(self.E, dtype=np.int64)
         self.L_prev = np.zeros((self.E, 3))
         self.fresh = np.ones(self.E, dtype=bool)  # no step taken since reset: L-dot := 0
@@ -403,14 +406,14 @@ class G1Env:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(obs, critic obs, terminal critic obs): observations of the end state (after pushes); ``done`` envs are
         reset and observed afresh, their terminal critic obs kept for the time-out bootstrap."""
-        obs, cobs = self.observe(contact=f.contact, f_feet=f.f_feet, kin=k)
+        obs, cobs = self._observe_frame(contact=f.contact, f_feet=f.f_feet, kin=k)
         terminal = cobs.copy()
         if done.any():
             ids = np.flatnonzero(done)
             self.reset_envs(ids)
-            o2, c2 = self.observe()
+            o2, c2 = self._observe_frame()
             obs[ids], cobs[ids] = o2[ids], c2[ids]
-        return obs, cobs, terminal
+        return self._stack(obs), cobs, terminal
 
     # -----------------------------------------------------------------------------------------------------------
     # Observations and diagnostics
@@ -447,7 +450,27 @@ class G1Env:
         f_feet: np.ndarray | None = None,
         kin: dict[str, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(actor obs [E, Do] with noise, critic obs [E, Dc]) of the current state.
+        """(policy obs [E, H Do] with noise, critic obs [E, Dc]) of the current state: the actor frame joins the
+        history of the last ``env.obs_history`` frames (newest first; a just-reset env's history is this frame in
+        every slot), the critic sees the current noise-free frame. One frame per control step: observing again
+        before the next step replaces the newest frame instead of adding one."""
+        obs, cobs = self._observe_frame(contact=contact, f_feet=f_feet, kin=kin)
+        return self._stack(obs), cobs
+
+    def _stack(self, frame: np.ndarray) -> np.ndarray:
+        shift = self._obs_at != self.env_steps
+        self.obs_hist = observations.stack_frame(self.obs_hist, frame, self.fresh, shift=shift)
+        self._obs_at = self.env_steps
+        return observations.flatten_history(self.obs_hist)
+
+    def _observe_frame(
+        self,
+        *,
+        contact: np.ndarray | None = None,
+        f_feet: np.ndarray | None = None,
+        kin: dict[str, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(actor frame [E, Do] with noise, critic obs [E, Dc]) of the current state.
 
         ``kin`` reuses this step's ``_frames`` (valid while only base linear velocities changed since: pushes
         enter the critic's base velocity through a fresh rotation below)."""
@@ -524,7 +547,8 @@ class G1Env:
 
     @property
     def obs_dim(self) -> int:
-        return observations.actor_obs_dim(self.A)
+        """Size of the policy input (env.obs_history stacked actor frames)."""
+        return observations.policy_obs_dim(self.A, self.obs_hist.shape[0])
 
     @property
     def critic_obs_dim(self) -> int:

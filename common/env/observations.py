@@ -45,6 +45,26 @@ def actor_obs_layout(num_actions: int) -> list[tuple[str, int, int]]:
     return out
 
 
+def policy_obs_dim(num_actions: int, history: int = 1) -> int:
+    """Size of the policy input: ``history`` actor frames stacked, H x actor_obs_dim (84 x H)."""
+    return history * actor_obs_dim(num_actions)
+
+
+def stack_frame(hist: np.ndarray, frame: np.ndarray, fill: np.ndarray, shift: bool = True) -> np.ndarray:
+    """History [H, E, D] after observing ``frame`` [E, D], newest first: h'_0 = o_t, h'_k = h_{k-1} (``shift``;
+    without it only h_0 is replaced: a second look at the same step). Envs in ``fill`` [E] bool (just reset)
+    hold o_t in every slot, so a new episode never sees the last one's frames."""
+    out = np.concatenate([frame[None], hist[:-1]], axis=0) if shift else np.concatenate([frame[None], hist[1:]])
+    out[:, fill] = frame[fill]
+    return out
+
+
+def flatten_history(hist: np.ndarray) -> np.ndarray:
+    """[H, E, D] -> policy input [E, H * D]: frame k (k steps old) at columns k D .. (k + 1) D."""
+    H, E, D = hist.shape
+    return np.ascontiguousarray(hist.transpose(1, 0, 2)).reshape(E, H * D)
+
+
 def critic_obs_dim(num_actions: int) -> int:
     return actor_obs_dim(num_actions) + sum(n for _, n in PRIVILEGED_FIELDS)
 

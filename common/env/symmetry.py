@@ -211,5 +211,6 @@ class PolicyMirror:
     actions: SignedPermutation
 
     @classmethod
-    def for_joints(cls, active_joints: Sequence[str]) -> PolicyMirror:
-        return cls(actor_obs(active_joints), critic_obs(active_joints), joints(active_joints))
+    def for_joints(cls, active_joints: Sequence[str], history: int = 1) -> PolicyMirror:
+        """``history`` stacked actor frames (env.obs_history) mirror frame by frame."""
+        return cls(actor_obs(active_joints).tile(history), critic_obs(active_joints), joints(active_joints))

@@ -37,7 +37,7 @@ from common.robot import names
 from common.store.atomic import atomic_write_bytes, atomic_write_text
 
 FORMAT = "adp-policy-onnx"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: observation.history, frame_dim and the terms of every stacked frame
 METADATA_KEY = "adp_policy"
 OPSET = 18
 
@@ -114,7 +114,7 @@ def build_graph(checkpoint: str, cfg: Config) -> tuple[PolicyGraph, int, int, di
 
     active = np.array([names.JOINT_NAMES.index(j) for j in names.joint_group(cfg.env.active_joints)], np.int64)
     A = int(active.size)
-    Do = observations.actor_obs_dim(A)
+    Do = observations.policy_obs_dim(A, cfg.env.obs_history)
     try:
         actor, norm = load_policy_parts(checkpoint, cfg, Do, A)
     except ControllerError as e:
@@ -150,19 +150,22 @@ def description(cfg: Config, Do: int, A: int, facts: dict[str, Any]) -> dict[str
     act = idx.actuator
     active = [j for j in names.joint_group(cfg.env.active_joints)]
     terms = []
-    for name, start, stop in observations.actor_obs_layout(A):
-        unit, meaning = OBS_TERMS[name]
-        terms.append(
-            {
-                "name": name,
-                "start": start,
-                "stop": stop,
-                "size": stop - start,
-                "scale": 1.0,
-                "unit": unit,
-                "meaning": meaning,
-            }
-        )
+    frame_dim = observations.actor_obs_dim(A)
+    for k in range(cfg.env.obs_history):  # frame k: the frame of k control steps ago, newest first
+        for name, start, stop in observations.actor_obs_layout(A):
+            unit, meaning = OBS_TERMS[name]
+            terms.append(
+                {
+                    "name": name,
+                    "frame": k,
+                    "start": k * frame_dim + start,
+                    "stop": k * frame_dim + stop,
+                    "size": stop - start,
+                    "scale": 1.0,
+                    "unit": unit,
+                    "meaning": meaning,
+                }
+            )
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -190,6 +193,10 @@ def description(cfg: Config, Do: int, A: int, facts: dict[str, Any]) -> dict[str
         "physics_dt": float(cfg.robot.physics_dt),
         "observation": {
             "dim": Do,
+            "history": cfg.env.obs_history,
+            "frame_dim": frame_dim,
+            "history_rule": "frame 0 is this control step's, frame k the one of k steps before; after a (re)start "
+            "every frame holds the first observation",
             "terms": terms,
             "normalisation": "inside the graph: clip((obs - mean) / std, -obs_clip, obs_clip); feed raw values "
             "(each term's scale is 1: observations are SI units, not pre-scaled)",

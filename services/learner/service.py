@@ -38,9 +38,9 @@ log = logging.getLogger(__name__)
 
 
 def policy_dims(cfg: Config) -> tuple[int, int, int]:
-    """(actor obs, critic obs, action) sizes of the G1 task for ``env.active_joints``."""
+    """(policy obs, critic obs, action) sizes of the G1 task for ``env.active_joints`` and ``env.obs_history``."""
     a = len(joint_group(cfg.env.active_joints))
-    return observations.actor_obs_dim(a), observations.critic_obs_dim(a), a
+    return observations.policy_obs_dim(a, cfg.env.obs_history), observations.critic_obs_dim(a), a
 
 
 TENSORBOARD_DIR = "tensorboard"
@@ -69,7 +69,9 @@ class LearnerService:
         self.limits = WireLimits.from_config(cfg.transport)
         do, dc, da = policy_dims(cfg)
         try:  # every joint group is mirror-closed; without augmentation a map that cannot be built only costs
-            mirror: PolicyMirror | None = PolicyMirror.for_joints(joint_group(cfg.env.active_joints))
+            mirror: PolicyMirror | None = PolicyMirror.for_joints(
+                joint_group(cfg.env.active_joints), cfg.env.obs_history
+            )
         except ValueError as e:  # the ppo/mirror_error metric
             if cfg.ppo.symmetry_augment:
                 raise
