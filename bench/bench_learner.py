@@ -31,10 +31,12 @@ from rich.console import Console
 from rich.table import Table
 
 from common.config import PPOConfig, load_config
+from common.env import observations
 from common.rl.networks import Critic, GaussianActor
 from services.learner.core import LearnerCore
 
-OBS, COBS, ACT = 82, 103, 15  # the G1 actor / critic observation and legs+waist action sizes (docs/actor.md)
+ACT = 15  # legs + waist
+OBS, COBS = observations.actor_obs_dim(ACT), observations.critic_obs_dim(ACT)  # 84 / 105 (docs/actor.md)
 
 
 def chunk(rng: np.random.Generator, T: int, E: int, version: int) -> dict[str, Any]:

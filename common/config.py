@@ -45,6 +45,9 @@ JointGroup = Literal["legs_waist", "all", "legs", "waist", "arms"]
 RobotModel = Literal["g1", "menagerie"]
 # Policy action -> joint target offset (common/env/actions.py): one scale for all joints, or per joint by torque.
 ActionScaleMode = Literal["uniform", "effort"]
+# Largest actor frame (common/env/observations.py: 3 + 3 + 29 + 29 + 29 actions + 3 + 2, every joint driven), for
+# the chunk-size bound of env.obs_history; a test holds it to observations.actor_obs_dim(29).
+MAX_ACTOR_FRAME = 98
 Integrator = Literal["implicitfast", "Euler", "implicit", "RK4"]
 Cone = Literal["pyramidal", "elliptic"]
 Curriculum = Literal["survival", "off"]
@@ -756,6 +759,14 @@ def check_config(cfg: Config) -> Config:
             )
     if not 1 <= e.obs_history <= 50:
         raise ConfigError(f"config key 'env.obs_history' ({e.obs_history}): stack 1 to 50 actor frames")
+    obs_bytes = e.rollout_steps * e.num_envs * e.obs_history * MAX_ACTOR_FRAME * 4  # float32 [T, E, H Do]
+    if obs_bytes > 0.75 * cfg.transport.max_message_bytes:
+        raise ConfigError(
+            f"config keys 'env.obs_history' ({e.obs_history}), 'env.num_envs' ({e.num_envs}) and "
+            f"'env.rollout_steps' ({e.rollout_steps}): a chunk's observations alone would take up to "
+            f"{obs_bytes / 2**20:.0f} MiB of the {cfg.transport.max_message_bytes / 2**20:.0f} MiB "
+            "'transport.max_message_bytes'; stack fewer frames, use fewer envs or steps, or raise the limit"
+        )
     if e.nthread < -1:
         raise ConfigError(f"config key 'env.nthread' ({e.nthread}): N >= 1 threads, 0 (calling thread) or -1 (auto)")
     if e.push_success_window_s < cfg.robot.control_dt or e.push_success_min_dv <= 0.0:

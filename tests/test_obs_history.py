@@ -125,3 +125,23 @@ def test_export_sidecar_describes_every_stacked_frame() -> None:
     terms = {(t["name"], t["frame"]): (t["start"], t["stop"]) for t in obs["terms"]}
     assert terms[("gyro", 0)] == (0, 3) and terms[("gyro", 1)] == (D, D + 3)
     assert terms[("clock", 1)] == (2 * D - 2, 2 * D) and len(terms) == 2 * len(observations.actor_obs_layout(a))
+
+
+def test_history_bounds_and_refill_without_an_observe() -> None:
+    from common.config import MAX_ACTOR_FRAME
+
+    assert MAX_ACTOR_FRAME == observations.actor_obs_dim(29)
+    with pytest.raises(ConfigError, match="max_message_bytes"):  # 256 envs x 24 steps x 30 frames: > 48 MiB of obs
+        load_config(overrides=["env.obs_history=30", "env.num_envs=256"])
+    env = _env(2, envs=2)
+    try:
+        D = env.obs_dim // 2
+        env.reset()
+        env.step(np.zeros((env.E, env.A)))
+        env.reset_envs(np.array([0]))  # reset, then step straight away: the old episode must not leak
+        r = env.step(np.zeros((env.E, env.A)))
+        assert not r.done[0]
+        assert np.array_equal(r.obs[0, :D], r.obs[0, D:])  # its first observed frame in both slots
+        assert not np.array_equal(r.obs[1, :D], r.obs[1, D:])  # the other env's history went on
+    finally:
+        env.close()

@@ -151,6 +151,7 @@ class G1Env:
         # the policy's input: env.obs_history actor frames, newest first (observations.stack_frame)
         self.obs_hist = np.zeros((ec.obs_history, self.E, observations.actor_obs_dim(self.A)), np.float32)
         self._obs_at = -1  # env_steps when obs_hist last took a frame: a second observe() of a step replaces it
+        self._refill = np.ones(self.E, dtype=bool)  # reset since the history last took a frame: fill every slot
         self.episode_step = np.zeros(self.E, dtype=np.int64)
         self.L_prev = np.zeros((self.E, 3))
         self.fresh = np.ones(self.E, dtype=bool)  # no step taken since reset: L-dot := 0
@@ -195,6 +196,7 @@ class G1Env:
         self.prev_action[ids] = 0.0
         self.episode_step[ids] = 0
         self.fresh[ids] = True
+        self._refill[ids] = True
         self.air_time[ids] = 0.0
         self.stance_time[ids] = 0.0
         self.last_contact[ids] = False
@@ -459,8 +461,9 @@ class G1Env:
 
     def _stack(self, frame: np.ndarray) -> np.ndarray:
         shift = self._obs_at != self.env_steps
-        self.obs_hist = observations.stack_frame(self.obs_hist, frame, self.fresh, shift=shift)
+        self.obs_hist = observations.stack_frame(self.obs_hist, frame, self._refill, shift=shift)
         self._obs_at = self.env_steps
+        self._refill[:] = False
         return observations.flatten_history(self.obs_hist)
 
     def _observe_frame(

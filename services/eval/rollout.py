@@ -46,14 +46,16 @@ def _find_policy_state(obj: Any, depth: int = 0) -> tuple[Mapping[str, Any], Map
 
 def check_action_space(path: str, trained: Config, cfg: Config) -> None:
     """Refuse to run a policy in an env that turns its actions into other joint targets than training did: the
-    actions would drive the joints by the wrong amounts, silently (an effort-scaled policy on uniform scales)."""
+    actions would drive the joints by the wrong amounts, silently (an effort-scaled policy on uniform scales);
+    or that feeds it another number of stacked frames (env.obs_history)."""
     t, e = trained.env, cfg.env
-    mine = (e.action_scale_mode, float(e.action_scale), e.active_joints)
-    theirs = (t.action_scale_mode, float(t.action_scale), t.active_joints)
+    mine = (e.action_scale_mode, float(e.action_scale), e.active_joints, e.obs_history)
+    theirs = (t.action_scale_mode, float(t.action_scale), t.active_joints, t.obs_history)
     if mine != theirs:
         raise ControllerError(
-            f"checkpoint '{path}' was trained with env.action_scale_mode / action_scale / active_joints = {theirs}, "
-            f"this env has {mine}: pass the run's config (--config RUN/config.toml) or the same --set overrides"
+            f"checkpoint '{path}' was trained with env.action_scale_mode / action_scale / active_joints / "
+            f"obs_history = {theirs}, this env has {mine}: pass the run's config (--config RUN/config.toml) or the "
+            "same --set overrides"
         )
 
 
@@ -90,7 +92,7 @@ def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> 
     if (in_dim, out_dim) != (obs_dim, action_dim):
         raise ControllerError(
             f"checkpoint '{path}': policy is obs {in_dim} -> action {out_dim}, env needs "
-            f"{obs_dim} -> {action_dim} (check env.active_joints)"
+            f"{obs_dim} -> {action_dim} (check env.active_joints and env.obs_history)"
         )
     hidden = [int(w.shape[0]) for _, w in layers[:-1]]
     actor = GaussianActor(in_dim, out_dim, hidden, cfg.ppo.activation, 0.0)

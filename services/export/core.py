@@ -273,7 +273,10 @@ def onnx_controller(
         )
     d_in = inp.shape[1]
     if isinstance(d_in, int) and d_in != obs_dim:
-        raise ExportError(f"'{path}': graph takes obs of {d_in}, the env gives {obs_dim} (check env.active_joints)")
+        raise ExportError(
+            f"'{path}': graph takes obs of {d_in}, the env gives {obs_dim} "
+            "(check env.active_joints and env.obs_history)"
+        )
     a_out = next(o for o in sess.get_outputs() if o.name == "action").shape[1]
     if isinstance(a_out, int) and a_out != action_dim:
         raise ExportError(f"'{path}': graph gives {a_out} actions, the env takes {action_dim}")
