@@ -84,6 +84,18 @@ def test_ten_mps_push_topples_the_stand() -> None:
     assert rep["recovery_time_s"] == cfg.eval.penalty_recovery_s
     assert rep["vel_error_mps"] == cfg.eval.penalty_vel_mps
     assert rep["j80_ns"] == 0.0
+    for d in cfg.eval.directions:  # the reported fall time is the median of that direction's own trials
+        sel = np.array(run["direction"]) == d
+        want = np.median((run["fall_step"][sel] - timing.push_step + 1) * timing.dt)
+        assert rep["unified"][d]["fall_time_s"] == pytest.approx(want) and 0.0 < want < 3.0
+
+
+def test_fall_time_after_push_by_hand() -> None:
+    # push at step 100, dt 0.02: falls at steps 110, 124, 130 end 0.22, 0.50, 0.62 s after it; the median is 0.50.
+    # A fall before the push (step 50) and no fall (-1) do not count.
+    f = np.array([110, 124, 130, 50, -1])
+    assert proto.fall_time_after_push(f, 100, 0.02) == pytest.approx(0.50)
+    assert np.isnan(proto.fall_time_after_push(np.array([-1, 20]), 100, 0.02))
 
 
 def test_push_changes_base_velocity_by_dv() -> None:

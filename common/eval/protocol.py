@@ -108,6 +108,14 @@ def _mask_after_fall(x: np.ndarray, fall_step: np.ndarray) -> np.ndarray:
     return out
 
 
+def fall_time_after_push(fall_step: np.ndarray, push_step: int, dt: float) -> float:
+    """Median time from the push to the fall over the trials that fell after it, in s (NaN: none did). Step k
+    ends (k - push_step + 1) dt after the push, as in ``timeseries``."""
+    f = np.asarray(fall_step, np.int64)
+    after = f[f >= push_step]
+    return float(np.median((after - push_step + 1) * dt)) if after.size else float("nan")
+
+
 def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass: float) -> dict[str, Any]:
     """Table I quantities of one checkpoint from its merged rollouts.
 
@@ -138,6 +146,7 @@ def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass:
             penalty_recovery_s=ec.penalty_recovery_s,
             penalty_vel_mps=ec.penalty_vel_mps,
         )
+        unified[d]["fall_time_s"] = fall_time_after_push(fall[sel], p, timing.dt)
     # sanity of the thresholds: the unperturbed second before the push should already count as "recovered"
     pre = slice(max(0, p - int(round(1.0 / timing.dt))), p)
     ok = ~fallen
