@@ -118,6 +118,8 @@ def test_rng_state_round_trip_through_file(tmp_path: Path) -> None:
     assert expect[2] == got[2]
 
 
+# one of the rejected files is a pickle of protocol 4, which torch's weights-only loader warns about before refusing
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")
 def test_rejected_checkpoints_are_moved_aside_with_their_reason_and_do_not_count(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
