@@ -179,7 +179,7 @@ def test_play_runs_the_exported_file(
     # a graph for another obs size is refused with the reason
     from services.export.core import ExportError
 
-    with pytest.raises(ExportError, match="active_joints"):
+    with pytest.raises(ExportError, match="active_joints.*exported for env.obs_history = 1"):
         onnx_controller(out, rec.shape[1] + 14, 29)
     # and a graph for other action scales (the uniform 0.3 of the same config without the effort mode)
     with pytest.raises(ExportError, match="action_scale_mode"):

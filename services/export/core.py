@@ -273,9 +273,12 @@ def onnx_controller(
         )
     d_in = inp.shape[1]
     if isinstance(d_in, int) and d_in != obs_dim:
+        meta = sess.get_modelmeta().custom_metadata_map
+        frames = json.loads(meta[METADATA_KEY]).get("observation", {}).get("history") if METADATA_KEY in meta else None
+        hint = f"; it was exported for env.obs_history = {frames}" if frames else ""
         raise ExportError(
             f"'{path}': graph takes obs of {d_in}, the env gives {obs_dim} "
-            "(check env.active_joints and env.obs_history)"
+            f"(check env.active_joints and env.obs_history{hint})"
         )
     a_out = next(o for o in sess.get_outputs() if o.name == "action").shape[1]
     if isinstance(a_out, int) and a_out != action_dim:
