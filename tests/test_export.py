@@ -166,8 +166,13 @@ def test_play_runs_the_exported_file(
             "64x48",
             "--set",
             "env.action_scale=0.3",
+            # settings the graph was not exported for: play takes H, the joints and the scale rule from its metadata
             "--set",
-            'env.action_scale_mode="effort"',
+            "env.obs_history=2",
+            "--set",
+            'env.active_joints="all"',
+            "--set",
+            'env.action_scale_mode="uniform"',
         ],
         capture_output=True,
         text=True,
@@ -185,6 +190,12 @@ def test_play_runs_the_exported_file(
     with pytest.raises(ExportError, match="action_scale_mode"):
         onnx_controller(out, rec.shape[1], 15, np.full(15, 0.3))
     onnx_controller(out, rec.shape[1], 15, sheet_scales(cfg))  # its own scales pass
+    from services.play.core import onnx_config
+
+    other = load_config(overrides=["env.obs_history=3", 'env.active_joints="all"', 'env.action_scale_mode="uniform"'])
+    got = onnx_config(other, str(out)).env
+    assert (got.obs_history, got.active_joints, got.action_scale_mode) == (1, "legs_waist", "effort")
+    assert onnx_config(other, str(ckpt)) is other  # not an exported graph: the config stays
 
 
 def test_cli_export(setup: tuple[Config, Path, np.ndarray], tmp_path: Path) -> None:

@@ -19,13 +19,14 @@ from __future__ import annotations
 import dataclasses
 import re
 import time
+import typing
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from common.config import Config
+from common.config import ActionScaleMode, Config, JointGroup
 from common.eval.protocol import DIRECTIONS
 from services.play.render import CameraSpec, Overlay, SceneRenderer, side_by_side
 
@@ -101,6 +102,34 @@ def play_config(cfg: Config, duration_s: float) -> Config:
     env = dataclasses.replace(
         cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=max(cfg.env.episode_length_s, duration_s + 1.0)
     )
+    return dataclasses.replace(cfg, env=env)
+
+
+def onnx_config(cfg: Config, path: str) -> Config:
+    """``cfg`` with the env settings an exported graph was built for, read from its ``adp_policy`` metadata: the
+    stacked frames (env.obs_history), the driven joints (env.active_joints) and the action-scale rule
+    (env.action_scale_mode), so ``adp play --onnx`` needs no run config for them. A file that cannot be read or has
+    no metadata, or joints that match no named group, keeps ``cfg``'s values; ``onnx_controller`` then checks the
+    sizes."""
+    from common.robot import names
+    from services.export.core import read_metadata
+
+    try:
+        meta = read_metadata(path)
+    except Exception:  # no metadata or not an ONNX file: onnx_controller gives the reason when it loads the graph
+        return cfg
+    env = cfg.env
+    history = meta.get("observation", {}).get("history")
+    if isinstance(history, int) and not isinstance(history, bool) and 1 <= history <= 50:
+        env = dataclasses.replace(env, obs_history=history)
+    joints = meta.get("active_joints")
+    if isinstance(joints, list):
+        group = next((g for g, js in names.JOINT_GROUPS.items() if list(js) == joints), None)
+        if group in typing.get_args(JointGroup):
+            env = dataclasses.replace(env, active_joints=typing.cast(JointGroup, group))
+    mode = meta.get("action_scale_mode")
+    if mode in typing.get_args(ActionScaleMode):
+        env = dataclasses.replace(env, action_scale_mode=typing.cast(ActionScaleMode, mode))
     return dataclasses.replace(cfg, env=env)
 
 
@@ -298,7 +327,7 @@ def play(
             renderers.append(r)
             panels.append(
                 Panel(
-                    cfg,
+                    onnx_config(cfg, spec) if spec.endswith(".onnx") else cfg,
                     spec,
                     num_envs=1,
                     seed=seed,
