@@ -155,10 +155,17 @@ class EnvConfig:
     )
     command_curriculum_up: float = doc(
         "the next mode joins when the mean of exp(-(|v_xy error|^2 + yaw-rate error^2) / tracking_sigma) over "
-        "moving commands reaches this (0.6: about a 0.36 m/s error at sigma 0.25)",
-        0.6,
+        "moving commands, the velocity averaged over command_curriculum_smooth_s, reaches this (0.5: about a 0.42 "
+        "m/s error at sigma 0.25)",
+        0.5,
     )
     command_curriculum_hold: int = doc("rollout chunks at least between two modes joining", 50)
+    command_curriculum_smooth_s: float = doc(
+        "time constant in s of the per-env moving average of the velocity that command_curriculum_up's quality "
+        "compares with the command (common/env/curriculum.py SmoothedVelocity): the gait's own yaw and lateral sway "
+        "is not a tracking error (0: instantaneous, which held the 30M runs at q 0.17 and 2 modes)",
+        0.5,
+    )
     # Curriculum (common/env/curriculum.py): one level in [0, 1] scales DR half-widths, observation noise, the
     # largest action delay and the largest push; it follows the policy's measured survival time (time to a fall).
     curriculum: Curriculum = doc(
@@ -751,6 +758,11 @@ def check_config(cfg: Config) -> Config:
             )
         if e.command_modes_start < 1:
             raise ConfigError(f"config key 'env.command_modes_start' ({e.command_modes_start}): start with 1 or more")
+        if not 0.0 <= e.command_curriculum_smooth_s <= 60.0:
+            raise ConfigError(
+                f"config key 'env.command_curriculum_smooth_s' ({e.command_curriculum_smooth_s}): a time constant "
+                "from 0 (no smoothing) to 60 s"
+            )
         if not 0.0 < e.command_curriculum_up <= 1.0 or e.command_curriculum_hold < 1:
             raise ConfigError(
                 f"config keys 'env.command_curriculum_up' ({e.command_curriculum_up}) and "

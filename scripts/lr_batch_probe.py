@@ -24,7 +24,7 @@ from common.config import load_config
 from common.rl.ppo import PPOBatch
 from common.store.checkpoint import load_checkpoint
 from services.actor.core import ActorCore
-from services.learner.core import LearnerCore
+from services.learner.core import learner_for_task
 
 
 def main() -> None:
@@ -39,14 +39,7 @@ def main() -> None:
     overrides = ["ppo.max_policy_lag=0", "ppo.schedule=fixed", "ppo.kl_early_stop=0", "ppo.chunks_per_update=1"]
     cfg = load_config(args.config, overrides=overrides)
     actor = ActorCore(cfg, "probe", seed=args.seed)
-    learner = LearnerCore(
-        cfg.ppo,
-        cfg.reward,
-        obs_dim=actor.env.obs_dim,
-        critic_obs_dim=actor.env.critic_obs_dim,
-        action_dim=actor.A,
-        seed=args.seed,
-    )
+    learner = learner_for_task(cfg, seed=args.seed)
     learner.restore(load_checkpoint(args.checkpoint), restore_rng=False)
     actor.load_weights(learner.export_weights())
     chunks = [learner.parse_chunk(actor.rollout(cfg.env.rollout_steps)) for _ in range(4)]

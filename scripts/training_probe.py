@@ -18,7 +18,7 @@ import torch
 
 from common.config import load_config
 from services.actor.core import ActorCore
-from services.learner.core import LearnerCore
+from services.learner.core import learner_for_task
 
 
 def main() -> None:
@@ -32,14 +32,7 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = load_config(overrides=["ppo.max_policy_lag=0", *args.set])
     actor = ActorCore(cfg, "probe", seed=args.seed)
-    learner = LearnerCore(
-        cfg.ppo,
-        cfg.reward,
-        obs_dim=actor.env.obs_dim,
-        critic_obs_dim=actor.env.critic_obs_dim,
-        action_dim=actor.A,
-        seed=args.seed,
-    )
+    learner = learner_for_task(cfg, seed=args.seed)
     actor.load_weights(learner.export_weights())
     steps, t0 = 0, time.time()
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -14,9 +14,11 @@ from common.env.curriculum import (
     STATE_BOUNDS,
     CommandCurriculum,
     PushCurriculum,
+    SmoothedVelocity,
     SurvivalCurriculum,
     baseline_corrected_success,
     check_state,
+    ema_alpha,
     next_level,
     push_outcomes,
     state_from_stats,
@@ -320,6 +322,34 @@ def test_tracking_quality_hand_computed() -> None:
     np.testing.assert_array_equal(moving, [True, True, False, False])  # a zero command says nothing of tracking
 
 
+def test_smoothed_velocity_hand_computed_and_restarts() -> None:
+    assert ema_alpha(0.02, 0.0) == 1.0 and ema_alpha(0.02, 0.5) == pytest.approx(1.0 - np.exp(-0.04))
+    sv = SmoothedVelocity(alpha=0.5)
+    cmd = np.array([[0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    no = np.zeros(3, bool)
+    out = sv.update(np.array([[0.4, 0.0], [0.0, 0.2], [1.0, 0.0]]), np.array([0.6, 0.0, 0.0]), cmd, no)
+    np.testing.assert_allclose(out, [[0.4, 0.0, 0.6], [0.0, 0.2, 0.0], [1.0, 0.0, 0.0]])  # first step: the sample
+    cmd2 = cmd.copy()
+    cmd2[2] = [0.0, 0.0, 0.5]  # env 2's command changes; env 1 was reset
+    out = sv.update(
+        np.array([[0.6, 0.0], [0.2, 0.0], [0.0, 0.0]]), np.array([-0.6, 0.0, 0.4]), cmd2, np.array([0, 1, 0], bool)
+    )
+    # env 0: 0.4 + 0.5 (0.6 - 0.4) = 0.5 and 0.6 + 0.5 (-0.6 - 0.6) = 0: the sway cancels; envs 1, 2 start again
+    np.testing.assert_allclose(out, [[0.5, 0.0, 0.0], [0.2, 0.0, 0.0], [0.0, 0.0, 0.4]])
+    # a yaw sway of +-0.5 rad/s at the 0.8 s stride, 0.5 s time constant, 50 Hz: the instantaneous quality is
+    # low, the smoothed one near 1 (the sway's amplitude shrinks by |1 / (1 + i w tau)| ~ 0.25)
+    t = np.arange(400) * 0.02
+    yaw = 0.5 * np.sin(2 * np.pi * t / 0.8)
+    sv = SmoothedVelocity(alpha=ema_alpha(0.02, 0.5))
+    c = np.array([[0.5, 0.0, 0.0]])
+    smooth = np.array([sv.update(np.array([[0.5, 0.0]]), np.array([y]), c, np.zeros(1, bool))[0, 2] for y in yaw])
+    q_raw = tracking_quality(np.full((400, 2), [0.5, 0.0]), yaw, np.tile(c, (400, 1)), 0.25)[0]
+    q_s = tracking_quality(np.full((400, 2), [0.5, 0.0]), smooth, np.tile(c, (400, 1)), 0.25)[0]
+    assert np.abs(smooth[200:]).max() == pytest.approx(0.5 / np.hypot(1.0, 2 * np.pi / 0.8 * 0.5), rel=0.05)
+    # mean of exp(-sin^2) over a period: exp(-1/2) I_0(1/2) = 0.6450 (the instantaneous measure's ceiling here)
+    assert q_raw[200:].mean() == pytest.approx(0.6450, abs=0.005) and q_s[200:].mean() > 0.95
+
+
 def test_command_curriculum_adds_a_mode_when_tracking_is_good_after_the_hold() -> None:
     c = CommandCurriculum(n_modes=3, active=1, up=0.6, hold=3)
     assert c.observe(50.0, 100) == 1 and c.observe(70.0, 100) == 1  # (0.9 * 50 + 70) / 190 = 0.605: 2 chunks held
@@ -353,7 +383,10 @@ def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:
     def on(actor: ActorCore) -> set[str]:
         return {m for m, a in zip(actor.env.command_modes, actor.env.commands.active, strict=True) if a}
 
-    easy = load_config(None, ["env.command_curriculum_up=1e-9", "env.command_curriculum_hold=1"])
+    # instantaneous quality (no moving average), so that it is the product of the reward's kernels below
+    easy = load_config(
+        None, ["env.command_curriculum_up=1e-9", "env.command_curriculum_hold=1", "env.command_curriculum_smooth_s=0"]
+    )
     hard = load_config(None, ["env.command_curriculum_up=1.0", "env.command_curriculum_hold=1"])
     actor = ActorCore(easy, "command-curriculum", num_envs=8, seed=0)
     strict = ActorCore(hard, "command-curriculum-strict", num_envs=8, seed=0)

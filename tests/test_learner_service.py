@@ -16,7 +16,8 @@ from common.store.checkpoint import list_checkpoints, load_checkpoint
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
 from services.actor.core import ActorCore
-from services.learner.service import policy_dims, run
+from services.learner.core import policy_dims
+from services.learner.service import run
 from services.runtime import ServiceRuntime
 
 WAIT = 120.0  # generous: the 2-core CI machine is shared

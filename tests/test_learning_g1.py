@@ -43,7 +43,7 @@ from common.config import Config, load_config
 from common.env.env import G1Env
 from common.rl.networks import ActorPolicy
 from services.actor.core import ActorCore
-from services.learner.core import LearnerCore
+from services.learner.core import learner_for_task
 
 SEED, EVAL_SEED = 0, 1000
 E, T, ITERS = 32, 24, 50  # 768 env steps per update, 38 400 in all
@@ -141,14 +141,7 @@ def test_ppo_improves_velocity_tracking_on_the_g1(one_thread: None) -> None:
     cfg = _config()
     assert cfg.env.tracking_lin_vel == 1.0  # the measured term is the raw exp kernel (set in _config)
     actor = ActorCore(cfg, "actor-learn", num_envs=E, seed=SEED)
-    learner = LearnerCore(
-        cfg.ppo,
-        cfg.reward,
-        obs_dim=actor.env.obs_dim,
-        critic_obs_dim=actor.env.critic_obs_dim,
-        action_dim=actor.A,
-        seed=SEED,
-    )
+    learner = learner_for_task(cfg, seed=SEED)
     try:
         w0 = learner.export_weights()
         before = evaluate(cfg, w0)
@@ -177,14 +170,7 @@ def test_default_ppo_keeps_lr_off_its_floor_and_kl_near_target(one_thread: None)
     the last 10 updates 0.9+, clipped fraction 0.1-0.3."""
     cfg = load_config(overrides=["ppo.method=vanilla", "ppo.max_policy_lag=0"])
     actor = ActorCore(cfg, "actor-learn-default", num_envs=64, seed=SEED)
-    learner = LearnerCore(
-        cfg.ppo,
-        cfg.reward,
-        obs_dim=actor.env.obs_dim,
-        critic_obs_dim=actor.env.critic_obs_dim,
-        action_dim=actor.A,
-        seed=SEED,
-    )
+    learner = learner_for_task(cfg, seed=SEED)
     rows = []
     try:
         actor.load_weights(learner.export_weights())

@@ -12,8 +12,7 @@ from common.env import observations, symmetry
 from common.env.env import G1Env
 from common.robot.names import joint_group
 from services.actor.core import ActorCore
-from services.learner.core import LearnerCore
-from services.learner.service import policy_dims
+from services.learner.core import learner_for_task, policy_dims
 
 
 def test_stack_frame_by_hand() -> None:
@@ -99,16 +98,18 @@ def test_mirror_of_a_stacked_input_is_the_stack_of_mirrored_frames() -> None:
 
 
 def test_sizes_follow_the_config_from_actor_to_learner() -> None:
-    cfg = load_config(
-        overrides=["env.obs_history=4", "ppo.actor_hidden=[32]", "ppo.critic_hidden=[32]", "ppo.method=vanilla"]
-    )
+    sets = ["env.obs_history=4", "ppo.actor_hidden=[32]", "ppo.critic_hidden=[32]", "ppo.method=vanilla"]
+    cfg = load_config(overrides=[*sets, "ppo.symmetry_augment=true"])
     do, dc, a = policy_dims(cfg)
     assert do == 4 * observations.actor_obs_dim(a) and dc == observations.critic_obs_dim(a)
     core = ActorCore(cfg, "a0", num_envs=2, seed=0)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=a, seed=0)
+    learner = learner_for_task(cfg, seed=0)  # sized from the config, with the 4-frame mirror maps
+    assert learner.dims == (do, dc, a) and learner.mirror is not None and learner.mirror.obs.dim == do
     assert core.load_weights(learner.export_weights()) >= 0
     body = core.rollout(3)
     assert body["obs"].shape == (3, 2, do) and learner.submit(body)
+    with pytest.raises(ValueError, match="mirror"):  # augmentation without the maps is refused
+        learner_for_task(cfg, mirror=False)
     with pytest.raises(ConfigError, match="obs_history"):
         load_config(overrides=["env.obs_history=0"])
 

@@ -305,6 +305,39 @@ def tracking_quality(
     return np.exp(-err / sigma), np.any(command != 0.0, axis=1)
 
 
+def ema_alpha(dt: float, tau: float) -> float:
+    """Weight of a new sample in an exponential moving average of time constant ``tau`` sampled every ``dt``:
+    alpha = 1 - exp(-dt / tau) (1 for tau = 0: no smoothing)."""
+    return 1.0 - math.exp(-dt / tau) if tau > 0.0 else 1.0
+
+
+@dataclass
+class SmoothedVelocity:
+    """Per env, the exponential moving average of (v_x, v_y, omega_z) in the heading frame, which the command
+    curriculum's ``tracking_quality`` compares with the command: x_s <- x_s + alpha (x - x_s). A walking gait sways
+    the pelvis in yaw and sideways once per stride (about +-0.5 rad/s of yaw rate at the TO's 0.8 s period), which is
+    not a tracking error; averaged over a time constant of about half a stride, that sway shrinks about 4x while a
+    steady error stays. An env that was reset, or whose command changed, starts again from its current velocity."""
+
+    alpha: float
+    value: np.ndarray | None = None  # [E, 3]
+    command: np.ndarray | None = None  # [E, 3], the command the average belongs to
+
+    def update(self, v_xy: np.ndarray, yaw_rate: np.ndarray, command: np.ndarray, restart: np.ndarray) -> np.ndarray:
+        """Fold one control step in; ``restart`` [E] bool marks envs whose history ends (a reset before this step).
+        Returns the averages [E, 3] (v_x, v_y, omega_z)."""
+        x = np.concatenate([np.asarray(v_xy, np.float64), np.asarray(yaw_rate, np.float64)[:, None]], axis=1)
+        cmd = np.asarray(command, np.float64)
+        if self.value is None or self.command is None or self.value.shape != x.shape:
+            self.value, self.command = x.copy(), cmd.copy()
+            return self.value.copy()
+        fresh = np.asarray(restart, bool) | np.any(cmd != self.command, axis=1) | ~np.all(np.isfinite(self.value), 1)
+        self.value += self.alpha * (x - self.value)  # x_s <- x_s + alpha (x - x_s)
+        self.value[fresh] = x[fresh]
+        self.command = cmd.copy()
+        return self.value.copy()
+
+
 @dataclass
 class CommandCurriculum(_Stateful):
     """How many command modes are sampled: the first ``active`` of an unlock order (e.g. stand, walk first; run

@@ -25,7 +25,9 @@ from common.env import perturbations
 from common.env.curriculum import (
     CommandCurriculum,
     PushCurriculum,
+    SmoothedVelocity,
     SurvivalCurriculum,
+    ema_alpha,
     push_outcomes,
     tracking_quality,
 )
@@ -125,7 +127,10 @@ class ActorCore:
                 hold=ec.command_curriculum_hold,
             )
             self._set_command_modes(self.command_curriculum.active)
+        # the velocity the curriculum's tracking quality compares with the command, averaged over the gait's sway
+        self.smoothed_velocity = SmoothedVelocity(ema_alpha(self.env.dt, ec.command_curriculum_smooth_s))
         self.E, self.A = self.env.E, self.env.A
+        self._velocity_restart = np.ones(self.env.E, bool)  # envs reset since the last step: their average restarts
         self.reward_fn = reward_fn
         self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 11) is computed in the actor
         with torch.random.fork_rng(devices=[]):  # the template's init must not move the global RNG
@@ -310,9 +315,11 @@ class ActorCore:
             )
             pushes_survived, pushes_failed = pushes_survived + won, pushes_failed + lost
             d = env.last  # this step's diagnostics, before resets
-            q, moving = tracking_quality(
-                d["base_linvel_h"][:, :2], d["yaw_rate"], d["command"], self.cfg.env.tracking_sigma
+            v_s = self.smoothed_velocity.update(
+                d["base_linvel_h"][:, :2], d["yaw_rate"], d["command"], self._velocity_restart
             )
+            self._velocity_restart = np.array(r.done, bool)  # a reset env's next step starts a new average
+            q, moving = tracking_quality(v_s[:, :2], v_s[:, 2], d["command"], self.cfg.env.tracking_sigma)
             counted = moving & np.isfinite(q)  # a non-finite state must not freeze the curriculum's average
             q_sum += float(q[counted].sum())
             q_count += int(counted.sum())

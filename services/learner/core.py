@@ -22,13 +22,15 @@ import numpy as np
 import torch
 
 from common import methods
-from common.config import PPOConfig, RewardConfig
+from common.config import Config, PPOConfig, RewardConfig
 from common.devices import resolve_device
+from common.env import observations
 from common.env.curriculum import check_state as check_curriculum_state
 from common.env.symmetry import PolicyMirror
 from common.rl.networks import Critic, GaussianActor, RunningMeanStd
 from common.rl.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
 from common.rl.reward import compose_reward
+from common.robot.names import joint_group
 from common.store.checkpoint import rng_state, set_rng_state
 from common.wire import messages as msgs
 from common.wire.codec import WireError
@@ -531,3 +533,34 @@ class LearnerCore:
         self.load_state_dict(payload["learner"])
         if restore_rng:
             set_rng_state(payload["rng"])
+
+
+def policy_dims(cfg: Config) -> tuple[int, int, int]:
+    """(policy obs, critic obs, action) sizes of the G1 task for ``env.active_joints`` and ``env.obs_history``."""
+    a = len(joint_group(cfg.env.active_joints))
+    return observations.policy_obs_dim(a, cfg.env.obs_history), observations.critic_obs_dim(a), a
+
+
+def task_mirror(cfg: Config) -> PolicyMirror:
+    """The G1 task's left-right maps for ``env.active_joints`` and ``env.obs_history`` (ValueError when the joint
+    group is not closed under the mirror)."""
+    return PolicyMirror.for_joints(joint_group(cfg.env.active_joints), cfg.env.obs_history)
+
+
+def learner_for_task(
+    cfg: Config, *, seed: int | None = None, incarnation: str | None = None, mirror: bool = True
+) -> LearnerCore:
+    """A LearnerCore sized for the G1 task of ``cfg`` (``policy_dims``), with its mirror maps (``task_mirror``) so
+    that ``ppo.symmetry_augment`` works and ``ppo/mirror_error`` is reported; ``seed`` defaults to run.seed.
+    ``mirror=False`` leaves the maps out (the learner then refuses ``ppo.symmetry_augment``)."""
+    do, dc, da = policy_dims(cfg)
+    return LearnerCore(
+        cfg.ppo,
+        cfg.reward,
+        obs_dim=do,
+        critic_obs_dim=dc,
+        action_dim=da,
+        seed=cfg.run.seed if seed is None else seed,
+        incarnation=incarnation,
+        mirror=task_mirror(cfg) if mirror else None,
+    )

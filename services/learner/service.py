@@ -20,27 +20,18 @@ import torch
 
 from common import methods
 from common.config import Config, config_to_dict
-from common.env import observations
 from common.env.curriculum import state_from_stats
-from common.env.symmetry import PolicyMirror
 from common.rl.ppo import NonFiniteError
-from common.robot.names import joint_group
 from common.store.atomic import atomic_write_bytes
 from common.store.checkpoint import list_checkpoints, load_latest, save_checkpoint
 from common.store.jsonl import JsonlLog
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
 from common.wire.codec import WireLimits
-from services.learner.core import LearnerCore
+from services.learner.core import learner_for_task, task_mirror
 from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
-
-
-def policy_dims(cfg: Config) -> tuple[int, int, int]:
-    """(policy obs, critic obs, action) sizes of the G1 task for ``env.active_joints`` and ``env.obs_history``."""
-    a = len(joint_group(cfg.env.active_joints))
-    return observations.policy_obs_dim(a, cfg.env.obs_history), observations.critic_obs_dim(a), a
 
 
 TENSORBOARD_DIR = "tensorboard"
@@ -67,25 +58,15 @@ class LearnerService:
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.limits = WireLimits.from_config(cfg.transport)
-        do, dc, da = policy_dims(cfg)
         try:  # every joint group is mirror-closed; without augmentation a map that cannot be built only costs
-            mirror: PolicyMirror | None = PolicyMirror.for_joints(
-                joint_group(cfg.env.active_joints), cfg.env.obs_history
-            )
-        except ValueError as e:  # the ppo/mirror_error metric
+            task_mirror(cfg)  # the ppo/mirror_error metric
+            with_mirror = True
+        except ValueError as e:
             if cfg.ppo.symmetry_augment:
                 raise
             log.warning("%s: no mirror maps for env.active_joints (%s); ppo/mirror_error not reported", rt.id, e)
-            mirror = None
-        self.core = LearnerCore(
-            cfg.ppo,
-            cfg.reward,
-            obs_dim=do,
-            critic_obs_dim=dc,
-            action_dim=da,
-            seed=cfg.run.seed,
-            mirror=mirror,
-        )
+            with_mirror = False
+        self.core = learner_for_task(cfg, mirror=with_mirror)
         if not resume:
             self._set_aside_previous_run()
         if resume:
