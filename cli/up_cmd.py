@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
@@ -99,6 +100,8 @@ def _progress_table(
             f"{d.get('accuracy', float('nan')):.3f}",
         )
         t.add_row("ADP reward (mean r_D)", f"{m.get('reward_r_D', d.get('reward_policy_mean', float('nan'))):.4f}")
+    if text := _curriculum_text(m):
+        t.add_row("curricula", text.removeprefix(" | "))
     t.add_row("processes (actors)", f"{int(stack.get('children_running', 0))} ({int(stack.get('actor_running', 0))})")
     t.add_row("elapsed / ETA", f"{elapsed:,.0f} s / {eta:,.0f} s")
     return t
@@ -115,8 +118,24 @@ def _progress_line(
         f"steps {int(steps):,}/{total_steps:,} ({float(m.get('perf_env_steps_per_s', 0.0)):,.0f}/s) "
         f"return {m.get('episode_return', float('nan')):.2f} len {m.get('episode_length', float('nan')):.0f} "
         f"r_G {m.get('reward_r_G', float('nan')):.3f} r_D {m.get('reward_r_D', float('nan')):.3f} "
-        f"D loss {d.get('loss', float('nan')):.3f}"
+        f"D loss {d.get('loss', float('nan')):.3f}" + _curriculum_text(m)
     )
+
+
+def _curriculum_text(m: Mapping[str, Any]) -> str:
+    """Where the curricula stand, from the learner's status metrics ('' before any chunk reported them):
+    survival s, the DR / noise / delay level, the push level (success mode), the command modes open."""
+    parts = []
+    for key, label, fmt in (
+        ("episode_survival_s", "surv", "{:.1f} s"),
+        ("episode_curriculum_level", "level", "{:.2f}"),
+        ("episode_push_level", "push level", "{:.2f}"),
+        ("episode_command_modes", "modes", "{:.0f}"),
+    ):
+        v = m.get(key)
+        if isinstance(v, int | float) and math.isfinite(v):
+            parts.append(f"{label} {fmt.format(v)}")
+    return (" | " + " ".join(parts)) if parts else ""
 
 
 class _StopSignals:

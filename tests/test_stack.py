@@ -286,3 +286,14 @@ def test_admin_commands_fail_clearly_without_the_service() -> None:
         assert res.returncode == 4 and "no 'learner' service is alive" in res.stderr
         res = adp("status", "--connect", endpoint)
         assert res.returncode == 4 and "no ADP service is alive" in res.stderr
+
+
+def test_progress_line_reports_the_curricula() -> None:
+    from cli.up_cmd import _progress_line
+
+    metrics = {"env_steps_total": 3072.0, "episode_survival_s": 9.53, "episode_curriculum_level": 0.25}
+    metrics |= {"episode_push_level": float("nan"), "episode_command_modes": 3.0}
+    line = _progress_line({"version": 7, "metrics": metrics}, None, 30_000_000, 0.0)
+    assert "version 7 steps 3,072/30,000,000" in line
+    assert line.endswith("| surv 9.5 s level 0.25 modes 3")  # a non-finite push level (level mode) is left out
+    assert "|" not in _progress_line({"version": 0, "metrics": {}}, None, 10, 0.0)  # nothing reported yet
