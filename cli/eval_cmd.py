@@ -313,7 +313,7 @@ def curves(
 ) -> None:
     """Runs side by side at equal env steps: per-bin medians of episode length, survival, curriculum level,
     tracking quality, r^D, clipped fraction, lr, KL, policy asymmetry and throughput (a PNG and a table)."""
-    from services.stack.report import compare_runs, read_metrics, with_largest_push
+    from services.stack.report import compare_runs, read_metrics, with_instant_quality, with_largest_push
 
     names = label or [r.name for r in runs]
     if len(names) != len(runs):
@@ -340,7 +340,7 @@ def curves(
                 dv_start=0.0 if off else e.push_dv_start,
                 dv_end=0.0 if off else e.push_dv_end,
             )
-        rows[name] = got
+        rows[name] = with_instant_quality(got)
     png, table = compare_runs(rows, out / "curves.png", control_dt=dts, bin_steps=bin_steps, title=" vs ".join(names))
     from common.store.atomic import atomic_write_text
 

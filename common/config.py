@@ -163,7 +163,7 @@ class EnvConfig:
     command_curriculum_smooth_s: float = doc(
         "time constant in s of the per-env moving average of the velocity that command_curriculum_up's quality "
         "compares with the command (common/env/curriculum.py SmoothedVelocity): the gait's own yaw and lateral sway "
-        "is not a tracking error (0: instantaneous, which held the 30M runs at q 0.17 and 2 modes)",
+        "is not a tracking error (0: instantaneous, which held the 30M runs at q 0.15-0.16 and 2 modes)",
         0.5,
     )
     # Curriculum (common/env/curriculum.py): one level in [0, 1] scales DR half-widths, observation noise, the

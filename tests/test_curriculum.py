@@ -409,14 +409,49 @@ def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:
         moving = np.any(body["obs"][..., -5:-2] != 0.0, axis=2)  # the command entries of the actor obs [T, E]
         assert moving.any()
         np.testing.assert_allclose(stats["tracking_quality"], float((lin * ang)[moving].mean()), rtol=1e-5)
+        assert stats["tracking_quality_instant"] == pytest.approx(stats["tracking_quality"], rel=1e-12)  # unsmoothed
     finally:
         actor.close()
         strict.close()
 
 
+def test_actor_tracking_quality_smooths_and_restarts_the_average() -> None:
+    """Under env.command_curriculum_smooth_s the quality uses each env's moving average, which starts at the first
+    sample: a first step's quality is the instantaneous one; later ones differ, while the instantaneous measure is
+    still the product of the reward's two tracking kernels."""
+    from services.actor.core import ActorCore
+
+    cfg = load_config(None, ["env.command_curriculum_smooth_s=0.5", "env.command_curriculum_up=1.0"])
+    actor = ActorCore(cfg, "command-smooth", num_envs=8, seed=0)
+    try:
+        actor.init_policy(seed=0)
+        first = actor.rollout(1)["episode_stats"]
+        assert first["tracking_quality"] == pytest.approx(first["tracking_quality_instant"], rel=1e-12)
+        body = actor.rollout(6)
+        stats = body["episode_stats"]
+        lin = body["reward_terms"]["task/tracking_lin_vel"] / cfg.env.tracking_lin_vel
+        ang = body["reward_terms"]["task/tracking_ang_vel"] / cfg.env.tracking_ang_vel
+        moving = np.any(body["obs"][..., -5:-2] != 0.0, axis=2)
+        np.testing.assert_allclose(stats["tracking_quality_instant"], float((lin * ang)[moving].mean()), rtol=1e-5)
+        assert abs(stats["tracking_quality"] - stats["tracking_quality_instant"]) > 1e-3
+    finally:
+        actor.close()
+    # a state adopted from the learner (before the first chunk) resets every env: every average starts again
+    fresh = ActorCore(cfg, "command-smooth-adopt", num_envs=2, seed=0)
+    try:
+        fresh._velocity_restart[:] = False  # as after a first chunk that failed part-way (seq still 0)
+        state = {"command/active": 2.0, "command/q_sum": 0.0, "command/q_count": 0.0, "command/since": 0.0}
+        assert fresh.adopt_curriculum(state) and fresh._velocity_restart.all()
+    finally:
+        fresh.close()
+
+
 def test_command_curriculum_config_checks_and_off() -> None:
     with pytest.raises(ConfigError, match="missing: \\['walk'\\]"):
         load_config(None, ['env.command_mode_order=["stand", "turn", "lateral", "backward", "run"]'])
+    for bad in ("-1", "61", "nan"):
+        with pytest.raises(ConfigError, match="command_curriculum_smooth_s"):
+            load_config(None, [f"env.command_curriculum_smooth_s={bad}"])
     with pytest.raises(ConfigError, match="command_modes_start"):
         load_config(None, ["env.command_modes_start=0"])
     with pytest.raises(ConfigError, match="'env.command_curriculum_up' \\(1.5\\) and 'env.command_curriculum_hold'"):

@@ -103,6 +103,10 @@ def test_largest_push_comes_from_the_level_that_sets_it_in_each_mode() -> None:
     succ = report.with_largest_push(rows, push_curriculum="success", dv_start=0.5, dv_end=3.0)
     assert succ[0][report.LARGEST_PUSH] == 0.75 and report.LARGEST_PUSH not in succ[1]  # 0.5 + 2.5 x 0.1
     assert report.LARGEST_PUSH not in rows[0]  # the caller's rows are not changed
+    q = report.with_instant_quality(
+        [{"episode/tracking_quality": 0.17}, {"episode/tracking_quality": 0.6, report.INSTANT_QUALITY: 0.2}, {}]
+    )
+    assert [r.get(report.INSTANT_QUALITY) for r in q] == [0.17, 0.2, None]  # an old run's q was the instant one
 
 
 def test_read_metrics_reads_a_committed_gzipped_log(tmp_path: Path) -> None:

@@ -235,6 +235,7 @@ class ActorCore:
             self.counters["curriculum_adopted_total"] += 1
             # every env was reset at construction, at level 0: draw their DR, noise and delay again at this level
             self.obs, self.critic_obs = self.env.reset()
+            self._velocity_restart[:] = True  # every env starts a new episode: its velocity average restarts
             if self.kin_windows is not None:
                 self.kin_windows.reset(np.arange(self.E), None)
         return took
@@ -292,6 +293,7 @@ class ActorCore:
         finished_len: list[int] = []
         falls = 0
         q_sum, q_count = 0.0, 0  # tracking quality of the moving commands (the command curriculum's measure)
+        q_raw_sum = 0.0  # the same on the instantaneous velocity (the measure before session 10, for comparison)
         pushes_survived, pushes_failed = 0, 0  # recovery trials decided in this chunk (the push curriculum's measure)
         free_steps = 0  # env steps outside push-trial windows (the push curriculum's baseline exposure)
         for t in range(T):
@@ -320,8 +322,12 @@ class ActorCore:
             )
             self._velocity_restart = np.array(r.done, bool)  # a reset env's next step starts a new average
             q, moving = tracking_quality(v_s[:, :2], v_s[:, 2], d["command"], self.cfg.env.tracking_sigma)
-            counted = moving & np.isfinite(q)  # a non-finite state must not freeze the curriculum's average
+            q_raw = tracking_quality(
+                d["base_linvel_h"][:, :2], d["yaw_rate"], d["command"], self.cfg.env.tracking_sigma
+            )[0]
+            counted = moving & np.isfinite(q) & np.isfinite(q_raw)  # a non-finite state must not freeze the average
             q_sum += float(q[counted].sum())
+            q_raw_sum += float(q_raw[counted].sum())
             q_count += int(counted.sum())
             windows[t] = r.window
             dones[t], timeouts[t] = r.done, r.timeout
@@ -399,6 +405,7 @@ class ActorCore:
                 stats["push_baseline"] = self.push_curriculum.baseline
         if q_count:
             stats["tracking_quality"] = q_sum / q_count
+            stats["tracking_quality_instant"] = q_raw_sum / q_count
         if self.command_curriculum is not None:
             stats["command_modes"] = float(self.command_curriculum.active)
             self._set_command_modes(self.command_curriculum.observe(q_sum, q_count))

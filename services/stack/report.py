@@ -42,6 +42,7 @@ HEADLINE = (
     "episode/push_level",
     "reward/task/tracking_lin_vel",
     "episode/tracking_quality",
+    "episode/tracking_quality_instant",
     "episode/command_modes",
     "reward/r_G",
     "reward/r_D",
@@ -225,7 +226,7 @@ COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
     ("curriculum level", "episode/curriculum_level", 1.0, "{:.2f}"),
     ("pushes survived", "episode/push_success", 1.0, "{:.2f}"),
     ("largest training push (m/s)", "episode/largest_push_dv", 1.0, "{:.2f}"),
-    ("tracking quality q", "episode/tracking_quality", 1.0, "{:.3f}"),
+    ("tracking quality q (instantaneous)", "episode/tracking_quality_instant", 1.0, "{:.3f}"),
     ("r^D", "reward/r_D", 1.0, "{:.3f}"),
     ("clipped fraction", "reward/clipped_fraction", 1.0, "{:.3f}"),
     ("actor lr", "ppo/learning_rate", 1.0, "{:.1e}"),
@@ -236,6 +237,20 @@ COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
 
 
 LARGEST_PUSH = "episode/largest_push_dv"
+INSTANT_QUALITY = "episode/tracking_quality_instant"
+
+
+def with_instant_quality(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``rows`` with ``INSTANT_QUALITY`` wherever a row has a tracking quality: rows from before session 10 have
+    only ``episode/tracking_quality``, which then was the instantaneous measure (the command curriculum now
+    compares a smoothed velocity, env.command_curriculum_smooth_s), so runs of either age compare on one measure."""
+    out = []
+    for r in rows:
+        v = r.get("episode/tracking_quality")
+        if INSTANT_QUALITY not in r and isinstance(v, int | float):
+            r = {**r, INSTANT_QUALITY: v}
+        out.append(r)
+    return out
 
 
 def with_largest_push(
