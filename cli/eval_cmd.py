@@ -28,6 +28,19 @@ DEFAULT_TRACK_COMMANDS = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 0.5), (0.
 WorkersOpt = typer.Option(-1, "--workers", help="worker processes (-1: eval.workers; 0: in this process)")
 
 
+def _quality_was_instant(cfg_file: Path) -> bool:
+    """Whether a run's ``episode/tracking_quality`` is the instantaneous measure: its config.toml predates
+    env.command_curriculum_smooth_s (before session 10) or sets it to 0. Unreadable: False (nothing is mapped)."""
+    import tomllib
+
+    try:
+        env = tomllib.loads(cfg_file.read_text()).get("env", {})
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False
+    smooth = env.get("command_curriculum_smooth_s") if isinstance(env, dict) else None
+    return smooth is None or smooth == 0
+
+
 @contextmanager
 def _progress() -> Iterator[Callable[[str, int], Callable[[int], None]]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -340,7 +353,9 @@ def curves(
                 dv_start=0.0 if off else e.push_dv_start,
                 dv_end=0.0 if off else e.push_dv_end,
             )
-        rows[name] = with_instant_quality(got)
+        if _quality_was_instant(cfg_file):
+            got = with_instant_quality(got)
+        rows[name] = got
     png, table = compare_runs(rows, out / "curves.png", control_dt=dts, bin_steps=bin_steps, title=" vs ".join(names))
     from common.store.atomic import atomic_write_text
 

@@ -116,3 +116,14 @@ def test_read_metrics_reads_a_committed_gzipped_log(tmp_path: Path) -> None:
         f.write(json.dumps({"a": 1}) + "\n{torn\n" + json.dumps({"a": 2}) + "\n")
     assert report.read_metrics(tmp_path / "metrics.jsonl") == [{"a": 1}, {"a": 2}]
     assert report.read_metrics(tmp_path / "absent.jsonl") == []
+
+
+def test_only_runs_from_before_the_smoothed_quality_are_mapped(tmp_path: Path) -> None:
+    from cli.eval_cmd import _quality_was_instant
+
+    old, new, off = (tmp_path / f"{n}.toml" for n in ("old", "new", "off"))
+    old.write_text("[env]\ncommand_curriculum_up = 0.6\n")
+    new.write_text("[env]\ncommand_curriculum_smooth_s = 0.5\n")
+    off.write_text("[env]\ncommand_curriculum_smooth_s = 0.0\n")
+    assert _quality_was_instant(old) and _quality_was_instant(off) and not _quality_was_instant(new)
+    assert not _quality_was_instant(tmp_path / "missing.toml")
