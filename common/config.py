@@ -259,6 +259,12 @@ class EnvConfig:
         "commanded, weight",
         1.5,
     )
+    gait_contact_speed: float = doc(
+        "gait_contact also scores the clock while the base's planar speed exceeds this many m/s, whatever the "
+        "command, so that a push at a standing command pays for a recovery step (0: off, the commanded motion only; "
+        "docs/learner.md (n))",
+        0.0,
+    )
     gait_clock: bool = doc(
         "a gait clock runs in every env: phase = t / period mod 1 with the dataset's walking gait "
         "(dataset.walk_gait, the TO's own schedule); (sin, cos) of 2 pi phase join the actor obs "
@@ -769,6 +775,8 @@ def check_config(cfg: Config) -> Config:
                 f"'env.command_curriculum_hold' ({e.command_curriculum_hold}): need 0 < up <= 1 (the quality is in "
                 "[0, 1]) and hold >= 1 chunk"
             )
+    if not 0.0 <= e.gait_contact_speed <= 10.0:  # also false for NaN
+        raise ConfigError(f"config key 'env.gait_contact_speed' ({e.gait_contact_speed}): 0 (off) to 10 m/s")
     if not 1 <= e.obs_history <= 50:
         raise ConfigError(f"config key 'env.obs_history' ({e.obs_history}): stack 1 to 50 actor frames")
     obs_bytes = e.rollout_steps * e.num_envs * e.obs_history * MAX_ACTOR_FRAME * 4  # float32 [T, E, H Do]

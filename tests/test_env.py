@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import mujoco
 import numpy as np
 import pytest
 
-from common.config import Config, load_config
+from common.config import Config, ConfigError, load_config
 from common.env import commands, perturbations, randomisation, rewards, terminations
 from common.env.env import G1Env
 from common.robot import names
@@ -328,6 +329,25 @@ def test_gait_contact_hand_computed() -> None:
         stance_expected=np.array([[True, False]]),
     )
     assert rewards.gait_contact(half, p)[0] == pytest.approx((1.0 + 0.6) / 2)  # 1 - 4 * 0.1 on the swing foot
+    # the speed gate: at a standing command the clock is scored once the base moves faster than the gate
+    gated = dataclasses.replace(p, gait_speed_gate=0.3)
+    pushed = _reward_inputs(
+        command=np.zeros((3, 3)),
+        base_linvel_h=np.array([[0.4, 0.0, 0.0], [0.0, -0.25, 0.0], [0.2, 0.25, 0.0]]),  # |v_xy| 0.4, 0.25, 0.32
+        contact=np.array([[1, 0]] * 3, bool),
+        foot_load=np.array([[1.0, 0.0]] * 3),
+        stance_expected=np.array([[True, False]] * 3, bool),
+    )
+    np.testing.assert_allclose(rewards.gait_contact(pushed, gated), [1.0, 0.0, 1.0])  # stepping in time, above
+    np.testing.assert_allclose(rewards.gait_contact(pushed, p), [0.0, 0.0, 0.0])  # off: a zero command scores 0
+    env = G1Env(load_config(None, ["env.gait_contact_speed=0.3"]), num_envs=1, seed=0)
+    try:
+        assert env.reward_params.gait_speed_gate == 0.3  # the key reaches the term
+    finally:
+        env.close()
+    for bad in ("-0.1", "nan"):
+        with pytest.raises(ConfigError, match="gait_contact_speed"):
+            load_config(None, [f"env.gait_contact_speed={bad}"])
 
 
 def test_env_gait_clock_follows_the_walking_schedule() -> None:

@@ -125,7 +125,9 @@ class G1Env:
             f"{s}_hip_{j}_joint" for s in ("left", "right") for j in ("roll", "yaw")
         }
         self.pose_joints = np.array([i for i, j in enumerate(names.JOINT_NAMES) if j in held])
-        self.reward_params = rewards.RewardParams(ec.tracking_sigma, ec.base_height_target, ec.feet_air_time_target)
+        self.reward_params = rewards.RewardParams(
+            ec.tracking_sigma, ec.base_height_target, ec.feet_air_time_target, ec.gait_contact_speed
+        )
         # gait clock: the TO's walking schedule (dataset.walk_gait), phase = episode time / period mod 1
         self.gait = Gait(*cfg.dataset.walk_gait) if ec.gait_clock else None
         self.weights = {n: float(getattr(ec, n)) for n in (*rewards.TASK_TERMS, *rewards.REG_TERMS)}

@@ -53,6 +53,7 @@ class RewardParams:
     tracking_sigma: float
     base_height_target: float
     feet_air_time_target: float
+    gait_speed_gate: float = 0.0  # m/s; > 0: gait_contact also scores while the base moves this fast (0: off)
 
 
 @dataclass(frozen=True)
@@ -168,11 +169,15 @@ def gait_contact(x: RewardInputs, p: RewardParams) -> FloatArray:
     half the weight on. The swing score is graded so that shifting the weight onto the stance leg, the first part
     of a step, pays before the foot leaves the floor. The schedule is the TO's (``srbd.Gait.contact``). Standing
     evenly on both feet scores 0.2 on average at duty 0.6 (1 in double support, 0 in single), stepping in time 1.
+    With ``p.gait_speed_gate`` > 0 the clock is also scored while the base's planar speed exceeds it, whatever the
+    command: a robot pushed at a standing command is paid for stepping (docs/learner.md (n)).
     """
     swing = np.clip(1.0 - 4.0 * x.foot_load, -1.0, 1.0)  # [E, 2]
     stance = 2.0 * x.contact - 1.0  # [E, 2]
     score = np.where(x.stance_expected, stance, swing)  # [E, 2]
     moving = np.linalg.norm(x.command, axis=1) > 0.1  # [E]
+    if p.gait_speed_gate > 0.0:  # |v_xy| > gate: the body moves, so the feet should step
+        moving = moving | (np.linalg.norm(x.base_linvel_h[:, :2], axis=1) > p.gait_speed_gate)
     return np.mean(score, axis=1) * moving * x.clock_on
 
 
