@@ -5,7 +5,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/system_deps.sh --test  # GL for rendering, the Prometheus binary, only where missing
 python -m pip install -q --disable-pip-version-check 'torch==2.13.0' -e '.[dev]'
-echo "== ruff"; python -m ruff check . && python -m ruff format --check .
+echo "== ruff"  # one command per line: under set -e a failure inside an && list does not stop the script
+python -m ruff check .
+python -m ruff format --check .
 echo "== mypy"; python -m mypy
 echo "== pytest"
 set +e

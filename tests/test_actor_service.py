@@ -23,8 +23,7 @@ from services.actor.core import ActorCore
 from services.actor.service import actor_seed, run
 from services.discriminator.core import weights_body
 from services.discriminator.service import run as run_discriminator
-from services.learner.core import LearnerCore
-from services.learner.core import policy_dims
+from services.learner.core import LearnerCore, policy_dims
 from services.runtime import ServiceRuntime
 
 WAIT = 120.0  # generous: the 2-core CI machine is shared

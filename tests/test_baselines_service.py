@@ -244,8 +244,7 @@ def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(
 
 def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_dataset: Path, services: Services) -> None:
     from services.actor.service import run as run_actor
-    from services.learner.core import LearnerCore
-    from services.learner.core import policy_dims
+    from services.learner.core import LearnerCore, policy_dims
 
     # no local dataset; a tiny tau keeps eq. 11 away from underflow for a random policy (the default 0.005 gives
     # exp(-0.005 * |z|^2) = 0 for its far out-of-distribution windows), so the comparison below is not 0 == 0

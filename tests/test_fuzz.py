@@ -38,8 +38,7 @@ from common.wire.messages import decode, encode
 from services.actor.core import ActorCore
 from services.dataset.core import DatasetServiceCore
 from services.discriminator.core import RewardCore, TrainerCore, check_windows, weights_body
-from services.learner.core import LearnerCore
-from services.learner.core import policy_dims
+from services.learner.core import LearnerCore, policy_dims
 from services.stack.supervisor import EmbeddedStack
 
 W = 8 * features.XI_DIM  # the quick dataset's window (K = 8)
