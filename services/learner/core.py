@@ -552,8 +552,17 @@ def learner_for_task(
 ) -> LearnerCore:
     """A LearnerCore sized for the G1 task of ``cfg`` (``policy_dims``), with its mirror maps (``task_mirror``) so
     that ``ppo.symmetry_augment`` works and ``ppo/mirror_error`` is reported; ``seed`` defaults to run.seed.
-    ``mirror=False`` leaves the maps out (the learner then refuses ``ppo.symmetry_augment``)."""
+    ``mirror=False`` leaves the maps out (the learner then refuses ``ppo.symmetry_augment``). Maps that cannot be
+    built are an error under augmentation; without it they only cost the metric (a warning)."""
     do, dc, da = policy_dims(cfg)
+    maps: PolicyMirror | None = None
+    if mirror:
+        try:  # every joint group is mirror-closed today
+            maps = task_mirror(cfg)
+        except ValueError as e:
+            if cfg.ppo.symmetry_augment:
+                raise
+            log.warning("no mirror maps for env.active_joints (%s); ppo/mirror_error not reported", e)
     return LearnerCore(
         cfg.ppo,
         cfg.reward,
@@ -562,5 +571,5 @@ def learner_for_task(
         action_dim=da,
         seed=cfg.run.seed if seed is None else seed,
         incarnation=incarnation,
-        mirror=task_mirror(cfg) if mirror else None,
+        mirror=maps,
     )

@@ -28,7 +28,7 @@ from common.store.jsonl import JsonlLog
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
 from common.wire.codec import WireLimits
-from services.learner.core import learner_for_task, task_mirror
+from services.learner.core import learner_for_task
 from services.runtime import ServiceRuntime, flat_metrics
 
 log = logging.getLogger(__name__)
@@ -58,15 +58,7 @@ class LearnerService:
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.limits = WireLimits.from_config(cfg.transport)
-        try:  # every joint group is mirror-closed; without augmentation a map that cannot be built only costs
-            task_mirror(cfg)  # the ppo/mirror_error metric
-            with_mirror = True
-        except ValueError as e:
-            if cfg.ppo.symmetry_augment:
-                raise
-            log.warning("%s: no mirror maps for env.active_joints (%s); ppo/mirror_error not reported", rt.id, e)
-            with_mirror = False
-        self.core = learner_for_task(cfg, mirror=with_mirror)
+        self.core = learner_for_task(cfg)  # sized from the config, with the task's mirror maps
         if not resume:
             self._set_aside_previous_run()
         if resume:
