@@ -316,6 +316,12 @@ class DatasetConfig:
     stand_commands: tuple[tuple[float, float, float], ...] = doc(
         "standing commands (v_x, v_y, omega_z)", ((0.0, 0.0, 0.0),)
     )
+    stand_steps: bool = doc(
+        "the stand mode: false, quiet stance on both feet; true, stepping in place on the walking gait "
+        "(dataset.walk_gait): its references step, and the env's gait_contact scores the clock at a zero command "
+        "too, for every method, so a push meets a robot that is already stepping (docs/learner.md (o))",
+        False,
+    )
     walk_commands: tuple[tuple[float, float, float], ...] = doc(
         "forward walking commands (v_x, v_y, omega_z)",
         (

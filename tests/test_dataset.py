@@ -200,6 +200,31 @@ def test_service_rebuilds_a_dataset_of_an_older_format(tmp_path: Path) -> None:
     assert again.manifest["format_version"] == 2 and again.id == first.id and again.names() == first.names()
 
 
+def test_dataset_cache_is_keyed_by_every_key_that_shapes_a_build(tmp_path: Path) -> None:
+    """A changed gait, command grid or dataset.stand_steps gets a cache directory of its own; a key that only
+    changes how a build runs (workers) does not; a directory built by another config is refused by name."""
+    from common.config import load_config
+    from services.dataset import service
+
+    base = load_config(None, [f"dataset.{m}_commands=[]" for m in ("run", "turn", "lateral", "backward")])
+
+    def path(*sets: str) -> Path:
+        return service.dataset_path(load_config(None, list(sets)), tmp_path)
+
+    assert path() == tmp_path / "default" and path("dataset.workers=1") == tmp_path / "default"
+    assert path("dataset.window=4") == tmp_path / "default-K4"
+    keyed = {path("dataset.stand_steps=true"), path("dataset.walk_gait=[0.7, 0.6]"), path("dataset.q_v=5")}
+    assert len(keyed) == 3 and all(p.name.startswith("default-") and len(p.name) == 18 for p in keyed)
+    assert path("dataset.f_max=1000") == tmp_path / "default"  # 1000 == 1000.0: the same build
+    built = service.load_or_build(base, tmp_path, quick=True)  # stand + walk
+    steps = dataclasses.replace(base, dataset=dataclasses.replace(base.dataset, stand_steps=True))
+    assert service.dataset_path(steps, tmp_path, quick=True) != service.dataset_path(base, tmp_path, quick=True)
+    _copy(service.dataset_path(base, tmp_path, quick=True), service.dataset_path(steps, tmp_path, quick=True))
+    with pytest.raises(ValueError, match="other values of stand_steps"):
+        service.load_or_build(steps, tmp_path, quick=True)
+    assert service.load_or_build(base, tmp_path, quick=True).id == built.id  # its own cache still serves
+
+
 def _copy(src: Path, dst: Path) -> Path:
     dst.mkdir(parents=True, exist_ok=True)
     for f in ("trajectories.npz", "windows.npz", "manifest.json"):

@@ -340,9 +340,20 @@ def test_gait_contact_hand_computed() -> None:
     )
     np.testing.assert_allclose(rewards.gait_contact(pushed, gated), [1.0, 0.0, 1.0])  # stepping in time, above
     np.testing.assert_allclose(rewards.gait_contact(pushed, p), [0.0, 0.0, 0.0])  # off: a zero command scores 0
+    # stepping in place (dataset.stand_steps): a zero command scores the clock whatever the speed
+    at_rest = dataclasses.replace(p, gait_at_rest=True)
+    np.testing.assert_allclose(rewards.gait_contact(pushed, at_rest), [1.0, 1.0, 1.0])
+    still = dataclasses.replace(pushed, contact=np.ones((3, 2), bool), foot_load=np.full((3, 2), 0.5))
+    np.testing.assert_allclose(rewards.gait_contact(still, at_rest), [0.0, 0.0, 0.0])  # (1 + clip(1 - 2)) / 2
     env = G1Env(load_config(None, ["env.gait_contact_speed=0.3"]), num_envs=1, seed=0)
     try:
         assert env.reward_params.gait_speed_gate == 0.3  # the key reaches the term
+        assert not env.reward_params.gait_at_rest
+    finally:
+        env.close()
+    env = G1Env(load_config(None, ["dataset.stand_steps=true"]), num_envs=1, seed=0)
+    try:
+        assert env.reward_params.gait_at_rest  # one key for the references and the reward
     finally:
         env.close()
     for bad in ("-0.1", "nan"):

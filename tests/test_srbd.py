@@ -147,3 +147,27 @@ def test_srbd_params_come_from_the_config() -> None:
     tuned = load_config(None, ["dataset.mu=0.5", "dataset.com_height=0.65", "dataset.max_iter=100"]).dataset
     assert (srbd_params(tuned, "stand").mu, srbd_params(tuned, "stand").com_height) == (0.5, 0.65)
     assert srbd_params(tuned, "lateral").max_iter == 100
+
+
+def test_stand_steps_references_step_in_place_on_the_walking_gait() -> None:
+    """dataset.stand_steps: the stand job takes the walking gait at a zero command, so its references alternate
+    single support (each foot lifts in turn) while the CoM stays put: mean planar velocity ~ 0 over whole periods,
+    and each stance foot carries the whole weight on average, f_z = m g in single support within 10 %."""
+    from common.config import config_to_dict
+    from common.reference.jobs import make_jobs, solve_job
+
+    cfg = DatasetConfig(stand_steps=True)
+    quiet = next(j for j in make_jobs(DatasetConfig(), quick=True) if j.mode == "stand")
+    job = next(j for j in make_jobs(cfg, quick=True) if j.mode == "stand")
+    assert (quiet.period, quiet.duty) == (1.0, 1.0) and (job.period, job.duty) == tuple(cfg.walk_gait)
+    status, tr = solve_job(job, config_to_dict(cfg))
+    assert status["success"], status
+    n_contacts = tr["contact"].sum(1)
+    assert (n_contacts == 1).any() and (n_contacts == 2).any() and not (n_contacts == 0).any()
+    assert tr["contact"][:, 0].min() == 0 and tr["contact"][:, 1].min() == 0  # both feet lift
+    n_per = round(job.period / DT)
+    n = (len(tr["t"]) // n_per) * n_per
+    np.testing.assert_allclose(tr["v_com"][:n, :2].mean(0), 0.0, atol=0.05)
+    single = n_contacts[:-1] == 1
+    fz = (tr["f_L"][:-1, 2] + tr["f_R"][:-1, 2])[single]
+    assert abs(fz.mean() / W - 1.0) < 0.1

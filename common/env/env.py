@@ -126,7 +126,11 @@ class G1Env:
         }
         self.pose_joints = np.array([i for i, j in enumerate(names.JOINT_NAMES) if j in held])
         self.reward_params = rewards.RewardParams(
-            ec.tracking_sigma, ec.base_height_target, ec.feet_air_time_target, ec.gait_contact_speed
+            ec.tracking_sigma,
+            ec.base_height_target,
+            ec.feet_air_time_target,
+            ec.gait_contact_speed,
+            gait_at_rest=cfg.dataset.stand_steps,
         )
         # gait clock: the TO's walking schedule (dataset.walk_gait), phase = episode time / period mod 1
         self.gait = Gait(*cfg.dataset.walk_gait) if ec.gait_clock else None

@@ -54,6 +54,7 @@ class RewardParams:
     base_height_target: float
     feet_air_time_target: float
     gait_speed_gate: float = 0.0  # m/s; > 0: gait_contact also scores while the base moves this fast (0: off)
+    gait_at_rest: bool = False  # gait_contact scores at a zero command too: stepping in place (dataset.stand_steps)
 
 
 @dataclass(frozen=True)
@@ -170,7 +171,9 @@ def gait_contact(x: RewardInputs, p: RewardParams) -> FloatArray:
     of a step, pays before the foot leaves the floor. The schedule is the TO's (``srbd.Gait.contact``). Standing
     evenly on both feet scores 0.2 on average at duty 0.6 (1 in double support, 0 in single), stepping in time 1.
     With ``p.gait_speed_gate`` > 0 the clock is also scored while the base's planar speed exceeds it, whatever the
-    command: a robot pushed at a standing command is paid for stepping (docs/learner.md (n)).
+    command: a robot pushed at a standing command is paid for stepping (docs/learner.md (n)). With
+    ``p.gait_at_rest`` it scores at every command, a zero one too: the stand mode steps in place
+    (``dataset.stand_steps``, docs/learner.md (o)).
     """
     swing = np.clip(1.0 - 4.0 * x.foot_load, -1.0, 1.0)  # [E, 2]
     stance = 2.0 * x.contact - 1.0  # [E, 2]
@@ -178,6 +181,8 @@ def gait_contact(x: RewardInputs, p: RewardParams) -> FloatArray:
     moving = np.linalg.norm(x.command, axis=1) > 0.1  # [E]
     if p.gait_speed_gate > 0.0:  # |v_xy| > gate: the body moves, so the feet should step
         moving = moving | (np.linalg.norm(x.base_linvel_h[:, :2], axis=1) > p.gait_speed_gate)
+    if p.gait_at_rest:
+        moving = np.ones_like(moving)
     return np.mean(score, axis=1) * moving * x.clock_on
 
 

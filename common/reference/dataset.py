@@ -78,6 +78,43 @@ def _cfg_table(cfg: DatasetConfig) -> dict[str, Any]:
     return config_to_dict(cfg)
 
 
+# dataset keys that change how a build runs or how it is served, not what it writes
+RUNTIME_KEYS = frozenset({"workers", "max_batch", "dir"})
+
+
+def build_table(cfg: DatasetConfig) -> dict[str, Any]:
+    """The keys of ``cfg`` that decide what a build writes (every dataset key but ``RUNTIME_KEYS``)."""
+    return {k: v for k, v in _cfg_table(cfg).items() if k not in RUNTIME_KEYS}
+
+
+def build_fingerprint(cfg: DatasetConfig) -> str:
+    """A short digest of ``build_table(cfg)``: two configs share it iff they build the same dataset."""
+    return hashlib.sha256(json.dumps(_canon_table(build_table(cfg)), sort_keys=True).encode()).hexdigest()[:10]
+
+
+def _canon_table(t: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _canon(v) for k, v in t.items()}
+
+
+def build_mismatch(manifest: Mapping[str, Any], cfg: DatasetConfig) -> list[str]:
+    """The build keys whose value in a dataset's manifest differs from ``cfg``'s. A key the manifest lacks (one
+    added after it was built) counts at its default, the value every build before the key had."""
+    built = {**build_table(DatasetConfig()), **dict(manifest.get("config", {}))}
+    want = build_table(cfg)
+    return sorted(k for k in want if _canon(built.get(k)) != _canon(want[k]))
+
+
+def _canon(v: Any) -> Any:
+    """A value as compared across a manifest and a config: numbers as floats, sequences as lists."""
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return v
+    if isinstance(v, int | float):
+        return float(v)
+    if isinstance(v, list | tuple):
+        return [_canon(x) for x in v]
+    return v
+
+
 def content_hash(arrays: Mapping[str, np.ndarray], extra: Mapping[str, Any]) -> str:
     """sha256 over sorted (name, dtype, shape, bytes) of the arrays and the JSON of ``extra``; first 16 hex."""
     h = hashlib.sha256()

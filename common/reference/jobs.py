@@ -34,7 +34,11 @@ class Job:
 
 
 def _mode_gait(cfg: DatasetConfig, mode: str) -> tuple[float, float]:
-    return (1.0, 1.0) if mode == "stand" else tuple(getattr(cfg, f"{mode}_gait"))  # type: ignore[return-value]
+    """(period s, duty) of a mode: the stand mode is quiet stance (duty 1), or with ``stand_steps`` the walking
+    gait at a zero command (stepping in place)."""
+    if mode == "stand":
+        return tuple(cfg.walk_gait) if cfg.stand_steps else (1.0, 1.0)  # type: ignore[return-value]
+    return tuple(getattr(cfg, f"{mode}_gait"))  # type: ignore[return-value]
 
 
 def srbd_params(cfg: DatasetConfig, mode: str) -> SRBDParams:
@@ -58,7 +62,7 @@ def make_jobs(cfg: DatasetConfig, quick: bool = False) -> list[Job]:
         if quick:
             commands = commands[:1]
         period, duty = _mode_gait(cfg, mode)
-        if mode == "stand":
+        if mode == "stand" and not cfg.stand_steps:  # quiet stance: no gait period to count the horizon in
             horizon = cfg.stand_horizon_s * (0.5 if quick else 1.0)
             cut_start, cut_end = round(0.25 * horizon / cfg.dt), max(1, round(0.1 * horizon / cfg.dt))
         else:

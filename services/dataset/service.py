@@ -5,6 +5,7 @@ Follows the service contract of docs/CONTRIBUTING.md: ``run(cfg, rt, ...)`` bloc
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -13,7 +14,15 @@ from typing import Any
 
 from common import methods
 from common.config import Config, DatasetConfig
-from common.reference.dataset import FORMAT_VERSION, DatasetError, ReferenceDataset, build_dataset
+from common.reference.dataset import (
+    FORMAT_VERSION,
+    DatasetError,
+    ReferenceDataset,
+    build_dataset,
+    build_fingerprint,
+    build_mismatch,
+    build_table,
+)
 from common.reference.dataset_worker import BuildCancelled
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
@@ -25,11 +34,16 @@ log = logging.getLogger(__name__)
 
 
 def dataset_path(cfg: Config, data_dir: str | Path, *, quick: bool = False) -> Path:
-    """``data_dir/(quick|default)`` for the default window K = 8, ``.../(quick|default)-K<K>`` for any other K
-    (the window-length ablation: each K is its own dataset, with its own id, next to the default one)."""
+    """``data_dir/(quick|default)`` at the default dataset keys; ``-K<K>`` appended for another window K (the
+    window-length ablation), and ``-<fingerprint>`` when any other key that shapes a build differs from its
+    default (``dataset.stand_steps``, a gait, a command grid, a cost weight), so a changed key never serves the
+    cache that another config built."""
     name = "quick" if quick else "default"
-    if cfg.dataset.window != DatasetConfig().window:
-        name += f"-K{cfg.dataset.window}"
+    d, default = cfg.dataset, DatasetConfig()
+    if d.window != default.window:
+        name += f"-K{d.window}"
+    if build_mismatch({"config": build_table(default)}, dataclasses.replace(d, window=default.window)):
+        name += f"-{build_fingerprint(d)}"
     return Path(data_dir) / name
 
 
@@ -76,6 +90,12 @@ def load_or_build(
         raise ValueError(
             f"dataset.window: the dataset at {path} has K={ds.K}, the config says "
             f"{cfg.dataset.window} (remove {path} to rebuild it)"
+        )
+    changed = build_mismatch(ds.manifest, cfg.dataset)
+    if changed:  # built by another config (e.g. `adp dataset build --out` into this directory)
+        raise ValueError(
+            f"dataset: the dataset at {path} was built with other values of {', '.join(changed)} than the "
+            f"config's (remove {path} to rebuild it)"
         )
     built_dt = float(ds.manifest.get("dt", cfg.dataset.dt))  # = robot.control_dt, checked at config load
     if abs(built_dt - cfg.dataset.dt) > 1e-9:
