@@ -107,9 +107,15 @@ def test_load_or_build_uses_the_cached_dataset(quick_dataset: Path, tmp_path: Pa
         (tmp_path / "quick" / f).write_bytes((quick_dataset / f).read_bytes())
     ds = service.load_or_build(load_config(), tmp_path, quick=True)
     assert ds.id == ReferenceDataset(quick_dataset).id
-    # a cached dataset of another knot spacing than the control step is refused, not served (same K, other time)
+    # another knot spacing is another build: its own cache directory, and the 0.02 s dataset copied there by
+    # hand is refused by name, not served (same K, other time)
     fast = load_config(None, ["robot.control_dt=0.01", "dataset.dt=0.01"])
-    with pytest.raises(ValueError, match=r"dataset.dt: .* 0.02 s apart.* 0.01 s"):
+    other = service.dataset_path(fast, tmp_path, quick=True)
+    assert other != tmp_path / "quick"
+    other.mkdir()
+    for f in ("trajectories.npz", "windows.npz", "manifest.json"):
+        (other / f).write_bytes((quick_dataset / f).read_bytes())
+    with pytest.raises(ValueError, match=r"other values of dt than the config's"):
         service.load_or_build(fast, tmp_path, quick=True, build=False)
 
 
@@ -151,3 +157,46 @@ def test_serve_dataset_on_a_corrupt_cached_dataset_exits_with_one_clear_line(
     assert res.returncode != 0, out
     assert str(d / "windows.npz") in out and f"adp dataset build --out {d}" in out, out
     assert "Traceback" not in out, out
+
+
+@pytest.mark.parametrize("damage", ["truncated_npz", "empty_npz", "meta_not_an_object", "meta_without_hash"])
+def test_a_corrupt_kinematic_sidecar_is_rebuilt_not_fatal(tmp_path: Path, damage: str) -> None:
+    """The kinematic sidecar is a derived cache: one cut short on disk (a copy interrupted, a full disk), or with a
+    mangled meta file, is a ValueError naming the file, so ``KinematicSidecar.start`` (the dataset service's start
+    under AMP, through ``prepare``) rebuilds it, as it does a stale one, instead of the service dying on a
+    BadZipFile / EOFError / KeyError."""
+    import io
+    import json
+
+    from common.reference.kinematic_windows import (
+        FORMAT,
+        FORMAT_VERSION,
+        META_FILE,
+        WINDOWS_FILE,
+        load_kinematic_windows,
+    )
+    from services.dataset.core import KinematicSidecar
+
+    (tmp_path / "manifest.json").write_text(json.dumps({"id": "0123456789abcdef"}))
+    meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "dataset_id": "0123456789abcdef", "K": 2}
+    meta |= {"kin_dim": 76, "ik": {}, "robot": {}, "hash": "0" * 16}
+    if damage == "meta_without_hash":
+        del meta["hash"]
+    buf = io.BytesIO()
+    np.savez(buf, windows=np.zeros((64, 152), np.float32), command=np.zeros((64, 3), np.float32))
+    npz = buf.getvalue()
+    if damage == "truncated_npz":
+        npz = npz[: len(npz) // 2]
+    elif damage == "empty_npz":
+        npz = b""
+    (tmp_path / WINDOWS_FILE).write_bytes(npz)
+    (tmp_path / META_FILE).write_text("[1, 2]" if damage == "meta_not_an_object" else json.dumps(meta))
+
+    with pytest.raises(ValueError) as e:
+        load_kinematic_windows(tmp_path)
+    assert str(tmp_path / (META_FILE if damage.startswith("meta") else WINDOWS_FILE)) in str(e.value)
+
+    rebuilt = threading.Event()
+    sidecar = KinematicSidecar(tmp_path, build=lambda _d, _k: rebuilt.set())
+    sidecar.start()  # must not raise: the build runs in the background
+    assert rebuilt.wait(30.0)

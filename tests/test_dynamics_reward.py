@@ -120,3 +120,22 @@ def test_configured_baseline_rewards_reference_windows(quick_dataset: object) ->
     ref = ds.windows
     r = model.reward(ref, commands_from_windows(ref, ds.K))
     assert float(np.median(r)) > 0.2, np.quantile(r, [0.1, 0.5, 0.9])
+
+
+def test_served_clusters_are_checked_field_by_field() -> None:
+    """A clusters reply that would fail every chunk of a Dynamics Reward actor (a centres row missing, a std of
+    another shape, a NaN, a negative std) is refused at fetch time, naming the field."""
+    from services.dataset.client import check_clusters
+
+    good = {"centres": np.zeros((2, 3)), "mean": np.zeros((2, 4)), "std": np.array([[0.0, 1, 1, 1], [1, 1, 1, 1]])}
+    check_clusters(good)  # a zero std is allowed: the model floors it
+    bad = [
+        ({"centres": np.zeros((1, 3))}, "centres has shape"),
+        ({"std": np.ones((2, 3))}, "std has shape"),
+        ({"mean": np.array([[0.0, np.nan, 0, 0], [0, 0, 0, 0]])}, "mean holds non-finite"),
+        ({"std": -np.ones((2, 4))}, "std holds negative"),
+        ({"mean": np.zeros((0, 4)), "std": np.zeros((0, 4)), "centres": np.zeros((0, 3))}, "no cluster"),
+    ]
+    for change, match in bad:
+        with pytest.raises(ValueError, match=match):
+            check_clusters({**good, **change})

@@ -30,21 +30,21 @@ def router() -> Iterator[str]:
         yield r.endpoint
 
 
+def _base_overrides(endpoint: str) -> list[str]:
+    return [
+        f'transport.connect=["{endpoint}"]',
+        "transport.query_timeout_s=5.0",
+        "ppo.actor_hidden=[32, 32]",
+        "ppo.critic_hidden=[32, 32]",
+        "ppo.max_policy_lag=0",
+        "ppo.checkpoint_every=2",
+        "ppo.republish_s=0.5",
+        "ppo.num_threads=1",
+    ]
+
+
 def _cfg(endpoint: str, iters: int) -> Config:
-    return load_config(
-        overrides=[
-            f'transport.connect=["{endpoint}"]',
-            "transport.query_timeout_s=5.0",
-            "ppo.method=vanilla",
-            "ppo.actor_hidden=[32, 32]",
-            "ppo.critic_hidden=[32, 32]",
-            "ppo.max_policy_lag=0",
-            "ppo.checkpoint_every=2",
-            "ppo.republish_s=0.5",
-            "ppo.num_threads=1",
-            f"run.total_steps={iters * T * E}",
-        ]
-    )
+    return load_config(overrides=[*_base_overrides(endpoint), "ppo.method=vanilla", f"run.total_steps={iters * T * E}"])
 
 
 class Learner:
@@ -167,6 +167,7 @@ def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tm
     bad = save_checkpoint(tmp_path / "checkpoints", 4, core.checkpoint_payload(config={}), keep_last=5)
     bad.write_bytes(bad.read_bytes()[:200])
     rows = [json.dumps({"iteration": i, "x": i}) for i in (1, 2, 3, 4, 5)]
+    rows.insert(2, '{"iteration": 1e999}')  # a mangled row: JSON reads inf, int(inf) raises OverflowError
     (tmp_path / "metrics.jsonl").write_text("\n".join(rows) + '\n{"iteration": 6, "x"')
     rt = ServiceRuntime(cfg, role="learner", instance_id="learner-r", connect=[router])
     try:
@@ -315,3 +316,31 @@ def test_tensorboard_off_by_default(router: str, tmp_path: Path) -> None:
     finally:
         rt.close()
     assert (tmp_path / "metrics.jsonl").is_file() and not (tmp_path / "tensorboard").exists()
+
+
+def test_a_malformed_disc_trainer_ack_does_not_stop_the_learner_checkpointing(router: str, tmp_path: Path) -> None:
+    """Under a method with a D the learner asks the trainer (adp/admin/disc_trainer) to checkpoint beside it and
+    keeps a reference to its file. An ack whose ``result`` is not a map (the ack schema's generic tree lets a list
+    through) or whose path is not a string is no reference: the learner's own checkpoint is still written, with
+    ``discriminator_ref`` None, and the odd reply is counted, not an AttributeError that fails every save."""
+    from services.learner.service import LearnerService
+
+    cfg = load_config(overrides=[*_base_overrides(router), "ppo.method=adp"])
+    results = iter([[1, 2], {"path": {"not": "a str"}}, {"path": str(tmp_path / "disc" / "ckpt_000000.pt")}])
+    trainer = tp.open_session(cfg.transport, connect=[router])
+    rt = ServiceRuntime(cfg, role="learner", instance_id="learner-d", connect=[router])
+    try:
+        with zw.MessageQueryable(
+            trainer,
+            list(tp.admin_listen_keys("disc_trainer", "disc-t")),
+            lambda _req: ("ack", {"ok": True, "result": next(results)}),
+            expect="admin",
+        ):
+            assert tp.wait_for_queryable(rt.session, tp.admin_key("disc_trainer"), WAIT)
+            svc = LearnerService(cfg, rt, tmp_path, resume=False)
+            refs = [load_checkpoint(svc.save())["discriminator_ref"] for _ in range(3)]
+        assert refs == [None, None, str(tmp_path / "disc" / "ckpt_000000.pt")]
+        assert rt.rejections.snapshot() == {("ack", "WireError"): 2.0}
+    finally:
+        rt.close()
+        trainer.close()

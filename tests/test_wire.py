@@ -501,6 +501,30 @@ def test_limits_reject_oversized_messages() -> None:
     assert ei.value.field.startswith("args.d.d")
 
 
+def test_a_bomb_of_nested_empty_containers_is_refused_before_it_is_built() -> None:
+    """msgpack's own limits are per container: one byte (0x90, 0x80) is an empty list or map, ~60 bytes of Python
+    object each, so a message of nothing but them unpacks ~60x its size (64 MiB: ~4 GiB and minutes of CPU in a
+    subscriber callback), and an admin status query of them is even a valid message (a tree of depth 3). The
+    number of maps, lists and arrays in one message is bounded (``WireLimits.max_objects``): WireError at once."""
+    lim = WireLimits(max_objects=1000)
+    empty_lists = b"\xdd" + (5000).to_bytes(4, "big") + b"\x90" * 5000  # a list of 5000 empty lists
+    head = msgpack.packb({"kind": "admin", "v": msgs.ADMIN.version})[1:]  # the two entries, without the map header
+    bomb = b"\x83" + head + msgpack.packb("body") + b"\x82" + msgpack.packb("command") + msgpack.packb("status")
+    bomb += msgpack.packb("args") + b"\x81" + msgpack.packb("x") + empty_lists
+    assert decode(bomb).body["args"]["x"] == [[]] * 5000  # within the default budget: a valid admin message
+    with pytest.raises(WireError, match="max_objects=1000"):
+        decode(bomb, limits=lim)
+    maps = msgpack.packb({"kind": "admin", "v": msgs.ADMIN.version, "body": {"command": "status", "args": {}}})
+    maps = maps[:-1] + b"\x81" + msgpack.packb("x") + b"\xdd" + (5000).to_bytes(4, "big") + b"\x80" * 5000
+    with pytest.raises(WireError, match="max_objects=1000"):
+        decode(maps, limits=lim)
+    arrays = {"actor_id": "a", "seq": 0, "windows": np.zeros((2, 3), np.float32)}
+    assert decode(encode("feature_windows", arrays), limits=WireLimits(max_objects=3)).kind == "feature_windows"
+    with pytest.raises(WireError, match="max_objects=2"):  # numpy arrays count too: the envelope, body, windows
+        decode(encode("feature_windows", arrays), limits=WireLimits(max_objects=2))
+    assert WireLimits.from_config(TransportConfig()).max_objects == WireLimits().max_objects  # no config key
+
+
 def test_the_codec_takes_the_schema_explicitly() -> None:
     """``codec.pack(schema, body)`` / ``codec.unpack(data, schemas)``: no registry inside the codec, so a schema
     (amended or a test's own) is used by passing it; the system's by-kind functions pass ``msgs.REGISTRY``."""

@@ -168,22 +168,36 @@ def build_kinematic_windows(
 def load_kinematic_windows(dataset_dir: str | Path) -> tuple[np.ndarray, FeatureStats, dict[str, Any]]:
     """(windows [N, K*76] float32, their normaliser [K*76], the JSON meta + arrays 'command' [N, 3], 'mode' [N],
     'traj_index' [N] and 'frame_stats' (the per-frame normaliser [76], e.g. for the sensitivity analysis's
-    d_kin)). Raises ValueError if the sidecar belongs to another dataset id or its content hash is off."""
+    d_kin)). Raises FileNotFoundError when there is no sidecar, and ValueError naming the file when it belongs to
+    another dataset id, its content hash is off, or a file is unreadable, truncated or lacks a field (a corrupt
+    sidecar is rebuilt like a stale one: ``services.dataset.core.KinematicSidecar``)."""
     d = Path(dataset_dir)
-    mpath = d / META_FILE
+    mpath, wpath = d / META_FILE, d / WINDOWS_FILE
     if not mpath.is_file():
         raise FileNotFoundError(f"no kinematic windows in '{d}' (run `adp dataset-kin build {d}`)")
-    meta: dict[str, Any] = json.loads(mpath.read_text())
-    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+    fix = f"rebuild with `adp dataset-kin build {d}`"
+    try:
+        meta: dict[str, Any] = json.loads(mpath.read_bytes())
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError: a torn or mangled file
+        raise ValueError(f"'{mpath}' is not valid JSON ({type(e).__name__}: {e}); {fix}") from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"'{mpath}' is not an {FORMAT} v{FORMAT_VERSION} file")
+    absent = [k for k in ("dataset_id", "K", "kin_dim", "ik", "robot", "hash") if k not in meta]
+    if absent:
+        raise ValueError(f"'{mpath}' lacks the fields {absent}; {fix}")
     ds_id = _dataset_id(d)
     if meta["dataset_id"] != ds_id:
         raise ValueError(
             f"kinematic windows in '{d}' were built from dataset {meta['dataset_id']}, the dataset "
-            f"is now {ds_id}: rebuild with `adp dataset-kin build {d}`"
+            f"is now {ds_id}: {fix}"
         )
-    with np.load(d / WINDOWS_FILE, allow_pickle=False) as z:
-        arrays = {k: np.asarray(z[k]) for k in z.files}
+    if not wpath.is_file():
+        raise FileNotFoundError(f"'{wpath}' is missing; {fix}")
+    try:  # read every member now, so a truncated one fails here, as a ValueError naming the file
+        with np.load(wpath, allow_pickle=False) as z:
+            arrays = {k: np.asarray(z[k]) for k in z.files}
+    except Exception as e:  # BadZipFile, EOFError, OSError, zlib.error, ValueError (a pickled object)...
+        raise ValueError(f"'{wpath}' is unreadable or truncated ({type(e).__name__}: {e}); {fix}") from e
     info = {k: meta[k] for k in ("dataset_id", "K", "kin_dim", "ik", "robot")}
     if content_hash(arrays, info) != meta["hash"]:
         raise ValueError(f"'{d / WINDOWS_FILE}' content hash does not match '{mpath}' (corrupt or partial)")

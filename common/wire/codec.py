@@ -57,7 +57,12 @@ class UnsupportedVersion(WireError):
 
 @dataclass(frozen=True)
 class WireLimits:
-    """Explicit msgpack unpack limits (bytes for buffer/str/bin/ext, element counts for array/map)."""
+    """Explicit msgpack unpack limits (bytes for buffer/str/bin/ext, element counts for array/map).
+
+    ``max_objects`` bounds the maps, lists and numpy arrays of one whole message: msgpack's own limits are per
+    container, and one byte is an empty list or map (~60 bytes as a Python object), so 64 MiB of them would
+    unpack into ~4 GiB before any check could refuse them. A real message holds a few dozen (a dataset manifest
+    about a hundred); it has no config key (``from_config`` keeps the default)."""
 
     max_message_bytes: int = 64 * 1024 * 1024
     max_str_len: int = 1024 * 1024
@@ -65,11 +70,20 @@ class WireLimits:
     max_array_len: int = 1_000_000
     max_map_len: int = 100_000
     max_ext_len: int = 64 * 1024 * 1024
+    max_objects: int = 100_000
 
     @classmethod
     def from_config(cls, cfg: Any) -> WireLimits:
         """Build from a ``TransportConfig`` (fields of the same names; missing ones keep the defaults)."""
-        names = ("max_message_bytes", "max_str_len", "max_bin_len", "max_array_len", "max_map_len", "max_ext_len")
+        names = (
+            "max_message_bytes",
+            "max_str_len",
+            "max_bin_len",
+            "max_array_len",
+            "max_map_len",
+            "max_ext_len",
+            "max_objects",
+        )
         return cls(**{n: int(getattr(cfg, n)) for n in names if hasattr(cfg, n)})
 
 
@@ -400,13 +414,23 @@ def unpack(
     lim = limits or DEFAULT_LIMITS
     if len(data) > lim.max_message_bytes:
         raise WireError(f"message of {len(data)} bytes exceeds max_message_bytes={lim.max_message_bytes}")
+    left = [lim.max_objects]
+
+    def counted(obj: Any) -> Any:  # msgpack calls it as each map / list is complete: the budget stops a bomb early
+        left[0] -= 1
+        if left[0] < 0:
+            raise WireError(f"more than max_objects={lim.max_objects} maps, lists and arrays in one message")
+        return obj
+
     try:
         obj = msgpack.unpackb(
             bytes(data),
             raw=False,
             strict_map_key=True,
             use_list=True,
-            ext_hook=_unpack_array,
+            list_hook=counted,
+            object_hook=counted,
+            ext_hook=lambda code, raw: _unpack_array(code, counted(raw)),
             max_str_len=lim.max_str_len,
             max_bin_len=lim.max_bin_len,
             max_array_len=lim.max_array_len,

@@ -76,4 +76,23 @@ def fetch_clusters(
             f"dataset.window: the served clusters have windows of {clusters['mean'].shape[-1]} "
             f"values, the actor's K={cfg.dataset.window} windows have {want}"
         )
+    check_clusters(clusters)
     return clusters, str(rep["dataset_id"])
+
+
+def check_clusters(clusters: dict[str, np.ndarray]) -> None:
+    """ValueError naming the field unless the clusters are C >= 1 consistent rows: 'centres' [C, 3], 'std' the
+    shape of 'mean' [C, D], everything finite and no std negative (the matching reward floors a zero one)."""
+    c, mean, std = clusters["centres"], clusters["mean"], clusters["std"]
+    n = mean.shape[0]
+    if n < 1:
+        raise ValueError("dataset_reply.clusters holds no cluster")
+    if c.shape != (n, 3):
+        raise ValueError(f"dataset_reply.clusters.centres has shape {c.shape}, {(n, 3)} expected")
+    if std.shape != mean.shape:
+        raise ValueError(f"dataset_reply.clusters.std has shape {std.shape}, that of mean {mean.shape} expected")
+    for k in ("centres", "mean", "std"):
+        if not np.isfinite(clusters[k]).all():
+            raise ValueError(f"dataset_reply.clusters.{k} holds non-finite values")
+    if (std < 0).any():
+        raise ValueError("dataset_reply.clusters.std holds negative values")

@@ -27,7 +27,7 @@ from common.store.checkpoint import list_checkpoints, load_latest, save_checkpoi
 from common.store.jsonl import JsonlLog
 from common.wire import transport as tp
 from common.wire import zenoh_wrappers as zw
-from common.wire.codec import WireLimits
+from common.wire.codec import WireError, WireLimits
 from services.learner.core import learner_for_task
 from services.runtime import ServiceRuntime, flat_metrics
 
@@ -118,8 +118,8 @@ class LearnerService:
             try:
                 row = json.loads(line)
                 keep = isinstance(row, dict) and int(row.get("iteration", 0)) <= iteration
-            except (ValueError, TypeError):  # a torn line (crash mid-write) or a non-numeric iteration
-                keep = False
+            except (ValueError, TypeError, OverflowError):  # a torn line (crash mid-write), a non-numeric or an
+                keep = False  # infinite iteration (1e999 parses as inf)
             if keep:
                 kept.append(line)
             else:
@@ -140,7 +140,7 @@ class LearnerService:
             try:
                 row = json.loads(line)
                 state = state_from_stats(row) if isinstance(row, dict) else {}
-            except (ValueError, TypeError):
+            except (ValueError, TypeError, OverflowError):
                 continue
             if state:
                 return state
@@ -157,21 +157,33 @@ class LearnerService:
         return path
 
     def _disc_checkpoint(self) -> str | None:
+        """Ask the discriminator trainer to checkpoint beside us: the path of its file, or None. An ack without a
+        path (``result`` not a map, ``path`` not a non-empty str: the ack's generic tree lets both through) is
+        counted and is no reference; the learner's own checkpoint never fails on the trainer's reply."""
+        key = tp.admin_key("disc_trainer")
         try:
             acks = tp.query_all(
                 self.rt.session,
-                tp.admin_key("disc_trainer"),
+                key,
                 "admin",
                 {"command": "checkpoint", "args": {"dir": str(self.run_dir / "disc")}},
                 timeout=self.cfg.transport.query_timeout_s,
                 expect="ack",
                 limits=self.limits,
             )
-        except (tp.RemoteError, tp.TransportTimeout, ValueError) as e:
+        except (tp.TransportError, ValueError) as e:  # RemoteError, TransportTimeout, WireError (a bad reply)
             log.warning("%s: discriminator trainer did not checkpoint: %s", self.rt.id, e)
             return None
-        paths = [str((a.body.get("result") or {}).get("path", "")) for a in acks]
-        return next((p for p in paths if p), None)
+        paths: list[str] = []
+        for a in acks:
+            result = a.body.get("result")
+            path = result.get("path") if isinstance(result, Mapping) else None
+            if isinstance(path, str) and path:
+                paths.append(path)
+            else:
+                why = f"the trainer's ack names no checkpoint path (result {str(result)[:80]})"
+                self.rt.rejections.record("ack", WireError(why, "result.path"), key)
+        return paths[0] if paths else None
 
     def _log_metrics(self, metrics: Mapping[str, float]) -> None:
         row = {
