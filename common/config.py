@@ -533,6 +533,11 @@ class TransportConfig:
     max_ext_len: int = doc("msgpack unpack limit: largest ext payload (one numpy array) in bytes", 64 * 1024 * 1024)
     embedded_router: bool = doc("adp starts a zenoh router in-process on `listen` (single-machine default)", True)
     queue_size: int = doc("bounded queue length of each subscriber / queryable wrapper (overflow drops)", 64)
+    max_queue_bytes: int = doc(
+        "most wire bytes of messages one subscriber holds queued; beyond it the oldest are dropped and counted "
+        "(at least max_message_bytes; 64 default rollout chunks are ~0.6 GiB)",
+        1024 * 1024 * 1024,
+    )
     credentials_dir: str = doc(
         "mutual TLS + access control: directory with ca.pem and <identity>.pem/.key "
         "(`adp certs init`); endpoints must then be tls/; '' = plain TCP, no "
@@ -795,6 +800,11 @@ def check_config(cfg: Config) -> Config:
         )
     if e.nthread < -1:
         raise ConfigError(f"config key 'env.nthread' ({e.nthread}): N >= 1 threads, 0 (calling thread) or -1 (auto)")
+    if cfg.transport.max_queue_bytes < cfg.transport.max_message_bytes:
+        raise ConfigError(
+            f"config key 'transport.max_queue_bytes' ({cfg.transport.max_queue_bytes}): at least "
+            f"'transport.max_message_bytes' ({cfg.transport.max_message_bytes}), so that a largest message fits"
+        )
     if e.push_success_window_s < cfg.robot.control_dt or e.push_success_min_dv <= 0.0:
         raise ConfigError(
             f"config keys 'env.push_success_window_s' ({e.push_success_window_s}) and 'env.push_success_min_dv' "

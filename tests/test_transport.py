@@ -91,6 +91,35 @@ def test_subscriber_counts_malformed_and_drops_oldest(pair: tuple[zenoh.Session,
         pub.undeclare()
 
 
+def test_subscriber_holds_at_most_its_byte_budget(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    """A sender of large messages cannot make a receiver queue more than ``max_queue_bytes``: five 1 MiB-ish
+    messages into a budget of 2.5 of them keep the newest two, the three oldest are dropped and counted, and the
+    budget is given back as they are taken (maxsize alone would have kept all five)."""
+    from common.wire.codec import WireLimits
+
+    a, b = pair
+    key = tp.windows_key("bytes0")
+    w = np.zeros((8192, 32), np.float32)  # 1 MiB of windows
+    n = len(encode("feature_windows", {"actor_id": "bytes0", "seq": 0, "windows": w}))
+    limits = WireLimits(max_queue_bytes=int(2.5 * n))
+    with zw.MessageSubscriber(b, key, expect="feature_windows", maxsize=64, limits=limits) as sub:
+        pub = tp.declare_publisher(a, key)
+        assert tp.wait_for_subscribers(pub, WAIT)
+        for seq in range(5):
+            tp.publish(pub, "feature_windows", {"actor_id": "bytes0", "seq": seq, "windows": w})
+        assert tp.wait_until(lambda: sub.stats()["received_total"] == 5, WAIT)
+        s = sub.stats()
+        assert s["dropped_total"] == 3 and s["queue_len"] == 2 and s["queue_bytes"] == 2 * n
+        first = sub.get(timeout=WAIT)
+        assert first is not None and first.message.body["seq"] == 3 and sub.queued_bytes == n
+        assert [r.message.body["seq"] for r in sub.drain()] == [4] and sub.queued_bytes == 0
+        pub.undeclare()
+    with pytest.raises(Exception, match="max_queue_bytes"):
+        from common.config import load_config
+
+        load_config(None, ["transport.max_queue_bytes=1024"])
+
+
 def test_a_chunk_of_an_older_schema_version_is_rejected_and_counted(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     """A rollout_chunk v2 (before issue 14: ADP's r^D in its own adp_reward field) from a stale actor: the
     subscriber refuses it and counts it as (rollout_chunk, UnsupportedVersion), what the learner exposes as

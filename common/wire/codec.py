@@ -71,6 +71,7 @@ class WireLimits:
     max_map_len: int = 100_000
     max_ext_len: int = 64 * 1024 * 1024
     max_objects: int = 100_000
+    max_queue_bytes: int = 1024 * 1024 * 1024  # a subscriber's queue, in wire bytes (MessageSubscriber)
 
     @classmethod
     def from_config(cls, cfg: Any) -> WireLimits:
@@ -83,6 +84,7 @@ class WireLimits:
             "max_map_len",
             "max_ext_len",
             "max_objects",
+            "max_queue_bytes",
         )
         return cls(**{n: int(getattr(cfg, n)) for n in names if hasattr(cfg, n)})
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import zenoh
 
-from common.wire.codec import Message, WireError, WireLimits
+from common.wire.codec import DEFAULT_LIMITS, Message, WireError, WireLimits
 from common.wire.messages import decode, encode
 
 log = logging.getLogger("common.wire.transport")  # same logger name as before the split (log filters keep working)
@@ -105,8 +105,10 @@ Check = Callable[[Message], None]
 
 
 class MessageSubscriber:
-    """Decodes samples of ``key`` into a bounded queue; the zenoh callback never blocks. When the queue is full
-    the OLDEST sample is dropped (fresh weights / rollouts matter more than stale ones) and counted."""
+    """Decodes samples of ``key`` into a bounded queue; the zenoh callback never blocks. When the queue is full,
+    in messages (``maxsize``) or in their wire bytes (``limits.max_queue_bytes``), the OLDEST samples are dropped
+    (fresh weights / rollouts matter more than stale ones) and counted, so a sender of large messages cannot make
+    the receiver hold more than the byte budget."""
 
     def __init__(
         self,
@@ -127,6 +129,9 @@ class MessageSubscriber:
         self._kind = _kind_label(expect)
         self.rejections = rejections if rejections is not None else Rejections()
         self.queue: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
+        self.max_bytes = (limits or DEFAULT_LIMITS).max_queue_bytes
+        self._bytes = 0  # wire bytes of the queued samples
+        self._bytes_lock = threading.RLock()  # _on_sample holds it while it drops through _take
         self.counters = _Counters("received_total", "dropped_total", "decode_errors_total")
         self._sub = session.declare_subscriber(key, self._on_sample)
 
@@ -142,36 +147,48 @@ class MessageSubscriber:
             return
         self.counters.inc("received_total")
         item = Received(str(sample.key_expr), msg, len(data))
-        while True:
-            try:
-                self.queue.put_nowait(item)
-                return
-            except queue.Full:
+        with self._bytes_lock:  # one producer (zenoh's callback); consumers only take out
+            while self._bytes + item.nbytes > self.max_bytes and self._take() is not None:
+                self.counters.inc("dropped_total")  # the byte budget: the oldest make room
+            while True:
                 try:
-                    self.queue.get_nowait()
-                    self.counters.inc("dropped_total")
-                except queue.Empty:
-                    pass
+                    self.queue.put_nowait(item)
+                    self._bytes += item.nbytes
+                    return
+                except queue.Full:
+                    if self._take() is not None:
+                        self.counters.inc("dropped_total")
+
+    def _take(self, timeout: float | None = 0.0) -> Received | None:
+        """The oldest queued sample (waiting up to ``timeout`` s; 0: not at all), its bytes off the budget."""
+        try:
+            item = self.queue.get_nowait() if timeout == 0.0 else self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        with self._bytes_lock:
+            self._bytes -= item.nbytes
+        return item
+
+    @property
+    def queued_bytes(self) -> int:
+        return self._bytes
 
     def get(self, timeout: float | None = None) -> Received | None:
         """The next sample, or None after ``timeout`` seconds (None = wait forever)."""
-        try:
-            return self.queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        return self._take(timeout=None if timeout is None else max(timeout, 1e-9))
 
     def drain(self, max_items: int | None = None) -> list[Received]:
         """Everything queued now (up to ``max_items``), without waiting."""
         out: list[Received] = []
         while max_items is None or len(out) < max_items:
-            try:
-                out.append(self.queue.get_nowait())
-            except queue.Empty:
+            item = self._take()
+            if item is None:
                 break
+            out.append(item)
         return out
 
     def stats(self) -> dict[str, float]:
-        return {**self.counters.snapshot(), "queue_len": float(self.queue.qsize())}
+        return {**self.counters.snapshot(), "queue_len": float(self.queue.qsize()), "queue_bytes": float(self._bytes)}
 
     def close(self) -> None:
         self._sub.undeclare()
