@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import TransportConfig
+from common.store.atomic import atomic_write_text
 from common.store.checkpoint import checkpoint_iteration, list_checkpoints, load_checkpoint
 from common.wire import transport as tp
 from common.wire.codec import WireError
@@ -806,7 +807,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"complete checkpoint"
         )
     if a.json is not None:
-        a.json.write_text(json.dumps({**figures, "problems": problems}, indent=2))
+        atomic_write_text(a.json, json.dumps({**figures, "problems": problems}, indent=2))
     for pr in problems:
         print(f"PROBLEM: {pr}")
     print("chaos: OK" if not problems else f"chaos: {len(problems)} problem(s)")

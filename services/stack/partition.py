@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common.config import load_config, to_toml
+from common.store.atomic import atomic_write_text
 from common.wire.security import IDENTITIES, RELAY, make_credentials
 from services.stack.chaos import learner_balance, log
 from services.stack.presets import SMALL_TRAINING
@@ -295,7 +296,7 @@ def run_partition(
         ],
     )
     config = work / "config.toml"
-    config.write_text(to_toml(cfg))
+    atomic_write_text(config, to_toml(cfg))
 
     def start(name: str, ns: str, argv: list[str]) -> None:
         f = open(work / f"{name}.log", "ab")  # noqa: SIM115 - closed at the end
@@ -484,7 +485,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("   dropped from the cut on: " + ", ".join(f"{k} {v}" for k, v in d.items()))
     print(f"   processes restarted: {fig.restarted or 'none'}")
     if a.json is not None:
-        a.json.write_text(json.dumps({**asdict(fig), "problems": problems}, indent=2))
+        atomic_write_text(a.json, json.dumps({**asdict(fig), "problems": problems}, indent=2))
     for pr in problems:
         print(f"PROBLEM: {pr}")
     print("partition: OK" if not problems else f"partition: {len(problems)} problem(s)")
