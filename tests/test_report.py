@@ -91,6 +91,28 @@ def test_compare_runs_bins_medians_at_equal_env_steps(tmp_path: Path) -> None:
     assert med[0] == 100.0 and med[1] == 100.0 and math.isnan(med[2])
 
 
+def test_push_trials_are_pooled_per_bin_not_medians_of_fractions(tmp_path: Path) -> None:
+    """Bin 0-1M: rows of (fraction, trials) (0, 4) x 3, (0.5, 2), (1.0, 10): pooled (0 + 1 + 10) / (12 + 2 + 10) =
+    11 / 24 = 0.458, where the median of the fractions is 0.25; a row without trials or with NaN counts nothing. Bin
+    1-2M holds 3 trials, under the 5 needed: empty."""
+    rows = [
+        {"learner/env_steps_total": 100_000 * i, "episode/push_success": 0.0, "episode/push_trials": 4}
+        for i in range(3)
+    ]
+    rows += [
+        {"learner/env_steps_total": 400_000, "episode/push_success": 0.5, "episode/push_trials": 2},
+        {"learner/env_steps_total": 500_000, "episode/push_success": 1.0, "episode/push_trials": 10},
+        {"learner/env_steps_total": 600_000, "episode/push_success": float("nan"), "episode/push_trials": 7},
+        {"learner/env_steps_total": 700_000, "episode/push_success": 1.0},  # no trial count: not weighed
+        {"learner/env_steps_total": 1_200_000, "episode/push_success": 1.0, "episode/push_trials": 3},
+    ]
+    pooled = report.binned_pooled(rows, "episode/push_success", "episode/push_trials", np.array([0.0, 1e6, 2e6]))
+    assert pooled[0] == pytest.approx(11 / 24) and math.isnan(pooled[1])
+    assert report.binned_medians(rows, "episode/push_success", np.array([0.0, 1e6]))[0] == 0.25  # what it replaces
+    _, table = report.compare_runs({"A": rows}, tmp_path / "p.png", control_dt={"A": 0.02}, bin_steps=1e6)
+    assert "| 0–1M | A | 0.46 |" in table
+
+
 def test_largest_push_comes_from_the_level_that_sets_it_in_each_mode() -> None:
     rows = [
         {"episode/curriculum_level": 0.5, "episode/push_level": 0.1},

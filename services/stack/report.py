@@ -224,7 +224,7 @@ COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
     ("episode length (s)", "episode/length", None, "{:.1f}"),
     ("survival (s)", "episode/survival_s", 1.0, "{:.1f}"),
     ("curriculum level", "episode/curriculum_level", 1.0, "{:.2f}"),
-    ("pushes survived", "episode/push_success", 1.0, "{:.2f}"),
+    ("push trials survived (pooled)", "episode/push_success", 1.0, "{:.2f}"),
     ("largest training push (m/s)", "episode/largest_push_dv", 1.0, "{:.2f}"),
     ("tracking quality q (instantaneous)", "episode/tracking_quality_instant", 1.0, "{:.3f}"),
     ("r^D", "reward/r_D", 1.0, "{:.3f}"),
@@ -272,6 +272,37 @@ def with_largest_push(
     return out
 
 
+# keys whose per-bin figure pools the rows' trials (sum of successes / sum of trials) instead of taking the
+# median of per-row fractions: a chunk reports a handful of push trials, so its fraction is 0, 0.25, 0.5 ...
+# and the median of those is not the fraction of trials survived
+POOLED = {"episode/push_success": "episode/push_trials"}
+
+
+def binned_pooled(
+    rows: list[dict[str, Any]], key: str, weight_key: str, edges: np.ndarray, min_weight: float = 5.0
+) -> np.ndarray:
+    """Per bin of env steps, sum(key x weight) / sum(weight) over the rows that have both: the fraction of all the
+    bin's trials, with ``key`` a per-row fraction of ``weight`` trials. NaN where fewer than ``min_weight`` trials."""
+    x_key = next((k for k in STEP_KEYS if rows and k in rows[-1]), None)
+    out = np.full(len(edges) - 1, np.nan)
+    if x_key is None:
+        return out
+    pts = [
+        (float(r[x_key]), float(r[key]), float(r[weight_key]))
+        for r in rows
+        if isinstance(r.get(key), int | float) and isinstance(r.get(weight_key), int | float)
+    ]
+    pts = [p for p in pts if np.isfinite(p[1]) and np.isfinite(p[2]) and p[2] > 0]
+    if not pts:
+        return out
+    xs, ys, ws = np.array(pts).T
+    for i in range(len(edges) - 1):
+        sel = (xs >= edges[i]) & (xs < edges[i + 1])
+        if ws[sel].sum() >= min_weight:
+            out[i] = float((ys[sel] * ws[sel]).sum() / ws[sel].sum())
+    return out
+
+
 def binned_medians(rows: list[dict[str, Any]], key: str, edges: np.ndarray, min_rows: int = 5) -> np.ndarray:
     """Median of ``key`` over the rows whose env-step count falls in each [edges[i], edges[i + 1]); NaN where fewer
     than ``min_rows`` (a run's last few updates past a bin edge are not a bin's worth)."""
@@ -299,7 +330,8 @@ def compare_runs(
     bin_steps: float = 2e6,
     title: str = "",
 ) -> tuple[Path, str]:
-    """Per-bin medians of the ``COMPARE`` metrics of several runs on one env-step axis: a PNG (one panel per
+    """Per-bin medians of the ``COMPARE`` metrics (``POOLED`` ones pooled over their trials) of several runs on one
+    env-step axis: a PNG (one panel per
     metric, one line per run) and a Markdown table (one row per bin and run), up to the longest run.
     ``control_dt``: each run's control period in s (its config's ``robot.control_dt``)."""
     import matplotlib
@@ -315,11 +347,14 @@ def compare_runs(
     if edges.size < 2:
         edges = np.array([0.0, bin_steps])
     mids = (edges[:-1] + edges[1:]) / 2
+
+    def figure(rows: list[dict[str, Any]], key: str) -> np.ndarray:
+        if key in POOLED:
+            return binned_pooled(rows, key, POOLED[key], edges)
+        return binned_medians(rows, key, edges)
+
     med = {
-        name: {
-            key: binned_medians(rows, key, edges) * (control_dt[name] if scale is None else scale)
-            for _, key, scale, _ in COMPARE
-        }
+        name: {key: figure(rows, key) * (control_dt[name] if scale is None else scale) for _, key, scale, _ in COMPARE}
         for name, rows in runs.items()
     }
     shown = [c for c in COMPARE if any(np.isfinite(med[n][c[1]]).any() for n in runs)]
