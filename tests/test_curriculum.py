@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common.config import ConfigError, load_config
-from common.env import commands, randomisation, rewards
+from common.env import commands, perturbations, randomisation, rewards
 from common.env.curriculum import (
     STATE_BOUNDS,
     CommandCurriculum,
@@ -305,8 +305,30 @@ def test_push_success_is_reported_in_level_mode_too() -> None:
         stats = actor.rollout(20)["episode_stats"]
         assert "push_level" not in stats and actor.env.push_level is None
         assert 0.0 <= stats["push_success"] <= 1.0 and stats["push_trials"] >= 1.0
+        # by direction seen from the robot: the trials split over front / back / left / right without loss
+        names = [n for _, n in perturbations.PUSH_DIRECTIONS]
+        by = {n: stats[f"push_trials_{n}"] for n in names if f"push_trials_{n}" in stats}
+        assert by and sum(by.values()) == stats["push_trials"]
+        won = sum(stats[f"push_success_{n}"] * t for n, t in by.items())
+        assert won == pytest.approx(stats["push_success"] * stats["push_trials"])
     finally:
         actor.close()
+
+
+def test_push_direction_is_the_dominant_heading_frame_axis() -> None:
+    """Hand-computed: at yaw 0 the world axes are the heading axes; at yaw pi/2 a world +y push comes from behind
+    (+x, front) and a world +x push goes to the robot's right (-y); a tie |x| = |y| counts as x."""
+    dv = np.array([[1.0, 0.2, 0], [-1.0, 0.3, 0], [0.1, 1.0, 0], [0.2, -1.0, 0], [1.0, 1.0, 0]])
+    np.testing.assert_array_equal(perturbations.push_direction(dv, np.zeros(5)), [0, 1, 2, 3, 0])
+    turned = perturbations.push_direction(np.array([[0.0, 1.0, 0], [1.0, 0.0, 0]]), np.full(2, np.pi / 2))
+    np.testing.assert_array_equal(turned, [0, 3])
+    ps = perturbations.PushState(3)
+    ps.record(np.array([0, 2]), np.array([[0.0, -2.0, 0], [-1.0, 0, 0]]), np.zeros(2))
+    np.testing.assert_array_equal(ps.direction, [3, -1, 1])
+    ps.forget(np.array([2]))
+    np.testing.assert_array_equal(ps.direction, [3, -1, -1])
+    ps.record(np.array([1]), np.array([[1.0, 0, 0]]))  # no heading given: no direction
+    assert ps.direction[1] == -1
 
 
 # --- command modes -------------------------------------------------------------------------------------------------

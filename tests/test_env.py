@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common.config import Config, ConfigError, load_config
-from common.env import commands, perturbations, randomisation, rewards, terminations
+from common.env import commands, frames, perturbations, randomisation, rewards, terminations
 from common.env.env import G1Env
 from common.robot import names
 
@@ -121,6 +121,8 @@ def test_push_changes_base_velocity_by_dv(quiet_env: G1Env) -> None:
     dv = np.array([[0.0, 3.0, 0.0], [-1.5, 0.5, 0.2]])
     env.push(np.array([0, 1]), dv)
     np.testing.assert_allclose(env.state[:, env.base_linvel] - before, dv, atol=1e-12)
+    yaw = frames.yaw_of(env.state[:, env.base_quat])  # the direction is the push seen from each robot's heading
+    np.testing.assert_array_equal(env.pushes.direction, perturbations.push_direction(dv, yaw))
     # independently: MuJoCo's own pelvis-site velocity and whole-robot CoM velocity change by dv too
     m, d = env.model0, mujoco.MjData(env.model0)
     lin = names.sensor_slice(m, names.Sensor.PELVIS_LINVEL)

@@ -111,6 +111,13 @@ def test_push_trials_are_pooled_per_bin_not_medians_of_fractions(tmp_path: Path)
     assert report.binned_medians(rows, "episode/push_success", np.array([0.0, 1e6]))[0] == 0.25  # what it replaces
     _, table = report.compare_runs({"A": rows}, tmp_path / "p.png", control_dt={"A": 0.02}, bin_steps=1e6)
     assert "| 0–1M | A | 0.46 |" in table
+    # per direction the same way: back trials (0, 3) and (1, 1) pool to 1 / 4, under 5 trials: empty; with (1, 2)
+    back = [
+        {"learner/env_steps_total": s, "episode/push_success_back": f, "episode/push_trials_back": t}
+        for s, f, t in ((0, 0.0, 3), (1, 1.0, 1), (2, 1.0, 2))
+    ]
+    _, table = report.compare_runs({"B": back}, tmp_path / "b.png", control_dt={"B": 0.02}, bin_steps=1e6)
+    assert "-x (back) push trials survived" in table and "| 0–1M | B | 0.50 |" in table
 
 
 def test_largest_push_comes_from_the_level_that_sets_it_in_each_mode() -> None:

@@ -229,8 +229,9 @@ class G1Env:
         """Deterministic push: add ``dv`` [n, 3] (world frame, m/s) to the base velocity of ``env_ids`` now."""
         ids = np.asarray(env_ids, dtype=np.int64).reshape(-1)
         dv = np.asarray(dv, dtype=np.float64).reshape(ids.size, 3)
+        yaw = frames.yaw_of(self.state[ids][:, self.base_quat])  # the heading the push meets
         perturbations.apply_push(self.state[:, self.base_linvel], ids, dv)  # a view: edits the state in place
-        self.pushes.record(ids, dv)
+        self.pushes.record(ids, dv, yaw)
 
     # -----------------------------------------------------------------------------------------------------------
     # Step

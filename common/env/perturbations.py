@@ -32,6 +32,21 @@ def apply_push(base_linvel_w: np.ndarray, env_ids: np.ndarray, dv: np.ndarray) -
     base_linvel_w[ids] += np.asarray(dv, dtype=np.float64).reshape(ids.size, 3)
 
 
+# heading-frame direction of a push, named as the evaluation names them (eval.directions) and as the stats do
+PUSH_DIRECTIONS: tuple[tuple[str, str], ...] = (("+x", "front"), ("-x", "back"), ("+y", "left"), ("-y", "right"))
+
+
+def push_direction(dv_w: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """[n] int8: index into ``PUSH_DIRECTIONS`` of each push ``dv_w`` [n, 3] (world frame) seen from a robot of
+    heading ``yaw`` [n]: its dominant heading-frame axis, 0 +x (from behind, forward), 1 -x, 2 +y (to the left),
+    3 -y; a tie of |x| and |y| counts as x."""
+    dv_w, yaw = np.asarray(dv_w, np.float64).reshape(-1, 3), np.asarray(yaw, np.float64).reshape(-1)
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, y = c * dv_w[:, 0] + s * dv_w[:, 1], -s * dv_w[:, 0] + c * dv_w[:, 1]  # R_z(-yaw) dv
+    along = np.abs(x) >= np.abs(y)
+    return np.where(along, np.where(x >= 0, 0, 1), np.where(y >= 0, 2, 3)).astype(np.int8)
+
+
 class PushState:
     """The last push of each env and its age in control steps: the critic's privileged push input.
 
@@ -41,16 +56,20 @@ class PushState:
     def __init__(self, num_envs: int) -> None:
         self.last_dv = np.zeros((num_envs, 3))  # [E, 3] last applied dv, world frame
         self.steps_since = np.full(num_envs, 10_000, dtype=np.int64)  # [E]
+        self.direction = np.full(num_envs, -1, dtype=np.int8)  # [E] PUSH_DIRECTIONS index at push time, -1 none
 
     def forget(self, env_ids: np.ndarray) -> None:
         ids = np.asarray(env_ids, dtype=np.int64)
         self.last_dv[ids] = 0.0
         self.steps_since[ids] = 10_000
+        self.direction[ids] = -1
 
-    def record(self, env_ids: np.ndarray, dv: np.ndarray) -> None:
+    def record(self, env_ids: np.ndarray, dv: np.ndarray, yaw: np.ndarray | None = None) -> None:
+        """The pushes ``dv`` [n, 3] of ``env_ids`` now; ``yaw`` [n], the robots' headings, sets their direction."""
         ids = np.asarray(env_ids, dtype=np.int64)
         self.last_dv[ids] = np.asarray(dv, dtype=np.float64).reshape(ids.size, 3)
         self.steps_since[ids] = 0
+        self.direction[ids] = -1 if yaw is None else push_direction(self.last_dv[ids], yaw)
 
     def advance(self) -> None:
         """One control step has passed (before this step's pushes are recorded)."""

@@ -28,7 +28,7 @@ from common.env.curriculum import (
     SmoothedVelocity,
     SurvivalCurriculum,
     ema_alpha,
-    push_outcomes,
+    push_outcome_masks,
     tracking_quality,
 )
 from common.env.curriculum import check_state as check_curriculum_state
@@ -295,6 +295,7 @@ class ActorCore:
         q_sum, q_count = 0.0, 0  # tracking quality of the moving commands (the command curriculum's measure)
         q_raw_sum = 0.0  # the same on the instantaneous velocity (the measure before session 10, for comparison)
         pushes_survived, pushes_failed = 0, 0  # recovery trials decided in this chunk (the push curriculum's measure)
+        by_dir = np.zeros((2, 4), np.int64)  # (survived, failed) x perturbations.PUSH_DIRECTIONS of those trials
         free_steps = 0  # env steps outside push-trial windows (the push curriculum's baseline exposure)
         for t in range(T):
             obs[t], cobs[t] = self.obs, self.critic_obs
@@ -306,8 +307,9 @@ class ActorCore:
             push_dv = np.linalg.norm(env.pushes.last_dv[:, :2], axis=1)
             in_trial = (push_age <= self.push_window_steps) & (push_dv >= self.cfg.env.push_success_min_dv)
             free_steps += int(np.count_nonzero(~in_trial))
+            push_dir = env.pushes.direction.copy()  # read before a fall's reset forgets it, as push_age
             r = env.step(a)
-            won, lost = push_outcomes(
+            won_m, lost_m = push_outcome_masks(
                 push_age,
                 r.fell,
                 push_dv,
@@ -315,7 +317,8 @@ class ActorCore:
                 min_dv=self.cfg.env.push_success_min_dv,
                 timeout=r.timeout,
             )
-            pushes_survived, pushes_failed = pushes_survived + won, pushes_failed + lost
+            pushes_survived, pushes_failed = pushes_survived + int(won_m.sum()), pushes_failed + int(lost_m.sum())
+            by_dir += np.stack([np.bincount(push_dir[m & (push_dir >= 0)], minlength=4) for m in (won_m, lost_m)])
             d = env.last  # this step's diagnostics, before resets
             v_s = self.smoothed_velocity.update(
                 d["base_linvel_h"][:, :2], d["yaw_rate"], d["command"], self._velocity_restart
@@ -387,6 +390,11 @@ class ActorCore:
         if pushes_survived + pushes_failed:
             stats["push_success"] = pushes_survived / (pushes_survived + pushes_failed)
             stats["push_trials"] = float(pushes_survived + pushes_failed)
+            for i, (_, name) in enumerate(perturbations.PUSH_DIRECTIONS):  # seen from the robot's heading
+                n = int(by_dir[:, i].sum())
+                if n:
+                    stats[f"push_success_{name}"] = float(by_dir[0, i]) / n
+                    stats[f"push_trials_{name}"] = float(n)
         if self.push_curriculum is not None and self.env.push_level is not None:
             stats["push_level"] = self.env.push_level
             ec = self.cfg.env

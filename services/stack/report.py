@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from common.env.perturbations import PUSH_DIRECTIONS
 from common.store.atomic import atomic_write_text, atomic_writer
 from common.store.jsonl import read_rows
 
@@ -225,6 +226,10 @@ COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
     ("survival (s)", "episode/survival_s", 1.0, "{:.1f}"),
     ("curriculum level", "episode/curriculum_level", 1.0, "{:.2f}"),
     ("push trials survived (pooled)", "episode/push_success", 1.0, "{:.2f}"),
+    *(
+        (f"{sign} ({name}) push trials survived", f"episode/push_success_{name}", 1.0, "{:.2f}")
+        for sign, name in PUSH_DIRECTIONS
+    ),
     ("largest training push (m/s)", "episode/largest_push_dv", 1.0, "{:.2f}"),
     ("tracking quality q (instantaneous)", "episode/tracking_quality_instant", 1.0, "{:.3f}"),
     ("r^D", "reward/r_D", 1.0, "{:.3f}"),
@@ -275,7 +280,10 @@ def with_largest_push(
 # keys whose per-bin figure pools the rows' trials (sum of successes / sum of trials) instead of taking the
 # median of per-row fractions: a chunk reports a handful of push trials, so its fraction is 0, 0.25, 0.5 ...
 # and the median of those is not the fraction of trials survived
-POOLED = {"episode/push_success": "episode/push_trials"}
+POOLED = {
+    "episode/push_success": "episode/push_trials",
+    **{f"episode/push_success_{name}": f"episode/push_trials_{name}" for _, name in PUSH_DIRECTIONS},
+}
 
 
 def binned_pooled(
