@@ -21,7 +21,6 @@ from common.reference.dataset import (
     build_dataset,
     build_fingerprint,
     build_mismatch,
-    build_table,
 )
 from common.reference.dataset_worker import BuildCancelled
 from common.wire import transport as tp
@@ -42,7 +41,7 @@ def dataset_path(cfg: Config, data_dir: str | Path, *, quick: bool = False) -> P
     d, default = cfg.dataset, DatasetConfig()
     if d.window != default.window:
         name += f"-K{d.window}"
-    if build_mismatch({"config": build_table(default)}, dataclasses.replace(d, window=default.window)):
+    if build_fingerprint(dataclasses.replace(d, window=default.window)) != build_fingerprint(default):
         name += f"-{build_fingerprint(d)}"
     return Path(data_dir) / name
 
@@ -91,17 +90,11 @@ def load_or_build(
             f"dataset.window: the dataset at {path} has K={ds.K}, the config says "
             f"{cfg.dataset.window} (remove {path} to rebuild it)"
         )
-    changed = build_mismatch(ds.manifest, cfg.dataset)
+    changed = build_mismatch(ds.manifest, cfg.dataset)  # dt among them: the knot spacing is a build key
     if changed:  # built by another config (e.g. `adp dataset build --out` into this directory)
         raise ValueError(
             f"dataset: the dataset at {path} was built with other values of {', '.join(changed)} than the "
             f"config's (remove {path} to rebuild it)"
-        )
-    built_dt = float(ds.manifest.get("dt", cfg.dataset.dt))  # = robot.control_dt, checked at config load
-    if abs(built_dt - cfg.dataset.dt) > 1e-9:
-        raise ValueError(
-            f"dataset.dt: the dataset at {path} has knots {built_dt} s apart, the config's control step "
-            f"is {cfg.dataset.dt} s (remove {path} to rebuild it)"
         )
     return ds
 
