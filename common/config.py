@@ -597,6 +597,12 @@ class EvalConfig:
         "walking command [v_x, v_y, omega_z] during the protocol", (0.5, 0.0, 0.0)
     )
     push_time_s: float = doc("time after reset at which the impulse is applied, in s", 2.0)
+    push_time_spread_s: float = doc(
+        "trial t of a cell's n is pushed (t + 0.5) / n x this later than push_time_s, so a cell's trials cover "
+        "this span of gait phases (0.8: one period of dataset.walk_gait; 0: every trial at push_time_s, one phase "
+        "of the gait clock, which made +y and -y differ by 60 points; docs/evaluation.md)",
+        0.8,
+    )
     post_window_s: float = doc("post-push window in s (success = no termination inside it)", 10.0)
     vel_threshold_mps: float = doc("recovery threshold on the planar velocity error, m/s", 0.3)
     att_threshold_deg: float = doc("recovery threshold on the base tilt (attitude error), degrees", 5.0)

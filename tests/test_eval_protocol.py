@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from common.config import Config, load_config
+from common.config import Config, config_to_dict, load_config
 from common.eval import protocol as proto
 from services.eval import core, pool
 from services.eval.rollout import attitude_error, run_chunk
@@ -105,6 +106,56 @@ def test_push_changes_base_velocity_by_dv() -> None:
     p = timing.push_step
     assert np.all(run["vel_err"][:, p - 1] < 0.01)
     assert np.allclose(run["vel_err"][:, p], 0.3, atol=0.08)
+
+
+def test_push_offsets_by_hand() -> None:
+    # 8 trials over S = 40 steps: floor((t + 0.5) / 8 * 40) = floor(2.5, 7.5, ..., 37.5)
+    assert proto.push_offsets(np.arange(8), 8, 40).tolist() == [2, 7, 12, 17, 22, 27, 32, 37]
+    assert proto.push_offsets(np.array([0]), 1, 40).tolist() == [20]  # one trial: the middle of the span
+    assert proto.push_offsets(np.arange(3), 3, 0).tolist() == [0, 0, 0]  # no spread: every push at push_time_s
+    with pytest.raises(ValueError, match="trial indices"):
+        proto.push_offsets(np.array([3]), 3, 40)
+    timing = proto.Timing.from_config(load_config(None, ["eval.push_time_spread_s=0.8"]).eval, 0.02)
+    assert timing.spread_steps == 40 and timing.total_steps == timing.push_step + timing.post_steps
+    with pytest.raises(ValueError, match="push_time_spread_s"):
+        proto.Timing.from_config(load_config(None, ["eval.push_time_spread_s=-0.1"]).eval, 0.02)
+
+
+def _policy(tmp_path: Path, cfg: Config) -> str:
+    """A fresh (untrained) learner checkpoint: its actions follow the observation, gait clock included."""
+    from common.env.env import G1Env
+    from common.store.checkpoint import save_checkpoint
+    from services.learner.core import LearnerCore
+
+    env = G1Env(cfg, num_envs=1, randomise=False)
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    env.close()
+    return str(save_checkpoint(tmp_path, 0, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1))
+
+
+def test_a_later_trial_is_pushed_later_in_its_own_window(tmp_path: Path) -> None:
+    """Trial 1 of 2 over a 0.4 s spread starts its window floor(1.5 / 2 * 20) = 15 steps after the reset: its
+    trace is steps 15 ... of the same env run without a spread and pushed 15 steps later (independent run). The
+    policy's actions follow the gait clock, so a window that started at the reset would differ."""
+    nets = ["ppo.actor_hidden=[16]", "ppo.critic_hidden=[16]", "eval.dv_sweep=[0.3]", "eval.dv_unified=0.3"]
+    spread = _cfg(*nets, "eval.directions=['+y']", "eval.push_time_spread_s=0.4")
+    late = _cfg(*nets, "eval.directions=['+y']", "eval.push_time_spread_s=0.0", "eval.push_time_s=0.7")
+    spec = _policy(tmp_path, spread)
+    one = {"chunk": 0, "seed": 7, "cell": np.array([0]), "direction": ["+y"], "dv": np.array([0.3]), "features": False}
+
+    def roll(cfg: Config) -> tuple[dict, proto.Timing]:
+        t = proto.Timing.from_config(cfg.eval, cfg.robot.control_dt)
+        chunk = {**one, "trial": np.array([1])}
+        job = {"cfg": config_to_dict(cfg), "controller": spec, "chunk": chunk, "timing": dataclasses.asdict(t)}
+        return run_chunk(job, lambda n: None), t
+
+    (a, timing), (b, tb) = roll(spread), roll(late)
+    assert timing.spread_steps == 20 and tb.push_step == timing.push_step + 15
+    T = timing.total_steps
+    np.testing.assert_allclose(a["att_err"][0], b["att_err"][0, 15 : 15 + T], atol=1e-6)
+    np.testing.assert_allclose(a["vel_err"][0], b["vel_err"][0, 15 : 15 + T], atol=1e-6)
+    assert not np.allclose(a["att_err"][0, : timing.push_step], b["att_err"][0, : timing.push_step], atol=1e-4)
+    assert a["fall_step"][0] == (b["fall_step"][0] - 15 if b["fall_step"][0] >= 0 else -1)
 
 
 def test_checkpoint_policy_runs(tmp_path: Path) -> None:

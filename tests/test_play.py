@@ -167,7 +167,10 @@ def test_eval_video_reproduces_the_evaluated_trial(gl: str, tmp_path: Path) -> N
     frames: list[np.ndarray] = []
     res = eval_trial(cfg, "scripted:stand", frames.append, width=96, height=64)
     assert res.fall_step == [expected]
-    assert len(frames) == timing.total_steps // 2 + 1
+    # trial 0 of 3 starts its window floor(0.5 / 3 * 40) = 6 steps after the reset (eval.push_time_spread_s 0.8)
+    off = int(proto.push_offsets(np.array([0]), 3, timing.spread_steps)[0])
+    assert off == 6 and res.steps == off + timing.total_steps
+    assert len(frames) == (off + timing.total_steps) // 2 + 1
 
 
 def test_cli_play_and_a_clear_error_without_gl(tmp_path: Path) -> None:
@@ -254,8 +257,9 @@ def test_cli_eval_push_video(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stdout + res.stderr
     from services.play.video import read_video
 
-    # 0.6 s = 30 control steps, a frame every 2 + the first
-    assert read_video(tmp_path / "videos" / "PD_stand.mp4") == (16, (640, 480))
+    # the one trial is pushed in the middle of the 0.8 s spread (0.4 s later): 0.4 + 0.2 + 0.4 s = 50 control
+    # steps, a frame every 2 + the first
+    assert read_video(tmp_path / "videos" / "PD_stand.mp4") == (26, (640, 480))
     assert "trial 0" in res.stdout and (tmp_path / "eval" / "push.json").is_file()
 
 

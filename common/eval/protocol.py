@@ -23,12 +23,15 @@ DIRECTIONS: dict[str, tuple[float, float]] = {"+x": (1.0, 0.0), "-x": (-1.0, 0.0
 
 @dataclass(frozen=True)
 class Timing:
-    """Protocol timing in control steps: the push is applied just before step ``push_step``."""
+    """Protocol timing in control steps. Every trial's trace is a window of ``total_steps`` steps with the push
+    applied just before window step ``push_step``; trial t's window starts ``push_offsets(t)`` steps after its
+    reset (``spread_steps`` = 0: every window starts at the reset)."""
 
     dt: float
     push_step: int
     post_steps: int
     smooth_steps: int
+    spread_steps: int = 0
 
     @property
     def total_steps(self) -> int:
@@ -40,7 +43,25 @@ class Timing:
         post = int(round(ec.post_window_s / dt))
         if push < 1 or post < 1:
             raise ValueError(f"eval.push_time_s and eval.post_window_s must each be >= one control step ({dt} s)")
-        return Timing(dt=dt, push_step=push, post_steps=post, smooth_steps=max(1, int(round(ec.smooth_s / dt))))
+        if not ec.push_time_spread_s >= 0.0:  # also refuses NaN
+            raise ValueError(f"eval.push_time_spread_s must be >= 0, got {ec.push_time_spread_s}")
+        return Timing(
+            dt=dt,
+            push_step=push,
+            post_steps=post,
+            smooth_steps=max(1, int(round(ec.smooth_s / dt))),
+            spread_steps=int(round(ec.push_time_spread_s / dt)),
+        )
+
+
+def push_offsets(trial: np.ndarray, trials: int, spread_steps: int) -> np.ndarray:
+    """Control steps by which each trial's push comes later than ``push_step``: floor((t + 0.5) / n * S) for
+    trial t of n, a stratified sweep of the span S (the same offset for trial t in every cell and checkpoint,
+    so directions, magnitudes and methods meet the same gait phases). [E] int64, each in [0, S)."""
+    t = np.asarray(trial, np.int64)
+    if trials < 1 or np.any(t < 0) or np.any(t >= trials):
+        raise ValueError(f"trial indices must lie in [0, {trials})")
+    return np.floor((t + 0.5) / trials * spread_steps).astype(np.int64)
 
 
 def cells(ec: EvalConfig) -> list[tuple[str, float]]:

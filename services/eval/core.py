@@ -95,6 +95,7 @@ def protocol_json(cfg: Config, timing: proto.Timing, mass: float) -> dict[str, A
         "dv_unified_mps": ec.dv_unified,
         "command": list(ec.command),
         "push_time_s": ec.push_time_s,
+        "push_time_spread_s": ec.push_time_spread_s,
         "post_window_s": ec.post_window_s,
         "control_dt_s": timing.dt,
         "vel_threshold_mps": ec.vel_threshold_mps,

@@ -1,9 +1,11 @@
 """One evaluation chunk: E batched G1 envs walk under a fixed command, get one push each, and are recorded.
 
 ``run_chunk(job, progress)`` is what a worker process runs (services/eval/pool.py); it builds the env and the
-controller, steps ``Timing.total_steps`` control steps, applies each env's Δv in its heading frame just before
-step ``push_step`` and returns per-trial traces: fall step, planar velocity error, tilt (attitude error), roll and
-pitch rates, and on request the dynamics features z_t and joint positions / velocities.
+controller and steps until every trial's window of ``Timing.total_steps`` control steps has passed. Trial t's
+window starts ``push_offsets`` steps after the reset, so the pushes of a cell meet the gait at different phases.
+Each env's Δv is applied in its heading frame just before window step ``push_step``. It returns per-trial traces
+over the windows: fall step, planar velocity error, tilt (attitude error), roll and pitch rates, and on request
+the dynamics features z_t and joint positions / velocities.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config, config_from_dict
-from common.eval.protocol import DIRECTIONS, Timing
+from common.eval.protocol import DIRECTIONS, Timing, push_offsets
 
 SCRIPTED = ("scripted:stand",)
 Controller = Callable[[np.ndarray], np.ndarray]
@@ -136,7 +138,7 @@ def eval_env_config(cfg: Config, timing: Timing) -> Config:
         cfg.env,
         push_dv_start=0.0,
         push_dv_end=0.0,
-        episode_length_s=max(cfg.env.episode_length_s, (timing.total_steps + 10) * timing.dt),
+        episode_length_s=max(cfg.env.episode_length_s, (timing.total_steps + timing.spread_steps + 10) * timing.dt),
     )
     return dataclasses.replace(cfg, env=env)
 
@@ -158,45 +160,53 @@ def run_chunk(job: Mapping[str, Any], progress: Callable[[int], None]) -> dict[s
     dirs = np.array([DIRECTIONS[d] for d in chunk["direction"]], np.float64)  # [E, 2] heading frame
     dv = np.asarray(chunk["dv"], np.float64)  # [E]
     E, T, feats = len(dv), timing.total_steps, bool(chunk["features"])
+    off = push_offsets(chunk["trial"], cfg.eval.trials, timing.spread_steps)  # [E] window start after reset
     env = G1Env(cfg, num_envs=E, seed=int(chunk["seed"]), randomise=cfg.eval.randomise, kinematic=feats)
     try:
         act, command = make_controller(str(job["controller"]), cfg, env.obs_dim, env.A)
         env.reset_envs(np.arange(E), np.tile(command, (E, 1)))
         obs, _ = env.observe()
-        out = {k: np.zeros((E, T), np.float32) for k in ("vel_err", "att_err", "roll_rate", "pitch_rate")}
+        # unrecorded samples stay NaN: they exist only after a trial's fall, where the reduction masks anyway
+        out = {k: np.full((E, T), np.nan, np.float32) for k in ("vel_err", "att_err", "roll_rate", "pitch_rate")}
         if feats:
-            out["z"] = np.zeros((E, T, 16), np.float32)
-            out["qj"] = np.zeros((E, T, 58), np.float32)
-        fall_step = np.full(E, -1, np.int64)
+            out["z"] = np.full((E, T, 16), np.nan, np.float32)
+            out["qj"] = np.full((E, T, 58), np.nan, np.float32)
+        fall_step = np.full(E, -1, np.int64)  # window step of the fall; 0 for a fall before the window began
         jsl = np.r_[
             np.arange(KIN_LAYOUT["qpos_j"].start, KIN_LAYOUT["qpos_j"].stop),
             np.arange(KIN_LAYOUT["qvel_j"].start, KIN_LAYOUT["qvel_j"].stop),
         ]
-        for k in range(T):
-            if k == timing.push_step:
-                yaw = yaw_of(env.state[:, env.base_quat])  # [E]
+        rows, done = np.arange(E), 0  # done: trial steps reported to progress so far
+        for k in range(T + int(off.max(initial=0))):
+            j = k - off  # [E] each trial's window step
+            due = np.flatnonzero(j == timing.push_step)
+            if due.size:
+                yaw = yaw_of(env.state[due, env.base_quat])  # [n]
                 c, s = np.cos(yaw), np.sin(yaw)
-                dx, dy = dirs[:, 0] * dv, dirs[:, 1] * dv
-                env.push(np.arange(E), np.stack([c * dx - s * dy, s * dx + c * dy, np.zeros(E)], axis=1))
+                dx, dy = dirs[due, 0] * dv[due], dirs[due, 1] * dv[due]
+                env.push(due, np.stack([c * dx - s * dy, s * dx + c * dy, np.zeros(due.size)], axis=1))
             res = env.step(act(obs))
             obs = res.obs
+            live = (j >= 0) & (j < T)  # [E] trials inside their window at this step
+            r, w = rows[live], j[live]
             d = env.diagnostics()
             err = d["base_linvel_h"][:, :2] - d["command"][:, :2]  # [E, 2] planar tracking error, heading frame
-            out["vel_err"][:, k] = np.linalg.norm(err, axis=1)
-            out["att_err"][:, k] = attitude_error(d["roll"], d["pitch"])
-            out["roll_rate"][:, k] = d["base_angvel_b"][:, 0]
-            out["pitch_rate"][:, k] = d["base_angvel_b"][:, 1]
+            out["vel_err"][r, w] = np.linalg.norm(err, axis=1)[live]
+            out["att_err"][r, w] = attitude_error(d["roll"], d["pitch"])[live]
+            out["roll_rate"][r, w] = d["base_angvel_b"][live, 0]
+            out["pitch_rate"][r, w] = d["base_angvel_b"][live, 1]
             if feats:
-                out["z"][:, k] = d["z"]
-                out["qj"][:, k] = d["kin"][:, jsl]
-            fall_step[(fall_step < 0) & res.fell] = k
+                out["z"][r, w] = d["z"][live]
+                out["qj"][r, w] = d["kin"][live][:, jsl]
+            new = (fall_step < 0) & res.fell & (j < T)
+            fall_step[new] = np.maximum(j[new], 0)
             if np.all(fall_step >= 0):  # every trial is decided; later samples would be masked anyway
-                for key in out:
-                    out[key][:, k + 1 :] = np.nan
-                progress(E * (T - 1 - k + (k % 10) + 1))
                 break
-            if k % 10 == 9 or k == T - 1:
-                progress(E * (10 if k % 10 == 9 else (k % 10) + 1))
+            if k % 10 == 9:  # progress in recorded trial steps: E x T in all, however early the chunk ends
+                n = int(np.clip(j + 1, 0, T).sum())
+                progress(n - done)
+                done = n
+        progress(E * T - done)
     finally:
         env.close()
     return {"fall_step": fall_step, **out}

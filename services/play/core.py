@@ -207,7 +207,8 @@ class Panel:
         c, s = np.cos(yaw), np.sin(yaw)
         dv_w = np.stack([c * dv_h[:, 0] - s * dv_h[:, 1], s * dv_h[:, 0] + c * dv_h[:, 1], np.zeros(E)], axis=1)
         env.push(np.arange(E), dv_w)
-        self.push_dv_w, self.push_step, self.push_text = dv_w[self.index], self.step_count, text
+        if np.any(dv_h[self.index] != 0.0):  # a push of other envs of the batch only is not drawn
+            self.push_dv_w, self.push_step, self.push_text = dv_w[self.index], self.step_count, text
 
     def step(self) -> None:
         if self.fell:
@@ -388,7 +389,7 @@ def eval_trial(
     """Render trial 0 of the lateral unified cell *as the evaluation ran it*: the same chunk (seed, batch of envs,
     every env's push) through the same steps, drawing only that trial's env. Its fall step equals the one in the
     evaluation's results for that trial."""
-    from common.eval.protocol import Timing
+    from common.eval.protocol import Timing, push_offsets
     from services.eval.rollout import eval_env_config
 
     t0 = time.perf_counter()
@@ -397,8 +398,13 @@ def eval_trial(
     chunk, index = representative_trial(cfg)
     dirs = np.array([DIRECTIONS[d] for d in chunk["direction"]], np.float64)  # [E, 2]
     dv = np.asarray(chunk["dv"], np.float64)
-    text = f"push {cfg.eval.sens_direction} {cfg.eval.dv_unified:.1f} m/s at {timing.push_step * timing.dt:.2f} s (red)"
-    pushes = {timing.push_step: (dirs * dv[:, None], text)}
+    off = push_offsets(chunk["trial"], cfg.eval.trials, timing.spread_steps)  # [E] as run_chunk: window starts
+    at = (timing.push_step + off[index]) * timing.dt
+    text = f"push {cfg.eval.sens_direction} {cfg.eval.dv_unified:.1f} m/s at {at:.2f} s (red)"
+    pushes = {  # every env of the chunk at its own step, as in the evaluation
+        timing.push_step + int(o): (np.where((off == o)[:, None], dirs * dv[:, None], 0.0), text) for o in set(off)
+    }
+    steps = int(off[index]) + timing.total_steps
     stride = frame_stride(fps, timing.dt)
     r = SceneRenderer(cfg.robot, width=width, height=height, camera=camera)
     panel = None
@@ -415,16 +421,17 @@ def eval_trial(
             label=label or label_of(spec),
             kinematic=bool(chunk["features"]),
         )
-        frames, render_s = _run([panel], timing.total_steps, stride, pushes, sink, progress)
+        frames, render_s = _run([panel], steps, stride, pushes, sink, progress)
     finally:
         if panel is not None:
             panel.close()
         r.close()
     return PlayResult(
         frames=frames,
-        steps=timing.total_steps,
+        steps=steps,
         fell_at_s=[(panel.fall_step + 1) * timing.dt if panel.fell else None],
-        fall_step=[panel.fall_step],
+        # in the trial's window, as run_chunk's fall_step (0: a fall before the window began)
+        fall_step=[max(panel.fall_step - int(off[index]), 0) if panel.fell else -1],
         render_s=render_s,
         wall_s=time.perf_counter() - t0,
     )
