@@ -16,7 +16,7 @@ from common.config import Config, RobotConfig
 
 app = typer.Typer(
     help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking, survival in training "
-    "conditions; compare runs' curves.",
+    "conditions, push recovery as a run trains; compare runs' curves.",
     no_args_is_help=True,
 )
 
@@ -315,6 +315,48 @@ def sensitivity(
         )
     typer.echo((out_dir / "sensitivity.md").read_text())
     typer.echo(f"wrote {out_dir / 'sensitivity.json'}, {out_dir / 'fig5_sensitivity.png'}")
+
+
+@app.command("progress")
+def progress(
+    run_dir: Path = typer.Argument(..., help="a training run directory (its checkpoints/ and config.toml)"),
+    every: float = typer.Option(2e6, "--every", help="env steps at least between two points"),
+    watch: bool = typer.Option(False, "--watch", help="keep taking points as the run writes checkpoints"),
+    poll_s: float = typer.Option(60.0, "--poll", help="--watch: seconds between looks at the checkpoints"),
+    until: float | None = typer.Option(
+        None, "--until", help="--watch: stop after a point at this many env steps (default: the run's total_steps)"
+    ),
+    source: list[Path] | None = typer.Option(
+        None, "--from", help="further directories of this run's checkpoints (e.g. copies kept aside)"
+    ),
+    out: Path | None = typer.Option(None, "--out", "-o", help="output directory (default: RUN_DIR/eval_progress)"),
+    workers: int = typer.Option(1, "--workers", help="worker processes (0: in this process)"),
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """The push protocol on a run's checkpoints as it trains, a point every --every env steps: success against
+    env steps per Δv and per direction (progress.json, .md, .png). Defaults: 8 trials, Δv 0.5 / 1.0 / 1.5 m/s."""
+    from services.eval.progress import DEFAULT_OVERRIDES, ProgressWatcher
+
+    cfg_file = config or run_dir / "config.toml"
+    if not cfg_file.is_file():
+        typer.secho(f"{run_dir}: no config.toml (pass --config)", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    if not every > 0 or not poll_s > 0:
+        typer.secho("--every and --poll must be > 0", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    cfg = resolve_config(cfg_file, [*DEFAULT_OVERRIDES, *(set_ or [])])
+    out_dir = out or run_dir / "eval_progress"
+    with _progress() as factory:
+        w = ProgressWatcher(
+            cfg, run_dir, out_dir, every=every, workers=workers, sources=source or (), progress_factory=factory
+        )
+        if watch:
+            w.watch(poll_s=poll_s, until_steps=int(until if until is not None else cfg.run.total_steps))
+        else:
+            w.pass_once()
+    typer.echo((out_dir / "progress.md").read_text() if (out_dir / "progress.md").is_file() else "no points")
+    typer.echo(f"wrote {out_dir / 'progress.json'}, {out_dir / 'progress.md'}, {out_dir / 'progress.png'}")
 
 
 @app.command("curves")

@@ -117,8 +117,10 @@ def evaluate_push(
     workers: int,
     labels: Sequence[str] | None = None,
     progress_factory: Callable[[str, int], Progress] | None = None,
+    figure: bool = True,
 ) -> dict[str, Any]:
-    """Table I for each controller: writes push.json, push.md and fig4_push_recovery.png under ``out_dir``."""
+    """Table I for each controller: writes push.json, push.md and (``figure``) fig4_push_recovery.png under
+    ``out_dir``."""
     timing = proto.Timing.from_config(cfg.eval, cfg.robot.control_dt)
     chunks = proto.plan_chunks(cfg.eval, envs_per_chunk=cfg.eval.envs_per_worker)
     mass = robot_mass(cfg)
@@ -146,6 +148,8 @@ def evaluate_push(
         eval_plots.sweep_markdown(cfg.eval.dv_sweep, {n: r["sweep"]["success_rate"] for n, r in reports.items()}),
     ]
     atomic_write(out_dir / "push.md", "\n".join(md))
+    if not figure:
+        return doc
     t = next(iter(series.values()))["t"]
     eval_plots.plot_recovery_timeseries(
         out_dir / "fig4_push_recovery.png",

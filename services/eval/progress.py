@@ -1,0 +1,274 @@
+"""``adp eval progress``: the push-recovery protocol on a run's checkpoints as training goes, one point every
+``every`` env steps, drawn as success against env steps.
+
+A training run keeps only its newest few checkpoints (``run.keep_checkpoints``), so a point has to be taken
+while its checkpoint exists. The watcher copies a due checkpoint out of the run before it evaluates it (the
+learner may delete the original at any time), validates the copy (digest), and removes it after. Each point's
+full report stays under ``points/<checkpoint>/push.{json,md}``; ``progress.json`` / ``.md`` / ``.png`` hold the
+summary and are rewritten atomically after every point, so an interrupted watcher resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.config import Config
+from common.store.atomic import atomic_write_text
+from common.store.checkpoint import CheckpointError, checkpoint_iteration, list_checkpoints, load_checkpoint
+from services.eval.core import Progress, evaluate_push, jsonable, protocol_json
+
+log = logging.getLogger(__name__)
+
+# What a progress point costs by default: 8 trials x 4 directions x 3 magnitudes, about 3 min on one spare core.
+DEFAULT_OVERRIDES = ("eval.trials=8", "eval.dv_sweep=[0.5, 1.0, 1.5]", "eval.dv_unified=1.5")
+
+
+def due_checkpoints(candidates: Sequence[tuple[int, int]], evaluated: Sequence[int], every: float) -> list[int]:
+    """Which checkpoints to evaluate next, as indices into ``candidates`` [(iteration, env_steps)], oldest first:
+    walking up in env steps, each one at least ``every`` env steps past the last point taken (the evaluated
+    points' env steps) or the first of all when none was taken."""
+    if not every > 0.0:
+        raise ValueError(f"every must be > 0 env steps, got {every}")
+    last = max(evaluated) if evaluated else -math.inf
+    out = []
+    for i in sorted(range(len(candidates)), key=lambda i: candidates[i][1]):
+        steps = candidates[i][1]
+        if steps >= last + every:
+            out.append(i)
+            last = steps
+    return out
+
+
+def checkpoint_env_steps(payload: Mapping[str, Any]) -> int:
+    """The env steps the learner had consumed when it wrote this checkpoint (its ``counters.env_steps``)."""
+    try:
+        return int(payload["learner"]["counters"]["env_steps"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"no learner.counters.env_steps ({type(e).__name__}: {e})") from e
+
+
+def progress_point(report: Mapping[str, Any], *, name: str, iteration: int, env_steps: int) -> dict[str, Any]:
+    """One row of progress.json from a checkpoint's ``push_report``."""
+    sweep = report["sweep"]
+    return {
+        "checkpoint": name,
+        "iteration": int(iteration),
+        "env_steps": int(env_steps),
+        "dv": [float(v) for v in sweep["dv"]],
+        "success_by_dv": [float(v) for v in sweep["success_rate"]],
+        "per_direction_by_dv": {d: [float(v) for v in vs] for d, vs in sweep["per_direction"].items()},
+        "success_rate": float(report["success_rate"]),
+        "unified_by_direction": {d: float(c["success_rate"]) for d, c in report["unified"].items()},
+        "recovery_time_s": float(report["recovery_time_s"]),
+        "vel_error_mps": float(report["vel_error_mps"]),
+        "fell_before_push": int(report["fell_before_push"]),
+    }
+
+
+def progress_markdown(doc: Mapping[str, Any]) -> str:
+    """The summary table: one row per point, oldest first."""
+    proto, points = doc["protocol"], doc["points"]
+    dvs = list(points[0]["dv"]) if points else list(proto["dv_sweep_mps"])
+    dirs = list(proto["directions"])
+    head = [
+        "# Push recovery during training (`adp eval progress`)\n",
+        f"{proto['trials_per_cell']} trials per (direction, Δv) cell, directions {', '.join(dirs)}, pushes spread "
+        f"over {proto.get('push_time_spread_s', 0.0)} s of the gait cycle; success = no fall in "
+        f"{proto['post_window_s']} s after the push. Unified Δv = {proto['dv_unified_mps']} m/s.\n",
+        "| env steps | checkpoint | "
+        + " | ".join(f"success @ {v:g} m/s (%)" for v in dvs)
+        + f" | {' / '.join(dirs)} @ {proto['dv_unified_mps']:g} m/s (%) | recovery time (s) | vel. error (m/s) |",
+        "|---:|---|" + "---:|" * len(dvs) + "---|---:|---:|",
+    ]
+    rows = []
+    for p in points:
+        per = " / ".join(f"{100 * p['unified_by_direction'].get(d, math.nan):.0f}" for d in dirs)
+        rows.append(
+            f"| {p['env_steps'] / 1e6:.2f}M | {p['checkpoint']} | "
+            + " | ".join(f"{100 * s:.1f}" for s in p["success_by_dv"])
+            + f" | {per} | {p['recovery_time_s']:.2f} | {p['vel_error_mps']:.2f} |"
+        )
+    tail = []
+    if doc.get("skipped"):
+        tail = ["\nSkipped checkpoints:\n", *(f"- {s['checkpoint']}: {s['reason']}" for s in doc["skipped"])]
+    return "\n".join([*head, *rows, *tail]) + "\n"
+
+
+def plot_progress(path: Path, doc: Mapping[str, Any]) -> Path:
+    """Left: direction-averaged success against env steps, one line per Δv. Right: each direction at the
+    unified Δv."""
+    from common.eval.plots import _pyplot, _save
+
+    plt = _pyplot()
+    points, proto = doc["points"], doc["protocol"]
+    x = [p["env_steps"] / 1e6 for p in points]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    dvs = points[0]["dv"] if points else []
+    for k, v in enumerate(dvs):
+        a.plot(x, [100 * p["success_by_dv"][k] for p in points], marker="o", label=f"Δv = {v:g} m/s")
+    for d in proto["directions"]:
+        b.plot(x, [100 * p["unified_by_direction"].get(d, math.nan) for p in points], marker="o", label=d)
+    a.set_title("direction-averaged success")
+    b.set_title(f"per direction at Δv = {proto['dv_unified_mps']:g} m/s")
+    for ax in (a, b):
+        ax.set_xlabel("env steps (M)")
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    a.set_ylabel("trials without a fall (%)")
+    fig.suptitle(f"push recovery during training ({proto['trials_per_cell']} trials per cell)")
+    return _save(plt, fig, path, dpi=110)
+
+
+@dataclass
+class ProgressWatcher:
+    """Evaluates due checkpoints of ``run_dir`` (and of ``sources``, e.g. an archive of copied checkpoints)."""
+
+    cfg: Config
+    run_dir: Path
+    out_dir: Path
+    every: float = 2e6
+    workers: int = 1
+    sources: Sequence[Path] = ()
+    progress_factory: Callable[[str, int], Progress] | None = None
+    doc: dict[str, Any] = field(init=False)
+    _steps_cache: dict[tuple[str, int, int], int] = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        from common.eval import protocol as proto
+        from services.eval.core import robot_mass
+
+        timing = proto.Timing.from_config(self.cfg.eval, self.cfg.robot.control_dt)
+        fresh = {"protocol": protocol_json(self.cfg, timing, robot_mass(self.cfg)), "points": [], "skipped": []}
+        self.doc = fresh
+        path = self.out_dir / "progress.json"
+        if path.is_file():
+            try:
+                old = json.loads(path.read_text())
+                if not (isinstance(old, dict) and isinstance(old.get("points"), list)):
+                    raise ValueError("no 'points' list")
+                if old.get("protocol") != json.loads(json.dumps(jsonable(fresh["protocol"]))):
+                    raise ValueError("written under another protocol (eval settings)")
+                self.doc = {**fresh, "points": old["points"], "skipped": list(old.get("skipped") or [])}
+            except (ValueError, TypeError) as e:  # a broken or foreign file is set aside, never lost
+                n = 0
+                while (aside := path.with_name(f"progress.json.{n}.old")).exists():
+                    n += 1
+                path.rename(aside)
+                log.warning("%s: %s; moved to %s and starting afresh", path, e, aside.name)
+
+    @property
+    def finished_steps(self) -> int:
+        return max((int(p["env_steps"]) for p in self.doc["points"]), default=-1)
+
+    def _candidates(self) -> list[tuple[Path, int, int]]:
+        """(path, iteration, env_steps) of every readable checkpoint not yet evaluated, one per iteration."""
+        done = {int(p["iteration"]) for p in self.doc["points"]} | {
+            int(s["iteration"]) for s in self.doc["skipped"] if "iteration" in s
+        }
+        seen: dict[int, tuple[Path, int, int]] = {}
+        for d in [self.run_dir / "checkpoints", *self.sources]:
+            for path in list_checkpoints(d):
+                it = checkpoint_iteration(path)
+                if it is None or it in done or it in seen:
+                    continue
+                steps = self._env_steps(path)
+                if steps is not None:
+                    seen[it] = (path, it, steps)
+        return sorted(seen.values(), key=lambda c: c[2])
+
+    def _env_steps(self, path: Path) -> int | None:
+        try:
+            st = path.stat()
+            key = (str(path), st.st_mtime_ns, st.st_size)
+            if key not in self._steps_cache:
+                self._steps_cache[key] = checkpoint_env_steps(load_checkpoint(path))
+            return self._steps_cache[key]
+        except FileNotFoundError:  # rotated away by the learner since it was listed
+            return None
+        except CheckpointError as e:
+            self._skip(path, checkpoint_iteration(path), str(e))
+            return None
+
+    def _skip(self, path: Path, iteration: int | None, reason: str) -> None:
+        log.warning("skipping %s: %s", path, reason)
+        entry: dict[str, Any] = {"checkpoint": path.name, "reason": reason}
+        if iteration is not None:
+            entry["iteration"] = iteration
+        self.doc["skipped"].append(entry)
+        self._write()
+
+    def _write(self) -> None:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.doc["points"].sort(key=lambda p: p["env_steps"])
+        atomic_write_text(self.out_dir / "progress.json", json.dumps(jsonable(self.doc), indent=2))
+        atomic_write_text(self.out_dir / "progress.md", progress_markdown(self.doc))
+        if self.doc["points"]:
+            plot_progress(self.out_dir / "progress.png", self.doc)
+
+    def pass_once(self, *, final_steps: float = math.inf) -> list[dict[str, Any]]:
+        """Evaluate every checkpoint due now, and the newest one if it has ``final_steps`` env steps or more (the
+        run's last checkpoint, however close to the point before); returns the new points."""
+        cands = self._candidates()
+        steps = [int(p["env_steps"]) for p in self.doc["points"]]
+        due = due_checkpoints([(c[1], c[2]) for c in cands], steps, self.every)
+        if cands and cands[-1][2] >= final_steps and len(cands) - 1 not in due:
+            due.append(len(cands) - 1)
+        new = []
+        for i in due:
+            path, it, env_steps = cands[i]
+            point = self._evaluate(path, it, env_steps)
+            if point is not None:
+                new.append(point)
+        return new
+
+    def _evaluate(self, path: Path, iteration: int, env_steps: int) -> dict[str, Any] | None:
+        work = self.out_dir / ".work"
+        work.mkdir(parents=True, exist_ok=True)
+        copy = work / path.name
+        try:
+            shutil.copyfile(path, copy)  # the learner may rotate the original away while we evaluate
+        except FileNotFoundError:
+            log.info("%s was rotated away before it could be copied", path)
+            return None
+        try:
+            try:
+                payload = load_checkpoint(copy)
+            except CheckpointError as e:
+                self._skip(path, iteration, str(e))
+                return None
+            label = f"{env_steps / 1e6:.2f}M"
+            point_dir = self.out_dir / "points" / path.stem
+            doc = evaluate_push(
+                self.cfg,
+                [str(copy)],
+                point_dir,
+                workers=self.workers,
+                labels=[label],
+                progress_factory=self.progress_factory,
+                figure=False,
+            )
+            point = progress_point(
+                doc["checkpoints"][label], name=path.name, iteration=int(payload["iteration"]), env_steps=env_steps
+            )
+            self.doc["points"].append(point)
+            self._write()
+            return point
+        finally:
+            copy.unlink(missing_ok=True)
+
+    def watch(self, *, poll_s: float, until_steps: int, sleep: Callable[[float], None] = time.sleep) -> None:
+        """Take points as checkpoints appear until one at ``until_steps`` env steps or more has been taken."""
+        while True:
+            self.pass_once(final_steps=until_steps)
+            if self.finished_steps >= until_steps:
+                return
+            sleep(poll_s)

@@ -1,0 +1,131 @@
+"""``adp eval progress``: which checkpoints are due, and the watcher on real checkpoints and real G1 rollouts."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from common.config import Config, config_to_dict, load_config, to_toml
+from common.store.checkpoint import save_checkpoint
+from services.eval.progress import ProgressWatcher, due_checkpoints
+from services.learner.core import LearnerCore
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+# tiny protocol (the PD-stand settings of test_eval_protocol) and a tiny untrained policy
+SMALL = [
+    "eval.trials=2",
+    "eval.push_time_s=0.4",
+    "eval.post_window_s=0.6",
+    "eval.push_time_spread_s=0.2",
+    "eval.randomise=false",
+    "env.reset_joint_noise=0.0",
+    "eval.envs_per_worker=8",
+    "eval.directions=['+x', '+y']",
+    "eval.dv_sweep=[0.2, 0.4]",
+    "eval.dv_unified=0.4",
+    "ppo.actor_hidden=[16]",
+    "ppo.critic_hidden=[16]",
+]
+
+
+def test_due_checkpoints_by_hand() -> None:
+    # env steps 0.5, 1.4, 2.6, 2.9, 4.7 M (listed out of order), every 2M: the first, then the first >= 2.5M
+    # (2.6M), then the first >= 4.6M (4.7M)
+    cands = [(30, 2_600_000), (10, 500_000), (50, 4_700_000), (20, 1_400_000), (40, 2_900_000)]
+    assert [cands[i][0] for i in due_checkpoints(cands, [], 2e6)] == [10, 30, 50]
+    # a point already at 3.0M: nothing before 5.0M is due
+    assert due_checkpoints(cands, [3_000_000], 2e6) == []
+    assert [cands[i][0] for i in due_checkpoints(cands, [2_000_000], 2e6)] == [50]
+    with pytest.raises(ValueError, match="every"):
+        due_checkpoints(cands, [], 0.0)
+
+
+def _learner(cfg: Config) -> LearnerCore:
+    from common.env.env import G1Env
+
+    env = G1Env(cfg, num_envs=1, randomise=False)
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    env.close()
+    return learner
+
+
+def _save(learner: LearnerCore, cfg: Config, ckpts: Path, iteration: int, env_steps: int) -> Path:
+    learner.counters["env_steps"] = env_steps
+    return save_checkpoint(ckpts, iteration, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=99)
+
+
+def test_watcher_takes_due_points_skips_corrupt_and_resumes(tmp_path: Path) -> None:
+    cfg = load_config(None, SMALL)
+    run, out = tmp_path / "run", tmp_path / "run" / "eval_progress"
+    ckpts = run / "checkpoints"
+    learner = _learner(cfg)
+    for it, steps in ((10, 500_000), (20, 1_400_000), (30, 2_600_000)):
+        _save(learner, cfg, ckpts, it, steps)
+    (ckpts / "ckpt_000025.pt").write_bytes(b"not a checkpoint")  # a hostile file under a checkpoint name
+
+    w = ProgressWatcher(cfg, run, out, every=1e6, workers=0)
+    new = w.pass_once()
+    # 0.5M, then the first >= 1.5M: 2.6M (1.4M is too close)
+    assert [p["env_steps"] for p in new] == [500_000, 2_600_000]
+    doc = json.loads((out / "progress.json").read_text())
+    assert [p["iteration"] for p in doc["points"]] == [10, 30]
+    assert doc["skipped"][0]["iteration"] == 25 and "unreadable" in doc["skipped"][0]["reason"]
+    p = doc["points"][0]
+    assert p["dv"] == [0.2, 0.4] and set(p["unified_by_direction"]) == {"+x", "+y"}
+    assert all(0.0 <= s <= 1.0 for s in p["success_by_dv"])
+    assert doc["protocol"]["push_time_spread_s"] == 0.2
+    assert (out / "points" / "ckpt_000010" / "push.json").is_file()
+    assert not (out / "points" / "ckpt_000010" / "fig4_push_recovery.png").exists()
+    assert (out / "progress.png").read_bytes()[:8] == PNG_MAGIC
+    md = (out / "progress.md").read_text()
+    assert "| 0.50M | ckpt_000010.pt |" in md and "ckpt_000025.pt" in md
+    assert list((out / ".work").iterdir()) == []  # the copies evaluated are gone
+
+    # a second watcher resumes from progress.json: only the new checkpoint is due; the run's last one (3.9M)
+    # is taken although it is closer than --every to the point before
+    _save(learner, cfg, ckpts, 40, 3_700_000)
+    _save(learner, cfg, ckpts, 50, 3_900_000)
+    slept: list[float] = []
+    w2 = ProgressWatcher(cfg, run, out, every=1e6, workers=0)
+    w2.watch(poll_s=5.0, until_steps=3_900_000, sleep=slept.append)
+    doc = json.loads((out / "progress.json").read_text())
+    assert [p["iteration"] for p in doc["points"]] == [10, 30, 40, 50] and slept == []
+    assert len(doc["skipped"]) == 1  # the corrupt file is not tried again
+
+
+def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
+    cfg = load_config(None, SMALL)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "progress.json").write_text("{not json")
+    w = ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
+    assert w.doc["points"] == [] and w.pass_once() == []
+    assert (out / "progress.json.0.old").read_text() == "{not json"
+    # one written under other eval settings is set aside too, rather than mixed with new points; the first
+    # file set aside is kept
+    foreign = json.dumps({"protocol": {"trials_per_cell": 99}, "points": []})
+    (out / "progress.json").write_text(foreign)
+    ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
+    assert (out / "progress.json.1.old").read_text() == foreign and not (out / "progress.json").exists()
+    assert (out / "progress.json.0.old").read_text() == "{not json"
+
+
+def test_cli_progress_one_pass(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    cfg = load_config(None, SMALL)
+    run = tmp_path / "run"
+    _save(_learner(cfg), cfg, run / "checkpoints", 7, 1_000_000)
+    (run / "config.toml").write_text(to_toml(cfg))
+    sets = [x for s in SMALL if s.startswith("eval.") for x in ("--set", s)]
+    r = CliRunner().invoke(app, ["eval", "progress", str(run), "--workers", "0", *sets])
+    assert r.exit_code == 0, r.output
+    assert "| 1.00M | ckpt_000007.pt |" in r.output
+    assert (run / "eval_progress" / "progress.png").is_file()
+    r = CliRunner().invoke(app, ["eval", "progress", str(tmp_path / "nowhere")])
+    assert r.exit_code == 2 and "no config.toml" in r.output
