@@ -151,7 +151,9 @@ class EnvConfig:
         ("stand", "walk", "turn", "lateral", "backward", "run"),
     )
     command_modes_start: int = doc(
-        "command modes sampled from the start: the first of command_mode_order that the dataset has", 2
+        "command modes sampled from the start: the first of command_mode_order that the dataset has (a floor: "
+        "a run resumed with a larger value takes the extra modes at once)",
+        2,
     )
     command_curriculum_up: float = doc(
         "the next mode joins when the mean of exp(-(|v_xy error|^2 + yaw-rate error^2) / tracking_sigma) over "

@@ -380,6 +380,11 @@ def test_command_curriculum_adds_a_mode_when_tracking_is_good_after_the_hold() -
     for _ in range(10):  # tracks badly now: no further mode, none removed
         assert c.observe(30.0, 100) == 2
     assert c.quality == pytest.approx(0.3)
+    # resumed with a larger command_modes_start: the saved 2 modes become 3 at once, and the average restarts
+    c3 = CommandCurriculum(n_modes=4, active=3, up=0.6, hold=3, start=3)
+    assert c3.load(c.state()) and c3.active == 3 and (c3.q_sum, c3.q_count, c3.since) == (0.0, 0.0, 0)
+    c4 = CommandCurriculum(n_modes=4, active=1, up=0.6, hold=3, start=1)  # a floor below the saved count: no-op
+    assert c4.load(c.state()) and c4.active == 2 and c4.q_sum == pytest.approx(c.q_sum)
     c2 = CommandCurriculum(n_modes=2, active=2, up=0.0, hold=1)
     assert c2.observe(100.0, 100) == 2  # all modes in: nothing more joins
     assert CommandCurriculum(n_modes=2, active=1, up=0.1, hold=1).observe(0.0, 0) == 1  # no moving step: q = 0

@@ -344,7 +344,9 @@ class CommandCurriculum(_Stateful):
     last). One more mode joins each time the exponentially weighted mean tracking quality of the commanded
     motions (``tracking_quality`` over moving envs and steps, decay per chunk) reaches ``up``, at least ``hold``
     chunks after the last change; the average restarts after each change, so the new mode is measured too.
-    Modes never leave: a policy that tracks worse on a harder mode keeps training on it."""
+    Modes never leave: a policy that tracks worse on a harder mode keeps training on it. ``start`` modes are
+    sampled at least, also after ``load`` (a run resumed with a larger ``env.command_modes_start`` takes the
+    new modes at once; its average then restarts as when a mode joins)."""
 
     PREFIX: ClassVar[str] = "command"
     STATE: ClassVar[tuple[str, ...]] = ("active", "q_sum", "q_count", "since")
@@ -353,6 +355,7 @@ class CommandCurriculum(_Stateful):
     active: int
     up: float
     hold: int
+    start: int = 0
     decay: float = 0.9
     q_sum: float = 0.0
     q_count: float = 0.0
@@ -370,8 +373,12 @@ class CommandCurriculum(_Stateful):
         return self.active
 
     def load(self, state: Mapping[str, float]) -> bool:
-        """As ``_Stateful.load``; at most this run's ``n_modes`` modes (the dataset may have fewer now)."""
+        """As ``_Stateful.load``; at most this run's ``n_modes`` modes (the dataset may have fewer now), at least
+        ``start``."""
         had = super().load(state)
+        floor = min(self.start, self.n_modes)
+        if self.active < floor:
+            self.active, self.q_sum, self.q_count, self.since = floor, 0.0, 0.0, 0
         self.active = min(self.active, self.n_modes)
         return had
 

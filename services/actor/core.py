@@ -125,6 +125,7 @@ class ActorCore:
                 active=min(ec.command_modes_start, len(self.command_order)),
                 up=ec.command_curriculum_up,
                 hold=ec.command_curriculum_hold,
+                start=ec.command_modes_start,
             )
             self._set_command_modes(self.command_curriculum.active)
         # the velocity the curriculum's tracking quality compares with the command, averaged over the gait's sway
