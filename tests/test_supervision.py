@@ -320,3 +320,12 @@ def test_scale_limits_and_live_counts(tmp_path: Path) -> None:
         session.close()
         st.stop(grace_s=30.0)
     assert all(not c.running for c in st.children)
+
+
+def test_child_environment_sleeps_openmp_threads_unless_told_otherwise() -> None:
+    from services.stack.supervisor import child_environment
+
+    env = child_environment({"PATH": "/bin", "PYTHONUNBUFFERED": "0"})
+    assert env == {"PATH": "/bin", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    mine = child_environment({"OMP_WAIT_POLICY": "ACTIVE", "OMP_NUM_THREADS": "2"})  # the user's choice wins
+    assert (mine["OMP_WAIT_POLICY"], mine["OMP_NUM_THREADS"]) == ("ACTIVE", "2")

@@ -119,6 +119,18 @@ def run_transport(run_dir: Path, port: int) -> TransportConfig | None:
     return transport
 
 
+def child_environment(parent: Mapping[str, str]) -> dict[str, str]:
+    """The environment of every child service: the parent's, unbuffered output, and OpenMP threads that sleep
+    rather than spin at a barrier (OMP_WAIT_POLICY=PASSIVE): the children share the cores, and a torch
+    thread spinning while it waits takes a core from the physics. One OpenMP thread each unless the parent
+    says otherwise. Values the parent sets win."""
+    env = dict(parent)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return env
+
+
 def adp_argv() -> list[str]:
     """How to run the ``adp`` CLI as a child with this interpreter (works without the console script on PATH)."""
     return [sys.executable, "-m", "cli.main"]
@@ -180,7 +192,7 @@ class EmbeddedStack:
     def _popen(self, sid: str, argv: list[str]) -> tuple[subprocess.Popen[bytes], IO[bytes]]:
         self.log_path(sid).parent.mkdir(parents=True, exist_ok=True)
         log_file = open(self.log_path(sid), "ab")  # noqa: SIM115 - closed in stop() or at a restart
-        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+        env = child_environment(os.environ)
         proc = subprocess.Popen(
             argv, stdout=log_file, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )  # own group: Ctrl-C reaches us, not them
