@@ -267,10 +267,14 @@ def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> N
     """The representative lateral push of each checkpoint, rendered from the same rollout as the evaluation's."""
     import re
 
-    from services.play.core import eval_trial
+    from common.eval.protocol import Timing, push_offsets
+    from services.play.core import eval_trial, representative_trial
     from services.play.video import VideoWriter
 
-    steps = int(round((cfg.eval.push_time_s + cfg.eval.post_window_s) / cfg.robot.control_dt))
+    timing = Timing.from_config(cfg.eval, cfg.robot.control_dt)
+    chunk, index = representative_trial(cfg)
+    off = int(push_offsets(chunk["trial"], cfg.eval.trials, timing.spread_steps)[index])
+    steps = off + timing.total_steps  # the clip runs from the reset to the end of the trial's window
     with _progress() as factory:
         for spec, name in zip(specs, names, strict=True):
             path = out_dir / (re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") + ".mp4")
@@ -351,10 +355,11 @@ def progress(
         w = ProgressWatcher(
             cfg, run_dir, out_dir, every=every, workers=workers, sources=source or (), progress_factory=factory
         )
+        last = int(until if until is not None else cfg.run.total_steps)  # the run's last checkpoint is always taken
         if watch:
-            w.watch(poll_s=poll_s, until_steps=int(until if until is not None else cfg.run.total_steps))
+            w.watch(poll_s=poll_s, until_steps=last)
         else:
-            w.pass_once()
+            w.pass_once(final_steps=last)
     typer.echo((out_dir / "progress.md").read_text() if (out_dir / "progress.md").is_file() else "no points")
     typer.echo(f"wrote {out_dir / 'progress.json'}, {out_dir / 'progress.md'}, {out_dir / 'progress.png'}")
 

@@ -3,6 +3,8 @@ chunk, behaviour log-probs, the ADP reward from a real discriminator, bad weight
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -250,3 +252,9 @@ def test_the_curriculum_state_goes_actor_learner_checkpoint_fresh_actor() -> Non
     assert b.curriculum_state() == mine and b.counters["curriculum_adopted_total"] == 1
     a.close()
     b.close()
+    # resumed with a larger env.command_modes_start: the saved 2 command modes become 4 at once
+    more = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, command_modes_start=4))
+    c = ActorCore(more, "cur-c", num_envs=E, seed=3)
+    c.load_weights(weights)
+    assert c.curriculum_state()["command/active"] == 4 and c.env.commands.active.sum() == 4
+    c.close()

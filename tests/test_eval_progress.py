@@ -74,8 +74,10 @@ def test_watcher_takes_due_points_skips_corrupt_and_resumes(tmp_path: Path) -> N
     assert [p["iteration"] for p in doc["points"]] == [10, 30]
     assert doc["skipped"][0]["iteration"] == 25 and "unreadable" in doc["skipped"][0]["reason"]
     p = doc["points"][0]
-    assert p["dv"] == [0.2, 0.4] and set(p["unified_by_direction"]) == {"+x", "+y"}
-    assert all(0.0 <= s <= 1.0 for s in p["success_by_dv"])
+    full = json.loads((out / "points" / "ckpt_000010" / "push.json").read_text())["checkpoints"]["0.50M"]
+    assert p["dv"] == [0.2, 0.4] and p["success_by_dv"] == full["sweep"]["success_rate"]
+    assert p["unified_by_direction"] == {d: c["success_rate"] for d, c in full["unified"].items()}
+    assert full["checkpoint"] == str(ckpts / "ckpt_000010.pt")  # the original, not the deleted copy
     assert doc["protocol"]["push_time_spread_s"] == 0.2
     assert (out / "points" / "ckpt_000010" / "push.json").is_file()
     assert not (out / "points" / "ckpt_000010" / "fig4_push_recovery.png").exists()
@@ -88,12 +90,33 @@ def test_watcher_takes_due_points_skips_corrupt_and_resumes(tmp_path: Path) -> N
     # is taken although it is closer than --every to the point before
     _save(learner, cfg, ckpts, 40, 3_700_000)
     _save(learner, cfg, ckpts, 50, 3_900_000)
+    first = (out / "points" / "ckpt_000010" / "push.json").stat().st_mtime_ns
     slept: list[float] = []
     w2 = ProgressWatcher(cfg, run, out, every=1e6, workers=0)
     w2.watch(poll_s=5.0, until_steps=3_900_000, sleep=slept.append)
     doc = json.loads((out / "progress.json").read_text())
     assert [p["iteration"] for p in doc["points"]] == [10, 30, 40, 50] and slept == []
     assert len(doc["skipped"]) == 1  # the corrupt file is not tried again
+    # resumed, not redone: the old file was read, not set aside, and the old points were not evaluated again
+    assert not list(out.glob("progress.json.*.old"))
+    assert (out / "points" / "ckpt_000010" / "push.json").stat().st_mtime_ns == first
+
+
+def test_a_policy_that_cannot_run_is_retried_then_skipped(tmp_path: Path) -> None:
+    cfg = load_config(None, SMALL)
+    run, out = tmp_path / "run", tmp_path / "out"
+    good = _learner(cfg)
+    # valid file and digest, but a policy for another observation size: the evaluation itself fails
+    obs, critic_obs, act = good.dims
+    bad = LearnerCore(cfg.ppo, cfg.reward, obs_dim=obs + 1, critic_obs_dim=critic_obs, action_dim=act)
+    _save(bad, cfg, run / "checkpoints", 5, 1_000_000)
+    w = ProgressWatcher(cfg, run, out, every=1e6, workers=0)
+    assert w.pass_once() == [] and w.doc["skipped"] == []  # a first failure may be a dead worker: try again
+    assert w.pass_once() == []
+    (entry,) = w.doc["skipped"]
+    assert entry["iteration"] == 5 and entry["env_steps"] == 1_000_000
+    assert "evaluation failed" in entry["reason"] and "2 times" in entry["reason"]
+    assert w.finished_steps == 1_000_000  # a skipped last checkpoint ends a --watch
 
 
 def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
@@ -104,13 +127,16 @@ def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
     w = ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
     assert w.doc["points"] == [] and w.pass_once() == []
     assert (out / "progress.json.0.old").read_text() == "{not json"
-    # one written under other eval settings is set aside too, rather than mixed with new points; the first
-    # file set aside is kept
-    foreign = json.dumps({"protocol": {"trials_per_cell": 99}, "points": []})
-    (out / "progress.json").write_text(foreign)
+    # one written under other settings is set aside too, rather than mixed with new points; so is one whose
+    # points are malformed; the files set aside before are kept
+    w._write()
+    doc = json.loads((out / "progress.json").read_text())
+    other = load_config(None, [*SMALL, "env.obs_noise=0.5"])  # the same eval keys, another env
+    ProgressWatcher(other, tmp_path / "run", out, every=1e6, workers=0)
+    assert json.loads((out / "progress.json.1.old").read_text()) == doc and not (out / "progress.json").exists()
+    (out / "progress.json").write_text(json.dumps({**doc, "points": [{"iteration": "x"}]}))
     ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
-    assert (out / "progress.json.1.old").read_text() == foreign and not (out / "progress.json").exists()
-    assert (out / "progress.json.0.old").read_text() == "{not json"
+    assert (out / "progress.json.2.old").is_file() and (out / "progress.json.0.old").read_text() == "{not json"
 
 
 def test_cli_progress_one_pass(tmp_path: Path) -> None:

@@ -137,25 +137,28 @@ def test_a_later_trial_is_pushed_later_in_its_own_window(tmp_path: Path) -> None
     """Trial 1 of 2 over a 0.4 s spread starts its window floor(1.5 / 2 * 20) = 15 steps after the reset: its
     trace is steps 15 ... of the same env run without a spread and pushed 15 steps later (independent run). The
     policy's actions follow the gait clock, so a window that started at the reset would differ."""
-    nets = ["ppo.actor_hidden=[16]", "ppo.critic_hidden=[16]", "eval.dv_sweep=[0.3]", "eval.dv_unified=0.3"]
-    spread = _cfg(*nets, "eval.directions=['+y']", "eval.push_time_spread_s=0.4")
-    late = _cfg(*nets, "eval.directions=['+y']", "eval.push_time_spread_s=0.0", "eval.push_time_s=0.7")
+    nets = ["ppo.actor_hidden=[16]", "ppo.critic_hidden=[16]", "eval.directions=['+y']"]
+    spread = _cfg(*nets, "eval.push_time_spread_s=0.4")
+    late = _cfg(*nets, "eval.push_time_spread_s=0.0", "eval.push_time_s=0.7")
     spec = _policy(tmp_path, spread)
-    one = {"chunk": 0, "seed": 7, "cell": np.array([0]), "direction": ["+y"], "dv": np.array([0.3]), "features": False}
 
-    def roll(cfg: Config) -> tuple[dict, proto.Timing]:
+    def roll(cfg: Config, dv: float) -> tuple[dict, proto.Timing]:
         t = proto.Timing.from_config(cfg.eval, cfg.robot.control_dt)
-        chunk = {**one, "trial": np.array([1])}
+        chunk = {"chunk": 0, "seed": 7, "cell": np.array([0]), "direction": ["+y"], "dv": np.array([dv])}
+        chunk |= {"features": False, "trial": np.array([1])}
         job = {"cfg": config_to_dict(cfg), "controller": spec, "chunk": chunk, "timing": dataclasses.asdict(t)}
         return run_chunk(job, lambda n: None), t
 
-    (a, timing), (b, tb) = roll(spread), roll(late)
-    assert timing.spread_steps == 20 and tb.push_step == timing.push_step + 15
-    T = timing.total_steps
-    np.testing.assert_allclose(a["att_err"][0], b["att_err"][0, 15 : 15 + T], atol=1e-6)
-    np.testing.assert_allclose(a["vel_err"][0], b["vel_err"][0, 15 : 15 + T], atol=1e-6)
-    assert not np.allclose(a["att_err"][0, : timing.push_step], b["att_err"][0, : timing.push_step], atol=1e-4)
-    assert a["fall_step"][0] == (b["fall_step"][0] - 15 if b["fall_step"][0] >= 0 else -1)
+    for dv in (0.3, 10.0):  # one it stands (no fall), one that topples it after the push
+        (a, timing), (b, tb) = roll(spread, dv), roll(late, dv)
+        assert timing.spread_steps == 20 and tb.push_step == timing.push_step + 15
+        T, p = timing.total_steps, timing.push_step
+        fa, fb = int(a["fall_step"][0]), int(b["fall_step"][0])
+        assert (fa, fb) == ((-1, -1) if dv < 1.0 else (fb - 15, fb)) and (dv < 1.0 or fa >= p)
+        last = T if fa < 0 else fa  # samples at and after a fall belong to the next episode
+        np.testing.assert_allclose(a["att_err"][0, :last], b["att_err"][0, 15 : 15 + last], atol=1e-6)
+        np.testing.assert_allclose(a["vel_err"][0, :last], b["vel_err"][0, 15 : 15 + last], atol=1e-6)
+        assert not np.allclose(a["att_err"][0, :p], b["att_err"][0, :p], atol=1e-4)
 
 
 def test_checkpoint_policy_runs(tmp_path: Path) -> None:

@@ -61,7 +61,7 @@ def push_offsets(trial: np.ndarray, trials: int, spread_steps: int) -> np.ndarra
     t = np.asarray(trial, np.int64)
     if trials < 1 or np.any(t < 0) or np.any(t >= trials):
         raise ValueError(f"trial indices must lie in [0, {trials})")
-    return np.floor((t + 0.5) / trials * spread_steps).astype(np.int64)
+    return ((2 * t + 1) * int(spread_steps)) // (2 * trials)  # = floor((t + 0.5) / n * S), exactly in integers
 
 
 def cells(ec: EvalConfig) -> list[tuple[str, float]]:

@@ -212,6 +212,7 @@ def evaluate_sensitivity(
                 :, timing.push_step - int(round(cfg.eval.sens_pre_s / timing.dt)) : timing.push_step
             ]
             flat = z.reshape(-1, z.shape[-1])
+            flat = flat[np.isfinite(flat).all(1)]  # a trial that fell before its window has no samples here
             ref = (flat.mean(0), np.maximum(flat.std(0), 1e-2))
         refs[name] = ref
     curves = proto.sensitivity_curves(runs, refs, cfg.eval, timing)

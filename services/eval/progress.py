@@ -29,6 +29,37 @@ log = logging.getLogger(__name__)
 
 # What a progress point costs by default: 8 trials x 4 directions x 3 magnitudes, about 3 min on one spare core.
 DEFAULT_OVERRIDES = ("eval.trials=8", "eval.dv_sweep=[0.5, 1.0, 1.5]", "eval.dv_unified=1.5")
+FORMAT, FORMAT_VERSION = "adp-eval-progress", 1
+MAX_FAILURES = 2  # evaluations of one checkpoint that may fail (a worker killed, say) before it is skipped
+POINT_KEYS = {"checkpoint": str, "iteration": int, "env_steps": int, "dv": list, "success_by_dv": list}
+
+
+def settings_digest(cfg: Config) -> str:
+    """A digest of everything that decides a point's trials: the robot, the env and the eval settings (not
+    where they are written or how many workers run them)."""
+    from common.config import config_to_dict
+    from common.store.checkpoint import digest
+
+    d = config_to_dict(cfg)
+    ev = {k: v for k, v in d["eval"].items() if k not in ("workers", "out_dir")}
+    return digest({"robot": d["robot"], "env": d["env"], "eval": ev})
+
+
+def check_progress_doc(doc: Any) -> str | None:
+    """Why a loaded progress.json cannot be resumed from, or None."""
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
+        return f"not an {FORMAT} v{FORMAT_VERSION} file"
+    if not isinstance(doc.get("points"), list) or not isinstance(doc.get("skipped"), list):
+        return "no 'points' / 'skipped' lists"
+    for p in doc["points"]:
+        if not isinstance(p, dict) or any(not isinstance(p.get(k), t) for k, t in POINT_KEYS.items()):
+            return f"a point lacks one of {sorted(POINT_KEYS)}"
+    for e in doc["skipped"]:
+        if not isinstance(e, dict) or not isinstance(e.get("checkpoint"), str):
+            return "a skipped entry is not {checkpoint, reason}"
+        if "iteration" in e and not isinstance(e["iteration"], int):
+            return "a skipped entry's iteration is not an integer"
+    return None
 
 
 def due_checkpoints(candidates: Sequence[tuple[int, int]], evaluated: Sequence[int], every: float) -> list[int]:
@@ -147,18 +178,28 @@ class ProgressWatcher:
         from services.eval.core import robot_mass
 
         timing = proto.Timing.from_config(self.cfg.eval, self.cfg.robot.control_dt)
-        fresh = {"protocol": protocol_json(self.cfg, timing, robot_mass(self.cfg)), "points": [], "skipped": []}
+        fresh = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "protocol": protocol_json(self.cfg, timing, robot_mass(self.cfg)),
+            "settings_digest": settings_digest(self.cfg),
+            "points": [],
+            "skipped": [],
+        }
+        fresh = json.loads(json.dumps(jsonable(fresh)))  # as it reads back from the file
         self.doc = fresh
+        self._failures: dict[int, int] = {}
+        shutil.rmtree(self.out_dir / ".work", ignore_errors=True)  # copies left by a watcher that was killed
         path = self.out_dir / "progress.json"
         if path.is_file():
             try:
                 old = json.loads(path.read_text())
-                if not (isinstance(old, dict) and isinstance(old.get("points"), list)):
-                    raise ValueError("no 'points' list")
-                if old.get("protocol") != json.loads(json.dumps(jsonable(fresh["protocol"]))):
-                    raise ValueError("written under another protocol (eval settings)")
-                self.doc = {**fresh, "points": old["points"], "skipped": list(old.get("skipped") or [])}
-            except (ValueError, TypeError) as e:  # a broken or foreign file is set aside, never lost
+                if (why := check_progress_doc(old)) is not None:
+                    raise ValueError(why)
+                if (old.get("protocol"), old.get("settings_digest")) != (fresh["protocol"], fresh["settings_digest"]):
+                    raise ValueError("written under other robot / env / eval settings")
+                self.doc = {**fresh, "points": old["points"], "skipped": old["skipped"]}
+            except (ValueError, TypeError, UnicodeDecodeError) as e:  # a broken or foreign file is set aside
                 n = 0
                 while (aside := path.with_name(f"progress.json.{n}.old")).exists():
                     n += 1
@@ -167,7 +208,10 @@ class ProgressWatcher:
 
     @property
     def finished_steps(self) -> int:
-        return max((int(p["env_steps"]) for p in self.doc["points"]), default=-1)
+        """The most env steps of a checkpoint taken or given up on (a skipped last checkpoint ends a watch too)."""
+        seen = [int(p["env_steps"]) for p in self.doc["points"]]
+        seen += [int(e["env_steps"]) for e in self.doc["skipped"] if isinstance(e.get("env_steps"), int)]
+        return max(seen, default=-1)
 
     def _candidates(self) -> list[tuple[Path, int, int]]:
         """(path, iteration, env_steps) of every readable checkpoint not yet evaluated, one per iteration."""
@@ -195,14 +239,18 @@ class ProgressWatcher:
         except FileNotFoundError:  # rotated away by the learner since it was listed
             return None
         except CheckpointError as e:
+            if not path.exists():  # rotated away while it was being read: not a bad file
+                return None
             self._skip(path, checkpoint_iteration(path), str(e))
             return None
 
-    def _skip(self, path: Path, iteration: int | None, reason: str) -> None:
+    def _skip(self, path: Path, iteration: int | None, reason: str, env_steps: int | None = None) -> None:
         log.warning("skipping %s: %s", path, reason)
         entry: dict[str, Any] = {"checkpoint": path.name, "reason": reason}
         if iteration is not None:
             entry["iteration"] = iteration
+        if env_steps is not None:
+            entry["env_steps"] = env_steps
         self.doc["skipped"].append(entry)
         self._write()
 
@@ -235,27 +283,38 @@ class ProgressWatcher:
         work.mkdir(parents=True, exist_ok=True)
         copy = work / path.name
         try:
-            shutil.copyfile(path, copy)  # the learner may rotate the original away while we evaluate
-        except FileNotFoundError:
-            log.info("%s was rotated away before it could be copied", path)
-            return None
-        try:
+            try:
+                shutil.copyfile(path, copy)  # the learner may rotate the original away while we evaluate
+            except FileNotFoundError:
+                log.info("%s was rotated away before it could be copied", path)
+                return None
             try:
                 payload = load_checkpoint(copy)
             except CheckpointError as e:
-                self._skip(path, iteration, str(e))
+                self._skip(path, iteration, str(e), env_steps)
                 return None
             label = f"{env_steps / 1e6:.2f}M"
             point_dir = self.out_dir / "points" / path.stem
-            doc = evaluate_push(
-                self.cfg,
-                [str(copy)],
-                point_dir,
-                workers=self.workers,
-                labels=[label],
-                progress_factory=self.progress_factory,
-                figure=False,
-            )
+            try:
+                doc = evaluate_push(
+                    self.cfg,
+                    [str(copy)],
+                    point_dir,
+                    workers=self.workers,
+                    labels=[label],
+                    progress_factory=self.progress_factory,
+                    figure=False,
+                )
+            except Exception as e:  # a policy that does not fit the env, or a worker that died: not the watcher
+                n = self._failures[iteration] = self._failures.get(iteration, 0) + 1
+                reason = f"evaluation failed ({type(e).__name__}: {e})"
+                if n >= MAX_FAILURES:
+                    self._skip(path, iteration, f"{reason}, {n} times", env_steps)
+                else:
+                    log.warning("%s: %s; trying again at the next pass", path, reason)
+                return None
+            doc["checkpoints"][label]["checkpoint"] = str(path)  # the original, not the copy that is gone
+            atomic_write_text(point_dir / "push.json", json.dumps(jsonable(doc), indent=2))
             point = progress_point(
                 doc["checkpoints"][label], name=path.name, iteration=int(payload["iteration"]), env_steps=env_steps
             )

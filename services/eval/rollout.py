@@ -200,7 +200,7 @@ def run_chunk(job: Mapping[str, Any], progress: Callable[[int], None]) -> dict[s
                 out["qj"][r, w] = d["kin"][live][:, jsl]
             new = (fall_step < 0) & res.fell & (j < T)
             fall_step[new] = np.maximum(j[new], 0)
-            if np.all(fall_step >= 0):  # every trial is decided; later samples would be masked anyway
+            if np.all((fall_step >= 0) | (j >= T - 1)):  # every trial fell or saw its window out
                 break
             if k % 10 == 9:  # progress in recorded trial steps: E x T in all, however early the chunk ends
                 n = int(np.clip(j + 1, 0, T).sum())

@@ -77,8 +77,8 @@ class PlayOptions:
 class PlayResult:
     frames: int
     steps: int
-    fell_at_s: list[float | None]  # per panel
-    fall_step: list[int]  # per panel, -1 if it stood (as run_chunk's fall_step)
+    fell_at_s: list[float | None]  # per panel: time of the fall since the reset (the clip's clock)
+    fall_step: list[int]  # per panel, -1 if it stood; eval_trial: in the trial's window, as run_chunk's fall_step
     render_s: float  # wall time spent rendering frames
     wall_s: float
 
