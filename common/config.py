@@ -567,6 +567,12 @@ class RunConfig:
         "<run dir>/tensorboard (needs the tensorboard package: pip install 'adp[tensorboard]')",
         False,
     )
+    eval_every_steps: float = doc(
+        "adp up also runs `adp eval progress` beside training at the lowest CPU priority: the push protocol on a "
+        "checkpoint every this many env steps, drawn in <run dir>/eval_progress/progress.png (0: off; "
+        "docs/evaluation.md)",
+        0.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -735,6 +741,8 @@ def check_config(cfg: Config) -> Config:
 
     Each pair is one whose disagreement otherwise shows up late or silently (docs/CONTRIBUTING.md, Config)."""
     r, d, e, disc, ppo = cfg.robot, cfg.dataset, cfg.env, cfg.discriminator, cfg.ppo
+    if not cfg.run.eval_every_steps >= 0.0:  # also refuses NaN
+        raise ConfigError(f"config key 'run.eval_every_steps' ({cfg.run.eval_every_steps}): must be >= 0 (0: off)")
     if substeps_of(r.control_dt, r.physics_dt) is None:
         raise ConfigError(
             f"config keys 'robot.control_dt' ({r.control_dt}) and 'robot.physics_dt' ({r.physics_dt}): "

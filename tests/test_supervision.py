@@ -329,3 +329,50 @@ def test_child_environment_sleeps_openmp_threads_unless_told_otherwise() -> None
     assert env == {"PATH": "/bin", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
     mine = child_environment({"OMP_WAIT_POLICY": "ACTIVE", "OMP_NUM_THREADS": "2"})  # the user's choice wins
     assert (mine["OMP_WAIT_POLICY"], mine["OMP_NUM_THREADS"]) == ("ACTIVE", "2")
+
+
+def test_the_stack_evaluator_runs_at_the_lowest_priority_and_takes_points(tmp_path: Path) -> None:
+    """run.eval_every_steps > 0: `adp eval progress --watch` runs beside the run at nice 19 (its autogroup too,
+    where the kernel has them), writes a point for the run's checkpoint, and is stopped with the stack."""
+    from common.config import config_to_dict, to_toml
+    from common.env.env import G1Env
+    from common.store.checkpoint import save_checkpoint
+    from services.learner.core import LearnerCore
+
+    cfg = load_config(
+        None,
+        [
+            "ppo.actor_hidden=[16]",
+            "ppo.critic_hidden=[16]",
+            "run.eval_every_steps=1000000",
+            "run.total_steps=1000000000",  # the watcher keeps watching until the stack stops it
+            "eval.trials=1",
+            "eval.push_time_s=0.2",
+            "eval.post_window_s=0.2",
+            "eval.directions=['+x']",
+            "eval.randomise=false",
+        ],
+    )
+    run = tmp_path / "run"
+    env = G1Env(cfg, num_envs=1, randomise=False)
+    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    env.close()
+    learner.counters["env_steps"] = 2_000_000
+    save_checkpoint(run / "checkpoints", 3, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1)
+    st = EmbeddedStack(cfg, run, endpoint="tcp/127.0.0.1:1", actors=0, secure=False)
+    run.mkdir(exist_ok=True)
+    st.config_path.write_text(to_toml(cfg))  # what start_control writes; this test starts no router
+    child = st.start_evaluator()
+    try:
+        with open(f"/proc/{child.proc.pid}/stat") as f:
+            assert int(f.read().rsplit(")", 1)[1].split()[16]) == 19  # field 19 of stat: nice
+        if Path(f"/proc/{child.proc.pid}/autogroup").exists():
+            assert Path(f"/proc/{child.proc.pid}/autogroup").read_text().split()[-1] == "19"
+        progress = run / "eval_progress" / "progress.json"
+        assert wait_until(lambda: progress.is_file() and "ckpt_000003.pt" in progress.read_text(), WAIT, 0.2), (
+            st.log_path("evaluator-0").read_text()[-2000:]
+        )
+        assert st.metrics()["evaluator_running"] == 1.0
+    finally:
+        st.stop(grace_s=10.0)
+    assert not child.running and st.metrics()["evaluator_running"] == 0.0

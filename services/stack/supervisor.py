@@ -40,10 +40,10 @@ from common.wire.zenoh_wrappers import MessageQueryable
 log = logging.getLogger(__name__)
 
 # Stop order: producers first, the learner before its inputs disappear so its last checkpoint is complete.
-STOP_ORDER = ("actor", "learner", "reward", "disc_trainer", "dataset")
+STOP_ORDER = ("evaluator", "actor", "learner", "reward", "disc_trainer", "dataset")
 CREDENTIALS_DAYS = 30  # a run's certificates; a resume makes new ones
 # Stateless servers the stack restarts after a crash; the others end the run when they die.
-RESTARTABLE = ("actor", "reward")
+RESTARTABLE = ("actor", "reward", "evaluator")
 
 
 @dataclass
@@ -131,6 +131,27 @@ def child_environment(parent: Mapping[str, str]) -> dict[str, str]:
     return env
 
 
+def lowest_priority(pid: int) -> bool:
+    """Nice 19 for a child and for its session's autogroup. The scheduler first shares the CPU between
+    autogroups (one per session: every child has its own), so nice alone would leave the child an equal share
+    beside the learner (docs/operations.md). True if both took; best effort, nothing raises."""
+    ok = True
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, 19)
+    except OSError:
+        ok = False
+    try:
+        Path(f"/proc/{pid}/autogroup").write_text("19")
+    except OSError:  # no autogroup scheduling here (or not allowed): nice alone then orders it
+        ok = False
+    return ok
+
+
+def evaluator_args(run_dir: Path, every_steps: float) -> list[str]:
+    """``adp`` arguments of the stack's evaluator: ``adp eval progress`` watching this run."""
+    return ["eval", "progress", str(run_dir), "--watch", "--every", f"{every_steps:g}", "--workers", "1"]
+
+
 def adp_argv() -> list[str]:
     """How to run the ``adp`` CLI as a child with this interpreter (works without the console script on PATH)."""
     return [sys.executable, "-m", "cli.main"]
@@ -196,6 +217,8 @@ class EmbeddedStack:
         proc = subprocess.Popen(
             argv, stdout=log_file, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )  # own group: Ctrl-C reaches us, not them
+        if sid.startswith("evaluator"):
+            lowest_priority(proc.pid)
         return proc, log_file
 
     def _spawn(self, role: str, sid: str, args: Sequence[str]) -> Child:
@@ -320,7 +343,23 @@ class EmbeddedStack:
         for role, sid, args in self.plan():
             self._spawn(role, sid, args)
         self.scale_actors(self.want_actors)
+        if self.cfg.run.eval_every_steps > 0:
+            self.start_evaluator()
         return self
+
+    def start_evaluator(self) -> Child:
+        """``adp eval progress --watch`` on this run at the lowest priority (``lowest_priority``); no router:
+        it reads the run's checkpoints and config.toml. Stopped first, restarted like an actor if it crashes."""
+        args = evaluator_args(self.run_dir, self.cfg.run.eval_every_steps)
+        argv = [*adp_argv(), *args, "--config", str(self.config_path)]
+        with self._lock:
+            if self._stopping.is_set():
+                raise RuntimeError("the stack is stopping: evaluator-0 not started")
+            proc, log_file = self._popen("evaluator-0", argv)
+            child = Child("evaluator", "evaluator-0", argv, proc, log_file)
+            self.children.append(child)
+        log.info("started evaluator-0 (pid %d)", proc.pid)
+        return child
 
     def live_actors(self) -> list[Child]:
         """Actor processes running now and not asked to stop (crashed ones and those stopping do not count)."""
