@@ -276,6 +276,9 @@ def test_scale_limits_and_live_counts(tmp_path: Path) -> None:
     assert st.endpoint.startswith("tls/")  # secure by default: only the run's certificates get in
     session = open_session(st.cfg.transport, mode="client", identity="admin")
     config = ("--config", str(st.config_path))  # the CLI presents the run's admin certificate
+    # wait for a first reply of the stack's queryable: a query sent before the route to it exists gets no reply
+    # at all, which CI on a loaded machine saw
+    assert wait_until(lambda: bool(stack_metrics(session)), WAIT, 0.05), "the stack's admin never answered"
 
     def scale(replicas: Any, role: str = "actor") -> dict[str, Any]:
         (ack,) = query_all(
