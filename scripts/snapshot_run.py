@@ -3,7 +3,8 @@
     python scripts/snapshot_run.py save RUN_DIR results/NAME     # copy what a resume needs into the repo
     python scripts/snapshot_run.py restore results/NAME RUN_DIR  # make a run directory `adp up --resume` takes
 
-``save`` copies ``config.toml``, ``summary.md``, ``learning_curves.png``, the newest *valid* learner checkpoint
+``save`` copies ``config.toml``, ``summary.md``, ``learning_curves.png``, ``eval_progress/`` (``adp eval progress``),
+the newest *valid* learner checkpoint
 (``checkpoints/``) and discriminator checkpoint (``disc/``), and ``metrics.jsonl`` and ``disc/metrics.jsonl``
 gzip-compressed (the plain file passes 10 MB after a few thousand updates); older checkpoints and logs stay out
 (git keeps every version of every file). Every file is written atomically. ``restore`` does the reverse, so the
@@ -25,6 +26,7 @@ from common.store.atomic import atomic_writer  # noqa: E402
 from common.store.checkpoint import load_latest  # noqa: E402
 
 PLAIN = ("config.toml", "summary.md", "learning_curves.png")
+TREES = ("eval_progress",)  # `adp eval progress` output: small files, and what its watcher resumes from
 CKPT_DIRS = ("checkpoints", "disc")
 METRICS = ("metrics.jsonl", "disc/metrics.jsonl")
 LIMIT = 10 * 1024 * 1024
@@ -34,6 +36,15 @@ def _copy(src: Path, dst: Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
     with src.open("rb") as f, atomic_writer(dst) as g:
         shutil.copyfileobj(f, g)
+
+
+def _copy_trees(src: Path, dst: Path) -> None:
+    """Every file of the TREES directories, except a watcher's working copies (``.work``)."""
+    for tree in TREES:
+        for p in sorted((src / tree).rglob("*")) if (src / tree).is_dir() else []:
+            rel = p.relative_to(src)
+            if p.is_file() and ".work" not in rel.parts:
+                _copy(p, dst / rel)
 
 
 def save(run: Path, dest: Path) -> None:
@@ -50,6 +61,7 @@ def save(run: Path, dest: Path) -> None:
             if old.name != path.name:
                 old.unlink()
         _copy(path, dest / sub / path.name)
+    _copy_trees(run, dest)
     for log in METRICS:  # the learner's per-update rows, the discriminator trainer's per-round rows
         if (run / log).is_file():
             (dest / log).parent.mkdir(parents=True, exist_ok=True)
@@ -71,6 +83,7 @@ def restore(src: Path, run: Path) -> None:
     for sub in CKPT_DIRS:
         for p in sorted((src / sub).glob("*.pt")) if (src / sub).is_dir() else []:
             _copy(p, run / sub / p.name)
+    _copy_trees(src, run)
     for log in METRICS:
         if (src / f"{log}.gz").is_file():
             (run / log).parent.mkdir(parents=True, exist_ok=True)
