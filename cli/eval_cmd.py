@@ -267,14 +267,10 @@ def _videos(cfg: Config, specs: list[str], names: list[str], out_dir: Path) -> N
     """The representative lateral push of each checkpoint, rendered from the same rollout as the evaluation's."""
     import re
 
-    from common.eval.protocol import Timing, push_offsets
-    from services.play.core import eval_trial, representative_trial
+    from services.play.core import eval_trial, eval_trial_steps
     from services.play.video import VideoWriter
 
-    timing = Timing.from_config(cfg.eval, cfg.robot.control_dt)
-    chunk, index = representative_trial(cfg)
-    off = int(push_offsets(chunk["trial"], cfg.eval.trials, timing.spread_steps)[index])
-    steps = off + timing.total_steps  # the clip runs from the reset to the end of the trial's window
+    steps = eval_trial_steps(cfg)  # the clip runs from the reset to the end of the trial's window
     with _progress() as factory:
         for spec, name in zip(specs, names, strict=True):
             path = out_dir / (re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") + ".mp4")

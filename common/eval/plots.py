@@ -255,3 +255,27 @@ def plot_survival(path: str | Path, doc: Mapping[str, Any]) -> Path:
     ax1.set_title("push trials (training pushes)")
     fig.suptitle(f"survival in training conditions: {doc['label']} (level {doc['cells'][0]['level']:g})")
     return _save(plt, fig, path, dpi=110)
+
+
+def plot_push_progress(path: str | Path, doc: Mapping[str, Any]) -> Path:
+    """``adp eval progress``'s figure of a progress.json document. Left: direction-averaged success against env
+    steps, one line per Δv. Right: each direction at the unified Δv."""
+    plt = _pyplot()
+    points, proto = doc["points"], doc["protocol"]
+    x = [p["env_steps"] / 1e6 for p in points]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    dvs = points[0]["dv"] if points else []
+    for k, v in enumerate(dvs):
+        a.plot(x, [100 * p["success_by_dv"][k] for p in points], marker="o", label=f"Δv = {v:g} m/s")
+    for d in proto["directions"]:
+        b.plot(x, [100 * p["unified_by_direction"].get(d, np.nan) for p in points], marker="o", label=d)
+    a.set_title("direction-averaged success")
+    b.set_title(f"per direction at Δv = {proto['dv_unified_mps']:g} m/s")
+    for ax in (a, b):
+        ax.set_xlabel("env steps (M)")
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    a.set_ylabel("trials without a fall (%)")
+    fig.suptitle(f"push recovery during training ({proto['trials_per_cell']} trials per cell)")
+    return _save(plt, fig, path, dpi=110)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Config
+from common.eval import plots as eval_plots
 from common.store.atomic import atomic_write_text
 from common.store.checkpoint import CheckpointError, checkpoint_iteration, list_checkpoints, load_checkpoint
 from services.eval.core import Progress, evaluate_push, jsonable, protocol_json
@@ -133,32 +134,6 @@ def progress_markdown(doc: Mapping[str, Any]) -> str:
     return "\n".join([*head, *rows, *tail]) + "\n"
 
 
-def plot_progress(path: Path, doc: Mapping[str, Any]) -> Path:
-    """Left: direction-averaged success against env steps, one line per Δv. Right: each direction at the
-    unified Δv."""
-    from common.eval.plots import _pyplot, _save
-
-    plt = _pyplot()
-    points, proto = doc["points"], doc["protocol"]
-    x = [p["env_steps"] / 1e6 for p in points]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    dvs = points[0]["dv"] if points else []
-    for k, v in enumerate(dvs):
-        a.plot(x, [100 * p["success_by_dv"][k] for p in points], marker="o", label=f"Δv = {v:g} m/s")
-    for d in proto["directions"]:
-        b.plot(x, [100 * p["unified_by_direction"].get(d, math.nan) for p in points], marker="o", label=d)
-    a.set_title("direction-averaged success")
-    b.set_title(f"per direction at Δv = {proto['dv_unified_mps']:g} m/s")
-    for ax in (a, b):
-        ax.set_xlabel("env steps (M)")
-        ax.set_ylim(-3, 103)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    a.set_ylabel("trials without a fall (%)")
-    fig.suptitle(f"push recovery during training ({proto['trials_per_cell']} trials per cell)")
-    return _save(plt, fig, path, dpi=110)
-
-
 @dataclass
 class ProgressWatcher:
     """Evaluates due checkpoints of ``run_dir`` (and of ``sources``, e.g. an archive of copied checkpoints)."""
@@ -260,7 +235,7 @@ class ProgressWatcher:
         atomic_write_text(self.out_dir / "progress.json", json.dumps(jsonable(self.doc), indent=2))
         atomic_write_text(self.out_dir / "progress.md", progress_markdown(self.doc))
         if self.doc["points"]:
-            plot_progress(self.out_dir / "progress.png", self.doc)
+            eval_plots.plot_push_progress(self.out_dir / "progress.png", self.doc)
 
     def pass_once(self, *, final_steps: float = math.inf) -> list[dict[str, Any]]:
         """Evaluate every checkpoint due now, and the newest one if it has ``final_steps`` env steps or more (the

@@ -374,6 +374,16 @@ def representative_trial(cfg: Config) -> tuple[dict[str, Any], int]:
     )
 
 
+def eval_trial_steps(cfg: Config) -> int:
+    """Control steps of ``eval_trial``'s clip: from the reset to the end of the representative trial's window
+    (its window starts ``push_offsets`` steps after the reset)."""
+    from common.eval.protocol import Timing, push_offsets
+
+    timing = Timing.from_config(cfg.eval, cfg.robot.control_dt)
+    chunk, index = representative_trial(cfg)
+    return int(push_offsets(chunk["trial"], cfg.eval.trials, timing.spread_steps)[index]) + timing.total_steps
+
+
 def eval_trial(
     cfg: Config,
     spec: str,

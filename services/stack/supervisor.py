@@ -225,6 +225,9 @@ class EmbeddedStack:
         argv = [*adp_argv(), "serve", *args, "--connect", self.endpoint, "--id", sid, "--config", str(self.config_path)]
         if self.metrics_ports:
             argv += ["--metrics-port", "0"]
+        return self._start_child(role, sid, argv)
+
+    def _start_child(self, role: str, sid: str, argv: list[str]) -> Child:
         with self._lock:
             if self._stopping.is_set():
                 raise RuntimeError(f"the stack is stopping: {sid} not started")
@@ -351,15 +354,7 @@ class EmbeddedStack:
         """``adp eval progress --watch`` on this run at the lowest priority (``lowest_priority``); no router:
         it reads the run's checkpoints and config.toml. Stopped first, restarted like an actor if it crashes."""
         args = evaluator_args(self.run_dir, self.cfg.run.eval_every_steps)
-        argv = [*adp_argv(), *args, "--config", str(self.config_path)]
-        with self._lock:
-            if self._stopping.is_set():
-                raise RuntimeError("the stack is stopping: evaluator-0 not started")
-            proc, log_file = self._popen("evaluator-0", argv)
-            child = Child("evaluator", "evaluator-0", argv, proc, log_file)
-            self.children.append(child)
-        log.info("started evaluator-0 (pid %d)", proc.pid)
-        return child
+        return self._start_child("evaluator", "evaluator-0", [*adp_argv(), *args, "--config", str(self.config_path)])
 
     def live_actors(self) -> list[Child]:
         """Actor processes running now and not asked to stop (crashed ones and those stopping do not count)."""
