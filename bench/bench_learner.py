@@ -103,7 +103,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     console = Console(width=130)
-    cfg = load_config(overrides=["ppo.method=vanilla", *args.overrides])
+    # one frame and no mirrored half: the raw baseline trains each sample once, so the ratio compares like work
+    # (with ppo.symmetry_augment, the default, the update does twice the samples; pass --set to measure that)
+    base = ["ppo.method=vanilla", "ppo.symmetry_augment=false"]
+    cfg = load_config(overrides=[*base, *args.overrides])
     p = cfg.ppo
     rng = np.random.default_rng(0)
     table = Table(

@@ -14,6 +14,7 @@ import dataclasses
 import tomllib
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -182,21 +183,23 @@ class EnvConfig:
     curriculum_step: float = doc("level change per rollout chunk", 0.02)
     # Pushes: instantaneous base velocity impulses dv (paper: Experiments); the max |dv| follows the level.
     push_interval_s: tuple[float, float] = doc("time between pushes ~ U(lo, hi) seconds", (5.0, 10.0))
-    push_dv_start: float = doc("max planar push |dv| in m/s at curriculum level 0 (0 with end: off)", 0.0)
+    push_dv_start: float = doc(
+        "max planar push |dv| in m/s at curriculum level 0 (pushes ~ U(0, max); 0 with end: off)", 1.0
+    )
     push_dv_end: float = doc("max planar push |dv| in m/s at curriculum level 1", 3.0)
     push_dv_z: float = doc("max vertical push |dv_z| in m/s (0: planar pushes only)", 0.0)
     push_curriculum: PushCurriculumMode = doc(
         "what sets the largest push: 'level' (the survival curriculum's level, with DR and noise) or 'success' (its "
         "own level p, max |dv| = push_dv_start + (push_dv_end - push_dv_start) p, following the fraction of "
         "pushes survived; common/env/curriculum.py PushCurriculum)",
-        "level",
+        "success",
     )
     push_success_window_s: float = doc(
         "a push of at least push_success_min_dv is failed by a fall within this many seconds, else survived", 2.0
     )
     push_success_min_dv: float = doc("pushes below this |dv| (m/s) are not counted as recovery trials", 0.25)
-    push_success_up: float = doc("the push level rises while at least this fraction of pushes is survived", 0.8)
-    push_success_down: float = doc("the push level falls while less than this fraction is survived", 0.6)
+    push_success_up: float = doc("the push level rises while at least this fraction of pushes is survived", 0.6)
+    push_success_down: float = doc("the push level falls while less than this fraction is survived", 0.45)
     push_curriculum_step: float = doc("push level change per rollout chunk ('success' mode)", 0.005)
     push_success_baseline: bool = doc(
         "'success' mode: the level follows the fraction of pushes survived divided by the chance of getting through "
@@ -224,7 +227,7 @@ class EnvConfig:
     obs_history: int = doc(
         "actor observation frames the policy sees, newest first (1: the current frame, the paper's actor input; "
         "H > 1 stacks the last H control steps' noisy frames, docs/actor.md)",
-        1,
+        5,
     )
     action_delay_steps: int = doc("action delay ~ U{0..x} control steps per env episode (0: none)", 1)
     # Reward-term weights, one per term of common/env/rewards.py, named as the term (task: r^G, reg: r^R).
@@ -322,7 +325,7 @@ class DatasetConfig:
         "the stand mode: false, quiet stance on both feet; true, stepping in place on the walking gait "
         "(dataset.walk_gait): its references step, and the env's gait_contact scores the clock at a zero command "
         "too, for every method, so a push meets a robot that is already stepping (docs/learner.md (o))",
-        False,
+        True,
     )
     walk_commands: tuple[tuple[float, float, float], ...] = doc(
         "forward walking commands (v_x, v_y, omega_z)",
@@ -386,7 +389,7 @@ class DiscriminatorConfig:
     input_clip: float = doc("clip normalised inputs to +-this (0: no clipping)", 10.0)
     symmetry_augment: bool = doc(
         "add the left-right mirror of every reference and policy window of a D batch (common/env/symmetry.py)",
-        False,
+        True,
     )
     lr: float = doc("Adam learning rate of D_phi", 5e-5)
     weight_decay: float = doc("Adam weight decay (L2) of D_phi's hidden layers", 1e-3)
@@ -471,7 +474,7 @@ class PPOConfig:
     symmetry_augment: bool = doc(
         "train each batch on its samples and their left-right mirrors (common/env/symmetry.py: observations, "
         "actions, same advantages and behaviour log-probs; the normalisers see both); doubles the update's work",
-        False,
+        True,
     )
     desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
     lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)
@@ -490,7 +493,9 @@ class PPOConfig:
     )
     max_nonfinite_in_row: int = doc("consecutive skipped (NaN/Inf) mini-batch updates that stop training", 10)
     num_threads: int = doc(
-        "torch.set_num_threads for the learner (0: leave torch's default; 1 shares cores with the actors best)", 1
+        "torch.set_num_threads for the learner (0: leave torch's default); 2: +13 % env steps/s in a 2-core training "
+        "run with symmetry augmentation, whose update is twice the work (README, Performance)",
+        2,
     )
     checkpoint_every: int = doc("save a checkpoint every this many updates (0: only at exit)", 50)
     keep_checkpoints: int = doc("checkpoints kept in the run directory (oldest removed)", 5)
@@ -834,13 +839,14 @@ def check_config(cfg: Config) -> Config:
                 f"({e.push_success_up}) and 'env.push_curriculum_step' ({e.push_curriculum_step}): need "
                 "0 <= down <= up <= 1 (a fraction of pushes) and a step > 0"
             )
-        if e.push_dv_end <= e.push_dv_start or "push" in e.events_off:
+        pushes_off = "push" in e.events_off or max(e.push_dv_start, e.push_dv_end) <= 0.0  # the default mode idles
+        if not pushes_off and e.push_dv_end <= e.push_dv_start:
             raise ConfigError(
-                "config key 'env.push_curriculum' ('success'): there are no pushes to grow (needs "
-                f"env.push_dv_end ({e.push_dv_end}) > env.push_dv_start ({e.push_dv_start}) and 'push' not in "
-                "env.events_off)"
+                "config key 'env.push_curriculum' ('success'): the pushes cannot grow (needs env.push_dv_end "
+                f"({e.push_dv_end}) > env.push_dv_start ({e.push_dv_start}); for no pushes set both to 0 or "
+                "env.events_off = ['push'])"
             )
-        if e.push_interval_s[0] < e.push_success_window_s:
+        if not pushes_off and e.push_interval_s[0] < e.push_success_window_s:
             raise ConfigError(
                 f"config keys 'env.push_interval_s' ({list(e.push_interval_s)}) and 'env.push_success_window_s' "
                 f"({e.push_success_window_s}): a push could land inside the last one's window and hide its trial "
@@ -899,6 +905,39 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         keys, value = parse_override(text)
         table = _merge(table, _nest(keys, value))
     return check_config(_build(Config, table))
+
+
+# Keys whose default changed after runs were stored, with the value those runs had before the key existed. A
+# stored config (a checkpoint's, a dataset manifest's) is written whole, so a key it lacks predates the key, and
+# the run behaved as this value says, not as today's default. Never applied to a user's partial file.
+STORED_BEFORE_KEY: dict[str, Any] = {
+    "env.action_scale_mode": "uniform",  # session 6: "effort" became the default
+    # session 13: the recipe of results/adp-steps-seed0 became the default (docs/learner.md (q)); each of these
+    # keys came in "off until measured", with the behaviour before it as its default
+    "env.obs_history": 1,
+    "env.push_curriculum": "level",
+    "env.push_dv_start": 0.0,
+    "env.push_success_up": 0.8,
+    "env.push_success_down": 0.6,
+    "dataset.stand_steps": False,
+    "ppo.symmetry_augment": False,
+    "discriminator.symmetry_augment": False,
+    "ppo.num_threads": 1,
+}
+
+
+def fill_stored(table: Mapping[str, Any], section: str | None = None) -> dict[str, Any]:
+    """A stored config table with every ``STORED_BEFORE_KEY`` key it lacks set to that value; ``section`` names
+    the table when it is one section (a dataset manifest's ``dataset``). Sections it lacks stay absent."""
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in table.items()}
+    for dotted, value in STORED_BEFORE_KEY.items():
+        sec, key = dotted.split(".", 1)
+        if section is not None:
+            if sec == section and key not in out:
+                out[key] = value
+        elif isinstance(out.get(sec), dict) and key not in out[sec]:
+            out[sec][key] = value
+    return out
 
 
 def config_from_dict(table: dict[str, Any]) -> Config:

@@ -71,6 +71,18 @@ def without_constraints(env: G1Env) -> G1Env:
     return env
 
 
+# The defaults the record was made under, where main's defaults have changed since (session 13, docs/learner.md
+# (q)): the record stays a check of the same physics and pipeline.
+RECORDED_WITH = (
+    'env.push_curriculum="level"',
+    "env.push_dv_start=0.0",
+    "env.push_success_up=0.8",
+    "env.push_success_down=0.6",
+    "env.obs_history=1",
+    "dataset.stand_steps=false",
+)
+
+
 def scenarios() -> dict[str, np.ndarray]:
     """{'<scenario>/<field>': [T, E, ...]} of two short rollouts, both without constraints.
 
@@ -81,6 +93,7 @@ def scenarios() -> dict[str, np.ndarray]:
     train = G1Env(
         load_config(
             overrides=[
+                *RECORDED_WITH,
                 "env.push_interval_s=[0.1, 0.2]",
                 "env.episode_length_s=0.3",
                 "env.curriculum=off",
@@ -95,7 +108,7 @@ def scenarios() -> dict[str, np.ndarray]:
     train.level = 0.7
     out = _run(without_constraints(train), STEPS, 1.0, "train", eval_calls=True)
     ev = G1Env(
-        load_config(overrides=["env.push_dv_start=0.0", "env.push_dv_end=0.0", "env.curriculum=off"]),
+        load_config(overrides=[*RECORDED_WITH, "env.push_dv_start=0.0", "env.push_dv_end=0.0", "env.curriculum=off"]),
         num_envs=2,
         seed=6,
         randomise=False,

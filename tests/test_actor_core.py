@@ -18,7 +18,7 @@ from common.wire import messages
 from common.wire import messages as wire
 from common.wire.codec import WireError
 from services.actor.core import LOCAL_INCARNATION, ActorCore
-from services.learner.core import LearnerCore
+from services.learner.core import LearnerCore, learner_for_task
 
 T, E = 6, 3
 
@@ -30,14 +30,13 @@ def _cfg(method: str = "vanilla") -> Config:
             "ppo.actor_hidden=[64, 32]",
             "ppo.critic_hidden=[64, 32]",
             "env.push_interval_s=[0.04, 0.06]",
+            'env.push_curriculum="level"',
         ]
     )
 
 
 def _learner(cfg: Config, core: ActorCore) -> LearnerCore:
-    return LearnerCore(
-        cfg.ppo, cfg.reward, obs_dim=core.env.obs_dim, critic_obs_dim=core.env.critic_obs_dim, action_dim=core.A, seed=0
-    )
+    return learner_for_task(cfg, seed=0)
 
 
 def test_chunk_from_learner_weights_passes_the_wire_and_the_learner() -> None:

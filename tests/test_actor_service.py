@@ -23,7 +23,7 @@ from services.actor.core import ActorCore
 from services.actor.service import actor_seed, run
 from services.discriminator.core import weights_body
 from services.discriminator.service import run as run_discriminator
-from services.learner.core import LearnerCore, policy_dims
+from services.learner.core import learner_for_task, policy_dims
 from services.runtime import ServiceRuntime
 
 WAIT = 120.0  # generous: the 2-core CI machine is shared
@@ -49,7 +49,7 @@ def _cfg(endpoint: str) -> Config:
 
 def _weights(cfg: Config) -> dict:
     obs_dim, critic_dim, action_dim = policy_dims(cfg)
-    core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=obs_dim, critic_obs_dim=critic_dim, action_dim=action_dim)
+    core = learner_for_task(cfg)
     return core.export_weights()
 
 

@@ -244,7 +244,7 @@ def test_amp_trainer_trains_on_kinematic_windows_and_replica_scores_them(
 
 def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_dataset: Path, services: Services) -> None:
     from services.actor.service import run as run_actor
-    from services.learner.core import LearnerCore, policy_dims
+    from services.learner.core import learner_for_task, policy_dims
 
     # no local dataset; a tiny tau keeps eq. 11 away from underflow for a random policy (the default 0.005 gives
     # exp(-0.005 * |z|^2) = 0 for its far out-of-distribution windows), so the comparison below is not 0 == 0
@@ -258,7 +258,7 @@ def test_dynamics_reward_actor_gets_clusters_over_zenoh(router: str, quick_datas
         assert tp.wait_until(lambda: "actor-dr" in {t.name for t in threading.enumerate()}, WAIT)
         ds = _dataset(services, cfg, quick_dataset)
         do, dc, da = policy_dims(cfg)
-        weights = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da).export_weights()
+        weights = learner_for_task(cfg).export_weights()
         body = None
         for _ in range(int(WAIT)):  # a put before the actor subscribed is lost: repeat until a chunk arrives
             tp.put_msg(side, tp.POLICY_WEIGHTS, "policy_weights", weights)

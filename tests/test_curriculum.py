@@ -79,7 +79,9 @@ def test_alive_term_is_one_except_on_a_fall() -> None:
 def test_actor_starts_at_level_zero_and_reports_it() -> None:
     from services.actor.core import ActorCore
 
-    cfg = load_config(None, ["env.push_interval_s=[0.02, 0.04]"])  # a push due every step or two at level > 0
+    cfg = load_config(
+        None, ["env.push_interval_s=[0.02, 0.04]", 'env.push_curriculum="level"', "env.push_dv_start=0.0"]
+    )  # a push due every step or two at level > 0
     actor = ActorCore(cfg, "curriculum-test", num_envs=4, seed=0)
     try:
         actor.init_policy(seed=0)
@@ -131,7 +133,9 @@ def test_push_trial_is_decided_at_the_window_in_the_real_env() -> None:
     first 4 steps and survived at step 5 = round(0.1 s / 0.02 s), the age read as the actor reads it."""
     from common.env.env import G1Env
 
-    env = G1Env(load_config(None, ["env.push_dv_end=0.0"]), num_envs=2, seed=0, randomise=False)
+    env = G1Env(
+        load_config(None, ["env.push_dv_start=0.0", "env.push_dv_end=0.0"]), num_envs=2, seed=0, randomise=False
+    )
     try:
         env.push(np.arange(2), np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]))
         decided = []
@@ -234,7 +238,7 @@ def test_push_success_curriculum_sets_the_push_size_and_reports_it() -> None:
     # pushes due every step or two; the perturbation level is 1 (curriculum off: pushes up to 3 m/s in level
     # mode), so the push size comes from the push level alone
     over = ["env.push_interval_s=[0.02, 0.04]", "env.push_success_window_s=0.02", "env.curriculum=off"]
-    cfg = load_config(None, [*over, 'env.push_curriculum="success"'])
+    cfg = load_config(None, [*over, 'env.push_curriculum="success"', "env.push_dv_start=0.0"])
     actor = ActorCore(cfg, "push-curriculum", num_envs=16, seed=0)
     try:
         actor.init_policy(seed=0)
@@ -280,8 +284,8 @@ def test_push_curriculum_config_is_checked() -> None:
     bad = [
         ['env.push_curriculum="success"', "env.push_success_down=0.9", "env.push_success_up=0.8"],
         ['env.push_curriculum="success"', "env.push_curriculum_step=0.0"],
-        ['env.push_curriculum="success"', "env.push_dv_end=0.0"],
-        ['env.push_curriculum="success"', 'env.events_off=["push"]'],
+        ['env.push_curriculum="success"', "env.push_dv_end=0.5"],  # below push_dv_start (1.0): cannot grow
+        ['env.push_curriculum="success"', "env.push_dv_end=1.0"],
         ['env.push_curriculum="success"', "env.push_interval_s=[1.0, 2.0]"],  # inside the 2 s window
         ["env.push_success_window_s=0.0"],
         ["env.push_success_min_dv=0.0"],
@@ -289,7 +293,10 @@ def test_push_curriculum_config_is_checked() -> None:
     for over in bad:
         with pytest.raises(ConfigError, match="push"):
             load_config(None, over)
-    load_config(None, ['env.push_curriculum="success"'])  # the defaults are consistent
+    assert load_config(None, []).env.push_curriculum == "success"  # the default, and consistent
+    for off in (['env.events_off=["push"]'], ["env.push_dv_start=0.0", "env.push_dv_end=0.0"]):
+        # pushes off: the default mode has nothing to grow and idles, even with pushes due every step
+        load_config(None, [*off, "env.push_interval_s=[0.02, 0.04]"])
 
 
 def test_push_success_is_reported_in_level_mode_too() -> None:
@@ -297,7 +304,13 @@ def test_push_success_is_reported_in_level_mode_too() -> None:
 
     # every push large, a window of one step: with a random policy the trials are decided within a few chunks
     cfg = load_config(
-        None, ["env.push_interval_s=[0.02, 0.04]", "env.curriculum=off", "env.push_success_window_s=0.02"]
+        None,
+        [
+            "env.push_interval_s=[0.02, 0.04]",
+            "env.curriculum=off",
+            "env.push_success_window_s=0.02",
+            'env.push_curriculum="level"',
+        ],
     )
     actor = ActorCore(cfg, "push-success", num_envs=4, seed=0)
     try:

@@ -149,7 +149,7 @@ def test_sampling_uniform_and_within_a_command_range(ds: ReferenceDataset) -> No
 def test_failed_solve_is_reported_by_name_and_left_out(tmp_path: Path) -> None:
     # walking needs ~29 IPOPT iterations, standing 7: a limit of 15 makes exactly the walk fail
     cfg = dataclasses.replace(
-        DatasetConfig(),
+        DatasetConfig(stand_steps=False),  # quiet stance: 7 iterations (stepping in place needs more)
         max_iter=15,
         run_commands=(),
         turn_commands=(),
@@ -213,16 +213,41 @@ def test_dataset_cache_is_keyed_by_every_key_that_shapes_a_build(tmp_path: Path)
 
     assert path() == tmp_path / "default" and path("dataset.workers=1") == tmp_path / "default"
     assert path("dataset.window=4") == tmp_path / "default-K4"
-    keyed = {path("dataset.stand_steps=true"), path("dataset.walk_gait=[0.7, 0.6]"), path("dataset.q_v=5")}
+    keyed = {path("dataset.stand_steps=false"), path("dataset.walk_gait=[0.7, 0.6]"), path("dataset.q_v=5")}
     assert len(keyed) == 3 and all(p.name.startswith("default-") and len(p.name) == 18 for p in keyed)
     assert path("dataset.f_max=1000") == tmp_path / "default"  # 1000 == 1000.0: the same build
     built = service.load_or_build(base, tmp_path, quick=True)  # stand + walk
-    steps = dataclasses.replace(base, dataset=dataclasses.replace(base.dataset, stand_steps=True))
+    steps = dataclasses.replace(base, dataset=dataclasses.replace(base.dataset, stand_steps=False))
     assert service.dataset_path(steps, tmp_path, quick=True) != service.dataset_path(base, tmp_path, quick=True)
     _copy(service.dataset_path(base, tmp_path, quick=True), service.dataset_path(steps, tmp_path, quick=True))
     with pytest.raises(ValueError, match="other values of stand_steps"):
         service.load_or_build(steps, tmp_path, quick=True)
     assert service.load_or_build(base, tmp_path, quick=True).id == built.id  # its own cache still serves
+
+
+def test_a_cache_under_a_name_its_keys_no_longer_give_moves_to_its_own(tmp_path: Path) -> None:
+    """A default changed since a cache was built (session 13: dataset.stand_steps), so the default's name holds
+    the old default's build: load_or_build moves it to the name its own keys give (nothing is deleted, and it
+    still serves that config) and builds the asked one at the name; a manifest that lacks stand_steps (built
+    before the key) counts as quiet stance, as it was."""
+    from common.config import load_config
+    from common.reference.dataset import build_mismatch
+    from services.dataset import service
+
+    only = ["dataset.walk_commands=[[0.5, 0.0, 0.0]]"] + [
+        f"dataset.{m}_commands=[]" for m in ("run", "turn", "lateral", "backward")
+    ]
+    old, new = load_config(None, [*only, "dataset.stand_steps=false"]), load_config(None, only)
+    old_path, new_path = (service.dataset_path(c, tmp_path, quick=True) for c in (old, new))
+    built = service.load_or_build(old, tmp_path, quick=True)
+    man = json.loads((old_path / "manifest.json").read_text())
+    before_key = {**man, "config": {k: v for k, v in man["config"].items() if k != "stand_steps"}}
+    assert build_mismatch(before_key, old.dataset) == [] and build_mismatch(before_key, new.dataset) == ["stand_steps"]
+    old_path.rename(new_path)  # where the old default's build sat
+    fresh = service.load_or_build(new, tmp_path, quick=True)
+    assert fresh.manifest["config"]["stand_steps"] is True and fresh.id != built.id
+    assert service.load_or_build(old, tmp_path, quick=True).id == built.id  # moved back to its own name
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([old_path.name, new_path.name])
 
 
 def _copy(src: Path, dst: Path) -> Path:

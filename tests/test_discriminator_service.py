@@ -125,7 +125,7 @@ def test_symmetry_augmentation_gives_d_both_sides_of_the_mirror() -> None:
 def test_window_mirror_refuses_a_one_sided_mask_and_a_foreign_layout() -> None:
     dim = 8 * XI_DIM
     on = small(symmetry_augment=True)
-    assert window_mirror(small(), "dynamics", {}, None, dim) is None  # off
+    assert window_mirror(small(symmetry_augment=False), "dynamics", {}, None, dim) is None  # off
     assert window_mirror(on, "dynamics", {}, None, dim) is not None
     both = mask_from_manifest({}, ("contact_force",), dim)  # both feet: mirror-closed
     assert window_mirror(dataclasses.replace(on, drop_groups=("contact_force",)), "dynamics", {}, both, dim)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from types import SimpleNamespace
 
 import mujoco
@@ -141,7 +142,9 @@ def test_push_changes_base_velocity_by_dv(quiet_env: G1Env) -> None:
 
 
 def test_same_seed_same_rollout() -> None:
-    cfg = _cfg("env.push_interval_s=[0.1, 0.2]")  # randomisation, noise, delay and pushes all on
+    cfg = _cfg(
+        "env.push_interval_s=[0.1, 0.2]", 'env.push_curriculum="level"'
+    )  # randomisation, noise, delay and pushes all on
 
     def run(seed: int) -> list[np.ndarray]:
         env = G1Env(cfg, num_envs=3, seed=seed)
@@ -164,7 +167,11 @@ def test_rollout_threads_do_not_change_the_rollout() -> None:
     1 thread and the calling thread give bit-identical rollouts, randomisation and pushes on."""
 
     def run(nthread: int) -> list[np.ndarray]:
-        env = G1Env(_cfg("env.push_interval_s=[0.1, 0.2]", f"env.nthread={nthread}"), num_envs=5, seed=4)
+        env = G1Env(
+            _cfg("env.push_interval_s=[0.1, 0.2]", 'env.push_curriculum="level"', f"env.nthread={nthread}"),
+            num_envs=5,
+            seed=4,
+        )
         assert env.nthread == (1 if nthread < 0 else nthread)
         rng = np.random.default_rng(3)
         out = []
@@ -185,9 +192,11 @@ def test_shapes_and_fixed_commands() -> None:
     env.reset_envs(np.array([0, 1]), commands=np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]]))
     for _ in range(3):
         r = env.step(np.zeros((2, env.A)))
-    assert r.obs.shape == (2, env.obs_dim) == (2, 84) and r.critic_obs.shape == (2, env.critic_obs_dim)
+    H = env.cfg.env.obs_history  # frames stacked newest first (5 by default)
+    assert r.obs.shape == (2, env.obs_dim) == (2, 84 * H) and r.critic_obs.shape == (2, env.critic_obs_dim)
     assert r.window.shape == (2, env.K * 22) and r.kin is not None and r.kin.shape == (2, 76)
-    np.testing.assert_allclose(r.obs[:, -5:-2], [[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]], atol=1e-7)  # command, clock
+    newest = r.obs[:, :84]
+    np.testing.assert_allclose(newest[:, -5:-2], [[0.5, 0.0, 0.0], [0.0, 0.0, 0.3]], atol=1e-7)  # command, clock
     d = env.diagnostics()
     for key in ("base_linvel_h", "roll", "pitch", "base_angvel_b", "z", "kin"):
         assert np.isfinite(d[key]).all()
@@ -347,7 +356,7 @@ def test_gait_contact_hand_computed() -> None:
     np.testing.assert_allclose(rewards.gait_contact(pushed, at_rest), [1.0, 1.0, 1.0])
     still = dataclasses.replace(pushed, contact=np.ones((3, 2), bool), foot_load=np.full((3, 2), 0.5))
     np.testing.assert_allclose(rewards.gait_contact(still, at_rest), [0.0, 0.0, 0.0])  # (1 + clip(1 - 2)) / 2
-    env = G1Env(load_config(None, ["env.gait_contact_speed=0.3"]), num_envs=1, seed=0)
+    env = G1Env(load_config(None, ["env.gait_contact_speed=0.3", "dataset.stand_steps=false"]), num_envs=1, seed=0)
     try:
         assert env.reward_params.gait_speed_gate == 0.3  # the key reaches the term
         assert not env.reward_params.gait_at_rest
@@ -375,7 +384,8 @@ def test_env_gait_clock_follows_the_walking_schedule() -> None:
         phase = steps * env.dt / period
         np.testing.assert_allclose(env.clock()[0], [np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)])
         obs, _ = env.observe()
-        np.testing.assert_allclose(obs[:, -2:], env.clock(), atol=1e-6)  # the last two actor-obs components
+        frame = obs[:, : env.obs_dim // env.cfg.env.obs_history]  # the newest of the stacked frames
+        np.testing.assert_allclose(frame[:, -2:], env.clock(), atol=1e-6)  # the last two of a frame
         # left stance for phase < duty, right half a period later: at 0.25 both (0.25 < 0.6, 0.75 >= 0.6 -> no)
         assert env.clock_stance().tolist() == [[True, False]] * 2
     finally:
@@ -431,14 +441,25 @@ def test_domain_randomisation_zero_disables_and_applies() -> None:
 # The shared feature interface: a standing robot against the dataset's standing mode
 
 
-def test_standing_robot_features_match_the_standing_reference(quick_dataset: object) -> None:
+def test_standing_robot_features_match_the_standing_reference(tmp_path: Path) -> None:
     """Tolerances (units of the feature interface): velocities 0.01 m/s, angular momentum 0.01 kg m^2/s and its
     rate 0.1 N m, normalised foot forces 0.01 (1 % of m g), contacts and command exact. (Measured: all within
-    1.1e-4 -- the feet carry 0.4999 / 0.5001 m g.)"""
+    1.1e-4 -- the feet carry 0.4999 / 0.5001 m g.) The reference is the quiet stance (dataset.stand_steps =
+    false; the default steps in place), solved alone."""
+    from common.config import DatasetConfig
     from common.prior.features import XI_LAYOUT
-    from common.reference.dataset import ReferenceDataset
+    from common.reference.dataset import ReferenceDataset, build_dataset
 
-    ds = ReferenceDataset(str(quick_dataset))
+    quiet = DatasetConfig(
+        stand_steps=False,
+        walk_commands=(),
+        run_commands=(),
+        turn_commands=(),
+        lateral_commands=(),
+        backward_commands=(),
+    )
+    build_dataset(quiet, tmp_path, quick=True, workers=1)
+    ds = ReferenceDataset(str(tmp_path))
     stand = [e["name"] for e, _ in ds.iter_trajectories() if not np.any(e["command"])]
     assert stand, "the dataset has a standing mode"
     ref = ds.trajectory(stand[0])["xi"]  # [T, 22]

@@ -336,7 +336,9 @@ def test_manager_runs_startup_once_reset_on_ids_and_intervals_on_schedule() -> N
         "i": events.EventTerm("i", "interval", note("i"), "", interval_key="push_interval_s"),
         "off": events.EventTerm("off", "reset", note("off"), ""),
     }
-    ec = load_config(overrides=["env.push_interval_s=[0.04, 0.08]", "env.events_off=['off']"]).env
+    ec = load_config(
+        overrides=["env.push_interval_s=[0.04, 0.08]", 'env.push_curriculum="level"', "env.events_off=['off']"]
+    ).env
     mgr = events.EventManager(ec, 3, 0.02, registry=registry)  # type: ignore[arg-type]
     env = _FakeEnv(3)
     assert mgr.names == ["s", "r", "i"] and not mgr.enabled("off")
@@ -363,13 +365,19 @@ def test_manager_runs_startup_once_reset_on_ids_and_intervals_on_schedule() -> N
 
 def test_push_event_fires_on_its_interval_and_can_be_switched_off() -> None:
     on = _env(
-        *QUIET, "env.push_dv_start=1.0", "env.push_dv_end=1.0", "env.push_interval_s=[0.04, 0.04]", randomise=False
+        *QUIET,
+        "env.push_dv_start=1.0",
+        "env.push_dv_end=1.0",
+        "env.push_interval_s=[0.04, 0.04]",
+        'env.push_curriculum="level"',
+        randomise=False,
     )
     off = _env(
         *QUIET,
         "env.push_dv_start=1.0",
         "env.push_dv_end=1.0",
         "env.push_interval_s=[0.04, 0.04]",
+        'env.push_curriculum="level"',
         "env.events_off=['push']",
         randomise=False,
     )

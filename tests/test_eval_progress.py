@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pytest
 from common.config import Config, config_to_dict, load_config, to_toml
 from common.store.checkpoint import save_checkpoint
 from services.eval.progress import ProgressWatcher, due_checkpoints
-from services.learner.core import LearnerCore
+from services.learner.core import LearnerCore, learner_for_task
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -47,7 +48,7 @@ def _learner(cfg: Config) -> LearnerCore:
     from common.env.env import G1Env
 
     env = G1Env(cfg, num_envs=1, randomise=False)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    learner = learner_for_task(cfg)
     env.close()
     return learner
 
@@ -108,7 +109,8 @@ def test_a_policy_that_cannot_run_is_retried_then_skipped(tmp_path: Path) -> Non
     good = _learner(cfg)
     # valid file and digest, but a policy for another observation size: the evaluation itself fails
     obs, critic_obs, act = good.dims
-    bad = LearnerCore(cfg.ppo, cfg.reward, obs_dim=obs + 1, critic_obs_dim=critic_obs, action_dim=act)
+    ppo = dataclasses.replace(cfg.ppo, symmetry_augment=False)  # no mirror maps for a foreign observation size
+    bad = LearnerCore(ppo, cfg.reward, obs_dim=obs + 1, critic_obs_dim=critic_obs, action_dim=act)
     _save(bad, cfg, run / "checkpoints", 5, 1_000_000)
     w = ProgressWatcher(cfg, run, out, every=1e6, workers=0)
     assert w.pass_once() == [] and w.doc["skipped"] == []  # a first failure may be a dead worker: try again

@@ -125,10 +125,10 @@ def _policy(tmp_path: Path, cfg: Config) -> str:
     """A fresh (untrained) learner checkpoint: its actions follow the observation, gait clock included."""
     from common.env.env import G1Env
     from common.store.checkpoint import save_checkpoint
-    from services.learner.core import LearnerCore
+    from services.learner.core import learner_for_task
 
     env = G1Env(cfg, num_envs=1, randomise=False)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    learner = learner_for_task(cfg)
     env.close()
     return str(save_checkpoint(tmp_path, 0, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1))
 
@@ -165,7 +165,7 @@ def test_checkpoint_policy_runs(tmp_path: Path) -> None:
     from common.config import config_to_dict
     from common.env.env import G1Env
     from common.store.checkpoint import save_checkpoint
-    from services.learner.core import LearnerCore
+    from services.learner.core import learner_for_task
 
     cfg = _cfg(
         "eval.dv_sweep=[0.0]",
@@ -175,7 +175,7 @@ def test_checkpoint_policy_runs(tmp_path: Path) -> None:
         "ppo.critic_hidden=[16]",
     )
     env = G1Env(cfg, num_envs=1, randomise=False)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    learner = learner_for_task(cfg)
     env.close()
     path = save_checkpoint(tmp_path, 0, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1)
     run, timing = _run(cfg, spec=str(path))

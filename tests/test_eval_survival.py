@@ -32,6 +32,7 @@ SHORT = [
     "env.episode_length_s=2.0",
     "env.curriculum=off",
     "env.push_interval_s=[0.3, 0.5]",
+    'env.push_curriculum="level"',
     "env.push_success_window_s=0.2",
 ]
 
@@ -105,6 +106,7 @@ def test_cli_survival_writes_json_markdown_png_and_refuses_a_short_run(tmp_path:
         "env.episode_length_s=2.0",
         "env.curriculum=off",
         "env.push_interval_s=[0.3, 0.5]",
+        'env.push_curriculum="level"',
         "env.push_success_window_s=0.2",
     ]
     args = ["eval", "survival", "scripted:stand", "--envs", "3", "--seconds", "4", "--out", str(out)]

@@ -15,7 +15,9 @@ import torch
 from common.config import Config, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
-TOL = 1e-5
+# onnxruntime and torch sum the 5-frame input (420 values, the default env.obs_history) in other orders: a few
+# float32 ulps of outputs up to ~10 (1.1e-5 measured on random observations; 1e-5 held with one frame)
+TOL = 2e-5
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +28,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path, np.nd
     from common.config import config_to_dict
     from common.env.env import G1Env
     from common.store.checkpoint import save_checkpoint
-    from services.learner.core import LearnerCore
+    from services.learner.core import learner_for_task
 
     tmp = tmp_path_factory.mktemp("export")
     cfg = load_config(
@@ -48,7 +50,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path, np.nd
         recorded.append(obs)
         obs = env.step(rng.normal(0.0, 0.5, (8, env.A))).obs
     rec = np.concatenate(recorded).astype(np.float32)  # [480, Do]
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    learner = learner_for_task(cfg)
     env.close()
     learner.obs_norm.update(rec)
     learner.norm_history[learner.version] = learner.obs_norm.copy()
@@ -128,9 +130,13 @@ def test_onnx_agrees_with_the_torch_policy(
         == meta
         == {k: v for k, v in desc.items() if k not in ("onnx", "onnx_sha256")}
     )
-    terms = {t["name"]: (t["start"], t["stop"]) for t in meta["observation"]["terms"]}
-    assert terms["gyro"] == (0, 3) and terms["command"] == (Do - 5, Do - 2) and terms["clock"] == (Do - 2, Do)
-    assert terms["prev_action"] == (Do - 5 - len(meta["active_joints"]), Do - 5)
+    terms: dict[str, tuple[int, int]] = {}
+    for t in meta["observation"]["terms"]:  # every frame's terms, newest frame first: keep the newest
+        terms.setdefault(t["name"], (t["start"], t["stop"]))
+    assert meta["observation"]["history"] == cfg.env.obs_history
+    F = Do // cfg.env.obs_history  # one frame's size; the input stacks H of them, newest first
+    assert terms["gyro"] == (0, 3) and terms["command"] == (F - 5, F - 2) and terms["clock"] == (F - 2, F)
+    assert terms["prev_action"] == (F - 5 - len(meta["active_joints"]), F - 5)
     assert np.allclose(meta["action_scale"], sheet_scales(cfg)) and meta["action_scale_mode"] == "effort"
     assert meta["action_scale"][4] == pytest.approx(0.3 * 50 / 20)  # left ankle pitch: tau_max 50 N m, kp 20
     assert meta["control_dt"] == cfg.robot.control_dt
@@ -184,7 +190,7 @@ def test_play_runs_the_exported_file(
     # a graph for another obs size is refused with the reason
     from services.export.core import ExportError
 
-    with pytest.raises(ExportError, match="active_joints.*exported for env.obs_history = 1"):
+    with pytest.raises(ExportError, match=f"active_joints.*exported for env.obs_history = {cfg.env.obs_history}"):
         onnx_controller(out, rec.shape[1] + 14, 29)
     # and a graph for other action scales (the uniform 0.3 of the same config without the effort mode)
     with pytest.raises(ExportError, match="action_scale_mode"):
@@ -194,7 +200,7 @@ def test_play_runs_the_exported_file(
 
     other = load_config(overrides=["env.obs_history=3", 'env.active_joints="all"', 'env.action_scale_mode="uniform"'])
     got = onnx_config(other, str(out)).env
-    assert (got.obs_history, got.active_joints, got.action_scale_mode) == (1, "legs_waist", "effort")
+    assert (got.obs_history, got.active_joints, got.action_scale_mode) == (cfg.env.obs_history, "legs_waist", "effort")
     assert onnx_config(other, str(ckpt)) is other  # not an exported graph: the config stays
 
 

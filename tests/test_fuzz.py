@@ -38,7 +38,7 @@ from common.wire.messages import decode, encode
 from services.actor.core import ActorCore
 from services.dataset.core import DatasetServiceCore
 from services.discriminator.core import RewardCore, TrainerCore, check_windows, weights_body
-from services.learner.core import LearnerCore, policy_dims
+from services.learner.core import learner_for_task, policy_dims
 from services.stack.supervisor import EmbeddedStack
 
 W = 8 * features.XI_DIM  # the quick dataset's window (K = 8)
@@ -91,7 +91,7 @@ def _bases(cfg: Config, incarnation: str) -> dict[str, dict[str, Any]]:
         "last_critic_obs": np.zeros((E, dc), f),
         "episode_stats": {"return": 1.0},
     }
-    core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, incarnation=incarnation)
+    core = learner_for_task(cfg, incarnation=incarnation)
     disc = Discriminator(np.zeros(W), np.ones(W), hidden=tuple(cfg.discriminator.hidden))
     return {
         "rollout_chunk": chunk,
@@ -111,7 +111,7 @@ def _bases(cfg: Config, incarnation: str) -> dict[str, dict[str, Any]]:
 
 def _handlers(cfg: Config, quick_dataset: Path, incarnation: str) -> dict[str, Callable[[bytes], None]]:
     do, dc, da = policy_dims(cfg)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, incarnation=incarnation)
+    learner = learner_for_task(cfg, incarnation=incarnation)
     actor = ActorCore(cfg, "fuzz-actor", num_envs=1)
     replica = RewardCore(cfg.discriminator, "fuzz-replica")
     replica.load_weights(_bases(cfg, incarnation)["disc_weights"])
@@ -213,7 +213,7 @@ def test_known_killers_are_rejected_not_raised() -> None:
         replica.load_weights({**bases["disc_weights"], "meta": b"\x00"})
     assert e2.value.field == "meta" and replica.version == -1
     do, dc, da = policy_dims(cfg)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da, incarnation=inc)
+    learner = learner_for_task(cfg, incarnation=inc)
     c = bases["rollout_chunk"]
     for T, E in ((0, 2), (2, 0)):
         empty = {
@@ -250,7 +250,7 @@ def _rejections(port: int) -> dict[str, float]:
 def _must_reject(cfg: Config, quick_dataset: Path) -> dict[str, Callable[[bytes], bool]]:
     """Oracles with the services' own checks and sizes: True if the consumer rejects these bytes."""
     do, dc, da = policy_dims(cfg)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da)
+    learner = learner_for_task(cfg)
     actor_spec = param_spec(GaussianActor(do, da, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0))
     replica = RewardCore(cfg.discriminator, "oracle")
     dataset = DatasetServiceCore(ReferenceDataset(quick_dataset), max_batch=cfg.dataset.max_batch)

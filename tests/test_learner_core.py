@@ -121,6 +121,7 @@ def _cfg(**over: Any) -> PPOConfig:
         "critic_hidden": (32, 32),
         "max_policy_lag": 0,
         "precision": "fp32",
+        "symmetry_augment": False,  # the synthetic tasks have no G1 mirror maps; the symmetry tests pass their own
     }
     return dataclasses.replace(PPOConfig(), **{**base, **over})
 

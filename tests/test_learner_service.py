@@ -156,12 +156,12 @@ def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tm
     """--resume with a truncated newest checkpoint (moved to checkpoints/rejected/) resumes from the one before,
     and metrics.jsonl loses the rows past the resumed iteration (the crashed run's) and its torn line."""
     from common.store.checkpoint import REJECTED_DIR, save_checkpoint
-    from services.learner.core import LearnerCore
+    from services.learner.core import learner_for_task
     from services.learner.service import LearnerService
 
     cfg = _cfg(router, iters=1)
     do, dc, da = policy_dims(cfg)
-    core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da)
+    core = learner_for_task(cfg)
     core.version = 2
     save_checkpoint(tmp_path / "checkpoints", 2, core.checkpoint_payload(config={}), keep_last=5)
     bad = save_checkpoint(tmp_path / "checkpoints", 4, core.checkpoint_payload(config={}), keep_last=5)
@@ -188,12 +188,11 @@ def test_resume_of_a_checkpoint_without_curriculum_takes_the_levels_from_metrics
     """A run checkpointed before curriculum states were: --resume publishes the levels of the newest metrics row
     that has them (kept rows only: the row past the checkpoint is cut first), so its actors do not start at 0."""
     from common.store.checkpoint import save_checkpoint
-    from services.learner.core import LearnerCore
+    from services.learner.core import learner_for_task
     from services.learner.service import LearnerService
 
     cfg = _cfg(router, iters=1)
-    do, dc, da = policy_dims(cfg)
-    core = LearnerCore(cfg.ppo, cfg.reward, obs_dim=do, critic_obs_dim=dc, action_dim=da)
+    core = learner_for_task(cfg)
     core.version, core.norm_history[3] = 3, core.obs_norm.copy()  # as after three updates
     payload = core.checkpoint_payload(config={})
     del payload["learner"]["curriculum"]  # as written before

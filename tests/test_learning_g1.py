@@ -89,6 +89,10 @@ def _config(*extra: str) -> Config:
             # the margins above were measured over 5 seeds with one 0.25 rad scale for every joint; the per-joint
             # effort scale (the default from session 6) is measured by the 30M run instead (docs/learner.md (i))
             'env.action_scale_mode="uniform"',
+            # and so were they with one observation frame and no mirrored samples (main's defaults from session
+            # 13, measured by results/adp-steps-seed0 and its vanilla twin)
+            "env.obs_history=1",
+            "ppo.symmetry_augment=false",
             "env.tracking_lin_vel=1.0",
             "env.episode_length_s=4.0",
             "env.reset_joint_noise=0.0",

@@ -157,7 +157,7 @@ def test_stand_steps_references_step_in_place_on_the_walking_gait() -> None:
     from common.reference.jobs import make_jobs, solve_job
 
     cfg = DatasetConfig(stand_steps=True)
-    quiet = next(j for j in make_jobs(DatasetConfig(), quick=True) if j.mode == "stand")
+    quiet = next(j for j in make_jobs(DatasetConfig(stand_steps=False), quick=True) if j.mode == "stand")
     job = next(j for j in make_jobs(cfg, quick=True) if j.mode == "stand")
     assert (quiet.period, quiet.duty) == (1.0, 1.0) and (job.period, job.duty) == tuple(cfg.walk_gait)
     status, tr = solve_job(job, config_to_dict(cfg))

@@ -340,7 +340,7 @@ def test_the_stack_evaluator_runs_at_the_lowest_priority_and_takes_points(tmp_pa
     from common.config import config_to_dict, to_toml
     from common.env.env import G1Env
     from common.store.checkpoint import save_checkpoint
-    from services.learner.core import LearnerCore
+    from services.learner.core import learner_for_task
 
     cfg = load_config(
         None,
@@ -358,7 +358,7 @@ def test_the_stack_evaluator_runs_at_the_lowest_priority_and_takes_points(tmp_pa
     )
     run = tmp_path / "run"
     env = G1Env(cfg, num_envs=1, randomise=False)
-    learner = LearnerCore(cfg.ppo, cfg.reward, obs_dim=env.obs_dim, critic_obs_dim=env.critic_obs_dim, action_dim=env.A)
+    learner = learner_for_task(cfg)
     env.close()
     learner.counters["env_steps"] = 2_000_000
     save_checkpoint(run / "checkpoints", 3, learner.checkpoint_payload(config=config_to_dict(cfg)), keep_last=1)

@@ -194,7 +194,9 @@ def test_env_observations_and_windows_of_a_mirrored_rollout_are_the_mirrors(monk
         overrides=[
             "env.obs_noise=0.0",
             "env.action_delay_steps=0",
+            "env.push_dv_start=0.0",
             "env.push_dv_end=0.0",
+            "env.obs_history=1",  # one frame's map here; the stacked frames' map: tests/test_obs_history.py
             "env.curriculum=off",
             "env.command_curriculum=off",
             "env.command_resample_s=[100.0, 100.0]",

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import DatasetConfig, config_to_dict, section_from_dict
+from common.config import DatasetConfig, config_to_dict, fill_stored, section_from_dict
 from common.prior.features import (
     FEATURE_GROUPS,
     XI_DIM,
@@ -98,8 +98,9 @@ def _canon_table(t: Mapping[str, Any]) -> dict[str, Any]:
 
 def build_mismatch(manifest: Mapping[str, Any], cfg: DatasetConfig) -> list[str]:
     """The build keys whose value in a dataset's manifest differs from ``cfg``'s. A key the manifest lacks (one
-    added after it was built) counts at its default, the value every build before the key had."""
-    built = {**build_table(DatasetConfig()), **dict(manifest.get("config", {}))}
+    added after it was built) counts at the value every build before the key had: its
+    ``common.config.STORED_BEFORE_KEY`` value where its default has changed since, else its default."""
+    built = {**build_table(DatasetConfig()), **fill_stored(dict(manifest.get("config", {})), "dataset")}
     want = build_table(cfg)
     return sorted(k for k in want if _canon(built.get(k)) != _canon(want[k]))
 
@@ -396,4 +397,5 @@ class ReferenceDataset:
 def config_from_manifest(manifest: Mapping[str, Any]) -> DatasetConfig:
     """The DatasetConfig a dataset was built with."""
     known = {f.name for f in dataclasses.fields(DatasetConfig)}
-    return section_from_dict(DatasetConfig, {k: v for k, v in manifest["config"].items() if k in known}, "dataset")
+    table = fill_stored(manifest["config"], "dataset")  # keys it predates: the values it was built with
+    return section_from_dict(DatasetConfig, {k: v for k, v in table.items() if k in known}, "dataset")

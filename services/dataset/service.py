@@ -21,6 +21,7 @@ from common.reference.dataset import (
     build_dataset,
     build_fingerprint,
     build_mismatch,
+    config_from_manifest,
 )
 from common.reference.dataset_worker import BuildCancelled
 from common.wire import transport as tp
@@ -54,6 +55,28 @@ def _stale_format(manifest_path: Path) -> bool:
         return False  # unreadable: let ReferenceDataset raise its clear error
 
 
+def _move_to_own_name(path: Path, cfg: Config, *, quick: bool) -> None:
+    """A cache at ``path`` built by other dataset keys moves to the name its own keys give, when that name is
+    free: a default changed since it was built (session 13: ``dataset.stand_steps``), so ``datasets/default``
+    holds the old default's build. It stays valid under its own name and nothing is deleted; the caller then
+    builds at ``path``. Unreadable or same-keyed caches stay where they are (the checks below report them)."""
+    manifest = path / "manifest.json"
+    if not manifest.is_file() or _stale_format(manifest):
+        return
+    try:
+        man = json.loads(manifest.read_text())
+        if not build_mismatch(man, cfg.dataset):
+            return
+        own = dataclasses.replace(cfg, dataset=config_from_manifest(man))
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    target = dataset_path(own, path.parent, quick=quick)
+    if target == path or target.exists():
+        return
+    path.rename(target)
+    log.warning("dataset at %s was built with other dataset keys (a default changed since?): moved to %s", path, target)
+
+
 def load_or_build(
     cfg: Config, data_dir: str | Path, *, quick: bool = False, stop: threading.Event | None = None, build: bool = True
 ) -> ReferenceDataset:
@@ -66,6 +89,8 @@ def load_or_build(
     scripts/device/): a missing or stale-format one is a DatasetError naming the path, nothing is built."""
     path = dataset_path(cfg, data_dir, quick=quick)
     manifest = path / "manifest.json"
+    if build:
+        _move_to_own_name(path, cfg, quick=quick)
     if not build and (not manifest.is_file() or _stale_format(manifest)):
         raise DatasetError(manifest, "no prebuilt dataset of this format here (--no-build: nothing is built)", path)
     if manifest.is_file() and _stale_format(manifest):

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import Config, config_from_dict
+from common.config import Config, config_from_dict, fill_stored
 from common.eval.protocol import DIRECTIONS, Timing, push_offsets
 
 SCRIPTED = ("scripted:stand",)
@@ -74,12 +74,7 @@ def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> 
     payload = load_checkpoint(path)
     found = _find_policy_state(payload)
     if isinstance(payload.get("config"), Mapping):  # the trained network's own activation / clip
-        raw = dict(payload["config"])
-        env_raw = raw.get("env")
-        if isinstance(env_raw, Mapping) and "action_scale_mode" not in env_raw:
-            # trained before the option existed (session 6), when every joint had the uniform scale
-            raw["env"] = {**env_raw, "action_scale_mode": "uniform"}
-        trained = config_from_dict(raw)
+        trained = config_from_dict(fill_stored(payload["config"]))  # keys it predates: the values it trained with
         check_action_space(path, trained, cfg)
         cfg = trained
     if found is None:
