@@ -12,7 +12,7 @@ import numpy as np
 import typer
 
 from cli.common_opts import ConfigOpt, SetOpt, resolve_config
-from common.config import Config, RobotConfig
+from common.config import Config, RobotConfig, pushes_off
 
 app = typer.Typer(
     help="Evaluate checkpoints: push recovery, representation sensitivity, velocity tracking, survival in training "
@@ -389,7 +389,7 @@ def curves(
         dts[name] = (run_cfg.robot if run_cfg is not None else RobotConfig()).control_dt
         if run_cfg is not None:  # the largest training push, from the level that sets it in the run's mode
             e = run_cfg.env
-            off = "push" in e.events_off  # pushes switched off: the largest is 0 whatever the level
+            off = pushes_off(e)  # no training pushes: the largest is 0 whatever the level
             got = with_largest_push(
                 got,
                 push_curriculum=e.push_curriculum,

@@ -735,6 +735,11 @@ def _build(cls: type, table: dict[str, Any], prefix: str = "", base: Any = None)
     return dataclasses.replace(current, **values)
 
 
+def pushes_off(e: EnvConfig) -> bool:
+    """No training pushes: the push event switched off, or both push bounds 0 (the push curriculum then idles)."""
+    return "push" in e.events_off or max(e.push_dv_start, e.push_dv_end) <= 0.0
+
+
 def substeps_of(control_dt: float, physics_dt: float) -> int | None:
     """Physics steps per control step, control_dt / physics_dt; None unless it is a whole number >= 1."""
     n = round(control_dt / physics_dt) if physics_dt > 0.0 else 0
@@ -839,14 +844,14 @@ def check_config(cfg: Config) -> Config:
                 f"({e.push_success_up}) and 'env.push_curriculum_step' ({e.push_curriculum_step}): need "
                 "0 <= down <= up <= 1 (a fraction of pushes) and a step > 0"
             )
-        pushes_off = "push" in e.events_off or max(e.push_dv_start, e.push_dv_end) <= 0.0  # the default mode idles
-        if not pushes_off and e.push_dv_end <= e.push_dv_start:
+        idle = pushes_off(e)  # the default mode with no pushes: nothing to grow, nothing to check
+        if not idle and e.push_dv_end <= e.push_dv_start:
             raise ConfigError(
                 "config key 'env.push_curriculum' ('success'): the pushes cannot grow (needs env.push_dv_end "
                 f"({e.push_dv_end}) > env.push_dv_start ({e.push_dv_start}); for no pushes set both to 0 or "
                 "env.events_off = ['push'])"
             )
-        if not pushes_off and e.push_interval_s[0] < e.push_success_window_s:
+        if not idle and e.push_interval_s[0] < e.push_success_window_s:
             raise ConfigError(
                 f"config keys 'env.push_interval_s' ({list(e.push_interval_s)}) and 'env.push_success_window_s' "
                 f"({e.push_success_window_s}): a push could land inside the last one's window and hide its trial "

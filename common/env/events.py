@@ -27,7 +27,7 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
-from common.config import Config, EnvConfig
+from common.config import Config, EnvConfig, pushes_off
 from common.env import frames, perturbations, randomisation
 
 MODES = ("startup", "reset", "interval")
@@ -131,7 +131,7 @@ def push(env: EventTarget, ids: np.ndarray) -> None:
     (or the push curriculum's own, ``env.push_level``, when it is set) from ``push_dv_start`` to ``push_dv_end``,
     dv_z ~ U(-push_dv_z, push_dv_z) (both maxima 0: no push, no draws)."""
     ec = env.cfg.env
-    if max(ec.push_dv_start, ec.push_dv_end) <= 0.0:
+    if pushes_off(ec):
         return
     level = env.level if env.push_level is None else env.push_level
     max_dv = perturbations.curriculum_max_dv(level, dv_start=ec.push_dv_start, dv_end=ec.push_dv_end)
