@@ -16,12 +16,12 @@ SetOpt = Annotated[
 ]
 
 
-def resolve_config(config: Path | None, overrides: list[str] | None) -> Config:
-    """Load the effective config or exit with a message that names the bad key."""
+def resolve_config(config: Path | None, overrides: list[str] | None, *, stored: bool = False) -> Config:
+    """Load the effective config or exit with a message that names the bad key (``stored``: ``load_config``'s)."""
     if config is None and os.environ.get("ADP_CONFIG"):
         config = Path(os.environ["ADP_CONFIG"])  # how compose hands every container the same file
     try:
-        return load_config(config, overrides or [])
+        return load_config(config, overrides or [], stored=stored)
     except ConfigError as e:
         typer.secho(f"config error: {e}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from e

@@ -484,6 +484,14 @@ class PPOConfig:
     max_grad_norm: float = doc("global gradient-norm clip", 1.0)
     normalize_advantage: bool = doc("normalise advantages to zero mean, unit std over the batch", True)
     obs_clip: float = doc("clip of normalised observations (actor and critic)", 10.0)
+    obs_norm_known: bool = doc(
+        "normalise the inputs whose law the config fixes (the command in every actor frame and the critic; the "
+        "critic's friction, payload and gains) with that law's mean and variance at the curriculum's end "
+        "(common/env/obs_stats.py), not with running statistics: an input a curriculum holds constant (the "
+        "yaw-rate command until the turn mode joins) is otherwise divided by the std floor and sits on the clip "
+        "when it starts to vary (docs/learner.md (r))",
+        True,
+    )
     max_policy_lag: int = doc("drop rollout chunks produced more than this many versions ago (0: synchronous)", 1)
     max_queue_chunks: int = doc("bound of the learner's chunk queue; the oldest chunk is dropped when full", 64)
     chunks_per_update: int = doc(
@@ -895,8 +903,13 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Defaults, then the TOML file at ``path`` (if any), then each ``section.key=value`` override."""
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (), *, stored: bool = False
+) -> Config:
+    """Defaults, then the TOML file at ``path`` (if any), then each ``section.key=value`` override.
+
+    ``stored``: the file is a config a run wrote whole (a run directory's ``config.toml``, which ``adp up
+    --resume`` reads), so a key it lacks takes the value it ran with (``fill_stored``), not today's default."""
     table: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -906,6 +919,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
             table = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"config file '{p}' is not valid TOML: {e}") from e
+        if stored:
+            table = fill_stored(table)
     for text in overrides:
         keys, value = parse_override(text)
         table = _merge(table, _nest(keys, value))
@@ -928,6 +943,7 @@ STORED_BEFORE_KEY: dict[str, Any] = {
     "ppo.symmetry_augment": False,
     "discriminator.symmetry_augment": False,
     "ppo.num_threads": 1,
+    "ppo.obs_norm_known": False,  # session 14: running statistics for every input before
 }
 
 

@@ -184,9 +184,31 @@ class RunningMeanStd:
         self.mean = np.zeros(dim, dtype=np.float64)
         self.var = np.ones(dim, dtype=np.float64)
         self.count = 0.0
+        # columns whose statistics are known in advance (``pin``): index [P], mean [P], var [P]
+        self.pinned: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def pin(self, index: np.ndarray, mean: np.ndarray, var: np.ndarray) -> None:
+        """Fix the statistics of the columns ``index`` [P] to ``mean`` / ``var`` [P]: ``update`` leaves them there
+        (common/env/obs_stats.py). They are part of ``state()``, so whoever normalises with it needs no pins."""
+        idx = np.asarray(index, dtype=np.int64).reshape(-1)
+        m = np.asarray(mean, dtype=np.float64).reshape(-1)
+        v = np.asarray(var, dtype=np.float64).reshape(-1)
+        if not (idx.shape == m.shape == v.shape):
+            raise ValueError(f"obs_norm.pin: index {idx.shape}, mean {m.shape} and var {v.shape} must match")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.dim or np.unique(idx).size != idx.size):
+            raise ValueError(f"obs_norm.pin: indices must be distinct and in [0, {self.dim})")
+        if not (np.all(np.isfinite(m)) and np.all(np.isfinite(v)) and np.all(v >= 0.0)):
+            raise ValueError("obs_norm.pin: mean and var must be finite, var >= 0")
+        self.pinned = (idx, m, v)
+        self._apply_pins()
+
+    def _apply_pins(self) -> None:
+        if self.pinned is not None:
+            idx, m, v = self.pinned
+            self.mean[idx], self.var[idx] = m, v
 
     def update(self, x: np.ndarray) -> None:
-        """Fold in a batch ``x`` [N, D] (any leading shape is flattened)."""
+        """Fold in a batch ``x`` [N, D] (any leading shape is flattened); pinned columns keep their statistics."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, self.dim)
         n = x.shape[0]
         if n == 0:
@@ -195,6 +217,7 @@ class RunningMeanStd:
         b_var = x.var(axis=0)
         if self.count == 0.0:
             self.mean, self.var, self.count = b_mean, b_var, float(n)
+            self._apply_pins()
             return
         total = self.count + n
         delta = b_mean - self.mean
@@ -203,6 +226,7 @@ class RunningMeanStd:
         self.mean = self.mean + delta * n / total
         self.var = m2 / total
         self.count = total
+        self._apply_pins()
 
     def std(self) -> np.ndarray:
         """The divisor of every normalise path, float64 [D]: max(sqrt(var + eps), STD_FLOOR).
@@ -251,7 +275,10 @@ class RunningMeanStd:
         return out
 
     def copy(self) -> RunningMeanStd:
-        return RunningMeanStd.from_state(self.state(), clip=self.clip, eps=self.eps)
+        out = RunningMeanStd.from_state(self.state(), clip=self.clip, eps=self.eps)
+        if self.pinned is not None:
+            out.pinned = tuple(a.copy() for a in self.pinned)  # type: ignore[assignment]
+        return out
 
     def torch_state(self) -> dict[str, Any]:
         """Checkpoint form: tensors and floats only (torch.load(weights_only=True) can read it)."""

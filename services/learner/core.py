@@ -24,8 +24,9 @@ import torch
 from common import methods
 from common.config import Config, PPOConfig, RewardConfig
 from common.devices import resolve_device
-from common.env import observations
+from common.env import obs_stats, observations
 from common.env.curriculum import check_state as check_curriculum_state
+from common.env.obs_stats import KnownStats
 from common.env.symmetry import PolicyMirror
 from common.rl.networks import Critic, GaussianActor, RunningMeanStd
 from common.rl.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
@@ -95,9 +96,12 @@ class LearnerCore:
         seed: int = 0,
         incarnation: str | None = None,
         mirror: PolicyMirror | None = None,
+        known: tuple[KnownStats, KnownStats] | None = None,
     ) -> None:
         """``mirror``: the left-right maps of the G1 task; with it the learner reports the policy's asymmetry
-        (``ppo/mirror_error``) and, under ``ppo.symmetry_augment``, trains on the mirrored samples too."""
+        (``ppo/mirror_error``) and, under ``ppo.symmetry_augment``, trains on the mirrored samples too.
+        ``known``: the (actor, critic) columns whose statistics the task fixes (``ppo.obs_norm_known``,
+        common/env/obs_stats.py), pinned in the normalisers, also after ``load_state_dict``."""
         methods.spec(ppo.method)  # ValueError naming ppo.method for an unknown one
         # Versions restart at 0 (or at a checkpoint's) when the learner restarts: the incarnation tells the
         # actors that weights of a lower or equal version are new, and tells us which chunks another run made.
@@ -126,6 +130,8 @@ class LearnerCore:
         self.ppo = PPO(self.actor, self.critic, ppo, seed=seed + 1)
         self.obs_norm = RunningMeanStd(obs_dim, clip=ppo.obs_clip)
         self.critic_norm = RunningMeanStd(critic_obs_dim, clip=ppo.obs_clip)
+        self.known = known
+        self._pin_known()
         self.version = 0
         # the actor normaliser each recent version was published with: chunk obs are normalised with the stats
         # of the version that produced them, so the ratio pi/pi_old compares the same inputs
@@ -486,6 +492,12 @@ class LearnerCore:
             "curriculum": dict(self.curriculum),
         }
 
+    def _pin_known(self) -> None:
+        if self.known is not None:
+            actor, critic = self.known
+            self.obs_norm.pin(actor.index, actor.mean, actor.var)
+            self.critic_norm.pin(critic.index, critic.mean, critic.var)
+
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         if state["method"] != self.method:
             raise ValueError(f"checkpoint method '{state['method']}' != configured ppo.method '{self.method}'")
@@ -498,6 +510,9 @@ class LearnerCore:
         self.obs_norm = RunningMeanStd.from_torch_state(state["obs_norm"])
         self.critic_norm = RunningMeanStd.from_torch_state(state["critic_norm"])
         self.norm_history = {int(v): RunningMeanStd.from_torch_state(n) for v, n in state["norm_history"].items()}
+        self._pin_known()  # a checkpoint of running statistics (an older run) goes on with the known ones
+        if self.version in self.norm_history:
+            self.norm_history[self.version] = self.obs_norm.copy()  # what the next weights are published with
         self.counters.update({k: int(v) for k, v in state["counters"].items()})
         curriculum = {str(k): float(v) for k, v in (state.get("curriculum") or {}).items()}  # older: none
         if (why := check_curriculum_state(curriculum)) is not None:  # e.g. bounds narrowed since it was written
@@ -572,4 +587,5 @@ def learner_for_task(
         seed=cfg.run.seed if seed is None else seed,
         incarnation=incarnation,
         mirror=maps,
+        known=obs_stats.known_stats(cfg, da) if cfg.ppo.obs_norm_known else None,
     )
