@@ -25,3 +25,10 @@ def resolve_config(config: Path | None, overrides: list[str] | None, *, stored: 
     except ConfigError as e:
         typer.secho(f"config error: {e}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from e
+
+
+def run_dir_config(run_dir: Path, overrides: list[str] | None) -> Config:
+    """The config a run directory holds (what ``--resume`` continues with, what its evaluation reads): its
+    ``config.toml`` read as a stored config (a key it predates takes the value it ran with,
+    ``common.config.STORED_BEFORE_KEY``), then ``overrides``."""
+    return resolve_config(run_dir / "config.toml", overrides, stored=True)

@@ -345,7 +345,7 @@ def progress(
     if not every > 0 or not poll_s > 0:
         typer.secho("--every and --poll must be > 0", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
-    cfg = resolve_config(cfg_file, [*DEFAULT_OVERRIDES, *(set_ or [])])
+    cfg = resolve_config(cfg_file, [*DEFAULT_OVERRIDES, *(set_ or [])], stored=config is None)  # the run's own
     out_dir = out or run_dir / "eval_progress"
     with _progress() as factory:
         w = ProgressWatcher(
@@ -385,7 +385,7 @@ def curves(
             typer.secho(f"{run}: no metrics.jsonl(.gz) rows", fg=typer.colors.RED, err=True)
             raise typer.Exit(2)
         cfg_file = run / "config.toml"  # the run's own control period converts its episode lengths to seconds
-        run_cfg = resolve_config(cfg_file, None) if cfg_file.is_file() else None
+        run_cfg = resolve_config(cfg_file, None, stored=True) if cfg_file.is_file() else None
         dts[name] = (run_cfg.robot if run_cfg is not None else RobotConfig()).control_dt
         if run_cfg is not None:  # the largest training push, from the level that sets it in the run's mode
             e = run_cfg.env

@@ -18,7 +18,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from cli.common_opts import SetOpt, resolve_config
+from cli.common_opts import SetOpt, resolve_config, run_dir_config
 from common import methods
 from common.config import DatasetConfig
 
@@ -180,7 +180,7 @@ def run(
             *([f"run.total_steps={total_steps}"] if total_steps is not None else []),
             f'transport.connect=["{endpoint}"]',
         ]
-        cfg = resolve_config(run_dir / "config.toml" if exists else path, overrides)
+        cfg = run_dir_config(run_dir, overrides) if exists else resolve_config(path, overrides)
         typer.echo(
             f"== {path.stem}: {label_for(cfg)}, method {cfg.ppo.method}, K={cfg.dataset.window}, "
             f"{cfg.run.total_steps:,} env steps, {actors} actor(s) -> {run_dir}"
@@ -280,7 +280,7 @@ def evaluate(
     from services.eval.core import evaluate_push, evaluate_sensitivity
 
     specs = [str(newest_checkpoint(d)) for d in run_dirs]
-    cfgs = [resolve_config(d / "config.toml", set_) for d in run_dirs]
+    cfgs = [run_dir_config(d, set_) for d in run_dirs]
     cfg = cfgs[0]  # one protocol (env, eval) for all: every checkpoint sees the same robots and pushes
     labels = [label_for(c) for c in cfgs]
     labels = [lab if labels.count(lab) == 1 else f"{lab} [{d.name}]" for lab, d in zip(labels, run_dirs, strict=True)]

@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
-from cli.common_opts import ConfigOpt, SetOpt, resolve_config
+from cli.common_opts import ConfigOpt, SetOpt, resolve_config, run_dir_config
 from common import methods
 
 
@@ -239,8 +239,9 @@ def register(app: typer.Typer) -> None:
         if method is not None:
             overrides.append(f'ppo.method="{method}"')
         endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+        full = [*overrides, f'transport.connect=["{endpoint}"]']
         # a resumed run keeps what it ran with: a key its config.toml predates takes the value from then
-        cfg = resolve_config(config, [*overrides, f'transport.connect=["{endpoint}"]'], stored=resume is not None)
+        cfg = run_dir_config(resume, full) if resume is not None else resolve_config(config, full)
         run_dir = resume or Path(cfg.run.out_dir) / f"{datetime.now():%Y%m%d-%H%M%S}-{cfg.ppo.method}"
         try:
             n_actors = parse_actors(actors, method=cfg.ppo.method, max_actors=cfg.stack.max_actors)

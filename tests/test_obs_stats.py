@@ -8,12 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
+from cli.common_opts import run_dir_config
 from common.config import Config, load_config, to_toml
 from common.env import commands, obs_stats, observations
 from common.rl.networks import STD_FLOOR, RunningMeanStd
 from services.actor.core import ActorCore
-from services.learner.core import learner_for_task
+from services.learner.core import LearnerCore, learner_for_task, task_mirror
 
 
 def test_uniform_moments_by_hand() -> None:
@@ -40,15 +42,28 @@ def test_command_moments_by_hand() -> None:
         obs_stats.command_moments(boxes, zero_prob=1.5)
 
 
-def test_command_moments_match_the_env_sampler() -> None:
-    """An independent computation: the env's own sampler, every mode active, 400k draws."""
+@pytest.mark.parametrize("zero_prob", [0.0, 0.2])
+def test_command_moments_match_the_env_sampler(zero_prob: float) -> None:
+    """An independent computation: the env's own sampler (with its deadband), every mode active, 400k draws."""
     cfg = load_config()
     boxes = commands.command_boxes(cfg.dataset)
-    z = cfg.env.command_zero_prob
-    draws = commands.sample_commands(np.random.default_rng(0), 400_000, boxes, zero_prob=z, deadband=0.0)
-    mean, var = obs_stats.command_moments(boxes, z)
+    draws = commands.sample_commands(
+        np.random.default_rng(0), 400_000, boxes, zero_prob=zero_prob, deadband=cfg.env.command_deadband
+    )
+    mean, var = obs_stats.command_moments(boxes, zero_prob)
     np.testing.assert_allclose(draws.mean(axis=0), mean, atol=4e-3)
-    np.testing.assert_allclose(draws.var(axis=0), var, rtol=1e-2)
+    np.testing.assert_allclose(draws.var(axis=0), var, rtol=1.5e-2)
+
+
+def test_default_command_std_by_hand() -> None:
+    """Six modes at the defaults; omega_z is non-zero only in the turn mode, U(-1, 1): E[w^2] = (1/6)(1/3)."""
+    cfg = load_config()
+    assert cfg.env.command_zero_prob == 0.0 and len(commands.command_boxes(cfg.dataset)) == 6
+    actor, _ = obs_stats.known_stats(cfg, 15)
+    np.testing.assert_allclose(np.sqrt(actor.var[2]), np.sqrt(1.0 / 18.0))
+    # v_x: walk U(0.3, 1.1), run U(1.5, 2.4), turn U(0, 0.5), backward U(-0.6, -0.2), stand and lateral 0
+    m = (0.7 + 1.95 + 0.25 - 0.4) / 6.0
+    np.testing.assert_allclose(actor.mean[0], m)
 
 
 def test_mirror_boxes_negate_the_lateral_and_yaw_ranges() -> None:
@@ -79,8 +94,40 @@ def test_known_stats_cover_every_history_frame_and_the_critic_physics() -> None:
     off = d + 3 + 1 + 6 + 2  # base_linvel_b, base_height, foot_force_h, contact: then friction, payload, gains
     assert critic.index[3:].tolist() == [off, off + 1, off + 2, off + 3, off + 4]
     np.testing.assert_allclose(critic.mean[3:], [1.0, 0.0, 1.0, 1.0, 1.0])
-    if cfg.ppo.symmetry_augment:  # the mirror flips v_y and omega_z: their pinned means are 0
-        assert actor.mean[1] == actor.mean[2] == 0.0
+    e = cfg.env
+    np.testing.assert_allclose(
+        critic.var[3:], np.square([e.dr_friction, e.dr_payload, e.dr_kp, e.dr_kd, e.dr_motor_strength]) / 3.0
+    )
+
+
+@pytest.mark.parametrize("augment", [True, False])
+def test_pinned_statistics_commute_with_the_mirror_under_augmentation(augment: bool) -> None:
+    """Turns one way only (an asymmetric command set): under augmentation the pinned law is that of the commands
+    and their mirrors, so normalise(M x) == M normalise(x); without it the mean keeps the asymmetry."""
+    cfg = load_config(
+        overrides=[
+            f"ppo.symmetry_augment={str(augment).lower()}",
+            "dataset.turn_commands=[[0.0, 0.0, 0.5], [0.0, 0.0, 1.0]]",
+            "dataset.lateral_commands=[[0.0, 0.2, 0.0], [0.0, 0.4, 0.0]]",
+        ]
+    )
+    learner = learner_for_task(cfg, seed=0)
+    mirror = task_mirror(cfg)
+    actor, _ = learner.known  # type: ignore[misc]
+    if not augment:
+        assert actor.mean[1] > 0.0 and actor.mean[2] > 0.0
+        return
+    assert actor.mean[1] == actor.mean[2] == 0.0
+    x = np.random.default_rng(0).normal(0.0, 1.0, (64, learner.dims[0]))
+    xc = np.random.default_rng(1).normal(0.0, 1.0, (64, learner.dims[1]))
+    np.testing.assert_allclose(
+        learner.obs_norm.normalize(mirror.obs(x)), mirror.obs(learner.obs_norm.normalize(x)), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        learner.critic_norm.normalize(mirror.critic_obs(xc)),
+        mirror.critic_obs(learner.critic_norm.normalize(xc)),
+        atol=1e-6,
+    )
 
 
 def test_pinned_columns_keep_their_statistics_through_updates_and_copies() -> None:
@@ -133,28 +180,49 @@ def test_a_yaw_command_unseen_in_training_is_scaled_not_clipped(known: bool) -> 
     obs = np.zeros((1, learner.dims[0]))
     obs[0, cmd + 2] = 0.5  # a 0.5 rad/s turn
     y = learner.obs_norm.normalize(obs)[0, cmd + 2]
-    if known:
-        boxes = commands.command_boxes(cfg.dataset)
-        boxes = np.concatenate([boxes, obs_stats.mirror_boxes(boxes)])  # symmetry augmentation is on
-        std = np.sqrt(obs_stats.command_moments(boxes, cfg.env.command_zero_prob)[1][2])
-        np.testing.assert_allclose(y, 0.5 / std, rtol=1e-6)
-        assert 1.0 < y < 3.0
+    if known:  # omega_z's std at the defaults is sqrt(1/18) (test_default_command_std_by_hand)
+        np.testing.assert_allclose(y, 0.5 / np.sqrt(1.0 / 18.0), rtol=1e-6)
     else:  # the running std is 0: divided by the floor, the turn sits on the clip
         assert learner.obs_norm.std()[cmd + 2] == STD_FLOOR
         assert y == cfg.ppo.obs_clip
 
 
-def test_a_checkpoint_of_running_statistics_resumes_with_the_known_ones(tmp_path: Path) -> None:
+def test_a_checkpoint_of_running_statistics_resumes_with_the_known_ones_as_the_same_function() -> None:
+    """Resumed with pins, the checkpoint's first layers are refit: the policy mean and the value of a raw input are
+    unchanged wherever neither normalisation clips (here: every input), and the pins are published."""
     old = learner_for_task(_cfg("ppo.obs_norm_known=false"), seed=0)
     rng = np.random.default_rng(0)
-    old.obs_norm.update(rng.normal(0.0, 1.0, (100, old.dims[0])) * 0.0)  # every column constant 0
-    state = old.state_dict()
-    new = learner_for_task(_cfg(), seed=0)
-    new.load_state_dict(state)
-    actor, _ = new.known  # type: ignore[misc]
+    old.obs_norm.update(rng.normal(0.3, 0.5, (400, old.dims[0])))  # running statistics unlike the pinned ones
+    old.critic_norm.update(rng.normal(0.3, 0.5, (400, old.dims[1])))
+    old.norm_history[old.version] = old.obs_norm.copy()
+    new = learner_for_task(_cfg(), seed=1)  # other initial weights: all of it must come from the checkpoint
+    new.load_state_dict(old.state_dict())
+    actor, critic = new.known  # type: ignore[misc]
     np.testing.assert_allclose(new.obs_norm.var[actor.index], actor.var)
+    np.testing.assert_allclose(new.critic_norm.mean[critic.index], critic.mean)
     published = RunningMeanStd.from_state(new.export_weights()["obs_norm"])
     np.testing.assert_allclose(published.var[actor.index], actor.var)
+    x = rng.normal(0.3, 0.3, (32, old.dims[0]))
+    x[:, actor.index] = rng.uniform(-0.3, 0.3, (32, actor.index.size))  # commands within both scales
+    xc = rng.normal(0.3, 0.3, (32, old.dims[1]))
+    xc[:, critic.index[:3]] = rng.uniform(-0.3, 0.3, (32, 3))  # the command
+    xc[:, critic.index[3:]] = 1.0 + rng.uniform(-0.05, 0.05, (32, critic.index.size - 3))  # friction ... gains
+
+    def outputs(core: LearnerCore) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            mu = core.actor.mean_net(core.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+            v = core.critic(core.critic_norm.normalize_torch(torch.as_tensor(xc, dtype=torch.float32)))
+        return mu.numpy(), v.numpy()
+
+    assert np.abs(old.obs_norm.normalize(x)).max() < old.cfg.obs_clip
+    assert np.abs(new.obs_norm.normalize(x)).max() < new.cfg.obs_clip
+    assert np.abs(new.critic_norm.normalize(xc)).max() < new.cfg.obs_clip
+    (mu0, v0), (mu1, v1) = outputs(old), outputs(new)
+    np.testing.assert_allclose(mu1, mu0, atol=2e-5)
+    np.testing.assert_allclose(v1, v0, atol=2e-5)
+    assert not np.allclose(
+        new.obs_norm.normalize(x)[:, actor.index], old.obs_norm.normalize(x)[:, actor.index]
+    )  # the inputs did change
 
 
 def test_a_resumed_run_keeps_running_statistics_when_its_config_predates_the_key(tmp_path: Path) -> None:
@@ -163,3 +231,5 @@ def test_a_resumed_run_keeps_running_statistics_when_its_config_predates_the_key
     (tmp_path / "config.toml").write_text(text)
     assert load_config(tmp_path / "config.toml", stored=True).ppo.obs_norm_known is False
     assert load_config(tmp_path / "config.toml").ppo.obs_norm_known is True  # a user's file: today's default
+    assert run_dir_config(tmp_path, []).ppo.obs_norm_known is False  # what adp up --resume reads
+    assert run_dir_config(tmp_path, ["ppo.obs_norm_known=true"]).ppo.obs_norm_known is True  # a --set wins

@@ -91,6 +91,8 @@ def known_stats(cfg: Config, num_actions: int) -> tuple[KnownStats, KnownStats]:
     if cfg.ppo.symmetry_augment:
         boxes = np.concatenate([boxes, mirror_boxes(boxes)])
     c_mean, c_var = command_moments(boxes, cfg.env.command_zero_prob)
+    if cfg.ppo.symmetry_augment:
+        c_mean[1:] = 0.0  # exactly (the sum over a box and its mirror leaves rounding)
     frame = dict((n, (a, b)) for n, a, b in observations.actor_obs_layout(num_actions))
     ca, cb = frame["command"]
     d = observations.actor_obs_dim(num_actions)

@@ -299,6 +299,21 @@ class RunningMeanStd:
         )
 
 
+@torch.no_grad()
+def refit_first_layer(layer: nn.Linear, old: RunningMeanStd, new: RunningMeanStd) -> None:
+    """Re-express ``layer``, trained on inputs normalised by ``old``, for inputs normalised by ``new``, so that the
+    network is the same function of the raw input wherever neither normalisation clips (in place):
+
+        y_old = (x - m) / s = (s' / s) y_new + (m' - m) / s   =>   W' = W diag(s' / s),   b' = b + W (m' - m) / s
+
+    Used when a checkpoint of running statistics resumes with pinned ones (``LearnerCore.load_state_dict``)."""
+    s_old, s_new = old.std(), new.std()
+    scale = torch.as_tensor(s_new / s_old, dtype=layer.weight.dtype, device=layer.weight.device)  # [D]
+    shift = torch.as_tensor((new.mean - old.mean) / s_old, dtype=layer.weight.dtype, device=layer.weight.device)
+    layer.bias.add_(layer.weight @ shift)  # with the old W: b' = b + W (m' - m) / s
+    layer.weight.mul_(scale)
+
+
 class ActorPolicy:
     """What an actor runs: the published weights + obs normaliser -> sampled actions and behaviour log-probs.
 
