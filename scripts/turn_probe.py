@@ -104,6 +104,7 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=5, help="updates between two lines")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--lr", type=float, default=None, help="the actor lr from the start (default: the checkpoint's)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     sets = [
@@ -117,6 +118,8 @@ def main() -> None:
     cfg = load_config(args.config, sets, stored=True)
     learner = learner_for_task(cfg, seed=0)
     learner.restore(load_checkpoint(args.checkpoint), restore_rng=False)
+    if args.lr is not None:
+        learner.ppo.set_learning_rate(args.lr)
     actor = ActorCore(cfg, "turn-probe", seed=0)
     cmd_col = [s for n, s, _ in observations.actor_obs_layout(learner.dims[2]) if n == "command"][0]
     probe = np.zeros((1, learner.dims[0]))
@@ -141,6 +144,7 @@ def main() -> None:
                         "w05_normalised": float(learner.obs_norm.normalize(probe)[0, cmd_col + 2]),
                         "episode_len": float(m.get("episode/length", float("nan"))),
                         "kl": float(m.get("ppo/kl", float("nan"))),
+                        "lr": float(m.get("ppo/learning_rate", float("nan"))),
                     }
                     f.write(json.dumps(row) + "\n")
                     f.flush()

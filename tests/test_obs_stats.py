@@ -225,6 +225,31 @@ def test_a_checkpoint_of_running_statistics_resumes_with_the_known_ones_as_the_s
     )  # the inputs did change
 
 
+def test_refit_keeps_the_init_weights_of_an_input_that_never_varied() -> None:
+    """The yaw-rate command of a run before the turn mode: running var 0. Its column is not scaled by
+    s' / 1e-2 (23.6x random weights); the output where the input sits at its old mean is unchanged."""
+    old = learner_for_task(_cfg("ppo.obs_norm_known=false"), seed=0)
+    actor, _ = learner_for_task(_cfg(), seed=0).known  # type: ignore[misc]
+    w_col = actor.index[2]  # omega_z of the newest frame
+    data = np.random.default_rng(0).normal(0.3, 0.5, (400, old.dims[0]))
+    rng = np.random.default_rng(1)
+    data[:, actor.index[0::3]] = rng.uniform(0.0, 0.5, (400, actor.index.size // 3))  # walking forward,
+    data[:, actor.index[1::3]] = rng.uniform(-0.15, 0.15, (400, actor.index.size // 3))  # a little sideways,
+    data[:, actor.index[2::3]] = 0.0  # never a turn command
+    old.obs_norm.update(data)
+    old.norm_history[old.version] = old.obs_norm.copy()
+    assert old.obs_norm.var[w_col] == 0.0
+    w_before = old.actor.mean_net[0].weight[:, w_col].detach().clone()
+    new = learner_for_task(_cfg(), seed=1)
+    new.load_state_dict(old.state_dict())
+    torch.testing.assert_close(new.actor.mean_net[0].weight[:, w_col], w_before)
+    x = data[:8].copy()
+    with torch.no_grad():
+        h0 = old.actor.mean_net[0](old.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+        h1 = new.actor.mean_net[0](new.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+    torch.testing.assert_close(h1, h0, atol=2e-5, rtol=0.0)
+
+
 def test_a_resumed_run_keeps_running_statistics_when_its_config_predates_the_key(tmp_path: Path) -> None:
     cfg = load_config()
     text = "\n".join(ln for ln in to_toml(cfg).splitlines() if not ln.startswith("obs_norm_known"))

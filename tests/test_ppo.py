@@ -154,6 +154,17 @@ def test_update_runs_epochs_times_minibatches_and_changes_params() -> None:
     assert any(not torch.equal(a, b) for a, b in zip(before, ppo.params, strict=True))
 
 
+def test_set_learning_rate_moves_the_actor_optimiser_only_and_refuses_nonsense() -> None:
+    ppo, _ = _setup()
+    critic_lr = [g["lr"] for g in ppo.critic_opt.param_groups]
+    ppo.set_learning_rate(3e-4)
+    assert ppo.learning_rate == 3e-4 and all(g["lr"] == 3e-4 for g in ppo.actor_opt.param_groups)
+    assert [g["lr"] for g in ppo.critic_opt.param_groups] == critic_lr
+    for bad in (0.0, -1e-3, float("nan")):
+        with pytest.raises(ValueError, match="learning rate"):
+            ppo.set_learning_rate(bad)
+
+
 def test_nan_loss_skips_update_params_unchanged_and_counts() -> None:
     ppo, batch = _setup(num_epochs=1, num_minibatches=1, max_nonfinite_in_row=3)
     batch.advantages[5] = float("nan")

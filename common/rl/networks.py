@@ -306,12 +306,19 @@ def refit_first_layer(layer: nn.Linear, old: RunningMeanStd, new: RunningMeanStd
 
         y_old = (x - m) / s = (s' / s) y_new + (m' - m) / s   =>   W' = W diag(s' / s),   b' = b + W (m' - m) / s
 
+    An input that never varied (old std at the floor: var + eps <= STD_FLOOR^2) has only ever been its mean, so
+    the old layer says nothing of other values and its weights are still those of the init: they are kept
+    (scale 1), and the bias keeps the output at x = m: b' = b + W (m' - m) / s'. Scaling them by s' / s instead
+    would multiply random weights by up to s' / 1e-2.
+
     Used when a checkpoint of running statistics resumes with pinned ones (``LearnerCore.load_state_dict``)."""
     s_old, s_new = old.std(), new.std()
-    scale = torch.as_tensor(s_new / s_old, dtype=layer.weight.dtype, device=layer.weight.device)  # [D]
-    shift = torch.as_tensor((new.mean - old.mean) / s_old, dtype=layer.weight.dtype, device=layer.weight.device)
-    layer.bias.add_(layer.weight @ shift)  # with the old W: b' = b + W (m' - m) / s
-    layer.weight.mul_(scale)
+    never = old.var + old.eps <= STD_FLOOR**2  # [D] constant so far
+    ratio = np.where(never, 1.0, s_new / s_old)
+    offset = (new.mean - old.mean) / np.where(never, s_new, s_old)
+    dev, dt = layer.weight.device, layer.weight.dtype
+    layer.bias.add_(layer.weight @ torch.as_tensor(offset, dtype=dt, device=dev))  # with the old W
+    layer.weight.mul_(torch.as_tensor(ratio, dtype=dt, device=dev))
 
 
 class ActorPolicy:

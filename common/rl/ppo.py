@@ -175,6 +175,12 @@ class PPO:
         for group in self.actor_opt.param_groups:
             group["lr"] = lr
 
+    def set_learning_rate(self, lr: float) -> None:
+        """Set the actor's lr now (a probe from a checkpoint; the schedule moves it from here)."""
+        if not (math.isfinite(lr) and lr > 0.0):
+            raise ValueError(f"learning rate must be finite and > 0, got {lr}")
+        self._set_lr(float(lr))
+
     def _skip(self, what: str) -> None:
         """Count a skipped step; raise after ``max_nonfinite_in_row`` in a row."""
         self.actor_opt.zero_grad(set_to_none=True)
