@@ -239,14 +239,18 @@ def test_refit_keeps_the_init_weights_of_an_input_that_never_varied() -> None:
     old.obs_norm.update(data)
     old.norm_history[old.version] = old.obs_norm.copy()
     assert old.obs_norm.var[w_col] == 0.0
-    w_before = old.actor.mean_net[0].weight[:, w_col].detach().clone()
+    w_before = LearnerCore._first_layer(old.actor.mean_net).weight[:, w_col].detach().clone()
     new = learner_for_task(_cfg(), seed=1)
     new.load_state_dict(old.state_dict())
-    torch.testing.assert_close(new.actor.mean_net[0].weight[:, w_col], w_before)
+    torch.testing.assert_close(LearnerCore._first_layer(new.actor.mean_net).weight[:, w_col], w_before)
     x = data[:8].copy()
     with torch.no_grad():
-        h0 = old.actor.mean_net[0](old.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
-        h1 = new.actor.mean_net[0](new.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+        h0 = LearnerCore._first_layer(old.actor.mean_net)(
+            old.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32))
+        )
+        h1 = LearnerCore._first_layer(new.actor.mean_net)(
+            new.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32))
+        )
     torch.testing.assert_close(h1, h0, atol=2e-5, rtol=0.0)
 
 
