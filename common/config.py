@@ -489,8 +489,9 @@ class PPOConfig:
         "critic's friction, payload and gains) with that law's mean and variance at the curriculum's end "
         "(common/env/obs_stats.py), not with running statistics: an input a curriculum holds constant (the "
         "yaw-rate command until the turn mode joins) is otherwise divided by the std floor and sits on the clip "
-        "when it starts to vary (docs/learner.md (r))",
-        True,
+        "when it starts to vary. Off until a run measures it: in a probe from one checkpoint the clipped input "
+        "learned to turn faster, not slower (docs/learner.md (r))",
+        False,
     )
     max_policy_lag: int = doc("drop rollout chunks produced more than this many versions ago (0: synchronous)", 1)
     max_queue_chunks: int = doc("bound of the learner's chunk queue; the oldest chunk is dropped when full", 64)
@@ -943,7 +944,7 @@ STORED_BEFORE_KEY: dict[str, Any] = {
     "ppo.symmetry_augment": False,
     "discriminator.symmetry_augment": False,
     "ppo.num_threads": 1,
-    "ppo.obs_norm_known": False,  # session 14: running statistics for every input before
+    "ppo.obs_norm_known": False,  # session 14, off by default: listed for the day it is switched on
 }
 
 

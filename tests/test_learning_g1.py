@@ -93,9 +93,6 @@ def _config(*extra: str) -> Config:
             # 13, measured by results/adp-steps-seed0 and its vanilla twin)
             "env.obs_history=1",
             "ppo.symmetry_augment=false",
-            # and with running statistics for every input (pinned command statistics from session 14 change the
-            # first version's inputs, so the seed's path; docs/learner.md (r))
-            "ppo.obs_norm_known=false",
             "env.tracking_lin_vel=1.0",
             "env.episode_length_s=4.0",
             "env.reset_joint_noise=0.0",

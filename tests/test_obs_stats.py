@@ -107,6 +107,7 @@ def test_pinned_statistics_commute_with_the_mirror_under_augmentation(augment: b
     cfg = load_config(
         overrides=[
             f"ppo.symmetry_augment={str(augment).lower()}",
+            "ppo.obs_norm_known=true",
             "dataset.turn_commands=[[0.0, 0.0, 0.5], [0.0, 0.0, 1.0]]",
             "dataset.lateral_commands=[[0.0, 0.2, 0.0], [0.0, 0.4, 0.0]]",
         ]
@@ -195,7 +196,9 @@ def test_a_checkpoint_of_running_statistics_resumes_with_the_known_ones_as_the_s
     old.obs_norm.update(rng.normal(0.3, 0.5, (400, old.dims[0])))  # running statistics unlike the pinned ones
     old.critic_norm.update(rng.normal(0.3, 0.5, (400, old.dims[1])))
     old.norm_history[old.version] = old.obs_norm.copy()
-    new = learner_for_task(_cfg(), seed=1)  # other initial weights: all of it must come from the checkpoint
+    new = learner_for_task(
+        _cfg("ppo.obs_norm_known=true"), seed=1
+    )  # other initial weights: all of it must come from the checkpoint
     new.load_state_dict(old.state_dict())
     actor, critic = new.known  # type: ignore[misc]
     np.testing.assert_allclose(new.obs_norm.var[actor.index], actor.var)
@@ -229,7 +232,7 @@ def test_refit_keeps_the_init_weights_of_an_input_that_never_varied() -> None:
     """The yaw-rate command of a run before the turn mode: running var 0. Its column is not scaled by
     s' / 1e-2 (23.6x random weights); the output where the input sits at its old mean is unchanged."""
     old = learner_for_task(_cfg("ppo.obs_norm_known=false"), seed=0)
-    actor, _ = learner_for_task(_cfg(), seed=0).known  # type: ignore[misc]
+    actor, _ = learner_for_task(_cfg("ppo.obs_norm_known=true"), seed=0).known  # type: ignore[misc]
     w_col = actor.index[2]  # omega_z of the newest frame
     data = np.random.default_rng(0).normal(0.3, 0.5, (400, old.dims[0]))
     rng = np.random.default_rng(1)
@@ -240,7 +243,7 @@ def test_refit_keeps_the_init_weights_of_an_input_that_never_varied() -> None:
     old.norm_history[old.version] = old.obs_norm.copy()
     assert old.obs_norm.var[w_col] == 0.0
     w_before = LearnerCore._first_layer(old.actor.mean_net).weight[:, w_col].detach().clone()
-    new = learner_for_task(_cfg(), seed=1)
+    new = learner_for_task(_cfg("ppo.obs_norm_known=true"), seed=1)
     new.load_state_dict(old.state_dict())
     torch.testing.assert_close(LearnerCore._first_layer(new.actor.mean_net).weight[:, w_col], w_before)
     x = data[:8].copy()
@@ -254,11 +257,15 @@ def test_refit_keeps_the_init_weights_of_an_input_that_never_varied() -> None:
     torch.testing.assert_close(h1, h0, atol=2e-5, rtol=0.0)
 
 
-def test_a_resumed_run_keeps_running_statistics_when_its_config_predates_the_key(tmp_path: Path) -> None:
+def test_a_run_directory_config_is_read_as_stored(tmp_path: Path) -> None:
+    """A key the run's config.toml predates takes the value it ran with (adp up --resume, eval progress, curves);
+    a user's partial file takes today's default; a --set wins over both."""
     cfg = load_config()
-    text = "\n".join(ln for ln in to_toml(cfg).splitlines() if not ln.startswith("obs_norm_known"))
+    assert cfg.ppo.symmetry_augment is True  # today's default; before session 13 there was no such key
+    text = "\n".join(ln for ln in to_toml(cfg).splitlines() if not ln.startswith("symmetry_augment"))
     (tmp_path / "config.toml").write_text(text)
-    assert load_config(tmp_path / "config.toml", stored=True).ppo.obs_norm_known is False
-    assert load_config(tmp_path / "config.toml").ppo.obs_norm_known is True  # a user's file: today's default
-    assert run_dir_config(tmp_path, []).ppo.obs_norm_known is False  # what adp up --resume reads
-    assert run_dir_config(tmp_path, ["ppo.obs_norm_known=true"]).ppo.obs_norm_known is True  # a --set wins
+    assert load_config(tmp_path / "config.toml", stored=True).ppo.symmetry_augment is False
+    assert load_config(tmp_path / "config.toml").ppo.symmetry_augment is True
+    assert run_dir_config(tmp_path, []).ppo.symmetry_augment is False  # what adp up --resume reads
+    assert run_dir_config(tmp_path, []).discriminator.symmetry_augment is False
+    assert run_dir_config(tmp_path, ["ppo.symmetry_augment=true"]).ppo.symmetry_augment is True
