@@ -13,7 +13,7 @@ import torch
 from cli.common_opts import run_dir_config
 from common.config import Config, load_config, to_toml
 from common.env import commands, obs_stats, observations
-from common.rl.networks import STD_FLOOR, RunningMeanStd
+from common.rl.networks import STD_FLOOR, RunningMeanStd, first_linear
 from services.actor.core import ActorCore
 from services.learner.core import LearnerCore, learner_for_task, task_mirror
 
@@ -242,18 +242,14 @@ def test_refit_keeps_the_init_weights_of_an_input_that_never_varied() -> None:
     old.obs_norm.update(data)
     old.norm_history[old.version] = old.obs_norm.copy()
     assert old.obs_norm.var[w_col] == 0.0
-    w_before = LearnerCore._first_layer(old.actor.mean_net).weight[:, w_col].detach().clone()
+    w_before = first_linear(old.actor.mean_net).weight[:, w_col].detach().clone()
     new = learner_for_task(_cfg("ppo.obs_norm_known=true"), seed=1)
     new.load_state_dict(old.state_dict())
-    torch.testing.assert_close(LearnerCore._first_layer(new.actor.mean_net).weight[:, w_col], w_before)
+    torch.testing.assert_close(first_linear(new.actor.mean_net).weight[:, w_col], w_before)
     x = data[:8].copy()
     with torch.no_grad():
-        h0 = LearnerCore._first_layer(old.actor.mean_net)(
-            old.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32))
-        )
-        h1 = LearnerCore._first_layer(new.actor.mean_net)(
-            new.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32))
-        )
+        h0 = first_linear(old.actor.mean_net)(old.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+        h1 = first_linear(new.actor.mean_net)(new.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
     torch.testing.assert_close(h1, h0, atol=2e-5, rtol=0.0)
 
 

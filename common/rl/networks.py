@@ -299,6 +299,14 @@ class RunningMeanStd:
         )
 
 
+def first_linear(net: nn.Module) -> nn.Linear:
+    """The input layer of an ``mlp`` (its first child); TypeError if it is not a Linear."""
+    first = next(iter(net.children()))
+    if not isinstance(first, nn.Linear):
+        raise TypeError(f"expected a Linear first layer, got {type(first).__name__}")
+    return first
+
+
 @torch.no_grad()
 def refit_first_layer(layer: nn.Linear, old: RunningMeanStd, new: RunningMeanStd) -> None:
     """Re-express ``layer``, trained on inputs normalised by ``old``, for inputs normalised by ``new``, so that the

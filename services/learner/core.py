@@ -28,7 +28,7 @@ from common.env import obs_stats, observations
 from common.env.curriculum import check_state as check_curriculum_state
 from common.env.obs_stats import KnownStats
 from common.env.symmetry import PolicyMirror
-from common.rl.networks import Critic, GaussianActor, RunningMeanStd, refit_first_layer
+from common.rl.networks import Critic, GaussianActor, RunningMeanStd, first_linear, refit_first_layer
 from common.rl.ppo import PPO, NonFiniteError, PPOBatch, gae, timeout_bootstrap
 from common.rl.reward import compose_reward
 from common.robot.names import joint_group
@@ -492,13 +492,6 @@ class LearnerCore:
             "curriculum": dict(self.curriculum),
         }
 
-    @staticmethod
-    def _first_layer(net: torch.nn.Module) -> torch.nn.Linear:
-        first = next(iter(net.children()))
-        if not isinstance(first, torch.nn.Linear):
-            raise TypeError(f"learner: expected a Linear first layer, got {type(first).__name__}")
-        return first
-
     def _pin_known(self) -> None:
         if self.known is not None:
             actor, critic = self.known
@@ -525,8 +518,8 @@ class LearnerCore:
             if not (np.array_equal(before.mean, now.mean) and np.array_equal(before.var, now.var))
         ]
         if changed:  # the same policy and value function of the raw inputs under the new statistics
-            refit_first_layer(self._first_layer(self.actor.mean_net), loaded[0], self.obs_norm)
-            refit_first_layer(self._first_layer(self.critic.value_net), loaded[1], self.critic_norm)
+            refit_first_layer(first_linear(self.actor.mean_net), loaded[0], self.obs_norm)
+            refit_first_layer(first_linear(self.critic.value_net), loaded[1], self.critic_norm)
             log.info("learner: checkpoint statistics re-pinned (%s); first layers refit", ", ".join(changed))
         if self.version in self.norm_history:
             self.norm_history[self.version] = self.obs_norm.copy()  # what the next weights are published with
