@@ -233,7 +233,6 @@ def register(app: typer.Typer) -> None:
             if not (resume / "config.toml").is_file():
                 console.print(f"[red]--resume: {resume} has no config.toml; not a run directory[/red]")
                 raise typer.Exit(2)
-            config = resume / "config.toml"
         if total_steps is not None:
             overrides.append(f"run.total_steps={total_steps}")
         if method is not None:

@@ -7,7 +7,7 @@ LearnerCore in one process (lag 0, no network) train on turn commands only (the 
 writes one JSON line: env steps, the slope of the measured yaw rate on the commanded one over the last chunk
 (gyro z of the raw observations, which is the yaw rate while the pelvis is upright; 1 = tracks, 0 = ignores),
 and the normalised value of a 0.5 rad/s command. At the end the deterministic policy holds (0, 0, +-0.5) for
-8 s on 16 nominal envs: the mean yaw rate it reaches.
+8 s on 16 nominal envs (``adp eval track``'s cell): the mean yaw rate it reaches.
 
 Usage: python scripts/turn_probe.py RUN/config.toml CKPT --steps 400000 --out probe.jsonl [--set k=v ...]
        python scripts/turn_probe.py plot OUT.png a.jsonl b.jsonl ...   (the slopes, mean of each 10-line bin)
@@ -16,7 +16,6 @@ Usage: python scripts/turn_probe.py RUN/config.toml CKPT --steps 400000 --out pr
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -24,12 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import config_to_dict, load_config
+from common.config import Config, config_to_dict, load_config
 from common.env import observations
-from common.env.env import G1Env
 from common.store.checkpoint import load_checkpoint, save_checkpoint
 from services.actor.core import ActorCore
-from services.eval.rollout import make_controller
+from services.eval.track import track_one
 from services.learner.core import learner_for_task
 
 
@@ -41,22 +39,11 @@ def yaw_slope(obs: np.ndarray, cmd_col: int) -> float:
     return float(np.mean((w_cmd - w_cmd.mean()) * (gz - gz.mean())) / var) if var > 0 else float("nan")
 
 
-def held_yaw_rate(cfg, ckpt_path: str, command: tuple[float, float, float]) -> float:  # type: ignore[no-untyped-def]
-    env_cfg = dataclasses.replace(cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=20.0)
-    env = G1Env(dataclasses.replace(cfg, env=env_cfg), num_envs=16, seed=7, randomise=False)
-    try:
-        env.level = 0.0
-        act, _ = make_controller(ckpt_path, cfg, env.obs_dim, env.A)
-        env.reset_envs(np.arange(16), np.tile(np.asarray(command, np.float64), (16, 1)))
-        obs, _ = env.observe()
-        rates = []
-        for k in range(400):
-            obs = env.step(act(obs)).obs
-            if k >= 50:
-                rates.append(float(env.diagnostics()["yaw_rate"].mean()))
-        return float(np.mean(rates))
-    finally:
-        env.close()
+def held_yaw_rate(cfg: Config, ckpt_path: str, command: tuple[float, float, float]) -> float:
+    """Mean yaw rate of the deterministic policy holding ``command`` for 8 s (the first 1 s left out) on 16 nominal
+    envs: ``adp eval track``'s cell, whose mean velocity pools the steps of envs not fallen yet."""
+    cell = track_one(cfg, ckpt_path, command, randomise=False, envs=16, duration_s=8.0, settle_s=1.0, seed=7)
+    return float(cell["mean_velocity"][2])
 
 
 def plot(out: Path, files: list[Path]) -> None:

@@ -277,7 +277,8 @@ class RunningMeanStd:
     def copy(self) -> RunningMeanStd:
         out = RunningMeanStd.from_state(self.state(), clip=self.clip, eps=self.eps)
         if self.pinned is not None:
-            out.pinned = tuple(a.copy() for a in self.pinned)  # type: ignore[assignment]
+            idx, m, v = self.pinned
+            out.pinned = (idx.copy(), m.copy(), v.copy())
         return out
 
     def torch_state(self) -> dict[str, Any]:
