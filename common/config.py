@@ -493,6 +493,13 @@ class PPOConfig:
         "learned to turn faster, not slower (docs/learner.md (r))",
         False,
     )
+    command_clock_inputs: bool = doc(
+        "append omega_cmd * sin and omega_cmd * cos of the gait clock (the newest frame's, both normalised) to the "
+        "policy's input, their first-layer weights starting at 0 (networks.GaussianActor products): the turn the "
+        "robot can make is a hip-yaw swing phase-locked to the clock with an amplitude set by the yaw-rate "
+        "command, a product the policy never learned to build from the two inputs (docs/learner.md (s))",
+        True,
+    )
     max_policy_lag: int = doc("drop rollout chunks produced more than this many versions ago (0: synchronous)", 1)
     max_queue_chunks: int = doc("bound of the learner's chunk queue; the oldest chunk is dropped when full", 64)
     chunks_per_update: int = doc(
@@ -945,6 +952,7 @@ STORED_BEFORE_KEY: dict[str, Any] = {
     "discriminator.symmetry_augment": False,
     "ppo.num_threads": 1,
     "ppo.obs_norm_known": False,  # session 14, off by default: listed for the day it is switched on
+    "ppo.command_clock_inputs": False,  # session 15
 }
 
 

@@ -27,10 +27,11 @@ from hypothesis import HealthCheck, given, settings
 from prometheus_client.parser import text_string_to_metric_families
 
 from common.config import Config, load_config
+from common.env import observations
 from common.prior import features
 from common.prior.discriminator import Discriminator
 from common.reference.dataset import ReferenceDataset
-from common.rl.networks import GaussianActor, param_spec
+from common.rl.networks import GaussianActor, fixed_params, param_spec
 from common.wire import messages as msgs
 from common.wire import transport as tp
 from common.wire.codec import WireError
@@ -202,7 +203,9 @@ def test_known_killers_are_rejected_not_raised() -> None:
     cfg = _cfg()
     inc = "e" * 32
     bases = _bases(cfg, inc)
-    actor_spec = param_spec(GaussianActor(*policy_dims(cfg)[::2], cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0))
+    do, _, da = policy_dims(cfg)
+    products = observations.actor_products(cfg.ppo.command_clock_inputs, da)
+    actor_spec = param_spec(GaussianActor(do, da, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0, products))
     pw = dict(bases["policy_weights"])
     pw["params"] = {**pw["params"], "mean_net.0.weight": pw["params"]["mean_net.0.weight"].reshape(-1)}
     with pytest.raises(WireError) as e1:
@@ -251,13 +254,21 @@ def _must_reject(cfg: Config, quick_dataset: Path) -> dict[str, Callable[[bytes]
     """Oracles with the services' own checks and sizes: True if the consumer rejects these bytes."""
     do, dc, da = policy_dims(cfg)
     learner = learner_for_task(cfg)
-    actor_spec = param_spec(GaussianActor(do, da, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0))
+    template = GaussianActor(
+        do,
+        da,
+        cfg.ppo.actor_hidden,
+        cfg.ppo.activation,
+        0.0,
+        observations.actor_products(cfg.ppo.command_clock_inputs, da),
+    )
+    actor_spec, fixed = param_spec(template), fixed_params(template)
     replica = RewardCore(cfg.discriminator, "oracle")
     dataset = DatasetServiceCore(ReferenceDataset(quick_dataset), max_batch=cfg.dataset.max_batch)
     dcfg = cfg.discriminator
     checks: dict[str, Callable[[Any], object]] = {
         "rollout_chunk": lambda b: learner.check_chunk(b),
-        "policy_weights": lambda b: msgs.check_policy_weights_for(b, actor_spec, do),
+        "policy_weights": lambda b: msgs.check_policy_weights_for(b, actor_spec, do, fixed),
         "disc_weights": lambda b: replica.check_weights(b),
         "feature_windows": lambda b: check_windows(b["windows"], dim=W, max_batch=max(dcfg.replay_capacity, 1)),
         "reward_request": lambda b: check_windows(b["windows"], dim=W, max_batch=dcfg.max_reward_batch),

@@ -213,7 +213,7 @@ def test_a_checkpoint_of_running_statistics_resumes_with_the_known_ones_as_the_s
 
     def outputs(core: LearnerCore) -> tuple[np.ndarray, np.ndarray]:
         with torch.no_grad():
-            mu = core.actor.mean_net(core.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+            mu = core.actor(core.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
             v = core.critic(core.critic_norm.normalize_torch(torch.as_tensor(xc, dtype=torch.float32)))
         return mu.numpy(), v.numpy()
 
@@ -248,8 +248,12 @@ def test_refit_keeps_the_init_weights_of_an_input_that_never_varied() -> None:
     torch.testing.assert_close(first_linear(new.actor.mean_net).weight[:, w_col], w_before)
     x = data[:8].copy()
     with torch.no_grad():
-        h0 = first_linear(old.actor.mean_net)(old.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
-        h1 = first_linear(new.actor.mean_net)(new.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+        h0 = first_linear(old.actor.mean_net)(
+            old.actor.net_input(old.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+        )
+        h1 = first_linear(new.actor.mean_net)(
+            new.actor.net_input(new.obs_norm.normalize_torch(torch.as_tensor(x, dtype=torch.float32)))
+        )
     torch.testing.assert_close(h1, h0, atol=2e-5, rtol=0.0)
 
 

@@ -234,7 +234,7 @@ def test_bf16_update_matches_fp32_update() -> None:
         m = ppo.update(batch)
         assert m["ppo/bf16"] == (precision == "bf16") and m["ppo/actor_steps"] >= 1
         with torch.no_grad():
-            runs[precision] = (ppo.actor.mean_net(batch.obs), ppo.actor.log_std.exp().expand(batch.size, 15), m)
+            runs[precision] = (ppo.actor(batch.obs), ppo.actor.log_std.exp().expand(batch.size, 15), m)
     (mu_a, s_a, m_a), (mu_b, s_b, m_b) = runs["fp32"], runs["bf16"]
     kl = float(gaussian_kl(mu_a, s_a, mu_b, s_b).mean())
     assert kl < 2e-3, (kl, m_a["ppo/kl"], m_b["ppo/kl"])

@@ -45,6 +45,19 @@ def actor_obs_layout(num_actions: int) -> list[tuple[str, int, int]]:
     return out
 
 
+def actor_products(enabled: bool, num_actions: int) -> tuple[tuple[int, int], ...]:
+    """The policy's product inputs (``ppo.command_clock_inputs``, ``networks.GaussianActor``): the columns of
+    (omega_cmd, clock sin) and (omega_cmd, clock cos) in the newest frame (columns 0..actor_obs_dim), or none.
+
+    Under the left-right mirror both factors flip sign (symmetry.COMMAND, symmetry.CLOCK), so each product is
+    mirror-invariant, as a hip-yaw swing d cos(2 pi phase), left +d and right -d, is under the mirror of a turn."""
+    if not enabled:
+        return ()
+    at = {name: start for name, start, _ in actor_obs_layout(num_actions)}
+    w = at["command"] + 2
+    return ((w, at["clock"]), (w, at["clock"] + 1))
+
+
 def policy_obs_dim(num_actions: int, history: int = 1) -> int:
     """Size of the policy input: ``history`` actor frames stacked, H x actor_obs_dim (84 x H)."""
     return history * actor_obs_dim(num_actions)

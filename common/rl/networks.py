@@ -88,6 +88,13 @@ def param_spec(module: nn.Module, prefix: str = "") -> dict[str, tuple[tuple[int
     return {f"{prefix}{k}": (tuple(int(d) for d in v.shape), "float32") for k, v in module.state_dict().items()}
 
 
+def fixed_params(module: nn.Module) -> dict[str, np.ndarray]:
+    """The persistent buffers of a module's state dict as float32 numpy (``GaussianActor.input_products``): part
+    of the published weights, but not learned, so published weights must carry exactly these values."""
+    names = {n for n, _ in module.named_buffers()}
+    return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in module.state_dict().items() if k in names}
+
+
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str) -> nn.Sequential:
     """A plain MLP: Linear-act-...-Linear (no activation on the output)."""
     if activation not in _ACTIVATIONS:
@@ -102,32 +109,64 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str) -> nn
 
 
 class GaussianActor(nn.Module):
-    """pi(a|o) = N(mu_theta(o), diag(sigma^2)) with a state-independent learned log-std per action."""
+    """pi(a|o) = N(mu_theta(o), diag(sigma^2)) with a state-independent learned log-std per action.
+
+    ``products`` [(i, j), ...] appends the products o_i * o_j of normalised inputs to the MLP's input
+    (``observations.actor_products``: the yaw-rate command times the gait clock). Their first-layer weights start
+    at 0, so the policy starts as the same function as without them, and the pairs travel in the state dict
+    (buffer ``input_products``), so every loader rebuilds the same net from the weights alone (``actor_dims``).
+    """
 
     def __init__(
-        self, obs_dim: int, action_dim: int, hidden: Sequence[int], activation: str, init_log_std: float
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: Sequence[int],
+        activation: str,
+        init_log_std: float,
+        products: Sequence[tuple[int, int]] = (),
     ) -> None:
         super().__init__()
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.hidden = tuple(int(h) for h in hidden)
         self.activation = activation
-        self.mean_net = mlp(obs_dim, hidden, action_dim, activation)
+        self.products = tuple((int(i), int(j)) for i, j in products)
+        if any(not (0 <= k < obs_dim) for pair in self.products for k in pair):
+            raise ValueError(f"actor input products {self.products}: indices must lie in [0, {obs_dim})")
+        self.mean_net = mlp(obs_dim + len(self.products), hidden, action_dim, activation)
         # a small last layer keeps the initial mean near the default pose, so early exploration comes from sigma
         last = self.mean_net[-1]
         assert isinstance(last, nn.Linear)
         nn.init.uniform_(last.weight, -0.01, 0.01)
         nn.init.zeros_(last.bias)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+        if self.products:
+            with torch.no_grad():
+                first_linear(self.mean_net).weight[:, obs_dim:] = 0.0
+            # float32 like every published parameter (exact for indices below 2^24)
+            self.register_buffer("input_products", torch.tensor(self.products, dtype=torch.float32))
+            self.register_buffer("_pi", torch.tensor([i for i, _ in self.products]), persistent=False)
+            self.register_buffer("_pj", torch.tensor([j for _, j in self.products]), persistent=False)
+
+    input_products: torch.Tensor  # [P, 2] buffers, registered only with products
+    _pi: torch.Tensor
+    _pj: torch.Tensor
+
+    def net_input(self, obs: torch.Tensor) -> torch.Tensor:
+        """[N, Do] -> [N, Do + P]: the normalised observation, then o_i * o_j for each product pair."""
+        if not self.products:
+            return obs
+        return torch.cat([obs, obs[..., self._pi] * obs[..., self._pj]], dim=-1)
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
         """The action distribution for normalised observations ``obs`` [N, Do]."""
-        mean = self.mean_net(obs)  # [N, A]
+        mean = self.mean_net(self.net_input(obs))  # [N, A]
         return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic action (the mean) [N, A]; what deployment and evaluation use."""
-        out: torch.Tensor = self.mean_net(obs)
+        out: torch.Tensor = self.mean_net(self.net_input(obs))
         return out
 
     def numpy_params(self) -> dict[str, np.ndarray]:
@@ -144,6 +183,8 @@ class GaussianActor(nn.Module):
         for k, v in own.items():
             if tuple(np.shape(params[k])) != tuple(v.shape):
                 raise ValueError(f"actor param '{k}': shape {np.shape(params[k])} != expected {tuple(v.shape)}")
+        if "input_products" in own and not np.array_equal(np.asarray(params["input_products"]), own["input_products"]):
+            raise ValueError(f"actor param 'input_products': other product inputs than this net's {self.products}")
         self.load_state_dict({k: torch.as_tensor(np.asarray(params[k], dtype=np.float32)) for k in own})
 
 
@@ -300,6 +341,20 @@ class RunningMeanStd:
         )
 
 
+def actor_dims(params: Mapping[str, Any]) -> tuple[int, int, tuple[tuple[int, int], ...]]:
+    """(obs_dim, action_dim, products) of a ``GaussianActor`` from its state dict or numpy params: the first
+    layer takes obs_dim + P inputs, P the rows of ``input_products`` (absent: none)."""
+    if "mean_net.0.weight" not in params or "log_std" not in params:
+        raise ValueError("actor params: need 'mean_net.0.weight' and 'log_std'")
+    raw = params.get("input_products")
+    pairs = np.zeros((0, 2)) if raw is None else np.asarray(raw.cpu() if hasattr(raw, "cpu") else raw, np.float64)
+    if pairs.ndim != 2 or pairs.shape[1] != 2 or not np.all(np.isfinite(pairs)) or np.any(pairs != np.round(pairs)):
+        raise ValueError(f"actor params: 'input_products' must be [P, 2] integers, got shape {pairs.shape}")
+    products = tuple((int(i), int(j)) for i, j in pairs)
+    width = int(np.shape(params["mean_net.0.weight"])[1])
+    return width - len(products), int(np.shape(params["log_std"])[0]), products
+
+
 def first_linear(net: nn.Module) -> nn.Linear:
     """The input layer of an ``mlp`` (its first child); TypeError if it is not a Linear."""
     first = next(iter(net.children()))
@@ -309,7 +364,9 @@ def first_linear(net: nn.Module) -> nn.Linear:
 
 
 @torch.no_grad()
-def refit_first_layer(layer: nn.Linear, old: RunningMeanStd, new: RunningMeanStd) -> None:
+def refit_first_layer(
+    layer: nn.Linear, old: RunningMeanStd, new: RunningMeanStd, products: Sequence[tuple[int, int]] = ()
+) -> None:
     """Re-express ``layer``, trained on inputs normalised by ``old``, for inputs normalised by ``new``, so that the
     network is the same function of the raw input wherever neither normalisation clips (in place):
 
@@ -318,16 +375,28 @@ def refit_first_layer(layer: nn.Linear, old: RunningMeanStd, new: RunningMeanStd
     An input that never varied (old std at the floor: var + eps <= STD_FLOOR^2) has only ever been its mean, so
     the old layer says nothing of other values and its weights are still those of the init: they are kept
     (scale 1), and the bias keeps the output at x = m: b' = b + W (m' - m) / s'. Scaling them by s' / s instead
-    would multiply random weights by up to s' / 1e-2.
+    would multiply random weights by up to s' / 1e-2. A product input y_i y_j (``products``, after the D plain
+    columns) expands exactly into a product, two plain and a constant term.
 
     Used when a checkpoint of running statistics resumes with pinned ones (``LearnerCore.load_state_dict``)."""
     s_old, s_new = old.std(), new.std()
     never = old.var + old.eps <= STD_FLOOR**2  # [D] constant so far
-    ratio = np.where(never, 1.0, s_new / s_old)
-    offset = (new.mean - old.mean) / np.where(never, s_new, s_old)
+    ratio = np.where(never, 1.0, s_new / s_old)  # a
+    offset = (new.mean - old.mean) / np.where(never, s_new, s_old)  # c: y_old = a y_new + c
     dev, dt = layer.weight.device, layer.weight.dtype
-    layer.bias.add_(layer.weight @ torch.as_tensor(offset, dtype=dt, device=dev))  # with the old W
-    layer.weight.mul_(torch.as_tensor(ratio, dtype=dt, device=dev))
+    D = old.dim
+    W = layer.weight.detach().clone()
+    a = torch.as_tensor(ratio, dtype=dt, device=dev)
+    c = torch.as_tensor(offset, dtype=dt, device=dev)
+    layer.bias.add_(W[:, :D] @ c)  # with the old W
+    layer.weight[:, :D].mul_(a)
+    # product inputs y_i y_j = a_i a_j y'_i y'_j + a_i c_j y'_i + a_j c_i y'_j + c_i c_j (GaussianActor products)
+    for k, (i, j) in enumerate(products):
+        w = W[:, D + k]
+        layer.weight[:, D + k] = w * a[i] * a[j]
+        layer.weight[:, i] += w * a[i] * c[j]
+        layer.weight[:, j] += w * a[j] * c[i]
+        layer.bias.add_(w * c[i] * c[j])
 
 
 class ActorPolicy:
@@ -347,9 +416,8 @@ class ActorPolicy:
     ) -> ActorPolicy:
         """Build from a ``policy_weights`` body (``LearnerCore.export_weights``); dims come from the params."""
         params = weights["params"]
-        obs_dim = int(np.shape(params["mean_net.0.weight"])[1])
-        action_dim = int(np.shape(params["log_std"])[0])
-        actor = GaussianActor(obs_dim, action_dim, hidden, activation, 0.0)
+        obs_dim, action_dim, products = actor_dims(params)
+        actor = GaussianActor(obs_dim, action_dim, hidden, activation, 0.0, products)
         actor.load_numpy_params(params)
         norm = RunningMeanStd.from_state(weights["obs_norm"], clip=obs_clip)
         if norm.dim != obs_dim:

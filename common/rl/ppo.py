@@ -199,7 +199,7 @@ class PPO:
     def _forward(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action mean [N, A], value [N]) in fp32, the matrix products in bf16 under autocast."""
         with self._autocast():
-            mean = self.actor.mean_net(obs)
+            mean = self.actor(obs)  # mu(o), product inputs included
             values = self.critic(critic_obs)
         return mean.float(), values.float()
 

@@ -294,10 +294,18 @@ def _check_policy_weights(b: Mapping[str, Any]) -> None:
     _check_curriculum(b)
 
 
-def check_policy_weights_for(body: Mapping[str, Any], spec: ParamSpec, obs_dim: int) -> None:
+def check_policy_weights_for(
+    body: Mapping[str, Any], spec: ParamSpec, obs_dim: int, fixed: Mapping[str, np.ndarray] | None = None
+) -> None:
     """A ``policy_weights`` body fits the local actor: parameter names, shapes and dtypes of ``spec``
-    (``networks.param_spec`` of a GaussianActor of this env's sizes), normaliser of ``obs_dim``."""
+    (``networks.param_spec`` of a GaussianActor of this env's sizes), normaliser of ``obs_dim``, and the entries
+    of ``fixed`` equal to its values (``input_products``: which inputs the net multiplies is not learned)."""
     check_params(body["params"], spec)
+    for name, want in (fixed or {}).items():
+        if not np.array_equal(np.asarray(body["params"][name]), want):
+            raise WireError(
+                f"values {np.asarray(body['params'][name]).tolist()}, this actor has {want.tolist()}", f"params.{name}"
+            )
     if body["obs_norm"]["mean"].shape != (obs_dim,):
         raise WireError(
             f"shape {body['obs_norm']['mean'].shape}, this env's observation is ({obs_dim},)", "obs_norm.mean"

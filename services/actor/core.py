@@ -21,7 +21,7 @@ import torch
 from common import methods
 from common.config import Config
 from common.devices import resolve_device
-from common.env import perturbations
+from common.env import observations, perturbations
 from common.env.curriculum import (
     CommandCurriculum,
     PushCurriculum,
@@ -35,7 +35,7 @@ from common.env.curriculum import check_state as check_curriculum_state
 from common.env.env import G1Env
 from common.prior import features
 from common.prior.dynamics_reward import DynamicsRewardModel, commands_from_windows
-from common.rl.networks import ActorPolicy, GaussianActor, RunningMeanStd, param_spec
+from common.rl.networks import ActorPolicy, GaussianActor, RunningMeanStd, fixed_params, param_spec
 from common.wire import messages as msgs
 from common.wire.codec import WireError
 
@@ -57,8 +57,9 @@ class FastSampler:
     def __init__(self, policy: ActorPolicy, device: torch.device | None = None) -> None:
         norm = policy.obs_norm
         self.device = device or torch.device("cpu")
-        # env.device: a copy of the mean MLP lives there (the policy itself stays on the CPU for other users)
-        net = policy.actor.mean_net
+        # env.device: a copy of the actor (its forward is the mean, product inputs included) lives there (the
+        # policy itself stays on the CPU for other users)
+        net: torch.nn.Module = policy.actor
         self.net = net if self.device.type == "cpu" else copy.deepcopy(net).to(self.device)
         self.mean = torch.as_tensor(norm.mean, dtype=torch.float32, device=self.device)
         self.std = torch.as_tensor(norm.std(), dtype=torch.float32, device=self.device)  # the learner's divisor
@@ -131,12 +132,16 @@ class ActorCore:
         # the velocity the curriculum's tracking quality compares with the command, averaged over the gait's sway
         self.smoothed_velocity = SmoothedVelocity(ema_alpha(self.env.dt, ec.command_curriculum_smooth_s))
         self.E, self.A = self.env.E, self.env.A
+        self.actor_products = observations.actor_products(cfg.ppo.command_clock_inputs, self.A)
         self._velocity_restart = np.ones(self.env.E, bool)  # envs reset since the last step: their average restarts
         self.reward_fn = reward_fn
         self.dynamics_model = dynamics_model  # the Dynamics Reward baseline (eq. 11) is computed in the actor
         with torch.random.fork_rng(devices=[]):  # the template's init must not move the global RNG
-            template = GaussianActor(self.env.obs_dim, self.A, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0)
+            template = GaussianActor(
+                self.env.obs_dim, self.A, cfg.ppo.actor_hidden, cfg.ppo.activation, 0.0, self.actor_products
+            )
         self.param_spec = param_spec(template)  # what published weights must match (names, shapes, dtypes)
+        self.fixed_params = fixed_params(template)  # and the values that are not learned
         self.policy: ActorPolicy | None = None
         self.incarnation = ""  # of the learner process whose weights are loaded ('' = unknown / init_policy)
         self.sampler: FastSampler | None = None
@@ -175,7 +180,7 @@ class ActorCore:
         names, shapes and dtypes, normaliser size (``messages.check_policy_weights_for``). The service runs it
         in the subscriber callback, so unusable weights never take a queue slot."""
         try:
-            msgs.check_policy_weights_for(body, self.param_spec, self.env.obs_dim)
+            msgs.check_policy_weights_for(body, self.param_spec, self.env.obs_dim, self.fixed_params)
         except WireError:
             self.counters["weights_rejected_total"] += 1
             raise
@@ -246,7 +251,12 @@ class ActorCore:
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             actor = GaussianActor(
-                self.env.obs_dim, self.A, self.cfg.ppo.actor_hidden, self.cfg.ppo.activation, self.cfg.ppo.init_log_std
+                self.env.obs_dim,
+                self.A,
+                self.cfg.ppo.actor_hidden,
+                self.cfg.ppo.activation,
+                self.cfg.ppo.init_log_std,
+                self.actor_products,
             )
         self.policy = ActorPolicy(actor, RunningMeanStd(self.env.obs_dim, clip=self.cfg.ppo.obs_clip), 0)
         self.sampler = FastSampler(self.policy, self.device)

@@ -68,7 +68,7 @@ def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> 
     Hidden sizes come from the stored weights; the activation from ``ppo.activation`` (the same config that
     trained it). Observation and action sizes must match the env (e.g. the same ``env.active_joints``).
     """
-    from common.rl.networks import GaussianActor, RunningMeanStd
+    from common.rl.networks import GaussianActor, RunningMeanStd, actor_dims
     from common.store.checkpoint import load_checkpoint
 
     payload = load_checkpoint(path)
@@ -85,14 +85,18 @@ def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> 
     )
     if not layers:
         raise ControllerError(f"checkpoint '{path}': actor has no mean_net linear layers")
-    in_dim, out_dim = int(layers[0][1].shape[1]), int(layers[-1][1].shape[0])
+    try:
+        in_dim, _, products = actor_dims(actor_sd)
+    except ValueError as e:
+        raise ControllerError(f"checkpoint '{path}': {e}") from e
+    out_dim = int(layers[-1][1].shape[0])
     if (in_dim, out_dim) != (obs_dim, action_dim):
         raise ControllerError(
             f"checkpoint '{path}': policy is obs {in_dim} -> action {out_dim}, env needs "
             f"{obs_dim} -> {action_dim} (check env.active_joints and env.obs_history)"
         )
     hidden = [int(w.shape[0]) for _, w in layers[:-1]]
-    actor = GaussianActor(in_dim, out_dim, hidden, cfg.ppo.activation, 0.0)
+    actor = GaussianActor(in_dim, out_dim, hidden, cfg.ppo.activation, 0.0, products)
     actor.load_state_dict(dict(actor_sd))
     actor.eval()
     norm = RunningMeanStd.from_torch_state(norm_state)

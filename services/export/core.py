@@ -121,7 +121,7 @@ def build_graph(checkpoint: str, cfg: Config) -> tuple[PolicyGraph, int, int, di
         raise ExportError(str(e)) from e
     payload = load_checkpoint(checkpoint)
     graph = PolicyGraph(
-        actor.mean_net,
+        actor,  # its forward is the mean mu(o), product inputs included
         norm.mean,
         norm.std(),
         norm.clip,

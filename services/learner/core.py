@@ -14,7 +14,7 @@ import math
 import time
 import uuid
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,11 +97,13 @@ class LearnerCore:
         incarnation: str | None = None,
         mirror: PolicyMirror | None = None,
         known: tuple[KnownStats, KnownStats] | None = None,
+        actor_products: Sequence[tuple[int, int]] = (),
     ) -> None:
         """``mirror``: the left-right maps of the G1 task; with it the learner reports the policy's asymmetry
         (``ppo/mirror_error``) and, under ``ppo.symmetry_augment``, trains on the mirrored samples too.
         ``known``: the (actor, critic) columns whose statistics the task fixes (``ppo.obs_norm_known``,
-        common/env/obs_stats.py), pinned in the normalisers, also after ``load_state_dict``."""
+        common/env/obs_stats.py), pinned in the normalisers, also after ``load_state_dict``.
+        ``actor_products``: the policy's product inputs (``observations.actor_products``, ``GaussianActor``)."""
         methods.spec(ppo.method)  # ValueError naming ppo.method for an unknown one
         # Versions restart at 0 (or at a checkpoint's) when the learner restarts: the incarnation tells the
         # actors that weights of a lower or equal version are new, and tells us which chunks another run made.
@@ -121,7 +123,9 @@ class LearnerCore:
         self.device = resolve_device(ppo.device, "ppo.device")
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the process' global RNG
             torch.manual_seed(seed)
-            self.actor = GaussianActor(obs_dim, action_dim, ppo.actor_hidden, ppo.activation, ppo.init_log_std)
+            self.actor = GaussianActor(
+                obs_dim, action_dim, ppo.actor_hidden, ppo.activation, ppo.init_log_std, actor_products
+            )
             self.critic = Critic(critic_obs_dim, ppo.critic_hidden, ppo.activation)
         self.actor.to(self.device)
         self.critic.to(self.device)
@@ -345,7 +349,7 @@ class LearnerCore:
             return float("nan")
 
         def mean(o: np.ndarray) -> np.ndarray:
-            return self.actor.mean_net(self.obs_norm.normalize_torch(torch.from_numpy(o).to(self.device))).cpu().numpy()
+            return self.actor(self.obs_norm.normalize_torch(torch.from_numpy(o).to(self.device))).cpu().numpy()
 
         return float(np.abs(mean(self.mirror.obs(obs)) - self.mirror.actions(mean(obs))).mean())
 
@@ -498,12 +502,36 @@ class LearnerCore:
             self.obs_norm.pin(actor.index, actor.mean, actor.var)
             self.critic_norm.pin(critic.index, critic.mean, critic.var)
 
+    def _with_product_inputs(self, state: Mapping[str, Any]) -> Mapping[str, Any]:
+        """A checkpoint whose actor predates this learner's product inputs (``ppo.command_clock_inputs`` switched
+        on at a resume): its first layer and that layer's Adam moments get zero columns for them, so the policy is
+        the same function and the new weights start at 0 as in a fresh net. Anything else passes unchanged."""
+        products = self.actor.products
+        sd = state["actor"]
+        if not products or "input_products" in sd:
+            return state
+        w = sd["mean_net.0.weight"]
+        if w.shape[1] != self.dims[0]:
+            return state  # not this case: load_state_dict reports the mismatch
+        P = len(products)
+        actor = {**sd, "mean_net.0.weight": torch.cat([w, w.new_zeros(w.shape[0], P)], dim=1)}
+        actor["input_products"] = self.actor.input_products.detach().cpu().clone()
+        ppo_state = copy.deepcopy(state["ppo"])
+        at = [name for name, _ in self.actor.named_parameters()].index("mean_net.0.weight")  # its Adam index
+        moments = ppo_state["optimizer"]["state"].get(at, {})
+        for k in ("exp_avg", "exp_avg_sq"):
+            if k in moments and tuple(moments[k].shape) == tuple(w.shape):
+                moments[k] = torch.cat([moments[k], moments[k].new_zeros(w.shape[0], P)], dim=1)
+        log.info("learner: checkpoint actor widened by %d product inputs (zero weights)", P)
+        return {**state, "actor": actor, "ppo": ppo_state}
+
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         if state["method"] != self.method:
             raise ValueError(f"checkpoint method '{state['method']}' != configured ppo.method '{self.method}'")
         if tuple(state["dims"]) != self.dims:
             raise ValueError(f"checkpoint dims {tuple(state['dims'])} != (obs, critic_obs, action) {self.dims}")
         self.version = int(state["version"])
+        state = self._with_product_inputs(state)
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.ppo.load_state_dict(state["ppo"])
@@ -518,7 +546,7 @@ class LearnerCore:
             if not (np.array_equal(before.mean, now.mean) and np.array_equal(before.var, now.var))
         ]
         if changed:  # the same policy and value function of the raw inputs under the new statistics
-            refit_first_layer(first_linear(self.actor.mean_net), loaded[0], self.obs_norm)
+            refit_first_layer(first_linear(self.actor.mean_net), loaded[0], self.obs_norm, self.actor.products)
             refit_first_layer(first_linear(self.critic.value_net), loaded[1], self.critic_norm)
             log.info("learner: checkpoint statistics re-pinned (%s); first layers refit", ", ".join(changed))
         if self.version in self.norm_history:
@@ -598,4 +626,5 @@ def learner_for_task(
         incarnation=incarnation,
         mirror=maps,
         known=obs_stats.known_stats(cfg, da) if cfg.ppo.obs_norm_known else None,
+        actor_products=observations.actor_products(cfg.ppo.command_clock_inputs, da),
     )
