@@ -153,8 +153,10 @@ class EnvConfig:
     )
     command_modes_start: int = doc(
         "command modes sampled from the start: the first of command_mode_order that the dataset has (a floor: "
-        "a run resumed with a larger value takes the extra modes at once)",
-        2,
+        "a run resumed with a larger value takes the extra modes at once); 3 (stand, walk, turn): a yaw-rate "
+        "command that joins at 10M steps, when the actor's lr has fallen to 1.5e-5, was never learned in 20M "
+        "more (docs/learner.md (s))",
+        3,
     )
     command_curriculum_up: float = doc(
         "the next mode joins when the mean of exp(-(|v_xy error|^2 + yaw-rate error^2) / tracking_sigma) over "
@@ -952,7 +954,9 @@ STORED_BEFORE_KEY: dict[str, Any] = {
     "discriminator.symmetry_augment": False,
     "ppo.num_threads": 1,
     "ppo.obs_norm_known": False,  # session 14, off by default: listed for the day it is switched on
-    "ppo.command_clock_inputs": False,  # session 15
+    # session 15: the turn from step 0, as products of the command and the clock (docs/learner.md (s))
+    "ppo.command_clock_inputs": False,
+    "env.command_modes_start": 2,
 }
 
 

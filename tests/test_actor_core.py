@@ -211,6 +211,7 @@ def test_the_curriculum_state_goes_actor_learner_checkpoint_fresh_actor() -> Non
             'env.push_curriculum="success"',
             "env.curriculum_up_s=0.0",  # the survival level rises every chunk
             "env.curriculum_down_s=0.0",
+            "env.command_modes_start=2",  # a floor below the adopted 2 modes, so that they show
         ]
     )
     a = ActorCore(cfg, "cur-a", num_envs=E, seed=1)

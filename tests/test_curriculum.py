@@ -424,10 +424,12 @@ def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:
         return {m for m, a in zip(actor.env.command_modes, actor.env.commands.active, strict=True) if a}
 
     # instantaneous quality (no moving average), so that it is the product of the reward's kernels below
+    two = "env.command_modes_start=2"  # stand and walk first (the default also starts with turn)
     easy = load_config(
-        None, ["env.command_curriculum_up=1e-9", "env.command_curriculum_hold=1", "env.command_curriculum_smooth_s=0"]
+        None,
+        [two, "env.command_curriculum_up=1e-9", "env.command_curriculum_hold=1", "env.command_curriculum_smooth_s=0"],
     )
-    hard = load_config(None, ["env.command_curriculum_up=1.0", "env.command_curriculum_hold=1"])
+    hard = load_config(None, [two, "env.command_curriculum_up=1.0", "env.command_curriculum_hold=1"])
     actor = ActorCore(easy, "command-curriculum", num_envs=8, seed=0)
     strict = ActorCore(hard, "command-curriculum-strict", num_envs=8, seed=0)
     try:
