@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.config import load_config
 from common.eval.metrics import binned_success, uncensored_lengths
 
 
@@ -41,7 +42,6 @@ def test_survival_bookkeeping_against_the_same_rollout_counted_by_hand() -> None
     """The PD stand in 2 s episodes with pushes every 0.3-0.5 s, 4 s: the same env (config, seed, level, modes)
     stepped here with zero actions, its episodes and push trials counted directly from dones, time-outs and the
     push state read before each step, give the eval's lengths, kept episodes, time-outs, falls and trials."""
-    from common.config import load_config
     from common.env.env import G1Env
     from services.eval.survival import survival_one
 
@@ -113,13 +113,15 @@ def test_cli_survival_writes_json_markdown_png_and_refuses_a_short_run(tmp_path:
     r = CliRunner().invoke(app, [*args, *[a for s in sets for a in ("--set", s)]])
     assert r.exit_code == 0, r.output
     doc = json.loads((out / "survival.json").read_text())
+    e = load_config().env
+    first_modes = list(e.command_mode_order[: e.command_modes_start])
     pushed, quiet = doc["cells"]
     assert (pushed["condition"], quiet["condition"]) == ("pushes", "no pushes")
     for c in (pushed, quiet):
         assert c["episodes"] == len(c["lengths_s"]) >= 3  # each env's first episode started at 0 <= 4 - 2 s
         assert all(0.0 < x <= 2.0 + 1e-9 for x in c["lengths_s"])
         assert c["falls_per_min"] == pytest.approx(60.0 * c["falls"] / (3 * 4.0))
-        assert c["modes"] == ["stand", "walk"]  # scripted: the command curriculum's first modes
+        assert c["modes"] == first_modes == ["stand", "walk", "turn"]  # scripted: the curriculum's first modes
     assert pushed["trials"] >= 1 and sum(b["trials"] for b in pushed["trials_by_dv"]) == pushed["trials"]
     assert quiet["trials"] == 0 and quiet["falls_near_push"] == 0 and quiet["near_push_dv"] == []
     md = (out / "survival.md").read_text()
