@@ -159,6 +159,7 @@ def _cfg(*extra: str) -> Config:
             "env.rollout_steps=8",
             'ppo.method="vanilla"',
             "env.command_curriculum_hold=1000000",
+            "env.command_modes_start=2",  # session 13's start (today's samples the turn mode too)
             *extra,
         ]
     )
