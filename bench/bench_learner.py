@@ -1,7 +1,8 @@
 """Learner PPO update throughput (samples/s) of ``LearnerCore.update`` per batch size, vs a raw baseline.
 
-Both run in this process on one torch thread (as the learner service, ``ppo.num_threads = 1``), on the same
-batch and the same network sizes (config defaults: actor 82 -> 512-256-128 -> 15, critic 103 -> 512-256-128 -> 1):
+Both run in this process on one torch thread, on the same batch and the config's network sizes (defaults: actor
+5 frames x 84 = 420 -> 512-256-128 -> 15, critic 105 -> 512-256-128 -> 1; ``learner_for_task``'s dims, without the
+two product inputs):
 - **raw**: the work any trainer of these MLPs must do for the same schedule: ``num_epochs`` x ``num_minibatches``
   steps of (actor mean forward + critic forward, a squared-error loss, backward, Adam step) over a permutation of
   the batch. No distributions, no clipping, no GAE, no normalisers.
@@ -10,7 +11,12 @@ batch and the same network sizes (config defaults: actor 82 -> 512-256-128 -> 15
   (Normal log-probs, clipped surrogate + clipped value loss, entropy, analytic KL for the adaptive lr, grad-norm
   clip, non-finite guard), the parameter check, the normaliser updates and the metrics.
 Throughput = batch samples / update wall time (each sample is used ``num_epochs`` times). The ratio learner / raw
-is the price of PPO's bookkeeping on top of the unavoidable network work. Rounds of the two
+is the price of PPO's bookkeeping on top of the unavoidable network work.
+- **GEMM**: a 1024 x 1024 x 1024 fp32 matmul, the rate this CPU's BLAS reaches on one thread when nothing but the
+  multiply runs. The update's FLOP rate (the Linear layers' forward and backward GEMMs, counted by
+  ``mlp_train_flops``; the elementwise work and Adam are left out, so the figure is a lower bound) against it says
+  how much a faster kernel could still give: near 1, only less network work per sample would.
+Rounds of the three
 alternate, so both see the same background load (the build machine is shared); wall and process-CPU ratios are
 printed. ``submit`` (validation: shapes, dtypes, finiteness) is timed separately.
 
@@ -31,16 +37,13 @@ from rich.console import Console
 from rich.table import Table
 
 from common.config import PPOConfig, load_config
-from common.env import observations
 from common.rl.networks import Critic, GaussianActor
-from services.learner.core import LearnerCore
-
-ACT = 15  # legs + waist
-OBS, COBS = observations.actor_obs_dim(ACT), observations.critic_obs_dim(ACT)  # 84 / 105 (docs/actor.md)
+from services.learner.core import LearnerCore, policy_dims
 
 
-def chunk(rng: np.random.Generator, T: int, E: int, version: int) -> dict[str, Any]:
+def chunk(rng: np.random.Generator, T: int, E: int, version: int, dims: tuple[int, int, int]) -> dict[str, Any]:
     """A synthetic ``rollout_chunk`` body of the real shapes (values do not change the work done)."""
+    OBS, COBS, ACT = dims
     dones = rng.random((T, E)) < 0.01
     return {
         "actor_id": "bench",
@@ -65,8 +68,9 @@ def chunk(rng: np.random.Generator, T: int, E: int, version: int) -> dict[str, A
 class RawTrainer:
     """The baseline: forward + backward + Adam over the same MLPs with the same epochs x mini-batches."""
 
-    def __init__(self, cfg: PPOConfig, seed: int = 0) -> None:
+    def __init__(self, cfg: PPOConfig, dims: tuple[int, int, int], seed: int = 0) -> None:
         torch.manual_seed(seed)
+        OBS, COBS, ACT = dims
         self.cfg = cfg
         self.actor = GaussianActor(OBS, ACT, cfg.actor_hidden, cfg.activation, cfg.init_log_std)
         self.critic = Critic(COBS, cfg.critic_hidden, cfg.activation)
@@ -88,6 +92,26 @@ class RawTrainer:
                 self.opt.step()
 
 
+def mlp_train_flops(dims: list[int]) -> int:
+    """FLOPs of one sample's forward + backward through Linear layers of widths ``dims`` (input first):
+    forward 2 i o per layer, backward 2 i o for the weight gradient and 2 i o for the input gradient, which the
+    first layer does not need (its input is data). Biases and activations are O(o) and left out."""
+    flops = 0
+    for k, (i, o) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+        flops += 2 * i * o * (2 if k == 0 else 3)
+    return flops
+
+
+def gemm_round(n: int = 1024, reps: int = 4) -> float:
+    """Seconds of one n^3 fp32 matmul (median-free: the caller takes medians over rounds)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b  # first-call paths
+    w0 = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return (time.perf_counter() - w0) / reps
+
+
 def timed(fn: Callable[[], object]) -> tuple[float, float]:
     w0, c0 = time.perf_counter(), time.process_time()
     fn()
@@ -103,11 +127,13 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     console = Console(width=130)
-    # one frame and no mirrored half: the raw baseline trains each sample once, so the ratio compares like work
+    # no mirrored half: the raw baseline trains each sample once, so the ratio compares like work
     # (with ppo.symmetry_augment, the default, the update does twice the samples; pass --set to measure that)
     base = ["ppo.method=vanilla", "ppo.symmetry_augment=false"]
     cfg = load_config(overrides=[*base, *args.overrides])
     p = cfg.ppo
+    dims = policy_dims(cfg)
+    OBS, COBS, ACT = dims
     rng = np.random.default_rng(0)
     table = Table(
         title=f"LearnerCore.update vs raw fwd+bwd+Adam, actor/critic {list(p.actor_hidden)}, "
@@ -121,13 +147,15 @@ def main() -> None:
         "ratio (CPU)",
         "update ms",
         "submit samples/s",
+        "update GFLOP/s",
+        "of GEMM rate",
     ):
         table.add_column(col, justify="right")
     for E in args.envs:
         N = args.steps * E
         learner = LearnerCore(p, cfg.reward, obs_dim=OBS, critic_obs_dim=COBS, action_dim=ACT, seed=0)
-        raw = RawTrainer(p)
-        body = chunk(rng, args.steps, E, 0)
+        raw = RawTrainer(p, dims)
+        body = chunk(rng, args.steps, E, 0, dims)
         obs, cobs, acts = (torch.from_numpy(body[k].reshape(N, -1)) for k in ("obs", "critic_obs", "actions"))
         returns = torch.from_numpy(body["reward_terms"]["task/tracking_lin_vel"].reshape(N))
         raw_update = functools.partial(raw.update, obs, cobs, acts, returns)
@@ -136,15 +164,20 @@ def main() -> None:
         lw: list[float] = []
         lc: list[float] = []
         sw: list[float] = []
+        gw: list[float] = []
         for r in range(args.rounds + 1):  # round 0 warms up (allocator, first-call paths) and is dropped
             body["policy_version"], body["policy_incarnation"] = learner.version, learner.incarnation
             s_wall, _ = timed(functools.partial(learner.submit, body))
             a = timed(raw_update)
             b = timed(learner.update)
+            g = gemm_round()
             if r > 0:
-                for out, v in ((rw, a[0]), (rc, a[1]), (lw, b[0]), (lc, b[1]), (sw, s_wall)):
+                for out, v in ((rw, a[0]), (rc, a[1]), (lw, b[0]), (lc, b[1]), (sw, s_wall), (gw, g)):
                     out.append(v)
         raw_w, raw_c, l_w, l_c = (float(np.median(x)) for x in (rw, rc, lw, lc))
+        gemm_rate = 2 * 1024**3 / float(np.median(gw))
+        per_sample = mlp_train_flops([OBS, *p.actor_hidden, ACT]) + mlp_train_flops([COBS, *p.critic_hidden, 1])
+        update_rate = per_sample * N * p.num_epochs / l_w
         table.add_row(
             f"{N:,} ({args.steps} x {E})",
             f"{N / raw_w:,.0f}",
@@ -153,10 +186,13 @@ def main() -> None:
             f"{raw_c / l_c:.2f}",
             f"{1e3 * l_w:.0f}",
             f"{N / float(np.median(sw)):,.0f}",
+            f"{update_rate / 1e9:.1f}",
+            f"{update_rate / gemm_rate:.2f}",
         )
         console.print(
             f"batch {N}: raw {N / raw_w:,.0f} samples/s, learner {N / l_w:,.0f} samples/s, "
-            f"ratio {raw_w / l_w:.2f} (wall) {raw_c / l_c:.2f} (CPU)"
+            f"ratio {raw_w / l_w:.2f} (wall) {raw_c / l_c:.2f} (CPU); update {update_rate / 1e9:.1f} GFLOP/s = "
+            f"{update_rate / gemm_rate:.2f} of this CPU's 1024^3 GEMM rate ({gemm_rate / 1e9:.1f} GFLOP/s)"
         )
     console.print(table)
 

@@ -327,3 +327,20 @@ def test_adp_up_refuses_a_bad_actor_count_or_a_missing_gpu_before_starting_anyth
         res = runner.invoke(app, ["up", "--set", 'ppo.device="cuda"', "--set", f'run.out_dir="{tmp_path}"'])
         assert res.exit_code == 2 and "ppo.device" in res.output
     assert not any(tmp_path.iterdir())  # no run directory: nothing was started
+
+
+# --- the learner benchmark's FLOP count --------------------------------------------------------------------------
+def test_mlp_train_flops_by_hand_and_by_torch() -> None:
+    """bench_learner's FLOPs per sample: by hand for a tiny net, and against torch's own count of the forward and
+    backward matmuls (``FlopCounterMode``, an independent computation) for the default actor sizes."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from bench.bench_learner import mlp_train_flops
+    from common.rl.networks import Critic
+
+    # 4 -> 3 -> 2: layer 0 forward 2*4*3 + weight grad 2*4*3 (no input grad: data) = 48; layer 1: 3 * 2*3*2 = 36
+    assert mlp_train_flops([4, 3, 2]) == 84
+    net, batch = Critic(420, (512, 256, 128), "elu"), 64
+    with FlopCounterMode(display=False) as counter:
+        net(torch.randn(batch, 420)).sum().backward()
+    assert counter.get_total_flops() == batch * mlp_train_flops([420, 512, 256, 128, 1])
