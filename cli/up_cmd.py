@@ -62,12 +62,45 @@ def _status(session: Any, role: str, timeout: float = 2.0) -> dict[str, Any] | N
     return replies[0].body if replies else None
 
 
+class RunRate:
+    """The ETA of this ``adp up`` from its own pace: env steps since the first learner report it saw, over the time
+    since. A resumed run's earlier steps are not this process's work, so ``steps / elapsed`` would read them as
+    speed (an ETA of seconds after a resume at 10M)."""
+
+    def __init__(self) -> None:
+        self.first: tuple[float, float] | None = None
+
+    def eta_s(self, steps: float, total_steps: int, now: float | None = None) -> float:
+        """Seconds to ``total_steps`` at the pace so far (nan until a second report shows progress)."""
+        now = time.time() if now is None else now
+        if not steps > 0:
+            return float("nan")
+        if self.first is None:
+            self.first = (now, steps)
+            return float("nan")
+        t0, s0 = self.first
+        pace = (steps - s0) / (now - t0) if now > t0 else 0.0
+        return max(total_steps - steps, 0.0) / pace if pace > 0 else float("nan")
+
+
+def duration_text(seconds: float) -> str:
+    """'45 s', '12 min', '3.2 h' ('-' when unknown)."""
+    if not math.isfinite(seconds):
+        return "-"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def _progress_table(
     learner: dict[str, Any] | None,
     disc: dict[str, Any] | None,
     stack: dict[str, float],
     total_steps: int,
     started: float,
+    pace: RunRate,
 ) -> Any:
     from rich.table import Table
 
@@ -75,7 +108,7 @@ def _progress_table(
     steps = float(m.get("env_steps_total", 0.0))
     rate = float(m.get("perf_env_steps_per_s", 0.0))
     elapsed = time.time() - started
-    eta = (total_steps - steps) / max(steps / max(elapsed, 1e-9), 1e-9) if steps > 0 else float("nan")
+    eta = pace.eta_s(steps, total_steps)
     t = Table(title="adp up", show_header=False, expand=False)
     t.add_column("what")
     t.add_column("value")
@@ -103,20 +136,26 @@ def _progress_table(
     if text := _curriculum_text(m):
         t.add_row("curricula", text.removeprefix(" | "))
     t.add_row("processes (actors)", f"{int(stack.get('children_running', 0))} ({int(stack.get('actor_running', 0))})")
-    t.add_row("elapsed / ETA", f"{elapsed:,.0f} s / {eta:,.0f} s")
+    t.add_row("elapsed / ETA", f"{duration_text(elapsed)} / {duration_text(eta)}")
     return t
 
 
 def _progress_line(
-    learner: dict[str, Any] | None, disc: dict[str, Any] | None, total_steps: int, started: float
+    learner: dict[str, Any] | None,
+    disc: dict[str, Any] | None,
+    total_steps: int,
+    started: float,
+    pace: RunRate | None = None,
 ) -> str:
     m = learner["metrics"] if learner else {}
     d = disc["metrics"] if disc else {}
     steps = float(m.get("env_steps_total", 0.0))
+    eta = pace.eta_s(steps, total_steps) if pace is not None else float("nan")
     return (
         f"[{time.time() - started:6.0f} s] version {learner['version'] if learner else '-'} "
-        f"steps {int(steps):,}/{total_steps:,} ({float(m.get('perf_env_steps_per_s', 0.0)):,.0f}/s) "
-        f"return {m.get('episode_return', float('nan')):.2f} len {m.get('episode_length', float('nan')):.0f} "
+        f"steps {int(steps):,}/{total_steps:,} ({float(m.get('perf_env_steps_per_s', 0.0)):,.0f}/s"
+        + (f", ETA {duration_text(eta)}) " if math.isfinite(eta) else ") ")
+        + f"return {m.get('episode_return', float('nan')):.2f} len {m.get('episode_length', float('nan')):.0f} "
         f"r_G {m.get('reward_r_G', float('nan')):.3f} r_D {m.get('reward_r_D', float('nan')):.3f} "
         f"D loss {d.get('loss', float('nan')):.3f}" + _curriculum_text(m)
     )
@@ -294,14 +333,18 @@ def register(app: typer.Typer) -> None:
                     console=console, refresh_per_second=1, transient=False, auto_refresh=console.is_terminal
                 ) as live:
                     last_line = 0.0
+                    pace = RunRate()
                     while (rc := stack.learner_done()) is None:
                         learner = _status(session, "learner")
                         disc = _status(session, "disc_trainer") if "disc_trainer" in stack.roles else None
                         if console.is_terminal:
-                            live.update(_progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started))
+                            live.update(
+                                _progress_table(learner, disc, stack.metrics(), cfg.run.total_steps, started, pace)
+                            )
                         elif time.time() - last_line > 10.0:
                             last_line = time.time()
-                            console.print(_progress_line(learner, disc, cfg.run.total_steps, started), soft_wrap=True)
+                            line = _progress_line(learner, disc, cfg.run.total_steps, started, pace)
+                            console.print(line, soft_wrap=True)
                         dead = [c for c in stack.children if c.role in ("dataset", "disc_trainer") and not c.running]
                         if dead:
                             ended = "; ".join(stack.end_reason(c) for c in dead)

@@ -8,11 +8,13 @@ fixed time to let something happen.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
 import subprocess
 import sys
+import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
@@ -297,3 +299,21 @@ def test_progress_line_reports_the_curricula() -> None:
     assert "version 7 steps 3,072/30,000,000" in line
     assert line.endswith("| surv 9.5 s level 0.25 modes 3")  # a non-finite push level (level mode) is left out
     assert "|" not in _progress_line({"version": 0, "metrics": {}}, None, 10, 0.0)  # nothing reported yet
+
+
+def test_eta_counts_only_this_processes_steps() -> None:
+    """After a resume at 10M the ETA comes from the steps this `adp up` made, not from the run's total."""
+    from cli.up_cmd import RunRate, _progress_line, duration_text
+
+    pace = RunRate()
+    assert math.isnan(pace.eta_s(0.0, 30_000_000, now=100.0))  # nothing trained yet
+    assert math.isnan(pace.eta_s(10_000_000.0, 30_000_000, now=100.0))  # first report: no pace yet
+    # 1 000 steps/s since the first report: 19.9M steps left take 19 900 s
+    assert pace.eta_s(10_100_000.0, 30_000_000, now=200.0) == pytest.approx(19_900.0)
+    assert pace.eta_s(30_000_000.0, 30_000_000, now=20_000.0) == 0.0
+    assert math.isnan(RunRate().eta_s(5.0, 10, now=1.0))
+    assert [duration_text(x) for x in (45.0, 720.0, 19_900.0, float("nan"))] == ["45 s", "12 min", "5.5 h", "-"]
+    line_pace = RunRate()
+    line_pace.first = (time.time() - 100.0, 1_000.0)  # 1 000 steps made 100 s ago: 10 steps/s
+    line = _progress_line({"version": 3, "metrics": {"env_steps_total": 2_000.0}}, None, 38_000, 0.0, line_pace)
+    assert "steps 2,000/38,000 (0/s, ETA 60 min) return" in line
