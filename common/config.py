@@ -611,6 +611,9 @@ class StackConfig:
     restart_reset_s: float = doc("a child that ran this long before crashing starts its restart count afresh, s", 60.0)
 
 
+PROGRESS_TRACK_SETTLE_S = 1.0  # seconds of each progress-tracking command left out (the gait settles)
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """The push-recovery evaluation protocol and the sensitivity analysis."""
@@ -652,6 +655,13 @@ class EvalConfig:
     sens_min_baseline: float = doc("floor of the pre-push mean deviation that divides d(t) (z-score units)", 0.1)
     dataset_dir: str = doc("reference dataset directory for d_dyn stats ('' = stats from the run's checkpoint)", "")
     out_dir: str = doc("directory for the evaluation outputs (JSON, Markdown, PNG)", "eval")
+    progress_track_commands: tuple[tuple[float, float, float], ...] = doc(
+        "commands (v_x, v_y, omega_z) each `adp eval progress` point also holds, nominal and without pushes, to "
+        "record the velocity reached as training goes (walking, and whether it turns); empty: push trials only",
+        ((0.5, 0.0, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, -0.5)),
+    )
+    progress_track_envs: int = doc("envs per command of a progress point's tracking (`adp eval track` cells)", 8)
+    progress_track_s: float = doc("seconds each progress-tracking command is held (the first second left out)", 6.0)
 
 
 @dataclass(frozen=True)
@@ -771,6 +781,15 @@ def check_config(cfg: Config) -> Config:
     r, d, e, disc, ppo = cfg.robot, cfg.dataset, cfg.env, cfg.discriminator, cfg.ppo
     if not cfg.run.eval_every_steps >= 0.0:  # also refuses NaN
         raise ConfigError(f"config key 'run.eval_every_steps' ({cfg.run.eval_every_steps}): must be >= 0 (0: off)")
+    ev = cfg.eval
+    if ev.progress_track_commands and not (
+        ev.progress_track_envs >= 1 and ev.progress_track_s > PROGRESS_TRACK_SETTLE_S
+    ):
+        raise ConfigError(
+            f"config keys 'eval.progress_track_envs' ({ev.progress_track_envs}) and 'eval.progress_track_s' "
+            f"({ev.progress_track_s}): with 'eval.progress_track_commands' set, at least 1 env and more than the "
+            f"{PROGRESS_TRACK_SETTLE_S} s left out at the start"
+        )
     if substeps_of(r.control_dt, r.physics_dt) is None:
         raise ConfigError(
             f"config keys 'robot.control_dt' ({r.control_dt}) and 'robot.physics_dt' ({r.physics_dt}): "

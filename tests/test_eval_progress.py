@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -29,6 +30,9 @@ SMALL = [
     "eval.dv_unified=0.4",
     "ppo.actor_hidden=[16]",
     "ppo.critic_hidden=[16]",
+    "eval.progress_track_commands=[[0.3, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, -0.5]]",
+    "eval.progress_track_envs=2",
+    "eval.progress_track_s=1.5",
 ]
 
 
@@ -42,6 +46,27 @@ def test_due_checkpoints_by_hand() -> None:
     assert [cands[i][0] for i in due_checkpoints(cands, [2_000_000], 2e6)] == [50]
     with pytest.raises(ValueError, match="every"):
         due_checkpoints(cands, [], 0.0)
+
+
+def test_primary_axis_and_reached_fraction_by_hand() -> None:
+    from common.eval.metrics import primary_axis, reached_fraction
+
+    assert primary_axis((0.5, 0.0, 0.0)) == 0 and primary_axis((0.0, -0.3, 0.0)) == 1
+    assert primary_axis((0.0, 0.0, -0.5)) == 2 and primary_axis((0.5, 0.0, 0.5)) == 0  # a tie: v_x
+    assert primary_axis((0.0, 0.0, 0.0)) is None
+    assert reached_fraction({"command": [0.0, 0.0, -0.5], "mean_velocity": [0.1, 0.0, -0.2]}) == pytest.approx(0.4)
+    assert reached_fraction({"command": [0.5, 0.0, 0.0], "mean_velocity": [-0.1, 0.0, 0.3]}) == pytest.approx(-0.2)
+    assert math.isnan(reached_fraction({"command": [0.0, 0.0, 0.0], "mean_velocity": [0.1, 0.0, 0.0]}))
+
+
+def test_progress_tracking_settings_are_checked() -> None:
+    from common.config import ConfigError
+
+    with pytest.raises(ConfigError, match="progress_track_s"):
+        load_config(None, ["eval.progress_track_s=1.0"])  # nothing would be left after the first second
+    with pytest.raises(ConfigError, match="progress_track_envs"):
+        load_config(None, ["eval.progress_track_envs=0"])
+    assert load_config(None, ["eval.progress_track_commands=[]", "eval.progress_track_envs=0"])  # off: unused
 
 
 def _learner(cfg: Config) -> LearnerCore:
@@ -86,6 +111,24 @@ def test_watcher_takes_due_points_skips_corrupt_and_resumes(tmp_path: Path) -> N
     md = (out / "progress.md").read_text()
     assert "| 0.50M | ckpt_000010.pt |" in md and "ckpt_000025.pt" in md
     assert list((out / ".work").iterdir()) == []  # the copies evaluated are gone
+    # each point also held the tracking commands: the same figures as `adp eval track`'s cell of that checkpoint
+    from services.eval.track import track_one
+
+    assert [t["command"] for t in p["tracking"]] == [[0.3, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, -0.5]]
+    cell = track_one(
+        cfg,
+        str(ckpts / "ckpt_000010.pt"),
+        (0.0, 0.0, -0.5),
+        randomise=False,
+        envs=2,
+        duration_s=1.5,
+        settle_s=1.0,
+        seed=0,
+    )
+    turn = p["tracking"][2]
+    assert turn["mean_velocity"] == pytest.approx(cell["mean_velocity"]) and turn["fell"] == cell["fell"]
+    assert turn["rms_yaw_rate_error"] == pytest.approx(cell["rms_yaw_rate_error"])
+    assert f"| ω_z {turn['mean_velocity'][2]:+.2f}" in md and "planar RMS" in md  # the stand: its planar error
 
     # a second watcher resumes from progress.json: only the new checkpoint is due; the run's last one (3.9M)
     # is taken although it is closer than --every to the point before
@@ -101,6 +144,15 @@ def test_watcher_takes_due_points_skips_corrupt_and_resumes(tmp_path: Path) -> N
     # resumed, not redone: the old file was read, not set aside, and the old points were not evaluated again
     assert not list(out.glob("progress.json.*.old"))
     assert (out / "points" / "ckpt_000010" / "push.json").stat().st_mtime_ns == first
+
+    # other tracking settings (or none, as before they existed) do not set the file aside: they decide no push
+    # trial; the new point has no tracking, the old ones keep theirs
+    _save(learner, cfg, ckpts, 60, 5_000_000)
+    w3 = ProgressWatcher(load_config(None, [*SMALL, "eval.progress_track_commands=[]"]), run, out, every=1e6, workers=0)
+    assert [p["env_steps"] for p in w3.pass_once()] == [5_000_000]
+    doc = json.loads((out / "progress.json").read_text())
+    assert not list(out.glob("progress.json.*.old")) and "tracking" not in doc["points"][-1]
+    assert "tracking" in doc["points"][0] and "| 5.00M | — | — | — |" in (out / "progress.md").read_text()
 
 
 def test_a_policy_that_cannot_run_is_retried_then_skipped(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -300,3 +301,17 @@ def binned_success(dv: np.ndarray, survived: np.ndarray, edges: Sequence[float])
         n, k = int(sel.sum()), int(survived[sel].sum())
         out.append({"lo": float(lo), "hi": float(hi), "trials": n, "survived": k, "rate": k / n if n else np.nan})
     return out
+
+
+def primary_axis(command: Sequence[float]) -> int | None:
+    """The component of a command that its tracking row reports: the largest in size (v_x on a tie), None for the
+    zero command."""
+    sizes = [abs(float(c)) for c in command]
+    return None if max(sizes) == 0.0 else sizes.index(max(sizes))
+
+
+def reached_fraction(entry: Mapping[str, Any]) -> float:
+    """The reached share of a tracking entry's primary component (1: as commanded, 0: not at all; nan for the
+    zero command)."""
+    k = primary_axis(entry["command"])
+    return float("nan") if k is None else float(entry["mean_velocity"][k]) / float(entry["command"][k])

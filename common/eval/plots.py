@@ -259,11 +259,36 @@ def plot_survival(path: str | Path, doc: Mapping[str, Any]) -> Path:
 
 def plot_push_progress(path: str | Path, doc: Mapping[str, Any]) -> Path:
     """``adp eval progress``'s figure of a progress.json document. Left: direction-averaged success against env
-    steps, one line per Δv. Right: each direction at the unified Δv."""
+    steps, one line per Δv. Middle: each direction at the unified Δv. Right, when points hold tracking: the share
+    of each held command reached."""
+    from common.eval.metrics import primary_axis, reached_fraction
+
     plt = _pyplot()
     points, proto = doc["points"], doc["protocol"]
     x = [p["env_steps"] / 1e6 for p in points]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    commands: list[tuple[float, ...]] = []  # the held commands of the tracking panel, first seen first
+    for p in points:
+        for t in p.get("tracking", ()):
+            if primary_axis(t["command"]) is not None and tuple(t["command"]) not in commands:
+                commands.append(tuple(t["command"]))
+    if commands:
+        fig, (a, b, c) = plt.subplots(1, 3, figsize=(16, 4))
+        b.sharey(a)
+        for cmd in commands:
+            ys = [
+                next((reached_fraction(t) for t in p.get("tracking", ()) if tuple(t["command"]) == cmd), np.nan)
+                for p in points
+            ]
+            c.plot(x, ys, marker="o", label="(" + ", ".join(f"{v:g}" for v in cmd) + ")")
+        c.axhline(1.0, color="k", lw=0.8, ls="--")
+        c.axhline(0.0, color="k", lw=0.5)
+        c.set_title("velocity reached / commanded (nominal, no pushes)")
+        c.set_xlabel("env steps (M)")
+        c.set_ylabel("share of the command reached")
+        c.grid(alpha=0.3)
+        c.legend(fontsize=8)
+    else:
+        fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     dvs = points[0]["dv"] if points else []
     for k, v in enumerate(dvs):
         a.plot(x, [100 * p["success_by_dv"][k] for p in points], marker="o", label=f"Δv = {v:g} m/s")

@@ -22,6 +22,7 @@ from typing import Any
 
 from common.config import Config
 from common.eval import plots as eval_plots
+from common.eval.metrics import primary_axis
 from common.store.atomic import atomic_write_text
 from common.store.checkpoint import CheckpointError, checkpoint_iteration, list_checkpoints, load_checkpoint
 from services.eval.core import Progress, evaluate_push, jsonable, protocol_json
@@ -42,7 +43,9 @@ def settings_digest(cfg: Config) -> str:
     from common.store.checkpoint import digest
 
     d = config_to_dict(cfg)
-    ev = {k: v for k, v in d["eval"].items() if k not in ("workers", "out_dir")}
+    # the progress-tracking keys decide a point's tracking cells, not its push trials: a file whose points predate
+    # them (or used others) stays valid, and a point without tracking shows none
+    ev = {k: v for k, v in d["eval"].items() if k not in ("workers", "out_dir") and not k.startswith("progress_track")}
     return digest({"robot": d["robot"], "env": d["env"], "eval": ev})
 
 
@@ -105,6 +108,56 @@ def progress_point(report: Mapping[str, Any], *, name: str, iteration: int, env_
     }
 
 
+AXES = ("v_x", "v_y", "ω_z")
+
+
+def tracking_point(cells: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """A point's ``tracking`` list from ``track_one`` cells: the command, the mean velocity reached, the RMS
+    errors and the falls of each."""
+    return [
+        {
+            "command": [float(c) for c in cell["command"]],
+            "mean_velocity": [float(v) for v in cell["mean_velocity"]],
+            "rms_vel_error": float(cell["rms_vel_error"]),
+            "rms_yaw_rate_error": float(cell["rms_yaw_rate_error"]),
+            "fell": int(cell["fell"]),
+            "envs": int(cell["envs"]),
+        }
+        for cell in cells
+    ]
+
+
+def _tracking_markdown(points: Sequence[Mapping[str, Any]]) -> list[str]:
+    commands: list[tuple[float, ...]] = []
+    for p in points:
+        for t in p.get("tracking", ()):
+            if tuple(t["command"]) not in commands:
+                commands.append(tuple(t["command"]))
+    if not commands:
+        return []
+
+    def cell(p: Mapping[str, Any], c: tuple[float, ...]) -> str:
+        hit = [t for t in p.get("tracking", ()) if tuple(t["command"]) == c]
+        if not hit:
+            return "—"
+        t, k = hit[0], primary_axis(c)
+        fell = f", {t['fell']}/{t['envs']} fell" if t["fell"] else ""
+        if k is None:
+            return f"planar RMS {t['rms_vel_error']:.2f}{fell}"
+        return f"{AXES[k]} {t['mean_velocity'][k]:+.2f}{fell}"
+
+    def name(c: tuple[float, ...]) -> str:
+        return "(" + ", ".join(f"{v:g}" for v in c) + ")"
+
+    return [
+        "\nVelocity reached at held commands (nominal robot, no pushes; `eval.progress_track_commands`): the mean of "
+        "the command's largest component after the first second.\n",
+        "| env steps | " + " | ".join(name(c) for c in commands) + " |",
+        "|---:|" + "---|" * len(commands),
+        *(f"| {p['env_steps'] / 1e6:.2f}M | " + " | ".join(cell(p, c) for c in commands) + " |" for p in points),
+    ]
+
+
 def progress_markdown(doc: Mapping[str, Any]) -> str:
     """The summary table: one row per point, oldest first."""
     proto, points = doc["protocol"], doc["points"]
@@ -128,9 +181,9 @@ def progress_markdown(doc: Mapping[str, Any]) -> str:
             + " | ".join(f"{100 * s:.1f}" for s in p["success_by_dv"])
             + f" | {per} | {p['recovery_time_s']:.2f} | {p['vel_error_mps']:.2f} |"
         )
-    tail = []
+    tail = _tracking_markdown(points)
     if doc.get("skipped"):
-        tail = ["\nSkipped checkpoints:\n", *(f"- {s['checkpoint']}: {s['reason']}" for s in doc["skipped"])]
+        tail += ["\nSkipped checkpoints:\n", *(f"- {s['checkpoint']}: {s['reason']}" for s in doc["skipped"])]
     return "\n".join([*head, *rows, *tail]) + "\n"
 
 
@@ -293,11 +346,37 @@ class ProgressWatcher:
             point = progress_point(
                 doc["checkpoints"][label], name=path.name, iteration=int(payload["iteration"]), env_steps=env_steps
             )
+            if self.cfg.eval.progress_track_commands:
+                try:
+                    point["tracking"] = tracking_point(self._track(copy))
+                except Exception as e:  # the push point stands without its tracking columns
+                    why = f"{type(e).__name__}: {e}"
+                    log.warning("%s: tracking failed (%s); the point has push trials only", path, why)
             self.doc["points"].append(point)
             self._write()
             return point
         finally:
             copy.unlink(missing_ok=True)
+
+    def _track(self, checkpoint: Path) -> list[dict[str, Any]]:
+        """``track_one`` (nominal, no pushes) at each of ``eval.progress_track_commands``, in this process."""
+        from common.config import PROGRESS_TRACK_SETTLE_S
+        from services.eval.track import track_one
+
+        ev = self.cfg.eval
+        return [
+            track_one(
+                self.cfg,
+                str(checkpoint),
+                command,
+                randomise=False,
+                envs=ev.progress_track_envs,
+                duration_s=ev.progress_track_s,
+                settle_s=PROGRESS_TRACK_SETTLE_S,
+                seed=ev.seed,
+            )
+            for command in ev.progress_track_commands
+        ]
 
     def watch(self, *, poll_s: float, until_steps: int, sleep: Callable[[float], None] = time.sleep) -> None:
         """Take points as checkpoints appear until one at ``until_steps`` env steps or more has been taken."""
