@@ -578,7 +578,9 @@ class RunConfig:
     out_dir: str = doc("directory under which run directories are created", "runs")
     seed: int = doc("global random seed", 0)
     total_steps: int = doc(
-        "environment steps after which training stops (about 10 min of adp up on 2 cores)", 1_000_000
+        "environment steps after which training stops (at today's defaults 10-40 min of adp up on 2 cores, "
+        "by the CPU: README, Figures)",
+        1_000_000,
     )
     metrics_host: str = doc(
         "address every service's /metrics HTTP endpoint binds to (loopback: only this host "

@@ -191,6 +191,17 @@ def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
     (out / "progress.json").write_text(json.dumps({**doc, "points": [{"iteration": "x"}]}))
     ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
     assert (out / "progress.json.2.old").is_file() and (out / "progress.json.0.old").read_text() == "{not json"
+    # a point whose tracking is malformed (it would break the table and the figure) is refused the same way
+    good = {"checkpoint": "c.pt", "iteration": 1, "env_steps": 1, "dv": [0.4], "success_by_dv": [1.0]}
+    track = {"command": [0.0, 0.0, 0.5], "mean_velocity": [0.0, 0.0, 0.1], "rms_vel_error": 0.1}
+    track |= {"rms_yaw_rate_error": 0.4, "fell": 0, "envs": 2}
+    for bad in ("x", [{**track, "command": [0.5]}], [{**track, "fell": "no"}], [None]):
+        (out / "progress.json").write_text(json.dumps({**doc, "points": [{**good, "tracking": bad}]}))
+        n = len(list(out.glob("progress.json.*.old")))
+        ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
+        assert len(list(out.glob("progress.json.*.old"))) == n + 1, bad
+    (out / "progress.json").write_text(json.dumps({**doc, "points": [{**good, "tracking": [track]}]}))
+    assert ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0).doc["points"][0]["tracking"] == [track]
 
 
 def test_cli_progress_one_pass(tmp_path: Path) -> None:

@@ -58,12 +58,28 @@ def check_progress_doc(doc: Any) -> str | None:
     for p in doc["points"]:
         if not isinstance(p, dict) or any(not isinstance(p.get(k), t) for k, t in POINT_KEYS.items()):
             return f"a point lacks one of {sorted(POINT_KEYS)}"
+        if "tracking" in p and not _tracking_ok(p["tracking"]):
+            return "a point's 'tracking' is not a list of {command, mean_velocity (3 numbers each), errors, falls}"
     for e in doc["skipped"]:
         if not isinstance(e, dict) or not isinstance(e.get("checkpoint"), str):
             return "a skipped entry is not {checkpoint, reason}"
         if "iteration" in e and not isinstance(e["iteration"], int):
             return "a skipped entry's iteration is not an integer"
     return None
+
+
+def _tracking_ok(tracking: Any) -> bool:
+    def triple(x: Any) -> bool:
+        return isinstance(x, list) and len(x) == 3 and all(isinstance(v, int | float) for v in x)
+
+    return isinstance(tracking, list) and all(
+        isinstance(t, dict)
+        and triple(t.get("command"))
+        and triple(t.get("mean_velocity"))
+        and all(isinstance(t.get(k), int | float) for k in ("rms_vel_error", "rms_yaw_rate_error"))
+        and all(isinstance(t.get(k), int) for k in ("fell", "envs"))
+        for t in tracking
+    )
 
 
 def due_checkpoints(candidates: Sequence[tuple[int, int]], evaluated: Sequence[int], every: float) -> list[int]:
