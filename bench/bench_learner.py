@@ -127,9 +127,11 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     console = Console(width=130)
-    # no mirrored half: the raw baseline trains each sample once, so the ratio compares like work
-    # (with ppo.symmetry_augment, the default, the update does twice the samples; pass --set to measure that)
-    base = ["ppo.method=vanilla", "ppo.symmetry_augment=false"]
+    # no mirrored half: the raw baseline trains each sample once, so the ratio compares like work (with
+    # ppo.symmetry_augment, the default, training does this work twice per sample; the bench has no mirror maps).
+    # fp32, so that the GEMM-rate column compares like precision (--set ppo.precision=bf16 measures bf16 against
+    # the same fp32 GEMM)
+    base = ["ppo.method=vanilla", "ppo.symmetry_augment=false", "ppo.precision=fp32"]
     cfg = load_config(overrides=[*base, *args.overrides])
     p = cfg.ppo
     dims = policy_dims(cfg)
@@ -148,7 +150,7 @@ def main() -> None:
         "update ms",
         "submit samples/s",
         "update GFLOP/s",
-        "of GEMM rate",
+        "of fp32 GEMM rate",
     ):
         table.add_column(col, justify="right")
     for E in args.envs:
@@ -192,7 +194,7 @@ def main() -> None:
         console.print(
             f"batch {N}: raw {N / raw_w:,.0f} samples/s, learner {N / l_w:,.0f} samples/s, "
             f"ratio {raw_w / l_w:.2f} (wall) {raw_c / l_c:.2f} (CPU); update {update_rate / 1e9:.1f} GFLOP/s = "
-            f"{update_rate / gemm_rate:.2f} of this CPU's 1024^3 GEMM rate ({gemm_rate / 1e9:.1f} GFLOP/s)"
+            f"{update_rate / gemm_rate:.2f} of this CPU's 1024^3 fp32 GEMM rate ({gemm_rate / 1e9:.1f} GFLOP/s)"
         )
     console.print(table)
 

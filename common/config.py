@@ -11,6 +11,7 @@ keys) on every whole config that is read (``load_config``, ``config_from_dict``)
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -784,13 +785,15 @@ def check_config(cfg: Config) -> Config:
     if not cfg.run.eval_every_steps >= 0.0:  # also refuses NaN
         raise ConfigError(f"config key 'run.eval_every_steps' ({cfg.run.eval_every_steps}): must be >= 0 (0: off)")
     ev = cfg.eval
+    # in whole control steps, as services/eval/track.track_steps rounds them
+    track_steps = round(ev.progress_track_s / r.control_dt) if math.isfinite(ev.progress_track_s) else 0
     if ev.progress_track_commands and not (
-        ev.progress_track_envs >= 1 and ev.progress_track_s > PROGRESS_TRACK_SETTLE_S
+        ev.progress_track_envs >= 1 and track_steps > round(PROGRESS_TRACK_SETTLE_S / r.control_dt)
     ):
         raise ConfigError(
             f"config keys 'eval.progress_track_envs' ({ev.progress_track_envs}) and 'eval.progress_track_s' "
-            f"({ev.progress_track_s}): with 'eval.progress_track_commands' set, at least 1 env and more than the "
-            f"{PROGRESS_TRACK_SETTLE_S} s left out at the start"
+            f"({ev.progress_track_s}): with 'eval.progress_track_commands' set, at least 1 env and a control step "
+            f"more than the {PROGRESS_TRACK_SETTLE_S} s left out at the start"
         )
     if substeps_of(r.control_dt, r.physics_dt) is None:
         raise ConfigError(

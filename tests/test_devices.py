@@ -332,7 +332,8 @@ def test_adp_up_refuses_a_bad_actor_count_or_a_missing_gpu_before_starting_anyth
 # --- the learner benchmark's FLOP count --------------------------------------------------------------------------
 def test_mlp_train_flops_by_hand_and_by_torch() -> None:
     """bench_learner's FLOPs per sample: by hand for a tiny net, and against torch's own count of the forward and
-    backward matmuls (``FlopCounterMode``, an independent computation) for the default actor sizes."""
+    backward matmuls (``FlopCounterMode``, an independent computation) for an MLP of the default hidden sizes on
+    the actor's 420 inputs (the critic class: a plain MLP whose input needs no gradient)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from bench.bench_learner import mlp_train_flops

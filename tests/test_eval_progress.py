@@ -11,7 +11,7 @@ import pytest
 
 from common.config import Config, config_to_dict, load_config, to_toml
 from common.store.checkpoint import save_checkpoint
-from services.eval.progress import ProgressWatcher, due_checkpoints
+from services.eval.progress import ProgressWatcher, due_checkpoints, tracking_point
 from services.learner.core import LearnerCore, learner_for_task
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -64,9 +64,34 @@ def test_progress_tracking_settings_are_checked() -> None:
 
     with pytest.raises(ConfigError, match="progress_track_s"):
         load_config(None, ["eval.progress_track_s=1.0"])  # nothing would be left after the first second
+    with pytest.raises(ConfigError, match="progress_track_s"):  # 50.5 control steps round to the 50 left out
+        load_config(None, ["eval.progress_track_s=1.01", "robot.control_dt=0.02"])
     with pytest.raises(ConfigError, match="progress_track_envs"):
         load_config(None, ["eval.progress_track_envs=0"])
     assert load_config(None, ["eval.progress_track_commands=[]", "eval.progress_track_envs=0"])  # off: unused
+
+
+def test_a_tracking_cell_whose_envs_all_fell_is_written_and_resumed(tmp_path: Path) -> None:
+    """track_one's figures are NaN when every env fell before a step counted (an early checkpoint's usual cell);
+    they go to JSON as null, and the file must still resume, with its table and figure."""
+    cfg = load_config(None, SMALL)
+    out = tmp_path / "out"
+    w = ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
+    nan = float("nan")
+    fallen = {"command": [0.0, 0.0, 0.5], "mean_velocity": [nan, nan, nan], "rms_vel_error": nan}
+    fallen |= {"rms_yaw_rate_error": nan, "fell": 2, "envs": 2, "condition": "nominal", "samples": 0}
+    stand = {**fallen, "command": [0.0, 0.0, 0.0]}
+    point = {"checkpoint": "ckpt_000001.pt", "iteration": 1, "env_steps": 100, "dv": [0.2, 0.4]}
+    point |= {"success_by_dv": [0.0, 0.0], "per_direction_by_dv": {"+x": [0.0, 0.0], "+y": [0.0, 0.0]}}
+    point |= {"success_rate": 0.0, "unified_by_direction": {"+x": 0.0, "+y": 0.0}, "recovery_time_s": 0.6}
+    point |= {"vel_error_mps": 0.4, "fell_before_push": 0, "tracking": tracking_point([fallen, stand])}
+    w.doc["points"].append(point)
+    w._write()
+    again = ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
+    assert not list(out.glob("progress.json.*.old")) and again.doc["points"][0]["tracking"][0]["rms_vel_error"] is None
+    again._write()  # the values read back as null: the table and the figure are made from them
+    assert "| 0.00M | all 2 fell | all 2 fell |" in (out / "progress.md").read_text()
+    assert (out / "progress.png").read_bytes()[:8] == PNG_MAGIC
 
 
 def _learner(cfg: Config) -> LearnerCore:

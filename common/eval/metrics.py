@@ -312,6 +312,7 @@ def primary_axis(command: Sequence[float]) -> int | None:
 
 def reached_fraction(entry: Mapping[str, Any]) -> float:
     """The reached share of a tracking entry's primary component (1: as commanded, 0: not at all; nan for the
-    zero command)."""
+    zero command and for a cell with nothing reached, whose value is NaN or, read back from JSON, None)."""
     k = primary_axis(entry["command"])
-    return float("nan") if k is None else float(entry["mean_velocity"][k]) / float(entry["command"][k])
+    reached = None if k is None else entry["mean_velocity"][k]
+    return float("nan") if k is None or reached is None else float(reached) / float(entry["command"][k])

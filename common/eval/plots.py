@@ -274,6 +274,7 @@ def plot_push_progress(path: str | Path, doc: Mapping[str, Any]) -> Path:
     if commands:
         fig, (a, b, c) = plt.subplots(1, 3, figsize=(16, 4))
         b.sharey(a)
+        b.tick_params(labelleft=False)
         for cmd in commands:
             ys = [
                 next((reached_fraction(t) for t in p.get("tracking", ()) if tuple(t["command"]) == cmd), np.nan)

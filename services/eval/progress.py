@@ -69,14 +69,18 @@ def check_progress_doc(doc: Any) -> str | None:
 
 
 def _tracking_ok(tracking: Any) -> bool:
-    def triple(x: Any) -> bool:
-        return isinstance(x, list) and len(x) == 3 and all(isinstance(v, int | float) for v in x)
+    """A point's ``tracking`` as ``tracking_point`` writes it; a figure of a cell whose envs all fell before any
+    step counted is NaN, which reads back from JSON as null."""
+
+    def triple(x: Any, missing_ok: bool = False) -> bool:
+        ok = (int, float, type(None)) if missing_ok else (int, float)
+        return isinstance(x, list) and len(x) == 3 and all(isinstance(v, ok) for v in x)
 
     return isinstance(tracking, list) and all(
         isinstance(t, dict)
         and triple(t.get("command"))
-        and triple(t.get("mean_velocity"))
-        and all(isinstance(t.get(k), int | float) for k in ("rms_vel_error", "rms_yaw_rate_error"))
+        and triple(t.get("mean_velocity"), missing_ok=True)
+        and all(isinstance(t.get(k), int | float | None) for k in ("rms_vel_error", "rms_yaw_rate_error"))
         and all(isinstance(t.get(k), int) for k in ("fell", "envs"))
         for t in tracking
     )
@@ -158,9 +162,10 @@ def _tracking_markdown(points: Sequence[Mapping[str, Any]]) -> list[str]:
             return "—"
         t, k = hit[0], primary_axis(c)
         fell = f", {t['fell']}/{t['envs']} fell" if t["fell"] else ""
-        if k is None:
-            return f"planar RMS {t['rms_vel_error']:.2f}{fell}"
-        return f"{AXES[k]} {t['mean_velocity'][k]:+.2f}{fell}"
+        value = t["rms_vel_error"] if k is None else t["mean_velocity"][k]
+        if value is None or not math.isfinite(value):  # every env fell before a step counted
+            return f"all {t['envs']} fell"
+        return f"planar RMS {value:.2f}{fell}" if k is None else f"{AXES[k]} {value:+.2f}{fell}"
 
     def name(c: tuple[float, ...]) -> str:
         return "(" + ", ".join(f"{v:g}" for v in c) + ")"
