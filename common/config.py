@@ -482,7 +482,11 @@ class PPOConfig:
     desired_kl: float = doc("target KL of the adaptive schedule", 0.01)
     lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)
     lr_max: float = doc("upper bound of the adaptive learning rate", 1e-2)
-    num_epochs: int = doc("PPO epochs per update", 5)
+    num_epochs: int = doc(
+        "PPO epochs per update (2 since session 17: 5 re-fit the same noise-dominated batch; adp-e2-seed0 learned "
+        "as fast per env step over 0-4M, at 4-6x the lr and less update time, docs/learner.md (t))",
+        2,
+    )
     num_minibatches: int = doc("mini-batches per epoch", 4)
     max_grad_norm: float = doc("global gradient-norm clip", 1.0)
     normalize_advantage: bool = doc("normalise advantages to zero mean, unit std over the batch", True)

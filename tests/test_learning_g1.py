@@ -170,8 +170,8 @@ def test_default_ppo_keeps_lr_off_its_floor_and_kl_near_target(one_thread: None)
     1e-3 to 2.6e-5 inside the first update), the update KL must sit near desired_kl, the critic must learn
     (explained variance), and the only-positive clip must not zero most steps (76-88 % before the alive term).
 
-    Observed (seed 0, 40 updates of 64 envs x 24 steps): median lr 1.3e-4, median KL 0.012, explained variance of
-    the last 10 updates 0.9+, clipped fraction 0.1-0.3."""
+    Observed (seed 0, 40 updates of 64 envs x 24 steps): median lr 3.0e-4 at the default 2 epochs (1.3e-4 at 5),
+    median KL 0.013, explained variance of the last 10 updates 0.9+, clipped fraction 0.1-0.3."""
     cfg = load_config(overrides=["ppo.method=vanilla", "ppo.max_policy_lag=0"])
     actor = ActorCore(cfg, "actor-learn-default", num_envs=64, seed=SEED)
     learner = learner_for_task(cfg, seed=SEED)
