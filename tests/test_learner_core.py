@@ -435,7 +435,7 @@ def test_batch_without_a_finite_step_is_skipped_not_fatal() -> None:
     parameters stop the learner."""
     core, env = _core(_cfg()), PointMass(4)
     bad = core.parse_chunk(rollout(env, _policy(core), 4))
-    bad.rewards[:] = np.nan  # -> NaN advantages -> every loss NaN (5 epochs x 4 mini-batches > 10 in a row)
+    bad.rewards[:] = np.nan  # -> NaN advantages -> every loss NaN, so no PPO step of the batch is finite
     core.queue.append(bad)
     before = {k: v.clone() for k, v in core.actor.state_dict().items()}
     m = core.update()
@@ -450,6 +450,58 @@ def test_batch_without_a_finite_step_is_skipped_not_fatal() -> None:
         next(core.critic.parameters()).fill_(float("nan"))  # the parameters themselves went bad: fatal
     with pytest.raises(NonFiniteError, match="non-finite"):
         core.update()
+
+
+def _unbalanced(m: dict[str, float]) -> int:
+    """accepted - every bucket an accepted chunk can end in (services/stack/chaos.learner_balance's identity)."""
+    from services.stack.chaos import learner_balance
+
+    return learner_balance({k.removeprefix("learner/"): v for k, v in m.items()})["unbalanced_accepted"]
+
+
+def test_counters_balance_when_scraped_in_the_middle_of_an_update() -> None:
+    """The service's scrape does not wait for an update: read mid-update, the chunks the update took off the
+    queue are `chunks_in_update`, so accepted = used + ... + queued + in_update holds then too (session 17's CI
+    read 2 chunks as unbalanced in the partition check before)."""
+    core, env = _core(_cfg(chunks_per_update=2)), PointMass(4)
+    for _ in range(3):
+        assert core.submit(rollout(env, _policy(core), 4))
+    seen: list[dict[str, float]] = []
+    inner = core.ppo.update
+
+    def update_and_scrape(batch: Any) -> dict[str, float]:
+        seen.append(core.metrics())  # what a scrape thread sees while the PPO epochs run
+        return inner(batch)
+
+    core.ppo.update = update_and_scrape  # type: ignore[method-assign]
+    core.update()
+    mid, after = seen[0], core.metrics()
+    assert mid["learner/chunks_in_update"] == 2 and mid["learner/queue_depth"] == 1, mid
+    assert mid["learner/chunks_used_total"] == 0 and _unbalanced(mid) == 0, mid
+    assert after["learner/chunks_in_update"] == 0 and after["learner/chunks_used_total"] == 2, after
+    assert _unbalanced(after) == 0, after
+
+
+def test_an_update_that_raises_counts_its_chunks_and_the_learner_goes_on() -> None:
+    """Any failure inside an update (the service records it and keeps serving) ends its chunks as
+    `chunks_dropped_failed_update`: none is lost from the balance, and the next update trains."""
+    core, env = _core(_cfg()), PointMass(4)
+    assert core.submit(rollout(env, _policy(core), 4))
+    inner = core.ppo.update
+
+    def broken(batch: Any) -> dict[str, float]:
+        raise RuntimeError("injected failure inside the PPO update")
+
+    core.ppo.update = broken  # type: ignore[method-assign]
+    with pytest.raises(RuntimeError, match="injected"):
+        core.update()
+    m = core.metrics()
+    assert m["learner/chunks_dropped_failed_update_total"] == 1 and m["learner/chunks_in_update"] == 0, m
+    assert _unbalanced(m) == 0 and core.version == 0, m
+    core.ppo.update = inner  # type: ignore[method-assign]
+    assert core.submit(rollout(env, _policy(core), 4))
+    core.update()
+    assert core.version == 1 and _unbalanced(core.metrics()) == 0
 
 
 @pytest.mark.parametrize("method", methods.NAMES)

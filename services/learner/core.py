@@ -161,13 +161,18 @@ class LearnerCore:
                 "chunks_expired",
                 "chunks_dropped_queue_full",
                 "chunks_rejected",
+                "chunks_dropped_failed_update",
                 "env_steps",
                 "updates",
             )
         }
         # Every received chunk ends exactly one way: rejected, dropped at arrival (stale, of which incarnation),
         # or accepted; an accepted one is used in an update, expires in the queue (too old: also counted in
-        # dropped_stale), is pushed out of a full queue, dropped with a non-finite batch, or is still queued.
+        # dropped_stale), is pushed out of a full queue, dropped with a non-finite batch or with an update that
+        # raised (dropped_failed_update), is still queued, or is in the update running now (``in_update``: the
+        # service's scrape does not wait for an update, so it can see chunks already taken off the queue and not
+        # yet counted as used).
+        self.in_update = 0
         self._last_update_end = time.monotonic()
 
     # ---- input ---------------------------------------------------------------------------------------------
@@ -362,8 +367,19 @@ class LearnerCore:
             raise RuntimeError(f"learner: {len(self.queue)} chunks queued, {self.chunks_per_update} needed")
         t0 = time.monotonic()
         chunks = [self.queue.popleft() for _ in range(self.chunks_per_update)]
+        self.in_update = len(chunks)
         for c in chunks:  # used (or, with a non-finite batch, dropped): either way they wait no longer
             self._done(c)
+        try:
+            return self._update(chunks, t0)
+        except BaseException:  # the service counts the failure and goes on: the chunks end here, counted
+            if self.in_update:
+                self.counters["chunks_dropped_failed_update"] += len(chunks)
+            raise
+        finally:
+            self.in_update = 0
+
+    def _update(self, chunks: list[Chunk], t0: float) -> dict[str, float]:
         parts = [self._chunk_batch(c) for c in chunks]
         batch = PPOBatch(**{k: torch.cat([p[k] for p in parts]) for k in parts[0]})
         before = self._snapshot()
@@ -390,6 +406,7 @@ class LearnerCore:
         self._purge_stale()
         steps = sum(c.steps for c in chunks)
         self.counters["chunks_used"] += len(chunks)
+        self.in_update = 0  # next to the counter it moves into, so a scrape between the two is all but impossible
         self.counters["env_steps"] += steps
         self.counters["updates"] += 1
         now = time.monotonic()
@@ -423,6 +440,7 @@ class LearnerCore:
         self.ppo.nonfinite_in_row = 0  # the guard counts within a batch now; the next batch starts afresh
         self.counters["batches_skipped_nonfinite"] += 1
         self.counters["chunks_dropped_nonfinite"] += len(chunks)
+        self.in_update = 0
         self._purge_stale()
         out = {f"learner/{k}_total": float(v) for k, v in self.counters.items()}
         out |= {
@@ -456,6 +474,7 @@ class LearnerCore:
         """Counters and queue depth between updates (for the service's periodic scrape)."""
         out = {f"learner/{k}_total": float(v) for k, v in self.counters.items()}
         out["learner/queue_depth"] = float(len(self.queue))
+        out["learner/chunks_in_update"] = float(self.in_update)
         out["learner/version"] = float(self.version)
         out["ppo/nonfinite_skipped_total"] = float(self.ppo.nonfinite_total)
         return out

@@ -343,6 +343,8 @@ def learner_balance(m: Mapping[str, float]) -> dict[str, int]:
             "chunks_used_total",
             "chunks_dropped_queue_full_total",
             "chunks_dropped_nonfinite_total",
+            "chunks_dropped_failed_update_total",
+            "chunks_in_update",
             "queue_depth",
         )
     }
@@ -357,6 +359,8 @@ def learner_balance(m: Mapping[str, float]) -> dict[str, int]:
         "dropped_expired": g["chunks_expired_total"],
         "dropped_queue_full": g["chunks_dropped_queue_full_total"],
         "dropped_nonfinite": g["chunks_dropped_nonfinite_total"],
+        "dropped_failed_update": g["chunks_dropped_failed_update_total"],
+        "in_update": g["chunks_in_update"],
         "rejected": g["chunks_rejected_total"],
         "inbox_dropped_full": g["inbox_dropped_total"],
         "inbox_undecodable": g["inbox_decode_errors_total"],
@@ -375,6 +379,8 @@ def learner_balance(m: Mapping[str, float]) -> dict[str, int]:
         - g["chunks_expired_total"]
         - g["chunks_dropped_queue_full_total"]
         - g["chunks_dropped_nonfinite_total"]
+        - g["chunks_dropped_failed_update_total"]
+        - g["chunks_in_update"]
         - g["queue_depth"],
     }
 

@@ -259,6 +259,7 @@ DROP_KEYS = (
     "dropped_expired",
     "dropped_queue_full",
     "dropped_nonfinite",
+    "dropped_failed_update",
     "rejected",
     "inbox_dropped_full",
     "inbox_undecodable",
