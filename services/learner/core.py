@@ -471,7 +471,8 @@ class LearnerCore:
         return out
 
     def metrics(self) -> dict[str, float]:
-        """Counters and queue depth between updates (for the service's periodic scrape)."""
+        """Counters, queue depth and the chunks of a running update (the service's scrape, which does not wait
+        for an update: the balance of the counters holds mid-update too)."""
         out = {f"learner/{k}_total": float(v) for k, v in self.counters.items()}
         out["learner/queue_depth"] = float(len(self.queue))
         out["learner/chunks_in_update"] = float(self.in_update)
