@@ -73,6 +73,7 @@ def test_zero_push_full_success_zero_recovery() -> None:
     assert rep["vel_error_mps"] < 0.05
     assert all(rep["unified"][d]["success_rate"] == 1.0 for d in cfg.eval.directions)
     assert rep["fell_before_push"] == 0 and rep["prepush_within_thresholds"] == 1.0
+    assert rep["recovery_time_own_band_s"] == 0.0  # a band is never below the fixed thresholds
 
 
 def test_ten_mps_push_topples_the_stand() -> None:
@@ -83,6 +84,7 @@ def test_ten_mps_push_topples_the_stand() -> None:
     # every trial fell after the push and got the fixed penalties
     assert np.all(run["fall_step"] >= timing.push_step)
     assert rep["recovery_time_s"] == cfg.eval.penalty_recovery_s
+    assert rep["recovery_time_own_band_s"] == cfg.eval.penalty_recovery_s
     assert rep["vel_error_mps"] == cfg.eval.penalty_vel_mps
     assert rep["j80_ns"] == 0.0
     for d in cfg.eval.directions:  # the reported fall time is the median of that direction's own trials

@@ -114,6 +114,54 @@ def test_cell_metrics_mixes_penalties() -> None:
     assert m["recovery_time_nonfallen_s"] == pytest.approx(0.5)
 
 
+def test_own_band_is_the_worse_of_the_fixed_threshold_and_the_smoothed_pre_push_trace() -> None:
+    # trial 0: pre-push [0.1, 0.5, 0.1], MA over 2 -> [0.1, 0.3, 0.3], max 0.3 < 0.4 -> 0.4 (the fixed one)
+    # trial 1: pre-push [0.2, 0.8, 0.6], MA over 2 -> [0.2, 0.5, 0.7], max 0.7 -> 0.7
+    pre = np.array([[0.1, 0.5, 0.1], [0.2, 0.8, 0.6]])
+    assert ev.own_band(pre, 0.4, smooth_steps=2).tolist() == pytest.approx([0.4, 0.7])
+    assert ev.own_band(np.zeros((2, 0)), 0.4).tolist() == pytest.approx([0.4, 0.4])  # no pre-push samples
+
+
+def test_recovery_time_takes_one_threshold_per_trial() -> None:
+    # both trials' velocity errors [0.6, 0.5, 0.5, 0.1], dt 0.5: against 0.3 the last violation is sample 2
+    # -> 1.5 s; against 0.55 (trial 1's band) only sample 0 violates -> 0.5 s
+    vel = np.tile([0.6, 0.5, 0.5, 0.1], (2, 1))
+    att = np.zeros((2, 4))
+    t = ev.recovery_time(vel, att, dt=0.5, vel_threshold=np.array([0.3, 0.55]), att_threshold=np.array([1.0, 1.0]))
+    assert t.tolist() == pytest.approx([1.5, 0.5])
+
+
+def test_cell_metrics_reports_the_own_band_recovery_with_the_fall_penalty() -> None:
+    # trial 0 as above with band 0.55 -> 0.5 s (1.5 s at the fixed 0.3); trial 1 fell -> 11 s: means 5.75 and 6.25
+    vel = np.array([[0.6, 0.5, 0.5, 0.1], [np.nan] * 4])
+    m = ev.cell_metrics(
+        fallen=np.array([False, True]),
+        vel_err=vel,
+        att_err=np.zeros((2, 4)),
+        dt=0.5,
+        vel_threshold=0.3,
+        att_threshold=0.1,
+        smooth_steps=1,
+        penalty_recovery_s=11.0,
+        penalty_vel_mps=3.0,
+        vel_band=np.array([0.55, 0.3]),
+        att_band=np.array([0.1, 0.1]),
+    )
+    assert m["recovery_time_s"] == pytest.approx(6.25)
+    assert m["recovery_time_own_band_s"] == pytest.approx(5.75)
+    assert "recovery_time_own_band_s" not in ev.cell_metrics(
+        fallen=np.array([False]),
+        vel_err=vel[:1],
+        att_err=np.zeros((1, 4)),
+        dt=0.5,
+        vel_threshold=0.3,
+        att_threshold=0.1,
+        smooth_steps=1,
+        penalty_recovery_s=11.0,
+        penalty_vel_mps=3.0,
+    )
+
+
 def test_normalized_deviation() -> None:
     # x = [3, 0] against mu = [1, 0], sigma = [1, 2]: z = [2, 0] -> sqrt((4 + 0) / 2) = sqrt(2)
     d = ev.normalized_deviation(np.array([[3.0, 0.0]]), np.array([1.0, 0.0]), np.array([1.0, 2.0]))

@@ -84,8 +84,8 @@ def recovery_time(
     att_err: FloatArray,
     *,
     dt: float,
-    vel_threshold: float,
-    att_threshold: float,
+    vel_threshold: float | FloatArray,
+    att_threshold: float | FloatArray,
     smooth_steps: int = 1,
 ) -> FloatArray:
     """Time after the push from which velocity AND attitude errors stay below their thresholds to the window end.
@@ -94,17 +94,32 @@ def recovery_time(
     ``smooth_steps`` samples (gait oscillation is not a failure to recover). If the last violating sample is j,
     the robot is recovered from (j + 1) dt on; no violation gives 0 s; a trial still violating at the last sample
     gets the window length T dt (censored: it stood but did not settle). Fallen trials: see ``apply_fall_penalty``.
+    A threshold is one number, or one per trial [N] (``own_band``).
     """
     v = moving_average(vel_err, smooth_steps)  # [N, T]
     a = moving_average(att_err, smooth_steps)  # [N, T]
     if v.shape != a.shape:
         raise ValueError(f"vel_err {v.shape} and att_err {a.shape} must have the same shape")
-    bad = (v >= vel_threshold) | (a >= att_threshold)  # [N, T]
+    vt = np.asarray(vel_threshold, dtype=np.float64)[..., None]  # [] or [N] -> broadcasts over T
+    at = np.asarray(att_threshold, dtype=np.float64)[..., None]
+    bad = (v >= vt) | (a >= at)  # [N, T]
     T = bad.shape[-1]
     # index of the last violation + 1, 0 when none: reverse argmax finds the last True.
     last = T - np.argmax(bad[..., ::-1], axis=-1)  # [N]
     last = np.where(bad.any(axis=-1), last, 0)
     return last.astype(np.float64) * dt
+
+
+def own_band(pre_err: FloatArray, threshold: float, smooth_steps: int = 1) -> FloatArray:
+    """Per-trial recovery threshold: the larger of the fixed one and the worst the trial did unperturbed.
+
+    band_i = max(threshold, max_t MA(pre_err_i)(t)), ``pre_err`` [N, T'] the error trace before the push, MA the
+    trailing moving average of ``recovery_time``. Recovered against it = back within the trial's own pre-push
+    band; a gait whose ripple already crosses the fixed threshold then does not count as never settling.
+    """
+    pre = moving_average(np.nan_to_num(np.asarray(pre_err, dtype=np.float64)), smooth_steps)  # [N, T']
+    worst = pre.max(axis=-1) if pre.shape[-1] else np.zeros(pre.shape[:-1])  # [N]
+    return np.maximum(float(threshold), worst)
 
 
 def rms_velocity_error(vel_err: FloatArray) -> FloatArray:
@@ -151,10 +166,13 @@ def cell_metrics(
     smooth_steps: int,
     penalty_recovery_s: float,
     penalty_vel_mps: float,
+    vel_band: FloatArray | None = None,
+    att_band: FloatArray | None = None,
 ) -> dict[str, float]:
     """Table I metrics of one (direction, Δv) cell from post-push traces [N, T] and fall flags [N].
 
-    Traces of fallen trials may hold anything after the fall (they are replaced by the penalties).
+    Traces of fallen trials may hold anything after the fall (they are replaced by the penalties). With per-trial
+    bands [N] (``own_band``), also ``recovery_time_own_band_s``: the recovery time against them, same penalty.
     """
     f = np.asarray(fallen, dtype=bool)  # [N]
     v = np.nan_to_num(np.asarray(vel_err, dtype=np.float64))  # [N, T]
@@ -169,7 +187,21 @@ def cell_metrics(
         "vel_error_mps": float(apply_fall_penalty(rms, f, penalty_vel_mps).mean()),
         "recovery_time_nonfallen_s": float(rec[~f].mean()) if (~f).any() else float("nan"),
         "trials": float(f.size),
-    }
+    } | (
+        {}
+        if vel_band is None or att_band is None
+        else {
+            "recovery_time_own_band_s": float(
+                apply_fall_penalty(
+                    recovery_time(
+                        v, a, dt=dt, vel_threshold=vel_band, att_threshold=att_band, smooth_steps=smooth_steps
+                    ),
+                    f,
+                    penalty_recovery_s,
+                ).mean()
+            )
+        }
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -37,15 +37,18 @@ def table1_markdown(rows: Mapping[str, Mapping[str, float]]) -> str:
 
 
 def directions_markdown(per_direction: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
-    """Per-direction breakdown at the unified Δv: {checkpoint: {direction: cell metrics}}."""
+    """Per-direction breakdown at the unified Δv: {checkpoint: {direction: cell metrics}}; the recovery time against
+    each trial's own pre-push band (``metrics.own_band``) beside the fixed-threshold one."""
     lines = [
-        "| Method | Direction | Success Rate (%) | Recovery Time (s) | Vel. Error (m/s) | Fall after push (s) |",
-        "|---|---|---:|---:|---:|---:|",
+        "| Method | Direction | Success Rate (%) | Recovery Time (s) | Recovery, own band (s) | Vel. Error (m/s) "
+        "| Fall after push (s) |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for name, dirs in per_direction.items():
         for d, r in dirs.items():
             lines.append(
                 f"| {name} | {d} | {_fmt(100.0 * r['success_rate'], 1)} | {_fmt(r['recovery_time_s'], 2)} | "
+                f"{_fmt(r.get('recovery_time_own_band_s', float('nan')), 2)} | "
                 f"{_fmt(r['vel_error_mps'], 2)} | {_fmt(r.get('fall_time_s', float('nan')), 2)} |"
             )
     return "\n".join(lines) + "\n"

@@ -153,10 +153,15 @@ def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass:
     mags = [float(m) for m in ec.dv_sweep]
     sweep_dir = {d: [float(ev.success_rate(fallen[(dirs == d) & (dvs == m)])) for m in mags] for d in ec.directions}
     sweep_avg = [ev.direction_average([sweep_dir[d][j] for d in ec.directions]) for j in range(len(mags))]
+    pre = slice(max(0, p - int(round(1.0 / timing.dt))), p)  # the unperturbed second before the push
+    vel_pre = np.asarray(run["vel_err"], np.float64)[:, pre]
+    att_pre = np.asarray(run["att_err"], np.float64)[:, pre]
     unified: dict[str, dict[str, float]] = {}
     for d in ec.directions:
         sel = (dirs == d) & (dvs == float(ec.dv_unified))
         unified[d] = ev.cell_metrics(
+            vel_band=ev.own_band(vel_pre[sel], ec.vel_threshold_mps, timing.smooth_steps),
+            att_band=ev.own_band(att_pre[sel], float(np.deg2rad(ec.att_threshold_deg)), timing.smooth_steps),
             fallen=fallen[sel],
             vel_err=vel[sel],
             att_err=att[sel],
@@ -169,7 +174,6 @@ def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass:
         )
         unified[d]["fall_time_s"] = fall_time_after_push(fall[sel], p, timing.dt)
     # sanity of the thresholds: the unperturbed second before the push should already count as "recovered"
-    pre = slice(max(0, p - int(round(1.0 / timing.dt))), p)
     ok = ~fallen
     pre_rec = ev.recovery_time(
         np.asarray(run["vel_err"])[ok, pre],
@@ -183,6 +187,9 @@ def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass:
         "success_rate": ev.direction_average([unified[d]["success_rate"] for d in ec.directions]),
         "j80_ns": ev.j80(mags, np.array(sweep_avg), mass=mass) if mags else float("nan"),
         "recovery_time_s": ev.direction_average([unified[d]["recovery_time_s"] for d in ec.directions]),
+        "recovery_time_own_band_s": ev.direction_average(
+            [unified[d]["recovery_time_own_band_s"] for d in ec.directions]
+        ),
         "vel_error_mps": ev.direction_average([unified[d]["vel_error_mps"] for d in ec.directions]),
         "unified": unified,
         "sweep": {"dv": mags, "success_rate": sweep_avg, "per_direction": sweep_dir},
