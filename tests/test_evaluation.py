@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -133,10 +134,10 @@ def test_recovery_time_takes_one_threshold_per_trial() -> None:
 
 def test_cell_metrics_reports_the_own_band_recovery_with_the_fall_penalty() -> None:
     # trial 0 as above with band 0.55 -> 0.5 s (1.5 s at the fixed 0.3); trial 1 fell -> 11 s: means 5.75 and 6.25
-    vel = np.array([[0.6, 0.5, 0.5, 0.1], [np.nan] * 4])
-    m = ev.cell_metrics(
+    cell = functools.partial(
+        ev.cell_metrics,
         fallen=np.array([False, True]),
-        vel_err=vel,
+        vel_err=np.array([[0.6, 0.5, 0.5, 0.1], [np.nan] * 4]),
         att_err=np.zeros((2, 4)),
         dt=0.5,
         vel_threshold=0.3,
@@ -144,22 +145,11 @@ def test_cell_metrics_reports_the_own_band_recovery_with_the_fall_penalty() -> N
         smooth_steps=1,
         penalty_recovery_s=11.0,
         penalty_vel_mps=3.0,
-        vel_band=np.array([0.55, 0.3]),
-        att_band=np.array([0.1, 0.1]),
     )
+    m = cell(vel_band=np.array([0.55, 0.3]), att_band=np.array([0.1, 0.1]))
     assert m["recovery_time_s"] == pytest.approx(6.25)
     assert m["recovery_time_own_band_s"] == pytest.approx(5.75)
-    assert "recovery_time_own_band_s" not in ev.cell_metrics(
-        fallen=np.array([False]),
-        vel_err=vel[:1],
-        att_err=np.zeros((1, 4)),
-        dt=0.5,
-        vel_threshold=0.3,
-        att_threshold=0.1,
-        smooth_steps=1,
-        penalty_recovery_s=11.0,
-        penalty_vel_mps=3.0,
-    )
+    assert "recovery_time_own_band_s" not in cell()  # no bands, no own-band figure
 
 
 def test_normalized_deviation() -> None:

@@ -181,27 +181,17 @@ def cell_metrics(
         v, a, dt=dt, vel_threshold=vel_threshold, att_threshold=att_threshold, smooth_steps=smooth_steps
     )
     rms = rms_velocity_error(v)
-    return {
+    out = {
         "success_rate": float(success_rate(f)),
         "recovery_time_s": float(apply_fall_penalty(rec, f, penalty_recovery_s).mean()),
         "vel_error_mps": float(apply_fall_penalty(rms, f, penalty_vel_mps).mean()),
         "recovery_time_nonfallen_s": float(rec[~f].mean()) if (~f).any() else float("nan"),
         "trials": float(f.size),
-    } | (
-        {}
-        if vel_band is None or att_band is None
-        else {
-            "recovery_time_own_band_s": float(
-                apply_fall_penalty(
-                    recovery_time(
-                        v, a, dt=dt, vel_threshold=vel_band, att_threshold=att_band, smooth_steps=smooth_steps
-                    ),
-                    f,
-                    penalty_recovery_s,
-                ).mean()
-            )
-        }
-    )
+    }
+    if vel_band is not None and att_band is not None:
+        own = recovery_time(v, a, dt=dt, vel_threshold=vel_band, att_threshold=att_band, smooth_steps=smooth_steps)
+        out["recovery_time_own_band_s"] = float(apply_fall_penalty(own, f, penalty_recovery_s).mean())
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------

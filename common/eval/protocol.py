@@ -176,8 +176,8 @@ def push_report(run: Mapping[str, Any], ec: EvalConfig, timing: Timing, *, mass:
     # sanity of the thresholds: the unperturbed second before the push should already count as "recovered"
     ok = ~fallen
     pre_rec = ev.recovery_time(
-        np.asarray(run["vel_err"])[ok, pre],
-        np.asarray(run["att_err"])[ok, pre],
+        vel_pre[ok],
+        att_pre[ok],
         dt=timing.dt,
         vel_threshold=ec.vel_threshold_mps,
         att_threshold=np.deg2rad(ec.att_threshold_deg),
