@@ -21,6 +21,7 @@ from common.env.curriculum import (
     ema_alpha,
     next_level,
     push_outcomes,
+    quality_by_mode,
     state_from_stats,
     survival_time_s,
     tracking_quality,
@@ -417,6 +418,34 @@ def test_sample_commands_only_from_active_modes() -> None:
         commands.sample_commands(rng, 1, boxes, zero_prob=0.0, deadband=0.0, active=np.zeros(6, bool))
 
 
+def test_quality_by_mode_groups_the_counted_envs_by_their_mode() -> None:
+    """Envs (q, mode, counted): (0.5, 0, y), (0.25, 2, y), (1.0, 2, y), (0.9, 1, n: not moving), (0.7, -1, y: a
+    command set from outside): mode 0 sums 0.5 over 1 step, mode 1 nothing, mode 2 1.25 over 2."""
+    q = np.array([0.5, 0.25, 1.0, 0.9, 0.7])
+    sums, counts = quality_by_mode(q, np.array([0, 2, 2, 1, -1]), np.array([1, 1, 1, 0, 1], bool), 3)
+    np.testing.assert_allclose(sums, [0.5, 0.0, 1.25])
+    np.testing.assert_array_equal(counts, [1, 0, 2])
+
+
+def test_command_state_knows_which_mode_drew_each_command() -> None:
+    names, boxes = commands.command_modes(load_config().dataset)
+    st = commands.CommandState(500, boxes, interval_s=(1.0, 1.0), dt=0.02, zero_prob=0.0, deadband=0.0)
+    np.testing.assert_array_equal(st.mode, -1)  # nothing drawn yet
+    st.active = np.array([m in ("walk", "turn", "run") for m in names])
+    st.resample(np.random.default_rng(1), np.arange(500))
+    assert set(np.unique(st.mode)) == {names.index(m) for m in ("walk", "turn", "run")}
+    b = boxes[st.mode]  # [E, 3, 2]: each command inside the box of the mode it is tagged with
+    assert np.all((st.command >= b[..., 0]) & (st.command <= b[..., 1]))
+    st.set(np.array([3]), np.array([[0.1, 0.0, 0.0]]))
+    assert st.mode[3] == -1  # an evaluation's fixed command belongs to no mode
+    # the same random stream as sample_commands: tagging the modes changes no command a seed gives
+    again = commands.CommandState(500, boxes, interval_s=(1.0, 1.0), dt=0.02, zero_prob=0.0, deadband=0.0)
+    again.active = st.active
+    again.resample(np.random.default_rng(1), np.arange(500))
+    ref = commands.sample_commands(np.random.default_rng(1), 500, boxes, zero_prob=0.0, deadband=0.0, active=st.active)
+    np.testing.assert_array_equal(again.command, ref)
+
+
 def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:
     from services.actor.core import ActorCore
 
@@ -452,6 +481,15 @@ def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:
         assert moving.any()
         np.testing.assert_allclose(stats["tracking_quality"], float((lin * ang)[moving].mean()), rtol=1e-5)
         assert stats["tracking_quality_instant"] == pytest.approx(stats["tracking_quality"], rel=1e-12)  # unsmoothed
+        # per mode: only walk moved in this chunk (stand is never moving), and the step-weighted mean over the modes
+        # is the chunk's quality (every command was drawn, none set from outside)
+        per = {k.removeprefix("mode_quality_"): v for k, v in stats.items() if k.startswith("mode_quality_")}
+        assert set(per) == {"walk"} and stats["mode_steps_walk"] == float(moving.sum())
+        assert per["walk"] == pytest.approx(stats["tracking_quality"], rel=1e-12)
+        body2 = actor.rollout(3)["episode_stats"]  # stand, walk and turn now
+        steps = {m: body2[f"mode_steps_{m}"] for m in ("walk", "turn") if f"mode_steps_{m}" in body2}
+        pooled = sum(body2[f"mode_quality_{m}"] * n for m, n in steps.items()) / sum(steps.values())
+        assert pooled == pytest.approx(body2["tracking_quality"], rel=1e-9)
     finally:
         actor.close()
         strict.close()

@@ -120,6 +120,29 @@ def test_push_trials_are_pooled_per_bin_not_medians_of_fractions(tmp_path: Path)
     assert "-x (back) push trials survived" in table and "| 0–1M | B | 0.50 |" in table
 
 
+def test_mode_quality_is_pooled_over_its_steps_and_has_its_own_panel(tmp_path: Path) -> None:
+    """Per command mode, the bin's quality is the step-weighted mean: turn rows (q, steps) (0.2, 300), (0.8, 100)
+    pool to (60 + 80) / 400 = 0.35, where their median is 0.5; walk (0.9, 1000) x 2 gives 0.9."""
+    rows = [
+        {"learner/env_steps_total": 1_000, "episode/mode_quality_turn": 0.2, "episode/mode_steps_turn": 300},
+        {"learner/env_steps_total": 2_000, "episode/mode_quality_turn": 0.8, "episode/mode_steps_turn": 100},
+        *(
+            {"learner/env_steps_total": s, "episode/mode_quality_walk": 0.9, "episode/mode_steps_walk": 1000}
+            for s in (3_000, 4_000)
+        ),
+    ]
+    _, table = report.compare_runs({"A": rows}, tmp_path / "m.png", control_dt={"A": 0.02}, bin_steps=1e6)
+    head, _, row = table.splitlines()
+    assert "q, walk commands" in head and "q, turn commands" in head and "lateral" not in head
+    assert row == "| 0–1M | A | 0.900 | 0.350 |"  # walk before turn: env.command_mode_order
+    rows = [{**r, "episode/length": 100.0} for r in rows]
+    with_modes = report.plot_learning_curves(rows, tmp_path / "with.png")
+    plain = [{k: v for k, v in r.items() if "mode_" not in k} for r in rows]
+    without = report.plot_learning_curves(plain, tmp_path / "w.png")
+    assert with_modes is not None and without is not None
+    assert with_modes.stat().st_size != without.stat().st_size  # the per-mode panel is drawn
+
+
 def test_largest_push_comes_from_the_level_that_sets_it_in_each_mode() -> None:
     rows = [
         {"episode/curriculum_level": 0.5, "episode/push_level": 0.1},

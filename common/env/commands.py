@@ -38,6 +38,29 @@ def command_boxes(dataset_cfg: Any) -> np.ndarray:
     return command_modes(dataset_cfg)[1]
 
 
+def draw_modes(rng: np.random.Generator, n: int, n_modes: int, active: np.ndarray | None = None) -> np.ndarray:
+    """[n] int: a mode index uniformly among the ``active`` ones ([n_modes] bool; None: all)."""
+    modes = np.flatnonzero(active) if active is not None else np.arange(n_modes)
+    if modes.size == 0:
+        raise ValueError("sample_commands: no active command mode")
+    return modes[rng.integers(0, modes.size, n)]
+
+
+def commands_in_modes(
+    rng: np.random.Generator, modes: np.ndarray, boxes: np.ndarray, *, zero_prob: float, deadband: float
+) -> np.ndarray:
+    """Commands [n, 3], each uniform in the box of ``boxes`` [M, 3, 2] its mode of ``modes`` [n] names; a fraction
+    ``zero_prob`` is exactly zero and planar speed / yaw rate below ``deadband`` snap to zero."""
+    b = boxes[modes]  # [n, 3, 2]
+    lo, hi = b[..., 0], b[..., 1]
+    cmd = lo + (hi - lo) * rng.random((len(modes), 3))  # [n, 3]
+    planar = np.linalg.norm(cmd[:, :2], axis=1) < deadband
+    cmd[planar, :2] = 0.0
+    cmd[np.abs(cmd[:, 2]) < deadband, 2] = 0.0
+    cmd[rng.random(len(modes)) < zero_prob] = 0.0
+    return cmd
+
+
 def sample_commands(
     rng: np.random.Generator,
     n: int,
@@ -48,19 +71,9 @@ def sample_commands(
     active: np.ndarray | None = None,
 ) -> np.ndarray:
     """``n`` commands [n, 3]: a mode uniformly among the ``active`` ones ([M] bool; None: all), then uniform in
-    its box of ``boxes`` [M, 3, 2]; a fraction ``zero_prob`` is exactly zero and planar speed / yaw rate below
-    ``deadband`` snap to zero."""
-    modes = np.flatnonzero(active) if active is not None else np.arange(boxes.shape[0])
-    if modes.size == 0:
-        raise ValueError("sample_commands: no active command mode")
-    b = boxes[modes[rng.integers(0, modes.size, n)]]  # [n, 3, 2]
-    lo, hi = b[..., 0], b[..., 1]
-    cmd = lo + (hi - lo) * rng.random((n, 3))  # [n, 3]
-    planar = np.linalg.norm(cmd[:, :2], axis=1) < deadband
-    cmd[planar, :2] = 0.0
-    cmd[np.abs(cmd[:, 2]) < deadband, 2] = 0.0
-    cmd[rng.random(n) < zero_prob] = 0.0
-    return cmd
+    its box of ``boxes`` [M, 3, 2] (``draw_modes``, then ``commands_in_modes``)."""
+    modes = draw_modes(rng, n, boxes.shape[0], active)
+    return commands_in_modes(rng, modes, boxes, zero_prob=zero_prob, deadband=deadband)
 
 
 def sample_intervals(rng: np.random.Generator, n: int, interval_s: tuple[float, float], dt: float) -> np.ndarray:
@@ -72,7 +85,9 @@ def sample_intervals(rng: np.random.Generator, n: int, interval_s: tuple[float, 
 
 
 class CommandState:
-    """Current command and resample countdown of every env [E]; ``fixed`` envs keep their command (evaluation)."""
+    """Current command and resample countdown of every env [E]; ``fixed`` envs keep their command (evaluation).
+    ``mode`` [E] is the index (into the boxes) of the mode each env's command was drawn from, -1 for a command
+    set from outside (``set``) or none yet: what per-mode tracking statistics group by."""
 
     def __init__(
         self,
@@ -90,6 +105,7 @@ class CommandState:
         self.command = np.zeros((num_envs, 3))  # [E, 3]
         self.countdown = np.ones(num_envs, dtype=np.int64)  # [E]
         self.fixed = np.zeros(num_envs, dtype=bool)  # [E]
+        self.mode = np.full(num_envs, -1, dtype=np.int64)  # [E]
         self.active = np.ones(self.boxes.shape[0], dtype=bool)  # [M] modes sampled (the command curriculum's)
 
     def resample(self, rng: np.random.Generator, env_ids: np.ndarray) -> None:
@@ -97,9 +113,9 @@ class CommandState:
         ids = np.asarray(env_ids, dtype=np.int64)
         if ids.size == 0:
             return
-        self.command[ids] = sample_commands(
-            rng, ids.size, self.boxes, zero_prob=self.zero_prob, deadband=self.deadband, active=self.active
-        )
+        modes = draw_modes(rng, ids.size, self.boxes.shape[0], self.active)
+        self.command[ids] = commands_in_modes(rng, modes, self.boxes, zero_prob=self.zero_prob, deadband=self.deadband)
+        self.mode[ids] = modes
         self.countdown[ids] = sample_intervals(rng, ids.size, self.interval_s, self.dt)
         self.fixed[ids] = False
 
@@ -108,6 +124,7 @@ class CommandState:
         ids = np.asarray(env_ids, dtype=np.int64)
         self.command[ids] = np.asarray(commands, dtype=np.float64).reshape(ids.size, 3)
         self.fixed[ids] = True
+        self.mode[ids] = -1
 
     def tick(self, rng: np.random.Generator) -> np.ndarray:
         """Advance one control step; resample the envs whose interval ran out. Returns their ids."""

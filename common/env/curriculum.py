@@ -305,6 +305,20 @@ def tracking_quality(
     return np.exp(-err / sigma), np.any(command != 0.0, axis=1)
 
 
+def quality_by_mode(
+    q: np.ndarray, mode: np.ndarray, counted: np.ndarray, n_modes: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(sums [M], counts [M]) of the tracking quality ``q`` [E] over the ``counted`` [E] envs, grouped by the mode
+    index ``mode`` [E] their command was drawn from (-1, a command set from outside, is in no group):
+    sums_m = sum_{e counted, mode_e = m} q_e. Which command a curriculum's mean quality is held back by."""
+    keep = np.asarray(counted, bool) & (np.asarray(mode) >= 0)
+    idx = np.asarray(mode)[keep]
+    return (
+        np.bincount(idx, weights=np.asarray(q, np.float64)[keep], minlength=n_modes)[:n_modes],
+        np.bincount(idx, minlength=n_modes)[:n_modes].astype(np.int64),
+    )
+
+
 def ema_alpha(dt: float, tau: float) -> float:
     """Weight of a new sample in an exponential moving average of time constant ``tau`` sampled every ``dt``:
     alpha = 1 - exp(-dt / tau) (1 for tau = 0: no smoothing)."""

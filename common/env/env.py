@@ -390,6 +390,7 @@ class G1Env:
             "pitch": k["pitch"],
             "yaw_rate": k["yaw_rate"],
             "command": self.commands.command.copy(),
+            "command_mode": self.commands.mode.copy(),
             "z": f.z,
             "xi": f.xi,
             "contact": f.contact,

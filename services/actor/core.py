@@ -29,6 +29,7 @@ from common.env.curriculum import (
     SurvivalCurriculum,
     ema_alpha,
     push_outcome_masks,
+    quality_by_mode,
     tracking_quality,
 )
 from common.env.curriculum import check_state as check_curriculum_state
@@ -305,6 +306,8 @@ class ActorCore:
         falls = 0
         q_sum, q_count = 0.0, 0  # tracking quality of the moving commands (the command curriculum's measure)
         q_raw_sum = 0.0  # the same on the instantaneous velocity (the measure before session 10, for comparison)
+        n_modes = len(env.command_modes)
+        qm_sum, qm_count = np.zeros(n_modes), np.zeros(n_modes, np.int64)  # the same per command mode
         pushes_survived, pushes_failed = 0, 0  # recovery trials decided in this chunk (the push curriculum's measure)
         by_dir = np.zeros((2, 4), np.int64)  # (survived, failed) x perturbations.PUSH_DIRECTIONS of those trials
         free_steps = 0  # env steps outside push-trial windows (the push curriculum's baseline exposure)
@@ -343,6 +346,8 @@ class ActorCore:
             q_sum += float(q[counted].sum())
             q_raw_sum += float(q_raw[counted].sum())
             q_count += int(counted.sum())
+            m_sum, m_count = quality_by_mode(q, d["command_mode"], counted, n_modes)
+            qm_sum, qm_count = qm_sum + m_sum, qm_count + m_count
             windows[t] = r.window
             dones[t], timeouts[t] = r.done, r.timeout
             timeout_cobs[t][r.timeout] = r.terminal_critic_obs[r.timeout]
@@ -425,6 +430,10 @@ class ActorCore:
         if q_count:
             stats["tracking_quality"] = q_sum / q_count
             stats["tracking_quality_instant"] = q_raw_sum / q_count
+            for i, name in enumerate(env.command_modes):
+                if qm_count[i]:
+                    stats[f"mode_quality_{name}"] = float(qm_sum[i] / qm_count[i])
+                    stats[f"mode_steps_{name}"] = float(qm_count[i])
         if self.command_curriculum is not None:
             stats["command_modes"] = float(self.command_curriculum.active)
             self._set_command_modes(self.command_curriculum.observe(q_sum, q_count))

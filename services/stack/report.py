@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from common.config import EnvConfig
 from common.env.perturbations import PUSH_DIRECTIONS
 from common.store.atomic import atomic_write_text, atomic_writer
 from common.store.jsonl import read_rows
@@ -23,6 +24,7 @@ PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("survival time (s) and curriculum level", ("episode/survival_s", "episode/curriculum_level"), False),
     ("training pushes survived (their window) and push level", ("episode/push_success", "episode/push_level"), False),
     ("command tracking quality and modes sampled", ("episode/tracking_quality", "episode/command_modes"), False),
+    ("tracking quality per command mode", ("episode/mode_quality_",), False),
     ("eq. 1 parts (per step)", ("reward/r_G", "reward/r_D", "reward/r_R", "reward/total"), False),
     ("task and prior terms (per step)", ("reward/task/", "reward/prior/"), False),
     ("regularisation terms (per step)", ("reward/reg/",), False),
@@ -55,6 +57,12 @@ HEADLINE = (
     "ppo/action_std",
     "perf/env_steps_per_s",
 )
+
+
+def suptitle_rect(height_in: float, room_in: float = 0.45) -> tuple[float, float, float, float]:
+    """``tight_layout``'s rect leaving ``room_in`` inches on top of a ``height_in`` tall figure for its suptitle
+    (plain ``tight_layout`` lays the first row's titles under it)."""
+    return (0.0, 0.0, 1.0, 1.0 - room_in / height_in)
 
 
 def smooth(ys: list[float], window: int) -> list[float]:
@@ -153,7 +161,7 @@ def plot_learning_curves(
         ax.axis("off")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=suptitle_rect(fig.get_figheight()) if title else None)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_writer(out) as f:  # a reader never sees half a PNG
         fig.savefig(f, format=out.suffix.lstrip(".") or "png", dpi=110)
@@ -232,6 +240,11 @@ COMPARE: tuple[tuple[str, str, float | None, str], ...] = (
     ),
     ("largest training push (m/s)", "episode/largest_push_dv", 1.0, "{:.2f}"),
     ("tracking quality q (instantaneous)", "episode/tracking_quality_instant", 1.0, "{:.3f}"),
+    *(  # per mode, on the curriculum's smoothed velocity (stand is never a moving command)
+        (f"q, {mode} commands", f"episode/mode_quality_{mode}", 1.0, "{:.3f}")
+        for mode in EnvConfig.command_mode_order
+        if mode != "stand"
+    ),
     ("r^D", "reward/r_D", 1.0, "{:.3f}"),
     ("clipped fraction", "reward/clipped_fraction", 1.0, "{:.3f}"),
     ("actor lr", "ppo/learning_rate", 1.0, "{:.1e}"),
@@ -283,6 +296,8 @@ def with_largest_push(
 POOLED = {
     "episode/push_success": "episode/push_trials",
     **{f"episode/push_success_{name}": f"episode/push_trials_{name}" for _, name in PUSH_DIRECTIONS},
+    # the same for a mode's tracking quality, the mean over its moving env steps
+    **{f"episode/mode_quality_{mode}": f"episode/mode_steps_{mode}" for mode in EnvConfig.command_mode_order},
 }
 
 
@@ -383,7 +398,7 @@ def compare_runs(
     for ax in list(axes.flat)[len(shown) :]:
         ax.axis("off")
     fig.suptitle(title or f"medians per {bin_steps / 1e6:g}M env steps")
-    fig.tight_layout()
+    fig.tight_layout(rect=suptitle_rect(fig.get_figheight()))
     out_png.parent.mkdir(parents=True, exist_ok=True)
     with atomic_writer(out_png) as f:
         fig.savefig(f, format="png", dpi=100)
