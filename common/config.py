@@ -483,9 +483,10 @@ class PPOConfig:
     lr_min: float = doc("lower bound of the adaptive learning rate", 1e-5)
     lr_max: float = doc("upper bound of the adaptive learning rate", 1e-2)
     num_epochs: int = doc(
-        "PPO epochs per update (2 since session 17: 5 re-fit the same noise-dominated batch; adp-e2-seed0 learned "
-        "as fast per env step over 0-4M, at 4-6x the lr and less update time, docs/learner.md (t))",
-        2,
+        "PPO epochs per update (1 since session 19, 2 in sessions 17-18, 5 before: later epochs re-fit the same "
+        "noise-dominated batch; adp-e1-seed0 is ahead of adp-e2-seed0 per env step on push recovery at 4-7M, at "
+        "2x its lr and half its update time, docs/learner.md (t))",
+        1,
     )
     num_minibatches: int = doc("mini-batches per epoch", 4)
     max_grad_norm: float = doc("global gradient-norm clip", 1.0)

@@ -27,6 +27,10 @@ Observed (3 s x 32 envs evaluation, 50 updates of 32 envs x 24 steps; learner / 
   masked tracking  gain +0.068 | +0.072 | +0.082 | +0.080 | +0.073, asserted +0.03
   mean v_x (m/s)   -0.08 -> 0.31 | 0.26 | 0.21 | 0.25 | 0.21, gain >= +0.27, asserted +0.12
 (40 updates at lr 1e-3 gave tracking gains of only +0.07..+0.14 and a masked gain of +0.007 for seed 1.)
+Session 19, 2 PPO epochs (pinned below), seeds 0, 1, 2: tracking 0.329 -> 0.469 | 0.332 -> 0.542 | 0.325 -> 0.514,
+masked gain +0.041 | +0.064 | +0.096, v_x gain +0.30 | +0.31 | +0.29. At 1 epoch (the default since session 19)
+and this test's *fixed* lr, an update takes half the gradient steps, and seeds 1 / 2 gain only +0.04 / +0.08
+tracking (masked -0.015 / +0.008); the default's adaptive lr makes up for that (the second test: 6.7e-4 median).
 Runtime ~40 s on the 2-core build machine when it is quiet (training 20-30 s), ~70 s under load.
 """
 
@@ -84,6 +88,7 @@ def _config(*extra: str) -> Config:
             "ppo.kl_early_stop=0.0",
             "ppo.entropy_coef=0.01",
             "ppo.precision=fp32",
+            "ppo.num_epochs=2",  # the margins are measured at 2 epochs with this fixed lr (see above)
             "env.curriculum=off",
             "env.command_curriculum=off",
             # the margins above were measured over 5 seeds with one 0.25 rad scale for every joint; the per-joint
@@ -170,8 +175,9 @@ def test_default_ppo_keeps_lr_off_its_floor_and_kl_near_target(one_thread: None)
     1e-3 to 2.6e-5 inside the first update), the update KL must sit near desired_kl, the critic must learn
     (explained variance), and the only-positive clip must not zero most steps (76-88 % before the alive term).
 
-    Observed (seed 0, 40 updates of 64 envs x 24 steps): median lr 3.0e-4 at the default 2 epochs (1.3e-4 at 5),
-    median KL 0.013, explained variance of the last 10 updates 0.9+, clipped fraction 0.1-0.3."""
+    Observed (seed 0, 40 updates of 64 envs x 24 steps): median lr 6.7e-4 at the default 1 epoch (3.0e-4 at 2,
+    1.3e-4 at 5), median KL 0.014, explained variance of the last 10 updates 0.86 (0.9+ at 2), clipped fraction
+    0.1-0.3."""
     cfg = load_config(overrides=["ppo.method=vanilla", "ppo.max_policy_lag=0"])
     actor = ActorCore(cfg, "actor-learn-default", num_envs=64, seed=SEED)
     learner = learner_for_task(cfg, seed=SEED)
