@@ -1,0 +1,94 @@
+"""Does the dynamics prior pay for a turn? (docs/learner.md (u))
+
+A trained policy under a held turn command (v_x, 0, omega_cmd), plus the open-loop hip-yaw swing of
+scripts/turn_openloop.py (left += d cos 2 pi phase, right -= d cos 2 pi phase), which makes the robot turn
+without the policy having learned it. For each swing size d, over 16 nominal envs and 8 s (the first second
+left out): the mean yaw rate, the weighted yaw-rate tracking term of r^G, and r^D = c_D max(0, 1 - (D - 1)^2 / 4)
+of the run's discriminator checkpoint on the same windows (the features D sees carry the command and the yaw
+rate). If r^D falls as the robot turns toward the command, the prior pays against the turn.
+
+Usage: python scripts/turn_prior_probe.py RUN/config.toml POLICY_CKPT DISC_CKPT [--vx 0.25] [--omega 0.5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+
+from common.config import Config, load_config
+from common.env import observations
+from common.env.env import G1Env
+from common.prior.discriminator import Discriminator
+from common.robot.names import joint_group
+from common.store.checkpoint import load_checkpoint
+from services.eval.rollout import make_controller
+
+
+def load_discriminator(path: str, cfg: Config) -> Discriminator:
+    """D_phi from a discriminator trainer's checkpoint (its trainer state's 'disc' entry; verified, weights only)."""
+    state = load_checkpoint(path)["trainer"]["disc"]
+    mean, std = state["mean"].numpy(), state["std"].numpy()
+    mask = np.zeros(mean.shape[0], bool)
+    mask[state["keep"].numpy()] = True
+    layers = sorted(
+        (k for k in state if k.startswith("net.") and k.endswith(".weight")), key=lambda k: int(k.split(".")[1])
+    )
+    hidden = tuple(int(state[k].shape[0]) for k in layers[:-1])
+    disc = Discriminator(mean, std, hidden=hidden, activation=cfg.discriminator.activation, mask=mask, std_floor=0.0)
+    disc.load_state_dict(state)
+    return disc.eval()
+
+
+def run(cfg: Config, ckpt: str, disc: Discriminator, command: np.ndarray, d: float, envs: int = 16) -> dict[str, float]:
+    env_cfg = dataclasses.replace(cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=30.0)
+    env = G1Env(dataclasses.replace(cfg, env=env_cfg), num_envs=envs, seed=0, randomise=False)
+    try:
+        env.level = 0.0
+        act, _ = make_controller(ckpt, cfg, env.obs_dim, env.A)
+        active = list(joint_group(cfg.env.active_joints))
+        left, right = active.index("left_hip_yaw_joint"), active.index("right_hip_yaw_joint")
+        clock = [s for n, s, _ in observations.actor_obs_layout(env.A) if n == "clock"][0]
+        env.reset_envs(np.arange(envs), np.tile(command, (envs, 1)))
+        obs, _ = env.observe()
+        yaw, track, r_d, falls = [], [], [], 0
+        for k in range(400):
+            a = act(obs).copy()
+            a[:, left] += d * obs[:, clock + 1]
+            a[:, right] -= d * obs[:, clock + 1]
+            r = env.step(a)
+            obs, falls = r.obs, falls + int(r.fell.sum())
+            if k >= 50:  # after the first second: the turn is under way, every window holds K real frames
+                yaw.append(float(env.diagnostics()["yaw_rate"].mean()))
+                track.append(float(r.reward_terms["task/tracking_ang_vel"].mean()))
+                r_d.append(float(disc.reward(r.window, cfg.discriminator.reward_scale).mean()))
+        means = {"yaw_rate": yaw, "tracking_ang_vel": track, "r_D": r_d}
+        return {**{k: float(np.mean(v)) for k, v in means.items()}, "falls": float(falls)}
+    finally:
+        env.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("config")
+    ap.add_argument("checkpoint")
+    ap.add_argument("disc_checkpoint")
+    ap.add_argument("--vx", type=float, default=0.25)
+    ap.add_argument("--omega", type=float, default=0.5)
+    ap.add_argument("--sizes", type=float, nargs="*", default=[-0.5, 0.0, 0.25, 0.5, 1.0])
+    args = ap.parse_args()
+    cfg = load_config(args.config, stored=True)
+    disc = load_discriminator(args.disc_checkpoint, cfg)
+    command = np.array([args.vx, 0.0, args.omega])
+    print(f"command {command.tolist()}; 16 nominal envs x 8 s, first 1 s left out")
+    print("| swing d | yaw rate (rad/s) | tracking_ang_vel (weighted, per step) | r^D | falls |")
+    print("|---:|---:|---:|---:|---:|")
+    for d in args.sizes:
+        m = run(cfg, args.checkpoint, disc, command, d)
+        row = f"| {d:+.2f} | {m['yaw_rate']:+.3f} | {m['tracking_ang_vel']:.3f} | {m['r_D']:.3f} | {m['falls']:.0f} |"
+        print(row, flush=True)
+
+
+if __name__ == "__main__":
+    main()
