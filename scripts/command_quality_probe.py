@@ -1,12 +1,13 @@
 """Where the command curriculum's tracking quality is lost (docs/learner.md (u)).
 
-A checkpoint in training conditions (curriculum level 1, the run's first 3 command modes), 32 envs x 60 s,
+A checkpoint in training conditions (curriculum level 1, the run's first ``--modes`` command modes, by default
+its ``env.command_modes_start``), 32 envs x 60 s,
 without pushes and with the largest training pushes (push level 1): the quality q of ``CommandCurriculum``
 (exp(-(|v_xy - v_cmd|^2 + (omega_z - omega_cmd)^2) / sigma) on the smoothed velocity, moving commands only),
 per command mode, inside and outside push-trial windows, for the deterministic policy and for actions sampled
 with the policy's own sigma, as the actors train.
 
-Usage: python scripts/command_quality_probe.py RUN/config.toml CKPT [--sampled]
+Usage: python scripts/command_quality_probe.py RUN/config.toml CKPT [--sampled] [--modes N]
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def main() -> None:
     ap.add_argument("--sampled", action="store_true", help="sample actions with the policy's sigma")
     ap.add_argument("--envs", type=int, default=32)
     ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--modes", type=int, default=0, help="command modes sampled (0: env.command_modes_start)")
     args = ap.parse_args()
     cfg = load_config(args.config, stored=True)
     ec = cfg.env
@@ -58,7 +60,8 @@ def main() -> None:
         env = G1Env(dataclasses.replace(cfg, env=e), num_envs=args.envs, seed=3, randomise=True)
         try:
             order = [m for m in ec.command_mode_order if m in env.command_modes]
-            env.commands.active = np.array([m in set(order[:3]) for m in env.command_modes])
+            used = order[: args.modes or ec.command_modes_start]
+            env.commands.active = np.array([m in set(used) for m in env.command_modes])
             env.level, env.push_level = 1.0, push_level or 0.0
             act = controller(*load_policy_parts(args.checkpoint, cfg, env.obs_dim, env.A), args.sampled, gen)
             obs, _ = env.reset()

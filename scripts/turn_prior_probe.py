@@ -5,7 +5,8 @@ scripts/turn_openloop.py (left += d cos 2 pi phase, right -= d cos 2 pi phase), 
 without the policy having learned it. For each swing size d, over 16 nominal envs and 8 s (the first second
 left out): the mean yaw rate, the weighted yaw-rate tracking term of r^G, and r^D = c_D max(0, 1 - (D - 1)^2 / 4)
 of the run's discriminator checkpoint on the same windows (the features D sees carry the command and the yaw
-rate). If r^D falls as the robot turns toward the command, the prior pays against the turn.
+rate). If r^D falls as the robot turns toward the command, the prior pays against the turn. An env that falls
+leaves the averages (its reset draws a new command).
 
 Usage: python scripts/turn_prior_probe.py RUN/config.toml POLICY_CKPT DISC_CKPT [--vx 0.25] [--omega 0.5]
 """
@@ -36,7 +37,10 @@ def load_discriminator(path: str, cfg: Config) -> Discriminator:
         (k for k in state if k.startswith("net.") and k.endswith(".weight")), key=lambda k: int(k.split(".")[1])
     )
     hidden = tuple(int(state[k].shape[0]) for k in layers[:-1])
-    disc = Discriminator(mean, std, hidden=hidden, activation=cfg.discriminator.activation, mask=mask, std_floor=0.0)
+    dc = cfg.discriminator
+    disc = Discriminator(
+        mean, std, hidden=hidden, activation=dc.activation, mask=mask, std_floor=0.0, input_clip=dc.input_clip
+    )
     disc.load_state_dict(state)
     return disc.eval()
 
@@ -53,16 +57,19 @@ def run(cfg: Config, ckpt: str, disc: Discriminator, command: np.ndarray, d: flo
         env.reset_envs(np.arange(envs), np.tile(command, (envs, 1)))
         obs, _ = env.observe()
         yaw, track, r_d, falls = [], [], [], 0
+        alive = np.ones(envs, bool)  # not fallen yet: a reset env gets a random command and a short window
         for k in range(400):
             a = act(obs).copy()
             a[:, left] += d * obs[:, clock + 1]
             a[:, right] -= d * obs[:, clock + 1]
             r = env.step(a)
             obs, falls = r.obs, falls + int(r.fell.sum())
-            if k >= 50:  # after the first second: the turn is under way, every window holds K real frames
-                yaw.append(float(env.diagnostics()["yaw_rate"].mean()))
-                track.append(float(r.reward_terms["task/tracking_ang_vel"].mean()))
-                r_d.append(float(disc.reward(r.window, cfg.discriminator.reward_scale).mean()))
+            live = alive & ~r.done  # this step's window and rates belong to the held command
+            if k >= 50 and live.any():  # after the first second: the turn is under way, K real frames per window
+                yaw.append(float(env.diagnostics()["yaw_rate"][live].mean()))
+                track.append(float(r.reward_terms["task/tracking_ang_vel"][live].mean()))
+                r_d.append(float(disc.reward(r.window[live], cfg.discriminator.reward_scale).mean()))
+            alive &= ~r.done
         means = {"yaw_rate": yaw, "tracking_ang_vel": track, "r_D": r_d}
         return {**{k: float(np.mean(v)) for k, v in means.items()}, "falls": float(falls)}
     finally:

@@ -438,12 +438,25 @@ def test_command_state_knows_which_mode_drew_each_command() -> None:
     assert np.all((st.command >= b[..., 0]) & (st.command <= b[..., 1]))
     st.set(np.array([3]), np.array([[0.1, 0.0, 0.0]]))
     assert st.mode[3] == -1  # an evaluation's fixed command belongs to no mode
-    # the same random stream as sample_commands: tagging the modes changes no command a seed gives
-    again = commands.CommandState(500, boxes, interval_s=(1.0, 1.0), dt=0.02, zero_prob=0.0, deadband=0.0)
+    # tagging the modes changes no command a seed gives: the draw order of session 18's sampler, written out
+    # (a mode index among the active ones, then a point in its box, then the zero-command coin), with a zero
+    # share and a deadband so that every draw is used
+    again = commands.CommandState(500, boxes, interval_s=(1.0, 1.0), dt=0.02, zero_prob=0.2, deadband=0.1)
     again.active = st.active
     again.resample(np.random.default_rng(1), np.arange(500))
-    ref = commands.sample_commands(np.random.default_rng(1), 500, boxes, zero_prob=0.0, deadband=0.0, active=st.active)
+    rng = np.random.default_rng(1)
+    on = np.flatnonzero(st.active)
+    b = boxes[on[rng.integers(0, on.size, 500)]]
+    ref = b[..., 0] + (b[..., 1] - b[..., 0]) * rng.random((500, 3))
+    ref[np.linalg.norm(ref[:, :2], axis=1) < 0.1, :2] = 0.0
+    ref[np.abs(ref[:, 2]) < 0.1, 2] = 0.0
+    ref[rng.random(500) < 0.2] = 0.0
     np.testing.assert_array_equal(again.command, ref)
+    assert np.all(ref == 0.0, axis=1).mean() > 0.1  # the zero share acted
+    np.testing.assert_array_equal(
+        commands.sample_commands(np.random.default_rng(1), 500, boxes, zero_prob=0.2, deadband=0.1, active=st.active),
+        ref,
+    )
 
 
 def test_actor_starts_with_the_first_modes_and_adds_the_next() -> None:

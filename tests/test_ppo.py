@@ -226,7 +226,8 @@ def _fresh(cfg: PPOConfig, do: int, dc: int, a: int, precision: Precision) -> PP
 def test_bf16_update_matches_fp32_update() -> None:
     """One bf16-autocast update and one fp32 update from the same parameters on the same batch give policies
     within KL 2e-3 of each other: a fifth of desired_kl (0.01), which each update itself moves the policy by.
-    Measured here: KL(fp32 || bf16) ~ 1e-4 against the update's own KL ~ 0.02-0.05."""
+    Measured here: KL(fp32 || bf16) ~ 1e-4 against the update's own KL ~ 0.02-0.05 at 2-5 epochs; at the default
+    1 epoch (session 19) the update's KL is 0.015 (on an EPYC, where bf16 is emulated, KL(fp32 || bf16) was 5e-7)."""
     cfg, batch = _default_size_batch()
     runs = {}
     for precision in ("fp32", "bf16"):

@@ -42,7 +42,7 @@ def draw_modes(rng: np.random.Generator, n: int, n_modes: int, active: np.ndarra
     """[n] int: a mode index uniformly among the ``active`` ones ([n_modes] bool; None: all)."""
     modes = np.flatnonzero(active) if active is not None else np.arange(n_modes)
     if modes.size == 0:
-        raise ValueError("sample_commands: no active command mode")
+        raise ValueError("command modes: no active command mode")
     return modes[rng.integers(0, modes.size, n)]
 
 
