@@ -23,7 +23,9 @@ from common.robot.names import joint_group
 from services.eval.rollout import make_controller
 
 
-def run(cfg, ckpt: str, pattern: str, d: float, envs: int = 8) -> tuple[float, int]:  # type: ignore[no-untyped-def]
+def swing_setup(cfg, ckpt: str, envs: int, command: np.ndarray):  # type: ignore[no-untyped-def]
+    """(env, policy, left / right hip-yaw action index, clock obs index, first obs): ``envs`` nominal envs with no
+    pushes, each held at ``command`` [3], and the checkpoint's deterministic policy. The caller closes the env."""
     env_cfg = dataclasses.replace(cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=30.0)
     env = G1Env(dataclasses.replace(cfg, env=env_cfg), num_envs=envs, seed=0, randomise=False)
     try:
@@ -32,8 +34,17 @@ def run(cfg, ckpt: str, pattern: str, d: float, envs: int = 8) -> tuple[float, i
         active = list(joint_group(cfg.env.active_joints))
         left, right = active.index("left_hip_yaw_joint"), active.index("right_hip_yaw_joint")
         clock = [s for n, s, _ in observations.actor_obs_layout(env.A) if n == "clock"][0]
-        env.reset_envs(np.arange(envs), np.zeros((envs, 3)))
+        env.reset_envs(np.arange(envs), np.tile(np.asarray(command, np.float64), (envs, 1)))
         obs, _ = env.observe()
+    except BaseException:
+        env.close()
+        raise
+    return env, act, left, right, clock, obs
+
+
+def run(cfg, ckpt: str, pattern: str, d: float, envs: int = 8) -> tuple[float, int]:  # type: ignore[no-untyped-def]
+    env, act, left, right, clock, obs = swing_setup(cfg, ckpt, envs, np.zeros(3))
+    try:
         rates, falls = [], 0
         for k in range(400):
             a = act(obs).copy()

@@ -14,17 +14,13 @@ Usage: python scripts/turn_prior_probe.py RUN/config.toml POLICY_CKPT DISC_CKPT 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
 import numpy as np
+from turn_openloop import swing_setup  # scripts/ is on sys.path when this file is run
 
 from common.config import Config, load_config
-from common.env import observations
-from common.env.env import G1Env
 from common.prior.discriminator import Discriminator
-from common.robot.names import joint_group
 from common.store.checkpoint import load_checkpoint
-from services.eval.rollout import make_controller
 
 
 def load_discriminator(path: str, cfg: Config) -> Discriminator:
@@ -46,16 +42,8 @@ def load_discriminator(path: str, cfg: Config) -> Discriminator:
 
 
 def run(cfg: Config, ckpt: str, disc: Discriminator, command: np.ndarray, d: float, envs: int = 16) -> dict[str, float]:
-    env_cfg = dataclasses.replace(cfg.env, push_dv_start=0.0, push_dv_end=0.0, episode_length_s=30.0)
-    env = G1Env(dataclasses.replace(cfg, env=env_cfg), num_envs=envs, seed=0, randomise=False)
+    env, act, left, right, clock, obs = swing_setup(cfg, ckpt, envs, command)
     try:
-        env.level = 0.0
-        act, _ = make_controller(ckpt, cfg, env.obs_dim, env.A)
-        active = list(joint_group(cfg.env.active_joints))
-        left, right = active.index("left_hip_yaw_joint"), active.index("right_hip_yaw_joint")
-        clock = [s for n, s, _ in observations.actor_obs_layout(env.A) if n == "clock"][0]
-        env.reset_envs(np.arange(envs), np.tile(command, (envs, 1)))
-        obs, _ = env.observe()
         yaw, track, r_d, falls = [], [], [], 0
         alive = np.ones(envs, bool)  # not fallen yet: a reset env gets a random command and a short window
         for k in range(400):
