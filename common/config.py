@@ -166,6 +166,15 @@ class EnvConfig:
         0.5,
     )
     command_curriculum_hold: int = doc("rollout chunks at least between two modes joining", 50)
+    command_curriculum_window_s: float = doc(
+        "time constant in s of simulated time of the weighted mean quality that command_curriculum_up compares: "
+        "longer than an episode, since every env of an actor starts an episode at once (at start-up, on a resume, "
+        "and at each time-out after it while nothing falls) and a fresh episode tracks better before its first "
+        "push and command change (adp-e1-seed0: q 0.55-0.60 for the first 5 s after a resume against 0.42-0.45 "
+        "settled; docs/learner.md (v)); 0: a decay of 0.9 per chunk, the behaviour before session 20 (4.6 s at "
+        "the default chunk), which let the resume at 25.9M add the lateral mode",
+        40.0,
+    )
     command_curriculum_smooth_s: float = doc(
         "time constant in s of the per-env moving average of the velocity that command_curriculum_up's quality "
         "compares with the command (common/env/curriculum.py SmoothedVelocity): the gait's own yaw and lateral sway "
@@ -853,6 +862,11 @@ def check_config(cfg: Config) -> Config:
                 f"config key 'env.command_curriculum_smooth_s' ({e.command_curriculum_smooth_s}): a time constant "
                 "from 0 (no smoothing) to 60 s"
             )
+        if not 0.0 <= e.command_curriculum_window_s <= 3600.0:
+            raise ConfigError(
+                f"config key 'env.command_curriculum_window_s' ({e.command_curriculum_window_s}): a time constant "
+                "needs 0 <= s <= 3600 (0: a decay of 0.9 per chunk)"
+            )
         if not 0.0 < e.command_curriculum_up <= 1.0 or e.command_curriculum_hold < 1:
             raise ConfigError(
                 f"config keys 'env.command_curriculum_up' ({e.command_curriculum_up}) and "
@@ -986,6 +1000,8 @@ STORED_BEFORE_KEY: dict[str, Any] = {
     # session 15: the turn from step 0, as products of the command and the clock (docs/learner.md (s))
     "ppo.command_clock_inputs": False,
     "env.command_modes_start": 2,
+    # session 20: the command curriculum's average spans two episodes (docs/learner.md (v))
+    "env.command_curriculum_window_s": 0.0,
 }
 
 

@@ -4,6 +4,7 @@ modes that join as the policy tracks."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from common.env.curriculum import (
     SurvivalCurriculum,
     baseline_corrected_success,
     check_state,
+    chunk_decay,
     ema_alpha,
     next_level,
     push_outcomes,
@@ -402,6 +404,65 @@ def test_command_curriculum_adds_a_mode_when_tracking_is_good_after_the_hold() -
     c2 = CommandCurriculum(n_modes=2, active=2, up=0.0, hold=1)
     assert c2.observe(100.0, 100) == 2  # all modes in: nothing more joins
     assert CommandCurriculum(n_modes=2, active=1, up=0.1, hold=1).observe(0.0, 0) == 1  # no moving step: q = 0
+
+
+def test_chunk_decay_is_the_time_constant_in_simulated_time() -> None:
+    assert chunk_decay(0.48, 40.0) == pytest.approx(math.exp(-0.012), rel=1e-12)  # 24 steps x 20 ms over 40 s
+    assert chunk_decay(0.48, 0.0) == 0.9  # the behaviour before the key: 0.9 per chunk
+    # d^(tau / dt) = 1/e: after one time constant of chunks a sample keeps 1/e of its weight
+    assert chunk_decay(0.32, 8.0) ** 25 == pytest.approx(math.exp(-1.0), rel=1e-12)
+
+
+def test_command_curriculum_over_synchronised_episodes_follows_their_mean() -> None:
+    """Every env of an actor starts an episode at once (start-up, a resume, then each time-out while nothing falls),
+    and a fresh episode tracks better (adp-e1-seed0 after its resume at 25.9M: q 0.55-0.60 for about 5 s, 0.42-0.45
+    settled). Per chunk of 0.48 s, a 20 s episode is 10 chunks at 0.57 then 32 at 0.38: mean
+    (10 * 0.57 + 32 * 0.38) / 42 = 0.4252, below a bar of 0.5. Settled, an average of decay d per chunk peaks at
+    the end of each fresh start at 0.38 + 0.19 (1 - d^10) / (1 - d^42) (the starts before it weigh d^42, d^84, ...)
+    and falls to 0.38 + (peak - 0.38) d^32: for 0.9 (4.6 s) 0.5052, above the bar; for 40 s (d = exp(-0.012))
+    0.4343 and 0.4169, about the mean."""
+
+    def levels(decay: float, n_modes: int) -> tuple[int, list[float]]:
+        c = CommandCurriculum(n_modes=n_modes, active=3, up=0.5, hold=50, decay=decay)
+        qs = []
+        for i in range(20 * 42):
+            c.observe((0.57 if i % 42 < 10 else 0.38) * 1000.0, 1000)
+            qs.append(c.quality)
+            if c.active > 3:
+                return i, qs
+        return -1, qs
+
+    def peak(d: float) -> float:
+        return 0.38 + 0.19 * (1 - d**10) / (1 - d**42)
+
+    _, qs = levels(0.9, n_modes=3)  # nothing can join: the settled cycle
+    assert max(qs[42 * 10 :]) == pytest.approx(peak(0.9), abs=1e-4) and peak(0.9) == pytest.approx(0.5052, abs=1e-4)
+    joined, _ = levels(0.9, n_modes=4)
+    assert joined == 51  # the first fresh start after the 50-chunk hold adds a mode the mean does not earn
+    window = chunk_decay(0.48, 40.0)
+    _, qs = levels(window, n_modes=3)
+    assert max(qs[42 * 10 :]) == pytest.approx(peak(window), abs=2e-3) and peak(window) == pytest.approx(0.4343, abs=1e-4)
+    assert min(qs[42 * 10 :]) == pytest.approx(0.38 + (peak(window) - 0.38) * window**32, abs=2e-3)
+    assert levels(window, n_modes=4)[0] == -1  # no mode joins
+    c = CommandCurriculum(n_modes=4, active=3, up=0.5, hold=50, decay=window)
+    assert [c.observe(520.0, 1000) for _ in range(50)][-2:] == [3, 4]  # a settled 0.52 joins after the hold
+
+
+def test_actor_command_curriculum_decay_comes_from_the_window() -> None:
+    from services.actor.core import ActorCore
+
+    cfg = load_config(None, ["env.command_curriculum_window_s=40", "env.rollout_steps=24"])
+    actor = ActorCore(cfg, "command-window", num_envs=2, seed=0)
+    legacy = ActorCore(load_config(None, ["env.command_curriculum_window_s=0"]), "command-legacy", num_envs=2, seed=0)
+    try:
+        assert actor.command_curriculum is not None and legacy.command_curriculum is not None
+        assert actor.command_curriculum.decay == pytest.approx(math.exp(-24 * actor.env.dt / 40.0), rel=1e-12)
+        assert legacy.command_curriculum.decay == 0.9
+    finally:
+        actor.close()
+        legacy.close()
+    with pytest.raises(ConfigError, match="command_curriculum_window_s"):
+        load_config(None, ["env.command_curriculum_window_s=-1"])
 
 
 def test_sample_commands_only_from_active_modes() -> None:

@@ -44,9 +44,10 @@ def next_level(level: float, measure: float, *, up: float, down: float, step: fl
     return float(min(1.0, max(0.0, level)))
 
 
-# The running counts are exponentially weighted sums (decay 0.9 per chunk: about 10 chunks' worth), so a real one
-# stays far below MAX_COUNT for any actor size; the cap bounds how long a forged state can hold a fresh actor's
-# level (1e9 over a real 3e4 decays away in about 100 chunks)
+# The running counts are exponentially weighted sums (decay 0.9 per chunk, about 10 chunks' worth; the command
+# curriculum's spans env.command_curriculum_window_s, at most 3600 s, 7 500 chunks of 0.48 s), so a real one stays
+# far below MAX_COUNT for any actor size; the cap bounds how long a forged state can hold a fresh actor's level
+# (1e9 over a real 3e4 decays away in about 100 chunks at 0.9)
 MAX_COUNT = 1e9
 # every key of a curriculum state -> its (lo, hi) bounds; one source for the curricula, the wire check and the tests
 STATE_BOUNDS: dict[str, tuple[float, float]] = {
@@ -323,6 +324,12 @@ def ema_alpha(dt: float, tau: float) -> float:
     """Weight of a new sample in an exponential moving average of time constant ``tau`` sampled every ``dt``:
     alpha = 1 - exp(-dt / tau) (1 for tau = 0: no smoothing)."""
     return 1.0 - math.exp(-dt / tau) if tau > 0.0 else 1.0
+
+
+def chunk_decay(chunk_s: float, window_s: float, legacy: float = 0.9) -> float:
+    """Per-chunk decay of an exponentially weighted sum whose time constant is ``window_s`` of simulated time, a
+    chunk spanning ``chunk_s``: d = exp(-chunk_s / window_s); ``legacy`` (0.9 per chunk) for window_s = 0."""
+    return math.exp(-chunk_s / window_s) if window_s > 0.0 else legacy  # d = exp(-dt_chunk / tau)
 
 
 @dataclass

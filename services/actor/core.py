@@ -27,6 +27,7 @@ from common.env.curriculum import (
     PushCurriculum,
     SmoothedVelocity,
     SurvivalCurriculum,
+    chunk_decay,
     ema_alpha,
     push_outcome_masks,
     quality_by_mode,
@@ -128,6 +129,7 @@ class ActorCore:
                 up=ec.command_curriculum_up,
                 hold=ec.command_curriculum_hold,
                 start=ec.command_modes_start,
+                decay=chunk_decay(ec.rollout_steps * self.env.dt, ec.command_curriculum_window_s),
             )
             self._set_command_modes(self.command_curriculum.active)
         # the velocity the curriculum's tracking quality compares with the command, averaged over the gait's sway
