@@ -441,7 +441,8 @@ def test_command_curriculum_over_synchronised_episodes_follows_their_mean() -> N
     assert joined == 51  # the first fresh start after the 50-chunk hold adds a mode the mean does not earn
     window = chunk_decay(0.48, 40.0)
     _, qs = levels(window, n_modes=3)
-    assert max(qs[42 * 10 :]) == pytest.approx(peak(window), abs=2e-3) and peak(window) == pytest.approx(0.4343, abs=1e-4)
+    assert peak(window) == pytest.approx(0.4343, abs=1e-4)
+    assert max(qs[42 * 10 :]) == pytest.approx(peak(window), abs=2e-3)
     assert min(qs[42 * 10 :]) == pytest.approx(0.38 + (peak(window) - 0.38) * window**32, abs=2e-3)
     assert levels(window, n_modes=4)[0] == -1  # no mode joins
     c = CommandCurriculum(n_modes=4, active=3, up=0.5, hold=50, decay=window)
