@@ -862,10 +862,10 @@ def check_config(cfg: Config) -> Config:
                 f"config key 'env.command_curriculum_smooth_s' ({e.command_curriculum_smooth_s}): a time constant "
                 "from 0 (no smoothing) to 60 s"
             )
-        if not 0.0 <= e.command_curriculum_window_s <= 3600.0:
+        if not 0.0 <= e.command_curriculum_window_s <= 600.0:
             raise ConfigError(
                 f"config key 'env.command_curriculum_window_s' ({e.command_curriculum_window_s}): a time constant "
-                "needs 0 <= s <= 3600 (0: a decay of 0.9 per chunk)"
+                "needs 0 <= s <= 600 (0: a decay of 0.9 per chunk)"
             )
         if not 0.0 < e.command_curriculum_up <= 1.0 or e.command_curriculum_hold < 1:
             raise ConfigError(

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from common.config import ConfigError, load_config
+from common.config import ConfigError, load_config, to_toml
 from common.env import commands, perturbations, randomisation, rewards
 from common.env.curriculum import (
     STATE_BOUNDS,
@@ -462,8 +463,19 @@ def test_actor_command_curriculum_decay_comes_from_the_window() -> None:
     finally:
         actor.close()
         legacy.close()
-    with pytest.raises(ConfigError, match="command_curriculum_window_s"):
-        load_config(None, ["env.command_curriculum_window_s=-1"])
+    for bad in ("-1", "601"):
+        with pytest.raises(ConfigError, match="command_curriculum_window_s"):
+            load_config(None, [f"env.command_curriculum_window_s={bad}"])
+
+
+def test_a_run_that_predates_the_window_keeps_the_old_average(tmp_path: Path) -> None:
+    """A run directory's config.toml without the key (adp-e1-seed0's) resumes with 0.9 per chunk, as it ran; a
+    user's partial file takes today's 40 s."""
+    lines = to_toml(load_config()).splitlines()
+    text = "\n".join(ln for ln in lines if not ln.startswith("command_curriculum_window_s"))
+    (tmp_path / "config.toml").write_text(text)
+    assert load_config(tmp_path / "config.toml", stored=True).env.command_curriculum_window_s == 0.0
+    assert load_config(tmp_path / "config.toml").env.command_curriculum_window_s == 40.0
 
 
 def test_sample_commands_only_from_active_modes() -> None:

@@ -45,9 +45,9 @@ def next_level(level: float, measure: float, *, up: float, down: float, step: fl
 
 
 # The running counts are exponentially weighted sums (decay 0.9 per chunk, about 10 chunks' worth; the command
-# curriculum's spans env.command_curriculum_window_s, at most 3600 s, 7 500 chunks of 0.48 s), so a real one stays
-# far below MAX_COUNT for any actor size; the cap bounds how long a forged state can hold a fresh actor's level
-# (1e9 over a real 3e4 decays away in about 100 chunks at 0.9)
+# curriculum's spans env.command_curriculum_window_s, at most 600 s: a steady count of num_envs x 600 s / dt, 3.8e6 at
+# 128 envs and 20 ms), so a real one stays far below MAX_COUNT for any actor size up to 30k envs; the cap bounds how
+# long a forged state can hold a fresh actor's level (1e9 over a real 3e4 decays away in about 100 chunks at 0.9)
 MAX_COUNT = 1e9
 # every key of a curriculum state -> its (lo, hi) bounds; one source for the curricula, the wire check and the tests
 STATE_BOUNDS: dict[str, tuple[float, float]] = {
