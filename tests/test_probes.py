@@ -50,3 +50,28 @@ def test_noise_scale_recovers_a_known_gradient_distribution() -> None:
     truth = float(G @ G)
     assert got["G2"] == pytest.approx(truth, rel=0.1) and got["trSigma"] == pytest.approx(d * s * s, rel=0.1)
     assert got["B_simple"] == pytest.approx(d * s * s / truth, rel=0.2)
+
+
+def test_curriculum_replay_joins_where_the_curriculum_would(tmp_path: Path) -> None:
+    """A logged run whose chunk q is 0.3 for 100 chunks, then 0.6. After k chunks of 0.6 the 0.9 average is
+    0.3 + 0.3 (1 - 0.9^k) (the 0.3 chunks' weights have converged: 0.9^100 = 3e-5), which reaches 0.5 at k = 11
+    (0.9^11 = 0.314 <= 1/3; 0.4954 at k = 10): the chunk logged at 111 000 env steps. The replay stops at the
+    run's own first join and before --until."""
+    replay = _script("curriculum_replay")
+    import gzip
+    import json
+
+    path = tmp_path / "metrics.jsonl.gz"
+    with gzip.open(path, "wt") as f:
+        for i in range(300):
+            q = 0.3 if i < 100 else 0.6
+            row = {"learner/env_steps_total": 1000.0 * (i + 1), "episode/tracking_quality": q}
+            row |= {"episode/command_modes": 3.0 if i < 250 else 4.0, "episode/mode_steps_walk": 100.0}
+            f.write(json.dumps(row) + "\n")
+    data = replay.chunks(path, float("inf"))
+    assert len(data) == 250  # up to the run's own join at chunk 250
+    assert len(replay.chunks(path, 50_500.0)) == 50
+    k = next(k for k in range(1, 100) if 0.3 + 0.3 * (1 - 0.9**k) >= 0.5)
+    assert k == 11
+    assert replay.replay(data, 0.5, 0.9, hold=50, active=3) == 1000.0 * (100 + k)
+    assert replay.replay(data, 0.61, 0.9, hold=50, active=3) is None  # never above the bar
