@@ -250,6 +250,14 @@ class EnvConfig:
     )
     tracking_ang_vel: float = doc("task: exp(-(omega_z - omega_cmd)^2 / sigma) weight", 1.0)
     tracking_sigma: float = doc("kernel width sigma of the tracking terms, (m/s)^2", 0.25)
+    tracking_smooth_s: float = doc(
+        "time constant in s of the per-env average of (v_x, v_y, omega_z) that the tracking terms compare with the "
+        "command (restarting at a reset and a command change, as the command curriculum's average); 0: the "
+        "instantaneous velocity. Off until measured on a run: on adp-e2-seed0's 30M policy a 0.5 s average raises "
+        "what a turn at the command pays over no turn from 0.10 to 0.50 per step, since the gait's own yaw sway "
+        "flattens the instantaneous kernel (docs/learner.md (w))",
+        0.0,
+    )
     lin_vel_z: float = doc("reg: base vertical velocity^2 weight", -0.5)
     ang_vel_xy: float = doc("reg: base roll/pitch rate^2 weight", -0.05)
     orientation: float = doc("reg: |projected gravity_xy|^2 weight", -2.0)
@@ -862,6 +870,11 @@ def check_config(cfg: Config) -> Config:
                 f"config key 'env.command_curriculum_smooth_s' ({e.command_curriculum_smooth_s}): a time constant "
                 "from 0 (no smoothing) to 60 s"
             )
+        if not 0.0 <= e.tracking_smooth_s <= 5.0:
+            raise ConfigError(
+                f"config key 'env.tracking_smooth_s' ({e.tracking_smooth_s}): a time constant from 0 "
+                "(the instantaneous velocity) to 5 s"
+            )
         if not 0.0 <= e.command_curriculum_window_s <= 600.0:
             raise ConfigError(
                 f"config key 'env.command_curriculum_window_s' ({e.command_curriculum_window_s}): a time constant "
@@ -1002,6 +1015,7 @@ STORED_BEFORE_KEY: dict[str, Any] = {
     "env.command_modes_start": 2,
     # session 20: the command curriculum's average spans two episodes (docs/learner.md (v))
     "env.command_curriculum_window_s": 0.0,
+    "env.tracking_smooth_s": 0.0,  # session 20, off by default: listed for the day it is switched on
 }
 
 

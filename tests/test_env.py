@@ -304,6 +304,62 @@ def test_reward_terms_hand_computed() -> None:
     assert terms["reg/lin_vel_z"][0] == pytest.approx(-0.01)
 
 
+def test_tracking_terms_on_a_given_average_hand_computed() -> None:
+    """With track_vel_xy / track_yaw_rate given, the kernels compare those with the command, not the instantaneous
+    velocity (which the other terms still read)."""
+    p = rewards.RewardParams(tracking_sigma=0.25, base_height_target=0.76, feet_air_time_target=0.4)
+    x = _reward_inputs(
+        base_linvel_h=np.array([[0.5, 0.0, 0.1]]),
+        command=np.array([[1.0, 0.0, 0.5]]),
+        yaw_rate=np.array([0.0]),
+        track_vel_xy=np.array([[0.75, 0.25]]),
+        track_yaw_rate=np.array([0.25]),
+    )
+    assert rewards.tracking_lin_vel(x, p)[0] == pytest.approx(np.exp(-0.5))  # (0.25^2 + 0.25^2) / 0.25
+    assert rewards.tracking_ang_vel(x, p)[0] == pytest.approx(np.exp(-0.25))  # 0.25^2 / 0.25
+    assert rewards.lin_vel_z(x, p)[0] == pytest.approx(0.01)  # still the instantaneous v_z
+
+
+def test_env_tracking_terms_follow_the_velocity_average() -> None:
+    """env.tracking_smooth_s = tau: each step's tracking terms are the kernels of an exponential average of the
+    step's (v_x, v_y, omega_z), x_s <- x_s + (1 - exp(-dt / tau)) (x - x_s), restarted at a reset and at a command
+    change; computed here from the env's own diagnostics, independently of the env's average. With 0 they are
+    the kernels of the instantaneous velocity."""
+    over = (*QUIET, "env.command_resample_s=[0.1,0.3]", "env.tracking_ang_vel=1.0", "env.tracking_lin_vel=2.0")
+    rng = np.random.default_rng(0)
+    for tau in (0.5, 0.0):
+        cfg = _cfg(*over, f"env.tracking_smooth_s={tau}")
+        env = G1Env(cfg, num_envs=4, seed=1, randomise=False)
+        try:
+            env.reset()
+            alpha = 1.0 - np.exp(-env.dt / tau) if tau > 0 else 1.0
+            avg, last_cmd, restart = None, None, np.ones(4, bool)
+            changes = 0
+            for _ in range(60):
+                r = env.step(rng.normal(0.0, 0.5, (4, env.A)))
+                d = env.diagnostics()
+                x = np.concatenate([d["base_linvel_h"][:, :2], d["yaw_rate"][:, None]], axis=1)
+                cmd = d["command"]
+                if avg is None:
+                    avg = x.copy()
+                else:
+                    fresh = restart | np.any(cmd != last_cmd, axis=1)
+                    changes += int(np.any(cmd != last_cmd, axis=1).sum())
+                    avg = np.where(fresh[:, None], x, avg + alpha * (x - avg))
+                last_cmd, restart = cmd.copy(), r.done.copy()
+                lin = 2.0 * np.exp(-np.sum((avg[:, :2] - cmd[:, :2]) ** 2, axis=1) / cfg.env.tracking_sigma)
+                ang = np.exp(-((avg[:, 2] - cmd[:, 2]) ** 2) / cfg.env.tracking_sigma)
+                np.testing.assert_allclose(r.reward_terms["task/tracking_lin_vel"], lin, rtol=1e-12, atol=1e-12)
+                np.testing.assert_allclose(r.reward_terms["task/tracking_ang_vel"], ang, rtol=1e-12, atol=1e-12)
+            assert changes >= 8  # commands changed under way: the restarts were exercised
+            if tau > 0:  # and the average is not the instantaneous velocity
+                assert np.abs(avg - x).max() > 1e-3
+        finally:
+            env.close()
+    with pytest.raises(ConfigError, match="tracking_smooth_s"):
+        _cfg("env.tracking_smooth_s=-0.1")
+
+
 def test_feet_single_stance_hand_computed() -> None:
     p = rewards.RewardParams(tracking_sigma=0.25, base_height_target=0.76, feet_air_time_target=0.4)
     walk = np.array([[0.5, 0.0, 0.0]] * 4)

@@ -22,6 +22,7 @@ import numpy as np
 from common.config import Config
 from common.env import actions, dynamics, frames, observations, perturbations, randomisation, rewards, terminations
 from common.env import commands as cmd_mod
+from common.env.curriculum import SmoothedVelocity, ema_alpha
 from common.env.events import EventManager
 from common.prior import features
 from common.reference.srbd import Gait
@@ -167,6 +168,12 @@ class G1Env:
         self.air_time = np.zeros((self.E, 2))
         self.stance_time = np.zeros((self.E, 2))
         self.last_contact = np.zeros((self.E, 2), dtype=bool)
+        # the velocity the tracking kernels compare with the command: instantaneous, or averaged over
+        # env.tracking_smooth_s (restarting at a reset and at a command change, as the curriculum's own average)
+        self.track_smooth = (
+            SmoothedVelocity(ema_alpha(self.dt, ec.tracking_smooth_s)) if ec.tracking_smooth_s > 0.0 else None
+        )
+        self._track_restart = np.ones(self.E, dtype=bool)
         self.K = cfg.dataset.window
         self.windows = features.WindowBuffer(self.E, self.K, features.XI_DIM)
         self.env_steps = 0
@@ -206,6 +213,7 @@ class G1Env:
         self.air_time[ids] = 0.0
         self.stance_time[ids] = 0.0
         self.last_contact[ids] = False
+        self._track_restart[ids] = True
         self.windows.reset(ids, None)  # filled with the episode's first frame on the next push
 
     def _commit_randomisation(self, ids: np.ndarray) -> None:
@@ -351,6 +359,13 @@ class G1Env:
         # the servo law with this env's randomised gains, clipped at its limit
         tau = np.clip(self.kp * (target - k["joint_pos"]) - self.kv * k["joint_vel"], -self.tau_max, self.tau_max)
         foot_vel = np.stack([sens[:, sl][:, :2] for sl in self.sensors.foot_linvel], axis=1)  # [E, 2, 2]
+        track_v = track_w = None
+        if self.track_smooth is not None:
+            avg = self.track_smooth.update(
+                k["base_linvel_h"][:, :2], k["yaw_rate"], self.commands.command, self._track_restart
+            )
+            self._track_restart[:] = False
+            track_v, track_w = avg[:, :2], avg[:, 2]
         rin = rewards.RewardInputs(
             base_linvel_h=k["base_linvel_h"],
             base_angvel_b=k["base_angvel_b"],
@@ -376,6 +391,8 @@ class G1Env:
             stance_expected=self.clock_stance(),
             foot_load=f.f_feet[..., 2] / (self.mass * self.gravity),
             clock_on=np.full(self.E, self.gait is not None),
+            track_vel_xy=track_v,
+            track_yaw_rate=track_w,
         )
         return rewards.weighted_terms(rin, self.reward_params, self.weights)
 

@@ -44,6 +44,10 @@ class RewardInputs:
     stance_expected: FloatArray  # [E, 2] bool, the gait clock's stance foot (all False without a clock)
     foot_load: FloatArray  # [E, 2] normal force of each foot over the robot's weight, f_z / (m g)
     clock_on: FloatArray  # [E] bool, the env runs a gait clock
+    # what the tracking kernels compare with the command, when not the instantaneous base_linvel_h[:, :2] and
+    # yaw_rate: their per-env average over env.tracking_smooth_s (the env's SmoothedVelocity)
+    track_vel_xy: FloatArray | None = None  # [E, 2] m/s, heading frame
+    track_yaw_rate: FloatArray | None = None  # [E] rad/s
 
 
 @dataclass(frozen=True)
@@ -86,14 +90,17 @@ def advance_feet_timers(
 
 
 def tracking_lin_vel(x: RewardInputs, p: RewardParams) -> FloatArray:
-    """exp(-|v_xy,h - v^cmd_xy|^2 / sigma): planar velocity tracking in the heading frame."""
-    err = np.sum(np.square(x.base_linvel_h[:, :2] - x.command[:, :2]), axis=1)  # [E]
+    """exp(-|v_xy,h - v^cmd_xy|^2 / sigma): planar velocity tracking in the heading frame (v: ``track_vel_xy``
+    where given, else the instantaneous velocity)."""
+    v = x.base_linvel_h[:, :2] if x.track_vel_xy is None else x.track_vel_xy
+    err = np.sum(np.square(v - x.command[:, :2]), axis=1)  # [E]
     return np.exp(-err / p.tracking_sigma)
 
 
 def tracking_ang_vel(x: RewardInputs, p: RewardParams) -> FloatArray:
-    """exp(-(omega_z - omega^cmd_z)^2 / sigma): yaw-rate tracking."""
-    return np.exp(-np.square(x.yaw_rate - x.command[:, 2]) / p.tracking_sigma)
+    """exp(-(omega_z - omega^cmd_z)^2 / sigma): yaw-rate tracking (omega_z: ``track_yaw_rate`` where given)."""
+    w = x.yaw_rate if x.track_yaw_rate is None else x.track_yaw_rate
+    return np.exp(-np.square(w - x.command[:, 2]) / p.tracking_sigma)
 
 
 # ---------------------------------------------------------------------------------------------------------------
