@@ -329,7 +329,7 @@ def ema_alpha(dt: float, tau: float) -> float:
 def chunk_decay(chunk_s: float, window_s: float, legacy: float = 0.9) -> float:
     """Per-chunk decay of an exponentially weighted sum whose time constant is ``window_s`` of simulated time, a
     chunk spanning ``chunk_s``: d = exp(-chunk_s / window_s); ``legacy`` (0.9 per chunk) for window_s = 0."""
-    return math.exp(-chunk_s / window_s) if window_s > 0.0 else legacy  # d = exp(-dt_chunk / tau)
+    return 1.0 - ema_alpha(chunk_s, window_s) if window_s > 0.0 else legacy  # d = 1 - alpha = exp(-dt_chunk / tau)
 
 
 @dataclass
