@@ -218,6 +218,17 @@ def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
     assert (out / "progress.json.2.old").is_file() and (out / "progress.json.0.old").read_text() == "{not json"
     # a point whose tracking is malformed (it would break the table and the figure) is refused the same way
     good = {"checkpoint": "c.pt", "iteration": 1, "env_steps": 1, "dv": [0.4], "success_by_dv": [1.0]}
+    good |= {"unified_by_direction": {"+x": 1.0}, "recovery_time_s": 2.0, "vel_error_mps": 0.1}
+    # so is one that lacks what the table and the figure read, or holds text where they want numbers, or a
+    # skipped entry without its reason: each would stop the watcher at its first write
+    lacking = [{k: v for k, v in good.items() if k != key} for key in ("unified_by_direction", "vel_error_mps")]
+    for bad_point in [*lacking, {**good, "success_by_dv": ["1.0"]}, {**good, "success_by_dv": [1.0, 0.5]}]:
+        (out / "progress.json").write_text(json.dumps({**doc, "points": [bad_point]}))
+        n = len(list(out.glob("progress.json.*.old")))
+        assert ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0).doc["points"] == []
+        assert len(list(out.glob("progress.json.*.old"))) == n + 1, bad_point
+    (out / "progress.json").write_text(json.dumps({**doc, "skipped": [{"checkpoint": "c.pt"}]}))
+    assert ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0).doc["skipped"] == []
     track = {"command": [0.0, 0.0, 0.5], "mean_velocity": [0.0, 0.0, 0.1], "rms_vel_error": 0.1}
     track |= {"rms_yaw_rate_error": 0.4, "fell": 0, "envs": 2}
     for bad in ("x", [{**track, "command": [0.5]}], [{**track, "fell": "no"}], [None]):
@@ -227,6 +238,55 @@ def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
         assert len(list(out.glob("progress.json.*.old"))) == n + 1, bad
     (out / "progress.json").write_text(json.dumps({**doc, "points": [{**good, "tracking": [track]}]}))
     assert ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0).doc["points"][0]["tracking"] == [track]
+
+
+def test_a_file_from_older_code_is_resumed_when_it_only_lacks_new_keys(tmp_path: Path) -> None:
+    """A resume under newer code that only added config keys keeps the earlier points: the stored settings are
+    read as a stored config (a lacking key takes ``STORED_BEFORE_KEY``'s value, else today's default)."""
+    from common.store.checkpoint import digest
+
+    cfg = load_config(None, SMALL)
+    out = tmp_path / "out"
+    w = ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
+    point = {"checkpoint": "c.pt", "iteration": 1, "env_steps": 1, "dv": [0.4], "success_by_dv": [1.0]}
+    point |= {"unified_by_direction": {"+x": 1.0}, "recovery_time_s": 2.0, "vel_error_mps": 0.1}
+    w.doc["points"].append(point)
+    w._write()
+    doc = json.loads((out / "progress.json").read_text())
+    assert doc["settings"]["env"]["tracking_smooth_s"] == 0.0  # what the file stores, beside its digest
+
+    def older(drop: str, **changes: object) -> None:
+        """progress.json as code that lacked env.<drop> would have written it (its digest without the key)."""
+        env = {k: v for k, v in doc["settings"]["env"].items() if k != drop} | changes
+        then = {**doc["settings"], "env": env}
+        (out / "progress.json").write_text(json.dumps({**doc, "settings": then, "settings_digest": digest(then)}))
+
+    def kept(c: object) -> bool:
+        n = len(list(out.glob("progress.json.*.old")))
+        points = ProgressWatcher(c, tmp_path / "run", out, every=1e6, workers=0).doc["points"]  # type: ignore[arg-type]
+        assert (points == [point]) == (len(list(out.glob("progress.json.*.old"))) == n)
+        return points == [point]
+
+    # a key listed in STORED_BEFORE_KEY at the value runs had before it: the same trials
+    older("tracking_smooth_s")
+    assert kept(cfg)
+    older("tracking_smooth_s")
+    assert not kept(load_config(None, [*SMALL, "env.tracking_smooth_s=0.5"]))  # now set: other trials
+    # a key not listed there takes today's default
+    older("obs_noise")
+    assert kept(cfg)
+    older("obs_noise")
+    assert not kept(load_config(None, [*SMALL, "env.obs_noise=0.5"]))
+    # other stored values, a key this code does not know, or no stored settings at all (a file older than them,
+    # whose digest differs) set the file aside, as before
+    older("obs_noise", push_interval_s=[6.0, 9.0])
+    assert not kept(cfg)
+    older("obs_noise", no_such_key=1.0)
+    assert not kept(cfg)
+    env = {k: v for k, v in doc["settings"]["env"].items() if k != "tracking_smooth_s"}
+    bare = {k: v for k, v in doc.items() if k != "settings"}
+    (out / "progress.json").write_text(json.dumps({**bare, "settings_digest": digest({**doc["settings"], "env": env})}))
+    assert not kept(cfg)
 
 
 def test_cli_progress_one_pass(tmp_path: Path) -> None:

@@ -33,20 +33,64 @@ log = logging.getLogger(__name__)
 DEFAULT_OVERRIDES = ("eval.trials=8", "eval.dv_sweep=[0.5, 1.0, 1.5]", "eval.dv_unified=1.5")
 FORMAT, FORMAT_VERSION = "adp-eval-progress", 1
 MAX_FAILURES = 2  # evaluations of one checkpoint that may fail (a worker killed, say) before it is skipped
-POINT_KEYS = {"checkpoint": str, "iteration": int, "env_steps": int, "dv": list, "success_by_dv": list}
+NUMBER = (int, float)
+# what progress.md and progress.png read of a point (its "tracking" is checked apart, since older points lack it)
+POINT_KEYS: dict[str, type | tuple[type, ...]] = {
+    "checkpoint": str,
+    "iteration": int,
+    "env_steps": int,
+    "dv": list,
+    "success_by_dv": list,
+    "unified_by_direction": dict,
+    "recovery_time_s": NUMBER,
+    "vel_error_mps": NUMBER,
+}
 
 
-def settings_digest(cfg: Config) -> str:
-    """A digest of everything that decides a point's trials: the robot, the env and the eval settings (not
-    where they are written or how many workers run them)."""
+SETTINGS_SECTIONS = ("robot", "env", "eval")
+
+
+def progress_settings(cfg: Config) -> dict[str, Any]:
+    """Everything that decides a point's trials: the robot, the env and the eval settings (not where they are
+    written or how many workers run them), as a plain dict. ``progress.json`` stores it beside its digest."""
     from common.config import config_to_dict
-    from common.store.checkpoint import digest
 
     d = config_to_dict(cfg)
     # the progress-tracking keys decide a point's tracking cells, not its push trials: a file whose points predate
     # them (or used others) stays valid, and a point without tracking shows none
     ev = {k: v for k, v in d["eval"].items() if k not in ("workers", "out_dir") and not k.startswith("progress_track")}
-    return digest({"robot": d["robot"], "env": d["env"], "eval": ev})
+    return {"robot": d["robot"], "env": d["env"], "eval": ev}
+
+
+def settings_digest(cfg: Config) -> str:
+    """The digest of ``progress_settings``."""
+    from common.store.checkpoint import digest
+
+    return digest(progress_settings(cfg))
+
+
+def same_settings(old: Mapping[str, Any], cfg: Config) -> bool:
+    """Whether a loaded progress doc was written under ``cfg``'s settings. Its digest decides, unless it stores
+    its ``settings``: then they are read as a stored config is (``fill_stored``: a key that came into the code
+    after the file was written takes the value the run had before it, the rest today's defaults), so a resume
+    under newer code that only adds keys keeps the run's earlier points. A file that predates stored settings
+    has only its digest to go by."""
+    from common.config import ConfigError, config_from_dict, fill_stored
+
+    if old.get("settings_digest") == settings_digest(cfg):
+        return True
+    then = old.get("settings")
+    if not isinstance(then, dict) or not all(isinstance(then.get(s), dict) for s in SETTINGS_SECTIONS):
+        return False
+    try:
+        then_cfg = config_from_dict(fill_stored({s: then[s] for s in SETTINGS_SECTIONS}))
+    except (ConfigError, TypeError, ValueError):  # a key the code no longer has, or a value it refuses
+        return False
+    return settings_digest(then_cfg) == settings_digest(cfg)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, NUMBER) and not isinstance(x, bool)
 
 
 def check_progress_doc(doc: Any) -> str | None:
@@ -58,10 +102,13 @@ def check_progress_doc(doc: Any) -> str | None:
     for p in doc["points"]:
         if not isinstance(p, dict) or any(not isinstance(p.get(k), t) for k, t in POINT_KEYS.items()):
             return f"a point lacks one of {sorted(POINT_KEYS)}"
+        numbers = [*p["dv"], *p["success_by_dv"], *p["unified_by_direction"].values()]
+        if len(p["dv"]) != len(p["success_by_dv"]) or not all(_is_number(x) for x in numbers):
+            return "a point's 'dv', 'success_by_dv' and 'unified_by_direction' are not numbers, one success per dv"
         if "tracking" in p and not _tracking_ok(p["tracking"]):
             return "a point's 'tracking' is not a list of {command, mean_velocity (3 numbers each), errors, falls}"
     for e in doc["skipped"]:
-        if not isinstance(e, dict) or not isinstance(e.get("checkpoint"), str):
+        if not isinstance(e, dict) or not isinstance(e.get("checkpoint"), str) or not isinstance(e.get("reason"), str):
             return "a skipped entry is not {checkpoint, reason}"
         if "iteration" in e and not isinstance(e["iteration"], int):
             return "a skipped entry's iteration is not an integer"
@@ -232,6 +279,7 @@ class ProgressWatcher:
             "format_version": FORMAT_VERSION,
             "protocol": protocol_json(self.cfg, timing, robot_mass(self.cfg)),
             "settings_digest": settings_digest(self.cfg),
+            "settings": progress_settings(self.cfg),
             "points": [],
             "skipped": [],
         }
@@ -245,7 +293,7 @@ class ProgressWatcher:
                 old = json.loads(path.read_text())
                 if (why := check_progress_doc(old)) is not None:
                     raise ValueError(why)
-                if (old.get("protocol"), old.get("settings_digest")) != (fresh["protocol"], fresh["settings_digest"]):
+                if old.get("protocol") != fresh["protocol"] or not same_settings(old, self.cfg):
                     raise ValueError("written under other robot / env / eval settings")
                 self.doc = {**fresh, "points": old["points"], "skipped": old["skipped"]}
             except (ValueError, TypeError, UnicodeDecodeError) as e:  # a broken or foreign file is set aside
