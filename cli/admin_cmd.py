@@ -78,9 +78,12 @@ def collect_status(session: Any, timeout: float) -> list[dict[str, Any]]:
     from common.wire.transport import admin_key, list_alive, query_all
 
     alive = list_alive(session, timeout=timeout)
+    bad: list[Any] = []  # a service that answered with an error or a malformed reply: shown alive, not answered
     replies = {
         (m.body["role"], m.body["id"]): m.body
-        for m in query_all(session, admin_key(), "admin", {"command": "status"}, timeout=timeout, expect="status")
+        for m in query_all(
+            session, admin_key(), "admin", {"command": "status"}, timeout=timeout, expect="status", errors=bad
+        )
     }
     children: dict[tuple[str, str], dict[str, float]] = {}
     for (role, _sid), reply in replies.items():

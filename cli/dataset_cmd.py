@@ -75,7 +75,10 @@ def inspect(path: Path = typer.Argument(..., help="dataset directory")) -> None:
 
     ds = _open(path)
     m = ds.manifest
-    table = Table(title=f"dataset {m['id']}  K={m['K']}  window dim={m['window_dim']}  windows={m['n_windows']}")
+    table = Table(
+        title=f"dataset {m.get('id', '?')}  K={m.get('K', '?')}  window dim={m.get('window_dim', '?')}  "
+        f"windows={m.get('n_windows', '?')}"
+    )
     for col in (
         "name",
         "mode",

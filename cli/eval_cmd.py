@@ -4,6 +4,7 @@ Fig. 5) and velocity tracking without pushes, for learner checkpoints or the scr
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -375,8 +376,8 @@ def curves(
     if len(names) != len(runs):
         typer.secho(f"--label given {len(names)} times for {len(runs)} runs", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
-    if bin_steps <= 0:
-        typer.secho("--bin must be > 0 env steps", fg=typer.colors.RED, err=True)
+    if not (math.isfinite(bin_steps) and bin_steps > 0):
+        typer.secho("--bin must be a finite number > 0 of env steps", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
     rows, dts = {}, {}
     for name, run in zip(names, runs, strict=True):
@@ -399,7 +400,13 @@ def curves(
         if _quality_was_instant(cfg_file):
             got = with_instant_quality(got)
         rows[name] = got
-    png, table = compare_runs(rows, out / "curves.png", control_dt=dts, bin_steps=bin_steps, title=" vs ".join(names))
+    try:
+        png, table = compare_runs(
+            rows, out / "curves.png", control_dt=dts, bin_steps=bin_steps, title=" vs ".join(names)
+        )
+    except ValueError as e:  # too many bins for the runs' length
+        typer.secho(f"adp eval curves: {e}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from e
     from common.store.atomic import atomic_write_text
 
     head = f"# {' vs '.join(names)}\n\nMedians per {bin_steps / 1e6:g}M env steps (`adp eval curves`).\n\n"

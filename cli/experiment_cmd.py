@@ -74,7 +74,7 @@ def _learner_status(session: Any) -> dict[str, Any] | None:
 
     try:
         replies = query_all(session, admin_key("learner"), "admin", {"command": "status"}, timeout=2.0, expect="status")
-    except TransportError:
+    except (TransportError, ValueError):  # no answer, an error reply, or a malformed one (WireError): poll again
         return None
     return dict(replies[0].body) if replies else None
 

@@ -57,7 +57,7 @@ def _status(session: Any, role: str, timeout: float = 2.0) -> dict[str, Any] | N
 
     try:
         replies = query_all(session, admin_key(role), "admin", {"command": "status"}, timeout=timeout, expect="status")
-    except TransportError:
+    except (TransportError, ValueError):  # no answer, an error reply, or a malformed one (WireError): poll again
         return None
     return replies[0].body if replies else None
 

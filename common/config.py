@@ -982,9 +982,11 @@ def load_config(
         if not p.is_file():
             raise ConfigError(f"config file '{p}' does not exist")
         try:
-            table = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as e:
+            table = tomllib.loads(p.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise ConfigError(f"config file '{p}' is not valid TOML: {e}") from e
+        except OSError as e:  # a directory, no permission
+            raise ConfigError(f"config file '{p}' cannot be read: {e}") from e
         if stored:
             table = fill_stored(table)
     for text in overrides:

@@ -16,7 +16,7 @@ from common.rl.networks import ActorPolicy, GaussianActor, RunningMeanStd, actor
 from common.store.checkpoint import load_checkpoint, save_checkpoint
 from common.wire.codec import WireError
 from services.actor.core import ActorCore
-from services.eval.rollout import load_policy_parts
+from services.eval.rollout import ControllerError, load_policy_parts
 from services.learner.core import learner_for_task
 
 LEGS_WAIST = 15
@@ -88,6 +88,12 @@ def test_every_loader_rebuilds_the_net_from_its_weights(tmp_path: Path) -> None:
     path = save_checkpoint(tmp_path, learner.version, payload, keep_last=1)
     actor, norm = load_policy_parts(str(path), cfg, do, LEGS_WAIST)
     np.testing.assert_allclose(ActorPolicy(actor, norm, 0).mean_action(obs), want, rtol=1e-6, atol=1e-6)
+    # a checkpoint from newer code, whose stored config has a key this code lacks: a clear error, no traceback
+    newer = config_to_dict(cfg)
+    newer["env"]["a_key_from_newer_code"] = 1.0
+    path = save_checkpoint(tmp_path / "newer", 1, learner.checkpoint_payload(config=newer), keep_last=1)
+    with pytest.raises(ControllerError, match="stored config is not one this code reads.*a_key_from_newer_code"):
+        load_policy_parts(str(path), cfg, do, LEGS_WAIST)
     other = dict(learner.actor.numpy_params())
     other["input_products"] = np.array([[81.0, 82.0], [80.0, 83.0]], np.float32)
     with pytest.raises(ValueError, match="input_products"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -157,3 +158,26 @@ def test_rejected_checkpoints_are_moved_aside_with_their_reason_and_do_not_count
     assert ck.reject_checkpoint(tmp_path / "ckpt_000004.pt", "again") == rejected / "ckpt_000004.pt.1"
     assert (rejected / "ckpt_000004.pt").read_bytes() != b"junk"
     assert ck.load_latest(tmp_path, quarantine=False) is not None
+
+
+def test_a_record_without_an_iteration_or_with_a_payload_too_deep_to_digest_is_rejected(tmp_path: Path) -> None:
+    """Both raised out of load_checkpoint (KeyError, RecursionError), so load_latest stopped at the bad newest
+    file instead of falling back to the good one before it: a learner --resume died on every restart."""
+    good = ck.save_checkpoint(tmp_path, 1, _payload(1.0), keep_last=5)
+    deep: object = 0.0
+    for _ in range(3000):  # past Python's recursion limit for the digest's walk (torch itself stores it fine)
+        deep = [deep]
+    for it, (iteration, payload) in enumerate([(None, _payload()), ("7", _payload()), (3, {"x": deep})], start=2):
+        record = {"format": ck.FORMAT, "format_version": ck.FORMAT_VERSION, "digest": "0" * 64, "payload": payload}
+        if iteration is not None:
+            record["iteration"] = iteration
+        limit = sys.getrecursionlimit()
+        sys.setrecursionlimit(20_000)  # torch's pickler walks the nesting in Python too
+        try:
+            torch.save(record, tmp_path / ck.checkpoint_name(it))
+        finally:
+            sys.setrecursionlimit(limit)
+        with pytest.raises(ck.CheckpointError, match="iteration|cannot be digested"):
+            ck.load_checkpoint(tmp_path / ck.checkpoint_name(it))
+    found = ck.load_latest(tmp_path)
+    assert found is not None and found[0] == good and len(list((tmp_path / ck.REJECTED_DIR).glob("*.pt"))) == 3

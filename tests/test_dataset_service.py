@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.config import Config, load_config
-from common.reference.dataset import ReferenceDataset
+from common.reference.dataset import DatasetError, ReferenceDataset
 from common.wire.codec import WireError
 from common.wire.messages import decode, encode
 from common.wire.transport import (
@@ -116,6 +116,11 @@ def test_load_or_build_uses_the_cached_dataset(quick_dataset: Path, tmp_path: Pa
     for f in ("trajectories.npz", "windows.npz", "manifest.json"):
         (other / f).write_bytes((quick_dataset / f).read_bytes())
     with pytest.raises(ValueError, match=r"other values of dt than the config's"):
+        service.load_or_build(fast, tmp_path, quick=True, build=False)
+    # a manifest that is JSON but no object: the dataset's own clear error, not an AttributeError from the
+    # format check in front of it
+    (other / "manifest.json").write_text("[1, 2]")
+    with pytest.raises(DatasetError):
         service.load_or_build(fast, tmp_path, quick=True, build=False)
 
 

@@ -222,16 +222,27 @@ def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
     # so is one that lacks what the table and the figure read, or holds text where they want numbers, or a
     # skipped entry without its reason: each would stop the watcher at its first write
     lacking = [{k: v for k, v in good.items() if k != key} for key in ("unified_by_direction", "vel_error_mps")]
-    for bad_point in [*lacking, {**good, "success_by_dv": ["1.0"]}, {**good, "success_by_dv": [1.0, 0.5]}]:
+    # or numbers no float holds (10**400 parses as an int), or a count that is no count
+    huge = [{**good, "success_by_dv": [10**400]}, {**good, "env_steps": 10**400}, {**good, "iteration": -1}]
+    for bad_point in [*lacking, *huge, {**good, "success_by_dv": ["1.0"]}, {**good, "success_by_dv": [1.0, 0.5]}]:
         (out / "progress.json").write_text(json.dumps({**doc, "points": [bad_point]}))
         n = len(list(out.glob("progress.json.*.old")))
         assert ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0).doc["points"] == []
         assert len(list(out.glob("progress.json.*.old"))) == n + 1, bad_point
+    other_dv = {**good, "iteration": 2, "env_steps": 2, "dv": [0.4, 0.8], "success_by_dv": [1.0, 1.0]}
+    (out / "progress.json").write_text(json.dumps({**doc, "points": [good, other_dv]}))  # the columns differ
+    assert ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0).doc["points"] == []
     (out / "progress.json").write_text(json.dumps({**doc, "skipped": [{"checkpoint": "c.pt"}]}))
     assert ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0).doc["skipped"] == []
     track = {"command": [0.0, 0.0, 0.5], "mean_velocity": [0.0, 0.0, 0.1], "rms_vel_error": 0.1}
     track |= {"rms_yaw_rate_error": 0.4, "fell": 0, "envs": 2}
-    for bad in ("x", [{**track, "command": [0.5]}], [{**track, "fell": "no"}], [None]):
+    for bad in (
+        "x",
+        [{**track, "command": [0.5]}],
+        [{**track, "fell": "no"}],
+        [None],
+        [{**track, "command": [10**400, 0, 0]}],
+    ):
         (out / "progress.json").write_text(json.dumps({**doc, "points": [{**good, "tracking": bad}]}))
         n = len(list(out.glob("progress.json.*.old")))
         ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)

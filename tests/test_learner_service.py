@@ -168,6 +168,7 @@ def test_resume_skips_a_corrupt_checkpoint_and_cuts_metrics_back(router: str, tm
     bad.write_bytes(bad.read_bytes()[:200])
     rows = [json.dumps({"iteration": i, "x": i}) for i in (1, 2, 3, 4, 5)]
     rows.insert(2, '{"iteration": 1e999}')  # a mangled row: JSON reads inf, int(inf) raises OverflowError
+    rows.insert(3, "[" * 100_000)  # nested past the stack: json raises RecursionError, which stopped the resume
     (tmp_path / "metrics.jsonl").write_text("\n".join(rows) + '\n{"iteration": 6, "x"')
     rt = ServiceRuntime(cfg, role="learner", instance_id="learner-r", connect=[router])
     try:

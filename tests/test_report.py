@@ -179,3 +179,44 @@ def test_only_runs_from_before_the_smoothed_quality_are_mapped(tmp_path: Path) -
     off.write_text("[env]\ncommand_curriculum_smooth_s = 0.0\n")
     assert _quality_was_instant(old) and _quality_was_instant(off) and not _quality_was_instant(new)
     assert not _quality_was_instant(tmp_path / "missing.toml")
+
+
+def test_odd_rows_and_a_cut_log_neither_stop_the_report_nor_lose_the_good_rows(tmp_path: Path) -> None:
+    """Each of these made finalise_run, and with it the end of ``adp up``, raise: a step count logged as null (a
+    NaN), as text or as 1e300 (a comparison's bins then fill memory), a line nested past the stack, a row without
+    the step key of the last row; and a .gz cut short lost every row read before the cut."""
+    import gzip
+
+    good = [{"iteration": i, "time": 100.0 + i, "env_steps": 1000 * i, "episode/length": 10.0 + i} for i in range(1, 9)]
+    odd: list[object] = [
+        {"iteration": 9, "time": None, "env_steps": None, "episode/length": 5.0},
+        {"iteration": 10, "time": "late", "env_steps": "many", "episode/length": 5.0},
+        {"iteration": 11, "time": 111.0, "env_steps": 1e300, "episode/length": 5.0},
+        {"iteration": 12, "time": 112.0, "episode/length": 5.0},
+    ]
+    lines = [json.dumps(r) for r in good[:4]] + ["[" * 100_000] + [json.dumps(r) for r in odd + good[4:]]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    rows = report.read_metrics(run / "metrics.jsonl")
+    assert len(rows) == 12 and [r["iteration"] for r in rows if "env_steps" in r] == list(range(1, 9))
+    assert all("time" not in r for r in rows if r["iteration"] in (9, 10))  # the odd values go, the row stays
+    paths = report.finalise_run(run)
+    assert paths["summary"] is not None and paths["learning_curves"] is not None
+    summary = (run / "summary.md").read_text()
+    assert "**environment steps**: 8,000" in summary and "**wall time**: 7 s" in summary  # 101 .. 108
+    # the table comes from the good rows, though the newest row lacks the step key (it blanked every bin)
+    rows.append({"iteration": 13, "time": 113.0, "episode/length": 5.0})
+    _, table = report.compare_runs({"r": rows}, tmp_path / "c.png", control_dt={"r": 1.0}, bin_steps=10_000)
+    assert "| 0–0.01M | r | 14.5 |" in table  # median of 11 .. 18
+    with pytest.raises(ValueError, match="more than"):  # what 1e300 steps would have asked for, refused plainly
+        report.compare_runs({"r": rows}, tmp_path / "c.png", control_dt={"r": 0.02}, bin_steps=0.1)
+    with pytest.raises(ValueError, match="finite"):
+        report.compare_runs({"r": rows}, tmp_path / "c.png", control_dt={"r": 0.02}, bin_steps=math.nan)
+    # a committed log cut short keeps the rows before the cut
+    blob = gzip.compress(("\n".join(json.dumps(r) for r in good * 200) + "\n").encode())
+    (tmp_path / "cut.jsonl.gz").write_bytes(blob[: len(blob) // 2])
+    kept = list(read_rows(tmp_path / "cut.jsonl.gz"))
+    assert 0 < len(kept) < 1600 and kept == (good * 200)[: len(kept)]
+    (tmp_path / "foreign.jsonl.gz").write_bytes(b"not gzip at all\n")
+    assert list(read_rows(tmp_path / "foreign.jsonl.gz")) == []

@@ -279,3 +279,49 @@ def test_keys_are_built_in_one_place() -> None:
     for bad in ("", "a/b", "a*", "x y"):
         with pytest.raises(ValueError, match="actor_id"):
             tp.rollout_key(bad)
+
+
+def test_a_status_poll_keeps_every_good_reply_when_one_service_errs_or_replies_garbage(cfg: TransportConfig) -> None:
+    """``adp status`` over three services on adp/admin/all: a learner that answers, an actor whose handler raises
+    (an 'internal' error reply, as a busy or broken service gives) and a queryable that replies bytes that are no
+    message. The first bad reply used to raise out of the poll and lose the learner's row; now each bad one is
+    handed back beside the good ones, and the CLI shows the bad services alive but not answered."""
+    import time
+
+    from cli.admin_cmd import collect_status
+
+    def boom(_m: Message) -> tuple[str, Mapping[str, Any]]:
+        raise RuntimeError("busy")
+
+    status = {"role": "learner", "id": "l0", "version": 3, "metrics": {}}
+    cli, good, bad, raw = (tp.open_session(cfg) for _ in range(4))
+    try:
+        q1 = zw.MessageQueryable(
+            good, tp.admin_listen_keys("learner", "l0"), lambda m: ("status", status), expect="admin"
+        )
+        q2 = zw.MessageQueryable(bad, tp.admin_listen_keys("actor", "a0"), boom, expect="admin")
+        q3 = raw.declare_queryable(tp.admin_key(), lambda q: q.reply(tp.admin_key(), b"\xc1 not msgpack"))
+        tokens = [tp.declare_alive(good, "learner", "l0"), tp.declare_alive(bad, "actor", "a0")]
+        errors: list[tp.TransportError | WireError] = []
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline:  # until all three queryables have reached the router (a reply each)
+            errors = []
+            got = tp.query_all(
+                cli, tp.admin_key(), "admin", {"command": "status"}, timeout=WAIT, expect="status", errors=errors
+            )
+            if len(got) == 1 and len(errors) == 2:
+                break
+        assert [m.body["id"] for m in got] == ["l0"]
+        assert sorted(type(e).__name__ for e in errors) == ["RemoteError", "WireError"]
+        with pytest.raises((tp.RemoteError, WireError)):  # without ``errors`` a bad reply still raises
+            tp.query_all(cli, tp.admin_key(), "admin", {"command": "status"}, timeout=WAIT, expect="status")
+        rows = {r["id"]: r for r in collect_status(cli, WAIT)}
+        assert rows["l0"]["answered"] and rows["l0"]["version"] == 3
+        assert rows["a0"]["alive"] and not rows["a0"]["answered"]
+        del tokens
+        q1.close()
+        q2.close()
+        q3.undeclare()
+    finally:
+        for s in (cli, good, bad, raw):
+            s.close()

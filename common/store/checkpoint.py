@@ -161,10 +161,17 @@ def load_checkpoint(path: str | Path, *, map_location: Any = "cpu") -> dict[str,
     payload = record.get("payload")
     if not isinstance(payload, dict):
         raise CheckpointError(f"checkpoint '{p}': missing payload")
-    if digest(payload) != record.get("digest"):
+    iteration = record.get("iteration")
+    if not isinstance(iteration, int) or isinstance(iteration, bool) or not 0 <= iteration < 2**63:
+        raise CheckpointError(f"checkpoint '{p}': no iteration (a non-negative integer)")
+    try:
+        ok = digest(payload) == record.get("digest")
+    except (RecursionError, TypeError, ValueError) as e:  # a payload nested past the stack, or of foreign types
+        raise CheckpointError(f"checkpoint '{p}': payload cannot be digested ({type(e).__name__})") from e
+    if not ok:
         raise CheckpointError(f"checkpoint '{p}': digest mismatch (corrupt file)")
     out = dict(payload)
-    out["iteration"] = int(record["iteration"])
+    out["iteration"] = iteration
     return out
 
 

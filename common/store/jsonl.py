@@ -10,6 +10,7 @@ import gzip
 import json
 import logging
 import math
+import zlib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -45,13 +46,24 @@ class JsonlLog:
 
 def read_rows(path: str | Path) -> Iterator[dict[str, Any]]:
     """The parseable object rows of ``path`` in order (torn or foreign lines skipped); a ``.gz`` path (a committed
-    run's log) is read through gzip."""
+    run's log) is read through gzip. A compressed file cut short (or not gzip at all) yields the rows before the
+    cut, with a warning."""
     opener = gzip.open if str(path).endswith(".gz") else open
+    n = 0
     with opener(path, "rt", encoding="utf-8", errors="replace") as f:
-        for line in f:
+        lines = iter(f)
+        while True:
+            try:
+                line = next(lines)
+            except StopIteration:
+                return
+            except (EOFError, OSError, zlib.error) as e:  # a truncated or foreign .gz
+                log.warning("%s: unreadable after %d rows (%s: %s); keeping those", path, n, type(e).__name__, e)
+                return
             try:
                 row = json.loads(line)
-            except ValueError:
+            except (ValueError, RecursionError):
                 continue
             if isinstance(row, dict):
+                n += 1
                 yield row

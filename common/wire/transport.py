@@ -10,6 +10,7 @@ counted). See docs/transport.md.
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import threading
 import time
@@ -22,6 +23,8 @@ import zenoh
 from common.wire.codec import Message, WireError, WireLimits
 from common.wire.messages import decode, encode
 from common.wire.security import Credentials, access_control, require_tls, tls_section
+
+log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------------------------------------------------
 # Key expressions (the one place they are named)
@@ -343,8 +346,12 @@ def query_all(
     timeout: float,
     expect: str | tuple[str, ...],
     limits: WireLimits | None = None,
+    errors: list[TransportError | WireError] | None = None,
 ) -> list[Message]:
-    """Send one request to every matching queryable; all replies (error replies raise). Empty list if none."""
+    """Send one request to every matching queryable; all replies. Empty list if none. An error reply or a
+    malformed one raises (``RemoteError``, ``WireError``), unless ``errors`` is given: then each such reply is
+    appended there and the others are still returned (a status poll where one service is busy or broken keeps
+    every other service's row)."""
     try:
         return _query(
             session,
@@ -356,6 +363,7 @@ def query_all(
             target=zenoh.QueryTarget.ALL,
             limits=limits,
             first=False,
+            errors=errors,
         )
     except TransportTimeout:
         return []
@@ -372,6 +380,7 @@ def _query(
     target: zenoh.QueryTarget | None,
     limits: WireLimits | None,
     first: bool,
+    errors: list[TransportError | WireError] | None = None,
 ) -> list[Message]:
     wanted = (expect,) if isinstance(expect, str) else tuple(expect)
     data = encode(kind, body, limits=limits)
@@ -388,10 +397,16 @@ def _query(
     )
     out: list[Message] = []
     for reply in replies:
-        out.append(_reply_message(key, reply, wanted, limits))
+        try:
+            out.append(_reply_message(key, reply, wanted, limits))
+        except (RemoteError, WireError) as e:
+            if errors is None:
+                raise
+            errors.append(e)
+            log.warning("%s: a reply left out: %s", key, e)
         if first:
             break
-    if not out:
+    if not out and not errors:
         raise TransportTimeout(key, timeout)
     return out
 

@@ -50,8 +50,9 @@ def dataset_path(cfg: Config, data_dir: str | Path, *, quick: bool = False) -> P
 def _stale_format(manifest_path: Path) -> bool:
     """A manifest of another format version (an older feature timing): a derived cache, rebuilt in place."""
     try:
-        return bool(json.loads(manifest_path.read_text()).get("format_version") != FORMAT_VERSION)
-    except (OSError, ValueError):
+        man = json.loads(manifest_path.read_text())
+        return isinstance(man, dict) and man.get("format_version") != FORMAT_VERSION
+    except (OSError, ValueError, RecursionError):
         return False  # unreadable: let ReferenceDataset raise its clear error
 
 
@@ -68,7 +69,7 @@ def _move_to_own_name(path: Path, cfg: Config, *, quick: bool) -> None:
         if not build_mismatch(man, cfg.dataset):
             return
         own = dataclasses.replace(cfg, dataset=config_from_manifest(man))
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError):
         return
     target = dataset_path(own, path.parent, quick=quick)
     if target == path or target.exists():

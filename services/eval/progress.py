@@ -89,8 +89,20 @@ def same_settings(old: Mapping[str, Any], cfg: Config) -> bool:
     return settings_digest(then_cfg) == settings_digest(cfg)
 
 
-def _is_number(x: Any) -> bool:
-    return isinstance(x, NUMBER) and not isinstance(x, bool)
+COUNT_LIMIT = 2**63  # an iteration or env-step count past this is no count a run reaches (JSON ints are unbounded)
+
+
+def _is_number(x: Any, missing_ok: bool = False) -> bool:
+    """A JSON number a figure can hold: not a bool, and within float range (10**400 parses as an int and
+    overflows the first float() of the table or the figure). NaN reads back as a float and is allowed, as is
+    null with ``missing_ok``."""
+    if x is None:
+        return missing_ok
+    return isinstance(x, NUMBER) and not isinstance(x, bool) and (isinstance(x, float) or abs(x) < COUNT_LIMIT)
+
+
+def _is_count(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and 0 <= x < COUNT_LIMIT
 
 
 def check_progress_doc(doc: Any) -> str | None:
@@ -103,15 +115,22 @@ def check_progress_doc(doc: Any) -> str | None:
         if not isinstance(p, dict) or any(not isinstance(p.get(k), t) for k, t in POINT_KEYS.items()):
             return f"a point lacks one of {sorted(POINT_KEYS)}"
         numbers = [*p["dv"], *p["success_by_dv"], *p["unified_by_direction"].values()]
+        numbers += [p["recovery_time_s"], p["vel_error_mps"]]
         if len(p["dv"]) != len(p["success_by_dv"]) or not all(_is_number(x) for x in numbers):
             return "a point's 'dv', 'success_by_dv' and 'unified_by_direction' are not numbers, one success per dv"
+        if p["dv"] != doc["points"][0]["dv"]:  # the table's columns and the figure's lines are the first point's
+            return "the points' 'dv' lists differ"
+        if not (_is_count(p["iteration"]) and _is_count(p["env_steps"])):
+            return "a point's 'iteration' / 'env_steps' is not a count (an integer from 0 to 2**63)"
         if "tracking" in p and not _tracking_ok(p["tracking"]):
             return "a point's 'tracking' is not a list of {command, mean_velocity (3 numbers each), errors, falls}"
     for e in doc["skipped"]:
         if not isinstance(e, dict) or not isinstance(e.get("checkpoint"), str) or not isinstance(e.get("reason"), str):
             return "a skipped entry is not {checkpoint, reason}"
-        if "iteration" in e and not isinstance(e["iteration"], int):
-            return "a skipped entry's iteration is not an integer"
+        if "iteration" in e and not _is_count(e["iteration"]):
+            return "a skipped entry's iteration is not a count"
+        if "env_steps" in e and not _is_count(e["env_steps"]):
+            return "a skipped entry's env_steps is not a count"
     return None
 
 
@@ -120,15 +139,14 @@ def _tracking_ok(tracking: Any) -> bool:
     step counted is NaN, which reads back from JSON as null."""
 
     def triple(x: Any, missing_ok: bool = False) -> bool:
-        ok = (int, float, type(None)) if missing_ok else (int, float)
-        return isinstance(x, list) and len(x) == 3 and all(isinstance(v, ok) for v in x)
+        return isinstance(x, list) and len(x) == 3 and all(_is_number(v, missing_ok) for v in x)
 
     return isinstance(tracking, list) and all(
         isinstance(t, dict)
         and triple(t.get("command"))
         and triple(t.get("mean_velocity"), missing_ok=True)
-        and all(isinstance(t.get(k), int | float | None) for k in ("rms_vel_error", "rms_yaw_rate_error"))
-        and all(isinstance(t.get(k), int) for k in ("fell", "envs"))
+        and all(_is_number(t.get(k), missing_ok=True) for k in ("rms_vel_error", "rms_yaw_rate_error"))
+        and all(_is_count(t.get(k)) for k in ("fell", "envs"))
         for t in tracking
     )
 
@@ -296,7 +314,7 @@ class ProgressWatcher:
                 if old.get("protocol") != fresh["protocol"] or not same_settings(old, self.cfg):
                     raise ValueError("written under other robot / env / eval settings")
                 self.doc = {**fresh, "points": old["points"], "skipped": old["skipped"]}
-            except (ValueError, TypeError, UnicodeDecodeError) as e:  # a broken or foreign file is set aside
+            except (ValueError, TypeError, UnicodeDecodeError, RecursionError) as e:  # a broken or foreign file
                 n = 0
                 while (aside := path.with_name(f"progress.json.{n}.old")).exists():
                     n += 1

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import Config, config_from_dict, fill_stored
+from common.config import Config, ConfigError, config_from_dict, fill_stored
 from common.eval.protocol import DIRECTIONS, Timing, push_offsets
 
 SCRIPTED = ("scripted:stand",)
@@ -74,7 +74,10 @@ def load_policy_parts(path: str, cfg: Config, obs_dim: int, action_dim: int) -> 
     payload = load_checkpoint(path)
     found = _find_policy_state(payload)
     if isinstance(payload.get("config"), Mapping):  # the trained network's own activation / clip
-        trained = config_from_dict(fill_stored(payload["config"]))  # keys it predates: the values it trained with
+        try:  # keys it predates: the values it trained with
+            trained = config_from_dict(fill_stored(payload["config"]))
+        except ConfigError as e:  # e.g. a key from newer code than this
+            raise ControllerError(f"checkpoint '{path}': its stored config is not one this code reads: {e}") from e
         check_action_space(path, trained, cfg)
         cfg = trained
     if found is None:

@@ -118,8 +118,8 @@ class LearnerService:
             try:
                 row = json.loads(line)
                 keep = isinstance(row, dict) and int(row.get("iteration", 0)) <= iteration
-            except (ValueError, TypeError, OverflowError):  # a torn line (crash mid-write), a non-numeric or an
-                keep = False  # infinite iteration (1e999 parses as inf)
+            except (ValueError, TypeError, OverflowError, RecursionError):  # a torn line (crash mid-write), a
+                keep = False  # non-numeric or infinite iteration (1e999 parses as inf), nesting past the stack
             if keep:
                 kept.append(line)
             else:
@@ -140,7 +140,7 @@ class LearnerService:
             try:
                 row = json.loads(line)
                 state = state_from_stats(row) if isinstance(row, dict) else {}
-            except (ValueError, TypeError, OverflowError):
+            except (ValueError, TypeError, OverflowError, RecursionError):
                 continue
             if state:
                 return state

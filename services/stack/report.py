@@ -6,10 +6,11 @@ The learner appends one JSON object per iteration to ``<run_dir>/metrics.jsonl``
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -36,6 +37,8 @@ PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("discriminator rounds: separation AUC, mean D(ref), D(policy)", ("disc_round/",), False),
     ("throughput (env steps/s)", ("perf/env_steps_per_s",), False),
 )
+log = logging.getLogger(__name__)
+
 STEP_KEYS = ("env_steps", "learner/env_steps_total")  # the x axis: env steps (older rows: 'env_steps')
 HEADLINE = (
     "episode/length",
@@ -76,12 +79,37 @@ def smooth(ys: list[float], window: int) -> list[float]:
     return out
 
 
+# the axes a row is placed on; a value beyond this is no env-step count, time or iteration a run can reach
+AXIS_KEYS = (*STEP_KEYS, "time", "iteration")
+AXIS_LIMIT = 1e15
+
+
+def _axis_ok(v: Any) -> TypeGuard[int | float]:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= AXIS_LIMIT
+
+
+def step_key(rows: list[dict[str, Any]]) -> str | None:
+    """The env-step key of the newest row that has one (older runs log 'env_steps'), or None."""
+    return next((k for r in reversed(rows) for k in STEP_KEYS if k in r), None)
+
+
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """Every complete JSON line of ``metrics.jsonl`` (a torn last line after a crash is skipped); a committed
-    run's ``metrics.jsonl.gz`` is read when only it exists."""
+    run's ``metrics.jsonl.gz`` is read when only it exists. A row's step count, time or iteration that is not a
+    plausible number (null, as a NaN is logged, text, 1e300) is dropped from that row, with a warning, so one odd
+    row cannot stop the summary, the curves or a comparison."""
     gz = path.with_name(path.name + ".gz")
     src = path if path.is_file() else gz if gz.is_file() else None
-    return list(read_rows(src)) if src is not None else []
+    rows = list(read_rows(src)) if src is not None else []
+    odd = 0
+    for r in rows:
+        for k in AXIS_KEYS:
+            if k in r and not _axis_ok(r[k]):
+                del r[k]
+                odd += 1
+    if odd:
+        log.warning("%s: %d step / time / iteration values that are not numbers left out", src, odd)
+    return rows
 
 
 def _series(rows: list[dict[str, Any]], x_key: str) -> dict[str, tuple[list[float], list[float]]]:
@@ -102,17 +130,17 @@ def disc_rounds_on_steps(rows: list[dict[str, Any]], disc_rows: list[dict[str, A
     """The trainer's per-round rows (``<run>/disc/metrics.jsonl``) as rows of the learner's x axis: each round
     placed at the env-step count the learner had reached at its wall time (linear in between), its AUC and mean
     outputs under ``disc_round/``. Rounds before the first or after the last learner row are left out."""
-    x_key = next((k for k in STEP_KEYS if rows and k in rows[-1]), None)
+    x_key = step_key(rows)
     if x_key is None:
         return []
-    pts = [(float(r["time"]), float(r[x_key])) for r in rows if isinstance(r.get(x_key), int | float)]
+    pts = [(float(r["time"]), float(r[x_key])) for r in rows if _axis_ok(r.get(x_key)) and _axis_ok(r.get("time"))]
     if not pts:
         return []
     ts, xs = zip(*sorted(pts), strict=True)
     out = []
     for d in disc_rows:
         t = d.get("time")
-        if not isinstance(t, int | float) or not ts[0] <= t <= ts[-1]:
+        if not _axis_ok(t) or not ts[0] <= t <= ts[-1]:
             continue
         row: dict[str, Any] = {x_key: float(np.interp(t, ts, xs))}
         for k in DISC_ROUND_KEYS:
@@ -134,7 +162,7 @@ def plot_learning_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x_key = next((k for k in STEP_KEYS if k in rows[-1]), "iteration")
+    x_key = step_key(rows) or "iteration"
     series = _series(rows + list(extra_rows or []), x_key)
     panels = []
     for name, prefixes, log in PANELS:
@@ -170,7 +198,7 @@ def plot_learning_curves(
 
 
 def _steps_text(row: dict[str, Any]) -> str:
-    steps = next((int(row[k]) for k in STEP_KEYS if isinstance(row.get(k), int | float)), None)
+    steps = next((int(row[k]) for k in STEP_KEYS if _axis_ok(row.get(k))), None)
     return "n/a" if steps is None else f"{steps:,}"
 
 
@@ -185,10 +213,11 @@ def write_summary(run_dir: Path, rows: list[dict[str, Any]], *, extra: dict[str,
     lines = [f"# Run {run_dir.name}", ""]
     for k, v in (extra or {}).items():
         lines.append(f"- **{k}**: {v}")
+    times = [float(r["time"]) for r in rows if _axis_ok(r.get("time"))]
     lines += [
         f"- **iterations**: {last.get('iteration', len(rows))}",
-        f"- **environment steps**: {_steps_text(last)}",
-        f"- **wall time**: {_fmt(float(last.get('time', 0.0)) - float(first.get('time', 0.0)))} s",
+        f"- **environment steps**: {_steps_text(next((r for r in reversed(rows) if step_key([r])), {}))}",
+        f"- **wall time**: {_fmt(times[-1] - times[0]) if times else 'n/a'} s",
         "",
     ]
     if headline:
@@ -219,12 +248,29 @@ def write_summary(run_dir: Path, rows: list[dict[str, Any]], *, extra: dict[str,
 
 
 def finalise_run(run_dir: Path, *, extra: dict[str, Any] | None = None) -> dict[str, Path | None]:
-    """Write the plots and the summary of a run directory; returns their paths."""
-    rows = read_metrics(run_dir / "metrics.jsonl")
-    disc = disc_rounds_on_steps(rows, read_metrics(run_dir / "disc" / "metrics.jsonl"))
-    png = plot_learning_curves(rows, run_dir / "learning_curves.png", title=run_dir.name, extra_rows=disc)
-    md = write_summary(run_dir, rows, extra=extra)
-    return {"learning_curves": png, "summary": md}
+    """Write the plots and the summary of a run directory; returns their paths. Each is made on its own and is
+    derived output: one that fails (a metrics file this code cannot draw, a full disk) is logged and returned
+    as None, so the end of ``adp up`` still prints the run directory and its resume hint, and ``adp experiment
+    run`` goes on to its next preset."""
+    out: dict[str, Path | None] = {"learning_curves": None, "summary": None}
+    rows: list[dict[str, Any]] = []
+    disc: list[dict[str, Any]] = []
+    try:
+        rows = read_metrics(run_dir / "metrics.jsonl")
+        disc = disc_rounds_on_steps(rows, read_metrics(run_dir / "disc" / "metrics.jsonl"))
+    except Exception:  # broad on purpose: the run itself is done and saved whatever its logs hold
+        log.exception("%s: the metrics could not be read; the summary will have no figures", run_dir)
+    try:
+        out["learning_curves"] = plot_learning_curves(
+            rows, run_dir / "learning_curves.png", title=run_dir.name, extra_rows=disc
+        )
+    except Exception:
+        log.exception("%s: learning_curves.png not written", run_dir)
+    try:
+        out["summary"] = write_summary(run_dir, rows, extra=extra)
+    except Exception:
+        log.exception("%s: summary.md not written", run_dir)
+    return out
 
 
 # Run comparison at equal env steps (``adp eval curves``): (title, key, scale, format) per column / panel; a scale
@@ -306,14 +352,14 @@ def binned_pooled(
 ) -> np.ndarray:
     """Per bin of env steps, sum(key x weight) / sum(weight) over the rows that have both: the fraction of all the
     bin's trials, with ``key`` a per-row fraction of ``weight`` trials. NaN where fewer than ``min_weight`` trials."""
-    x_key = next((k for k in STEP_KEYS if rows and k in rows[-1]), None)
+    x_key = step_key(rows)
     out = np.full(len(edges) - 1, np.nan)
     if x_key is None:
         return out
     pts = [
         (float(r[x_key]), float(r[key]), float(r[weight_key]))
         for r in rows
-        if isinstance(r.get(key), int | float) and isinstance(r.get(weight_key), int | float)
+        if _axis_ok(r.get(x_key)) and isinstance(r.get(key), int | float) and isinstance(r.get(weight_key), int | float)
     ]
     pts = [p for p in pts if np.isfinite(p[1]) and np.isfinite(p[2]) and p[2] > 0]
     if not pts:
@@ -329,11 +375,13 @@ def binned_pooled(
 def binned_medians(rows: list[dict[str, Any]], key: str, edges: np.ndarray, min_rows: int = 5) -> np.ndarray:
     """Median of ``key`` over the rows whose env-step count falls in each [edges[i], edges[i + 1]); NaN where fewer
     than ``min_rows`` (a run's last few updates past a bin edge are not a bin's worth)."""
-    x_key = next((k for k in STEP_KEYS if rows and k in rows[-1]), None)
+    x_key = step_key(rows)
     out = np.full(len(edges) - 1, np.nan)
     if x_key is None:
         return out
-    pts = [(float(r[x_key]), float(r[key])) for r in rows if isinstance(r.get(key), int | float)]
+    pts = [
+        (float(r[x_key]), float(r[key])) for r in rows if _axis_ok(r.get(x_key)) and isinstance(r.get(key), int | float)
+    ]
     if not pts:
         return out
     xs, ys = np.array(pts).T
@@ -343,6 +391,9 @@ def binned_medians(rows: list[dict[str, Any]], key: str, edges: np.ndarray, min_
         if sel.size >= min_rows:
             out[i] = float(np.median(sel))
     return out
+
+
+MAX_BINS = 10_000  # a comparison's bins: a table and a figure a person can read, and a bound on the work
 
 
 def compare_runs(
@@ -363,9 +414,16 @@ def compare_runs(
     import matplotlib.pyplot as plt
 
     def last_steps(rows: list[dict[str, Any]]) -> float:
-        return max((float(r[k]) for r in rows for k in STEP_KEYS if isinstance(r.get(k), int | float)), default=0.0)
+        return max((float(r[k]) for r in rows for k in STEP_KEYS if _axis_ok(r.get(k))), default=0.0)
 
+    if not (math.isfinite(bin_steps) and bin_steps > 0):
+        raise ValueError(f"bin of {bin_steps} env steps: give a finite number > 0")
     top = max((last_steps(r) for r in runs.values()), default=0.0)
+    if top / bin_steps > MAX_BINS:
+        raise ValueError(
+            f"{top:.3g} env steps in bins of {bin_steps:.3g} is {top / bin_steps:.3g} bins, more than {MAX_BINS}: "
+            "give a larger bin"
+        )
     edges = np.arange(0.0, top + bin_steps, bin_steps)
     if edges.size < 2:
         edges = np.array([0.0, bin_steps])
