@@ -78,7 +78,9 @@ def collect_status(session: Any, timeout: float) -> list[dict[str, Any]]:
     from common.wire.transport import admin_key, list_alive, query_all
 
     alive = list_alive(session, timeout=timeout)
-    bad: list[Any] = []  # a service that answered with an error or a malformed reply: shown alive, not answered
+    # a service that answered with an error or a malformed reply: its row (from liveliness) shows it alive but not
+    # answered; the reply itself is logged by query_all
+    bad: list[Any] = []
     replies = {
         (m.body["role"], m.body["id"]): m.body
         for m in query_all(

@@ -806,6 +806,11 @@ def check_config(cfg: Config) -> Config:
     r, d, e, disc, ppo = cfg.robot, cfg.dataset, cfg.env, cfg.discriminator, cfg.ppo
     if not cfg.run.eval_every_steps >= 0.0:  # also refuses NaN
         raise ConfigError(f"config key 'run.eval_every_steps' ({cfg.run.eval_every_steps}): must be >= 0 (0: off)")
+    if not (0.0 < r.physics_dt <= r.control_dt < math.inf):  # first: the checks below divide by them
+        raise ConfigError(
+            f"config keys 'robot.control_dt' ({r.control_dt}) and 'robot.physics_dt' ({r.physics_dt}): "
+            "need 0 < physics_dt <= control_dt, both finite"
+        )
     ev = cfg.eval
     # in whole control steps, as services/eval/track.track_steps rounds them
     track_steps = round(ev.progress_track_s / r.control_dt) if math.isfinite(ev.progress_track_s) else 0
@@ -985,7 +990,7 @@ def load_config(
             table = tomllib.loads(p.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise ConfigError(f"config file '{p}' is not valid TOML: {e}") from e
-        except OSError as e:  # a directory, no permission
+        except OSError as e:  # no permission, an I/O error
             raise ConfigError(f"config file '{p}' cannot be read: {e}") from e
         if stored:
             table = fill_stored(table)

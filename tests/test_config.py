@@ -78,6 +78,9 @@ def test_bad_file_is_a_clear_error(tmp_path: Path) -> None:
     bad.write_text("[ppo\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+    for dt in ("0", "-0.02", "inf", "nan"):  # a control period of 0 was a ZeroDivisionError traceback
+        with pytest.raises(ConfigError, match="0 < physics_dt <= control_dt"):
+            load_config(None, [f"robot.control_dt={dt}"])
     bad.write_bytes(b"[ppo]\ngamma = 0.99 # \xff\xfe\n")  # not UTF-8: was a UnicodeDecodeError traceback
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -242,6 +243,7 @@ def test_a_broken_progress_file_is_set_aside(tmp_path: Path) -> None:
         [{**track, "fell": "no"}],
         [None],
         [{**track, "command": [10**400, 0, 0]}],
+        [{k: v for k, v in track.items() if k != "rms_vel_error"}],  # the table reads it
     ):
         (out / "progress.json").write_text(json.dumps({**doc, "points": [{**good, "tracking": bad}]}))
         n = len(list(out.glob("progress.json.*.old")))
@@ -258,27 +260,39 @@ def test_a_file_from_older_code_is_resumed_when_it_only_lacks_new_keys(tmp_path:
 
     cfg = load_config(None, SMALL)
     out = tmp_path / "out"
-    w = ProgressWatcher(cfg, tmp_path / "run", out, every=1e6, workers=0)
     point = {"checkpoint": "c.pt", "iteration": 1, "env_steps": 1, "dv": [0.4], "success_by_dv": [1.0]}
     point |= {"unified_by_direction": {"+x": 1.0}, "recovery_time_s": 2.0, "vel_error_mps": 0.1}
-    w.doc["points"].append(point)
-    w._write()
-    doc = json.loads((out / "progress.json").read_text())
+
+    def stored(c: Any) -> dict[str, Any]:
+        """progress.json as a watcher under ``c`` writes it, with one point."""
+        w = ProgressWatcher(c, tmp_path / "run", out, every=1e6, workers=0)
+        w.doc["points"].append(point)
+        w._write()
+        return dict(json.loads((out / "progress.json").read_text()))
+
+    doc = stored(cfg)
     assert doc["settings"]["env"]["tracking_smooth_s"] == 0.0  # what the file stores, beside its digest
 
-    def older(drop: str, **changes: object) -> None:
+    def older(drop: str, base: dict[str, Any] | None = None, **changes: object) -> None:
         """progress.json as code that lacked env.<drop> would have written it (its digest without the key)."""
-        env = {k: v for k, v in doc["settings"]["env"].items() if k != drop} | changes
-        then = {**doc["settings"], "env": env}
-        (out / "progress.json").write_text(json.dumps({**doc, "settings": then, "settings_digest": digest(then)}))
+        d = base or doc
+        env = {k: v for k, v in d["settings"]["env"].items() if k != drop} | changes
+        then = {**d["settings"], "env": env}
+        (out / "progress.json").write_text(json.dumps({**d, "settings": then, "settings_digest": digest(then)}))
 
-    def kept(c: object) -> bool:
+    def kept(c: Any) -> bool:
         n = len(list(out.glob("progress.json.*.old")))
-        points = ProgressWatcher(c, tmp_path / "run", out, every=1e6, workers=0).doc["points"]  # type: ignore[arg-type]
+        points = ProgressWatcher(c, tmp_path / "run", out, every=1e6, workers=0).doc["points"]
         assert (points == [point]) == (len(list(out.glob("progress.json.*.old"))) == n)
-        return points == [point]
+        return bool(points == [point])
 
-    # a key listed in STORED_BEFORE_KEY at the value runs had before it: the same trials
+    # a key listed in STORED_BEFORE_KEY takes the value runs had before it, not today's default: a run at
+    # obs_history 1 (the value before the key; 5 is today's default) keeps its points, one at 5 does not
+    one_frame = load_config(None, [*SMALL, "env.obs_history=1"])
+    older("obs_history", base=stored(one_frame))
+    assert kept(one_frame)
+    older("obs_history", base=stored(one_frame))
+    assert not kept(cfg)
     older("tracking_smooth_s")
     assert kept(cfg)
     older("tracking_smooth_s")
@@ -288,11 +302,18 @@ def test_a_file_from_older_code_is_resumed_when_it_only_lacks_new_keys(tmp_path:
     assert kept(cfg)
     older("obs_noise")
     assert not kept(load_config(None, [*SMALL, "env.obs_noise=0.5"]))
-    # other stored values, a key this code does not know, or no stored settings at all (a file older than them,
-    # whose digest differs) set the file aside, as before
+    # the stored sections are checked over the run's own other sections: a 0.01 s control period needs the
+    # dataset's dt to match (today's default dataset section would refuse it)
+    fine = load_config(None, [*SMALL, "robot.control_dt=0.01", "dataset.dt=0.01"])
+    older("obs_noise", base=stored(fine))
+    assert kept(fine)
+    # other stored values, a key this code does not know, a value no float holds, or no stored settings at all
+    # (a file older than them, whose digest differs) set the file aside, as before
     older("obs_noise", push_interval_s=[6.0, 9.0])
     assert not kept(cfg)
     older("obs_noise", no_such_key=1.0)
+    assert not kept(cfg)
+    older("obs_noise", tracking_sigma=10**400)  # an OverflowError in the config's coercion stopped the watcher
     assert not kept(cfg)
     env = {k: v for k, v in doc["settings"]["env"].items() if k != "tracking_smooth_s"}
     bare = {k: v for k, v in doc.items() if k != "settings"}

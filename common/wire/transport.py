@@ -396,6 +396,7 @@ def _query(
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
     out: list[Message] = []
+    bad = 0
     for reply in replies:
         try:
             out.append(_reply_message(key, reply, wanted, limits))
@@ -403,10 +404,11 @@ def _query(
             if errors is None:
                 raise
             errors.append(e)
+            bad += 1
             log.warning("%s: a reply left out: %s", key, e)
         if first:
             break
-    if not out and not errors:
+    if not out and not bad:
         raise TransportTimeout(key, timeout)
     return out
 

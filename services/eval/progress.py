@@ -75,17 +75,17 @@ def same_settings(old: Mapping[str, Any], cfg: Config) -> bool:
     after the file was written takes the value the run had before it, the rest today's defaults), so a resume
     under newer code that only adds keys keeps the run's earlier points. A file that predates stored settings
     has only its digest to go by."""
-    from common.config import ConfigError, config_from_dict, fill_stored
+    from common.config import ConfigError, config_from_dict, config_to_dict, fill_stored
 
     if old.get("settings_digest") == settings_digest(cfg):
         return True
     then = old.get("settings")
     if not isinstance(then, dict) or not all(isinstance(then.get(s), dict) for s in SETTINGS_SECTIONS):
         return False
-    try:
-        then_cfg = config_from_dict(fill_stored({s: then[s] for s in SETTINGS_SECTIONS}))
-    except (ConfigError, TypeError, ValueError):  # a key the code no longer has, or a value it refuses
-        return False
+    try:  # over this run's own other sections: the cross-field checks read the dataset and transport ones too
+        then_cfg = config_from_dict(config_to_dict(cfg) | fill_stored({s: then[s] for s in SETTINGS_SECTIONS}))
+    except (ConfigError, TypeError, ValueError, ArithmeticError):  # a key the code no longer has, a value it
+        return False  # refuses, a float key holding 10**400, a control period of 0
     return settings_digest(then_cfg) == settings_digest(cfg)
 
 
@@ -93,9 +93,9 @@ COUNT_LIMIT = 2**63  # an iteration or env-step count past this is no count a ru
 
 
 def _is_number(x: Any, missing_ok: bool = False) -> bool:
-    """A JSON number a figure can hold: not a bool, and within float range (10**400 parses as an int and
-    overflows the first float() of the table or the figure). NaN reads back as a float and is allowed, as is
-    null with ``missing_ok``."""
+    """A JSON number the table and the figure can hold: not a bool, and an int within float range (10**400
+    parses as an int and overflows their first float()); any float, Infinity included (the file is written
+    through ``jsonable``, which writes NaN as null); null only with ``missing_ok``."""
     if x is None:
         return missing_ok
     return isinstance(x, NUMBER) and not isinstance(x, bool) and (isinstance(x, float) or abs(x) < COUNT_LIMIT)
@@ -145,7 +145,7 @@ def _tracking_ok(tracking: Any) -> bool:
         isinstance(t, dict)
         and triple(t.get("command"))
         and triple(t.get("mean_velocity"), missing_ok=True)
-        and all(_is_number(t.get(k), missing_ok=True) for k in ("rms_vel_error", "rms_yaw_rate_error"))
+        and all(k in t and _is_number(t[k], missing_ok=True) for k in ("rms_vel_error", "rms_yaw_rate_error"))
         and all(_is_count(t.get(k)) for k in ("fell", "envs"))
         for t in tracking
     )
