@@ -4,7 +4,6 @@ Fig. 5) and velocity tracking without pushes, for learner checkpoints or the scr
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -376,9 +375,6 @@ def curves(
     if len(names) != len(runs):
         typer.secho(f"--label given {len(names)} times for {len(runs)} runs", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
-    if not (math.isfinite(bin_steps) and bin_steps > 0):
-        typer.secho("--bin must be a finite number > 0 of env steps", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2)
     rows, dts = {}, {}
     for name, run in zip(names, runs, strict=True):
         got = read_metrics(run / "metrics.jsonl")
@@ -404,7 +400,7 @@ def curves(
         png, table = compare_runs(
             rows, out / "curves.png", control_dt=dts, bin_steps=bin_steps, title=" vs ".join(names)
         )
-    except ValueError as e:  # too many bins for the runs' length
+    except ValueError as e:  # a --bin that is not a finite number > 0, or too many bins for the runs' length
         typer.secho(f"adp eval curves: {e}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from e
     from common.store.atomic import atomic_write_text

@@ -51,19 +51,14 @@ def read_rows(path: str | Path) -> Iterator[dict[str, Any]]:
     opener = gzip.open if str(path).endswith(".gz") else open
     n = 0
     with opener(path, "rt", encoding="utf-8", errors="replace") as f:
-        lines = iter(f)
-        while True:
-            try:
-                line = next(lines)
-            except StopIteration:
-                return
-            except (EOFError, OSError, zlib.error) as e:  # a truncated or foreign .gz
-                log.warning("%s: unreadable after %d rows (%s: %s); keeping those", path, n, type(e).__name__, e)
-                return
-            try:
-                row = json.loads(line)
-            except (ValueError, RecursionError):
-                continue
-            if isinstance(row, dict):
-                n += 1
-                yield row
+        try:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except (ValueError, RecursionError):
+                    continue
+                if isinstance(row, dict):
+                    n += 1
+                    yield row
+        except (EOFError, OSError, zlib.error) as e:  # a truncated or foreign .gz
+            log.warning("%s: unreadable after %d rows (%s: %s); keeping those", path, n, type(e).__name__, e)

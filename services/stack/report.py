@@ -19,6 +19,8 @@ from common.env.perturbations import PUSH_DIRECTIONS
 from common.store.atomic import atomic_write_text, atomic_writer
 from common.store.jsonl import read_rows
 
+log = logging.getLogger(__name__)
+
 # Panels of the learning-curve figure: (title, key prefixes, log y); a panel with no matching key is left out.
 PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("episode length (control steps)", ("episode/length",), False),
@@ -37,8 +39,6 @@ PANELS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
     ("discriminator rounds: separation AUC, mean D(ref), D(policy)", ("disc_round/",), False),
     ("throughput (env steps/s)", ("perf/env_steps_per_s",), False),
 )
-log = logging.getLogger(__name__)
-
 STEP_KEYS = ("env_steps", "learner/env_steps_total")  # the x axis: env steps (older rows: 'env_steps')
 HEADLINE = (
     "episode/length",
